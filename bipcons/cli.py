@@ -1,0 +1,234 @@
+"""The ``bipcons`` command line.
+
+    bipcons validate SCENARIO
+    bipcons design SCENARIO [--check-paper] [--json]
+    bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
+    bipcons build-fmus SCENARIO --out DIR
+    bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
+
+Exit status: 0 success; 1 a run that stopped part-way (divergence, an FMU error; its partial
+results are written and the message says where and why); 2 a user mistake (bad scenario file,
+bad option, infeasible design), one line on stderr and no traceback; 130 interrupted (Ctrl-C),
+partial results written.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import BipconsError, SimulationError
+
+__all__ = ["main", "cli"]
+
+EXIT_STOPPED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+
+
+def _fail(message: str, code: int = EXIT_USAGE):
+    click.echo(f"bipcons: error: {message}", err=True)
+    sys.exit(code)
+
+
+def _load(path: str):
+    from .scenario import load
+    return load(path)
+
+
+def _finish_run(result, out: Path, *, fmt: str, plots: bool, label: str) -> dict:
+    """Write a (complete or partial) result: table + meta.json, metrics.json, plots."""
+    from . import metrics
+    table = result.write(out, fmt=fmt)
+    m = metrics.write(result, out)
+    if plots and len(result.t) > 1:
+        from .plot import write_all
+        write_all(result, out / "plots")
+    click.echo(f"{label}: wrote {table.name}, meta.json, metrics.json"
+               f"{', plots/*.png' if plots else ''} to {out}", err=True)
+    return m
+
+
+def _summary(m: dict) -> str:
+    def f(v, fmt="{:.3g}"):
+        return "never" if v is None else fmt.format(v)
+    mae = ", ".join(f(v, "{:.4f}") for v in m["mae_f"])
+    return (f"settling (max_i |delta_i| < 0.05 / 0.01): {f(m['t_settle_0.05'], '{:.2f}')} s / "
+            f"{f(m['t_settle_0.01'], '{:.2f}')} s; residual last 20 s: "
+            f"{f(m['delta_max_last20s'], '{:.2g}')}; fault MAE per follower: [{mae}]; "
+            f"theta_hat(T) of follower 1: {[round(v, 3) for v in m['theta_hat_final'][0]]}")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="bipcons")
+def cli():
+    """Bipartite fault-tolerant consensus over signed digraphs: design, reference, co-simulation."""
+
+
+scenario_arg = click.argument("scenario", type=click.Path(dir_okay=False))
+
+
+@cli.command()
+@scenario_arg
+def validate(scenario):
+    """Check a scenario file and print what it describes."""
+    s = _load(scenario)
+    g = s.graph
+    click.echo(f"{scenario}: ok — scenario {s.name!r}: N = {s.n_followers} followers, "
+               f"n = {s.agents.n}, m = {s.agents.m}, p = {s.agents.p}, q = {s.agents.q}")
+    vp = [i + 1 for i in range(s.n_followers) if s.d[i] > 0]
+    vq = [i + 1 for i in range(s.n_followers) if s.d[i] < 0]
+    click.echo(f"  partition V_p = {vp}, V_q = {vq}; varrho = {s.gains.varrho:.4g} "
+               f"(min Re lambda(L_G) = {g.spectrum().real.min():.4g})")
+    click.echo(f"  leader observer: {s.gains.leader_observer}, sign: {s.gains.observer_sign}; "
+               f"T = {s.t_end:g} s, reference dt = {s.dt:g} s, communication step = "
+               f"{s.communication.step:g} s ({s.communication.scheme})")
+    if s.unspecified:
+        click.echo(f"  not given by the source, chosen here: {', '.join(s.unspecified)}")
+
+
+@cli.command()
+@scenario_arg
+@click.option("--check-paper", is_flag=True,
+              help="Also test the scenario's given Lbar, P1, P2 against the printed and the corrected inequalities.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of text.")
+def design(scenario, check_paper, as_json):
+    """Solve Theorems 1 and 2 (LMIs, CLARABEL) and print the gains and their certificates."""
+    import numpy as np
+
+    from . import design as D
+    s = _load(scenario)
+    a, gn = s.agents, s.gains
+    sc = s.design_scalars
+    obs = D.design_observer(a.A, a.C, a.E, gn.iota, gamma=sc["gamma"], beta=sc["beta"],
+                            alpha=sc["alpha"], eps=sc["eps"])
+    ctl = D.design_controller(a.A, a.B, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
+                              rho=gn.rho, alpha=sc["alpha_c"], eps=sc["eps"])
+    out = {"scenario": s.name, "observer": obs.to_dict(), "controller": ctl.to_dict()}
+    checks = []
+    if check_paper:
+        checks = D.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar, P1=gn.P1,
+                                  P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
+                                  rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
+        out["check"] = [c.to_dict() for c in checks]
+    if as_json:
+        click.echo(json.dumps(out, indent=2, allow_nan=False))
+        return
+    np.set_printoptions(precision=4, suppress=True)
+    click.echo(f"Theorem 1 (observer), {obs.solver} {obs.status}, scalars {obs.scalars}:")
+    click.echo(f"  Lbar =\n{obs.Lbar}")
+    click.echo(f"  certificate: LMI max eig {obs.lmi_max_eig:.4g} (<= -eps), lambda_min(M) - 1 = "
+               f"{obs.M_min_eig - 1:.3g}; error eigenvalues {np.round(obs.error_eigs, 3)}"
+               f"{'; certified' if obs.certified else '; NOT certified'}")
+    click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
+    click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")
+    for rep in (ctl.lmi39, ctl.lmi40):
+        click.echo(f"  {rep.name}: max eig {rep.max_eig:.4g}, {rep.status}")
+    click.echo(f"  leader-observer error eigenvalues (A - rho B B^T P2): "
+               f"{np.round(ctl.leader_error_eigs, 3)}")
+    if checks:
+        click.echo("Check of the scenario's given matrices:")
+        for c in checks:
+            click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
+                       f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
+
+
+def _run_options(f):
+    f = click.option("--format", "fmt", type=click.Choice(["parquet", "csv"]), default="parquet",
+                     show_default=True, help="Time-series file format.")(f)
+    f = click.option("--no-plots", is_flag=True, help="Skip the PNG figures.")(f)
+    f = click.option("--t-end", type=float, default=None, help="Horizon [s] (default: the scenario's).")(f)
+    f = click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
+                     help="Output folder (created).")(f)
+    return f
+
+
+def _guard(run, out: Path, *, fmt: str, plots: bool, label: str):
+    """Run, then write results; on a stop or Ctrl-C write what exists and exit non-zero."""
+    try:
+        result = run()
+    except SimulationError as e:
+        partial = getattr(e, "result", None)
+        if partial is not None and len(partial.t):
+            _finish_run(partial, out, fmt=fmt, plots=plots, label=label)
+        _fail(str(e), EXIT_STOPPED)
+    except KeyboardInterrupt as e:
+        partial = getattr(e, "result", None)
+        if partial is not None and len(partial.t):
+            _finish_run(partial, out, fmt=fmt, plots=False, label=label)
+        _fail(f"interrupted; partial results written to {out}" if partial is not None
+              else "interrupted", EXIT_INTERRUPTED)
+    m = _finish_run(result, out, fmt=fmt, plots=plots, label=label)
+    click.echo(_summary(m))
+    return m
+
+
+@cli.command()
+@scenario_arg
+@_run_options
+@click.option("--dt", type=float, default=None, help="RK4 step [s], <= 2e-3 (default: the scenario's).")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
+    """Simulate the monolithic closed loop (RK4): the oracle the co-simulation is checked against."""
+    from . import reference as R
+    s = _load(scenario)
+    _guard(lambda: R.simulate(s, t_end=t_end, dt=dt, progress=progress and sys.stderr.isatty()),
+           Path(out), fmt=fmt, plots=not no_plots, label="reference")
+
+
+@cli.command("build-fmus")
+@scenario_arg
+@click.option("--out", "-o", required=True, type=click.Path(file_okay=False))
+def build_fmus(scenario, out):
+    """Build (or reuse) the leader, plant and follower FMUs of a scenario into DIR."""
+    import orchestrator
+    s = _load(scenario)
+    paths = orchestrator.build_fmus(s, Path(out))
+    for name, path in paths.items():
+        click.echo(f"{name}: {path}")
+
+
+@cli.command()
+@scenario_arg
+@_run_options
+@click.option("--step", "-h", "step", type=float, default=None,
+              help="Communication step h [s] (default: the scenario's, 1 ms).")
+@click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
+              help="Master algorithm (default: the scenario's, jacobi).")
+@click.option("--output-interval", type=float, default=None, help="Recording interval [s].")
+@click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
+              help="Where built FMUs are cached (default: OUT/fmus).")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_dir, progress):
+    """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
+    import orchestrator
+    s = _load(scenario)
+    out = Path(out)
+    _guard(lambda: orchestrator.run(s, step=step, scheme=scheme, t_end=t_end,
+                                    output_interval=output_interval, progress=progress,
+                                    fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
+           out, fmt=fmt, plots=not no_plots, label="run")
+
+
+def main(argv=None):
+    """Entry point: turn every :class:`BipconsError` into one line and exit status 2."""
+    try:
+        cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
+    except click.exceptions.Abort:
+        _fail("interrupted", EXIT_INTERRUPTED)
+    except click.ClickException as e:
+        e.show()
+        sys.exit(e.exit_code)
+    except BipconsError as e:
+        _fail(str(e))
+    except KeyboardInterrupt:
+        _fail("interrupted", EXIT_INTERRUPTED)
+    except OSError as e:
+        _fail(f"{getattr(e, 'filename', '') or ''}: {e.strerror or e}")
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()

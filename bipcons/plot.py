@@ -1,0 +1,138 @@
+"""Plots of a run: the paper's Figures 2-7 plus the consensus-error norm.
+
+Every function takes a :class:`~bipcons.results.SimResult` and returns a matplotlib Figure;
+:func:`write_all` saves them as PNG. Plotting happens only when asked (the CLI does it for
+``reference`` and ``run``); simulation code never imports this module.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["FIGURES", "write_all"]
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _grid(result, nrows: int, title: str):
+    plt = _plt()
+    fig, axes = plt.subplots(nrows, 1, figsize=(8, 2.4 * nrows), sharex=True, squeeze=False)
+    fig.suptitle(f"{title} — {result.meta.get('scenario', '')} ({result.meta.get('engine', '')})")
+    for ax in axes[:, 0]:
+        ax.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("t [s]")
+    return fig, axes[:, 0]
+
+
+def states(result):
+    """Figure 2: x_0 (and -x_0) with the followers' states x_i, per component."""
+    n = result.x0.shape[1]
+    fig, axes = _grid(result, n, "Fig. 2: states of the leader and the followers")
+    for k, ax in enumerate(axes):
+        ax.plot(result.t, result.x0[:, k], "k-", lw=2, label="$x_0$")
+        ax.plot(result.t, -result.x0[:, k], "k--", lw=1, label="$-x_0$")
+        for i in range(result.n_followers):
+            ax.plot(result.t, result.x[:, i, k], lw=1, label=f"$x_{{{i + 1}}}$ (d={result.d[i]:+d})")
+        ax.set_ylabel(f"component {k + 1}")
+    axes[0].legend(ncol=3, fontsize=7, loc="upper right")
+    return fig
+
+
+def faults(result):
+    """Figure 3: actuator faults f_i and their estimates fh_i."""
+    N = result.n_followers
+    fig, axes = _grid(result, N, "Fig. 3: faults and their estimates")
+    for i, ax in enumerate(axes):
+        for k in range(result.f.shape[2]):
+            ax.plot(result.t, result.f[:, i, k], "k-", lw=1.5, label=f"$f_{{{i + 1}}}$")
+            ax.plot(result.t, result.fh[:, i, k], "r--", lw=1, label=f"$\\hat f_{{{i + 1}}}$")
+        ax.legend(fontsize=7, loc="upper right")
+    return fig
+
+
+def leader_estimates(result):
+    """Figure 4: the leader state x_0 and every follower's estimate xh0_i."""
+    n = result.x0.shape[1]
+    fig, axes = _grid(result, n, "Fig. 4: leader state and its estimates")
+    for k, ax in enumerate(axes):
+        ax.plot(result.t, result.x0[:, k], "k-", lw=2, label="$x_0$")
+        for i in range(result.n_followers):
+            ax.plot(result.t, result.xh0[:, i, k], "--", lw=1, label=f"$\\hat x_{{0,{i + 1}}}$")
+        ax.set_ylabel(f"component {k + 1}")
+    axes[0].legend(ncol=3, fontsize=7, loc="upper right")
+    return fig
+
+
+def _error_figure(result, err, title, sym):
+    n = err.shape[2]
+    fig, axes = _grid(result, n, title)
+    for k, ax in enumerate(axes):
+        for i in range(result.n_followers):
+            ax.plot(result.t, err[:, i, k], lw=1, label=f"${sym}{i + 1}}}$")
+        ax.set_ylabel(f"component {k + 1}")
+    axes[0].legend(ncol=4, fontsize=7, loc="upper right")
+    return fig
+
+
+def leader_errors(result):
+    """Figure 5: e_x0i = x_0 - xh0_i."""
+    return _error_figure(result, result.e_x0, "Fig. 5: leader-observer errors", "e_{x0,")
+
+
+def state_errors(result):
+    """Figure 6: e_xi = x_i - xh_i."""
+    return _error_figure(result, result.e_x, "Fig. 6: state-estimation errors", "e_{x,")
+
+
+def reference_errors(result):
+    """Figure 7: r_i = x_i - d_i xh0_i."""
+    return _error_figure(result, result.r, "Fig. 7: errors r_i", "r_{")
+
+
+def consensus(result):
+    """max_i ||delta_i|| on a log scale, with the 0.05 and 0.01 thresholds."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 3))
+    dn = np.linalg.norm(result.delta, axis=2).max(axis=1)
+    ax.semilogy(result.t, np.maximum(dn, 1e-16), "k-", lw=1)
+    for thr in (0.05, 0.01):
+        ax.axhline(thr, color="r", ls=":", lw=1)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("max_i ||x_i - d_i x_0||")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title(f"bipartite consensus error — {result.meta.get('scenario', '')}")
+    return fig
+
+
+FIGURES = {
+    "fig2_states": states,
+    "fig3_faults": faults,
+    "fig4_leader_estimates": leader_estimates,
+    "fig5_e_x0": leader_errors,
+    "fig6_e_x": state_errors,
+    "fig7_r": reference_errors,
+    "consensus_error": consensus,
+}
+
+
+def write_all(result, out_dir, *, dpi: int = 110) -> list[Path]:
+    """Save every figure of :data:`FIGURES` as ``<out_dir>/<name>.png``; return the paths."""
+    plt = _plt()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, make in FIGURES.items():
+        fig = make(result)
+        fig.tight_layout()
+        path = out / f"{name}.png"
+        fig.savefig(path, dpi=dpi)
+        plt.close(fig)
+        paths.append(path)
+    return paths

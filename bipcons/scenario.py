@@ -1,0 +1,899 @@
+"""Scenario files: parse -> validate everything -> frozen dataclasses.
+
+A scenario is a TOML file (see ``scenarios/paper.toml``). :func:`load` returns a :class:`Scenario`
+or raises :class:`~bipcons.errors.ScenarioError` whose one-line message names the file, the field
+path and what was expected, e.g. ``scenarios/x.toml: faults[2].t0: must be >= 0``. Field paths
+follow the TOML structure; array indices are 0-based as in TOML (``initial.x[3]`` is follower 4).
+Pydantic checks structure and types (all its findings, joined by ``'; '``), then dimensions and
+semantics are checked in file order and the first problem is raised.
+
+Schema (n states, m inputs, p outputs, q faults, r regressors, N followers; every number finite)::
+
+    name = "paper"                    # optional, default: the file's stem
+    description = "..."               # optional
+    unspecified = ["gains.rho", ...]  # optional: field paths whose values the source did not give
+
+    [agents]                          # x' = A x + B u + E f, y = C x (followers and leader)
+    A = [[...]]  B = [[...]]  C = [[...]]  E = [[...]]      # (n, n) (n, m) (p, n) (n, q)
+
+    [graph]                           # a_ij: weight of the edge j -> i
+    adjacency = [[...]]               # (N, N), zero diagonal; or instead:
+    # n_followers = 4, edges = [{from = 2, to = 1, weight = 2.0}, ...]   (1-based)
+    pinning = [g_1, ..., g_N]         # g_i >= 0
+    partition = [1, 1, -1, -1]        # optional; computed from the signs, error if it disagrees
+
+    [gains]
+    iota = 6.0                        # K = iota E^T, > 0
+    Lbar = [[...]] | "design"         # (n, p)
+    P1 = [[...]] | "design"           # (n, n) symmetric positive definite
+    P2 = [[...]] | "design"           # (n, n) symmetric positive definite
+    rho = 0.1                         # > 0
+    tau1 = 10.0                       # > 0
+    alpha1 = 0.01                     # >= 0
+    tau2 = 0.1                        # >= 0
+    c0 = 1.0                          # c_i(0) > 0: one number, or N numbers
+    varrho = "auto"                   # or a number > 0; auto = 1 / min Re lambda(L_G)
+    observer_sign = "stable"          # or "paper" (SPEC 4)
+    leader_observer = "central"       # or "distributed"
+    [gains.design]                    # optional, used by "design" (defaults in brackets):
+    # gamma [1], beta [1], alpha [none] (observer decay rate), eps [1e-3, < 1],
+    # c_n [min c_i(0)], beta1 [1], W1 [1: a number w means w I_m, or an (m, m) matrix],
+    # alpha_c [none] (controller decay rate)
+
+    [leader]                          # u_0 = theta_0^T phi_0(t)
+    x0 = [...]                        # (n,)
+    phi = [{type = "sinusoid", omega = 1.0}, ...]   # r profiles (bipcons.profiles.from_spec)
+    theta0 = [[...]]                  # (r, m); a flat list of r numbers when m = 1
+
+    [[faults]]                        # optional, one table per faulty follower; others: f_i = 0
+    follower = 1                      # 1..N
+    profile = {type = "named", name = "paper_f1"}   # q = 1; for any q: profiles = [q profiles]
+
+    [initial]
+    x = [[...], ...]                  # (N, n)
+    # optional, zero by default: xh (N, n), zh (N, q), xh0 (N, n), th (N, r, m) or (N, r) if m = 1
+
+    [reference]                       # optional
+    t_end = 100.0                     # > 0, an integer multiple of dt and of communication.step
+    dt = 1e-3                         # fixed-step RK4 step, 0 < dt <= 2e-3
+
+    [communication]                   # optional
+    step = 1e-3                       # > 0
+    scheme = "jacobi"                 # or "gauss-seidel"
+    output_interval = 0.01            # an integer multiple of step and of reference.dt
+    divergence_bound = 1e6            # > 0
+
+``gains.Lbar`` / ``P1`` / ``P2`` = ``"design"`` runs the LMIs of :mod:`bipcons.design` (imported
+only then) and stores their provenance in ``Gains.source``; the assumptions of SPEC section 2 are
+checked for every scenario.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import math
+import re
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, PlainValidator, ValidationError
+from pydantic_core import PydanticCustomError
+
+from .dynamics import Params, make_params
+from .errors import AssumptionError, DesignError, GraphError, ScenarioError
+from .graph import SignedDigraph
+from .profiles import Constant, Profile, ProfileSpecError, from_spec
+
+__all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Initial", "load", "loads"]
+
+
+@dataclass(frozen=True, eq=False)
+class Agents:
+    """Identical follower and leader matrices: ``x' = A x + B u + E f``, ``y = C x``."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    E: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def p(self) -> int:
+        return self.C.shape[0]
+
+    @property
+    def q(self) -> int:
+        return self.E.shape[1]
+
+
+@dataclass(frozen=True, eq=False)
+class Gains:
+    """Observer/controller gains and scalars (given in the file, or computed by the LMIs)."""
+
+    Lbar: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    iota: float
+    rho: float
+    tau1: float
+    alpha1: float
+    tau2: float
+    varrho: float
+    observer_sign: str = "stable"          # "stable" (+) or "paper" (-), SPEC section 4
+    leader_observer: str = "central"       # "central" or "distributed", SPEC section 4
+    source: dict = field(default_factory=dict)  # provenance: "given" / design certificates
+
+
+@dataclass(frozen=True, eq=False)
+class Leader:
+    """Leader: ``x_0(0)``, and ``u_0 = theta_0^T phi_0(t)`` with ``theta_0`` of shape (r, m)."""
+
+    x0: np.ndarray
+    theta0: np.ndarray
+    phi: tuple[Profile, ...]
+
+    def phi0(self, t) -> np.ndarray:
+        """``phi_0(t)``: shape ``t.shape + (r,)``."""
+        from .profiles import evaluate_vector
+        return evaluate_vector(self.phi, t)
+
+    def u0(self, t) -> np.ndarray:
+        """``u_0(t) = theta_0^T phi_0(t)``: shape ``t.shape + (m,)``."""
+        return self.phi0(t) @ self.theta0
+
+
+@dataclass(frozen=True, eq=False)
+class Initial:
+    """Initial states; estimates default to zero, ``c`` to ``c_i(0)``."""
+
+    x: np.ndarray       # (N, n)
+    xh: np.ndarray      # (N, n)
+    zh: np.ndarray      # (N, q)
+    xh0: np.ndarray     # (N, n)
+    th: np.ndarray      # (N, r, m)
+    c: np.ndarray       # (N,)
+
+
+@dataclass(frozen=True, eq=False)
+class Communication:
+    """Settings of the co-simulation master (SPEC section 8)."""
+
+    step: float = 1e-3                 # communication step h [s]
+    scheme: str = "jacobi"             # "jacobi" or "gauss-seidel"
+    output_interval: float = 1e-2      # recording interval [s], an integer multiple of step
+    divergence_bound: float = 1e6      # |state| beyond this stops the run
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A whole, validated scenario. Pickles (for Dask)."""
+
+    name: str
+    path: str
+    graph: SignedDigraph
+    d: np.ndarray                       # (N,) partition gauge, computed (and checked if stated)
+    agents: Agents
+    gains: Gains
+    leader: Leader
+    faults: tuple[tuple[Profile, ...], ...]   # faults[i][k]: component k of f_{i+1}
+    initial: Initial
+    t_end: float = 100.0
+    dt: float = 1e-3                    # reference RK4 step
+    communication: Communication = field(default_factory=Communication)
+    unspecified: tuple[str, ...] = ()   # field paths whose values the paper did not give
+    description: str = ""
+
+    @property
+    def n_followers(self) -> int:
+        return self.graph.n_followers
+
+    def params(self) -> Params:
+        """The :class:`~bipcons.dynamics.Params` of this scenario."""
+        a, g = self.agents, self.gains
+        return make_params(a.A, a.B, a.C, a.E, g.Lbar, g.P1, g.P2, iota=g.iota, varrho=g.varrho,
+                           rho=g.rho, tau1=g.tau1, alpha1=g.alpha1, tau2=g.tau2,
+                           observer_sign=g.observer_sign)
+
+    def fault_values(self, t) -> np.ndarray:
+        """``f_i(t)`` for every follower: shape ``t.shape + (N, q)``."""
+        from .profiles import evaluate_vector
+        return np.stack([evaluate_vector(fi, t) for fi in self.faults], axis=-2)
+
+    def replace(self, **changes) -> "Scenario":
+        """A copy with top-level fields replaced (e.g. ``t_end``, ``communication``)."""
+        import dataclasses
+        return dataclasses.replace(self, **changes)
+
+
+# =========================================================================== loader
+# Parse (tomllib) -> structure and types (pydantic, strict, unknown keys rejected) -> dimensions and
+# semantics (_build, first problem raised) -> the frozen dataclasses above.
+
+_MAX_REFERENCE_DT = 2e-3     # SPEC 7: fixed-step RK4 diverges for dt >= 5e-3 with the paper's gains
+_MULTIPLE_RTOL = 1e-9        # tolerance of "an integer multiple of" (relative)
+
+
+class _FieldError(Exception):
+    """A problem at a field path; :func:`loads` prefixes the file and raises ScenarioError."""
+
+    def __init__(self, field: str | None, message: str):
+        super().__init__(message)
+        self.field = field
+        self.message = message
+
+
+def _describe(v) -> str:
+    """A value as TOML would spell it, for "got ..." in messages."""
+    if isinstance(v, bool):
+        return f"boolean {'true' if v else 'false'}"
+    if isinstance(v, str):
+        return f"string {json.dumps(v)}"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, list):
+        return "an array"
+    if isinstance(v, dict):
+        return "a table"
+    return f"a {type(v).__name__}"
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _custom(sub: str, detail: str) -> PydanticCustomError:
+    # "sub" is a path below the field (e.g. "[1][0]"), appended by _pydantic_message
+    return PydanticCustomError("bipcons", "{detail}", {"sub": sub, "detail": detail})
+
+
+def _number(v, sub: str = "") -> float:
+    if not _is_number(v):
+        raise _custom(sub, f"expected a number, got {_describe(v)}")
+    if not math.isfinite(v):
+        raise _custom(sub, f"expected a finite number, got {_describe(v)}")
+    return float(v)
+
+
+_NOUN = {1: "an array of numbers", 2: "a matrix (an array of rows)", 3: "an array of matrices"}
+
+
+def _array(v, depth: int, sub: str = "") -> np.ndarray:
+    """A rectangular nested array of finite numbers of exactly ``depth`` levels."""
+    if depth == 0:
+        return np.asarray(_number(v, sub))
+    if not isinstance(v, list):
+        raise _custom(sub, f"expected {_NOUN[depth]}, got {_describe(v)}")
+    if not v:
+        raise _custom(sub, f"expected {_NOUN[depth]}, got an empty array")
+    if depth >= 2 and all(_is_number(x) for x in v):
+        raise _custom(sub, f"expected {_NOUN[depth]}, got a flat array of numbers"
+                      + ("; write a column as [[1.0], [2.0]] and a row as [[1.0, 2.0]]"
+                         if depth == 2 else ""))
+    parts = [_array(x, depth - 1, f"{sub}[{i}]") for i, x in enumerate(v)]
+    for i, a in enumerate(parts[1:], start=1):
+        if a.shape != parts[0].shape:
+            if a.ndim == 1:
+                why = (f"has {_count(a.shape[0], 'entry', 'entries')} but the first row has "
+                       f"{parts[0].shape[0]} (a matrix must be rectangular)")
+            else:
+                why = (f"has shape {a.shape} but the first entry has shape {parts[0].shape} "
+                       "(arrays must be rectangular)")
+            raise _custom(f"{sub}[{i}]", why)
+    return np.stack(parts)
+
+
+def _count(k: int, one: str, many: str) -> str:
+    return f"{k} {one if k == 1 else many}"
+
+
+def _vector(v):
+    return _array(v, 1)
+
+
+def _matrix(v):
+    return _array(v, 2)
+
+
+def _matrix_or_vector(v):
+    if isinstance(v, list) and v and all(_is_number(x) for x in v):
+        return _array(v, 1)
+    return _array(v, 2)
+
+
+def _th(v):
+    """``initial.th``: (N, r, m), or (N, r) rows of numbers (allowed when m = 1)."""
+    flat = (isinstance(v, list) and bool(v) and isinstance(v[0], list) and bool(v[0])
+            and all(_is_number(x) for x in v[0]))
+    return _array(v, 2 if flat else 3)
+
+
+def _matrix_or_word(word: str):
+    def check(v):
+        if isinstance(v, list):
+            return _matrix(v)
+        if v != word:
+            raise _custom("", f"expected a matrix or {json.dumps(word)}, got {_describe(v)}")
+        return v
+    return check
+
+
+def _number_or_word(word: str):
+    def check(v):
+        if _is_number(v):
+            return _number(v)
+        if v != word:
+            raise _custom("", f"expected a number or {json.dumps(word)}, got {_describe(v)}")
+        return v
+    return check
+
+
+def _number_or_vector(v):
+    return _vector(v) if isinstance(v, list) else _number(v)
+
+
+def _number_or_matrix(v):
+    return _matrix(v) if isinstance(v, list) else _number(v)
+
+
+_Vector = Annotated[Any, PlainValidator(_vector)]
+_Matrix = Annotated[Any, PlainValidator(_matrix)]
+_MatrixOrVector = Annotated[Any, PlainValidator(_matrix_or_vector)]
+_MatrixOrDesign = Annotated[Any, PlainValidator(_matrix_or_word("design"))]
+_NumberOrAuto = Annotated[Any, PlainValidator(_number_or_word("auto"))]
+_NumberOrVector = Annotated[Any, PlainValidator(_number_or_vector)]
+_NumberOrMatrix = Annotated[Any, PlainValidator(_number_or_matrix)]
+_Positive = Annotated[float, Field(gt=0)]
+_NonNegative = Annotated[float, Field(ge=0)]
+_ProfileSpec = Any            # checked by bipcons.profiles.from_spec, which names the sub-path
+
+
+class _Table(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class _AgentsT(_Table):
+    A: _Matrix
+    B: _Matrix
+    C: _Matrix
+    E: _Matrix
+
+
+class _EdgeT(_Table):
+    from_: int = Field(alias="from")
+    to: int
+    weight: float
+
+
+class _GraphT(_Table):
+    adjacency: _Matrix | None = None
+    n_followers: int | None = None
+    edges: list[_EdgeT] | None = None
+    pinning: _Vector
+    partition: list[int] | None = None
+
+
+class _DesignT(_Table):
+    gamma: _Positive = 1.0
+    beta: _Positive = 1.0
+    alpha: _NonNegative | None = None
+    eps: Annotated[float, Field(gt=0, lt=1)] = 1e-3
+    c_n: _Positive | None = None
+    beta1: _Positive = 1.0
+    W1: _NumberOrMatrix = 1.0
+    alpha_c: _NonNegative | None = None
+
+
+class _GainsT(_Table):
+    iota: _Positive
+    Lbar: _MatrixOrDesign
+    P1: _MatrixOrDesign
+    P2: _MatrixOrDesign
+    rho: _Positive
+    tau1: _Positive
+    alpha1: _NonNegative
+    tau2: _NonNegative
+    c0: _NumberOrVector
+    varrho: _NumberOrAuto = "auto"
+    observer_sign: Literal["stable", "paper"] = "stable"
+    leader_observer: Literal["central", "distributed"] = "central"
+    design: _DesignT | None = None
+
+
+class _LeaderT(_Table):
+    x0: _Vector
+    phi: list[_ProfileSpec]
+    theta0: _MatrixOrVector
+
+
+class _FaultT(_Table):
+    follower: int
+    profile: _ProfileSpec | None = None
+    profiles: list[_ProfileSpec] | None = None
+
+
+class _InitialT(_Table):
+    x: _Matrix
+    xh: _Matrix | None = None
+    zh: _Matrix | None = None
+    xh0: _Matrix | None = None
+    th: Annotated[Any, PlainValidator(_th)] | None = None
+
+
+class _ReferenceT(_Table):
+    t_end: _Positive = 100.0
+    dt: _Positive = 1e-3
+
+
+class _CommunicationT(_Table):
+    step: _Positive = 1e-3
+    scheme: Literal["jacobi", "gauss-seidel"] = "jacobi"
+    output_interval: _Positive = 1e-2
+    divergence_bound: _Positive = 1e6
+
+
+class _FileT(_Table):
+    name: str | None = None
+    description: str = ""
+    unspecified: list[str] = Field(default_factory=list)
+    agents: _AgentsT
+    graph: _GraphT
+    gains: _GainsT
+    leader: _LeaderT
+    faults: list[_FaultT] = Field(default_factory=list)
+    initial: _InitialT
+    reference: _ReferenceT = Field(default_factory=_ReferenceT)
+    communication: _CommunicationT = Field(default_factory=_CommunicationT)
+
+
+# --------------------------------------------------------------------------- field paths
+def _table_of(annotation):
+    """The table model inside an annotation (``X``, ``X | None``, ``list[X]``), or None."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in typing.get_args(annotation):
+        found = _table_of(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def _keys(model) -> list[str]:
+    return [f.alias or name for name, f in model.model_fields.items()]
+
+
+def _field(model, key: str):
+    for name, f in model.model_fields.items():
+        if (f.alias or name) == key:
+            return f
+    return None
+
+
+def _model_at(loc) -> type[BaseModel] | None:
+    model = _FileT
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        f = _field(model, part) if model is not None else None
+        model = _table_of(f.annotation) if f is not None else None
+    return model
+
+
+def _path_text(loc) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def _pydantic_message(e: dict) -> str:
+    loc, kind, ctx, got = e["loc"], e["type"], e.get("ctx") or {}, e.get("input")
+    field = _path_text(loc)
+    if kind == "bipcons":
+        return f"{field}{ctx['sub']}: {ctx['detail']}"
+    if kind == "extra_forbidden":
+        allowed = _keys(_model_at(loc[:-1]))
+        near = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
+        hint = f"; did you mean {near[0]}?" if near else ""
+        return f"{field}: unknown key{hint} (allowed: {', '.join(allowed)})"
+    if kind == "missing":
+        return f"{field}: missing (required)"
+    expected = {"float_type": "a number", "int_type": "an integer", "string_type": "a string",
+                "list_type": "an array", "model_type": "a table", "dict_type": "a table"}
+    if kind in expected:
+        return f"{field}: expected {expected[kind]}, got {_describe(got)}"
+    if kind == "finite_number":
+        return f"{field}: expected a finite number, got {_describe(got)}"
+    if kind == "literal_error":
+        f = _field(_model_at(loc[:-1]), loc[-1])
+        words = [json.dumps(a) for a in typing.get_args(f.annotation)] if f else [ctx["expected"]]
+        return f"{field}: expected {' or '.join(words)}, got {_describe(got)}"
+    bounds = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
+              "less_than_equal": "<="}
+    if kind in bounds:
+        bound = next(iter(ctx.values()))
+        return f"{field}: must be {bounds[kind]} {bound:g}, got {_describe(got)}"
+    return f"{field}: {e['msg']}"
+
+
+_PATH_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
+
+
+def _check_field_path(text: str) -> str | None:
+    """Why ``text`` is not a field path of a scenario (None if it is)."""
+    model, parts = _FileT, text.split(".")
+    for k, part in enumerate(parts):
+        m = _PATH_PART.match(part)
+        if not m:
+            return f"{json.dumps(part)} is not a key with optional [i] indices"
+        if model is None:  # below a matrix or a profile: not checked further
+            continue
+        f = _field(model, m.group(1))
+        if f is None:
+            where = f"[{'.'.join(parts[:k])}]" if k else "the top level"
+            return f"{where} has no key {m.group(1)}"
+        model = _table_of(f.annotation)
+    return None
+
+
+# --------------------------------------------------------------------------- semantic checks
+def _shape_error(field: str, got: tuple, expected: tuple, why: str) -> _FieldError:
+    exp = "(" + ", ".join(str(e) for e in expected) + ")"
+    return _FieldError(field, f"expected shape {exp} ({why}), got {tuple(got)}")
+
+
+def _need_shape(field, arr, expected, why):
+    if arr.shape != tuple(expected):
+        raise _shape_error(field, arr.shape, expected, why)
+
+
+def _multiple_of(x: float, h: float) -> bool:
+    k = round(x / h)
+    return k >= 1 and abs(x - k * h) <= _MULTIPLE_RTOL * x
+
+
+def _frozen(a) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def _profile(spec, path: str) -> Profile:
+    try:
+        return from_spec(spec, path)
+    except ProfileSpecError as e:
+        raise _FieldError(e.path or path, e.detail) from None
+
+
+def _agents(t: _AgentsT) -> Agents:
+    A, B, C, E = t.A, t.B, t.C, t.E
+    if A.shape[0] != A.shape[1]:
+        raise _FieldError("agents.A", f"expected a square (n, n) matrix, got shape {A.shape}")
+    n = A.shape[0]
+    if B.shape[0] != n:
+        raise _shape_error("agents.B", B.shape, (n, "m"), f"n = {n} from agents.A")
+    if C.shape[1] != n:
+        raise _shape_error("agents.C", C.shape, ("p", n), f"n = {n} from agents.A")
+    if E.shape[0] != n:
+        raise _shape_error("agents.E", E.shape, (n, "q"), f"n = {n} from agents.A")
+    try:
+        from . import design
+    except ModuleNotFoundError as e:  # bipcons.design not installed in this build: skip the check
+        if e.name != f"{__package__}.design":
+            raise
+    else:
+        try:
+            design.check_assumptions(A, B, C, E)
+        except AssumptionError as e:
+            raise _FieldError("agents", str(e)) from None
+    return Agents(*map(_frozen, (A, B, C, E)))
+
+
+def _graph(t: _GraphT) -> tuple[SignedDigraph, np.ndarray, str]:
+    """The validated graph, its partition ``d`` and the field that gives N."""
+    if (t.adjacency is None) == (t.edges is None):
+        raise _FieldError("graph", "give either adjacency = [[...]] or edges = [...] with "
+                          "n_followers" + (", not both" if t.edges is not None else ""))
+    if t.adjacency is not None:
+        where = "graph.adjacency"
+        if t.n_followers is not None:
+            raise _FieldError("graph.n_followers", "only used with graph.edges (the size of "
+                              "graph.adjacency gives N)")
+        adj = t.adjacency
+        if adj.shape[0] != adj.shape[1]:
+            raise _FieldError(where, f"expected a square (N, N) matrix, got shape {adj.shape}")
+        for i in range(adj.shape[0]):
+            if adj[i, i] != 0:
+                raise _FieldError(f"{where}[{i}][{i}]", f"must be 0 (no self-loops), got "
+                                  f"{adj[i, i]:g}")
+        n_src = "graph.adjacency"
+    else:
+        where = "graph.edges"
+        if t.n_followers is None:
+            raise _FieldError("graph.n_followers", "missing (required with graph.edges)")
+        n = t.n_followers
+        if n < 1:
+            raise _FieldError("graph.n_followers", f"must be >= 1, got {n}")
+        adj = np.zeros((n, n))
+        for k, e in enumerate(t.edges):
+            for key, v in (("from", e.from_), ("to", e.to)):
+                if not 1 <= v <= n:
+                    raise _FieldError(f"{where}[{k}].{key}", f"expected a follower in 1..{n}, "
+                                      f"got {v}")
+            if e.from_ == e.to:
+                raise _FieldError(f"{where}[{k}]", f"self-loop {e.to} -> {e.to} (not allowed)")
+            if adj[e.to - 1, e.from_ - 1] != 0:
+                raise _FieldError(f"{where}[{k}]", f"edge {e.from_} -> {e.to} is given twice")
+            if e.weight == 0:
+                raise _FieldError(f"{where}[{k}].weight", "must be non-zero (omit the edge instead)")
+            adj[e.to - 1, e.from_ - 1] = e.weight
+        n_src = "graph.n_followers"
+    n = adj.shape[0]
+    g = t.pinning
+    if g.shape != (n,):
+        raise _FieldError("graph.pinning", f"expected N = {n} entries (one per follower, N from "
+                          f"{n_src}), got {g.shape[0]}")
+    for i, gi in enumerate(g):
+        if gi < 0:
+            raise _FieldError(f"graph.pinning[{i}]", f"must be >= 0, got {gi:g}")
+    stated = None
+    if t.partition is not None:
+        stated = np.asarray(t.partition, dtype=int)
+        if stated.shape != (n,):
+            raise _FieldError("graph.partition", f"expected N = {n} entries of +1 or -1, got "
+                              f"{stated.shape[0]}")
+        for i, di in enumerate(t.partition):
+            if di not in (1, -1):
+                raise _FieldError(f"graph.partition[{i}]", f"expected +1 or -1, got {di}")
+    graph = SignedDigraph(adj, g)
+    try:
+        graph.partition()
+    except GraphError as e:
+        raise _FieldError(where, str(e)) from None
+    try:
+        d = graph.validate(stated)
+    except GraphError as e:
+        raise _FieldError(where if graph.unreachable() else "graph.partition", str(e)) from None
+    d = np.array(d, dtype=int)
+    d.setflags(write=False)
+    return graph, d, n_src
+
+
+def _spd(field: str, P: np.ndarray, n: int):
+    _need_shape(field, P, (n, n), f"n = {n} from agents.A")
+    scale = max(1.0, float(np.abs(P).max()))
+    i, j = np.unravel_index(np.argmax(np.abs(P - P.T)), P.shape)
+    if abs(P[i, j] - P[j, i]) > 1e-9 * scale:
+        raise _FieldError(field, f"must be symmetric, but [{i}][{j}] = {P[i, j]:g} and "
+                          f"[{j}][{i}] = {P[j, i]:g}")
+    lam = float(np.linalg.eigvalsh(P).min())
+    if lam <= 0:
+        raise _FieldError(field, f"must be positive definite, but its smallest eigenvalue is "
+                          f"{lam:g}")
+
+
+def _c0(t: _GainsT, n_followers: int, n_src: str) -> np.ndarray:
+    c0 = t.c0
+    if isinstance(c0, np.ndarray):
+        if c0.shape != (n_followers,):
+            raise _FieldError("gains.c0", f"expected one number or N = {n_followers} entries (N "
+                              f"from {n_src}), got {c0.shape[0]}")
+        for i, ci in enumerate(c0):
+            if ci <= 0:
+                raise _FieldError(f"gains.c0[{i}]", f"must be > 0, got {ci:g}")
+        return _frozen(c0)
+    if c0 <= 0:
+        raise _FieldError("gains.c0", f"must be > 0, got {c0:g}")
+    return _frozen(np.full(n_followers, c0))
+
+
+def _leader(t: _LeaderT, agents: Agents) -> Leader:
+    n, m = agents.n, agents.m
+    _need_shape("leader.x0", t.x0, (n,), f"n = {n} from agents.A")
+    if not t.phi:
+        raise _FieldError("leader.phi", "expected at least one profile (the regressor phi_0)")
+    phi = tuple(_profile(s, f"leader.phi[{k}]") for k, s in enumerate(t.phi))
+    r = len(phi)
+    theta0 = t.theta0
+    if theta0.ndim == 1:
+        if m != 1:
+            raise _FieldError("leader.theta0", f"a flat array needs m = 1, but agents.B has m = {m} "
+                              f"columns: give an (r, m) = ({r}, {m}) matrix")
+        theta0 = theta0[:, None]
+    _need_shape("leader.theta0", theta0, (r, m),
+                f"r = {r} from leader.phi, m = {m} from agents.B")
+    return Leader(x0=_frozen(t.x0), theta0=_frozen(theta0), phi=phi)
+
+
+def _faults(faults: list[_FaultT], n_followers: int, q: int):
+    out: list = [None] * n_followers
+    seen: dict[int, int] = {}
+    for k, t in enumerate(faults):
+        where = f"faults[{k}]"
+        if not 1 <= t.follower <= n_followers:
+            raise _FieldError(f"{where}.follower", f"expected a follower in 1..{n_followers}, "
+                              f"got {t.follower}")
+        if t.follower in seen:
+            raise _FieldError(f"{where}.follower", f"follower {t.follower} already has a fault "
+                              f"(faults[{seen[t.follower]}])")
+        seen[t.follower] = k
+        if (t.profile is None) == (t.profiles is None):
+            raise _FieldError(where, "give either profile = {...} (q = 1) or profiles = [...] "
+                              f"(q profiles){', not both' if t.profile is not None else ''}")
+        if t.profile is not None:
+            if q != 1:
+                raise _FieldError(f"{where}.profile", f"one profile needs q = 1, but agents.E has "
+                                  f"q = {q} columns: give profiles = [...] with {q} entries")
+            prof = (_profile(t.profile, f"{where}.profile"),)
+        else:
+            if len(t.profiles) != q:
+                raise _FieldError(f"{where}.profiles", f"expected q = {q} profiles (the columns of "
+                                  f"agents.E), got {len(t.profiles)}")
+            prof = tuple(_profile(s, f"{where}.profiles[{j}]") for j, s in enumerate(t.profiles))
+        out[t.follower - 1] = prof
+    zero = tuple(Constant(0.0) for _ in range(q))
+    return tuple(zero if f is None else f for f in out)
+
+
+def _initial(t: _InitialT, c0: np.ndarray, n_src: str, agents: Agents, r: int) -> Initial:
+    N, n, m, q = c0.shape[0], agents.n, agents.m, agents.q
+    why = f"N = {N} from {n_src}, n = {n} from agents.A"
+    _need_shape("initial.x", t.x, (N, n), why)
+    arrays = {"x": t.x}
+    for name, shape, w in (("xh", (N, n), why),
+                           ("zh", (N, q), f"N = {N} from {n_src}, q = {q} from agents.E"),
+                           ("xh0", (N, n), why)):
+        v = getattr(t, name)
+        if v is None:
+            v = np.zeros(shape)
+        _need_shape(f"initial.{name}", v, shape, w)
+        arrays[name] = v
+    th = np.zeros((N, r, m)) if t.th is None else t.th
+    if th.ndim == 2 and m == 1:
+        th = th[:, :, None]
+    _need_shape("initial.th", th, (N, r, m), f"N = {N} from {n_src}, r = {r} from leader.phi, "
+                f"m = {m} from agents.B")
+    return Initial(**{k: _frozen(v) for k, v in arrays.items()}, th=_frozen(th), c=c0)
+
+
+def _timing(ref: _ReferenceT, com: _CommunicationT) -> Communication:
+    if ref.dt > _MAX_REFERENCE_DT:
+        raise _FieldError(None, f"reference.dt = {ref.dt:g} is too large: fixed-step RK4 needs "
+                          "dt <= 2e-3 (the consensus loop is about 475 rad/s)")
+    for name, h in (("reference.dt", ref.dt), ("communication.step", com.step)):
+        if not _multiple_of(ref.t_end, h):
+            raise _FieldError("reference.t_end", f"{ref.t_end:g} is not an integer multiple of "
+                              f"{name} = {h:g} (ratio {ref.t_end / h:.6g})")
+    for name, h in (("communication.step", com.step), ("reference.dt", ref.dt)):
+        if not _multiple_of(com.output_interval, h):
+            raise _FieldError("communication.output_interval", f"{com.output_interval:g} is not an "
+                              f"integer multiple of {name} = {h:g} (ratio "
+                              f"{com.output_interval / h:.6g})")
+    return Communication(step=com.step, scheme=com.scheme, output_interval=com.output_interval,
+                         divergence_bound=com.divergence_bound)
+
+
+def _design(t: _GainsT, agents: Agents, c0: np.ndarray):
+    """Run the LMIs for the gains given as "design"; returns (Lbar, P1, P2, source)."""
+    want = {k: isinstance(getattr(t, k), str) for k in ("Lbar", "P1", "P2")}
+    out = {k: getattr(t, k) for k in want}
+    source: dict = {k: "given" for k in want}
+    if not any(want.values()):
+        return out, source
+    from . import design  # cvxpy: only when a gain is designed
+    s = t.design or _DesignT()
+    if want["Lbar"]:
+        try:
+            res = design.design_observer(agents.A, agents.C, agents.E, t.iota, gamma=s.gamma,
+                                         beta=s.beta, alpha=s.alpha, eps=s.eps)
+        except (DesignError, ValueError) as e:  # InfeasibleError, AssumptionError
+            raise _FieldError("gains.Lbar", str(e)) from None
+        out["Lbar"], source["Lbar"] = res.Lbar, res.to_dict()
+    if want["P1"] or want["P2"]:
+        where = "gains.P1" if want["P1"] else "gains.P2"
+        c_n = float(c0.min()) if s.c_n is None else s.c_n
+        if c0.min() < c_n:
+            i = int(np.argmin(c0))
+            raise _FieldError("gains.c0", f"c_{i + 1}(0) = {c0[i]:g} is below gains.design.c_n = "
+                              f"{c_n:g} (SPEC 5 needs c_i(0) >= c_n)")
+        m = agents.m
+        W1 = s.W1 * np.eye(m) if not isinstance(s.W1, np.ndarray) else s.W1
+        _need_shape("gains.design.W1", W1, (m, m), f"m = {m} from agents.B")
+        try:
+            res = design.design_controller(agents.A, agents.B, c_n=c_n, beta1=s.beta1, W1=W1,
+                                           rho=t.rho, alpha=s.alpha_c, eps=s.eps)
+        except (DesignError, ValueError) as e:
+            raise _FieldError(where, str(e)) from None
+        for k in ("P1", "P2"):
+            if want[k]:
+                out[k], source[k] = getattr(res, k), res.to_dict()
+    return out, source
+
+
+def _build(f: _FileT, path: str) -> Scenario:
+    agents = _agents(f.agents)
+    graph, d, n_src = _graph(f.graph)
+    N, n, p = graph.n_followers, agents.n, agents.p
+    t = f.gains
+    if isinstance(t.Lbar, np.ndarray):
+        _need_shape("gains.Lbar", t.Lbar, (n, p), f"n = {n} from agents.A, p = {p} from agents.C")
+    for k in ("P1", "P2"):
+        if isinstance(getattr(t, k), np.ndarray):
+            _spd(f"gains.{k}", getattr(t, k), n)
+    c0 = _c0(t, N, n_src)
+    if t.varrho == "auto":
+        varrho, varrho_source = graph.varrho(), "auto: 1 / min Re lambda(L_G)"
+    else:
+        if t.varrho <= 0:
+            raise _FieldError("gains.varrho", f"must be > 0, got {t.varrho:g}")
+        varrho, varrho_source = t.varrho, "given"
+    leader = _leader(f.leader, agents)
+    faults = _faults(f.faults, N, agents.q)
+    initial = _initial(f.initial, c0, n_src, agents, len(leader.phi))
+    communication = _timing(f.reference, f.communication)
+    for k, text in enumerate(f.unspecified):
+        why = _check_field_path(text)
+        if why:
+            raise _FieldError(f"unspecified[{k}]", f"{json.dumps(text)} is not a field path of "
+                              f"a scenario ({why})")
+    mats, source = _design(t, agents, c0)
+    source["varrho"] = varrho_source
+    gains = Gains(Lbar=_frozen(mats["Lbar"]), P1=_frozen(mats["P1"]), P2=_frozen(mats["P2"]),
+                  iota=t.iota, rho=t.rho, tau1=t.tau1, alpha1=t.alpha1, tau2=t.tau2,
+                  varrho=float(varrho), observer_sign=t.observer_sign,
+                  leader_observer=t.leader_observer, source=source)
+    name = f.name if f.name is not None else Path(path).stem
+    return Scenario(name=name, path=path, graph=graph, d=d, agents=agents, gains=gains,
+                    leader=leader, faults=faults, initial=initial, t_end=f.reference.t_end,
+                    dt=f.reference.dt, communication=communication,
+                    unspecified=tuple(f.unspecified), description=f.description)
+
+
+# --------------------------------------------------------------------------- entry points
+_TOML_AT = re.compile(r"^(.*?)\s*\(at line (\d+), column (\d+)\)$")
+
+
+def loads(text: str, *, path: str = "<string>") -> Scenario:
+    """Parse and validate a scenario from TOML text; ``path`` names it in error messages."""
+    path = str(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        m = _TOML_AT.match(str(e))
+        where = f"line {m.group(2)}, column {m.group(3)}: " if m else ""
+        raise ScenarioError(f"{path}: {where}invalid TOML: {m.group(1) if m else e}") from None
+    try:
+        parsed = _FileT.model_validate(data)
+    except ValidationError as e:
+        raise ScenarioError(f"{path}: " + "; ".join(_pydantic_message(x) for x in e.errors())
+                            ) from None
+    try:
+        return _build(parsed, path)
+    except _FieldError as e:
+        where = f"{e.field}: " if e.field else ""
+        raise ScenarioError(f"{path}: {where}{e.message}") from None
+
+
+def load(path) -> Scenario:
+    """Read, parse and validate a scenario file; errors name ``path`` as given."""
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as e:
+        raise ScenarioError(f"{path}: cannot read the file: {e.strerror}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    return loads(text, path=str(path))
