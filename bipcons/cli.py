@@ -101,7 +101,7 @@ def design(scenario, check_paper, as_json):
     from . import design as D
     s = _load(scenario)
     a, gn = s.agents, s.gains
-    sc = s.design_scalars
+    sc = gn.design
     obs = D.design_observer(a.A, a.C, a.E, gn.iota, gamma=sc["gamma"], beta=sc["beta"],
                             alpha=sc["alpha"], eps=sc["eps"])
     ctl = D.design_controller(a.A, a.B, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
@@ -125,7 +125,8 @@ def design(scenario, check_paper, as_json):
     click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
     click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")
     for rep in (ctl.lmi39, ctl.lmi40):
-        click.echo(f"  {rep.name}: max eig {rep.max_eig:.4g}, {rep.status}")
+        click.echo(f"  {rep.name}: LMI max eig {rep.lmi_max_eig:.4g}, lambda(Q) in [{rep.Q_min_eig:.3g}, {rep.Q_max_eig:.3g}], "
+                   f"{rep.status}{', certified' if rep.certified else ', NOT certified'}")
     click.echo(f"  leader-observer error eigenvalues (A - rho B B^T P2): "
                f"{np.round(ctl.leader_error_eigs, 3)}")
     if checks:

@@ -134,6 +134,7 @@ class Gains:
     observer_sign: str = "stable"          # "stable" (+) or "paper" (-), SPEC section 4
     leader_observer: str = "central"       # "central" or "distributed", SPEC section 4
     source: dict = field(default_factory=dict)  # provenance: "given" / design certificates
+    design: dict = field(default_factory=dict)  # LMI scalars ([gains.design], defaults resolved)
 
 
 @dataclass(frozen=True, eq=False)
@@ -549,7 +550,7 @@ def _check_field_path(text: str) -> str | None:
 
 # --------------------------------------------------------------------------- semantic checks
 def _shape_error(field: str, got: tuple, expected: tuple, why: str) -> _FieldError:
-    exp = "(" + ", ".join(str(e) for e in expected) + ")"
+    exp = "(" + ", ".join(str(e) for e in expected) + ("," if len(expected) == 1 else "") + ")"
     return _FieldError(field, f"expected shape {exp} ({why}), got {tuple(got)}")
 
 
@@ -587,16 +588,11 @@ def _agents(t: _AgentsT) -> Agents:
         raise _shape_error("agents.C", C.shape, ("p", n), f"n = {n} from agents.A")
     if E.shape[0] != n:
         raise _shape_error("agents.E", E.shape, (n, "q"), f"n = {n} from agents.A")
+    from .design import check_assumptions  # lazily: design is the heavy module (cvxpy inside)
     try:
-        from . import design
-    except ModuleNotFoundError as e:  # bipcons.design not installed in this build: skip the check
-        if e.name != f"{__package__}.design":
-            raise
-    else:
-        try:
-            design.check_assumptions(A, B, C, E)
-        except AssumptionError as e:
-            raise _FieldError("agents", str(e)) from None
+        check_assumptions(A, B, C, E)
+    except AssumptionError as e:
+        raise _FieldError("agents", str(e)) from None
     return Agents(*map(_frozen, (A, B, C, E)))
 
 
@@ -636,7 +632,8 @@ def _graph(t: _GraphT) -> tuple[SignedDigraph, np.ndarray, str]:
             if adj[e.to - 1, e.from_ - 1] != 0:
                 raise _FieldError(f"{where}[{k}]", f"edge {e.from_} -> {e.to} is given twice")
             if e.weight == 0:
-                raise _FieldError(f"{where}[{k}].weight", "must be non-zero (omit the edge instead)")
+                raise _FieldError(f"{where}[{k}].weight",
+                                  "must be non-zero (omit the edge instead)")
             adj[e.to - 1, e.from_ - 1] = e.weight
         n_src = "graph.n_followers"
     n = adj.shape[0]
@@ -708,8 +705,8 @@ def _leader(t: _LeaderT, agents: Agents) -> Leader:
     theta0 = t.theta0
     if theta0.ndim == 1:
         if m != 1:
-            raise _FieldError("leader.theta0", f"a flat array needs m = 1, but agents.B has m = {m} "
-                              f"columns: give an (r, m) = ({r}, {m}) matrix")
+            raise _FieldError("leader.theta0", f"a flat array needs m = 1, but agents.B has "
+                              f"m = {m} columns: give an (r, m) = ({r}, {m}) matrix")
         theta0 = theta0[:, None]
     _need_shape("leader.theta0", theta0, (r, m),
                 f"r = {r} from leader.phi, m = {m} from agents.B")
@@ -773,46 +770,52 @@ def _timing(ref: _ReferenceT, com: _CommunicationT) -> Communication:
                           "dt <= 2e-3 (the consensus loop is about 475 rad/s)")
     for name, h in (("reference.dt", ref.dt), ("communication.step", com.step)):
         if not _multiple_of(ref.t_end, h):
-            raise _FieldError("reference.t_end", f"{ref.t_end:g} is not an integer multiple of "
-                              f"{name} = {h:g} (ratio {ref.t_end / h:.6g})")
+            raise _FieldError("reference.t_end", f"{ref.t_end:.12g} is not an integer multiple "
+                              f"of {name} = {h:.12g} (ratio {ref.t_end / h:.12g})")
     for name, h in (("communication.step", com.step), ("reference.dt", ref.dt)):
         if not _multiple_of(com.output_interval, h):
-            raise _FieldError("communication.output_interval", f"{com.output_interval:g} is not an "
-                              f"integer multiple of {name} = {h:g} (ratio "
-                              f"{com.output_interval / h:.6g})")
+            raise _FieldError("communication.output_interval", f"{com.output_interval:.12g} is "
+                              f"not an integer multiple of {name} = {h:.12g} (ratio "
+                              f"{com.output_interval / h:.12g})")
     return Communication(step=com.step, scheme=com.scheme, output_interval=com.output_interval,
                          divergence_bound=com.divergence_bound)
 
 
-def _design(t: _GainsT, agents: Agents, c0: np.ndarray):
-    """Run the LMIs for the gains given as "design"; returns (Lbar, P1, P2, source)."""
+def _design_settings(t: _GainsT, agents: Agents, c0: np.ndarray) -> dict:
+    """The scalars of the LMI design (``[gains.design]`` with its defaults resolved)."""
+    s = t.design or _DesignT()
+    c_n = float(c0.min()) if s.c_n is None else s.c_n
+    m = agents.m
+    W1 = s.W1 * np.eye(m) if not isinstance(s.W1, np.ndarray) else s.W1
+    _need_shape("gains.design.W1", W1, (m, m), f"m = {m} from agents.B")
+    return {"gamma": s.gamma, "beta": s.beta, "alpha": s.alpha, "eps": s.eps, "c_n": c_n,
+            "beta1": s.beta1, "W1": _frozen(np.asarray(W1, dtype=float)), "alpha_c": s.alpha_c}
+
+
+def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
+    """Run the LMIs for the gains given as "design"; returns ({"Lbar", "P1", "P2"}, source)."""
     want = {k: isinstance(getattr(t, k), str) for k in ("Lbar", "P1", "P2")}
     out = {k: getattr(t, k) for k in want}
     source: dict = {k: "given" for k in want}
     if not any(want.values()):
         return out, source
     from . import design  # cvxpy: only when a gain is designed
-    s = t.design or _DesignT()
     if want["Lbar"]:
         try:
-            res = design.design_observer(agents.A, agents.C, agents.E, t.iota, gamma=s.gamma,
-                                         beta=s.beta, alpha=s.alpha, eps=s.eps)
+            res = design.design_observer(agents.A, agents.C, agents.E, t.iota, gamma=s["gamma"],
+                                         beta=s["beta"], alpha=s["alpha"], eps=s["eps"])
         except (DesignError, ValueError) as e:  # InfeasibleError, AssumptionError
             raise _FieldError("gains.Lbar", str(e)) from None
         out["Lbar"], source["Lbar"] = res.Lbar, res.to_dict()
     if want["P1"] or want["P2"]:
         where = "gains.P1" if want["P1"] else "gains.P2"
-        c_n = float(c0.min()) if s.c_n is None else s.c_n
-        if c0.min() < c_n:
+        if c0.min() < s["c_n"]:
             i = int(np.argmin(c0))
             raise _FieldError("gains.c0", f"c_{i + 1}(0) = {c0[i]:g} is below gains.design.c_n = "
-                              f"{c_n:g} (SPEC 5 needs c_i(0) >= c_n)")
-        m = agents.m
-        W1 = s.W1 * np.eye(m) if not isinstance(s.W1, np.ndarray) else s.W1
-        _need_shape("gains.design.W1", W1, (m, m), f"m = {m} from agents.B")
+                              f"{s['c_n']:g} (SPEC 5 needs c_i(0) >= c_n)")
         try:
-            res = design.design_controller(agents.A, agents.B, c_n=c_n, beta1=s.beta1, W1=W1,
-                                           rho=t.rho, alpha=s.alpha_c, eps=s.eps)
+            res = design.design_controller(agents.A, agents.B, c_n=s["c_n"], beta1=s["beta1"],
+                                           W1=s["W1"], rho=t.rho, alpha=s["alpha_c"], eps=s["eps"])
         except (DesignError, ValueError) as e:
             raise _FieldError(where, str(e)) from None
         for k in ("P1", "P2"):
@@ -847,12 +850,13 @@ def _build(f: _FileT, path: str) -> Scenario:
         if why:
             raise _FieldError(f"unspecified[{k}]", f"{json.dumps(text)} is not a field path of "
                               f"a scenario ({why})")
-    mats, source = _design(t, agents, c0)
+    dset = _design_settings(t, agents, c0)
+    mats, source = _design(t, agents, c0, dset)
     source["varrho"] = varrho_source
     gains = Gains(Lbar=_frozen(mats["Lbar"]), P1=_frozen(mats["P1"]), P2=_frozen(mats["P2"]),
                   iota=t.iota, rho=t.rho, tau1=t.tau1, alpha1=t.alpha1, tau2=t.tau2,
                   varrho=float(varrho), observer_sign=t.observer_sign,
-                  leader_observer=t.leader_observer, source=source)
+                  leader_observer=t.leader_observer, source=source, design=dset)
     name = f.name if f.name is not None else Path(path).stem
     return Scenario(name=name, path=path, graph=graph, d=d, agents=agents, gains=gains,
                     leader=leader, faults=faults, initial=initial, t_end=f.reference.t_end,

@@ -1,0 +1,85 @@
+"""The command line: exit codes, one-line errors without tracebacks, files written."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def bipcons(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "bipcons.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_validate_ok(root):
+    p = bipcons("validate", "scenarios/paper.toml", cwd=root)
+    assert p.returncode == 0, p.stderr
+    assert "partition V_p = [1, 2], V_q = [3, 4]; varrho = 11.81" in p.stdout
+
+
+def test_bad_scenario_is_one_line_exit_2(root, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((root / "scenarios" / "paper.toml").read_text().replace(
+        "pinning = [1.0, 0.0, 0.0, 0.0]", "pinning = [1.0, -1.0, 0.0, 0.0]"))
+    assert "-1.0" in bad.read_text()
+    for cmd in ("validate", "design", "reference"):
+        args = [cmd, str(bad)] + (["--out", str(tmp_path / "o")] if cmd == "reference" else [])
+        p = bipcons(*args, cwd=root)
+        assert p.returncode == 2
+        assert "Traceback" not in p.stderr
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"bipcons: error: {bad}: graph.pinning")
+
+
+def test_missing_file_and_bad_option(root, tmp_path):
+    p = bipcons("validate", str(tmp_path / "nope.toml"), cwd=root)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "nope.toml" in p.stderr
+    p = bipcons("run", "scenarios/paper.toml", "--out", str(tmp_path), "--scheme", "zigzag", cwd=root)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "zigzag" in p.stderr
+
+
+def test_reference_writes_results_metrics_and_plots(root, tmp_path):
+    out = tmp_path / "ref"
+    p = bipcons("reference", "scenarios/paper.toml", "--out", str(out), "--t-end", "10", "--format", "csv",
+                cwd=root)
+    assert p.returncode == 0, p.stderr
+    assert (out / "timeseries.csv").exists() and (out / "meta.json").exists()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["t_end"] == 10.0 and m["t_settle_0.05"] == pytest.approx(3.69, abs=0.011)
+    for name in ("fig2_states", "fig3_faults", "fig4_leader_estimates", "fig5_e_x0", "fig6_e_x", "fig7_r"):
+        assert (out / "plots" / f"{name}.png").stat().st_size > 10_000
+    assert "settling" in p.stdout
+
+
+def test_diverging_reference_keeps_partial_results(root, tmp_path):
+    sc = tmp_path / "paper_sign.toml"
+    sc.write_text((root / "scenarios" / "paper.toml").read_text().replace(
+        'observer_sign = "stable"', 'observer_sign = "paper"'))
+    assert 'observer_sign = "paper"' in sc.read_text()
+    out = tmp_path / "div"
+    p = bipcons("reference", str(sc), "--out", str(out), "--no-plots", cwd=root)
+    assert p.returncode == 1
+    assert "Traceback" not in p.stderr
+    assert "the reference diverged" in p.stderr and "results up to t = 49." in p.stderr
+    m = json.loads((out / "metrics.json").read_text())  # strict JSON: no NaN
+    assert m["diverged"] is True and 49 < m["t_end"] < 50
+
+
+def test_design_check_paper_json(root):
+    p = bipcons("design", "scenarios/paper.toml", "--check-paper", "--json", cwd=root)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    checks = {(c["name"], c["form"]): c for c in out["check"]}
+    printed = next(c for (n, f), c in checks.items() if "(40)" in n and f == "printed")
+    corrected = next(c for (n, f), c in checks.items() if "(40)" in n and f == "corrected")
+    assert printed["satisfied"] is False and printed["max_eig"] > 0
+    assert corrected["satisfied"] is True and corrected["max_eig"] < 0
+    assert out["observer"]["certified"] is True
+
+
+def test_version_and_help(root):
+    p = bipcons("--version", cwd=root)
+    assert p.returncode == 0 and "bipcons" in p.stdout
+    p = bipcons("--help", cwd=root)
+    assert p.returncode == 0 and "reference" in p.stdout and "run" in p.stdout
