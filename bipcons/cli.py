@@ -208,7 +208,8 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_
     s = _load(scenario)
     out = Path(out)
     _guard(lambda: orchestrator.run(s, step=step, scheme=scheme, t_end=t_end,
-                                    output_interval=output_interval, progress=progress,
+                                    output_interval=output_interval,
+                                    progress=progress and sys.stderr.isatty(),
                                     fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
            out, fmt=fmt, plots=not no_plots, label="run")
 

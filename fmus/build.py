@@ -1,0 +1,244 @@
+"""Build the bipcons FMUs (pythonfmu 0.7, FMI 2.0 co-simulation), cached by content.
+
+One FMU per *kind and shape*: the dimensions ``n, m, p, q, r``, the number of neighbour slots
+``k`` and the leader-observer form are fixed when an FMU is built; everything else (matrices,
+gains, ``a_ij``, ``d_i``, ``g_i``, initial states, the regressor ``phi0``) is a parameter with a
+start value, set by the master at instantiation. Steps of a build:
+
+1. Generate a slave module ``<model identifier>.py`` that subclasses the runtime class with its
+   ``CONFIG``. The model identifier (= module = class name) is unique per kind, shape and
+   sources, e.g. ``bipcons_follower_n2m1p2q1r2_k1_central_1a2b3c4d``, so two FMUs in one
+   process never collide.
+2. Bundle :mod:`fmus.runtime` with copies of ``bipcons/dynamics.py`` and ``bipcons/profiles.py``
+   as the package ``bipcons_fmu_<hash>`` (see :mod:`fmus.runtime`): the FMU runs anywhere
+   with Python and numpy, without bipcons installed.
+3. ``pythonfmu.builder.FmuBuilder.build_FMU`` with ``needsExecutionTool=false``.
+4. Patch ``modelDescription.xml``: ``ModelStructure/Outputs`` get ``dependencies=""`` (every
+   output is computed at the end of a step from the state and the inputs held over that step,
+   so none depends directly on an input set afterwards), and ``InitialUnknowns`` lists every
+   output (pythonfmu leaves it out; no ``dependencies`` attribute there = may depend on every
+   known, which is right: at initialisation ``u`` depends on the neighbour inputs).
+5. ``fmpy.validation.validate_fmu`` must report zero problems, else :class:`BuildError`.
+
+The cache key is the model identifier itself (kind, shape, source hash), so a cached file is
+reused exactly when it would be rebuilt identically. Files are written atomically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import sys
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+__all__ = ["FMUSpec", "BuildError", "build_fmu", "source_hash", "default_cache_dir",
+           "RUNTIME_DIR"]
+
+HERE = Path(__file__).resolve().parent
+RUNTIME_DIR = HERE / "runtime"
+_BIPCONS = HERE.parent / "bipcons"
+BUILD_FORMAT = "1"          # bump when the build step itself changes what it writes
+KINDS = ("leader", "plant", "follower", "null")
+
+
+class BuildError(RuntimeError):
+    """An FMU could not be built, or the built FMU fails validation."""
+
+
+def _sources() -> list[tuple[str, Path]]:
+    """(name inside the bundled package, file) for every bundled source."""
+    files = [(p.name, p) for p in sorted(RUNTIME_DIR.glob("*.py"))]
+    files += [("dynamics.py", _bipcons_file("dynamics.py")),
+              ("profiles.py", _bipcons_file("profiles.py"))]
+    return files
+
+
+def _bipcons_file(name: str) -> Path:
+    p = _BIPCONS / name
+    if not p.is_file():  # installed, not a source checkout
+        import bipcons
+        p = Path(bipcons.__file__).resolve().parent / name
+    return p
+
+
+def source_hash() -> str:
+    """8 hex digits over the bundled sources, the pythonfmu version and the build format."""
+    import pythonfmu
+    h = hashlib.sha256(f"bipcons-fmu {BUILD_FORMAT} pythonfmu {pythonfmu.__version__}\n".encode())
+    h.update(_MODULE.encode() + b"\0" + Path(__file__).read_bytes() + b"\0")
+    for name, path in _sources():
+        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:8]
+
+
+def default_cache_dir() -> Path:
+    """``$BIPCONS_FMU_CACHE`` or ``~/.cache/bipcons/fmus``."""
+    env = os.environ.get("BIPCONS_FMU_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "bipcons" / "fmus"
+
+
+@dataclass(frozen=True)
+class FMUSpec:
+    """What an FMU is built for. ``dims``: follower n, m, p, q, r; plant n, m, p, q; leader
+    n, m, r; null (benchmark floor) n_in, n_out, n_ft (outputs with direct feedthrough)."""
+
+    kind: str
+    dims: tuple = ()
+    k: int = 0                     # neighbour slots (follower)
+    distributed: bool = False      # leader-observer form (follower)
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown FMU kind {self.kind!r}; expected one of {', '.join(KINDS)}")
+
+    @property
+    def config(self) -> dict:
+        if self.kind == "leader":
+            return dict(zip(("n", "m", "r"), self.dims))
+        if self.kind == "plant":
+            return dict(zip(("n", "m", "p", "q"), self.dims))
+        if self.kind == "null":
+            return dict(zip(("n_in", "n_out", "n_ft"), self.dims))
+        return dict(zip(("n", "m", "p", "q", "r"), self.dims), k=self.k,
+                    distributed=self.distributed)
+
+    def model_identifier(self, src_hash: str | None = None) -> str:
+        src_hash = src_hash or source_hash()
+        c = self.config
+        if self.kind == "null":
+            shape = f"i{c['n_in']}o{c['n_out']}f{c.get('n_ft', 0)}"
+        else:
+            shape = "".join(f"{key}{c[key]}" for key in ("n", "m", "p", "q", "r") if key in c)
+        if self.kind == "follower":
+            shape += f"_k{self.k}_{'distributed' if self.distributed else 'central'}"
+        return f"bipcons_{self.kind}_{shape}_{src_hash}"
+
+
+_CLASS = {"leader": "Leader", "plant": "Plant", "follower": "Follower", "null": "Null"}
+
+_MODULE = '''"""bipcons {kind} FMU ({config}); generated by fmus.build, sources {src_hash}."""
+
+from {package}.slaves import {base} as _Base
+
+# pythonfmu 0.7's C++ loader re-executes this file on every fmi2Instantiate with the module's
+# namespace as globals, then releases a reference to that dict it never owned (borrowed from
+# PyModule_GetDict). Each execution of the next line adds one plain reference, keeping the count
+# balanced: without it the second instance of a module that defines no function of its own
+# crashes. (A reference kept in a container would not do: the garbage collector subtracts
+# references from containers it tracks and would then find the namespace unreachable.)
+import ctypes as _ctypes  # noqa: E402
+_ctypes.pythonapi.Py_IncRef(_ctypes.py_object(globals()))
+
+
+class {ident}(_Base):
+    CONFIG = {config!r}
+'''
+
+
+def build_fmu(spec: FMUSpec, cache_dir=None, *, force: bool = False) -> Path:
+    """Build (or reuse from ``cache_dir``) the FMU of ``spec``; return its path."""
+    src_hash = source_hash()
+    ident = spec.model_identifier(src_hash)
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    target = cache / f"{ident}.fmu"
+    if target.is_file() and not force:
+        return target
+    cache.mkdir(parents=True, exist_ok=True)
+    package = f"bipcons_fmu_{src_hash}"
+    with tempfile.TemporaryDirectory(prefix="bipcons_build_") as tmp:
+        tmp = Path(tmp)
+        src = tmp / "src"
+        pkg = src / package
+        pkg.mkdir(parents=True)
+        for name, path in _sources():
+            shutil.copy2(path, pkg / name)
+        script = src / f"{ident}.py"
+        script.write_text(_MODULE.format(kind=spec.kind, config=spec.config, src_hash=src_hash,
+                                         package=package, base=_CLASS[spec.kind], ident=ident))
+        raw = tmp / f"{ident}.fmu"
+        _pythonfmu_build(script, raw, pkg, ident, package)
+        final = tmp / "final.fmu"
+        _patch(raw, final, _slave_class(spec).feedthrough(spec.config))
+        problems = _validate(final)
+        if problems:
+            raise BuildError(f"{ident}.fmu fails fmpy.validate_fmu: " + "; ".join(problems))
+        part = target.with_suffix(f".fmu.{os.getpid()}.part")
+        shutil.copy2(final, part)
+        os.replace(part, target)
+    return target
+
+
+def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: str) -> None:
+    """Run pythonfmu's builder in-process, then undo what it leaves in sys.path/sys.modules."""
+    from pythonfmu.builder import FmuBuilder
+    path_before = list(sys.path)
+    mods_before = set(sys.modules)
+    try:
+        FmuBuilder.build_FMU(script, dest=dest, project_files=[pkg], needsExecutionTool=False)
+    except Exception as e:  # noqa: BLE001 - any builder failure is a build error
+        raise BuildError(f"pythonfmu could not build {ident}: {type(e).__name__}: {e}") from e
+    finally:
+        sys.path[:] = path_before
+        for name in set(sys.modules) - mods_before:
+            if name == ident or name == package or name.startswith(package + "."):
+                del sys.modules[name]
+
+
+def _slave_class(spec: FMUSpec):
+    from .runtime import slaves
+    return getattr(slaves, _CLASS[spec.kind])
+
+
+def _patch(src: Path, dst: Path, feedthrough: dict) -> None:
+    """Rewrite modelDescription.xml (ModelStructure) and copy every other member unchanged."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            data = zin.read(info.filename)
+            if info.filename == "modelDescription.xml":
+                data = _patch_model_description(data, feedthrough)
+            zout.writestr(info, data)
+
+
+def _base(name: str) -> str:
+    return name.split("[", 1)[0]
+
+
+def _matches(base: str, prefix: str) -> bool:
+    return base == prefix or (base.startswith(prefix) and base[len(prefix):].isdigit())
+
+
+def _patch_model_description(data: bytes, feedthrough: dict) -> bytes:
+    """``Outputs``: ``dependencies`` = the inputs an output depends on directly (``""``: none);
+    ``InitialUnknowns``: every output (no ``dependencies`` = may depend on every known)."""
+    root = ET.fromstring(data)
+    cs = root.find("CoSimulation")
+    cs.set("needsExecutionTool", "false")
+    variables = root.find("ModelVariables").findall("ScalarVariable")
+    outputs = [i + 1 for i, v in enumerate(variables) if v.get("causality") == "output"]
+    inputs = [(i + 1, _base(v.get("name"))) for i, v in enumerate(variables)
+              if v.get("causality") == "input"]
+    structure = root.find("ModelStructure")
+    for child in list(structure):
+        structure.remove(child)
+    if outputs:
+        out = ET.SubElement(structure, "Outputs")
+        for i in outputs:
+            prefixes = feedthrough.get(_base(variables[i - 1].get("name")), ())
+            deps = [j for j, b in inputs if any(_matches(b, p) for p in prefixes)]
+            ET.SubElement(out, "Unknown", index=str(i), dependencies=" ".join(map(str, deps)))
+        init = ET.SubElement(structure, "InitialUnknowns")
+        for i in outputs:
+            ET.SubElement(init, "Unknown", index=str(i))
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
+
+
+def _validate(path: Path) -> list[str]:
+    import fmpy.model_description  # noqa: F401 - importing fmpy.validation first is circular
+    from fmpy.validation import validate_fmu
+    return list(validate_fmu(str(path)))

@@ -1,0 +1,244 @@
+"""The slave base class of every bipcons FMU: variables in one flat, array-backed store.
+
+pythonfmu's default ``get_real``/``set_real`` look every value reference up in a dict, check its
+type and call a per-variable getter (about 0.3 us per value). Here all Real values live in one
+Python list indexed by value reference, and ``get_real``/``set_real`` are list comprehensions
+over it; each kind of slave declares its variables so that its inputs and its outputs each
+occupy one contiguous range of value references, so a step reads its inputs and publishes its
+outputs with one slice each. The do-nothing slave of the benchmark floor uses exactly the same
+machinery (:class:`~.slaves.Null`), so the floor measures the same I/O plumbing.
+
+Lifecycle (FMI 2.0 co-simulation): parameters are set before or during initialisation mode;
+outputs are computed on ``exit_initialization_mode`` (and, in initialisation mode, lazily before a
+``get`` that follows a ``set``, so a master can iterate the initial exchange); each ``do_step``
+ends by computing the outputs at the new time from the new state and the inputs it held. A
+slave may declare outputs with direct feedthrough (``FEEDTHROUGH``, written into the model
+description's ``ModelStructure``): after a ``set`` in step mode they are recomputed before the
+next ``get`` or ``do_step``, so the value a master reads is the value the step then uses.
+
+Variable names follow FMI's structured convention: ``A[1,2]``, ``y[1]``, ``c`` (1-based).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import itertools
+
+import numpy as np
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real, String
+
+__all__ = ["ArraySlave", "element_names"]
+
+_incref = ctypes.pythonapi.Py_IncRef
+_incref.argtypes = [ctypes.py_object]
+_incref.restype = None
+
+
+def _escaping(slave) -> None:
+    """Called when an exception is about to leave an FMI entry point.
+
+    pythonfmu 0.7's C++ wrapper handles it by releasing its references to the slave class,
+    the instance and the log queue, and its destructor (fmi2FreeInstance) releases them again:
+    one reference too many each time. Taking one extra reference on each here keeps the counts
+    right, so a failing FMU can be freed without corrupting the interpreter.
+    """
+    for obj in (type(slave), slave, slave.log_queue):
+        _incref(obj)
+
+
+def element_names(name: str, shape: tuple) -> list[str]:
+    """FMI names of an array's elements, row-major: ``x[1]``, ``A[1,1]``; a scalar is ``name``."""
+    if not shape:
+        return [name]
+    return [f"{name}[{','.join(str(i + 1) for i in idx)}]"
+            for idx in itertools.product(*(range(s) for s in shape))]
+
+
+class ArraySlave(Fmi2Slave):
+    """Base class: declare variables in :meth:`declare`, compute in :meth:`compile`,
+    :meth:`initial_outputs` and :meth:`step`. ``CONFIG`` (a class attribute set by the generated
+    module) holds the dimensions fixed at build time."""
+
+    CONFIG: dict = {}
+    author = "bipcons"
+    license = "MIT"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._v: list = []                 # Real values by value reference (None: not Real)
+        self._arrays: dict = {}            # name -> (first vr, shape)
+        self._strings: dict = {}           # name -> value
+        self._n_param = 0                  # parameters occupy vrs [0, _n_param)
+        self._init_phase = False
+        self._pending = False              # outputs must be recomputed before the next get
+        self._stale = True                 # parameters changed since the last compile
+        self._dirty = False                # step mode: inputs set since outputs were computed
+        self._has_ft = bool(self.feedthrough(self.CONFIG))
+        self._t0 = 0.0
+        self.declare()
+        ft = self.feedthrough(self.CONFIG)
+        self._ft_vrs = frozenset(vr for name in ft for vr in range(*self.span(name)))
+
+    # ------------------------------------------------------------------ declaration
+    @classmethod
+    def feedthrough(cls, config: dict) -> dict:
+        """Direct dependencies: ``{output array: (input arrays...)}``; an input array name ``x``
+        also matches ``x1``, ``x2``... Written into ``ModelStructure`` by the build step."""
+        return {}
+
+    def declare(self) -> None:
+        raise NotImplementedError
+
+    def _real(self, name, shape, causality, variability, start, description):
+        vr0 = len(self.vars)
+        starts = np.broadcast_to(np.asarray(start, dtype=float), shape).ravel() \
+            if start is not None else [None] * int(np.prod(shape, dtype=int))
+        for el, s in zip(element_names(name, shape), starts):
+            vr = len(self.vars)
+            self._v.append(0.0 if s is None else float(s) + 0.0)  # no "-0" start values
+            var = Real(el, causality=causality, variability=variability, description=description,
+                       getter=(lambda vr=vr: self._v[vr]),
+                       setter=(lambda x, vr=vr: self._v.__setitem__(vr, float(x))))
+            self.register_variable(var)
+        self._arrays[name] = (vr0, tuple(shape))
+        return vr0
+
+    def parameter(self, name: str, shape: tuple = (), start=0.0, description: str | None = None):
+        """A Real parameter (``causality="parameter"``, ``variability="fixed"``, start value)."""
+        if self._n_param != len(self.vars):
+            raise RuntimeError("declare every parameter before the inputs and outputs")
+        self._real(name, shape, Fmi2Causality.parameter, Fmi2Variability.fixed, start, description)
+        self._n_param = len(self.vars)
+
+    def string_parameter(self, name: str, start: str, description: str | None = None):
+        if self._n_param != len(self.vars):
+            raise RuntimeError("declare every parameter before the inputs and outputs")
+        self._strings[name] = start
+        self._v.append(None)
+
+        def setter(value, name=name):
+            self._strings[name] = str(value)
+            self._stale = self._pending = True
+        self.register_variable(String(name, causality=Fmi2Causality.parameter,
+                                      variability=Fmi2Variability.fixed, description=description,
+                                      getter=lambda name=name: self._strings[name],
+                                      setter=setter))
+        self._n_param = len(self.vars)
+
+    def input(self, name: str, shape: tuple = (), description: str | None = None) -> int:
+        return self._real(name, shape, Fmi2Causality.input, Fmi2Variability.continuous, 0.0,
+                          description)
+
+    def output(self, name: str, shape: tuple = (), description: str | None = None) -> int:
+        return self._real(name, shape, Fmi2Causality.output, Fmi2Variability.continuous, None,
+                          description)
+
+    # ------------------------------------------------------------------ access for subclasses
+    def value(self, name: str) -> np.ndarray:
+        """A parameter's (or variable's) current value as an array of its declared shape."""
+        vr0, shape = self._arrays[name]
+        size = int(np.prod(shape, dtype=int))
+        a = np.array(self._v[vr0:vr0 + size], dtype=float)
+        return a.reshape(shape) if shape else a[0]
+
+    def string(self, name: str) -> str:
+        return self._strings[name]
+
+    def span(self, name: str) -> tuple[int, int]:
+        vr0, shape = self._arrays[name]
+        return vr0, vr0 + int(np.prod(shape, dtype=int))
+
+    # ------------------------------------------------------------------ FMI 2.0 entry points
+    # Every method the C++ wrapper calls catches what escapes it (see _escaping); the try
+    # blocks cost nothing on the normal path.
+    def get_real(self, vrs):
+        try:
+            if self._pending:
+                self._refresh()
+            elif self._dirty and not self._ft_vrs.isdisjoint(vrs):
+                self.refresh_feedthrough()
+                self._dirty = False
+            v = self._v
+            return [v[i] for i in vrs]
+        except BaseException:
+            _escaping(self)
+            raise
+
+    def set_real(self, vrs, values):
+        try:
+            v = self._v
+            for i, x in zip(vrs, values):
+                v[i] = x
+            if self._init_phase:
+                self._pending = True
+                if any(i < self._n_param for i in vrs):
+                    self._stale = True
+            elif self._has_ft:
+                self._dirty = True
+        except BaseException:
+            _escaping(self)
+            raise
+
+    def do_step(self, current_time, step_size):
+        try:
+            if self._dirty:
+                self.refresh_feedthrough()
+                self._dirty = False
+            self.step(current_time, step_size)
+            return True
+        except BaseException:
+            _escaping(self)
+            raise
+
+    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        self._t0 = float(start_time)
+
+    def enter_initialization_mode(self):
+        self._init_phase = True
+        self._pending = True
+
+    def exit_initialization_mode(self):
+        try:
+            self._refresh()
+            self._init_phase = False
+        except BaseException:
+            _escaping(self)
+            raise
+
+    def _refresh(self):
+        if self._stale:
+            self.compile()
+            self._stale = False
+        self.initial_outputs(self._t0)
+        self._pending = False
+
+    def _guarded(name):  # noqa: N805 - a decorator factory used in the class body
+        def method(self, *args):
+            try:
+                return getattr(Fmi2Slave, name)(self, *args)
+            except BaseException:
+                _escaping(self)
+                raise
+        method.__name__ = name
+        return method
+
+    get_string = _guarded("get_string")
+    set_string = _guarded("set_string")
+    get_integer = _guarded("get_integer")
+    set_integer = _guarded("set_integer")
+    get_boolean = _guarded("get_boolean")
+    set_boolean = _guarded("set_boolean")
+    del _guarded
+
+    # ------------------------------------------------------------------ to implement
+    def compile(self) -> None:
+        """Read the parameters and precompute what the steps need."""
+
+    def initial_outputs(self, t0: float) -> None:
+        """Publish the outputs at ``t0`` from the initial state and the current inputs."""
+
+    def step(self, t: float, h: float) -> None:
+        raise NotImplementedError
+
+    def refresh_feedthrough(self) -> None:
+        """Recompute the :meth:`feedthrough` outputs from the state and the inputs just set."""

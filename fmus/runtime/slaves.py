@@ -1,0 +1,349 @@
+"""The four kinds of bipcons slave: leader, plant, follower and the do-nothing benchmark floor.
+
+Each class only declares its FMI variables and delegates: the equations are the functions of
+:mod:`dynamics` (via the step maps of :mod:`.maps`), the signals the profiles of
+:mod:`profiles`. ``CONFIG`` (set by the generated module of each FMU, see :mod:`fmus.build`)
+fixes the dimensions and the number of neighbour slots.
+
+Time: the communication points are expected on the grid ``t = t0 + k h`` (``t0`` from
+``fmi2SetupExperiment``), which is how the bipcons master computes them from its integer step
+counter. The time-dependent parts of a step (``phi0``, ``u0``) are evaluated for a block of
+``BLOCK`` grid points at once; a step off the grid (or a new ``h``) is handled exactly too, by
+evaluating that one step on its own.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._deps import dynamics as dy
+from ._deps import profiles as pf
+from .base import ArraySlave
+from .maps import FollowerLayout, FollowerMap, LeaderMap, PlantMap, params_only
+
+__all__ = ["Leader", "Plant", "Follower", "Null", "BLOCK"]
+
+BLOCK = 256     # bigger blocks make the table products slower (cache, BLAS threads)
+
+
+def _default_phi(r: int) -> str:
+    return pf.dumps([pf.Constant(0.0)] * r)
+
+
+def _phi_profiles(text: str, r: int, who: str):
+    try:
+        phi = pf.loads(text)
+    except Exception as e:  # noqa: BLE001 - re-raised with the parameter's name
+        raise ValueError(f"{who}: parameter phi0 is not a valid profile list: {e}") from None
+    if len(phi) != r:
+        raise ValueError(f"{who}: parameter phi0 has {len(phi)} profiles, expected r = {r}")
+    return phi
+
+
+class _Grid:
+    """Block bookkeeping for steps on ``t = t0 + k h``: which row of the tables a step uses."""
+
+    def __init__(self):
+        self.h = None
+        self.times = np.empty(0)
+        self.j = 0
+
+    def locate(self, t0: float, t: float, h: float) -> np.ndarray | None:
+        """Return the times of a new block starting at ``t`` (or None when ``t`` is the next row)."""
+        j = self.j
+        if h == self.h and j + 1 < self.times.shape[0] and t == self.times[j]:
+            return None
+        k = round((t - t0) / h)
+        if t0 + k * h == t:
+            times = t0 + (k + np.arange(BLOCK + 1)) * h
+        else:  # off the grid: this step alone
+            times = np.array([t, t + h])
+        self.h, self.times, self.j = h, times, 0
+        return times
+
+
+# --------------------------------------------------------------------------- leader
+class Leader(ArraySlave):
+    """Leader ``x0' = A x0 + B u0``, ``u0 = theta0^T phi0(t)`` (unknown to the followers)."""
+
+    description = "bipcons leader: x0' = A x0 + B theta0^T phi0(t)"
+
+    def declare(self):
+        n, m, r = (self.CONFIG[k] for k in ("n", "m", "r"))
+        self.parameter("A", (n, n), -np.eye(n), "state matrix")
+        self.parameter("B", (n, m), 0.0, "input matrix")
+        self.parameter("theta0", (r, m), 0.0, "u0 = theta0^T phi0(t)")
+        self.parameter("x0_init", (n,), 0.0, "x0(t0)")
+        self.string_parameter("phi0", _default_phi(r),
+                              "the regressor phi0(t): JSON list of r bipcons profiles")
+        self._o = self.output("x0", (n,), "leader state")
+
+    def compile(self):
+        n, m, r = (self.CONFIG[k] for k in ("n", "m", "r"))
+        self._p = params_only(A=self.value("A"), B=self.value("B"))
+        self._theta0 = self.value("theta0").reshape(r, m)
+        self._phi = _phi_profiles(self.string("phi0"), r, self.instance_name)
+        self._X = np.ones(n + 1)                 # [x0; 1]: a step is one affine map
+        self._X[:n] = self.value("x0_init").reshape(n)
+        self._X2 = self._X.copy()
+        self._grid = _Grid()
+        self._h = None
+
+    def initial_outputs(self, t0):
+        n = self.CONFIG["n"]
+        self._v[self._o:self._o + n] = self._X[:n].tolist()
+
+    def step(self, t, h):
+        g = self._grid
+        j = g.j
+        if h != g.h or j + 1 >= g.times.shape[0] or t != g.times[j]:
+            times = g.locate(self._t0, t, h)
+            n = self.CONFIG["n"]
+            if h != self._h:
+                self._map = LeaderMap.build(self._p, n, self.CONFIG["m"], h)
+                self._h = h
+            u0 = dy.regress(self._theta0, pf.evaluate_vector(self._phi, times))
+            T = np.zeros((times.shape[0] - 1, n + 1, n + 1))
+            T[:, :n, :n] = self._map.Ad
+            T[:, :n, n] = self._map.drive(u0)
+            T[:, n, n] = 1.0
+            self._T = T
+            j = 0
+        g.j = j + 1
+        X, Xn = self._X, self._X2
+        np.dot(self._T[j], X, out=Xn)
+        self._X, self._X2 = Xn, X
+        n = Xn.shape[0] - 1
+        self._v[self._o:self._o + n] = Xn.tolist()[:n]
+
+
+# --------------------------------------------------------------------------- plant
+class Plant(ArraySlave):
+    """Follower plant ``x' = A x + B u + E f``, ``y = C x`` (``x`` is published for logging)."""
+
+    description = "bipcons plant: x' = A x + B u + E f, y = C x"
+
+    def declare(self):
+        n, m, p, q = (self.CONFIG[k] for k in ("n", "m", "p", "q"))
+        self.parameter("A", (n, n), -np.eye(n), "state matrix")
+        self.parameter("B", (n, m), 0.0, "input matrix")
+        self.parameter("C", (p, n), 0.0, "output matrix")
+        self.parameter("E", (n, q), 0.0, "fault matrix")
+        self.parameter("x_init", (n,), 0.0, "x(t0)")
+        self._i = self.input("u", (m,), "control input (held over a step)")
+        self.input("f", (q,), "actuator fault (held over a step)")
+        self._o = self.output("y", (p,), "measured output")
+        self.output("x", (n,), "state (for logging)")
+        self._ni, self._no = m + q, p + n
+
+    def compile(self):
+        n, p = self.CONFIG["n"], self.CONFIG["p"]
+        self._p = params_only(A=self.value("A"), B=self.value("B"), C=self.value("C"),
+                              E=self.value("E"))
+        self._V = np.zeros(p + n + self._ni)     # [y; x; u; f]: outputs first, as declared
+        self._V[p:p + n] = self.value("x_init").reshape(n)
+        self._V2 = self._V.copy()
+        self._h = None
+
+    def initial_outputs(self, t0):
+        n, p = self.CONFIG["n"], self.CONFIG["p"]
+        x = self._V[p:p + n]
+        self._V[:p] = dy.output(self._p, x[None])[0]
+        self._v[self._o:self._o + self._no] = self._V[:p + n].tolist()
+
+    def step(self, t, h):
+        V, Vn = self._V, self._V2
+        no = self._no
+        if h != self._h:
+            c = self.CONFIG
+            M = PlantMap.build(self._p, c["n"], c["m"], c["q"], h).M   # [y+; x+] from [x; u; f]
+            T = np.zeros((V.shape[0], V.shape[0]))
+            T[:no, c["p"]:] = M
+            T[no:, no:] = np.eye(self._ni)                           # u, f held
+            self._T = T
+            self._h = h
+        V[no:] = self._v[self._i:self._i + self._ni]
+        np.dot(self._T, V, out=Vn)
+        self._V, self._V2 = Vn, V
+        self._v[self._o:self._o + no] = Vn.tolist()[:no]
+
+
+# --------------------------------------------------------------------------- follower
+class Follower(ArraySlave):
+    """Follower i: intermediate observer, leader observer, adaptive laws and control law.
+
+    Inputs ``y`` (own plant), ``x0`` (leader; read only through ``g_i`` in the distributed
+    form), ``xh_nb<j>`` (and ``xh0_nb<j>``, distributed) for the j-th in-neighbour slot with
+    weight ``a_nb[j] = a_ij``. Outputs ``u``, ``xh, fh, xh0, theta_hat, c``.
+
+    Timing: ``xh, fh, xh0, theta_hat, c`` are computed at the end of each step from the new
+    state. ``u(t_k)`` has direct feedthrough from the ``xh_nb`` inputs: it is recomputed from the
+    state at ``t_k`` and the inputs sampled at ``t_k`` once they are set, and that value is held
+    over ``[t_k, t_k + h]`` both by the plant (the master routes it) and by this follower's own
+    observer: the observer is driven by exactly the ``u`` it outputs.
+    """
+
+    description = "bipcons follower: observers, adaptive laws and control law (SPEC 3-5)"
+
+    @classmethod
+    def feedthrough(cls, config):
+        # u_i = -c K1 phi_i + ..., phi_i uses the neighbours' xh_j sampled at the same instant:
+        # the control is computed when the inputs are set (sample, compute, hold), not from the
+        # previous step's inputs, which would add one step of delay per graph edge (on the
+        # paper's cyclic graph that compounds to ~20 steps of lag behind the leader).
+        return {"u": ("xh_nb",)}
+
+    def declare(self):
+        c = self.CONFIG
+        n, m, p, q, r, k = (c[key] for key in ("n", "m", "p", "q", "r", "k"))
+        self.parameter("A", (n, n), -np.eye(n), "state matrix")
+        self.parameter("B", (n, m), 0.0, "input matrix")
+        self.parameter("C", (p, n), 0.0, "output matrix")
+        self.parameter("E", (n, q), 0.0, "fault matrix")
+        self.parameter("Lbar", (n, p), 0.0, "observer gain (Theorem 1)")
+        self.parameter("P1", (n, n), np.eye(n), "controller matrix (Theorem 2)")
+        self.parameter("P2", (n, n), np.eye(n), "leader-observer matrix (Theorem 2)")
+        for name, start, what in (("iota", 1.0, "K = iota E^T"), ("varrho", 1.0, "K1 = varrho B^T P1"),
+                                  ("rho", 0.0, "leader-observer gain"), ("tau1", 0.0, "adaptive rate of th"),
+                                  ("alpha1", 0.0, "leakage of th"), ("tau2", 0.0, "adaptive rate of c"),
+                                  ("d", 1.0, "partition gauge d_i (+1 or -1)"),
+                                  ("g", 0.0, "pinning gain g_i")):
+            self.parameter(name, (), start, what)
+        self.parameter("a_nb", (k,), 1.0, "a_ij of the in-neighbour slots (edge j -> i)")
+        self.parameter("xh_init", (n,), 0.0, "xh(t0)")
+        self.parameter("zh_init", (q,), 0.0, "zh(t0)")
+        self.parameter("xh0_init", (n,), 0.0, "xh0(t0)")
+        self.parameter("th_init", (r, m), 0.0, "theta_hat(t0)")
+        self.parameter("c_init", (), 1.0, "c(t0) > 0")
+        self.string_parameter("phi0", _default_phi(r),
+                              "the regressor phi0(t): JSON list of r bipcons profiles")
+        self.string_parameter("observer_sign", "stable",
+                              "'stable' (+ rho B B^T P2 eps, default) or 'paper' (printed sign)")
+        self._i = self.input("y", (p,), "own plant's output")
+        self.input("x0", (n,), "leader state")
+        for j in range(k):
+            self.input(f"xh_nb{j + 1}", (n,), f"xh of in-neighbour slot {j + 1}")
+        if c["distributed"]:
+            for j in range(k):
+                self.input(f"xh0_nb{j + 1}", (n,), f"xh0 of in-neighbour slot {j + 1}")
+        self._o = self.output("u", (m,), "control input")
+        self.output("xh", (n,), "state estimate")
+        self.output("fh", (q,), "fault estimate")
+        self.output("xh0", (n,), "leader-state estimate")
+        self.output("theta_hat", (r, m), "leader-input parameter estimate")
+        self.output("c", (), "adaptive coupling gain")
+        self._lay = FollowerLayout(n, m, p, q, r, k, c["distributed"])
+
+    def compile(self):
+        c, val = self.CONFIG, self.value
+        r = c["r"]
+        sign = self.string("observer_sign")
+        self._p = dy.make_params(
+            val("A"), val("B"), val("C"), val("E"), val("Lbar"), val("P1"), val("P2"),
+            iota=val("iota"), varrho=val("varrho"), rho=val("rho"), tau1=val("tau1"),
+            alpha1=val("alpha1"), tau2=val("tau2"), observer_sign=sign)
+        self._phi = _phi_profiles(self.string("phi0"), r, self.instance_name)
+        L = self._lay
+        self._map = FollowerMap(self._p, L, a_nb=val("a_nb").reshape(c["k"]), g=val("g"),
+                                d=val("d"))
+        V = np.zeros(self._map.ne)              # [X; W; scratch], see maps.FollowerMap
+        V[L.xh] = val("xh_init").ravel()
+        V[L.zh] = val("zh_init").ravel()
+        V[L.xh0] = val("xh0_init").ravel()
+        V[L.th] = val("th_init").ravel()
+        self._V, self._V2 = V, V.copy()
+        self._c = float(val("c_init"))
+        self._grid = _Grid()
+        m = L.m
+        self._in = (self._i, self._i + (L.inputs.stop - L.inputs.start))
+        self._u, self._usl, self._k1, self._rphi = slice(0, m), L.u, self._map.k1, self._map.rphi
+        self._ci, self._nout = self._map.c_index, L.n_out
+        nr = self._nr = self._map.nr
+        sc = self._map.scratch
+        self._ir = (sc.start, sc.start + nr, self._map.rphi.start)   # R phi at t_a, mid, t_b
+        self._win = L.inputs
+        self._m = m
+        self._Ou = None
+
+    def _emit(self, O):
+        """Outputs at t0 from ``V`` and the output map ``O`` (u included)."""
+        Z = O @ self._V
+        c = self._c
+        Z[self._u] -= c * Z[self._k1]
+        Z[self._ci] = c
+        self._V[self._usl] = Z[self._u]
+        self._v[self._o:self._o + self._nout] = Z[:self._nout].tolist()
+
+    def initial_outputs(self, t0):
+        V = self._V
+        V[self._lay.inputs] = self._v[self._in[0]:self._in[1]]
+        O = self._map.outputs_at(pf.evaluate_vector(self._phi, np.array([t0]))[0])
+        self._Ou = np.ascontiguousarray(O[self._map.u_rows])
+        self._emit(O)
+
+    def refresh_feedthrough(self):
+        """``u(t_k) = u0(phi0(t_k)) - c K1 phi`` from the state and the inputs just set."""
+        V = self._V
+        V[self._win] = self._v[self._in[0]:self._in[1]]
+        w = np.dot(self._Ou, V).tolist()
+        c, m = self._c, self._m
+        u = [w[0] - c * w[1]] if m == 1 else [w[i] - c * w[m + i] for i in range(m)]
+        V[self._usl] = u
+        self._v[self._o:self._o + m] = u
+
+    def step(self, t, h):
+        # the inputs are in V already: copied by refresh_feedthrough when they were set
+        g = self._grid
+        j = g.j
+        if h != g.h or j + 1 >= g.times.shape[0] or t != g.times[j]:
+            M = self._map
+            times = g.locate(self._t0, t, h)
+            if h != M.h:
+                M.set_step(h)
+            self._TR, self._O, self._Out = M.tables(pf.evaluate_vector(self._phi, times))
+            j = 0
+        g.j = j + 1
+        V, Vn = self._V, self._V2
+        np.dot(self._TR[j], V, out=Vn)           # [X(t_b); W; R phi(t_a); R phi(t_mid)]
+        self._V, self._V2 = Vn, V
+        Z = np.dot(self._O[j + 1], Vn).tolist()  # outputs at t_b (u provisional), R phi(t_b)
+        ia, im, ib = self._ir
+        if self._nr == 1:
+            ra, rm, rb = Z[ia], Z[im], Z[ib]
+            dc = ra * ra + 4.0 * rm * rm + rb * rb
+        else:
+            dc = sum(Z[i] ** 2 + 4.0 * Z[k] ** 2 + Z[l] ** 2 for i, k, l in zip(
+                range(ia, ia + self._nr), range(im, im + self._nr), range(ib, ib + self._nr)))
+        self._c = c = self._c + h / 6.0 * dc      # Simpson's rule for c
+        Z[self._ci] = c
+        o, m = self._o, self._m
+        self._v[o + m:o + self._nout] = Z[m:self._nout]
+        self._Ou = self._Out[j + 1]
+        # u(t_b) needs the inputs sampled at t_b: computed when they are set (or, if the master
+        # sets none, from the held ones before the next get or step)
+        self._dirty = True
+
+
+# --------------------------------------------------------------------------- benchmark floor
+class Null(ArraySlave):
+    """Does nothing: ``n_in`` inputs, ``n_out`` outputs (the first ``n_ft`` with direct
+    feedthrough from every input), an empty step: the benchmark floor.
+
+    Same base class, hence the same value store and get/set code as the real slaves.
+    """
+
+    description = "bipcons benchmark floor: same I/O plumbing, empty do_step"
+
+    @classmethod
+    def feedthrough(cls, config):
+        return {"ft": ("in",)} if config.get("n_ft") else {}
+
+    def declare(self):
+        c = self.CONFIG
+        self.input("in", (c["n_in"],))
+        if c.get("n_ft"):
+            self.output("ft", (c["n_ft"],))
+        self.output("out", (c["n_out"] - c.get("n_ft", 0),))
+
+    def step(self, t, h):
+        pass

@@ -1,0 +1,317 @@
+"""The execution: owns time, the buses, the slaves' lifecycle (libcosim's split).
+
+* Time is ``t = t0 + k h`` from the integer step counter ``k`` (never ``t += h``).
+* The *output bus* holds every slave output, then every manipulator signal; the *input bus*
+  every driven slave input. A connection routes one bus entry to one input: the routing is a
+  single index array, so "set all inputs from the outputs" is one ``np.take``.
+* The *algorithm* (:mod:`.algorithm`) steps the slaves; *manipulators*
+  (:mod:`.manipulators`) write their signals for the step from ``t_k`` as soon as ``t_k`` is
+  reached (after initialisation, then after each step), so slaves hold ``f(t_k)`` over the
+  step and observers at ``t_k`` see ``f(t_k)``; *observers*
+  (:mod:`.observers`) look at the bus after initialisation and after every ``every``-th step.
+* :meth:`Execution.close` terminates and frees every slave, always (use it in ``finally`` or as
+  a context manager).
+
+Failures raise :class:`~bipcons.errors.SimulationError` naming the time, the slave and the call:
+``t = 12.345 s: follower3 (fmi2DoStep) returned fmi2Error: <the FMU's log>``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bipcons.errors import SimulationError
+
+from .algorithm import Jacobi, SlaveFailure
+from .slave import STATUS
+
+__all__ = ["Connection", "Execution"]
+
+
+@dataclass(frozen=True)
+class Connection:
+    """``source`` (``"slave.var"`` or a manipulator signal name) drives ``"slave.var"`` input."""
+
+    source: str
+    target: str
+
+
+def _split(ref: str) -> tuple[str, str]:
+    name, _, var = ref.partition(".")
+    if not var:
+        raise SimulationError(f"connection end {ref!r} is not of the form 'slave.variable'")
+    return name, var
+
+
+class Execution:
+    """A co-simulation: slaves, connections, an algorithm, observers and manipulators.
+
+    Parameters
+    ----------
+    slaves : sequence of slaves (see :mod:`.slave`)
+    connections : sequence of :class:`Connection`; every input a slave lists must be driven once.
+    step : float
+        Communication step ``h`` > 0.
+    t0 : float
+        Start time.
+    algorithm : default :class:`~.algorithm.Jacobi`.
+    manipulators, observers : sequences (see their modules).
+    """
+
+    def __init__(self, slaves, connections, *, step: float, t0: float = 0.0, algorithm=None,
+                 manipulators=(), observers=()):
+        if not step > 0:
+            raise SimulationError(f"communication step h = {step:g} must be > 0")
+        self.slaves = list(slaves)
+        self.by_name = {s.name: s for s in self.slaves}
+        if len(self.by_name) != len(self.slaves):
+            raise SimulationError("slave names must be unique")
+        self.h = float(step)
+        self.t0 = float(t0)
+        self.k = 0
+        self.algorithm = algorithm or Jacobi()
+        self.manipulators = list(manipulators)
+        self.observers = list(observers)
+
+        # ---- output bus: slave outputs, then manipulator signals
+        names, self.out_slices = [], {}
+        for s in self.slaves:
+            a = len(names)
+            names += [f"{s.name}.{v}" for v in s.outputs]
+            self.out_slices[s.name] = slice(a, len(names))
+        self.signal_slices = []
+        for m in self.manipulators:
+            a = len(names)
+            names += list(m.signals)
+            self.signal_slices.append(slice(a, len(names)))
+        self.bus_names = names
+        self.index = {n: i for i, n in enumerate(names)}
+        if len(self.index) != len(names):
+            raise SimulationError("duplicate output or signal names on the bus")
+        self.bus = np.zeros(len(names))
+
+        # ---- input bus and routing
+        driven = {}
+        for c in connections:
+            if c.source not in self.index:
+                raise SimulationError(f"connection {c.source} -> {c.target}: no such output or "
+                                      "signal")
+            if c.target in driven:
+                raise SimulationError(f"input {c.target} is driven twice ({driven[c.target]} and "
+                                      f"{c.source})")
+            sname, _ = _split(c.target)
+            if sname not in self.by_name:
+                raise SimulationError(f"connection {c.source} -> {c.target}: no slave {sname!r}")
+            driven[c.target] = c.source
+        route, self.in_slices = [], {}
+        for s in self.slaves:
+            a = len(route)
+            for v in s.inputs:
+                ref = f"{s.name}.{v}"
+                if ref not in driven:
+                    raise SimulationError(f"input {ref} is not connected")
+                route.append(self.index[driven.pop(ref)])
+            self.in_slices[s.name] = slice(a, len(route))
+        if driven:
+            extra = next(iter(driven))
+            raise SimulationError(f"connection {driven[extra]} -> {extra}: {extra} is not an "
+                                  "input the slave drives")
+        self.route = np.array(route, dtype=np.intp)
+        self.inbus = np.zeros(len(route))
+        self._live = []
+        self._failed = set()
+        self._initialized = False
+        self._plan_feedthrough()
+
+    def _plan_feedthrough(self):
+        """Levels of the input-setting order implied by outputs with direct feedthrough.
+
+        A slave whose inputs read a feedthrough output of slave T must have its inputs set after
+        T's inputs are set and that output re-read. ``self.levels`` lists, per level, the slaves
+        and the input-bus entries sourced from feedthrough outputs (re-gathered at that level).
+        A cycle through feedthrough outputs is an algebraic loop: refused.
+        """
+        owner = {}
+        for s in self.slaves:
+            sl = self.out_slices[s.name]
+            for i in range(sl.start, sl.start + getattr(s, "n_feedthrough", 0)):
+                owner[i] = s.name
+        deps = {s.name: set() for s in self.slaves}
+        ft_inputs = {s.name: [] for s in self.slaves}
+        for s in self.slaves:
+            sl = self.in_slices[s.name]
+            for j in range(sl.start, sl.stop):
+                src = int(self.route[j])
+                if src in owner:
+                    deps[s.name].add(owner[src])
+                    ft_inputs[s.name].append(j)
+        level = {}
+
+        def visit(name, stack):
+            if name in level:
+                return level[name]
+            if name in stack:
+                cyc = " -> ".join(stack[stack.index(name):] + [name])
+                raise SimulationError(f"algebraic loop through outputs with direct feedthrough: {cyc}")
+            lv = 0
+            for d in deps[name]:
+                lv = max(lv, visit(d, stack + [name]) + 1)
+            level[name] = lv
+            return lv
+        for s in self.slaves:
+            visit(s.name, [])
+        self.levels = []
+        for lv in range(max(level.values(), default=-1) + 1):
+            members = [s for s in self.slaves if level[s.name] == lv]
+            dst = np.array([j for s in members for j in ft_inputs[s.name]], dtype=np.intp)
+            self.levels.append((members, dst, self.route[dst]))
+
+    # ------------------------------------------------------------------ helpers
+    def time(self, k: int) -> float:
+        return self.t0 + k * self.h
+
+    def steps_for(self, duration: float, what: str = "t_end") -> int:
+        """``duration / h`` as an integer; refuses a duration that is not a multiple of ``h``."""
+        k = round(duration / self.h)
+        if k < 0 or abs(k * self.h - duration) > 1e-9 * max(abs(duration), self.h):
+            raise SimulationError(f"{what} = {duration:g} s is not an integer multiple of the "
+                                  f"communication step h = {self.h:g} s")
+        return int(k)
+
+    def fail(self, k: int, f: SlaveFailure) -> SimulationError:
+        """The error for a slave failure during step k (or initialisation)."""
+        t = self.time(k)
+        s = f.slave
+        if f.exception is not None:
+            text = f"raised {type(f.exception).__name__}: {f.exception}"
+        else:
+            text = f"returned {STATUS[f.status] if 0 <= f.status < len(STATUS) else f.status}"
+        self._failed.add(s.name)
+        if hasattr(s, "failed"):
+            s.failed = True
+        log = s.log_tail() if hasattr(s, "log_tail") else ""
+        err = SimulationError(f"t = {t:.3f} s: {s.name} ({f.call}) {text}" + (f": {log}" if log else ""))
+        err.time, err.slave, err.call = t, s.name, f.call
+        return err
+
+    # ------------------------------------------------------------------ lifecycle
+    def initialize(self, *, max_passes: int | None = None):
+        """Instantiate, initialise (iterating the initial exchange to a fixed point), observe k=0.
+
+        In initialisation mode outputs may depend on inputs (the follower's ``u`` on its
+        neighbours' ``xh``); the exchange is repeated until the bus stops changing (at most
+        ``len(slaves) + 1`` passes), so initial outputs are consistent for acyclic dependencies.
+        """
+        try:
+            for s in self.slaves:
+                self._live.append(s)
+                s.instantiate()
+            for s in self.slaves:
+                s.enter_initialization(self.t0)
+                s.bind(self.bus[self.out_slices[s.name]], self.inbus[self.in_slices[s.name]])
+            for m, sl in zip(self.manipulators, self.signal_slices):
+                m.setup(self, self.bus[sl])
+                m.apply(0, self.t0)
+            passes = max_passes or len(self.slaves) + 1
+            last = None
+            for _ in range(passes):
+                self._exchange()
+                if last is not None and np.array_equal(last, self.bus, equal_nan=True):
+                    break
+                last = self.bus.copy()
+            for s in self.slaves:
+                s.exit_initialization()
+            self._get_all()
+        except SlaveFailure as f:
+            raise self.fail(0, f) from f.exception
+        self.algorithm.setup(self)
+        for o in self.observers:
+            o.setup(self)
+        self._initialized = True
+        self.k = 0
+        for o in self.observers:
+            o.observe(0, self.t0)
+
+    def _get_all(self):
+        for s in self.slaves:
+            for get in (s.get_feedthrough, s.get_outputs):
+                try:
+                    st = get()
+                except Exception as e:  # noqa: BLE001
+                    raise SlaveFailure(s, "fmi2GetReal", exception=e) from e
+                if st > 1:
+                    raise SlaveFailure(s, "fmi2GetReal", st)
+
+    def _exchange(self):
+        self._get_all()
+        np.take(self.bus, self.route, out=self.inbus)
+        for s in self.slaves:
+            if not s.inputs:
+                continue
+            try:
+                st = s.set_inputs()
+            except Exception as e:  # noqa: BLE001
+                raise SlaveFailure(s, "fmi2SetReal", exception=e) from e
+            if st > 1:
+                raise SlaveFailure(s, "fmi2SetReal", st)
+
+    def run_until(self, k_end: int, *, progress=None, progress_every: int = 1000):
+        """Step until the step counter reaches ``k_end``; ``progress(n_steps)`` now and then."""
+        if not self._initialized:
+            self.initialize()
+        h, t0 = self.h, self.t0
+        step = self.algorithm.step
+        manips = [m.apply for m in self.manipulators]
+        obs = [(o.every, o.observe) for o in self.observers]
+        k = self.k
+        last = k
+        try:
+            while k < k_end:
+                step(t0 + k * h, h)
+                k += 1
+                self.k = k
+                t = t0 + k * h
+                # signals for the step from t_k: written now, so observers see f(t_k) at t_k
+                for apply in manips:
+                    apply(k, t)
+                for every, observe in obs:
+                    if k % every == 0:
+                        observe(k, t)
+                if progress is not None and k - last >= progress_every:
+                    progress(k - last)
+                    last = k
+        except SlaveFailure as f:
+            raise self.fail(k, f) from f.exception
+        finally:
+            if progress is not None and k > last:
+                progress(k - last)
+
+    def close(self):
+        """Terminate and free every instantiated slave; never raises for one slave's failure.
+
+        A slave that returned an error status is only freed (FMI 2.0 forbids fmi2Terminate
+        after fmi2Error/fmi2Fatal). Returns the list of teardown problems (normally empty).
+        """
+        errors = []
+        for s in reversed(self._live):
+            if s.name not in self._failed:
+                try:
+                    s.terminate()
+                except Exception as e:  # noqa: BLE001
+                    errors.append(f"{s.name} (terminate): {e}")
+            try:
+                s.free()
+            except Exception as e:  # noqa: BLE001
+                errors.append(f"{s.name} (free): {e}")
+        self._live = []
+        self._initialized = False
+        return errors
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

@@ -1,0 +1,212 @@
+"""The slave interface of the master, and its FMU implementation on fmpy's raw FMI 2.0 calls.
+
+A *slave* is anything with this shape (FMUs here, mock slaves in the tests)::
+
+    name: str
+    inputs: tuple[str, ...]      # the inputs the master drives, in the order of its input view
+    outputs: tuple[str, ...]     # the outputs the master reads, in the order of its output view
+    n_feedthrough: int           # the first n outputs depend directly on inputs
+    instantiate()                # create the instance and set its parameters
+    enter_initialization(t0)     # setup experiment + enter initialisation mode
+    exit_initialization()
+    bind(outputs, inputs)        # 1-D float64 views of the master's buses (contiguous)
+    get_outputs() -> int         # write the other outputs (view[n_feedthrough:]); FMI status
+    get_feedthrough() -> int     # write the feedthrough outputs (view[:n_feedthrough])
+    set_inputs() -> int          # send the input view to the slave; FMI status
+    do_step(t, h, no_set_prior) -> int
+    log_tail() -> str            # the last log messages, for error reports
+    terminate(); free()
+
+``get_outputs``/``set_inputs``/``do_step`` are attributes holding plain callables (for an FMU:
+``functools.partial`` of the ctypes function with its pointers preallocated), so the master's
+hot loop has no per-call conversions. A feedthrough output must be read after the inputs it
+depends on are set (the algorithms do that in dependency order). Statuses are FMI's: 0 OK, 1 warning, 2 discard, 3 error,
+4 fatal, 5 pending; anything above warning stops the run.
+"""
+
+from __future__ import annotations
+
+import collections
+import ctypes
+import functools
+
+import numpy as np
+
+from bipcons.errors import SimulationError
+
+__all__ = ["FMUSlave", "LoadedFMU", "STATUS", "OK"]
+
+STATUS = ("fmi2OK", "fmi2Warning", "fmi2Discard", "fmi2Error", "fmi2Fatal", "fmi2Pending")
+OK = 1   # statuses <= OK let the run go on
+
+
+def _ok(*_args) -> int:
+    return 0
+
+
+# One logger for every instance, dispatching on the instance name: fmpy's native proxy (which
+# formats the variadic message) keeps a single Python logger, so one callback struct is shared.
+_LOGS: dict = {}
+_CALLBACKS = None
+
+
+def _callbacks():
+    global _CALLBACKS
+    if _CALLBACKS is None:
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+
+        def logger(_env, instance, status, category, message):
+            name = instance.decode("utf-8", "replace") if instance else ""
+            log = _LOGS.get(name)
+            if log is not None:
+                log.append((int(status), (category or b"").decode("utf-8", "replace"),
+                            message.decode("utf-8", "replace") if message else ""))
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(logger)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        try:
+            from fmpy.logging import addLoggerProxy
+            addLoggerProxy(ctypes.byref(cb))
+        except Exception:  # noqa: BLE001 - without the proxy messages stay unformatted
+            pass
+        _CALLBACKS = cb
+    return _CALLBACKS
+
+
+class LoadedFMU:
+    """An FMU file read and extracted once, shared by all instances of it."""
+
+    def __init__(self, path, unzip_dir):
+        import fmpy
+        self.path = str(path)
+        self.md = fmpy.read_model_description(self.path)
+        self.unzip_dir = fmpy.extract(self.path, unzipdir=str(unzip_dir))
+        self.variables = {v.name: v for v in self.md.modelVariables}
+
+    @property
+    def model_identifier(self) -> str:
+        return self.md.coSimulation.modelIdentifier
+
+    def feedthrough(self) -> set:
+        """Outputs whose ModelStructure ``dependencies`` name an input (or are not given)."""
+        out = set()
+        for u in self.md.outputs:
+            deps = u.dependencies
+            if deps is None or any(getattr(d, "causality", None) == "input" for d in deps):
+                out.add(u.variable.name)
+        return out
+
+    def vr(self, name: str, who: str) -> int:
+        try:
+            return self.variables[name].valueReference
+        except KeyError:
+            raise SimulationError(f"{who}: the FMU {self.model_identifier} has no variable "
+                                  f"{name!r}") from None
+
+
+class FMUSlave:
+    """One FMU instance (see the module docstring for the interface)."""
+
+    def __init__(self, name: str, fmu: LoadedFMU, *, inputs=(), outputs=(), parameters=None):
+        self.name = name
+        self.fmu = fmu
+        self.inputs = tuple(inputs)
+        ft = fmu.feedthrough()
+        # feedthrough outputs first, so each group is one contiguous view
+        self.outputs = tuple([v for v in outputs if v in ft] + [v for v in outputs if v not in ft])
+        self.n_feedthrough = sum(v in ft for v in outputs)
+        self._vr_in = [fmu.vr(v, name) for v in self.inputs]
+        self._vr_out = [fmu.vr(v, name) for v in self.outputs]
+        self._params = dict(parameters or {})
+        for p in self._params:
+            fmu.vr(p, name)
+        self._log = collections.deque(maxlen=20)
+        self._slave = None
+        self._initialized = False
+        self.failed = False
+        self.get_outputs = self.get_feedthrough = self.set_inputs = self.do_step = _ok
+
+    # ------------------------------------------------------------------ logging
+    def _make_callbacks(self):
+        _LOGS[self.name] = self._log
+        return _callbacks()
+
+    def log_tail(self, n: int = 3) -> str:
+        """The last ``n`` messages the FMU logged (errors first), one line."""
+        msgs = [m for m in self._log if m[0] > OK] or list(self._log)
+        return " | ".join(" ".join(m[2].split()) for m in msgs[-n:] if m[2].strip())
+
+    def _check(self, what: str, fn, *args):
+        """Call an fmpy method during setup; turn any failure into a SimulationError."""
+        try:
+            return fn(*args)
+        except Exception as e:  # noqa: BLE001 - fmpy raises plain Exceptions
+            self.failed = True
+            log = self.log_tail()
+            raise SimulationError(f"{self.name} ({what}) failed: {e}" + (f": {log}" if log else "")) from e
+
+    # ------------------------------------------------------------------ lifecycle
+    def instantiate(self):
+        from fmpy.fmi2 import FMU2Slave
+        md = self.fmu.md
+        self._slave = FMU2Slave(guid=md.guid, unzipDirectory=self.fmu.unzip_dir,
+                                modelIdentifier=self.fmu.model_identifier, instanceName=self.name)
+        self._check("fmi2Instantiate", self._slave.instantiate, False, self._make_callbacks(), True)
+        reals = {k: v for k, v in self._params.items() if not isinstance(v, str)}
+        strings = {k: v for k, v in self._params.items() if isinstance(v, str)}
+        if reals:
+            self._check("fmi2SetReal", self._slave.setReal,
+                        [self.fmu.vr(k, self.name) for k in reals], [float(v) for v in reals.values()])
+        if strings:
+            self._check("fmi2SetString", self._slave.setString,
+                        [self.fmu.vr(k, self.name) for k in strings], list(strings.values()))
+
+    def enter_initialization(self, t0: float):
+        self._check("fmi2SetupExperiment", self._slave.setupExperiment, None, float(t0))
+        self._check("fmi2EnterInitializationMode", self._slave.enterInitializationMode)
+
+    def exit_initialization(self):
+        self._check("fmi2ExitInitializationMode", self._slave.exitInitializationMode)
+        self._initialized = True
+
+    def bind(self, outputs: np.ndarray, inputs: np.ndarray):
+        """Precompute the raw calls on the given bus views (kept alive here)."""
+        fn = self._slave._functions          # fmpy's ctypes functions, argtypes set
+        comp = self._slave.component
+        dbl = ctypes.POINTER(ctypes.c_double)
+        self._views = (outputs, inputs)
+        nft = self.n_feedthrough
+        self._vra = []
+
+        def getter(vrs, view):
+            vr = (ctypes.c_uint * len(vrs))(*vrs)
+            self._vra.append(vr)
+            return functools.partial(fn["fmi2GetReal"], comp, vr, len(vrs), view.ctypes.data_as(dbl))
+        if len(self._vr_out) > nft:
+            self.get_outputs = getter(self._vr_out[nft:], outputs[nft:])
+        if nft:
+            self.get_feedthrough = getter(self._vr_out[:nft], outputs[:nft])
+        if self._vr_in:
+            vr = (ctypes.c_uint * len(self._vr_in))(*self._vr_in)
+            self._vra_in = vr
+            self.set_inputs = functools.partial(fn["fmi2SetReal"], comp, vr, len(self._vr_in),
+                                                inputs.ctypes.data_as(dbl))
+        self.do_step = functools.partial(fn["fmi2DoStep"], comp)
+
+    def terminate(self):
+        if self._slave is not None and self._initialized and not self.failed:
+            self._initialized = False
+            self._slave.fmi2Terminate(self._slave.component)
+
+    def free(self):
+        if self._slave is not None:
+            s, self._slave = self._slave, None
+            self.get_outputs = self.get_feedthrough = self.set_inputs = self.do_step = _ok
+            try:
+                s.fmi2FreeInstance(s.component)
+            finally:
+                s.freeLibrary()

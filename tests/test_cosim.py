@@ -1,0 +1,175 @@
+"""The paper scenario as a real co-simulation: agreement with the monolithic reference,
+convergence as h -> 0, failures with partial results, the written results."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import orchestrator
+from bipcons import metrics, reference, scenario
+from bipcons.errors import DivergenceError, SimulationError
+from bipcons.results import SimResult
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+@pytest.fixture(scope="module")
+def fmu_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("fmus")
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return scenario.load(PAPER)
+
+
+@pytest.fixture(scope="module")
+def pair(paper, fmu_dir):
+    """Reference and co-simulation (h = 1 ms, Jacobi) over 30 s: the window of the
+    last-20 s metrics then starts after the initial transient."""
+    ref = reference.simulate(paper, t_end=30.0)
+    co = orchestrator.run(paper, t_end=30.0, fmu_dir=fmu_dir, progress=False)
+    return ref, co
+
+
+def test_agrees_with_the_reference_at_h_1ms(pair):
+    ref, co = pair
+    mr, mc = metrics.compute(ref), metrics.compute(co)
+    assert co.status == "complete" and not mc["diverged"]
+    for key in ("t_settle_0.05", "t_settle_0.01"):
+        assert mc[key] is not None and abs(mc[key] - mr[key]) <= 0.3, key
+    assert mc["delta_max_last20s"] == pytest.approx(mr["delta_max_last20s"], rel=0.2)
+    for i in (1, 2):   # f2 from t = 10 s, f3 from t = 15 s (SPEC 7's MAE columns)
+        assert mc["mae_f"][i] == pytest.approx(mr["mae_f"][i], rel=0.2)
+    np.testing.assert_allclose(co.x0, ref.x0, atol=1e-7)      # the leader is exact (FOH)
+    np.testing.assert_allclose(co.th[-1], ref.th[-1], atol=1e-2)
+    np.testing.assert_allclose(co.c[-1], ref.c[-1], rtol=1e-2)
+
+
+def test_result_shape_and_meta(pair, paper):
+    _, co = pair
+    K, N = 3001, paper.n_followers
+    assert co.t.shape == (K,) and co.t[-1] == pytest.approx(30.0)
+    assert co.x.shape == (K, N, 2) and co.th.shape == (K, N, 2, 1) and co.c.shape == (K, N)
+    np.testing.assert_allclose(co.t, np.arange(K) * 0.01)
+    assert co.meta["engine"] == "cosim" and co.meta["scheme"] == "jacobi"
+    assert co.meta["step"] == 1e-3 and co.meta["fmus"]["follower4"].startswith(
+        "bipcons_follower_n2m1p2q1r2_k2_central_")
+    np.testing.assert_allclose(co.f[:, 0, 0], np.sin(0.2 * co.t), atol=1e-12)   # f(t_k) at t_k
+    json.dumps(co.full_meta())
+
+
+def test_converges_to_the_reference_as_h_shrinks(paper, fmu_dir):
+    ref = reference.simulate(paper, t_end=2.0, dt=2.5e-4, output_interval=0.01)
+    errs = []
+    for h in (2e-3, 1e-3, 5e-4):
+        co = orchestrator.run(paper, t_end=2.0, step=h, fmu_dir=fmu_dir, progress=False)
+        errs.append(max(np.abs(co.x - ref.x).max(), np.abs(co.xh - ref.xh).max()))
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[0] / errs[1] > 1.6 and errs[1] / errs[2] > 1.6     # first order in h
+
+
+def test_gauss_seidel_runs_and_stays_close(paper, fmu_dir):
+    ref = reference.simulate(paper, t_end=5.0)
+    co = orchestrator.run(paper, t_end=5.0, scheme="gauss-seidel", fmu_dir=fmu_dir,
+                          progress=False)
+    assert co.meta["scheme"] == "gauss-seidel"
+    assert co.meta["order"][:3] == ["leader", "follower1", "plant1"]
+    assert np.abs(co.x - ref.x).max() < 0.1
+    assert metrics.compute(co)["t_settle_0.05"] == pytest.approx(
+        metrics.compute(ref)["t_settle_0.05"], abs=0.3)
+
+
+def test_distributed_leader_observer(fmu_dir):
+    sc = scenario.load(ROOT / "scenarios" / "paper_distributed.toml")
+    ref = reference.simulate(sc, t_end=5.0)
+    co = orchestrator.run(sc, t_end=5.0, fmu_dir=fmu_dir, progress=False)
+    assert co.meta["leader_observer"] == "distributed"
+    assert np.abs(co.x - ref.x).max() < 0.1
+    # the neighbours' xh0 are held over a step: an O(h) error, amplified around the cycle
+    assert np.abs(co.xh0 - ref.xh0).max() < 0.05
+
+
+def test_a_large_step_diverges_with_a_clear_message_and_partial_results(paper, fmu_dir,
+                                                                        tmp_path):
+    with pytest.raises(DivergenceError) as e:
+        orchestrator.run(paper, t_end=5.0, step=5e-3, fmu_dir=fmu_dir, progress=False,
+                         out_dir=tmp_path)
+    msg = str(e.value)
+    assert msg.startswith("t = ") and "exceeds the divergence bound 1e+06" in msg
+    assert any(f"{kind}{i}." in msg for kind in ("plant", "follower") for i in range(1, 5))
+    part = e.value.result
+    assert isinstance(part, SimResult) and part.status == "stopped" and part.message == msg
+    assert 0 < len(part.t) < 501 and np.all(np.isfinite(part.x))
+    assert metrics.compute(part)["diverged"] is True
+    assert (tmp_path / "timeseries.parquet").is_file()
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    assert meta["status"] == "stopped"
+
+
+def test_an_fmu_error_stops_the_run_naming_the_fmu(paper, fmu_dir):
+    bad = paper.replace(gains=dataclasses.replace(paper.gains, observer_sign="bogus"))
+    with pytest.raises(SimulationError, match=r"t = 0.000 s: follower1 \(fmi2GetReal\) returned "
+                                              r"fmi2Fatal: .*observer_sign must be 'stable' or 'paper'"):
+        orchestrator.run(bad, t_end=1.0, fmu_dir=fmu_dir, progress=False)
+
+
+def test_ctrl_c_keeps_the_results(paper, fmu_dir, tmp_path, monkeypatch):
+    from orchestrator import manipulators
+    real = manipulators.ProfileSignals.apply
+
+    def apply(self, k, t):
+        if k == 300:
+            raise KeyboardInterrupt
+        real(self, k, t)
+    monkeypatch.setattr(manipulators.ProfileSignals, "apply", apply)
+    with pytest.raises(KeyboardInterrupt) as e:
+        orchestrator.run(paper, t_end=2.0, fmu_dir=fmu_dir, progress=False, out_dir=tmp_path)
+    part = e.value.result
+    assert part.status == "stopped" and part.message == "interrupted at t = 0.300 s"
+    assert len(part.t) == 30 and part.t[-1] == pytest.approx(0.29)   # samples before the stop
+    assert SimResult.read(tmp_path / "timeseries.parquet").t[-1] == pytest.approx(0.29)
+
+
+def test_results_round_trip_as_csv(paper, fmu_dir, tmp_path):
+    co = orchestrator.run(paper, t_end=0.5, fmu_dir=fmu_dir, progress=False, out_dir=tmp_path,
+                          fmt="csv")
+    back = SimResult.read(tmp_path / "timeseries.csv")
+    np.testing.assert_allclose(back.x, co.x)
+    np.testing.assert_allclose(back.th, co.th)
+    assert json.loads((tmp_path / "meta.json").read_text())["engine"] == "cosim"
+
+
+def test_settings_are_checked(paper, fmu_dir):
+    with pytest.raises(SimulationError, match="output_interval = 0.0015 s is not a positive integer"):
+        orchestrator.run(paper, t_end=1.0, output_interval=1.5e-3, fmu_dir=fmu_dir,
+                         progress=False)
+    with pytest.raises(ValueError, match="unknown scheme 'rk4'"):
+        orchestrator.run(paper, t_end=1.0, scheme="rk4", fmu_dir=fmu_dir, progress=False)
+
+
+def test_build_fmus_names_every_instance(paper, tmp_path):
+    paths = orchestrator.build_fmus(paper, tmp_path)
+    assert sorted(paths) == sorted(["leader"] + [f"{k}{i}" for k in ("plant", "follower")
+                                                 for i in range(1, 5)])
+    assert all(p.is_file() and p.parent == tmp_path for p in paths.values())
+    assert len(set(paths.values())) == 4      # leader, plant, follower k=1, follower k=2
+
+
+@pytest.mark.slow
+def test_full_paper_horizon_agrees(paper, fmu_dir):
+    ref = reference.simulate(paper)
+    co = orchestrator.run(paper, fmu_dir=fmu_dir, progress=False)
+    mr, mc = metrics.compute(ref), metrics.compute(co)
+    for key in ("t_settle_0.05", "t_settle_0.01"):
+        assert abs(mc[key] - mr[key]) <= 0.3
+    assert mc["delta_max_last20s"] == pytest.approx(mr["delta_max_last20s"], rel=0.2)
+    for i in (1, 2):
+        assert mc["mae_f"][i] == pytest.approx(mr["mae_f"][i], rel=0.2)
+    assert not mc["diverged"]
