@@ -83,3 +83,34 @@ def test_version_and_help(root):
     assert p.returncode == 0 and "bipcons" in p.stdout
     p = bipcons("--help", cwd=root)
     assert p.returncode == 0 and "reference" in p.stdout and "run" in p.stdout
+
+
+def test_run_cosimulation_writes_everything(root, tmp_path):
+    out = tmp_path / "run"
+    p = bipcons("run", "scenarios/paper.toml", "--out", str(out), "--t-end", "5", "--fmu-dir",
+                str(tmp_path / "fmus"), cwd=root)
+    assert p.returncode == 0, p.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["t_settle_0.05"] == pytest.approx(3.69, abs=0.3) and m["diverged"] is False
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["engine"] == "cosim" and meta["scheme"] == "jacobi" and meta["step"] == 1e-3
+    assert (out / "timeseries.parquet").exists() and (out / "plots" / "fig3_faults.png").exists()
+
+
+def test_run_that_diverges_exits_1_with_partial_results(root, tmp_path):
+    out = tmp_path / "div"
+    p = bipcons("run", "scenarios/paper.toml", "--out", str(out), "--t-end", "2", "--step", "0.005",
+                "--no-plots", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    assert "exceeds the divergence bound" in p.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["diverged"] is True and m["t_end"] < 2.0
+
+
+def test_build_fmus_lists_every_instance(root, tmp_path):
+    p = bipcons("build-fmus", "scenarios/paper.toml", "--out", str(tmp_path), cwd=root)
+    assert p.returncode == 0, p.stderr
+    names = [ln.split(":")[0] for ln in p.stdout.splitlines()]
+    assert names[0] == "leader" and sorted(names[1:]) == sorted(
+        [f"plant{i}" for i in range(1, 5)] + [f"follower{i}" for i in range(1, 5)])
+    assert all(ln.split(": ")[1].endswith(".fmu") for ln in p.stdout.splitlines())
