@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._deps import dynamics as dy
-from .numerics import StructureError, affine, foh, quadratic_factor, zoh
+from .numerics import StructureError, affine, foh, matmul_rows, quadratic_factor, zoh
 
 __all__ = ["params_only", "PlantMap", "LeaderMap", "FollowerLayout", "FollowerMap"]
 
@@ -323,6 +323,6 @@ class FollowerMap:
         a1 = np.concatenate([np.ones((B1, 1)), phi], axis=1)        # (B + 1, r + 1)
         mono = (a1[1:, :, None] * a1[:-1, None, :]).reshape(B1 - 1, -1)
         M, rows, ne = self.TR.shape
-        TR = (mono @ self.TR.reshape(M, -1)).reshape(B1 - 1, rows, ne)
-        O = (a1 @ self.O.reshape(self.O.shape[0], -1)).reshape(B1, self.nz, ne)
+        TR = matmul_rows(mono, self.TR.reshape(M, -1)).reshape(B1 - 1, rows, ne)
+        O = matmul_rows(a1, self.O.reshape(self.O.shape[0], -1)).reshape(B1, self.nz, ne)
         return TR, O, np.ascontiguousarray(O[:, self.u_rows])

@@ -10,11 +10,31 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["StructureError", "expm", "affine", "quadratic_factor", "zoh", "foh"]
+__all__ = ["StructureError", "expm", "affine", "quadratic_factor", "zoh", "foh", "matmul_rows"]
 
 
 class StructureError(RuntimeError):
     """A dynamics function does not have the structure a compiled step map assumes."""
+
+
+# OpenBLAS runs a gemm on its worker threads once m*n*k exceeds about 4 * 65536; the workers
+# then spin for a while after each call. An FMU shares the importer's process, where those
+# spinning threads compete with the master's single thread (and whatever else runs on the
+# machine) on every later step: the FMUs keep every product below that size.
+_GEMM_BUDGET = 1 << 17
+
+
+def matmul_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` (2-D) computed in row blocks small enough to stay on the calling thread."""
+    m, k = a.shape
+    n = b.shape[1]
+    rows = max(1, _GEMM_BUDGET // max(1, k * n))
+    if m <= rows:
+        return a @ b
+    out = np.empty((m, n))
+    for i in range(0, m, rows):
+        np.matmul(a[i:i + rows], b, out=out[i:i + rows])
+    return out
 
 
 def expm(M: np.ndarray) -> np.ndarray:

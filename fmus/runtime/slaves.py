@@ -23,7 +23,7 @@ from .maps import FollowerLayout, FollowerMap, LeaderMap, PlantMap, params_only
 
 __all__ = ["Leader", "Plant", "Follower", "Null", "BLOCK"]
 
-BLOCK = 256     # bigger blocks make the table products slower (cache, BLAS threads)
+BLOCK = 256     # bigger blocks make the table products slower (cache)
 
 
 def _default_phi(r: int) -> str:
@@ -46,12 +46,13 @@ class _Grid:
     def __init__(self):
         self.h = None
         self.times = np.empty(0)
+        self.tl, self.nt = [], 0
         self.j = 0
 
     def locate(self, t0: float, t: float, h: float) -> np.ndarray | None:
         """Return the times of a new block starting at ``t`` (or None when ``t`` is the next row)."""
         j = self.j
-        if h == self.h and j + 1 < self.times.shape[0] and t == self.times[j]:
+        if h == self.h and j + 1 < self.nt and t == self.tl[j]:
             return None
         k = round((t - t0) / h)
         if t0 + k * h == t:
@@ -59,6 +60,7 @@ class _Grid:
         else:  # off the grid: this step alone
             times = np.array([t, t + h])
         self.h, self.times, self.j = h, times, 0
+        self.tl, self.nt = times.tolist(), times.shape[0]   # for the per-step check
         return times
 
 
@@ -96,7 +98,7 @@ class Leader(ArraySlave):
     def step(self, t, h):
         g = self._grid
         j = g.j
-        if h != g.h or j + 1 >= g.times.shape[0] or t != g.times[j]:
+        if h != g.h or j + 1 >= g.nt or t != g.tl[j]:
             times = g.locate(self._t0, t, h)
             n = self.CONFIG["n"]
             if h != self._h:
@@ -107,7 +109,7 @@ class Leader(ArraySlave):
             T[:, :n, :n] = self._map.Ad
             T[:, :n, n] = self._map.drive(u0)
             T[:, n, n] = 1.0
-            self._T = T
+            self._T = list(T)
             j = 0
         g.j = j + 1
         X, Xn = self._X, self._X2
@@ -295,12 +297,13 @@ class Follower(ArraySlave):
         # the inputs are in V already: copied by refresh_feedthrough when they were set
         g = self._grid
         j = g.j
-        if h != g.h or j + 1 >= g.times.shape[0] or t != g.times[j]:
+        if h != g.h or j + 1 >= g.nt or t != g.tl[j]:
             M = self._map
             times = g.locate(self._t0, t, h)
             if h != M.h:
                 M.set_step(h)
-            self._TR, self._O, self._Out = M.tables(pf.evaluate_vector(self._phi, times))
+            # lists of the per-step matrices: indexing a list makes no array view
+            self._TR, self._O, self._Out = map(list, M.tables(pf.evaluate_vector(self._phi, times)))
             j = 0
         g.j = j + 1
         V, Vn = self._V, self._V2
