@@ -2,11 +2,14 @@
 
 The equations stay written once, in numpy, in ``dynamics``. Importing this module
 
-* registers every public function of ``dynamics`` with :func:`numba.extending.register_jitable`,
-  so jitted code can call them unchanged, and
 * overloads the four small kernels (``apply``, ``regress``, ``outer``, ``neighbour_sum``) with
-  explicit loops: for the 2x2 matrices of this field, a BLAS call per product costs more than the
-  arithmetic, and these loops are what make the reference fast.
+  explicit loops, unrolled for the 1- and 2-element dimensions of this field (a loop of unknown
+  trip count 2 costs more than its arithmetic; a BLAS call per 2x2 product far more). They add in
+  the same order as the general loop, so every path gives the same bits;
+* registers every equation (public function) of ``dynamics`` with
+  :func:`numba.extending.register_jitable`, so any jitted code can call them unchanged; and
+* provides two helpers for the reference simulator's loop: :func:`borrow` (strips the reference
+  count from arrays a jitted loop only reads) and :func:`view` (reshaped views of a flat vector).
 
 Tests check that the jitted and the plain numpy forms agree (``tests/test_dynamics.py``).
 """
@@ -14,74 +17,200 @@ Tests check that the jitted and the plain numpy forms agree (``tests/test_dynami
 from __future__ import annotations
 
 import numpy as np
-from numba.extending import overload, register_jitable
+from numba.core import cgutils, types
+from numba.core.imputils import impl_ret_borrowed
+from numba.extending import intrinsic, overload, register_jitable
 
 from . import dynamics
 
+__all__ = ["EQUATIONS", "borrow", "view"]
+
 _KERNELS = ("apply", "regress", "outer", "neighbour_sum")
+# Kernels and equations are only ever called from jitted code: inline them there (LLVM level) and
+# skip the Python / C entry points numba would otherwise generate for each.
+_OPTIONS = {"forceinline": True, "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
 
 
-@overload(dynamics.apply)
+@overload(dynamics.apply, jit_options=_OPTIONS)
 def _apply(M, X):
     def impl(M, X):
         N, n = X.shape
         r = M.shape[0]
         out = np.empty((N, r))
-        for i in range(N):
-            for a in range(r):
-                s = 0.0
-                for b in range(n):
-                    s += M[a, b] * X[i, b]
-                out[i, a] = s
+        if n == 2 and r == 2:
+            m00, m01, m10, m11 = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
+            for i in range(N):
+                x0, x1 = X[i, 0], X[i, 1]
+                out[i, 0] = 0.0 + m00 * x0 + m01 * x1
+                out[i, 1] = 0.0 + m10 * x0 + m11 * x1
+        elif n == 2 and r == 1:
+            m00, m01 = M[0, 0], M[0, 1]
+            for i in range(N):
+                out[i, 0] = 0.0 + m00 * X[i, 0] + m01 * X[i, 1]
+        elif n == 1 and r == 2:
+            m00, m10 = M[0, 0], M[1, 0]
+            for i in range(N):
+                x0 = X[i, 0]
+                out[i, 0] = 0.0 + m00 * x0
+                out[i, 1] = 0.0 + m10 * x0
+        elif n == 1 and r == 1:
+            m00 = M[0, 0]
+            for i in range(N):
+                out[i, 0] = 0.0 + m00 * X[i, 0]
+        else:
+            for i in range(N):
+                for a in range(r):
+                    s = 0.0
+                    for b in range(n):
+                        s += M[a, b] * X[i, b]
+                    out[i, a] = s
         return out
     return impl
 
 
-@overload(dynamics.regress)
+@overload(dynamics.regress, jit_options=_OPTIONS)
 def _regress(th, phi0):
     def impl(th, phi0):
         N, r, m = th.shape
-        out = np.zeros((N, m))
-        for i in range(N):
-            for k in range(r):
+        out = np.empty((N, m))
+        if r == 2 and m == 1:
+            p0, p1 = phi0[0], phi0[1]
+            for i in range(N):
+                out[i, 0] = 0.0 + th[i, 0, 0] * p0 + th[i, 1, 0] * p1
+        else:
+            for i in range(N):
                 for j in range(m):
-                    out[i, j] += th[i, k, j] * phi0[k]
+                    s = 0.0
+                    for k in range(r):
+                        s += th[i, k, j] * phi0[k]
+                    out[i, j] = s
         return out
     return impl
 
 
-@overload(dynamics.outer)
+@overload(dynamics.outer, jit_options=_OPTIONS)
 def _outer(phi0, S):
     def impl(phi0, S):
         N, m = S.shape
         r = phi0.shape[0]
         out = np.empty((N, r, m))
-        for i in range(N):
-            for k in range(r):
-                for j in range(m):
-                    out[i, k, j] = phi0[k] * S[i, j]
+        if r == 2 and m == 1:
+            p0, p1 = phi0[0], phi0[1]
+            for i in range(N):
+                s = S[i, 0]
+                out[i, 0, 0] = p0 * s
+                out[i, 1, 0] = p1 * s
+        else:
+            for i in range(N):
+                for k in range(r):
+                    for j in range(m):
+                        out[i, k, j] = phi0[k] * S[i, j]
         return out
     return impl
 
 
-@overload(dynamics.neighbour_sum)
+@overload(dynamics.neighbour_sum, jit_options=_OPTIONS)
 def _neighbour_sum(ptr, idx, w, src):
     def impl(ptr, idx, w, src):
         N = ptr.shape[0] - 1
         n = src.shape[1]
-        out = np.zeros((N, n))
-        for i in range(N):
-            for e in range(ptr[i], ptr[i + 1]):
-                j = idx[e]
+        out = np.empty((N, n))
+        if n == 2:
+            for i in range(N):
+                s0 = 0.0
+                s1 = 0.0
+                for e in range(ptr[i], ptr[i + 1]):
+                    j, we = idx[e], w[e]
+                    s0 += we * src[j, 0]
+                    s1 += we * src[j, 1]
+                out[i, 0] = s0
+                out[i, 1] = s1
+        else:
+            for i in range(N):
                 for k in range(n):
-                    out[i, k] += w[e] * src[j, k]
+                    s = 0.0
+                    for e in range(ptr[i], ptr[i + 1]):
+                        s += w[e] * src[idx[e], k]
+                    out[i, k] = s
         return out
     return impl
 
 
-for _name in dynamics.__all__:
-    _obj = getattr(dynamics, _name)
-    if _name not in _KERNELS and _name not in ("Params", "make_params", "fault_gain") \
-            and callable(_obj):
-        register_jitable(_obj)
+#: the equations: every public function of ``dynamics`` but the kernels and the constructors
+EQUATIONS = tuple(name for name in dynamics.__all__ if name not in _KERNELS
+                  and name not in ("Params", "make_params", "fault_gain")
+                  and callable(getattr(dynamics, name)))
 
+# Each equation is compiled (and optimised) as a function of its own, then inlined by LLVM into
+# its caller: optimised in isolation, numba's broadcasting loops keep their fast versions (one big
+# numba-level inlined function came out 40% slower for N = 256), and inlined, the calls and the
+# reference counting across them disappear (25% faster for the paper's N = 4 than plain calls).
+for _name in EQUATIONS:
+    register_jitable(**_OPTIONS)(getattr(dynamics, _name))
+
+
+@intrinsic
+def borrow(typingctx, val):
+    """A copy of ``val`` (an array, or a tuple holding arrays) whose arrays have no NRT meminfo.
+
+    Reference counting an array with a meminfo is an atomic read-modify-write, and the dynamics
+    functions create hundreds of references per call (views, ``p.A`` lookups, call arguments);
+    on a meminfo-less ("borrowed") array, and on every view of it, these become no-ops. The
+    caller must keep the owner alive while the borrowed copy is in use and must not let it escape.
+    """
+    if isinstance(val, types.Array):
+        members = None
+    elif isinstance(val, types.BaseTuple):
+        members = list(val.types)
+    else:
+        return None
+
+    def strip(context, builder, ty, v):
+        ary = cgutils.create_struct_proxy(ty)(context, builder, value=v)
+        ary.meminfo = cgutils.get_null_value(ary.meminfo.type)
+        ary.parent = cgutils.get_null_value(ary.parent.type)
+        return ary._getvalue()
+
+    def codegen(context, builder, sig, args):
+        (v,) = args
+        if members is None:
+            return strip(context, builder, val, v)
+        for i, ty in enumerate(members):
+            if isinstance(ty, types.Array):
+                item = builder.extract_value(v, i)
+                v = builder.insert_value(v, strip(context, builder, ty, item), i)
+        return v
+
+    return val(val), codegen
+
+
+@intrinsic
+def view(typingctx, flat, start, shape):
+    """``flat.ravel()[start:start + prod(shape)].reshape(shape)`` for a C-contiguous ``flat``,
+    built directly (numba's ``reshape`` calls a C helper every time; these are inner-loop views).
+    No bounds check: the caller guarantees ``start + prod(shape) <= flat.size``."""
+    if not (isinstance(flat, types.Array) and flat.layout == "C"
+            and isinstance(start, types.Integer) and isinstance(shape, types.UniTuple)
+            and isinstance(shape.dtype, types.Integer)):
+        return None
+    nd = len(shape)
+    ret = types.Array(flat.dtype, nd, "C")
+
+    def codegen(context, builder, sig, args):
+        a, st, shp = args
+        src = context.make_array(flat)(context, builder, value=a)
+        out = context.make_array(ret)(context, builder)
+        intp = context.get_value_type(types.intp)
+        dims = [builder.sext(v, intp) if v.type.width < intp.width else v
+                for v in cgutils.unpack_tuple(builder, shp, nd)]
+        itemsize = context.get_constant(types.intp, context.get_abi_sizeof(
+            context.get_data_type(flat.dtype)))
+        strides, step = [], itemsize
+        for dim in reversed(dims):
+            strides.insert(0, step)
+            step = builder.mul(step, dim)
+        context.populate_array(out, data=builder.gep(src.data, [st]), shape=dims, strides=strides,
+                               itemsize=itemsize, meminfo=src.meminfo)
+        return impl_ret_borrowed(context, builder, ret, out._getvalue())
+
+    return ret(flat, start, shape), codegen

@@ -121,7 +121,7 @@ def output(p: Params, x):
 
 def leader_rhs(p: Params, x0, u0):
     """``x_0' = A x_0 + B u_0`` with ``u_0 = theta_0^T phi_0(t)`` (x0 (n,), u0 (m,))."""
-    return p.A @ x0 + p.B @ u0
+    return (apply(p.A, x0[None, :]) + apply(p.B, u0[None, :]))[0]
 
 
 # --------------------------------------------------------------------------- observer (SPEC 3)

@@ -1,10 +1,19 @@
 """The reference simulator: the whole closed loop as one ODE, fixed-step RK4 (the oracle).
 
 State: the leader ``x_0`` and, for every follower, ``x_i, xh_i, zh_i, xh0_i, th_i, c_i``. The
-right-hand side composes the functions of :mod:`bipcons.dynamics` (SPEC sections 2-5) for all
-followers at once; numba compiles it (via :mod:`bipcons._jit`). Inputs that depend on time only
-(``u_0(t)``, ``phi_0(t)``, the faults) are evaluated in numpy on the RK4 half-step grid, a chunk
-at a time, so the jitted loop never calls back into Python.
+right-hand side (:func:`closed_loop_rhs`) composes the functions of :mod:`bipcons.dynamics` (SPEC
+sections 2-5) for all followers at once; numba compiles it into the RK4 loop (via
+:mod:`bipcons._jit`). Inputs that depend on time only (``u_0(t)``, ``phi_0(t)``, the faults) are
+evaluated in numpy on the RK4 half-step grid, a chunk at a time, so the jitted loop never calls
+back into Python.
+
+Speed, and what it rests on: the loop keeps the state as one flat vector (stage states are views
+of a work vector), reference-counts nothing it only reads (:func:`bipcons._jit.borrow`), and is
+compiled once per process (one numba specialisation: every argument is normalised to writeable,
+C-contiguous float64 / int64) with LLVM -O2 and no loop vectorisation (:func:`_compile_options`),
+and cached on disk (``cache=True``, keyed also on the sources of ``dynamics`` and ``_jit``). What
+remains is the dynamics functions' own work: ~49 small arrays allocated per right-hand side.
+``bench/reference.py`` measures it.
 
 ``dt <= 2e-3`` is enforced: the consensus loop of the paper's example is about 475 rad/s and a
 literal RK4 diverges for ``dt >= 5e-3`` (SPEC section 7).
@@ -12,16 +21,25 @@ literal RK4 diverges for ``dt >= 5e-3`` (SPEC section 7).
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import os
+import threading
 import time as _time
+from pathlib import Path
 
 import numpy as np
+from numba import config as numba_config
 from numba import njit
+from numba.extending import register_jitable
 
-from . import _jit  # noqa: F401  (registers the dynamics functions with numba)
+from . import _jit, dynamics
+from ._jit import borrow, view
 from .dynamics import (adaptive_gain_rhs, control_law, fault_estimate, leader_error_central,
                        leader_error_distributed, leader_observer_rhs, leader_rhs, local_error,
                        observer_rhs, output, plant_rhs)
 from .errors import DivergenceError, SimulationError
+from .profiles import evaluate_vector
 from .results import SimResult, versions
 
 __all__ = ["simulate", "closed_loop_rhs", "MAX_DT"]
@@ -29,9 +47,12 @@ __all__ = ["simulate", "closed_loop_rhs", "MAX_DT"]
 MAX_DT = 2e-3
 
 
-@njit(cache=True)
 def closed_loop_rhs(p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c, u0, phi0, f):
-    """Time derivatives of the closed loop and the control ``u`` (SPEC sections 2-5)."""
+    """Time derivatives of the closed loop and the control ``u`` (SPEC sections 2-5).
+
+    Plain numpy, callable as is (``bench/reference.py`` times it so); the RK4 loop runs the same
+    function compiled.
+    """
     fh = fault_estimate(p, xh, zh)
     phi = local_error(ptr, idx, w, g, d, xh, xh, xh0)
     u = control_law(p, c, phi, fh, d, th, phi0)
@@ -47,59 +68,134 @@ def closed_loop_rhs(p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c, u0
     return dx0, dx, dxh, dzh, dxh0, dth, dc, u
 
 
-@njit(cache=True)
-def _rk4_chunk(p, ptr, idx, w, g, d, central, dt, n_steps, every, bound,
-               x0, x, xh, zh, xh0, th, c, U0, PHI0, F, rec_x0, rec_x, rec_xh, rec_fh, rec_xh0,
-               rec_th, rec_c, rec_u, rec_f, rec_start):
-    """Advance ``n_steps`` RK4 steps in place; ``U0, PHI0, F`` hold the inputs at the half steps
-    ``t_k + j dt / 2`` (j = 0 .. 2 n_steps). Records every ``every`` steps (the state *after* the
-    step) into ``rec_*[rec_start + ...]``. Returns the number of steps done (< n_steps when a state
-    left ``bound`` or became non-finite)."""
-    h2 = 0.5 * dt
-    for k in range(n_steps):
-        a = 2 * k
-        k1 = closed_loop_rhs(p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c,
-                             U0[a], PHI0[a], F[a])
-        k2 = closed_loop_rhs(p, ptr, idx, w, g, d, central, x0 + h2 * k1[0], x + h2 * k1[1],
-                             xh + h2 * k1[2], zh + h2 * k1[3], xh0 + h2 * k1[4], th + h2 * k1[5],
-                             c + h2 * k1[6], U0[a + 1], PHI0[a + 1], F[a + 1])
-        k3 = closed_loop_rhs(p, ptr, idx, w, g, d, central, x0 + h2 * k2[0], x + h2 * k2[1],
-                             xh + h2 * k2[2], zh + h2 * k2[3], xh0 + h2 * k2[4], th + h2 * k2[5],
-                             c + h2 * k2[6], U0[a + 1], PHI0[a + 1], F[a + 1])
-        k4 = closed_loop_rhs(p, ptr, idx, w, g, d, central, x0 + dt * k3[0], x + dt * k3[1],
-                             xh + dt * k3[2], zh + dt * k3[3], xh0 + dt * k3[4], th + dt * k3[5],
-                             c + dt * k3[6], U0[a + 2], PHI0[a + 2], F[a + 2])
-        s = dt / 6.0
-        x0 += s * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
-        x += s * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
-        xh += s * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
-        zh += s * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
-        xh0 += s * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
-        th += s * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
-        c += s * (k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6])
-        big = max(np.abs(x).max(), np.abs(xh).max(), np.abs(x0).max(), np.abs(c).max())
-        if not (big <= bound):  # also catches NaN
-            return k
-        if (k + 1) % every == 0:
-            j = rec_start + (k + 1) // every
-            _record(p, ptr, idx, w, g, d, x0, x, xh, zh, xh0, th, c, PHI0[a + 2], F[a + 2], j,
-                    rec_x0, rec_x, rec_xh, rec_fh, rec_xh0, rec_th, rec_c, rec_u, rec_f)
-    return n_steps
+# the same function for the RK4 loop: numba inlines it there before typing (the dynamics functions
+# it calls are compiled on their own, then inlined by LLVM: see bipcons._jit)
+_closed_loop_rhs = njit(inline="always")(closed_loop_rhs)
 
 
-@njit(cache=True)
-def _record(p, ptr, idx, w, g, d, x0, x, xh, zh, xh0, th, c, phi0, f, j,
-            rec_x0, rec_x, rec_xh, rec_fh, rec_xh0, rec_th, rec_c, rec_u, rec_f):
-    fh = fault_estimate(p, xh, zh)
-    rec_x0[j] = x0
-    rec_x[j] = x
-    rec_xh[j] = xh
-    rec_fh[j] = fh
-    rec_xh0[j] = xh0
-    rec_th[j] = th
-    rec_c[j] = c
-    rec_u[j] = control_law(p, c, local_error(ptr, idx, w, g, d, xh, xh, xh0), fh, d, th, phi0)
-    rec_f[j] = f
+@njit(inline="always")
+def _put(dst, off, src):
+    """``dst[off:off + src.size] = src.ravel()`` (src C-contiguous) without numba's broadcasting."""
+    s = view(src, 0, (src.size,))
+    for i in range(s.size):
+        dst[off + i] = s[i]
+
+
+def _build_rk4_chunk(fingerprint: int):
+    """The jitted RK4 loop. numba's on-disk cache checks only the file defining a function (this
+    one), not what it calls; ``fingerprint`` (of :mod:`.dynamics` and :mod:`._jit`, see
+    :func:`_fingerprint`) is a closure variable, and so part of the cache key: editing the
+    equations or the kernels recompiles instead of reusing stale machine code."""
+
+    @njit(cache=True)
+    def _rk4_chunk(p, ptr, idx, w, g, d, central, dims, dt, n_steps, every, bound, Y, work,
+                   f, U0, PHI0, FU, fidx, rec_x0, rec_x, rec_xh, rec_fh, rec_xh0, rec_th, rec_c,
+                   rec_u, rec_f, rec_start):
+        """Advance the flat state ``Y`` (layout: :func:`_offsets`) ``n_steps`` RK4 steps in place;
+        ``work`` (5, Y.size) and ``f`` (N, q) are scratch space.
+
+        ``U0, PHI0, FU`` hold the inputs at the half steps ``t_k + j dt / 2`` (j = 0 .. 2 n_steps);
+        ``FU`` the distinct fault signals only: follower i has ``FU[:, fidx[i]]``.
+        The states at steps ``k = 0, every, 2 every, .. n_steps`` (with their ``fh, u, f``) are
+        written into the flat ``rec_*`` arrays as sample ``rec_start + k // every``. Returns the
+        number of steps done: fewer than ``n_steps`` when x0, x, xh or c left ``bound`` or became
+        non-finite.
+
+        ``closed_loop_rhs`` has one call site (the stage loop), so its code is there once; the
+        stage states are views of one work vector, so only the dynamics functions allocate.
+        """
+        fingerprint  # noqa: B018  (makes it a closure variable: see _build_rk4_chunk)
+        N, n, q, r, m = dims
+        o_x, o_xh, o_zh, o_xh0, o_th, o_c, size = _offsets(N, n, q, r, m)
+        # meminfo-less copies: no atomic reference counting on anything derived from them. Only
+        # arguments are borrowed (the caller owns them until this returns; numba frees a local
+        # array right after its last use, so a borrowed local would dangle).
+        p, ptr, idx, w, g, d = borrow(p), borrow(ptr), borrow(idx), borrow(w), borrow(g), borrow(d)
+        Y, work, f = borrow(Y), borrow(work), borrow(f)
+        U0, PHI0, FU, fidx = borrow(U0), borrow(PHI0), borrow(FU), borrow(fidx)
+        Z = work[0]
+        K = work[1:]
+        for k in range(n_steps + 1):
+            for st in range(4):
+                if st == 0:
+                    for i in range(size):
+                        Z[i] = Y[i]
+                else:
+                    h = dt if st == 3 else 0.5 * dt
+                    Kp = K[st - 1]
+                    for i in range(size):
+                        Z[i] = Y[i] + h * Kp[i]
+                a = 2 * k + (st + 1) // 2
+                if st != 2:  # stages 2 and 3 share the half step
+                    for i in range(N):
+                        for jq in range(q):
+                            f[i, jq] = FU[a, fidx[i], jq]
+                x0 = view(Z, 0, (n,))
+                x = view(Z, o_x, (N, n))
+                xh = view(Z, o_xh, (N, n))
+                zh = view(Z, o_zh, (N, q))
+                xh0 = view(Z, o_xh0, (N, n))
+                th = view(Z, o_th, (N, r, m))
+                c = view(Z, o_c, (N,))
+                dx0, dx, dxh, dzh, dxh0, dth, dc, u = _closed_loop_rhs(
+                    p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c, U0[a], PHI0[a], f)
+                Ks = K[st]
+                _put(Ks, 0, dx0)
+                _put(Ks, o_x, dx)
+                _put(Ks, o_xh, dxh)
+                _put(Ks, o_zh, dzh)
+                _put(Ks, o_xh0, dxh0)
+                _put(Ks, o_th, dth)
+                _put(Ks, o_c, dc)
+                if st == 0 and k % every == 0:
+                    j = rec_start + k // every
+                    _put(rec_x0, j * n, x0)
+                    _put(rec_x, j * N * n, x)
+                    _put(rec_xh, j * N * n, xh)
+                    _put(rec_fh, j * N * q, fault_estimate(p, xh, zh))
+                    _put(rec_xh0, j * N * n, xh0)
+                    _put(rec_th, j * N * r * m, th)
+                    _put(rec_c, j * N, c)
+                    _put(rec_u, j * N * m, u)
+                    _put(rec_f, j * N * q, f)
+                if k == n_steps:
+                    return n_steps
+            s = dt / 6.0
+            K1, K2, K3, K4 = K[0], K[1], K[2], K[3]
+            for i in range(size):
+                Y[i] += s * (K1[i] + 2.0 * K2[i] + 2.0 * K3[i] + K4[i])
+            for i in range(o_zh):  # x0, x, xh, then c; 'not <=' also catches NaN
+                if not (abs(Y[i]) <= bound):
+                    return k
+            for i in range(o_c, size):
+                if not (abs(Y[i]) <= bound):
+                    return k
+        return n_steps
+
+    return _rk4_chunk
+
+
+def _fingerprint() -> int:
+    """A 60-bit hash of the sources compiled into the RK4 loop besides this file."""
+    h = hashlib.sha256()
+    for mod in (dynamics, _jit):
+        h.update(Path(mod.__file__).read_bytes())
+    return int(h.hexdigest()[:15], 16)
+
+
+_rk4_chunk = _build_rk4_chunk(_fingerprint())
+
+
+@register_jitable
+def _offsets(N, n, q, r, m):
+    """Flat state ``[x0 | x | xh | zh | xh0 | th | c]``: start of each block after x0, and size."""
+    o_x = n
+    o_xh = o_x + N * n
+    o_zh = o_xh + N * n
+    o_xh0 = o_zh + N * q
+    o_th = o_xh0 + N * n
+    o_c = o_th + N * r * m
+    return o_x, o_xh, o_zh, o_xh0, o_th, o_c, o_c + N
 
 
 def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
@@ -137,29 +233,41 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
     if n_steps % every:
         raise SimulationError(f"t_end = {t_end:g} is not a multiple of output_interval = {every_t:g}")
 
+    # Uniform argument types, so that one numba specialisation serves every scenario: writeable
+    # (scenario arrays may be read-only, a different numba type), C-contiguous float64 / int64.
     p = scenario.params()
+    p = p._replace(**{name: np.array(v, dtype=float, order="C") for name, v in zip(p._fields, p)
+                      if isinstance(v, np.ndarray)})
     ptr, idx, w = scenario.graph.csr()
-    g = np.ascontiguousarray(scenario.graph.g, dtype=float)
-    d = np.ascontiguousarray(scenario.d, dtype=float)
+    ptr, idx = (np.array(v, dtype=np.int64, order="C") for v in (ptr, idx))
+    w, g, d = (np.array(v, dtype=float, order="C") for v in (w, scenario.graph.g, scenario.d))
     central = scenario.gains.leader_observer == "central"
     ini = scenario.initial
-    x0 = np.array(scenario.leader.x0, dtype=float)
-    x, xh, zh, xh0, th, c = (np.array(v, dtype=float) for v in
-                             (ini.x, ini.xh, ini.zh, ini.xh0, ini.th, ini.c))
-    N, n = x.shape
-    q, (r, m) = zh.shape[1], th.shape[1:]
+    N, n = np.shape(ini.x)
+    q, (r, m) = np.shape(ini.zh)[1], np.shape(ini.th)[1:]
+    dims = (int(N), int(n), int(q), int(r), int(m))
+    # the flat state [x0 | x | xh | zh | xh0 | th | c], advanced in place by _rk4_chunk
+    Y = np.concatenate([np.ravel(np.asarray(v, dtype=float)) for v in
+                        (scenario.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.th, ini.c)])
+    if Y.size != _offsets(*dims)[-1]:
+        raise SimulationError("initial states have inconsistent shapes")
+    work = np.empty((5, Y.size))  # RK4 stage state and the four stage derivatives
+    f = np.empty((N, q))  # the faults at a stage
     K = n_steps // every + 1
     rec = dict(x0=np.empty((K, n)), x=np.empty((K, N, n)), xh=np.empty((K, N, n)),
                fh=np.empty((K, N, q)), xh0=np.empty((K, N, n)), th=np.empty((K, N, r, m)),
                c=np.empty((K, N)), u=np.empty((K, N, m)), f=np.empty((K, N, q)))
+    flat = [rec[k].reshape(-1) for k in ("x0", "x", "xh", "fh", "xh0", "th", "c", "u", "f")]
     bound = float(scenario.communication.divergence_bound)
 
-    phi_init = scenario.leader.phi0(np.array([0.0]))[0]
-    _record(p, ptr, idx, w, g, d, x0, x, xh, zh, xh0, th, c, phi_init,
-            scenario.fault_values(np.array([0.0]))[0], 0, rec["x0"], rec["x"], rec["xh"],
-            rec["fh"], rec["xh0"], rec["th"], rec["c"], rec["u"], rec["f"])
-
-    chunk = max(every, (chunk_steps // every) * every)
+    # chunks of whole recording intervals; a chunk's inputs (2 values per step) stay ~16 MB
+    unique, fidx = _fault_table(scenario)
+    per_step = 2 * 8 * (r + m + len(fidx if unique is None else unique) * q)
+    chunk = max(every, (min(chunk_steps, _INPUT_BYTES // per_step) // every) * every)
+    args = (p, ptr, idx, w, g, d, central, dims, dt)
+    U0, PHI0, FU = _inputs(scenario, unique, 0, min(chunk, n_steps), dt)
+    with _compile_options():  # compiles (or loads from the cache) once; records sample 0
+        _rk4_chunk(*args, 0, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat, 0)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -169,14 +277,10 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
     try:
         while done < n_steps:
             todo = min(chunk, n_steps - done)
-            tt = (2 * done + np.arange(2 * todo + 1)) * (0.5 * dt)
-            PHI0 = np.ascontiguousarray(scenario.leader.phi0(tt))
-            U0 = np.ascontiguousarray(PHI0 @ scenario.leader.theta0)
-            F = np.ascontiguousarray(scenario.fault_values(tt))
-            got = _rk4_chunk(p, ptr, idx, w, g, d, central, dt, todo, every, bound,
-                             x0, x, xh, zh, xh0, th, c, U0, PHI0, F,
-                             rec["x0"], rec["x"], rec["xh"], rec["fh"], rec["xh0"], rec["th"],
-                             rec["c"], rec["u"], rec["f"], done // every)
+            if done:
+                U0, PHI0, FU = _inputs(scenario, unique, done, todo, dt)
+            got = _rk4_chunk(*args, todo, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat,
+                             done // every)
             if got < todo:
                 k_bad = done + got + 1
                 kept = (done + got) // every + 1
@@ -196,6 +300,61 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
             bar.close()
     meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
     return SimResult(t=np.arange(K) * every_t, d=np.asarray(scenario.d), meta=meta, **rec)
+
+
+_INPUT_BYTES = 16 << 20
+
+
+def _fault_table(scenario):
+    """The distinct fault signals and, for each follower, the index of its own: many followers of
+    a large graph share a few profiles, which are then evaluated once (``None``: evaluate every
+    follower's, through ``scenario.fault_values``)."""
+    n = len(scenario.faults)
+    try:
+        unique = list(dict.fromkeys(scenario.faults))
+    except TypeError:  # unhashable profiles
+        unique = None
+    if unique is None or len(unique) == n:
+        return None, np.arange(n, dtype=np.int64)
+    return unique, np.array([unique.index(fi) for fi in scenario.faults], dtype=np.int64)
+
+
+def _inputs(scenario, unique, done: int, todo: int, dt: float):
+    """``u_0, phi_0`` and the distinct fault signals on the RK4 half-step grid ``t_k + j dt / 2``
+    of steps ``done .. done + todo`` (j = 0 .. 2 todo), as C-contiguous float64 arrays."""
+    tt = (2 * done + np.arange(2 * todo + 1)) * (0.5 * dt)
+    PHI0 = np.ascontiguousarray(scenario.leader.phi0(tt), dtype=float)
+    U0 = np.ascontiguousarray(PHI0 @ scenario.leader.theta0, dtype=float)
+    FU = (scenario.fault_values(tt) if unique is None
+          else np.stack([evaluate_vector(fi, tt) for fi in unique], axis=-2))
+    return U0, PHI0, np.ascontiguousarray(FU, dtype=float)
+
+
+@contextlib.contextmanager
+def _compile_options():
+    """LLVM settings for compiling the RK4 loop: -O2 without loop vectorisation, unless the
+    user set ``NUMBA_OPT`` / ``NUMBA_LOOP_VECTORIZE``.
+
+    The loops here run over 1- and 2-element dimensions, where vectorised copies only add code:
+    this cuts the cold compile time of the loop from about 40 s to 11 s (paper scenario, this
+    2-core machine) and runs as fast as numba's default -O3 with vectorisation (paper: 0.71 s vs
+    0.80 s; N = 256: 9.9 s vs 9.5 s). numba reads these two settings when it builds its pass
+    pipelines, so setting them around the first call affects that compilation only (and anything
+    another thread compiles at the same moment).
+    """
+    with _COMPILE_LOCK:  # concurrent simulate() calls must not interleave save and restore
+        saved = numba_config.OPT, numba_config.LOOP_VECTORIZE
+        try:
+            if "NUMBA_OPT" not in os.environ:
+                numba_config.OPT = type(numba_config.OPT)(2)
+            if "NUMBA_LOOP_VECTORIZE" not in os.environ:
+                numba_config.LOOP_VECTORIZE = 0
+            yield
+        finally:
+            numba_config.OPT, numba_config.LOOP_VECTORIZE = saved
+
+
+_COMPILE_LOCK = threading.Lock()
 
 
 def _ratio(a: float, b: float, na: str, nb: str) -> int:
