@@ -75,7 +75,7 @@ def compute(result) -> dict:
     out["theta_hat_final"] = [[float(v) for v in th.ravel()] for th in result.th[-1]]
     out["c_final"] = [float(v) for v in result.c[-1]]
     out["x0_final"] = [float(v) for v in result.x0[-1]]
-    out["diverged"] = result.status != "complete" and "diverg" in result.message
+    out["diverged"] = result.status == "diverged"
     out["status"] = result.status
     out["message"] = result.message
     out["t_end"] = float(t[-1])

@@ -286,11 +286,11 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
                 kept = (done + got) // every + 1
                 meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
                 res = SimResult(t=np.arange(K) * every_t, d=scenario.d, meta=meta, **rec)
-                msg = (f"t = {k_bad * dt:.3f} s: the reference diverged (a state exceeds the "
-                       f"divergence bound {bound:g} or is not finite); results up to "
+                msg = (f"t = {k_bad * dt:.3f} s: the reference diverged: "
+                       f"{_offender(Y, dims, bound)}; results up to "
                        f"t = {(kept - 1) * every_t:.3f} s kept")
                 err = DivergenceError(msg)
-                err.result = res.truncated(kept, message=msg)
+                err.result = res.truncated(kept, status="diverged", message=msg)
                 raise err
             done += todo
             if bar is not None:
@@ -303,6 +303,33 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
 
 
 _INPUT_BYTES = 16 << 20
+
+# the blocks of the flat state, named as the co-simulation names them (instance.variable)
+_BLOCKS = (("leader", "x0"), ("plant", "x"), ("follower", "xh"), ("follower", "zh"),
+           ("follower", "xh0"), ("follower", "theta_hat"), ("follower", "c"))
+
+
+def _offender(Y: np.ndarray, dims, bound: float) -> str:
+    """Name the first entry of the flat state that is non-finite or beyond ``bound``."""
+    N, n, q, r, m = dims
+    shapes = ((n,), (N, n), (N, n), (N, q), (N, n), (N, r, m), (N,))
+    o = 0
+    for (inst, var), shape in zip(_BLOCKS, shapes):
+        size = int(np.prod(shape))
+        block = Y[o:o + size].reshape(shape)
+        o += size
+        bad = np.argwhere(~(np.abs(block) <= bound))
+        if len(bad):
+            ix = [int(v) for v in bad[0]]
+            value = float(block[tuple(ix)])
+            if inst == "leader":
+                name = f"leader.{var}[{ix[0] + 1}]"
+            else:
+                name = f"{inst}{ix[0] + 1}.{var}" + (
+                    f"[{','.join(str(v + 1) for v in ix[1:])}]" if len(ix) > 1 else "")
+            what = "is not finite" if not np.isfinite(value) else f"exceeds the divergence bound {bound:g}"
+            return f"{name} = {value:.3g} {what}"
+    return f"a state exceeds the divergence bound {bound:g} or is not finite"
 
 
 def _fault_table(scenario):

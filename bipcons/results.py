@@ -48,8 +48,9 @@ class SimResult:
     """Time series of a closed-loop run, sampled at ``t``.
 
     Shapes: t (K,), x0 (K, n), x/xh/xh0 (K, N, n), fh/f (K, N, q), th (K, N, r, m), c (K, N),
-    u (K, N, m), d (N,). ``status`` is ``"complete"`` or ``"stopped"`` (then ``message`` says
-    where and why).
+    u (K, N, m), d (N,). ``status`` is ``"complete"``, ``"diverged"`` (a state left the bound or
+    became non-finite) or ``"stopped"`` (any other failure, or Ctrl-C); then ``message`` says
+    when, where and why.
     """
 
     t: np.ndarray

@@ -8,7 +8,8 @@ Contract of :func:`run` (used by ``bipcons run``):
   beyond ``communication.divergence_bound``) raises :class:`~bipcons.errors.SimulationError`
   (:class:`~bipcons.errors.DivergenceError` for the last two) whose message names the time, the
   FMU instance and the call or variable, with ``.result`` holding the samples up to the failure
-  (``status="stopped"``, ``message`` = the error text);
+  (``status="diverged"`` for a DivergenceError, else ``"stopped"``; ``message`` = the error
+  text);
 * on Ctrl-C lets ``KeyboardInterrupt`` propagate with ``.result`` attached the same way;
 * invalid settings (``h``, ``output_interval``, ``t_end`` not integer multiples, an unknown
   scheme) raise before anything runs: ``SimulationError``/``ValueError`` without ``.result``;
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bipcons.errors import SimulationError
+from bipcons.errors import DivergenceError, SimulationError
 from bipcons.results import SimResult, versions
 from fmus.build import build_fmu, default_cache_dir, source_hash
 
@@ -125,7 +126,7 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
         execute(net, paths, step=h, k_end=k_end, algorithm=algo, observers=[monitor, recorder],
                 progress=progress, order_default=order is None)
     except SimulationError as e:
-        e.result = finish("stopped", str(e))
+        e.result = finish("diverged" if isinstance(e, DivergenceError) else "stopped", str(e))
         _write(e.result, out_dir, fmt)
         raise
     except KeyboardInterrupt as e:

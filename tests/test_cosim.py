@@ -105,12 +105,12 @@ def test_a_large_step_diverges_with_a_clear_message_and_partial_results(paper, f
     assert msg.startswith("t = ") and "exceeds the divergence bound 1e+06" in msg
     assert any(f"{kind}{i}." in msg for kind in ("plant", "follower") for i in range(1, 5))
     part = e.value.result
-    assert isinstance(part, SimResult) and part.status == "stopped" and part.message == msg
+    assert isinstance(part, SimResult) and part.status == "diverged" and part.message == msg
     assert 0 < len(part.t) < 501 and np.all(np.isfinite(part.x))
     assert metrics.compute(part)["diverged"] is True
     assert (tmp_path / "timeseries.parquet").is_file()
     meta = json.loads((tmp_path / "meta.json").read_text())
-    assert meta["status"] == "stopped"
+    assert meta["status"] == "diverged"
 
 
 def test_an_fmu_error_stops_the_run_naming_the_fmu(paper, fmu_dir):

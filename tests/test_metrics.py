@@ -52,5 +52,8 @@ def test_nan_becomes_null_never_nan(tmp_path):
 
 
 def test_stopped_run_flags_divergence():
-    r = synthetic(t_end=30.0, status="stopped", message="t = 3.000 s: the reference diverged")
+    r = synthetic(t_end=30.0, status="diverged", message="t = 3.000 s: the reference diverged")
     assert metrics.compute(r)["diverged"] is True
+    # an FMU error or Ctrl-C stops a run without it having diverged
+    r = synthetic(t_end=30.0, status="stopped", message="t = 3.000 s: follower1 (fmi2DoStep) returned fmi2Error")
+    assert metrics.compute(r)["diverged"] is False

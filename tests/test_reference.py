@@ -59,10 +59,12 @@ def test_dt_limit_is_enforced(paper_scenario):
 
 def test_printed_sign_diverges_and_keeps_partial_results(paper_scenario):
     s = paper_scenario.replace(gains=dataclasses.replace(paper_scenario.gains, observer_sign="paper"))
-    with pytest.raises(DivergenceError, match=r"^t = 49\.\d+ s: the reference diverged") as err:
+    with pytest.raises(DivergenceError, match=r"^t = 49\.\d+ s: the reference diverged: "
+                       r"(leader|plant\d|follower\d)\.\w+(\[[\d,]+\])? = \S+ (exceeds the divergence "
+                       r"bound 1e\+06|is not finite); results up to t = 49\.\d+ s kept$") as err:
         simulate(s)
     part = err.value.result
-    assert part.status == "stopped" and 49.0 < part.t[-1] < 50.0
+    assert part.status == "diverged" and 49.0 < part.t[-1] < 50.0
     assert np.all(np.isfinite(part.x)) and np.all(np.isfinite(part.c))
     m = metrics.compute(part)
     assert m["diverged"] is True and m["t_end"] == part.t[-1]
