@@ -126,30 +126,8 @@ def numpy_rk4_time(s, horizon: float) -> tuple[float, float]:
 
     dt = s.dt
     n_steps = round(horizon / dt)
-    p = s.params()
-    ptr, idx, w = s.graph.csr()
-    g, d = np.asarray(s.graph.g, float), np.asarray(s.d, float)
-    central = s.gains.leader_observer == "central"
-    ini = s.initial
-    y = [np.array(v, dtype=float) for v in
-         (s.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.th, ini.c)]
-    tt = np.arange(2 * n_steps + 1) * (0.5 * dt)
-    PHI0 = s.leader.phi0(tt)
-    U0, F = PHI0 @ s.leader.theta0, s.fault_values(tt)
-
-    def rhs(state, a):
-        return reference.closed_loop_rhs(p, ptr, idx, w, g, d, central, *state,
-                                         U0[a], PHI0[a], F[a])[:7]
-
     t = time.perf_counter()
-    for k in range(n_steps):
-        a = 2 * k
-        k1 = rhs(y, a)
-        k2 = rhs([v + 0.5 * dt * kv for v, kv in zip(y, k1)], a + 1)
-        k3 = rhs([v + 0.5 * dt * kv for v, kv in zip(y, k2)], a + 1)
-        k4 = rhs([v + dt * kv for v, kv in zip(y, k3)], a + 2)
-        y = [v + (dt / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-             for v, a1, a2, a3, a4 in zip(y, k1, k2, k3, k4)]
+    y = reference.rk4_numpy(s, n_steps)
     wall = time.perf_counter() - t
 
     ref = reference.simulate(s, t_end=n_steps * dt, output_interval=n_steps * dt)

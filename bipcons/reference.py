@@ -42,7 +42,7 @@ from .errors import DivergenceError, SimulationError
 from .profiles import evaluate_vector
 from .results import SimResult, versions
 
-__all__ = ["simulate", "closed_loop_rhs", "MAX_DT"]
+__all__ = ["simulate", "closed_loop_rhs", "rk4_numpy", "MAX_DT"]
 
 MAX_DT = 2e-3
 
@@ -66,6 +66,38 @@ def closed_loop_rhs(p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c, u0
     dxh0, dth = leader_observer_rhs(p, xh0, th, phi0, eps)
     dc = adaptive_gain_rhs(p, phi)
     return dx0, dx, dxh, dzh, dxh0, dth, dc, u
+
+
+def rk4_numpy(scenario, n_steps: int) -> list[np.ndarray]:
+    """``n_steps`` plain-numpy RK4 steps of :func:`closed_loop_rhs` from the initial state.
+
+    Returns the final ``[x0, x, xh, zh, xh0, th, c]``. Slow (the dynamics run as numpy, not
+    compiled): it is the check on the jitted loop (tests) and the baseline of ``bench/reference.py``.
+    """
+    dt = scenario.dt
+    p = scenario.params()
+    ptr, idx, w = scenario.graph.csr()
+    g, d = np.asarray(scenario.graph.g, float), np.asarray(scenario.d, float)
+    central = scenario.gains.leader_observer == "central"
+    ini = scenario.initial
+    y = [np.array(v, dtype=float) for v in
+         (scenario.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.th, ini.c)]
+    tt = np.arange(2 * n_steps + 1) * (0.5 * dt)
+    PHI0 = scenario.leader.phi0(tt)
+    U0, F = PHI0 @ scenario.leader.theta0, scenario.fault_values(tt)
+
+    def rhs(state, a):
+        return closed_loop_rhs(p, ptr, idx, w, g, d, central, *state, U0[a], PHI0[a], F[a])[:7]
+
+    for k in range(n_steps):
+        a = 2 * k
+        k1 = rhs(y, a)
+        k2 = rhs([v + 0.5 * dt * kv for v, kv in zip(y, k1)], a + 1)
+        k3 = rhs([v + 0.5 * dt * kv for v, kv in zip(y, k2)], a + 1)
+        k4 = rhs([v + dt * kv for v, kv in zip(y, k3)], a + 2)
+        y = [v + (dt / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+             for v, a1, a2, a3, a4 in zip(y, k1, k2, k3, k4)]
+    return y
 
 
 # the same function for the RK4 loop: numba inlines it there before typing (the dynamics functions

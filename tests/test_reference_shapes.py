@@ -13,31 +13,6 @@ from bipcons.graph import random_balanced
 from bipcons.scenario import Agents, Gains, Initial, Leader
 
 
-def numpy_rk4(s, n_steps):
-    dt = s.dt
-    p = s.params()
-    ptr, idx, w = s.graph.csr()
-    g, d = np.asarray(s.graph.g, float), np.asarray(s.d, float)
-    central = s.gains.leader_observer == "central"
-    ini = s.initial
-    y = [np.array(v, dtype=float) for v in (s.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.th, ini.c)]
-    tt = np.arange(2 * n_steps + 1) * (0.5 * dt)
-    PHI0 = s.leader.phi0(tt)
-    U0, F = PHI0 @ s.leader.theta0, s.fault_values(tt)
-
-    def rhs(state, a):
-        return reference.closed_loop_rhs(p, ptr, idx, w, g, d, central, *state, U0[a], PHI0[a], F[a])[:7]
-
-    for k in range(n_steps):
-        a = 2 * k
-        k1 = rhs(y, a)
-        k2 = rhs([v + 0.5 * dt * kv for v, kv in zip(y, k1)], a + 1)
-        k3 = rhs([v + 0.5 * dt * kv for v, kv in zip(y, k2)], a + 1)
-        k4 = rhs([v + dt * kv for v, kv in zip(y, k3)], a + 2)
-        y = [v + (dt / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4) for v, a1, a2, a3, a4 in zip(y, k1, k2, k3, k4)]
-    return y
-
-
 @pytest.mark.parametrize("observer", ["central", "distributed"])
 def test_general_shapes_match_plain_numpy(paper_scenario, observer):
     rng = np.random.default_rng(3)
@@ -59,7 +34,7 @@ def test_general_shapes_match_plain_numpy(paper_scenario, observer):
                             gains=gains, leader=leader, faults=faults, initial=ini, dt=1e-3)
     n_steps = 100
     res = reference.simulate(s, t_end=n_steps * s.dt, output_interval=n_steps * s.dt)
-    y = numpy_rk4(s, n_steps)
+    y = reference.rk4_numpy(s, n_steps)
     fh = y[3] + y[2] @ s.params().K.T
     for got, want in ((res.x0[-1], y[0]), (res.x[-1], y[1]), (res.xh[-1], y[2]), (res.fh[-1], fh),
                       (res.xh0[-1], y[4]), (res.th[-1], y[5]), (res.c[-1], y[6])):
