@@ -15,6 +15,7 @@ partial results written.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -30,6 +31,18 @@ EXIT_STOPPED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 
 def _fail(message: str, code: int = EXIT_USAGE):
     click.echo(f"bipcons: error: {message}", err=True)
+    sys.exit(code)
+
+
+def _leave(code: int):
+    """Exit with ``code``. After FMUs were loaded, skip the interpreter's teardown: pythonfmu 0.7's
+    C++ wrapper can corrupt the heap when the interpreter is finalised after its instances were
+    freed ("free(): corrupted ..." after a finished simulation, NTNU-IHB/PythonFMU#228), which
+    would turn a finished run into a crash. Everything is written and flushed by then."""
+    if "orchestrator" in sys.modules:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     sys.exit(code)
 
 
@@ -152,7 +165,9 @@ def _guard(run, out: Path, *, fmt: str, plots: bool, label: str):
         result = run()
     except SimulationError as e:
         partial = getattr(e, "result", None)
-        if partial is not None and len(partial.t):
+        if partial is None:  # refused before anything ran (a bad step, horizon or scheme)
+            _fail(str(e), EXIT_USAGE)
+        if len(partial.t):
             _finish_run(partial, out, fmt=fmt, plots=plots, label=label)
         _fail(str(e), EXIT_STOPPED)
     except KeyboardInterrupt as e:
@@ -217,19 +232,23 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_
 def main(argv=None):
     """Entry point: turn every :class:`BipconsError` into one line and exit status 2."""
     try:
-        cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
-    except click.exceptions.Abort:
-        _fail("interrupted", EXIT_INTERRUPTED)
-    except click.ClickException as e:
-        e.show()
-        sys.exit(e.exit_code)
-    except BipconsError as e:
-        _fail(str(e))
-    except KeyboardInterrupt:
-        _fail("interrupted", EXIT_INTERRUPTED)
-    except OSError as e:
-        _fail(f"{getattr(e, 'filename', '') or ''}: {e.strerror or e}")
-    sys.exit(0)
+        try:
+            rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
+        except click.exceptions.Abort:
+            _fail("interrupted", EXIT_INTERRUPTED)
+        except click.ClickException as e:
+            e.show()
+            sys.exit(e.exit_code)
+        except BipconsError as e:
+            _fail(str(e))
+        except KeyboardInterrupt:
+            _fail("interrupted", EXIT_INTERRUPTED)
+        except OSError as e:
+            _fail(f"{getattr(e, 'filename', '') or ''}: {e.strerror or e}")
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        _leave(code)
+    _leave(rv if isinstance(rv, int) else 0)
 
 
 if __name__ == "__main__":

@@ -23,3 +23,22 @@ def paper_reference(paper_scenario):
     """The full T = 100 s, dt = 1 ms reference run of the paper scenario (about 2 s)."""
     from bipcons.reference import simulate
     return simulate(paper_scenario)
+
+
+_EXIT = {}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT["status"] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """After the report, leave without interpreter teardown when FMUs were loaded in-process:
+    pythonfmu 0.7's C++ wrapper can corrupt the heap at finalisation after its instances were
+    freed (NTNU-IHB/PythonFMU#228), which would turn a green run into a crash."""
+    import sys
+    if "orchestrator" in sys.modules and "status" in _EXIT:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT["status"])

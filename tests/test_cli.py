@@ -114,3 +114,13 @@ def test_build_fmus_lists_every_instance(root, tmp_path):
     assert names[0] == "leader" and sorted(names[1:]) == sorted(
         [f"plant{i}" for i in range(1, 5)] + [f"follower{i}" for i in range(1, 5)])
     assert all(ln.split(": ")[1].endswith(".fmu") for ln in p.stdout.splitlines())
+
+
+def test_bad_run_settings_are_a_usage_error(root, tmp_path):
+    p = bipcons("run", "scenarios/paper.toml", "--out", str(tmp_path / "o"), "--t-end", "0.1",
+                "--step", "0.0015", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip() == ("bipcons: error: output_interval = 0.01 s is not a positive integer "
+                                "multiple of the communication step h = 0.0015 s")
+    p = bipcons("reference", "scenarios/paper.toml", "--out", str(tmp_path / "r"), "--dt", "0.005", cwd=root)
+    assert p.returncode == 2 and "fixed-step RK4 needs dt <= 0.002" in p.stderr
