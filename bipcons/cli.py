@@ -149,11 +149,26 @@ def design(scenario, check_paper, as_json):
                        f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
 
 
+class _Seconds(click.ParamType):
+    """A finite number of seconds > 0 (click's FLOAT takes inf and nan)."""
+
+    name = "seconds"
+
+    def convert(self, value, param, ctx):
+        v = click.FLOAT.convert(value, param, ctx)
+        if not (v > 0 and v < float("inf")):
+            self.fail(f"{value!r} is not a finite number > 0", param, ctx)
+        return v
+
+
+SECONDS = _Seconds()
+
+
 def _run_options(f):
     f = click.option("--format", "fmt", type=click.Choice(["parquet", "csv"]), default="parquet",
                      show_default=True, help="Time-series file format.")(f)
     f = click.option("--no-plots", is_flag=True, help="Skip the PNG figures.")(f)
-    f = click.option("--t-end", type=float, default=None, help="Horizon [s] (default: the scenario's).")(f)
+    f = click.option("--t-end", type=SECONDS, default=None, help="Horizon [s] (default: the scenario's).")(f)
     f = click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
                      help="Output folder (created).")(f)
     return f
@@ -184,7 +199,7 @@ def _guard(run, out: Path, *, fmt: str, plots: bool, label: str):
 @cli.command()
 @scenario_arg
 @_run_options
-@click.option("--dt", type=float, default=None, help="RK4 step [s], <= 2e-3 (default: the scenario's).")
+@click.option("--dt", type=SECONDS, default=None, help="RK4 step [s], <= 2e-3 (default: the scenario's).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
     """Simulate the monolithic closed loop (RK4): the oracle the co-simulation is checked against."""
@@ -209,11 +224,11 @@ def build_fmus(scenario, out):
 @cli.command()
 @scenario_arg
 @_run_options
-@click.option("--step", "-h", "step", type=float, default=None,
+@click.option("--step", "step", type=SECONDS, default=None,
               help="Communication step h [s] (default: the scenario's, 1 ms).")
 @click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
               help="Master algorithm (default: the scenario's, jacobi).")
-@click.option("--output-interval", type=float, default=None, help="Recording interval [s].")
+@click.option("--output-interval", type=SECONDS, default=None, help="Recording interval [s].")
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
               help="Where built FMUs are cached (default: OUT/fmus).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
@@ -245,6 +260,9 @@ def main(argv=None):
             _fail("interrupted", EXIT_INTERRUPTED)
         except OSError as e:
             _fail(f"{getattr(e, 'filename', '') or ''}: {e.strerror or e}")
+        except MemoryError:
+            _fail("not enough memory to hold the recorded samples: shorten --t-end or "
+                  "lengthen --output-interval")
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
         _leave(code)

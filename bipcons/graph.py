@@ -226,7 +226,10 @@ class SignedDigraph:
     # ------------------------------------------------------------------ spectrum
     def spectrum(self) -> np.ndarray:
         """Eigenvalues of ``L_G``, sorted by real part."""
-        ev = np.linalg.eigvals(self.laplacian_g)
+        LG = self.laplacian_g
+        if not np.all(np.isfinite(LG)):
+            raise GraphError("the Laplacian L_G has non-finite entries (edge weights too large)")
+        ev = np.linalg.eigvals(LG)
         return ev[np.argsort(ev.real)]
 
     def varrho(self) -> float:

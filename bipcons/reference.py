@@ -196,10 +196,7 @@ def _build_rk4_chunk(fingerprint: int):
             K1, K2, K3, K4 = K[0], K[1], K[2], K[3]
             for i in range(size):
                 Y[i] += s * (K1[i] + 2.0 * K2[i] + 2.0 * K3[i] + K4[i])
-            for i in range(o_zh):  # x0, x, xh, then c; 'not <=' also catches NaN
-                if not (abs(Y[i]) <= bound):
-                    return k
-            for i in range(o_c, size):
+            for i in range(size):  # every state; 'not <=' also catches NaN
                 if not (abs(Y[i]) <= bound):
                     return k
         return n_steps

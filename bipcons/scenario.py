@@ -777,6 +777,10 @@ def _timing(ref: _ReferenceT, com: _CommunicationT) -> Communication:
             raise _FieldError("communication.output_interval", f"{com.output_interval:.12g} is "
                               f"not an integer multiple of {name} = {h:.12g} (ratio "
                               f"{com.output_interval / h:.12g})")
+    if not _multiple_of(ref.t_end, com.output_interval):
+        raise _FieldError("communication.output_interval", f"{com.output_interval:.12g} does not "
+                          f"divide reference.t_end = {ref.t_end:.12g} (ratio "
+                          f"{ref.t_end / com.output_interval:.12g})")
     return Communication(step=com.step, scheme=com.scheme, output_interval=com.output_interval,
                          divergence_bound=com.divergence_bound)
 

@@ -203,6 +203,7 @@ class FMUSlave:
             self._slave.fmi2Terminate(self._slave.component)
 
     def free(self):
+        _LOGS.pop(self.name, None)
         if self._slave is not None:
             s, self._slave = self._slave, None
             self.get_outputs = self.get_feedthrough = self.set_inputs = self.do_step = _ok

@@ -124,3 +124,9 @@ def test_bad_run_settings_are_a_usage_error(root, tmp_path):
                                 "multiple of the communication step h = 0.0015 s")
     p = bipcons("reference", "scenarios/paper.toml", "--out", str(tmp_path / "r"), "--dt", "0.005", cwd=root)
     assert p.returncode == 2 and "fixed-step RK4 needs dt <= 0.002" in p.stderr
+
+
+@pytest.mark.parametrize("value", ["inf", "nan", "0", "-1", "abc"])
+def test_time_options_must_be_finite_and_positive(root, tmp_path, value):
+    p = bipcons("reference", "scenarios/paper.toml", "--out", str(tmp_path), "--t-end", value, cwd=root)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--t-end" in p.stderr

@@ -110,27 +110,46 @@ def test_random_balanced_partition_reproduces_the_signs(n, seed):
 
 
 @settings(max_examples=40, deadline=None)
-@given(n=st.integers(3, 12), seed=st.integers(0, 2**31 - 1))
-def test_flipping_one_edge_of_a_cycle_is_detected(n, seed):
+@given(n=st.integers(3, 16), seed=st.integers(0, 2**31 - 1))
+def test_flipping_a_non_bridge_edge_is_detected(n, seed):
+    """Flip one arc of a balanced graph: unbalanced iff that edge lies on an undirected cycle
+    (is not a bridge); the error names a cycle with a negative sign product."""
     rng = np.random.default_rng(seed)
     g = random_balanced(n, rng=rng, p_edge=1.0)
-    adj = g.adj.copy()
-    # flip the sign of an edge that lies on an undirected cycle: a non-tree edge of a BFS tree
+    adj = g.adj
     und = (adj != 0) | (adj.T != 0)
-    n_edges = int(np.triu(und, 1).sum())
-    if n_edges < n:  # a tree: no cycle to break
-        return
-    # try each edge: flipping it keeps balance only if it is a bridge
-    for i, j in zip(*np.nonzero(adj)):
-        if adj[j, i] != 0:
-            continue
+    arcs = [(int(i), int(j)) for i, j in zip(*np.nonzero(adj)) if adj[j, i] == 0]
+    for i, j in arcs:
+        cut = und.copy()
+        cut[i, j] = cut[j, i] = False
+        # reachable j from i without the edge? (BFS on the undirected graph)
+        seen, todo = {i}, [i]
+        while todo:
+            k = todo.pop()
+            for v in np.flatnonzero(cut[k]):
+                if int(v) not in seen:
+                    seen.add(int(v))
+                    todo.append(int(v))
         trial = adj.copy()
         trial[i, j] = -trial[i, j]
-        still = SignedDigraph(trial, g.g)
-        try:
-            d = still.partition()
-        except GraphError as e:
-            assert "negative sign product" in str(e)
-            return
-        rows, cols = np.nonzero(trial)
-        np.testing.assert_array_equal(np.sign(trial[rows, cols]), d[rows] * d[cols])
+        flipped = SignedDigraph(trial, g.g)
+        if j in seen:  # on a cycle: must be detected
+            with pytest.raises(GraphError, match="negative sign product"):
+                flipped.partition()
+        else:  # a bridge: still balanced, with d_i flipped on one side
+            d = flipped.partition()
+            rows, cols = np.nonzero(trial)
+            np.testing.assert_array_equal(np.sign(trial[rows, cols]), d[rows] * d[cols])
+
+
+def test_a_flipped_cycle_edge_of_the_paper_graph_is_detected(paper):
+    adj = paper.adj.copy()
+    adj[0, 1] = -adj[0, 1]  # a_12 (edge 2 -> 1) lies on the undirected cycle 1-2-3-4-1
+    with pytest.raises(GraphError, match="negative sign product"):
+        SignedDigraph(adj, PAPER_G).partition()
+
+
+def test_huge_weights_are_a_graph_error():
+    g = SignedDigraph([[0, 1e308, 1e308], [1, 0, 0], [1, 0, 0]], [1, 0, 0])
+    with pytest.raises(GraphError, match="non-finite"):
+        g.spectrum()
