@@ -41,10 +41,11 @@ from .dynamics import (adaptive_gain_rhs, control_law, fault_estimate, leader_er
 from .errors import DivergenceError, SimulationError
 from .profiles import evaluate_vector
 from .results import SimResult, versions
+from .timing import MAX_REFERENCE_DT, integer_ratio
 
 __all__ = ["simulate", "closed_loop_rhs", "rk4_numpy", "MAX_DT"]
 
-MAX_DT = 2e-3
+MAX_DT = MAX_REFERENCE_DT
 
 
 def closed_loop_rhs(p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c, u0, phi0, f):
@@ -414,10 +415,10 @@ _COMPILE_LOCK = threading.Lock()
 
 
 def _ratio(a: float, b: float, na: str, nb: str) -> int:
-    k = round(a / b)
-    if k < 1 or abs(k * b - a) > 1e-9 * max(abs(a), 1.0):
+    k = integer_ratio(a, b)
+    if not k:
         raise SimulationError(f"{na} = {a:g} is not a positive integer multiple of {nb} = {b:g}")
-    return int(k)
+    return k
 
 
 def _meta(scenario, dt, t_end, every_t, wall) -> dict:

@@ -88,6 +88,7 @@ from .dynamics import Params, make_params
 from .errors import AssumptionError, DesignError, GraphError, ScenarioError
 from .graph import SignedDigraph
 from .profiles import Constant, Profile, ProfileSpecError, from_spec
+from .timing import MAX_REFERENCE_DT, integer_ratio
 
 __all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Initial", "load", "loads"]
 
@@ -222,8 +223,6 @@ class Scenario:
 # Parse (tomllib) -> structure and types (pydantic, strict, unknown keys rejected) -> dimensions and
 # semantics (_build, first problem raised) -> the frozen dataclasses above.
 
-_MAX_REFERENCE_DT = 2e-3     # SPEC 7: fixed-step RK4 diverges for dt >= 5e-3 with the paper's gains
-_MULTIPLE_RTOL = 1e-9        # tolerance of "an integer multiple of" (relative)
 
 
 class _FieldError(Exception):
@@ -560,8 +559,7 @@ def _need_shape(field, arr, expected, why):
 
 
 def _multiple_of(x: float, h: float) -> bool:
-    k = round(x / h)
-    return k >= 1 and abs(x - k * h) <= _MULTIPLE_RTOL * x
+    return (integer_ratio(x, h) or 0) >= 1
 
 
 def _frozen(a) -> np.ndarray:
@@ -765,7 +763,7 @@ def _initial(t: _InitialT, c0: np.ndarray, n_src: str, agents: Agents, r: int) -
 
 
 def _timing(ref: _ReferenceT, com: _CommunicationT) -> Communication:
-    if ref.dt > _MAX_REFERENCE_DT:
+    if ref.dt > MAX_REFERENCE_DT:
         raise _FieldError(None, f"reference.dt = {ref.dt:g} is too large: fixed-step RK4 needs "
                           "dt <= 2e-3 (the consensus loop is about 475 rad/s)")
     for name, h in (("reference.dt", ref.dt), ("communication.step", com.step)):

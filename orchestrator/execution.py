@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bipcons.errors import SimulationError
+from bipcons.timing import integer_ratio
 
 from .algorithm import Jacobi, SlaveFailure
 from .slave import STATUS
@@ -174,11 +175,11 @@ class Execution:
 
     def steps_for(self, duration: float, what: str = "t_end") -> int:
         """``duration / h`` as an integer; refuses a duration that is not a multiple of ``h``."""
-        k = round(duration / self.h)
-        if k < 0 or abs(k * self.h - duration) > 1e-9 * max(abs(duration), self.h):
+        k = integer_ratio(duration, self.h)
+        if k is None:
             raise SimulationError(f"{what} = {duration:g} s is not an integer multiple of the "
                                   f"communication step h = {self.h:g} s")
-        return int(k)
+        return k
 
     def fail(self, k: int, f: SlaveFailure) -> SimulationError:
         """The error for a slave failure during step k (or initialisation)."""

@@ -30,6 +30,7 @@ import numpy as np
 
 from bipcons.errors import DivergenceError, SimulationError
 from bipcons.results import SimResult, versions
+from bipcons.timing import integer_ratio
 from fmus.build import build_fmu, default_cache_dir, source_hash
 
 from . import algorithm as _alg
@@ -70,11 +71,11 @@ def _settings(scenario, step, scheme, t_end, output_interval):
         raise SimulationError(f"t_end = {t_end:g} must be > 0")
 
     def ratio(a, b, na, nb):
-        k = round(a / b)
-        if k < 1 or abs(k * b - a) > 1e-9 * max(abs(a), b):
+        k = integer_ratio(a, b)
+        if not k:
             raise SimulationError(f"{na} = {a:g} s is not a positive integer multiple of "
                                   f"{nb} = {b:g} s")
-        return int(k)
+        return k
     every = ratio(every_t, h, "output_interval", "the communication step h")
     n_out = ratio(t_end, every_t, "t_end", "output_interval")
     return h, scheme, t_end, every_t, every, n_out * every
