@@ -131,7 +131,7 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
         _write(e.result, out_dir, fmt)
         raise
     except KeyboardInterrupt as e:
-        e.result = finish("stopped", f"interrupted at t = {getattr(e, 'time', float('nan')):.3f} s")
+        e.result = finish("stopped", f"interrupted at t = {getattr(e, 'time', 0.0):.3f} s")
         _write(e.result, out_dir, fmt)
         raise
     result = finish("complete", "")

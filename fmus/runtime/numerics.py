@@ -67,24 +67,21 @@ def _check(name: str, got: np.ndarray, want: np.ndarray, scale: float) -> None:
                              f"{err:.3g} (the function is not of the assumed structure)")
 
 
-def affine(f, n_in: int, *, name: str, rng=None, homogeneous: bool = True) -> np.ndarray:
-    """The matrix ``J`` with ``f(v) = J v`` (``f`` maps (n_in,) to a flat array), verified.
-
-    With ``homogeneous=True`` also checks ``f(0) = 0``.
-    """
+def affine(f, n_in: int, *, name: str, rng=None) -> np.ndarray:
+    """The matrix ``J`` with ``f(v) = J v`` (``f`` maps (n_in,) to a flat array), verified:
+    ``f(0) = 0`` is checked, then ``J v`` against ``f(v)`` at random points."""
     rng = np.random.default_rng(12345) if rng is None else rng
     f0 = np.asarray(f(np.zeros(n_in)), dtype=float).ravel()
-    if homogeneous:
-        _check(f"{name} (offset)", f0, np.zeros_like(f0), 1.0)
+    _check(f"{name} (offset)", f0, np.zeros_like(f0), 1.0)
     J = np.empty((f0.size, n_in))
     for i in range(n_in):
         e = np.zeros(n_in)
         e[i] = 1.0
-        J[:, i] = np.asarray(f(e), dtype=float).ravel() - f0
+        J[:, i] = np.asarray(f(e), dtype=float).ravel()
     for _ in range(3):
         v = rng.standard_normal(n_in)
         got = np.asarray(f(v), dtype=float).ravel()
-        _check(name, got, J @ v + f0, float(np.abs(J).sum() + np.abs(f0).sum()))
+        _check(name, got, J @ v, float(np.abs(J).sum()))
     return J
 
 
