@@ -32,7 +32,7 @@ __all__ = [
     "plant_rhs", "leader_rhs", "output",
     "fault_estimate", "observer_rhs", "observer_pi_rhs",
     "leader_error_central", "leader_error_distributed", "leader_observer_rhs",
-    "local_error", "control_law", "adaptive_gain_rhs",
+    "in_degree", "local_error", "control_law", "adaptive_gain_rhs",
     "consensus_error", "reference_error", "fault_gain",
 ]
 
@@ -157,10 +157,7 @@ def leader_error_central(x0, xh0):
 def leader_error_distributed(ptr, idx, w, g, x0, xh0, xh0_src):
     """``eps_i = sum_j |a_ij| (xh0_j - xh0_i) + g_i (x_0 - xh0_i)``; ``w = a_ij`` (signs dropped)."""
     aw = np.abs(w)
-    deg = np.zeros(ptr.shape[0] - 1)
-    for i in range(ptr.shape[0] - 1):
-        deg[i] = aw[ptr[i]:ptr[i + 1]].sum()
-    return (neighbour_sum(ptr, idx, aw, xh0_src) - (deg + g)[:, None] * xh0
+    return (neighbour_sum(ptr, idx, aw, xh0_src) - (in_degree(ptr, w) + g)[:, None] * xh0
             + g[:, None] * x0[None, :])
 
 
@@ -177,17 +174,22 @@ def leader_observer_rhs(p: Params, xh0, th, phi0, eps):
 
 
 # --------------------------------------------------------------------------- control law (SPEC 5)
+def in_degree(ptr, w):
+    """``sum_j |a_ij|`` for every row of the CSR in-edges (the diagonal of L)."""
+    deg = np.zeros(ptr.shape[0] - 1)
+    for i in range(ptr.shape[0] - 1):
+        for e in range(ptr[i], ptr[i + 1]):
+            deg[i] += abs(w[e])
+    return deg
+
+
 def local_error(ptr, idx, w, g, d, xh, xh_src, xh0):
     """``phi_i = sum_j |a_ij| (xh_i - sgn(a_ij) xh_j) + g_i (xh_i - d_i xh0_i)``.
 
     Uses ``|a_ij| sgn(a_ij) = a_ij``: ``phi_i = (sum_j |a_ij| + g_i) xh_i - sum_j a_ij xh_j
     - g_i d_i xh0_i``.
     """
-    aw = np.abs(w)
-    deg = np.zeros(ptr.shape[0] - 1)
-    for i in range(ptr.shape[0] - 1):
-        deg[i] = aw[ptr[i]:ptr[i + 1]].sum()
-    return ((deg + g)[:, None] * xh - neighbour_sum(ptr, idx, w, xh_src)
+    return ((in_degree(ptr, w) + g)[:, None] * xh - neighbour_sum(ptr, idx, w, xh_src)
             - (g * d)[:, None] * xh0)
 
 
