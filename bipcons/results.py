@@ -180,14 +180,13 @@ class SimResult:
             return out
 
         extra = {k: meta.pop(k) for k in ("status", "message")}
-        for k in ("d", "n_samples", "shapes"):
+        d = np.asarray(meta.pop("d"))
+        for k in ("n_samples", "shapes"):
             meta.pop(k)
         return cls(
             t=cols["time"], x0=np.stack([cols[f"leader.x0[{k + 1}]"] for k in range(n)], axis=1),
             x=grab("plant", "x", (n,)), f=grab("plant", "f", (q,)), xh=grab("follower", "xh", (n,)),
             fh=grab("follower", "fh", (q,)), xh0=grab("follower", "xh0", (n,)),
             th=grab("follower", "theta_hat", (r, m)), c=grab("follower", "c", ()),
-            u=grab("follower", "u", (m,)), d=np.asarray(json.loads((path.parent / "meta.json")
-                                                                  .read_text())["d"]),
-            meta=meta, **extra)
+            u=grab("follower", "u", (m,)), d=d, meta=meta, **extra)
 
