@@ -12,6 +12,15 @@ def bipcons(*args, cwd):
                           capture_output=True, text=True, timeout=600)
 
 
+def paper_variant(root, tmp_path, old, new):
+    """A copy of scenarios/paper.toml with one line changed (asserting the change happened)."""
+    path = tmp_path / "variant.toml"
+    text = (root / "scenarios" / "paper.toml").read_text()
+    assert old in text
+    path.write_text(text.replace(old, new))
+    return path
+
+
 def test_validate_ok(root):
     p = bipcons("validate", "scenarios/paper.toml", cwd=root)
     assert p.returncode == 0, p.stderr
@@ -19,10 +28,7 @@ def test_validate_ok(root):
 
 
 def test_bad_scenario_is_one_line_exit_2(root, tmp_path):
-    bad = tmp_path / "bad.toml"
-    bad.write_text((root / "scenarios" / "paper.toml").read_text().replace(
-        "pinning = [1.0, 0.0, 0.0, 0.0]", "pinning = [1.0, -1.0, 0.0, 0.0]"))
-    assert "-1.0" in bad.read_text()
+    bad = paper_variant(root, tmp_path, "pinning = [1.0, 0.0, 0.0, 0.0]", "pinning = [1.0, -1.0, 0.0, 0.0]")
     for cmd in ("validate", "design", "reference"):
         args = [cmd, str(bad)] + (["--out", str(tmp_path / "o")] if cmd == "reference" else [])
         p = bipcons(*args, cwd=root)
@@ -53,10 +59,7 @@ def test_reference_writes_results_metrics_and_plots(root, tmp_path):
 
 
 def test_diverging_reference_keeps_partial_results(root, tmp_path):
-    sc = tmp_path / "paper_sign.toml"
-    sc.write_text((root / "scenarios" / "paper.toml").read_text().replace(
-        'observer_sign = "stable"', 'observer_sign = "paper"'))
-    assert 'observer_sign = "paper"' in sc.read_text()
+    sc = paper_variant(root, tmp_path, 'observer_sign = "stable"', 'observer_sign = "paper"')
     out = tmp_path / "div"
     p = bipcons("reference", str(sc), "--out", str(out), "--no-plots", cwd=root)
     assert p.returncode == 1
