@@ -5,7 +5,7 @@
 The *floor* has the same instances (one do-nothing pythonfmu FMU per leader, plant and
 follower), each with the same number of inputs, outputs and feedthrough outputs, the same
 connections and fault signals, the same observers (recorder, divergence monitor) and the same
-master code path (``orchestrator.run.execute``); its FMUs share the slave base class (value
+master code path (``bipcons.orchestrator.run.execute``); its FMUs share the slave base class (value
 store, get/set) of the real ones and only their ``do_step`` is empty. So the ratio measures what
 the bipcons FMUs' own work costs on top of the FMI/pythonfmu plumbing. The two runs alternate
 ``--repeat`` times and the best of each is reported. Prints both wall times, microseconds per
@@ -24,12 +24,12 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bipcons import scenario as _scenario  # noqa: E402
-from fmus.build import FMUSpec, build_fmu  # noqa: E402
-from fmus.runtime.base import element_names  # noqa: E402
-from orchestrator import algorithm as _alg  # noqa: E402
-from orchestrator.network import Instance, Network, network  # noqa: E402
-from orchestrator.observers import DivergenceMonitor, Recorder  # noqa: E402
-from orchestrator.run import execute  # noqa: E402
+from bipcons.fmus.build import FMUSpec, build_fmu  # noqa: E402
+from bipcons.fmus.runtime.base import element_names  # noqa: E402
+from bipcons.orchestrator import algorithm as _alg  # noqa: E402
+from bipcons.orchestrator.network import Instance, Network, network  # noqa: E402
+from bipcons.orchestrator.observers import DivergenceMonitor, Recorder  # noqa: E402
+from bipcons.orchestrator.run import execute  # noqa: E402
 
 
 def floor_network(net: Network, feedthrough: dict) -> Network:
@@ -70,7 +70,7 @@ def main(argv=None) -> float:
         cache = Path(args.fmu_dir) if args.fmu_dir else Path(tmp) / "fmus"
         real = network(sc)
         paths = {i.spec: build_fmu(i.spec, cache) for i in real.instances}
-        from orchestrator.slave import LoadedFMU
+        from bipcons.orchestrator.slave import LoadedFMU
         ft = {}
         for i in real.instances:
             lf = LoadedFMU(paths[i.spec], Path(tmp) / "probe" / i.name)

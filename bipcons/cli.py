@@ -39,7 +39,7 @@ def _leave(code: int):
     C++ wrapper can corrupt the heap when the interpreter is finalised after its instances were
     freed ("free(): corrupted ..." after a finished simulation, NTNU-IHB/PythonFMU#228), which
     would turn a finished run into a crash. Everything is written and flushed by then."""
-    if "orchestrator" in sys.modules:
+    if "bipcons.orchestrator" in sys.modules:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
@@ -214,7 +214,7 @@ def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
 @click.option("--out", "-o", required=True, type=click.Path(file_okay=False))
 def build_fmus(scenario, out):
     """Build (or reuse) the leader, plant and follower FMUs of a scenario into DIR."""
-    import orchestrator
+    from . import orchestrator
     s = _load(scenario)
     paths = orchestrator.build_fmus(s, Path(out))
     for name, path in paths.items():
@@ -234,7 +234,7 @@ def build_fmus(scenario, out):
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
-    import orchestrator
+    from . import orchestrator
     s = _load(scenario)
     out = Path(out)
     _guard(lambda: orchestrator.run(s, step=step, scheme=scheme, t_end=t_end,

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bipcons.errors import SimulationError
-from bipcons.timing import integer_ratio
+from ..errors import SimulationError
+from ..timing import integer_ratio
 
 from .algorithm import Jacobi, SlaveFailure
 from .slave import STATUS

@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bipcons import profiles as pf
-from fmus.build import FMUSpec
-from fmus.runtime.base import element_names
+from .. import profiles as pf
+from ..fmus.build import FMUSpec
+from ..fmus.runtime.base import element_names
 
 __all__ = ["Instance", "Network", "network"]
 

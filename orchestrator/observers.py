@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bipcons.errors import DivergenceError
+from ..errors import DivergenceError
 
 __all__ = ["Recorder", "DivergenceMonitor"]
 

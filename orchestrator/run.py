@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bipcons.errors import DivergenceError, SimulationError
-from bipcons.results import SimResult, versions
-from bipcons.timing import integer_ratio
-from fmus.build import build_fmu, default_cache_dir, source_hash
+from ..errors import DivergenceError, SimulationError
+from ..results import SimResult, versions
+from ..timing import integer_ratio
+from ..fmus.build import build_fmu, default_cache_dir, source_hash
 
 from . import algorithm as _alg
 from .execution import Connection, Execution
@@ -92,7 +92,7 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
         ``"gauss-seidel"``, horizon and recording interval (an integer multiple of ``h``;
         ``t_end`` an integer multiple of it).
     progress : show a tqdm progress bar.
-    fmu_dir : where FMUs are built/reused (default :func:`fmus.build.default_cache_dir`).
+    fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
     order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
     """
     h, scheme, t_end, every_t, every, k_end = _settings(scenario, step, scheme, t_end,

@@ -32,7 +32,7 @@ import functools
 
 import numpy as np
 
-from bipcons.errors import SimulationError
+from ..errors import SimulationError
 
 __all__ = ["FMUSlave", "LoadedFMU", "STATUS", "OK"]
 

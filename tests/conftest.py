@@ -38,7 +38,7 @@ def pytest_unconfigure(config):
     pythonfmu 0.7's C++ wrapper can corrupt the heap at finalisation after its instances were
     freed (NTNU-IHB/PythonFMU#228), which would turn a green run into a crash."""
     import sys
-    if "orchestrator" in sys.modules and "status" in _EXIT:
+    if "bipcons.orchestrator" in sys.modules and "status" in _EXIT:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(_EXIT["status"])

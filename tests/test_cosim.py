@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import orchestrator
+from bipcons import orchestrator
 from bipcons import metrics, reference, scenario
 from bipcons.errors import DivergenceError, SimulationError
 from bipcons.results import SimResult
@@ -121,7 +121,7 @@ def test_an_fmu_error_stops_the_run_naming_the_fmu(paper, fmu_dir):
 
 
 def test_ctrl_c_keeps_the_results(paper, fmu_dir, tmp_path, monkeypatch):
-    from orchestrator import manipulators
+    from bipcons.orchestrator import manipulators
     real = manipulators.ProfileSignals.apply
 
     def apply(self, k, t):

@@ -11,10 +11,10 @@ import pytest
 
 from bipcons import dynamics as dy
 from bipcons import profiles as pf
-from fmus.build import FMUSpec, build_fmu, source_hash
-from fmus.runtime import numerics
-from fmus.runtime.base import element_names
-from fmus.runtime.slaves import Follower, Leader, Null, Plant
+from bipcons.fmus.build import FMUSpec, build_fmu, source_hash
+from bipcons.fmus.runtime import numerics
+from bipcons.fmus.runtime.base import element_names
+from bipcons.fmus.runtime.slaves import Follower, Leader, Null, Plant
 
 A = np.array([[-1.0, 2.0], [-2.0, -1.0]])
 B = np.array([[1.0], [1.0]])
@@ -194,7 +194,7 @@ def test_follower_step_matches_the_dynamics_functions(distributed):
 
 def test_follower_structure_is_checked_at_compile(monkeypatch):
     """A dynamics function that is not affine in the state is refused, by name."""
-    from fmus.runtime import maps
+    from bipcons.fmus.runtime import maps
     monkeypatch.setattr(maps.dy, "observer_rhs", lambda p, xh, zh, u, y: (xh ** 2, zh))
     with pytest.raises(numerics.StructureError, match="observer_rhs"):
         _follower()

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from bipcons.errors import DivergenceError, SimulationError
-from orchestrator.algorithm import GaussSeidel, Jacobi
-from orchestrator.execution import Connection, Execution
-from orchestrator.manipulators import ProfileSignals
-from orchestrator.observers import DivergenceMonitor, Recorder
+from bipcons.orchestrator.algorithm import GaussSeidel, Jacobi
+from bipcons.orchestrator.execution import Connection, Execution
+from bipcons.orchestrator.manipulators import ProfileSignals
+from bipcons.orchestrator.observers import DivergenceMonitor, Recorder
 
 
 class Mock:

@@ -1,6 +1,6 @@
 """The code that runs *inside* the bipcons FMUs (bundled into every FMU's resources).
 
-At build time (:mod:`fmus.build`) this folder is copied into the FMU as a package named
+At build time (:mod:`bipcons.fmus.build`) this folder is copied into the FMU as a package named
 ``bipcons_fmu_<hash>`` (the hash covers these sources and the bundled ``dynamics.py`` and
 ``profiles.py``), next to a copy of ``bipcons/dynamics.py`` and ``bipcons/profiles.py``. The
 unique, versioned package name means neither an installed ``bipcons`` nor another FMU's copy

@@ -2,7 +2,7 @@
 
 Each class only declares its FMI variables and delegates: the equations are the functions of
 :mod:`dynamics` (via the step maps of :mod:`.maps`), the signals the profiles of
-:mod:`profiles`. ``CONFIG`` (set by the generated module of each FMU, see :mod:`fmus.build`)
+:mod:`profiles`. ``CONFIG`` (set by the generated module of each FMU, see :mod:`bipcons.fmus.build`)
 fixes the dimensions and the number of neighbour slots.
 
 Time: the communication points are expected on the grid ``t = t0 + k h`` (``t0`` from
