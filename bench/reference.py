@@ -107,7 +107,7 @@ def random_case(paper, n: int, seed: int):
     d = graph.validate()
     ini = paper.initial
     nx, q = ini.x.shape[1], ini.zh.shape[1]
-    r, m = ini.th.shape[1:]
+    r, m = ini.theta_hat.shape[1:]
     initial = Initial(x=rng.uniform(-2, 2, (n, nx)), xh=np.zeros((n, nx)), zh=np.zeros((n, q)),
                       xh0=np.zeros((n, nx)), th=np.zeros((n, r, m)), c=np.ones(n))
     return dataclasses.replace(
@@ -131,7 +131,7 @@ def numpy_rk4_time(s, horizon: float) -> tuple[float, float]:
     wall = time.perf_counter() - t
 
     ref = reference.simulate(s, t_end=n_steps * dt, output_interval=n_steps * dt)
-    jit = (ref.x0[-1], ref.x[-1], ref.xh[-1], ref.xh0[-1], ref.th[-1], ref.c[-1])
+    jit = (ref.x0[-1], ref.x[-1], ref.xh[-1], ref.xh0[-1], ref.theta_hat[-1], ref.c[-1])
     mine = (y[0], y[1], y[2], y[4], y[5], y[6])
     return wall, max(float(np.max(np.abs(a - b))) for a, b in zip(jit, mine))
 

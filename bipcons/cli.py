@@ -111,7 +111,7 @@ def design(scenario, check_paper, as_json):
     """Solve Theorems 1 and 2 (LMIs, CLARABEL) and print the gains and their certificates."""
     import numpy as np
 
-    from . import design as D
+    from . import lmi as D
     s = _load(scenario)
     a, gn = s.agents, s.gains
     sc = gn.design
@@ -174,23 +174,45 @@ def _run_options(f):
     return f
 
 
+class _Bar:
+    """A tqdm progress bar as an engine's ``progress(done, total)`` callback (on a terminal)."""
+
+    def __init__(self, desc: str, enabled: bool):
+        self.desc, self.enabled, self.bar = desc, enabled and sys.stderr.isatty(), None
+
+    def __call__(self, done: int, total: int):
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm.auto import tqdm
+            self.bar = tqdm(total=total, unit="step", unit_scale=True, desc=self.desc,
+                            leave=False)
+        self.bar.update(done - self.bar.n)
+
+    def __enter__(self):
+        return self if self.enabled else None
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.close()
+
+
 def _guard(run, out: Path, *, fmt: str, plots: bool, label: str):
     """Run, then write results; on a stop or Ctrl-C write what exists and exit non-zero."""
     try:
         result = run()
     except SimulationError as e:
-        partial = getattr(e, "result", None)
+        partial = e.result
         if partial is None:  # refused before anything ran (a bad step, horizon or scheme)
             _fail(str(e), EXIT_USAGE)
+        interrupted = partial.status == "interrupted"
         if len(partial.t):
-            _finish_run(partial, out, fmt=fmt, plots=plots, label=label)
+            _finish_run(partial, out, fmt=fmt, plots=plots and not interrupted, label=label)
+        if interrupted:
+            _fail(f"interrupted; partial results written to {out}", EXIT_INTERRUPTED)
         _fail(str(e), EXIT_STOPPED)
-    except KeyboardInterrupt as e:
-        partial = getattr(e, "result", None)
-        if partial is not None and len(partial.t):
-            _finish_run(partial, out, fmt=fmt, plots=False, label=label)
-        _fail(f"interrupted; partial results written to {out}" if partial is not None
-              else "interrupted", EXIT_INTERRUPTED)
+    except KeyboardInterrupt:
+        _fail("interrupted", EXIT_INTERRUPTED)
     m = _finish_run(result, out, fmt=fmt, plots=plots, label=label)
     click.echo(_summary(m))
     return m
@@ -203,10 +225,11 @@ def _guard(run, out: Path, *, fmt: str, plots: bool, label: str):
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
     """Simulate the monolithic closed loop (RK4): the oracle the co-simulation is checked against."""
-    from . import reference as R
+    from .api import simulate
     s = _load(scenario)
-    _guard(lambda: R.simulate(s, t_end=t_end, dt=dt, progress=progress and sys.stderr.isatty()),
-           Path(out), fmt=fmt, plots=not no_plots, label="reference")
+    with _Bar("reference", progress) as bar:
+        _guard(lambda: simulate(s, t_end=t_end, step=dt, progress=bar),
+               Path(out), fmt=fmt, plots=not no_plots, label="reference")
 
 
 @cli.command("build-fmus")
@@ -234,18 +257,19 @@ def build_fmus(scenario, out):
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
-    from . import orchestrator
+    from .api import cosimulate
     s = _load(scenario)
     out = Path(out)
-    _guard(lambda: orchestrator.run(s, step=step, scheme=scheme, t_end=t_end,
-                                    output_interval=output_interval,
-                                    progress=progress and sys.stderr.isatty(),
-                                    fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
-           out, fmt=fmt, plots=not no_plots, label="run")
+    with _Bar("co-simulation", progress) as bar:
+        _guard(lambda: cosimulate(s, step=step, scheme=scheme, t_end=t_end,
+                                  output_interval=output_interval, progress=bar,
+                                  fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
+               out, fmt=fmt, plots=not no_plots, label="run")
 
 
 def main(argv=None):
     """Entry point: turn every :class:`BipconsError` into one line and exit status 2."""
+    os.environ.setdefault("MPLBACKEND", "Agg")  # figures go to files; no display needed
     try:
         try:
             rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)

@@ -1,8 +1,12 @@
-"""Typed errors of bipcons.
+"""Typed errors of bipcons: one hierarchy, declared fields.
 
-Every error a user can cause derives from :class:`BipconsError`; the CLI turns any of them into
-one clear line on stderr and exit status 2. Each also subclasses the builtin it refines, so
-``except ValueError`` keeps working for library users.
+Every error bipcons raises on purpose derives from :class:`BipconsError`; the CLI turns any of
+them into one clear line on stderr and a non-zero exit. Each also subclasses the builtin it
+refines, so ``except ValueError`` keeps working for library users. Fields are declared keyword
+arguments (never attached after the fact), and every error pickles with them (Dask).
+
+This module needs the standard library only: it is bundled into the FMUs (with ``dynamics`` and
+``profiles``), whose runtime raises :class:`StructureError` and :class:`ProfileSpecError`.
 """
 
 from __future__ import annotations
@@ -14,13 +18,31 @@ __all__ = [
     "DesignError",
     "InfeasibleError",
     "ScenarioError",
+    "ProfileSpecError",
+    "BuildError",
+    "StructureError",
     "SimulationError",
     "DivergenceError",
+    "Interrupted",
+    "SlaveFailure",
 ]
 
 
 class BipconsError(Exception):
     """Base class of every error bipcons raises on purpose."""
+
+    _fields: tuple[str, ...] = ()
+
+    def __reduce__(self):  # keep the keyword-only fields through pickling
+        return (_rebuild, (type(self), str(self), {k: getattr(self, k) for k in self._fields}))
+
+
+def _rebuild(cls, message, fields):
+    err = cls.__new__(cls)
+    Exception.__init__(err, message)
+    for k, v in fields.items():
+        setattr(err, k, v)
+    return err
 
 
 class GraphError(BipconsError, ValueError):
@@ -48,27 +70,93 @@ class InfeasibleError(DesignError):
         The solver status.
     """
 
+    _fields = ("inequality", "scalars", "status")
+
     def __init__(self, message: str, *, inequality: str, scalars: dict, status: str):
         super().__init__(message)
         self.inequality = inequality
         self.scalars = dict(scalars)
         self.status = status
 
-    def __reduce__(self):  # keep the keyword-only fields through pickling (Dask)
-        return (_rebuild_infeasible, (str(self), self.inequality, self.scalars, self.status))
-
-
-def _rebuild_infeasible(message, inequality, scalars, status):
-    return InfeasibleError(message, inequality=inequality, scalars=scalars, status=status)
-
 
 class ScenarioError(BipconsError, ValueError):
-    """A scenario file is malformed; the message names the file and the field path."""
+    """A scenario (file or object) is invalid; the message names the file and the field path.
+
+    ``problems`` lists every problem found as ``(field path, message)`` (the message shows them
+    all, joined by ``'; '``)."""
+
+    _fields = ("problems",)
+
+    def __init__(self, message: str, *, problems: list | tuple = ()):
+        super().__init__(message)
+        self.problems = list(problems)
+
+
+class ProfileSpecError(BipconsError, ValueError):
+    """A profile spec is malformed; ``path`` is the dotted location inside the spec."""
+
+    _fields = ("path", "detail")
+
+    def __init__(self, path: str, detail: str):
+        super().__init__(f"{path}: {detail}" if path else detail)
+        self.path = path
+        self.detail = detail
+
+
+class BuildError(BipconsError, RuntimeError):
+    """An FMU could not be built, or the built FMU fails validation."""
+
+
+class StructureError(BipconsError, RuntimeError):
+    """A dynamics function does not have the structure a compiled FMU step map assumes."""
 
 
 class SimulationError(BipconsError, RuntimeError):
-    """A simulation (reference or co-simulation) stopped; the message says when and why."""
+    """A simulation (reference or co-simulation) stopped, or was refused before it started.
+
+    Fields: ``time`` (s) the run reached, ``instance`` (FMU instance) and ``variable`` where it
+    failed, and ``result``: the partial :class:`~bipcons.results.SimResult` up to the failure
+    (``None`` when nothing ran: bad settings)."""
+
+    _fields = ("time", "instance", "variable", "result")
+
+    def __init__(self, message: str, *, time: float | None = None, instance: str | None = None,
+                 variable: str | None = None, result=None):
+        super().__init__(message)
+        self.time = time
+        self.instance = instance
+        self.variable = variable
+        self.result = result
+
+    def with_result(self, result) -> "SimulationError":
+        """The same error carrying ``result`` (the partial samples)."""
+        self.result = result
+        return self
 
 
 class DivergenceError(SimulationError):
     """A state left the stated bound or became non-finite."""
+
+
+class Interrupted(SimulationError):
+    """The run was stopped by the user (Ctrl-C or a signal) at a communication point or chunk
+    boundary; ``result`` holds the samples up to ``time``."""
+
+    _fields = SimulationError._fields + ("signal",)
+
+    def __init__(self, message: str, *, signal: int | None = None, **fields):
+        super().__init__(message, **fields)
+        self.signal = signal
+
+
+class SlaveFailure(BipconsError, RuntimeError):
+    """An FMU call returned an error status or raised, inside the master (which turns it into
+    a :class:`SimulationError` naming the time); ``slave`` is the master's slave object."""
+
+    _fields = ("instance", "call", "status")
+
+    def __init__(self, slave, call: str, status: int = 3, *,
+                 exception: BaseException | None = None):
+        super().__init__(f"{slave.name} ({call})")
+        self.slave, self.instance = slave, slave.name
+        self.call, self.status, self.exception = call, status, exception

@@ -15,7 +15,7 @@ Keys of :func:`compute` (and of ``metrics.json``):
 ``ex0_max_last20s``
     ``max_i ||x_0 - xh0_i||`` over the last 20 s.
 ``theta_hat_final``, ``c_final``, ``x0_final``
-    Final estimates per follower (``th_i`` flattened row-major, shape r x m).
+    Final estimates per follower (``theta_hat_i`` flattened row-major, shape r x m).
 ``diverged``, ``status``, ``message``, ``t_end``
     Whether the run stopped on divergence, and the last time reached.
 
@@ -72,7 +72,7 @@ def compute(result) -> dict:
         onset.append(None if k is None else float(t[k]))
     out["mae_f"] = mae
     out["fault_onset"] = onset
-    out["theta_hat_final"] = [[float(v) for v in th.ravel()] for th in result.th[-1]]
+    out["theta_hat_final"] = [[float(v) for v in th.ravel()] for th in result.theta_hat[-1]]
     out["c_final"] = [float(v) for v in result.c[-1]]
     out["x0_final"] = [float(v) for v in result.x0[-1]]
     out["diverged"] = result.status == "diverged"

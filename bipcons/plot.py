@@ -1,8 +1,10 @@
 """Plots of a run: the paper's Figures 2-7 plus the consensus-error norm.
 
-Every function takes a :class:`~bipcons.results.SimResult` and returns a matplotlib Figure;
-:func:`write_all` saves them as PNG. Plotting happens only when asked (the CLI does it for
-``reference`` and ``run``); simulation code never imports this module.
+Every function takes a :class:`~bipcons.results.SimResult` and returns a matplotlib Figure
+(:func:`figure` by name, as ``result.plot(which)`` does); :func:`write_all` saves them as PNG.
+Plotting happens only when asked (the CLI does it for ``reference`` and ``run``); simulation
+code never imports this module. The matplotlib backend is the caller's choice (the CLI selects
+Agg; a notebook keeps its inline backend).
 """
 
 from __future__ import annotations
@@ -11,12 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FIGURES", "write_all"]
+__all__ = ["FIGURES", "figure", "write_all"]
 
 
 def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
 
@@ -120,6 +120,21 @@ FIGURES = {
     "fig7_r": reference_errors,
     "consensus_error": consensus,
 }
+
+
+#: short names for :func:`figure` (``result.plot(which)``)
+_BY_WHICH = {"states": states, "faults": faults, "leader_estimates": leader_estimates,
+             "leader_errors": leader_errors, "state_errors": state_errors,
+             "reference_errors": reference_errors, "consensus": consensus}
+
+
+def figure(result, which: str = "consensus"):
+    """The figure ``which`` (a key of ``_BY_WHICH`` or of :data:`FIGURES`) of ``result``."""
+    make = _BY_WHICH.get(which) or FIGURES.get(which)
+    if make is None:
+        raise ValueError(f"unknown figure {which!r}; expected one of "
+                         f"{', '.join([*_BY_WHICH, *FIGURES])}")
+    return make(result)
 
 
 def write_all(result, out_dir, *, dpi: int = 110) -> list[Path]:

@@ -26,19 +26,12 @@ from typing import Any
 
 import numpy as np
 
+from .errors import ProfileSpecError
+
 __all__ = [
     "Profile", "Constant", "Step", "Ramp", "Sinusoid", "Cosine", "ExpApproach", "Piecewise", "Sum",
     "from_spec", "to_spec", "named", "NAMED", "ProfileSpecError", "evaluate_vector",
 ]
-
-
-class ProfileSpecError(ValueError):
-    """A profile spec is malformed; ``path`` is the dotted location inside the spec."""
-
-    def __init__(self, path: str, message: str):
-        super().__init__(f"{path}: {message}" if path else message)
-        self.path = path
-        self.detail = message
 
 
 class Profile:

@@ -7,12 +7,13 @@ sections 2-5) for all followers at once; numba compiles it into the RK4 loop (vi
 evaluated in numpy on the RK4 half-step grid, a chunk at a time, so the jitted loop never calls
 back into Python.
 
-Speed, and what it rests on: the loop keeps the state as one flat vector (stage states are views
-of a work vector), reference-counts nothing it only reads (:func:`bipcons._jit.borrow`), and is
-compiled once per process (one numba specialisation: every argument is normalised to writeable,
-C-contiguous float64 / int64) with LLVM -O2 and no loop vectorisation (:func:`_compile_options`),
-and cached on disk (``cache=True``, keyed also on the sources of ``dynamics`` and ``_jit``). What
-remains is the dynamics functions' own work: ~49 small arrays allocated per right-hand side.
+What is recorded is the table :data:`bipcons.signals.SERIES`: the loop writes the series of
+:data:`RECORDED` (the state blocks and the algebraic ``fh, u, f`` at each sample) into buffers
+made from the table; any other registered series is derived from them afterwards (its
+``derive``). The loop keeps the state as one flat vector (stage states are reshaped slices of a
+work vector) and is compiled once per process with plain ``@njit`` and cached on disk
+(``cache=True``, keyed also on the sources of ``dynamics`` and ``_jit``). What it costs is the
+dynamics functions' own work: ~49 small arrays allocated per right-hand side.
 ``bench/reference.py`` measures it.
 
 ``dt <= 2e-3`` is enforced: the consensus loop of the paper's example is about 475 rad/s and a
@@ -21,20 +22,16 @@ literal RK4 diverges for ``dt >= 5e-3`` (SPEC section 7).
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import os
-import threading
 import time as _time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
-from numba import config as numba_config
 from numba import njit
 from numba.extending import register_jitable
 
-from . import _jit, dynamics
-from ._jit import borrow, view
+from . import _jit, dynamics, signals
 from .dynamics import (adaptive_gain_rhs, control_law, fault_estimate, leader_error_central,
                        leader_error_distributed, leader_observer_rhs, leader_rhs, local_error,
                        observer_rhs, output, plant_rhs)
@@ -43,9 +40,12 @@ from .profiles import evaluate_vector
 from .results import SimResult, versions
 from .timing import MAX_REFERENCE_DT, integer_ratio
 
-__all__ = ["simulate", "closed_loop_rhs", "rk4_numpy", "MAX_DT"]
+__all__ = ["simulate", "closed_loop_rhs", "rk4_numpy", "MAX_DT", "RECORDED"]
 
 MAX_DT = MAX_REFERENCE_DT
+
+#: the series the jitted loop records, in the order of its ``rec_*`` arguments
+RECORDED = ("x0", "x", "xh", "fh", "xh0", "theta_hat", "c", "u", "f")
 
 
 def closed_loop_rhs(p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c, u0, phi0, f):
@@ -82,7 +82,7 @@ def rk4_numpy(scenario, n_steps: int) -> list[np.ndarray]:
     central = scenario.gains.leader_observer == "central"
     ini = scenario.initial
     y = [np.array(v, dtype=float) for v in
-         (scenario.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.th, ini.c)]
+         (scenario.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.theta_hat, ini.c)]
     tt = np.arange(2 * n_steps + 1) * (0.5 * dt)
     PHI0 = scenario.leader.phi0(tt)
     U0, F = PHI0 @ scenario.leader.theta0, scenario.fault_values(tt)
@@ -109,7 +109,7 @@ _closed_loop_rhs = njit(inline="always")(closed_loop_rhs)
 @njit(inline="always")
 def _put(dst, off, src):
     """``dst[off:off + src.size] = src.ravel()`` (src C-contiguous) without numba's broadcasting."""
-    s = view(src, 0, (src.size,))
+    s = src.reshape(src.size)
     for i in range(s.size):
         dst[off + i] = s[i]
 
@@ -140,12 +140,6 @@ def _build_rk4_chunk(fingerprint: int):
         fingerprint  # noqa: B018  (makes it a closure variable: see _build_rk4_chunk)
         N, n, q, r, m = dims
         o_x, o_xh, o_zh, o_xh0, o_th, o_c, size = _offsets(N, n, q, r, m)
-        # meminfo-less copies: no atomic reference counting on anything derived from them. Only
-        # arguments are borrowed (the caller owns them until this returns; numba frees a local
-        # array right after its last use, so a borrowed local would dangle).
-        p, ptr, idx, w, g, d = borrow(p), borrow(ptr), borrow(idx), borrow(w), borrow(g), borrow(d)
-        Y, work, f = borrow(Y), borrow(work), borrow(f)
-        U0, PHI0, FU, fidx = borrow(U0), borrow(PHI0), borrow(FU), borrow(fidx)
         Z = work[0]
         K = work[1:]
         for k in range(n_steps + 1):
@@ -163,13 +157,13 @@ def _build_rk4_chunk(fingerprint: int):
                     for i in range(N):
                         for jq in range(q):
                             f[i, jq] = FU[a, fidx[i], jq]
-                x0 = view(Z, 0, (n,))
-                x = view(Z, o_x, (N, n))
-                xh = view(Z, o_xh, (N, n))
-                zh = view(Z, o_zh, (N, q))
-                xh0 = view(Z, o_xh0, (N, n))
-                th = view(Z, o_th, (N, r, m))
-                c = view(Z, o_c, (N,))
+                x0 = Z[0:n]
+                x = Z[o_x:o_xh].reshape((N, n))
+                xh = Z[o_xh:o_zh].reshape((N, n))
+                zh = Z[o_zh:o_xh0].reshape((N, q))
+                xh0 = Z[o_xh0:o_th].reshape((N, n))
+                th = Z[o_th:o_c].reshape((N, r, m))
+                c = Z[o_c:size]
                 dx0, dx, dxh, dzh, dxh0, dth, dc, u = _closed_loop_rhs(
                     p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c, U0[a], PHI0[a], f)
                 Ks = K[st]
@@ -228,19 +222,21 @@ def _offsets(N, n, q, r, m):
     return o_x, o_xh, o_zh, o_xh0, o_th, o_c, o_c + N
 
 
-def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
-             output_interval: float | None = None, progress: bool = False,
+def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
+             output_interval: float | None = None,
+             progress: Callable[[int, int], None] | None = None,
              chunk_steps: int = 20000) -> SimResult:
     """Simulate the scenario's closed loop with fixed-step RK4 and return a :class:`SimResult`.
 
     Parameters
     ----------
     scenario : bipcons.scenario.Scenario
-    t_end, dt, output_interval : float, optional
-        Override the scenario's horizon, RK4 step (``<= 2e-3``) and recording interval (an
-        integer multiple of ``dt``; default: the scenario's communication output interval).
-    progress : bool
-        Show a progress bar (tqdm).
+    t_end, step, output_interval : float, optional
+        Override the scenario's horizon, RK4 step ``dt`` (``<= 2e-3``; default
+        ``reference.dt``) and recording interval (an integer multiple of the step; default:
+        the scenario's communication output interval).
+    progress : callable, optional
+        Called as ``progress(steps_done, steps_total)`` after each chunk (a progress bar).
 
     Raises
     ------
@@ -251,7 +247,7 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
         holds the samples up to the last good one.
     """
     t_end = float(scenario.t_end if t_end is None else t_end)
-    dt = float(scenario.dt if dt is None else dt)
+    dt = float(scenario.dt if step is None else step)
     every_t = float(scenario.communication.output_interval if output_interval is None
                     else output_interval)
     if not (0 < dt <= MAX_DT):
@@ -274,20 +270,19 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
     central = scenario.gains.leader_observer == "central"
     ini = scenario.initial
     N, n = np.shape(ini.x)
-    q, (r, m) = np.shape(ini.zh)[1], np.shape(ini.th)[1:]
+    q, (r, m) = np.shape(ini.zh)[1], np.shape(ini.theta_hat)[1:]
     dims = (int(N), int(n), int(q), int(r), int(m))
     # the flat state [x0 | x | xh | zh | xh0 | th | c], advanced in place by _rk4_chunk
     Y = np.concatenate([np.ravel(np.asarray(v, dtype=float)) for v in
-                        (scenario.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.th, ini.c)])
+                        (scenario.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.theta_hat, ini.c)])
     if Y.size != _offsets(*dims)[-1]:
         raise SimulationError("initial states have inconsistent shapes")
     work = np.empty((5, Y.size))  # RK4 stage state and the four stage derivatives
     f = np.empty((N, q))  # the faults at a stage
     K = n_steps // every + 1
-    rec = dict(x0=np.empty((K, n)), x=np.empty((K, N, n)), xh=np.empty((K, N, n)),
-               fh=np.empty((K, N, q)), xh0=np.empty((K, N, n)), th=np.empty((K, N, r, m)),
-               c=np.empty((K, N)), u=np.empty((K, N, m)), f=np.empty((K, N, q)))
-    flat = [rec[k].reshape(-1) for k in ("x0", "x", "xh", "fh", "xh0", "th", "c", "u", "f")]
+    sdims = scenario.dims
+    rec = {name: np.empty(signals.get(name).array_shape(sdims, K)) for name in RECORDED}
+    flat = [rec[name].reshape(-1) for name in RECORDED]
     bound = float(scenario.communication.divergence_bound)
 
     # chunks of whole recording intervals; a chunk's inputs (2 values per step) stay ~16 MB
@@ -296,40 +291,45 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
     chunk = max(every, (min(chunk_steps, _INPUT_BYTES // per_step) // every) * every)
     args = (p, ptr, idx, w, g, d, central, dims, dt)
     U0, PHI0, FU = _inputs(scenario, unique, 0, min(chunk, n_steps), dt)
-    with _compile_options():  # compiles (or loads from the cache) once; records sample 0
-        _rk4_chunk(*args, 0, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat, 0)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=n_steps, unit="step", desc="reference", unit_scale=True, leave=False)
+    # compiles (or loads from the cache) once per process; records sample 0
+    _rk4_chunk(*args, 0, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat, 0)
     wall = _time.perf_counter()
     done = 0
-    try:
-        while done < n_steps:
-            todo = min(chunk, n_steps - done)
-            if done:
-                U0, PHI0, FU = _inputs(scenario, unique, done, todo, dt)
-            got = _rk4_chunk(*args, todo, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat,
-                             done // every)
-            if got < todo:
-                k_bad = done + got + 1
-                kept = (done + got) // every + 1
-                meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
-                res = SimResult(t=np.arange(K) * every_t, d=scenario.d, meta=meta, **rec)
-                msg = (f"t = {k_bad * dt:.3f} s: the reference diverged: "
-                       f"{_offender(Y, dims, bound)}; results up to "
-                       f"t = {(kept - 1) * every_t:.3f} s kept")
-                err = DivergenceError(msg)
-                err.result = res.truncated(kept, status="diverged", message=msg)
-                raise err
-            done += todo
-            if bar is not None:
-                bar.update(todo)
-    finally:
-        if bar is not None:
-            bar.close()
+    while done < n_steps:
+        todo = min(chunk, n_steps - done)
+        if done:
+            U0, PHI0, FU = _inputs(scenario, unique, done, todo, dt)
+        got = _rk4_chunk(*args, todo, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat,
+                         done // every)
+        if got < todo:
+            k_bad = done + got + 1
+            kept = (done + got) // every + 1
+            msg = (f"t = {k_bad * dt:.3f} s: the reference diverged: "
+                   f"{_offender(Y, dims, bound)}; results up to "
+                   f"t = {(kept - 1) * every_t:.3f} s kept")
+            meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
+            raise DivergenceError(msg, time=k_bad * dt, result=_result(
+                scenario, rec, kept, every_t, meta, status="diverged", message=msg))
+        done += todo
+        if progress is not None:
+            progress(done, n_steps)
     meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
-    return SimResult(t=np.arange(K) * every_t, d=np.asarray(scenario.d), meta=meta, **rec)
+    return _result(scenario, rec, K, every_t, meta)
+
+
+def _result(scenario, rec: dict, K: int, every_t: float, meta: dict, *,
+            status: str = "complete", message: str = "") -> SimResult:
+    """The first ``K`` recorded samples as a SimResult; series the loop does not record are
+    derived from those it does (their ``derive`` in :data:`bipcons.signals.SERIES`)."""
+    series = {name: a[:K] for name, a in rec.items()}
+    for s in signals.SERIES:
+        if s.name not in series:
+            if s.derive is None:
+                raise SimulationError(f"series {s.name!r} is neither recorded by the reference "
+                                      "loop nor derivable (give it a derive function)")
+            series[s.name] = np.asarray(s.derive(series, scenario))
+    return SimResult(t=np.arange(K) * every_t, d=np.asarray(scenario.d), meta=meta,
+                     status=status, message=message, **series)
 
 
 _INPUT_BYTES = 16 << 20
@@ -385,33 +385,6 @@ def _inputs(scenario, unique, done: int, todo: int, dt: float):
     FU = (scenario.fault_values(tt) if unique is None
           else np.stack([evaluate_vector(fi, tt) for fi in unique], axis=-2))
     return U0, PHI0, np.ascontiguousarray(FU, dtype=float)
-
-
-@contextlib.contextmanager
-def _compile_options():
-    """LLVM settings for compiling the RK4 loop: -O2 without loop vectorisation, unless the
-    user set ``NUMBA_OPT`` / ``NUMBA_LOOP_VECTORIZE``.
-
-    The loops here run over 1- and 2-element dimensions, where vectorised copies only add code:
-    this cuts the cold compile time of the loop from about 40 s to 11 s (paper scenario, this
-    2-core machine) and runs as fast as numba's default -O3 with vectorisation (paper: 0.71 s vs
-    0.80 s; N = 256: 9.9 s vs 9.5 s). numba reads these two settings when it builds its pass
-    pipelines, so setting them around the first call affects that compilation only (and anything
-    another thread compiles at the same moment).
-    """
-    with _COMPILE_LOCK:  # concurrent simulate() calls must not interleave save and restore
-        saved = numba_config.OPT, numba_config.LOOP_VECTORIZE
-        try:
-            if "NUMBA_OPT" not in os.environ:
-                numba_config.OPT = type(numba_config.OPT)(2)
-            if "NUMBA_LOOP_VECTORIZE" not in os.environ:
-                numba_config.LOOP_VECTORIZE = 0
-            yield
-        finally:
-            numba_config.OPT, numba_config.LOOP_VECTORIZE = saved
-
-
-_COMPILE_LOCK = threading.Lock()
 
 
 def _ratio(a: float, b: float, na: str, nb: str) -> int:

@@ -4,31 +4,23 @@ A :class:`SimResult` holds the sampled time series of every state and estimate, 
 gauge ``d`` and a JSON-able ``meta`` dict (scenario, step, scheme, versions...). It pickles, and
 :meth:`SimResult.write` stores it as Parquet (metadata in the schema) or CSV, plus ``meta.json``.
 
-Column names follow the FMU variables of the co-simulation: ``leader.x0[1]``, ``plant2.x[1]``,
-``plant2.f[1]``, ``follower2.xh[1]``, ``follower2.fh[1]``, ``follower2.xh0[1]``,
-``follower2.theta_hat[1,1]``, ``follower2.c``, ``follower2.u[1]`` (1-based, FMI style).
+What is recorded, with its shapes and column names, is the table :data:`bipcons.signals.SERIES`:
+columns follow the FMU variables of the co-simulation (``leader.x0[1]``, ``plant2.x[1]``,
+``follower2.theta_hat[1,1]``, ``follower2.c``; 1-based, FMI style).
 """
 
 from __future__ import annotations
 
 import json
 import platform
-from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from . import __version__, signals
 from .dynamics import consensus_error, reference_error
 
 __all__ = ["SimResult", "versions"]
-
-# (field, FMU instance prefix, FMU variable name)
-_SERIES = (
-    ("x", "plant", "x"), ("f", "plant", "f"),
-    ("xh", "follower", "xh"), ("fh", "follower", "fh"), ("xh0", "follower", "xh0"),
-    ("th", "follower", "theta_hat"), ("c", "follower", "c"), ("u", "follower", "u"),
-)
 
 
 def versions() -> dict:
@@ -43,30 +35,65 @@ def versions() -> dict:
     return out
 
 
-@dataclass(frozen=True, eq=False)
 class SimResult:
-    """Time series of a closed-loop run, sampled at ``t``.
+    """Time series of a closed-loop run, sampled at ``t``: one array per series of
+    :data:`bipcons.signals.SERIES` (``result.x``, ``result.theta_hat``, ...).
 
-    Shapes: t (K,), x0 (K, n), x/xh/xh0 (K, N, n), fh/f (K, N, q), th (K, N, r, m), c (K, N),
-    u (K, N, m), d (N,). ``status`` is ``"complete"``, ``"diverged"`` (a state left the bound or
-    became non-finite) or ``"stopped"`` (any other failure, or Ctrl-C); then ``message`` says
-    when, where and why.
+    Shapes (dimension letters of :mod:`bipcons.signals`): t (K,), x0 (K, n), x/xh/xh0 (K, N, n),
+    f/fh (K, N, q), theta_hat (K, N, r, m), c (K, N), u (K, N, m), d (N,). ``status`` is
+    ``"complete"``, ``"diverged"`` (a state left the bound or became non-finite),
+    ``"interrupted"`` or ``"stopped"`` (any other failure); then ``message`` says when, where and
+    why. ``meta`` holds the settings (engine, step, scheme, scenario, versions...).
+
+    Build one with every series as a keyword: ``SimResult(t=..., d=..., x0=..., x=..., ...)``;
+    a missing or unknown series, or a shape that disagrees with the others, is a ``ValueError``.
     """
 
-    t: np.ndarray
-    x0: np.ndarray
-    x: np.ndarray
-    xh: np.ndarray
-    fh: np.ndarray
-    f: np.ndarray
-    xh0: np.ndarray
-    th: np.ndarray
-    c: np.ndarray
-    u: np.ndarray
-    d: np.ndarray
-    meta: dict = field(default_factory=dict)
-    status: str = "complete"
-    message: str = ""
+    def __init__(self, *, t, d, meta=None, status: str = "complete", message: str = "",
+                 **series):
+        self.t = np.asarray(t, dtype=float)
+        self.d = np.asarray(d)
+        self.meta = dict(meta or {})
+        self.status = status
+        self.message = message
+        known = [s.name for s in signals.SERIES]
+        unknown = sorted(set(series) - set(known))
+        missing = [k for k in known if k not in series]
+        if unknown or missing:
+            raise ValueError("SimResult: " + "; ".join(
+                ([f"unknown series {', '.join(unknown)}"] if unknown else []) +
+                ([f"missing series {', '.join(missing)}"] if missing else [])))
+        self.series = {k: np.asarray(series[k]) for k in known}
+        K = len(self.t)
+        for k, a in self.series.items():
+            if a.shape[:1] != (K,):
+                raise ValueError(f"SimResult: series {k} has {a.shape[0] if a.ndim else 0} "
+                                 f"samples, t has {K}")
+
+    def __getattr__(self, name):
+        if not name.startswith("_"):
+            series = self.__dict__.get("series")
+            if series is not None and name in series:
+                return series[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def __repr__(self) -> str:
+        span = f"t = {self.t[0]:g}..{self.t[-1]:g} s" if len(self.t) else "no samples"
+        return (f"<SimResult {self.meta.get('engine', '?')} {self.meta.get('scenario', '')!r}: "
+                f"{len(self.t)} samples, {span}, N = {self.n_followers}, {self.status}>")
+
+    # ------------------------------------------------------------------ dimensions
+    @property
+    def dims(self) -> signals.Dims:
+        """The :class:`~bipcons.signals.Dims` of the run (``p`` from meta, 0 if unknown)."""
+        th = self.series["theta_hat"]
+        return signals.Dims(N=int(self.x.shape[1]), n=int(self.x0.shape[1]),
+                            m=int(self.u.shape[2]), p=int(self.meta.get("p", 0)),
+                            q=int(self.fh.shape[2]), r=int(th.shape[2]))
+
+    @property
+    def n_followers(self) -> int:
+        return int(self.series["x"].shape[1])
 
     # ------------------------------------------------------------------ derived errors (SPEC 5)
     @property
@@ -94,42 +121,50 @@ class SimResult:
         """``r_i = x_i - d_i xh0_i``."""
         return reference_error(self.x, self.d, self.xh0)
 
-    @property
-    def n_followers(self) -> int:
-        return self.x.shape[1]
-
     def truncated(self, k: int, *, status: str = "stopped", message: str = "") -> "SimResult":
         """The first ``k`` samples (a run that stopped part-way)."""
-        cut = {name: getattr(self, name)[:k] for name in
-               ("t", "x0", "x", "xh", "fh", "f", "xh0", "th", "c", "u")}
-        return replace(self, **cut, status=status, message=message)
+        return SimResult(t=self.t[:k], d=self.d, meta=self.meta, status=status, message=message,
+                         **{name: a[:k] for name, a in self.series.items()})
+
+    # ------------------------------------------------------------------ analysis
+    def metrics(self) -> dict:
+        """Settling times, residual, fault MAE, final estimates (:func:`bipcons.metrics.compute`)."""
+        from . import metrics
+        return metrics.compute(self)
+
+    def plot(self, which: str = "consensus", *, ax=None):
+        """Draw one of the paper's figures and return its matplotlib ``Figure``: ``which`` is
+        ``"states"`` (Fig. 2), ``"faults"`` (3), ``"leader_estimates"`` (4), ``"leader_errors"``
+        (5), ``"state_errors"`` (6), ``"reference_errors"`` (7) or ``"consensus"``."""
+        from . import plot
+        return plot.figure(self, which)
 
     # ------------------------------------------------------------------ tables
     def columns(self) -> dict[str, np.ndarray]:
-        """Flat named columns (see the module docstring)."""
+        """Flat named columns ``time``, then every series of the table (see :mod:`.signals`)."""
+        K = len(self.t)
         cols: dict[str, np.ndarray] = {"time": self.t}
-        for k in range(self.x0.shape[1]):
-            cols[f"leader.x0[{k + 1}]"] = self.x0[:, k]
-        for i in range(self.n_followers):
-            for name, prefix, var in _SERIES:
-                a = getattr(self, name)[:, i]
-                inst = f"{prefix}{i + 1}.{var}"
-                if a.ndim == 1:
-                    cols[inst] = a
-                elif a.ndim == 2:
-                    for k in range(a.shape[1]):
-                        cols[f"{inst}[{k + 1}]"] = a[:, k]
-                else:
-                    for k in range(a.shape[1]):
-                        for j in range(a.shape[2]):
-                            cols[f"{inst}[{k + 1},{j + 1}]"] = a[:, k, j]
+        for s in signals.SERIES:
+            a = self.series[s.name]
+            flat = a.reshape(K, -1)
+            for j, name in enumerate(s.columns(s.dims_of(a.shape, self.n_followers))):
+                cols[name] = flat[:, j]
         return cols
+
+    def to_pandas(self):
+        """A ``pandas.DataFrame`` indexed by ``time``, one column per recorded scalar (the
+        names of :meth:`columns`); ``df.attrs`` holds ``meta``, ``status``, ``message``, ``d``."""
+        import pandas as pd
+        cols = self.columns()
+        df = pd.DataFrame({k: v for k, v in cols.items() if k != "time"},
+                          index=pd.Index(cols["time"], name="time"))
+        df.attrs.update(self.full_meta())
+        return df
 
     def full_meta(self) -> dict:
         return {**self.meta, "status": self.status, "message": self.message,
                 "d": [int(v) for v in self.d], "n_samples": int(len(self.t)),
-                "shapes": {n: list(getattr(self, n).shape[1:]) for n in
-                           ("x0", "x", "fh", "th", "u")}}
+                "shapes": {name: list(a.shape[1:]) for name, a in self.series.items()}}
 
     def write(self, out_dir, *, fmt: str = "parquet", stem: str = "timeseries") -> Path:
         """Write ``<stem>.parquet`` (or ``.csv``) and ``meta.json`` into ``out_dir``; return the table path."""
@@ -163,30 +198,14 @@ class SimResult:
         table = pq.read_table(path) if path.suffix == ".parquet" else pcsv.read_csv(path)
         meta = json.loads((path.parent / "meta.json").read_text())
         cols = {name: table.column(name).to_numpy() for name in table.column_names}
-        K, N = len(cols["time"]), len(meta["d"])
-        n = meta["shapes"]["x0"][0]
-        q = meta["shapes"]["fh"][1]
-        r, m = meta["shapes"]["th"][1:]
-
-        def grab(prefix, var, shape):
-            out = np.empty((K, N) + shape)
-            for i in range(N):
-                inst = f"{prefix}{i + 1}.{var}"
-                if not shape:
-                    out[:, i] = cols[inst]
-                    continue
-                for idx in np.ndindex(*shape):
-                    out[(slice(None), i) + idx] = cols[f"{inst}[{','.join(str(v + 1) for v in idx)}]"]
-            return out
-
+        K = len(cols["time"])
         extra = {k: meta.pop(k) for k in ("status", "message")}
         d = np.asarray(meta.pop("d"))
-        for k in ("n_samples", "shapes"):
-            meta.pop(k)
-        return cls(
-            t=cols["time"], x0=np.stack([cols[f"leader.x0[{k + 1}]"] for k in range(n)], axis=1),
-            x=grab("plant", "x", (n,)), f=grab("plant", "f", (q,)), xh=grab("follower", "xh", (n,)),
-            fh=grab("follower", "fh", (q,)), xh0=grab("follower", "xh0", (n,)),
-            th=grab("follower", "theta_hat", (r, m)), c=grab("follower", "c", ()),
-            u=grab("follower", "u", (m,)), d=d, meta=meta, **extra)
-
+        shapes = meta.pop("shapes")
+        meta.pop("n_samples")
+        series = {}
+        for s in signals.SERIES:
+            shape = (K,) + tuple(shapes[s.name])
+            dims = s.dims_of(shape, len(d))
+            series[s.name] = np.stack([cols[c] for c in s.columns(dims)], axis=1).reshape(shape)
+        return cls(t=cols["time"], d=d, meta=meta, **extra, **series)

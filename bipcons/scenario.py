@@ -51,7 +51,8 @@ Schema (n states, m inputs, p outputs, q faults, r regressors, N followers; ever
 
     [initial]
     x = [[...], ...]                  # (N, n)
-    # optional, zero by default: xh (N, n), zh (N, q), xh0 (N, n), th (N, r, m) or (N, r) if m = 1
+    # optional, zero by default: xh (N, n), zh (N, q), xh0 (N, n),
+    # theta_hat (N, r, m), or (N, r) if m = 1
 
     [reference]                       # optional
     t_end = 100.0                     # > 0, an integer multiple of dt and of communication.step
@@ -63,13 +64,14 @@ Schema (n states, m inputs, p outputs, q faults, r regressors, N followers; ever
     output_interval = 0.01            # an integer multiple of step and of reference.dt
     divergence_bound = 1e6            # > 0
 
-``gains.Lbar`` / ``P1`` / ``P2`` = ``"design"`` runs the LMIs of :mod:`bipcons.design` (imported
+``gains.Lbar`` / ``P1`` / ``P2`` = ``"design"`` runs the LMIs of :mod:`bipcons.lmi` (imported
 only then) and stores their provenance in ``Gains.source``; the assumptions of SPEC section 2 are
 checked for every scenario.
 """
 
 from __future__ import annotations
 
+import contextvars
 import difflib
 import json
 import math
@@ -85,12 +87,14 @@ from pydantic import BaseModel, ConfigDict, Field, PlainValidator, ValidationErr
 from pydantic_core import PydanticCustomError
 
 from .dynamics import Params, make_params
+from .signals import Dims
 from .errors import AssumptionError, DesignError, GraphError, ScenarioError
 from .graph import SignedDigraph
 from .profiles import Constant, Profile, ProfileSpecError, from_spec
 from .timing import MAX_REFERENCE_DT, integer_ratio
 
-__all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Initial", "load", "loads"]
+__all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Initial", "load", "loads",
+           "from_data"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -164,7 +168,7 @@ class Initial:
     xh: np.ndarray      # (N, n)
     zh: np.ndarray      # (N, q)
     xh0: np.ndarray     # (N, n)
-    th: np.ndarray      # (N, r, m)
+    theta_hat: np.ndarray  # (N, r, m)
     c: np.ndarray       # (N,)
 
 
@@ -197,9 +201,49 @@ class Scenario:
     unspecified: tuple[str, ...] = ()   # field paths whose values the paper did not give
     description: str = ""
 
+    def __post_init__(self):
+        # Built in Python (not by the loader): validate exactly as a file would be, through the
+        # same parse -> check pipeline, so that `paper.replace(gains=...)` cannot hold a value
+        # a scenario file would be refused for. The loader builds its own objects unchecked.
+        if not _LOADING.get():
+            from_data(self.to_data(), path=f"<scenario {self.name!r}>")
+
     @property
     def n_followers(self) -> int:
         return self.graph.n_followers
+
+    @property
+    def dims(self) -> Dims:
+        """``Dims(N, n, m, p, q, r)`` (the letters of :mod:`bipcons.signals`)."""
+        a = self.agents
+        return Dims(N=self.n_followers, n=a.n, m=a.m, p=a.p, q=a.q, r=len(self.leader.phi))
+
+    def to_data(self) -> dict:
+        """This scenario as the data of a scenario file (what ``tomllib`` would give)."""
+        import dataclasses
+        a, g, ld, ini = self.agents, self.gains, self.leader, self.initial
+        gains = {k: getattr(g, k) for k in ("iota", "rho", "tau1", "alpha1", "tau2")}
+        gains.update(Lbar=_tolist(g.Lbar), P1=_tolist(g.P1), P2=_tolist(g.P2),
+                     c0=_tolist(ini.c), varrho=g.varrho, observer_sign=g.observer_sign,
+                     leader_observer=g.leader_observer)
+        if g.design:
+            gains["design"] = {k: _tolist(v) for k, v in g.design.items() if v is not None}
+        return {
+            "name": self.name, "description": self.description,
+            "unspecified": list(self.unspecified),
+            "agents": {k: _tolist(getattr(a, k)) for k in ("A", "B", "C", "E")},
+            "graph": {"adjacency": _tolist(self.graph.adj), "pinning": _tolist(self.graph.g),
+                      "partition": [int(v) for v in self.d]},
+            "gains": gains,
+            "leader": {"x0": _tolist(ld.x0), "phi": [p.to_spec() for p in ld.phi],
+                       "theta0": _tolist(ld.theta0)},
+            "faults": [{"follower": i + 1, "profiles": [p.to_spec() for p in fi]}
+                       for i, fi in enumerate(self.faults)],
+            "initial": {k: _tolist(getattr(ini, k)) for k in ("x", "xh", "zh", "xh0",
+                                                              "theta_hat")},
+            "reference": {"t_end": self.t_end, "dt": self.dt},
+            "communication": dataclasses.asdict(self.communication),
+        }
 
     def params(self) -> Params:
         """The :class:`~bipcons.dynamics.Params` of this scenario."""
@@ -217,6 +261,14 @@ class Scenario:
         """A copy with top-level fields replaced (e.g. ``t_end``, ``communication``)."""
         import dataclasses
         return dataclasses.replace(self, **changes)
+
+
+def _tolist(v):
+    return np.asarray(v).tolist() if isinstance(v, np.ndarray) else v
+
+
+# True while the loader builds the dataclasses (it has validated their contents already)
+_LOADING: contextvars.ContextVar[bool] = contextvars.ContextVar("bipcons_loading", default=False)
 
 
 # =========================================================================== loader
@@ -312,8 +364,8 @@ def _matrix_or_vector(v):
     return _array(v, 2)
 
 
-def _th(v):
-    """``initial.th``: (N, r, m), or (N, r) rows of numbers (allowed when m = 1)."""
+def _theta_hat(v):
+    """``initial.theta_hat``: (N, r, m), or (N, r) rows of numbers (allowed when m = 1)."""
     flat = (isinstance(v, list) and bool(v) and isinstance(v[0], list) and bool(v[0])
             and all(_is_number(x) for x in v[0]))
     return _array(v, 2 if flat else 3)
@@ -428,7 +480,7 @@ class _InitialT(_Table):
     xh: _Matrix | None = None
     zh: _Matrix | None = None
     xh0: _Matrix | None = None
-    th: Annotated[Any, PlainValidator(_th)] | None = None
+    theta_hat: Annotated[Any, PlainValidator(_theta_hat)] | None = None
 
 
 class _ReferenceT(_Table):
@@ -586,7 +638,7 @@ def _agents(t: _AgentsT) -> Agents:
         raise _shape_error("agents.C", C.shape, ("p", n), f"n = {n} from agents.A")
     if E.shape[0] != n:
         raise _shape_error("agents.E", E.shape, (n, "q"), f"n = {n} from agents.A")
-    from .design import check_assumptions  # lazily: design is the heavy module (cvxpy inside)
+    from .lmi import check_assumptions  # lazily: lmi is the heavy module (cvxpy inside)
     try:
         check_assumptions(A, B, C, E)
     except AssumptionError as e:
@@ -754,12 +806,12 @@ def _initial(t: _InitialT, c0: np.ndarray, n_src: str, agents: Agents, r: int) -
             v = np.zeros(shape)
         _need_shape(f"initial.{name}", v, shape, w)
         arrays[name] = v
-    th = np.zeros((N, r, m)) if t.th is None else t.th
+    th = np.zeros((N, r, m)) if t.theta_hat is None else t.theta_hat
     if th.ndim == 2 and m == 1:
         th = th[:, :, None]
-    _need_shape("initial.th", th, (N, r, m), f"N = {N} from {n_src}, r = {r} from leader.phi, "
+    _need_shape("initial.theta_hat", th, (N, r, m), f"N = {N} from {n_src}, r = {r} from leader.phi, "
                 f"m = {m} from agents.B")
-    return Initial(**{k: _frozen(v) for k, v in arrays.items()}, th=_frozen(th), c=c0)
+    return Initial(**{k: _frozen(v) for k, v in arrays.items()}, theta_hat=_frozen(th), c=c0)
 
 
 def _timing(ref: _ReferenceT, com: _CommunicationT) -> Communication:
@@ -801,7 +853,7 @@ def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
     source: dict = {k: "given" for k in want}
     if not any(want.values()):
         return out, source
-    from . import design  # cvxpy: only when a gain is designed
+    from . import lmi as design  # cvxpy: only when a gain is designed
     if want["Lbar"]:
         try:
             res = design.design_observer(agents.A, agents.C, agents.E, t.iota, gamma=s["gamma"],
@@ -826,44 +878,74 @@ def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
     return out, source
 
 
-def _build(f: _FileT, path: str) -> Scenario:
-    agents = _agents(f.agents)
-    graph, d, n_src = _graph(f.graph)
-    N, n, p = graph.n_followers, agents.n, agents.p
+def _build(f: _FileT, path: str, problems: list) -> Scenario | None:
+    """Check dimensions and semantics and build the Scenario. Independent parts are checked
+    even when another fails (each problem is appended to ``problems``); a part that needs a
+    failed one is skipped. Returns None when anything failed."""
+    def attempt(fn, *args):
+        try:
+            return fn(*args)
+        except _FieldError as e:
+            problems.append(e)
+            return None
+
+    agents = attempt(_agents, f.agents)
+    got = attempt(_graph, f.graph)
+    graph, d, n_src = got if got is not None else (None, None, None)
+    communication = attempt(_timing, f.reference, f.communication)
+    attempt(_unspecified, f.unspecified)
     t = f.gains
-    if isinstance(t.Lbar, np.ndarray):
-        _need_shape("gains.Lbar", t.Lbar, (n, p), f"n = {n} from agents.A, p = {p} from agents.C")
-    for k in ("P1", "P2"):
-        if isinstance(getattr(t, k), np.ndarray):
-            _spd(f"gains.{k}", getattr(t, k), n)
-    c0 = _c0(t, N, n_src)
-    if t.varrho == "auto":
-        varrho, varrho_source = graph.varrho(), "auto: 1 / min Re lambda(L_G)"
-    else:
-        if t.varrho <= 0:
-            raise _FieldError("gains.varrho", f"must be > 0, got {t.varrho:g}")
-        varrho, varrho_source = t.varrho, "given"
-    leader = _leader(f.leader, agents)
-    faults = _faults(f.faults, N, agents.q)
-    initial = _initial(f.initial, c0, n_src, agents, len(leader.phi))
-    communication = _timing(f.reference, f.communication)
-    for k, text in enumerate(f.unspecified):
-        why = _check_field_path(text)
-        if why:
-            raise _FieldError(f"unspecified[{k}]", f"{json.dumps(text)} is not a field path of "
-                              f"a scenario ({why})")
+    if agents is not None:
+        attempt(_gain_shapes, t, agents)
+    leader = attempt(_leader, f.leader, agents) if agents is not None else None
+    c0 = varrho = faults = initial = None
+    if graph is not None:
+        c0 = attempt(_c0, t, graph.n_followers, n_src)
+        varrho = attempt(_varrho, t, graph)
+        if agents is not None:
+            faults = attempt(_faults, f.faults, graph.n_followers, agents.q)
+    if c0 is not None and agents is not None and leader is not None:
+        initial = attempt(_initial, f.initial, c0, n_src, agents, len(leader.phi))
+    if problems or any(v is None for v in (agents, graph, communication, leader, c0, varrho,
+                                           faults, initial)):
+        return None
     dset = _design_settings(t, agents, c0)
     mats, source = _design(t, agents, c0, dset)
-    source["varrho"] = varrho_source
+    source["varrho"] = varrho[1]
     gains = Gains(Lbar=_frozen(mats["Lbar"]), P1=_frozen(mats["P1"]), P2=_frozen(mats["P2"]),
                   iota=t.iota, rho=t.rho, tau1=t.tau1, alpha1=t.alpha1, tau2=t.tau2,
-                  varrho=float(varrho), observer_sign=t.observer_sign,
+                  varrho=float(varrho[0]), observer_sign=t.observer_sign,
                   leader_observer=t.leader_observer, source=source, design=dset)
     name = f.name if f.name is not None else Path(path).stem
     return Scenario(name=name, path=path, graph=graph, d=d, agents=agents, gains=gains,
                     leader=leader, faults=faults, initial=initial, t_end=f.reference.t_end,
                     dt=f.reference.dt, communication=communication,
                     unspecified=tuple(f.unspecified), description=f.description)
+
+
+def _gain_shapes(t: _GainsT, agents: Agents) -> None:
+    n, p = agents.n, agents.p
+    if isinstance(t.Lbar, np.ndarray):
+        _need_shape("gains.Lbar", t.Lbar, (n, p), f"n = {n} from agents.A, p = {p} from agents.C")
+    for k in ("P1", "P2"):
+        if isinstance(getattr(t, k), np.ndarray):
+            _spd(f"gains.{k}", getattr(t, k), n)
+
+
+def _varrho(t: _GainsT, graph: SignedDigraph) -> tuple[float, str]:
+    if t.varrho == "auto":
+        return graph.varrho(), "auto: 1 / min Re lambda(L_G)"
+    if t.varrho <= 0:
+        raise _FieldError("gains.varrho", f"must be > 0, got {t.varrho:g}")
+    return t.varrho, "given"
+
+
+def _unspecified(texts: list[str]) -> None:
+    for k, text in enumerate(texts):
+        why = _check_field_path(text)
+        if why:
+            raise _FieldError(f"unspecified[{k}]", f"{json.dumps(text)} is not a field path of "
+                              f"a scenario ({why})")
 
 
 # --------------------------------------------------------------------------- entry points
@@ -879,16 +961,33 @@ def loads(text: str, *, path: str = "<string>") -> Scenario:
         m = _TOML_AT.match(str(e))
         where = f"line {m.group(2)}, column {m.group(3)}: " if m else ""
         raise ScenarioError(f"{path}: {where}invalid TOML: {m.group(1) if m else e}") from None
+    return from_data(data, path=path)
+
+
+def from_data(data: dict, *, path: str = "<data>") -> Scenario:
+    """Validate the data of a scenario file (a dict as ``tomllib`` gives it) and build the
+    :class:`Scenario`; every problem found is reported, each with its field path."""
+    path = str(path)
     try:
         parsed = _FileT.model_validate(data)
     except ValidationError as e:
-        raise ScenarioError(f"{path}: " + "; ".join(_pydantic_message(x) for x in e.errors())
-                            ) from None
+        problems = [_pydantic_message(x) for x in e.errors()]
+        raise ScenarioError(f"{path}: " + "; ".join(problems),
+                            problems=[(None, p) for p in problems]) from None
+    problems: list[_FieldError] = []
+    token = _LOADING.set(True)
     try:
-        return _build(parsed, path)
+        scenario = _build(parsed, path, problems)
     except _FieldError as e:
-        where = f"{e.field}: " if e.field else ""
-        raise ScenarioError(f"{path}: {where}{e.message}") from None
+        problems.append(e)
+        scenario = None
+    finally:
+        _LOADING.reset(token)
+    if problems:
+        raise ScenarioError(f"{path}: " + "; ".join(
+            (f"{e.field}: " if e.field else "") + e.message for e in problems),
+            problems=[(e.field, e.message) for e in problems])
+    return scenario
 
 
 def load(path) -> Scenario:

@@ -36,6 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from ..errors import BuildError
+
 __all__ = ["FMUSpec", "BuildError", "build_fmu", "source_hash", "default_cache_dir",
            "RUNTIME_DIR", "BUNDLED_MODULES", "bundled_sources"]
 
@@ -44,13 +46,11 @@ RUNTIME_DIR = HERE / "runtime"
 # The modules of bipcons that every FMU carries (copied next to the runtime, imported there by
 # ``runtime/_deps.py``): the equations, declared once. tests/test_fmus.py checks that this list,
 # the names ``_deps`` imports and the files inside a built FMU agree.
-BUNDLED_MODULES = ("bipcons.dynamics", "bipcons.profiles")
+BUNDLED_MODULES = ("bipcons.dynamics", "bipcons.errors", "bipcons.profiles")
 BUILD_FORMAT = "1"          # bump when the build step itself changes what it writes
 KINDS = ("leader", "plant", "follower", "null")
 
 
-class BuildError(RuntimeError):
-    """An FMU could not be built, or the built FMU fails validation."""
 
 
 def bundled_sources() -> list[tuple[str, Path]]:

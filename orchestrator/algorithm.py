@@ -21,15 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import SlaveFailure
+
 __all__ = ["Jacobi", "GaussSeidel", "SlaveFailure", "make"]
-
-
-class SlaveFailure(Exception):
-    """A slave call returned an error status or raised (turned into SimulationError upstream)."""
-
-    def __init__(self, slave, call: str, status: int = 3, *, exception: BaseException | None = None):
-        super().__init__(f"{slave.name} ({call})")
-        self.slave, self.call, self.status, self.exception = slave, call, status, exception
 
 
 class Jacobi:

@@ -25,7 +25,8 @@ import numpy as np
 from ..errors import SimulationError
 from ..timing import integer_ratio
 
-from .algorithm import Jacobi, SlaveFailure
+from ..errors import SlaveFailure
+from .algorithm import Jacobi
 from .slave import STATUS
 
 __all__ = ["Connection", "Execution"]
@@ -193,9 +194,8 @@ class Execution:
         if hasattr(s, "failed"):
             s.failed = True
         log = s.log_tail() if hasattr(s, "log_tail") else ""
-        err = SimulationError(f"t = {t:.3f} s: {s.name} ({f.call}) {text}" + (f": {log}" if log else ""))
-        err.time, err.slave, err.call = t, s.name, f.call
-        return err
+        return SimulationError(f"t = {t:.3f} s: {s.name} ({f.call}) {text}"
+                               + (f": {log}" if log else ""), time=t, instance=s.name)
 
     # ------------------------------------------------------------------ lifecycle
     def initialize(self, *, max_passes: int | None = None):

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import profiles as pf
+from .. import signals
 from ..fmus.build import FMUSpec
 from ..fmus.runtime.base import element_names
 
@@ -40,7 +41,7 @@ class Network:
     instances: list            # of Instance, in the default Gauss-Seidel order
     connections: list          # of (source, target) names
     signals: dict              # manipulator signal name -> profile
-    record: dict               # SimResult field -> list of bus names (row-major per sample)
+    record: dict               # series name -> list of bus names (row-major per sample)
 
 
 def _flat(params: dict, name: str, value) -> None:
@@ -60,8 +61,7 @@ def network(scenario) -> Network:
     distributed = gn.leader_observer == "distributed"
     phi_text = pf.dumps(ld.phi)
 
-    ins, conns, signals = [], [], {}
-    rec = {key: [] for key in ("x0", "x", "f", "xh", "fh", "xh0", "th", "c", "u")}
+    ins, conns, sources = [], [], {}
 
     lp = {}
     _flat(lp, "A", ag.A)
@@ -72,7 +72,6 @@ def network(scenario) -> Network:
     leader = Instance("leader", FMUSpec("leader", (n, m, r)), lp, [],
                       element_names("x0", (n,)))
     ins.append(leader)
-    rec["x0"] = [f"leader.{v}" for v in leader.outputs]
 
     for i in range(N):
         nb = [int(j) for j in graph.in_neighbours(i)]
@@ -100,7 +99,7 @@ def network(scenario) -> Network:
         _flat(fp, "xh_init", ini.xh[i])
         _flat(fp, "zh_init", ini.zh[i])
         _flat(fp, "xh0_init", ini.xh0[i])
-        _flat(fp, "th_init", np.asarray(ini.th[i]).reshape(r, m))
+        _flat(fp, "th_init", np.asarray(ini.theta_hat[i]).reshape(r, m))
         fp["c_init"] = float(ini.c[i])
         fp["phi0"] = phi_text
         fp["observer_sign"] = gn.observer_sign
@@ -135,16 +134,29 @@ def network(scenario) -> Network:
                     conns.append((f"follower{j + 1}.{v}", f"{fo}.xh0_nb{s + 1}[{e + 1}]"))
         for c, v in enumerate(element_names("f", (q,))):
             sig = f"fault:{pl}.{v}"
-            signals[sig] = scenario.faults[i][c]
+            sources[sig] = scenario.faults[i][c]
             conns.append((sig, f"{pl}.{v}"))
-            rec["f"].append(sig)
 
-        rec["x"] += [f"{pl}.{v}" for v in element_names("x", (n,))]
-        rec["xh"] += [f"{fo}.{v}" for v in element_names("xh", (n,))]
-        rec["fh"] += [f"{fo}.{v}" for v in element_names("fh", (q,))]
-        rec["xh0"] += [f"{fo}.{v}" for v in element_names("xh0", (n,))]
-        rec["th"] += [f"{fo}.{v}" for v in element_names("theta_hat", (r, m))]
-        rec["c"].append(f"{fo}.c")
-        rec["u"] += [f"{fo}.{v}" for v in element_names("u", (m,))]
+    return Network(instances=ins, connections=conns, signals=sources,
+                   record=record(scenario.dims, ins, conns))
 
-    return Network(instances=ins, connections=conns, signals=signals, record=rec)
+
+def record(dims, instances, connections) -> dict:
+    """The bus names that carry each series of :data:`bipcons.signals.SERIES`.
+
+    A series' element ``inst.var[k]`` is recorded from that FMU output, or, when it is an input
+    (the plant's fault ``f``), from whatever drives it (a manipulator signal)."""
+    outputs = {f"{i.name}.{v}" for i in instances for v in i.outputs}
+    driver = {target: source for source, target in connections}
+    out = {}
+    for s in signals.SERIES:
+        names = []
+        for col in s.columns(dims):
+            if col in outputs:
+                names.append(col)
+            elif col in driver:
+                names.append(driver[col])
+            else:
+                raise ValueError(f"series {s.name!r}: no FMU output or driven input {col}")
+        out[s.name] = names
+    return out

@@ -79,6 +79,6 @@ class DivergenceMonitor:
                                     f"bound {self.bound:g}")
 
     def _error(self, t, i, text):
-        err = DivergenceError(f"t = {t:.3f} s: {text} (diverged)")
-        err.time, err.variable = t, self._names[i]
-        return err
+        name = self._names[i]
+        return DivergenceError(f"t = {t:.3f} s: {text} (diverged)", time=t,
+                               instance=name.split(".", 1)[0], variable=name)

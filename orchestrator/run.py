@@ -10,11 +10,10 @@ Contract of :func:`run` (used by ``bipcons run``):
   FMU instance and the call or variable, with ``.result`` holding the samples up to the failure
   (``status="diverged"`` for a DivergenceError, else ``"stopped"``; ``message`` = the error
   text);
-* on Ctrl-C lets ``KeyboardInterrupt`` propagate with ``.result`` attached the same way;
+* on Ctrl-C raises a ``SimulationError`` with ``status="interrupted"`` partial results;
 * invalid settings (``h``, ``output_interval``, ``t_end`` not integer multiples, an unknown
-  scheme) raise before anything runs: ``SimulationError``/``ValueError`` without ``.result``;
-* with ``out_dir`` it also writes the (complete or partial) result there
-  (:meth:`SimResult.write`, default Parquet) before returning or raising;
+  scheme) raise before anything runs: ``SimulationError``/``ValueError`` with ``result=None``;
+* it returns data only: writing files and drawing progress bars is the caller's (the CLI's);
 * every FMU instance is terminated and freed, and the extracted FMUs deleted, in all cases.
 """
 
@@ -25,10 +24,12 @@ import sys
 import tempfile
 import time as _time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from ..errors import DivergenceError, SimulationError
+from ..errors import DivergenceError, Interrupted, SimulationError
+from .. import signals
 from ..results import SimResult, versions
 from ..timing import integer_ratio
 from ..fmus.build import build_fmu, default_cache_dir, source_hash
@@ -81,19 +82,20 @@ def _settings(scenario, step, scheme, t_end, output_interval):
     return h, scheme, t_end, every_t, every, n_out * every
 
 
-def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_interval=None,
-        progress: bool = True, fmu_dir=None, order=None, fmt: str = "parquet") -> SimResult:
+def run(scenario, *, t_end=None, step=None, output_interval=None,
+        progress: Callable[[int, int], None] | None = None, scheme=None, order=None,
+        fmu_dir=None) -> SimResult:
     """Co-simulate ``scenario`` with FMUs stepped by the fmpy master (see the module docstring).
 
     Parameters
     ----------
-    step, scheme, t_end, output_interval
-        Override the scenario's communication step ``h`` (s), ``"jacobi"`` or
-        ``"gauss-seidel"``, horizon and recording interval (an integer multiple of ``h``;
-        ``t_end`` an integer multiple of it).
-    progress : show a tqdm progress bar.
-    fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
+    t_end, step, output_interval
+        Override the scenario's horizon, communication step ``h`` (s) and recording interval
+        (an integer multiple of ``h``; ``t_end`` an integer multiple of it).
+    progress : called as ``progress(steps_done, steps_total)`` while stepping (a progress bar).
+    scheme : ``"jacobi"`` or ``"gauss-seidel"`` (default: the scenario's).
     order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
+    fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
     """
     h, scheme, t_end, every_t, every, k_end = _settings(scenario, step, scheme, t_end,
                                                         output_interval)
@@ -105,8 +107,7 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
         if inst.spec not in paths:
             paths[inst.spec] = build_fmu(inst.spec, cache)
 
-    columns = [c for key in ("x0", "x", "f", "xh", "fh", "xh0", "th", "c", "u")
-               for c in net.record[key]]
+    columns = [c for s in signals.SERIES for c in net.record[s.name]]
     recorder = Recorder(columns, every=every, capacity=k_end // every + 1)
     monitor = DivergenceMonitor(scenario.communication.divergence_bound)
     meta = {"engine": "cosim", "scheme": algo.name, "step": h, "t_end": t_end,
@@ -126,30 +127,26 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
     try:
         execute(net, paths, step=h, k_end=k_end, algorithm=algo, observers=[monitor, recorder],
                 progress=progress, order_default=order is None)
+    except Interrupted as e:
+        raise e.with_result(finish("interrupted", str(e)))
     except SimulationError as e:
-        e.result = finish("diverged" if isinstance(e, DivergenceError) else "stopped", str(e))
-        _write(e.result, out_dir, fmt)
-        raise
-    except KeyboardInterrupt as e:
-        e.result = finish("stopped", f"interrupted at t = {getattr(e, 'time', 0.0):.3f} s")
-        _write(e.result, out_dir, fmt)
-        raise
-    result = finish("complete", "")
-    _write(result, out_dir, fmt)
-    return result
+        raise e.with_result(finish("diverged" if isinstance(e, DivergenceError) else "stopped",
+                                   str(e)))
+    return finish("complete", "")
 
 
 def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
-            progress: bool = False, order_default: bool = True, t0: float = 0.0) -> float:
+            progress: Callable[[int, int], None] | None = None, order_default: bool = True,
+            t0: float = 0.0) -> float:
     """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run ``k_end`` steps.
 
     The shared engine of :func:`run` and ``bench/cosim.py``. Extracts the FMUs into a temporary
     folder, always terminates and frees the instances and removes the folder (and the
     ``sys.path`` entries pythonfmu added for it). Returns the wall time of the stepping loop.
-    A ``KeyboardInterrupt`` gets ``.time`` (the time reached) before propagating.
+    A ``KeyboardInterrupt`` while stepping becomes :class:`~bipcons.errors.Interrupted` with
+    the time reached.
     """
     tmp = Path(tempfile.mkdtemp(prefix="bipcons_run_"))
-    bar = None
     ex = None
     try:
         loaded = {spec: LoadedFMU(path, tmp / spec.model_identifier())
@@ -161,21 +158,16 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
         ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=step, t0=t0,
                        algorithm=algorithm, manipulators=[ProfileSignals(net.signals)],
                        observers=observers)
-        if progress:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=k_end, unit="step", unit_scale=True, desc="co-simulation",
-                       leave=False)
         ex.initialize()
         wall = _time.perf_counter()
         try:
-            ex.run_until(k_end, progress=bar.update if bar is not None else None)
-        except KeyboardInterrupt as e:
-            e.time = ex.time(ex.k)
-            raise
+            ex.run_until(k_end, progress=(None if progress is None else
+                                          lambda _: progress(ex.k, k_end)))
+        except KeyboardInterrupt:
+            t = ex.time(ex.k)
+            raise Interrupted(f"interrupted at t = {t:.3f} s", time=t) from None
         return _time.perf_counter() - wall
     finally:
-        if bar is not None:
-            bar.close()
         if ex is not None:
             ex.close()
         # pythonfmu puts each instance's resources folder first on sys.path: undo that
@@ -183,25 +175,16 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _write(result, out_dir, fmt):
-    if out_dir is not None:
-        result.write(out_dir, fmt=fmt)
-
-
 def _result(scenario, net, rec: Recorder, meta, wall, status, message) -> SimResult:
     """The recorded samples as a SimResult (possibly fewer than planned)."""
-    ag, r = scenario.agents, len(scenario.leader.phi)
-    n, m, q, N = ag.n, ag.m, ag.q, scenario.n_followers
-    K = rec.n
+    K, dims = rec.n, scenario.dims
     data = rec.data[:K] if K else np.zeros((0, len(rec.columns)))
     t = rec.t[:K].copy() if K else np.zeros(0)
-    cols, o = {}, 0
-    shapes = {"x0": (n,), "x": (N, n), "f": (N, q), "xh": (N, n), "fh": (N, q), "xh0": (N, n),
-              "th": (N, r, m), "c": (N,), "u": (N, m)}
-    for key in ("x0", "x", "f", "xh", "fh", "xh0", "th", "c", "u"):
-        size = len(net.record[key])
-        cols[key] = data[:, o:o + size].reshape((K,) + shapes[key]).copy()
+    series, o = {}, 0
+    for s in signals.SERIES:
+        size = len(net.record[s.name])
+        series[s.name] = data[:, o:o + size].reshape(s.array_shape(dims, K)).copy()
         o += size
     meta = dict(meta, wall_s=_time.perf_counter() - wall)
     return SimResult(t=t, d=np.asarray(scenario.d), meta=meta, status=status, message=message,
-                     **cols)
+                     **series)

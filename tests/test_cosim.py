@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bipcons import orchestrator
-from bipcons import metrics, reference, scenario
-from bipcons.errors import DivergenceError, SimulationError
+import bipcons
+from bipcons import metrics, orchestrator, scenario
+from bipcons.errors import DivergenceError, Interrupted, SimulationError
 from bipcons.results import SimResult
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -33,8 +33,8 @@ def paper():
 def pair(paper, fmu_dir):
     """Reference and co-simulation (h = 1 ms, Jacobi) over 30 s: the window of the
     last-20 s metrics then starts after the initial transient."""
-    ref = reference.simulate(paper, t_end=30.0)
-    co = orchestrator.run(paper, t_end=30.0, fmu_dir=fmu_dir, progress=False)
+    ref = bipcons.simulate(paper, t_end=30.0)
+    co = bipcons.cosimulate(paper, t_end=30.0, fmu_dir=fmu_dir)
     return ref, co
 
 
@@ -48,7 +48,7 @@ def test_agrees_with_the_reference_at_h_1ms(pair):
     for i in (1, 2):   # f2 from t = 10 s, f3 from t = 15 s (SPEC 7's MAE columns)
         assert mc["mae_f"][i] == pytest.approx(mr["mae_f"][i], rel=0.2)
     np.testing.assert_allclose(co.x0, ref.x0, atol=1e-7)      # the leader is exact (FOH)
-    np.testing.assert_allclose(co.th[-1], ref.th[-1], atol=1e-2)
+    np.testing.assert_allclose(co.theta_hat[-1], ref.theta_hat[-1], atol=1e-2)
     np.testing.assert_allclose(co.c[-1], ref.c[-1], rtol=1e-2)
 
 
@@ -56,7 +56,7 @@ def test_result_shape_and_meta(pair, paper):
     _, co = pair
     K, N = 3001, paper.n_followers
     assert co.t.shape == (K,) and co.t[-1] == pytest.approx(30.0)
-    assert co.x.shape == (K, N, 2) and co.th.shape == (K, N, 2, 1) and co.c.shape == (K, N)
+    assert co.x.shape == (K, N, 2) and co.theta_hat.shape == (K, N, 2, 1) and co.c.shape == (K, N)
     np.testing.assert_allclose(co.t, np.arange(K) * 0.01)
     assert co.meta["engine"] == "cosim" and co.meta["scheme"] == "jacobi"
     assert co.meta["step"] == 1e-3 and co.meta["fmus"]["follower4"].startswith(
@@ -66,19 +66,18 @@ def test_result_shape_and_meta(pair, paper):
 
 
 def test_converges_to_the_reference_as_h_shrinks(paper, fmu_dir):
-    ref = reference.simulate(paper, t_end=2.0, dt=2.5e-4, output_interval=0.01)
+    ref = bipcons.simulate(paper, t_end=2.0, step=2.5e-4, output_interval=0.01)
     errs = []
     for h in (2e-3, 1e-3, 5e-4):
-        co = orchestrator.run(paper, t_end=2.0, step=h, fmu_dir=fmu_dir, progress=False)
+        co = bipcons.cosimulate(paper, t_end=2.0, step=h, fmu_dir=fmu_dir)
         errs.append(max(np.abs(co.x - ref.x).max(), np.abs(co.xh - ref.xh).max()))
     assert errs[0] > errs[1] > errs[2]
     assert errs[0] / errs[1] > 1.6 and errs[1] / errs[2] > 1.6     # first order in h
 
 
 def test_gauss_seidel_runs_and_stays_close(paper, fmu_dir):
-    ref = reference.simulate(paper, t_end=5.0)
-    co = orchestrator.run(paper, t_end=5.0, scheme="gauss-seidel", fmu_dir=fmu_dir,
-                          progress=False)
+    ref = bipcons.simulate(paper, t_end=5.0)
+    co = bipcons.cosimulate(paper, t_end=5.0, scheme="gauss-seidel", fmu_dir=fmu_dir)
     assert co.meta["scheme"] == "gauss-seidel"
     assert co.meta["order"][:3] == ["leader", "follower1", "plant1"]
     assert np.abs(co.x - ref.x).max() < 0.1
@@ -88,8 +87,8 @@ def test_gauss_seidel_runs_and_stays_close(paper, fmu_dir):
 
 def test_distributed_leader_observer(fmu_dir):
     sc = scenario.load(ROOT / "scenarios" / "paper_distributed.toml")
-    ref = reference.simulate(sc, t_end=5.0)
-    co = orchestrator.run(sc, t_end=5.0, fmu_dir=fmu_dir, progress=False)
+    ref = bipcons.simulate(sc, t_end=5.0)
+    co = bipcons.cosimulate(sc, t_end=5.0, fmu_dir=fmu_dir)
     assert co.meta["leader_observer"] == "distributed"
     assert np.abs(co.x - ref.x).max() < 0.1
     # the neighbours' xh0 are held over a step: an O(h) error, amplified around the cycle
@@ -99,8 +98,7 @@ def test_distributed_leader_observer(fmu_dir):
 def test_a_large_step_diverges_with_a_clear_message_and_partial_results(paper, fmu_dir,
                                                                         tmp_path):
     with pytest.raises(DivergenceError) as e:
-        orchestrator.run(paper, t_end=5.0, step=5e-3, fmu_dir=fmu_dir, progress=False,
-                         out_dir=tmp_path)
+        bipcons.cosimulate(paper, t_end=5.0, step=5e-3, fmu_dir=fmu_dir)
     msg = str(e.value)
     assert msg.startswith("t = ") and "exceeds the divergence bound 1e+06" in msg
     assert any(f"{kind}{i}." in msg for kind in ("plant", "follower") for i in range(1, 5))
@@ -108,16 +106,32 @@ def test_a_large_step_diverges_with_a_clear_message_and_partial_results(paper, f
     assert isinstance(part, SimResult) and part.status == "diverged" and part.message == msg
     assert 0 < len(part.t) < 501 and np.all(np.isfinite(part.x))
     assert metrics.compute(part)["diverged"] is True
+    part.write(tmp_path)
     assert (tmp_path / "timeseries.parquet").is_file()
     meta = json.loads((tmp_path / "meta.json").read_text())
     assert meta["status"] == "diverged"
 
 
-def test_an_fmu_error_stops_the_run_naming_the_fmu(paper, fmu_dir):
-    bad = paper.replace(gains=dataclasses.replace(paper.gains, observer_sign="bogus"))
+def test_an_invalid_scenario_is_refused_when_built(paper):
+    with pytest.raises(bipcons.ScenarioError, match=r"gains.observer_sign: expected \"stable\" "
+                                                    r"or \"paper\", got string \"bogus\""):
+        paper.replace(gains=dataclasses.replace(paper.gains, observer_sign="bogus"))
+
+
+def test_an_fmu_error_stops_the_run_naming_the_fmu(paper, fmu_dir, monkeypatch):
+    import importlib
+    run_module = importlib.import_module("bipcons.orchestrator.run")
+    real = run_module.network
+
+    def bad_network(sc):  # a parameter the FMU refuses (the scenario itself is valid)
+        net = real(sc)
+        net.instances[1].parameters["observer_sign"] = "bogus"
+        return net
+    monkeypatch.setattr(run_module, "network", bad_network)
     with pytest.raises(SimulationError, match=r"t = 0.000 s: follower1 \(fmi2GetReal\) returned "
-                                              r"fmi2Fatal: .*observer_sign must be 'stable' or 'paper'"):
-        orchestrator.run(bad, t_end=1.0, fmu_dir=fmu_dir, progress=False)
+                                              r"fmi2Fatal: .*observer_sign must be 'stable' or 'paper'") as e:
+        bipcons.cosimulate(paper, t_end=1.0, fmu_dir=fmu_dir)
+    assert e.value.instance == "follower1" and e.value.time == 0.0
 
 
 def test_ctrl_c_keeps_the_results(paper, fmu_dir, tmp_path, monkeypatch):
@@ -129,29 +143,30 @@ def test_ctrl_c_keeps_the_results(paper, fmu_dir, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         real(self, k, t)
     monkeypatch.setattr(manipulators.ProfileSignals, "apply", apply)
-    with pytest.raises(KeyboardInterrupt) as e:
-        orchestrator.run(paper, t_end=2.0, fmu_dir=fmu_dir, progress=False, out_dir=tmp_path)
+    with pytest.raises(Interrupted) as e:
+        bipcons.cosimulate(paper, t_end=2.0, fmu_dir=fmu_dir)
     part = e.value.result
-    assert part.status == "stopped" and part.message == "interrupted at t = 0.300 s"
+    assert part.status == "interrupted" and part.message == "interrupted at t = 0.300 s"
+    assert e.value.time == pytest.approx(0.3)
+    part.write(tmp_path)
     assert len(part.t) == 30 and part.t[-1] == pytest.approx(0.29)   # samples before the stop
     assert SimResult.read(tmp_path / "timeseries.parquet").t[-1] == pytest.approx(0.29)
 
 
 def test_results_round_trip_as_csv(paper, fmu_dir, tmp_path):
-    co = orchestrator.run(paper, t_end=0.5, fmu_dir=fmu_dir, progress=False, out_dir=tmp_path,
-                          fmt="csv")
+    co = bipcons.cosimulate(paper, t_end=0.5, fmu_dir=fmu_dir)
+    co.write(tmp_path, fmt="csv")
     back = SimResult.read(tmp_path / "timeseries.csv")
     np.testing.assert_allclose(back.x, co.x)
-    np.testing.assert_allclose(back.th, co.th)
+    np.testing.assert_allclose(back.theta_hat, co.theta_hat)
     assert json.loads((tmp_path / "meta.json").read_text())["engine"] == "cosim"
 
 
 def test_settings_are_checked(paper, fmu_dir):
     with pytest.raises(SimulationError, match="output_interval = 0.0015 s is not a positive integer"):
-        orchestrator.run(paper, t_end=1.0, output_interval=1.5e-3, fmu_dir=fmu_dir,
-                         progress=False)
+        bipcons.cosimulate(paper, t_end=1.0, output_interval=1.5e-3, fmu_dir=fmu_dir)
     with pytest.raises(ValueError, match="unknown scheme 'rk4'"):
-        orchestrator.run(paper, t_end=1.0, scheme="rk4", fmu_dir=fmu_dir, progress=False)
+        bipcons.cosimulate(paper, t_end=1.0, scheme="rk4", fmu_dir=fmu_dir)
 
 
 def test_build_fmus_names_every_instance(paper, tmp_path):
@@ -164,8 +179,8 @@ def test_build_fmus_names_every_instance(paper, tmp_path):
 
 @pytest.mark.slow
 def test_full_paper_horizon_agrees(paper, fmu_dir):
-    ref = reference.simulate(paper)
-    co = orchestrator.run(paper, fmu_dir=fmu_dir, progress=False)
+    ref = bipcons.simulate(paper)
+    co = bipcons.cosimulate(paper, fmu_dir=fmu_dir)
     mr, mc = metrics.compute(ref), metrics.compute(co)
     for key in ("t_settle_0.05", "t_settle_0.01"):
         assert abs(mc[key] - mr[key]) <= 0.3

@@ -177,7 +177,7 @@ def test_error_status_names_time_slave_and_call_and_everything_is_freed(algorith
         with ex:
             ex.run_until(10)
     assert str(e.value) == "t = 0.300 s: d2 (fmi2DoStep) returned fmi2Error: mock says no"
-    assert e.value.time == pytest.approx(0.3) and e.value.slave == "d2"
+    assert e.value.time == pytest.approx(0.3) and e.value.instance == "d2"
     assert rec.n == 4                                   # samples up to the failure are kept
     assert all(s.freed for s in slaves)
     assert all(s.terminated for s in slaves if s.name != "d2")  # an errored FMU: free only

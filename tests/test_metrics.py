@@ -19,7 +19,7 @@ def synthetic(t_end=100.0, dt=0.01, tau=2.0, status="complete", message=""):
     f = np.where(t >= 10, 1.0, 0.0)[:, None, None]
     fh = f + 0.1
     return SimResult(t=t, x0=x0, x=x, xh=x, fh=fh, f=f, xh0=x0[:, None, :] * 0.5,
-                     th=np.ones((K, 1, 2, 1)), c=np.full((K, 1), 1.5), u=np.zeros((K, 1, 1)), d=d,
+                     theta_hat=np.ones((K, 1, 2, 1)), c=np.full((K, 1), 1.5), u=np.zeros((K, 1, 1)), d=d,
                      status=status, message=message)
 
 

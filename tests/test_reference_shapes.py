@@ -29,7 +29,7 @@ def test_general_shapes_match_plain_numpy(paper_scenario, observer):
                     phi=(P.Sinusoid(1.0, 1.0), P.Cosine(0.5, 2.0), P.Constant(0.3)))
     faults = tuple((P.Sinusoid(0.5, 0.7 + i), P.Step(0.05, 1.0)) for i in range(N))
     ini = Initial(x=rng.normal(size=(N, n)), xh=rng.normal(size=(N, n)), zh=rng.normal(size=(N, q)),
-                  xh0=rng.normal(size=(N, n)), th=rng.normal(size=(N, r, m)), c=np.full(N, 1.0))
+                  xh0=rng.normal(size=(N, n)), theta_hat=rng.normal(size=(N, r, m)), c=np.full(N, 1.0))
     s = dataclasses.replace(paper_scenario, graph=graph, d=graph.validate(), agents=Agents(A, B, C, E),
                             gains=gains, leader=leader, faults=faults, initial=ini, dt=1e-3)
     n_steps = 100
@@ -37,5 +37,5 @@ def test_general_shapes_match_plain_numpy(paper_scenario, observer):
     y = reference.rk4_numpy(s, n_steps)
     fh = y[3] + y[2] @ s.params().K.T
     for got, want in ((res.x0[-1], y[0]), (res.x[-1], y[1]), (res.xh[-1], y[2]), (res.fh[-1], fh),
-                      (res.xh0[-1], y[4]), (res.th[-1], y[5]), (res.c[-1], y[6])):
+                      (res.xh0[-1], y[4]), (res.theta_hat[-1], y[5]), (res.c[-1], y[6])):
         np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-11)

@@ -21,7 +21,7 @@ BAD = sorted((ROOT / "tests" / "bad_scenarios").glob("*.toml"))
 SPEC7_UNSPECIFIED = {
     "graph.pinning", "gains.rho", "gains.alpha1", "gains.tau1", "gains.tau2", "gains.c0",
     "gains.varrho", "leader.x0", "initial.x", "initial.xh", "initial.zh", "initial.xh0",
-    "initial.th", "reference.t_end",
+    "initial.theta_hat", "reference.t_end",
 }
 
 
@@ -67,8 +67,8 @@ def test_paper_shapes_and_values(paper):
                                                                              "given")
     np.testing.assert_array_equal(paper.leader.x0, [1, -1])
     np.testing.assert_array_equal(i.x, [[2, -1], [-1.5, 1], [1, 2], [-2, -0.5]])
-    assert i.xh.shape == i.xh0.shape == (4, 2) and i.zh.shape == (4, 1) and i.th.shape == (4, 2, 1)
-    assert not (i.xh.any() or i.zh.any() or i.xh0.any() or i.th.any())
+    assert i.xh.shape == i.xh0.shape == (4, 2) and i.zh.shape == (4, 1) and i.theta_hat.shape == (4, 2, 1)
+    assert not (i.xh.any() or i.zh.any() or i.xh0.any() or i.theta_hat.any())
     np.testing.assert_array_equal(i.c, [1, 1, 1, 1])
     assert (paper.t_end, paper.dt) == (100.0, 1e-3)
     assert paper.communication.scheme == "jacobi"
@@ -183,12 +183,12 @@ def test_per_follower_c0_and_given_varrho_and_estimates():
     text = paper_text("c0 = 1.0", "c0 = [1.0, 2.0, 3.0, 4.0]")
     text = text.replace('varrho = "auto"', "varrho = 12.5")
     text = text.replace("[initial]\n", "[initial]\n"
-                        "th = [[0.1, 0.2], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]\n"
+                        "theta_hat = [[0.1, 0.2], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]\n"
                         "zh = [[0.5], [0.0], [0.0], [0.0]]\n")
     s = loads(text)
     np.testing.assert_array_equal(s.initial.c, [1, 2, 3, 4])
     assert s.gains.varrho == 12.5 and s.gains.source["varrho"] == "given"
-    np.testing.assert_array_equal(s.initial.th[0, :, 0], [0.1, 0.2])
+    np.testing.assert_array_equal(s.initial.theta_hat[0, :, 0], [0.1, 0.2])
     assert s.initial.zh[0, 0] == 0.5
 
 
@@ -229,7 +229,7 @@ follower = 2
 profiles = [{ type = "step", t0 = 1.0, value = 2.0 }, 0.5]
 [initial]
 x = [[0.0, 0.0], [1.0, 1.0]]
-th = [[[0.0, 0.0]], [[0.0, 0.0]]]
+theta_hat = [[[0.0, 0.0]], [[0.0, 0.0]]]
 """
 
 
@@ -309,8 +309,8 @@ def test_missing_file():
      "(faults[0])"),
     ('profile = { type = "named", name = "paper_f2" }', "",
      "faults[1]: give either profile = {...} (q = 1) or profiles = [...] (q profiles)"),
-    ("[initial]\n", "[initial]\nth = [[0.0], [0.0], [0.0], [0.0]]\n",
-     "initial.th: expected shape (4, 2, 1) (N = 4 from graph.adjacency, r = 2 from leader.phi, "
+    ("[initial]\n", "[initial]\ntheta_hat = [[0.0], [0.0], [0.0], [0.0]]\n",
+     "initial.theta_hat: expected shape (4, 2, 1) (N = 4 from graph.adjacency, r = 2 from leader.phi, "
      "m = 1 from agents.B), got (4, 1, 1)"),
     ('phi = [{ type = "sinusoid", omega = 1.0 }, { type = "cosine", omega = 1.0 }]', "phi = []",
      "leader.phi: expected at least one profile (the regressor phi_0)"),
@@ -332,7 +332,7 @@ def test_unspecified_may_name_defaulted_fields():
 # --------------------------------------------------------------------------- LMI design
 @pytest.fixture(scope="module")
 def design():
-    return pytest.importorskip("bipcons.design")
+    return pytest.importorskip("bipcons.lmi")
 
 
 def test_assumption_error_names_agents(design):

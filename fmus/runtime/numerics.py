@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._deps import errors
+
+StructureError = errors.StructureError
+
 __all__ = ["StructureError", "expm", "affine", "quadratic_factor", "zoh", "foh", "matmul_rows"]
 
 
-class StructureError(RuntimeError):
-    """A dynamics function does not have the structure a compiled step map assumes."""
 
 
 # OpenBLAS runs a gemm on its worker threads once m*n*k exceeds about 4 * 65536; the workers

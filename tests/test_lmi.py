@@ -1,4 +1,4 @@
-"""Tests of bipcons.design: certificates (not raw gains), the paper check, errors, pickling."""
+"""Tests of bipcons.lmi: certificates (not raw gains), the paper check, errors, pickling."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import pickle
 import numpy as np
 import pytest
 
-from bipcons import design
-from bipcons.design import (
+from bipcons import lmi as design
+from bipcons.lmi import (
     CheckResult,
     ControllerDesign,
     ObserverDesign,
