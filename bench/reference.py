@@ -51,7 +51,6 @@ def main(argv=None) -> None:
     sys.path.insert(0, str(ROOT))
 
     t = time.perf_counter()
-    import numpy as np
 
     from bipcons import reference
     from bipcons.scenario import load

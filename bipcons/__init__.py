@@ -46,10 +46,23 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # for type checkers and IDEs
-    from .api import Design, cosimulate, design, simulate
-    from .errors import (AssumptionError, BipconsError, BuildError, DesignError,
-                         DivergenceError, GraphError, InfeasibleError, ScenarioError,
-                         SimulationError)
-    from .results import SimResult
-    from .scenario import Scenario, from_data, load, loads
-    from .signals import SERIES, Dims
+    from .api import Design as Design
+    from .api import cosimulate as cosimulate
+    from .api import design as design
+    from .api import simulate as simulate
+    from .errors import AssumptionError as AssumptionError
+    from .errors import BipconsError as BipconsError
+    from .errors import BuildError as BuildError
+    from .errors import DesignError as DesignError
+    from .errors import DivergenceError as DivergenceError
+    from .errors import GraphError as GraphError
+    from .errors import InfeasibleError as InfeasibleError
+    from .errors import ScenarioError as ScenarioError
+    from .errors import SimulationError as SimulationError
+    from .results import SimResult as SimResult
+    from .scenario import Scenario as Scenario
+    from .scenario import from_data as from_data
+    from .scenario import load as load
+    from .scenario import loads as loads
+    from .signals import SERIES as SERIES
+    from .signals import Dims as Dims

@@ -17,10 +17,13 @@ return data only: files are written by ``result.write(dir)``, and ``progress`` i
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 from .results import SimResult
 from .scenario import Scenario
+
+if TYPE_CHECKING:
+    from .lmi import ControllerDesign, ObserverDesign
 
 __all__ = ["design", "simulate", "cosimulate", "Design"]
 
@@ -32,8 +35,8 @@ class Design:
     """Theorem 1 (``observer``: ``Lbar`` with its certificate) and Theorem 2 (``controller``:
     ``P1``, ``P2`` with theirs) for a scenario's matrices and ``[gains.design]`` scalars."""
 
-    observer: object
-    controller: object
+    observer: ObserverDesign
+    controller: ControllerDesign
 
     def to_dict(self) -> dict:
         return {"observer": self.observer.to_dict(), "controller": self.controller.to_dict()}

@@ -31,7 +31,7 @@ __all__ = [
 class BipconsError(Exception):
     """Base class of every error bipcons raises on purpose."""
 
-    _fields: tuple[str, ...] = ()
+    _fields: tuple[str, ...] = ()  # the declared fields, kept through pickling
 
     def __reduce__(self):  # keep the keyword-only fields through pickling
         return (_rebuild, (type(self), str(self), {k: getattr(self, k) for k in self._fields}))
@@ -70,7 +70,7 @@ class InfeasibleError(DesignError):
         The solver status.
     """
 
-    _fields = ("inequality", "scalars", "status")
+    _fields: tuple[str, ...] = ("inequality", "scalars", "status")
 
     def __init__(self, message: str, *, inequality: str, scalars: dict, status: str):
         super().__init__(message)
@@ -85,7 +85,7 @@ class ScenarioError(BipconsError, ValueError):
     ``problems`` lists every problem found as ``(field path, message)`` (the message shows them
     all, joined by ``'; '``)."""
 
-    _fields = ("problems",)
+    _fields: tuple[str, ...] = ("problems",)
 
     def __init__(self, message: str, *, problems: list | tuple = ()):
         super().__init__(message)
@@ -95,7 +95,7 @@ class ScenarioError(BipconsError, ValueError):
 class ProfileSpecError(BipconsError, ValueError):
     """A profile spec is malformed; ``path`` is the dotted location inside the spec."""
 
-    _fields = ("path", "detail")
+    _fields: tuple[str, ...] = ("path", "detail")
 
     def __init__(self, path: str, detail: str):
         super().__init__(f"{path}: {detail}" if path else detail)
@@ -118,7 +118,7 @@ class SimulationError(BipconsError, RuntimeError):
     failed, and ``result``: the partial :class:`~bipcons.results.SimResult` up to the failure
     (``None`` when nothing ran: bad settings)."""
 
-    _fields = ("time", "instance", "variable", "result")
+    _fields: tuple[str, ...] = ("time", "instance", "variable", "result")
 
     def __init__(self, message: str, *, time: float | None = None, instance: str | None = None,
                  variable: str | None = None, result=None):
@@ -142,7 +142,7 @@ class Interrupted(SimulationError):
     """The run was stopped by the user (Ctrl-C or a signal) at a communication point or chunk
     boundary; ``result`` holds the samples up to ``time``."""
 
-    _fields = SimulationError._fields + ("signal",)
+    _fields: tuple[str, ...] = SimulationError._fields + ("signal",)
 
     def __init__(self, message: str, *, signal: int | None = None, **fields):
         super().__init__(message, **fields)
@@ -153,7 +153,7 @@ class SlaveFailure(BipconsError, RuntimeError):
     """An FMU call returned an error status or raised, inside the master (which turns it into
     a :class:`SimulationError` naming the time); ``slave`` is the master's slave object."""
 
-    _fields = ("instance", "call", "status")
+    _fields: tuple[str, ...] = ("instance", "call", "status")
 
     def __init__(self, slave, call: str, status: int = 3, *,
                  exception: BaseException | None = None):

@@ -199,7 +199,7 @@ class SimResult:
         meta = json.loads((path.parent / "meta.json").read_text())
         cols = {name: table.column(name).to_numpy() for name in table.column_names}
         K = len(cols["time"])
-        extra = {k: meta.pop(k) for k in ("status", "message")}
+        status, message = str(meta.pop("status")), str(meta.pop("message"))
         d = np.asarray(meta.pop("d"))
         shapes = meta.pop("shapes")
         meta.pop("n_samples")
@@ -208,4 +208,4 @@ class SimResult:
             shape = (K,) + tuple(shapes[s.name])
             dims = s.dims_of(shape, len(d))
             series[s.name] = np.stack([cols[c] for c in s.columns(dims)], axis=1).reshape(shape)
-        return cls(t=cols["time"], d=d, meta=meta, **extra, **series)
+        return cls(t=cols["time"], d=d, meta=meta, status=status, message=message, **series)

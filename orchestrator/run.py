@@ -128,10 +128,10 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
         execute(net, paths, step=h, k_end=k_end, algorithm=algo, observers=[monitor, recorder],
                 progress=progress, order_default=order is None)
     except Interrupted as e:
-        raise e.with_result(finish("interrupted", str(e)))
+        raise e.with_result(finish("interrupted", str(e)))  # noqa: B904 - the caught error itself
     except SimulationError as e:
-        raise e.with_result(finish("diverged" if isinstance(e, DivergenceError) else "stopped",
-                                   str(e)))
+        raise e.with_result(finish(  # noqa: B904 - the caught error itself
+            "diverged" if isinstance(e, DivergenceError) else "stopped", str(e)))
     return finish("complete", "")
 
 

@@ -1,0 +1,99 @@
+"""The Python front door: load, Scenario validated when built, design, simulate/cosimulate
+with the same keywords, SimResult's methods, errors with declared fields."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import bipcons
+
+PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return bipcons.load(PAPER)
+
+
+def test_both_engines_take_the_same_keywords():
+    common = {"t_end", "step", "output_interval", "progress"}
+    for f in (bipcons.simulate, bipcons.cosimulate):
+        params = inspect.signature(f).parameters
+        assert common <= set(params)
+        assert all(params[k].kind is inspect.Parameter.KEYWORD_ONLY for k in common)
+
+
+def test_a_scenario_built_in_python_is_validated_like_a_file(paper):
+    with pytest.raises(bipcons.ScenarioError) as e:
+        paper.replace(gains=dataclasses.replace(paper.gains, rho=-5.0, tau2=-1.0))
+    assert str(e.value) == ("<scenario 'paper'>: gains.rho: must be > 0, got -5.0; "
+                            "gains.tau2: must be >= 0, got -1.0")
+    assert [p for _, p in e.value.problems] == ["gains.rho: must be > 0, got -5.0",
+                                                "gains.tau2: must be >= 0, got -1.0"]
+    with pytest.raises(bipcons.ScenarioError, match=r"initial.x: expected shape \(4, 2\)"):
+        paper.replace(initial=dataclasses.replace(paper.initial, x=np.zeros((3, 2))))
+    ok = paper.replace(t_end=5.0)
+    assert ok.t_end == 5.0 and ok.dims == paper.dims
+
+
+def test_the_loader_reports_every_semantic_problem(tmp_path):
+    text = PAPER.read_text()
+    text = text.replace("pinning = [1.0, 0.0, 0.0, 0.0]", "pinning = [1.0, 0.0, 0.0]")
+    text = text.replace("x0 = [1.0, -1.0]", "x0 = [1.0, -1.0, 3.0]")
+    bad = tmp_path / "two.toml"
+    bad.write_text(text)
+    with pytest.raises(bipcons.ScenarioError) as e:
+        bipcons.load(bad)
+    fields = [f for f, _ in e.value.problems]
+    assert fields == ["graph.pinning", "leader.x0"], str(e.value)
+
+
+def test_design_returns_certified_gains_and_applies_them(paper):
+    d = bipcons.design(paper)
+    assert d.observer.certified and d.controller.lmi39.certified
+    designed = d.apply(paper)
+    np.testing.assert_allclose(designed.gains.Lbar, d.observer.Lbar)
+
+
+def test_simresult_methods(paper, tmp_path):
+    r = bipcons.simulate(paper, t_end=1.0)
+    m = r.metrics()
+    assert m["status"] == "complete" and m["t_end"] == pytest.approx(1.0)
+    import matplotlib
+    matplotlib.use("Agg")
+    fig = r.plot("states")
+    assert len(fig.axes) == 2
+    with pytest.raises(ValueError, match="unknown figure 'nope'"):
+        r.plot("nope")
+    path = r.write(tmp_path)
+    back = bipcons.SimResult.read(path)
+    np.testing.assert_array_equal(back.theta_hat, r.theta_hat)
+    assert "reference" in repr(r)
+
+
+def test_simulation_errors_carry_declared_fields_through_pickle(paper):
+    bad = paper.replace(gains=dataclasses.replace(paper.gains, observer_sign="paper"),
+                        t_end=60.0)
+    with pytest.raises(bipcons.DivergenceError) as e:
+        bipcons.simulate(bad)
+    err = pickle.loads(pickle.dumps(e.value))
+    assert isinstance(err, bipcons.DivergenceError) and str(err) == str(e.value)
+    assert err.time == pytest.approx(49.505, abs=1e-3)
+    assert err.result.status == "diverged" and err.result.t[-1] == pytest.approx(49.5)
+    for cls in (bipcons.ScenarioError, bipcons.BuildError, bipcons.SimulationError):
+        assert issubclass(cls, bipcons.BipconsError)
+    from bipcons.errors import ProfileSpecError, SlaveFailure, StructureError
+    assert all(issubclass(c, bipcons.BipconsError)
+               for c in (ProfileSpecError, SlaveFailure, StructureError))
+
+
+def test_progress_is_a_callback(paper):
+    calls = []
+    bipcons.simulate(paper, t_end=0.5, progress=lambda done, total: calls.append((done, total)))
+    assert calls and calls[-1] == (500, 500)
