@@ -7,9 +7,9 @@ The equations stay written once, in numpy, in ``dynamics``. Importing this modul
   trip count 2 costs more than its arithmetic; a BLAS call per 2x2 product far more). They add in
   the same order as the general loop, so every path gives the same bits;
 * registers every equation (public function) of ``dynamics`` with
-  :func:`numba.extending.register_jitable`, so any jitted code can call them unchanged; and
-* provides two helpers for the reference simulator's loop: :func:`borrow` (strips the reference
-  count from arrays a jitted loop only reads) and :func:`view` (reshaped views of a flat vector).
+  :func:`numba.extending.register_jitable`, so any jitted code can call them unchanged.
+
+Only numba's public extension API is used (``overload``, ``register_jitable``).
 
 Tests check that the jitted and the plain numpy forms agree (``tests/test_dynamics.py``).
 """
@@ -17,13 +17,11 @@ Tests check that the jitted and the plain numpy forms agree (``tests/test_dynami
 from __future__ import annotations
 
 import numpy as np
-from numba.core import cgutils, types
-from numba.core.imputils import impl_ret_borrowed
-from numba.extending import intrinsic, overload, register_jitable
+from numba.extending import overload, register_jitable
 
 from . import dynamics
 
-__all__ = ["EQUATIONS", "borrow", "view"]
+__all__ = ["EQUATIONS"]
 
 _KERNELS = ("apply", "regress", "outer", "neighbour_sum")
 # Kernels and equations are only ever called from jitted code: inline them there (LLVM level) and
@@ -147,70 +145,3 @@ EQUATIONS = tuple(name for name in dynamics.__all__ if name not in _KERNELS
 # reference counting across them disappear (25% faster for the paper's N = 4 than plain calls).
 for _name in EQUATIONS:
     register_jitable(**_OPTIONS)(getattr(dynamics, _name))
-
-
-@intrinsic
-def borrow(typingctx, val):
-    """A copy of ``val`` (an array, or a tuple holding arrays) whose arrays have no NRT meminfo.
-
-    Reference counting an array with a meminfo is an atomic read-modify-write, and the dynamics
-    functions create hundreds of references per call (views, ``p.A`` lookups, call arguments);
-    on a meminfo-less ("borrowed") array, and on every view of it, these become no-ops. The
-    caller must keep the owner alive while the borrowed copy is in use and must not let it escape.
-    """
-    if isinstance(val, types.Array):
-        members = None
-    elif isinstance(val, types.BaseTuple):
-        members = list(val.types)
-    else:
-        return None
-
-    def strip(context, builder, ty, v):
-        ary = cgutils.create_struct_proxy(ty)(context, builder, value=v)
-        ary.meminfo = cgutils.get_null_value(ary.meminfo.type)
-        ary.parent = cgutils.get_null_value(ary.parent.type)
-        return ary._getvalue()
-
-    def codegen(context, builder, sig, args):
-        (v,) = args
-        if members is None:
-            return strip(context, builder, val, v)
-        for i, ty in enumerate(members):
-            if isinstance(ty, types.Array):
-                item = builder.extract_value(v, i)
-                v = builder.insert_value(v, strip(context, builder, ty, item), i)
-        return v
-
-    return val(val), codegen
-
-
-@intrinsic
-def view(typingctx, flat, start, shape):
-    """``flat.ravel()[start:start + prod(shape)].reshape(shape)`` for a C-contiguous ``flat``,
-    built directly (numba's ``reshape`` calls a C helper every time; these are inner-loop views).
-    No bounds check: the caller guarantees ``start + prod(shape) <= flat.size``."""
-    if not (isinstance(flat, types.Array) and flat.layout == "C"
-            and isinstance(start, types.Integer) and isinstance(shape, types.UniTuple)
-            and isinstance(shape.dtype, types.Integer)):
-        return None
-    nd = len(shape)
-    ret = types.Array(flat.dtype, nd, "C")
-
-    def codegen(context, builder, sig, args):
-        a, st, shp = args
-        src = context.make_array(flat)(context, builder, value=a)
-        out = context.make_array(ret)(context, builder)
-        intp = context.get_value_type(types.intp)
-        dims = [builder.sext(v, intp) if v.type.width < intp.width else v
-                for v in cgutils.unpack_tuple(builder, shp, nd)]
-        itemsize = context.get_constant(types.intp, context.get_abi_sizeof(
-            context.get_data_type(flat.dtype)))
-        strides, step = [], itemsize
-        for dim in reversed(dims):
-            strides.insert(0, step)
-            step = builder.mul(step, dim)
-        context.populate_array(out, data=builder.gep(src.data, [st]), shape=dims, strides=strides,
-                               itemsize=itemsize, meminfo=src.meminfo)
-        return impl_ret_borrowed(context, builder, ret, out._getvalue())
-
-    return ret(flat, start, shape), codegen

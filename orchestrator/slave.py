@@ -175,7 +175,11 @@ class FMUSlave:
 
     def bind(self, outputs: np.ndarray, inputs: np.ndarray):
         """Precompute the raw calls on the given bus views (kept alive here)."""
-        fn = self._slave._functions          # fmpy's ctypes functions, argtypes set
+        # FMPy's raw ctypes functions (argtypes set by FMPy), not its public wrappers: those add
+        # ~0.65 us per call (bench/fmpy_calls.py: 4.76 vs 5.41 us for a 4-output fmi2GetReal,
+        # ratio 1.14), three calls per FMU-step, ~14 % of the paper co-simulation. The status
+        # the raw calls return is checked by the algorithm, as the wrappers would.
+        fn = self._slave._functions
         comp = self._slave.component
         dbl = ctypes.POINTER(ctypes.c_double)
         self._views = (outputs, inputs)
