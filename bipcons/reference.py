@@ -142,6 +142,14 @@ def _build_rk4_chunk(fingerprint: int):
         o_x, o_xh, o_zh, o_xh0, o_th, o_c, size = _offsets(N, n, q, r, m)
         Z = work[0]
         K = work[1:]
+        # the stage state's blocks: views of Z made once (Z is rewritten in place every stage)
+        x0 = Z[0:n]
+        x = Z[o_x:o_xh].reshape((N, n))
+        xh = Z[o_xh:o_zh].reshape((N, n))
+        zh = Z[o_zh:o_xh0].reshape((N, q))
+        xh0 = Z[o_xh0:o_th].reshape((N, n))
+        th = Z[o_th:o_c].reshape((N, r, m))
+        c = Z[o_c:size]
         for k in range(n_steps + 1):
             for st in range(4):
                 if st == 0:
@@ -157,13 +165,6 @@ def _build_rk4_chunk(fingerprint: int):
                     for i in range(N):
                         for jq in range(q):
                             f[i, jq] = FU[a, fidx[i], jq]
-                x0 = Z[0:n]
-                x = Z[o_x:o_xh].reshape((N, n))
-                xh = Z[o_xh:o_zh].reshape((N, n))
-                zh = Z[o_zh:o_xh0].reshape((N, q))
-                xh0 = Z[o_xh0:o_th].reshape((N, n))
-                th = Z[o_th:o_c].reshape((N, r, m))
-                c = Z[o_c:size]
                 dx0, dx, dxh, dzh, dxh0, dth, dc, u = _closed_loop_rhs(
                     p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c, U0[a], PHI0[a], f)
                 Ks = K[st]
