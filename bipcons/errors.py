@@ -25,6 +25,8 @@ __all__ = [
     "DivergenceError",
     "Interrupted",
     "SlaveFailure",
+    "InputError",
+    "DimensionError",
 ]
 
 
@@ -160,3 +162,19 @@ class SlaveFailure(BipconsError, RuntimeError):
         super().__init__(f"{slave.name} ({call})")
         self.slave, self.instance = slave, slave.name
         self.call, self.status, self.exception = call, status, exception
+
+
+class InputError(BipconsError, ValueError):
+    """A function argument that bipcons cannot use (not finite, not positive, not symmetric
+    positive definite...); ``argument`` names it (``"W1"``, ``"gains.design.W1"``)."""
+
+    _fields: tuple[str, ...] = ("argument",)
+
+    def __init__(self, message: str, *, argument: str | None = None):
+        super().__init__(message)
+        self.argument = argument
+
+
+class DimensionError(InputError):
+    """An array argument of the wrong number of dimensions or shape (python-control's
+    ``ControlDimension``); ``argument`` names it."""

@@ -7,9 +7,12 @@ margins, so a returned design is a *certificate*, not just a set of gains.
 
 Conventions
 -----------
-Shapes: ``A`` is n x n, ``B`` n x p, ``C`` m x n, ``E`` n x q. A strict inequality ``X < 0`` is
-imposed as ``X <= -eps I`` (``eps`` ~ 1e-3) and re-checked as ``lambda_max(X) <= -eps/2``.
-``Q = P^-1`` throughout Theorem 2.
+Shapes, in the project's letters (:class:`bipcons.signals.Dims`): n states, m inputs, p outputs,
+q faults; ``A`` is n x n, ``B`` n x m, ``C`` p x n, ``E`` n x q, so ``Lbar`` and ``S`` are n x p,
+``W1`` m x m, ``Ebar`` m x q. A strict inequality ``X < 0`` is imposed as ``X <= -eps I``
+(``eps`` ~ 1e-3) and re-checked as ``lambda_max(X) <= -eps/2``. ``Q = P^-1`` throughout Theorem 2.
+Malformed arguments raise the typed errors of :mod:`bipcons.checks` (``ValueError`` subclasses
+that name the argument).
 
 Public API
 ----------
@@ -28,7 +31,10 @@ from typing import Any, Iterable
 import numpy as np
 import scipy.linalg
 
-from .errors import AssumptionError, InfeasibleError
+from .checks import matrix as _matrix
+from .checks import positive as _positive
+from .checks import spd as _spd
+from .errors import AssumptionError, DimensionError, InfeasibleError, InputError
 
 __all__ = [
     "check_assumptions",
@@ -50,44 +56,16 @@ _SOLVER = "CLARABEL"
 # ----------------------------------------------------------------------------------------------
 
 
-def _matrix(name: str, X: Any, *, rows: int | None = None, cols: int | None = None) -> np.ndarray:
-    """Return ``X`` as a finite real 2-D float array, or raise ``ValueError`` naming ``name``."""
-    try:
-        arr = np.array(X, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a real matrix: {exc}") from None
-    if arr.ndim != 2:
-        raise ValueError(f"{name} must be a 2-D matrix, got an array with {arr.ndim} dimension(s)")
-    exp_r = "?" if rows is None else str(rows)
-    exp_c = "?" if cols is None else str(cols)
-    if (rows is not None and arr.shape[0] != rows) or (cols is not None and arr.shape[1] != cols):
-        raise ValueError(f"{name} has shape {arr.shape[0]} x {arr.shape[1]}, expected {exp_r} x {exp_c}")
-    if arr.size == 0:
-        raise ValueError(f"{name} is empty (shape {arr.shape[0]} x {arr.shape[1]})")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} has non-finite entries")
-    return arr
-
-
 def _system(A, B, C, E) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     A = _matrix("A", A)
     n = A.shape[0]
     if A.shape[1] != n:
-        raise ValueError(f"A has shape {A.shape[0]} x {A.shape[1]}, expected n x n (square)")
+        raise DimensionError(f"A has shape {A.shape[0]} x {A.shape[1]}, expected n x n (square)",
+                             argument="A")
     B = _matrix("B", B, rows=n) if B is not None else None
     C = _matrix("C", C, cols=n) if C is not None else None
     E = _matrix("E", E, rows=n) if E is not None else None
     return A, B, C, E
-
-
-def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
-    return v
 
 
 def _sym(X: np.ndarray) -> np.ndarray:
@@ -102,23 +80,14 @@ def _min_eig(X: np.ndarray) -> float:
     return float(np.linalg.eigvalsh(_sym(X))[0])
 
 
-def _spd(name: str, X: Any, n: int) -> np.ndarray:
-    X = _matrix(name, X, rows=n, cols=n)
-    if not np.allclose(X, X.T, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(X).max())):
-        raise ValueError(f"{name} must be symmetric")
-    X = _sym(X)
-    if _min_eig(X) <= 0:
-        raise ValueError(f"{name} must be positive definite (smallest eigenvalue {_min_eig(X):.6g})")
-    return X
-
-
-def _weight(W1: Any, p: int) -> np.ndarray:
+def _weight(W1: Any, m: int) -> np.ndarray:
+    """The m x m weight of Theorem 2: identity for ``None``, ``W1 * I`` for a scalar."""
     if W1 is None:
-        return np.eye(p)
+        return np.eye(m)
     W = np.atleast_2d(np.array(W1, dtype=float))
-    if W.shape == (1, 1) and p != 1:
-        W = W[0, 0] * np.eye(p)
-    return _spd("W1", W, p)
+    if W.shape == (1, 1) and m != 1:
+        W = W[0, 0] * np.eye(m)
+    return _spd("W1", W, m)
 
 
 def _fmt(x: complex | float) -> str:
@@ -236,18 +205,18 @@ def _assumption1_violations(A, C, E, *, tol: float, rank_tol: float, seed: int =
     """Points s with Re(s) >= -tol where rank [[A - sI, E], [C, 0]] < n + q.
 
     Returns ``(kind, points, rank)`` where ``kind`` is ``None`` (condition holds),
-    ``"dimension"`` (m < q), ``"normal"`` (rank deficient for every s) or ``"zeros"``.
+    ``"dimension"`` (p < q), ``"normal"`` (rank deficient for every s) or ``"zeros"``.
     """
     n, q = E.shape
-    m = C.shape[0]
+    p = C.shape[0]
     target = n + q
-    Z = np.zeros((m, q))
+    Z = np.zeros((p, q))
 
     def full(s):
         return np.block([[A - s * np.eye(n), E], [C, Z]])
 
-    if m < q:
-        return "dimension", [], n + m
+    if p < q:
+        return "dimension", [], n + p
     # normal rank: test at a generic complex point scaled to the data
     scale = 1.0 + np.abs(A).max()
     generic = scale * (0.6180339887 + 1.3247179572j)
@@ -261,12 +230,12 @@ def _assumption1_violations(A, C, E, *, tol: float, rank_tol: float, seed: int =
     Bq = np.zeros((n + q, n + q))
     Bq[:n, :n] = np.eye(n)
     for _attempt in range(4):
-        R = np.eye(q) if m == q else rng.standard_normal((q, m))
+        R = np.eye(q) if p == q else rng.standard_normal((q, p))
         Aq = np.block([[A, E], [R @ C, np.zeros((q, q))]])
         w = scipy.linalg.eig(Aq, Bq, right=False, homogeneous_eigvals=True)
         alpha, beta = w[0], w[1]
         if np.any((np.abs(alpha) < 1e-12 * scale) & (np.abs(beta) < 1e-12)):
-            if m == q:  # square pencil singular although the full one is regular: impossible
+            if p == q:  # square pencil singular although the full one is regular: impossible
                 break
             continue  # unlucky R made the squared-down pencil singular: draw again
         finite = np.abs(beta) > 1e-10 * np.abs(alpha)
@@ -293,7 +262,8 @@ def check_assumptions(A, B, C, E, *, tol: float = 1e-9, rank_tol: float = 1e-8) 
     The checks, in order (the first failing one raises :class:`~bipcons.errors.AssumptionError`
     whose message names it and the offending numbers):
 
-    1. Shapes: ``A`` n x n, ``B`` n x p, ``C`` m x n, ``E`` n x q (``ValueError`` otherwise).
+    1. Shapes: ``A`` n x n, ``B`` n x m, ``C`` p x n, ``E`` n x q (n states, m inputs, p outputs,
+       q faults; :class:`~bipcons.errors.DimensionError`, a ``ValueError``, otherwise).
     2. ``E`` has full column rank q (Assumption 1, first part).
     3. Actuator faults (Assumption 2): ``B Ebar = E`` is solvable; ``Ebar = pinv(B) @ E`` and the
        residual ``||B Ebar - E||_F <= tol * max(1, ||E||_F)`` is required.
@@ -304,7 +274,7 @@ def check_assumptions(A, B, C, E, *, tol: float = 1e-9, rank_tol: float = 1e-8) 
        first to give the more specific message.)
     6. Rank condition of Assumption 1: ``rank [[A - sI, E], [C, 0]] = n + q`` for every complex s
        with ``Re(s) >= 0``, i.e. the system (A, E, C) has no invariant zero in the closed right
-       half-plane (and m >= q, and the pencil has full normal column rank). The paper's printed
+       half-plane (and p >= q, and the pencil has full normal column rank). The paper's printed
        matrix lost its minus signs; the sign of ``E`` or of ``A - sI`` does not change the rank, so
        this is the condition whatever the signs were. It is checked at *all* candidate points, not
        only at eigenvalues of A (invariant zeros need not be eigenvalues of A). The observer
@@ -324,12 +294,12 @@ def check_assumptions(A, B, C, E, *, tol: float = 1e-9, rank_tol: float = 1e-8) 
     Returns
     -------
     numpy.ndarray
-        ``Ebar = pinv(B) @ E`` (p x q).
+        ``Ebar = pinv(B) @ E`` (m x q).
 
     Raises
     ------
-    ValueError
-        On malformed shapes (the message names the matrix and the expected shape).
+    DimensionError
+        On malformed shapes (a ``ValueError``; the message names the matrix and the expected shape).
     AssumptionError
         When an assumption fails.
     """
@@ -361,8 +331,8 @@ def check_assumptions(A, B, C, E, *, tol: float = 1e-9, rank_tol: float = 1e-8) 
     kind, points, r = _assumption1_violations(A, C, E, tol=tol, rank_tol=rank_tol)
     if kind == "dimension":
         raise AssumptionError(
-            f"Assumption 1 (rank condition): [[A - sI, E], [C, 0]] has only n + m = {r} rows < "
-            f"n + q = {n + q}: it needs at least as many outputs (m = {C.shape[0]}) as faults (q = {q})"
+            f"Assumption 1 (rank condition): [[A - sI, E], [C, 0]] has only n + p = {r} rows < "
+            f"n + q = {n + q}: it needs at least as many outputs (p = {C.shape[0]}) as faults (q = {q})"
         )
     if kind == "normal":
         raise AssumptionError(
@@ -420,11 +390,11 @@ class ObserverDesign:
 
     Attributes
     ----------
-    Lbar : ndarray (n x m)
+    Lbar : ndarray (n x p)
         Observer gain ``Lbar = M^-1 S``.
     M : ndarray (n x n)
         Lyapunov matrix of ``e_x`` (``M >= I``).
-    S : ndarray (n x m)
+    S : ndarray (n x p)
         LMI variable ``S = M Lbar`` (a general matrix).
     K : ndarray (q x n)
         Transition gain ``K = iota E^T``.
@@ -474,6 +444,89 @@ class ObserverDesign:
         return _jsonable({k: getattr(self, k) for k in self.__dataclass_fields__})
 
 
+def _observer_candidates(gamma, beta, grid) -> list[tuple[float, float]]:
+    """``(gamma, beta)`` first, then the further pairs of ``grid`` (duplicates dropped)."""
+    candidates = [(_positive("gamma", gamma), _positive("beta", beta))]
+    for g, b in grid or ():
+        pair = (_positive("gamma (grid)", g), _positive("beta (grid)", b))
+        if pair not in candidates:
+            candidates.append(pair)
+    return candidates
+
+
+def _observer_problem(A, C, E, *, iota, gamma, beta, alpha, eps, objective):
+    """Theorem 1 as a cvxpy problem in ``M = M^T`` (n x n) and ``S`` (n x p); returns (problem, M, S)."""
+    import cvxpy as cp
+
+    n, q = E.shape
+    p = C.shape[0]
+    Mv = cp.Variable((n, n), symmetric=True)
+    Sv = cp.Variable((n, p))
+    O11, O12, O22 = _theorem1_blocks(A, C, E, Mv, Sv, iota=iota, gamma=gamma, beta=beta, alpha=alpha)
+    Om = cp.bmat([[O11, O12], [O12.T, cp.Constant(O22)]])
+    cons = [(Om + Om.T) / 2 << -eps * np.eye(n + q), Mv >> np.eye(n)]
+    obj = cp.Minimize(0) if objective == "feasibility" else cp.Minimize(cp.norm(Sv, "fro"))
+    return cp.Problem(obj, cons), Mv, Sv
+
+
+def _observer_certificate(A, C, E, M, S, *, iota, gamma, beta, alpha, eps, tol) -> dict:
+    """Re-check a Theorem 1 solution in numpy: ``Lbar``, the margins, the error eigenvalues, and
+    whether they certify it (``lambda_max(Omega) <= -eps/2``, ``M >= I - tol``, eigenvalues within
+    the decay bound). ``Lbar`` is ``None`` when ``M`` is not invertible."""
+    n = M.shape[0]
+    M_min = _min_eig(M - np.eye(n))
+    if not np.all(np.isfinite(M)) or M_min + 1.0 <= 0:  # M not invertible: no gain at all
+        return {"Lbar": None, "lmi_max_eig": math.nan, "M_min_eig": M_min, "certified": False}
+    Lbar = np.linalg.solve(M, S)
+    Om_num = _theorem1_numeric(A, C, E, M, S, iota=iota, gamma=gamma, beta=beta, alpha=alpha)
+    lmi_max = _max_eig(Om_num)
+    eigs = np.linalg.eigvals(observer_error_matrix(A, C, E, Lbar, iota))
+    lam_P = max(float(np.linalg.eigvalsh(M)[-1]), gamma)
+    decay = -(alpha or 0.0) - (eps / 2) / (2 * lam_P)
+    slack = 1e-9 * max(1.0, float(np.abs(eigs).max()))
+    certified = bool(lmi_max <= -eps / 2 and M_min >= -tol and float(np.max(eigs.real)) <= decay + slack)
+    return {"Lbar": Lbar, "lmi_max_eig": lmi_max, "M_min_eig": M_min, "certified": certified,
+            "error_eigs": eigs, "decay_bound": decay}
+
+
+def _observer_attempt(A, C, E, *, iota, gamma, beta, alpha, eps, objective, tol, require_certificate):
+    """Solve Theorem 1 for one ``(gamma, beta)``; return (attempt record, accepted fields or None)."""
+    prob, Mv, Sv = _observer_problem(A, C, E, iota=iota, gamma=gamma, beta=beta, alpha=alpha, eps=eps,
+                                     objective=objective)
+    status, dt = _solve(prob)
+    usable, inaccurate = _status_ok(status)
+    attempt = {"gamma": gamma, "beta": beta, "status": status, "solve_time": dt}
+    if not usable or Mv.value is None or Sv.value is None:
+        return attempt, None
+    M = _sym(np.asarray(Mv.value))
+    S = np.asarray(Sv.value)
+    cert = _observer_certificate(A, C, E, M, S, iota=iota, gamma=gamma, beta=beta, alpha=alpha, eps=eps,
+                                 tol=tol)
+    attempt.update(lmi_max_eig=cert["lmi_max_eig"], M_min_eig=cert["M_min_eig"], certified=cert["certified"])
+    if cert["Lbar"] is None or (not cert["certified"] and (inaccurate or require_certificate)):
+        return attempt, None
+    return attempt, dict(cert, M=M, S=S, status=status, inaccurate=inaccurate, solve_time=dt)
+
+
+def _observer_infeasible(attempts, candidates, *, iota, alpha, eps) -> InfeasibleError:
+    """The error naming Theorem 1, its scalars and every (gamma, beta) tried with its outcome."""
+    tried = "; ".join(
+        f"(gamma = {_fmt(a['gamma'])}, beta = {_fmt(a['beta'])}): {a['status']}"
+        + ("" if a.get("certified", True) else f", numpy re-check failed (lambda_max = {a['lmi_max_eig']:.3g})")
+        for a in attempts
+    )
+    first = {"iota": iota, "gamma": candidates[0][0], "beta": candidates[0][1], "alpha": alpha, "eps": eps}
+    if len(candidates) > 1:
+        first["grid"] = [list(c) for c in candidates]
+    return InfeasibleError(
+        f"Theorem 1 (observer LMI) has no certified solution for iota = {_fmt(iota)}, "
+        f"alpha = {alpha}, eps = {_fmt(eps)}; tried {tried}",
+        inequality="Theorem 1 (observer LMI)",
+        scalars=first,
+        status=attempts[-1]["status"],
+    )
+
+
 def design_observer(
     A,
     C,
@@ -491,7 +544,7 @@ def design_observer(
 ) -> ObserverDesign:
     r"""Design the intermediate-observer gain ``Lbar`` by Theorem 1 (SPEC section 6).
 
-    Solves, for ``M = M^T`` (n x n) and a general ``S`` (n x m), with fixed ``iota, gamma, beta``::
+    Solves, for ``M = M^T`` (n x n) and a general ``S`` (n x p), with fixed ``iota, gamma, beta``::
 
         O11 = A^T M - C^T S^T + M A - S C + iota (M E E^T + E E^T M)   (+ 2 alpha M)
         O12 = M E - iota gamma A^T E - iota^2 gamma E E^T E
@@ -506,7 +559,7 @@ def design_observer(
     Parameters
     ----------
     A, C, E : array_like
-        n x n, m x n, n x q.
+        n x n, p x n, n x q.
     iota : float
         ``K = iota E^T`` (> 0; the paper's omega = 6).
     gamma, beta : float, optional
@@ -541,97 +594,50 @@ def design_observer(
         No (gamma, beta) candidate gave an accepted solution; the message names
         "Theorem 1 (observer LMI)" and the scalars.
     ValueError
-        Malformed inputs.
+        Malformed inputs (:class:`~bipcons.errors.InputError` or its subclass
+        :class:`~bipcons.errors.DimensionError`, naming the argument).
     """
-    import cvxpy as cp
-
     A, _, C, E = _system(A, None, C, E)
-    n, q = E.shape
-    m = C.shape[0]
     iota = _positive("iota", iota)
     eps = _positive("eps", eps)
     if alpha is not None:
         alpha = _positive("alpha", alpha, allow_zero=True)
     if objective not in ("feasibility", "min_gain"):
-        raise ValueError(f"objective must be 'feasibility' or 'min_gain', got {objective!r}")
-    candidates = [(_positive("gamma", gamma), _positive("beta", beta))]
-    for pair in grid or ():
-        g, b = pair
-        pair = (_positive("gamma (grid)", g), _positive("beta (grid)", b))
-        if pair not in candidates:
-            candidates.append(pair)
-
+        raise InputError(f"objective must be 'feasibility' or 'min_gain', got {objective!r}",
+                         argument="objective")
+    candidates = _observer_candidates(gamma, beta, grid)
     attempts = []
     for g, b in candidates:
-        scalars = {"iota": iota, "gamma": g, "beta": b, "alpha": alpha, "eps": eps}
-        Mv = cp.Variable((n, n), symmetric=True)
-        Sv = cp.Variable((n, m))
-        O11, O12, O22 = _theorem1_blocks(A, C, E, Mv, Sv, iota=iota, gamma=g, beta=b, alpha=alpha)
-        Om = cp.bmat([[O11, O12], [O12.T, cp.Constant(O22)]])
-        cons = [(Om + Om.T) / 2 << -eps * np.eye(n + q), Mv >> np.eye(n)]
-        obj = cp.Minimize(0) if objective == "feasibility" else cp.Minimize(cp.norm(Sv, "fro"))
-        prob = cp.Problem(obj, cons)
-        status, dt = _solve(prob)
-        usable, inaccurate = _status_ok(status)
-        attempt = {"gamma": g, "beta": b, "status": status, "solve_time": dt}
+        attempt, accepted = _observer_attempt(A, C, E, iota=iota, gamma=g, beta=b, alpha=alpha, eps=eps,
+                                              objective=objective, tol=tol,
+                                              require_certificate=require_certificate)
         attempts.append(attempt)
-        if not usable or Mv.value is None or Sv.value is None:
-            continue
-        M = _sym(np.asarray(Mv.value))
-        S = np.asarray(Sv.value)
-        M_min = _min_eig(M - np.eye(n))
-        if not np.all(np.isfinite(M)) or M_min + 1.0 <= 0:  # M not invertible: no gain at all
-            attempt.update(lmi_max_eig=math.nan, M_min_eig=M_min, certified=False)
-            continue
-        Lbar = np.linalg.solve(M, S)
-        Om_num = _theorem1_numeric(A, C, E, M, S, iota=iota, gamma=g, beta=b, alpha=alpha)
-        lmi_max = _max_eig(Om_num)
-        eigs = np.linalg.eigvals(observer_error_matrix(A, C, E, Lbar, iota))
-        lam_P = max(float(np.linalg.eigvalsh(M)[-1]), g)
-        decay = -(alpha or 0.0) - (eps / 2) / (2 * lam_P)
-        slack = 1e-9 * max(1.0, float(np.abs(eigs).max()))
-        certified = bool(lmi_max <= -eps / 2 and M_min >= -tol and float(np.max(eigs.real)) <= decay + slack)
-        attempt.update(lmi_max_eig=lmi_max, M_min_eig=M_min, certified=certified)
-        if not certified and (inaccurate or require_certificate):
+        if accepted is None:
             continue
         return ObserverDesign(
-            Lbar=Lbar,
-            M=M,
-            S=S,
+            Lbar=accepted["Lbar"],
+            M=accepted["M"],
+            S=accepted["S"],
             K=iota * E.T,
-            status=status,
+            status=accepted["status"],
             solver=_SOLVER,
-            scalars=scalars,
-            lmi_max_eig=lmi_max,
-            M_min_eig=M_min,
-            error_eigs=eigs,
-            decay_bound=decay,
-            inaccurate=inaccurate,
-            certified=certified,
-            solve_time=dt,
+            scalars={"iota": iota, "gamma": g, "beta": b, "alpha": alpha, "eps": eps},
+            lmi_max_eig=accepted["lmi_max_eig"],
+            M_min_eig=accepted["M_min_eig"],
+            error_eigs=accepted["error_eigs"],
+            decay_bound=accepted["decay_bound"],
+            inaccurate=accepted["inaccurate"],
+            certified=accepted["certified"],
+            solve_time=accepted["solve_time"],
             provenance={
                 "inequality": "Theorem 1 (observer LMI), SPEC section 6",
                 "objective": objective,
-                "accepted_inaccurate": inaccurate,
+                "accepted_inaccurate": accepted["inaccurate"],
                 "attempts": attempts,
                 "versions": _versions(),
             },
         )
-    tried = "; ".join(
-        f"(gamma = {_fmt(a['gamma'])}, beta = {_fmt(a['beta'])}): {a['status']}"
-        + ("" if a.get("certified", True) else f", numpy re-check failed (lambda_max = {a['lmi_max_eig']:.3g})")
-        for a in attempts
-    )
-    first = {"iota": iota, "gamma": candidates[0][0], "beta": candidates[0][1], "alpha": alpha, "eps": eps}
-    if len(candidates) > 1:
-        first["grid"] = [list(c) for c in candidates]
-    raise InfeasibleError(
-        f"Theorem 1 (observer LMI) has no certified solution for iota = {_fmt(iota)}, "
-        f"alpha = {alpha}, eps = {_fmt(eps)}; tried {tried}",
-        inequality="Theorem 1 (observer LMI)",
-        scalars=first,
-        status=attempts[-1]["status"],
-    )
+    raise _observer_infeasible(attempts, candidates, iota=iota, alpha=alpha, eps=eps)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -787,6 +793,41 @@ def _solve_q_lmi(name, build, n, *, eps, scalars, tol, require_certificate):
     )
 
 
+_THEOREM2_INEQUALITIES = {
+    "(39)": "A Q1 + Q1 A^T - 2 c_n B B^T + (1/beta1) B W1 B^T (+ 2 alpha Q1) <= -eps I",
+    "(40) corrected": "A Q2 + Q2 A^T + B (beta1 rho^2 W1^-1 - 2 rho I) B^T (+ 2 alpha Q2) <= -eps I",
+}
+
+
+def _solve_theorem2(A, B, W, *, c_n, beta1, rho, alpha, eps, tol, require_certificate):
+    """Solve (39) and (40) in Q-form; return ``((Q1, report39), (Q2, report40))``.
+
+    Both problems are always tried, so an :class:`InfeasibleError` names every failing inequality
+    (its fields are those of the first)."""
+    n = A.shape[0]
+    W_out = W.tolist()
+    s39 = {"c_n": c_n, "beta1": beta1, "W1": W_out, "alpha": alpha, "eps": eps}
+    s40 = {"rho": rho, "beta1": beta1, "W1": W_out, "alpha": alpha, "eps": eps}
+    solved, errors = [], []
+    for name, build, scalars in (
+        ("(39)", lambda Q: _q39(A, B, Q, c_n=c_n, beta1=beta1, W1=W, alpha=alpha), s39),
+        ("(40) corrected", lambda Q: _q40(A, B, Q, rho=rho, beta1=beta1, W1=W, alpha=alpha), s40),
+    ):
+        try:
+            solved.append(
+                _solve_q_lmi(
+                    name, build, n, eps=eps, scalars=scalars, tol=tol, require_certificate=require_certificate
+                )
+            )
+        except InfeasibleError as exc:
+            errors.append(exc)
+    if errors:
+        first = errors[0]
+        msg = "; ".join(str(e) for e in errors)
+        raise InfeasibleError(msg, inequality=first.inequality, scalars=first.scalars, status=first.status)
+    return solved
+
+
 def design_controller(
     A,
     B,
@@ -818,13 +859,13 @@ def design_controller(
     Parameters
     ----------
     A, B : array_like
-        n x n and n x p.
+        n x n and n x m.
     c_n : float, optional
         Lower bound of the adaptive coupling gains ``c_i``.
     beta1 : float, optional
         Young constant of the proof of Theorem 2.
     W1 : array_like or float, optional
-        Symmetric positive-definite p x p weight (identity by default; a scalar is ``W1 * I``).
+        Symmetric positive-definite m x m weight (identity by default; a scalar is ``W1 * I``).
     rho : float, optional
         Leader-observer gain.
     alpha : float or None, optional
@@ -846,37 +887,19 @@ def design_controller(
         Naming ``"(39)"`` or ``"(40) corrected"`` and the scalars.
     """
     A, B, _, _ = _system(A, B, None, None)
-    n, p = B.shape
     c_n = _positive("c_n", c_n)
     beta1 = _positive("beta1", beta1)
     rho = _positive("rho", rho)
     eps = _positive("eps", eps)
     if eps >= 1:
-        raise ValueError(f"eps must be < 1 (normalisation eps I <= Q <= I), got {eps}")
+        raise InputError(f"eps must be < 1 (normalisation eps I <= Q <= I), got {eps}", argument="eps")
     if alpha is not None:
         alpha = _positive("alpha", alpha, allow_zero=True)
-    W = _weight(W1, p)
-    W_out = W.tolist()
-    s39 = {"c_n": c_n, "beta1": beta1, "W1": W_out, "alpha": alpha, "eps": eps}
-    s40 = {"rho": rho, "beta1": beta1, "W1": W_out, "alpha": alpha, "eps": eps}
-    solved, errors = [], []
-    for name, build, scalars in (
-        ("(39)", lambda Q: _q39(A, B, Q, c_n=c_n, beta1=beta1, W1=W, alpha=alpha), s39),
-        ("(40) corrected", lambda Q: _q40(A, B, Q, rho=rho, beta1=beta1, W1=W, alpha=alpha), s40),
-    ):
-        try:
-            solved.append(
-                _solve_q_lmi(
-                    name, build, n, eps=eps, scalars=scalars, tol=tol, require_certificate=require_certificate
-                )
-            )
-        except InfeasibleError as exc:
-            errors.append(exc)
-    if errors:  # both problems are always tried, so the message names every failing inequality
-        first = errors[0]
-        msg = "; ".join(str(e) for e in errors)
-        raise InfeasibleError(msg, inequality=first.inequality, scalars=first.scalars, status=first.status)
-    (Q1, r39), (Q2, r40) = solved
+    W = _weight(W1, B.shape[1])
+    (Q1, r39), (Q2, r40) = _solve_theorem2(
+        A, B, W, c_n=c_n, beta1=beta1, rho=rho, alpha=alpha, eps=eps, tol=tol,
+        require_certificate=require_certificate,
+    )
     P1 = _sym(np.linalg.inv(Q1))
     P2 = _sym(np.linalg.inv(Q2))
     return ControllerDesign(
@@ -884,17 +907,14 @@ def design_controller(
         P2=P2,
         Q1=Q1,
         Q2=Q2,
-        scalars={"c_n": c_n, "beta1": beta1, "W1": W_out, "rho": rho, "alpha": alpha, "eps": eps},
+        scalars={"c_n": c_n, "beta1": beta1, "W1": W.tolist(), "rho": rho, "alpha": alpha, "eps": eps},
         lmi39=r39,
         lmi40=r40,
         leader_error_eigs=np.linalg.eigvals(A - rho * B @ B.T @ P2),
         nominal_eigs=np.linalg.eigvals(A - c_n * B @ B.T @ P1),
         certified=bool(r39.certified and r40.certified),
         provenance={
-            "inequalities": {
-                "(39)": "A Q1 + Q1 A^T - 2 c_n B B^T + (1/beta1) B W1 B^T (+ 2 alpha Q1) <= -eps I",
-                "(40) corrected": "A Q2 + Q2 A^T + B (beta1 rho^2 W1^-1 - 2 rho I) B^T (+ 2 alpha Q2) <= -eps I",
-            },
+            "inequalities": dict(_THEOREM2_INEQUALITIES),
             "normalisation": "eps I <= Q <= I, maximise lambda_min(Q)",
             "solver": _SOLVER,
             "versions": _versions(),
@@ -969,6 +989,161 @@ def _theorem1_best_margin(A, C, E, Lbar, *, iota, gamma, beta, printed: bool, M_
     return val, M, status
 
 
+def _check_theorem1(A, C, E, Lbar, *, iota, gamma, beta, M_bound) -> list[CheckResult]:
+    """Theorem 1 for a given ``Lbar``: printed (``S = M Lbar`` symmetric positive definite; only
+    when p == n) and corrected (``S`` general)."""
+    n, q = E.shape
+    sc = f"iota = {_fmt(iota)}, gamma = {_fmt(gamma)}, beta = {_fmt(beta)}"
+    out = []
+    if C.shape[0] == n:
+        val, Mbest, status = _theorem1_best_margin(
+            A, C, E, Lbar, iota=iota, gamma=gamma, beta=beta, printed=True, M_bound=M_bound
+        )
+        note = (
+            f"no M in [I, {M_bound:g} I] makes S = M Lbar symmetric (solver: {status})"
+            if Mbest is None
+            else f"best M over [I, {M_bound:g} I] with S = M Lbar = S^T > 0 ({sc})"
+        )
+        out.append(
+            CheckResult(
+                "Theorem 1",
+                "printed",
+                val,
+                bool(val < 0),
+                note,
+                "exists M >= I: S = M Lbar = S^T > 0 and Omega(M, S) < 0 (paper (12))",
+            )
+        )
+    val, Mbest, status = _theorem1_best_margin(
+        A, C, E, Lbar, iota=iota, gamma=gamma, beta=beta, printed=False, M_bound=M_bound
+    )
+    o22 = _max_eig(-2.0 * iota * gamma * E.T @ E + np.eye(q) / beta)
+    note = (
+        f"solver status {status}"
+        if Mbest is None
+        else f"best M over [I, {M_bound:g} I] with S = M Lbar ({sc}); lambda(M) in "
+        f"[{_min_eig(Mbest):.4g}, {_max_eig(Mbest):.4g}]; the margin cannot go below "
+        f"lambda_max(O22) = {o22:.6g}"
+    )
+    out.append(
+        CheckResult(
+            "Theorem 1",
+            "corrected",
+            val,
+            bool(val < 0),
+            note,
+            "min over I <= M <= M_bound I of lambda_max(Omega(M, S = M Lbar)) (SPEC section 6)",
+        )
+    )
+    return out
+
+
+def _check_observer_error_matrix(A, C, E, Lbar, iota) -> CheckResult:
+    """Hurwitz test of the augmented observer error matrix (SPEC section 3)."""
+    eigs = np.linalg.eigvals(observer_error_matrix(A, C, E, Lbar, iota))
+    return CheckResult(
+        "observer error matrix",
+        "corrected",
+        float(np.max(eigs.real)),
+        bool(np.max(eigs.real) < 0),
+        "eigenvalues " + ", ".join(_fmt(s) for s in sorted(eigs, key=lambda z: (z.real, z.imag))),
+        "max Re eig [[A - Lbar C, E], [-iota E^T Lbar C, 0]] (SPEC section 3)",
+    )
+
+
+def _check_qform(name, P, qform, pname, formula) -> CheckResult:
+    """A corrected (Q-form) inequality ``qform(Q) < 0`` at ``Q = P^-1``; the note gives the
+    congruent P-form's largest eigenvalue (same sign)."""
+    try:
+        P = _spd(pname, P, P.shape[0])
+    except ValueError as exc:
+        return CheckResult(name, "corrected", math.nan, False, f"cannot form Q = {pname}^-1: {exc}", formula)
+    X = qform(np.linalg.inv(P))
+    v = _max_eig(X)
+    return CheckResult(
+        name,
+        "corrected",
+        v,
+        bool(v < 0),
+        f"Q-form with Q = {pname}^-1; congruent P-form {pname} (...) {pname} has largest eigenvalue "
+        f"{_max_eig(P @ X @ P):.6g} (same sign)",
+        formula,
+    )
+
+
+def _check_39(A, B, P1, *, c_n, beta1, W) -> list[CheckResult]:
+    """(39) for a given ``P1``: as printed (mixed P/Q-form) and corrected (Q-form)."""
+    X = P1 @ A + A.T @ P1 - 2 * c_n * B @ B.T + (1 / beta1) * P1 @ B @ W @ B.T @ P1
+    v = _max_eig(X)
+    printed = CheckResult(
+        "(39)",
+        "printed",
+        v,
+        bool(v < 0),
+        f"mixes P-form and Q-form (-2 c_n B B^T has no P1); c_n = {_fmt(c_n)}, beta1 = {_fmt(beta1)}",
+        "P1 A + A^T P1 - 2 c_n B B^T + (1/beta1) P1 B W1 B^T P1 < 0",
+    )
+    corrected = _check_qform(
+        "(39)",
+        P1,
+        lambda Q: _q39(A, B, Q, c_n=c_n, beta1=beta1, W1=W, alpha=None),
+        "P1",
+        "A Q1 + Q1 A^T - 2 c_n B B^T + (1/beta1) B W1 B^T < 0, Q1 = P1^-1",
+    )
+    return [printed, corrected]
+
+
+def _check_40(A, B, P2, *, rho, beta1, W) -> list[CheckResult]:
+    """(40) for a given ``P2``: as printed (both '+' signs) and corrected (Q-form)."""
+    base = P2 @ A + A.T @ P2
+    X = base + beta1 * P2 @ B @ np.linalg.inv(W) @ B.T @ P2 + 2 * rho * P2 @ B @ B.T @ P2
+    v = _max_eig(X)
+    vb = _max_eig(base)
+    note = f"rho = {_fmt(rho)}, beta1 = {_fmt(beta1)}"
+    if vb >= 0:
+        note += (
+            f"; P2 A + A^T P2 alone has largest eigenvalue {vb:.6g} >= 0 and the added terms are "
+            "PSD, so the printed (40) fails for every beta1, W1 > 0 and rho >= 0"
+        )
+    printed = CheckResult(
+        "(40)",
+        "printed",
+        v,
+        bool(v < 0),
+        note,
+        "P2 A + A^T P2 + beta1 P2 B W1^-1 B^T P2 + 2 rho P2 B B^T P2 < 0",
+    )
+    corrected = _check_qform(
+        "(40)",
+        P2,
+        lambda Q: _q40(A, B, Q, rho=rho, beta1=beta1, W1=W, alpha=None),
+        "P2",
+        "A Q2 + Q2 A^T + B (beta1 rho^2 W1^-1 - 2 rho I) B^T < 0, Q2 = P2^-1",
+    )
+    return [printed, corrected]
+
+
+def _check_leader_observer(A, B, P2, *, rho) -> list[CheckResult]:
+    """Hurwitz test of the leader-observer error matrix with the printed and the corrected sign."""
+    out = []
+    for form, sign, formula in (
+        ("printed", +1.0, "max Re eig(A + rho B B^T P2) (printed sign of (27))"),
+        ("corrected", -1.0, "max Re eig(A - rho B B^T P2) (SPEC section 4)"),
+    ):
+        eigs = np.linalg.eigvals(A + sign * rho * B @ B.T @ P2)
+        out.append(
+            CheckResult(
+                "leader observer error matrix",
+                form,
+                float(np.max(eigs.real)),
+                bool(np.max(eigs.real) < 0),
+                f"rho = {_fmt(rho)}; eigenvalues " + ", ".join(_fmt(s) for s in eigs),
+                formula,
+            )
+        )
+    return out
+
+
 def check_matrices(
     A,
     B,
@@ -997,7 +1172,7 @@ def check_matrices(
       is symmetric positive definite (the paper's "S > 0") and ``Omega(M, S) < 0`` (the blocks of
       SPEC section 6, which are the paper's (12) with its minus signs restored). ``max_eig`` is
       the smallest achievable ``max(lambda_max(Omega), -lambda_min(S))`` (solved as an SDP;
-      +inf-like if ``M Lbar`` cannot be symmetric). Only when ``m == n`` (else ``S > 0`` is
+      +inf-like if ``M Lbar`` cannot be symmetric). Only when ``p == n`` (else ``S > 0`` is
       meaningless and the entry is omitted).
     * ``"Theorem 1"``, corrected: the same without ``S > 0`` (S general); ``max_eig`` is
       ``min_M lambda_max(Omega(M, M Lbar))`` over ``I <= M <= M_bound I``. Since ``Lbar`` is given,
@@ -1044,162 +1219,25 @@ def check_matrices(
     list of CheckResult
     """
     A, B, C, E = _system(A, B, C, E)
-    n, p = B.shape
-    m = C.shape[0]
+    n, m = B.shape
+    p = C.shape[0]
     iota = _positive("iota", iota)
     c_n = _positive("c_n", c_n)
     beta1 = _positive("beta1", beta1)
     rho = _positive("rho", rho, allow_zero=True)
     gamma = _positive("gamma", gamma)
     beta = _positive("beta", beta)
-    W = _weight(W1, p)
+    W = _weight(W1, m)
     out: list[CheckResult] = []
-    sc = f"iota = {_fmt(iota)}, gamma = {_fmt(gamma)}, beta = {_fmt(beta)}"
-    o22 = _max_eig(-2.0 * iota * gamma * E.T @ E + np.eye(E.shape[1]) / beta)
-
     if Lbar is not None:
-        Lbar = _matrix("Lbar", Lbar, rows=n, cols=m)
-        if m == n:
-            val, Mbest, status = _theorem1_best_margin(
-                A, C, E, Lbar, iota=iota, gamma=gamma, beta=beta, printed=True, M_bound=M_bound
-            )
-            note = (
-                f"no M in [I, {M_bound:g} I] makes S = M Lbar symmetric (solver: {status})"
-                if Mbest is None
-                else f"best M over [I, {M_bound:g} I] with S = M Lbar = S^T > 0 ({sc})"
-            )
-            out.append(
-                CheckResult(
-                    "Theorem 1",
-                    "printed",
-                    val,
-                    bool(val < 0),
-                    note,
-                    "exists M >= I: S = M Lbar = S^T > 0 and Omega(M, S) < 0 (paper (12))",
-                )
-            )
-        val, Mbest, status = _theorem1_best_margin(
-            A, C, E, Lbar, iota=iota, gamma=gamma, beta=beta, printed=False, M_bound=M_bound
-        )
-        note = (
-            f"solver status {status}"
-            if Mbest is None
-            else f"best M over [I, {M_bound:g} I] with S = M Lbar ({sc}); lambda(M) in "
-            f"[{_min_eig(Mbest):.4g}, {_max_eig(Mbest):.4g}]; the margin cannot go below "
-            f"lambda_max(O22) = {o22:.6g}"
-        )
-        out.append(
-            CheckResult(
-                "Theorem 1",
-                "corrected",
-                val,
-                bool(val < 0),
-                note,
-                "min over I <= M <= M_bound I of lambda_max(Omega(M, S = M Lbar)) (SPEC section 6)",
-            )
-        )
-        eigs = np.linalg.eigvals(observer_error_matrix(A, C, E, Lbar, iota))
-        out.append(
-            CheckResult(
-                "observer error matrix",
-                "corrected",
-                float(np.max(eigs.real)),
-                bool(np.max(eigs.real) < 0),
-                "eigenvalues " + ", ".join(_fmt(s) for s in sorted(eigs, key=lambda z: (z.real, z.imag))),
-                "max Re eig [[A - Lbar C, E], [-iota E^T Lbar C, 0]] (SPEC section 3)",
-            )
-        )
-
-    def corrected(name, P, qform, pname):
-        try:
-            P = _spd(pname, P, n)
-        except ValueError as exc:
-            return CheckResult(name, "corrected", math.nan, False, f"cannot form Q = {pname}^-1: {exc}", "")
-        Q = np.linalg.inv(P)
-        X = qform(Q)
-        v = _max_eig(X)
-        return CheckResult(
-            name,
-            "corrected",
-            v,
-            bool(v < 0),
-            f"Q-form with Q = {pname}^-1; congruent P-form {pname} (...) {pname} has largest eigenvalue "
-            f"{_max_eig(P @ X @ P):.6g} (same sign)",
-            "",
-        )
-
+        Lbar = _matrix("Lbar", Lbar, rows=n, cols=p)
+        out += _check_theorem1(A, C, E, Lbar, iota=iota, gamma=gamma, beta=beta, M_bound=M_bound)
+        out.append(_check_observer_error_matrix(A, C, E, Lbar, iota))
     if P1 is not None:
         P1 = _matrix("P1", P1, rows=n, cols=n)
-        X = P1 @ A + A.T @ P1 - 2 * c_n * B @ B.T + (1 / beta1) * P1 @ B @ W @ B.T @ P1
-        v = _max_eig(X)
-        out.append(
-            CheckResult(
-                "(39)",
-                "printed",
-                v,
-                bool(v < 0),
-                f"mixes P-form and Q-form (-2 c_n B B^T has no P1); c_n = {_fmt(c_n)}, beta1 = {_fmt(beta1)}",
-                "P1 A + A^T P1 - 2 c_n B B^T + (1/beta1) P1 B W1 B^T P1 < 0",
-            )
-        )
-        r = corrected("(39)", P1, lambda Q: _q39(A, B, Q, c_n=c_n, beta1=beta1, W1=W, alpha=None), "P1")
-        out.append(
-            CheckResult(
-                r.name,
-                r.form,
-                r.max_eig,
-                r.satisfied,
-                r.note,
-                "A Q1 + Q1 A^T - 2 c_n B B^T + (1/beta1) B W1 B^T < 0, Q1 = P1^-1",
-            )
-        )
-
+        out += _check_39(A, B, P1, c_n=c_n, beta1=beta1, W=W)
     if P2 is not None:
         P2 = _matrix("P2", P2, rows=n, cols=n)
-        base = P2 @ A + A.T @ P2
-        X = base + beta1 * P2 @ B @ np.linalg.inv(W) @ B.T @ P2 + 2 * rho * P2 @ B @ B.T @ P2
-        v = _max_eig(X)
-        vb = _max_eig(base)
-        note = f"rho = {_fmt(rho)}, beta1 = {_fmt(beta1)}"
-        if vb >= 0:
-            note += (
-                f"; P2 A + A^T P2 alone has largest eigenvalue {vb:.6g} >= 0 and the added terms are "
-                "PSD, so the printed (40) fails for every beta1, W1 > 0 and rho >= 0"
-            )
-        out.append(
-            CheckResult(
-                "(40)",
-                "printed",
-                v,
-                bool(v < 0),
-                note,
-                "P2 A + A^T P2 + beta1 P2 B W1^-1 B^T P2 + 2 rho P2 B B^T P2 < 0",
-            )
-        )
-        r = corrected("(40)", P2, lambda Q: _q40(A, B, Q, rho=rho, beta1=beta1, W1=W, alpha=None), "P2")
-        out.append(
-            CheckResult(
-                r.name,
-                r.form,
-                r.max_eig,
-                r.satisfied,
-                r.note,
-                "A Q2 + Q2 A^T + B (beta1 rho^2 W1^-1 - 2 rho I) B^T < 0, Q2 = P2^-1",
-            )
-        )
-        for form, sign, formula in (
-            ("printed", +1.0, "max Re eig(A + rho B B^T P2) (printed sign of (27))"),
-            ("corrected", -1.0, "max Re eig(A - rho B B^T P2) (SPEC section 4)"),
-        ):
-            eigs = np.linalg.eigvals(A + sign * rho * B @ B.T @ P2)
-            out.append(
-                CheckResult(
-                    "leader observer error matrix",
-                    form,
-                    float(np.max(eigs.real)),
-                    bool(np.max(eigs.real) < 0),
-                    f"rho = {_fmt(rho)}; eigenvalues " + ", ".join(_fmt(s) for s in eigs),
-                    formula,
-                )
-            )
+        out += _check_40(A, B, P2, rho=rho, beta1=beta1, W=W)
+        out += _check_leader_observer(A, B, P2, rho=rho)
     return out

@@ -19,7 +19,7 @@ from bipcons.lmi import (
     design_observer,
     observer_error_matrix,
 )
-from bipcons.errors import AssumptionError, InfeasibleError
+from bipcons.errors import AssumptionError, BipconsError, DimensionError, InfeasibleError, InputError
 
 # the paper's example (SPEC section 7)
 A = np.array([[-1.0, 2.0], [-2.0, -1.0]])
@@ -100,8 +100,12 @@ def test_rank_condition_rhp_zero():
 
 def test_rank_condition_needs_enough_outputs():
     E2 = np.eye(2)
-    with pytest.raises(AssumptionError, match=r"Assumption 1 \(rank condition\).*outputs \(m = 1\).*faults \(q = 2\)"):
+    with pytest.raises(AssumptionError) as exc:
         check_assumptions(A, np.eye(2), np.array([[1.0, 0.0]]), E2)
+    assert str(exc.value) == (
+        "Assumption 1 (rank condition): [[A - sI, E], [C, 0]] has only n + p = 3 rows < n + q = 4: "
+        "it needs at least as many outputs (p = 1) as faults (q = 2)"
+    )
 
 
 def test_rank_condition_normal_rank():
@@ -127,12 +131,49 @@ def test_not_detectable():
 
 
 def test_shapes_are_named():
-    with pytest.raises(ValueError, match=r"C has shape 2 x 3, expected \? x 2"):
+    with pytest.raises(DimensionError, match=r"^C has shape 2 x 3, expected \? x 2$") as exc:
         check_assumptions(A, B, np.ones((2, 3)), E)
-    with pytest.raises(ValueError, match=r"A has shape 2 x 3, expected n x n"):
+    assert exc.value.argument == "C" and isinstance(exc.value, ValueError)
+    with pytest.raises(DimensionError, match=r"^A has shape 2 x 3, expected n x n \(square\)$"):
         check_assumptions(np.ones((2, 3)), B, C, E)
-    with pytest.raises(ValueError, match=r"E has shape 3 x 1, expected 2 x \?"):
+    with pytest.raises(DimensionError, match=r"^E has shape 3 x 1, expected 2 x \?$"):
         design_observer(A, C, np.ones((3, 1)), IOTA)
+    with pytest.raises(DimensionError, match=r"^Lbar has shape 2 x 1, expected 2 x 2$"):
+        check_matrices(A, B, C, E, iota=IOTA, Lbar=np.ones((2, 1)))
+
+
+@pytest.mark.parametrize("call, argument, message", [
+    (lambda: design_controller(A, B, W1=-1.0), "W1",
+     "W1 must be positive definite, but its smallest eigenvalue is -1"),
+    (lambda: design_controller(A, np.eye(2), W1=[[1.0, 0.5], [0.4, 1.0]]), "W1",
+     "W1 must be symmetric, but [0][1] = 0.5 and [1][0] = 0.4"),
+    (lambda: design_controller(A, B, W1=np.eye(2)), "W1", "W1 has shape 2 x 2, expected 1 x 1"),
+    (lambda: design_controller(A, B, eps=2.0), "eps",
+     "eps must be < 1 (normalisation eps I <= Q <= I), got 2.0"),
+    (lambda: design_controller(A, B, rho=0.0), "rho", "rho must be > 0, got 0.0"),
+    (lambda: design_observer(A, C, E, 0.0), "iota", "iota must be > 0, got 0.0"),
+    (lambda: design_observer(A, C, E, IOTA, alpha=-1.0), "alpha", "alpha must be >= 0, got -1.0"),
+    (lambda: design_observer(A, C, E, IOTA, grid=[(1.0, "x")]), "beta (grid)",
+     "beta (grid) must be a real number, got 'x'"),
+    (lambda: design_observer(A, C, E, IOTA, objective="fast"), "objective",
+     "objective must be 'feasibility' or 'min_gain', got 'fast'"),
+    (lambda: check_assumptions([[1.0, np.nan], [0.0, 1.0]], B, C, E), "A", "A has non-finite entries"),
+])
+def test_bad_arguments_are_typed(call, argument, message):
+    # InputError (DimensionError for shapes): a ValueError under BipconsError naming the argument
+    with pytest.raises(InputError) as exc:
+        call()
+    assert str(exc.value) == message and exc.value.argument == argument
+    assert isinstance(exc.value, ValueError) and isinstance(exc.value, BipconsError)
+
+
+def test_check_mode_names_a_matrix_that_is_not_spd():
+    res = check_matrices(A, B, C, E, iota=IOTA, P1=[[1.0, 2.0], [2.0, 1.0]], P2=[[1.0, 0.5], [0.4, 1.0]])
+    notes = {r.name: r.note for r in res if r.form == "corrected" and r.name in ("(39)", "(40)")}
+    assert notes == {
+        "(39)": "cannot form Q = P1^-1: P1 must be positive definite, but its smallest eigenvalue is -1",
+        "(40)": "cannot form Q = P2^-1: P2 must be symmetric, but [0][1] = 0.5 and [1][0] = 0.4",
+    }
 
 
 # ---------------------------------------------------------------------------------- Theorem 1
