@@ -750,6 +750,15 @@ class ControllerDesign:
         return _jsonable({k: getattr(self, k) for k in self.__dataclass_fields__})
 
 
+def _q_certificate(Q, build, *, eps, tol) -> tuple[float, np.ndarray, bool]:
+    """Re-check a Theorem 2 solution in numpy: ``(lambda_max(build(Q)), eig(Q), certified)``,
+    certified when ``lambda_max <= -eps/2`` and ``eps I <= Q <= I`` within ``tol``."""
+    lmi_max = _max_eig(build(Q))
+    qe = np.linalg.eigvalsh(Q)
+    certified = bool(lmi_max <= -eps / 2 and qe[0] >= eps - tol and qe[-1] <= 1 + tol and qe[0] > 0)
+    return lmi_max, qe, certified
+
+
 def _solve_q_lmi(name, build, n, *, eps, scalars, tol, require_certificate):
     """max t s.t. build(Q) <= -eps I, eps I <= Q <= I, Q >= t I; return (Q, LMIReport)."""
     import cvxpy as cp
@@ -764,9 +773,7 @@ def _solve_q_lmi(name, build, n, *, eps, scalars, tol, require_certificate):
     usable, inaccurate = _status_ok(status)
     if usable and Qv.value is not None:
         Q = _sym(np.asarray(Qv.value))
-        lmi_max = _max_eig(build(Q))
-        qe = np.linalg.eigvalsh(Q)
-        certified = bool(lmi_max <= -eps / 2 and qe[0] >= eps - tol and qe[-1] <= 1 + tol and qe[0] > 0)
+        lmi_max, qe, certified = _q_certificate(Q, build, eps=eps, tol=tol)
         if certified or not (inaccurate or require_certificate):
             rep = LMIReport(
                 name=name,
@@ -989,35 +996,39 @@ def _theorem1_best_margin(A, C, E, Lbar, *, iota, gamma, beta, printed: bool, M_
     return val, M, status
 
 
-def _check_theorem1(A, C, E, Lbar, *, iota, gamma, beta, M_bound) -> list[CheckResult]:
-    """Theorem 1 for a given ``Lbar``: printed (``S = M Lbar`` symmetric positive definite; only
-    when p == n) and corrected (``S`` general)."""
-    n, q = E.shape
-    sc = f"iota = {_fmt(iota)}, gamma = {_fmt(gamma)}, beta = {_fmt(beta)}"
-    out = []
-    if C.shape[0] == n:
-        val, Mbest, status = _theorem1_best_margin(
-            A, C, E, Lbar, iota=iota, gamma=gamma, beta=beta, printed=True, M_bound=M_bound
-        )
-        note = (
-            f"no M in [I, {M_bound:g} I] makes S = M Lbar symmetric (solver: {status})"
-            if Mbest is None
-            else f"best M over [I, {M_bound:g} I] with S = M Lbar = S^T > 0 ({sc})"
-        )
-        out.append(
-            CheckResult(
-                "Theorem 1",
-                "printed",
-                val,
-                bool(val < 0),
-                note,
-                "exists M >= I: S = M Lbar = S^T > 0 and Omega(M, S) < 0 (paper (12))",
-            )
-        )
+def _theorem1_scalars_text(iota, gamma, beta) -> str:
+    return f"iota = {_fmt(iota)}, gamma = {_fmt(gamma)}, beta = {_fmt(beta)}"
+
+
+def _check_theorem1_printed(A, C, E, Lbar, *, iota, gamma, beta, M_bound) -> CheckResult:
+    """Theorem 1 as printed for a given ``Lbar``: ``S = M Lbar`` symmetric positive definite
+    (meaningful only when p == n)."""
+    val, Mbest, status = _theorem1_best_margin(
+        A, C, E, Lbar, iota=iota, gamma=gamma, beta=beta, printed=True, M_bound=M_bound
+    )
+    note = (
+        f"no M in [I, {M_bound:g} I] makes S = M Lbar symmetric (solver: {status})"
+        if Mbest is None
+        else f"best M over [I, {M_bound:g} I] with S = M Lbar = S^T > 0 "
+        f"({_theorem1_scalars_text(iota, gamma, beta)})"
+    )
+    return CheckResult(
+        "Theorem 1",
+        "printed",
+        val,
+        bool(val < 0),
+        note,
+        "exists M >= I: S = M Lbar = S^T > 0 and Omega(M, S) < 0 (paper (12))",
+    )
+
+
+def _check_theorem1_corrected(A, C, E, Lbar, *, iota, gamma, beta, M_bound) -> CheckResult:
+    """Theorem 1 of SPEC section 6 for a given ``Lbar`` (``S = M Lbar`` general)."""
+    sc = _theorem1_scalars_text(iota, gamma, beta)
     val, Mbest, status = _theorem1_best_margin(
         A, C, E, Lbar, iota=iota, gamma=gamma, beta=beta, printed=False, M_bound=M_bound
     )
-    o22 = _max_eig(-2.0 * iota * gamma * E.T @ E + np.eye(q) / beta)
+    o22 = _max_eig(-2.0 * iota * gamma * E.T @ E + np.eye(E.shape[1]) / beta)
     note = (
         f"solver status {status}"
         if Mbest is None
@@ -1025,17 +1036,14 @@ def _check_theorem1(A, C, E, Lbar, *, iota, gamma, beta, M_bound) -> list[CheckR
         f"[{_min_eig(Mbest):.4g}, {_max_eig(Mbest):.4g}]; the margin cannot go below "
         f"lambda_max(O22) = {o22:.6g}"
     )
-    out.append(
-        CheckResult(
-            "Theorem 1",
-            "corrected",
-            val,
-            bool(val < 0),
-            note,
-            "min over I <= M <= M_bound I of lambda_max(Omega(M, S = M Lbar)) (SPEC section 6)",
-        )
+    return CheckResult(
+        "Theorem 1",
+        "corrected",
+        val,
+        bool(val < 0),
+        note,
+        "min over I <= M <= M_bound I of lambda_max(Omega(M, S = M Lbar)) (SPEC section 6)",
     )
-    return out
 
 
 def _check_observer_error_matrix(A, C, E, Lbar, iota) -> CheckResult:
@@ -1231,7 +1239,10 @@ def check_matrices(
     out: list[CheckResult] = []
     if Lbar is not None:
         Lbar = _matrix("Lbar", Lbar, rows=n, cols=p)
-        out += _check_theorem1(A, C, E, Lbar, iota=iota, gamma=gamma, beta=beta, M_bound=M_bound)
+        kw = {"iota": iota, "gamma": gamma, "beta": beta, "M_bound": M_bound}
+        if p == n:  # the printed "S > 0" needs a square S = M Lbar
+            out.append(_check_theorem1_printed(A, C, E, Lbar, **kw))
+        out.append(_check_theorem1_corrected(A, C, E, Lbar, **kw))
         out.append(_check_observer_error_matrix(A, C, E, Lbar, iota))
     if P1 is not None:
         P1 = _matrix("P1", P1, rows=n, cols=n)

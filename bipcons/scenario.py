@@ -86,6 +86,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PlainValidator, ValidationError
 from pydantic_core import PydanticCustomError
 
+from .checks import spd_problem
 from .dynamics import Params, make_params
 from .signals import Dims
 from .errors import AssumptionError, DesignError, GraphError, ScenarioError
@@ -350,11 +351,13 @@ def _count(k: int, one: str, many: str) -> str:
     return f"{k} {one if k == 1 else many}"
 
 
-def _vector(v):
+def _nested_vector(v):
+    """A TOML array of numbers (pydantic validator; sub-paths such as ``[1]`` in errors)."""
     return _array(v, 1)
 
 
-def _matrix(v):
+def _nested_matrix(v):
+    """A TOML array of rows (pydantic validator; sub-paths such as ``[1][0]`` in errors)."""
     return _array(v, 2)
 
 
@@ -374,7 +377,7 @@ def _theta_hat(v):
 def _matrix_or_word(word: str):
     def check(v):
         if isinstance(v, list):
-            return _matrix(v)
+            return _nested_matrix(v)
         if v != word:
             raise _custom("", f"expected a matrix or {json.dumps(word)}, got {_describe(v)}")
         return v
@@ -392,15 +395,15 @@ def _number_or_word(word: str):
 
 
 def _number_or_vector(v):
-    return _vector(v) if isinstance(v, list) else _number(v)
+    return _nested_vector(v) if isinstance(v, list) else _number(v)
 
 
 def _number_or_matrix(v):
-    return _matrix(v) if isinstance(v, list) else _number(v)
+    return _nested_matrix(v) if isinstance(v, list) else _number(v)
 
 
-_Vector = Annotated[Any, PlainValidator(_vector)]
-_Matrix = Annotated[Any, PlainValidator(_matrix)]
+_Vector = Annotated[Any, PlainValidator(_nested_vector)]
+_Matrix = Annotated[Any, PlainValidator(_nested_matrix)]
 _MatrixOrVector = Annotated[Any, PlainValidator(_matrix_or_vector)]
 _MatrixOrDesign = Annotated[Any, PlainValidator(_matrix_or_word("design"))]
 _NumberOrAuto = Annotated[Any, PlainValidator(_number_or_word("auto"))]
@@ -717,17 +720,12 @@ def _graph(t: _GraphT) -> tuple[SignedDigraph, np.ndarray, str]:
     return graph, d, n_src
 
 
-def _spd(field: str, P: np.ndarray, n: int):
-    _need_shape(field, P, (n, n), f"n = {n} from agents.A")
-    scale = max(1.0, float(np.abs(P).max()))
-    i, j = np.unravel_index(np.argmax(np.abs(P - P.T)), P.shape)
-    if abs(P[i, j] - P[j, i]) > 1e-9 * scale:
-        raise _FieldError(field, f"must be symmetric, but [{i}][{j}] = {P[i, j]:g} and "
-                          f"[{j}][{i}] = {P[j, i]:g}")
-    lam = float(np.linalg.eigvalsh(P).min())
-    if lam <= 0:
-        raise _FieldError(field, f"must be positive definite, but its smallest eigenvalue is "
-                          f"{lam:g}")
+def _spd(field: str, P: np.ndarray, n: int, why: str | None = None):
+    """``P`` must be a symmetric positive-definite (n, n) matrix (``why``: where n comes from)."""
+    _need_shape(field, P, (n, n), why or f"n = {n} from agents.A")
+    problem = spd_problem(P)  # the reason text of bipcons.checks, after the field path
+    if problem:
+        raise _FieldError(field, problem)
 
 
 def _c0(t: _GainsT, n_followers: int, n_src: str) -> np.ndarray:
@@ -841,7 +839,7 @@ def _design_settings(t: _GainsT, agents: Agents, c0: np.ndarray) -> dict:
     c_n = float(c0.min()) if s.c_n is None else s.c_n
     m = agents.m
     W1 = s.W1 * np.eye(m) if not isinstance(s.W1, np.ndarray) else s.W1
-    _need_shape("gains.design.W1", W1, (m, m), f"m = {m} from agents.B")
+    _spd("gains.design.W1", W1, m, f"m = {m} from agents.B")
     return {"gamma": s.gamma, "beta": s.beta, "alpha": s.alpha, "eps": s.eps, "c_n": c_n,
             "beta1": s.beta1, "W1": _frozen(np.asarray(W1, dtype=float)), "alpha_c": s.alpha_c}
 

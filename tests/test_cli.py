@@ -38,6 +38,15 @@ def test_bad_scenario_is_one_line_exit_2(root, tmp_path):
         assert len(lines) == 1 and lines[0].startswith(f"bipcons: error: {bad}: graph.pinning")
 
 
+def test_bad_design_setting_is_one_line_exit_2(root, tmp_path):
+    # [gains.design] is read by `bipcons design` even when the file gives the gains (issue 7)
+    bad = paper_variant(root, tmp_path, "\n[leader]\n", "\n[gains.design]\nW1 = -1.0\n\n[leader]\n")
+    p = bipcons("design", str(bad), cwd=root)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip() == (f"bipcons: error: {bad}: gains.design.W1: must be positive definite, "
+                                "but its smallest eigenvalue is -1")
+
+
 def test_missing_file_and_bad_option(root, tmp_path):
     p = bipcons("validate", str(tmp_path / "nope.toml"), cwd=root)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "nope.toml" in p.stderr

@@ -318,6 +318,10 @@ def test_missing_file():
      'scenario ("rho[" is not a key with optional [i] indices)'),
     ('"gains.rho",', '"gain.rho",', 'unspecified[1]: "gain.rho" is not a field path of a '
      "scenario (the top level has no key gain)"),
+    ("\n[leader]\n", "\n[gains.design]\nW1 = 0.0\n\n[leader]\n",
+     "gains.design.W1: must be positive definite, but its smallest eigenvalue is 0"),
+    ("\n[leader]\n", "\n[gains.design]\nW1 = [[1.0, 0.0]]\n\n[leader]\n",
+     "gains.design.W1: expected shape (1, 1) (m = 1 from agents.B), got (1, 2)"),
 ])
 def test_more_messages(old, new, expected):
     assert error_of(paper_text(old, new)) == f"<string>: {expected}"
