@@ -967,6 +967,11 @@ class CheckResult:
         return _jsonable({k: getattr(self, k) for k in self.__dataclass_fields__})
 
 
+def _result(name: str, form: str, max_eig: float, note: str, formula: str) -> CheckResult:
+    """A :class:`CheckResult`; the condition holds when ``max_eig < 0`` (strictly; nan fails)."""
+    return CheckResult(name, form, max_eig, bool(max_eig < 0), note, formula)
+
+
 def _theorem1_best_margin(A, C, E, Lbar, *, iota, gamma, beta, printed: bool, M_bound: float):
     """min t s.t. Omega(M, S = M Lbar) <= t I, I <= M <= M_bound I (and, printed: S = S^T, S >= -t I)."""
     import cvxpy as cp
@@ -1012,11 +1017,10 @@ def _check_theorem1_printed(A, C, E, Lbar, *, iota, gamma, beta, M_bound) -> Che
         else f"best M over [I, {M_bound:g} I] with S = M Lbar = S^T > 0 "
         f"({_theorem1_scalars_text(iota, gamma, beta)})"
     )
-    return CheckResult(
+    return _result(
         "Theorem 1",
         "printed",
         val,
-        bool(val < 0),
         note,
         "exists M >= I: S = M Lbar = S^T > 0 and Omega(M, S) < 0 (paper (12))",
     )
@@ -1036,11 +1040,10 @@ def _check_theorem1_corrected(A, C, E, Lbar, *, iota, gamma, beta, M_bound) -> C
         f"[{_min_eig(Mbest):.4g}, {_max_eig(Mbest):.4g}]; the margin cannot go below "
         f"lambda_max(O22) = {o22:.6g}"
     )
-    return CheckResult(
+    return _result(
         "Theorem 1",
         "corrected",
         val,
-        bool(val < 0),
         note,
         "min over I <= M <= M_bound I of lambda_max(Omega(M, S = M Lbar)) (SPEC section 6)",
     )
@@ -1049,11 +1052,10 @@ def _check_theorem1_corrected(A, C, E, Lbar, *, iota, gamma, beta, M_bound) -> C
 def _check_observer_error_matrix(A, C, E, Lbar, iota) -> CheckResult:
     """Hurwitz test of the augmented observer error matrix (SPEC section 3)."""
     eigs = np.linalg.eigvals(observer_error_matrix(A, C, E, Lbar, iota))
-    return CheckResult(
+    return _result(
         "observer error matrix",
         "corrected",
         float(np.max(eigs.real)),
-        bool(np.max(eigs.real) < 0),
         "eigenvalues " + ", ".join(_fmt(s) for s in sorted(eigs, key=lambda z: (z.real, z.imag))),
         "max Re eig [[A - Lbar C, E], [-iota E^T Lbar C, 0]] (SPEC section 3)",
     )
@@ -1065,14 +1067,13 @@ def _check_qform(name, P, qform, pname, formula) -> CheckResult:
     try:
         P = _spd(pname, P, P.shape[0])
     except ValueError as exc:
-        return CheckResult(name, "corrected", math.nan, False, f"cannot form Q = {pname}^-1: {exc}", formula)
+        return _result(name, "corrected", math.nan, f"cannot form Q = {pname}^-1: {exc}", formula)
     X = qform(np.linalg.inv(P))
     v = _max_eig(X)
-    return CheckResult(
+    return _result(
         name,
         "corrected",
         v,
-        bool(v < 0),
         f"Q-form with Q = {pname}^-1; congruent P-form {pname} (...) {pname} has largest eigenvalue "
         f"{_max_eig(P @ X @ P):.6g} (same sign)",
         formula,
@@ -1082,30 +1083,18 @@ def _check_qform(name, P, qform, pname, formula) -> CheckResult:
 def _check_39(A, B, P1, *, c_n, beta1, W) -> list[CheckResult]:
     """(39) for a given ``P1``: as printed (mixed P/Q-form) and corrected (Q-form)."""
     X = P1 @ A + A.T @ P1 - 2 * c_n * B @ B.T + (1 / beta1) * P1 @ B @ W @ B.T @ P1
-    v = _max_eig(X)
-    printed = CheckResult(
-        "(39)",
-        "printed",
-        v,
-        bool(v < 0),
-        f"mixes P-form and Q-form (-2 c_n B B^T has no P1); c_n = {_fmt(c_n)}, beta1 = {_fmt(beta1)}",
-        "P1 A + A^T P1 - 2 c_n B B^T + (1/beta1) P1 B W1 B^T P1 < 0",
-    )
-    corrected = _check_qform(
-        "(39)",
-        P1,
-        lambda Q: _q39(A, B, Q, c_n=c_n, beta1=beta1, W1=W, alpha=None),
-        "P1",
-        "A Q1 + Q1 A^T - 2 c_n B B^T + (1/beta1) B W1 B^T < 0, Q1 = P1^-1",
-    )
-    return [printed, corrected]
+    note = f"mixes P-form and Q-form (-2 c_n B B^T has no P1); c_n = {_fmt(c_n)}, beta1 = {_fmt(beta1)}"
+    return [
+        _result("(39)", "printed", _max_eig(X), note, "P1 A + A^T P1 - 2 c_n B B^T + (1/beta1) P1 B W1 B^T P1 < 0"),
+        _check_qform("(39)", P1, lambda Q: _q39(A, B, Q, c_n=c_n, beta1=beta1, W1=W, alpha=None), "P1",
+                     "A Q1 + Q1 A^T - 2 c_n B B^T + (1/beta1) B W1 B^T < 0, Q1 = P1^-1"),
+    ]
 
 
 def _check_40(A, B, P2, *, rho, beta1, W) -> list[CheckResult]:
     """(40) for a given ``P2``: as printed (both '+' signs) and corrected (Q-form)."""
     base = P2 @ A + A.T @ P2
     X = base + beta1 * P2 @ B @ np.linalg.inv(W) @ B.T @ P2 + 2 * rho * P2 @ B @ B.T @ P2
-    v = _max_eig(X)
     vb = _max_eig(base)
     note = f"rho = {_fmt(rho)}, beta1 = {_fmt(beta1)}"
     if vb >= 0:
@@ -1113,22 +1102,11 @@ def _check_40(A, B, P2, *, rho, beta1, W) -> list[CheckResult]:
             f"; P2 A + A^T P2 alone has largest eigenvalue {vb:.6g} >= 0 and the added terms are "
             "PSD, so the printed (40) fails for every beta1, W1 > 0 and rho >= 0"
         )
-    printed = CheckResult(
-        "(40)",
-        "printed",
-        v,
-        bool(v < 0),
-        note,
-        "P2 A + A^T P2 + beta1 P2 B W1^-1 B^T P2 + 2 rho P2 B B^T P2 < 0",
-    )
-    corrected = _check_qform(
-        "(40)",
-        P2,
-        lambda Q: _q40(A, B, Q, rho=rho, beta1=beta1, W1=W, alpha=None),
-        "P2",
-        "A Q2 + Q2 A^T + B (beta1 rho^2 W1^-1 - 2 rho I) B^T < 0, Q2 = P2^-1",
-    )
-    return [printed, corrected]
+    return [
+        _result("(40)", "printed", _max_eig(X), note, "P2 A + A^T P2 + beta1 P2 B W1^-1 B^T P2 + 2 rho P2 B B^T P2 < 0"),
+        _check_qform("(40)", P2, lambda Q: _q40(A, B, Q, rho=rho, beta1=beta1, W1=W, alpha=None), "P2",
+                     "A Q2 + Q2 A^T + B (beta1 rho^2 W1^-1 - 2 rho I) B^T < 0, Q2 = P2^-1"),
+    ]
 
 
 def _check_leader_observer(A, B, P2, *, rho) -> list[CheckResult]:
@@ -1140,11 +1118,10 @@ def _check_leader_observer(A, B, P2, *, rho) -> list[CheckResult]:
     ):
         eigs = np.linalg.eigvals(A + sign * rho * B @ B.T @ P2)
         out.append(
-            CheckResult(
+            _result(
                 "leader observer error matrix",
                 form,
                 float(np.max(eigs.real)),
-                bool(np.max(eigs.real) < 0),
                 f"rho = {_fmt(rho)}; eigenvalues " + ", ".join(_fmt(s) for s in eigs),
                 formula,
             )
