@@ -12,8 +12,11 @@ What is recorded is the table :data:`bipcons.signals.SERIES`: the loop writes th
 made from the table; any other registered series is derived from them afterwards (its
 ``derive``). The loop keeps the state as one flat vector (stage states are reshaped slices of a
 work vector) and is compiled once per process with plain ``@njit`` and cached on disk
-(``cache=True``, keyed also on the sources of ``dynamics`` and ``_jit``). What it costs is the
-dynamics functions' own work: ~49 small arrays allocated per right-hand side.
+(``cache=True``, keyed also on the sources of ``dynamics`` and ``_jit``). It works on unowned
+views of its arguments (:func:`_unowned`: numba's ``carray`` over cffi's ``from_buffer``, both
+public), on which the many reference-count updates of the dynamics functions are no-ops: that
+alone makes it about 3x faster. What it costs is the dynamics functions' own work: ~49 small
+arrays allocated per right-hand side.
 ``bench/reference.py`` measures it.
 
 ``dt <= 2e-3`` is enforced: the consensus loop of the paper's example is about 475 rad/s and a
@@ -28,7 +31,8 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from numba import njit
+import cffi
+from numba import carray, njit
 from numba.extending import register_jitable
 
 from . import _jit, dynamics, signals
@@ -106,6 +110,18 @@ def rk4_numpy(scenario, n_steps: int) -> list[np.ndarray]:
 _closed_loop_rhs = njit(inline="always")(closed_loop_rhs)
 
 
+_FFI = cffi.FFI()
+
+
+@njit(inline="always")
+def _unowned(a):
+    """A view of ``a`` that does not own (or reference-count) its memory: numba's ``carray``
+    over cffi's ``from_buffer`` (both public). Reference counting an owned array is an atomic
+    read-modify-write, and the dynamics functions take hundreds of references per call; on an
+    unowned array, and every view of it, these are no-ops. The caller keeps ``a`` alive."""
+    return carray(_FFI.from_buffer(a), a.shape)
+
+
 @njit(inline="always")
 def _put(dst, off, src):
     """``dst[off:off + src.size] = src.ravel()`` (src C-contiguous) without numba's broadcasting."""
@@ -140,6 +156,14 @@ def _build_rk4_chunk(fingerprint: int):
         fingerprint  # noqa: B018  (makes it a closure variable: see _build_rk4_chunk)
         N, n, q, r, m = dims
         o_x, o_xh, o_zh, o_xh0, o_th, o_c, size = _offsets(N, n, q, r, m)
+        # unowned views of the arguments (the caller owns them until this returns)
+        p = dynamics.Params(_unowned(p.A), _unowned(p.B), _unowned(p.C), _unowned(p.E),
+                            _unowned(p.Ebar), _unowned(p.K), _unowned(p.Lbar), _unowned(p.K1),
+                            _unowned(p.BtP1), _unowned(p.BtP2), p.rho, p.tau1, p.alpha1, p.tau2,
+                            p.sign)
+        ptr, idx, w, g, d = _unowned(ptr), _unowned(idx), _unowned(w), _unowned(g), _unowned(d)
+        Y, work, f = _unowned(Y), _unowned(work), _unowned(f)
+        U0, PHI0, FU, fidx = _unowned(U0), _unowned(PHI0), _unowned(FU), _unowned(fidx)
         Z = work[0]
         K = work[1:]
         # the stage state's blocks: views of Z made once (Z is rewritten in place every stage)
