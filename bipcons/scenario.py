@@ -54,14 +54,27 @@ Schema (n states, m inputs, p outputs, q faults, r regressors, N followers; ever
     # optional, zero by default: xh (N, n), zh (N, q), xh0 (N, n), th (N, r, m) or (N, r) if m = 1
 
     [reference]                       # optional
-    t_end = 100.0                     # > 0, an integer multiple of dt and of communication.step
+    t_end = 100.0                     # > 0, an integer multiple of dt
     dt = 1e-3                         # fixed-step RK4 step, 0 < dt <= 2e-3
 
-    [communication]                   # optional
-    step = 1e-3                       # > 0
+    [communication]                   # optional (see bipcons.orchestrator.run for the rules)
+    step = 1e-3                       # > 0, any value: t_end ends with one shorter step if needed
     scheme = "jacobi"                 # or "gauss-seidel"
-    output_interval = 0.01            # an integer multiple of step and of reference.dt
+    feedthrough = true                # false: plain Jacobi/GS (get all outputs after the step)
+    output_interval = 0.01            # an integer multiple of reference.dt; the master records
+                                      # every round(output_interval / step) steps (and t_end)
     divergence_bound = 1e6            # > 0
+    delay = 0                         # whole steps, every agent link (follower->follower, leader->follower)
+    loss = 0.0                        # packet-loss probability in [0, 1), every agent link
+    seed = 0                          # seed of the loss draws (integer >= 0)
+    periods = {plant1 = 2}            # optional: per-instance period, an integer multiple of step
+    [communication.links."follower2->follower1"]   # optional, one table per link (overrides)
+    delay = 3                         # any link "SRC->DST" between instances, e.g. "follower1->plant1"
+    loss = 0.1
+    [[communication.events]]          # optional: a neighbour link changes weight at time t
+    t = 20.0                          # from the first communication point >= t
+    link = "follower2->follower1"     # a graph edge (follower j -> follower i)
+    weight = -2.0                     # the new a_ij (0: the link drops out; sign flips allowed)
 
 ``gains.Lbar`` / ``P1`` / ``P2`` = ``"design"`` runs the LMIs of :mod:`bipcons.design` (imported
 only then) and stores their provenance in ``Gains.source``; the assumptions of SPEC section 2 are
@@ -90,7 +103,8 @@ from .graph import SignedDigraph
 from .profiles import Constant, Profile, ProfileSpecError, from_spec
 from .timing import MAX_REFERENCE_DT, integer_ratio
 
-__all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Initial", "load", "loads"]
+__all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Link", "LinkEvent", "Initial",
+           "load", "loads", "link_names"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,14 +182,59 @@ class Initial:
     c: np.ndarray       # (N,)
 
 
+@dataclass(frozen=True)
+class Link:
+    """Effects on one link (all connections from one instance to another)."""
+
+    delay: int = 0                     # whole communication steps (a FIFO per connection)
+    loss: float = 0.0                  # Bernoulli probability that a sample is lost
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """From the first communication point ``>= t`` the edge ``link`` has weight ``weight``."""
+
+    t: float
+    link: str                          # "follower<j>->follower<i>" (a graph edge j -> i)
+    weight: float                      # the new a_ij; 0 = the link drops out
+
+
 @dataclass(frozen=True, eq=False)
 class Communication:
-    """Settings of the co-simulation master (SPEC section 8)."""
+    """Settings of the co-simulation master (SPEC section 8).
+
+    ``delay``/``loss`` apply to every *agent link* (follower j -> follower i, leader ->
+    follower i); ``links`` overrides them for named links (any ``"SRC->DST"`` pair of
+    instances, including the local ``plant<i>->follower<i>`` and ``follower<i>->plant<i>``).
+    ``periods`` maps instance names to integer multiples of ``step`` (libcosim's decimation).
+    """
 
     step: float = 1e-3                 # communication step h [s]
     scheme: str = "jacobi"             # "jacobi" or "gauss-seidel"
-    output_interval: float = 1e-2      # recording interval [s], an integer multiple of step
+    output_interval: float = 1e-2      # requested recording interval [s]
     divergence_bound: float = 1e6      # |state| beyond this stops the run
+    feedthrough: bool = True           # honour declared direct feedthrough (u on the xh_nb)
+    delay: int = 0
+    loss: float = 0.0
+    seed: int = 0
+    links: dict = field(default_factory=dict)      # name -> Link
+    periods: dict = field(default_factory=dict)    # instance name -> integer >= 1
+    events: tuple = ()                             # LinkEvent, sorted by t
+
+    def link(self, name: str, *, agent: bool) -> Link:
+        """The effects on link ``name`` (``agent``: a link between agents gets the defaults)."""
+        if name in self.links:
+            return self.links[name]
+        return Link(self.delay, self.loss) if agent else Link()
+
+    def to_dict(self) -> dict:
+        """Plain values (for meta.json)."""
+        return {"step": self.step, "scheme": self.scheme, "feedthrough": self.feedthrough,
+                "output_interval": self.output_interval, "divergence_bound": self.divergence_bound,
+                "delay": self.delay, "loss": self.loss, "seed": self.seed,
+                "links": {k: {"delay": v.delay, "loss": v.loss} for k, v in self.links.items()},
+                "periods": dict(self.periods),
+                "events": [{"t": e.t, "link": e.link, "weight": e.weight} for e in self.events]}
 
 
 @dataclass(frozen=True, eq=False)
@@ -436,11 +495,29 @@ class _ReferenceT(_Table):
     dt: _Positive = 1e-3
 
 
+class _LinkT(_Table):
+    delay: Annotated[int, Field(ge=0)] = 0
+    loss: Annotated[float, Field(ge=0, lt=1)] = 0.0
+
+
+class _EventT(_Table):
+    t: _NonNegative
+    link: str
+    weight: float
+
+
 class _CommunicationT(_Table):
     step: _Positive = 1e-3
     scheme: Literal["jacobi", "gauss-seidel"] = "jacobi"
     output_interval: _Positive = 1e-2
     divergence_bound: _Positive = 1e6
+    feedthrough: bool = True
+    delay: Annotated[int, Field(ge=0)] = 0
+    loss: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    seed: Annotated[int, Field(ge=0)] = 0
+    links: dict[str, _LinkT] = Field(default_factory=dict)
+    periods: dict[str, Annotated[int, Field(ge=1)]] = Field(default_factory=dict)
+    events: list[_EventT] = Field(default_factory=list)
 
 
 class _FileT(_Table):
@@ -482,11 +559,14 @@ def _field(model, key: str):
 
 def _model_at(loc) -> type[BaseModel] | None:
     model = _FileT
+    key_next = False          # the part after a dict-valued field is a key: skip it
     for part in loc:
-        if isinstance(part, int):
+        if isinstance(part, int) or key_next:
+            key_next = False
             continue
         f = _field(model, part) if model is not None else None
         model = _table_of(f.annotation) if f is not None else None
+        key_next = f is not None and typing.get_origin(f.annotation) is dict
     return model
 
 
@@ -762,25 +842,67 @@ def _initial(t: _InitialT, c0: np.ndarray, n_src: str, agents: Agents, r: int) -
     return Initial(**{k: _frozen(v) for k, v in arrays.items()}, th=_frozen(th), c=c0)
 
 
-def _timing(ref: _ReferenceT, com: _CommunicationT) -> Communication:
+def link_names(graph, leader_observer: str = "central") -> dict[str, bool]:
+    """Every link of the co-simulation: ``{"SRC->DST": is an agent link}`` (SPEC section 8)."""
+    out = {}
+    for i in range(graph.n_followers):
+        fo = f"follower{i + 1}"
+        if leader_observer == "central" or graph.g[i] > 0:
+            out[f"leader->{fo}"] = True
+        for j in graph.in_neighbours(i):
+            out[f"follower{int(j) + 1}->{fo}"] = True
+        out[f"plant{i + 1}->{fo}"] = False
+        out[f"{fo}->plant{i + 1}"] = False
+    return out
+
+
+def _timing(ref: _ReferenceT, com: _CommunicationT, graph, leader_observer: str) -> Communication:
+    """Timing and link settings. The communication step need not divide anything (the master
+    ends with one shorter step and rounds the recording interval to a multiple of it)."""
     if ref.dt > MAX_REFERENCE_DT:
         raise _FieldError(None, f"reference.dt = {ref.dt:g} is too large: fixed-step RK4 needs "
                           "dt <= 2e-3 (the consensus loop is about 475 rad/s)")
-    for name, h in (("reference.dt", ref.dt), ("communication.step", com.step)):
-        if not _multiple_of(ref.t_end, h):
-            raise _FieldError("reference.t_end", f"{ref.t_end:.12g} is not an integer multiple "
-                              f"of {name} = {h:.12g} (ratio {ref.t_end / h:.12g})")
-    for name, h in (("communication.step", com.step), ("reference.dt", ref.dt)):
-        if not _multiple_of(com.output_interval, h):
-            raise _FieldError("communication.output_interval", f"{com.output_interval:.12g} is "
-                              f"not an integer multiple of {name} = {h:.12g} (ratio "
-                              f"{com.output_interval / h:.12g})")
+    if not _multiple_of(ref.t_end, ref.dt):
+        raise _FieldError("reference.t_end", f"{ref.t_end:.12g} is not an integer multiple "
+                          f"of reference.dt = {ref.dt:.12g} (ratio {ref.t_end / ref.dt:.12g})")
+    if not _multiple_of(com.output_interval, ref.dt):
+        raise _FieldError("communication.output_interval", f"{com.output_interval:.12g} is "
+                          f"not an integer multiple of reference.dt = {ref.dt:.12g} (ratio "
+                          f"{com.output_interval / ref.dt:.12g})")
     if not _multiple_of(ref.t_end, com.output_interval):
         raise _FieldError("communication.output_interval", f"{com.output_interval:.12g} does not "
                           f"divide reference.t_end = {ref.t_end:.12g} (ratio "
                           f"{ref.t_end / com.output_interval:.12g})")
+    names = link_names(graph, leader_observer)
+
+    def known(what: str, name: str, choices, kind="link") -> None:
+        if name not in choices:
+            close = difflib.get_close_matches(name, list(choices), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise _FieldError(what, f"no {kind} {name!r} in this scenario{hint}; {kind}s are "
+                              "'SRC->DST' between instances, e.g. 'follower2->follower1'")
+    for name in com.links:
+        known(f"communication.links.{name}", name, names)
+    instances = ["leader"] + [f"{k}{i + 1}" for i in range(graph.n_followers)
+                              for k in ("plant", "follower")]
+    for name in com.periods:
+        if name not in instances:
+            raise _FieldError(f"communication.periods.{name}", "not an instance; expected one "
+                              f"of {', '.join(instances)}")
+    edges = {k for k in names if k.startswith("follower") and "->follower" in k}
+    for k, e in enumerate(com.events):
+        if e.link not in edges:
+            known(f"communication.events[{k}].link", e.link, edges, "graph edge")
+        if e.t > ref.t_end:
+            raise _FieldError(f"communication.events[{k}].t", f"{e.t:g} is after reference.t_end "
+                              f"= {ref.t_end:g}")
+    events = tuple(sorted((LinkEvent(e.t, e.link, e.weight) for e in com.events),
+                          key=lambda e: e.t))
     return Communication(step=com.step, scheme=com.scheme, output_interval=com.output_interval,
-                         divergence_bound=com.divergence_bound)
+                         divergence_bound=com.divergence_bound, feedthrough=com.feedthrough,
+                         delay=com.delay, loss=com.loss, seed=com.seed,
+                         links={k: Link(v.delay, v.loss) for k, v in com.links.items()},
+                         periods=dict(com.periods), events=events)
 
 
 def _design_settings(t: _GainsT, agents: Agents, c0: np.ndarray) -> dict:
@@ -846,7 +968,7 @@ def _build(f: _FileT, path: str) -> Scenario:
     leader = _leader(f.leader, agents)
     faults = _faults(f.faults, N, agents.q)
     initial = _initial(f.initial, c0, n_src, agents, len(leader.phi))
-    communication = _timing(f.reference, f.communication)
+    communication = _timing(f.reference, f.communication, graph, t.leader_observer)
     for k, text in enumerate(f.unspecified):
         why = _check_field_path(text)
         if why:

@@ -32,71 +32,150 @@ class SlaveFailure(Exception):
         self.slave, self.call, self.status, self.exception = slave, call, status, exception
 
 
-class Jacobi:
+class _Base:
+    """What both algorithms share: the feedthrough switch, multi-rate periods, link effects.
+
+    ``feedthrough=True`` (default) honours declared direct feedthrough: a slave's feedthrough
+    outputs are re-read after its inputs are set, before the slaves that read them get theirs.
+    ``feedthrough=False`` is the plain ordering of libcosim's fixed-step algorithm: every output
+    (feedthrough or not) is read right after the step, and those values are the inputs of the
+    next step.
+
+    Multi-rate (libcosim's decimation convention): a slave with period ``p`` (an integer number
+    of base steps, :attr:`Execution.periods`) sets its inputs and steps at base steps with
+    ``k % p == 0``, over ``p h`` (cut at the end of the horizon), and its outputs are read (and
+    so seen by the others) at the end of its step, when ``(k + 1) % p == 0``.
+
+    Link effects (delay, loss, weight events; :class:`~.manipulators.LinkEffects`) act on the
+    input bus: every entry is gathered and passed through them once per base step, as soon as
+    its source value for that step is final.
+    """
+
+    def __init__(self, *, feedthrough: bool = True):
+        self.feedthrough = bool(feedthrough)
+
+    def _setup_common(self, ex):
+        self._ex = ex
+        self._bus, self._route, self._inbus = ex.bus, ex.route, ex.inbus
+        self._links = getattr(ex, "links", None)
+        periods = getattr(ex, "periods", None) or {}
+        self._period = {s.name: int(periods.get(s.name, 1)) for s in ex.slaves}
+        self._multirate = any(p > 1 for p in self._period.values())
+
+    def _span(self, s, k: int, t: float, h: float) -> tuple[bool, bool, float, float]:
+        """(steps now, outputs read after this base step, t_a, step length) for slave ``s``."""
+        p = self._period[s.name]
+        if p == 1:
+            return True, True, t, h
+        ex = self._ex
+        last = ex.k_end if ex.k_end is not None else k + p
+        steps = k % p == 0
+        reads = (k + 1) % p == 0 or k + 1 >= last
+        if not steps:
+            return False, reads, t, 0.0
+        tb = ex.time(min(k + p, last))
+        return True, reads, t, tb - t
+
+
+class Jacobi(_Base):
     """Set all inputs from the outputs at ``t``, step all, read all.
 
-    Outputs with direct feedthrough (declared by the slave) are re-read after their own inputs
-    are set, and the inputs they drive are set after that (the execution's ``levels``), so a
-    slave never receives a feedthrough value computed from inputs older than ``t``.
+    With ``feedthrough=True``, outputs with direct feedthrough (declared by the slave) are
+    re-read after their own inputs are set, and the inputs they drive are set after that (the
+    execution's ``levels``), so a slave never receives a feedthrough value computed from inputs
+    older than ``t``. With ``feedthrough=False`` (libcosim's plain Jacobi) all outputs are read
+    after the step and every input of the next step comes from those values.
     """
 
     name = "jacobi"
 
     def setup(self, ex):
-        self._bus, self._route, self._inbus = ex.bus, ex.route, ex.inbus
-        self._levels = [([s for s in members if s.inputs],
-                         [s for s in members if getattr(s, "n_feedthrough", 0)], dst, src)
-                        for members, dst, src in ex.levels]
+        self._setup_common(ex)
+        if self.feedthrough:
+            self._levels = [([s for s in members if s.inputs],
+                             [s for s in members if getattr(s, "n_feedthrough", 0)], dst, src)
+                            for members, dst, src in ex.levels]
+            late = np.concatenate([dst for _, _, dst, _ in self._levels]) if self._levels else []
+        else:
+            none = np.zeros(0, dtype=np.intp)
+            self._levels = [([s for s in ex.slaves if s.inputs], [], none, none)]
+            late = none
+        mask = np.ones(len(ex.inbus), dtype=bool)
+        mask[np.asarray(late, dtype=np.intp)] = False
+        self._first = np.flatnonzero(mask)      # entries final right after the first gather
         self._all = list(ex.slaves)
+        self._ft_after = [] if self.feedthrough else [
+            s for s in ex.slaves if getattr(s, "n_feedthrough", 0)]
+        self._simple = self._links is None and not self._multirate
 
-    def step(self, t: float, h: float):
-        bus, inbus = self._bus, self._inbus
+    def step(self, t: float, h: float, k: int = 0):
+        bus, inbus, links = self._bus, self._inbus, self._links
         np.take(bus, self._route, out=inbus)
+        if links is not None:
+            links.deliver(k, self._first)
+        plan = None if self._simple else {s.name: self._span(s, k, t, h) for s in self._all}
         s = None
         call = "fmi2SetReal"
         try:
             for setters, ft, dst, src in self._levels:
                 if len(dst):
                     inbus[dst] = bus[src]
+                    if links is not None:
+                        links.deliver(k, dst)
                 call = "fmi2SetReal"
                 for s in setters:
-                    st = s.set_inputs()
-                    if st > 1:
-                        raise SlaveFailure(s, call, st)
+                    if plan is None or plan[s.name][0]:
+                        st = s.set_inputs()
+                        if st > 1:
+                            raise SlaveFailure(s, call, st)
                 call = "fmi2GetReal"
                 for s in ft:
-                    st = s.get_feedthrough()
-                    if st > 1:
-                        raise SlaveFailure(s, call, st)
+                    if plan is None or plan[s.name][0]:
+                        st = s.get_feedthrough()
+                        if st > 1:
+                            raise SlaveFailure(s, call, st)
             call = "fmi2DoStep"
             for s in self._all:
-                st = s.do_step(t, h, 1)
+                if plan is None:
+                    st = s.do_step(t, h, 1)
+                else:
+                    go, _, ta, hs = plan[s.name]
+                    st = s.do_step(ta, hs, 1) if go else 0
                 if st > 1:
                     raise SlaveFailure(s, call, st)
             call = "fmi2GetReal"
             for s in self._all:
-                st = s.get_outputs()
-                if st > 1:
-                    raise SlaveFailure(s, call, st)
+                if plan is None or plan[s.name][1]:
+                    st = s.get_outputs()
+                    if st > 1:
+                        raise SlaveFailure(s, call, st)
+            for s in self._ft_after:
+                if plan is None or plan[s.name][1]:
+                    st = s.get_feedthrough()
+                    if st > 1:
+                        raise SlaveFailure(s, call, st)
         except SlaveFailure:
             raise
         except Exception as e:  # noqa: BLE001 - a mock or a Python error
             raise SlaveFailure(s, call, exception=e) from e
 
 
-class GaussSeidel:
+class GaussSeidel(_Base):
     """Step the slaves in ``order`` (names; default: as given), each with the freshest inputs.
 
-    For each slave in turn: set its inputs from the bus, re-read its feedthrough outputs, step
-    it, read its other outputs.
+    For each slave in turn: set its inputs from the bus, re-read its feedthrough outputs
+    (``feedthrough=True``), step it, read its outputs (all of them, with
+    ``feedthrough=False``).
     """
 
     name = "gauss-seidel"
 
-    def __init__(self, order=None):
+    def __init__(self, order=None, *, feedthrough: bool = True):
+        super().__init__(feedthrough=feedthrough)
         self.order = None if order is None else list(order)
 
     def setup(self, ex):
+        self._setup_common(ex)
         names = [s.name for s in ex.slaves] if self.order is None else self.order
         if sorted(names) != sorted(s.name for s in ex.slaves):
             raise ValueError(f"Gauss-Seidel order {names} must name every slave exactly once")
@@ -104,49 +183,61 @@ class GaussSeidel:
         for name in names:
             s = ex.by_name[name]
             sl = ex.in_slices[name]
-            plan.append((s, ex.route[sl], ex.inbus[sl], bool(s.inputs),
-                         bool(getattr(s, "n_feedthrough", 0))))
+            ft = bool(getattr(s, "n_feedthrough", 0))
+            plan.append((s, ex.route[sl], ex.inbus[sl], np.arange(sl.start, sl.stop),
+                         bool(s.inputs), ft and self.feedthrough, ft and not self.feedthrough))
         self._plan = plan
-        self._bus = ex.bus
 
-    def step(self, t: float, h: float):
-        bus = self._bus
+    def step(self, t: float, h: float, k: int = 0):
+        bus, links = self._bus, self._links
+        multi = self._multirate
         call = "fmi2SetReal"
         s = None
         try:
-            for s, route, inbus, has_inputs, has_ft in self._plan:
+            for s, route, inbus, idx, has_inputs, ft_before, ft_after in self._plan:
+                go, reads, ta, hs = self._span(s, k, t, h) if multi else (True, True, t, h)
+                np.take(bus, route, out=inbus)
+                if links is not None:
+                    links.deliver(k, idx)
+                if not go:
+                    continue
                 if has_inputs:
                     call = "fmi2SetReal"
-                    np.take(bus, route, out=inbus)
                     st = s.set_inputs()
                     if st > 1:
                         raise SlaveFailure(s, call, st)
-                if has_ft:
+                if ft_before:
                     call = "fmi2GetReal"
                     st = s.get_feedthrough()
                     if st > 1:
                         raise SlaveFailure(s, call, st)
                 call = "fmi2DoStep"
-                st = s.do_step(t, h, 1)
+                st = s.do_step(ta, hs, 1)
                 if st > 1:
                     raise SlaveFailure(s, call, st)
+                if not reads:
+                    continue
                 call = "fmi2GetReal"
                 st = s.get_outputs()
                 if st > 1:
                     raise SlaveFailure(s, call, st)
+                if ft_after:
+                    st = s.get_feedthrough()
+                    if st > 1:
+                        raise SlaveFailure(s, call, st)
         except SlaveFailure:
             raise
         except Exception as e:  # noqa: BLE001
             raise SlaveFailure(s, call, exception=e) from e
 
 
-def make(scheme: str, order=None):
+def make(scheme: str, order=None, *, feedthrough: bool = True):
     """``"jacobi"`` or ``"gauss-seidel"`` (``order`` only for Gauss-Seidel)."""
     key = scheme.lower().replace("_", "-")
     if key == "jacobi":
         if order is not None:
             raise ValueError("an explicit order applies to Gauss-Seidel only")
-        return Jacobi()
+        return Jacobi(feedthrough=feedthrough)
     if key in ("gauss-seidel", "gaussseidel", "gs"):
-        return GaussSeidel(order)
+        return GaussSeidel(order, feedthrough=feedthrough)
     raise ValueError(f"unknown scheme {scheme!r}; expected 'jacobi' or 'gauss-seidel'")

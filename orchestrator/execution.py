@@ -1,6 +1,11 @@
 """The execution: owns time, the buses, the slaves' lifecycle (libcosim's split).
 
-* Time is ``t = t0 + k h`` from the integer step counter ``k`` (never ``t += h``).
+* Time is ``t = t0 + k h`` from the integer step counter ``k`` (never ``t += h``). Any
+  ``h > 0`` works: :meth:`Execution.set_horizon` plans ``ceil(T / h)`` steps, the last one
+  shorter when ``T`` is not a multiple of ``h`` (FMI allows any step length), ending at ``T``.
+* *Link effects* (:class:`~.manipulators.LinkEffects`: per-connection delays, packet loss,
+  weight events) act on the input bus; *periods* make slaves multi-rate (see
+  :mod:`.algorithm`).
 * The *output bus* holds every slave output, then every manipulator signal; the *input bus*
   every driven slave input. A connection routes one bus entry to one input: the routing is a
   single index array, so "set all inputs from the outputs" is one ``np.take``.
@@ -59,10 +64,12 @@ class Execution:
         Start time.
     algorithm : default :class:`~.algorithm.Jacobi`.
     manipulators, observers : sequences (see their modules).
+    links : optional :class:`~.manipulators.LinkEffects` (delays, loss, weight events).
+    periods : optional ``{slave name: p}``, ``p`` an integer >= 1 (multi-rate).
     """
 
     def __init__(self, slaves, connections, *, step: float, t0: float = 0.0, algorithm=None,
-                 manipulators=(), observers=()):
+                 manipulators=(), observers=(), links=None, periods=None):
         if not step > 0:
             raise SimulationError(f"communication step h = {step:g} must be > 0")
         self.slaves = list(slaves)
@@ -75,6 +82,16 @@ class Execution:
         self.algorithm = algorithm or Jacobi()
         self.manipulators = list(manipulators)
         self.observers = list(observers)
+        self.links = links
+        self.periods = dict(periods or {})
+        for name, p in self.periods.items():
+            if name not in self.by_name:
+                raise SimulationError(f"period for {name!r}: no such slave")
+            if not (isinstance(p, (int, np.integer)) and p >= 1):
+                raise SimulationError(f"period of {name} = {p!r} must be an integer >= 1 "
+                                      "(a multiple of the base step)")
+        self.k_end = None          # set by set_horizon: the planned number of steps
+        self.t_end = None          # ... and the time the last one ends at
 
         # ---- output bus: slave outputs, then manipulator signals
         names, self.out_slices = [], {}
@@ -171,7 +188,26 @@ class Execution:
 
     # ------------------------------------------------------------------ helpers
     def time(self, k: int) -> float:
+        """``t0 + k h``; the end of the horizon for ``k = k_end`` (see :meth:`set_horizon`)."""
+        if k == self.k_end and self.t_end is not None:
+            return self.t_end
         return self.t0 + k * self.h
+
+    def set_horizon(self, duration: float) -> int:
+        """Plan a run of ``duration`` s: returns the number of steps ``k_end``.
+
+        ``k_end = ceil(duration / h)`` (a ratio within ``RTOL`` of an integer counts as that
+        integer); when ``duration`` is not a multiple of ``h`` the last step is shorter and ends
+        exactly at ``t0 + duration``. Observers also see that final point.
+        """
+        if not (duration > 0 and np.isfinite(duration)):
+            raise SimulationError(f"t_end = {duration:g} s must be a finite number > 0")
+        k = integer_ratio(duration, self.h)
+        if k is None:
+            k = int(np.ceil(duration / self.h))
+        self.k_end = max(int(k), 1)
+        self.t_end = self.t0 + float(duration)
+        return self.k_end
 
     def steps_for(self, duration: float, what: str = "t_end") -> int:
         """``duration / h`` as an integer; refuses a duration that is not a multiple of ``h``."""
@@ -227,6 +263,8 @@ class Execution:
             self._get_all()
         except SlaveFailure as f:
             raise self.fail(0, f) from f.exception
+        if self.links is not None:
+            self.links.setup(self)
         self.algorithm.setup(self)
         for o in self.observers:
             o.setup(self)
@@ -268,17 +306,24 @@ class Execution:
         obs = [(o.every, o.observe) for o in self.observers]
         k = self.k
         last = k
+        final = self.k_end
+        if final is not None and k_end > final:
+            raise SimulationError(f"run_until({k_end}) goes beyond the horizon of {final} steps")
         try:
             while k < k_end:
-                step(t0 + k * h, h)
+                if k + 1 == final:          # the last step: it ends at t_end (maybe shorter)
+                    ta = t0 + k * h
+                    step(ta, self.t_end - ta, k)
+                else:
+                    step(t0 + k * h, h, k)
                 k += 1
                 self.k = k
-                t = t0 + k * h
+                t = t0 + k * h if k != final else self.t_end
                 # signals for the step from t_k: written now, so observers see f(t_k) at t_k
                 for apply in manips:
                     apply(k, t)
                 for every, observe in obs:
-                    if k % every == 0:
+                    if k % every == 0 or k == final:
                         observe(k, t)
                 if progress is not None and k - last >= progress_every:
                     progress(k - last)

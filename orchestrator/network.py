@@ -23,7 +23,7 @@ from .. import profiles as pf
 from ..fmus.build import FMUSpec
 from ..fmus.runtime.base import element_names
 
-__all__ = ["Instance", "Network", "network"]
+__all__ = ["Instance", "Network", "network", "link_entries"]
 
 
 @dataclass
@@ -41,6 +41,9 @@ class Network:
     connections: list          # of (source, target) names
     signals: dict              # manipulator signal name -> profile
     record: dict               # SimResult field -> list of bus names (row-major per sample)
+    # link name "SRC->DST" -> {"agent": bool, "targets": [input refs], "own": [bus names or
+    # None], "kind": ["xh" | "xh0" | None per target], "weight": a_ij or None}
+    links: dict = field(default_factory=dict)
 
 
 def _flat(params: dict, name: str, value) -> None:
@@ -61,6 +64,14 @@ def network(scenario) -> Network:
     phi_text = pf.dumps(ld.phi)
 
     ins, conns, signals = [], [], {}
+    links: dict = {}
+
+    def link(src, dst, target, *, agent, own=None, kind=None, weight=None):
+        e = links.setdefault(f"{src}->{dst}", {"agent": agent, "targets": [], "own": [],
+                                               "kind": [], "weight": weight})
+        e["targets"].append(target)
+        e["own"].append(own)
+        e["kind"].append(kind)
     rec = {key: [] for key in ("x0", "x", "f", "xh", "fh", "xh0", "th", "c", "u")}
 
     lp = {}
@@ -122,17 +133,25 @@ def network(scenario) -> Network:
 
         for a, b in zip(element_names("y", (p,)), element_names("y", (p,))):
             conns.append((f"{pl}.{a}", f"{fo}.{b}"))
+            link(pl, fo, f"{fo}.{b}", agent=False)
         for v in element_names("u", (m,)):
             conns.append((f"{fo}.{v}", f"{pl}.{v}"))
+            link(fo, pl, f"{pl}.{v}", agent=False)
         if reads_x0:
             for v in element_names("x0", (n,)):
                 conns.append((f"leader.{v}", f"{fo}.{v}"))
+                link("leader", fo, f"{fo}.{v}", agent=True)
         for s, j in enumerate(nb):
+            src = f"follower{j + 1}"
             for e, v in enumerate(element_names("xh", (n,))):
-                conns.append((f"follower{j + 1}.{v}", f"{fo}.xh_nb{s + 1}[{e + 1}]"))
+                conns.append((f"{src}.{v}", f"{fo}.xh_nb{s + 1}[{e + 1}]"))
+                link(src, fo, f"{fo}.xh_nb{s + 1}[{e + 1}]", agent=True, own=f"{fo}.{v}",
+                     kind="xh", weight=float(graph.adj[i, j]))
             if distributed:
                 for e, v in enumerate(element_names("xh0", (n,))):
-                    conns.append((f"follower{j + 1}.{v}", f"{fo}.xh0_nb{s + 1}[{e + 1}]"))
+                    conns.append((f"{src}.{v}", f"{fo}.xh0_nb{s + 1}[{e + 1}]"))
+                    link(src, fo, f"{fo}.xh0_nb{s + 1}[{e + 1}]", agent=True, own=f"{fo}.{v}",
+                         kind="xh0", weight=float(graph.adj[i, j]))
         for c, v in enumerate(element_names("f", (q,))):
             sig = f"fault:{pl}.{v}"
             signals[sig] = scenario.faults[i][c]
@@ -147,4 +166,37 @@ def network(scenario) -> Network:
         rec["c"].append(f"{fo}.c")
         rec["u"] += [f"{fo}.{v}" for v in element_names("u", (m,))]
 
-    return Network(instances=ins, connections=conns, signals=signals, record=rec)
+    return Network(instances=ins, connections=conns, signals=signals, record=rec, links=links)
+
+
+def event_gains(a: float, a_new: float, kind: str) -> tuple[float, float]:
+    """``(gain, own_gain)`` that turn edge weight ``a`` into ``a_new`` in the connection.
+
+    The follower computes ``|a| xh_i - a v`` from the received ``v`` (SPEC 5, ``phi_i``);
+    delivering ``v = (a_new / a) xh_j + ((|a| - |a_new|) / a) xh_i`` makes that
+    ``|a_new| xh_i - a_new xh_j`` exactly (``a_new = 0``: the edge drops out, ``-a``: its sign
+    flips). The distributed leader observer uses ``|a| (v - xh0_i)``:
+    ``v = (|a_new| / |a|) xh0_j + (1 - |a_new| / |a|) xh0_i``. The follower's parameters (FMI
+    "fixed") stay as they were.
+    """
+    if kind == "xh":
+        return a_new / a, (abs(a) - abs(a_new)) / a
+    return abs(a_new) / abs(a), 1.0 - abs(a_new) / abs(a)
+
+
+def link_entries(net: Network, comm) -> list:
+    """The :class:`~.manipulators.LinkEntry` list of a network under ``comm``
+    (:class:`bipcons.scenario.Communication`)."""
+    from .manipulators import LinkEntry
+    events: dict = {}
+    for ev in comm.events:
+        events.setdefault(ev.link, []).append(ev)
+    out = []
+    for name, L in net.links.items():
+        eff = comm.link(name, agent=L["agent"])
+        for target, own, kind in zip(L["targets"], L["own"], L["kind"]):
+            evs = tuple((ev.t, *event_gains(L["weight"], ev.weight, kind))
+                        for ev in events.get(name, ()))
+            out.append(LinkEntry(target, name, delay=eff.delay, loss=eff.loss,
+                                 own=own if evs else None, events=evs))
+    return out

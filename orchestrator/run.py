@@ -2,8 +2,8 @@
 
 Contract of :func:`run` (used by ``bipcons run``):
 
-* returns a :class:`bipcons.results.SimResult` (``status="complete"``), sampled at
-  ``t = k * output_interval`` including 0 and ``t_end``;
+* returns a :class:`bipcons.results.SimResult` (``status="complete"``), sampled every
+  ``round(output_interval / h)`` steps, including 0 and ``t_end``;
 * on a failure (an FMU returning an error status or raising, a non-finite output, an output
   beyond ``communication.divergence_bound``) raises :class:`~bipcons.errors.SimulationError`
   (:class:`~bipcons.errors.DivergenceError` for the last two) whose message names the time, the
@@ -11,8 +11,10 @@ Contract of :func:`run` (used by ``bipcons run``):
   (``status="diverged"`` for a DivergenceError, else ``"stopped"``; ``message`` = the error
   text);
 * on Ctrl-C lets ``KeyboardInterrupt`` propagate with ``.result`` attached the same way;
-* invalid settings (``h``, ``output_interval``, ``t_end`` not integer multiples, an unknown
-  scheme) raise before anything runs: ``SimulationError``/``ValueError`` without ``.result``;
+* any step ``h > 0`` works (see :data:`HORIZON_RULE` and :data:`RECORDING_RULE`, also
+  written into meta.json with the effective values); invalid settings (a non-positive step,
+  an unknown scheme, link or instance, a loss outside [0, 1)) raise before anything runs:
+  ``SimulationError``/``ValueError`` without ``.result``;
 * with ``out_dir`` it also writes the (complete or partial) result there
   (:meth:`SimResult.write`, default Parquet) before returning or raising;
 * every FMU instance is terminated and freed, and the extracted FMUs deleted, in all cases.
@@ -40,7 +42,7 @@ from .network import network
 from .observers import DivergenceMonitor, Recorder
 from .slave import FMUSlave, LoadedFMU
 
-__all__ = ["build_fmus", "run", "execute"]
+__all__ = ["build_fmus", "run", "execute", "communication"]
 
 
 def build_fmus(scenario, out_dir) -> dict[str, Path]:
@@ -59,58 +61,137 @@ def build_fmus(scenario, out_dir) -> dict[str, Path]:
     return out
 
 
-def _settings(scenario, step, scheme, t_end, output_interval):
-    comm = scenario.communication
-    h = float(comm.step if step is None else step)
-    scheme = comm.scheme if scheme is None else scheme
-    t_end = float(scenario.t_end if t_end is None else t_end)
-    every_t = float(comm.output_interval if output_interval is None else output_interval)
-    if not h > 0:
-        raise SimulationError(f"communication step h = {h:g} must be > 0")
-    if not t_end > 0:
-        raise SimulationError(f"t_end = {t_end:g} must be > 0")
+def communication(scenario, *, step=None, scheme=None, output_interval=None, feedthrough=None,
+                  delay=None, loss=None, seed=None, links=None, periods=None, events=None):
+    """The scenario's :class:`~bipcons.scenario.Communication` with the given overrides,
+    checked (``SimulationError`` naming the setting). ``links`` maps link names to
+    :class:`~bipcons.scenario.Link` or ``{"delay": d, "loss": p}``; ``events`` is a list of
+    :class:`~bipcons.scenario.LinkEvent` or ``{"t", "link", "weight"}`` dicts."""
+    import dataclasses
 
-    def ratio(a, b, na, nb):
-        k = integer_ratio(a, b)
-        if not k:
-            raise SimulationError(f"{na} = {a:g} s is not a positive integer multiple of "
-                                  f"{nb} = {b:g} s")
-        return k
-    every = ratio(every_t, h, "output_interval", "the communication step h")
-    n_out = ratio(t_end, every_t, "t_end", "output_interval")
-    return h, scheme, t_end, every_t, every, n_out * every
+    from ..scenario import Link, LinkEvent, link_names
+    comm = scenario.communication
+    ch = {k: v for k, v in dict(step=step, scheme=scheme, output_interval=output_interval,
+                                feedthrough=feedthrough, delay=delay, loss=loss, seed=seed,
+                                periods=periods).items() if v is not None}
+    names = link_names(scenario.graph, scenario.gains.leader_observer)
+    if links is not None:
+        ch["links"] = {}
+        for name, v in dict(links).items():
+            if name not in names:
+                raise SimulationError(f"links: no link {name!r} in this scenario (links are "
+                                      f"'SRC->DST', e.g. 'follower2->follower1')")
+            ch["links"][name] = v if isinstance(v, Link) else Link(**v)
+    if events is not None:
+        evs = [e if isinstance(e, LinkEvent) else LinkEvent(**e) for e in events]
+        for e in evs:
+            if e.link not in names or "->follower" not in e.link or e.link.startswith("leader"):
+                raise SimulationError(f"events: {e.link!r} is not a graph edge "
+                                      "'follower<j>->follower<i>' of this scenario")
+        ch["events"] = tuple(sorted(evs, key=lambda e: e.t))
+    comm = dataclasses.replace(comm, **ch)
+    for what, v in (("communication step h", comm.step), ("output_interval", comm.output_interval)):
+        if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+            raise SimulationError(f"{what} = {v!r} must be a finite number > 0 (s)")
+    for what, v in [("delay", comm.delay)] + [(f"links[{k!r}].delay", L.delay)
+                                               for k, L in comm.links.items()]:
+        if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0):
+            raise SimulationError(f"{what} = {v!r} must be a whole number of steps >= 0")
+    for what, v in [("loss", comm.loss)] + [(f"links[{k!r}].loss", L.loss)
+                                             for k, L in comm.links.items()]:
+        if not (0 <= v < 1):
+            raise SimulationError(f"{what} = {v!r} must be a probability in [0, 1)")
+    if not (isinstance(comm.seed, (int, np.integer)) and comm.seed >= 0):
+        raise SimulationError(f"seed = {comm.seed!r} must be an integer >= 0")
+    instances = {"leader"} | {f"{k}{i + 1}" for i in range(scenario.n_followers)
+                              for k in ("plant", "follower")}
+    for name, p in comm.periods.items():
+        if name not in instances:
+            raise SimulationError(f"periods: {name!r} is not an instance")
+        if not (isinstance(p, (int, np.integer)) and not isinstance(p, bool) and p >= 1):
+            raise SimulationError(f"periods[{name!r}] = {p!r} must be an integer >= 1 (a "
+                                  "multiple of the communication step)")
+    if not isinstance(comm.feedthrough, bool):
+        raise SimulationError(f"feedthrough = {comm.feedthrough!r} must be true or false")
+    return comm
+
+
+RECORDING_RULE = ("samples every round(output_interval / h) communication steps (at least 1; "
+                  "effective interval in output_interval), plus the end of the horizon")
+HORIZON_RULE = ("ceil(t_end / h) steps; when t_end is not a multiple of h the last step is "
+                "shorter (last_step) and ends exactly at t_end")
+
+
+def _settings(scenario, step, scheme, t_end, output_interval, **links):
+    comm = communication(scenario, step=step, scheme=scheme, output_interval=output_interval,
+                         **links)
+    h = float(comm.step)
+    t_end = float(scenario.t_end if t_end is None else t_end)
+    if not (t_end > 0 and np.isfinite(t_end)):
+        raise SimulationError(f"t_end = {t_end:g} must be > 0")
+    k_end = integer_ratio(t_end, h)
+    if not k_end:
+        k_end = max(int(np.ceil(t_end / h)), 1)
+    r = comm.output_interval / h
+    every = integer_ratio(comm.output_interval, h) or max(int(round(r)), 1)
+    return comm, h, t_end, every, k_end
 
 
 def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_interval=None,
-        progress: bool = True, fmu_dir=None, order=None, fmt: str = "parquet") -> SimResult:
+        progress: bool = True, fmu_dir=None, order=None, fmt: str = "parquet",
+        feedthrough=None, delay=None, loss=None, seed=None, links=None, periods=None,
+        events=None) -> SimResult:
     """Co-simulate ``scenario`` with FMUs stepped by the fmpy master (see the module docstring).
 
     Parameters
     ----------
     step, scheme, t_end, output_interval
-        Override the scenario's communication step ``h`` (s), ``"jacobi"`` or
-        ``"gauss-seidel"``, horizon and recording interval (an integer multiple of ``h``;
-        ``t_end`` an integer multiple of it).
+        Override the scenario's communication step ``h`` (s, any value > 0),
+        ``"jacobi"`` or ``"gauss-seidel"``, horizon and recording interval (rounded to
+        ``round(output_interval / h)`` steps; see :data:`RECORDING_RULE`, :data:`HORIZON_RULE`).
+    feedthrough : bool
+        True (default): honour the follower's declared direct feedthrough (u on the
+        neighbours' xh). False: libcosim's plain ordering (all outputs after the step).
+    delay, loss, seed, links, periods, events
+        Override the scenario's ``[communication]`` link settings (same meaning and names:
+        whole-step delays and loss probability of every agent link, the loss seed, per-link
+        ``{"SRC->DST": {"delay", "loss"}}``, per-instance periods ``{"plant1": 2}``, weight
+        events ``[{"t", "link", "weight"}]``).
     progress : show a tqdm progress bar.
     fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
     order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
     """
-    h, scheme, t_end, every_t, every, k_end = _settings(scenario, step, scheme, t_end,
-                                                        output_interval)
-    algo = _alg.make(scheme, order)
+    comm, h, t_end, every, k_end = _settings(
+        scenario, step, scheme, t_end, output_interval, feedthrough=feedthrough, delay=delay,
+        loss=loss, seed=seed, links=links, periods=periods, events=events)
+    algo = _alg.make(comm.scheme, order, feedthrough=comm.feedthrough)
     net = network(scenario)
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
     paths = {}
     for inst in net.instances:
         if inst.spec not in paths:
             paths[inst.spec] = build_fmu(inst.spec, cache)
+    from .manipulators import LinkEffects
+    from .network import link_entries
+    effects = LinkEffects(link_entries(net, comm), seed=comm.seed)
 
     columns = [c for key in ("x0", "x", "f", "xh", "fh", "xh0", "th", "c", "u")
                for c in net.record[key]]
-    recorder = Recorder(columns, every=every, capacity=k_end // every + 1)
-    monitor = DivergenceMonitor(scenario.communication.divergence_bound)
+    recorder = Recorder(columns, every=every, capacity=k_end // every + 2)
+    monitor = DivergenceMonitor(comm.divergence_bound)
+    active = {name: {"delay": e.delay, "loss": e.loss}
+              for name, L in net.links.items()
+              for e in [comm.link(name, agent=L["agent"])] if e.delay or e.loss}
     meta = {"engine": "cosim", "scheme": algo.name, "step": h, "t_end": t_end,
-            "output_interval": every_t, "scenario": scenario.name,
+            "output_interval": every * h, "output_interval_requested": comm.output_interval,
+            "record_every": every, "recording_rule": RECORDING_RULE,
+            "n_steps": k_end, "last_step": t_end - (k_end - 1) * h, "horizon_rule": HORIZON_RULE,
+            "feedthrough": comm.feedthrough,
+            "links": active, "loss_seed": comm.seed, "periods": dict(comm.periods),
+            "events": [{"t": e.t, "link": e.link, "weight": e.weight,
+                        "from_t": float(np.ceil(e.t / h - 1e-9) * h)} for e in comm.events],
+            "communication": comm.to_dict(),
+            "scenario": scenario.name,
             "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
             "observer_sign": scenario.gains.observer_sign,
             "order": ([i.name for i in net.instances] if algo.name == "gauss-seidel" and order is None
@@ -122,10 +203,13 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
     wall = _time.perf_counter()
 
     def finish(status, message):
+        if effects:
+            meta["samples_lost"] = effects.n_lost
         return _result(scenario, net, recorder, meta, wall, status, message)
     try:
         execute(net, paths, step=h, k_end=k_end, algorithm=algo, observers=[monitor, recorder],
-                progress=progress, order_default=order is None)
+                progress=progress, order_default=order is None, t_end=t_end,
+                links=effects if effects else None, periods=comm.periods)
     except SimulationError as e:
         e.result = finish("diverged" if isinstance(e, DivergenceError) else "stopped", str(e))
         _write(e.result, out_dir, fmt)
@@ -140,7 +224,8 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
 
 
 def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
-            progress: bool = False, order_default: bool = True, t0: float = 0.0) -> float:
+            progress: bool = False, order_default: bool = True, t0: float = 0.0,
+            t_end: float | None = None, links=None, periods=None) -> float:
     """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run ``k_end`` steps.
 
     The shared engine of :func:`run` and ``bench/cosim.py``. Extracts the FMUs into a temporary
@@ -160,7 +245,11 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
             algorithm.order = [i.name for i in net.instances]
         ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=step, t0=t0,
                        algorithm=algorithm, manipulators=[ProfileSignals(net.signals)],
-                       observers=observers)
+                       observers=observers, links=links, periods=periods)
+        ex.set_horizon(k_end * step if t_end is None else t_end - t0)
+        if ex.k_end != k_end:
+            raise SimulationError(f"horizon {t_end:g} s with h = {step:g} s is {ex.k_end} steps, "
+                                  f"not {k_end}")
         if progress:
             from tqdm.auto import tqdm
             bar = tqdm(total=k_end, unit="step", unit_scale=True, desc="co-simulation",
