@@ -199,22 +199,21 @@ class GaussSeidel(_Base):
                 np.take(bus, route, out=inbus)
                 if links is not None:
                     links.deliver(k, idx)
-                if not go:
-                    continue
-                if has_inputs:
-                    call = "fmi2SetReal"
-                    st = s.set_inputs()
+                if go:
+                    if has_inputs:
+                        call = "fmi2SetReal"
+                        st = s.set_inputs()
+                        if st > 1:
+                            raise SlaveFailure(s, call, st)
+                    if ft_before:
+                        call = "fmi2GetReal"
+                        st = s.get_feedthrough()
+                        if st > 1:
+                            raise SlaveFailure(s, call, st)
+                    call = "fmi2DoStep"
+                    st = s.do_step(ta, hs, 1)
                     if st > 1:
                         raise SlaveFailure(s, call, st)
-                if ft_before:
-                    call = "fmi2GetReal"
-                    st = s.get_feedthrough()
-                    if st > 1:
-                        raise SlaveFailure(s, call, st)
-                call = "fmi2DoStep"
-                st = s.do_step(ta, hs, 1)
-                if st > 1:
-                    raise SlaveFailure(s, call, st)
                 if not reads:
                     continue
                 call = "fmi2GetReal"
