@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import click
+import numpy as np
 
 from . import __version__
 from .errors import BipconsError, SimulationError
@@ -98,8 +99,38 @@ def validate(scenario):
     click.echo(f"  leader observer: {s.gains.leader_observer}, sign: {s.gains.observer_sign}; "
                f"T = {s.t_end:g} s, reference dt = {s.dt:g} s, communication step = "
                f"{s.communication.step:g} s ({s.communication.scheme})")
+    for line in _communication_lines(s):
+        click.echo(f"  {line}")
     if s.unspecified:
         click.echo(f"  not given by the source, chosen here: {', '.join(s.unspecified)}")
+
+
+def _communication_lines(s) -> list[str]:
+    """What the master will do with the communication (the effective rules)."""
+    from .scenario import link_names
+    c = s.communication
+    h = c.step
+    every = max(int(round(c.output_interval / h)), 1)
+    k_end = int(np.ceil(s.t_end / h - 1e-9))
+    last = s.t_end - (k_end - 1) * h
+    out = [f"master: feedthrough {'honoured' if c.feedthrough else 'not honoured (plain ordering)'}"
+           f"; recording every {every} steps = {every * h:.6g} s (requested "
+           f"{c.output_interval:g} s); {k_end} steps"
+           + (f", the last one {last:.6g} s" if abs(last - h) > 1e-9 * h else "")]
+    names = link_names(s.graph, s.gains.leader_observer)
+    eff = {n: c.link(n, agent=a) for n, a in names.items()}
+    eff = {n: e for n, e in eff.items() if e.delay or e.loss}
+    if eff:
+        out.append("links: " + "; ".join(
+            f"{n} delay {e.delay} steps" + (f", loss {e.loss:g}" if e.loss else "")
+            for n, e in eff.items()) + (f" (loss seed {c.seed})" if any(e.loss for e in eff.values()) else ""))
+    if c.periods:
+        out.append("periods: " + ", ".join(f"{n} every {p} steps ({p * h:g} s)"
+                                            for n, p in c.periods.items()))
+    for e in c.events:
+        out.append(f"event: at t = {e.t:g} s (from {np.ceil(e.t / h - 1e-9) * h:g} s) "
+                   f"{e.link} weight -> {e.weight:g}" + (" (drops out)" if e.weight == 0 else ""))
+    return out
 
 
 @cli.command()
@@ -228,17 +259,28 @@ def build_fmus(scenario, out):
               help="Communication step h [s] (default: the scenario's, 1 ms).")
 @click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
               help="Master algorithm (default: the scenario's, jacobi).")
-@click.option("--output-interval", type=SECONDS, default=None, help="Recording interval [s].")
+@click.option("--output-interval", type=SECONDS, default=None,
+              help="Recording interval [s], rounded to a whole number of steps.")
+@click.option("--feedthrough/--no-feedthrough", default=None,
+              help="Honour the follower's direct feedthrough (default: the scenario's, yes); "
+                   "--no-feedthrough is libcosim's plain ordering.")
+@click.option("--delay", type=click.IntRange(min=0), default=None,
+              help="Delay of every agent link, in whole steps (default: the scenario's).")
+@click.option("--loss", type=click.FloatRange(0, 1, max_open=True), default=None,
+              help="Packet-loss probability of every agent link (default: the scenario's).")
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the loss draws.")
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
               help="Where built FMUs are cached (default: OUT/fmus).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_dir, progress):
+def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, feedthrough, delay,
+        loss, seed, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from . import orchestrator
     s = _load(scenario)
     out = Path(out)
     _guard(lambda: orchestrator.run(s, step=step, scheme=scheme, t_end=t_end,
-                                    output_interval=output_interval,
+                                    output_interval=output_interval, feedthrough=feedthrough,
+                                    delay=delay, loss=loss, seed=seed,
                                     progress=progress and sys.stderr.isatty(),
                                     fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
            out, fmt=fmt, plots=not no_plots, label="run")

@@ -121,12 +121,25 @@ def test_build_fmus_lists_every_instance(root, tmp_path):
 
 def test_bad_run_settings_are_a_usage_error(root, tmp_path):
     p = bipcons("run", "scenarios/paper.toml", "--out", str(tmp_path / "o"), "--t-end", "0.1",
-                "--step", "0.0015", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
-    assert p.returncode == 2 and "Traceback" not in p.stderr
-    assert p.stderr.strip() == ("bipcons: error: output_interval = 0.01 s is not a positive integer "
-                                "multiple of the communication step h = 0.0015 s")
+                "--loss", "1.5", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--loss" in p.stderr
     p = bipcons("reference", "scenarios/paper.toml", "--out", str(tmp_path / "r"), "--dt", "0.005", cwd=root)
     assert p.returncode == 2 and "fixed-step RK4 needs dt <= 0.002" in p.stderr
+
+
+def test_run_accepts_any_step(root, tmp_path):
+    """--step 0.003 with the scenario's 0.01 s output interval and a horizon that is not a
+    multiple of h: recorded every 3 steps, one shorter last step, both stated in meta.json."""
+    out = tmp_path / "o"
+    p = bipcons("run", "scenarios/paper.toml", "--out", str(out), "--t-end", "0.1", "--step",
+                "0.003", "--no-plots", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
+    assert p.returncode == 0, p.stderr
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["step"] == 0.003 and meta["record_every"] == 3 and meta["n_steps"] == 34
+    assert meta["output_interval"] == pytest.approx(0.009)
+    assert meta["output_interval_requested"] == 0.01
+    assert meta["last_step"] == pytest.approx(0.001)
+    assert meta["feedthrough"] is True and "recording_rule" in meta
 
 
 @pytest.mark.parametrize("value", ["inf", "nan", "0", "-1", "abc"])

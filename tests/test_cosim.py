@@ -147,9 +147,12 @@ def test_results_round_trip_as_csv(paper, fmu_dir, tmp_path):
 
 
 def test_settings_are_checked(paper, fmu_dir):
-    with pytest.raises(SimulationError, match="output_interval = 0.0015 s is not a positive integer"):
-        orchestrator.run(paper, t_end=1.0, output_interval=1.5e-3, fmu_dir=fmu_dir,
+    with pytest.raises(SimulationError, match="periods: 'plant9' is not an instance"):
+        orchestrator.run(paper, t_end=1.0, periods={"plant9": 2}, fmu_dir=fmu_dir,
                          progress=False)
+    with pytest.raises(SimulationError, match="links: no link 'follower1->follower2'"):
+        orchestrator.run(paper, t_end=1.0, links={"follower1->follower2": {"delay": 1}},
+                         fmu_dir=fmu_dir, progress=False)
     with pytest.raises(ValueError, match="unknown scheme 'rk4'"):
         orchestrator.run(paper, t_end=1.0, scheme="rk4", fmu_dir=fmu_dir, progress=False)
 
