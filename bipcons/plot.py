@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FIGURES", "write_all"]
+__all__ = ["FIGURES", "write_all", "stability_chart"]
 
 
 def _plt():
@@ -136,3 +136,55 @@ def write_all(result, out_dir, *, dpi: int = 110) -> list[Path]:
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def stability_chart(stab):
+    """The stability chart of a :class:`~bipcons.stability.StabilityResult`.
+
+    Colour: ``rho(h, c)`` of the frozen-c loop (green < 1 < red); black line: ``rho = 1``
+    (``c*(h)``, refined); for each run of ``stab.predictions``: its ``max_i c_i(t)`` at its
+    ``h`` (the vertical stroke goes from ``c(0)`` to the largest value reached), a cross where
+    it crosses ``c*(h)``, and the outcome (stable, or the divergence time).
+    """
+    plt = _plt()
+    from matplotlib.colors import TwoSlopeNorm
+    h_ms, c = np.asarray(stab.h) * 1e3, np.asarray(stab.c)
+    rho = np.asarray(stab.rho)
+    fig, ax = plt.subplots(figsize=(8, 5.2))
+    lo, hi = float(rho.min()), float(rho.max())
+    norm = TwoSlopeNorm(vmin=min(lo, 0.999), vcenter=1.0, vmax=max(min(hi, 2.0), 1.001))
+    mesh = ax.pcolormesh(h_ms, c, np.clip(rho.T, None, 2.0), shading="nearest", cmap="RdYlGn_r",
+                         norm=norm)
+    fig.colorbar(mesh, ax=ax, label=r"spectral radius $\rho(h, c)$ of one step (clipped at 2)")
+    if lo < 1.0 < hi and len(h_ms) > 1 and len(c) > 1:
+        ax.contour(h_ms, c, rho.T, levels=[1.0], colors="k", linewidths=0.8, linestyles=":")
+    cs = [(hh, v) for hh, v in zip(h_ms, stab.c_star) if v is not None]
+    if cs:
+        ax.plot(*zip(*cs), "k-", lw=2, label=r"$c^*(h)$: $\rho = 1$")
+    for p in stab.predictions:
+        hx = p["h"] * 1e3
+        if p["c_max_start"] is None:
+            continue
+        col = "tab:blue" if p["observed"] == "stable" else "tab:red"
+        ax.plot([hx, hx], [p["c_max_start"], min(p["c_max_end"], c.max())], "-", color=col, lw=3,
+                alpha=0.8, solid_capstyle="butt")
+        if p["c_star"] is not None and p["t_cross_predicted"] is not None:
+            ax.plot(hx, p["c_star"], "x", color="k", ms=9, mew=2)
+        txt = ("stable" if p["observed"] == "stable" else
+               f"diverged\n{p['t_diverged']:.3g} s" if p["t_diverged"] is not None else p["observed"])
+        ax.annotate(txt, (hx, min(p["c_max_end"], c.max())), xytext=(3, 4),
+                    textcoords="offset points", fontsize=7, color=col)
+    if stab.predictions:
+        ax.plot([], [], "-", color="tab:blue", lw=3, label=r"run: $\max_i c_i(t)$, stayed stable")
+        ax.plot([], [], "-", color="tab:red", lw=3, label=r"run: $\max_i c_i(t)$, diverged")
+        ax.plot([], [], "x", color="k", ms=8, mew=2, label=r"predicted: crosses $c^*(h)$")
+    ax.set_xlabel("communication step h [ms]")
+    ax.set_ylabel("uniform coupling gain c (all $c_i$ = c)")
+    if c.max() / c.min() > 8:
+        ax.set_yscale("log")
+    st = stab.settings
+    ax.set_title(f"sampled-data stability — {st.get('scenario', '')}: {st.get('scheme', '')}, "
+                 f"feedthrough {'on' if st.get('feedthrough', True) else 'off'}", fontsize=10)
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    fig.tight_layout()
+    return fig
