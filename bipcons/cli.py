@@ -5,6 +5,7 @@
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR
     bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
+    bipcons stability SCENARIO --out DIR [--h H,...] [--c C,...] [--run RESULTS_DIR ...]
 
 Exit status: 0 success; 1 a run that stopped part-way (divergence, an FMU error; its partial
 results are written and the message says where and why); 2 a user mistake (bad scenario file,
@@ -284,6 +285,67 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, feed
                                     progress=progress and sys.stderr.isatty(),
                                     fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
            out, fmt=fmt, plots=not no_plots, label="run")
+
+
+class _Grid(click.ParamType):
+    """A list of numbers > 0: ``0.001,0.002`` or ``start:stop:count`` (linear)."""
+
+    name = "grid"
+
+    def convert(self, value, param, ctx):
+        if not isinstance(value, str):
+            return value
+        try:
+            if ":" in value:
+                a, b, k = value.split(":")
+                vals = list(np.linspace(float(a), float(b), int(k)))
+            else:
+                vals = [float(v) for v in value.split(",") if v.strip()]
+        except ValueError:
+            self.fail(f"{value!r} is not a comma-separated list or start:stop:count", param, ctx)
+        if not vals or not all(np.isfinite(v) and v > 0 for v in vals):
+            self.fail(f"{value!r}: expected finite numbers > 0", param, ctx)
+        return vals
+
+
+@cli.command()
+@scenario_arg
+@click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
+              help="Output folder: stability.json, stability_chart.png.")
+@click.option("--h", "h", type=_Grid(), default=None,
+              help="Communication steps [s]: 0.001,0.002,... or start:stop:count "
+                   "(default 0.0005:0.01:40).")
+@click.option("--c", "c", type=_Grid(), default=None,
+              help="Uniform coupling gains (default: 60 log-spaced in [0.5, 10]).")
+@click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
+              help="Master algorithm (default: the scenario's).")
+@click.option("--feedthrough/--no-feedthrough", default=None,
+              help="Does the master honour the follower's feedthrough (default: the scenario's).")
+@click.option("--run", "runs", multiple=True, type=click.Path(exists=True, file_okay=False),
+              help="A results folder of `bipcons run` to predict and draw on the chart "
+                   "(repeatable).")
+@click.option("--no-plots", is_flag=True, help="Skip the PNG chart.")
+def stability(scenario, out, h, c, scheme, feedthrough, runs, no_plots):
+    """Sampled-data stability chart: rho(h, c) of the frozen-c loop, c*(h), h*(c), runs."""
+    from . import stability as S
+    s = _load(scenario)
+    try:
+        res = S.analyse(s, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    path = res.write(Path(out), plot=not no_plots)
+    click.echo(f"stability: wrote {path.name}{'' if no_plots else ', stability_chart.png'} to {out}",
+               err=True)
+    for hh, cs in zip(res.h, res.c_star):
+        click.echo(f"  h = {hh * 1e3:7.3f} ms: c* = {'none in range' if cs is None else f'{cs:.4g}'}")
+    for p in res.predictions:
+        cross = p["t_cross_predicted"]
+        click.echo(f"  run {p['run']}: h = {p['h'] * 1e3:g} ms, c* = {p['c_star']:.4g}, "
+                   f"max c reached {p['c_max_end']:.4g}; predicted "
+                   f"{'unstable from t = %.3g s' % cross if cross is not None else 'stable'}, "
+                   f"observed {p['observed']}"
+                   f"{' at t = %.3g s' % p['t_diverged'] if p['t_diverged'] is not None else ''}"
+                   f" -> {'agrees' if p['agrees'] else 'DISAGREES'}")
 
 
 def main(argv=None):

@@ -146,3 +146,28 @@ def test_run_accepts_any_step(root, tmp_path):
 def test_time_options_must_be_finite_and_positive(root, tmp_path, value):
     p = bipcons("reference", "scenarios/paper.toml", "--out", str(tmp_path), "--t-end", value, cwd=root)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "--t-end" in p.stderr
+
+
+def test_validate_shows_the_communication_effects(root, tmp_path):
+    v = paper_variant(root, tmp_path, "step = 1e-3", 'step = 3e-3\ndelay = 2\nperiods = {plant1 = 2}\n'
+                      'events = [{t = 20.0, link = "follower2->follower1", weight = -2.0}]')
+    p = bipcons("validate", str(v), cwd=root)
+    assert p.returncode == 0, p.stderr
+    assert "recording every 3 steps = 0.009 s (requested 0.01 s); 33334 steps, the last one 0.001 s" in p.stdout
+    assert "follower2->follower1 delay 2 steps" in p.stdout
+    assert "periods: plant1 every 2 steps (0.006 s)" in p.stdout
+    assert "event: at t = 20 s (from 20.001 s) follower2->follower1 weight -> -2" in p.stdout
+
+
+def test_stability_writes_the_json_and_refuses_a_bad_grid(root, tmp_path):
+    p = bipcons("stability", "scenarios/paper.toml", "--out", str(tmp_path / "s"), "--h",
+                "0.004,0.005", "--c", "1,1.3,2", "--no-plots", cwd=root)
+    assert p.returncode == 0, p.stderr
+    data = json.loads((tmp_path / "s" / "stability.json").read_text())
+    assert set(data) >= {"h", "c", "rho", "c_star", "h_star", "predictions"}
+    assert 1.3 < data["c_star"][0] < 1.5 and 1.0 < data["c_star"][1] < 1.3
+    assert data["h_star"][0] is None                 # c = 1: stable at both steps
+    assert "h =   4.000 ms: c* = 1.393" in p.stdout
+    p = bipcons("stability", "scenarios/paper.toml", "--out", str(tmp_path / "s"), "--h", "0,-1",
+                cwd=root)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--h" in p.stderr

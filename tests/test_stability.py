@@ -249,7 +249,7 @@ def _frozen(paper, c, x):
                                                      x=np.asarray(x, dtype=float)))
 
 
-@pytest.mark.parametrize("h, c", [(2e-3, 1.0), (5e-3, 1.24)])
+@pytest.mark.parametrize("h, c", [(2e-3, 1.0), (5e-3, 1.222)])
 def test_rho_is_the_decay_rate_of_the_frozen_loop_cosimulated(paper, fmu_dir, h, c):
     """Two co-simulations (real FMUs, tau2 = 0) that differ only in the plants' initial states:
     their difference evolves by the homogeneous step map alone (the leader observer, theta_hat
