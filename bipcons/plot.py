@@ -156,24 +156,35 @@ def stability_chart(stab):
     mesh = ax.pcolormesh(h_ms, c, np.clip(rho.T, None, 2.0), shading="nearest", cmap="RdYlGn_r",
                          norm=norm)
     fig.colorbar(mesh, ax=ax, label=r"spectral radius $\rho(h, c)$ of one step (clipped at 2)")
-    if lo < 1.0 < hi and len(h_ms) > 1 and len(c) > 1:
-        ax.contour(h_ms, c, rho.T, levels=[1.0], colors="k", linewidths=0.8, linestyles=":")
     cs = [(hh, v) for hh, v in zip(h_ms, stab.c_star) if v is not None]
     if cs:
-        ax.plot(*zip(*cs), "k-", lw=2, label=r"$c^*(h)$: $\rho = 1$")
+        ax.plot(*zip(*cs), "k-", lw=2, label=r"$c^*(h)$: the $\rho = 1$ contour (refined)")
+    top = float(c.max())
     for p in stab.predictions:
         hx = p["h"] * 1e3
         if p["c_max_start"] is None:
             continue
         col = "tab:blue" if p["observed"] == "stable" else "tab:red"
-        ax.plot([hx, hx], [p["c_max_start"], min(p["c_max_end"], c.max())], "-", color=col, lw=3,
+        ax.plot([hx, hx], [p["c_max_start"], min(p["c_max_end"], top)], "-", color=col, lw=3,
                 alpha=0.8, solid_capstyle="butt")
-        if p["c_star"] is not None and p["t_cross_predicted"] is not None:
+        if p["t_cross_predicted"] is not None:
             ax.plot(hx, p["c_star"], "x", color="k", ms=9, mew=2)
-        txt = ("stable" if p["observed"] == "stable" else
-               f"diverged\n{p['t_diverged']:.3g} s" if p["t_diverged"] is not None else p["observed"])
-        ax.annotate(txt, (hx, min(p["c_max_end"], c.max())), xytext=(3, 4),
-                    textcoords="offset points", fontsize=7, color=col)
+    lines = []
+    for p in stab.predictions:
+        if p["c_max_start"] is None:
+            continue
+        line = f"h = {p['h'] * 1e3:g} ms: max c {p['c_max_end']:.3g}, c* {p['c_star']:.3g}" \
+            if p["c_star"] is not None else f"h = {p['h'] * 1e3:g} ms: c* out of range"
+        if p["t_cross_predicted"] is not None:
+            line += f"; crosses c* at {p['t_cross_predicted']:.3g} s"
+        line += (f", diverged at {p['t_diverged']:.3g} s" if p["t_diverged"] is not None
+                 else f", {p['observed']}")
+        lines.append(line)
+    if lines:
+        ax.text(0.99, 0.02, "\n".join(lines), transform=ax.transAxes, ha="right", va="bottom",
+                multialignment="left",
+                fontsize=7, family="monospace",
+                bbox=dict(boxstyle="round", facecolor="white", alpha=0.85))
     if stab.predictions:
         ax.plot([], [], "-", color="tab:blue", lw=3, label=r"run: $\max_i c_i(t)$, stayed stable")
         ax.plot([], [], "-", color="tab:red", lw=3, label=r"run: $\max_i c_i(t)$, diverged")
