@@ -324,13 +324,18 @@ class _Grid(click.ParamType):
 @click.option("--run", "runs", multiple=True, type=click.Path(exists=True, file_okay=False),
               help="A results folder of `bipcons run` to predict and draw on the chart "
                    "(repeatable).")
+@click.option("--observer-u", type=click.Choice(["reported", "recomputed"]), default="reported",
+              show_default=True,
+              help="Without feedthrough: the follower's observer integrates the u it reported to "
+                   "the master (SPEC 9) or one recomputed from the new inputs.")
 @click.option("--no-plots", is_flag=True, help="Skip the PNG chart.")
-def stability(scenario, out, h, c, scheme, feedthrough, runs, no_plots):
+def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plots):
     """Sampled-data stability chart: rho(h, c) of the frozen-c loop, c*(h), h*(c), runs."""
     from . import stability as S
     s = _load(scenario)
     try:
-        res = S.analyse(s, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs)
+        res = S.analyse(s, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
+                        observer_u=observer_u)
     except (ValueError, FileNotFoundError) as e:
         _fail(str(e))
     path = res.write(Path(out), plot=not no_plots)

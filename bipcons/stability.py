@@ -30,6 +30,7 @@ at each point of the chart.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -106,6 +107,13 @@ class LoopSettings:
     weights: dict = field(default_factory=dict)
     order: tuple | None = None
     observer_u: str = "reported"
+
+    def __post_init__(self):
+        if self.scheme not in ("jacobi", "gauss-seidel"):
+            raise ValueError(f"scheme {self.scheme!r}: expected 'jacobi' or 'gauss-seidel'")
+        if self.observer_u not in ("reported", "recomputed"):
+            raise ValueError(f"observer_u {self.observer_u!r}: expected 'reported' or "
+                             "'recomputed'")
 
     @classmethod
     def of(cls, scenario, *, at: float = 0.0, **over) -> "LoopSettings":
@@ -427,7 +435,7 @@ _T_AT = re.compile(r"t = ([-+0-9.eE]+) s")
 
 
 def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None = None,
-            h: float | None = None) -> dict:
+            h: float | None = None, observer_u: str = "reported") -> dict:
     """The prediction for one run (a :class:`~bipcons.results.SimResult` or a results folder).
 
     ``c*(h)`` at the run's step with the run's master settings (from its meta.json), the time
@@ -445,6 +453,7 @@ def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None
             raise FileNotFoundError(f"{folder}: no timeseries.parquet or timeseries.csv")
         run = SimResult.read(table)
     st, step = LoopSettings.of_run(run.meta, scenario)
+    st = dataclasses.replace(st, observer_u=observer_u)
     if settings is not None:
         st = settings
     if h is not None:
@@ -558,7 +567,7 @@ def analyse(scenario, *, h=None, c=None, scheme=None, feedthrough=None, runs=(),
         return _bisect(f, float(hs[k - 1]), float(hs[k]))
     c_star = [refine_c(i) for i in range(len(hs))]
     h_star = [refine_h(j) for j in range(len(cs))]
-    preds = [predict(r, scenario, c_max=max(top, 20.0)) for r in runs]
+    preds = [predict(r, scenario, c_max=max(top, 20.0), observer_u=st.observer_u) for r in runs]
     settings = {"scheme": st.scheme, "feedthrough": st.feedthrough, "delays": dict(st.delays),
                 "periods": dict(st.periods), "weights": dict(st.weights),
                 "observer_u": st.observer_u, "scenario": scenario.name,

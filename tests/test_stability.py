@@ -47,8 +47,8 @@ def test_the_analysis_models_are_the_fmus_own_step_maps(paper, h, i):
     np.testing.assert_allclose(T[ob, lay.y], Gy, rtol=1e-12, atol=1e-12)
     # the control output u = u0(phi0) - c K1 phi at phi0 = 0, on (xh, zh) and the xh_nb
     c = 1.37
-    O = fm.outputs_at(np.zeros(len(paper.leader.phi)))
-    U = O[:a.m, :lay.nv] - c * O[fm.k1, :lay.nv]
+    Z = fm.outputs_at(np.zeros(len(paper.leader.phi)))
+    U = Z[:a.m, :lay.nv] - c * Z[fm.k1, :lay.nv]
     Cu, Du = S.follower_output(p, c, [paper.graph.adj[i, j] for j in nb], paper.graph.g[i])
     np.testing.assert_allclose(U[:, ob], Cu, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(U[:, lay.xh_nb], Du, rtol=1e-12, atol=1e-12)
