@@ -177,7 +177,9 @@ def event_gains(a: float, a_new: float, kind: str) -> tuple[float, float]:
     ``|a_new| xh_i - a_new xh_j`` exactly (``a_new = 0``: the edge drops out, ``-a``: its sign
     flips). The distributed leader observer uses ``|a| (v - xh0_i)``:
     ``v = (|a_new| / |a|) xh0_j + (1 - |a_new| / |a|) xh0_i``. The follower's parameters (FMI
-    "fixed") stay as they were.
+    "fixed") stay as they were. Exact at the communication points (hence for ``u``, the plant
+    and the observer); a sign flip (``own_gain = 0``) is exact throughout; otherwise the
+    follower's quadrature of ``c`` inside a step sees the own term held from ``t_k`` (O(h)).
     """
     if kind == "xh":
         return a_new / a, (abs(a) - abs(a_new)) / a

@@ -176,3 +176,39 @@ def test_full_paper_horizon_agrees(paper, fmu_dir):
     for i in (1, 2):
         assert mc["mae_f"][i] == pytest.approx(mr["mae_f"][i], rel=0.2)
     assert not mc["diverged"]
+
+
+@pytest.mark.parametrize("w, tol_x, tol_c", [(-2.0, 0.0, 0.0), (3.0, 2e-4, 2e-3),
+                                           (0.0, 2e-4, 2e-3)])
+def test_a_weight_event_at_t0_equals_the_changed_graph(paper, fmu_dir, w, tol_x, tol_c):
+    """An event that sets a_12 = w at t = 0 (applied in the connection) against a scenario
+    whose adjacency says w (same varrho and partition). A sign flip is exact; a new magnitude
+    is exact in u at every communication point, and only the adaptive gain's quadrature inside
+    a step sees the receiver's own correction term held from t_k (O(h): at h = 1 ms
+    |dc| ~ 1e-3, |dx| ~ 7e-5 over the first 0.3 s)."""
+    from bipcons.graph import SignedDigraph
+    adj = np.array(paper.graph.adj)
+    adj[0, 1] = w
+    changed = paper.replace(graph=SignedDigraph(adj, paper.graph.g))
+    ev = [{"t": 0.0, "link": "follower2->follower1", "weight": w}]
+    a = orchestrator.run(paper, t_end=0.3, events=ev, fmu_dir=fmu_dir, progress=False)
+    b = orchestrator.run(changed, t_end=0.3, fmu_dir=fmu_dir, progress=False)
+    assert a.meta["events"] == [{"t": 0.0, "link": "follower2->follower1", "weight": w,
+                                 "from_t": 0.0}]
+    assert np.abs(a.x - b.x).max() <= tol_x and np.abs(a.c - b.c).max() <= tol_c
+    plain = orchestrator.run(paper, t_end=0.3, fmu_dir=fmu_dir, progress=False)
+    assert np.abs(plain.x - a.x).max() > 10 * tol_x + 1e-3   # the event did change the run
+
+
+def test_link_effects_are_recorded_and_reproducible(paper, fmu_dir):
+    kw = dict(t_end=0.2, loss=0.2, seed=5, links={"follower1->plant1": {"delay": 2}},
+              periods={"plant2": 2}, fmu_dir=fmu_dir, progress=False)
+    a = orchestrator.run(paper, **kw)
+    b = orchestrator.run(paper, **kw)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert a.meta["links"]["follower1->plant1"] == {"delay": 2, "loss": 0.0}
+    assert a.meta["links"]["follower2->follower1"] == {"delay": 0, "loss": 0.2}
+    assert a.meta["periods"] == {"plant2": 2} and a.meta["loss_seed"] == 5
+    assert 0 < a.meta["samples_lost"]
+    c = orchestrator.run(paper, **dict(kw, seed=6))
+    assert not np.array_equal(a.x, c.x)
