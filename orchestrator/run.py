@@ -122,6 +122,11 @@ HORIZON_RULE = ("ceil(t_end / h) steps; when t_end is not a multiple of h the la
                 "shorter (last_step) and ends exactly at t_end")
 
 
+def _tidy(v: float) -> float:
+    """A derived time without the last-bit noise of its float arithmetic (for meta.json)."""
+    return float(f"{v:.12g}")
+
+
 def _settings(scenario, step, scheme, t_end, output_interval, **links):
     comm = communication(scenario, step=step, scheme=scheme, output_interval=output_interval,
                          **links)
@@ -183,13 +188,14 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
               for name, L in net.links.items()
               for e in [comm.link(name, agent=L["agent"])] if e.delay or e.loss}
     meta = {"engine": "cosim", "scheme": algo.name, "step": h, "t_end": t_end,
-            "output_interval": every * h, "output_interval_requested": comm.output_interval,
+            "output_interval": _tidy(every * h), "output_interval_requested": comm.output_interval,
             "record_every": every, "recording_rule": RECORDING_RULE,
-            "n_steps": k_end, "last_step": t_end - (k_end - 1) * h, "horizon_rule": HORIZON_RULE,
+            "n_steps": k_end, "last_step": _tidy(t_end - (k_end - 1) * h),
+            "horizon_rule": HORIZON_RULE,
             "feedthrough": comm.feedthrough,
             "links": active, "loss_seed": comm.seed, "periods": dict(comm.periods),
             "events": [{"t": e.t, "link": e.link, "weight": e.weight,
-                        "from_t": float(np.ceil(e.t / h - 1e-9) * h)} for e in comm.events],
+                        "from_t": _tidy(np.ceil(e.t / h - 1e-9) * h)} for e in comm.events],
             "communication": comm.to_dict(),
             "scenario": scenario.name,
             "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
