@@ -76,10 +76,17 @@ def simulate(scenario: Scenario, *, t_end: float | None = None, step: float | No
 def cosimulate(scenario: Scenario, *, t_end: float | None = None, step: float | None = None,
                output_interval: float | None = None, progress: Progress | None = None,
                scheme: str | None = None, order: list[str] | None = None,
+               feedthrough: bool | None = None, delay: int | None = None,
+               loss: float | None = None, seed: int | None = None, links: dict | None = None,
+               periods: dict | None = None, events: list | None = None,
                fmu_dir=None) -> SimResult:
     """The co-simulation: leader, plant and follower FMUs stepped by the fmpy master with the
-    communication step ``step`` (default ``communication.step``) and ``scheme``
-    (``"jacobi"`` or ``"gauss-seidel"``). See :func:`bipcons.orchestrator.run`."""
+    communication step ``step`` (any h > 0; default ``communication.step``) and ``scheme``
+    (``"jacobi"`` or ``"gauss-seidel"``). ``feedthrough``, ``delay``, ``loss``, ``seed``,
+    ``links``, ``periods`` and ``events`` override the scenario's ``[communication]`` settings
+    of the same names (see :func:`bipcons.orchestrator.run` and ``docs/stability.md``)."""
     from . import orchestrator
     return orchestrator.run(scenario, t_end=t_end, step=step, output_interval=output_interval,
-                            progress=progress, scheme=scheme, order=order, fmu_dir=fmu_dir)
+                            progress=progress, scheme=scheme, order=order,
+                            feedthrough=feedthrough, delay=delay, loss=loss, seed=seed,
+                            links=links, periods=periods, events=events, fmu_dir=fmu_dir)

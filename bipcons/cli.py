@@ -5,6 +5,7 @@
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR
     bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
+    bipcons stability SCENARIO --out DIR [--h H,...] [--c C,...] [--run RESULTS_DIR ...]
 
 Exit status: 0 success; 1 a run that stopped part-way (divergence, an FMU error; its partial
 results are written and the message says where and why); 2 a user mistake (bad scenario file,
@@ -20,6 +21,7 @@ import sys
 from pathlib import Path
 
 import click
+import numpy as np
 
 from . import __version__
 from .errors import BipconsError, SimulationError
@@ -98,8 +100,38 @@ def validate(scenario):
     click.echo(f"  leader observer: {s.gains.leader_observer}, sign: {s.gains.observer_sign}; "
                f"T = {s.t_end:g} s, reference dt = {s.dt:g} s, communication step = "
                f"{s.communication.step:g} s ({s.communication.scheme})")
+    for line in _communication_lines(s):
+        click.echo(f"  {line}")
     if s.unspecified:
         click.echo(f"  not given by the source, chosen here: {', '.join(s.unspecified)}")
+
+
+def _communication_lines(s) -> list[str]:
+    """What the master will do with the communication (the effective rules)."""
+    from .scenario import link_names
+    c = s.communication
+    h = c.step
+    every = max(int(round(c.output_interval / h)), 1)
+    k_end = int(np.ceil(s.t_end / h - 1e-9))
+    last = s.t_end - (k_end - 1) * h
+    out = [f"master: feedthrough {'honoured' if c.feedthrough else 'not honoured (plain ordering)'}"
+           f"; recording every {every} steps = {every * h:.6g} s (requested "
+           f"{c.output_interval:g} s); {k_end} steps"
+           + (f", the last one {last:.6g} s" if abs(last - h) > 1e-9 * h else "")]
+    names = link_names(s.graph, s.gains.leader_observer)
+    eff = {n: c.link(n, agent=a) for n, a in names.items()}
+    eff = {n: e for n, e in eff.items() if e.delay or e.loss}
+    if eff:
+        out.append("links: " + "; ".join(
+            f"{n} delay {e.delay} steps" + (f", loss {e.loss:g}" if e.loss else "")
+            for n, e in eff.items()) + (f" (loss seed {c.seed})" if any(e.loss for e in eff.values()) else ""))
+    if c.periods:
+        out.append("periods: " + ", ".join(f"{n} every {p} steps ({p * h:g} s)"
+                                            for n, p in c.periods.items()))
+    for e in c.events:
+        out.append(f"event: at t = {e.t:g} s (from {np.ceil(e.t / h - 1e-9) * h:g} s) "
+                   f"{e.link} weight -> {e.weight:g}" + (" (drops out)" if e.weight == 0 else ""))
+    return out
 
 
 @cli.command()
@@ -251,20 +283,97 @@ def build_fmus(scenario, out):
               help="Communication step h [s] (default: the scenario's, 1 ms).")
 @click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
               help="Master algorithm (default: the scenario's, jacobi).")
-@click.option("--output-interval", type=SECONDS, default=None, help="Recording interval [s].")
+@click.option("--output-interval", type=SECONDS, default=None,
+              help="Recording interval [s], rounded to a whole number of steps.")
+@click.option("--feedthrough/--no-feedthrough", default=None,
+              help="Honour the follower's direct feedthrough (default: the scenario's, yes); "
+                   "--no-feedthrough is libcosim's plain ordering.")
+@click.option("--delay", type=click.IntRange(min=0), default=None,
+              help="Delay of every agent link, in whole steps (default: the scenario's).")
+@click.option("--loss", type=click.FloatRange(0, 1, max_open=True), default=None,
+              help="Packet-loss probability of every agent link (default: the scenario's).")
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the loss draws.")
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
               help="Where built FMUs are cached (default: OUT/fmus).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_dir, progress):
+def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, feedthrough, delay,
+        loss, seed, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from .api import cosimulate
     s = _load(scenario)
     out = Path(out)
     with _Bar("co-simulation", progress) as bar:
         _guard(lambda: cosimulate(s, step=step, scheme=scheme, t_end=t_end,
-                                  output_interval=output_interval, progress=bar,
+                                  output_interval=output_interval, feedthrough=feedthrough,
+                                  delay=delay, loss=loss, seed=seed, progress=bar,
                                   fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
                out, fmt=fmt, plots=not no_plots, label="run")
+
+
+class _Grid(click.ParamType):
+    """A list of numbers > 0: ``0.001,0.002`` or ``start:stop:count`` (linear)."""
+
+    name = "grid"
+
+    def convert(self, value, param, ctx):
+        if not isinstance(value, str):
+            return value
+        try:
+            if ":" in value:
+                a, b, k = value.split(":")
+                vals = list(np.linspace(float(a), float(b), int(k)))
+            else:
+                vals = [float(v) for v in value.split(",") if v.strip()]
+        except ValueError:
+            self.fail(f"{value!r} is not a comma-separated list or start:stop:count", param, ctx)
+        if not vals or not all(np.isfinite(v) and v > 0 for v in vals):
+            self.fail(f"{value!r}: expected finite numbers > 0", param, ctx)
+        return vals
+
+
+@cli.command()
+@scenario_arg
+@click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
+              help="Output folder: stability.json, stability_chart.png.")
+@click.option("--h", "h", type=_Grid(), default=None,
+              help="Communication steps [s]: 0.001,0.002,... or start:stop:count "
+                   "(default 0.0005:0.01:40).")
+@click.option("--c", "c", type=_Grid(), default=None,
+              help="Uniform coupling gains (default: 60 log-spaced in [0.5, 10]).")
+@click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
+              help="Master algorithm (default: the scenario's).")
+@click.option("--feedthrough/--no-feedthrough", default=None,
+              help="Does the master honour the follower's feedthrough (default: the scenario's).")
+@click.option("--run", "runs", multiple=True, type=click.Path(exists=True, file_okay=False),
+              help="A results folder of `bipcons run` to predict and draw on the chart "
+                   "(repeatable).")
+@click.option("--observer-u", type=click.Choice(["reported", "recomputed"]), default="reported",
+              show_default=True,
+              help="Without feedthrough: the follower's observer integrates the u it reported to "
+                   "the master (SPEC 9) or one recomputed from the new inputs.")
+@click.option("--no-plots", is_flag=True, help="Skip the PNG chart.")
+def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plots):
+    """Sampled-data stability chart: rho(h, c) of the frozen-c loop, c*(h), h*(c), runs."""
+    from . import stability as S
+    s = _load(scenario)
+    try:
+        res = S.analyse(s, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
+                        observer_u=observer_u)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    path = res.write(Path(out), plot=not no_plots)
+    click.echo(f"stability: wrote {path.name}{'' if no_plots else ', stability_chart.png'} to {out}",
+               err=True)
+    for hh, cs in zip(res.h, res.c_star):
+        click.echo(f"  h = {hh * 1e3:7.3f} ms: c* = {'none in range' if cs is None else f'{cs:.4g}'}")
+    for p in res.predictions:
+        cross = p["t_cross_predicted"]
+        click.echo(f"  run {p['run']}: h = {p['h'] * 1e3:g} ms, c* = {p['c_star']:.4g}, "
+                   f"max c reached {p['c_max_end']:.4g}; predicted "
+                   f"{'unstable from t = %.3g s' % cross if cross is not None else 'stable'}, "
+                   f"observed {p['observed']}"
+                   f"{' at t = %.3g s' % p['t_diverged'] if p['t_diverged'] is not None else ''}"
+                   f" -> {'agrees' if p['agrees'] else 'DISAGREES'}")
 
 
 def main(argv=None):

@@ -24,7 +24,7 @@ from .. import signals
 from ..fmus.build import FMUSpec
 from ..fmus.runtime.base import element_names
 
-__all__ = ["Instance", "Network", "network"]
+__all__ = ["Instance", "Network", "network", "link_entries"]
 
 
 @dataclass
@@ -42,6 +42,9 @@ class Network:
     connections: list          # of (source, target) names
     signals: dict              # manipulator signal name -> profile
     record: dict               # series name -> list of bus names (row-major per sample)
+    # link name "SRC->DST" -> {"agent": bool, "targets": [input refs], "own": [bus names or
+    # None], "kind": ["xh" | "xh0" | None per target], "weight": a_ij or None}
+    links: dict = field(default_factory=dict)
 
 
 def _flat(params: dict, name: str, value) -> None:
@@ -62,6 +65,14 @@ def network(scenario) -> Network:
     phi_text = pf.dumps(ld.phi)
 
     ins, conns, sources = [], [], {}
+    links: dict = {}
+
+    def link(src, dst, target, *, agent, own=None, kind=None, weight=None):
+        e = links.setdefault(f"{src}->{dst}", {"agent": agent, "targets": [], "own": [],
+                                               "kind": [], "weight": weight})
+        e["targets"].append(target)
+        e["own"].append(own)
+        e["kind"].append(kind)
 
     lp = {}
     _flat(lp, "A", ag.A)
@@ -121,24 +132,32 @@ def network(scenario) -> Network:
 
         for a, b in zip(element_names("y", (p,)), element_names("y", (p,))):
             conns.append((f"{pl}.{a}", f"{fo}.{b}"))
+            link(pl, fo, f"{fo}.{b}", agent=False)
         for v in element_names("u", (m,)):
             conns.append((f"{fo}.{v}", f"{pl}.{v}"))
+            link(fo, pl, f"{pl}.{v}", agent=False)
         if reads_x0:
             for v in element_names("x0", (n,)):
                 conns.append((f"leader.{v}", f"{fo}.{v}"))
+                link("leader", fo, f"{fo}.{v}", agent=True)
         for s, j in enumerate(nb):
+            src = f"follower{j + 1}"
             for e, v in enumerate(element_names("xh", (n,))):
-                conns.append((f"follower{j + 1}.{v}", f"{fo}.xh_nb{s + 1}[{e + 1}]"))
+                conns.append((f"{src}.{v}", f"{fo}.xh_nb{s + 1}[{e + 1}]"))
+                link(src, fo, f"{fo}.xh_nb{s + 1}[{e + 1}]", agent=True, own=f"{fo}.{v}",
+                     kind="xh", weight=float(graph.adj[i, j]))
             if distributed:
                 for e, v in enumerate(element_names("xh0", (n,))):
-                    conns.append((f"follower{j + 1}.{v}", f"{fo}.xh0_nb{s + 1}[{e + 1}]"))
+                    conns.append((f"{src}.{v}", f"{fo}.xh0_nb{s + 1}[{e + 1}]"))
+                    link(src, fo, f"{fo}.xh0_nb{s + 1}[{e + 1}]", agent=True, own=f"{fo}.{v}",
+                         kind="xh0", weight=float(graph.adj[i, j]))
         for c, v in enumerate(element_names("f", (q,))):
             sig = f"fault:{pl}.{v}"
             sources[sig] = scenario.faults[i][c]
             conns.append((sig, f"{pl}.{v}"))
 
     return Network(instances=ins, connections=conns, signals=sources,
-                   record=record(scenario.dims, ins, conns))
+                   record=record(scenario.dims, ins, conns), links=links)
 
 
 def record(dims, instances, connections) -> dict:
@@ -159,4 +178,39 @@ def record(dims, instances, connections) -> dict:
             else:
                 raise ValueError(f"series {s.name!r}: no FMU output or driven input {col}")
         out[s.name] = names
+    return out
+
+
+def event_gains(a: float, a_new: float, kind: str) -> tuple[float, float]:
+    """``(gain, own_gain)`` that turn edge weight ``a`` into ``a_new`` in the connection.
+
+    The follower computes ``|a| xh_i - a v`` from the received ``v`` (SPEC 5, ``phi_i``);
+    delivering ``v = (a_new / a) xh_j + ((|a| - |a_new|) / a) xh_i`` makes that
+    ``|a_new| xh_i - a_new xh_j`` exactly (``a_new = 0``: the edge drops out, ``-a``: its sign
+    flips). The distributed leader observer uses ``|a| (v - xh0_i)``:
+    ``v = (|a_new| / |a|) xh0_j + (1 - |a_new| / |a|) xh0_i``. The follower's parameters (FMI
+    "fixed") stay as they were. Exact at the communication points (hence for ``u``, the plant
+    and the observer); a sign flip (``own_gain = 0``) is exact throughout; otherwise the
+    follower's quadrature of ``c`` inside a step sees the own term held from ``t_k`` (O(h)).
+    """
+    if kind == "xh":
+        return a_new / a, (abs(a) - abs(a_new)) / a
+    return abs(a_new) / abs(a), 1.0 - abs(a_new) / abs(a)
+
+
+def link_entries(net: Network, comm) -> list:
+    """The :class:`~.manipulators.LinkEntry` list of a network under ``comm``
+    (:class:`bipcons.scenario.Communication`)."""
+    from .manipulators import LinkEntry
+    events: dict = {}
+    for ev in comm.events:
+        events.setdefault(ev.link, []).append(ev)
+    out = []
+    for name, L in net.links.items():
+        eff = comm.link(name, agent=L["agent"])
+        for target, own, kind in zip(L["targets"], L["own"], L["kind"]):
+            evs = tuple((ev.t, *event_gains(L["weight"], ev.weight, kind))
+                        for ev in events.get(name, ()))
+            out.append(LinkEntry(target, name, delay=eff.delay, loss=eff.loss,
+                                 own=own if evs else None, events=evs))
     return out

@@ -2,17 +2,20 @@
 
 Contract of :func:`run` (used by ``bipcons run``):
 
-* returns a :class:`bipcons.results.SimResult` (``status="complete"``), sampled at
-  ``t = k * output_interval`` including 0 and ``t_end``;
+* returns a :class:`bipcons.results.SimResult` (``status="complete"``), sampled every
+  ``round(output_interval / h)`` steps, including 0 and ``t_end``;
 * on a failure (an FMU returning an error status or raising, a non-finite output, an output
   beyond ``communication.divergence_bound``) raises :class:`~bipcons.errors.SimulationError`
   (:class:`~bipcons.errors.DivergenceError` for the last two) whose message names the time, the
   FMU instance and the call or variable, with ``.result`` holding the samples up to the failure
   (``status="diverged"`` for a DivergenceError, else ``"stopped"``; ``message`` = the error
   text);
-* on Ctrl-C raises a ``SimulationError`` with ``status="interrupted"`` partial results;
-* invalid settings (``h``, ``output_interval``, ``t_end`` not integer multiples, an unknown
-  scheme) raise before anything runs: ``SimulationError``/``ValueError`` with ``result=None``;
+* on Ctrl-C raises :class:`~bipcons.errors.Interrupted` with ``status="interrupted"`` partial
+  results;
+* any step ``h > 0`` works (see :data:`HORIZON_RULE` and :data:`RECORDING_RULE`, also
+  written into meta.json with the effective values); invalid settings (a non-positive step,
+  an unknown scheme, link or instance, a loss outside [0, 1)) raise before anything runs:
+  ``SimulationError``/``ValueError`` with ``result=None``;
 * it returns data only: writing files and drawing progress bars is the caller's (the CLI's);
 * every FMU instance is terminated and freed, and the extracted FMUs deleted, in all cases.
 """
@@ -28,8 +31,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import DivergenceError, Interrupted, SimulationError
 from .. import signals
+from ..errors import DivergenceError, Interrupted, SimulationError
 from ..results import SimResult, versions
 from ..timing import integer_ratio
 from ..fmus.build import build_fmu, default_cache_dir, source_hash
@@ -41,7 +44,7 @@ from .network import network
 from .observers import DivergenceMonitor, Recorder
 from .slave import FMUSlave, LoadedFMU
 
-__all__ = ["build_fmus", "run", "execute"]
+__all__ = ["build_fmus", "run", "execute", "communication"]
 
 
 def build_fmus(scenario, out_dir) -> dict[str, Path]:
@@ -60,58 +63,142 @@ def build_fmus(scenario, out_dir) -> dict[str, Path]:
     return out
 
 
-def _settings(scenario, step, scheme, t_end, output_interval):
-    comm = scenario.communication
-    h = float(comm.step if step is None else step)
-    scheme = comm.scheme if scheme is None else scheme
-    t_end = float(scenario.t_end if t_end is None else t_end)
-    every_t = float(comm.output_interval if output_interval is None else output_interval)
-    if not h > 0:
-        raise SimulationError(f"communication step h = {h:g} must be > 0")
-    if not t_end > 0:
-        raise SimulationError(f"t_end = {t_end:g} must be > 0")
+def communication(scenario, *, step=None, scheme=None, output_interval=None, feedthrough=None,
+                  delay=None, loss=None, seed=None, links=None, periods=None, events=None):
+    """The scenario's :class:`~bipcons.scenario.Communication` with the given overrides,
+    checked (``SimulationError`` naming the setting). ``links`` maps link names to
+    :class:`~bipcons.scenario.Link` or ``{"delay": d, "loss": p}``; ``events`` is a list of
+    :class:`~bipcons.scenario.LinkEvent` or ``{"t", "link", "weight"}`` dicts."""
+    import dataclasses
 
-    def ratio(a, b, na, nb):
-        k = integer_ratio(a, b)
-        if not k:
-            raise SimulationError(f"{na} = {a:g} s is not a positive integer multiple of "
-                                  f"{nb} = {b:g} s")
-        return k
-    every = ratio(every_t, h, "output_interval", "the communication step h")
-    n_out = ratio(t_end, every_t, "t_end", "output_interval")
-    return h, scheme, t_end, every_t, every, n_out * every
+    from ..scenario import Link, LinkEvent, link_names
+    comm = scenario.communication
+    ch = {k: v for k, v in dict(step=step, scheme=scheme, output_interval=output_interval,
+                                feedthrough=feedthrough, delay=delay, loss=loss, seed=seed,
+                                periods=periods).items() if v is not None}
+    names = link_names(scenario.graph, scenario.gains.leader_observer)
+    if links is not None:
+        ch["links"] = {}
+        for name, v in dict(links).items():
+            if name not in names:
+                raise SimulationError(f"links: no link {name!r} in this scenario (links are "
+                                      f"'SRC->DST', e.g. 'follower2->follower1')")
+            ch["links"][name] = v if isinstance(v, Link) else Link(**v)
+    if events is not None:
+        evs = [e if isinstance(e, LinkEvent) else LinkEvent(**e) for e in events]
+        for e in evs:
+            if e.link not in names or "->follower" not in e.link or e.link.startswith("leader"):
+                raise SimulationError(f"events: {e.link!r} is not a graph edge "
+                                      "'follower<j>->follower<i>' of this scenario")
+        ch["events"] = tuple(sorted(evs, key=lambda e: e.t))
+    comm = dataclasses.replace(comm, **ch)
+    for what, v in (("communication step h", comm.step), ("output_interval", comm.output_interval)):
+        if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+            raise SimulationError(f"{what} = {v!r} must be a finite number > 0 (s)")
+    for what, v in [("delay", comm.delay)] + [(f"links[{k!r}].delay", L.delay)
+                                               for k, L in comm.links.items()]:
+        if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0):
+            raise SimulationError(f"{what} = {v!r} must be a whole number of steps >= 0")
+    for what, v in [("loss", comm.loss)] + [(f"links[{k!r}].loss", L.loss)
+                                             for k, L in comm.links.items()]:
+        if not (0 <= v < 1):
+            raise SimulationError(f"{what} = {v!r} must be a probability in [0, 1)")
+    if not (isinstance(comm.seed, (int, np.integer)) and comm.seed >= 0):
+        raise SimulationError(f"seed = {comm.seed!r} must be an integer >= 0")
+    instances = {"leader"} | {f"{k}{i + 1}" for i in range(scenario.n_followers)
+                              for k in ("plant", "follower")}
+    for name, p in comm.periods.items():
+        if name not in instances:
+            raise SimulationError(f"periods: {name!r} is not an instance")
+        if not (isinstance(p, (int, np.integer)) and not isinstance(p, bool) and p >= 1):
+            raise SimulationError(f"periods[{name!r}] = {p!r} must be an integer >= 1 (a "
+                                  "multiple of the communication step)")
+    if not isinstance(comm.feedthrough, bool):
+        raise SimulationError(f"feedthrough = {comm.feedthrough!r} must be true or false")
+    return comm
+
+
+RECORDING_RULE = ("samples every round(output_interval / h) communication steps (at least 1; "
+                  "effective interval in output_interval), plus the end of the horizon")
+HORIZON_RULE = ("ceil(t_end / h) steps; when t_end is not a multiple of h the last step is "
+                "shorter (last_step) and ends exactly at t_end")
+
+
+def _tidy(v: float) -> float:
+    """A derived time without the last-bit noise of its float arithmetic (for meta.json)."""
+    return float(f"{v:.12g}")
+
+
+def _settings(scenario, step, scheme, t_end, output_interval, **links):
+    comm = communication(scenario, step=step, scheme=scheme, output_interval=output_interval,
+                         **links)
+    h = float(comm.step)
+    t_end = float(scenario.t_end if t_end is None else t_end)
+    if not (t_end > 0 and np.isfinite(t_end)):
+        raise SimulationError(f"t_end = {t_end:g} must be > 0")
+    k_end = integer_ratio(t_end, h)
+    if not k_end:
+        k_end = max(int(np.ceil(t_end / h)), 1)
+    r = comm.output_interval / h
+    every = integer_ratio(comm.output_interval, h) or max(int(round(r)), 1)
+    return comm, h, t_end, every, k_end
 
 
 def run(scenario, *, t_end=None, step=None, output_interval=None,
         progress: Callable[[int, int], None] | None = None, scheme=None, order=None,
-        fmu_dir=None) -> SimResult:
+        feedthrough=None, delay=None, loss=None, seed=None, links=None, periods=None,
+        events=None, fmu_dir=None) -> SimResult:
     """Co-simulate ``scenario`` with FMUs stepped by the fmpy master (see the module docstring).
 
     Parameters
     ----------
-    t_end, step, output_interval
-        Override the scenario's horizon, communication step ``h`` (s) and recording interval
-        (an integer multiple of ``h``; ``t_end`` an integer multiple of it).
+    step, scheme, t_end, output_interval
+        Override the scenario's communication step ``h`` (s, any value > 0),
+        ``"jacobi"`` or ``"gauss-seidel"``, horizon and recording interval (rounded to
+        ``round(output_interval / h)`` steps; see :data:`RECORDING_RULE`, :data:`HORIZON_RULE`).
+    feedthrough : bool
+        True (default): honour the follower's declared direct feedthrough (u on the
+        neighbours' xh). False: libcosim's plain ordering (all outputs after the step).
+    delay, loss, seed, links, periods, events
+        Override the scenario's ``[communication]`` link settings (same meaning and names:
+        whole-step delays and loss probability of every agent link, the loss seed, per-link
+        ``{"SRC->DST": {"delay", "loss"}}``, per-instance periods ``{"plant1": 2}``, weight
+        events ``[{"t", "link", "weight"}]``).
     progress : called as ``progress(steps_done, steps_total)`` while stepping (a progress bar).
-    scheme : ``"jacobi"`` or ``"gauss-seidel"`` (default: the scenario's).
-    order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
     fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
+    order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
     """
-    h, scheme, t_end, every_t, every, k_end = _settings(scenario, step, scheme, t_end,
-                                                        output_interval)
-    algo = _alg.make(scheme, order)
+    comm, h, t_end, every, k_end = _settings(
+        scenario, step, scheme, t_end, output_interval, feedthrough=feedthrough, delay=delay,
+        loss=loss, seed=seed, links=links, periods=periods, events=events)
+    algo = _alg.make(comm.scheme, order, feedthrough=comm.feedthrough)
     net = network(scenario)
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
     paths = {}
     for inst in net.instances:
         if inst.spec not in paths:
             paths[inst.spec] = build_fmu(inst.spec, cache)
+    from .manipulators import LinkEffects
+    from .network import link_entries
+    effects = LinkEffects(link_entries(net, comm), seed=comm.seed)
 
     columns = [c for s in signals.SERIES for c in net.record[s.name]]
-    recorder = Recorder(columns, every=every, capacity=k_end // every + 1)
-    monitor = DivergenceMonitor(scenario.communication.divergence_bound)
+    recorder = Recorder(columns, every=every, capacity=k_end // every + 2)
+    monitor = DivergenceMonitor(comm.divergence_bound)
+    active = {name: {"delay": e.delay, "loss": e.loss}
+              for name, L in net.links.items()
+              for e in [comm.link(name, agent=L["agent"])] if e.delay or e.loss}
     meta = {"engine": "cosim", "scheme": algo.name, "step": h, "t_end": t_end,
-            "output_interval": every_t, "scenario": scenario.name,
+            "output_interval": _tidy(every * h), "output_interval_requested": comm.output_interval,
+            "record_every": every, "recording_rule": RECORDING_RULE,
+            "n_steps": k_end, "last_step": _tidy(t_end - (k_end - 1) * h),
+            "horizon_rule": HORIZON_RULE,
+            "feedthrough": comm.feedthrough,
+            "links": active, "loss_seed": comm.seed, "periods": dict(comm.periods),
+            "events": [{"t": e.t, "link": e.link, "weight": e.weight,
+                        "from_t": _tidy(np.ceil(e.t / h - 1e-9) * h)} for e in comm.events],
+            "communication": comm.to_dict(),
+            "scenario": scenario.name,
             "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
             "observer_sign": scenario.gains.observer_sign,
             "order": ([i.name for i in net.instances] if algo.name == "gauss-seidel" and order is None
@@ -123,10 +210,13 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     wall = _time.perf_counter()
 
     def finish(status, message):
+        if effects:
+            meta["samples_lost"] = effects.n_lost
         return _result(scenario, net, recorder, meta, wall, status, message)
     try:
         execute(net, paths, step=h, k_end=k_end, algorithm=algo, observers=[monitor, recorder],
-                progress=progress, order_default=order is None)
+                progress=progress, order_default=order is None, t_end=t_end,
+                links=effects if effects else None, periods=comm.periods)
     except Interrupted as e:
         raise e.with_result(finish("interrupted", str(e)))  # noqa: B904 - the caught error itself
     except SimulationError as e:
@@ -137,7 +227,7 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
 
 def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
             progress: Callable[[int, int], None] | None = None, order_default: bool = True,
-            t0: float = 0.0) -> float:
+            t0: float = 0.0, t_end: float | None = None, links=None, periods=None) -> float:
     """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run ``k_end`` steps.
 
     The shared engine of :func:`run` and ``bench/cosim.py``. Extracts the FMUs into a temporary
@@ -157,7 +247,11 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
             algorithm.order = [i.name for i in net.instances]
         ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=step, t0=t0,
                        algorithm=algorithm, manipulators=[ProfileSignals(net.signals)],
-                       observers=observers)
+                       observers=observers, links=links, periods=periods)
+        ex.set_horizon(k_end * step if t_end is None else t_end - t0)
+        if ex.k_end != k_end:
+            raise SimulationError(f"horizon {t_end:g} s with h = {step:g} s is {ex.k_end} steps, "
+                                  f"not {k_end}")
         ex.initialize()
         wall = _time.perf_counter()
         try:

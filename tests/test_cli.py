@@ -130,15 +130,53 @@ def test_build_fmus_lists_every_instance(root, tmp_path):
 
 def test_bad_run_settings_are_a_usage_error(root, tmp_path):
     p = bipcons("run", "scenarios/paper.toml", "--out", str(tmp_path / "o"), "--t-end", "0.1",
-                "--step", "0.0015", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
-    assert p.returncode == 2 and "Traceback" not in p.stderr
-    assert p.stderr.strip() == ("bipcons: error: output_interval = 0.01 s is not a positive integer "
-                                "multiple of the communication step h = 0.0015 s")
+                "--loss", "1.5", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--loss" in p.stderr
     p = bipcons("reference", "scenarios/paper.toml", "--out", str(tmp_path / "r"), "--dt", "0.005", cwd=root)
     assert p.returncode == 2 and "fixed-step RK4 needs dt <= 0.002" in p.stderr
+
+
+def test_run_accepts_any_step(root, tmp_path):
+    """--step 0.003 with the scenario's 0.01 s output interval and a horizon that is not a
+    multiple of h: recorded every 3 steps, one shorter last step, both stated in meta.json."""
+    out = tmp_path / "o"
+    p = bipcons("run", "scenarios/paper.toml", "--out", str(out), "--t-end", "0.1", "--step",
+                "0.003", "--no-plots", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
+    assert p.returncode == 0, p.stderr
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["step"] == 0.003 and meta["record_every"] == 3 and meta["n_steps"] == 34
+    assert meta["output_interval"] == pytest.approx(0.009)
+    assert meta["output_interval_requested"] == 0.01
+    assert meta["last_step"] == pytest.approx(0.001)
+    assert meta["feedthrough"] is True and "recording_rule" in meta
 
 
 @pytest.mark.parametrize("value", ["inf", "nan", "0", "-1", "abc"])
 def test_time_options_must_be_finite_and_positive(root, tmp_path, value):
     p = bipcons("reference", "scenarios/paper.toml", "--out", str(tmp_path), "--t-end", value, cwd=root)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "--t-end" in p.stderr
+
+
+def test_validate_shows_the_communication_effects(root, tmp_path):
+    v = paper_variant(root, tmp_path, "step = 1e-3", 'step = 3e-3\ndelay = 2\nperiods = {plant1 = 2}\n'
+                      'events = [{t = 20.0, link = "follower2->follower1", weight = -2.0}]')
+    p = bipcons("validate", str(v), cwd=root)
+    assert p.returncode == 0, p.stderr
+    assert "recording every 3 steps = 0.009 s (requested 0.01 s); 33334 steps, the last one 0.001 s" in p.stdout
+    assert "follower2->follower1 delay 2 steps" in p.stdout
+    assert "periods: plant1 every 2 steps (0.006 s)" in p.stdout
+    assert "event: at t = 20 s (from 20.001 s) follower2->follower1 weight -> -2" in p.stdout
+
+
+def test_stability_writes_the_json_and_refuses_a_bad_grid(root, tmp_path):
+    p = bipcons("stability", "scenarios/paper.toml", "--out", str(tmp_path / "s"), "--h",
+                "0.004,0.005", "--c", "1,1.3,2", "--no-plots", cwd=root)
+    assert p.returncode == 0, p.stderr
+    data = json.loads((tmp_path / "s" / "stability.json").read_text())
+    assert set(data) >= {"h", "c", "rho", "c_star", "h_star", "predictions"}
+    assert 1.3 < data["c_star"][0] < 1.5 and 1.0 < data["c_star"][1] < 1.3
+    assert data["h_star"][0] is None                 # c = 1: stable at both steps
+    assert "h =   4.000 ms: c* = 1.393" in p.stdout
+    p = bipcons("stability", "scenarios/paper.toml", "--out", str(tmp_path / "s"), "--h", "0,-1",
+                cwd=root)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--h" in p.stderr
