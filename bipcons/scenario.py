@@ -84,6 +84,7 @@ checked for every scenario.
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import difflib
 import json
@@ -108,7 +109,7 @@ from .profiles import Constant, Profile, ProfileSpecError, from_spec
 from .timing import MAX_REFERENCE_DT, integer_ratio
 
 __all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Link", "LinkEvent", "Initial",
-           "load", "loads", "from_data", "link_names"]
+           "load", "loads", "from_data", "link_names", "unchecked"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -327,6 +328,18 @@ def _tolist(v):
 
 # True while the loader builds the dataclasses (it has validated their contents already)
 _LOADING: contextvars.ContextVar[bool] = contextvars.ContextVar("bipcons_loading", default=False)
+
+
+@contextlib.contextmanager
+def unchecked():
+    """Build :class:`Scenario` objects without validation inside this block: for experiments
+    outside what the method covers (e.g. the graph after a scheduled sign flip, which need not
+    be structurally balanced). Nothing a file can say is loaded this way."""
+    token = _LOADING.set(True)
+    try:
+        yield
+    finally:
+        _LOADING.reset(token)
 
 
 # =========================================================================== loader

@@ -204,7 +204,8 @@ def test_a_weight_event_at_t0_equals_the_changed_graph(paper, fmu_dir, w, tol_x,
     from bipcons.graph import SignedDigraph
     adj = np.array(paper.graph.adj)
     adj[0, 1] = w
-    changed = paper.replace(graph=SignedDigraph(adj, paper.graph.g))
+    with scenario.unchecked():  # a flipped sign need not leave the graph balanced
+        changed = paper.replace(graph=SignedDigraph(adj, paper.graph.g))
     ev = [{"t": 0.0, "link": "follower2->follower1", "weight": w}]
     a = bipcons.cosimulate(paper, t_end=0.3, events=ev, fmu_dir=fmu_dir)
     b = bipcons.cosimulate(changed, t_end=0.3, fmu_dir=fmu_dir)
