@@ -24,6 +24,7 @@ _EXPORTS = {
     "load": "scenario", "loads": "scenario", "from_data": "scenario", "Scenario": "scenario",
     "design": "api", "simulate": "api", "cosimulate": "api", "Design": "api",
     "SimResult": "results", "Dims": "signals", "SERIES": "signals",
+    "analyse_stability": "stability:analyse",
     "BipconsError": "errors", "ScenarioError": "errors", "GraphError": "errors",
     "AssumptionError": "errors", "DesignError": "errors", "InfeasibleError": "errors",
     "SimulationError": "errors", "DivergenceError": "errors", "BuildError": "errors",
@@ -36,7 +37,8 @@ def __getattr__(name):
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'bipcons' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    module, _, attr = module.partition(":")
+    value = getattr(importlib.import_module(f".{module}", __name__), attr or name)
     globals()[name] = value
     return value
 
@@ -66,3 +68,4 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from .scenario import loads as loads
     from .signals import SERIES as SERIES
     from .signals import Dims as Dims
+    from .stability import analyse as analyse_stability
