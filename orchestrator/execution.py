@@ -34,7 +34,7 @@ from ..errors import SlaveFailure
 from .algorithm import Jacobi
 from .slave import STATUS
 
-__all__ = ["Connection", "Execution"]
+__all__ = ["Connection", "Execution", "Observable"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,19 @@ def _split(ref: str) -> tuple[str, str]:
     if not var:
         raise SimulationError(f"connection end {ref!r} is not of the form 'slave.variable'")
     return name, var
+
+
+@dataclass(frozen=True)
+class Observable:
+    """What an observer may look at (libcosim's ``observable`` split): the output bus as a
+    read-only view (outputs of every slave, then the manipulator signals), its names and their
+    index, and the time grid. Observers never see the slaves, the routing or the algorithm."""
+
+    bus: np.ndarray
+    names: tuple
+    index: dict
+    h: float
+    t0: float
 
 
 class Execution:
@@ -266,12 +279,20 @@ class Execution:
         if self.links is not None:
             self.links.setup(self)
         self.algorithm.setup(self)
+        view = self.observable()
         for o in self.observers:
-            o.setup(self)
+            o.setup(view)
         self._initialized = True
         self.k = 0
         for o in self.observers:
             o.observe(0, self.t0)
+
+    def observable(self) -> Observable:
+        """The read-only view given to observers."""
+        bus = self.bus.view()
+        bus.flags.writeable = False
+        return Observable(bus=bus, names=tuple(self.bus_names), index=dict(self.index),
+                          h=self.h, t0=self.t0)
 
     def _get_all(self):
         for s in self.slaves:

@@ -24,9 +24,10 @@ class Recorder:
         self.capacity = int(capacity)
         self.n = 0
 
-    def setup(self, ex):
-        self._bus = ex.bus
-        self._idx = np.array([ex.index[c] for c in self.columns], dtype=np.intp)
+    def setup(self, view):
+        """``view``: the execution's read-only :class:`~.execution.Observable`."""
+        self._bus = view.bus
+        self._idx = np.array([view.index[c] for c in self.columns], dtype=np.intp)
         self.t = np.empty(self.capacity)
         self.data = np.empty((self.capacity, len(self.columns)))
         self.n = 0
@@ -55,9 +56,9 @@ class DivergenceMonitor:
             raise ValueError(f"divergence bound must be > 0, got {bound:g}")
         self.bound = float(bound)
 
-    def setup(self, ex):
-        self._bus = ex.bus
-        self._names = ex.bus_names
+    def setup(self, view):
+        self._bus = view.bus
+        self._names = view.names
         self._b2 = self.bound * self.bound
         self._dot = np.dot
 

@@ -230,3 +230,26 @@ def test_manipulator_signals_are_held_over_the_step():
     with ex:
         ex.run_until(8)
     np.testing.assert_allclose(rec.data[1:rec.n, 0], 0.25 * np.arange(8))   # f(t_k), held
+
+
+def test_observers_get_a_read_only_view():
+    """Observers see the bus read-only, its names and the time grid, never the slaves."""
+    seen = {}
+
+    class Peek:
+        every = 1
+
+        def setup(self, view):
+            seen["view"] = view
+
+        def observe(self, k, t):
+            pass
+
+    src = Mock("s", "source", [])
+    ex = Execution([src], [], step=0.5, observers=[Peek()])
+    with ex:
+        ex.run_until(2)
+    view = seen["view"]
+    assert not hasattr(view, "slaves") and view.h == 0.5 and view.names == tuple(ex.bus_names)
+    with pytest.raises(ValueError, match="read-only"):
+        view.bus[0] = 1.0
