@@ -68,4 +68,4 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from .scenario import loads as loads
     from .signals import SERIES as SERIES
     from .signals import Dims as Dims
-    from .stability import analyse as analyse_stability
+    from .stability import analyse as analyse_stability  # noqa: F401 - in __all__ via _EXPORTS
