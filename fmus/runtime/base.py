@@ -14,7 +14,13 @@ outputs are computed on ``exit_initialization_mode`` (and, in initialisation mod
 ends by computing the outputs at the new time from the new state and the inputs it held. A
 slave may declare outputs with direct feedthrough (``FEEDTHROUGH``, written into the model
 description's ``ModelStructure``): after a ``set`` in step mode they are recomputed before the
-next ``get`` or ``do_step``, so the value a master reads is the value the step then uses.
+next ``get``, and a ``do_step`` uses exactly the values the master last read since the previous
+step (``fmi2GetReal``), whatever it set afterwards: a master that reads them after setting the
+inputs they depend on (bipcons' master honours the declared dependency) gets them from the new
+inputs; one that reads all outputs right after a step and sets the inputs afterwards (libcosim's
+and ecos' plain Jacobi) gets them from the held inputs, and the step then uses those, so an
+output such as the follower's ``u`` is the same value in the FMU and in whatever it drives. If
+they were not read since the last step, ``do_step`` computes them from the inputs it holds.
 
 Variable names follow FMI's structured convention: ``A[1,2]``, ``y[1]``, ``c`` (1-based).
 """
@@ -60,6 +66,7 @@ class ArraySlave(Fmi2Slave):
     module) holds the dimensions fixed at build time."""
 
     CONFIG: dict = {}
+    START: dict = {}      # start values by element name (``A[1,2]``, ``phi0``) over the defaults
     author = "bipcons"
     license = "MIT"
 
@@ -73,6 +80,7 @@ class ArraySlave(Fmi2Slave):
         self._pending = False              # outputs must be recomputed before the next get
         self._stale = True                 # parameters changed since the last compile
         self._dirty = False                # step mode: inputs set since outputs were computed
+        self._held = False                 # feedthrough outputs reported since the last step
         self._has_ft = bool(self.feedthrough(self.CONFIG))
         self._t0 = 0.0
         self.declare()
@@ -94,6 +102,7 @@ class ArraySlave(Fmi2Slave):
         starts = np.broadcast_to(np.asarray(start, dtype=float), shape).ravel() \
             if start is not None else [None] * int(np.prod(shape, dtype=int))
         for el, s in zip(element_names(name, shape), starts):
+            s = self.START.get(el, s)
             vr = len(self.vars)
             self._v.append(0.0 if s is None else float(s) + 0.0)  # no "-0" start values
             var = Real(el, causality=causality, variability=variability, description=description,
@@ -113,7 +122,7 @@ class ArraySlave(Fmi2Slave):
     def string_parameter(self, name: str, start: str, description: str | None = None):
         if self._n_param != len(self.vars):
             raise RuntimeError("declare every parameter before the inputs and outputs")
-        self._strings[name] = start
+        self._strings[name] = self.START.get(name, start)
         self._v.append(None)
 
         def setter(value, name=name):
@@ -158,6 +167,9 @@ class ArraySlave(Fmi2Slave):
             elif self._dirty and not self._ft_vrs.isdisjoint(vrs):
                 self.refresh_feedthrough()
                 self._dirty = False
+                self._held = True
+            elif not self._held and self._has_ft and not self._ft_vrs.isdisjoint(vrs):
+                self._held = True
             v = self._v
             return [v[i] for i in vrs]
         except BaseException:
@@ -182,8 +194,11 @@ class ArraySlave(Fmi2Slave):
     def do_step(self, current_time, step_size):
         try:
             if self._dirty:
-                self.refresh_feedthrough()
+                # feedthrough outputs reported since the last step are what the master routed
+                # on: keep them (take only the new inputs); never reported: compute them now
+                (self.refresh_inputs if self._held else self.refresh_feedthrough)()
                 self._dirty = False
+            self._held = False
             self.step(current_time, step_size)
             return True
         except BaseException:
@@ -201,6 +216,7 @@ class ArraySlave(Fmi2Slave):
         try:
             self._refresh()
             self._init_phase = False
+            self._held = False
         except BaseException:
             _escaping(self)
             raise
@@ -242,3 +258,7 @@ class ArraySlave(Fmi2Slave):
 
     def refresh_feedthrough(self) -> None:
         """Recompute the :meth:`feedthrough` outputs from the state and the inputs just set."""
+
+    def refresh_inputs(self) -> None:
+        """Take the inputs just set for the next step, keeping the feedthrough outputs as last
+        reported (the master has already routed them)."""

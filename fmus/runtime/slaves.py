@@ -9,7 +9,10 @@ Time: the communication points are expected on the grid ``t = t0 + k h`` (``t0``
 ``fmi2SetupExperiment``), which is how the bipcons master computes them from its integer step
 counter. The time-dependent parts of a step (``phi0``, ``u0``) are evaluated for a block of
 ``BLOCK`` grid points at once; a step off the grid (or a new ``h``) is handled exactly too, by
-evaluating that one step on its own.
+evaluating that one step on its own. Other masters pass times from int64 nanoseconds (libcosim)
+or from a running float sum (ecos), so a communication point within ``GRID_RTOL h`` of the grid
+counts as on the grid (the step then uses the grid time), and a step size within ``GRID_RTOL h``
+of the last one is the same ``h``: rounding alone never leaves the tabulated path.
 """
 
 from __future__ import annotations
@@ -21,27 +24,38 @@ from ._deps import profiles as pf
 from .base import ArraySlave
 from .maps import FollowerLayout, FollowerMap, LeaderMap, PlantMap, params_only
 
-__all__ = ["Leader", "Plant", "Follower", "Null", "BLOCK"]
+__all__ = ["Leader", "Plant", "Follower", "Source", "Null", "BLOCK", "GRID_RTOL"]
 
 BLOCK = 256     # bigger blocks make the table products slower (cache)
+GRID_RTOL = 1e-9   # |t - grid| and |h - h_last| below GRID_RTOL * h are rounding, not a new time
 
 
 def _default_phi(r: int) -> str:
     return pf.dumps([pf.Constant(0.0)] * r)
 
 
-def _phi_profiles(text: str, r: int, who: str):
+def _phi_profiles(text: str, r: int, who: str, what: str = "phi0"):
     try:
         phi = pf.loads(text)
     except Exception as e:  # noqa: BLE001 - re-raised with the parameter's name
-        raise ValueError(f"{who}: parameter phi0 is not a valid profile list: {e}") from None
+        raise ValueError(f"{who}: parameter {what} is not a valid profile list: {e}") from None
     if len(phi) != r:
-        raise ValueError(f"{who}: parameter phi0 has {len(phi)} profiles, expected r = {r}")
+        raise ValueError(f"{who}: parameter {what} has {len(phi)} profiles, expected "
+                         f"{'r = ' if what == 'phi0' else ''}{r}")
     return phi
 
 
+def same_step(h: float, h_last) -> bool:
+    """``h`` is ``h_last`` up to rounding (``GRID_RTOL``)."""
+    return h_last is not None and abs(h - h_last) <= GRID_RTOL * h_last
+
+
 class _Grid:
-    """Block bookkeeping for steps on ``t = t0 + k h``: which row of the tables a step uses."""
+    """Block bookkeeping for steps on ``t = t0 + k h``: which row of the tables a step uses.
+
+    The per-step test in the slaves is exact equality (the bipcons master's times); only when
+    it fails does :meth:`follows` apply the tolerance, then :meth:`locate` starts a new block.
+    """
 
     def __init__(self):
         self.h = None
@@ -49,19 +63,25 @@ class _Grid:
         self.tl, self.nt = [], 0
         self.j = 0
 
-    def locate(self, t0: float, t: float, h: float) -> np.ndarray | None:
-        """Return the times of a new block starting at ``t`` (or None when ``t`` is the next row)."""
+    def follows(self, t: float, h: float) -> bool:
+        """``t, h`` are the next row of the current block up to rounding."""
         j = self.j
-        if h == self.h and j + 1 < self.nt and t == self.tl[j]:
-            return None
+        return (j + 1 < self.nt and same_step(h, self.h)
+                and abs(t - self.tl[j]) <= GRID_RTOL * self.h)
+
+    def locate(self, t0: float, t: float, h: float) -> tuple[np.ndarray, float]:
+        """The times of a new block starting at ``t`` and the step it uses (``h``, or the last
+        step when ``h`` differs from it by rounding only)."""
+        if same_step(h, self.h):
+            h = self.h
         k = round((t - t0) / h)
-        if t0 + k * h == t:
+        if abs(t0 + k * h - t) <= GRID_RTOL * h:
             times = t0 + (k + np.arange(BLOCK + 1)) * h
         else:  # off the grid: this step alone
             times = np.array([t, t + h])
         self.h, self.times, self.j = h, times, 0
         self.tl, self.nt = times.tolist(), times.shape[0]   # for the per-step check
-        return times
+        return times, h
 
 
 # --------------------------------------------------------------------------- leader
@@ -98,8 +118,8 @@ class Leader(ArraySlave):
     def step(self, t, h):
         g = self._grid
         j = g.j
-        if h != g.h or j + 1 >= g.nt or t != g.tl[j]:
-            times = g.locate(self._t0, t, h)
+        if (h != g.h or j + 1 >= g.nt or t != g.tl[j]) and not g.follows(t, h):
+            times, h = g.locate(self._t0, t, h)
             n = self.CONFIG["n"]
             if h != self._h:
                 self._map = LeaderMap.build(self._p, n, self.CONFIG["m"], h)
@@ -156,7 +176,7 @@ class Plant(ArraySlave):
     def step(self, t, h):
         V, Vn = self._V, self._V2
         no = self._no
-        if h != self._h:
+        if h != self._h and not same_step(h, self._h):
             c = self.CONFIG
             M = PlantMap.build(self._p, c["n"], c["m"], c["q"], h).M   # [y+; x+] from [x; u; f]
             T = np.zeros((V.shape[0], V.shape[0]))
@@ -170,6 +190,41 @@ class Plant(ArraySlave):
         self._v[self._o:self._o + no] = Vn.tolist()[:no]
 
 
+# --------------------------------------------------------------------------- signal source
+class Source(ArraySlave):
+    """Exogenous signals ``s(t)`` (the plants' faults in an exported system), sampled at the
+    communication points: after a step to ``t_b`` the outputs are ``s(t_b)``, so whatever they
+    drive holds ``s(t_k)`` over ``[t_k, t_k + h]``, as bipcons' fault manipulator does."""
+
+    description = "bipcons signal source: s(t) from bipcons profiles, sampled at the communication points"
+
+    def declare(self):
+        n = self.CONFIG["n"]
+        self.string_parameter("profiles", _default_phi(n),
+                              "the signals s(t): JSON list of n bipcons profiles")
+        self._o = self.output("s", (n,), "signal values at the communication point")
+
+    def compile(self):
+        self._prof = _phi_profiles(self.string("profiles"), self.CONFIG["n"], self.instance_name,
+                                   what="profiles")
+        self._grid = _Grid()
+
+    def initial_outputs(self, t0):
+        n = self.CONFIG["n"]
+        self._v[self._o:self._o + n] = pf.evaluate_vector(self._prof, np.array([t0]))[0].tolist()
+
+    def step(self, t, h):
+        g = self._grid
+        j = g.j
+        if (h != g.h or j + 1 >= g.nt or t != g.tl[j]) and not g.follows(t, h):
+            times, _ = g.locate(self._t0, t, h)
+            self._S = pf.evaluate_vector(self._prof, times).tolist()
+            j = 0
+        g.j = j + 1
+        n = self.CONFIG["n"]
+        self._v[self._o:self._o + n] = self._S[j + 1]
+
+
 # --------------------------------------------------------------------------- follower
 class Follower(ArraySlave):
     """Follower i: intermediate observer, leader observer, adaptive laws and control law.
@@ -180,9 +235,16 @@ class Follower(ArraySlave):
 
     Timing: ``xh, fh, xh0, theta_hat, c`` are computed at the end of each step from the new
     state. ``u(t_k)`` has direct feedthrough from the ``xh_nb`` inputs: it is recomputed from the
-    state at ``t_k`` and the inputs sampled at ``t_k`` once they are set, and that value is held
-    over ``[t_k, t_k + h]`` both by the plant (the master routes it) and by this follower's own
-    observer: the observer is driven by exactly the ``u`` it outputs.
+    state at ``t_k`` and the inputs held when it is read, and the observer integrates over
+    ``[t_k, t_k + h]`` with exactly the ``u`` last read (``fmi2GetReal``) since the previous step,
+    which is the value the master gave the plant, whatever the master's order:
+
+    * bipcons' master sets the neighbour inputs, then reads ``u``: ``u(t_k)`` from the
+      neighbours' ``xh(t_k)`` (the declared feedthrough honoured);
+    * a plain Jacobi master (libcosim, ecos) reads ``u`` right after the step, then sets the new
+      inputs: ``u(t_k)`` from the neighbours' ``xh(t_{k-1})`` held, and the observer uses that
+      same ``u`` (the new ``y``, ``x0`` and ``xh_nb`` inputs are still taken for the step);
+    * ``u`` not read since the last step: computed from the inputs held at ``do_step``.
     """
 
     description = "bipcons follower: observers, adaptive laws and control law (SPEC 3-5)"
@@ -293,19 +355,24 @@ class Follower(ArraySlave):
         V[self._usl] = u
         self._v[self._o:self._o + m] = u
 
+    def refresh_inputs(self):
+        """The inputs just set, ``u`` as last reported (what the plant was given)."""
+        self._V[self._win] = self._v[self._in[0]:self._in[1]]
+
     def step(self, t, h):
-        # the inputs are in V already: copied by refresh_feedthrough when they were set
+        # the inputs are in V already: copied by refresh_feedthrough/refresh_inputs when set
         g = self._grid
         j = g.j
-        if h != g.h or j + 1 >= g.nt or t != g.tl[j]:
+        if (h != g.h or j + 1 >= g.nt or t != g.tl[j]) and not g.follows(t, h):
             M = self._map
-            times = g.locate(self._t0, t, h)
+            times, h = g.locate(self._t0, t, h)
             if h != M.h:
                 M.set_step(h)
             # lists of the per-step matrices: indexing a list makes no array view
             self._TR, self._O, self._Out = map(list, M.tables(pf.evaluate_vector(self._phi, times)))
             j = 0
         g.j = j + 1
+        h = g.h                                  # the tabulated step (h up to rounding)
         V, Vn = self._V, self._V2
         np.dot(self._TR[j], V, out=Vn)           # [X(t_b); W; R phi(t_a); R phi(t_mid)]
         self._V, self._V2 = Vn, V
