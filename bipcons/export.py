@@ -11,7 +11,9 @@
   values (:meth:`bipcons.fmus.build.FMUSpec.with_start`), shared by instances of one kind/shape;
 * ``resources/<component>.ssv``: one parameter set per component with every parameter of that
   instance, computed ones included (``varrho``, ``d``, ``g``, the neighbour weights ``a_nb``),
-  bound by the component's ``ParameterBinding`` (bare names: what libcosim, ecos and FMPy read);
+  bound by the component's ``ParameterBinding`` (bare names: what libcosim, ecos and FMPy read).
+  Every set is named after the scenario: ecos applies the sets named in
+  ``EcosSimulation.init(parameter_set=<name>)``, libcosim applies every bound set;
 * ``OspSystemStructure.xml``: the same system in libcosim's own format.
 
 Signs: the sign of an edge ``a_ij`` is applied inside follower i (``a_nb`` holds the signed
@@ -280,7 +282,8 @@ def export_ssp(scenario, out_dir, *, step: float | None = None, fmu_dir=None,
             z.writestr("SystemStructure.ssd", ssd)
             for c in sysm.components:
                 if c.parameters:
-                    z.writestr(f"resources/{c.name}.ssv", _ssv(c.name, c.parameters))
+                    # one set name for all: ecos applies the sets named in init(parameter_set=)
+                    z.writestr(f"resources/{c.name}.ssv", _ssv(sysm.name, c.parameters))
             for path in sorted(set(built.values())):
                 z.write(path, f"resources/{path.name}", compress_type=zipfile.ZIP_STORED)
             if not signed_edges:

@@ -144,6 +144,48 @@ def _first_sample(lib, ts, plan, row):
             row[cols[j]] = val.value
 
 
+# --------------------------------------------------------------------------- ecos
+def run_ecos(folder, columns, *, t_end: float, every: int = 1, step: float | None = None,
+             record: bool = True):
+    """Run the unzipped .ssp ``folder`` in ecos (see the module docstring)."""
+    from ecospy import EcosSimulation
+    from ecospy.lib import dll
+    sysm = read_ssd(folder)
+    h = float(sysm.step if step is None else step)
+    k_end = steps(t_end, h)
+    sim = EcosSimulation(step_size=h, ssp_path=str(Path(folder)))
+    try:
+        sim.init(parameter_set=sysm.name)   # ecos applies only the sets named here
+        get = dll.ecos_simulation_get_real
+        ids = [ref.replace(".", "::", 1).encode() for ref in columns]
+        val = ctypes.c_double()
+        handle = sim.sim
+
+        def sample(row):
+            for j, ident in enumerate(ids):
+                if not get(handle, ident, ctypes.byref(val)):
+                    raise SimulationError(f"ecos: cannot read {columns[j]}")
+                row[j] = val.value
+        n_rows = k_end // every + 1 if record else 1
+        Y = np.empty((n_rows, len(columns)))
+        t = h * every * np.arange(n_rows) if record else np.array([k_end * h])
+        if record:
+            sample(Y[0])
+        wall = _time.perf_counter()
+        if not record:
+            sim.step(k_end)
+            wall = _time.perf_counter() - wall
+            sample(Y[0])
+            return t, Y, wall
+        for k in range(1, k_end + 1):
+            sim.step(1)
+            if k % every == 0:
+                sample(Y[k // every])
+        return t, Y, _time.perf_counter() - wall
+    finally:
+        sim.terminate()
+
+
 # --------------------------------------------------------------------------- bipcons' master
 class _File:
     """An FMU file as the key the orchestrator's engine expects of an FMU spec."""

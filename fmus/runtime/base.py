@@ -14,13 +14,14 @@ outputs are computed on ``exit_initialization_mode`` (and, in initialisation mod
 ends by computing the outputs at the new time from the new state and the inputs it held. A
 slave may declare outputs with direct feedthrough (``FEEDTHROUGH``, written into the model
 description's ``ModelStructure``): after a ``set`` in step mode they are recomputed before the
-next ``get``, and a ``do_step`` uses exactly the values the master last read since the previous
-step (``fmi2GetReal``), whatever it set afterwards: a master that reads them after setting the
-inputs they depend on (bipcons' master honours the declared dependency) gets them from the new
-inputs; one that reads all outputs right after a step and sets the inputs afterwards (libcosim's
-and ecos' plain Jacobi) gets them from the held inputs, and the step then uses those, so an
-output such as the follower's ``u`` is the same value in the FMU and in whatever it drives. If
-they were not read since the last step, ``do_step`` computes them from the inputs it holds.
+first ``get``, which samples them: from then until the next ``do_step`` they are latched (every
+later ``get`` returns the same values, whatever is set in between) and the step uses exactly
+those values. A master that reads them after setting the inputs they depend on (bipcons' master
+honours the declared dependency) samples them from the new inputs; one that reads all outputs
+right after a step and sets the inputs afterwards (libcosim's and ecos' plain Jacobi) samples
+them from the held inputs, and the step then uses those: an output such as the follower's ``u``
+is one value in the FMU, in whatever it drives and in any observer that reads it later. If they
+were not read since the last step, ``do_step`` computes them from the inputs it holds.
 
 Variable names follow FMI's structured convention: ``A[1,2]``, ``y[1]``, ``c`` (1-based).
 """
@@ -80,7 +81,7 @@ class ArraySlave(Fmi2Slave):
         self._pending = False              # outputs must be recomputed before the next get
         self._stale = True                 # parameters changed since the last compile
         self._dirty = False                # step mode: inputs set since outputs were computed
-        self._held = False                 # feedthrough outputs reported since the last step
+        self._held = False                 # feedthrough outputs read (latched) since the last step
         self._has_ft = bool(self.feedthrough(self.CONFIG))
         self._t0 = 0.0
         self.declare()
@@ -164,11 +165,12 @@ class ArraySlave(Fmi2Slave):
         try:
             if self._pending:
                 self._refresh()
-            elif self._dirty and not self._ft_vrs.isdisjoint(vrs):
-                self.refresh_feedthrough()
-                self._dirty = False
-                self._held = True
             elif not self._held and self._has_ft and not self._ft_vrs.isdisjoint(vrs):
+                # the first read of the feedthrough outputs since the last step samples them
+                # (from the inputs set by then) and latches them until the next step
+                if self._dirty:
+                    self.refresh_feedthrough()
+                    self._dirty = False
                 self._held = True
             v = self._v
             return [v[i] for i in vrs]
@@ -194,8 +196,8 @@ class ArraySlave(Fmi2Slave):
     def do_step(self, current_time, step_size):
         try:
             if self._dirty:
-                # feedthrough outputs reported since the last step are what the master routed
-                # on: keep them (take only the new inputs); never reported: compute them now
+                # feedthrough outputs read since the last step are what the master routed on:
+                # keep them (take only the new inputs); never read: compute them now
                 (self.refresh_inputs if self._held else self.refresh_feedthrough)()
                 self._dirty = False
             self._held = False
@@ -261,4 +263,4 @@ class ArraySlave(Fmi2Slave):
 
     def refresh_inputs(self) -> None:
         """Take the inputs just set for the next step, keeping the feedthrough outputs as last
-        reported (the master has already routed them)."""
+        latched (the master has already routed them)."""

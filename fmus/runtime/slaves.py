@@ -235,16 +235,18 @@ class Follower(ArraySlave):
 
     Timing: ``xh, fh, xh0, theta_hat, c`` are computed at the end of each step from the new
     state. ``u(t_k)`` has direct feedthrough from the ``xh_nb`` inputs: it is recomputed from the
-    state at ``t_k`` and the inputs held when it is read, and the observer integrates over
-    ``[t_k, t_k + h]`` with exactly the ``u`` last read (``fmi2GetReal``) since the previous step,
-    which is the value the master gave the plant, whatever the master's order:
+    state at ``t_k`` and the inputs held when it is first read (``fmi2GetReal``) after a step,
+    then latched until the next step, and the observer integrates over ``[t_k, t_k + h]`` with
+    exactly that ``u``, which is the value the master gave the plant, whatever its order:
 
     * bipcons' master sets the neighbour inputs, then reads ``u``: ``u(t_k)`` from the
       neighbours' ``xh(t_k)`` (the declared feedthrough honoured);
     * a plain Jacobi master (libcosim, ecos) reads ``u`` right after the step, then sets the new
       inputs: ``u(t_k)`` from the neighbours' ``xh(t_{k-1})`` held, and the observer uses that
       same ``u`` (the new ``y``, ``x0`` and ``xh_nb`` inputs are still taken for the step);
-    * ``u`` not read since the last step: computed from the inputs held at ``do_step``.
+    * ``u`` not read since the last step: computed from the inputs held at ``do_step``;
+    * later reads of ``u`` before the next step (an observer, a second master pass) return the
+      latched value, so no reader can change what the step uses.
     """
 
     description = "bipcons follower: observers, adaptive laws and control law (SPEC 3-5)"
@@ -356,7 +358,7 @@ class Follower(ArraySlave):
         self._v[self._o:self._o + m] = u
 
     def refresh_inputs(self):
-        """The inputs just set, ``u`` as last reported (what the plant was given)."""
+        """The inputs just set, ``u`` as latched (what the plant was given)."""
         self._V[self._win] = self._v[self._in[0]:self._in[1]]
 
     def step(self, t, h):
