@@ -4,6 +4,7 @@
     bipcons design SCENARIO [--check-paper] [--json]
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR
+    bipcons export SCENARIO --out DIR [--step H] [--signed-edges]
     bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
 
 Exit status: 0 success; 1 a run that stopped part-way (divergence, an FMU error; its partial
@@ -250,6 +251,26 @@ def build_fmus(scenario, out):
     paths = orchestrator.build_fmus(s, Path(out))
     for name, path in paths.items():
         click.echo(f"{name}: {path}")
+
+
+@cli.command("export")
+@scenario_arg
+@click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
+              help="Output folder (created); writes OUT/<scenario name>.ssp.")
+@click.option("--step", "step", type=SECONDS, default=None,
+              help="Communication step h [s] written into the archive (default: the scenario's).")
+@click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
+              help="Where built FMUs are cached (default: the bipcons FMU cache).")
+@click.option("--signed-edges", is_flag=True,
+              help="Carry sgn(a_ij) as LinearTransformation on xh connections (libcosim/ecos "
+                   "apply it; FMPy does not).")
+def export(scenario, out, step, fmu_dir, signed_edges):
+    """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos)."""
+    from .export import export_ssp
+    s = _load(scenario)
+    path = export_ssp(s, Path(out), step=step, fmu_dir=Path(fmu_dir) if fmu_dir else None,
+                      signed_edges=signed_edges)
+    click.echo(f"export: wrote {path}")
 
 
 @cli.command()

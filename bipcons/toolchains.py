@@ -234,7 +234,7 @@ def run_bipcons(folder, columns, *, t_end: float, every: int = 1, step: float | 
     net = _Net(insts, [(a, b) for a, b, _ in sysm.connections])
     paths = {i.spec: i.spec.path for i in insts}
     rec = Recorder(list(columns), every=every, capacity=k_end // every + 1)
-    algo = alg.Jacobi(feedthrough=feedthrough) if not feedthrough else alg.Jacobi()
+    algo = alg.Jacobi(feedthrough=feedthrough)
     wall = execute(net, paths, step=h, k_end=k_end, algorithm=algo,
                    observers=[DivergenceMonitor(divergence_bound), rec])
     return rec.t[:rec.n].copy(), rec.data[:rec.n].copy(), wall

@@ -49,14 +49,18 @@ def build_fmus(scenario, out_dir) -> dict[str, Path]:
     """Build (or reuse) every FMU the scenario needs into ``out_dir``.
 
     Returns ``{instance name: FMU path}`` (``leader``, ``plant1``.., ``follower1``..); instances
-    of the same kind and shape share one file.
+    of the same kind and shape share one file, whose start values are the scenario's values for
+    the first of them and whose DefaultExperiment is the scenario's horizon and step (so the FMU
+    alone, e.g. in ``fmpy.simulate_fmu``, simulates that instance). ``run`` itself uses FMUs
+    with neutral start values (it sets every parameter), cached across scenarios.
     """
     net = network(scenario)
+    experiment = (0.0, float(scenario.t_end), float(scenario.communication.step))
     out = {}
     built = {}
     for inst in net.instances:
         if inst.spec not in built:
-            built[inst.spec] = build_fmu(inst.spec, out_dir)
+            built[inst.spec] = build_fmu(inst.spec.with_start(inst.parameters, experiment), out_dir)
         out[inst.name] = built[inst.spec]
     return out
 
