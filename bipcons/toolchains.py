@@ -23,6 +23,7 @@ the test session do), or run these in a subprocess.
 from __future__ import annotations
 
 import ctypes
+import tempfile
 import time as _time
 from pathlib import Path
 
@@ -31,7 +32,7 @@ import numpy as np
 from .errors import SimulationError
 from .export import read_ssd
 
-__all__ = ["run_libcosim", "run_ecos", "run_bipcons", "steps"]
+__all__ = ["run_libcosim", "run_ecos", "run_bipcons", "run_in_subprocess", "steps", "RUNNERS"]
 
 
 def steps(t_end: float, h: float) -> int:
@@ -238,3 +239,54 @@ def run_bipcons(folder, columns, *, t_end: float, every: int = 1, step: float | 
     wall = execute(net, paths, step=h, k_end=k_end, algorithm=algo,
                    observers=[DivergenceMonitor(divergence_bound), rec])
     return rec.t[:rec.n].copy(), rec.data[:rec.n].copy(), wall
+
+
+# --------------------------------------------------------------------------- subprocess entry
+RUNNERS = {"libcosim": run_libcosim, "ecos": run_ecos, "bipcons": run_bipcons}
+
+
+def run_in_subprocess(host: str, folder, scenario_path, *, t_end: float, every: int = 1,
+                      step: float | None = None, timeout: float = 1800.0, **options):
+    """Run ``host`` on the unzipped .ssp in a fresh interpreter (a crash of a third-party
+    master, or pythonfmu's heap problem at exit, cannot take the caller down). Returns
+    ``(t, Y, wall_s, columns)``; raises :class:`SimulationError` with the child's stderr."""
+    import json
+    import subprocess
+    import sys
+    with tempfile.TemporaryDirectory(prefix="bipcons_host_") as tmp:
+        out = Path(tmp) / "out.npz"
+        args = dict(host=host, folder=str(folder), scenario=str(scenario_path), t_end=t_end,
+                    every=every, step=step, out=str(out), options=options)
+        p = subprocess.run([sys.executable, "-m", "bipcons.toolchains", json.dumps(args)],
+                           capture_output=True, text=True, timeout=timeout)
+        if p.returncode != 0 or not out.is_file():
+            tail = " | ".join((p.stderr or p.stdout).strip().splitlines()[-3:])
+            raise SimulationError(f"{host} run failed (exit {p.returncode}): {tail}")
+        z = np.load(out)
+        return z["t"], z["Y"], float(z["wall"]), [str(c) for c in z["columns"]]
+
+
+def _main(argv) -> int:
+    import json
+    import os
+    import sys
+    from .export import record_columns
+    from .scenario import load
+    a = json.loads(argv[0])
+    cols = [c for v in record_columns(load(a["scenario"])).values() for c in v]
+    try:
+        t, Y, wall = RUNNERS[a["host"]](a["folder"], cols, t_end=a["t_end"], every=a["every"],
+                                       step=a["step"], **a["options"])
+        np.savez(a["out"], t=t, Y=Y, wall=wall, columns=np.array(cols))
+        code = 0
+    except Exception as e:  # noqa: BLE001 - reported to the parent on stderr
+        print(f"{type(e).__name__}: {e}", file=sys.stderr)
+        code = 1
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)   # skip teardown: pythonfmu can corrupt the heap at exit (PythonFMU#228)
+
+
+if __name__ == "__main__":
+    import sys
+    _main(sys.argv[1:])
