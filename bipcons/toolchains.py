@@ -122,10 +122,11 @@ def run_libcosim(folder, columns, *, t_end: float, every: int = 1, step: float |
     for k in range(1, k_end + 1):
         if not step(1):
             raise SimulationError(f"libcosim: step {k} (t = {k * h:.6g} s) failed")
+        if k == 1:   # before the observer's ring buffer drops step 0
+            _first_sample(libcosimc(), ts, plan, Y[0])
         if k % every == 0:
             sample(Y[k // every])
     wall = _time.perf_counter() - wall
-    _first_sample(libcosimc(), ts, plan, Y[0])
     return t, Y, wall
 
 
@@ -215,12 +216,32 @@ class _Instance:
         self.parameters, self.inputs, self.outputs = c.parameters, c.inputs, c.outputs
 
 
+class NanosecondTimes:
+    """Wrap an algorithm so the slaves get libcosim's times: ``t_k`` from int64 nanoseconds
+    (``k h_ns 1e-9``) and ``h_k = (t_{k+1} - t_k)`` in ns, converted (not the float grid)."""
+
+    def __init__(self, inner, h: float):
+        self.inner, self.name = inner, inner.name
+        self._h, self._h_ns = h, round(h * 1e9)
+
+    def setup(self, ex):
+        self.inner.setup(ex)
+
+    def step(self, t, h):
+        k = round(t / self._h)
+        a, b = k * self._h_ns, (k + 1) * self._h_ns
+        self.inner.step(a * 1e-9, (b - a) * 1e-9)
+
+
 def run_bipcons(folder, columns, *, t_end: float, every: int = 1, step: float | None = None,
-                feedthrough: bool = True, divergence_bound: float = 1e6):
+                feedthrough: bool = True, divergence_bound: float = 1e6,
+                nanosecond_times: bool = False):
     """Run the unzipped .ssp ``folder`` with bipcons' master (Jacobi).
 
     ``feedthrough=True``: the follower's ``u`` is read after its neighbour inputs are set
     (bipcons' default); ``False``: all outputs after the step, then all inputs (libcosim's order).
+    ``nanosecond_times``: hand the FMUs libcosim's times (:class:`NanosecondTimes`), to measure
+    what those cost the FMUs with everything else equal.
     """
     from .orchestrator import algorithm as alg
     from .orchestrator.observers import DivergenceMonitor, Recorder
@@ -236,6 +257,8 @@ def run_bipcons(folder, columns, *, t_end: float, every: int = 1, step: float | 
     paths = {i.spec: i.spec.path for i in insts}
     rec = Recorder(list(columns), every=every, capacity=k_end // every + 1)
     algo = alg.Jacobi(feedthrough=feedthrough)
+    if nanosecond_times:
+        algo = NanosecondTimes(algo, h)
     wall = execute(net, paths, step=h, k_end=k_end, algorithm=algo,
                    observers=[DivergenceMonitor(divergence_bound), rec])
     return rec.t[:rec.n].copy(), rec.data[:rec.n].copy(), wall
