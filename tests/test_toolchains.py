@@ -135,6 +135,20 @@ def test_nanosecond_times_stay_on_the_grid(make, monkeypatch):
     np.testing.assert_allclose(ns.get_real(out), exact.get_real(out), rtol=0, atol=1e-12)
 
 
+def test_a_running_float_sum_stays_on_the_grid(monkeypatch):
+    """ecos' times: t += h, 1e5 times (drifts to ~1e-7 h at t = 100 s): still one block per
+    BLOCK steps, and the grid times used."""
+    s = _leader()
+    calls = _count_blocks(monkeypatch)
+    t, K = 0.0, 100_000
+    for _ in range(K):
+        s.do_step(t, 1e-3)
+        t += 1e-3
+    assert abs(t - K * 1e-3) > 1e-9 * 1e-3 * 10          # the drift is well beyond GRID_RTOL h
+    assert len(calls) == -(-K // BLOCK)
+    assert s._grid.nt == BLOCK + 1
+
+
 def test_a_time_off_the_grid_is_simulated_as_given(monkeypatch):
     """A communication point 1e-6 h off the grid is not rounding: that step alone."""
     s = _leader()

@@ -10,9 +10,10 @@ Time: the communication points are expected on the grid ``t = t0 + k h`` (``t0``
 counter. The time-dependent parts of a step (``phi0``, ``u0``) are evaluated for a block of
 ``BLOCK`` grid points at once; a step off the grid (or a new ``h``) is handled exactly too, by
 evaluating that one step on its own. Other masters pass times from int64 nanoseconds (libcosim)
-or from a running float sum (ecos), so a communication point within ``GRID_RTOL h`` of the grid
-counts as on the grid (the step then uses the grid time), and a step size within ``GRID_RTOL h``
-of the last one is the same ``h``: rounding alone never leaves the tabulated path.
+or from a running float sum (ecos), so a communication point within :func:`grid_tol` of the grid
+(``GRID_RTOL h`` plus the drift a running sum can accumulate) counts as on the grid (the step
+then uses the grid time), and a step size within ``GRID_RTOL h`` of the last one is the same
+``h``: rounding alone never leaves the tabulated path.
 """
 
 from __future__ import annotations
@@ -24,10 +25,18 @@ from ._deps import profiles as pf
 from .base import ArraySlave
 from .maps import FollowerLayout, FollowerMap, LeaderMap, PlantMap, params_only
 
-__all__ = ["Leader", "Plant", "Follower", "Source", "Null", "BLOCK", "GRID_RTOL"]
+__all__ = ["Leader", "Plant", "Follower", "Source", "Null", "BLOCK", "GRID_RTOL", "grid_tol"]
 
 BLOCK = 256     # bigger blocks make the table products slower (cache)
 GRID_RTOL = 1e-9   # |t - grid| and |h - h_last| below GRID_RTOL * h are rounding, not a new time
+_EPS = 2.0 ** -52
+
+
+def grid_tol(t: float, h: float) -> float:
+    """How far from the grid a communication point may be and still be rounding:
+    ``GRID_RTOL h``, plus what a running float sum ``t += h`` (ecos) can accumulate over the
+    ``|t| / h`` steps to ``t`` (each addition rounds by up to ``eps |t| / 2``)."""
+    return GRID_RTOL * h + _EPS * t * t / h
 
 
 def _default_phi(r: int) -> str:
@@ -67,7 +76,7 @@ class _Grid:
         """``t, h`` are the next row of the current block up to rounding."""
         j = self.j
         return (j + 1 < self.nt and same_step(h, self.h)
-                and abs(t - self.tl[j]) <= GRID_RTOL * self.h)
+                and abs(t - self.tl[j]) <= grid_tol(t, self.h))
 
     def locate(self, t0: float, t: float, h: float) -> tuple[np.ndarray, float]:
         """The times of a new block starting at ``t`` and the step it uses (``h``, or the last
@@ -75,7 +84,7 @@ class _Grid:
         if same_step(h, self.h):
             h = self.h
         k = round((t - t0) / h)
-        if abs(t0 + k * h - t) <= GRID_RTOL * h:
+        if abs(t0 + k * h - t) <= grid_tol(t - t0, h):
             times = t0 + (k + np.arange(BLOCK + 1)) * h
         else:  # off the grid: this step alone
             times = np.array([t, t + h])
