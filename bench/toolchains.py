@@ -29,10 +29,10 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bipcons.errors import SimulationError  # noqa: E402
-from bipcons.export import export_ssp, read_ssd, unzip  # noqa: E402
-from bipcons.scenario import load  # noqa: E402
-from bipcons.toolchains import run_in_subprocess, steps  # noqa: E402
+from bipcons.errors import SimulationError
+from bipcons.export import export_ssp, read_ssd, unzip
+from bipcons.scenario import load
+from bipcons.toolchains import run_in_subprocess, steps
 
 
 def main(argv=None) -> None:

@@ -40,8 +40,17 @@ import numpy as np
 from . import profiles as pf
 from .errors import BipconsError
 
-__all__ = ["Component", "System", "system", "export_ssp", "read_ssd", "record_columns",
-           "component_name", "SSD_NS", "validate_ssd"]
+__all__ = [
+    "SSD_NS",
+    "Component",
+    "System",
+    "component_name",
+    "export_ssp",
+    "read_ssd",
+    "record_columns",
+    "system",
+    "validate_ssd",
+]
 
 SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 SSC_NS = "http://ssp-standard.org/SSP1/SystemStructureCommon"

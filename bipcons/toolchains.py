@@ -32,7 +32,7 @@ import numpy as np
 from .errors import SimulationError
 from .export import read_ssd
 
-__all__ = ["run_libcosim", "run_ecos", "run_bipcons", "run_in_subprocess", "steps", "RUNNERS"]
+__all__ = ["RUNNERS", "run_bipcons", "run_ecos", "run_in_subprocess", "run_libcosim", "steps"]
 
 
 def steps(t_end: float, h: float) -> int:
@@ -63,10 +63,10 @@ def run_libcosim(folder, columns, *, t_end: float, every: int = 1, step: float |
     the final sample.
     """
     from libcosimpy import CosimLogging
-    from libcosimpy.CosimLogging import CosimLogLevel
-    from libcosimpy.CosimExecution import CosimExecution
-    from libcosimpy.CosimObserver import CosimObserver
     from libcosimpy._internal import libcosimc
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel
+    from libcosimpy.CosimObserver import CosimObserver
 
     CosimLogging.log_output_level(CosimLogLevel.ERROR)   # DEBUG to stdout otherwise
     sysm = read_ssd(folder)
@@ -293,6 +293,7 @@ def _main(argv) -> int:
     import json
     import os
     import sys
+
     from .export import record_columns
     from .scenario import load
     a = json.loads(argv[0])

@@ -12,7 +12,7 @@ from __future__ import annotations
 import html
 from xml.etree import ElementTree as ET
 
-__all__ = ["UNITS", "EQUATIONS", "annotate", "index_html"]
+__all__ = ["EQUATIONS", "UNITS", "annotate", "index_html"]
 
 # The paper's states, inputs and outputs are dimensionless; the rates that multiply a state to
 # give a time derivative carry 1/s (x' = A x, xh' = ... + Lbar (y - C xh), zh' = -iota E^T E zh).
@@ -37,8 +37,8 @@ EQUATIONS = {
         "phi  = sum_j |a_ij| (xh - sgn(a_ij) xh_j) + g (xh - d xh0)   (xh_j: input xh_nb<j>, a_ij: a_nb[j])",
         "u    = -c K1 phi - Ebar fh + d th^T phi0(t)",
         "c'   = tau2 phi^T P1 B B^T P1 phi",
-        "u(t_k) is computed from the inputs held when it is read; the observer integrates over "
-        "[t_k, t_k + h] with exactly the u last read since the previous step",
+        ("u(t_k) is sampled from the inputs held at its first read after a step and latched "
+         "until the next step; the observer integrates over [t_k, t_k + h] with exactly that u"),
     ],
     "source": [
         "s(t_k) = profiles(t_k) at every communication point (held by whatever it drives)",

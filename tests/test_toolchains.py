@@ -21,10 +21,10 @@ from bipcons import profiles as pf
 from bipcons.export import (SSD_NS, SSV_NS, as_result, export_ssp, read_ssd, record_columns,
                             system, unzip, validate_ssd)
 from bipcons.fmus.runtime import slaves
-from bipcons.fmus.runtime.slaves import BLOCK, Follower, Leader
+from bipcons.fmus.runtime.slaves import BLOCK, Leader
 from bipcons.toolchains import run_in_subprocess
 
-from test_fmus import GAINS, LBAR, P1, P2, PHI, A, B, C, E, _follower, _set  # noqa: F401
+from test_fmus import PHI, A, B, _follower, _set
 
 
 def _vrs(s, name):
@@ -298,8 +298,8 @@ def test_host_paper_20s_agrees_and_meets_the_readme_tolerances(host, paper_scena
                                                                fmu_dir, root):
     _host(host)
     _, folder = archive
-    t, Y, _, cols = run_in_subprocess(host, folder, root / "scenarios" / "paper.toml", t_end=20.0)
-    t_ours, Y_ours = _bipcons_run(paper_scenario, fmu_dir, 20.0, feedthrough=False)
+    t, Y, _, _ = run_in_subprocess(host, folder, root / "scenarios" / "paper.toml", t_end=20.0)
+    _, Y_ours = _bipcons_run(paper_scenario, fmu_dir, 20.0, feedthrough=False)
     assert np.abs(Y - Y_ours).max() <= 1e-9
     # the host's result against the reference, and bipcons' default mode against it too
     from bipcons.reference import simulate
