@@ -227,10 +227,10 @@ class NanosecondTimes:
     def setup(self, ex):
         self.inner.setup(ex)
 
-    def step(self, t, h):
+    def step(self, t, h, *rest):
         k = round(t / self._h)
         a, b = k * self._h_ns, (k + 1) * self._h_ns
-        self.inner.step(a * 1e-9, (b - a) * 1e-9)
+        self.inner.step(a * 1e-9, (b - a) * 1e-9, *rest)
 
 
 def run_bipcons(folder, columns, *, t_end: float, every: int = 1, step: float | None = None,
