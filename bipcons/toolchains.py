@@ -56,11 +56,12 @@ def _group(columns):
 
 # --------------------------------------------------------------------------- libcosim
 def run_libcosim(folder, columns, *, t_end: float, every: int = 1, step: float | None = None,
-                 record: bool = True):
+                 record: bool = True, osp: bool = False):
     """Run the unzipped .ssp ``folder`` in libcosim (see the module docstring).
 
     ``record=False`` runs ``simulate_until(t_end)`` in one call (for timing) and returns only
-    the final sample.
+    the final sample. ``osp=True`` loads the folder's ``OspSystemStructure.xml`` instead of the
+    .ssd (libcosim's own format; its step from ``BaseStepSize``).
     """
     from libcosimpy import CosimLogging
     from libcosimpy._internal import libcosimc
@@ -73,7 +74,10 @@ def run_libcosim(folder, columns, *, t_end: float, every: int = 1, step: float |
     h = float(sysm.step if step is None else step)
     k_end = steps(t_end, h)
     h_ns = round(h * 1e9)
-    ex = CosimExecution.from_ssp_file(str(Path(folder)), step_size=h_ns)
+    if osp:
+        ex = CosimExecution.from_osp_config_file(str(Path(folder)))
+    else:
+        ex = CosimExecution.from_ssp_file(str(Path(folder)), step_size=h_ns)
     obs = CosimObserver.create_last_value()
     if not ex.add_observer(obs):
         raise SimulationError("libcosim: could not add the observer")

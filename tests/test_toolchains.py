@@ -292,6 +292,22 @@ def test_host_runs_the_archive_as_bipcons_plain_jacobi(host, paper_scenario, arc
     assert np.abs(Y - Y_ours).max() <= 1e-9
 
 
+def test_libcosim_signed_edges_and_osp_structure_give_the_same_run(paper_scenario, archive,
+                                                                   fmu_dir, root, tmp_path):
+    """The sign on the connections (LinearTransformation, applied by libcosim) and libcosim's
+    own OspSystemStructure.xml describe the same system: identical results."""
+    _host("libcosim")
+    _, folder = archive
+    scen = root / "scenarios" / "paper.toml"
+    _, Y, _, _ = run_in_subprocess("libcosim", folder, scen, t_end=0.2)
+    _, Y_osp, _, _ = run_in_subprocess("libcosim", folder, scen, t_end=0.2, osp=True)
+    signed = unzip(export_ssp(paper_scenario, tmp_path, fmu_dir=fmu_dir, signed_edges=True),
+                   tmp_path / "signed")
+    _, Y_signed, _, _ = run_in_subprocess("libcosim", signed, scen, t_end=0.2)
+    assert np.abs(Y_osp - Y).max() == 0.0
+    assert np.abs(Y_signed - Y).max() <= 1e-12
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("host", ["libcosim", "ecos"])
 def test_host_paper_20s_agrees_and_meets_the_readme_tolerances(host, paper_scenario, archive,
