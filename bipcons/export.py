@@ -135,15 +135,12 @@ def system(scenario, *, step: float | None = None, signed_edges: bool = False) -
         comps.append(Component(component_name(inst.name), inst.spec, params,
                                [], list(inst.outputs)))
         firsts.setdefault(inst.spec, params)
-    experiment = (0.0, float(scenario.t_end), h)
-    for c in comps:
-        c.spec = c.spec.with_start(firsts[c.spec], experiment)
     profiles = list(net.signals.values())
     if profiles:
-        src = FMUSpec("source", (len(profiles),)).with_start(
-            {"profiles": pf.dumps(profiles)}, experiment)
+        src = FMUSpec("source", (len(profiles),))
         comps.append(Component(FAULTS, src, {"profiles": pf.dumps(profiles)}, [],
                                [f"s[{i + 1}]" for i in range(len(profiles))]))
+        firsts[src] = comps[-1].parameters
     by_name = {c.name: c for c in comps}
     conns = []
     for a, b in net.connections:
@@ -153,7 +150,44 @@ def system(scenario, *, step: float | None = None, signed_edges: bool = False) -
         by_name[comp].inputs.append(var)
     if signed_edges:
         _move_signs(by_name, conns)
+    # start values of each FMU: the first instance's parameters and the values its inputs
+    # have at t0 (so the FMU alone, e.g. in fmpy.simulate_fmu, runs that instance with its
+    # neighbourhood frozen at t0)
+    at_t0 = _initial_values(scenario, profiles)
+    inputs_t0 = {}
+    for a, b, factor in conns:
+        comp, _, var = b.partition(".")
+        inputs_t0.setdefault(comp, {})[var] = at_t0.get(a, 0.0) * (factor or 1.0)
+    experiment = (0.0, float(scenario.t_end), h)
+    new_spec = {}
+    for c in comps:    # the first instance of each kind and shape gives its FMU's start values
+        if c.spec not in new_spec:
+            new_spec[c.spec] = c.spec.with_start({**firsts[c.spec], **inputs_t0.get(c.name, {})},
+                                                 experiment)
+        c.spec = new_spec[c.spec]
     return System(scenario.name, comps, [tuple(c) for c in conns], h, float(scenario.t_end))
+
+
+def _initial_values(scenario, profiles) -> dict:
+    """Outputs at t0 that do not need a run: ``y = C x(0)``, ``x(0)``, ``x0(0)``, ``xh(0)``,
+    ``xh0(0)`` and the faults ``f(0)`` (``u(0)`` is computed at initialisation: 0 here)."""
+    from .fmus.runtime.base import element_names
+    ag, ini = scenario.agents, scenario.initial
+    out = {}
+
+    def put(comp, name, value):
+        a = np.asarray(value, dtype=float)
+        for el, v in zip(element_names(name, a.shape), a.ravel()):
+            out[f"{comp}.{el}"] = float(v)
+    put("leader", "x0", scenario.leader.x0)
+    for i in range(scenario.n_followers):
+        put(f"plant_{i + 1}", "x", ini.x[i])
+        put(f"plant_{i + 1}", "y", np.asarray(ag.C) @ np.asarray(ini.x[i], dtype=float))
+        put(f"follower_{i + 1}", "xh", ini.xh[i])
+        put(f"follower_{i + 1}", "xh0", ini.xh0[i])
+    if profiles:
+        put(FAULTS, "s", pf.evaluate_vector(profiles, np.array([0.0]))[0])
+    return out
 
 
 def _move_signs(by_name: dict, conns: list) -> None:

@@ -50,18 +50,21 @@ def build_fmus(scenario, out_dir) -> dict[str, Path]:
 
     Returns ``{instance name: FMU path}`` (``leader``, ``plant1``.., ``follower1``..); instances
     of the same kind and shape share one file, whose start values are the scenario's values for
-    the first of them and whose DefaultExperiment is the scenario's horizon and step (so the FMU
-    alone, e.g. in ``fmpy.simulate_fmu``, simulates that instance). ``run`` itself uses FMUs
-    with neutral start values (it sets every parameter), cached across scenarios.
+    the first of them (parameters, and inputs at t0) and whose DefaultExperiment is the
+    scenario's horizon and step (:func:`bipcons.export.system`), so the FMU alone, e.g. in
+    ``fmpy.simulate_fmu``, simulates that instance with its neighbourhood frozen at t0. ``run``
+    itself uses FMUs with neutral start values (it sets every parameter), cached across
+    scenarios.
     """
+    from ..export import system
     net = network(scenario)
-    experiment = (0.0, float(scenario.t_end), float(scenario.communication.step))
+    specs = [c.spec for c in system(scenario).components]   # net.instances first, in order
     out = {}
     built = {}
-    for inst in net.instances:
-        if inst.spec not in built:
-            built[inst.spec] = build_fmu(inst.spec.with_start(inst.parameters, experiment), out_dir)
-        out[inst.name] = built[inst.spec]
+    for inst, spec in zip(net.instances, specs):
+        if spec not in built:
+            built[spec] = build_fmu(spec, out_dir)
+        out[inst.name] = built[spec]
     return out
 
 

@@ -247,6 +247,16 @@ def test_built_fmus_describe_themselves(paper_scenario, archive):
     r = fmpy.simulate_fmu(str(by["plant_1"].spec), stop_time=1.0, output=["x[1]", "x[2]"])
     want = expm(np.asarray(paper_scenario.agents.A) * 1.0) @ np.array([2.0, -1.0])
     np.testing.assert_allclose([r["x[1]"][-1], r["x[2]"][-1]], want, rtol=1e-9)
+    # the follower FMU alone: its inputs start at their t0 values (y = C x_1(0), x0(0)), so it
+    # estimates from them; with every input zero it would sit at 0 forever
+    md = fmpy.read_model_description(str(by["follower_1"].spec))
+    start = {v.name: v.start for v in md.modelVariables if v.causality == "input"}
+    assert [float(start["y[1]"]), float(start["y[2]"])] == [1.0, -1.0]
+    assert [float(start["x0[1]"]), float(start["x0[2]"])] == [1.0, -1.0]
+    r = fmpy.simulate_fmu(str(by["follower_1"].spec), stop_time=0.5,
+                          output=["xh[1]", "xh[2]", "u[1]", "xh0[1]"])
+    assert np.all(np.isfinite(r["u[1]"])) and np.abs(r["u[1]"]).max() > 0.1
+    assert abs(r["xh0[1]"][-1]) > 0.01            # the leader observer moved toward x0(0)
 
 
 def test_export_cli(root, tmp_path, fmu_dir):
