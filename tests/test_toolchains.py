@@ -164,6 +164,28 @@ def test_a_step_changed_by_rounding_is_the_same_step():
     assert not slaves.same_step(1e-3, None)
 
 
+def test_source_outputs_the_profiles_at_each_communication_point():
+    """The fault source: s(t0) after initialisation, s(t_b) after a step to t_b (what the
+    plants then hold over the next step, as bipcons' fault manipulator gives them)."""
+    from bipcons.fmus.runtime.slaves import Source
+    profiles = [pf.from_spec({"type": "named", "name": f"paper_f{i}"}, "f") for i in (1, 2, 3)]
+
+    class S(Source):
+        CONFIG = dict(n=3)
+    s = S(instance_name="faults")
+    s._strings["profiles"] = pf.dumps(profiles)
+    s.setup_experiment(0.0)
+    s.enter_initialization_mode()
+    s.exit_initialization_mode()
+    out = _vrs(s, "s")
+    got = [s.get_real(out)]
+    for k in range(2 * BLOCK + 5):
+        s.do_step(k * 0.05, 0.05)
+        got.append(s.get_real(out))
+    t = 0.05 * np.arange(len(got))
+    np.testing.assert_array_equal(np.array(got), pf.evaluate_vector(profiles, t))
+
+
 # --------------------------------------------------------------------------- export
 @pytest.fixture(scope="module")
 def fmu_dir(tmp_path_factory):
@@ -299,6 +321,18 @@ def test_host_runs_the_archive_as_bipcons_plain_jacobi(host, paper_scenario, arc
     t_ours, Y_ours = _bipcons_run(paper_scenario, fmu_dir, 2.0, feedthrough=False)
     assert len(t) == len(t_ours) == 2001
     np.testing.assert_allclose(t, t_ours, rtol=0, atol=1e-12)
+    assert np.abs(Y - Y_ours).max() <= 1e-9
+
+
+def test_libcosim_runs_the_distributed_form_as_bipcons(root, fmu_dir, tmp_path):
+    """The distributed leader observer (xh0 exchanged along the edges) exported and run."""
+    _host("libcosim")
+    from bipcons.scenario import load
+    path = root / "scenarios" / "paper_distributed.toml"
+    s = load(path)
+    folder = unzip(export_ssp(s, tmp_path, fmu_dir=fmu_dir), tmp_path / "d")
+    _, Y, _, _ = run_in_subprocess("libcosim", folder, path, t_end=0.2)
+    _, Y_ours = _bipcons_run(s, fmu_dir, 0.2, feedthrough=False)
     assert np.abs(Y - Y_ours).max() <= 1e-9
 
 
