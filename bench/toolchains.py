@@ -12,7 +12,8 @@ Exports the scenario (``bipcons.export.export_ssp``), unzips it, then runs the s
 * bipcons' master again with libcosim's nanosecond times handed to the FMUs, against exact grid
   times, alternating: the FMUs' per-step cost under those times (target <= 1.2).
 
-Prints wall times (stepping loop only), microseconds per step and per FMU-step (one FMU-step =
+The runs alternate ``--repeat`` times and the best of each is kept. Prints wall times
+(stepping loop only), microseconds per step and per FMU-step (one FMU-step =
 one instance advanced by one communication step; 10 instances) and, as the last line,
 ``ratio_ours_to_libcosim <x>`` (wall time of bipcons' master over libcosim's; target <= 0.3).
 Other processes on the machine share the CPU: compare the ratios, not the absolute times.
@@ -39,7 +40,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--t-end", type=float, default=20.0)
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
-    ap.add_argument("--repeat", type=int, default=2, help="alternations of the ns/exact pair")
+    ap.add_argument("--repeat", type=int, default=2,
+                    help="alternations of the hosts and of the ns/exact pair (best of each)")
     args = ap.parse_args(argv)
     s = load(args.scenario)
     with tempfile.TemporaryDirectory(prefix="bench_toolchains_") as tmp:
@@ -52,18 +54,24 @@ def main(argv=None) -> None:
         print(f"scenario {s.name}: {n_fmu} FMU instances, T = {args.t_end:g} s, h = {h:g} s, "
               f"{K} steps")
         walls = {}
-        runs = [("libcosim", dict(record=False), 1), ("ecos", dict(record=False), 1),
+        runs = [("libcosim", {"record": False}, 1), ("ecos", {"record": False}, 1),
                 ("bipcons", {}, every)]
-        for host, opts, ev in runs:
-            try:
-                _, _, wall, _ = run_in_subprocess(host, folder, args.scenario, t_end=args.t_end,
-                                                  every=ev, **opts)
-            except SimulationError as e:
-                print(f"{host:<10} not run: {e}")
-                continue
-            walls[host] = wall
+        for _ in range(args.repeat):          # alternate the hosts; keep the best of each
+            for host, opts, ev in runs:
+                if walls.get(host, 0.0) is None:
+                    continue
+                try:
+                    _, _, wall, _ = run_in_subprocess(host, folder, args.scenario,
+                                                      t_end=args.t_end, every=ev, **opts)
+                except SimulationError as e:
+                    print(f"{host:<10} not run: {e}")
+                    walls[host] = None
+                    continue
+                walls[host] = min(wall, walls.get(host) or wall)
+        walls = {k: v for k, v in walls.items() if v is not None}
+        for host, wall in walls.items():
             print(f"{host:<10} wall {wall:8.3f} s   {1e6 * wall / K:8.1f} us/step   "
-                  f"{1e6 * wall / (K * n_fmu):7.2f} us/FMU-step")
+                  f"{1e6 * wall / (K * n_fmu):7.2f} us/FMU-step   (best of {args.repeat})")
         exact, ns = [], []
         for _ in range(args.repeat):
             for store, flag in ((exact, False), (ns, True)):
