@@ -62,6 +62,28 @@ def test_plain_jacobi_order_drives_the_observer_with_the_u_the_master_read():
         assert a.get_real(_vrs(a, name)) == b.get_real(_vrs(b, name)), name
 
 
+def test_recomputed_u_sampling_reproduces_the_old_mismatch():
+    """u_sampling = "recomputed" (the earlier rule): under libcosim's order the observer uses a
+    u recomputed from the new inputs, not the u the master read (and gave the plant)."""
+    rng = np.random.default_rng(3)
+    a, b = _follower(), _follower()
+    a.enter_initialization_mode()
+    a.set_string([next(vr for vr, v in a.vars.items() if v.name == "u_sampling")], ["recomputed"])
+    a.exit_initialization_mode()
+    old, new = _inputs(rng), _inputs(rng)
+    for s in (a, b):
+        _set_inputs(s, old)
+        s.do_step(0.0, 1e-3)
+    ua, ub = a.get_real(_vrs(a, "u")), b.get_real(_vrs(b, "u"))
+    assert ua == ub
+    for s in (a, b):
+        _set_inputs(s, new)
+    assert a.get_real(_vrs(a, "u")) != ua                # recomputed from the new xh_nb ...
+    for s in (a, b):
+        s.do_step(1e-3, 1e-3)
+    assert a.get_real(_vrs(a, "xh")) != b.get_real(_vrs(b, "xh"))   # ... and integrated
+
+
 def test_bipcons_order_reads_u_from_the_inputs_just_set():
     """Set the neighbour inputs, then read u (bipcons' master): u uses the new xh_nb."""
     rng = np.random.default_rng(4)

@@ -82,6 +82,7 @@ class ArraySlave(Fmi2Slave):
         self._stale = True                 # parameters changed since the last compile
         self._dirty = False                # step mode: inputs set since outputs were computed
         self._held = False                 # feedthrough outputs read (latched) since the last step
+        self._latch = True                 # False: recompute them from the inputs at every step
         self._has_ft = bool(self.feedthrough(self.CONFIG))
         self._t0 = 0.0
         self.declare()
@@ -165,13 +166,14 @@ class ArraySlave(Fmi2Slave):
         try:
             if self._pending:
                 self._refresh()
-            elif not self._held and self._has_ft and not self._ft_vrs.isdisjoint(vrs):
+            elif (self._has_ft and (not self._held if self._latch else self._dirty)
+                  and not self._ft_vrs.isdisjoint(vrs)):
                 # the first read of the feedthrough outputs since the last step samples them
                 # (from the inputs set by then) and latches them until the next step
                 if self._dirty:
                     self.refresh_feedthrough()
                     self._dirty = False
-                self._held = True
+                self._held = self._latch
             v = self._v
             return [v[i] for i in vrs]
         except BaseException:

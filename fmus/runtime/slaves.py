@@ -256,6 +256,9 @@ class Follower(ArraySlave):
     * ``u`` not read since the last step: computed from the inputs held at ``do_step``;
     * later reads of ``u`` before the next step (an observer, a second master pass) return the
       latched value, so no reader can change what the step uses.
+
+    ``u_sampling = "recomputed"`` restores the earlier rule (``u`` recomputed from the inputs
+    held at ``fmi2DoStep``), to reproduce what a plain Jacobi master made of it.
     """
 
     description = "bipcons follower: observers, adaptive laws and control law (SPEC 3-5)"
@@ -294,6 +297,11 @@ class Follower(ArraySlave):
                               "the regressor phi0(t): JSON list of r bipcons profiles")
         self.string_parameter("observer_sign", "stable",
                               "'stable' (+ rho B B^T P2 eps, default) or 'paper' (printed sign)")
+        self.string_parameter("u_sampling", "latched",
+                              "'latched' (default: the step uses the u first read after the last "
+                              "step) or 'recomputed' (u recomputed from the inputs held at "
+                              "fmi2DoStep, the earlier rule: under a plain Jacobi master the "
+                              "plant and the observer then hold different u)")
         self._i = self.input("y", (p,), "own plant's output")
         self.input("x0", (n,), "leader state")
         for j in range(k):
@@ -313,6 +321,11 @@ class Follower(ArraySlave):
         c, val = self.CONFIG, self.value
         r = c["r"]
         sign = self.string("observer_sign")
+        sampling = self.string("u_sampling")
+        if sampling not in ("latched", "recomputed"):
+            raise ValueError(f"{self.instance_name}: parameter u_sampling = {sampling!r}; "
+                             "expected 'latched' or 'recomputed'")
+        self._latch = sampling == "latched"
         self._p = dy.make_params(
             val("A"), val("B"), val("C"), val("E"), val("Lbar"), val("P1"), val("P2"),
             iota=val("iota"), varrho=val("varrho"), rho=val("rho"), tau1=val("tau1"),
