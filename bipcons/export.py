@@ -132,6 +132,8 @@ def system(scenario, *, step: float | None = None, signed_edges: bool = False) -
     firsts = {}
     for inst in net.instances:
         params = dict(inst.parameters)
+        if inst.spec.kind == "follower":   # every parameter, the defaults the master leaves too
+            params.setdefault("u_sampling", "latched")
         comps.append(Component(component_name(inst.name), inst.spec, params,
                                [], list(inst.outputs)))
         firsts.setdefault(inst.spec, params)

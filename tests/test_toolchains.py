@@ -278,6 +278,7 @@ def test_built_fmus_describe_themselves(paper_scenario, archive):
         c = by[name]
         md = fmpy.read_model_description(str(c.spec))
         starts = {v.name: v.start for v in md.modelVariables if v.causality == "parameter"}
+        assert set(starts) == set(c.parameters), name       # the .ssv sets every parameter
         for k, v in c.parameters.items():
             got = starts[k] if isinstance(v, str) else float(starts[k])
             assert got == (v if isinstance(v, str) else pytest.approx(v, rel=1e-15)), (name, k)
