@@ -285,7 +285,7 @@ def run_in_subprocess(host: str, folder, scenario_path, *, t_end: float, every: 
         args = dict(host=host, folder=str(folder), scenario=str(scenario_path), t_end=t_end,
                     every=every, step=step, out=str(out), options=options)
         p = subprocess.run([sys.executable, "-m", "bipcons.toolchains", json.dumps(args)],
-                           capture_output=True, text=True, timeout=timeout)
+                           capture_output=True, text=True, timeout=timeout, check=False)
         if p.returncode != 0 or not out.is_file():
             tail = " | ".join((p.stderr or p.stdout).strip().splitlines()[-3:])
             raise SimulationError(f"{host} run failed (exit {p.returncode}): {tail}")
