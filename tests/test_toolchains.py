@@ -229,6 +229,8 @@ def test_archive_holds_the_system_the_parameters_and_the_fmus(paper_scenario, ar
     assert sum(n.endswith(".fmu") for n in names) == 5      # leader, plant, follower k=1/2, source
     ssd = (folder / "SystemStructure.ssd").read_bytes()
     assert validate_ssd(ssd) == []
+    from fmpy.ssp.ssd import read_ssd as fmpy_read_ssd      # FMPy reads the archive itself
+    assert len(fmpy_read_ssd(str(path)).system.elements) == 10
     root = ET.fromstring(ssd)
     comps = [c.get("name") for c in root.iter(f"{{{SSD_NS}}}Component")]
     assert sorted(comps) == sorted(["leader", "faults"] + [f"{k}_{i}" for k in ("plant", "follower")
