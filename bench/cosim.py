@@ -15,21 +15,18 @@ FMU-step and, as the last line, ``ratio_to_floor <x>``.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from bipcons import scenario as _scenario
+from bipcons.fmus.build import FMUSpec, build_fmu
+from bipcons.fmus.runtime.base import element_names
+from bipcons.orchestrator import algorithm as _alg
+from bipcons.orchestrator.network import Instance, Network, network
+from bipcons.orchestrator.observers import DivergenceMonitor, Recorder
+from bipcons.orchestrator.run import execute
 
-from bipcons import scenario as _scenario  # noqa: E402
-from bipcons.fmus.build import FMUSpec, build_fmu  # noqa: E402
-from bipcons.fmus.runtime.base import element_names  # noqa: E402
-from bipcons.orchestrator import algorithm as _alg  # noqa: E402
-from bipcons.orchestrator.network import Instance, Network, network  # noqa: E402
-from bipcons.orchestrator.observers import DivergenceMonitor, Recorder  # noqa: E402
-from bipcons.orchestrator.run import execute  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def floor_network(net: Network, feedthrough: dict) -> Network:

@@ -18,12 +18,10 @@ import shutil
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from bipcons import orchestrator, scenario as _scenario, stability
+from bipcons.errors import SimulationError
 
-from bipcons import orchestrator, scenario as _scenario, stability  # noqa: E402
-from bipcons.errors import SimulationError  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def main(argv=None) -> int:

@@ -22,18 +22,15 @@ Other processes on the machine share the CPU: compare the ratios, not the absolu
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 from pathlib import Path
-
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 from bipcons.errors import SimulationError
 from bipcons.export import export_ssp, read_ssd, unzip
 from bipcons.scenario import load
 from bipcons.toolchains import run_in_subprocess, steps
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def main(argv=None) -> None:

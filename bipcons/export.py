@@ -102,23 +102,21 @@ def _ref(ref: str, signals: dict) -> str:
 
 
 def record_columns(scenario) -> dict[str, list[str]]:
-    """The recorded signals of a :class:`~bipcons.results.SimResult` as variables of the
-    exported system: {field: [``comp.var``, ...]} in the field's row-major order."""
-    from .fmus.runtime.base import element_names
-    ag = scenario.agents
-    n, m, q, r, N = ag.n, ag.m, ag.q, len(scenario.leader.phi), scenario.n_followers
-    cols = {"x0": [f"leader.{v}" for v in element_names("x0", (n,))]}
-    per = {"x": ("plant", "x", (n,)), "f": None, "xh": ("follower", "xh", (n,)),
-           "fh": ("follower", "fh", (q,)), "xh0": ("follower", "xh0", (n,)),
-           "th": ("follower", "theta_hat", (r, m)), "c": ("follower", "c", ()),
-           "u": ("follower", "u", (m,))}
-    for key, what in per.items():
-        if what is None:
-            cols[key] = [f"{FAULTS}.s[{i * q + c + 1}]" for i in range(N) for c in range(q)]
-            continue
-        kind, var, shape = what
-        cols[key] = [f"{kind}_{i + 1}.{v}" for i in range(N) for v in element_names(var, shape)]
-    return cols
+    """The recorded series (:data:`bipcons.signals.SERIES`) as variables of the exported
+    system: {series: [``comp.var``, ...]} in the series' row-major order (the master's
+    recording, :func:`bipcons.orchestrator.network.record`, renamed to the SSP components; the
+    faults come from the signal-source component)."""
+    from . import signals
+    from .orchestrator.network import network
+    net = network(scenario)
+    sig_index = {name: i for i, name in enumerate(net.signals)}
+
+    def ssp(bus: str) -> str:
+        if bus in sig_index:
+            return f"{FAULTS}.s[{sig_index[bus] + 1}]"
+        inst, var = bus.split(".", 1)
+        return f"{component_name(inst)}.{var}"
+    return {s.name: [ssp(b) for b in net.record[s.name]] for s in signals.SERIES}
 
 
 def system(scenario, *, step: float | None = None, signed_edges: bool = False) -> System:
@@ -404,16 +402,14 @@ def unzip(ssp, dest) -> Path:
 def as_result(scenario, t: np.ndarray, Y: np.ndarray, columns: dict, *, meta=None,
               status: str = "complete", message: str = ""):
     """A :class:`~bipcons.results.SimResult` from samples ``Y`` (K, n columns) whose columns
-    are ``record_columns(scenario)`` flattened in field order."""
+    are ``record_columns(scenario)`` flattened in series order."""
+    from . import signals
     from .results import SimResult
-    ag = scenario.agents
-    n, m, q, r, N = ag.n, ag.m, ag.q, len(scenario.leader.phi), scenario.n_followers
-    shapes = {"x0": (n,), "x": (N, n), "f": (N, q), "xh": (N, n), "fh": (N, q), "xh0": (N, n),
-              "th": (N, r, m), "c": (N,), "u": (N, m)}
-    K = len(t)
+    K, dims = len(t), scenario.dims
     out, o = {}, 0
     for key, names in columns.items():
-        out[key] = np.asarray(Y[:, o:o + len(names)]).reshape((K,) + shapes[key]).copy()
+        shape = signals.get(key).array_shape(dims, K)
+        out[key] = np.asarray(Y[:, o:o + len(names)]).reshape(shape).copy()
         o += len(names)
     return SimResult(t=np.asarray(t, dtype=float), d=np.asarray(scenario.d), meta=meta or {},
                      status=status, message=message, **out)

@@ -110,7 +110,7 @@ def network(scenario) -> Network:
         _flat(fp, "xh_init", ini.xh[i])
         _flat(fp, "zh_init", ini.zh[i])
         _flat(fp, "xh0_init", ini.xh0[i])
-        _flat(fp, "th_init", np.asarray(ini.theta_hat[i]).reshape(r, m))
+        _flat(fp, "theta_hat_init", np.asarray(ini.theta_hat[i]).reshape(r, m))
         fp["c_init"] = float(ini.c[i])
         fp["phi0"] = phi_text
         fp["observer_sign"] = gn.observer_sign

@@ -132,7 +132,7 @@ def _follower(k=1, distributed=False, g=1.0, d=1.0, a_nb=(2.0,)):
     s = F(instance_name="follower1")
     for key, v in dict(A=A, B=B, C=C, E=E, Lbar=LBAR, P1=P1, P2=P2, d=d, g=g, a_nb=list(a_nb),
                        xh_init=[0.1, -0.2], zh_init=[0.05], xh0_init=[0.3, 0.1],
-                       th_init=[[0.2], [-0.1]], c_init=1.0, **GAINS).items():
+                       theta_hat_init=[[0.2], [-0.1]], c_init=1.0, **GAINS).items():
         _set(s, key, v)
     s._strings["phi0"] = pf.dumps(PHI)
     _init(s)

@@ -319,7 +319,7 @@ def test_export_cli(root, tmp_path, fmu_dir):
 # --------------------------------------------------------------------------- cross-check in hosts
 def _bipcons_run(scenario, fmu_dir, t_end, *, feedthrough):
     r = orchestrator.run(scenario, t_end=t_end, output_interval=scenario.communication.step,
-                         feedthrough=feedthrough, fmu_dir=fmu_dir, progress=False)
+                         feedthrough=feedthrough, fmu_dir=fmu_dir)
     cols = record_columns(scenario)
     K = len(r.t)
     return r.t, np.concatenate([getattr(r, key).reshape(K, -1) for key in cols], axis=1)

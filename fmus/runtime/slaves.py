@@ -291,7 +291,7 @@ class Follower(ArraySlave):
         self.parameter("xh_init", (n,), 0.0, "xh(t0)")
         self.parameter("zh_init", (q,), 0.0, "zh(t0)")
         self.parameter("xh0_init", (n,), 0.0, "xh0(t0)")
-        self.parameter("th_init", (r, m), 0.0, "theta_hat(t0)")
+        self.parameter("theta_hat_init", (r, m), 0.0, "theta_hat(t0)")
         self.parameter("c_init", (), 1.0, "c(t0) > 0")
         self.string_parameter("phi0", _default_phi(r),
                               "the regressor phi0(t): JSON list of r bipcons profiles")
@@ -338,7 +338,7 @@ class Follower(ArraySlave):
         V[L.xh] = val("xh_init").ravel()
         V[L.zh] = val("zh_init").ravel()
         V[L.xh0] = val("xh0_init").ravel()
-        V[L.th] = val("th_init").ravel()
+        V[L.th] = val("theta_hat_init").ravel()
         self._V, self._V2 = V, V.copy()
         self._c = float(val("c_init"))
         self._grid = _Grid()
