@@ -8,8 +8,13 @@
 
 Exit status: 0 success; 1 a run that stopped part-way (divergence, an FMU error; its partial
 results are written and the message says where and why); 2 a user mistake (bad scenario file,
-bad option, infeasible design), one line on stderr and no traceback; 130 interrupted (Ctrl-C),
-partial results written.
+bad option, infeasible design, an unusable output folder), one line on stderr and no
+traceback; 130 / 143 / 129 interrupted by SIGINT (Ctrl-C) / SIGTERM / SIGHUP, partial results
+written (``status = "interrupted"``).
+
+``run`` and ``reference`` write through :class:`bipcons.outdir.OutputDir` (``--out`` checked
+before any work, results swapped in as a whole) inside :func:`bipcons.interrupt.deferred`
+(signals stop the run at the next communication point or chunk, never inside an FMU call).
 """
 
 from __future__ import annotations
@@ -21,8 +26,9 @@ from pathlib import Path
 
 import click
 
-from . import __version__
-from .errors import BipconsError, SimulationError
+from . import __version__, interrupt
+from .errors import BipconsError, Interrupted, SimulationError
+from .outdir import OutputDir, estimate_bytes
 
 __all__ = ["main", "cli"]
 
@@ -51,16 +57,24 @@ def _load(path: str):
     return load(path)
 
 
-def _finish_run(result, out: Path, *, fmt: str, plots: bool, label: str) -> dict:
-    """Write a (complete or partial) result: table + meta.json, metrics.json, plots."""
+def _finish_run(result, out: OutputDir, *, fmt: str, plots: bool, label: str) -> dict | None:
+    """Write a (complete or partial) result into ``out`` as a whole: table + meta.json,
+    metrics.json (when there is a sample), plots (when asked and there are two)."""
     from . import metrics
-    table = result.write(out, fmt=fmt)
-    m = metrics.write(result, out)
-    if plots and len(result.t) > 1:
-        from .plot import write_all
-        write_all(result, out / "plots")
-    click.echo(f"{label}: wrote {table.name}, meta.json, metrics.json"
-               f"{', plots/*.png' if plots else ''} to {out}", err=True)
+    plots = plots and len(result.t) > 1
+
+    def write(folder: Path):
+        nonlocal plots
+        table = result.write(folder, fmt=fmt)
+        m = metrics.write(result, folder) if len(result.t) else None
+        plots = plots and interrupt.requested() is None   # a signal while writing: skip them
+        if plots:
+            from .plot import write_all
+            write_all(result, folder / "plots")
+        return table.name, m
+    name, m = out.commit(write)
+    click.echo(f"{label}: wrote {name}, meta.json{', metrics.json' if m else ''}"
+               f"{', plots/*.png' if plots else ''} to {out.path}", err=True)
     return m
 
 
@@ -174,26 +188,56 @@ def _run_options(f):
     return f
 
 
-def _guard(run, out: Path, *, fmt: str, plots: bool, label: str):
-    """Run, then write results; on a stop or Ctrl-C write what exists and exit non-zero."""
-    try:
-        result = run()
-    except SimulationError as e:
-        partial = getattr(e, "result", None)
-        if partial is None:  # refused before anything ran (a bad step, horizon or scheme)
-            _fail(str(e), EXIT_USAGE)
-        if len(partial.t):
+def _guard(run, out: OutputDir, *, fmt: str, plots: bool, label: str):
+    """Run, then write results; on a stop or a signal write what exists and exit non-zero.
+
+    Signals (SIGINT, SIGTERM, SIGHUP) are only recorded while this runs; the run stops at its
+    next communication point or chunk and the partial result is written as a whole, so a
+    second signal never interrupts the write. Exit status 128 + the signal number.
+    """
+    with interrupt.deferred():
+        try:
+            result = run()
+        except Interrupted as e:
+            status = interrupt.exit_status(e.signal)
+            if e.result is None:
+                _fail(f"{e}; nothing was written", status)
+            _finish_run(e.result, out, fmt=fmt, plots=False, label=label)
+            t_last = f"{e.result.t[-1]:.3f} s" if len(e.result.t) else "none"
+            _fail(f"{e}; partial results (last sample t = {t_last}) written to {out.path}",
+                  status)
+        except SimulationError as e:
+            partial = getattr(e, "result", None)
+            if partial is None:  # refused before anything ran (a bad step, horizon or scheme)
+                _fail(str(e), EXIT_USAGE)
             _finish_run(partial, out, fmt=fmt, plots=plots, label=label)
-        _fail(str(e), EXIT_STOPPED)
-    except KeyboardInterrupt as e:
-        partial = getattr(e, "result", None)
-        if partial is not None and len(partial.t):
-            _finish_run(partial, out, fmt=fmt, plots=False, label=label)
-        _fail(f"interrupted; partial results written to {out}" if partial is not None
-              else "interrupted", EXIT_INTERRUPTED)
-    m = _finish_run(result, out, fmt=fmt, plots=plots, label=label)
+            _fail(str(e), EXIT_STOPPED)
+        except KeyboardInterrupt as e:   # the third signal, or no handler could be installed
+            partial = getattr(e, "result", None)
+            if partial is not None:
+                _finish_run(partial, out, fmt=fmt, plots=False, label=label)
+            _fail(f"interrupted; partial results written to {out.path}" if partial is not None
+                  else "interrupted; nothing was written", EXIT_INTERRUPTED)
+        m = _finish_run(result, out, fmt=fmt, plots=plots, label=label)
+        sig = interrupt.requested()
+        if sig is not None:   # came after the last step, while writing
+            _fail(f"interrupted by {interrupt.signal_name(sig)} while writing; the complete "
+                  f"results were written to {out.path}", interrupt.exit_status(sig))
     click.echo(_summary(m))
     return m
+
+
+def _reserve(out: OutputDir, s, *, t_end, output_interval, fmt, plots):
+    """Refuse a file system that cannot hold the results (estimated from the recording)."""
+    from .timing import MAX_STEPS
+    T = s.t_end if t_end is None else t_end
+    dt = s.communication.output_interval if output_interval is None else output_interval
+    a = s.agents
+    r = len(s.leader.phi)
+    cols = 1 + a.n + s.n_followers * (3 * a.n + 2 * a.q + r * a.m + 1 + a.m)
+    k = T / dt
+    if k <= MAX_STEPS:   # else the run refuses the settings itself
+        out.reserve(estimate_bytes(int(k) + 1, cols, fmt=fmt, plots=plots))
 
 
 @cli.command()
@@ -204,9 +248,12 @@ def _guard(run, out: Path, *, fmt: str, plots: bool, label: str):
 def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
     """Simulate the monolithic closed loop (RK4): the oracle the co-simulation is checked against."""
     from . import reference as R
-    s = _load(scenario)
-    _guard(lambda: R.simulate(s, t_end=t_end, dt=dt, progress=progress and sys.stderr.isatty()),
-           Path(out), fmt=fmt, plots=not no_plots, label="reference")
+    with OutputDir(out) as od:
+        s = _load(scenario)
+        _reserve(od, s, t_end=t_end, output_interval=None, fmt=fmt, plots=not no_plots)
+        _guard(lambda: R.simulate(s, t_end=t_end, dt=dt,
+                                  progress=progress and sys.stderr.isatty()),
+               od, fmt=fmt, plots=not no_plots, label="reference")
 
 
 @cli.command("build-fmus")
@@ -235,13 +282,15 @@ def build_fmus(scenario, out):
 def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from . import orchestrator
-    s = _load(scenario)
-    out = Path(out)
-    _guard(lambda: orchestrator.run(s, step=step, scheme=scheme, t_end=t_end,
-                                    output_interval=output_interval,
-                                    progress=progress and sys.stderr.isatty(),
-                                    fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
-           out, fmt=fmt, plots=not no_plots, label="run")
+    with OutputDir(out) as od:
+        s = _load(scenario)
+        _reserve(od, s, t_end=t_end, output_interval=output_interval, fmt=fmt,
+                 plots=not no_plots)
+        _guard(lambda: orchestrator.run(s, step=step, scheme=scheme, t_end=t_end,
+                                        output_interval=output_interval,
+                                        progress=progress and sys.stderr.isatty(),
+                                        fmu_dir=Path(fmu_dir) if fmu_dir else od.real / "fmus"),
+               od, fmt=fmt, plots=not no_plots, label="run")
 
 
 def main(argv=None):
@@ -259,7 +308,8 @@ def main(argv=None):
         except KeyboardInterrupt:
             _fail("interrupted", EXIT_INTERRUPTED)
         except OSError as e:
-            _fail(f"{getattr(e, 'filename', '') or ''}: {e.strerror or e}")
+            name = getattr(e, "filename", None)
+            _fail(f"{name}: {e.strerror or e}" if name else str(e.strerror or e))
         except MemoryError:
             _fail("not enough memory to hold the recorded samples: shorten --t-end or "
                   "lengthen --output-interval")

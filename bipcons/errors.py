@@ -16,6 +16,8 @@ __all__ = [
     "ScenarioError",
     "SimulationError",
     "DivergenceError",
+    "Interrupted",
+    "OutputError",
 ]
 
 
@@ -66,9 +68,35 @@ class ScenarioError(BipconsError, ValueError):
     """A scenario file is malformed; the message names the file and the field path."""
 
 
+class OutputError(BipconsError, OSError):
+    """An output folder cannot be used or written; the message names the path."""
+
+    def __str__(self):
+        return str(self.args[0]) if self.args else ""
+
+
 class SimulationError(BipconsError, RuntimeError):
     """A simulation (reference or co-simulation) stopped; the message says when and why."""
 
 
 class DivergenceError(SimulationError):
     """A state left the stated bound or became non-finite."""
+
+
+class Interrupted(SimulationError):
+    """A run stopped cleanly on a signal (SIGINT, SIGTERM, SIGHUP) at a communication point or
+    between chunks; ``signal`` is its number, ``time`` the simulated time reached, ``result``
+    the samples up to there (``status="interrupted"``), or ``None`` when nothing ran yet."""
+
+    def __init__(self, message: str, *, signal: int, time: float | None = None, result=None):
+        super().__init__(message)
+        self.signal = int(signal)
+        self.time = time
+        self.result = result
+
+    def __reduce__(self):
+        return (_rebuild_interrupted, (str(self), self.signal, self.time, self.result))
+
+
+def _rebuild_interrupted(message, signal, time, result):
+    return Interrupted(message, signal=signal, time=time, result=result)

@@ -33,15 +33,16 @@ from numba import config as numba_config
 from numba import njit
 from numba.extending import register_jitable
 
-from . import _jit, dynamics
+from . import _jit, dynamics, interrupt
 from ._jit import borrow, view
 from .dynamics import (adaptive_gain_rhs, control_law, fault_estimate, leader_error_central,
                        leader_error_distributed, leader_observer_rhs, leader_rhs, local_error,
                        observer_rhs, output, plant_rhs)
-from .errors import DivergenceError, SimulationError
+from .budget import check_recording
+from .errors import DivergenceError, Interrupted, SimulationError
 from .profiles import evaluate_vector
 from .results import SimResult, versions
-from .timing import MAX_REFERENCE_DT, integer_ratio
+from .timing import MAX_REFERENCE_DT, integer_ratio, too_many_steps
 
 __all__ = ["simulate", "closed_loop_rhs", "rk4_numpy", "MAX_DT"]
 
@@ -249,6 +250,10 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
     DivergenceError
         A state left ``communication.divergence_bound`` or became non-finite; ``.result``
         holds the samples up to the last good one.
+    Interrupted
+        A signal recorded by :func:`bipcons.interrupt.deferred` arrived: the run stops at the
+        end of the current chunk (chunks are sized to about :data:`CHUNK_WALL` s of wall time);
+        ``.result`` holds the samples up to there (``status="interrupted"``).
     """
     t_end = float(scenario.t_end if t_end is None else t_end)
     dt = float(scenario.dt if dt is None else dt)
@@ -258,6 +263,9 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
         raise SimulationError(
             f"reference dt = {dt:g} is too large: fixed-step RK4 needs dt <= {MAX_DT:g} "
             "(the consensus loop is about 475 rad/s)" if dt > 0 else f"reference dt = {dt:g} must be > 0")
+    why = too_many_steps(t_end, dt, what="t_end", step="the RK4 step dt")
+    if why:
+        raise SimulationError(why)
     n_steps = _ratio(t_end, dt, "t_end", "dt")
     every = _ratio(every_t, dt, "output_interval", "dt")
     if n_steps % every:
@@ -284,6 +292,8 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
     work = np.empty((5, Y.size))  # RK4 stage state and the four stage derivatives
     f = np.empty((N, q))  # the faults at a stage
     K = n_steps // every + 1
+    check_recording(K, 1 + n + N * (3 * n + 2 * q + r * m + 1 + m), t_end=t_end,
+                    output_interval=every_t)
     rec = dict(x0=np.empty((K, n)), x=np.empty((K, N, n)), xh=np.empty((K, N, n)),
                fh=np.empty((K, N, q)), xh0=np.empty((K, N, n)), th=np.empty((K, N, r, m)),
                c=np.empty((K, N)), u=np.empty((K, N, m)), f=np.empty((K, N, q)))
@@ -304,11 +314,22 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
         bar = tqdm(total=n_steps, unit="step", desc="reference", unit_scale=True, leave=False)
     wall = _time.perf_counter()
     done = 0
+    size = min(chunk, max(every, (_FIRST_CHUNK // every) * every))  # grows to ~CHUNK_WALL s
     try:
         while done < n_steps:
-            todo = min(chunk, n_steps - done)
-            if done:
+            sig = interrupt.requested()
+            if sig is not None:
+                kept = done // every + 1
+                meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
+                meta["t_reached"] = done * dt
+                msg = f"interrupted by {interrupt.signal_name(sig)} at t = {done * dt:.3f} s"
+                res = SimResult(t=np.arange(K) * every_t, d=scenario.d, meta=meta, **rec)
+                raise Interrupted(msg, signal=sig, time=done * dt,
+                                  result=res.truncated(kept, status="interrupted", message=msg))
+            todo = min(size, n_steps - done)
+            if done:  # the first chunk reuses the inputs of the compiling call (as long or longer)
                 U0, PHI0, FU = _inputs(scenario, unique, done, todo, dt)
+            t_chunk = _time.perf_counter()
             got = _rk4_chunk(*args, todo, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat,
                              done // every)
             if got < todo:
@@ -323,6 +344,7 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
                 err.result = res.truncated(kept, status="diverged", message=msg)
                 raise err
             done += todo
+            size = _next_chunk(size, _time.perf_counter() - t_chunk, every, chunk)
             if bar is not None:
                 bar.update(todo)
     finally:
@@ -333,6 +355,16 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
 
 
 _INPUT_BYTES = 16 << 20
+CHUNK_WALL = 0.25      # [s] target wall time of a chunk: how soon a signal is noticed
+_FIRST_CHUNK = 2000    # steps of the first timed chunk
+
+
+def _next_chunk(size: int, elapsed: float, every: int, cap: int) -> int:
+    """The next chunk's steps (whole recording intervals, <= ``cap``): aimed at CHUNK_WALL s,
+    growing at most 4x at a time."""
+    want = size * 4 if elapsed <= 0 else int(size * min(4.0, CHUNK_WALL / elapsed))
+    return int(min(cap, max(every, (want // every) * every)))
+
 
 # the blocks of the flat state, named as the co-simulation names them (instance.variable)
 _BLOCKS = (("leader", "x0"), ("plant", "x"), ("follower", "xh"), ("follower", "zh"),

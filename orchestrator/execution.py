@@ -18,17 +18,21 @@ Failures raise :class:`~bipcons.errors.SimulationError` naming the time, the sla
 
 from __future__ import annotations
 
+import time as _time
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import SimulationError
+from .. import interrupt
+from ..errors import Interrupted, SimulationError
 from ..timing import integer_ratio
 
 from .algorithm import Jacobi, SlaveFailure
 from .slave import STATUS
 
-__all__ = ["Connection", "Execution"]
+__all__ = ["Connection", "Execution", "STOP_GRACE"]
+
+STOP_GRACE = 0.5   # [s] of wall time an interrupted run may go on to reach a recording point
 
 
 @dataclass(frozen=True)
@@ -258,18 +262,36 @@ class Execution:
             if st > 1:
                 raise SlaveFailure(s, "fmi2SetReal", st)
 
+    def interrupted(self, k: int, signum: int) -> Interrupted:
+        t = self.time(k)
+        return Interrupted(f"interrupted by {interrupt.signal_name(signum)} at t = {t:.3f} s",
+                           signal=signum, time=t)
+
     def run_until(self, k_end: int, *, progress=None, progress_every: int = 1000):
-        """Step until the step counter reaches ``k_end``; ``progress(n_steps)`` now and then."""
+        """Step until the step counter reaches ``k_end``; ``progress(n_steps)`` now and then.
+
+        Between communication points it polls :func:`bipcons.interrupt.requested`: after a
+        signal it goes on to the next point that every observer records (at most
+        :data:`STOP_GRACE` s of wall time), then raises :class:`~bipcons.errors.Interrupted`.
+        """
         if not self._initialized:
             self.initialize()
         h, t0 = self.h, self.t0
         step = self.algorithm.step
         manips = [m.apply for m in self.manipulators]
         obs = [(o.every, o.observe) for o in self.observers]
+        stop_every = max((e for e, _ in obs), default=1)
+        requested, deadline = interrupt.requested, None
         k = self.k
         last = k
         try:
             while k < k_end:
+                sig = requested()
+                if sig is not None:
+                    if deadline is None:
+                        deadline = _time.monotonic() + STOP_GRACE
+                    if k % stop_every == 0 or _time.monotonic() >= deadline:
+                        raise self.interrupted(k, sig)
                 step(t0 + k * h, h)
                 k += 1
                 self.k = k

@@ -10,8 +10,12 @@ Contract of :func:`run` (used by ``bipcons run``):
   FMU instance and the call or variable, with ``.result`` holding the samples up to the failure
   (``status="diverged"`` for a DivergenceError, else ``"stopped"``; ``message`` = the error
   text);
-* on Ctrl-C lets ``KeyboardInterrupt`` propagate with ``.result`` attached the same way;
-* invalid settings (``h``, ``output_interval``, ``t_end`` not integer multiples, an unknown
+* on a signal recorded by :func:`bipcons.interrupt.deferred` (SIGINT, SIGTERM, SIGHUP) stops at
+  the next recorded communication point and raises :class:`~bipcons.errors.Interrupted` with
+  ``.result`` (``status="interrupted"``, ``meta["t_reached"]`` the time reached); a
+  ``KeyboardInterrupt`` (no handler installed) propagates with ``.result`` attached the same way;
+* invalid settings (``h``, ``output_interval``, ``t_end`` not integer multiples, more than
+  :data:`bipcons.timing.MAX_STEPS` steps, a recording that cannot fit in memory, an unknown
   scheme) raise before anything runs: ``SimulationError``/``ValueError`` without ``.result``;
 * with ``out_dir`` it also writes the (complete or partial) result there
   (:meth:`SimResult.write`, default Parquet) before returning or raising;
@@ -28,9 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DivergenceError, SimulationError
+from .. import interrupt
+from ..budget import check_recording
+from ..errors import DivergenceError, Interrupted, SimulationError
 from ..results import SimResult, versions
-from ..timing import integer_ratio
+from ..timing import integer_ratio, too_many_steps
 from ..fmus.build import build_fmu, default_cache_dir, source_hash
 
 from . import algorithm as _alg
@@ -69,6 +75,9 @@ def _settings(scenario, step, scheme, t_end, output_interval):
         raise SimulationError(f"communication step h = {h:g} must be > 0")
     if not t_end > 0:
         raise SimulationError(f"t_end = {t_end:g} must be > 0")
+    why = too_many_steps(t_end, h, what="t_end", step="the communication step h")
+    if why:
+        raise SimulationError(why)
 
     def ratio(a, b, na, nb):
         k = integer_ratio(a, b)
@@ -99,14 +108,15 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
                                                         output_interval)
     algo = _alg.make(scheme, order)
     net = network(scenario)
+    columns = [c for key in ("x0", "x", "f", "xh", "fh", "xh0", "th", "c", "u")
+               for c in net.record[key]]
+    check_recording(k_end // every + 1, len(columns) + 1, t_end=t_end, output_interval=every_t)
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
     paths = {}
     for inst in net.instances:
         if inst.spec not in paths:
+            _not_interrupted()
             paths[inst.spec] = build_fmu(inst.spec, cache)
-
-    columns = [c for key in ("x0", "x", "f", "xh", "fh", "xh0", "th", "c", "u")
-               for c in net.record[key]]
     recorder = Recorder(columns, every=every, capacity=k_end // every + 1)
     monitor = DivergenceMonitor(scenario.communication.divergence_bound)
     meta = {"engine": "cosim", "scheme": algo.name, "step": h, "t_end": t_end,
@@ -127,16 +137,28 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
         execute(net, paths, step=h, k_end=k_end, algorithm=algo, observers=[monitor, recorder],
                 progress=progress, order_default=order is None)
     except SimulationError as e:
-        e.result = finish("diverged" if isinstance(e, DivergenceError) else "stopped", str(e))
+        if isinstance(e, Interrupted):
+            meta["t_reached"] = e.time
+        e.result = finish("diverged" if isinstance(e, DivergenceError) else
+                          "interrupted" if isinstance(e, Interrupted) else "stopped", str(e))
         _write(e.result, out_dir, fmt)
         raise
     except KeyboardInterrupt as e:
-        e.result = finish("stopped", f"interrupted at t = {getattr(e, 'time', 0.0):.3f} s")
+        meta["t_reached"] = getattr(e, "time", 0.0)
+        e.result = finish("interrupted", f"interrupted at t = {meta['t_reached']:.3f} s")
         _write(e.result, out_dir, fmt)
         raise
     result = finish("complete", "")
     _write(result, out_dir, fmt)
     return result
+
+
+def _not_interrupted():
+    """Between FMU builds: stop if a signal came (nothing ran yet, so there is no result)."""
+    sig = interrupt.requested()
+    if sig is not None:
+        raise Interrupted(f"interrupted by {interrupt.signal_name(sig)} before the simulation "
+                          "started", signal=sig)
 
 
 def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,

@@ -1,0 +1,98 @@
+"""Interrupts that never land inside an FMU: signals set a flag, long loops poll it.
+
+:func:`deferred` installs handlers for SIGINT, SIGTERM and SIGHUP that only record the signal.
+The co-simulation master (between communication points) and the reference simulator (between
+chunks) call :func:`requested` and stop cleanly, raising :class:`~bipcons.errors.Interrupted`
+with the partial result; the CLI writes it and exits ``128 + signal`` (130, 143, 129).
+
+* A signal that arrives while results are written (inside :func:`shielded`) is only recorded:
+  it never interrupts the write.
+* Outside a write, the third signal raises :class:`KeyboardInterrupt` at once (an escape hatch
+  for a step that does not return, such as a long first compilation).
+* A signal the process was started ignoring (SIGHUP under ``nohup``) stays ignored.
+* Only the main thread can install handlers; elsewhere :func:`deferred` does nothing (a sweep
+  worker thread polls the flag set by its main thread).
+
+Usage (any long command)::
+
+    with interrupt.deferred():
+        ...                      # loops call interrupt.requested()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+
+__all__ = ["SIGNALS", "deferred", "shielded", "requested", "exit_status", "signal_name",
+           "FORCE_AFTER"]
+
+SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP"))
+                if s is not None)
+FORCE_AFTER = 3          # the n-th signal outside a write raises KeyboardInterrupt
+
+_state = {"signal": None, "count": 0, "shield": 0, "depth": 0}
+
+
+def requested() -> int | None:
+    """The number of the first signal received inside :func:`deferred`, or ``None``."""
+    return _state["signal"]
+
+
+def exit_status(signum: int) -> int:
+    """The shell's status for a run stopped by ``signum``: ``128 + signum``."""
+    return 128 + int(signum)
+
+
+def signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+def _handler(signum, _frame):
+    if _state["signal"] is None:
+        _state["signal"] = signum
+    _state["count"] += 1
+    if _state["count"] >= FORCE_AFTER and not _state["shield"]:
+        raise KeyboardInterrupt(f"{signal_name(signum)} received {_state['count']} times")
+
+
+@contextlib.contextmanager
+def deferred(signals=SIGNALS):
+    """Record ``signals`` instead of acting on them, inside this block; restore on exit.
+
+    Nested use is allowed (the outermost block installs and restores). The flag is cleared when
+    the outermost block is entered.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    outer = _state["depth"] == 0
+    saved = {}
+    if outer:
+        _state.update(signal=None, count=0, shield=0)
+        for s in signals:
+            if signal.getsignal(s) is signal.SIG_IGN:   # e.g. SIGHUP under nohup: stays ignored
+                continue
+            saved[s] = signal.signal(s, _handler)
+    _state["depth"] += 1
+    try:
+        yield
+    finally:
+        _state["depth"] -= 1
+        if outer:
+            for s, h in saved.items():
+                signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def shielded():
+    """A section (writing results) that no signal interrupts: signals are only recorded."""
+    _state["shield"] += 1
+    try:
+        yield
+    finally:
+        _state["shield"] -= 1
