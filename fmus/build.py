@@ -21,11 +21,18 @@ start value, set by the master at instantiation. Steps of a build:
 5. ``fmpy.validation.validate_fmu`` must report zero problems, else :class:`BuildError`.
 
 The cache key is the model identifier itself (kind, shape, source hash), so a cached file is
-reused exactly when it would be rebuilt identically. Files are written atomically.
+reused exactly when it would be rebuilt identically. Files are written atomically, each with a
+sidecar ``<name>.fmu.sha256`` holding the SHA-256 of its bytes; a cached file is reused only if
+it matches its sidecar (a file without one, from an older cache, must pass the zip's own CRC
+check and gets one). A damaged file (truncated, empty, changed) is rebuilt with a one-line
+notice on stderr. Builders of one FMU take turns (``fcntl.flock`` on ``.<name>.lock`` in the
+cache), so concurrent runs sharing a cache build each file once and never see half of one.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import os
 import shutil
@@ -36,7 +43,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-__all__ = ["FMUSpec", "BuildError", "build_fmu", "source_hash", "default_cache_dir",
+__all__ = ["FMUSpec", "BuildError", "build_fmu", "verify", "sidecar", "source_hash",
+           "default_cache_dir",
            "RUNTIME_DIR", "BUNDLED_MODULES", "bundled_sources"]
 
 HERE = Path(__file__).resolve().parent
@@ -143,15 +151,82 @@ class {ident}(_Base):
 '''
 
 
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def sidecar(target: Path) -> Path:
+    """The file holding the SHA-256 of a cached FMU."""
+    return target.with_name(target.name + ".sha256")
+
+
+def verify(target: Path) -> str:
+    """``""`` if the cached FMU ``target`` can be used, else why not (``"missing"``, ...).
+
+    With a sidecar the bytes must hash to it; without one the zip must pass its CRC check
+    (``zipfile.testzip``) and contain ``modelDescription.xml``, and a sidecar is then written.
+    """
+    if not target.is_file():
+        return "missing"
+    side = sidecar(target)
+    try:
+        if side.is_file():
+            want = side.read_text().split()[0] if side.stat().st_size else ""
+            return "" if want == _sha256(target) else "its SHA-256 does not match " + side.name
+        with zipfile.ZipFile(target) as z:
+            bad = z.testzip()
+            if bad is not None:
+                return f"member {bad} fails its CRC check"
+            if "modelDescription.xml" not in z.namelist():
+                return "it has no modelDescription.xml"
+    except (OSError, zipfile.BadZipFile, IndexError) as e:
+        return f"not a valid zip file ({e})" if isinstance(e, zipfile.BadZipFile) else str(e)
+    _write_atomic(side, f"{_sha256(target)}  {target.name}\n".encode())
+    return ""
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    part = path.with_name(f"{path.name}.{os.getpid()}.part")
+    part.write_bytes(data)
+    os.replace(part, path)
+
+
+@contextlib.contextmanager
+def _build_lock(cache: Path, ident: str):
+    fd = os.open(cache / f".{ident}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
 def build_fmu(spec: FMUSpec, cache_dir=None, *, force: bool = False) -> Path:
-    """Build (or reuse from ``cache_dir``) the FMU of ``spec``; return its path."""
+    """Build (or reuse from ``cache_dir``, if :func:`verify` passes) the FMU of ``spec``;
+    return its path."""
     src_hash = source_hash()
     ident = spec.model_identifier(src_hash)
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     target = cache / f"{ident}.fmu"
-    if target.is_file() and not force:
+    if not force and not verify(target):
         return target
     cache.mkdir(parents=True, exist_ok=True)
+    with _build_lock(cache, ident):
+        why = verify(target)
+        if not why and not force:      # another process built it while we waited
+            return target
+        if why != "missing":
+            print(f"bipcons: the cached FMU {target} is damaged ({why}); rebuilding it",
+                  file=sys.stderr)
+        _build(spec, target, ident, src_hash)
+    return target
+
+
+def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
     package = f"bipcons_fmu_{src_hash}"
     with tempfile.TemporaryDirectory(prefix="bipcons_build_") as tmp:
         tmp = Path(tmp)
@@ -170,10 +245,11 @@ def build_fmu(spec: FMUSpec, cache_dir=None, *, force: bool = False) -> Path:
         problems = _validate(final)
         if problems:
             raise BuildError(f"{ident}.fmu fails fmpy.validate_fmu: " + "; ".join(problems))
+        digest = _sha256(final)
         part = target.with_suffix(f".fmu.{os.getpid()}.part")
         shutil.copy2(final, part)
         os.replace(part, target)
-    return target
+        _write_atomic(sidecar(target), f"{digest}  {target.name}\n".encode())
 
 
 def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: str) -> None:

@@ -17,12 +17,20 @@ description's ``ModelStructure``): after a ``set`` in step mode they are recompu
 next ``get`` or ``do_step``, so the value a master reads is the value the step then uses.
 
 Variable names follow FMI's structured convention: ``A[1,2]``, ``y[1]``, ``c`` (1-based).
+
+The slaves defend themselves: ``fmi2SetReal`` refuses a non-finite value, and a parameter (all
+are ``fixed``: they are compiled into the step maps) once initialisation mode is over;
+``fmi2SetString`` refuses a parameter then too; ``fmi2DoStep`` refuses a step size that is not
+a finite number > 0 or a non-finite time. A refused call stores nothing and raises; pythonfmu
+0.7 turns every exception into ``fmi2Fatal`` (its wrapper has no path to ``fmi2Error`` from
+Python), with the message, which names the instance and the variable, in the FMU's log.
 """
 
 from __future__ import annotations
 
 import ctypes
 import itertools
+import math
 
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real, String
@@ -75,6 +83,7 @@ class ArraySlave(Fmi2Slave):
         self._dirty = False                # step mode: inputs set since outputs were computed
         self._has_ft = bool(self.feedthrough(self.CONFIG))
         self._t0 = 0.0
+        self._running = False              # initialisation mode is over: parameters are fixed
         self.declare()
         ft = self.feedthrough(self.CONFIG)
         self._ft_vrs = frozenset(vr for name in ft for vr in range(*self.span(name)))
@@ -164,8 +173,22 @@ class ArraySlave(Fmi2Slave):
             _escaping(self)
             raise
 
+    def _refuse_set(self, vrs, values) -> None:
+        """Raise for a non-finite value or a parameter set after initialisation (see module)."""
+        for i, x in zip(vrs, values):
+            if not math.isfinite(x):
+                raise ValueError(f"{self.instance_name}: fmi2SetReal: {self.vars[i].name} = "
+                                 f"{x!r} is not finite (nothing was set)")
+            if self._running and i < self._n_param:
+                raise ValueError(f"{self.instance_name}: fmi2SetReal: parameter "
+                                 f"{self.vars[i].name} is fixed: it can be set only before "
+                                 "fmi2ExitInitializationMode (nothing was set)")
+
     def set_real(self, vrs, values):
         try:
+            if not all(map(math.isfinite, values)) or (self._running and vrs
+                                                        and min(vrs) < self._n_param):
+                self._refuse_set(vrs, values)
             v = self._v
             for i, x in zip(vrs, values):
                 v[i] = x
@@ -181,6 +204,11 @@ class ArraySlave(Fmi2Slave):
 
     def do_step(self, current_time, step_size):
         try:
+            if not (step_size > 0 and math.isfinite(step_size) and math.isfinite(current_time)):
+                raise ValueError(f"{self.instance_name}: fmi2DoStep: communicationStepSize = "
+                                 f"{step_size!r} at currentCommunicationPoint = "
+                                 f"{current_time!r}: the step must be a finite number > 0 "
+                                 "from a finite time")
             if self._dirty:
                 self.refresh_feedthrough()
                 self._dirty = False
@@ -201,6 +229,7 @@ class ArraySlave(Fmi2Slave):
         try:
             self._refresh()
             self._init_phase = False
+            self._running = True
         except BaseException:
             _escaping(self)
             raise
@@ -223,12 +252,23 @@ class ArraySlave(Fmi2Slave):
         return method
 
     get_string = _guarded("get_string")
-    set_string = _guarded("set_string")
+    _set_string = _guarded("set_string")
     get_integer = _guarded("get_integer")
     set_integer = _guarded("set_integer")
     get_boolean = _guarded("get_boolean")
     set_boolean = _guarded("set_boolean")
     del _guarded
+
+    def set_string(self, vrs, values):
+        if self._running and vrs:
+            try:
+                raise ValueError(f"{self.instance_name}: fmi2SetString: parameter "
+                                 f"{self.vars[vrs[0]].name} is fixed: it can be set only before "
+                                 "fmi2ExitInitializationMode (nothing was set)")
+            except BaseException:
+                _escaping(self)
+                raise
+        return self._set_string(vrs, values)
 
     # ------------------------------------------------------------------ to implement
     def compile(self) -> None:

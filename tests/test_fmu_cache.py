@@ -1,0 +1,82 @@
+"""The FMU cache (issue 7): a cached file is used only if it matches its SHA-256 sidecar (or,
+from an older cache without one, passes the zip CRC check); a damaged one is rebuilt with a
+one-line notice; concurrent builders of one FMU into one cache are safe."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+
+import pytest
+
+from bipcons.fmus.build import FMUSpec, build_fmu, sidecar, verify
+
+SPEC = FMUSpec("plant", (2, 1, 2, 1))
+
+
+@pytest.fixture()
+def built(tmp_path):
+    return build_fmu(SPEC, tmp_path)
+
+
+def test_build_writes_a_matching_sidecar(built):
+    assert sidecar(built).read_text().split() == [__import__("hashlib").sha256(
+        built.read_bytes()).hexdigest(), built.name]
+    assert verify(built) == ""
+
+
+def _damage(path, how):
+    data = path.read_bytes()
+    if how == "empty":
+        path.write_bytes(b"")
+    elif how == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "flipped":
+        k = len(data) // 3
+        path.write_bytes(data[:k] + bytes([data[k] ^ 0xFF]) + data[k + 1:])
+    elif how == "sidecar_empty":
+        sidecar(path).write_text("")
+
+
+@pytest.mark.parametrize("how", ["empty", "truncated", "flipped", "sidecar_empty"])
+def test_damaged_fmu_is_rebuilt_with_a_notice(built, how, capsys):
+    good = built.read_bytes()
+    _damage(built, how)
+    assert verify(built) != ""
+    capsys.readouterr()
+    assert build_fmu(SPEC, built.parent) == built
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"bipcons: the cached FMU {built} is damaged (")
+    assert err[0].endswith("; rebuilding it")
+    assert verify(built) == "" and zipfile.ZipFile(built).testzip() is None
+    assert len(built.read_bytes()) == pytest.approx(len(good), rel=0.01)
+
+
+def test_cache_without_sidecars_is_checked_and_adopted(built, capsys):
+    sidecar(built).unlink()
+    mtime = built.stat().st_mtime_ns
+    assert build_fmu(SPEC, built.parent) == built
+    assert built.stat().st_mtime_ns == mtime and sidecar(built).is_file()   # reused, not rebuilt
+    assert capsys.readouterr().err == ""
+    sidecar(built).unlink()
+    _damage(built, "truncated")                          # no sidecar and a broken zip
+    assert verify(built).startswith("not a valid zip file")
+
+
+def test_concurrent_builds_into_one_cache_are_safe(tmp_path):
+    """Three processes build the same FMU into one empty cache at once: all get a verified
+    file, it is built once (the others wait on the lock and reuse it), no part file is left."""
+    code = ("import sys; from bipcons.fmus.build import FMUSpec, build_fmu; "
+            "print(build_fmu(FMUSpec('plant', (2, 1, 2, 1)), sys.argv[1]))")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [e for _, e in outs]
+    paths = {o.strip() for o, _ in outs}
+    assert len(paths) == 1
+    path = tmp_path / paths.pop().rsplit("/", 1)[1]
+    assert verify(path) == ""
+    assert not list(tmp_path.glob("*.part")) and not any(e for _, e in outs)
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == [
+        path.name, sidecar(path).name]
