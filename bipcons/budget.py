@@ -17,7 +17,7 @@ from .errors import SimulationError
 
 __all__ = ["available_memory", "check_recording", "COPIES"]
 
-COPIES = 3   # the recording itself, the table built from it, the encoder/metrics working set
+COPIES = 4   # the recording, the result arrays cut from it, the Arrow table, the encoder and metrics
 
 
 def _read_int(path: str) -> int | None:

@@ -19,6 +19,7 @@ before any work, results swapped in as a whole) inside :func:`bipcons.interrupt.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -27,7 +28,7 @@ from pathlib import Path
 import click
 
 from . import __version__, interrupt
-from .errors import BipconsError, Interrupted, SimulationError
+from .errors import BipconsError, DesignError, Interrupted, SimulationError
 from .outdir import OutputDir, estimate_bytes
 
 __all__ = ["main", "cli"]
@@ -129,16 +130,19 @@ def design(scenario, check_paper, as_json):
     s = _load(scenario)
     a, gn = s.agents, s.gains
     sc = gn.design
-    obs = D.design_observer(a.A, a.C, a.E, gn.iota, gamma=sc["gamma"], beta=sc["beta"],
-                            alpha=sc["alpha"], eps=sc["eps"])
-    ctl = D.design_controller(a.A, a.B, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
-                              rho=gn.rho, alpha=sc["alpha_c"], eps=sc["eps"])
+    with _design_errors(scenario):
+        obs = D.design_observer(a.A, a.C, a.E, gn.iota, gamma=sc["gamma"], beta=sc["beta"],
+                                alpha=sc["alpha"], eps=sc["eps"])
+    with _design_errors(scenario):
+        ctl = D.design_controller(a.A, a.B, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
+                                  rho=gn.rho, alpha=sc["alpha_c"], eps=sc["eps"])
     out = {"scenario": s.name, "observer": obs.to_dict(), "controller": ctl.to_dict()}
     checks = []
     if check_paper:
-        checks = D.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar, P1=gn.P1,
-                                  P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
-                                  rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
+        with _design_errors(scenario):
+            checks = D.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
+                                      P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
+                                      W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
         out["check"] = [c.to_dict() for c in checks]
     if as_json:
         click.echo(json.dumps(out, indent=2, allow_nan=False))
@@ -161,6 +165,22 @@ def design(scenario, check_paper, as_json):
         for c in checks:
             click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
                        f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
+
+
+@contextlib.contextmanager
+def _design_errors(scenario: str):
+    """The LMI design of ``bipcons design``: numpy warnings silenced (the numpy re-check of
+    every certificate decides), any failure one line naming the scenario and [gains.design]."""
+    import numpy as np
+    try:
+        with np.errstate(all="ignore"):
+            yield
+    except BipconsError as e:   # infeasible, not certified
+        raise DesignError(f"{scenario}: gains.design: {e}") from None
+    except (ValueError, ArithmeticError) as e:   # cvxpy refusing NaN/inf data, overflow
+        why = e.args[1] if isinstance(e, OverflowError) and len(e.args) == 2 else e
+        raise DesignError(f"{scenario}: gains.design: the LMIs cannot be posed with these "
+                          f"settings ({why})") from None
 
 
 class _Seconds(click.ParamType):

@@ -202,12 +202,17 @@ def named(name: str) -> Profile:
 
 
 # --------------------------------------------------------------------------- spec <-> profile
+_MAX_FLOAT_INT = int(np.finfo(float).max)
+_TYPES = "constant, step, ramp, sinusoid, cosine, exp_approach, piecewise, sum, named"
 _SIMPLE = {c.kind: c for c in (Constant, Step, Ramp, Sinusoid, Cosine, ExpApproach)}
 
 
 def _num(v, path):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ProfileSpecError(path, f"expected a number, got {type(v).__name__} {v!r}")
+    if isinstance(v, int) and abs(v) > _MAX_FLOAT_INT:
+        raise ProfileSpecError(path, f"expected a finite number, got an integer of "
+                               f"{len(str(abs(v)))} digits")
     if not math.isfinite(v):
         raise ProfileSpecError(path, f"expected a finite number, got {v!r}")
     return float(v)
@@ -224,10 +229,16 @@ def from_spec(spec, path: str = "") -> Profile:
     sub = (path + ".") if path else ""
     kind = spec.get("type")
     if kind is None:
-        raise ProfileSpecError(path, "missing 'type' (one of constant, step, ramp, sinusoid, "
-                               "cosine, exp_approach, piecewise, sum, named)")
+        raise ProfileSpecError(path, f"missing 'type' (one of {_TYPES})")
+    if not isinstance(kind, str):
+        raise ProfileSpecError(sub + "type", f"expected a string (one of {_TYPES}), got "
+                               f"{type(kind).__name__} {kind!r}")
     if kind == "named":
         _keys(spec, {"type", "name"}, {"type", "name"}, path)
+        if not isinstance(spec["name"], str):
+            raise ProfileSpecError(sub + "name", f"expected a string (one of "
+                                   f"{', '.join(sorted(NAMED))}), got "
+                                   f"{type(spec['name']).__name__} {spec['name']!r}")
         try:
             return named(spec["name"])
         except ProfileSpecError as e:
@@ -265,8 +276,7 @@ def from_spec(spec, path: str = "") -> Profile:
             raise ProfileSpecError(sub + "pieces", f"expected len(breaks) + 1 = {len(br) + 1} "
                                    f"profiles, got {len(pcs) if isinstance(pcs, list) else pcs!r}")
         return Piecewise(br, tuple(from_spec(p, f"{sub}pieces[{i}]") for i, p in enumerate(pcs)))
-    raise ProfileSpecError(sub + "type", f"unknown profile type {kind!r}; expected one of constant, "
-                           "step, ramp, sinusoid, cosine, exp_approach, piecewise, sum, named")
+    raise ProfileSpecError(sub + "type", f"unknown profile type {kind!r}; expected one of {_TYPES}")
 
 
 def _keys(spec: dict, allowed: set, required: set, path: str):

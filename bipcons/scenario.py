@@ -88,7 +88,7 @@ from .dynamics import Params, make_params
 from .errors import AssumptionError, DesignError, GraphError, ScenarioError
 from .graph import SignedDigraph
 from .profiles import Constant, Profile, ProfileSpecError, from_spec
-from .timing import MAX_REFERENCE_DT, integer_ratio
+from .timing import MAX_REFERENCE_DT, integer_ratio, too_many_steps
 
 __all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Initial", "load", "loads"]
 
@@ -234,12 +234,21 @@ class _FieldError(Exception):
         self.message = message
 
 
+_MAX_FLOAT_INT = int(np.finfo(float).max)   # larger integers have no float (float() overflows)
+MAX_INT = 2**63 - 1                          # any integer in a file: |v| <= MAX_INT
+MAX_DEPTH = 16                               # arrays and tables nested at most this deep
+MAX_BYTES = 10 * 2**20                       # scenario files are at most 10 MiB
+MAX_FOLLOWERS = 10_000                       # the graph is held as a dense N x N matrix
+
+
 def _describe(v) -> str:
     """A value as TOML would spell it, for "got ..." in messages."""
     if isinstance(v, bool):
         return f"boolean {'true' if v else 'false'}"
     if isinstance(v, str):
-        return f"string {json.dumps(v)}"
+        return f"string {json.dumps(v if len(v) <= 60 else v[:57] + '...')}"
+    if isinstance(v, int) and abs(v) > 10**15:
+        return f"an integer of {len(str(abs(v)))} digits"
     if isinstance(v, (int, float)):
         return repr(v)
     if isinstance(v, list):
@@ -261,6 +270,8 @@ def _custom(sub: str, detail: str) -> PydanticCustomError:
 def _number(v, sub: str = "") -> float:
     if not _is_number(v):
         raise _custom(sub, f"expected a number, got {_describe(v)}")
+    if isinstance(v, int) and abs(v) > _MAX_FLOAT_INT:
+        raise _custom(sub, f"expected a finite number, got {_describe(v)}")
     if not math.isfinite(v):
         raise _custom(sub, f"expected a finite number, got {_describe(v)}")
     return float(v)
@@ -575,6 +586,18 @@ def _profile(spec, path: str) -> Profile:
         raise _FieldError(e.path or path, e.detail) from None
 
 
+def _check_finite(profile: Profile, path: str, t_end: float) -> None:
+    """A profile must stay finite over the horizon (``slope = 1e307`` overflows by t = 20)."""
+    t = np.linspace(0.0, t_end, 2001)
+    with np.errstate(all="ignore"):
+        v = np.asarray(profile(t), dtype=float)
+    bad = np.flatnonzero(~np.isfinite(v))
+    if len(bad):
+        raise _FieldError(path, f"the profile is not finite at t = {t[bad[0]]:g} (value "
+                          f"{v[bad[0]]:g}); it must stay finite over [0, reference.t_end = "
+                          f"{t_end:g}]")
+
+
 def _agents(t: _AgentsT) -> Agents:
     A, B, C, E = t.A, t.B, t.C, t.E
     if A.shape[0] != A.shape[1]:
@@ -617,8 +640,9 @@ def _graph(t: _GraphT) -> tuple[SignedDigraph, np.ndarray, str]:
         if t.n_followers is None:
             raise _FieldError("graph.n_followers", "missing (required with graph.edges)")
         n = t.n_followers
-        if n < 1:
-            raise _FieldError("graph.n_followers", f"must be >= 1, got {n}")
+        if not 1 <= n <= MAX_FOLLOWERS:
+            raise _FieldError("graph.n_followers", f"must be in 1..{MAX_FOLLOWERS} (the graph "
+                              f"is held as a dense N x N matrix), got {n}")
         adj = np.zeros((n, n))
         for k, e in enumerate(t.edges):
             for key, v in (("from", e.from_), ("to", e.to)):
@@ -763,6 +787,10 @@ def _initial(t: _InitialT, c0: np.ndarray, n_src: str, agents: Agents, r: int) -
 
 
 def _timing(ref: _ReferenceT, com: _CommunicationT) -> Communication:
+    for name, h in (("reference.dt", ref.dt), ("communication.step", com.step)):
+        why = too_many_steps(ref.t_end, h, what="reference.t_end", step=name)
+        if why:
+            raise _FieldError(None, why)
     if ref.dt > MAX_REFERENCE_DT:
         raise _FieldError(None, f"reference.dt = {ref.dt:g} is too large: fixed-step RK4 needs "
                           "dt <= 2e-3 (the consensus loop is about 475 rad/s)")
@@ -790,6 +818,7 @@ def _design_settings(t: _GainsT, agents: Agents, c0: np.ndarray) -> dict:
     m = agents.m
     W1 = s.W1 * np.eye(m) if not isinstance(s.W1, np.ndarray) else s.W1
     _need_shape("gains.design.W1", W1, (m, m), f"m = {m} from agents.B")
+    _spd("gains.design.W1", np.asarray(W1, dtype=float), m)
     return {"gamma": s.gamma, "beta": s.beta, "alpha": s.alpha, "eps": s.eps, "c_n": c_n,
             "beta1": s.beta1, "W1": _frozen(np.asarray(W1, dtype=float)), "alpha_c": s.alpha_c}
 
@@ -804,9 +833,11 @@ def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
     from . import design  # cvxpy: only when a gain is designed
     if want["Lbar"]:
         try:
-            res = design.design_observer(agents.A, agents.C, agents.E, t.iota, gamma=s["gamma"],
-                                         beta=s["beta"], alpha=s["alpha"], eps=s["eps"])
-        except (DesignError, ValueError) as e:  # InfeasibleError, AssumptionError
+            with np.errstate(all="ignore"):   # extreme scalars: the certificate check decides
+                res = design.design_observer(agents.A, agents.C, agents.E, t.iota,
+                                             gamma=s["gamma"], beta=s["beta"], alpha=s["alpha"],
+                                             eps=s["eps"])
+        except (DesignError, ValueError, ArithmeticError) as e:  # Infeasible-, AssumptionError
             raise _FieldError("gains.Lbar", str(e)) from None
         out["Lbar"], source["Lbar"] = res.Lbar, res.to_dict()
     if want["P1"] or want["P2"]:
@@ -816,9 +847,11 @@ def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
             raise _FieldError("gains.c0", f"c_{i + 1}(0) = {c0[i]:g} is below gains.design.c_n = "
                               f"{s['c_n']:g} (SPEC 5 needs c_i(0) >= c_n)")
         try:
-            res = design.design_controller(agents.A, agents.B, c_n=s["c_n"], beta1=s["beta1"],
-                                           W1=s["W1"], rho=t.rho, alpha=s["alpha_c"], eps=s["eps"])
-        except (DesignError, ValueError) as e:
+            with np.errstate(all="ignore"):
+                res = design.design_controller(agents.A, agents.B, c_n=s["c_n"],
+                                               beta1=s["beta1"], W1=s["W1"], rho=t.rho,
+                                               alpha=s["alpha_c"], eps=s["eps"])
+        except (DesignError, ValueError, ArithmeticError) as e:
             raise _FieldError(where, str(e)) from None
         for k in ("P1", "P2"):
             if want[k]:
@@ -838,13 +871,26 @@ def _build(f: _FileT, path: str) -> Scenario:
             _spd(f"gains.{k}", getattr(t, k), n)
     c0 = _c0(t, N, n_src)
     if t.varrho == "auto":
-        varrho, varrho_source = graph.varrho(), "auto: 1 / min Re lambda(L_G)"
+        try:
+            with np.errstate(all="ignore"):
+                varrho = graph.varrho()
+        except GraphError as e:
+            raise _FieldError("gains.varrho", f'"auto" needs min Re lambda(L_G) > 0, but {e}'
+                              ) from None
+        varrho_source = "auto: 1 / min Re lambda(L_G)"
     else:
         if t.varrho <= 0:
             raise _FieldError("gains.varrho", f"must be > 0, got {t.varrho:g}")
         varrho, varrho_source = t.varrho, "given"
     leader = _leader(f.leader, agents)
     faults = _faults(f.faults, N, agents.q)
+    T = f.reference.t_end
+    for k, prof in enumerate(leader.phi):
+        _check_finite(prof, f"leader.phi[{k}]", T)
+    for k, ft in enumerate(f.faults):
+        for j, prof in enumerate(faults[ft.follower - 1]):
+            _check_finite(prof, f"faults[{k}].profile" if ft.profile is not None
+                          else f"faults[{k}].profiles[{j}]", T)
     initial = _initial(f.initial, c0, n_src, agents, len(leader.phi))
     communication = _timing(f.reference, f.communication)
     for k, text in enumerate(f.unspecified):
@@ -866,6 +912,26 @@ def _build(f: _FileT, path: str) -> Scenario:
                     unspecified=tuple(f.unspecified), description=f.description)
 
 
+def _scan(data) -> None:
+    """Refuse, before any validation, integers beyond 64 bits and nesting deeper than
+    :data:`MAX_DEPTH` (iteratively: no recursion on hostile input)."""
+    stack = [(data, "", 0)]
+    while stack:
+        v, where, depth = stack.pop()
+        if isinstance(v, (dict, list)):
+            if depth >= MAX_DEPTH:
+                raise _FieldError(where or None, f"arrays and tables nested more than "
+                                  f"{MAX_DEPTH} levels deep")
+            items = v.items() if isinstance(v, dict) else enumerate(v)
+            for k, x in items:
+                sub = (f"{where}[{k}]" if isinstance(k, int) else
+                       (f"{where}.{k}" if where else str(k)))
+                stack.append((x, sub, depth + 1))
+        elif isinstance(v, int) and not isinstance(v, bool) and abs(v) > MAX_INT:
+            raise _FieldError(where, f"{_describe(v)} is out of range (at most 2^63 - 1 in "
+                              "magnitude; write a float such as 1e20 for a large number)")
+
+
 # --------------------------------------------------------------------------- entry points
 _TOML_AT = re.compile(r"^(.*?)\s*\(at line (\d+), column (\d+)\)$")
 
@@ -879,6 +945,13 @@ def loads(text: str, *, path: str = "<string>") -> Scenario:
         m = _TOML_AT.match(str(e))
         where = f"line {m.group(2)}, column {m.group(3)}: " if m else ""
         raise ScenarioError(f"{path}: {where}invalid TOML: {m.group(1) if m else e}") from None
+    except RecursionError:
+        raise ScenarioError(f"{path}: invalid TOML: arrays or tables nested too deeply to "
+                            f"parse (at most {MAX_DEPTH} levels are allowed)") from None
+    try:
+        _scan(data)
+    except _FieldError as e:
+        raise ScenarioError(f"{path}: {e.field + ': ' if e.field else ''}{e.message}") from None
     try:
         parsed = _FileT.model_validate(data)
     except ValidationError as e:
@@ -891,11 +964,39 @@ def loads(text: str, *, path: str = "<string>") -> Scenario:
         raise ScenarioError(f"{path}: {where}{e.message}") from None
 
 
+def _kind(mode: int) -> str:
+    import stat
+    for test, what in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return what
+    return "not a regular file"
+
+
 def load(path) -> Scenario:
-    """Read, parse and validate a scenario file; errors name ``path`` as given."""
+    """Read, parse and validate a scenario file; errors name ``path`` as given.
+
+    Only a regular file of at most :data:`MAX_BYTES` is read (a FIFO or a device is refused
+    before it is opened for reading, so neither blocks nor streams forever)."""
+    import os
+    import stat
     try:
-        with open(path, "rb") as fh:
-            raw = fh.read()
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise ScenarioError(f"{path}: is {_kind(st.st_mode)}, not a scenario file")
+        if st.st_size > MAX_BYTES:
+            raise ScenarioError(f"{path}: is {st.st_size / 2**20:.1f} MiB; a scenario file may "
+                                f"be at most {MAX_BYTES // 2**20} MiB")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        with os.fdopen(fd, "rb") as fh:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):   # replaced since the stat
+                raise ScenarioError(f"{path}: is {_kind(os.fstat(fd).st_mode)}, not a "
+                                    "scenario file")
+            raw = fh.read(MAX_BYTES + 1)
+        if len(raw) > MAX_BYTES:
+            raise ScenarioError(f"{path}: is larger than {MAX_BYTES // 2**20} MiB, the limit for "
+                                "a scenario file")
     except OSError as e:
         raise ScenarioError(f"{path}: cannot read the file: {e.strerror}") from None
     try:

@@ -33,5 +33,6 @@ def too_many_steps(duration: float, h: float, *, what: str, step: str) -> str | 
     ratio = duration / h if h > 0 else math.inf
     if ratio <= MAX_STEPS:
         return None
-    return (f"{what} = {duration:g} s with {step} = {h:g} s is {ratio:.3g} steps, more than "
-            f"{MAX_STEPS:.0e}: use a larger {step.split()[-1]} or a shorter horizon")
+    count = f"{ratio:.3g}" if math.isfinite(ratio) else "more than 1e308"
+    return (f"{what} = {duration:g} s with {step} = {h:g} s is {count} steps; at most "
+            f"{MAX_STEPS:.0e} are allowed: use a larger {step.split()[-1]} or a shorter horizon")
