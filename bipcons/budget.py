@@ -59,15 +59,17 @@ def _size(b: float) -> str:
 
 
 def check_recording(n_samples: int, n_columns: int, *, t_end: float, output_interval: float,
+                    interval_option: str = "--output-interval",
                     available: int | None = None) -> int:
     """Refuse (:class:`SimulationError`) a recording of ``n_samples x n_columns`` that cannot
-    fit in memory; return the estimated bytes."""
+    fit in memory; return the estimated bytes. ``interval_option`` names where the recording
+    interval is set, for the message."""
     need = COPIES * 8 * int(n_samples) * int(n_columns)
     avail = available_memory() if available is None else available
     if avail is not None and need > avail:
         raise SimulationError(
             f"the recording would need about {_size(need)} of memory ({n_samples:,} samples x "
             f"{n_columns} columns, {COPIES} copies while writing) but about {_size(avail)} is "
-            f"available: lengthen --output-interval (now {output_interval:g} s) or shorten "
+            f"available: lengthen {interval_option} (now {output_interval:g} s) or shorten "
             f"--t-end (now {t_end:g} s)")
     return need

@@ -293,7 +293,8 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
     f = np.empty((N, q))  # the faults at a stage
     K = n_steps // every + 1
     check_recording(K, 1 + n + N * (3 * n + 2 * q + r * m + 1 + m), t_end=t_end,
-                    output_interval=every_t)
+                    output_interval=every_t,
+                    interval_option="communication.output_interval in the scenario")
     rec = dict(x0=np.empty((K, n)), x=np.empty((K, N, n)), xh=np.empty((K, N, n)),
                fh=np.empty((K, N, q)), xh0=np.empty((K, N, n)), th=np.empty((K, N, r, m)),
                c=np.empty((K, N)), u=np.empty((K, N, m)), f=np.empty((K, N, q)))

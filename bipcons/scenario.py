@@ -236,7 +236,7 @@ class _FieldError(Exception):
 
 _MAX_FLOAT_INT = int(np.finfo(float).max)   # larger integers have no float (float() overflows)
 MAX_INT = 2**63 - 1                          # any integer in a file: |v| <= MAX_INT
-MAX_DEPTH = 16                               # arrays and tables nested at most this deep
+MAX_DEPTH = 32                               # arrays and tables nested at most this deep
 MAX_BYTES = 10 * 2**20                       # scenario files are at most 10 MiB
 MAX_FOLLOWERS = 10_000                       # the graph is held as a dense N x N matrix
 

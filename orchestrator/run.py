@@ -190,7 +190,10 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
         ex.initialize()
         wall = _time.perf_counter()
         try:
-            ex.run_until(k_end, progress=bar.update if bar is not None else None)
+            # a diverging run overflows (the monitor's |bus|^2, the FMUs' products): the monitor
+            # reports it as one line, so numpy's warnings would only repeat it
+            with np.errstate(over="ignore", invalid="ignore"):
+                ex.run_until(k_end, progress=bar.update if bar is not None else None)
         except KeyboardInterrupt as e:
             e.time = ex.time(ex.k)
             raise
