@@ -211,38 +211,40 @@ def _run_options(f):
 def _guard(run, out: OutputDir, *, fmt: str, plots: bool, label: str):
     """Run, then write results; on a stop or a signal write what exists and exit non-zero.
 
-    Signals (SIGINT, SIGTERM, SIGHUP) are only recorded while this runs; the run stops at its
-    next communication point or chunk and the partial result is written as a whole, so a
-    second signal never interrupts the write. Exit status 128 + the signal number.
+    Called inside :func:`bipcons.interrupt.deferred` (the commands enter it first thing):
+    signals (SIGINT, SIGTERM, SIGHUP) are only recorded; the run stops at its next
+    communication point or chunk and the partial result is written as a whole, so a second
+    signal never interrupts the write. Exit status 128 + the signal number.
     """
-    with interrupt.deferred():
-        try:
-            result = run()
-        except Interrupted as e:
-            status = interrupt.exit_status(e.signal)
-            if e.result is None:
-                _fail(f"{e}; nothing was written", status)
-            _finish_run(e.result, out, fmt=fmt, plots=False, label=label)
-            t_last = f"{e.result.t[-1]:.3f} s" if len(e.result.t) else "none"
-            _fail(f"{e}; partial results (last sample t = {t_last}) written to {out.path}",
-                  status)
-        except SimulationError as e:
-            partial = getattr(e, "result", None)
-            if partial is None:  # refused before anything ran (a bad step, horizon or scheme)
-                _fail(str(e), EXIT_USAGE)
-            _finish_run(partial, out, fmt=fmt, plots=plots, label=label)
-            _fail(str(e), EXIT_STOPPED)
-        except KeyboardInterrupt as e:   # the third signal, or no handler could be installed
-            partial = getattr(e, "result", None)
-            if partial is not None:
-                _finish_run(partial, out, fmt=fmt, plots=False, label=label)
-            _fail(f"interrupted; partial results written to {out.path}" if partial is not None
-                  else "interrupted; nothing was written", EXIT_INTERRUPTED)
-        m = _finish_run(result, out, fmt=fmt, plots=plots, label=label)
+    try:
+        result = run()
+    except Interrupted as e:
+        status = interrupt.exit_status(e.signal)
+        if e.result is None:
+            _fail(f"{e}; nothing was written", status)
+        _finish_run(e.result, out, fmt=fmt, plots=False, label=label)
+        t_last = f"{e.result.t[-1]:.3f} s" if len(e.result.t) else "none"
+        _fail(f"{e}; partial results (last sample t = {t_last}) written to {out.path}",
+              status)
+    except SimulationError as e:
+        partial = getattr(e, "result", None)
+        if partial is None:  # refused before anything ran (a bad step, horizon or scheme)
+            _fail(str(e), EXIT_USAGE)
+        _finish_run(partial, out, fmt=fmt, plots=plots, label=label)
+        _fail(str(e), EXIT_STOPPED)
+    except KeyboardInterrupt as e:   # the third signal, or no handler could be installed
+        partial = getattr(e, "result", None)
+        if partial is not None:
+            _finish_run(partial, out, fmt=fmt, plots=False, label=label)
         sig = interrupt.requested()
-        if sig is not None:   # came after the last step, while writing
-            _fail(f"interrupted by {interrupt.signal_name(sig)} while writing; the complete "
-                  f"results were written to {out.path}", interrupt.exit_status(sig))
+        _fail(f"interrupted; partial results written to {out.path}" if partial is not None
+              else "interrupted; nothing was written",
+              interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
+    m = _finish_run(result, out, fmt=fmt, plots=plots, label=label)
+    sig = interrupt.requested()
+    if sig is not None:   # came after the last step, while writing
+        _fail(f"interrupted by {interrupt.signal_name(sig)} while writing; the complete "
+              f"results were written to {out.path}", interrupt.exit_status(sig))
     click.echo(_summary(m))
     return m
 
@@ -268,7 +270,7 @@ def _reserve(out: OutputDir, s, *, t_end, output_interval, fmt, plots):
 def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
     """Simulate the monolithic closed loop (RK4): the oracle the co-simulation is checked against."""
     from . import reference as R
-    with OutputDir(out) as od:
+    with interrupt.deferred(), OutputDir(out) as od:
         s = _load(scenario)
         _reserve(od, s, t_end=t_end, output_interval=None, fmt=fmt, plots=not no_plots)
         _guard(lambda: R.simulate(s, t_end=t_end, dt=dt,
@@ -302,7 +304,7 @@ def build_fmus(scenario, out):
 def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from . import orchestrator
-    with OutputDir(out) as od:
+    with interrupt.deferred(), OutputDir(out) as od:
         s = _load(scenario)
         _reserve(od, s, t_end=t_end, output_interval=output_interval, fmt=fmt,
                  plots=not no_plots)
@@ -326,7 +328,8 @@ def main(argv=None):
         except BipconsError as e:
             _fail(str(e))
         except KeyboardInterrupt:
-            _fail("interrupted", EXIT_INTERRUPTED)
+            sig = interrupt.last_signal()
+            _fail("interrupted", interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
         except OSError as e:
             name = getattr(e, "filename", None)
             _fail(f"{name}: {e.strerror or e}" if name else str(e.strerror or e))

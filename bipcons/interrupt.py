@@ -7,8 +7,9 @@ with the partial result; the CLI writes it and exits ``128 + signal`` (130, 143,
 
 * A signal that arrives while results are written (inside :func:`shielded`) is only recorded:
   it never interrupts the write.
-* Outside a write, the third signal raises :class:`KeyboardInterrupt` at once (an escape hatch
-  for a step that does not return, such as a long first compilation).
+* The third signal raises :class:`KeyboardInterrupt` at once when nothing has polled the flag
+  for :data:`STALE_POLL` s and no write is under way: an escape hatch for work that does not
+  poll (a first numba compilation, an FMU build). A polling loop is never interrupted so.
 * A signal the process was started ignoring (SIGHUP under ``nohup``) stays ignored.
 * Only the main thread can install handlers; elsewhere :func:`deferred` does nothing (a sweep
   worker thread polls the flag set by its main thread).
@@ -24,20 +25,30 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+import time
 
-__all__ = ["SIGNALS", "deferred", "shielded", "requested", "exit_status", "signal_name",
+__all__ = ["SIGNALS", "deferred", "shielded", "requested", "last_signal", "exit_status",
+           "signal_name",
            "FORCE_AFTER"]
 
 SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP"))
                 if s is not None)
-FORCE_AFTER = 3          # the n-th signal outside a write raises KeyboardInterrupt
+FORCE_AFTER = 3          # the n-th signal may raise KeyboardInterrupt (see the module docstring)
+STALE_POLL = 1.0         # [s] without a poll: the work in progress does not poll
 
-_state = {"signal": None, "count": 0, "shield": 0, "depth": 0}
+_state = {"signal": None, "count": 0, "shield": 0, "depth": 0, "polled": 0.0, "last": None}
+_clock = time.monotonic
 
 
 def requested() -> int | None:
     """The number of the first signal received inside :func:`deferred`, or ``None``."""
+    _state["polled"] = _clock()
     return _state["signal"]
+
+
+def last_signal() -> int | None:
+    """The first signal recorded by the last :func:`deferred` block that has ended."""
+    return _state["last"]
 
 
 def exit_status(signum: int) -> int:
@@ -56,7 +67,8 @@ def _handler(signum, _frame):
     if _state["signal"] is None:
         _state["signal"] = signum
     _state["count"] += 1
-    if _state["count"] >= FORCE_AFTER and not _state["shield"]:
+    if (_state["count"] >= FORCE_AFTER and not _state["shield"]
+            and _clock() - _state["polled"] > STALE_POLL):
         raise KeyboardInterrupt(f"{signal_name(signum)} received {_state['count']} times")
 
 
@@ -65,7 +77,7 @@ def deferred(signals=SIGNALS):
     """Record ``signals`` instead of acting on them, inside this block; restore on exit.
 
     Nested use is allowed (the outermost block installs and restores). The flag is cleared when
-    the outermost block is entered.
+    the outermost block is entered and when it ends (then :func:`last_signal` keeps it).
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -73,7 +85,7 @@ def deferred(signals=SIGNALS):
     outer = _state["depth"] == 0
     saved = {}
     if outer:
-        _state.update(signal=None, count=0, shield=0)
+        _state.update(signal=None, count=0, shield=0, polled=0.0)
         for s in signals:
             if signal.getsignal(s) is signal.SIG_IGN:   # e.g. SIGHUP under nohup: stays ignored
                 continue
@@ -86,6 +98,7 @@ def deferred(signals=SIGNALS):
         if outer:
             for s, h in saved.items():
                 signal.signal(s, h)
+            _state["last"], _state["signal"] = _state["signal"], None
 
 
 @contextlib.contextmanager
