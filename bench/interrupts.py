@@ -33,6 +33,8 @@ def check(out: Path, code: int, signum: int, tmpdir: Path) -> str:
     import pyarrow.parquet as pq
     if code != 128 + signum:
         return f"exit status {code}"
+    if not (out / "meta.json").is_file():
+        return "no meta.json"
     meta = json.loads((out / "meta.json").read_text())
     table = out / "timeseries.parquet"
     t = (pq.read_table(table) if table.exists() else

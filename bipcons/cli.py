@@ -89,10 +89,16 @@ def _summary(m: dict) -> str:
             f"theta_hat(T) of follower 1: {[round(v, 3) for v in m['theta_hat_final'][0]]}")
 
 
+LONG_COMMANDS = {"run", "reference", "sweep"}   # signals stop them cleanly (interrupt.deferred)
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="bipcons")
-def cli():
+@click.pass_context
+def cli(ctx):
     """Bipartite fault-tolerant consensus over signed digraphs: design, reference, co-simulation."""
+    if ctx.invoked_subcommand in LONG_COMMANDS:   # before the command imports numba or fmpy
+        ctx.with_resource(interrupt.deferred())
 
 
 scenario_arg = click.argument("scenario", type=click.Path(dir_okay=False))
@@ -211,7 +217,8 @@ def _run_options(f):
 def _guard(run, out: OutputDir, *, fmt: str, plots: bool, label: str):
     """Run, then write results; on a stop or a signal write what exists and exit non-zero.
 
-    Called inside :func:`bipcons.interrupt.deferred` (the commands enter it first thing):
+    Called inside :func:`bipcons.interrupt.deferred` (entered for :data:`LONG_COMMANDS` before
+    the command starts):
     signals (SIGINT, SIGTERM, SIGHUP) are only recorded; the run stops at its next
     communication point or chunk and the partial result is written as a whole, so a second
     signal never interrupts the write. Exit status 128 + the signal number.
@@ -270,7 +277,7 @@ def _reserve(out: OutputDir, s, *, t_end, output_interval, fmt, plots):
 def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
     """Simulate the monolithic closed loop (RK4): the oracle the co-simulation is checked against."""
     from . import reference as R
-    with interrupt.deferred(), OutputDir(out) as od:
+    with OutputDir(out) as od:
         s = _load(scenario)
         _reserve(od, s, t_end=t_end, output_interval=None, fmt=fmt, plots=not no_plots)
         _guard(lambda: R.simulate(s, t_end=t_end, dt=dt,
@@ -304,7 +311,7 @@ def build_fmus(scenario, out):
 def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from . import orchestrator
-    with interrupt.deferred(), OutputDir(out) as od:
+    with OutputDir(out) as od:
         s = _load(scenario)
         _reserve(od, s, t_end=t_end, output_interval=output_interval, fmt=fmt,
                  plots=not no_plots)

@@ -18,7 +18,8 @@ Contract of :func:`run` (used by ``bipcons run``):
   :data:`bipcons.timing.MAX_STEPS` steps, a recording that cannot fit in memory, an unknown
   scheme) raise before anything runs: ``SimulationError``/``ValueError`` without ``.result``;
 * with ``out_dir`` it also writes the (complete or partial) result there
-  (:meth:`SimResult.write`, default Parquet) before returning or raising;
+  (:meth:`SimResult.write`, default Parquet) before returning or raising, through
+  :class:`bipcons.outdir.OutputDir` (checked and locked before the run, replaced as a whole);
 * every FMU instance is terminated and freed, and the extracted FMUs deleted, in all cases.
 """
 
@@ -34,6 +35,7 @@ import numpy as np
 
 from .. import interrupt
 from ..budget import check_recording
+from ..outdir import OutputDir
 from ..errors import DivergenceError, Interrupted, SimulationError
 from ..results import SimResult, versions
 from ..timing import integer_ratio, too_many_steps
@@ -106,6 +108,11 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
     """
     h, scheme, t_end, every_t, every, k_end = _settings(scenario, step, scheme, t_end,
                                                         output_interval)
+    if out_dir is not None and not isinstance(out_dir, OutputDir):   # checked before the run
+        with OutputDir(out_dir) as od:
+            return run(scenario, out_dir=od, step=step, scheme=scheme, t_end=t_end,
+                       output_interval=output_interval, progress=progress, fmu_dir=fmu_dir,
+                       order=order, fmt=fmt)
     algo = _alg.make(scheme, order)
     net = network(scenario)
     columns = [c for key in ("x0", "x", "f", "xh", "fh", "xh0", "th", "c", "u")
@@ -210,7 +217,7 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
 
 def _write(result, out_dir, fmt):
     if out_dir is not None:
-        result.write(out_dir, fmt=fmt)
+        out_dir.commit(lambda folder: result.write(folder, fmt=fmt))
 
 
 def _result(scenario, net, rec: Recorder, meta, wall, status, message) -> SimResult:

@@ -132,7 +132,8 @@ def test_ctrl_c_keeps_the_results(paper, fmu_dir, tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt) as e:
         orchestrator.run(paper, t_end=2.0, fmu_dir=fmu_dir, progress=False, out_dir=tmp_path)
     part = e.value.result
-    assert part.status == "stopped" and part.message == "interrupted at t = 0.300 s"
+    assert part.status == "interrupted" and part.message == "interrupted at t = 0.300 s"
+    assert part.meta["t_reached"] == pytest.approx(0.3)
     assert len(part.t) == 30 and part.t[-1] == pytest.approx(0.29)   # samples before the stop
     assert SimResult.read(tmp_path / "timeseries.parquet").t[-1] == pytest.approx(0.29)
 
