@@ -71,10 +71,10 @@ def main(argv=None):
         for k in range(a.trials):
             out = work / f"out{k}"
             delay = rng.uniform(a.min_delay, a.max_delay)
-            p = subprocess.Popen([sys.executable, "-m", "bipcons.cli", *a.command, "--out",
-                                  str(out), "--fmu-dir", str(work / "fmus")] if a.command[0] == "run"
-                                 else [sys.executable, "-m", "bipcons.cli", *a.command, "--out",
-                                       str(out)],
+            argv = [sys.executable, "-m", "bipcons.cli", *a.command, "--out", str(out)]
+            if a.command[0] == "run":
+                argv += ["--fmu-dir", str(work / "fmus")]
+            p = subprocess.Popen(argv,
                                  cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.PIPE, text=True)
             t0 = time.monotonic()

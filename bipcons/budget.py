@@ -17,7 +17,7 @@ from .errors import SimulationError
 
 __all__ = ["available_memory", "check_recording", "COPIES"]
 
-COPIES = 4   # the recording, the result arrays cut from it, the Arrow table, the encoder and metrics
+COPIES = 4   # the recording, the result arrays cut from it, the Arrow table, encoder + metrics
 
 
 def _read_int(path: str) -> int | None:
@@ -37,7 +37,8 @@ def available_memory() -> int | None:
                 limits.append(int(line.split()[1]) * 1024)
     except (OSError, ValueError, IndexError):
         pass
-    cg_max, cg_cur = _read_int("/sys/fs/cgroup/memory.max"), _read_int("/sys/fs/cgroup/memory.current")
+    cg_max = _read_int("/sys/fs/cgroup/memory.max")
+    cg_cur = _read_int("/sys/fs/cgroup/memory.current")
     if cg_max is not None:
         limits.append(cg_max - (cg_cur or 0))
     soft, _hard = resource.getrlimit(resource.RLIMIT_AS)

@@ -33,7 +33,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import interrupt
 from ..budget import check_recording
 from ..outdir import OutputDir
 from ..errors import DivergenceError, Interrupted, SimulationError
@@ -122,7 +121,6 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
     paths = {}
     for inst in net.instances:
         if inst.spec not in paths:
-            _not_interrupted()
             paths[inst.spec] = build_fmu(inst.spec, cache)
     recorder = Recorder(columns, every=every, capacity=k_end // every + 1)
     monitor = DivergenceMonitor(scenario.communication.divergence_bound)
@@ -158,14 +156,6 @@ def run(scenario, *, out_dir=None, step=None, scheme=None, t_end=None, output_in
     result = finish("complete", "")
     _write(result, out_dir, fmt)
     return result
-
-
-def _not_interrupted():
-    """Between FMU builds: stop if a signal came (nothing ran yet, so there is no result)."""
-    sig = interrupt.requested()
-    if sig is not None:
-        raise Interrupted(f"interrupted by {interrupt.signal_name(sig)} before the simulation "
-                          "started", signal=sig)
 
 
 def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,

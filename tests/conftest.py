@@ -25,6 +25,25 @@ def paper_reference(paper_scenario):
     return simulate(paper_scenario)
 
 
+@pytest.fixture()
+def cli_inprocess(capsys, monkeypatch):
+    """``cli(*argv) -> (exit status, stderr lines)``: ``bipcons.cli.main`` run in this process
+    (its ``_leave`` made a plain ``sys.exit``); a traceback on stderr fails the test."""
+    import sys
+
+    import bipcons.cli as cli_module
+    monkeypatch.setattr(cli_module, "_leave", sys.exit)
+
+    def cli(*argv):
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as info:
+            cli_module.main([str(a) for a in argv])
+        err = capsys.readouterr().err
+        assert "Traceback" not in err, err
+        return info.value.code, err.strip().splitlines()
+    return cli
+
+
 _EXIT = {}
 
 

@@ -9,26 +9,22 @@ corpus is fast. The corpus of whole files in ``tests/bad_scenarios/`` (36 files)
 from __future__ import annotations
 
 import os
-import sys
 
 import pytest
-
-import bipcons.cli as cli_module
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
 BIG = "1" + "0" * 400        # a 401-digit integer
 
 
-def bipcons(capsys, monkeypatch, *argv):
-    """Run the CLI in-process; return (exit status, stderr lines)."""
-    monkeypatch.setattr(cli_module, "_leave", sys.exit)
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        cli_module.main([str(a) for a in argv])
-    err = capsys.readouterr().err
-    assert "Traceback" not in err and "Warning" not in err, err
-    return info.value.code, err.strip().splitlines()
+@pytest.fixture()
+def bipcons(cli_inprocess):
+    """The CLI in-process (conftest), also refusing any warning on stderr."""
+    def run(*argv):
+        code, lines = cli_inprocess(*argv)
+        assert not any("Warning" in line for line in lines), lines
+        return code, lines
+    return run
 
 
 def variant(tmp_path, old: str, new: str):
@@ -206,10 +202,10 @@ SCENARIO_CASES = [
 
 
 @pytest.mark.parametrize("case", SCENARIO_CASES, ids=[c[0] for c in SCENARIO_CASES])
-def test_bad_scenario_value(case, tmp_path, capsys, monkeypatch):
+def test_bad_scenario_value(case, tmp_path, bipcons):
     _id, cmd, old, new, message = case
     path = variant(tmp_path, old, new)
-    code, lines = bipcons(capsys, monkeypatch, cmd, path)
+    code, lines = bipcons(cmd, path)
     assert (code, lines) == (2, [f"bipcons: error: {path}: {message}"])
 
 
@@ -229,13 +225,9 @@ ACCEPTED = [
 
 
 @pytest.mark.parametrize("case", ACCEPTED, ids=[c[0] for c in ACCEPTED])
-def test_extreme_but_valid_value_is_accepted_quietly(case, tmp_path, capsys, monkeypatch):
+def test_extreme_but_valid_value_is_accepted_quietly(case, tmp_path, cli_inprocess):
     _id, cmd, old, new = case
-    monkeypatch.setattr(cli_module, "_leave", sys.exit)
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        cli_module.main([cmd, str(variant(tmp_path, old, new))])
-    assert info.value.code == 0 and capsys.readouterr().err == ""
+    assert cli_inprocess(cmd, variant(tmp_path, old, new)) == (0, [])
 
 
 # --------------------------------------------------------------------------- special files
@@ -277,9 +269,9 @@ FILE_CASES = [
 
 
 @pytest.mark.parametrize("kind, message", FILE_CASES, ids=[c[0] for c in FILE_CASES])
-def test_bad_scenario_file(kind, message, tmp_path, capsys, monkeypatch):
+def test_bad_scenario_file(kind, message, tmp_path, bipcons):
     path = _special(tmp_path, kind)
-    code, lines = bipcons(capsys, monkeypatch, "validate", path)
+    code, lines = bipcons("validate", path)
     assert (code, lines) == (2, [f"bipcons: error: {path}: {message}"])
 
 
@@ -343,14 +335,14 @@ OPTION_CASES = [
 
 
 @pytest.mark.parametrize("case", OPTION_CASES, ids=[c[0] for c in OPTION_CASES])
-def test_bad_option(case, tmp_path, capsys, monkeypatch):
+def test_bad_option(case, tmp_path, bipcons, monkeypatch):
     from bipcons import budget
     monkeypatch.setattr(budget, "available_memory", lambda: 10**9)
     monkeypatch.chdir(ROOT)
     _id, args, last = case
     if args[0] in ("run", "reference"):
         args = args + ["--out", tmp_path / "out", "--no-plots"]
-    code, lines = bipcons(capsys, monkeypatch, *args)
+    code, lines = bipcons(*args)
     assert code == 2 and lines[-1] == (last if last.startswith("Error: ")
                                        else f"bipcons: error: {last}")
     if not last.startswith("Error: "):
@@ -388,10 +380,10 @@ OUT_CASES = [
 
 @pytest.mark.parametrize("command", ["run", "reference"])
 @pytest.mark.parametrize("kind, message", OUT_CASES, ids=[c[0] for c in OUT_CASES])
-def test_bad_output_folder(kind, message, command, tmp_path, capsys, monkeypatch):
+def test_bad_output_folder(kind, message, command, tmp_path, bipcons, monkeypatch):
     monkeypatch.chdir(ROOT)
     out = _out_case(tmp_path, kind)
-    code, lines = bipcons(capsys, monkeypatch, command, P, "--out", out)
+    code, lines = bipcons(command, P, "--out", out)
     parent = tmp_path / "afile"
     assert (code, lines) == (2, [f"bipcons: error: {message.format(out=out, parent=parent)}"])
 

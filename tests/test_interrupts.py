@@ -18,7 +18,7 @@ import pytest
 
 from bipcons import interrupt
 from bipcons.errors import Interrupted, SimulationError
-from bipcons.orchestrator.execution import Connection, Execution
+from bipcons.orchestrator.execution import Execution
 from bipcons.orchestrator.observers import Recorder
 
 

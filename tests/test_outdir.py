@@ -13,29 +13,23 @@ import sys
 
 import pytest
 
-import bipcons.cli as cli_module
 from bipcons.errors import OutputError
 from bipcons.outdir import OutputDir
 
 P = "scenarios/paper.toml"
 
 
-def bipcons(capsys, monkeypatch, *argv):
-    monkeypatch.setattr(cli_module, "_leave", sys.exit)
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        cli_module.main([str(a) for a in argv])
-    err = capsys.readouterr().err
-    assert "Traceback" not in err, err
-    return info.value.code, err.strip().splitlines()
+@pytest.fixture()
+def bipcons(cli_inprocess):
+    return cli_inprocess
 
 
 @pytest.fixture()
-def good(root, tmp_path, capsys, monkeypatch):
+def good(root, tmp_path, bipcons, monkeypatch):
     """A complete reference result (1 s) in tmp_path/out, with plots."""
     monkeypatch.chdir(root)
     out = tmp_path / "out"
-    code, _ = bipcons(capsys, monkeypatch, "reference", P, "--out", out, "--t-end", "1")
+    code, _ = bipcons("reference", P, "--out", out, "--t-end", "1")
     assert code == 0 and (out / "plots").is_dir()
     return out
 
@@ -46,10 +40,10 @@ def _snapshot(folder):
 
 
 # --------------------------------------------------------------------------- the folder itself
-def test_replaces_the_results_as_a_whole(good, capsys, monkeypatch):
+def test_replaces_the_results_as_a_whole(good, bipcons, monkeypatch):
     (good / "fmus").mkdir()
     (good / "fmus" / "kept.fmu").write_bytes(b"cache")
-    code, _ = bipcons(capsys, monkeypatch, "reference", P, "--out", good, "--t-end", "2",
+    code, _ = bipcons("reference", P, "--out", good, "--t-end", "2",
                       "--format", "csv", "--no-plots")
     assert code == 0
     assert sorted(p.name for p in good.iterdir()) == ["fmus", "meta.json", "metrics.json",
@@ -59,59 +53,56 @@ def test_replaces_the_results_as_a_whole(good, capsys, monkeypatch):
     assert [p.name for p in good.parent.iterdir() if p.name.startswith(".")] == [".out.lock"]
 
 
-def test_a_failed_write_leaves_the_previous_result(good, capsys, monkeypatch):
-    from bipcons import metrics
-    before = _snapshot(good)
+def _no_space(result, folder, **kw):
+    raise OSError(errno.ENOSPC, "No space left on device", str(folder / "metrics.json"))
 
-    def full(result, folder, **kw):
-        raise OSError(errno.ENOSPC, "No space left on device", str(folder / "metrics.json"))
-    monkeypatch.setattr(metrics, "write", full)
-    code, lines = bipcons(capsys, monkeypatch, "reference", P, "--out", good, "--t-end", "2")
+
+def _pyarrow_full(self, folder, **kw):
+    (folder / "timeseries.parquet").write_bytes(b"PAR1")
+    raise OSError("Error writing bytes to file")          # what pyarrow says on ENOSPC, no path
+
+
+@pytest.mark.parametrize("where, patch, file, why", [
+    ("metrics", _no_space, "metrics.json", "No space left on device"),
+    ("table", _pyarrow_full, "timeseries.parquet", "Error writing bytes to file")])
+def test_a_failed_write_names_the_path_and_leaves_the_previous_result(where, patch, file, why,
+                                                                      good, bipcons,
+                                                                      monkeypatch):
+    from bipcons import metrics
+    from bipcons.results import SimResult
+    before = _snapshot(good)
+    if where == "metrics":
+        monkeypatch.setattr(metrics, "write", patch)
+    else:
+        monkeypatch.setattr(SimResult, "write", patch)
+    code, lines = bipcons("reference", P, "--out", good, "--t-end", "2")
     tmp = good.parent / f".out.tmp-{os.getpid()}"
     assert (code, lines[-1]) == (2, f"bipcons: error: cannot write the results to {good} "
-                                    f"({tmp / 'metrics.json'}): No space left on device; "
-                                    f"{good} was left as it was")
+                                    f"({tmp / file}): {why}; {good} was left as it was")
     assert _snapshot(good) == before and not tmp.exists()
 
 
-def test_a_pyarrow_error_without_a_path_is_named(good, capsys, monkeypatch):
-    from bipcons.results import SimResult
+def test_a_refused_run_leaves_the_previous_result(good, bipcons, monkeypatch):
     before = _snapshot(good)
-
-    def broken(self, folder, **kw):
-        (folder / "timeseries.parquet").write_bytes(b"PAR1")
-        raise OSError("Error writing bytes to file")          # what pyarrow says on ENOSPC
-    monkeypatch.setattr(SimResult, "write", broken)
-    code, lines = bipcons(capsys, monkeypatch, "reference", P, "--out", good, "--t-end", "2")
-    tmp = good.parent / f".out.tmp-{os.getpid()}"
-    assert (code, lines[-1]) == (2, f"bipcons: error: cannot write the results to {good} "
-                                    f"({tmp / 'timeseries.parquet'}): Error writing bytes to "
-                                    f"file; {good} was left as it was")
-    assert _snapshot(good) == before
-
-
-def test_a_refused_run_leaves_the_previous_result(good, capsys, monkeypatch):
-    before = _snapshot(good)
-    code, _ = bipcons(capsys, monkeypatch, "reference", P, "--out", good, "--dt", "3e-3")
+    code, _ = bipcons("reference", P, "--out", good, "--dt", "3e-3")
     assert code == 2 and _snapshot(good) == before
 
 
-def test_a_run_stopped_part_way_replaces_the_previous_result(good, root, tmp_path, capsys,
-                                                             monkeypatch):
+def test_a_run_stopped_part_way_replaces_the_previous_result(good, root, tmp_path, bipcons):
     """Stopped results are results: they replace the old folder as a whole (no old
     "complete" meta.json beside them)."""
     text = (root / P).read_text().replace('observer_sign = "stable"', 'observer_sign = "paper"')
     bad = tmp_path / "paper_sign.toml"
     bad.write_text(text)
-    code, _ = bipcons(capsys, monkeypatch, "reference", bad, "--out", good, "--no-plots")
+    code, _ = bipcons("reference", bad, "--out", good, "--no-plots")
     meta = json.loads((good / "meta.json").read_text())
     assert code == 1 and meta["status"] == "diverged" and not (good / "plots").exists()
 
 
-def test_a_second_writer_fails_at_once(good, capsys, monkeypatch):
+def test_a_second_writer_fails_at_once(good, bipcons, monkeypatch):
     before = _snapshot(good)
     with OutputDir(good):
-        code, lines = bipcons(capsys, monkeypatch, "reference", P, "--out", good, "--t-end", "1")
+        code, lines = bipcons("reference", P, "--out", good, "--t-end", "1")
     assert (code, lines) == (2, [f"bipcons: error: --out {good}: another bipcons process is "
                                  f"writing there (it holds {good.parent / '.out.lock'}); wait "
                                  "for it or choose another folder"])
