@@ -192,3 +192,21 @@ def test_small_file_system_is_refused_by_the_size_estimate(root, tmp_path):
     assert p.returncode == 2 and len(lines) == 1, p.stderr
     assert lines[0].startswith(f"bipcons: error: --out {mnt / 'r'}: the results need about ")
     assert lines[0].endswith(f" MB are free in {mnt}")
+
+
+def test_a_run_that_fails_at_t0_replaces_an_older_complete_result(root, tmp_path, bipcons,
+                                                                  monkeypatch):
+    """A run that stops before its first sample is written as such (status, message, no
+    samples): an older "complete" result never stays behind looking valid."""
+    monkeypatch.chdir(root)
+    out, fmus = tmp_path / "out", tmp_path / "fmus"
+    code, _ = bipcons("run", P, "--out", out, "--t-end", "0.1", "--no-plots", "--fmu-dir", fmus)
+    assert code == 0 and json.loads((out / "meta.json").read_text())["status"] == "complete"
+    tiny = tmp_path / "tiny.toml"
+    tiny.write_text((root / P).read_text().replace("divergence_bound = 1e6",
+                                                   "divergence_bound = 1e-9"))
+    code, lines = bipcons("run", tiny, "--out", out, "--t-end", "0.1", "--fmu-dir", fmus)
+    meta = json.loads((out / "meta.json").read_text())
+    assert code == 1 and lines[-1].startswith("bipcons: error: t = 0.000 s: ")
+    assert (meta["status"], meta["n_samples"]) == ("diverged", 0)
+    assert sorted(p.name for p in out.iterdir()) == ["meta.json", "timeseries.parquet"]
