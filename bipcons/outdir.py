@@ -106,6 +106,10 @@ class OutputDir:
                               f"{_why(e)}") from None
         if real.exists() and not real.is_dir():
             raise OutputError(f"--out {shown}: exists and is not a folder")
+        cwd = Path(os.path.realpath(os.getcwd()))
+        if cwd == real or real in cwd.parents:
+            raise OutputError(f"--out {shown}: is the current folder or contains it; bipcons "
+                              "replaces its output folder as a whole: give a subfolder")
         if real.is_dir():
             try:
                 foreign = sorted(n for n in os.listdir(real)

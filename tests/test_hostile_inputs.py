@@ -364,10 +364,17 @@ def _out_case(tmp_path, kind):
         for k in range(5):
             (tmp_path / "mine" / f"n{k}.txt").write_text("x")
         return tmp_path / "mine"
+    if kind == "current":
+        (tmp_path / "here").mkdir()
+        os.chdir(tmp_path / "here")
+        (tmp_path / "here" / "meta.json").write_text("{}")
+        return "."
     return "/"
 
 
 OUT_CASES = [
+    ("current", "--out {out}: is the current folder or contains it; bipcons replaces its "
+                "output folder as a whole: give a subfolder"),
     ("a_file", "--out {out}: cannot create the folder {parent}: File exists"),
     ("foreign", "--out {out}: holds files bipcons did not write (notes.txt); bipcons replaces "
                 "its output folder as a whole: choose a new or empty folder"),
@@ -383,7 +390,7 @@ OUT_CASES = [
 def test_bad_output_folder(kind, message, command, tmp_path, bipcons, monkeypatch):
     monkeypatch.chdir(ROOT)
     out = _out_case(tmp_path, kind)
-    code, lines = bipcons(command, P, "--out", out)
+    code, lines = bipcons(command, ROOT / P, "--out", out)
     parent = tmp_path / "afile"
     assert (code, lines) == (2, [f"bipcons: error: {message.format(out=out, parent=parent)}"])
 
