@@ -41,12 +41,14 @@ def _fail(message: str, code: int = EXIT_USAGE):
     sys.exit(code)
 
 
-def _leave(code: int):
+def _leave(code: int, *, hard: bool = False):
     """Exit with ``code``. After FMUs were loaded, skip the interpreter's teardown: pythonfmu 0.7's
     C++ wrapper can corrupt the heap when the interpreter is finalised after its instances were
     freed ("free(): corrupted ..." after a finished simulation, NTNU-IHB/PythonFMU#228), which
-    would turn a finished run into a crash. Everything is written and flushed by then."""
-    if "bipcons.orchestrator" in sys.modules:
+    would turn a finished run into a crash. Everything is written and flushed by then.
+    ``hard`` (a long command, still inside :func:`interrupt.deferred`): skip it too, so a
+    signal after the results are written finds the handlers still in place, not a teardown."""
+    if hard or "bipcons.orchestrator" in sys.modules:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
@@ -89,16 +91,13 @@ def _summary(m: dict) -> str:
             f"theta_hat(T) of follower 1: {[round(v, 3) for v in m['theta_hat_final'][0]]}")
 
 
-LONG_COMMANDS = {"run", "reference", "sweep"}   # signals stop them cleanly (interrupt.deferred)
+LONG_COMMANDS = {"run", "reference", "sweep"}   # signals stop them cleanly (see main)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="bipcons")
-@click.pass_context
-def cli(ctx):
+def cli():
     """Bipartite fault-tolerant consensus over signed digraphs: design, reference, co-simulation."""
-    if ctx.invoked_subcommand in LONG_COMMANDS:   # before the command imports numba or fmpy
-        ctx.with_resource(interrupt.deferred())
 
 
 scenario_arg = click.argument("scenario", type=click.Path(dir_okay=False))
@@ -217,8 +216,8 @@ def _run_options(f):
 def _guard(run, out: OutputDir, *, fmt: str, plots: bool, label: str):
     """Run, then write results; on a stop or a signal write what exists and exit non-zero.
 
-    Called inside :func:`bipcons.interrupt.deferred` (entered for :data:`LONG_COMMANDS` before
-    the command starts):
+    Called inside :func:`bipcons.interrupt.deferred` (entered by :func:`main` for
+    :data:`LONG_COMMANDS`):
     signals (SIGINT, SIGTERM, SIGHUP) are only recorded; the run stops at its next
     communication point or chunk and the partial result is written as a whole, so a second
     signal never interrupts the write. Exit status 128 + the signal number.
@@ -322,31 +321,41 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_
                od, fmt=fmt, plots=not no_plots, label="run")
 
 
+def _command(argv) -> str | None:
+    args = sys.argv[1:] if argv is None else list(argv)
+    return next((str(a) for a in args if not str(a).startswith("-")), None)
+
+
 def main(argv=None):
-    """Entry point: turn every :class:`BipconsError` into one line and exit status 2."""
-    try:
+    """Entry point: turn every :class:`BipconsError` into one line and exit status 2.
+
+    A command of :data:`LONG_COMMANDS` runs inside :func:`bipcons.interrupt.deferred` from
+    before its arguments are parsed until the process exits."""
+    hard = _command(argv) in LONG_COMMANDS
+    with interrupt.deferred() if hard else contextlib.nullcontext():
         try:
-            rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
-        except click.exceptions.Abort:
-            _fail("interrupted", EXIT_INTERRUPTED)
-        except click.ClickException as e:
-            e.show()
-            sys.exit(e.exit_code)
-        except BipconsError as e:
-            _fail(str(e))
-        except KeyboardInterrupt:
-            sig = interrupt.last_signal()
-            _fail("interrupted", interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
-        except OSError as e:
-            name = getattr(e, "filename", None)
-            _fail(f"{name}: {e.strerror or e}" if name else str(e.strerror or e))
-        except MemoryError:
-            _fail("not enough memory to hold the recorded samples: shorten --t-end or "
-                  "lengthen --output-interval")
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-        _leave(code)
-    _leave(rv if isinstance(rv, int) else 0)
+            try:
+                rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
+            except click.exceptions.Abort:
+                _fail("interrupted", EXIT_INTERRUPTED)
+            except click.ClickException as e:
+                e.show()
+                sys.exit(e.exit_code)
+            except BipconsError as e:
+                _fail(str(e))
+            except KeyboardInterrupt:
+                sig = interrupt.requested() or interrupt.last_signal()
+                _fail("interrupted", interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
+            except OSError as e:
+                name = getattr(e, "filename", None)
+                _fail(f"{name}: {e.strerror or e}" if name else str(e.strerror or e))
+            except MemoryError:
+                _fail("not enough memory to hold the recorded samples: shorten --t-end or "
+                      "lengthen --output-interval")
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+            _leave(code, hard=hard)
+        _leave(rv if isinstance(rv, int) else 0, hard=hard)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ def cli_inprocess(capsys, monkeypatch):
     import sys
 
     import bipcons.cli as cli_module
-    monkeypatch.setattr(cli_module, "_leave", sys.exit)
+    monkeypatch.setattr(cli_module, "_leave", lambda code, **_: sys.exit(code))
 
     def cli(*argv):
         capsys.readouterr()
