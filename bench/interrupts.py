@@ -7,7 +7,9 @@ Each trial runs the command with ``--out`` a fresh folder, sends the signal afte
 random delay in [min-delay, max-delay] s, waits, and checks: the exit status is 128 + signal;
 ``meta.json`` says ``status = "interrupted"``; the table opens and its last time equals
 ``meta.json``'s ``t_reached`` (and its sample count ``n_samples``); no ``bipcons_run_*`` folder
-is left in TMPDIR. A run that finished before the signal came is counted apart. Prints one line
+is left in TMPDIR. A run that finished before the signal came (exit 0), or whose signal came
+after the last step while the complete results were written (exit 128 + signal, status
+complete), is counted apart. Prints one line
 per trial, then ``ok <k>/<n>``. Not a test (it takes minutes); the tests send signals too.
 """
 
@@ -39,6 +41,8 @@ def check(out: Path, code: int, signum: int, tmpdir: Path) -> str:
     table = out / "timeseries.parquet"
     t = (pq.read_table(table) if table.exists() else
          pcsv.read_csv(out / "timeseries.csv")).column("time").to_numpy()
+    if meta["status"] == "complete" and len(t) == meta["n_samples"]:
+        return "complete"      # the signal came after the last step, while writing
     if meta["status"] != "interrupted":
         return f"status {meta['status']!r}"
     if len(t) != meta["n_samples"]:
@@ -89,10 +93,16 @@ def main(argv=None):
                 print(f"trial {k + 1}: finished before the signal ({delay:.2f} s)")
                 continue
             why = check(out, p.returncode, signum, tmpdir)
+            if why == "complete":
+                finished += 1
+                print(f"trial {k + 1}: signal after {delay:.2f} s came while writing: exit "
+                      f"{p.returncode}, the complete results written")
+                continue
             ok += not why
             print(f"trial {k + 1}: signal after {delay:.2f} s, exit {p.returncode} after "
                   f"{wall:.2f} s: {why or 'ok'}; {err[-1] if err else ''}")
-    print(f"ok {ok}/{a.trials - finished} (finished before the signal: {finished})")
+    print(f"ok {ok}/{a.trials - finished} (finished before the signal, or signal while writing "
+          f"the complete results: {finished})")
 
 
 if __name__ == "__main__":
