@@ -77,7 +77,8 @@ class SignedDigraph:
     @property
     def laplacian(self) -> np.ndarray:
         """``L = diag(sum_j |a_ij|) - Adj`` (SPEC section 1)."""
-        return np.diag(np.abs(self.adj).sum(axis=1)) - self.adj
+        with np.errstate(over="ignore"):   # huge weights: inf, refused by spectrum()
+            return np.diag(np.abs(self.adj).sum(axis=1)) - self.adj
 
     @property
     def laplacian_g(self) -> np.ndarray:
