@@ -144,3 +144,12 @@ def test_master_reports_the_refused_variable(plant_fmu, tmp_path):
         s.failed = True
     finally:
         s.free()
+
+
+def test_huge_finite_inputs_are_accepted():
+    """The fast check sums the values (1e308 + 1e308 overflows): the exact check must then
+    accept finite values."""
+    s = _ready(_plant())
+    u, f = _vr(s, "u[1]"), _vr(s, "f[1]")
+    s.set_real([u, f], [1e308, 1e308])
+    assert s.get_real([u, f]) == [1e308, 1e308]

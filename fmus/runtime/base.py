@@ -37,6 +37,7 @@ from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real, String
 
 __all__ = ["ArraySlave", "element_names"]
 
+_isfinite = math.isfinite
 _incref = ctypes.pythonapi.Py_IncRef
 _incref.argtypes = [ctypes.py_object]
 _incref.restype = None
@@ -186,8 +187,10 @@ class ArraySlave(Fmi2Slave):
 
     def set_real(self, vrs, values):
         try:
-            if not all(map(math.isfinite, values)) or (self._running and vrs
-                                                        and min(vrs) < self._n_param):
+            # one C-level sum catches NaN and inf (a false alarm on huge finite values only
+            # costs the exact check); min(vrs) a parameter among the value references
+            if not _isfinite(sum(values)) or (self._running and vrs
+                                              and min(vrs) < self._n_param):
                 self._refuse_set(vrs, values)
             v = self._v
             for i, x in zip(vrs, values):
