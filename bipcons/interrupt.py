@@ -7,9 +7,10 @@ with the partial result; the CLI writes it and exits ``128 + signal`` (130, 143,
 
 * A signal that arrives while results are written (inside :func:`shielded`) is only recorded:
   it never interrupts the write.
-* The third signal raises :class:`KeyboardInterrupt` at once when nothing has polled the flag
-  for :data:`STALE_POLL` s and no write is under way: an escape hatch for work that does not
-  poll (a first numba compilation, an FMU build). A polling loop is never interrupted so.
+* The third signal raises :class:`KeyboardInterrupt` at once when no poll has seen the first
+  one yet, nothing has polled for :data:`STALE_POLL` s and no write is under way: an escape
+  hatch for work that does not poll (a first numba compilation, an FMU build). A polling loop,
+  a run that is stopping and a write are never interrupted so.
 * A signal the process was started ignoring (SIGHUP under ``nohup``) stays ignored.
 * Only the main thread can install handlers; elsewhere :func:`deferred` does nothing (a sweep
   worker thread polls the flag set by its main thread).
@@ -36,14 +37,18 @@ SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTER
 FORCE_AFTER = 3          # the n-th signal may raise KeyboardInterrupt (see the module docstring)
 STALE_POLL = 1.0         # [s] without a poll: the work in progress does not poll
 
-_state = {"signal": None, "count": 0, "shield": 0, "depth": 0, "polled": 0.0, "last": None}
+_state = {"signal": None, "count": 0, "shield": 0, "depth": 0, "polled": 0.0, "last": None,
+          "seen": False}
 _clock = time.monotonic
 
 
 def requested() -> int | None:
     """The number of the first signal received inside :func:`deferred`, or ``None``."""
     _state["polled"] = _clock()
-    return _state["signal"]
+    sig = _state["signal"]
+    if sig is not None:
+        _state["seen"] = True      # the program is stopping: no escape hatch any more
+    return sig
 
 
 def last_signal() -> int | None:
@@ -67,7 +72,7 @@ def _handler(signum, _frame):
     if _state["signal"] is None:
         _state["signal"] = signum
     _state["count"] += 1
-    if (_state["count"] >= FORCE_AFTER and not _state["shield"]
+    if (_state["count"] >= FORCE_AFTER and not _state["shield"] and not _state["seen"]
             and _clock() - _state["polled"] > STALE_POLL):
         raise KeyboardInterrupt(f"{signal_name(signum)} received {_state['count']} times")
 
@@ -85,7 +90,7 @@ def deferred(signals=SIGNALS):
     outer = _state["depth"] == 0
     saved = {}
     if outer:
-        _state.update(signal=None, count=0, shield=0, polled=0.0)
+        _state.update(signal=None, count=0, shield=0, polled=0.0, seen=False)
         for s in signals:
             if signal.getsignal(s) is signal.SIG_IGN:   # e.g. SIGHUP under nohup: stays ignored
                 continue

@@ -57,6 +57,12 @@ def test_third_signal_escapes_only_when_nothing_polls_and_nothing_is_written():
         with interrupt.shielded():             # a write: only recorded
             for _ in range(5):
                 os.kill(os.getpid(), signal.SIGINT)
+    with interrupt.deferred():                 # seen by a poll: the run is stopping
+        os.kill(os.getpid(), signal.SIGINT)
+        assert interrupt.requested() == signal.SIGINT
+        time.sleep(interrupt.STALE_POLL + 0.1)
+        for _ in range(5):
+            os.kill(os.getpid(), signal.SIGINT)
     with interrupt.deferred():                 # no poll yet, no write: the third one escapes
         with pytest.raises(KeyboardInterrupt):
             for _ in range(3):
