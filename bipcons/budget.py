@@ -15,9 +15,16 @@ from pathlib import Path
 
 from .errors import SimulationError
 
-__all__ = ["available_memory", "check_recording", "COPIES"]
+__all__ = ["available_memory", "check_recording", "recorded_columns", "COPIES"]
 
 COPIES = 4   # the recording, the result arrays cut from it, the Arrow table, encoder + metrics
+
+
+def recorded_columns(scenario) -> int:
+    """Columns of a result table: time, x0 (n), and per follower x, xh, xh0 (n each), f, fh (q
+    each), theta_hat (r m), c, u (m). (To derive from the one table of recorded signals.)"""
+    a, N, r = scenario.agents, scenario.n_followers, len(scenario.leader.phi)
+    return 1 + a.n + N * (3 * a.n + 2 * a.q + r * a.m + 1 + a.m)
 
 
 def _read_int(path: str) -> int | None:

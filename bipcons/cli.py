@@ -260,12 +260,10 @@ def _reserve(out: OutputDir, s, *, t_end, output_interval, fmt, plots):
     from .timing import MAX_STEPS
     T = s.t_end if t_end is None else t_end
     dt = s.communication.output_interval if output_interval is None else output_interval
-    a = s.agents
-    r = len(s.leader.phi)
-    cols = 1 + a.n + s.n_followers * (3 * a.n + 2 * a.q + r * a.m + 1 + a.m)
+    from .budget import recorded_columns
     k = T / dt
     if k <= MAX_STEPS:   # else the run refuses the settings itself
-        out.reserve(estimate_bytes(int(k) + 1, cols, fmt=fmt, plots=plots))
+        out.reserve(estimate_bytes(int(k) + 1, recorded_columns(s), fmt=fmt, plots=plots))
 
 
 @cli.command()

@@ -38,7 +38,7 @@ from ._jit import borrow, view
 from .dynamics import (adaptive_gain_rhs, control_law, fault_estimate, leader_error_central,
                        leader_error_distributed, leader_observer_rhs, leader_rhs, local_error,
                        observer_rhs, output, plant_rhs)
-from .budget import check_recording
+from .budget import check_recording, recorded_columns
 from .errors import DivergenceError, Interrupted, SimulationError
 from .profiles import evaluate_vector
 from .results import SimResult, versions
@@ -292,8 +292,7 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
     work = np.empty((5, Y.size))  # RK4 stage state and the four stage derivatives
     f = np.empty((N, q))  # the faults at a stage
     K = n_steps // every + 1
-    check_recording(K, 1 + n + N * (3 * n + 2 * q + r * m + 1 + m), t_end=t_end,
-                    output_interval=every_t,
+    check_recording(K, recorded_columns(scenario), t_end=t_end, output_interval=every_t,
                     interval_option="communication.output_interval in the scenario")
     rec = dict(x0=np.empty((K, n)), x=np.empty((K, N, n)), xh=np.empty((K, N, n)),
                fh=np.empty((K, N, q)), xh0=np.empty((K, N, n)), th=np.empty((K, N, r, m)),
