@@ -80,3 +80,16 @@ def test_concurrent_builds_into_one_cache_are_safe(tmp_path):
     assert not list(tmp_path.glob("*.part")) and not any(e for _, e in outs)
     assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == [
         path.name, sidecar(path).name]
+
+
+def test_build_fmus_command_rebuilds_a_damaged_file(root, tmp_path, cli_inprocess, monkeypatch):
+    monkeypatch.chdir(root)
+    code, _ = cli_inprocess("build-fmus", "scenarios/paper.toml", "--out", tmp_path)
+    assert code == 0
+    victim = sorted(tmp_path.glob("bipcons_plant_*.fmu"))[0]
+    victim.write_bytes(victim.read_bytes()[:100])          # truncated
+    code, lines = cli_inprocess("build-fmus", "scenarios/paper.toml", "--out", tmp_path)
+    assert code == 0 and len(lines) == 1
+    assert lines[0] == (f"bipcons: the cached FMU {victim} is damaged (its SHA-256 does not "
+                        f"match {victim.name}.sha256); rebuilding it")
+    assert verify(victim) == ""
