@@ -10,12 +10,18 @@
 
 Exit status: 0 success; 1 a run that stopped part-way (divergence, an FMU error; its partial
 results are written and the message says where and why); 2 a user mistake (bad scenario file,
-bad option, infeasible design), one line on stderr and no traceback; 130 interrupted (Ctrl-C),
-partial results written.
+bad option, infeasible design, an unusable output folder), one line on stderr and no
+traceback; 130 / 143 / 129 interrupted by SIGINT (Ctrl-C) / SIGTERM / SIGHUP, partial results
+written (``status = "interrupted"``).
+
+``run`` and ``reference`` write through :class:`bipcons.outdir.OutputDir` (``--out`` checked
+before any work, results swapped in as a whole) inside :func:`bipcons.interrupt.deferred`
+(signals stop the run at the next communication point or chunk, never inside an FMU call).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -24,8 +30,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from . import __version__
-from .errors import BipconsError, SimulationError
+from . import __version__, interrupt
+from .errors import BipconsError, DesignError, Interrupted, SimulationError
+from .outdir import OutputDir, estimate_bytes
 
 __all__ = ["main", "cli"]
 
@@ -37,12 +44,14 @@ def _fail(message: str, code: int = EXIT_USAGE):
     sys.exit(code)
 
 
-def _leave(code: int):
+def _leave(code: int, *, hard: bool = False):
     """Exit with ``code``. After FMUs were loaded, skip the interpreter's teardown: pythonfmu 0.7's
     C++ wrapper can corrupt the heap when the interpreter is finalised after its instances were
     freed ("free(): corrupted ..." after a finished simulation, NTNU-IHB/PythonFMU#228), which
-    would turn a finished run into a crash. Everything is written and flushed by then."""
-    if "bipcons.orchestrator" in sys.modules:
+    would turn a finished run into a crash. Everything is written and flushed by then.
+    ``hard`` (a long command, still inside :func:`interrupt.deferred`): skip it too, so a
+    signal after the results are written finds the handlers still in place, not a teardown."""
+    if hard or "bipcons.orchestrator" in sys.modules:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
@@ -54,16 +63,24 @@ def _load(path: str):
     return load(path)
 
 
-def _finish_run(result, out: Path, *, fmt: str, plots: bool, label: str) -> dict:
-    """Write a (complete or partial) result: table + meta.json, metrics.json, plots."""
+def _finish_run(result, out: OutputDir, *, fmt: str, plots: bool, label: str) -> dict | None:
+    """Write a (complete or partial) result into ``out`` as a whole: table + meta.json,
+    metrics.json (when there is a sample), plots (when asked and there are two)."""
     from . import metrics
-    table = result.write(out, fmt=fmt)
-    m = metrics.write(result, out)
-    if plots and len(result.t) > 1:
-        from .plot import write_all
-        write_all(result, out / "plots")
-    click.echo(f"{label}: wrote {table.name}, meta.json, metrics.json"
-               f"{', plots/*.png' if plots else ''} to {out}", err=True)
+    plots = plots and len(result.t) > 1
+
+    def write(folder: Path):
+        nonlocal plots
+        table = result.write(folder, fmt=fmt)
+        m = metrics.write(result, folder) if len(result.t) else None
+        plots = plots and interrupt.requested() is None   # a signal while writing: skip them
+        if plots:
+            from .plot import write_all
+            write_all(result, folder / "plots")
+        return table.name, m
+    name, m = out.commit(write)
+    click.echo(f"{label}: wrote {name}, meta.json{', metrics.json' if m else ''}"
+               f"{', plots/*.png' if plots else ''} to {out.path}", err=True)
     return m
 
 
@@ -75,6 +92,9 @@ def _summary(m: dict) -> str:
             f"{f(m['t_settle_0.01'], '{:.2f}')} s; residual last 20 s: "
             f"{f(m['delta_max_last20s'], '{:.2g}')}; fault MAE per follower: [{mae}]; "
             f"theta_hat(T) of follower 1: {[round(v, 3) for v in m['theta_hat_final'][0]]}")
+
+
+LONG_COMMANDS = {"run", "reference", "sweep"}   # signals stop them cleanly (see main)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -148,16 +168,19 @@ def design(scenario, check_paper, as_json):
     s = _load(scenario)
     a, gn = s.agents, s.gains
     sc = gn.design
-    obs = D.design_observer(a.A, a.C, a.E, gn.iota, gamma=sc["gamma"], beta=sc["beta"],
-                            alpha=sc["alpha"], eps=sc["eps"])
-    ctl = D.design_controller(a.A, a.B, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
-                              rho=gn.rho, alpha=sc["alpha_c"], eps=sc["eps"])
+    with _design_errors(scenario):
+        obs = D.design_observer(a.A, a.C, a.E, gn.iota, gamma=sc["gamma"], beta=sc["beta"],
+                                alpha=sc["alpha"], eps=sc["eps"])
+    with _design_errors(scenario):
+        ctl = D.design_controller(a.A, a.B, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
+                                  rho=gn.rho, alpha=sc["alpha_c"], eps=sc["eps"])
     out = {"scenario": s.name, "observer": obs.to_dict(), "controller": ctl.to_dict()}
     checks = []
     if check_paper:
-        checks = D.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar, P1=gn.P1,
-                                  P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
-                                  rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
+        with _design_errors(scenario):
+            checks = D.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
+                                      P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
+                                      W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
         out["check"] = [c.to_dict() for c in checks]
     if as_json:
         click.echo(json.dumps(out, indent=2, allow_nan=False))
@@ -180,6 +203,22 @@ def design(scenario, check_paper, as_json):
         for c in checks:
             click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
                        f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
+
+
+@contextlib.contextmanager
+def _design_errors(scenario: str):
+    """The LMI design of ``bipcons design``: numpy warnings silenced (the numpy re-check of
+    every certificate decides), any failure one line naming the scenario and [gains.design]."""
+    import numpy as np
+    try:
+        with np.errstate(all="ignore"):
+            yield
+    except BipconsError as e:   # infeasible, not certified
+        raise DesignError(f"{scenario}: gains.design: {e}") from None
+    except (ValueError, ArithmeticError) as e:   # cvxpy refusing NaN/inf data, overflow
+        why = e.args[1] if isinstance(e, OverflowError) and len(e.args) == 2 else e
+        raise DesignError(f"{scenario}: gains.design: the LMIs cannot be posed with these "
+                          f"settings ({why})") from None
 
 
 class _Seconds(click.ParamType):
@@ -230,25 +269,57 @@ class _Bar:
             self.bar.close()
 
 
-def _guard(run, out: Path, *, fmt: str, plots: bool, label: str):
-    """Run, then write results; on a stop or Ctrl-C write what exists and exit non-zero."""
+def _guard(run, out: OutputDir, *, fmt: str, plots: bool, label: str):
+    """Run, then write results; on a stop or a signal write what exists and exit non-zero.
+
+    Called inside :func:`bipcons.interrupt.deferred` (entered by :func:`main` for
+    :data:`LONG_COMMANDS`):
+    signals (SIGINT, SIGTERM, SIGHUP) are only recorded; the run stops at its next
+    communication point or chunk and the partial result is written as a whole, so a second
+    signal never interrupts the write. Exit status 128 + the signal number.
+    """
     try:
         result = run()
+    except Interrupted as e:
+        status = interrupt.exit_status(e.signal)
+        if e.result is None:
+            _fail(f"{e}; nothing was written", status)
+        _finish_run(e.result, out, fmt=fmt, plots=False, label=label)
+        t_last = f"{e.result.t[-1]:.3f} s" if len(e.result.t) else "none"
+        _fail(f"{e}; partial results (last sample t = {t_last}) written to {out.path}",
+              status)
     except SimulationError as e:
         partial = e.result
         if partial is None:  # refused before anything ran (a bad step, horizon or scheme)
             _fail(str(e), EXIT_USAGE)
-        interrupted = partial.status == "interrupted"
-        if len(partial.t):
-            _finish_run(partial, out, fmt=fmt, plots=plots and not interrupted, label=label)
-        if interrupted:
-            _fail(f"interrupted; partial results written to {out}", EXIT_INTERRUPTED)
+        _finish_run(partial, out, fmt=fmt, plots=plots, label=label)
         _fail(str(e), EXIT_STOPPED)
-    except KeyboardInterrupt:
-        _fail("interrupted", EXIT_INTERRUPTED)
+    except KeyboardInterrupt as e:   # the third signal, or no handler could be installed
+        partial = getattr(e, "result", None)
+        if partial is not None:
+            _finish_run(partial, out, fmt=fmt, plots=False, label=label)
+        sig = interrupt.requested()
+        _fail(f"interrupted; partial results written to {out.path}" if partial is not None
+              else "interrupted; nothing was written",
+              interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
     m = _finish_run(result, out, fmt=fmt, plots=plots, label=label)
+    sig = interrupt.requested()
+    if sig is not None:   # came after the last step, while writing
+        _fail(f"interrupted by {interrupt.signal_name(sig)} while writing; the complete "
+              f"results were written to {out.path}", interrupt.exit_status(sig))
     click.echo(_summary(m))
     return m
+
+
+def _reserve(out: OutputDir, s, *, t_end, output_interval, fmt, plots):
+    """Refuse a file system that cannot hold the results (estimated from the recording)."""
+    from .timing import MAX_STEPS
+    T = s.t_end if t_end is None else t_end
+    dt = s.communication.output_interval if output_interval is None else output_interval
+    from .budget import recorded_columns
+    k = T / dt
+    if k <= MAX_STEPS:   # else the run refuses the settings itself
+        out.reserve(estimate_bytes(int(k) + 1, recorded_columns(s), fmt=fmt, plots=plots))
 
 
 @cli.command()
@@ -259,10 +330,12 @@ def _guard(run, out: Path, *, fmt: str, plots: bool, label: str):
 def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
     """Simulate the monolithic closed loop (RK4): the oracle the co-simulation is checked against."""
     from .api import simulate
-    s = _load(scenario)
-    with _Bar("reference", progress) as bar:
-        _guard(lambda: simulate(s, t_end=t_end, step=dt, progress=bar),
-               Path(out), fmt=fmt, plots=not no_plots, label="reference")
+    with OutputDir(out) as od:
+        s = _load(scenario)
+        _reserve(od, s, t_end=t_end, output_interval=None, fmt=fmt, plots=not no_plots)
+        with _Bar("reference", progress) as bar:
+            _guard(lambda: simulate(s, t_end=t_end, step=dt, progress=bar),
+                   od, fmt=fmt, plots=not no_plots, label="reference")
 
 
 @cli.command("build-fmus")
@@ -321,14 +394,16 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, feed
         loss, seed, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from .api import cosimulate
-    s = _load(scenario)
-    out = Path(out)
-    with _Bar("co-simulation", progress) as bar:
-        _guard(lambda: cosimulate(s, step=step, scheme=scheme, t_end=t_end,
-                                  output_interval=output_interval, feedthrough=feedthrough,
-                                  delay=delay, loss=loss, seed=seed, progress=bar,
-                                  fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
-               out, fmt=fmt, plots=not no_plots, label="run")
+    with OutputDir(out) as od:
+        s = _load(scenario)
+        _reserve(od, s, t_end=t_end, output_interval=output_interval, fmt=fmt,
+                 plots=not no_plots)
+        with _Bar("co-simulation", progress) as bar:
+            _guard(lambda: cosimulate(s, step=step, scheme=scheme, t_end=t_end,
+                                      output_interval=output_interval, feedthrough=feedthrough,
+                                      delay=delay, loss=loss, seed=seed, progress=bar,
+                                      fmu_dir=Path(fmu_dir) if fmu_dir else od.real / "fmus"),
+                   od, fmt=fmt, plots=not no_plots, label="run")
 
 
 class _Grid(click.ParamType):
@@ -397,30 +472,42 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
                    f" -> {'agrees' if p['agrees'] else 'DISAGREES'}")
 
 
+def _command(argv) -> str | None:
+    args = sys.argv[1:] if argv is None else list(argv)
+    return next((str(a) for a in args if not str(a).startswith("-")), None)
+
+
 def main(argv=None):
-    """Entry point: turn every :class:`BipconsError` into one line and exit status 2."""
+    """Entry point: turn every :class:`BipconsError` into one line and exit status 2.
+
+    A command of :data:`LONG_COMMANDS` runs inside :func:`bipcons.interrupt.deferred` from
+    before its arguments are parsed until the process exits."""
     os.environ.setdefault("MPLBACKEND", "Agg")  # figures go to files; no display needed
-    try:
+    hard = _command(argv) in LONG_COMMANDS
+    with interrupt.deferred() if hard else contextlib.nullcontext():
         try:
-            rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
-        except click.exceptions.Abort:
-            _fail("interrupted", EXIT_INTERRUPTED)
-        except click.ClickException as e:
-            e.show()
-            sys.exit(e.exit_code)
-        except BipconsError as e:
-            _fail(str(e))
-        except KeyboardInterrupt:
-            _fail("interrupted", EXIT_INTERRUPTED)
-        except OSError as e:
-            _fail(f"{getattr(e, 'filename', '') or ''}: {e.strerror or e}")
-        except MemoryError:
-            _fail("not enough memory to hold the recorded samples: shorten --t-end or "
-                  "lengthen --output-interval")
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-        _leave(code)
-    _leave(rv if isinstance(rv, int) else 0)
+            try:
+                rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
+            except click.exceptions.Abort:
+                _fail("interrupted", EXIT_INTERRUPTED)
+            except click.ClickException as e:
+                e.show()
+                sys.exit(e.exit_code)
+            except BipconsError as e:
+                _fail(str(e))
+            except KeyboardInterrupt:
+                sig = interrupt.requested() or interrupt.last_signal()
+                _fail("interrupted", interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
+            except OSError as e:
+                name = getattr(e, "filename", None)
+                _fail(f"{name}: {e.strerror or e}" if name else str(e.strerror or e))
+            except MemoryError:
+                _fail("not enough memory to hold the recorded samples: shorten --t-end or "
+                      "lengthen --output-interval")
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+            _leave(code, hard=hard)
+        _leave(rv if isinstance(rv, int) else 0, hard=hard)
 
 
 if __name__ == "__main__":

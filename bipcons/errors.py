@@ -27,6 +27,7 @@ __all__ = [
     "SlaveFailure",
     "InputError",
     "DimensionError",
+    "OutputError",
 ]
 
 
@@ -113,6 +114,13 @@ class StructureError(BipconsError, RuntimeError):
     """A dynamics function does not have the structure a compiled FMU step map assumes."""
 
 
+class OutputError(BipconsError, OSError):
+    """An output folder cannot be used or written; the message names the path."""
+
+    def __str__(self):
+        return str(self.args[0]) if self.args else ""
+
+
 class SimulationError(BipconsError, RuntimeError):
     """A simulation (reference or co-simulation) stopped, or was refused before it started.
 
@@ -141,8 +149,9 @@ class DivergenceError(SimulationError):
 
 
 class Interrupted(SimulationError):
-    """The run was stopped by the user (Ctrl-C or a signal) at a communication point or chunk
-    boundary; ``result`` holds the samples up to ``time``."""
+    """A run stopped cleanly on a signal (SIGINT, SIGTERM, SIGHUP) at a communication point or
+    between chunks; ``signal`` is its number, ``time`` the simulated time reached, ``result``
+    the samples up to there (``status="interrupted"``), or ``None`` when nothing ran yet."""
 
     _fields: tuple[str, ...] = SimulationError._fields + ("signal",)
 

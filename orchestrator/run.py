@@ -10,13 +10,17 @@ Contract of :func:`run` (used by ``bipcons run``):
   FMU instance and the call or variable, with ``.result`` holding the samples up to the failure
   (``status="diverged"`` for a DivergenceError, else ``"stopped"``; ``message`` = the error
   text);
-* on Ctrl-C raises :class:`~bipcons.errors.Interrupted` with ``status="interrupted"`` partial
-  results;
+* on a signal recorded by :func:`bipcons.interrupt.deferred` (SIGINT, SIGTERM, SIGHUP), or
+  Ctrl-C without handlers, stops at the next recorded communication point and raises
+  :class:`~bipcons.errors.Interrupted` with ``result`` (``status="interrupted"``,
+  ``meta["t_reached"]`` the time reached);
 * any step ``h > 0`` works (see :data:`HORIZON_RULE` and :data:`RECORDING_RULE`, also
   written into meta.json with the effective values); invalid settings (a non-positive step,
-  an unknown scheme, link or instance, a loss outside [0, 1)) raise before anything runs:
-  ``SimulationError``/``ValueError`` with ``result=None``;
-* it returns data only: writing files and drawing progress bars is the caller's (the CLI's);
+  an unknown scheme, link or instance, a loss outside [0, 1), more than
+  :data:`bipcons.timing.MAX_STEPS` steps, a recording that cannot fit in memory) raise before
+  anything runs: ``SimulationError``/``ValueError`` with ``result=None``;
+* it returns data only: writing files (the CLI uses :class:`bipcons.outdir.OutputDir`) and
+  drawing progress bars is the caller's;
 * every FMU instance is terminated and freed, and the extracted FMUs deleted, in all cases.
 """
 
@@ -32,9 +36,10 @@ from typing import Callable
 import numpy as np
 
 from .. import signals
+from ..budget import check_recording
 from ..errors import DivergenceError, Interrupted, SimulationError
 from ..results import SimResult, versions
-from ..timing import integer_ratio
+from ..timing import integer_ratio, too_many_steps
 from ..fmus.build import build_fmu, default_cache_dir, source_hash
 
 from . import algorithm as _alg
@@ -143,6 +148,9 @@ def _settings(scenario, step, scheme, t_end, output_interval, **links):
     t_end = float(scenario.t_end if t_end is None else t_end)
     if not (t_end > 0 and np.isfinite(t_end)):
         raise SimulationError(f"t_end = {t_end:g} must be > 0")
+    why = too_many_steps(t_end, h, what="t_end", step="the communication step h")
+    if why:
+        raise SimulationError(why)
     k_end = integer_ratio(t_end, h)
     if not k_end:
         k_end = max(int(np.ceil(t_end / h)), 1)
@@ -180,6 +188,9 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
         loss=loss, seed=seed, links=links, periods=periods, events=events)
     algo = _alg.make(comm.scheme, order, feedthrough=comm.feedthrough)
     net = network(scenario)
+    columns = [c for s in signals.SERIES for c in net.record[s.name]]
+    check_recording(k_end // every + 2, len(columns) + 1, t_end=t_end,
+                    output_interval=every * h)
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
     paths = {}
     for inst in net.instances:
@@ -189,7 +200,6 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     from .network import link_entries
     effects = LinkEffects(link_entries(net, comm), seed=comm.seed)
 
-    columns = [c for s in signals.SERIES for c in net.record[s.name]]
     recorder = Recorder(columns, every=every, capacity=k_end // every + 2)
     monitor = DivergenceMonitor(comm.divergence_bound)
     active = {name: {"delay": e.delay, "loss": e.loss}
@@ -225,6 +235,7 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
                 progress=progress, order_default=order is None, t_end=t_end,
                 links=effects if effects else None, periods=comm.periods)
     except Interrupted as e:
+        meta["t_reached"] = e.time
         raise e.with_result(finish("interrupted", str(e)))  # noqa: B904 - the caught error itself
     except SimulationError as e:
         raise e.with_result(finish(  # noqa: B904 - the caught error itself
@@ -262,11 +273,14 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
         ex.initialize()
         wall = _time.perf_counter()
         try:
-            ex.run_until(k_end, progress=(None if progress is None else
-                                          lambda _: progress(ex.k, k_end)))
+            # a diverging run overflows (the monitor's |bus|^2, the FMUs' products): the monitor
+            # reports it as one line, so numpy's warnings would only repeat it
+            with np.errstate(over="ignore", invalid="ignore"):
+                ex.run_until(k_end, progress=(None if progress is None else
+                                              lambda _: progress(ex.k, k_end)))
         except KeyboardInterrupt:
             t = ex.time(ex.k)
-            raise Interrupted(f"interrupted at t = {t:.3f} s", time=t) from None
+            raise Interrupted(f"interrupted at t = {t:.3f} s", signal=2, time=t) from None
         return _time.perf_counter() - wall
     finally:
         if ex is not None:

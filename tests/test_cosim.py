@@ -149,6 +149,7 @@ def test_ctrl_c_keeps_the_results(paper, fmu_dir, tmp_path, monkeypatch):
     assert part.status == "interrupted" and part.message == "interrupted at t = 0.300 s"
     assert e.value.time == pytest.approx(0.3)
     part.write(tmp_path)
+    assert part.meta["t_reached"] == pytest.approx(0.3)
     assert len(part.t) == 30 and part.t[-1] == pytest.approx(0.29)   # samples before the stop
     assert SimResult.read(tmp_path / "timeseries.parquet").t[-1] == pytest.approx(0.29)
 
