@@ -146,7 +146,7 @@ class SimResult:
         cols: dict[str, np.ndarray] = {"time": self.t}
         for s in signals.SERIES:
             a = self.series[s.name]
-            flat = a.reshape(K, -1)
+            flat = a.reshape(K, int(np.prod(a.shape[1:], dtype=int)))
             for j, name in enumerate(s.columns(s.dims_of(a.shape, self.n_followers))):
                 cols[name] = flat[:, j]
         return cols

@@ -151,12 +151,23 @@ def _settings(scenario, step, scheme, t_end, output_interval, **links):
     why = too_many_steps(t_end, h, what="t_end", step="the communication step h")
     if why:
         raise SimulationError(why)
+    if t_end < GRID_RTOL * h:
+        raise SimulationError(f"t_end = {t_end:g} s is shorter than the time tolerance of the "
+                              f"communication grid ({GRID_RTOL:g} h = {GRID_RTOL * h:g} s)")
     k_end = integer_ratio(t_end, h)
     if not k_end:
         k_end = max(int(np.ceil(t_end / h)), 1)
-    r = comm.output_interval / h
+    r = min(comm.output_interval / h, float(k_end))   # at most one interval: t0 and t_end
     every = integer_ratio(comm.output_interval, h) or max(int(round(r)), 1)
     return comm, h, t_end, every, k_end
+
+
+GRID_RTOL = 1e-9   # communication points closer than this (relative to h) are the same point
+
+
+def _n_samples(k_end: int, every: int) -> int:
+    """Samples recorded: every ``every`` steps from 0, plus the end of the horizon."""
+    return k_end // every + 1 + (1 if k_end % every else 0)
 
 
 def run(scenario, *, t_end=None, step=None, output_interval=None,
@@ -189,7 +200,7 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     algo = _alg.make(comm.scheme, order, feedthrough=comm.feedthrough)
     net = network(scenario)
     columns = [c for s in signals.SERIES for c in net.record[s.name]]
-    check_recording(k_end // every + 2, len(columns) + 1, t_end=t_end,
+    check_recording(_n_samples(k_end, every), len(columns) + 1, t_end=t_end,
                     output_interval=every * h)
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
     paths = {}
@@ -200,7 +211,7 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     from .network import link_entries
     effects = LinkEffects(link_entries(net, comm), seed=comm.seed)
 
-    recorder = Recorder(columns, every=every, capacity=k_end // every + 2)
+    recorder = Recorder(columns, every=every, capacity=_n_samples(k_end, every))
     monitor = DivergenceMonitor(comm.divergence_bound)
     active = {name: {"delay": e.delay, "loss": e.loss}
               for name, L in net.links.items()

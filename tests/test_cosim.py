@@ -229,3 +229,13 @@ def test_link_effects_are_recorded_and_reproducible(paper, fmu_dir):
     assert 0 < a.meta["samples_lost"]
     c = bipcons.cosimulate(paper, **dict(kw, seed=6))
     assert not np.array_equal(a.x, c.x)
+
+
+@pytest.mark.parametrize("interval, every", [(1e-320, 1), (1e308, 200)])
+def test_any_output_interval_is_rounded_to_the_grid(paper, fmu_dir, interval, every):
+    """An output interval below h records every step; one beyond the horizon records t0 and
+    t_end only (the rule is stated in meta.json)."""
+    co = bipcons.cosimulate(paper, t_end=0.2, output_interval=interval, fmu_dir=fmu_dir)
+    assert co.meta["record_every"] == every
+    assert co.t[0] == 0.0 and co.t[-1] == pytest.approx(0.2)
+    assert len(co.t) == 200 // every + 1

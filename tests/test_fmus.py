@@ -126,7 +126,7 @@ def test_leader_matches_a_fine_rk4_over_one_second():
     np.testing.assert_allclose(got, want, atol=1e-7)   # FOH: O(h^2) globally from u0 curvature
 
 
-def _follower(k=1, distributed=False, g=1.0, d=1.0, a_nb=(2.0,)):
+def _follower(k=1, distributed=False, g=1.0, d=1.0, a_nb=(2.0,), strings=None):
     class F(Follower):
         CONFIG = dict(n=2, m=1, p=2, q=1, r=2, k=k, distributed=distributed)
     s = F(instance_name="follower1")
@@ -135,6 +135,7 @@ def _follower(k=1, distributed=False, g=1.0, d=1.0, a_nb=(2.0,)):
                        theta_hat_init=[[0.2], [-0.1]], c_init=1.0, **GAINS).items():
         _set(s, key, v)
     s._strings["phi0"] = pf.dumps(PHI)
+    s._strings.update(strings or {})
     _init(s)
     return s
 

@@ -134,7 +134,7 @@ SCENARIO_CASES = [
      'reference.t_end = 100 s with communication.step = 9.99989e-321 s is more than 1e308 steps; at most 1e+09 are allowed: use a larger communication.step or a shorter horizon'),
     ('oi_denormal', 'validate', 'output_interval = 0.01',
      'output_interval = 1e-320',
-     'communication.output_interval: 9.99988867183e-321 is not an integer multiple of communication.step = 0.001 (ratio 9.99988867183e-318)'),
+     'communication.output_interval: 9.99988867183e-321 is not an integer multiple of reference.dt = 0.001 (ratio 9.99988867183e-318)'),
     ('tend_denormal', 'validate', 't_end = 100.0',
      't_end = 5e-324',
      'reference.t_end: 4.94065645841e-324 is not an integer multiple of reference.dt = 0.001 (ratio 4.94065645841e-321)'),
@@ -289,13 +289,8 @@ OPTION_CASES = [
      "t_end = 100 s with the communication step h = 1e-09 s is 1e+11 steps; at most 1e+09 are "
      "allowed: use a larger h or a shorter horizon"),
     ("run_tend_denormal", ["run", P, "--t-end", "1e-320"],
-     "t_end = 9.99989e-321 s is not a positive integer multiple of output_interval = 0.01 s"),
-    ("run_oi_denormal", ["run", P, "--output-interval", "1e-320"],
-     "output_interval = 9.99989e-321 s is not a positive integer multiple of the communication "
-     "step h = 0.001 s"),
-    ("run_oi_huge", ["run", P, "--output-interval", "1e308"],
-     "output_interval = 1e+308 s is not a positive integer multiple of the communication step "
-     "h = 0.001 s"),
+     "t_end = 9.99989e-321 s is shorter than the time tolerance of the communication grid "
+     "(1e-09 h = 1e-12 s)"),
     ("run_memory", ["run", P, "--t-end", "20000", "--output-interval", "0.001"],
      "the recording would need about 32.6 GB of memory (20,000,001 samples x 51 columns, 4 "
      "copies while writing) but about 1 GB is available: lengthen --output-interval (now "

@@ -66,10 +66,7 @@ def test_recomputed_u_sampling_reproduces_the_old_mismatch():
     """u_sampling = "recomputed" (the earlier rule): under libcosim's order the observer uses a
     u recomputed from the new inputs, not the u the master read (and gave the plant)."""
     rng = np.random.default_rng(3)
-    a, b = _follower(), _follower()
-    a.enter_initialization_mode()
-    a.set_string([next(vr for vr, v in a.vars.items() if v.name == "u_sampling")], ["recomputed"])
-    a.exit_initialization_mode()
+    a, b = _follower(strings={"u_sampling": "recomputed"}), _follower()
     old, new = _inputs(rng), _inputs(rng)
     for s in (a, b):
         _set_inputs(s, old)
