@@ -64,7 +64,7 @@ def spd_problem(X: np.ndarray) -> str | None:
     i, j = np.unravel_index(np.argmax(np.abs(X - X.T)), X.shape)
     if abs(X[i, j] - X[j, i]) > SYMMETRY_RTOL * scale:
         return f"must be symmetric, but [{i}][{j}] = {X[i, j]:g} and [{j}][{i}] = {X[j, i]:g}"
-    lam = float(np.linalg.eigvalsh(0.5 * (X + X.T))[0])
+    lam = float(np.linalg.eigvalsh(0.5 * X + 0.5 * X.T)[0])  # halves first: no overflow
     if lam <= 0:
         return f"must be positive definite, but its smallest eigenvalue is {lam:g}"
     return None
