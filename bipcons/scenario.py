@@ -90,7 +90,8 @@ from .graph import SignedDigraph
 from .profiles import Constant, Profile, ProfileSpecError, from_spec
 from .timing import MAX_REFERENCE_DT, integer_ratio
 
-__all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Initial", "load", "loads"]
+__all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Initial", "load", "loads",
+           "from_data"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -879,6 +880,14 @@ def loads(text: str, *, path: str = "<string>") -> Scenario:
         m = _TOML_AT.match(str(e))
         where = f"line {m.group(2)}, column {m.group(3)}: " if m else ""
         raise ScenarioError(f"{path}: {where}invalid TOML: {m.group(1) if m else e}") from None
+    return from_data(data, path=path)
+
+
+def from_data(data: dict, *, path: str = "<data>") -> Scenario:
+    """Validate a scenario from already parsed TOML data (a dict as :func:`tomllib.loads`
+    returns it; e.g. a file's data with settings overridden by a sweep); ``path`` names it in
+    error messages, which are the same as for a file."""
+    path = str(path)
     try:
         parsed = _FileT.model_validate(data)
     except ValidationError as e:

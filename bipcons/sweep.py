@@ -1,0 +1,831 @@
+"""Sweeps: one co-simulation per point of a grid or list of settings, on Dask distributed.
+
+A sweep file (TOML) names a base scenario and the settings that vary::
+
+    name = "paper-sweep"               # optional, default: the file's stem
+    description = "..."                # optional
+    scenario = "paper.toml"            # the base scenario, relative to this file
+
+    [set]                              # settings of every point (optional)
+    "run.t_end" = 40.0
+
+    [[sweep]]                          # a block of points; the sweep is all blocks in order
+    label = "step"                     # optional name of the block
+    set = { ... }                      # settings of every point of this block
+    grid = { "communication.scheme" = ["jacobi", "gauss-seidel"],
+             "communication.step" = [0.001, 0.002] }   # cartesian product, last key fastest
+    zip = { ... }                      # arrays of one length, taken together (point k: entry k)
+    points = [{ "gains.tau2" = 0.0 }, { ... }]         # an explicit list of points
+
+    [output]                           # optional
+    format = "parquet"                 # or "csv": each point's time series
+    plots = false                      # each point's figures (plots/*.png)
+
+A block's points are the product of its grid, its zip rows and its points (each absent one counts
+as one empty point); no block means one point. A **setting** is a dotted path into the scenario
+TOML, with 0-based ``[i]`` indices into arrays (``communication.step``, ``communication.scheme``,
+``gains.tau2``, ``gains.c0``, ``gains.leader_observer``, ``initial.x[2]``), or a run setting
+(``run.t_end``, ``run.output_interval``: the keywords of :func:`bipcons.orchestrator.run`).
+Nested tables are read as more path components (``grid.communication.step = [...]`` is
+``grid."communication.step"``). Later settings of the same path win (file ``set``, block ``set``,
+grid, zip, points). Every point's scenario is the base file's data with its settings applied,
+validated by :func:`bipcons.scenario.from_data`, so a bad setting gets the loader's field-path
+message; the whole sweep is checked before anything runs.
+
+Outputs in ``DIR``: ``sweep.json`` (the expanded points), ``sweep.csv`` (one row per finished
+point, rewritten atomically as points finish), ``points/pNNN-KEY/`` (each point's time series,
+``meta.json``, ``metrics.json``, ``row.json``), ``fmus/`` (built once), ``figures/*.png``. A
+point that fails or diverges is a row (``status`` complete / diverged / stopped / failed /
+error). Re-running the same sweep into ``DIR`` skips every point whose ``row.json`` exists
+(matched by a key over its settings and the base scenario's text), except ``error`` rows (the
+engine lost the point: a crashed child process, a lost worker), which are run again.
+
+Engine: an embedded :class:`distributed.LocalCluster` (processes, one thread each, one worker per
+core) by default, an existing Dask scheduler by address, or ``workers=0``: in-process, one point
+after the other (for debugging; the same rows except ``wall_s``). On Dask each task is one whole
+co-simulation, run in a **fresh child process** of the worker: pythonfmu loads FMUs into the
+interpreter of the process that runs them, is not thread-safe, and pythonfmu 0.7 can corrupt the
+heap at interpreter exit (NTNU-IHB/PythonFMU#228); a child per point isolates each point (a crash
+is an ``error`` row, never a lost worker) and leaves through ``os._exit`` after its files are
+written. It costs about 0.5-1 s per point (``bench/sweep.py`` measures it). The FMUs are built
+once in the calling process and shipped to every worker as bytes (so workers need no shared
+file system); each point's output files come back as bytes and are written by the caller.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import pickle
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .errors import BipconsError, ScenarioError, SimulationError
+
+__all__ = ["SweepSpec", "Point", "SweepTable", "load", "loads", "run_sweep", "run_point",
+           "write_figures", "STATUSES", "H_PATH"]
+
+STATUSES = ("complete", "diverged", "stopped", "failed", "error")
+H_PATH = "communication.step"
+RUN_SETTINGS = ("t_end", "output_interval")
+METRIC_COLUMNS = ("status", "diverged", "t_diverged", "t_settle_0.05", "t_settle_0.01",
+                  "delta_max_last20s")
+TAIL_COLUMNS = ("c_max", "t_reached", "wall_s", "message", "folder")
+
+
+class SweepError(ScenarioError):
+    """A sweep file is malformed or one of its points is not a valid scenario."""
+
+
+# =========================================================================== file schema
+class _Strict(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False, frozen=True,
+                              populate_by_name=True)
+
+
+class _BlockT(_Strict):
+    label: str | None = None
+    set_: dict[str, Any] = Field(default_factory=dict, alias="set")
+    grid: dict[str, Any] = Field(default_factory=dict)
+    zip_: dict[str, Any] = Field(default_factory=dict, alias="zip")
+    points: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class _OutputT(_Strict):
+    format: Literal["parquet", "csv"] = "parquet"
+    plots: bool = False
+
+
+class _FileT(_Strict):
+    name: str | None = None
+    description: str = ""
+    scenario: str
+    set_: dict[str, Any] = Field(default_factory=dict, alias="set")
+    sweep: list[_BlockT] = Field(default_factory=list)
+    output: _OutputT = Field(default_factory=_OutputT)
+
+
+class _RunT(_Strict):
+    t_end: float | None = Field(default=None, gt=0)
+    output_interval: float | None = Field(default=None, gt=0)
+
+
+_KEYS = {_FileT: "name, description, scenario, set, sweep, output",
+         _BlockT: "label, set, grid, zip, points", _OutputT: "format, plots",
+         _RunT: ", ".join(RUN_SETTINGS)}
+
+
+def _loc_text(loc) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            part = {"set_": "set", "zip_": "zip"}.get(part, part)
+            if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", part):
+                part = json.dumps(part)
+            out += f".{part}" if out else part
+    return out
+
+
+def _pydantic_line(e: ValidationError, model) -> str:
+    msgs = []
+    for x in e.errors():
+        loc, kind = x["loc"], x["type"]
+        where = _loc_text(loc)
+        if kind == "extra_forbidden":
+            owner = model
+            if model is _FileT and len(loc) > 1:
+                owner = _OutputT if loc[0] == "output" else _BlockT
+            msgs.append(f"{where}: unknown key (allowed: {_KEYS[owner]})")
+        elif kind == "missing":
+            msgs.append(f"{where}: missing (required)")
+        else:
+            got = x.get("input")
+            msgs.append(f"{where}: {x['msg'].lower()}, got {json.dumps(got, default=str)}")
+    return "; ".join(msgs)
+
+
+# =========================================================================== points
+@dataclass(frozen=True)
+class Point:
+    """One point of a sweep: its settings (path -> value) and where each came from."""
+
+    index: int
+    block: str
+    settings: dict
+    where: dict = field(default_factory=dict, compare=False)
+    key: str = ""
+
+    @property
+    def folder(self) -> str:
+        return f"p{self.index:03d}-{self.key[:8]}"
+
+    @property
+    def run_settings(self) -> dict:
+        return {k[4:]: v for k, v in self.settings.items() if k.startswith("run.")}
+
+    @property
+    def scenario_settings(self) -> dict:
+        return {k: v for k, v in self.settings.items() if not k.startswith("run.")}
+
+    def text(self) -> str:
+        return ", ".join(f"{k} = {json.dumps(v)}" for k, v in self.settings.items()) or "base"
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A parsed sweep file: the base scenario's data and the expanded points."""
+
+    name: str
+    path: str
+    description: str
+    scenario_path: str
+    scenario_data: dict
+    scenario_text: str
+    points: tuple[Point, ...]
+    format: str = "parquet"
+    plots: bool = False
+    scenarios: tuple = ()        # the validated Scenario of each point
+
+    @property
+    def setting_paths(self) -> list[str]:
+        seen: dict[str, None] = {}
+        for p in self.points:
+            seen.update(dict.fromkeys(p.settings))
+        return list(seen)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "path": self.path, "description": self.description,
+                "scenario": self.scenario_path, "format": self.format, "plots": self.plots,
+                "settings": self.setting_paths,
+                "points": [{"point": p.index, "key": p.key, "folder": p.folder,
+                            "block": p.block, "settings": p.settings} for p in self.points]}
+
+
+def _flatten(table: dict, prefix: str, where: str, out: dict, locs: dict, *, leaf_lists: bool):
+    """Nested tables -> dotted paths. With ``leaf_lists`` the leaves are arrays (grid, zip)."""
+    for k, v in table.items():
+        path = f"{prefix}.{k}" if prefix else k
+        loc = f"{where}.{json.dumps(path) if '.' in path or '[' in path else path}"
+        if isinstance(v, dict):
+            _flatten(v, path, where, out, locs, leaf_lists=leaf_lists)
+            continue
+        if leaf_lists and not (isinstance(v, list) and v):
+            raise SweepError(f"{loc}: expected a non-empty array of values, got "
+                             f"{json.dumps(v, default=str)}")
+        out[path] = v
+        locs[path] = loc
+
+
+_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
+
+
+def _parse_path(path: str) -> list:
+    parts: list = []
+    for text in path.split("."):
+        m = _PART.match(text)
+        if not m:
+            raise ValueError(f"{json.dumps(text)} is not a key with optional [i] indices")
+        parts.append(m.group(1))
+        parts += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(2))]
+    return parts
+
+
+def _apply(data: dict, path: str, value) -> None:
+    """Set ``path`` (dotted, with [i]) in the TOML data; missing tables are created."""
+    parts = _parse_path(path)
+    node: Any = data
+    for k, part in enumerate(parts[:-1]):
+        here = ".".join(str(p) for p in parts[:k + 1])
+        if isinstance(part, int):
+            if not isinstance(node, list) or part >= len(node):
+                raise ValueError(f"{here}: index {part} is out of range "
+                                 f"({len(node) if isinstance(node, list) else 0} entries)")
+            node = node[part]
+        else:
+            if not isinstance(node, dict):
+                raise ValueError(f"{here}: not a table")
+            node = node.setdefault(part, {} if isinstance(parts[k + 1], str) else [])
+    last = parts[-1]
+    if isinstance(last, int):
+        if not isinstance(node, list) or last >= len(node):
+            raise ValueError(f"index {last} is out of range "
+                             f"({len(node) if isinstance(node, list) else 0} entries)")
+        node[last] = value
+    elif isinstance(node, dict):
+        node[last] = value
+    else:
+        raise ValueError(f"{path}: the parent is not a table")
+
+
+def _block_points(b: int, blk: _BlockT, common: dict, common_at: dict):
+    where = f"sweep[{b}]"
+    fixed, fixed_at = dict(common), dict(common_at)
+    _flatten(blk.set_, "", f"{where}.set", fixed, fixed_at, leaf_lists=False)
+    grid, grid_at = {}, {}
+    _flatten(blk.grid, "", f"{where}.grid", grid, grid_at, leaf_lists=True)
+    zipped, zip_at = {}, {}
+    _flatten(blk.zip_, "", f"{where}.zip", zipped, zip_at, leaf_lists=True)
+    lengths = {len(v) for v in zipped.values()}
+    if len(lengths) > 1:
+        raise SweepError(f"{where}.zip: arrays of different lengths "
+                         f"({', '.join(f'{k}: {len(v)}' for k, v in zipped.items())})")
+    combos: list[tuple[dict, dict]] = [({}, {})]
+    for path, values in grid.items():
+        combos = [({**s, path: v}, {**w, path: f"{grid_at[path]}[{i}]"})
+                  for s, w in combos for i, v in enumerate(values)]
+    if zipped:
+        n = lengths.pop()
+        rows = [({p: zipped[p][i] for p in zipped}, {p: f"{zip_at[p]}[{i}]" for p in zipped})
+                for i in range(n)]
+        combos = [({**s, **zs}, {**w, **zw}) for s, w in combos for zs, zw in rows]
+    if blk.points:
+        rows = []
+        for i, pt in enumerate(blk.points):
+            s, w = {}, {}
+            _flatten(pt, "", f"{where}.points[{i}]", s, w, leaf_lists=False)
+            rows.append((s, w))
+        combos = [({**s, **ps}, {**w, **pw}) for s, w in combos for ps, pw in rows]
+    label = blk.label if blk.label is not None else where
+    for s, w in combos:
+        yield label, {**fixed, **s}, {**fixed_at, **w}
+
+
+def loads(text: str, *, path: str = "<sweep>") -> SweepSpec:
+    """Parse, expand and validate a sweep from TOML text (``path`` names it in errors; the
+    base scenario is found relative to it)."""
+    from . import scenario as S
+    path = str(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SweepError(f"{path}: invalid TOML: {e}") from None
+    try:
+        f = _FileT.model_validate(data)
+    except ValidationError as e:
+        raise SweepError(f"{path}: {_pydantic_line(e, _FileT)}") from None
+    base = Path(f.scenario)
+    if not base.is_absolute():
+        base = Path(path).parent / base
+    try:
+        base_text = base.read_text(encoding="utf-8")
+    except OSError as e:
+        raise SweepError(f"{path}: scenario: cannot read {base}: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise SweepError(f"{path}: scenario: {base} is not UTF-8 text") from None
+    S.loads(base_text, path=str(base))       # the base itself must be valid
+    base_data = tomllib.loads(base_text)
+    try:
+        common, common_at = {}, {}
+        _flatten(f.set_, "", "set", common, common_at, leaf_lists=False)
+        raw = []
+        for b, blk in enumerate(f.sweep):
+            raw += list(_block_points(b, blk, common, common_at))
+        if not f.sweep:
+            raw = [("base", common, common_at)]
+    except SweepError as e:
+        raise SweepError(f"{path}: {e}") from None
+    digest = hashlib.sha256(base_text.encode()).hexdigest()
+    points, scenarios = [], []
+    for k, (label, settings, where) in enumerate(raw):
+        pt = Point(index=k, block=label, settings=settings, where=where,
+                   key=_key(digest, settings, f.output))
+        scenarios.append(_point_scenario(path, base, base_data, pt))
+        points.append(pt)
+    return SweepSpec(name=f.name if f.name is not None else Path(path).stem, path=path,
+                     description=f.description, scenario_path=str(base),
+                     scenario_data=base_data, scenario_text=base_text, points=tuple(points),
+                     format=f.output.format, plots=f.output.plots, scenarios=tuple(scenarios))
+
+
+def _key(digest: str, settings: dict, output: _OutputT) -> str:
+    blob = json.dumps({"scenario": digest, "settings": settings, "format": output.format,
+                       "plots": output.plots}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _point_scenario(path: str, base: Path, base_data: dict, pt: Point):
+    """The validated scenario of a point; a bad setting is one line naming both files."""
+    from .scenario import from_data
+    data = copy.deepcopy(base_data)
+    for p in pt.settings:
+        if p == "run" or p.startswith("run.") and p[4:] not in RUN_SETTINGS:
+            raise SweepError(f"{path}: {pt.where.get(p, p)}: unknown run setting {p} "
+                             f"(allowed: {', '.join('run.' + k for k in RUN_SETTINGS)})")
+    for p, v in pt.scenario_settings.items():
+        try:
+            _apply(data, p, v)
+        except ValueError as e:
+            raise SweepError(f"{path}: {pt.where[p]}: {p} is not a setting of {base}: {e}"
+                             ) from None
+    try:
+        _RunT.model_validate(pt.run_settings)
+    except ValidationError as e:
+        raise SweepError(f"{path}: point {pt.index} ({pt.text()}): run."
+                         f"{_pydantic_line(e, _RunT)}") from None
+    try:
+        return from_data(data, path=str(base))
+    except ScenarioError as e:
+        raise SweepError(f"{path}: point {pt.index} ({pt.text()}): {e}") from None
+
+
+def load(path) -> SweepSpec:
+    """Read, expand and validate a sweep file."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as e:
+        raise SweepError(f"{path}: cannot read the file: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise SweepError(f"{path}: not UTF-8 text ({e.reason})") from None
+    return loads(text, path=str(path))
+
+
+# =========================================================================== one point
+def run_point(scenario, point: Point, out_dir, *, fmu_dir, fmt: str = "parquet",
+              plots: bool = False) -> dict:
+    """Co-simulate one point into ``out_dir`` and return its row; never raises for a failed
+    or diverged run (the row says so). Writes ``metrics.json`` and, last, ``row.json``."""
+    from . import metrics
+    from .orchestrator import run
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    wall = time.perf_counter()
+    result, status, message, t_div = None, "complete", "", None
+    try:
+        result = run(scenario, out_dir=out, progress=False, fmu_dir=fmu_dir, fmt=fmt,
+                     **point.run_settings)
+    except SimulationError as e:
+        result = getattr(e, "result", None)
+        status = result.status if result is not None else "failed"
+        message = str(e)
+        if status == "diverged":
+            t_div = getattr(e, "time", None)
+    except (BipconsError, ValueError, RuntimeError, OSError, ArithmeticError) as e:
+        status, message = "error", f"{type(e).__name__}: {e}"
+    m = {}
+    if result is not None and len(result.t):
+        m = metrics.write(result, out)
+        m["c_max"] = float(result.c.max())
+        if plots and len(result.t) > 1:
+            from .plot import write_all
+            write_all(result, out / "plots")
+    row = make_row(point, scenario, status=status, message=message, t_diverged=t_div,
+                   metrics=m, wall_s=time.perf_counter() - wall)
+    _atomic_write(out / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
+    return row
+
+
+def make_row(point: Point, scenario, *, status: str, message: str = "", t_diverged=None,
+             metrics: dict | None = None, wall_s: float = 0.0) -> dict:
+    """A row of ``sweep.csv``: settings, outcome, metrics (None where not computed)."""
+    m = metrics or {}
+    row: dict = {"point": point.index, "key": point.key, "block": point.block}
+    row.update(point.settings)
+    row["h"] = float(scenario.communication.step) if scenario is not None else None
+    row["status"] = status
+    row["diverged"] = status == "diverged"
+    row["t_diverged"] = t_diverged
+    for k in ("t_settle_0.05", "t_settle_0.01", "delta_max_last20s"):
+        row[k] = m.get(k)
+    n = scenario.n_followers if scenario is not None else len(m.get("mae_f") or [])
+    mae = m.get("mae_f") or [None] * n
+    for i, v in enumerate(mae):
+        row[f"mae_f{i + 1}"] = v
+    row["c_max"] = m.get("c_max")
+    row["t_reached"] = m.get("t_end")
+    row["wall_s"] = wall_s
+    row["message"] = message.replace("\n", " ")
+    row["folder"] = f"points/{point.folder}"
+    return {k: (v if not (isinstance(v, float) and not math.isfinite(v)) else None)
+            for k, v in row.items()}
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path = Path(path)
+    part = path.with_name(f".{path.name}.{os.getpid()}.part")
+    part.write_text(text)
+    os.replace(part, path)
+
+
+# =========================================================================== engines
+def _child_main(argv=None) -> None:
+    """Entry of the child process that runs one point: ``TASK.pkl OUT FMU_DIR``."""
+    task_path, out, fmu_dir = (argv or sys.argv[1:])[:3]
+    code = 0
+    try:
+        task = pickle.loads(Path(task_path).read_bytes())
+        run_point(task["scenario"], task["point"], out, fmu_dir=fmu_dir, fmt=task["format"],
+                  plots=task["plots"])
+    except BaseException as e:  # noqa: BLE001 - reported by the parent as an error row
+        print(f"{type(e).__name__}: {e}", file=sys.stderr)
+        code = 1
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)  # skip interpreter teardown after FMUs were loaded (PythonFMU#228)
+
+
+_CHILD = [sys.executable, "-c", "from bipcons.sweep import _child_main; _child_main()"]
+
+
+def _worker_fmu_dir(blob: dict) -> Path:
+    """Write the shipped FMUs once per machine (atomically; names carry the content hash)."""
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    d = Path(tempfile.gettempdir()) / f"bipcons-sweep-fmus-{uid}"
+    d.mkdir(parents=True, exist_ok=True)
+    for name, data in blob.items():
+        target = d / name
+        if not (target.is_file() and target.stat().st_size == len(data)):
+            part = d / f".{name}.{os.getpid()}.part"
+            part.write_bytes(data)
+            os.replace(part, target)
+    return d
+
+
+def _remote_point(task: bytes, blob: dict) -> tuple[dict, dict]:
+    """A Dask task: one point in a fresh child process; returns (row, {relpath: bytes})."""
+    fmu_dir = _worker_fmu_dir(blob)
+    with tempfile.TemporaryDirectory(prefix="bipcons_point_") as tmp:
+        tmp = Path(tmp)
+        (tmp / "task.pkl").write_bytes(task)
+        out = tmp / "out"
+        wall = time.perf_counter()
+        proc = subprocess.run(_CHILD + [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
+                              capture_output=True, text=True)
+        rowfile = out / "row.json"
+        if rowfile.is_file():
+            row = json.loads(rowfile.read_text())
+        else:
+            t = pickle.loads(task)
+            why = (proc.stderr.strip().splitlines() or [""])[-1]
+            row = make_row(t["point"], t["scenario"], status="error",
+                           message=f"the child process exited with status {proc.returncode}"
+                                   f"{': ' + why if why else ''}",
+                           wall_s=time.perf_counter() - wall)
+        files = {str(p.relative_to(out)): p.read_bytes()
+                 for p in sorted(out.rglob("*")) if p.is_file()} if out.is_dir() else {}
+    return row, files
+
+
+def _task(spec: SweepSpec, k: int) -> bytes:
+    return pickle.dumps({"scenario": spec.scenarios[k], "point": spec.points[k],
+                         "format": spec.format, "plots": spec.plots})
+
+
+def _serial(spec, todo, out: Path, fmu_dir: Path, on_row):
+    for k in todo:
+        pt = spec.points[k]
+        folder = out / "points" / pt.folder
+        shutil.rmtree(folder, ignore_errors=True)
+        on_row(run_point(spec.scenarios[k], pt, folder, fmu_dir=fmu_dir, fmt=spec.format,
+                         plots=spec.plots))
+
+
+def _cores() -> int:
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:
+        return max(os.cpu_count() or 1, 1)
+
+
+def _dask(spec, todo, out: Path, blob: dict, on_row, *, workers, scheduler) -> dict:
+    import logging
+
+    from distributed import Client, LocalCluster, as_completed
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+        engine = {"engine": "dask", "scheduler": scheduler}
+    else:
+        n = workers or _cores()
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR)
+        client = Client(cluster)
+        engine = {"engine": "dask", "scheduler": "LocalCluster", "workers": n}
+    engine["isolation"] = "child process per point"
+    try:
+        [shipped] = client.scatter([blob], broadcast=True)
+        futures = {client.submit(_remote_point, _task(spec, k), shipped, pure=False,
+                                 key=f"bipcons-point-{spec.points[k].key}"): k for k in todo}
+        for fut in as_completed(futures):
+            k = futures[fut]
+            pt = spec.points[k]
+            folder = out / "points" / pt.folder
+            shutil.rmtree(folder, ignore_errors=True)
+            try:
+                row, files = fut.result()
+            except Exception as e:  # noqa: BLE001 - a lost worker: an error row
+                row, files = make_row(pt, spec.scenarios[k], status="error",
+                                      message=f"{type(e).__name__}: {e}"), {}
+            folder.mkdir(parents=True, exist_ok=True)
+            for rel, data in files.items():
+                if rel != "row.json":
+                    (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+                    (folder / rel).write_bytes(data)
+            _atomic_write(folder / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
+            on_row(row)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return engine
+
+
+# =========================================================================== the table
+class SweepTable:
+    """The rows of a sweep (one dict per point, in point order) and the CSV they are in."""
+
+    def __init__(self, rows: list[dict], columns: list[str], path: Path | None = None,
+                 engine: dict | None = None):
+        self.rows, self.columns, self.path = rows, columns, path
+        self.engine = engine or {}
+
+    def __len__(self):
+        return len(self.rows)
+
+    def __iter__(self):
+        return iter(self.rows)
+
+    def __getitem__(self, column: str) -> list:
+        return [r.get(column) for r in self.rows]
+
+    def to_pandas(self):
+        import pandas as pd
+        return pd.DataFrame(self.rows, columns=self.columns)
+
+    def __repr__(self):
+        done = sum(r["status"] == "complete" for r in self.rows)
+        return f"<SweepTable {len(self.rows)} points, {done} complete, {self.path}>"
+
+
+def _columns(spec: SweepSpec) -> list[str]:
+    n = max((s.n_followers for s in spec.scenarios), default=0)
+    return (["point", "key", "block", *spec.setting_paths, "h", *METRIC_COLUMNS,
+             *(f"mae_f{i + 1}" for i in range(n)), *TAIL_COLUMNS])
+
+
+def _cell(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, dict)):
+        return json.dumps(v)
+    return str(v)
+
+
+def write_csv(rows: list[dict], columns: list[str], path) -> Path:
+    """Write the rows (sorted by point) as CSV, atomically; empty cells for None."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(columns)
+    for r in sorted(rows, key=lambda r: r["point"]):
+        w.writerow([_cell(r.get(c)) for c in columns])
+    _atomic_write(Path(path), buf.getvalue())
+    return Path(path)
+
+
+def _finished(spec: SweepSpec, out: Path) -> dict[int, dict]:
+    """Rows of points already on disk (matched by key), except ``error`` rows."""
+    by_key = {}
+    for f in (out / "points").glob("*/row.json"):
+        try:
+            row = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        if row.get("status") in STATUSES and row["status"] != "error":
+            by_key[row.get("key")] = (row, f.parent)
+    done = {}
+    for pt in spec.points:
+        if pt.key in by_key:
+            row, folder = by_key[pt.key]
+            if folder.name != pt.folder:     # the sweep file gained or lost points before it
+                target = out / "points" / pt.folder
+                shutil.rmtree(target, ignore_errors=True)
+                folder.rename(target)
+            done[pt.index] = {**row, "point": pt.index, "folder": f"points/{pt.folder}"}
+    return done
+
+
+def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: str | None = None,
+              progress=None, figures: bool = True) -> SweepTable:
+    """Run a sweep (a :class:`SweepSpec` or a sweep file) into ``out_dir``; return its table.
+
+    ``workers``: Dask workers of the embedded LocalCluster (default: one per core); ``0`` runs
+    in this process, one point after the other. ``scheduler``: the address of an existing Dask
+    scheduler instead (``workers`` is then ignored). ``progress``: ``True`` for a tqdm bar over
+    points, or a callable given each finished row. Finished points (``row.json`` present) are
+    not run again.
+    """
+    from .orchestrator import build_fmus
+    spec = spec_or_path if isinstance(spec_or_path, SweepSpec) else load(spec_or_path)
+    if workers is not None and workers < 0:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    out = Path(out_dir)
+    (out / "points").mkdir(parents=True, exist_ok=True)
+    _atomic_write(out / "sweep.json", json.dumps(spec.to_dict(), indent=1, default=str) + "\n")
+    columns = _columns(spec)
+    rows = _finished(spec, out)
+    write_csv(list(rows.values()), columns, out / "sweep.csv")
+    todo = [pt.index for pt in spec.points if pt.index not in rows]
+
+    fmu_dir = out / "fmus"
+    paths = {}
+    for s in {id(s): s for k, s in enumerate(spec.scenarios) if k in todo}.values():
+        paths.update({p.name: p for p in build_fmus(s, fmu_dir).values()})
+
+    bar = None
+    if progress is True:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=len(spec.points), initial=len(rows), unit="point", desc="sweep")
+
+    def on_row(row):
+        rows[row["point"]] = row
+        write_csv(list(rows.values()), columns, out / "sweep.csv")
+        if bar is not None:
+            bar.update(1)
+        elif callable(progress):
+            progress(row)
+
+    wall = time.perf_counter()
+    try:
+        if not todo:
+            engine = {"engine": "none (every point was finished)"}
+        elif workers == 0 and not scheduler:
+            engine = {"engine": "serial", "isolation": "in-process"}
+            _serial(spec, todo, out, fmu_dir, on_row)
+        else:
+            blob = {name: p.read_bytes() for name, p in paths.items()}
+            engine = _dask(spec, todo, out, blob, on_row, workers=workers, scheduler=scheduler)
+    finally:
+        if bar is not None:
+            bar.close()
+    engine.update(points_run=len(todo), points_skipped=len(spec.points) - len(todo),
+                  wall_s=time.perf_counter() - wall)
+    ordered = [rows[k] for k in sorted(rows)]
+    _atomic_write(out / "engine.json", json.dumps(engine, indent=1) + "\n")
+    if figures:
+        write_figures(ordered, out / "figures", spec=spec)
+    return SweepTable(ordered, columns, out / "sweep.csv", engine)
+
+
+# =========================================================================== figures
+def _groups(rows: list[dict], spec: SweepSpec) -> dict[str, list[dict]]:
+    """Rows grouped by every varying setting except h."""
+    varying = [p for p in spec.setting_paths if p != H_PATH and len(
+        {json.dumps(r.get(p), sort_keys=True) for r in rows}) > 1]
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        label = ", ".join(f"{p.rsplit('.', 1)[-1]}={_short(r.get(p))}" for p in varying) or "all"
+        groups.setdefault(label, []).append(r)
+    return groups
+
+
+def _short(v) -> str:
+    if isinstance(v, float):
+        return f"{v:g}"
+    return json.dumps(v) if isinstance(v, (list, dict)) else str(v)
+
+
+def stability_summary(rows: list[dict], spec: SweepSpec) -> list[dict]:
+    """Per group of settings: the largest h up to which every point is stable, the smallest
+    h that diverged."""
+    out = []
+    for label, rs in _groups(rows, spec).items():
+        rs = sorted((r for r in rs if r.get("h") is not None), key=lambda r: r["h"])
+        stable, first_bad = None, None
+        for r in rs:
+            if r["status"] == "complete":
+                if first_bad is None:
+                    stable = r["h"]
+            elif r["status"] == "diverged" and first_bad is None:
+                first_bad = r["h"]
+        out.append({"setting": label, "largest_stable_h": stable, "first_diverged_h": first_bad,
+                    "points": len(rs)})
+    return out
+
+
+def write_figures(rows: list[dict], out_dir, *, spec: SweepSpec) -> list[Path]:
+    """Residual and settling time against h (diverged points marked), the largest stable h
+    per setting. Only figures the sweep has data for are drawn."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    groups = _groups(rows, spec)
+    hs = {r.get("h") for r in rows}
+    if len(hs) < 2:
+        return written
+    for name, keys, ylabel, log in (
+            ("residual_vs_h", ("delta_max_last20s",), "max$_i\\,\\|\\delta_i\\|$, last 20 s", True),
+            ("settling_vs_h", ("t_settle_0.05", "t_settle_0.01"), "settling time [s]", False)):
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        for gi, (label, rs) in enumerate(groups.items()):
+            rs = sorted(rs, key=lambda r: r["h"])
+            color = f"C{gi % 10}"
+            for ki, k in enumerate(keys):
+                ok = [r for r in rs if r["status"] == "complete" and r.get(k) is not None]
+                ax.plot([r["h"] * 1e3 for r in ok], [r[k] for r in ok], "o-" if ki == 0 else "s--",
+                        color=color, ms=4, lw=1.2,
+                        label=f"{label}" + (f" ({k})" if len(keys) > 1 else ""))
+            bad = [r for r in rs if r["status"] != "complete"]
+            if bad:
+                _mark_bad(ax, [r["h"] * 1e3 for r in bad], color, gi)
+        ax.set_xlabel("communication step h [ms]")
+        ax.set_ylabel(ylabel)
+        if log:
+            ax.set_yscale("log")
+        ax.grid(True, alpha=0.3, which="both")
+        ax.set_title(f"{spec.name}: {ylabel.split(',')[0]} against h (x: diverged or stopped)")
+        ax.legend(fontsize=7, loc="best")
+        fig.tight_layout()
+        path = out / f"{name}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    summ = stability_summary(rows, spec)
+    fig, ax = plt.subplots(figsize=(8, 0.6 * len(summ) + 1.6))
+    for i, s in enumerate(summ):
+        if s["largest_stable_h"] is not None:
+            ax.barh(i, s["largest_stable_h"] * 1e3, color="C2", alpha=0.7)
+            ax.text(s["largest_stable_h"] * 1e3, i, f" {s['largest_stable_h'] * 1e3:g} ms",
+                    va="center", fontsize=8)
+        if s["first_diverged_h"] is not None:
+            ax.plot(s["first_diverged_h"] * 1e3, i, "rx", ms=9, mew=2)
+    ax.set_yticks(range(len(summ)), [s["setting"] for s in summ], fontsize=8)
+    ax.set_xlabel("h [ms]: largest h stable at every sampled h up to it (bar), first diverged (x)")
+    ax.set_title(f"{spec.name}: largest stable communication step per setting")
+    ax.grid(True, axis="x", alpha=0.3)
+    fig.tight_layout()
+    path = out / "largest_stable_h.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+    return written
+
+
+def _mark_bad(ax, hs, color, gi):
+    """Diverged points: crosses along the top edge (their metrics are not comparable)."""
+    trans = ax.get_xaxis_transform()
+    ax.scatter(hs, [0.97 - 0.03 * (gi % 5)] * len(hs), marker="x", s=60, color=color,
+               transform=trans, zorder=5)
