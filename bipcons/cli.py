@@ -5,6 +5,8 @@
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR
     bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
+    bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS]
+    bipcons report DIR [--out FILE]
 
 Exit status: 0 success; 1 a run that stopped part-way (divergence, an FMU error; its partial
 results are written and the message says where and why); 2 a user mistake (bad scenario file,
@@ -242,6 +244,47 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, fmu_
                                     progress=progress and sys.stderr.isatty(),
                                     fmu_dir=Path(fmu_dir) if fmu_dir else out / "fmus"),
            out, fmt=fmt, plots=not no_plots, label="run")
+
+
+@cli.command()
+@click.argument("sweepfile", type=click.Path(dir_okay=False))
+@click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
+              help="Output folder (created; a sweep already there resumes).")
+@click.option("--workers", type=click.IntRange(min=0), default=None,
+              help="Dask workers of the embedded LocalCluster (default: one per core); "
+                   "0 = serial, in this process.")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Address of an existing Dask scheduler (e.g. tcp://host:8786) instead.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def sweep(sweepfile, out, workers, scheduler, progress):
+    """Run one co-simulation per point of a sweep file; one row per point in OUT/sweep.csv."""
+    from . import sweep as W
+    spec = W.load(sweepfile)
+    table = W.run_sweep(spec, Path(out), workers=workers, scheduler=scheduler,
+                        progress=progress and sys.stderr.isatty())
+    e = table.engine
+    counts = {s: sum(r["status"] == s for r in table) for s in W.STATUSES}
+    click.echo(f"sweep {spec.name}: {len(table)} points "
+               f"({', '.join(f'{n} {s}' for s, n in counts.items() if n)}); ran "
+               f"{e['points_run']}, skipped {e['points_skipped']} already finished; "
+               f"{e['engine']}{' ' + e.get('scheduler', '') if 'scheduler' in e else ''}; "
+               f"{e['wall_s']:.1f} s; wrote {Path(out) / 'sweep.csv'} and figures/")
+    for s in W.stability_summary(table.rows, spec):
+        def ms(v):
+            return "none" if v is None else f"{v * 1e3:g} ms"
+        click.echo(f"  {s['setting']}: stable up to h = {ms(s['largest_stable_h'])}, "
+                   f"first diverged at h = {ms(s['first_diverged_h'])}")
+
+
+@cli.command()
+@click.argument("folder", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", "-o", "out", type=click.Path(dir_okay=False), default=None,
+              help="The HTML file (default: FOLDER/report.html).")
+def report(folder, out):
+    """Write one self-contained HTML page for a run, a stability analysis or a sweep folder."""
+    from .report import write_report
+    path = write_report(Path(folder), Path(out) if out else None)
+    click.echo(f"report: wrote {path}")
 
 
 def main(argv=None):

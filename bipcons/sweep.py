@@ -171,6 +171,7 @@ class Point:
     settings: dict
     where: dict = field(default_factory=dict, compare=False)
     key: str = ""
+    values: dict = field(default_factory=dict, compare=False)  # every swept path: its value here
 
     @property
     def folder(self) -> str:
@@ -342,12 +343,16 @@ def loads(text: str, *, path: str = "<sweep>") -> SweepSpec:
     except SweepError as e:
         raise SweepError(f"{path}: {e}") from None
     digest = hashlib.sha256(base_text.encode()).hexdigest()
+    swept = list(dict.fromkeys(p for _, settings, _ in raw for p in settings))
     points, scenarios = [], []
     for k, (label, settings, where) in enumerate(raw):
         pt = Point(index=k, block=label, settings=settings, where=where,
                    key=_key(digest, settings, f.output))
-        scenarios.append(_point_scenario(path, base, base_data, pt))
-        points.append(pt)
+        sc, data = _point_scenario(path, base, base_data, pt)
+        values = {p: settings[p] if p in settings else _lookup(data, sc, p) for p in swept}
+        scenarios.append(sc)
+        points.append(Point(index=k, block=label, settings=settings, where=where, key=pt.key,
+                            values=values))
     return SweepSpec(name=f.name if f.name is not None else Path(path).stem, path=path,
                      description=f.description, scenario_path=str(base),
                      scenario_data=base_data, scenario_text=base_text, points=tuple(points),
@@ -380,9 +385,25 @@ def _point_scenario(path: str, base: Path, base_data: dict, pt: Point):
         raise SweepError(f"{path}: point {pt.index} ({pt.text()}): run."
                          f"{_pydantic_line(e, _RunT)}") from None
     try:
-        return from_data(data, path=str(base))
+        return from_data(data, path=str(base)), data
     except ScenarioError as e:
         raise SweepError(f"{path}: point {pt.index} ({pt.text()}): {e}") from None
+
+
+def _lookup(data: dict, scenario, path: str):
+    """The value of a swept path at a point that does not set it: the scenario file's, or the
+    scenario's for run settings; None when the file leaves it to a default."""
+    if path == "run.t_end":
+        return scenario.t_end
+    if path == "run.output_interval":
+        return scenario.communication.output_interval
+    node: Any = data
+    for part in _parse_path(path):
+        try:
+            node = node[part]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return node
 
 
 def load(path) -> SweepSpec:
@@ -436,7 +457,7 @@ def make_row(point: Point, scenario, *, status: str, message: str = "", t_diverg
     """A row of ``sweep.csv``: settings, outcome, metrics (None where not computed)."""
     m = metrics or {}
     row: dict = {"point": point.index, "key": point.key, "block": point.block}
-    row.update(point.settings)
+    row.update(point.values or point.settings)
     row["h"] = float(scenario.communication.step) if scenario is not None else None
     row["status"] = status
     row["diverged"] = status == "diverged"

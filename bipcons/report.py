@@ -1,0 +1,326 @@
+"""One self-contained HTML page for a result folder: ``bipcons report DIR``.
+
+The folder is recognised by what it holds:
+
+* a **sweep** (``sweep.json`` / ``sweep.csv`` of :mod:`bipcons.sweep`): its settings and engine,
+  the paper's claims beside the range over its complete points, the largest stable step per
+  setting, ``figures/*.png`` and the table of points;
+* a **stability analysis** (``stability.json``): its grids, the critical gain ``c*(h)`` per step,
+  the predictions per run, and every PNG in the folder;
+* a **run** (``meta.json`` with ``metrics.json``, from ``bipcons run`` or ``reference``): its
+  settings, the paper's claims beside its metrics, ``plots/*.png`` (drawn from the time series
+  when the run was written with ``--no-plots``).
+
+Figures are embedded as base64 PNG, so the page can be sent on its own.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+import math
+from datetime import datetime, timezone
+from pathlib import Path
+
+from . import __version__
+from .errors import BipconsError
+
+__all__ = ["write_report", "render", "kind_of", "PAPER_CLAIMS", "ReportError"]
+
+
+class ReportError(BipconsError, ValueError):
+    """The folder holds nothing a report can be written for."""
+
+
+# (label, the paper's claim, metrics key, index into a list metric, claimed bound or None)
+PAPER_CLAIMS = (
+    ("bipartite consensus: max_i ||delta_i|| < 0.05 from", "\"within 25 s\"", "t_settle_0.05",
+     None, 25.0, "s"),
+    ("max_i ||delta_i|| < 0.01 from", "—", "t_settle_0.01", None, None, "s"),
+    ("max_i ||delta_i|| over the last 20 s", "—", "delta_max_last20s", None, None, ""),
+    ("fault-estimation MAE f2 (t >= 10 s)", "0.05", "mae_f", 1, 0.05, ""),
+    ("fault-estimation MAE f3 (t >= 15 s)", "0.04", "mae_f", 2, 0.04, ""),
+)
+_SOURCE = ("Liu et al., Sensors 2025, 25(5), 1556, Section 4 (SPEC.md section 7); the claims "
+           "refer to the paper's example with its horizon of 100 s")
+
+_CSS = """
+body { font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto; padding: 0 1em;
+       color: #222; }
+h1 { font-size: 1.5em; } h2 { font-size: 1.2em; border-bottom: 1px solid #ccc; margin-top: 2em; }
+table { border-collapse: collapse; font-size: 0.85em; margin: 0.5em 0; }
+th, td { border: 1px solid #ccc; padding: 0.2em 0.5em; text-align: left; }
+th { background: #f3f3f3; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
+tr.diverged td { background: #fde8e8; } tr.stopped td, tr.failed td, tr.error td
+{ background: #fff3d6; }
+figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #eee; }
+figcaption { font-size: 0.85em; color: #555; } .note { color: #555; font-size: 0.9em; }
+.scroll { overflow-x: auto; }
+"""
+
+
+def kind_of(folder: Path) -> str:
+    """``"sweep"``, ``"stability"`` or ``"run"``."""
+    folder = Path(folder)
+    if (folder / "sweep.json").is_file() or (folder / "sweep.csv").is_file():
+        return "sweep"
+    if (folder / "stability.json").is_file():
+        return "stability"
+    if (folder / "meta.json").is_file() and (folder / "metrics.json").is_file():
+        return "run"
+    raise ReportError(f"{folder}: not a run (meta.json + metrics.json), a stability analysis "
+                      "(stability.json) or a sweep (sweep.json) folder")
+
+
+# --------------------------------------------------------------------------- html pieces
+def _e(v) -> str:
+    return html.escape(str(v))
+
+
+def _fmt(v) -> str:
+    if v is None or v == "":
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return "—" if not math.isfinite(v) else f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return json.dumps(v)
+    return str(v)
+
+
+def _table(header, rows, *, row_class=None) -> str:
+    out = ["<div class='scroll'><table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in header)
+           + "</tr>"]
+    for k, r in enumerate(rows):
+        cls = f" class='{_e(row_class(k))}'" if row_class else ""
+        cells = []
+        for v in r:
+            num = isinstance(v, (int, float)) and not isinstance(v, bool)
+            cells.append(f"<td{' class=num' if num else ''}>{_e(_fmt(v))}</td>")
+        out.append(f"<tr{cls}>" + "".join(cells) + "</tr>")
+    return "\n".join(out) + "</table></div>"
+
+
+def _figure(png: bytes, caption: str) -> str:
+    data = base64.b64encode(png).decode("ascii")
+    return (f"<figure><img alt='{_e(caption)}' src='data:image/png;base64,{data}'>"
+            f"<figcaption>{_e(caption)}</figcaption></figure>")
+
+
+def _pngs(folder: Path) -> str:
+    return "\n".join(_figure(p.read_bytes(), p.stem) for p in sorted(Path(folder).glob("*.png")))
+
+
+def _page(title: str, sections: list[tuple[str, str]]) -> str:
+    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    body = "\n".join(f"<h2>{_e(h)}</h2>\n{content}" for h, content in sections if content)
+    return (f"<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
+            f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
+            f"<h1>{_e(title)}</h1>\n<p class='note'>bipcons {_e(__version__)}, written {now}</p>\n"
+            f"{body}\n</body></html>\n")
+
+
+def _value(m: dict, key: str, idx):
+    v = m.get(key)
+    if idx is not None:
+        v = v[idx] if isinstance(v, list) and len(v) > idx else None
+    return v
+
+
+def _verdict(v, bound) -> str:
+    if bound is None or v is None:
+        return ""
+    if v <= bound:
+        return f"meets the claim ({bound / v:.2g}x below)" if v > 0 else "meets the claim"
+    return f"does not meet the claim ({v / bound:.2g}x above)"
+
+
+def _claims_run(m: dict, scenario: str) -> str:
+    rows = []
+    for label, claim, key, idx, bound, unit in PAPER_CLAIMS:
+        v = _value(m, key, idx)
+        ours = "never (within the run)" if v is None and key.startswith("t_settle") else v
+        rows.append([label, claim, ours if not unit or v is None else f"{v:.3g} {unit}",
+                     _verdict(v, bound)])
+    note = (f"<p class='note'>{_e(_SOURCE)}. This run: scenario {_e(scenario)!s}, horizon "
+            f"{_fmt(m.get('t_end'))} s.</p>")
+    return note + _table(["quantity", "the paper claims", "this run", ""], rows)
+
+
+def _claims_sweep(rows: list[dict]) -> str:
+    ok = [r for r in rows if r.get("status") == "complete"]
+    if not ok:
+        return "<p class='note'>No complete point to compare with the paper's claims.</p>"
+    out = []
+    for label, claim, key, idx, bound, unit in PAPER_CLAIMS:
+        col = f"mae_f{idx + 1}" if idx is not None else key
+        vals = [r.get(col) for r in ok]
+        got = [v for v in vals if v is not None]
+        never = len(vals) - len(got)
+        text = "—" if not got else (f"{min(got):.3g} .. {max(got):.3g} {unit}".strip())
+        if never:
+            text += f" (never in {never} points)"
+        meet = sum(v <= bound for v in got) if bound is not None else None
+        out.append([label, claim, text, "" if meet is None else f"{meet} of {len(ok)} points "
+                    "meet the claim"])
+    return (f"<p class='note'>{_e(_SOURCE)}. Range over the {len(ok)} complete points of the "
+            f"sweep (each at its own horizon and settings).</p>"
+            + _table(["quantity", "the paper claims", "the sweep's complete points", ""], out))
+
+
+# --------------------------------------------------------------------------- per kind
+def _run_sections(folder: Path) -> tuple[str, list]:
+    meta = json.loads((folder / "meta.json").read_text())
+    m = json.loads((folder / "metrics.json").read_text())
+    keys = ("scenario", "scenario_path", "engine", "scheme", "step", "dt", "t_end",
+            "output_interval", "leader_observer", "observer_sign", "divergence_bound", "status",
+            "message", "wall_s")
+    settings = [[k, meta[k]] for k in keys if k in meta]
+    settings += [[k, v] for k, v in meta.items() if k not in keys and k not in
+                 ("versions", "fmus", "shapes", "order", "d", "n_samples", "fmu_sources")]
+    settings.append(["versions", meta.get("versions", {})])
+    figs = _pngs(folder / "plots") if (folder / "plots").is_dir() else ""
+    if not figs:
+        figs = _drawn_figures(folder)
+    metrics = _table(["metric", "value"], [[k, v] for k, v in m.items()])
+    title = f"bipcons {meta.get('engine', 'run')}: {meta.get('scenario', folder.name)}"
+    return title, [("Settings", _table(["setting", "value"], settings)),
+                   ("The paper's claims beside this run", _claims_run(m, meta.get("scenario", ""))),
+                   ("Metrics", metrics), ("Figures", figs)]
+
+
+def _drawn_figures(folder: Path) -> str:
+    """Figures of a run written without plots, drawn from its time series."""
+    from .plot import FIGURES, _plt
+    from .results import SimResult
+    table = next((p for p in (folder / "timeseries.parquet", folder / "timeseries.csv")
+                  if p.is_file()), None)
+    if table is None:
+        return "<p class='note'>No plots/ and no time series in this folder.</p>"
+    result = SimResult.read(table)
+    if len(result.t) < 2:
+        return "<p class='note'>Too few samples to draw.</p>"
+    plt = _plt()
+    out = []
+    for name, make in FIGURES.items():
+        fig = make(result)
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=90)
+        plt.close(fig)
+        out.append(_figure(buf.getvalue(), name))
+    return "\n".join(out)
+
+
+def _read_csv(path: Path) -> tuple[list[str], list[dict]]:
+    with open(path, newline="") as fh:
+        r = csv.DictReader(fh)
+        rows = [{k: _parse(v) for k, v in row.items()} for row in r]
+        return list(r.fieldnames or []), rows
+
+
+def _parse(v: str):
+    if v == "":
+        return None
+    if v in ("true", "false"):
+        return v == "true"
+    try:
+        return int(v)
+    except ValueError:
+        pass
+    try:
+        return float(v)
+    except ValueError:
+        return v
+
+
+def _sweep_sections(folder: Path) -> tuple[str, list]:
+    spec = json.loads((folder / "sweep.json").read_text()) if (folder / "sweep.json").is_file() \
+        else {}
+    engine = json.loads((folder / "engine.json").read_text()) if (folder / "engine.json").is_file() \
+        else {}
+    columns, rows = _read_csv(folder / "sweep.csv") if (folder / "sweep.csv").is_file() \
+        else ([], [])
+    varying = [c for c in spec.get("settings", []) if len({json.dumps(r.get(c)) for r in rows}) > 1]
+    fixed = [c for c in spec.get("settings", []) if c not in varying]
+    settings = [["sweep file", spec.get("path")], ["base scenario", spec.get("scenario")],
+                ["description", spec.get("description")],
+                ["points", f"{len(rows)} finished of {len(spec.get('points', []))}"],
+                ["varied", ", ".join(varying)]]
+    settings += [[f"fixed: {c}", rows[0].get(c) if rows else None] for c in fixed]
+    settings += [[f"engine: {k}", v] for k, v in engine.items()]
+    counts = {}
+    for r in rows:
+        counts[r.get("status")] = counts.get(r.get("status"), 0) + 1
+    settings.append(["outcome", ", ".join(f"{n} {s}" for s, n in counts.items())])
+    summary = ""
+    if rows and spec:
+        from .sweep import stability_summary
+        summ = stability_summary(rows, _SpecView(spec))
+        summary = _table(["setting", "largest stable h [ms]", "first diverged h [ms]", "points"],
+                         [[s["setting"], None if s["largest_stable_h"] is None else
+                           s["largest_stable_h"] * 1e3, None if s["first_diverged_h"] is None
+                           else s["first_diverged_h"] * 1e3, s["points"]] for s in summ])
+    show = [c for c in columns if c not in ("key", "folder") and c not in fixed]
+    points = _table(show, [[r.get(c) for c in show] for r in rows],
+                    row_class=lambda k: str(rows[k].get("status")))
+    figs = _pngs(folder / "figures") if (folder / "figures").is_dir() else ""
+    return (f"bipcons sweep: {spec.get('name', folder.name)}",
+            [("Settings", _table(["setting", "value"], settings)),
+             ("Largest stable communication step", summary),
+             ("The paper's claims beside the sweep", _claims_sweep(rows)),
+             ("Figures", figs), ("Points (one co-simulation each)", points)])
+
+
+class _SpecView:
+    """The part of a SweepSpec that :func:`bipcons.sweep.stability_summary` reads."""
+
+    def __init__(self, d: dict):
+        self.setting_paths = list(d.get("settings", []))
+
+
+def _stability_sections(folder: Path) -> tuple[str, list]:
+    st = json.loads((folder / "stability.json").read_text())
+    settings = [[k, v] for k, v in st.items() if not isinstance(v, (list, dict))]
+    h, c = st.get("h") or [], st.get("c") or []
+    settings += [["h grid", f"{len(h)} values, {_fmt(min(h))} .. {_fmt(max(h))} s" if h else None],
+                 ["c grid", f"{len(c)} values, {_fmt(min(c))} .. {_fmt(max(c))}" if c else None]]
+    crit = ""
+    if h and st.get("c_star") is not None:
+        crit = _table(["h [ms]", "c*(h)"], [[hv * 1e3, cs] for hv, cs in zip(h, st["c_star"])])
+    preds = st.get("predictions") or st.get("runs") or []
+    pred = ""
+    if preds and isinstance(preds, list) and isinstance(preds[0], dict):
+        keys = list(dict.fromkeys(k for p in preds for k in p))
+        pred = _table(keys, [[p.get(k) for k in keys] for p in preds])
+    figs = _pngs(folder) + (_pngs(folder / "figures") if (folder / "figures").is_dir() else "")
+    return (f"bipcons stability: {st.get('scenario', folder.name)}",
+            [("Settings", _table(["setting", "value"], settings)),
+             ("Critical uniform gain c*(h)", crit), ("Predictions per run", pred),
+             ("Figures", figs)])
+
+
+_KINDS = {"run": _run_sections, "sweep": _sweep_sections, "stability": _stability_sections}
+
+
+def render(folder) -> str:
+    """The HTML page of ``folder`` (see the module docstring)."""
+    folder = Path(folder)
+    title, sections = _KINDS[kind_of(folder)](folder)
+    return _page(title, sections)
+
+
+def write_report(folder, out=None) -> Path:
+    """Write ``render(folder)`` to ``out`` (default ``folder/report.html``); return the path."""
+    folder = Path(folder)
+    page = render(folder)
+    path = Path(out) if out is not None else folder / "report.html"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(page, encoding="utf-8")
+    return path
