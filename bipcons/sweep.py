@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import difflib
 import hashlib
 import io
 import json
@@ -152,7 +153,9 @@ def _pydantic_line(e: ValidationError, model) -> str:
             owner = model
             if model is _FileT and len(loc) > 1:
                 owner = _OutputT if loc[0] == "output" else _BlockT
-            msgs.append(f"{where}: unknown key (allowed: {_KEYS[owner]})")
+            near = difflib.get_close_matches(str(loc[-1]), _KEYS[owner].split(", "), n=1)
+            hint = f"; did you mean {near[0]}?" if near else ""
+            msgs.append(f"{where}: unknown key{hint} (allowed: {_KEYS[owner]})")
         elif kind == "missing":
             msgs.append(f"{where}: missing (required)")
         else:
@@ -748,9 +751,12 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
 
 
 # =========================================================================== figures
+RECORDING = ("communication.output_interval", "run.output_interval")  # not the dynamics
+
+
 def _groups(rows: list[dict], spec: SweepSpec) -> dict[str, list[dict]]:
-    """Rows grouped by every varying setting except h."""
-    varying = [p for p in spec.setting_paths if p != H_PATH and len(
+    """Rows grouped by every varying setting except h and the recording interval."""
+    varying = [p for p in spec.setting_paths if p != H_PATH and p not in RECORDING and len(
         {json.dumps(r.get(p), sort_keys=True) for r in rows}) > 1]
     groups: dict[str, list[dict]] = {}
     for r in rows:

@@ -1,0 +1,272 @@
+"""Sweeps (bipcons.sweep): file validation, the Dask and serial engines, failures, resume, report."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from bipcons import sweep as W
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "bipcons.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=600)
+
+# Three points, 1 s each: two that complete (Jacobi 1 ms, Gauss-Seidel 2 ms) and one that
+# diverges (Jacobi 5 ms diverges at t = 0.235 s).
+THREE = """
+name = "three"
+scenario = "{base}"
+[set]
+"reference.t_end" = 1.0
+[[sweep]]
+label = "ok"
+zip = {{ "communication.step" = [0.001, 0.002], "communication.scheme" = ["jacobi", "gauss-seidel"] }}
+[[sweep]]
+label = "too large"
+points = [{{ "communication.step" = 0.005, "communication.scheme" = "jacobi" }}]
+"""
+
+
+@pytest.fixture
+def three(tmp_path, root):
+    path = tmp_path / "three.toml"
+    path.write_text(THREE.format(base=root / "scenarios" / "paper.toml"))
+    return path
+
+
+def _csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _without_wall(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+# --------------------------------------------------------------------------- expansion
+def test_expansion_grid_zip_points_and_later_settings_win(tmp_path, root):
+    path = tmp_path / "s.toml"
+    path.write_text(f"""
+scenario = "{root / 'scenarios' / 'paper.toml'}"
+[set]
+"gains.tau2" = 0.2
+[[sweep]]
+set = {{ gains.tau2 = 0.3 }}
+grid.communication.scheme = ["jacobi", "gauss-seidel"]
+grid."gains.c0" = [1.0, 2.0, 3.0]
+[[sweep]]
+points = [{{ "initial.x[0]" = [0.0, 0.0] }}, {{ "run.t_end" = 1.0 }}]
+""")
+    spec = W.load(path)
+    assert len(spec.points) == 2 * 3 + 2
+    first = spec.points[0].settings
+    assert first == {"gains.tau2": 0.3, "communication.scheme": "jacobi", "gains.c0": 1.0}
+    assert [p.settings["gains.c0"] for p in spec.points[:3]] == [1.0, 2.0, 3.0]  # last fastest
+    assert spec.points[6].settings == {"gains.tau2": 0.2, "initial.x[0]": [0.0, 0.0]}
+    assert spec.scenarios[6].initial.x[0].tolist() == [0.0, 0.0]
+    assert spec.scenarios[6].initial.x[1].tolist() == [-1.5, 1.0]
+    assert spec.scenarios[5].gains.tau2 == 0.3 and spec.scenarios[7].gains.tau2 == 0.2
+    assert spec.scenarios[4].communication.scheme == "gauss-seidel"
+    assert spec.points[7].run_settings == {"t_end": 1.0}
+    # every swept path has its effective value at every point
+    assert spec.points[7].values["gains.c0"] == 1.0 and spec.points[7].values["run.t_end"] == 1.0
+    assert spec.points[0].values["run.t_end"] == 100.0
+    assert len({p.key for p in spec.points}) == len(spec.points)
+
+
+# --------------------------------------------------------------------------- validation
+BAD = [
+    ('scenari = "{base}"',
+     "s.toml: scenario: missing (required); scenari: unknown key; did you mean scenario? "
+     "(allowed: name, description, scenario, set, sweep, output)"),
+    ('scenario = "{base}"\n[[sweep]]\ngird = {{ "communication.step" = [0.001] }}',
+     "s.toml: sweep[0].gird: unknown key; did you mean grid? (allowed: label, set, grid, zip, "
+     "points)"),
+    ('scenario = "{base}"\n[output]\nformat = "xlsx"',
+     "s.toml: output.format: input should be 'parquet' or 'csv', got \"xlsx\""),
+    ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.step" = 0.001 }}',
+     "s.toml: sweep[0].grid.\"communication.step\": expected a non-empty array of values, got 0.001"),
+    ('scenario = "{base}"\n[[sweep]]\nzip = {{ "gains.c0" = [1.0, 2.0], "gains.tau2" = [0.1] }}',
+     "s.toml: sweep[0].zip: arrays of different lengths (gains.c0: 2, gains.tau2: 1)"),
+    ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.stp" = [0.001] }}',
+     "s.toml: point 0 (communication.stp = 0.001): {base}: communication.stp: unknown key; did "
+     "you mean step? (allowed: step, scheme, output_interval, divergence_bound)"),
+    ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "gains.tau2" = [0.1, -1.0] }}',
+     "s.toml: point 1 (gains.tau2 = -1.0): {base}: gains.tau2: must be >= 0, got -1.0"),
+    ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.scheme" = ["jacobi", "gs"] }}',
+     "s.toml: point 1 (communication.scheme = \"gs\"): {base}: communication.scheme: expected "
+     "\"jacobi\" or \"gauss-seidel\", got string \"gs\""),
+    ('scenario = "{base}"\n[set]\n"initial.x[9]" = [0.0, 0.0]',
+     "s.toml: set.\"initial.x[9]\": initial.x[9] is not a setting of {base}: index 9 is out of "
+     "range (4 entries)"),
+    ('scenario = "{base}"\n[set]\n"run.tend" = 1.0',
+     "s.toml: set.\"run.tend\": unknown run setting run.tend (allowed: run.t_end, "
+     "run.output_interval)"),
+    ('scenario = "{base}"\n[set]\n"run.t_end" = -1.0',
+     "s.toml: point 0 (run.t_end = -1.0): run.t_end: input should be greater than 0, got -1.0"),
+    ('scenario = "nowhere.toml"',
+     "s.toml: scenario: cannot read {dir}/nowhere.toml: No such file or directory"),
+    ('scenario = "{base}"\n[[sweep]\n',
+     "s.toml: invalid TOML: Expected ']]' at the end of an array declaration (at line 2, column 8)"),
+]
+
+
+@pytest.mark.parametrize("text,message", BAD)
+def test_bad_sweep_files_one_clear_line(tmp_path, root, text, message):
+    base = root / "scenarios" / "paper.toml"
+    path = tmp_path / "s.toml"
+    path.write_text(text.format(base=base))
+    expected = message.format(base=base, dir=tmp_path)
+    with pytest.raises(W.SweepError) as e:
+        W.load(path)
+    assert str(e.value) == f"{tmp_path}/{expected}"
+
+
+def test_cli_bad_sweep_file_exit_2_one_line(tmp_path, root):
+    path = tmp_path / "s.toml"
+    path.write_text(f'scenario = "{root / "scenarios" / "paper.toml"}"\n[[sweep]]\n'
+                    'grid = {{ "gains.tau2" = [0.1, -1.0] }}\n'.replace("{{", "{").replace("}}", "}"))
+    p = _cli("sweep", path, "--out", tmp_path / "o", "--workers", "0")
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr == (f"bipcons: error: {path}: point 1 (gains.tau2 = -1.0): "
+                        f"{root / 'scenarios' / 'paper.toml'}: gains.tau2: must be >= 0, got -1.0\n")
+    assert not (tmp_path / "o").exists()
+
+
+# --------------------------------------------------------------------------- engines
+def test_cluster_and_serial_give_the_same_rows(three, tmp_path):
+    """A 3-point sweep on a LocalCluster of 2 workers, then the serial path: the same rows
+    (except the wall time); the diverging point is a row."""
+    dist = W.run_sweep(three, tmp_path / "dist", workers=2)
+    assert dist.engine["engine"] == "dask" and dist.engine["workers"] == 2
+    serial = W.run_sweep(three, tmp_path / "serial", workers=0)
+    assert serial.engine["engine"] == "serial"
+    a, b = _csv(tmp_path / "dist" / "sweep.csv"), _csv(tmp_path / "serial" / "sweep.csv")
+    assert len(a) == 3 and _without_wall(a) == _without_wall(b)
+    assert [r["status"] for r in a] == ["complete", "complete", "diverged"]
+    assert [r["communication.scheme"] for r in a] == ["jacobi", "gauss-seidel", "jacobi"]
+    assert a[2]["diverged"] == "true" and float(a[2]["t_diverged"]) == pytest.approx(0.235)
+    assert "follower4.c" in a[2]["message"]
+    assert float(a[0]["c_max"]) > 1.0 and a[0]["t_settle_0.05"] == ""  # 1 s: not settled yet
+    assert float(a[0]["t_reached"]) == 1.0 and float(a[2]["t_reached"]) < 0.25
+    for r in a:   # each point's outputs in its own folder, shipped back from the workers
+        folder = tmp_path / "dist" / r["folder"]
+        assert {"timeseries.parquet", "meta.json", "metrics.json", "row.json"} <= \
+            {p.name for p in folder.iterdir()}
+        assert json.loads((folder / "meta.json").read_text())["step"] == float(r["h"])
+    assert "nan" not in (tmp_path / "dist" / "sweep.csv").read_text().lower()
+    figs = {p.name for p in (tmp_path / "dist" / "figures").iterdir()}
+    assert {"residual_vs_h.png", "settling_vs_h.png", "largest_stable_h.png"} <= figs
+    summ = W.stability_summary(dist.rows, W.load(three))
+    assert summ == [{"setting": "scheme=jacobi", "largest_stable_h": 0.001,
+                     "first_diverged_h": 0.005, "points": 2},
+                    {"setting": "scheme=gauss-seidel", "largest_stable_h": 0.002,
+                     "first_diverged_h": None, "points": 1}]
+
+
+def test_failing_point_does_not_lose_the_others(three, tmp_path, monkeypatch):
+    import bipcons.orchestrator as O
+    real = O.run
+
+    def flaky(scenario, **kw):
+        if scenario.communication.scheme == "gauss-seidel":
+            raise RuntimeError("the FMU fell over")
+        return real(scenario, **kw)
+    monkeypatch.setattr(O, "run", flaky)
+    table = W.run_sweep(three, tmp_path / "o", workers=0)
+    assert [r["status"] for r in table] == ["complete", "error", "diverged"]
+    assert table.rows[1]["message"] == "RuntimeError: the FMU fell over"
+    assert len(_csv(tmp_path / "o" / "sweep.csv")) == 3
+    # an error row (the engine lost the point) is run again on resume; the others are not
+    monkeypatch.setattr(O, "run", real)
+    again = W.run_sweep(three, tmp_path / "o", workers=0)
+    assert again.engine["points_run"] == 1
+    assert [r["status"] for r in again] == ["complete", "complete", "diverged"]
+
+
+def test_a_crashed_child_process_is_an_error_row(three, tmp_path, monkeypatch):
+    spec = W.load(three)
+    monkeypatch.setattr(W, "_CHILD", [sys.executable, "-c",
+                                      "import sys; print('boom', file=sys.stderr); sys.exit(3)"])
+    row, files = W._remote_point(W._task(spec, 1), {})
+    assert row["status"] == "error" and files == {}
+    assert row["message"] == "the child process exited with status 3: boom"
+    assert row["point"] == 1 and row["communication.scheme"] == "gauss-seidel"
+
+
+def test_resume_does_not_redo_finished_points(three, tmp_path, monkeypatch):
+    calls = []
+    real = W.run_point
+
+    def counting(scenario, point, out_dir, **kw):
+        calls.append(point.index)
+        if point.index == 1 and len(calls) == 2:
+            raise KeyboardInterrupt      # the sweep is interrupted during its second point
+        return real(scenario, point, out_dir, **kw)
+    monkeypatch.setattr(W, "run_point", counting)
+    out = tmp_path / "o"
+    with pytest.raises(KeyboardInterrupt):
+        W.run_sweep(three, out, workers=0)
+    assert [r["point"] for r in _csv(out / "sweep.csv")] == ["0"]   # on disk as it finished
+    first = (out / "points" / W.load(three).points[0].folder / "row.json").read_text()
+    table = W.run_sweep(three, out, workers=0)
+    assert calls == [0, 1, 1, 2]
+    assert table.engine["points_run"] == 2 and table.engine["points_skipped"] == 1
+    assert (out / "points" / W.load(three).points[0].folder / "row.json").read_text() == first
+    W.run_sweep(three, out, workers=0)
+    assert calls == [0, 1, 1, 2]                                   # nothing left to do
+    assert len(_csv(out / "sweep.csv")) == 3
+
+
+def test_resume_follows_points_by_key_when_the_file_changes(three, tmp_path, root):
+    out = tmp_path / "o"
+    W.run_sweep(three, out, workers=0, figures=False)
+    text = three.read_text().replace('label = "ok"', 'label = "ok"\nset = { "gains.tau2" = 0.1 }')
+    three.write_text(text.replace("[[sweep]]\nlabel = \"too large\"",
+                                  "[[sweep]]\npoints = [{ \"gains.c0\" = 1.5 }]\n"
+                                  "[[sweep]]\nlabel = \"too large\""))
+    table = W.run_sweep(three, out, workers=0, figures=False)
+    # tau2 = 0.1 is the base value but an explicit setting: a new key for points 0, 1
+    assert table.engine["points_run"] == 3 and table.engine["points_skipped"] == 1
+    assert table.rows[3]["status"] == "diverged" and table.rows[3]["point"] == 3
+    assert (out / table.rows[3]["folder"] / "row.json").is_file()
+
+
+# --------------------------------------------------------------------------- CLI and report
+def test_cli_sweep_and_report(three, tmp_path):
+    out = tmp_path / "o"
+    p = _cli("sweep", three, "--out", out, "--workers", "0", "--no-progress")
+    assert p.returncode == 0, p.stderr
+    assert "3 points (2 complete, 1 diverged)" in p.stdout
+    assert "scheme=jacobi: stable up to h = 1 ms, first diverged at h = 5 ms" in p.stdout
+    p = _cli("report", out)
+    assert p.returncode == 0, p.stderr
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 3
+    assert "within 25 s" in page and "class='diverged'" in page
+    assert page.count("<tr class=") == 3
+    # a run folder of the sweep (written without plots): figures drawn from its time series
+    p = _cli("report", out / "points" / W.load(three).points[0].folder, "--out",
+             tmp_path / "run.html")
+    assert p.returncode == 0, p.stderr
+    page = (tmp_path / "run.html").read_text()
+    assert page.count("data:image/png;base64,") == 7 and "0.05" in page
+
+
+def test_report_stability_folder_and_unknown_folder(tmp_path):
+    from bipcons.report import render
+    d = tmp_path / "st"
+    d.mkdir()
+    (d / "stability.json").write_text(json.dumps(
+        {"scenario": "paper", "h": [0.001, 0.005], "c": [1.0, 2.0], "rho": [[0.5, 0.9], [1.1, 1.2]],
+         "c_star": [3.0, None], "h_star": [0.004, 0.003],
+         "predictions": [{"run": "a", "h": 0.005, "t_cross": 0.05}]}))
+    page = render(d)
+    assert "c*(h)" in page and "<td class=num>3</td>" in page and "t_cross" in page
+    p = _cli("report", tmp_path)
+    assert p.returncode == 2
+    assert p.stderr == (f"bipcons: error: {tmp_path}: not a run (meta.json + metrics.json), a "
+                        "stability analysis (stability.json) or a sweep (sweep.json) folder\n")
