@@ -222,11 +222,14 @@ class SweepSpec:
                             "block": p.block, "settings": p.settings} for p in self.points]}
 
 
+_PATHLIKE = re.compile(r'[."\[]')   # a top-level key that is already a dotted path
+
+
 def _flatten(table: dict, prefix: str, where: str, out: dict, locs: dict, *, leaf_lists: bool):
     """Nested tables -> dotted paths. With ``leaf_lists`` the leaves are arrays (grid, zip)."""
     for k, v in table.items():
-        path = f"{prefix}.{k}" if prefix else k
-        loc = f"{where}.{json.dumps(path) if '.' in path or '[' in path else path}"
+        path = _join(prefix, k) if prefix or not _PATHLIKE.search(k) else k
+        loc = f"{where}.{json.dumps(path) if not _BARE.fullmatch(path) else path}"
         if isinstance(v, dict):
             _flatten(v, path, where, out, locs, leaf_lists=leaf_lists)
             continue
@@ -237,18 +240,32 @@ def _flatten(table: dict, prefix: str, where: str, out: dict, locs: dict, *, lea
         locs[path] = loc
 
 
-_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
+_PART = re.compile(r'(?:"([^"]+)"|([A-Za-z0-9_-]+))((?:\[\d+\])*)(\.|$)')
+_BARE = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def _join(prefix: str, key: str) -> str:
+    """``prefix.key``, the key quoted unless bare (``links."follower2->follower1"``)."""
+    key = key if _BARE.fullmatch(key) else json.dumps(key)
+    return f"{prefix}.{key}" if prefix else key
 
 
 def _parse_path(path: str) -> list:
+    """``'a.b[2]."x->y".c'`` -> ``['a', 'b', 2, 'x->y', 'c']``."""
     parts: list = []
-    for text in path.split("."):
-        m = _PART.match(text)
-        if not m:
-            raise ValueError(f"{json.dumps(text)} is not a key with optional [i] indices")
-        parts.append(m.group(1))
-        parts += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(2))]
-    return parts
+    pos = 0
+    while True:
+        m = _PART.match(path, pos)
+        if not m or m.end() == pos:
+            raise ValueError(f"{json.dumps(path)} is not a dotted path of keys with optional [i] "
+                             "indices")
+        parts.append(m.group(1) or m.group(2))
+        parts += [int(i) for i in re.findall(r"\[(\d+)\]", m.group(3))]
+        pos = m.end()
+        if not m.group(4):
+            if pos != len(path):
+                raise ValueError(f"{json.dumps(path)} is not a dotted path")
+            return parts
 
 
 def _apply(data: dict, path: str, value) -> None:
@@ -744,7 +761,8 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
     engine.update(points_run=len(todo), points_skipped=len(spec.points) - len(todo),
                   wall_s=time.perf_counter() - wall)
     ordered = [rows[k] for k in sorted(rows)]
-    _atomic_write(out / "engine.json", json.dumps(engine, indent=1) + "\n")
+    if todo or not (out / "engine.json").is_file():   # keep the engine that ran the points
+        _atomic_write(out / "engine.json", json.dumps(engine, indent=1) + "\n")
     if figures:
         write_figures(ordered, out / "figures", spec=spec)
     return SweepTable(ordered, columns, out / "sweep.csv", engine)
