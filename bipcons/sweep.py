@@ -778,8 +778,9 @@ def _groups(rows: list[dict], spec: SweepSpec) -> dict[str, list[dict]]:
         {json.dumps(r.get(p), sort_keys=True) for r in rows}) > 1]
     groups: dict[str, list[dict]] = {}
     for r in rows:
-        label = ", ".join(f"{p.rsplit('.', 1)[-1]}={_short(r.get(p))}" for p in varying) or "all"
-        groups.setdefault(label, []).append(r)
+        parts = dict.fromkeys(f"{p.rsplit('.', 1)[-1]}={_short(r[p])}" for p in varying
+                              if r.get(p) is not None)   # None: the file leaves it to a default
+        groups.setdefault(", ".join(parts) or "all", []).append(r)
     return groups
 
 

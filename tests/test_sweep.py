@@ -93,7 +93,7 @@ BAD = [
      "s.toml: sweep[0].zip: arrays of different lengths (gains.c0: 2, gains.tau2: 1)"),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.stp" = [0.001] }}',
      "s.toml: point 0 (communication.stp = 0.001): {base}: communication.stp: unknown key; did "
-     "you mean step? (allowed: step, scheme, output_interval, divergence_bound)"),
+     "you mean step? (allowed: step, scheme, ..."),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "gains.tau2" = [0.1, -1.0] }}',
      "s.toml: point 1 (gains.tau2 = -1.0): {base}: gains.tau2: must be >= 0, got -1.0"),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.scheme" = ["jacobi", "gs"] }}',
@@ -122,7 +122,10 @@ def test_bad_sweep_files_one_clear_line(tmp_path, root, text, message):
     expected = message.format(base=base, dir=tmp_path)
     with pytest.raises(W.SweepError) as e:
         W.load(path)
-    assert str(e.value) == f"{tmp_path}/{expected}"
+    if expected.endswith("..."):   # the scenario's list of keys grows
+        assert str(e.value).startswith(f"{tmp_path}/{expected[:-3]}")
+    else:
+        assert str(e.value) == f"{tmp_path}/{expected}"
 
 
 def test_cli_bad_sweep_file_exit_2_one_line(tmp_path, root):
