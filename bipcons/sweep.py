@@ -594,8 +594,10 @@ def _dask(spec, todo, out: Path, blob: dict, on_row, *, workers, scheduler) -> d
         engine = {"engine": "dask", "scheduler": scheduler}
     else:
         n = workers or _cores()
+        # dashboard ":0": any free port (None still binds 8787 for the HTTP routes, and warns
+        # when another cluster holds it)
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=":0", silence_logs=logging.ERROR)
         client = Client(cluster)
         engine = {"engine": "dask", "scheduler": "LocalCluster", "workers": n}
     engine["isolation"] = "child process per point"
@@ -822,9 +824,12 @@ def write_figures(rows: list[dict], out_dir, *, spec: SweepSpec) -> list[Path]:
     hs = {r.get("h") for r in rows}
     if len(hs) < 2:
         return written
-    for name, keys, ylabel, log in (
-            ("residual_vs_h", ("delta_max_last20s",), "max$_i\\,\\|\\delta_i\\|$, last 20 s", True),
-            ("settling_vs_h", ("t_settle_0.05", "t_settle_0.01"), "settling time [s]", False)):
+    for name, keys, ylabel, title, log in (
+            ("residual_vs_h", ("delta_max_last20s",), "max$_i\\,\\|\\delta_i\\|$ over the last 20 s",
+             "residual consensus error", True),
+            ("settling_vs_h", ("t_settle_0.05", "t_settle_0.01"),
+             "settling time [s] (max$_i\\,\\|\\delta_i\\|$ below 0.05 / 0.01 from)",
+             "settling time", False)):
         fig, ax = plt.subplots(figsize=(8, 4.5))
         for gi, (label, rs) in enumerate(groups.items()):
             rs = sorted(rs, key=lambda r: r["h"])
@@ -842,7 +847,8 @@ def write_figures(rows: list[dict], out_dir, *, spec: SweepSpec) -> list[Path]:
         if log:
             ax.set_yscale("log")
         ax.grid(True, alpha=0.3, which="both")
-        ax.set_title(f"{spec.name}: {ylabel.split(',')[0]} against h (x: diverged or stopped)")
+        ax.set_title(f"{spec.name}: {title} against h")
+        ax.scatter([], [], marker="x", color="k", label="diverged or stopped (colour: setting)")
         ax.legend(fontsize=7, loc="best")
         fig.tight_layout()
         path = out / f"{name}.png"

@@ -170,6 +170,18 @@ def test_cluster_and_serial_give_the_same_rows(three, tmp_path):
                      "first_diverged_h": None, "points": 1}]
 
 
+def test_existing_scheduler_by_address(three, tmp_path):
+    import logging
+
+    from distributed import LocalCluster
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0",
+                      silence_logs=logging.ERROR) as cluster:
+        table = W.run_sweep(three, tmp_path / "o", scheduler=cluster.scheduler_address,
+                            figures=False)
+    assert table.engine["scheduler"] == cluster.scheduler_address
+    assert [r["status"] for r in table] == ["complete", "complete", "diverged"]
+
+
 def test_failing_point_does_not_lose_the_others(three, tmp_path, monkeypatch):
     import bipcons.orchestrator as O
     real = O.run
