@@ -84,6 +84,7 @@ __all__ = ["SweepSpec", "Point", "SweepTable", "load", "loads", "run_sweep", "ru
 STATUSES = ("complete", "diverged", "stopped", "failed", "error")
 H_PATH = "communication.step"
 RUN_SETTINGS = ("t_end", "output_interval")
+PREDICTION_COLUMNS = ("c_star", "t_cross_predicted", "predicted", "prediction_agrees", "chart")
 METRIC_COLUMNS = ("status", "diverged", "t_diverged", "t_settle_0.05", "t_settle_0.01",
                   "delta_max_last20s")
 TAIL_COLUMNS = ("c_max", "t_reached", "wall_s", "message", "folder")
@@ -110,6 +111,7 @@ class _BlockT(_Strict):
 class _OutputT(_Strict):
     format: Literal["parquet", "csv"] = "parquet"
     plots: bool = False
+    stability: bool = True
 
 
 class _FileT(_Strict):
@@ -127,7 +129,7 @@ class _RunT(_Strict):
 
 
 _KEYS = {_FileT: "name, description, scenario, set, sweep, output",
-         _BlockT: "label, set, grid, zip, points", _OutputT: "format, plots",
+         _BlockT: "label, set, grid, zip, points", _OutputT: "format, plots, stability",
          _RunT: ", ".join(RUN_SETTINGS)}
 
 
@@ -205,6 +207,7 @@ class SweepSpec:
     points: tuple[Point, ...]
     format: str = "parquet"
     plots: bool = False
+    stability: bool = True       # stability charts (bipcons.stability) with every point on them
     scenarios: tuple = ()        # the validated Scenario of each point
 
     @property
@@ -376,7 +379,8 @@ def loads(text: str, *, path: str = "<sweep>") -> SweepSpec:
     return SweepSpec(name=f.name if f.name is not None else Path(path).stem, path=path,
                      description=f.description, scenario_path=str(base),
                      scenario_data=base_data, scenario_text=base_text, points=tuple(points),
-                     format=f.output.format, plots=f.output.plots, scenarios=tuple(scenarios))
+                     format=f.output.format, plots=f.output.plots,
+                     stability=f.output.stability, scenarios=tuple(scenarios))
 
 
 def _key(digest: str, settings: dict, output: _OutputT) -> str:
@@ -767,6 +771,11 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
         _atomic_write(out / "engine.json", json.dumps(engine, indent=1) + "\n")
     if figures:
         write_figures(ordered, out / "figures", spec=spec)
+        if spec.stability:
+            preds = write_stability(ordered, spec, out)
+            columns = columns + list(PREDICTION_COLUMNS)
+            ordered = [{**r, **preds.get(r["point"], {})} for r in ordered]
+            write_csv(ordered, columns, out / "sweep.csv")
     return SweepTable(ordered, columns, out / "sweep.csv", engine)
 
 
@@ -881,3 +890,63 @@ def _mark_bad(ax, hs, color, gi):
     trans = ax.get_xaxis_transform()
     ax.scatter(hs, [0.97 - 0.03 * (gi % 5)] * len(hs), marker="x", s=60, color=color,
                transform=trans, zorder=5)
+
+
+# =========================================================================== stability charts
+# Coarser than bipcons.stability's defaults (40 x 60), to keep a sweep's charts cheap: h every
+# 0.5 ms to 10 ms, c log-spaced from 0.5 to 10; c*(h) is refined by bisection on each row.
+H_GRID = tuple(round(5e-4 * (k + 1), 6) for k in range(20))
+C_GRID = tuple(0.5 * 20.0 ** (k / 23) for k in range(24))
+
+
+def _loop_label(ls) -> str:
+    parts = [ls.scheme]
+    if not ls.feedthrough:
+        parts.append("no feedthrough")
+    if ls.delays:
+        parts.append("delay " + ", ".join(sorted({str(v) for v in ls.delays.values()}))
+                     + f" step(s) on {len(ls.delays)} links")
+    if ls.periods:
+        parts.append("periods " + ", ".join(f"{k}={v}" for k, v in sorted(ls.periods.items())))
+    if ls.weights:
+        parts.append(f"{len(ls.weights)} weight events")
+    return ", ".join(parts)
+
+
+def write_stability(rows: list[dict], spec: SweepSpec, out_dir, *, h=None, c=None) -> dict:
+    """The stability chart (:func:`bipcons.stability.analyse`) of every group of points with
+    the same loop settings (scheme, feedthrough, delays, periods, weights: what ``rho(h, c)``
+    depends on; packet loss does not enter it), with every point's trajectory
+    ``(h, max_i c_i(t))`` on it. Writes ``DIR/stability/<group>/stability.json`` and
+    ``stability_chart.png``, a copy as ``DIR/figures/stability_<group>.png``; returns the
+    prediction columns per point index."""
+    import dataclasses
+
+    from . import stability as ST
+    out = Path(out_dir)
+    groups: dict[str, tuple] = {}
+    for r in rows:
+        folder = out / r["folder"]
+        if not any((folder / f"timeseries.{e}").is_file() for e in ("parquet", "csv")):
+            continue
+        sc = spec.scenarios[r["point"]]
+        ls = ST.LoopSettings.of(sc)
+        key = json.dumps(dataclasses.asdict(ls), sort_keys=True, default=str)
+        groups.setdefault(key, (sc, ls, []))[2].append(r)
+    preds: dict[int, dict] = {}
+    for sc, ls, rs in groups.values():
+        label = _loop_label(ls)
+        slug = re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
+        res = ST.analyse(sc, h=list(h or H_GRID), c=list(c or C_GRID),
+                         runs=[out / r["folder"] for r in rs])
+        res.settings["sweep_group"] = label
+        folder = out / "stability" / slug
+        res.write(folder)
+        (out / "figures").mkdir(parents=True, exist_ok=True)
+        shutil.copy(folder / "stability_chart.png", out / "figures" / f"stability_{slug}.png")
+        for r, p in zip(rs, res.predictions):
+            preds[r["point"]] = {"c_star": p["c_star"], "t_cross_predicted":
+                                 p["t_cross_predicted"], "predicted": p["predicted"],
+                                 "prediction_agrees": p["agrees"],
+                                 "chart": f"stability/{slug}"}
+    return preds

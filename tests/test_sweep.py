@@ -19,6 +19,7 @@ def _cli(*args):
 THREE = """
 name = "three"
 scenario = "{base}"
+output = {{ stability = false }}    # charts: test_stability_charts_of_a_sweep
 [set]
 "reference.t_end" = 1.0
 [[sweep]]
@@ -87,6 +88,8 @@ BAD = [
      "points)"),
     ('scenario = "{base}"\n[output]\nformat = "xlsx"',
      "s.toml: output.format: input should be 'parquet' or 'csv', got \"xlsx\""),
+    ('scenario = "{base}"\n[output]\nstability = "yes"',
+     "s.toml: output.stability: input should be a valid boolean, got \"yes\""),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.step" = 0.001 }}',
      "s.toml: sweep[0].grid.\"communication.step\": expected a non-empty array of values, got 0.001"),
     ('scenario = "{base}"\n[[sweep]]\nzip = {{ "gains.c0" = [1.0, 2.0], "gains.tau2" = [0.1] }}',
@@ -285,3 +288,22 @@ def test_report_stability_folder_and_unknown_folder(tmp_path):
     assert p.returncode == 2
     assert p.stderr == (f"bipcons: error: {tmp_path}: not a run (meta.json + metrics.json), a "
                         "stability analysis (stability.json) or a sweep (sweep.json) folder\n")
+
+
+def test_stability_charts_of_a_sweep(three, tmp_path):
+    """One chart per group of loop settings, every point's trajectory on it, and the
+    prediction per point: Jacobi 5 ms crosses c*(h) and diverges."""
+    out = tmp_path / "o"
+    table = W.run_sweep(three, out, workers=0, figures=False)
+    spec = W.load(three)
+    preds = W.write_stability(table.rows, spec, out, h=[0.001, 0.002, 0.005], c=[0.5, 1.0, 2.0])
+    assert set(preds) == {0, 1, 2}
+    assert preds[0]["chart"] == preds[2]["chart"] == "stability/jacobi"
+    assert preds[1]["chart"] == "stability/gauss-seidel"
+    assert preds[2]["predicted"] == "unstable" and preds[2]["prediction_agrees"] is True
+    assert 1.0 < preds[2]["c_star"] < 1.25 and preds[2]["t_cross_predicted"] < 0.235
+    assert preds[0]["predicted"] == "stable" and preds[0]["c_star"] > 1.1
+    st = json.loads((out / "stability" / "jacobi" / "stability.json").read_text())
+    assert st["h"] == [0.001, 0.002, 0.005] and len(st["predictions"]) == 2
+    assert (out / "figures" / "stability_jacobi.png").is_file()
+    assert (out / "figures" / "stability_gauss-seidel.png").is_file()
