@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bipcons import sweep as W  # noqa: E402
+from bipcons import sweep as W
 
 SWEEP = """
 name = "bench-sweep"
@@ -74,9 +74,9 @@ def cluster_start_stop(workers: int) -> float:
     from distributed import Client, LocalCluster
     t = time.perf_counter()
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      dashboard_address=":0", silence_logs=logging.ERROR) as cluster:
-        with Client(cluster) as client:
-            client.submit(sum, [1, 2]).result()
+                      dashboard_address=":0", silence_logs=logging.ERROR) as cluster, \
+            Client(cluster) as client:
+        client.submit(sum, [1, 2]).result()
     return time.perf_counter() - t
 
 

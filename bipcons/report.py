@@ -22,7 +22,7 @@ import html
 import io
 import json
 import math
-from datetime import datetime, timezone
+from datetime import datetime, timezone, UTC
 from pathlib import Path
 
 from . import __version__
@@ -118,7 +118,7 @@ def _pngs(folder: Path) -> str:
 
 
 def _page(title: str, sections: list[tuple[str, str]]) -> str:
-    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    now = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     body = "\n".join(f"<h2>{_e(h)}</h2>\n{content}" for h, content in sections if content)
     return (f"<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
             f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
@@ -241,10 +241,8 @@ def _parse(v: str):
 
 
 def _sweep_sections(folder: Path) -> tuple[str, list]:
-    spec = json.loads((folder / "sweep.json").read_text()) if (folder / "sweep.json").is_file() \
-        else {}
-    engine = json.loads((folder / "engine.json").read_text()) if (folder / "engine.json").is_file() \
-        else {}
+    spec, engine = (json.loads((folder / name).read_text()) if (folder / name).is_file() else {}
+                    for name in ("sweep.json", "engine.json"))
     columns, rows = _read_csv(folder / "sweep.csv") if (folder / "sweep.csv").is_file() \
         else ([], [])
     varying = [c for c in spec.get("settings", []) if len({json.dumps(r.get(c)) for r in rows}) > 1]

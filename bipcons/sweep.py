@@ -551,7 +551,7 @@ def _remote_point(task: bytes, blob: dict) -> tuple[dict, dict]:
         out = tmp / "out"
         wall = time.perf_counter()
         proc = subprocess.run(_CHILD + [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
-                              capture_output=True, text=True)
+                              capture_output=True, text=True, check=False)
         rowfile = out / "row.json"
         if rowfile.is_file():
             row = json.loads(rowfile.read_text())
@@ -834,7 +834,8 @@ def write_figures(rows: list[dict], out_dir, *, spec: SweepSpec) -> list[Path]:
     if len(hs) < 2:
         return written
     for name, keys, ylabel, title, log in (
-            ("residual_vs_h", ("delta_max_last20s",), "max$_i\\,\\|\\delta_i\\|$ over the last 20 s",
+            ("residual_vs_h", ("delta_max_last20s",),
+             "max$_i\\,\\|\\delta_i\\|$ over the last 20 s",
              "residual consensus error", True),
             ("settling_vs_h", ("t_settle_0.05", "t_settle_0.01"),
              "settling time [s] (max$_i\\,\\|\\delta_i\\|$ below 0.05 / 0.01 from)",
@@ -894,9 +895,10 @@ def _mark_bad(ax, hs, color, gi):
 
 # =========================================================================== stability charts
 # Coarser than bipcons.stability's defaults (40 x 60), to keep a sweep's charts cheap: h every
-# 0.5 ms to 10 ms, c log-spaced from 0.5 to 10; c*(h) is refined by bisection on each row.
+# 0.5 ms to 10 ms, c log-spaced from 0.8 to 10 (c_i starts at c_i(0) and only grows); c*(h)
+# is refined by bisection on each row.
 H_GRID = tuple(round(5e-4 * (k + 1), 6) for k in range(20))
-C_GRID = tuple(0.5 * 20.0 ** (k / 23) for k in range(24))
+C_GRID = tuple(0.8 * 12.5 ** (k / 23) for k in range(24))
 
 
 def _loop_label(ls) -> str:
@@ -943,10 +945,62 @@ def write_stability(rows: list[dict], spec: SweepSpec, out_dir, *, h=None, c=Non
         folder = out / "stability" / slug
         res.write(folder)
         (out / "figures").mkdir(parents=True, exist_ok=True)
-        shutil.copy(folder / "stability_chart.png", out / "figures" / f"stability_{slug}.png")
+        stability_chart(res, f"{spec.name}: {label}",
+                        out / "figures" / f"stability_{slug}.png")
         for r, p in zip(rs, res.predictions):
             preds[r["point"]] = {"c_star": p["c_star"], "t_cross_predicted":
                                  p["t_cross_predicted"], "predicted": p["predicted"],
                                  "prediction_agrees": p["agrees"],
                                  "chart": f"stability/{slug}"}
     return preds
+
+
+def stability_chart(res, title: str, path=None):
+    """The stability chart of a sweep group: ``rho(h, c)`` of the frozen-c loop, the critical
+    gain ``c*(h)``, and every point's trajectory ``max_i c_i(t)`` (a stroke at its ``h`` from
+    ``c(0)`` to the largest value reached; points at the same ``h`` side by side), a cross where
+    it crosses ``c*(h)``. The details per point are in ``sweep.csv`` (without a text box over
+    the chart, unlike :meth:`bipcons.stability.StabilityResult.plot`, which labels each run)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.colors import TwoSlopeNorm
+
+    h_ms, c, rho = np.asarray(res.h) * 1e3, np.asarray(res.c), np.asarray(res.rho)
+    fig, ax = plt.subplots(figsize=(8.5, 5.2))
+    norm = TwoSlopeNorm(vmin=min(float(rho.min()), 0.999), vcenter=1.0,
+                        vmax=max(min(float(rho.max()), 2.0), 1.001))
+    mesh = ax.pcolormesh(h_ms, c, np.clip(rho.T, None, 2.0), shading="nearest",
+                         cmap="RdYlGn_r", norm=norm, alpha=0.85)
+    fig.colorbar(mesh, ax=ax, label=r"spectral radius $\rho(h, c)$ of one step (clipped at 2)")
+    cs = [(hh, v) for hh, v in zip(h_ms, res.c_star) if v is not None]
+    if cs:
+        ax.plot(*zip(*cs), "k-", lw=2, label=r"$c^*(h)$: $\rho = 1$ (refined)")
+    top = float(c.max())
+    by_h: dict[float, list] = {}
+    for p in res.predictions:
+        if p["c_max_start"] is not None:
+            by_h.setdefault(round(p["h"] * 1e3, 9), []).append(p)
+    width = 0.6 * float(np.min(np.diff(h_ms))) if len(h_ms) > 1 else 0.2
+    for hx, ps in by_h.items():
+        for j, p in enumerate(ps):
+            x = hx + (j - (len(ps) - 1) / 2) * width / max(len(ps), 1)
+            col = "tab:blue" if p["observed"] == "stable" else "tab:red"
+            ax.plot([x, x], [p["c_max_start"], min(p["c_max_end"], top)], "-", color=col,
+                    lw=2.5, solid_capstyle="butt")
+            if p["t_cross_predicted"] is not None:
+                ax.plot(x, p["c_star"], "x", color="k", ms=8, mew=2)
+    ax.plot([], [], "-", color="tab:blue", lw=3, label=r"point: $\max_i c_i(t)$, stable")
+    ax.plot([], [], "-", color="tab:red", lw=3, label=r"point: $\max_i c_i(t)$, diverged")
+    ax.plot([], [], "x", color="k", ms=8, mew=2, label=r"predicted: crosses $c^*(h)$")
+    ax.set_yscale("log")
+    ax.set_xlabel("communication step h [ms]")
+    ax.set_ylabel("uniform coupling gain c (all $c_i$ = c)")
+    ax.set_title(f"{title}: stability chart, {len(res.predictions)} points", fontsize=10)
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+    return fig

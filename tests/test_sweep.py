@@ -12,7 +12,7 @@ from bipcons import sweep as W
 
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "bipcons.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=600)
+                          capture_output=True, text=True, timeout=600, check=False)
 
 # Three points, 1 s each: two that complete (Jacobi 1 ms, Gauss-Seidel 2 ms) and one that
 # diverges (Jacobi 5 ms diverges at t = 0.235 s).
@@ -81,11 +81,11 @@ points = [{{ "initial.x[0]" = [0.0, 0.0] }}, {{ "run.t_end" = 1.0 }}]
 # --------------------------------------------------------------------------- validation
 BAD = [
     ('scenari = "{base}"',
-     "s.toml: scenario: missing (required); scenari: unknown key; did you mean scenario? "
-     "(allowed: name, description, scenario, set, sweep, output)"),
+     ("s.toml: scenario: missing (required); scenari: unknown key; did you mean scenario? "
+     "(allowed: name, description, scenario, set, sweep, output)")),
     ('scenario = "{base}"\n[[sweep]]\ngird = {{ "communication.step" = [0.001] }}',
-     "s.toml: sweep[0].gird: unknown key; did you mean grid? (allowed: label, set, grid, zip, "
-     "points)"),
+     ("s.toml: sweep[0].gird: unknown key; did you mean grid? (allowed: label, set, grid, zip, "
+     "points)")),
     ('scenario = "{base}"\n[output]\nformat = "xlsx"',
      "s.toml: output.format: input should be 'parquet' or 'csv', got \"xlsx\""),
     ('scenario = "{base}"\n[output]\nstability = "yes"',
@@ -95,19 +95,19 @@ BAD = [
     ('scenario = "{base}"\n[[sweep]]\nzip = {{ "gains.c0" = [1.0, 2.0], "gains.tau2" = [0.1] }}',
      "s.toml: sweep[0].zip: arrays of different lengths (gains.c0: 2, gains.tau2: 1)"),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.stp" = [0.001] }}',
-     "s.toml: point 0 (communication.stp = 0.001): {base}: communication.stp: unknown key; did "
-     "you mean step? (allowed: step, scheme, ..."),
+     ("s.toml: point 0 (communication.stp = 0.001): {base}: communication.stp: unknown key; did "
+     "you mean step? (allowed: step, scheme, ...")),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "gains.tau2" = [0.1, -1.0] }}',
      "s.toml: point 1 (gains.tau2 = -1.0): {base}: gains.tau2: must be >= 0, got -1.0"),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.scheme" = ["jacobi", "gs"] }}',
-     "s.toml: point 1 (communication.scheme = \"gs\"): {base}: communication.scheme: expected "
-     "\"jacobi\" or \"gauss-seidel\", got string \"gs\""),
+     ("s.toml: point 1 (communication.scheme = \"gs\"): {base}: communication.scheme: expected "
+     "\"jacobi\" or \"gauss-seidel\", got string \"gs\"")),
     ('scenario = "{base}"\n[set]\n"initial.x[9]" = [0.0, 0.0]',
-     "s.toml: set.\"initial.x[9]\": initial.x[9] is not a setting of {base}: index 9 is out of "
-     "range (4 entries)"),
+     ("s.toml: set.\"initial.x[9]\": initial.x[9] is not a setting of {base}: index 9 is out of "
+     "range (4 entries)")),
     ('scenario = "{base}"\n[set]\n"run.tend" = 1.0',
-     "s.toml: set.\"run.tend\": unknown run setting run.tend (allowed: run.t_end, "
-     "run.output_interval)"),
+     ("s.toml: set.\"run.tend\": unknown run setting run.tend (allowed: run.t_end, "
+     "run.output_interval)")),
     ('scenario = "{base}"\n[set]\n"run.t_end" = -1.0',
      "s.toml: point 0 (run.t_end = -1.0): run.t_end: input should be greater than 0, got -1.0"),
     ('scenario = "nowhere.toml"',
