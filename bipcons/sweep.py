@@ -840,15 +840,18 @@ def write_figures(rows: list[dict], out_dir, *, spec: SweepSpec) -> list[Path]:
             ("settling_vs_h", ("t_settle_0.05", "t_settle_0.01"),
              "settling time [s] (max$_i\\,\\|\\delta_i\\|$ below 0.05 / 0.01 from)",
              "settling time", False)):
-        fig, ax = plt.subplots(figsize=(8, 4.5))
+        fig, ax = plt.subplots(figsize=(10.5, 4.8))
         for gi, (label, rs) in enumerate(groups.items()):
             rs = sorted(rs, key=lambda r: r["h"])
             color = f"C{gi % 10}"
             for ki, k in enumerate(keys):
                 ok = [r for r in rs if r["status"] == "complete" and r.get(k) is not None]
                 ax.plot([r["h"] * 1e3 for r in ok], [r[k] for r in ok], "o-" if ki == 0 else "s--",
-                        color=color, ms=4, lw=1.2,
-                        label=f"{label}" + (f" ({k})" if len(keys) > 1 else ""))
+                        color=color, ms=4, lw=1.2, label=label if ki == 0 else None)
+                never = [r["h"] * 1e3 for r in rs if r["status"] == "complete" and r.get(k) is None]
+                if never:   # complete, but never settled within the run: a triangle on top
+                    ax.scatter(never, [0.9] * len(never), marker="^", s=30, color=color,
+                               transform=ax.get_xaxis_transform(), zorder=5)
             bad = [r for r in rs if r["status"] != "complete"]
             if bad:
                 _mark_bad(ax, [r["h"] * 1e3 for r in bad], color, gi)
@@ -858,24 +861,36 @@ def write_figures(rows: list[dict], out_dir, *, spec: SweepSpec) -> list[Path]:
             ax.set_yscale("log")
         ax.grid(True, alpha=0.3, which="both")
         ax.set_title(f"{spec.name}: {title} against h")
-        ax.scatter([], [], marker="x", color="k", label="diverged or stopped (colour: setting)")
-        ax.legend(fontsize=7, loc="best")
+        ax.scatter([], [], marker="x", color="k", label="diverged or stopped (top)")
+        if len(keys) > 1:
+            ax.plot([], [], "ko-", ms=4, label="below 0.05 from")
+            ax.plot([], [], "ks--", ms=4, label="below 0.01 from")
+            ax.scatter([], [], marker="^", color="k", label="never below 0.01 (top)")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
         fig.tight_layout()
         path = out / f"{name}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(path)
     summ = stability_summary(rows, spec)
-    fig, ax = plt.subplots(figsize=(8, 0.6 * len(summ) + 1.6))
+    top = max(hs) * 1e3
+    fig, ax = plt.subplots(figsize=(9, 0.5 * len(summ) + 1.6))
     for i, s in enumerate(summ):
         if s["largest_stable_h"] is not None:
-            ax.barh(i, s["largest_stable_h"] * 1e3, color="C2", alpha=0.7)
-            ax.text(s["largest_stable_h"] * 1e3, i, f" {s['largest_stable_h'] * 1e3:g} ms",
-                    va="center", fontsize=8)
+            open_ended = s["first_diverged_h"] is None
+            v = s["largest_stable_h"] * 1e3
+            ax.barh(i, v, color="C2", alpha=0.45 if open_ended else 0.8,
+                    hatch="//" if open_ended else None)
+            text = (f" >= {v:g} ms" if open_ended else
+                    f"  {v:g} ms stable, {s['first_diverged_h'] * 1e3:g} ms diverged")
+            ax.text(v if open_ended else s["first_diverged_h"] * 1e3, i, text, va="center",
+                    fontsize=8)
         if s["first_diverged_h"] is not None:
             ax.plot(s["first_diverged_h"] * 1e3, i, "rx", ms=9, mew=2)
     ax.set_yticks(range(len(summ)), [s["setting"] for s in summ], fontsize=8)
-    ax.set_xlabel("h [ms]: largest h stable at every sampled h up to it (bar), first diverged (x)")
+    ax.set_xlim(0, top * 1.35)
+    ax.set_xlabel("h [ms]: bar = stable at every sampled h up to it (hatched: none diverged), "
+                  "x = first diverged")
     ax.set_title(f"{spec.name}: largest stable communication step per setting")
     ax.grid(True, axis="x", alpha=0.3)
     fig.tight_layout()
