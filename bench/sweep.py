@@ -1,13 +1,15 @@
 """Benchmark: an 8-point sweep on a LocalCluster of 2 workers against the serial path, in one run.
 
-    python bench/sweep.py [--t-end 100] [--workers 2] [--scenario PATH]
+    python bench/sweep.py [--t-end 100] [--workers 2] [--repeat 2] [--scenario PATH]
 
 The sweep is the paper scenario, both schemes x tau2 in {0.05, 0.1, 0.15, 0.2} at h = 1 ms
-(eight co-simulations of ``--t-end`` seconds each). It runs twice into fresh folders: serially
-in this process (``workers=0``), then on an embedded ``LocalCluster`` (``--workers`` processes,
-one thread each, every point in a fresh child process of a worker). The distributed wall time
-includes starting and stopping the cluster and shipping the FMUs. The rows of the two runs must
-agree (except ``wall_s``). Also printed: the cluster's start + stop time, and the cost of the
+(eight co-simulations of ``--t-end`` seconds each). Into fresh folders, alternating
+``--repeat`` times: serially in this process (``workers=0``), then on an embedded
+``LocalCluster`` (``--workers`` processes, one thread each, every point in a fresh child process
+of a worker); the best of each is compared. The distributed wall time includes starting and
+stopping the cluster and shipping the FMUs. Each round also prints the CPU seconds used and the
+share of the machine that they represent (other processes on a shared machine take the rest).
+The rows of the two runs must agree (except ``wall_s``). Also printed: the cluster's start + stop time, and the cost of the
 child process per point (a 0.01 s point run in a child minus the same point in-process). On a
 2-core machine the ideal speedup is 2; the target is >= 1.8. Last line ``speedup <x>``.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import os
 import sys
 import tempfile
@@ -80,10 +83,19 @@ def cluster_start_stop(workers: int) -> float:
     return time.perf_counter() - t
 
 
+def _cpu() -> float:
+    """CPU seconds of this process and of its waited-for children (the cluster's workers,
+    joined when it closes, and through them every point's child process)."""
+    import resource
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--t-end", type=float, default=100.0)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=2, help="alternate serial/dask this many times")
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bipcons_bench_sweep_") as tmp:
@@ -93,24 +105,27 @@ def main(argv=None):
         spec = W.load(path)
         print(f"{len(spec.points)} points, T = {args.t_end:g} s each, h = 1 ms; "
               f"{os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f} at the start")
-        t = time.perf_counter()
-        serial = W.run_sweep(spec, tmp / "serial", workers=0, figures=False)
-        t_serial = time.perf_counter() - t
-        t = time.perf_counter()
-        dist = W.run_sweep(spec, tmp / "dist", workers=args.workers, figures=False)
-        t_dist = time.perf_counter() - t
-        assert _rows(serial.path) == _rows(dist.path), "serial and distributed rows differ"
-        assert all(r["status"] == "complete" for r in serial), [r["status"] for r in serial]
-        busy = sum(r["wall_s"] for r in serial)
-        print(f"serial (in-process):        {t_serial:7.1f} s  (co-simulations {busy:.1f} s)")
-        print(f"dask, {args.workers} workers:            {t_dist:7.1f} s  "
-              f"(including cluster start/stop and shipping the FMUs)")
-        print(f"rows identical except wall_s: yes ({len(serial)} points)")
-        print(f"LocalCluster start + stop:  {cluster_start_stop(args.workers):7.2f} s")
-        print(f"child process per point:    {child_overhead(spec, tmp):7.2f} s "
+        best = {"serial": math.inf, "dask": math.inf}
+        for k in range(args.repeat):
+            for name, workers in (("serial", 0), ("dask", args.workers)):
+                cpu, t = _cpu(), time.perf_counter()
+                table = W.run_sweep(spec, tmp / f"{name}{k}", workers=workers, figures=False)
+                wall, cpu = time.perf_counter() - t, _cpu() - cpu
+                best[name] = min(best[name], wall)
+                print(f"round {k + 1}, {name:6s}: {wall:7.1f} s wall, {cpu:7.1f} s CPU "
+                      f"(CPU obtained {cpu / wall:.2f} of {os.cpu_count()} cores)", flush=True)
+                assert all(r["status"] == "complete" for r in table), table["status"]
+        assert _rows(tmp / "serial0" / "sweep.csv") == _rows(tmp / "dask0" / "sweep.csv"), \
+            "serial and distributed rows differ"
+        print(f"rows identical except wall_s: yes ({len(spec.points)} points)")
+        print(f"best serial (in-process):  {best['serial']:7.1f} s")
+        print(f"best dask, {args.workers} workers:      {best['dask']:7.1f} s  (including cluster "
+              "start/stop and shipping the FMUs)")
+        print(f"LocalCluster start + stop: {cluster_start_stop(args.workers):7.2f} s")
+        print(f"child process per point:   {child_overhead(spec, tmp):7.2f} s "
               "(child minus in-process, 0.01 s point)")
         print(f"load average {os.getloadavg()[0]:.2f} at the end (other processes share the CPU)")
-        print(f"speedup {t_serial / t_dist:.2f}")
+        print(f"speedup {best['serial'] / best['dask']:.2f}")
 
 
 if __name__ == "__main__":

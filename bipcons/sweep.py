@@ -37,8 +37,9 @@ point, rewritten atomically as points finish), ``points/pNNN-KEY/`` (each point'
 ``meta.json``, ``metrics.json``, ``row.json``), ``fmus/`` (built once), ``figures/*.png``. A
 point that fails or diverges is a row (``status`` complete / diverged / stopped / failed /
 error). Re-running the same sweep into ``DIR`` skips every point whose ``row.json`` exists
-(matched by a key over its settings and the base scenario's text), except ``error`` rows (the
-engine lost the point: a crashed child process, a lost worker), which are run again.
+(matched by a key over its settings and the base scenario's text), except ``error`` rows (an
+unexpected exception, a crashed child process, a lost worker), which are run again. Status
+``failed``: the master refused the point's run settings before stepping.
 
 Engine: an embedded :class:`distributed.LocalCluster` (processes, one thread each, one worker per
 core) by default, an existing Dask scheduler by address, or ``workers=0``: in-process, one point
@@ -76,7 +77,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .errors import BipconsError, ScenarioError, SimulationError
+from .errors import ScenarioError, SimulationError
 
 __all__ = ["SweepSpec", "Point", "SweepTable", "load", "loads", "run_sweep", "run_point",
            "write_figures", "STATUSES", "H_PATH"]
@@ -461,7 +462,7 @@ def run_point(scenario, point: Point, out_dir, *, fmu_dir, fmt: str = "parquet",
         message = str(e)
         if status == "diverged":
             t_div = getattr(e, "time", None)
-    except (BipconsError, ValueError, RuntimeError, OSError, ArithmeticError) as e:
+    except Exception as e:  # noqa: BLE001 - any other failure of one point is its row
         status, message = "error", f"{type(e).__name__}: {e}"
     m = {}
     if result is not None and len(result.t):
