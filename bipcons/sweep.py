@@ -79,8 +79,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import ScenarioError, SimulationError
 
-__all__ = ["SweepSpec", "Point", "SweepTable", "load", "loads", "run_sweep", "run_point",
-           "write_figures", "STATUSES", "H_PATH"]
+__all__ = ["SweepSpec", "Point", "SweepTable", "SweepError", "load", "loads", "run_sweep",
+           "run_point", "make_row", "write_csv", "write_figures", "write_stability",
+           "stability_summary", "stability_chart", "STATUSES", "H_PATH"]
 
 STATUSES = ("complete", "diverged", "stopped", "failed", "error")
 H_PATH = "communication.step"
