@@ -48,7 +48,8 @@ co-simulation, run in a **fresh child process** of the worker: pythonfmu loads F
 interpreter of the process that runs them, is not thread-safe, and pythonfmu 0.7 can corrupt the
 heap at interpreter exit (NTNU-IHB/PythonFMU#228); a child per point isolates each point (a crash
 is an ``error`` row, never a lost worker) and leaves through ``os._exit`` after its files are
-written. It costs about 0.5-1 s per point (``bench/sweep.py`` measures it). The FMUs are built
+written. It costs 0.45-0.7 s per point (start-up and imports, measured by ``bench/sweep.py``
+on a shared 2-core machine), against 4-12 s for a 40-100 s paper co-simulation at 1 ms. The FMUs are built
 once in the calling process and shipped to every worker as bytes (so workers need no shared
 file system); each point's output files come back as bytes and are written by the caller.
 """
