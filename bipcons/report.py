@@ -22,7 +22,7 @@ import html
 import io
 import json
 import math
-from datetime import datetime, timezone, UTC
+from datetime import UTC, datetime
 from pathlib import Path
 
 from . import __version__
