@@ -957,8 +957,13 @@ def write_stability(rows: list[dict], spec: SweepSpec, out_dir, *, h=None, c=Non
     for sc, ls, rs in groups.values():
         label = _loop_label(ls)
         slug = re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
-        res = ST.analyse(sc, h=list(h or H_GRID), c=list(c or C_GRID),
-                         runs=[out / r["folder"] for r in rs])
+        try:
+            res = ST.analyse(sc, h=list(h or H_GRID), c=list(c or C_GRID),
+                             runs=[out / r["folder"] for r in rs])
+        except Exception as e:  # noqa: BLE001 - the points are done; say why there is no chart
+            for r in rs:
+                preds[r["point"]] = {"chart": f"none: {type(e).__name__}: {e}"}
+            continue
         res.settings["sweep_group"] = label
         folder = out / "stability" / slug
         res.write(folder)
