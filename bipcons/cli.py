@@ -422,8 +422,12 @@ def sweep(sweepfile, out, workers, scheduler, progress):
     """Run one co-simulation per point of a sweep file; one row per point in OUT/sweep.csv."""
     from . import sweep as W
     spec = W.load(sweepfile)
-    table = W.run_sweep(spec, Path(out), workers=workers, scheduler=scheduler,
-                        progress=progress and sys.stderr.isatty())
+    try:
+        table = W.run_sweep(spec, Path(out), workers=workers, scheduler=scheduler,
+                            progress=progress and sys.stderr.isatty())
+    except Interrupted as e:   # finished points are on disk, sweep.csv lists them
+        _fail(f"{e}; finished points are in {Path(out) / 'sweep.csv'}",
+              interrupt.exit_status(e.signal))
     e = table.engine
     counts = {s: sum(r["status"] == s for r in table) for s in W.STATUSES}
     click.echo(f"sweep {spec.name}: {len(table)} points "

@@ -78,13 +78,15 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .errors import ScenarioError, SimulationError
+from . import interrupt
+from .errors import Interrupted, ScenarioError, SimulationError
 
 __all__ = ["SweepSpec", "Point", "SweepTable", "SweepError", "load", "loads", "run_sweep",
            "run_point", "make_row", "write_csv", "write_figures", "write_stability",
            "stability_summary", "stability_chart", "STATUSES", "H_PATH"]
 
-STATUSES = ("complete", "diverged", "stopped", "failed", "error")
+STATUSES = ("complete", "diverged", "stopped", "failed", "error", "interrupted")
+RERUN = ("error", "interrupted")   # statuses a resumed sweep runs again
 H_PATH = "communication.step"
 RUN_SETTINGS = ("t_end", "output_interval")
 PREDICTION_COLUMNS = ("c_star", "t_cross_predicted", "predicted", "prediction_agrees", "chart")
@@ -554,8 +556,11 @@ def _remote_point(task: bytes, blob: dict) -> tuple[dict, dict]:
         (tmp / "task.pkl").write_bytes(task)
         out = tmp / "out"
         wall = time.perf_counter()
+        # own session: a terminal Ctrl-C goes to the sweep's process only, which stops the
+        # sweep between points; a point in flight is dropped and runs again on resume
         proc = subprocess.run(_CHILD + [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
-                              capture_output=True, text=True, check=False)
+                              capture_output=True, text=True, check=False,
+                              start_new_session=True)
         rowfile = out / "row.json"
         if rowfile.is_file():
             row = json.loads(rowfile.read_text())
@@ -576,8 +581,19 @@ def _task(spec: SweepSpec, k: int) -> bytes:
                          "format": spec.format, "plots": spec.plots})
 
 
+def _stop_if_requested(done: int, total: int) -> None:
+    """Between points: a signal recorded by :func:`bipcons.interrupt.deferred` ends the sweep
+    (the finished points are on disk; a resumed sweep runs the rest)."""
+    sig = interrupt.requested()
+    if sig is not None:
+        raise Interrupted(f"sweep interrupted by {interrupt.signal_name(sig)} after {done} of "
+                          f"{total} points to run; run the same command again to resume",
+                          signal=sig)
+
+
 def _serial(spec, todo, out: Path, fmu_dir: Path, on_row):
-    for k in todo:
+    for n, k in enumerate(todo):
+        _stop_if_requested(n, len(todo))
         pt = spec.points[k]
         folder = out / "points" / pt.folder
         shutil.rmtree(folder, ignore_errors=True)
@@ -590,6 +606,25 @@ def _cores() -> int:
         return max(len(os.sched_getaffinity(0)), 1)
     except AttributeError:
         return max(os.cpu_count() or 1, 1)
+
+
+def _store_remote(spec, k: int, fut, out: Path, on_row) -> None:
+    """Write a finished Dask point's files and row into its folder."""
+    pt = spec.points[k]
+    folder = out / "points" / pt.folder
+    shutil.rmtree(folder, ignore_errors=True)
+    try:
+        row, files = fut.result()
+    except Exception as e:  # noqa: BLE001 - a lost worker: an error row
+        row, files = make_row(pt, spec.scenarios[k], status="error",
+                              message=f"{type(e).__name__}: {e}"), {}
+    folder.mkdir(parents=True, exist_ok=True)
+    for rel, data in files.items():
+        if rel != "row.json":
+            (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+            (folder / rel).write_bytes(data)
+    _atomic_write(folder / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
+    on_row(row)
 
 
 def _dask(spec, todo, out: Path, blob: dict, on_row, *, workers, scheduler) -> dict:
@@ -613,23 +648,19 @@ def _dask(spec, todo, out: Path, blob: dict, on_row, *, workers, scheduler) -> d
         [shipped] = client.scatter([blob], broadcast=True)
         futures = {client.submit(_remote_point, _task(spec, k), shipped, pure=False,
                                  key=f"bipcons-point-{spec.points[k].key}"): k for k in todo}
-        for fut in as_completed(futures):
-            k = futures[fut]
-            pt = spec.points[k]
-            folder = out / "points" / pt.folder
-            shutil.rmtree(folder, ignore_errors=True)
-            try:
-                row, files = fut.result()
-            except Exception as e:  # noqa: BLE001 - a lost worker: an error row
-                row, files = make_row(pt, spec.scenarios[k], status="error",
-                                      message=f"{type(e).__name__}: {e}"), {}
-            folder.mkdir(parents=True, exist_ok=True)
-            for rel, data in files.items():
-                if rel != "row.json":
-                    (folder / rel).parent.mkdir(parents=True, exist_ok=True)
-                    (folder / rel).write_bytes(data)
-            _atomic_write(folder / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
-            on_row(row)
+        finished = 0
+        pending = as_completed(futures)
+        while not pending.is_empty():
+            batch = pending.next_batch(block=False)
+            if not batch:       # poll: a signal stops the sweep without waiting for a point
+                if interrupt.requested() is not None:
+                    client.cancel(list(futures))
+                    _stop_if_requested(finished, len(todo))
+                time.sleep(0.1)
+                continue
+            for fut in batch:
+                finished += 1
+                _store_remote(spec, futures[fut], fut, out, on_row)
     finally:
         client.close()
         if cluster is not None:
@@ -701,7 +732,7 @@ def _finished(spec: SweepSpec, out: Path) -> dict[int, dict]:
             row = json.loads(f.read_text())
         except (OSError, ValueError):
             continue
-        if row.get("status") in STATUSES and row["status"] != "error":
+        if row.get("status") in STATUSES and row["status"] not in RERUN:
             by_key[row.get("key")] = (row, f.parent)
     done = {}
     for pt in spec.points:

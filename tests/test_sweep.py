@@ -307,3 +307,33 @@ def test_stability_charts_of_a_sweep(three, tmp_path):
     assert st["h"] == [0.001, 0.002, 0.005] and len(st["predictions"]) == 2
     assert (out / "figures" / "stability_jacobi.png").is_file()
     assert (out / "figures" / "stability_gauss-seidel.png").is_file()
+
+
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_a_signal_stops_the_sweep_between_points_and_resume_finishes_it(three, tmp_path,
+                                                                          workers):
+    """SIGINT during `bipcons sweep`: exit 130, the finished points stay in sweep.csv, a point
+    cut short is not counted as finished, and the same command then runs only what is left."""
+    import signal
+    import time
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "bipcons.cli", "sweep", str(three), "--out",
+                             str(out), "--workers", workers, "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (out / "sweep.csv").is_file() and len(_csv(out / "sweep.csv")) >= 1:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert "sweep interrupted by SIGINT" in err and "Traceback" not in err
+    done = [r for r in _csv(out / "sweep.csv") if r["status"] not in W.RERUN]
+    assert 1 <= len(done) < 3
+    again = _cli("sweep", three, "--out", out, "--workers", "0", "--no-progress")
+    assert again.returncode == 0, again.stderr
+    assert f"skipped {len(done)} already finished" in again.stdout
+    rows = _csv(out / "sweep.csv")
+    assert [r["status"] for r in rows] == ["complete", "complete", "diverged"]
