@@ -276,40 +276,10 @@ def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
         end of the current chunk (chunks are sized to about :data:`CHUNK_WALL` s of wall time);
         ``.result`` holds the samples up to there (``status="interrupted"``).
     """
-    t_end = float(scenario.t_end if t_end is None else t_end)
-    dt = float(scenario.dt if step is None else step)
-    every_t = float(scenario.communication.output_interval if output_interval is None
-                    else output_interval)
-    if not (0 < dt <= MAX_DT):
-        raise SimulationError(
-            f"reference dt = {dt:g} is too large: fixed-step RK4 needs dt <= {MAX_DT:g} "
-            "(the consensus loop is about 475 rad/s)" if dt > 0 else f"reference dt = {dt:g} must be > 0")
-    why = too_many_steps(t_end, dt, what="t_end", step="the RK4 step dt")
-    if why:
-        raise SimulationError(why)
-    n_steps = _ratio(t_end, dt, "t_end", "dt")
-    every = _ratio(every_t, dt, "output_interval", "dt")
-    if n_steps % every:
-        raise SimulationError(f"t_end = {t_end:g} is not a multiple of output_interval = {every_t:g}")
-
-    # Uniform argument types, so that one numba specialisation serves every scenario: writeable
-    # (scenario arrays may be read-only, a different numba type), C-contiguous float64 / int64.
-    p = scenario.params()
-    p = p._replace(**{name: np.array(v, dtype=float, order="C") for name, v in zip(p._fields, p)
-                      if isinstance(v, np.ndarray)})
-    ptr, idx, w = scenario.graph.csr()
-    ptr, idx = (np.array(v, dtype=np.int64, order="C") for v in (ptr, idx))
-    w, g, d = (np.array(v, dtype=float, order="C") for v in (w, scenario.graph.g, scenario.d))
-    central = scenario.gains.leader_observer == "central"
-    ini = scenario.initial
-    N, n = np.shape(ini.x)
-    q, (r, m) = np.shape(ini.zh)[1], np.shape(ini.theta_hat)[1:]
-    dims = (int(N), int(n), int(q), int(r), int(m))
-    # the flat state [x0 | x | xh | zh | xh0 | th | c], advanced in place by _rk4_chunk
-    Y = np.concatenate([np.ravel(np.asarray(v, dtype=float)) for v in
-                        (scenario.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.theta_hat, ini.c)])
-    if Y.size != _offsets(*dims)[-1]:
-        raise SimulationError("initial states have inconsistent shapes")
+    t_end, dt, every_t, n_steps, every = _grid(scenario, t_end, step, output_interval)
+    args, Y = _kernel_arguments(scenario, dt)
+    dims = args[7]
+    N, n, q, r, m = dims
     work = np.empty((5, Y.size))  # RK4 stage state and the four stage derivatives
     f = np.empty((N, q))  # the faults at a stage
     K = n_steps // every + 1
@@ -324,7 +294,6 @@ def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
     unique, fidx = _fault_table(scenario)
     per_step = 2 * 8 * (r + m + len(fidx if unique is None else unique) * q)
     chunk = max(every, (min(chunk_steps, _INPUT_BYTES // per_step) // every) * every)
-    args = (p, ptr, idx, w, g, d, central, dims, dt)
     U0, PHI0, FU = _inputs(scenario, unique, 0, min(chunk, n_steps), dt)
     # compiles (or loads from the cache) once per process; records sample 0
     _rk4_chunk(*args, 0, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat, 0)
@@ -361,6 +330,51 @@ def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
             progress(done, n_steps)
     meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
     return _result(scenario, rec, K, every_t, meta)
+
+
+def _grid(scenario, t_end, step, output_interval) -> tuple[float, float, float, int, int]:
+    """``(t_end, dt, output interval, steps, steps per sample)``, checked."""
+    t_end = float(scenario.t_end if t_end is None else t_end)
+    dt = float(scenario.dt if step is None else step)
+    every_t = float(scenario.communication.output_interval if output_interval is None
+                    else output_interval)
+    if not (0 < dt <= MAX_DT):
+        raise SimulationError(
+            f"reference dt = {dt:g} is too large: fixed-step RK4 needs dt <= {MAX_DT:g} "
+            "(the consensus loop is about 475 rad/s)" if dt > 0 else f"reference dt = {dt:g} must be > 0")
+    why = too_many_steps(t_end, dt, what="t_end", step="the RK4 step dt")
+    if why:
+        raise SimulationError(why)
+    n_steps = _ratio(t_end, dt, "t_end", "dt")
+    every = _ratio(every_t, dt, "output_interval", "dt")
+    if n_steps % every:
+        raise SimulationError(f"t_end = {t_end:g} is not a multiple of output_interval = {every_t:g}")
+    return t_end, dt, every_t, n_steps, every
+
+
+def _kernel_arguments(scenario, dt: float):
+    """The fixed arguments of :func:`_rk4_chunk` ``(p, ptr, idx, w, g, d, central, dims, dt)``
+    and the initial flat state ``Y`` (layout :func:`_offsets`).
+
+    Uniform argument types, so that one numba specialisation serves every scenario: writeable
+    (scenario arrays may be read-only, a different numba type), C-contiguous float64 / int64."""
+    p = scenario.params()
+    p = p._replace(**{name: np.array(v, dtype=float, order="C") for name, v in zip(p._fields, p)
+                      if isinstance(v, np.ndarray)})
+    ptr, idx, w = scenario.graph.csr()
+    ptr, idx = (np.array(v, dtype=np.int64, order="C") for v in (ptr, idx))
+    w, g, d = (np.array(v, dtype=float, order="C") for v in (w, scenario.graph.g, scenario.d))
+    central = scenario.gains.leader_observer == "central"
+    ini = scenario.initial
+    N, n = np.shape(ini.x)
+    q, (r, m) = np.shape(ini.zh)[1], np.shape(ini.theta_hat)[1:]
+    dims = (int(N), int(n), int(q), int(r), int(m))
+    # the flat state [x0 | x | xh | zh | xh0 | theta_hat | c], advanced in place by _rk4_chunk
+    Y = np.concatenate([np.ravel(np.asarray(v, dtype=float)) for v in
+                        (scenario.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.theta_hat, ini.c)])
+    if Y.size != _offsets(*dims)[-1]:
+        raise SimulationError("initial states have inconsistent shapes")
+    return (p, ptr, idx, w, g, d, central, dims, dt), Y
 
 
 def _result(scenario, rec: dict, K: int, every_t: float, meta: dict, *,

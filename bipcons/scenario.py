@@ -5,9 +5,15 @@ or raises :class:`~bipcons.errors.ScenarioError` whose one-line message names th
 path and what was expected, e.g. ``scenarios/x.toml: faults[2].t0: must be >= 0``. Field paths
 follow the TOML structure; array indices are 0-based as in TOML (``initial.x[3]`` is follower 4).
 Pydantic checks structure and types (all its findings, joined by ``'; '``), then dimensions and
-semantics are checked in file order and the first problem is raised.
+semantics are checked part by part, and every problem found is reported (a part that needs a
+failed one is skipped). A :class:`Scenario` built in Python (``Scenario(...)``,
+``scenario.replace(...)``) goes through the same checks (:meth:`Scenario.to_data` then
+:func:`from_data`), so it cannot hold what a file would be refused for.
 
-Schema (n states, m inputs, p outputs, q faults, r regressors, N followers; every number finite)::
+Schema, as an example file (n states, m inputs, p outputs, q faults, r regressors, N followers;
+every number finite). The values shown for optional keys are their defaults, which are written
+once, in the dataclasses below (``Communication``, ``Gains``, ``Scenario``, ``Link``), and taken
+from there by the file schema; ``[gains.design]`` defaults live in ``_DesignT``::
 
     name = "paper"                    # optional, default: the file's stem
     description = "..."               # optional
@@ -322,6 +328,12 @@ class Scenario:
         return dataclasses.replace(self, **changes)
 
 
+def _default(cls, name: str):
+    """The default of a dataclass field: the one place a scenario default is written (the
+    file schema takes its defaults from the dataclasses above)."""
+    return cls.__dataclass_fields__[name].default
+
+
 def _tolist(v):
     return np.asarray(v).tolist() if isinstance(v, np.ndarray) else v
 
@@ -542,8 +554,8 @@ class _GainsT(_Table):
     tau2: _NonNegative
     c0: _NumberOrVector
     varrho: _NumberOrAuto = "auto"
-    observer_sign: Literal["stable", "paper"] = "stable"
-    leader_observer: Literal["central", "distributed"] = "central"
+    observer_sign: Literal["stable", "paper"] = _default(Gains, "observer_sign")
+    leader_observer: Literal["central", "distributed"] = _default(Gains, "leader_observer")
     design: _DesignT | None = None
 
 
@@ -568,13 +580,13 @@ class _InitialT(_Table):
 
 
 class _ReferenceT(_Table):
-    t_end: _Positive = 100.0
-    dt: _Positive = 1e-3
+    t_end: _Positive = _default(Scenario, "t_end")
+    dt: _Positive = _default(Scenario, "dt")
 
 
 class _LinkT(_Table):
-    delay: Annotated[int, Field(ge=0)] = 0
-    loss: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    delay: Annotated[int, Field(ge=0)] = _default(Link, "delay")
+    loss: Annotated[float, Field(ge=0, lt=1)] = _default(Link, "loss")
 
 
 class _EventT(_Table):
@@ -584,14 +596,14 @@ class _EventT(_Table):
 
 
 class _CommunicationT(_Table):
-    step: _Positive = 1e-3
-    scheme: Literal["jacobi", "gauss-seidel"] = "jacobi"
-    output_interval: _Positive = 1e-2
-    divergence_bound: _Positive = 1e6
-    feedthrough: bool = True
-    delay: Annotated[int, Field(ge=0)] = 0
-    loss: Annotated[float, Field(ge=0, lt=1)] = 0.0
-    seed: Annotated[int, Field(ge=0)] = 0
+    step: _Positive = _default(Communication, "step")
+    scheme: Literal["jacobi", "gauss-seidel"] = _default(Communication, "scheme")
+    output_interval: _Positive = _default(Communication, "output_interval")
+    divergence_bound: _Positive = _default(Communication, "divergence_bound")
+    feedthrough: bool = _default(Communication, "feedthrough")
+    delay: Annotated[int, Field(ge=0)] = _default(Communication, "delay")
+    loss: Annotated[float, Field(ge=0, lt=1)] = _default(Communication, "loss")
+    seed: Annotated[int, Field(ge=0)] = _default(Communication, "seed")
     links: dict[str, _LinkT] = Field(default_factory=dict)
     periods: dict[str, Annotated[int, Field(ge=1)]] = Field(default_factory=dict)
     events: list[_EventT] = Field(default_factory=list)

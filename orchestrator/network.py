@@ -53,111 +53,134 @@ def _flat(params: dict, name: str, value) -> None:
         params[el] = float(v)
 
 
-def network(scenario) -> Network:
-    """The instances, connections, fault signals and recorded columns of a scenario."""
-    ag, gn, ld, ini = scenario.agents, scenario.gains, scenario.leader, scenario.initial
-    n, m, p, q = ag.n, ag.m, ag.p, ag.q
-    r = len(ld.phi)
-    N = scenario.n_followers
-    graph = scenario.graph
-    d = np.asarray(scenario.d)
-    distributed = gn.leader_observer == "distributed"
-    phi_text = pf.dumps(ld.phi)
+class _Wiring:
+    """Connections in order, and the links they belong to (``"SRC->DST"``, for link effects)."""
 
-    ins, conns, sources = [], [], {}
-    links: dict = {}
+    def __init__(self):
+        self.connections: list = []
+        self.links: dict = {}
 
-    def link(src, dst, target, *, agent, own=None, kind=None, weight=None):
-        e = links.setdefault(f"{src}->{dst}", {"agent": agent, "targets": [], "own": [],
-                                               "kind": [], "weight": weight})
-        e["targets"].append(target)
-        e["own"].append(own)
-        e["kind"].append(kind)
+    def connect(self, source: str, target: str, *, link: tuple | None = None, agent=False,
+                own=None, kind=None, weight=None):
+        """``source -> target`` (bus names); ``link = (src, dst)`` instances it belongs to."""
+        self.connections.append((source, target))
+        if link is not None:
+            e = self.links.setdefault(f"{link[0]}->{link[1]}", {
+                "agent": agent, "targets": [], "own": [], "kind": [], "weight": weight})
+            e["targets"].append(target)
+            e["own"].append(own)
+            e["kind"].append(kind)
 
-    lp = {}
+
+def _leader(scenario) -> Instance:
+    ag, ld = scenario.agents, scenario.leader
+    dims = scenario.dims
+    lp: dict = {}
     _flat(lp, "A", ag.A)
     _flat(lp, "B", ag.B)
-    _flat(lp, "theta0", np.asarray(ld.theta0).reshape(r, m))
+    _flat(lp, "theta0", np.asarray(ld.theta0).reshape(dims.r, dims.m))
     _flat(lp, "x0_init", ld.x0)
-    lp["phi0"] = phi_text
-    leader = Instance("leader", FMUSpec("leader", (n, m, r)), lp, [],
-                      element_names("x0", (n,)))
-    ins.append(leader)
+    lp["phi0"] = pf.dumps(ld.phi)
+    return Instance("leader", FMUSpec("leader", (dims.n, dims.m, dims.r)), lp, [],
+                    element_names("x0", (dims.n,)))
 
-    for i in range(N):
-        nb = [int(j) for j in graph.in_neighbours(i)]
-        k = len(nb)
-        pl = f"plant{i + 1}"
-        fo = f"follower{i + 1}"
-        pp = {}
-        for key in ("A", "B", "C", "E"):
-            _flat(pp, key, getattr(ag, key))
-        _flat(pp, "x_init", ini.x[i])
-        plant = Instance(pl, FMUSpec("plant", (n, m, p, q)), pp,
-                         element_names("u", (m,)) + element_names("f", (q,)),
-                         element_names("y", (p,)) + element_names("x", (n,)))
 
-        fp = {}
-        for key in ("A", "B", "C", "E"):
-            _flat(fp, key, getattr(ag, key))
-        for key in ("Lbar", "P1", "P2"):
-            _flat(fp, key, getattr(gn, key))
-        for key in ("iota", "varrho", "rho", "tau1", "alpha1", "tau2"):
-            fp[key] = float(getattr(gn, key))
-        fp["d"] = float(d[i])
-        fp["g"] = float(graph.g[i])
-        _flat(fp, "a_nb", [graph.adj[i, j] for j in nb])
-        _flat(fp, "xh_init", ini.xh[i])
-        _flat(fp, "zh_init", ini.zh[i])
-        _flat(fp, "xh0_init", ini.xh0[i])
-        _flat(fp, "theta_hat_init", np.asarray(ini.theta_hat[i]).reshape(r, m))
-        fp["c_init"] = float(ini.c[i])
-        fp["phi0"] = phi_text
-        fp["observer_sign"] = gn.observer_sign
-        f_inputs = element_names("y", (p,))
-        reads_x0 = (not distributed) or graph.g[i] > 0
-        if reads_x0:
-            f_inputs += element_names("x0", (n,))
-        for s in range(k):
-            f_inputs += element_names(f"xh_nb{s + 1}", (n,))
-        if distributed:
-            for s in range(k):
-                f_inputs += element_names(f"xh0_nb{s + 1}", (n,))
-        f_outputs = (element_names("u", (m,)) + element_names("xh", (n,)) +
-                     element_names("fh", (q,)) + element_names("xh0", (n,)) +
-                     element_names("theta_hat", (r, m)) + ["c"])
-        follower = Instance(fo, FMUSpec("follower", (n, m, p, q, r), k=k, distributed=distributed),
-                            fp, f_inputs, f_outputs)
-        ins += [follower, plant]
+def _plant(scenario, i: int) -> Instance:
+    ag, dims = scenario.agents, scenario.dims
+    n, m, p, q = dims.n, dims.m, dims.p, dims.q
+    pp: dict = {}
+    for key in ("A", "B", "C", "E"):
+        _flat(pp, key, getattr(ag, key))
+    _flat(pp, "x_init", scenario.initial.x[i])
+    return Instance(f"plant{i + 1}", FMUSpec("plant", (n, m, p, q)), pp,
+                    element_names("u", (m,)) + element_names("f", (q,)),
+                    element_names("y", (p,)) + element_names("x", (n,)))
 
-        for a, b in zip(element_names("y", (p,)), element_names("y", (p,))):
-            conns.append((f"{pl}.{a}", f"{fo}.{b}"))
-            link(pl, fo, f"{fo}.{b}", agent=False)
-        for v in element_names("u", (m,)):
-            conns.append((f"{fo}.{v}", f"{pl}.{v}"))
-            link(fo, pl, f"{pl}.{v}", agent=False)
-        if reads_x0:
-            for v in element_names("x0", (n,)):
-                conns.append((f"leader.{v}", f"{fo}.{v}"))
-                link("leader", fo, f"{fo}.{v}", agent=True)
-        for s, j in enumerate(nb):
-            src = f"follower{j + 1}"
-            for e, v in enumerate(element_names("xh", (n,))):
-                conns.append((f"{src}.{v}", f"{fo}.xh_nb{s + 1}[{e + 1}]"))
-                link(src, fo, f"{fo}.xh_nb{s + 1}[{e + 1}]", agent=True, own=f"{fo}.{v}",
-                     kind="xh", weight=float(graph.adj[i, j]))
-            if distributed:
-                for e, v in enumerate(element_names("xh0", (n,))):
-                    conns.append((f"{src}.{v}", f"{fo}.xh0_nb{s + 1}[{e + 1}]"))
-                    link(src, fo, f"{fo}.xh0_nb{s + 1}[{e + 1}]", agent=True, own=f"{fo}.{v}",
-                         kind="xh0", weight=float(graph.adj[i, j]))
-        for c, v in enumerate(element_names("f", (q,))):
-            sig = f"fault:{pl}.{v}"
-            sources[sig] = scenario.faults[i][c]
-            conns.append((sig, f"{pl}.{v}"))
 
-    return Network(instances=ins, connections=conns, signals=sources,
-                   record=record(scenario.dims, ins, conns), links=links)
+def _follower_parameters(scenario, i: int, nb: list) -> dict:
+    """Every parameter of follower i: matrices, gains, its d_i, g_i, a_ij, initial states."""
+    ag, gn, ini, graph = scenario.agents, scenario.gains, scenario.initial, scenario.graph
+    dims = scenario.dims
+    fp: dict = {}
+    for key in ("A", "B", "C", "E"):
+        _flat(fp, key, getattr(ag, key))
+    for key in ("Lbar", "P1", "P2"):
+        _flat(fp, key, getattr(gn, key))
+    for key in ("iota", "varrho", "rho", "tau1", "alpha1", "tau2"):
+        fp[key] = float(getattr(gn, key))
+    fp["d"] = float(np.asarray(scenario.d)[i])
+    fp["g"] = float(graph.g[i])
+    _flat(fp, "a_nb", [graph.adj[i, j] for j in nb])
+    _flat(fp, "xh_init", ini.xh[i])
+    _flat(fp, "zh_init", ini.zh[i])
+    _flat(fp, "xh0_init", ini.xh0[i])
+    _flat(fp, "theta_hat_init", np.asarray(ini.theta_hat[i]).reshape(dims.r, dims.m))
+    fp["c_init"] = float(ini.c[i])
+    fp["phi0"] = pf.dumps(scenario.leader.phi)
+    fp["observer_sign"] = gn.observer_sign
+    return fp
+
+
+def _reads_x0(scenario, i: int) -> bool:
+    """Central form: every follower reads x_0; distributed: the pinned ones (g_i > 0)."""
+    return scenario.gains.leader_observer != "distributed" or scenario.graph.g[i] > 0
+
+
+def _follower(scenario, i: int, nb: list) -> Instance:
+    dims = scenario.dims
+    n, m, p, q, r = dims.n, dims.m, dims.p, dims.q, dims.r
+    distributed = scenario.gains.leader_observer == "distributed"
+    inputs = element_names("y", (p,))
+    if _reads_x0(scenario, i):
+        inputs += element_names("x0", (n,))
+    for s in range(len(nb)):
+        inputs += element_names(f"xh_nb{s + 1}", (n,))
+    if distributed:
+        for s in range(len(nb)):
+            inputs += element_names(f"xh0_nb{s + 1}", (n,))
+    outputs = (element_names("u", (m,)) + element_names("xh", (n,)) +
+               element_names("fh", (q,)) + element_names("xh0", (n,)) +
+               element_names("theta_hat", (r, m)) + ["c"])
+    spec = FMUSpec("follower", (n, m, p, q, r), k=len(nb), distributed=distributed)
+    return Instance(f"follower{i + 1}", spec, _follower_parameters(scenario, i, nb), inputs,
+                    outputs)
+
+
+def _wire_follower(scenario, i: int, nb: list, w: _Wiring, sources: dict) -> None:
+    """Plant i <-> follower i, leader -> follower i, neighbours -> follower i, fault -> plant i."""
+    n, m, p, q = (getattr(scenario.dims, k) for k in ("n", "m", "p", "q"))
+    pl, fo = f"plant{i + 1}", f"follower{i + 1}"
+    for v in element_names("y", (p,)):
+        w.connect(f"{pl}.{v}", f"{fo}.{v}", link=(pl, fo))
+    for v in element_names("u", (m,)):
+        w.connect(f"{fo}.{v}", f"{pl}.{v}", link=(fo, pl))
+    if _reads_x0(scenario, i):
+        for v in element_names("x0", (n,)):
+            w.connect(f"leader.{v}", f"{fo}.{v}", link=("leader", fo), agent=True)
+    distributed = scenario.gains.leader_observer == "distributed"
+    for s, j in enumerate(nb):
+        src, a_ij = f"follower{j + 1}", float(scenario.graph.adj[i, j])
+        for var in ("xh", "xh0") if distributed else ("xh",):
+            for e, v in enumerate(element_names(var, (n,))):
+                w.connect(f"{src}.{v}", f"{fo}.{var}_nb{s + 1}[{e + 1}]", link=(src, fo),
+                          agent=True, own=f"{fo}.{v}", kind=var, weight=a_ij)
+    for c, v in enumerate(element_names("f", (q,))):
+        sig = f"fault:{pl}.{v}"
+        sources[sig] = scenario.faults[i][c]
+        w.connect(sig, f"{pl}.{v}")
+
+
+def network(scenario) -> Network:
+    """The instances, connections, fault signals and recorded columns of a scenario."""
+    instances = [_leader(scenario)]
+    wiring, sources = _Wiring(), {}
+    for i in range(scenario.n_followers):
+        nb = [int(j) for j in scenario.graph.in_neighbours(i)]
+        instances += [_follower(scenario, i, nb), _plant(scenario, i)]
+        _wire_follower(scenario, i, nb, wiring, sources)
+    return Network(instances=instances, connections=wiring.connections, signals=sources,
+                   record=record(scenario.dims, instances, wiring.connections),
+                   links=wiring.links)
 
 
 def record(dims, instances, connections) -> dict:
