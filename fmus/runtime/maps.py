@@ -125,6 +125,47 @@ class FollowerLayout:
             xh0_src=V[self.xh0_nb].reshape(k, n) if self.distributed else None)
 
 
+class _FollowerFunctions:
+    """The follower's dynamics functions (SPEC 3-5) on the flat vector ``V`` of its layout,
+    with its own edges as a one-row CSR: what :class:`FollowerMap` probes."""
+
+    def __init__(self, p, lay: FollowerLayout, *, a_nb, g, d):
+        self.p, self.L = p, lay
+        k = lay.k
+        self.ptr = np.array([0, k], dtype=np.int64)
+        self.idx = np.arange(k, dtype=np.int64)
+        self.w = np.asarray(a_nb, dtype=float).reshape(k)
+        self.g = np.array([float(g)])
+        self.dd = np.array([float(d)])
+
+    def obs(self, V):
+        a = self.L.unpack(V)
+        dxh, dzh = dy.observer_rhs(self.p, a["xh"], a["zh"], a["u"], a["y"])
+        return np.concatenate([dxh.ravel(), dzh.ravel()])
+
+    def eps(self, a):
+        if self.L.distributed:
+            return dy.leader_error_distributed(self.ptr, self.idx, self.w, self.g, a["x0"],
+                                               a["xh0"], a["xh0_src"])
+        return dy.leader_error_central(a["x0"], a["xh0"])
+
+    def lead(self, V, phi0):
+        a = self.L.unpack(V)
+        dxh0, dth = dy.leader_observer_rhs(self.p, a["xh0"], a["th"], phi0, self.eps(a))
+        return np.concatenate([dxh0.ravel(), dth.ravel()])
+
+    def local(self, V):
+        a = self.L.unpack(V)
+        return dy.local_error(self.ptr, self.idx, self.w, self.g, self.dd, a["xh"], a["xh_src"],
+                              a["xh0"])
+
+    def control(self, V, phi0, c):
+        a = self.L.unpack(V)
+        fh = dy.fault_estimate(self.p, a["xh"], a["zh"])
+        return dy.control_law(self.p, np.array([c]), self.local(V), fh, self.dd, a["th"],
+                              phi0).ravel()
+
+
 class FollowerMap:
     """The compiled follower step (see the module docstring); :meth:`set_step` fixes ``h``.
 
@@ -139,56 +180,40 @@ class FollowerMap:
     """
 
     def __init__(self, p, lay: FollowerLayout, *, a_nb, g, d):
-        self.lay = L = lay
-        n, m, q, r, k, nv = L.n, L.m, L.q, L.r, L.k, L.nv
-        ptr = np.array([0, k], dtype=np.int64)
-        idx = np.arange(k, dtype=np.int64)
-        w = np.asarray(a_nb, dtype=float).reshape(k)
-        g = np.array([float(g)])
-        dd = np.array([float(d)])
-        basis_phi = np.eye(r)
+        self.lay = lay
+        fn = _FollowerFunctions(p, lay, a_nb=a_nb, g=g, d=d)
+        rng = np.random.default_rng(7)        # the probes' random check points
+        self._G_obs = self._probe_observer(fn)
+        self._G_lead = self._probe_leader(fn, rng)
+        # -- adaptive gain: dc = ||R phi||^2, probed as a quadratic form of V
+        self._R = R = quadratic_factor(lambda V: dy.adaptive_gain_rhs(p, fn.local(V))[0],
+                                       lay.nv, name="adaptive_gain_rhs")
+        self.nr = R.shape[0]
+        self.h = None
+        self.TR = None
+        self._assemble_outputs(fn, rng)
 
-        def obs(V):
-            a = L.unpack(V)
-            dxh, dzh = dy.observer_rhs(p, a["xh"], a["zh"], a["u"], a["y"])
-            return np.concatenate([dxh.ravel(), dzh.ravel()])
-
-        def eps(a):
-            if L.distributed:
-                return dy.leader_error_distributed(ptr, idx, w, g, a["x0"], a["xh0"], a["xh0_src"])
-            return dy.leader_error_central(a["x0"], a["xh0"])
-
-        def lead(V, phi0):
-            a = L.unpack(V)
-            dxh0, dth = dy.leader_observer_rhs(p, a["xh0"], a["th"], phi0, eps(a))
-            return np.concatenate([dxh0.ravel(), dth.ravel()])
-
-        def local(V):
-            a = L.unpack(V)
-            return dy.local_error(ptr, idx, w, g, dd, a["xh"], a["xh_src"], a["xh0"])
-
-        def control(V, phi0, c):
-            a = L.unpack(V)
-            fh = dy.fault_estimate(p, a["xh"], a["zh"])
-            return dy.control_law(p, np.array([c]), local(V), fh, dd, a["th"], phi0).ravel()
-
-        # -- intermediate observer: linear in V; exact ZOH in (xh, zh), everything else held
-        G = affine(obs, nv, name="observer_rhs")
+    def _probe_observer(self, fn) -> np.ndarray:
+        """The intermediate observer: linear in V; exact ZOH in (xh, zh), everything else held."""
+        L = self.lay
+        G = affine(fn.obs, L.nv, name="observer_rhs")
         if np.any(G[:, L.lead] != 0):
             raise StructureError("observer_rhs depends on the leader-observer states; the "
                                  "follower step map assumes the two are decoupled")
-        self._G_obs = G
+        return G
 
-        # -- leader observer + adaptive law: lead(V, phi) = (G0 + sum_i phi_i Gi) V
-        zero = np.zeros(r)
-        Gl = [affine(lambda V: lead(V, zero), nv, name="leader_observer_rhs")]
+    def _probe_leader(self, fn, rng) -> list:
+        """Leader observer + adaptive law: ``lead(V, phi) = (G0 + sum_i phi_i Gi) V``."""
+        L = self.lay
+        nv, r = L.nv, L.r
+        zero, basis_phi = np.zeros(r), np.eye(r)
+        Gl = [affine(lambda V: fn.lead(V, zero), nv, name="leader_observer_rhs")]
         for i in range(r):
-            Gl.append(affine(lambda V, i=i: lead(V, basis_phi[i]), nv,
+            Gl.append(affine(lambda V, i=i: fn.lead(V, basis_phi[i]), nv,
                              name="leader_observer_rhs") - Gl[0])
-        rng = np.random.default_rng(7)
         for _ in range(3):
             V, ph = rng.standard_normal(nv), rng.standard_normal(r)
-            want = lead(V, ph)
+            want = fn.lead(V, ph)
             got = (Gl[0] + sum(ph[i] * Gl[i + 1] for i in range(r))) @ V
             if not np.allclose(got, want, rtol=1e-9, atol=1e-9 * (1 + np.abs(want).max())):
                 raise StructureError("leader_observer_rhs is not affine in phi0 (the follower "
@@ -196,31 +221,35 @@ class FollowerMap:
         if np.any(np.array(Gl)[:, :, L.obs] != 0):
             raise StructureError("leader_observer_rhs depends on the intermediate-observer "
                                  "states; the follower step map assumes the two are decoupled")
-        self._G_lead = Gl
+        return Gl
 
-        # -- adaptive gain: dc = ||R phi||^2, probed as a quadratic form of V
-        R = quadratic_factor(lambda V: dy.adaptive_gain_rhs(p, local(V))[0], nv,
-                             name="adaptive_gain_rhs")
-        self._R = R
-        self.nr = nr = R.shape[0]
-        self.h = None
-        self.TR = None
-
-        # -- outputs at t_b: u0(V, phi) = control(c = 0), K1 phi = control(0) - control(1)
-        U = [affine(lambda V: control(V, zero, 0.0), nv, name="control_law")]
+    def _probe_control(self, fn, rng) -> tuple[list, np.ndarray]:
+        """``u = u0(V, phi) - c K1 phi``: u0 = control(c = 0), K1 phi = control(0) - control(1)."""
+        L = self.lay
+        nv, r = L.nv, L.r
+        zero, basis_phi = np.zeros(r), np.eye(r)
+        U = [affine(lambda V: fn.control(V, zero, 0.0), nv, name="control_law")]
         for i in range(r):
-            U.append(affine(lambda V, i=i: control(V, basis_phi[i], 0.0), nv,
+            U.append(affine(lambda V, i=i: fn.control(V, basis_phi[i], 0.0), nv,
                             name="control_law") - U[0])
-        K1phi = U[0] - affine(lambda V: control(V, zero, 1.0), nv, name="control_law")
+        K1phi = U[0] - affine(lambda V: fn.control(V, zero, 1.0), nv, name="control_law")
         for _ in range(3):
             V, ph, c = rng.standard_normal(nv), rng.standard_normal(r), float(rng.uniform(0.5, 3))
-            want = control(V, ph, c)
+            want = fn.control(V, ph, c)
             got = (U[0] + sum(ph[i] * U[i + 1] for i in range(r)) - c * K1phi) @ V
             if not np.allclose(got, want, rtol=1e-9, atol=1e-9 * (1 + np.abs(want).max())):
                 raise StructureError("control_law is not of the form u = u_0(phi0) - c K1 phi "
                                      "(affine in phi0 and in c), which the step map assumes")
-        Fh = affine(lambda V: dy.fault_estimate(p, L.unpack(V)["xh"], L.unpack(V)["zh"]), nv,
-                    name="fault_estimate")
+        return U, K1phi
+
+    def _assemble_outputs(self, fn, rng) -> None:
+        """:attr:`O`: the outputs at t_b (u0, xh, fh, xh0, theta_hat, c, K1 phi, R phi) and
+        the scratch entries, as maps of the work vector."""
+        L = self.lay
+        n, m, q, r, nv, nr = L.n, L.m, L.q, L.r, L.nv, self.nr
+        U, K1phi = self._probe_control(fn, rng)
+        Fh = affine(lambda V: dy.fault_estimate(fn.p, L.unpack(V)["xh"], L.unpack(V)["zh"]),
+                    nv, name="fault_estimate")
         nzo = L.n_out + m + nr
         O = np.zeros((r + 1, nzo, nv))
         o = 0
@@ -240,7 +269,7 @@ class FollowerMap:
         O[0, self.k1] = K1phi
         o += m
         self.rphi = slice(o, o + nr)
-        O[0, self.rphi] = R
+        O[0, self.rphi] = self._R
         o += nr
         # the work vector carries 2 nr scratch entries (R phi at t_a and at the midpoint, written
         # by the step map): Z copies them so one list holds all a step needs
