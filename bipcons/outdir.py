@@ -34,8 +34,9 @@ from .errors import OutputError
 
 __all__ = ["OutputDir", "RESULT_NAMES", "KEPT_NAMES", "estimate_bytes"]
 
+# what a run writes, and `bipcons report DIR`'s page about it (stale once the run is replaced)
 RESULT_NAMES = frozenset({"timeseries.parquet", "timeseries.csv", "meta.json", "metrics.json",
-                          "plots"})
+                          "plots", "report.html"})
 KEPT_NAMES = ("fmus",)   # carried over into the new folder (the default FMU cache of `run`)
 PLOTS_BYTES = 4 << 20    # six PNG figures, generously
 PROBE_BYTES = 64 << 10
