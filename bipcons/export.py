@@ -397,19 +397,3 @@ def unzip(ssp, dest) -> Path:
     with zipfile.ZipFile(ssp) as z:
         z.extractall(dest)
     return dest
-
-
-def as_result(scenario, t: np.ndarray, Y: np.ndarray, columns: dict, *, meta=None,
-              status: str = "complete", message: str = ""):
-    """A :class:`~bipcons.results.SimResult` from samples ``Y`` (K, n columns) whose columns
-    are ``record_columns(scenario)`` flattened in series order."""
-    from . import signals
-    from .results import SimResult
-    K, dims = len(t), scenario.dims
-    out, o = {}, 0
-    for key, names in columns.items():
-        shape = signals.get(key).array_shape(dims, K)
-        out[key] = np.asarray(Y[:, o:o + len(names)]).reshape(shape).copy()
-        o += len(names)
-    return SimResult(t=np.asarray(t, dtype=float), d=np.asarray(scenario.d), meta=meta or {},
-                     status=status, message=message, **out)

@@ -32,7 +32,7 @@ from pathlib import Path
 from . import interrupt
 from .errors import OutputError
 
-__all__ = ["OutputDir", "RESULT_NAMES", "KEPT_NAMES", "estimate_bytes"]
+__all__ = ["OutputDir", "RESULT_NAMES", "KEPT_NAMES", "estimate_bytes", "write_atomic"]
 
 # what a run writes, and `bipcons report DIR`'s page about it (stale once the run is replaced)
 RESULT_NAMES = frozenset({"timeseries.parquet", "timeseries.csv", "meta.json", "metrics.json",
@@ -53,6 +53,20 @@ def estimate_bytes(n_samples: int, n_columns: int, *, fmt: str, plots: bool) -> 
 
 def _why(e: OSError) -> str:
     return e.strerror or str(e)
+
+
+def write_atomic(path, data: bytes | str) -> Path:
+    """Write ``data`` to ``path`` through a hidden sibling and ``os.replace``: a reader sees the
+    old file or the whole new one, never a part (one writer per process: the sibling is named
+    by the pid)."""
+    path = Path(path)
+    part = path.with_name(f".{path.name}.{os.getpid()}.part")
+    if isinstance(data, str):
+        part.write_text(data)
+    else:
+        part.write_bytes(data)
+    os.replace(part, path)
+    return path
 
 
 def _exchange(a: Path, b: Path) -> bool:

@@ -122,10 +122,8 @@ FIGURES = {
 }
 
 
-#: short names for :func:`figure` (``result.plot(which)``)
-_BY_WHICH = {"states": states, "faults": faults, "leader_estimates": leader_estimates,
-             "leader_errors": leader_errors, "state_errors": state_errors,
-             "reference_errors": reference_errors, "consensus": consensus}
+#: short names for :func:`figure` (``result.plot(which)``): the functions' own names
+_BY_WHICH = {make.__name__: make for make in FIGURES.values()}
 
 
 def figure(result, which: str = "consensus"):

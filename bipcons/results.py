@@ -84,14 +84,6 @@ class SimResult:
 
     # ------------------------------------------------------------------ dimensions
     @property
-    def dims(self) -> signals.Dims:
-        """The :class:`~bipcons.signals.Dims` of the run (``p`` from meta, 0 if unknown)."""
-        th = self.series["theta_hat"]
-        return signals.Dims(N=int(self.x.shape[1]), n=int(self.x0.shape[1]),
-                            m=int(self.u.shape[2]), p=int(self.meta.get("p", 0)),
-                            q=int(self.fh.shape[2]), r=int(th.shape[2]))
-
-    @property
     def n_followers(self) -> int:
         return int(self.series["x"].shape[1])
 
@@ -120,6 +112,26 @@ class SimResult:
     def r(self) -> np.ndarray:
         """``r_i = x_i - d_i xh0_i``."""
         return reference_error(self.x, self.d, self.xh0)
+
+    @classmethod
+    def from_flat(cls, t, data, *, dims: signals.Dims, d, meta=None, status: str = "complete",
+                  message: str = "") -> "SimResult":
+        """A result from samples ``data`` (K, columns) whose columns are every series of
+        :data:`~bipcons.signals.SERIES` in table order, each flattened row-major (what the
+        master and other hosts record)."""
+        K = len(t)
+        data = np.asarray(data, dtype=float)
+        series, o = {}, 0
+        for s in signals.SERIES:
+            shape = s.array_shape(dims, K)
+            size = int(np.prod(shape[1:], dtype=int))
+            series[s.name] = data[:, o:o + size].reshape(shape).copy()
+            o += size
+        if o != data.shape[1]:
+            raise ValueError(f"SimResult.from_flat: {data.shape[1]} columns, the series of the "
+                             f"table need {o}")
+        return cls(t=np.array(t, dtype=float), d=d, meta=meta, status=status, message=message,
+                   **series)
 
     def truncated(self, k: int, *, status: str = "stopped", message: str = "") -> "SimResult":
         """The first ``k`` samples (a run that stopped part-way)."""

@@ -1221,33 +1221,38 @@ def _kind(mode: int) -> str:
     return "not a regular file"
 
 
-def load(path) -> Scenario:
-    """Read, parse and validate a scenario file; errors name ``path`` as given.
+def read_text_file(path, *, what: str = "scenario file", error=ScenarioError) -> str:
+    """The UTF-8 text of a user's input file; problems raise ``error`` naming ``path``.
 
     Only a regular file of at most :data:`MAX_BYTES` is read (a FIFO or a device is refused
-    before it is opened for reading, so neither blocks nor streams forever)."""
+    before it is opened for reading, so neither blocks nor streams forever). ``what`` names
+    the kind of file in messages (``"scenario file"``, ``"sweep file"``)."""
     import os
     import stat
     try:
         st = os.stat(path)
         if not stat.S_ISREG(st.st_mode):
-            raise ScenarioError(f"{path}: is {_kind(st.st_mode)}, not a scenario file")
+            raise error(f"{path}: is {_kind(st.st_mode)}, not a {what}")
         if st.st_size > MAX_BYTES:
-            raise ScenarioError(f"{path}: is {st.st_size / 2**20:.1f} MiB; a scenario file may "
-                                f"be at most {MAX_BYTES // 2**20} MiB")
+            raise error(f"{path}: is {st.st_size / 2**20:.1f} MiB; a {what} may "
+                        f"be at most {MAX_BYTES // 2**20} MiB")
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
         with os.fdopen(fd, "rb") as fh:
             if not stat.S_ISREG(os.fstat(fd).st_mode):   # replaced since the stat
-                raise ScenarioError(f"{path}: is {_kind(os.fstat(fd).st_mode)}, not a "
-                                    "scenario file")
+                raise error(f"{path}: is {_kind(os.fstat(fd).st_mode)}, not a {what}")
             raw = fh.read(MAX_BYTES + 1)
         if len(raw) > MAX_BYTES:
-            raise ScenarioError(f"{path}: is larger than {MAX_BYTES // 2**20} MiB, the limit for "
-                                "a scenario file")
+            raise error(f"{path}: is larger than {MAX_BYTES // 2**20} MiB, the limit for "
+                        f"a {what}")
     except OSError as e:
-        raise ScenarioError(f"{path}: cannot read the file: {e.strerror}") from None
+        raise error(f"{path}: cannot read the file: {e.strerror}") from None
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise ScenarioError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
-    return loads(text, path=str(path))
+        raise error(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+
+
+def load(path) -> Scenario:
+    """Read (:func:`read_text_file`), parse and validate a scenario file; errors name ``path``
+    as given."""
+    return loads(read_text_file(path), path=str(path))

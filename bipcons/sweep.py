@@ -80,6 +80,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from . import interrupt
 from .errors import Interrupted, ScenarioError, SimulationError
+from .outdir import write_atomic
 
 __all__ = ["SweepSpec", "Point", "SweepTable", "SweepError", "load", "loads", "run_sweep",
            "run_point", "make_row", "write_csv", "write_figures", "write_stability",
@@ -436,14 +437,10 @@ def _lookup(data: dict, scenario, path: str):
 
 
 def load(path) -> SweepSpec:
-    """Read, expand and validate a sweep file."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as e:
-        raise SweepError(f"{path}: cannot read the file: {e.strerror}") from None
-    except UnicodeDecodeError as e:
-        raise SweepError(f"{path}: not UTF-8 text ({e.reason})") from None
-    return loads(text, path=str(path))
+    """Read (as guarded as a scenario file: a regular file of at most 10 MiB), expand and
+    validate a sweep file."""
+    from .scenario import read_text_file
+    return loads(read_text_file(path, what="sweep file", error=SweepError), path=str(path))
 
 
 # =========================================================================== one point
@@ -478,7 +475,7 @@ def run_point(scenario, point: Point, out_dir, *, fmu_dir, fmt: str = "parquet",
             write_all(result, out / "plots")
     row = make_row(point, scenario, status=status, message=message, t_diverged=t_div,
                    metrics=m, wall_s=time.perf_counter() - wall)
-    _atomic_write(out / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
+    write_atomic(out / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
     return row
 
 
@@ -505,13 +502,6 @@ def make_row(point: Point, scenario, *, status: str, message: str = "", t_diverg
     row["folder"] = f"points/{point.folder}"
     return {k: (v if not (isinstance(v, float) and not math.isfinite(v)) else None)
             for k, v in row.items()}
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path = Path(path)
-    part = path.with_name(f".{path.name}.{os.getpid()}.part")
-    part.write_text(text)
-    os.replace(part, path)
 
 
 # =========================================================================== engines
@@ -542,9 +532,7 @@ def _worker_fmu_dir(blob: dict) -> Path:
     for name, data in blob.items():
         target = d / name
         if not (target.is_file() and target.stat().st_size == len(data)):
-            part = d / f".{name}.{os.getpid()}.part"
-            part.write_bytes(data)
-            os.replace(part, target)
+            write_atomic(target, data)
     return d
 
 
@@ -623,7 +611,7 @@ def _store_remote(spec, k: int, fut, out: Path, on_row) -> None:
         if rel != "row.json":
             (folder / rel).parent.mkdir(parents=True, exist_ok=True)
             (folder / rel).write_bytes(data)
-    _atomic_write(folder / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
+    write_atomic(folder / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
     on_row(row)
 
 
@@ -720,7 +708,7 @@ def write_csv(rows: list[dict], columns: list[str], path) -> Path:
     w.writerow(columns)
     for r in sorted(rows, key=lambda r: r["point"]):
         w.writerow([_cell(r.get(c)) for c in columns])
-    _atomic_write(Path(path), buf.getvalue())
+    write_atomic(Path(path), buf.getvalue())
     return Path(path)
 
 
@@ -762,7 +750,7 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
         raise ValueError(f"workers must be >= 0, got {workers}")
     out = Path(out_dir)
     (out / "points").mkdir(parents=True, exist_ok=True)
-    _atomic_write(out / "sweep.json", json.dumps(spec.to_dict(), indent=1, default=str) + "\n")
+    write_atomic(out / "sweep.json", json.dumps(spec.to_dict(), indent=1, default=str) + "\n")
     columns = _columns(spec)
     rows = _finished(spec, out)
     write_csv(list(rows.values()), columns, out / "sweep.csv")
@@ -803,7 +791,7 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
                   wall_s=time.perf_counter() - wall)
     ordered = [rows[k] for k in sorted(rows)]
     if todo or not (out / "engine.json").is_file():   # keep the engine that ran the points
-        _atomic_write(out / "engine.json", json.dumps(engine, indent=1) + "\n")
+        write_atomic(out / "engine.json", json.dumps(engine, indent=1) + "\n")
     if figures:
         write_figures(ordered, out / "figures", spec=spec)
         if spec.stability:

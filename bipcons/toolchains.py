@@ -3,7 +3,7 @@
 Every runner takes the *unzipped* archive folder and returns ``(t, Y, wall_s)``: the sample
 times, the values of ``columns`` (``"component.variable"`` names, e.g. from
 :func:`bipcons.export.record_columns`) at ``t = k * every * h`` for ``k = 0..``, and the wall
-time of the stepping loop. :func:`bipcons.export.as_result` turns them into a ``SimResult``.
+time of the stepping loop. :meth:`bipcons.results.SimResult.from_flat` turns them into a ``SimResult``.
 
 * :func:`run_libcosim` (``libcosimpy``): loads the folder with ``CosimExecution.from_ssp_file``
   (the step from the ``osp:FixedStepAlgorithm`` annotation), reads values through a

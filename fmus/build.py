@@ -44,6 +44,7 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from ..errors import BuildError
+from ..outdir import write_atomic
 
 __all__ = ["FMUSpec", "BuildError", "build_fmu", "verify", "sidecar", "source_hash",
            "default_cache_dir",
@@ -208,14 +209,8 @@ def verify(target: Path) -> str:
                 return "it has no modelDescription.xml"
     except (OSError, zipfile.BadZipFile, IndexError) as e:
         return f"not a valid zip file ({e})" if isinstance(e, zipfile.BadZipFile) else str(e)
-    _write_atomic(side, f"{_sha256(target)}  {target.name}\n".encode())
+    write_atomic(side, f"{_sha256(target)}  {target.name}\n".encode())
     return ""
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    part = path.with_name(f"{path.name}.{os.getpid()}.part")
-    part.write_bytes(data)
-    os.replace(part, path)
 
 
 @contextlib.contextmanager
@@ -270,10 +265,8 @@ def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
         if problems:
             raise BuildError(f"{ident}.fmu fails fmpy.validate_fmu: " + "; ".join(problems))
         digest = _sha256(final)
-        part = target.with_suffix(f".fmu.{os.getpid()}.part")
-        shutil.copy2(final, part)
-        os.replace(part, target)
-        _write_atomic(sidecar(target), f"{digest}  {target.name}\n".encode())
+        write_atomic(target, final.read_bytes())
+        write_atomic(sidecar(target), f"{digest}  {target.name}\n".encode())
 
 
 def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: str) -> None:

@@ -240,7 +240,7 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     def finish(status, message):
         if effects:
             meta["samples_lost"] = effects.n_lost
-        return _result(scenario, net, recorder, meta, wall, status, message)
+        return _result(scenario, recorder, meta, wall, status, message)
     try:
         execute(net, paths, step=h, k_end=k_end, algorithm=algo, observers=[monitor, recorder],
                 progress=progress, order_default=order is None, t_end=t_end,
@@ -301,16 +301,11 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _result(scenario, net, rec: Recorder, meta, wall, status, message) -> SimResult:
+def _result(scenario, rec: Recorder, meta, wall, status, message) -> SimResult:
     """The recorded samples as a SimResult (possibly fewer than planned)."""
-    K, dims = rec.n, scenario.dims
-    data = rec.data[:K] if K else np.zeros((0, len(rec.columns)))
-    t = rec.t[:K].copy() if K else np.zeros(0)
-    series, o = {}, 0
-    for s in signals.SERIES:
-        size = len(net.record[s.name])
-        series[s.name] = data[:, o:o + size].reshape(s.array_shape(dims, K)).copy()
-        o += size
-    meta = dict(meta, wall_s=_time.perf_counter() - wall)
-    return SimResult(t=t, d=np.asarray(scenario.d), meta=meta, status=status, message=message,
-                     **series)
+    K = rec.n
+    data = rec.data[:K] if K else np.zeros((0, len(rec.columns)))   # no sample: not set up
+    t = rec.t[:K] if K else np.zeros(0)
+    return SimResult.from_flat(t, data, dims=scenario.dims, d=np.asarray(scenario.d),
+                               meta=dict(meta, wall_s=_time.perf_counter() - wall),
+                               status=status, message=message)

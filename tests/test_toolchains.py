@@ -18,13 +18,14 @@ import pytest
 
 from bipcons import metrics, orchestrator
 from bipcons import profiles as pf
-from bipcons.export import (SSD_NS, SSV_NS, as_result, export_ssp, read_ssd, record_columns,
+from bipcons.export import (SSD_NS, SSV_NS, export_ssp, read_ssd, record_columns,
                             system, unzip, validate_ssd)
 from bipcons.fmus.runtime import slaves
-from bipcons.fmus.runtime.slaves import BLOCK, Leader
+from bipcons.fmus.runtime.slaves import BLOCK
+from bipcons.results import SimResult
 from bipcons.toolchains import run_in_subprocess
 
-from test_fmus import PHI, A, B, _follower, _set
+from test_fmus import _follower, _leader
 
 
 def _vrs(s, name):
@@ -112,19 +113,6 @@ def test_u_never_read_is_computed_from_the_held_inputs_at_the_step():
 
 
 # --------------------------------------------------------------------------- time on a tolerance
-def _leader():
-    class L(Leader):
-        CONFIG = dict(n=2, m=1, r=2)
-    s = L(instance_name="leader")
-    for key, v in dict(A=A, B=B, theta0=[[0.7], [0.0]], x0_init=[1.0, -1.0]).items():
-        _set(s, key, v)
-    s._strings["phi0"] = pf.dumps(PHI)
-    s.setup_experiment(0.0)
-    s.enter_initialization_mode()
-    s.exit_initialization_mode()
-    return s
-
-
 def _count_blocks(monkeypatch):
     calls = []
     real = slaves._Grid.locate
@@ -386,9 +374,9 @@ def test_host_paper_20s_agrees_and_meets_the_readme_tolerances(host, paper_scena
     # the host's result against the reference, and bipcons' default mode against it too
     from bipcons.reference import simulate
     ref = metrics.compute(simulate(paper_scenario, t_end=20.0))
-    host_m = metrics.compute(as_result(paper_scenario, t, Y, record_columns(paper_scenario)))
+    host_m = metrics.compute(SimResult.from_flat(t, Y, dims=paper_scenario.dims, d=paper_scenario.d))
     t_d, Y_d = _bipcons_run(paper_scenario, fmu_dir, 20.0, feedthrough=True)
-    ours_m = metrics.compute(as_result(paper_scenario, t_d, Y_d, record_columns(paper_scenario)))
+    ours_m = metrics.compute(SimResult.from_flat(t_d, Y_d, dims=paper_scenario.dims, d=paper_scenario.d))
     # bipcons' default mode: the README's co-simulation tolerances
     for key in ("t_settle_0.05", "t_settle_0.01"):
         assert abs(ours_m[key] - ref[key]) <= 0.3, (key, ours_m[key], ref[key])
