@@ -337,3 +337,12 @@ def test_a_signal_stops_the_sweep_between_points_and_resume_finishes_it(three, t
     assert f"skipped {len(done)} already finished" in again.stdout
     rows = _csv(out / "sweep.csv")
     assert [r["status"] for r in rows] == ["complete", "complete", "diverged"]
+
+
+def test_a_fifo_as_sweep_file_is_refused_not_read(tmp_path):
+    import os
+    fifo = tmp_path / "s.toml"
+    os.mkfifo(fifo)
+    r = _cli("sweep", fifo, "--out", tmp_path / "o")
+    assert (r.returncode, r.stderr.strip()) == (
+        2, f"bipcons: error: {fifo}: is a FIFO (named pipe), not a sweep file")
