@@ -2,21 +2,27 @@
 
 SPEC section 9. With the adaptive gains frozen (``c_i`` constant) and the leader observer,
 ``theta_hat``, the leader and the faults taken as exogenous signals, what the master does in
-one communication step is a linear map ``z_{k+1} = M(h, c) z_k`` of
+one communication step is a linear map ``z_{k+1} = M(h, c) z_k`` of everything the
+co-simulation remembers from one communication point to the next: the FMUs' states and held
+values (per follower ``w_i = [xh_i; zh_i]``, the latched ``u_i``, its inputs; per plant
+``x_i``), the master's output bus (a value read after one step is used in the next) and the
+link FIFOs (a delay of d steps holds d samples per connection).
 
-* the FMUs' states: per follower ``w_i = [xh_i; zh_i]``, per plant ``x_i``;
-* the master's own memory: the inputs each FMU holds (zero-order hold), the outputs on the
-  bus (a value read after one step is used in the next), and one shift register per delayed
-  connection (``delay`` entries: a delay of d steps adds d states per connection).
-
-:func:`step_map` builds ``M`` by running the master's algorithm (:mod:`bipcons.orchestrator.
-algorithm`: Jacobi levels or the Gauss-Seidel order, feedthrough honoured or not, link delays,
-multi-rate periods, weight events) on *linear expressions* instead of numbers: each variable
-holds the row of ``M`` that gives its value from ``z_k``. The FMUs' discretisations are the
-exact ZOH maps of SPEC 9 (``expm``), which the tests check against the FMUs' own step maps
-(:class:`bipcons.fmus.runtime.maps.FollowerMap`, ``PlantMap``); the whole map is checked
-against the real master stepping linear mock slaves, and ``rho`` against the decay rate of a
-co-simulation with the real FMUs at ``tau2 = 0``.
+:func:`step_map` does not model the master: it runs it. The scenario's network
+(:func:`bipcons.orchestrator.network.network`) is built with *linear slaves*
+(:mod:`bipcons.orchestrator.linear`: the FMUs' homogeneous step maps with their FMI semantics,
+the follower's latched ``u`` included) and stepped by the real
+:class:`~bipcons.orchestrator.execution.Execution` with the real algorithm (Jacobi levels or the
+Gauss-Seidel order, feedthrough honoured or not), link effects (delays, weight events) and
+multi-rate periods, on buses whose entries are rows over ``z``: every memory cell is seeded
+with its unit row, and one pass (one hyper-period of the periods) leaves in each cell its row
+of ``M``. Cells that cannot matter (never read before they are overwritten, or overwritten
+from nothing: the inputs a slave takes anew every step, the exogenous signals) are found once
+per scenario and settings and left out: that removes exact zero eigenvalues only. The FMUs'
+discretisations are the exact ZOH maps of SPEC 9, which the tests check against the FMUs' own
+step maps (:class:`bipcons.fmus.runtime.maps.FollowerMap`, ``PlantMap``); the linear slaves are
+checked against the real slave classes call by call, and the map against co-simulations with
+the real FMUs.
 
 Neglected. The leader-observer states ``xh0_i, th_i`` do not feed back into ``w, x`` (they
 enter ``u_i`` as an exogenous term); in the ``central`` form they depend on ``x_0`` only, so
@@ -34,56 +40,18 @@ import dataclasses
 import json
 import math
 import re
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg
+
+from .orchestrator.linear import follower_output, observer_matrices, plant_matrices
 
 __all__ = ["LoopSettings", "StepMap", "step_map", "spectral_radius", "critical_gain",
            "critical_step", "StabilityResult", "analyse", "predict", "observer_matrices",
            "plant_matrices", "follower_output"]
-
-
-# =========================================================================== FMU models
-def _zoh(Ac: np.ndarray, Bc: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    n, k = Bc.shape
-    M = np.zeros((n + k, n + k))
-    M[:n, :n], M[:n, n:] = Ac, Bc
-    F = scipy.linalg.expm(h * M)
-    return F[:n, :n], F[:n, n:]
-
-
-def observer_matrices(params, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``w+ = Phi w + Gu u + Gy y`` over a step ``h`` with ``u, y`` held (SPEC 9):
-    ``Aw = [[A + E K - Lbar C, E], [-K A - K E K, -K E]]``, ``Bu = [B; -K B]``,
-    ``By = [Lbar; 0]``, discretised exactly."""
-    A, B, C, E, K, Lb = params.A, params.B, params.C, params.E, params.K, params.Lbar
-    q = E.shape[1]
-    Aw = np.block([[A + E @ K - Lb @ C, E], [-K @ A - K @ E @ K, -K @ E]])
-    Bu = np.vstack([B, -K @ B])
-    By = np.vstack([Lb, np.zeros((q, C.shape[0]))])
-    Phi, G = _zoh(Aw, np.hstack([Bu, By]), h)
-    m = B.shape[1]
-    return Phi, G[:, :m], G[:, m:]
-
-
-def plant_matrices(params, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """``x+ = Ad x + Bd u`` (``u`` held; the fault is exogenous)."""
-    return _zoh(params.A, params.B, h)
-
-
-def follower_output(params, c: float, a_nb, g: float) -> tuple[np.ndarray, np.ndarray]:
-    """``u = Cu w + Du [xh_nb_1; ...; xh_nb_k]``, the homogeneous part of SPEC 5:
-    ``u = -c K1 phi - Ebar (zh + K xh)``, ``phi = (sum_j |a_ij| + g_i) xh - sum_s a_s xh_nb_s``."""
-    K1, Eb, K = params.K1, params.Ebar, params.K
-    n, q = K1.shape[1], Eb.shape[1]
-    a = np.asarray(a_nb, dtype=float)
-    deg = float(np.abs(a).sum() + g)
-    Cu = np.hstack([-c * deg * K1 - Eb @ K, -Eb])
-    Du = np.hstack([c * s * K1 for s in a]) if len(a) else np.zeros((K1.shape[0], 0))
-    assert Cu.shape[1] == n + q
-    return Cu, Du
 
 
 # =========================================================================== settings
@@ -145,25 +113,40 @@ class LoopSettings:
                    periods=dict(meta.get("periods") or {}), weights=weights,
                    order=tuple(order) if order else None), step
 
+    def key(self) -> tuple:
+        """A hashable summary (the cache key of the analysis' master)."""
+        return (self.scheme, self.feedthrough, tuple(sorted(self.delays.items())),
+                tuple(sorted(self.periods.items())), tuple(sorted(self.weights.items())),
+                None if self.order is None else tuple(self.order), self.observer_u)
 
-# =========================================================================== the symbolic master
-class _Sym:
-    """Variables of the master and the FMUs as rows of a matrix over ``z_k``."""
+    def communication(self, scenario, h: float):
+        """The :class:`~bipcons.scenario.Communication` the master runs with: these settings,
+        loss-free, the weights in effect from t = 0."""
+        from .scenario import Communication, Link, LinkEvent, link_names
+        names = link_names(scenario.graph, scenario.gains.leader_observer)
+        for name in list(self.delays) + list(self.weights):
+            if name not in names or (name in self.weights and not (
+                    name.startswith("follower") and "->follower" in name)):
+                raise ValueError(f"no link {name!r} in the consensus loop of this scenario")
+        return Communication(step=h, scheme=self.scheme, feedthrough=self.feedthrough,
+                             links={n: Link(delay=int(d)) for n, d in self.delays.items()},
+                             periods=dict(self.periods),
+                             events=tuple(LinkEvent(0.0, n, float(w))
+                                          for n, w in self.weights.items()))
 
-    def __init__(self):
-        self.n = 0
-        self.names: list[str] = []
 
-    def alloc(self, name: str, size: int) -> np.ndarray:
-        idx = np.arange(self.n, self.n + size)
-        self.n += size
-        self.names += [f"{name}[{k}]" for k in range(size)]
-        return idx
-
-
+# =========================================================================== the step map
 @dataclass
 class StepMap:
-    """``M`` (per base step; over ``len(steps)`` base steps when multi-rate) and its layout."""
+    """``M`` (per base step; over ``len(steps)`` base steps when multi-rate) and its layout.
+
+    ``names[i]`` says what state ``z[i]`` is: ``"follower1:w[2]"`` (a slave's memory: ``w``,
+    ``u``, ``vin.<input>``, ``win.<input>``, ``pub.<output>``; see
+    :mod:`bipcons.orchestrator.linear`), ``"bus:plant1.y[1]"`` (the master's output bus),
+    ``"fifo:follower1.xh_nb1[1][0]"`` (a delayed sample, due in 0 steps). ``layout`` groups
+    the indices: ``{"slaves": {name: {memory: [i, ...]}}, "bus": {entry: i}, "fifo": {cell: i}}``.
+    The states are the same for every ``h`` and ``c`` of one scenario and settings.
+    """
 
     M: np.ndarray
     names: list
@@ -178,211 +161,180 @@ class StepMap:
         return r ** (1.0 / self.steps)
 
 
-def _network(scenario):
-    """Per follower i: its in-neighbours j (graph order) and weights; the pinning gains."""
-    g = scenario.graph
-    N = g.n_followers
-    nb = [[int(j) for j in g.in_neighbours(i)] for i in range(N)]
-    return N, nb, g
+_GENERIC_H = 1.1e-3      # where the cells that matter are found: any h > 0 and c > 0 would do
+
+
+def _cells(ex) -> list[tuple[tuple, object, str]]:
+    """Every memory cell of an execution of linear slaves: ``(array key, index, name)``."""
+    out = []
+    for s in ex.slaves:
+        for mem, arr in s.memory.items():
+            labels = (s.inputs if mem in ("vin", "win") else s.outputs if mem == "pub" else
+                      [f"[{r + 1}]" for r in range(arr.shape[0])])
+            sep = "." if mem in ("vin", "win", "pub") else ""
+            out += [(("slave", s.name, mem), r, f"{s.name}:{mem}{sep}{labels[r]}")
+                    for r in range(arr.shape[0])]
+    out += [(("bus",), r, f"bus:{name}") for r, name in enumerate(ex.bus_names)]
+    if ex.links is not None:       # held(0): the slot of the sample due in a steps is a
+        out += [(("fifo",), (n, a), name) for name, n, a in ex.links.held(0)]
+    return out
+
+
+def _core(M: np.ndarray) -> np.ndarray:
+    """The cells left after dropping, as long as there is one, a cell whose row or column is
+    zero among those left: each such drop removes one zero eigenvalue and nothing else
+    (``det(lambda I - M) = lambda det(lambda I - M')``)."""
+    keep = np.ones(M.shape[0], dtype=bool)
+    while True:
+        idx = np.flatnonzero(keep)
+        sub = M[np.ix_(idx, idx)]
+        dead = ~sub.any(axis=0) | ~sub.any(axis=1)
+        if not dead.any():
+            return idx
+        keep[idx[dead]] = False
+
+
+class _Loop:
+    """The master of one scenario under one :class:`LoopSettings`, on linear slaves."""
+
+    def __init__(self, scenario, st: LoopSettings):
+        from .orchestrator.network import network
+        self.scenario, self.st = scenario, st
+        self.net = network(scenario)
+        self.params = scenario.params()
+        self.comm = st.communication(scenario, _GENERIC_H)
+        self.steps = 1
+        for v in self.comm.periods.values():
+            self.steps = self.steps * int(v) // math.gcd(self.steps, int(v))
+        self.lock = threading.Lock()
+        self._last = None                        # (h, execution) of the last pass
+        self.width = None
+        N = scenario.n_followers
+        probe = self._execution(_GENERIC_H, np.ones(N), width=1)
+        self.cells = _cells(probe)
+        probe.close()
+        everything = np.arange(len(self.cells))
+        self.width = len(self.cells)
+        full = self._pass(self._execution(_GENERIC_H, 1.0 + 0.37 * np.arange(1, N + 1) / N),
+                          everything)
+        self.core = _core(full)
+        self.width = len(self.core)
+        self.names = [self.cells[i][2] for i in self.core]
+        layout: dict = {"slaves": {}, "bus": {}, "fifo": {}}
+        for j, i in enumerate(self.core):
+            key, r, name = self.cells[i]
+            if key[0] == "slave":
+                layout["slaves"].setdefault(key[1], {}).setdefault(key[2], []).append(j)
+            else:
+                layout[key[0]][name[len(key[0]) + 1:]] = j
+        self.layout = layout
+
+    def _execution(self, h: float, c, *, width=None):
+        """The scenario's master on linear slaves, initialised and stepped through one
+        hyper-period (from then on every slave's flags are as at every later point)."""
+        from .orchestrator.execution import Connection, Execution
+        from .orchestrator.linear import ZeroSignals, linear_slaves
+        from .orchestrator.run import algorithm, link_effects
+        net, comm = self.net, self.comm
+        width = self.width if width is None else width
+        slaves = linear_slaves(net, self.params, c=c, h=h, latch=self.st.observer_u == "reported",
+                               width=width)
+        ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=h,
+                       algorithm=algorithm(net, comm, self.st.order),
+                       manipulators=[ZeroSignals(net.signals)], links=link_effects(net, comm),
+                       periods=comm.periods, width=width)
+        ex.initialize()
+        ex.run_until(self.steps)
+        return ex
+
+    def _arrays(self, ex) -> dict:
+        out = {("slave", s.name, m): a for s in ex.slaves for m, a in s.memory.items()}
+        out[("bus",)] = ex.bus
+        if ex.links is not None:
+            out[("fifo",)] = ex.links.buffer
+        return out
+
+    def _index(self, ex, k: int, i: int):
+        key, r, _ = self.cells[i]
+        if key[0] != "fifo":
+            return key, r
+        n, a = r
+        return key, (n, (k + a) % ex.links.entries[n].delay)
+
+    def _pass(self, ex, seeds: np.ndarray) -> np.ndarray:
+        """Seed cell ``seeds[j]`` with unit row j (every other cell 0), step one hyper-period,
+        return the rows the seeded cells then hold (the map among them)."""
+        arrays = self._arrays(ex)
+        for a in arrays.values():
+            a[...] = 0.0
+        k = ex.k
+        for j, i in enumerate(seeds):
+            key, idx = self._index(ex, k, i)
+            arrays[key][idx][j] = 1.0
+        ex.run_until(k + self.steps)
+        k = ex.k
+        out = np.empty((len(seeds), len(seeds)))
+        for j, i in enumerate(seeds):
+            key, idx = self._index(ex, k, i)
+            out[j] = arrays[key][idx]
+        return out
+
+    def map(self, h: float, c) -> np.ndarray:
+        """``M(h, c)`` on the core cells."""
+        from .orchestrator.linear import follower_output
+        c = np.broadcast_to(np.asarray(c, dtype=float), (self.scenario.n_followers,))
+        with self.lock:
+            if self._last is not None and self._last[0] == h:
+                ex = self._last[1]
+                i = 0
+                for s, inst in zip(ex.slaves, self.net.instances):
+                    if inst.spec.kind == "follower":
+                        P, k = inst.parameters, inst.spec.k
+                        s.set_gain(*follower_output(self.params, float(c[i]),
+                                                    [P[f"a_nb[{e + 1}]"] for e in range(k)],
+                                                    P["g"]))
+                        i += 1
+            else:
+                if self._last is not None:
+                    self._last[1].close()
+                ex = self._execution(h, c)
+                self._last = (h, ex)
+            return self._pass(ex, self.core)
+
+
+_LOOPS: OrderedDict = OrderedDict()
+_LOOPS_LOCK = threading.Lock()
+
+
+def _loop(scenario, st: LoopSettings) -> _Loop:
+    """The analysis' master of ``scenario`` under ``st`` (the last few are kept)."""
+    key = (id(scenario), st.key())
+    with _LOOPS_LOCK:
+        got = _LOOPS.get(key)
+        if got is not None and got[0] is scenario:
+            _LOOPS.move_to_end(key)
+            return got[1]
+    loop = _Loop(scenario, st)
+    with _LOOPS_LOCK:
+        _LOOPS[key] = (scenario, loop)
+        while len(_LOOPS) > 8:
+            _LOOPS.popitem(last=False)
+    return loop
 
 
 def step_map(scenario, h: float, c, settings: LoopSettings | None = None) -> StepMap:
-    """The linear step map of the frozen-``c`` loop as the master executes it.
+    """The linear step map of the frozen-``c`` loop as the master executes it (see the module
+    docstring): the real master stepping the scenario's network of linear slaves.
 
-    ``c``: one number (uniform) or one per follower. ``settings`` default to the scenario's.
+    ``c``: one number (uniform) or one per follower; ``M`` is affine in each ``c_i`` (over one
+    base step). ``settings`` default to the scenario's.
     """
     st = settings or LoopSettings.of(scenario)
-    p = scenario.params()
-    n, m, pp, q = scenario.agents.n, scenario.agents.m, scenario.agents.p, scenario.agents.q
-    N, nb, graph = _network(scenario)
-    cs = np.broadcast_to(np.asarray(c, dtype=float), (N,))
-    S = _Sym()
-    L: dict = {}
-    for i in range(N):
-        fo, pl = f"follower{i + 1}", f"plant{i + 1}"
-        L[fo] = dict(state=S.alloc(f"{fo}.w", n + q), held=S.alloc(f"{fo}.held", pp + len(nb[i]) * n),
-                     u=S.alloc(f"{fo}.u", m), xh=S.alloc(f"{fo}.xh", n))
-        L[pl] = dict(state=S.alloc(f"{pl}.x", n), held=S.alloc(f"{pl}.held", m),
-                     y=S.alloc(f"{pl}.y", pp))
-    # input bus: per slave, entries in the order of its held inputs, each with its source
-    inb, src, link_of, own, targets = {}, [], [], [], []
-
-    def entry(e, source, link, target, mine=None):
-        e.append(len(src))
-        src.append(source)
-        link_of.append(link)
-        targets.append(target)
-        own.append(mine)
-    for i in range(N):
-        fo, pl = f"follower{i + 1}", f"plant{i + 1}"
-        e = []
-        for k in range(pp):
-            entry(e, L[pl]["y"][k], f"{pl}->{fo}", f"{fo}.y[{k + 1}]")
-        for s_, j in enumerate(nb[i]):
-            for k in range(n):
-                entry(e, L[f"follower{j + 1}"]["xh"][k], f"follower{j + 1}->{fo}",
-                      f"{fo}.xh_nb{s_ + 1}[{k + 1}]", L[fo]["xh"][k])
-        inb[fo] = np.array(e)
-    for i in range(N):
-        fo, pl = f"follower{i + 1}", f"plant{i + 1}"
-        e = []
-        for k in range(m):
-            entry(e, L[fo]["u"][k], f"{fo}->{pl}", f"{pl}.u[{k + 1}]")
-        inb[pl] = np.array(e)
-    n_in = len(src)
-    IN = S.alloc("inbus", n_in)
-    src = np.array(src)
-    for name in list(st.delays) + list(st.weights):
-        if name not in set(link_of):
-            raise ValueError(f"no link {name!r} in the consensus loop of this scenario")
-    regs = {}
-    for j in range(n_in):
-        d = int(st.delays.get(link_of[j], 0))
-        if d:
-            regs[j] = S.alloc(f"delay{j}", d)
-    gains = {}
-    for j in range(n_in):
-        if link_of[j] in st.weights:
-            dst = int(link_of[j].split("->follower")[1]) - 1
-            srcf = int(link_of[j].split("->")[0][len("follower"):]) - 1
-            a = float(graph.adj[dst, srcf])
-            from .orchestrator.network import event_gains
-            gains[j] = event_gains(a, float(st.weights[link_of[j]]), "xh")
-
-    # FMU matrices per distinct period (a slave with period p steps over p h)
-    def per(name):
-        return int(st.periods.get(name, 1))
-    mats = {}
-    for i in range(N):
-        for kind, name, make in (("f", f"follower{i + 1}", observer_matrices),
-                                 ("p", f"plant{i + 1}", plant_matrices)):
-            key = (kind, per(name) * h)
-            if key not in mats:
-                mats[key] = make(p, key[1])
-    outs = [follower_output(p, cs[i], [graph.adj[i, j] for j in nb[i]], graph.g[i])
-            for i in range(N)]
-
-    nz = S.n
-
-    def run_base_step(k: int) -> np.ndarray:
-        X = np.eye(nz)
-
-        def gather(entries):
-            X[IN[entries]] = X[src[entries]]
-
-        def deliver(entries):
-            for j in entries:
-                if j in regs:
-                    r = regs[j]
-                    fresh = X[IN[j]].copy()
-                    X[IN[j]] = X[r[-1]]
-                    for a in range(len(r) - 1, 0, -1):
-                        X[r[a]] = X[r[a - 1]]
-                    X[r[0]] = fresh
-                if j in gains:
-                    gg, b = gains[j]
-                    X[IN[j]] = gg * X[IN[j]] + b * X[own[j]]
-
-        def active(name):
-            return k % per(name) == 0
-
-        def reads(name):
-            return (k + 1) % per(name) == 0
-
-        def set_inputs(name):
-            X[L[name]["held"]] = X[IN[inb[name]]]
-
-        def u_of(i):
-            Cu, Du = outs[i]
-            fo = L[f"follower{i + 1}"]
-            held = fo["held"]
-            return Cu @ X[fo["state"]] + Du @ X[held[pp:]]
-
-        def get_ft(i):
-            X[L[f"follower{i + 1}"]["u"]] = u_of(i)
-
-        def do_step(name):
-            d = L[name]
-            hp = per(name) * h
-            if name.startswith("plant"):
-                Ad, Bd = mats[("p", hp)]
-                X[d["state"]] = Ad @ X[d["state"]] + Bd @ X[d["held"]]
-            else:
-                i = int(name[len("follower"):]) - 1
-                Phi, Gu, Gy = mats[("f", hp)]
-                if st.feedthrough or st.observer_u == "reported":
-                    u = X[d["u"]]
-                else:
-                    u = u_of(i)
-                X[d["state"]] = Phi @ X[d["state"]] + Gu @ u + Gy @ X[d["held"][:pp]]
-
-        def get_outputs(name, with_ft):
-            d = L[name]
-            if name.startswith("plant"):
-                X[d["y"]] = p.C @ X[d["state"]]
-            else:
-                X[d["xh"]] = X[d["state"][:n]]
-                if with_ft:
-                    get_ft(int(name[len("follower"):]) - 1)
-
-        followers = [f"follower{i + 1}" for i in range(N)]
-        plants = [f"plant{i + 1}" for i in range(N)]
-        if st.scheme == "jacobi":
-            everything = np.arange(n_in)
-            gather(everything)
-            if st.feedthrough:
-                late = np.concatenate([inb[pl] for pl in plants])   # sourced from u (feedthrough)
-                first = np.setdiff1d(everything, late)
-                deliver(first)
-                for fo in followers:                                # level 0
-                    if active(fo):
-                        set_inputs(fo)
-                for i, fo in enumerate(followers):
-                    if active(fo):
-                        get_ft(i)
-                gather(late)                                        # level 1
-                deliver(late)
-                for pl in plants:
-                    if active(pl):
-                        set_inputs(pl)
-            else:
-                deliver(everything)
-                for name in followers + plants:
-                    if active(name):
-                        set_inputs(name)
-            for name in followers + plants:
-                if active(name):
-                    do_step(name)
-            for name in followers + plants:
-                if reads(name):
-                    get_outputs(name, with_ft=not st.feedthrough)
-        elif st.scheme == "gauss-seidel":
-            order = [o for o in (st.order or ["leader"] + [x for i in range(N) for x in
-                                                           (followers[i], plants[i])])
-                     if o != "leader"]
-            for name in order:
-                gather(inb[name])
-                deliver(inb[name])
-                if active(name):
-                    set_inputs(name)
-                    if name.startswith("follower") and st.feedthrough:
-                        get_ft(int(name[len("follower"):]) - 1)
-                    do_step(name)
-                if reads(name):
-                    get_outputs(name, with_ft=not st.feedthrough)
-        else:
-            raise ValueError(f"unknown scheme {st.scheme!r}; expected 'jacobi' or 'gauss-seidel'")
-        return X
-
-    steps = 1
-    for v in st.periods.values():
-        steps = steps * int(v) // math.gcd(steps, int(v))
-    M = np.eye(nz)
-    for k in range(steps):
-        M = run_base_step(k) @ M
-    return StepMap(M=M, names=S.names, layout={"slaves": L, "inbus": IN, "registers": regs,
-                                                 "targets": targets, "links": link_of},
-                   steps=steps)
+    if not (isinstance(h, (int, float, np.floating)) and math.isfinite(h) and h > 0):
+        raise ValueError(f"h = {h!r}: expected a finite number > 0")
+    loop = _loop(scenario, st)
+    return StepMap(M=loop.map(float(h), c), names=list(loop.names), layout=loop.layout,
+                   steps=loop.steps)
 
 
 def spectral_radius(scenario, h: float, c, settings: LoopSettings | None = None) -> float:

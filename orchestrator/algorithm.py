@@ -104,7 +104,7 @@ class Jacobi(_Base):
 
     def step(self, t: float, h: float, k: int = 0):
         bus, inbus, links = self._bus, self._inbus, self._links
-        np.take(bus, self._route, out=inbus)
+        np.take(bus, self._route, axis=0, out=inbus)
         if links is not None:
             links.deliver(k, self._first)
         plan = None if self._simple else {s.name: self._span(s, k, t, h) for s in self._all}
@@ -190,7 +190,7 @@ class GaussSeidel(_Base):
         try:
             for s, route, inbus, idx, has_inputs, ft_before, ft_after in self._plan:
                 go, reads, ta, hs = self._span(s, k, t, h) if multi else (True, True, t, h)
-                np.take(bus, route, out=inbus)
+                np.take(bus, route, axis=0, out=inbus)
                 if links is not None:
                     links.deliver(k, idx)
                 if go:

@@ -84,10 +84,15 @@ class Execution:
     manipulators, observers : sequences (see their modules).
     links : optional :class:`~.manipulators.LinkEffects` (delays, loss, weight events).
     periods : optional ``{slave name: p}``, ``p`` an integer >= 1 (multi-rate).
+    width : optional int
+        Each bus entry is a row of ``width`` numbers instead of one number (the buses have
+        shape ``(entries, width)``): the linear analysis (:mod:`.linear`) steps slaves whose
+        values are rows of the step map. Nothing else changes: routing, link effects and the
+        algorithms act on whole entries.
     """
 
     def __init__(self, slaves, connections, *, step: float, t0: float = 0.0, algorithm=None,
-                 manipulators=(), observers=(), links=None, periods=None):
+                 manipulators=(), observers=(), links=None, periods=None, width=None):
         if not step > 0:
             raise SimulationError(f"communication step h = {step:g} must be > 0")
         self.slaves = list(slaves)
@@ -126,7 +131,8 @@ class Execution:
         self.index = {n: i for i, n in enumerate(names)}
         if len(self.index) != len(names):
             raise SimulationError("duplicate output or signal names on the bus")
-        self.bus = np.zeros(len(names))
+        self.shape = () if width is None else (int(width),)   # of one bus entry
+        self.bus = np.zeros((len(names),) + self.shape)
 
         # ---- input bus and routing
         driven = {}
@@ -155,7 +161,7 @@ class Execution:
             raise SimulationError(f"connection {driven[extra]} -> {extra}: {extra} is not an "
                                   "input the slave drives")
         self.route = np.array(route, dtype=np.intp)
-        self.inbus = np.zeros(len(route))
+        self.inbus = np.zeros((len(route),) + self.shape)
         self._live = []
         self._failed = set()
         self._initialized = False
@@ -310,7 +316,7 @@ class Execution:
 
     def _exchange(self):
         self._get_all()
-        np.take(self.bus, self.route, out=self.inbus)
+        np.take(self.bus, self.route, axis=0, out=self.inbus)
         for s in self.slaves:
             if not s.inputs:
                 continue

@@ -89,6 +89,10 @@ class LinkEffects:
       ``SeedSequence(seed, spawn_key=(link number,))`` (links numbered in sorted name order), so
       a run is reproducible from ``seed`` and independent of the other links' settings;
     * events at ``t``: from step ``k = ceil((t - t0) / h - 1e-9)``.
+
+    The buses may carry a trailing dimension (:attr:`Execution.shape`): every rule acts on whole
+    entries, and :meth:`held` names the samples the FIFOs hold (the linear analysis reads and
+    seeds them).
     """
 
     BLOCK = 4096
@@ -133,6 +137,7 @@ class LinkEffects:
         self._lost_k0 = 0
         self._gain = np.ones(len(E))
         self._own_gain = np.zeros(len(E))
+        self._column = (-1,) + (1,) * (ex.inbus.ndim - 1)   # gains broadcast over an entry's row
         self._own = np.array([ex.index[e.own] if e.own else 0 for e in E], dtype=np.intp)
         evs = []
         for n, e in enumerate(E):
@@ -143,6 +148,18 @@ class LinkEffects:
         self._next = 0
         self._cache = {}
         self.n_lost = 0
+
+    @property
+    def buffer(self) -> np.ndarray:
+        """The FIFOs: ``(entry, slot)`` (plus the bus entries' trailing dimension); see :meth:`held`."""
+        return self._buf
+
+    def held(self, k: int) -> list[tuple[str, int, int]]:
+        """The samples the FIFOs hold before base step ``k``, as ``(name, entry, slot)`` into
+        :attr:`buffer`: for a connection with delay ``d``, ``"fifo:<target>[a]"`` is the sample
+        delivered at step ``k + a`` (gathered at ``k + a - d``), ``a = 0 .. d - 1``."""
+        return [(f"fifo:{e.target}[{a}]", n, (k + a) % e.delay)
+                for n, e in enumerate(self.entries) for a in range(e.delay)]
 
     def _subset(self, idx):
         key = id(idx)
@@ -187,5 +204,6 @@ class LinkEffects:
         self._last[n] = val
         g, b = self._gain[n], self._own_gain[n]
         if (b != 0).any() or (g != 1).any():
-            val = g * val + b * self._bus[self._own[n]]
+            col = self._column
+            val = g.reshape(col) * val + b.reshape(col) * self._bus[self._own[n]]
         self._inbus[pos] = val

@@ -44,12 +44,29 @@ from ..fmus.build import build_fmu, default_cache_dir, source_hash
 
 from . import algorithm as _alg
 from .execution import Connection, Execution
-from .manipulators import ProfileSignals
-from .network import network
+from .manipulators import LinkEffects, ProfileSignals
+from .network import link_entries, network
 from .observers import DivergenceMonitor, Recorder
 from .slave import FMUSlave, LoadedFMU
 
-__all__ = ["build_fmus", "run", "execute", "communication"]
+__all__ = ["build_fmus", "run", "execute", "communication", "algorithm", "link_effects"]
+
+
+def algorithm(net, comm, order=None):
+    """The master algorithm ``comm`` asks for: Jacobi, or Gauss-Seidel in ``order`` (instance
+    names; default: the network's order, leader, follower1, plant1, follower2, ...), with the
+    follower's feedthrough honoured or not (``comm.feedthrough``)."""
+    algo = _alg.make(comm.scheme, order, feedthrough=comm.feedthrough)
+    if algo.name == "gauss-seidel" and order is None:
+        algo.order = [i.name for i in net.instances]
+    return algo
+
+
+def link_effects(net, comm):
+    """The :class:`~.manipulators.LinkEffects` of ``comm`` on ``net`` (None when no link has
+    a delay, a loss or an event)."""
+    effects = LinkEffects(link_entries(net, comm), seed=comm.seed)
+    return effects if effects else None
 
 
 def build_fmus(scenario, out_dir) -> dict[str, Path]:
@@ -197,8 +214,8 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     comm, h, t_end, every, k_end = _settings(
         scenario, step, scheme, t_end, output_interval, feedthrough=feedthrough, delay=delay,
         loss=loss, seed=seed, links=links, periods=periods, events=events)
-    algo = _alg.make(comm.scheme, order, feedthrough=comm.feedthrough)
     net = network(scenario)
+    algo = algorithm(net, comm, order)
     columns = [c for s in signals.SERIES for c in net.record[s.name]]
     check_recording(_n_samples(k_end, every), len(columns) + 1, t_end=t_end,
                     output_interval=every * h)
@@ -207,9 +224,7 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     for inst in net.instances:
         if inst.spec not in paths:
             paths[inst.spec] = build_fmu(inst.spec, cache)
-    from .manipulators import LinkEffects
-    from .network import link_entries
-    effects = LinkEffects(link_entries(net, comm), seed=comm.seed)
+    effects = link_effects(net, comm)
 
     recorder = Recorder(columns, every=every, capacity=_n_samples(k_end, every))
     monitor = DivergenceMonitor(comm.divergence_bound)
@@ -229,8 +244,7 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
             "scenario": scenario.name,
             "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
             "observer_sign": scenario.gains.observer_sign,
-            "order": ([i.name for i in net.instances] if algo.name == "gauss-seidel" and order is None
-                      else (list(order) if order is not None else None)),
+            "order": list(algo.order) if algo.name == "gauss-seidel" else None,
             "fmus": {i.name: i.spec.model_identifier() for i in net.instances},
             "fmu_sources": source_hash(), "divergence_bound": monitor.bound,
             "versions": versions()}
@@ -238,13 +252,12 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     wall = _time.perf_counter()
 
     def finish(status, message):
-        if effects:
+        if effects is not None:
             meta["samples_lost"] = effects.n_lost
         return _result(scenario, recorder, meta, wall, status, message)
     try:
         execute(net, paths, step=h, k_end=k_end, algorithm=algo, observers=[monitor, recorder],
-                progress=progress, order_default=order is None, t_end=t_end,
-                links=effects if effects else None, periods=comm.periods)
+                progress=progress, t_end=t_end, links=effects, periods=comm.periods)
     except Interrupted as e:
         meta["t_reached"] = e.time
         raise e.with_result(finish("interrupted", str(e)))  # noqa: B904 - the caught error itself
@@ -255,7 +268,7 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
 
 
 def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
-            progress: Callable[[int, int], None] | None = None, order_default: bool = True,
+            progress: Callable[[int, int], None] | None = None,
             t0: float = 0.0, t_end: float | None = None, links=None, periods=None) -> float:
     """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run ``k_end`` steps.
 
@@ -272,8 +285,6 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
                   for spec, path in paths.items()}
         slaves = [FMUSlave(i.name, loaded[i.spec], inputs=i.inputs, outputs=i.outputs,
                            parameters=i.parameters) for i in net.instances]
-        if algorithm.name == "gauss-seidel" and order_default:
-            algorithm.order = [i.name for i in net.instances]
         ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=step, t0=t0,
                        algorithm=algorithm, manipulators=[ProfileSignals(net.signals)],
                        observers=observers, links=links, periods=periods)

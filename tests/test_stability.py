@@ -1,6 +1,7 @@
-"""The sampled-data analysis: its FMU models against the FMUs' own step maps, its step map
-against the real master stepping linear mock slaves, and rho against the decay rate of a
-co-simulation of the frozen-c loop with the real FMUs."""
+"""The sampled-data analysis: its FMU models against the FMUs' own step maps, its linear slaves
+against the slave classes inside the FMUs (call by call, and stepped by the real master), its
+step map against the linear co-simulation it is read from, and rho against the decay rate of a
+co-simulation of the frozen-c loop with the built FMUs."""
 
 from __future__ import annotations
 
@@ -10,12 +11,17 @@ import json
 import numpy as np
 import pytest
 
+from types import SimpleNamespace
+
+from bipcons import scenario
 from bipcons import stability as S
 from bipcons.fmus.runtime.maps import FollowerLayout, FollowerMap, PlantMap
-from bipcons.orchestrator.algorithm import GaussSeidel, Jacobi
+from bipcons.fmus.runtime.slaves import Follower, Leader, Plant
 from bipcons.orchestrator.execution import Connection, Execution
-from bipcons.orchestrator.manipulators import LinkEffects, LinkEntry
-from bipcons.orchestrator.network import event_gains
+from bipcons.orchestrator.linear import ZeroSignals, linear_slaves
+from bipcons.orchestrator.network import network
+from bipcons.orchestrator.observers import Recorder
+from bipcons.orchestrator.run import algorithm, link_effects
 
 
 @pytest.fixture(scope="module")
@@ -58,29 +64,56 @@ def test_the_analysis_models_are_the_fmus_own_step_maps(paper, h, i):
     np.testing.assert_allclose(pm.M[a.p:, a.n:a.n + a.m], Bd, rtol=1e-12, atol=1e-12)
 
 
-# --------------------------------------------------------------------------- the master, mirrored
-class _Linear:
-    """A linear mock slave (the analysis' FMU models) with the master's slave interface."""
+# --------------------------------------------------------------------------- the real slaves
+class InProcess:
+    """A bipcons slave class (the code inside the FMUs) behind the master's slave interface,
+    called as :class:`~bipcons.orchestrator.slave.FMUSlave` calls the FMU, without building it."""
 
-    def __init__(self, name, inputs, outputs, n_ft, state):
-        self.name, self.inputs, self.outputs, self.n_feedthrough = name, inputs, outputs, n_ft
-        self.s = np.array(state, dtype=float)
-        self.v = np.zeros(len(inputs))
+    def __init__(self, inst, extra=None):
+        base = {"leader": Leader, "plant": Plant, "follower": Follower}[inst.spec.kind]
+        cfg = inst.spec.config                          # what the built FMU's class holds
+        self.cls = type(base.__name__, (base,), {"CONFIG": cfg})
+        ft = tuple(base.feedthrough(cfg))
+        is_ft = [v.split("[")[0] in ft for v in inst.outputs]
+        self.name, self.inputs = inst.name, tuple(inst.inputs)
+        self.outputs = tuple([v for v, f in zip(inst.outputs, is_ft) if f] +
+                             [v for v, f in zip(inst.outputs, is_ft) if not f])
+        self.n_feedthrough = sum(is_ft)
+        self.params = dict(inst.parameters, **(extra or {}))
 
     def instantiate(self):
-        pass
+        self.s = self.cls(instance_name=self.name)
+        vr = {v.name: k for k, v in self.s.vars.items()}
+        for k, v in self.params.items():
+            (self.s.set_string if isinstance(v, str) else self.s.set_real)([vr[k]], [v])
+        self._vin = [vr[v] for v in self.inputs]
+        self._vft = [vr[v] for v in self.outputs[:self.n_feedthrough]]
+        self._vout = [vr[v] for v in self.outputs[self.n_feedthrough:]]
 
     def enter_initialization(self, t0):
-        pass
+        self.s.setup_experiment(t0)
+        self.s.enter_initialization_mode()
 
     def exit_initialization(self):
-        pass
+        self.s.exit_initialization_mode()
 
     def bind(self, outputs, inputs):
         self.out, self.inp = outputs, inputs
 
     def set_inputs(self):
-        self.v = self.inp.copy()
+        self.s.set_real(self._vin, self.inp.tolist())
+        return 0
+
+    def get_feedthrough(self):
+        self.out[:self.n_feedthrough] = self.s.get_real(self._vft)
+        return 0
+
+    def get_outputs(self):
+        self.out[self.n_feedthrough:] = self.s.get_real(self._vout)
+        return 0
+
+    def do_step(self, t, h, _):
+        self.s.do_step(t, h)
         return 0
 
     def log_tail(self):
@@ -93,121 +126,52 @@ class _Linear:
         pass
 
 
-class LinFollower(_Linear):
-    def __init__(self, name, p, c, a_nb, g, k, state, observer_u):
-        n, m, pp = p.A.shape[0], p.B.shape[1], p.C.shape[0]
-        inputs = tuple(f"y[{e + 1}]" for e in range(pp)) + tuple(
-            f"xh_nb{s + 1}[{e + 1}]" for s in range(k) for e in range(n))
-        outputs = tuple(f"u[{e + 1}]" for e in range(m)) + tuple(f"xh[{e + 1}]" for e in range(n))
-        super().__init__(name, inputs, outputs, m, state)
-        self.p, self.n, self.m, self.pp, self.mode = p, n, m, pp, observer_u
-        self.Cu, self.Du = S.follower_output(p, c, a_nb, g)
-        self.u = np.zeros(m)
-
-    def _u(self):
-        return self.Cu @ self.s + self.Du @ self.v[self.pp:]
-
-    def get_feedthrough(self):
-        self.u = self._u()
-        self.out[:self.m] = self.u
-        return 0
-
-    def get_outputs(self):
-        self.out[self.m:] = self.s[:self.n]
-        return 0
-
-    def do_step(self, t, h, _):
-        Phi, Gu, Gy = S.observer_matrices(self.p, h)
-        u = self.u if self.mode == "reported" else self._u()
-        self.s = Phi @ self.s + Gu @ u + Gy @ self.v[:self.pp]
-        return 0
-
-
-class LinPlant(_Linear):
-    def __init__(self, name, p, state):
-        m, pp = p.B.shape[1], p.C.shape[0]
-        super().__init__(name, tuple(f"u[{e + 1}]" for e in range(m)),
-                         tuple(f"y[{e + 1}]" for e in range(pp)), 0, state)
-        self.p = p
-
-    def get_feedthrough(self):
-        return 0
-
-    def get_outputs(self):
-        self.out[:] = self.p.C @ self.s
-        return 0
-
-    def do_step(self, t, h, _):
-        Ad, Bd = S.plant_matrices(self.p, h)
-        self.s = Ad @ self.s + Bd @ self.v
-        return 0
-
-
-def _mirror(paper, h, c, st: S.LoopSettings, *, steps=12, seed=3):
-    """Run the real master on linear mocks; return its FMU states and the step map's."""
-    p = paper.params()
-    g = paper.graph
-    N, n, q = g.n_followers, paper.agents.n, paper.agents.q
+def _homogeneous(paper, c, *, seed=5):
+    """The paper scenario with every exogenous signal zero (leader at rest, theta_0 = 0, no
+    faults) and c frozen (tau2 = 0): the co-simulation is then the linear loop of SPEC 9 itself."""
     rng = np.random.default_rng(seed)
-    slaves, conns, entries = [], [], []
-    for i in range(N):
-        nb = [int(j) for j in g.in_neighbours(i)]
-        fo, pl = f"follower{i + 1}", f"plant{i + 1}"
-        slaves.append(LinFollower(fo, p, c, [g.adj[i, j] for j in nb], g.g[i], len(nb),
-                                  rng.standard_normal(n + q), st.observer_u))
-        slaves.append(LinPlant(pl, p, rng.standard_normal(n)))
-        for e in range(paper.agents.p):
-            conns.append(Connection(f"{pl}.y[{e + 1}]", f"{fo}.y[{e + 1}]"))
-        conns.append(Connection(f"{fo}.u[1]", f"{pl}.u[1]"))
-        for s_, j in enumerate(nb):
-            for e in range(n):
-                conns.append(Connection(f"follower{j + 1}.xh[{e + 1}]", f"{fo}.xh_nb{s_ + 1}[{e + 1}]"))
-    for cn in conns:
-        a, b = cn.source.split(".")[0], cn.target.split(".")[0]
-        link = f"{a}->{b}"
-        evs = ()
-        if link in st.weights:
-            i, j = int(b[len("follower"):]) - 1, int(a[len("follower"):]) - 1
-            gg, bb = event_gains(g.adj[i, j], st.weights[link], "xh")
-            evs = ((0.0, gg, bb),)
-        e = cn.target.split("[")[1]
-        own = f"{b}.xh[{e}" if evs else None
-        entries.append(LinkEntry(cn.target, link, delay=st.delays.get(link, 0), own=own,
-                                 events=evs))
-    algo = (Jacobi(feedthrough=st.feedthrough) if st.scheme == "jacobi" else
-            GaussSeidel([x for i in range(N) for x in (f"follower{i + 1}", f"plant{i + 1}")],
-                        feedthrough=st.feedthrough))
-    links = LinkEffects(entries)
-    ex = Execution(slaves, conns, step=h, algorithm=algo, links=links if links else None,
-                   periods=st.periods)
-    sm = S.step_map(paper, h, c, st)
-    lay = sm.layout
-    with ex:
-        ex.initialize()
-        z = np.zeros(len(sm.names))
-        for sl in slaves:
-            d = lay["slaves"][sl.name]
-            z[d["state"]] = sl.s
-            z[d["held"]] = sl.v
-            if sl.name.startswith("follower"):
-                z[d["u"]] = ex.bus[[ex.index[f"{sl.name}.u[{e + 1}]"] for e in range(len(d["u"]))]]
-                z[d["xh"]] = ex.bus[[ex.index[f"{sl.name}.xh[{e + 1}]"] for e in range(n)]]
-            else:
-                z[d["y"]] = ex.bus[[ex.index[f"{sl.name}.y[{e + 1}]"] for e in range(len(d["y"]))]]
-        pos = {f"{s.name}.{v}": ex.in_slices[s.name].start + k for s in slaves
-               for k, v in enumerate(s.inputs)}
-        for j, tname in enumerate(lay["targets"]):
-            z[lay["inbus"][j]] = ex.inbus[pos[tname]]
-            if j in lay["registers"]:
-                z[lay["registers"][j]] = ex.inbus[pos[tname]]
-        ex.run_until(steps * sm.steps)
-        got = np.concatenate([sl.s for sl in slaves])
-    zK = np.linalg.matrix_power(sm.M, steps) @ z
-    want = np.concatenate([zK[lay["slaves"][sl.name]["state"]] for sl in slaves])
-    return got, want
+    data = paper.to_data()
+    N = paper.n_followers
+    data["leader"].update(x0=[0.0, 0.0], theta0=[[0.0], [0.0]])
+    data["faults"] = []
+    data["gains"].update(tau2=0.0, c0=list(c))
+    data["initial"].update(xh=rng.standard_normal((N, 2)).tolist(),
+                           zh=rng.standard_normal((N, 1)).tolist())
+    return scenario.from_data(data, path="<homogeneous paper>")
 
 
-@pytest.mark.parametrize("st", [
+def _master(net, comm, slaves, h, columns, K):
+    """``K`` steps of the master as ``run`` assembles it; the recorded columns, every step."""
+    rec = Recorder(columns, every=1, capacity=K + 1)
+    ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=h,
+                   algorithm=algorithm(net, comm), manipulators=[ZeroSignals(net.signals)],
+                   observers=[rec], links=link_effects(net, comm), periods=comm.periods)
+    return ex, rec
+
+
+def _state(ex, names):
+    """The values the named states of a :class:`StepMap` hold in ``ex`` (read from the names)."""
+    out = []
+    fifo = {f"fifo:{t}": n for t, n in zip([e.target for e in ex.links.entries] if ex.links else [],
+                                           range(len(ex.links.entries) if ex.links else 0))}
+    for name in names:
+        if name.startswith("bus:"):
+            out.append(ex.bus[ex.index[name[4:]]])
+        elif name.startswith("fifo:"):
+            cell, a = name.rsplit("[", 1)
+            n, a = fifo[cell], int(a[:-1])
+            out.append(ex.links.buffer[n, (ex.k + a) % ex.links.entries[n].delay])
+        else:
+            slave, rest = name.split(":")
+            mem, _, sub = rest.partition(".") if "." in rest else (rest.split("[")[0], "", rest)
+            s = ex.by_name[slave]
+            labels = (s.inputs if mem in ("vin", "win") else s.outputs if mem == "pub" else None)
+            r = labels.index(sub) if labels else int(rest.split("[")[1][:-1]) - 1
+            out.append(s.memory[mem][r])
+    return np.array(out)
+
+
+SETTINGS = [
     S.LoopSettings(),
     S.LoopSettings(feedthrough=False),
     S.LoopSettings(feedthrough=False, observer_u="recomputed"),
@@ -218,11 +182,90 @@ def _mirror(paper, h, c, st: S.LoopSettings, *, steps=12, seed=3):
     S.LoopSettings(scheme="gauss-seidel", delays={"follower3->follower4": 1}),
     S.LoopSettings(periods={"plant2": 2, "follower4": 3}),
     S.LoopSettings(weights={"follower2->follower1": -2.0, "follower1->follower4": 0.0}),
-], ids=["jacobi", "jacobi-noft", "jacobi-noft-recomputed", "gs", "gs-noft", "delays",
-        "gs-delay", "multirate", "weights"])
-def test_the_step_map_is_what_the_master_does(paper, st):
-    got, want = _mirror(paper, 3e-3, 1.3, st)
-    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+]
+IDS = ["jacobi", "jacobi-noft", "jacobi-noft-recomputed", "gs", "gs-noft", "delays", "gs-delay",
+       "multirate", "weights"]
+
+
+@pytest.mark.parametrize("st", SETTINGS, ids=IDS)
+def test_the_step_map_is_what_the_master_does_with_the_fmus(paper, st):
+    """Three things that can each fail: (1) the real slave classes (the code inside the FMUs)
+    stepped by the real master on the homogeneous paper loop give the trajectory of the linear
+    slaves stepped by the same master, to rounding; (2) along the linear co-simulation, the
+    states the step map names evolve by ``z_{n+1} = M z_n``, read back from those names; (3)
+    so ``M`` is what the master does with the FMUs."""
+    h, c, K = 3e-3, [1.3, 1.1, 1.5, 1.2], 48
+    sc = _homogeneous(paper, c)
+    net = network(sc)
+    comm = st.communication(sc, h)
+    cols = net.record["x"] + net.record["xh"]
+    extra = {} if st.observer_u == "reported" else {"u_sampling": "recomputed"}
+    real = [InProcess(i, extra if i.spec.kind == "follower" else None) for i in net.instances]
+    ex, rec = _master(net, comm, real, h, cols, K)
+    with ex:
+        ex.run_until(K)
+    want = rec.data[:rec.n]
+    lin = linear_slaves(net, sc.params(), c=c, h=h, latch=st.observer_u == "reported")
+    ex, rec = _master(net, comm, lin, h, cols, K)
+    sm = S.step_map(sc, h, c, st)
+    zs = []
+    with ex:
+        ex.initialize()
+        for n in range(K // sm.steps):
+            ex.run_until((n + 1) * sm.steps)
+            zs.append(_state(ex, sm.names))
+    got = rec.data[:rec.n]
+    assert np.abs(want).max() > 0.1 and np.abs(want[-1]).max() > 1e-3   # not decayed away
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * np.abs(want).max())
+    Z = np.array(zs[3:])
+    pred = Z[:-1] @ sm.M.T
+    np.testing.assert_allclose(Z[1:], pred, rtol=0, atol=1e-12 * np.abs(Z).max())
+
+
+@pytest.mark.parametrize("latch", [True, False])
+def test_the_linear_follower_latches_u_as_the_fmu_does(paper, latch):
+    """The follower class inside the FMU and the linear follower, driven by the same random
+    sequence of FMI calls (sets, reads of u and of the other outputs, steps, in any order),
+    return the same values at every read."""
+    sc = _homogeneous(paper, [1.3, 1.1, 1.5, 1.2])
+    inst = network(sc).instances[-2]            # follower4: two neighbour slots
+    assert inst.name == "follower4"
+    real = InProcess(inst, {} if latch else {"u_sampling": "recomputed"})
+    lin = linear_slaves(SimpleNamespace(instances=[inst]), sc.params(), c=[1.2], h=2e-3,
+                        latch=latch)[0]
+    n_in, n_out = len(inst.inputs), len(inst.outputs)
+    views = []
+    for s in (real, lin):
+        s.instantiate()
+        s.enter_initialization(0.0)
+        views.append((np.zeros(n_out), np.zeros(n_in)))
+        s.bind(*views[-1])
+    rng = np.random.default_rng(11)
+    x0 = np.array([v.startswith("x0") for v in inst.inputs])
+    for s in (real, lin):
+        s.set_inputs()                                   # the initial exchange (inputs 0)
+        s.get_feedthrough()
+        s.get_outputs()
+        s.exit_initialization()
+    ops = rng.choice(["set", "get_u", "get_rest", "step"], size=400, p=[0.3, 0.25, 0.15, 0.3])
+    t = 0.0
+    for op in ops:
+        if op == "set":
+            v = rng.standard_normal(n_in)
+            v[x0] = 0.0                                  # the leader is at rest
+            for s, (_, inp) in zip((real, lin), views):
+                inp[:] = v
+                s.set_inputs()
+        elif op == "step":
+            for s in (real, lin):
+                s.do_step(t, 2e-3, 1)
+            t += 2e-3
+        else:
+            for s in (real, lin):
+                (s.get_feedthrough if op == "get_u" else s.get_outputs)()
+            a, b = views[0][0], views[1][0]
+            part = slice(0, 1) if op == "get_u" else slice(1, 5)   # u; xh, fh
+            np.testing.assert_allclose(b[part], a[part], rtol=1e-11, atol=1e-11)
 
 
 def test_what_the_master_does_moves_the_critical_gain(paper):
