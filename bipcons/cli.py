@@ -131,16 +131,15 @@ def validate(scenario):
 
 def _communication_lines(s) -> list[str]:
     """What the master will do with the communication (the effective rules)."""
+    from .plan import Plan
     from .scenario import link_names
     c = s.communication
-    h = c.step
-    every = max(int(round(c.output_interval / h)), 1)
-    k_end = int(np.ceil(s.t_end / h - 1e-9))
-    last = s.t_end - (k_end - 1) * h
+    plan = Plan.of(c, s.t_end)          # the grid the run uses
+    h = plan.h
     out = [f"master: feedthrough {'honoured' if c.feedthrough else 'not honoured (plain ordering)'}"
-           f"; recording every {every} steps = {every * h:.6g} s (requested "
-           f"{c.output_interval:g} s); {k_end} steps"
-           + (f", the last one {last:.6g} s" if abs(last - h) > 1e-9 * h else "")]
+           f"; recording every {plan.every} steps = {plan.every * h:.6g} s (requested "
+           f"{c.output_interval:g} s); {plan.k_end} steps"
+           + (f", the last one {plan.last_step:.6g} s" if plan.shorter_last_step else "")]
     names = link_names(s.graph, s.gains.leader_observer)
     eff = {n: c.link(n, agent=a) for n, a in names.items()}
     eff = {n: e for n, e in eff.items() if e.delay or e.loss}
@@ -151,8 +150,8 @@ def _communication_lines(s) -> list[str]:
     if c.periods:
         out.append("periods: " + ", ".join(f"{n} every {p} steps ({p * h:g} s)"
                                             for n, p in c.periods.items()))
-    for e in c.events:
-        out.append(f"event: at t = {e.t:g} s (from {np.ceil(e.t / h - 1e-9) * h:g} s) "
+    for e, t in zip(plan.events, plan.event_times):
+        out.append(f"event: at t = {e.t:g} s (from {t:g} s) "
                    f"{e.link} weight -> {e.weight:g}" + (" (drops out)" if e.weight == 0 else ""))
     return out
 

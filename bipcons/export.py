@@ -123,8 +123,10 @@ def system(scenario, *, step: float | None = None, signed_edges: bool = False) -
     """The scenario's co-simulation as SSP components and connections (no files written)."""
     from .fmus.build import FMUSpec
     from .orchestrator.network import network
+    from .plan import Plan
     net = network(scenario)
-    h = float(scenario.communication.step if step is None else step)
+    plan = Plan.grid(scenario.communication.step if step is None else step, scenario.t_end)
+    h = plan.h
     sig_index = {name: i for i, name in enumerate(net.signals)}
     comps = []
     firsts = {}
@@ -158,14 +160,14 @@ def system(scenario, *, step: float | None = None, signed_edges: bool = False) -
     for a, b, factor in conns:
         comp, _, var = b.partition(".")
         inputs_t0.setdefault(comp, {})[var] = at_t0.get(a, 0.0) * (factor or 1.0)
-    experiment = (0.0, float(scenario.t_end), h)
+    experiment = (plan.t0, plan.t_end, h)
     new_spec = {}
     for c in comps:    # the first instance of each kind and shape gives its FMU's start values
         if c.spec not in new_spec:
             new_spec[c.spec] = c.spec.with_start({**firsts[c.spec], **inputs_t0.get(c.name, {})},
                                                  experiment)
         c.spec = new_spec[c.spec]
-    return System(scenario.name, comps, [tuple(c) for c in conns], h, float(scenario.t_end))
+    return System(scenario.name, comps, [tuple(c) for c in conns], h, plan.t_end)
 
 
 def _initial_values(scenario, profiles) -> dict:

@@ -235,11 +235,12 @@ class _Loop:
         from .orchestrator.execution import Connection, Execution
         from .orchestrator.linear import ZeroSignals, linear_slaves
         from .orchestrator.run import algorithm, link_effects
-        net, comm = self.net, self.comm
+        from .plan import Plan
+        net, comm = self.net, dataclasses.replace(self.comm, step=h)
         width = self.width if width is None else width
         slaves = linear_slaves(net, self.params, c=c, h=h, latch=self.st.observer_u == "reported",
                                width=width)
-        ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=h,
+        ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], plan=Plan.of(comm),
                        algorithm=algorithm(net, comm, self.st.order),
                        manipulators=[ZeroSignals(net.signals)], links=link_effects(net, comm),
                        periods=comm.periods, width=width)

@@ -1,19 +1,22 @@
-"""Time grids: the one test of "an integer multiple of" used by scenarios, the reference and the
-master (integer step counters, never ``t += h``), and the reference's step limit."""
+"""Time grids: the grid tolerance, the one test of "an integer multiple of" used by scenarios,
+the reference and the master (integer step counters, never ``t += h``), and the step limits.
+
+Standard library only: the FMUs bundle this module (:data:`bipcons.fmus.build.BUNDLED_MODULES`),
+so they and the master compare times with the same :data:`GRID_RTOL`."""
 
 from __future__ import annotations
 
 import math
 
-__all__ = ["integer_ratio", "too_many_steps", "MAX_REFERENCE_DT", "RTOL", "MAX_STEPS"]
+__all__ = ["integer_ratio", "too_many_steps", "MAX_REFERENCE_DT", "GRID_RTOL", "MAX_STEPS"]
 
 MAX_REFERENCE_DT = 2e-3  # SPEC 7: fixed-step RK4 diverges for dt >= 5e-3 with the paper's gains
-RTOL = 1e-9              # relative tolerance of "an integer multiple of"
+GRID_RTOL = 1e-9         # times closer than this (relative) are one point of the grid
 MAX_STEPS = 10**9        # more steps than this is a typo (1e9 co-simulation steps take ~14 h)
 
 
 def integer_ratio(a: float, b: float) -> int | None:
-    """``k`` with ``a = k b`` (``k >= 0``, within ``RTOL``), or ``None`` when there is none
+    """``k`` with ``a = k b`` (``k >= 0``, within ``GRID_RTOL``), or ``None`` when there is none
     (including non-finite input or ``b <= 0``)."""
     if not (math.isfinite(a) and math.isfinite(b) and b > 0):
         return None
@@ -21,7 +24,7 @@ def integer_ratio(a: float, b: float) -> int | None:
     if not math.isfinite(ratio):  # a denormal b or a huge a: no integer (round(inf) raises)
         return None
     k = round(ratio)
-    if k < 0 or abs(k * b - a) > RTOL * max(abs(a), b):
+    if k < 0 or abs(k * b - a) > GRID_RTOL * max(abs(a), b):
         return None
     return int(k)
 

@@ -55,7 +55,7 @@ RUNTIME_DIR = HERE / "runtime"
 # The modules of bipcons that every FMU carries (copied next to the runtime, imported there by
 # ``runtime/_deps.py``): the equations, declared once. tests/test_fmus.py checks that this list,
 # the names ``_deps`` imports and the files inside a built FMU agree.
-BUNDLED_MODULES = ("bipcons.dynamics", "bipcons.errors", "bipcons.profiles")
+BUNDLED_MODULES = ("bipcons.dynamics", "bipcons.errors", "bipcons.profiles", "bipcons.timing")
 BUILD_FORMAT = "1"          # bump when the build step itself changes what it writes
 KINDS = ("leader", "plant", "follower", "source", "null")
 

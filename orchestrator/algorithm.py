@@ -61,13 +61,13 @@ class _Base:
         p = self._period[s.name]
         if p == 1:
             return True, True, t, h
-        ex = self._ex
-        last = ex.k_end if ex.k_end is not None else k + p
+        plan = self._ex.plan
+        last = plan.k_end if plan.k_end is not None else k + p
         steps = k % p == 0
         reads = (k + 1) % p == 0 or k + 1 >= last
         if not steps:
             return False, reads, t, 0.0
-        tb = ex.time(min(k + p, last))
+        tb = plan.time(min(k + p, last))
         return True, reads, t, tb - t
 
 

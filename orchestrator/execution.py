@@ -1,8 +1,9 @@
 """The execution: owns time, the buses, the slaves' lifecycle (libcosim's split).
 
-* Time is ``t = t0 + k h`` from the integer step counter ``k`` (never ``t += h``). Any
-  ``h > 0`` works: :meth:`Execution.set_horizon` plans ``ceil(T / h)`` steps, the last one
-  shorter when ``T`` is not a multiple of ``h`` (FMI allows any step length), ending at ``T``.
+* Time is ``t = t0 + k h`` from the integer step counter ``k`` (never ``t += h``), on the
+  grid of a :class:`~bipcons.plan.Plan`: any ``h > 0`` works, ``ceil(T / h)`` steps, the last
+  one shorter when ``T`` is not a multiple of ``h`` (FMI allows any step length), ending at
+  ``T``. The plan is the one owner of those facts; the execution reads it.
 * *Link effects* (:class:`~.manipulators.LinkEffects`: per-connection delays, packet loss,
   weight events) act on the input bus; *periods* make slaves multi-rate (see
   :mod:`.algorithm`).
@@ -29,10 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import interrupt
-from ..errors import Interrupted, SimulationError
-from ..timing import integer_ratio
+from ..errors import Interrupted, SimulationError, SlaveFailure
+from ..plan import Plan
 
-from ..errors import SlaveFailure
 from .algorithm import Jacobi
 from .slave import STATUS
 
@@ -76,10 +76,10 @@ class Execution:
     ----------
     slaves : sequence of slaves (see :mod:`.slave`)
     connections : sequence of :class:`Connection`; every input a slave lists must be driven once.
+    plan : :class:`~bipcons.plan.Plan`
+        The time grid (step, horizon, the step of each event); or ``step``:
     step : float
-        Communication step ``h`` > 0.
-    t0 : float
-        Start time.
+        A communication step ``h`` > 0 alone (an open-ended grid, ``Plan.grid(step, t0=t0)``).
     algorithm : default :class:`~.algorithm.Jacobi`.
     manipulators, observers : sequences (see their modules).
     links : optional :class:`~.manipulators.LinkEffects` (delays, loss, weight events).
@@ -91,16 +91,18 @@ class Execution:
         algorithms act on whole entries.
     """
 
-    def __init__(self, slaves, connections, *, step: float, t0: float = 0.0, algorithm=None,
-                 manipulators=(), observers=(), links=None, periods=None, width=None):
-        if not step > 0:
-            raise SimulationError(f"communication step h = {step:g} must be > 0")
+    def __init__(self, slaves, connections, *, plan: Plan | None = None, step: float | None = None,
+                 t0: float = 0.0, algorithm=None, manipulators=(), observers=(), links=None,
+                 periods=None, width=None):
+        if (plan is None) == (step is None):
+            raise TypeError("Execution: give a plan or a step, not both")
+        self.plan = plan if plan is not None else Plan.grid(step, t0=t0)
         self.slaves = list(slaves)
         self.by_name = {s.name: s for s in self.slaves}
         if len(self.by_name) != len(self.slaves):
             raise SimulationError("slave names must be unique")
-        self.h = float(step)
-        self.t0 = float(t0)
+        self.h, self.t0 = self.plan.h, self.plan.t0
+        self.k_end, self.t_end = self.plan.k_end, self.plan.t_end   # None: open-ended
         self.k = 0
         self.algorithm = algorithm or Jacobi()
         self.manipulators = list(manipulators)
@@ -113,8 +115,6 @@ class Execution:
             if not (isinstance(p, (int, np.integer)) and p >= 1):
                 raise SimulationError(f"period of {name} = {p!r} must be an integer >= 1 "
                                       "(a multiple of the base step)")
-        self.k_end = None          # set by set_horizon: the planned number of steps
-        self.t_end = None          # ... and the time the last one ends at
 
         # ---- output bus: slave outputs, then manipulator signals
         names, self.out_slices = [], {}
@@ -212,34 +212,8 @@ class Execution:
 
     # ------------------------------------------------------------------ helpers
     def time(self, k: int) -> float:
-        """``t0 + k h``; the end of the horizon for ``k = k_end`` (see :meth:`set_horizon`)."""
-        if k == self.k_end and self.t_end is not None:
-            return self.t_end
-        return self.t0 + k * self.h
-
-    def set_horizon(self, duration: float) -> int:
-        """Plan a run of ``duration`` s: returns the number of steps ``k_end``.
-
-        ``k_end = ceil(duration / h)`` (a ratio within ``RTOL`` of an integer counts as that
-        integer); when ``duration`` is not a multiple of ``h`` the last step is shorter and ends
-        exactly at ``t0 + duration``. Observers also see that final point.
-        """
-        if not (duration > 0 and np.isfinite(duration)):
-            raise SimulationError(f"t_end = {duration:g} s must be a finite number > 0")
-        k = integer_ratio(duration, self.h)
-        if k is None:
-            k = int(np.ceil(duration / self.h))
-        self.k_end = max(int(k), 1)
-        self.t_end = self.t0 + float(duration)
-        return self.k_end
-
-    def steps_for(self, duration: float, what: str = "t_end") -> int:
-        """``duration / h`` as an integer; refuses a duration that is not a multiple of ``h``."""
-        k = integer_ratio(duration, self.h)
-        if k is None:
-            raise SimulationError(f"{what} = {duration:g} s is not an integer multiple of the "
-                                  f"communication step h = {self.h:g} s")
-        return k
+        """The time of communication point ``k`` (:meth:`~bipcons.plan.Plan.time`)."""
+        return self.plan.time(k)
 
     def fail(self, k: int, f: SlaveFailure) -> SimulationError:
         """The error for a slave failure during step k (or initialisation)."""

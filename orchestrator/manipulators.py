@@ -17,8 +17,8 @@ __all__ = ["ProfileSignals", "LinkEffects", "LinkEntry"]
 class ProfileSignals:
     """Signals ``name -> profile(t)`` (bipcons profiles), evaluated a block of steps at a time.
 
-    Values are computed vectorised for ``block`` communication points at once, on the same
-    grid ``t0 + k h`` as the execution; :meth:`apply` then copies one row.
+    Values are computed vectorised for ``block`` communication points at once, at the times of
+    the execution's plan; :meth:`apply` then copies one row.
     """
 
     def __init__(self, signals: dict, *, block: int = 4096):
@@ -28,8 +28,7 @@ class ProfileSignals:
 
     def setup(self, ex, view: np.ndarray):
         self._view = view
-        self._ex = ex
-        self._t0, self._h = ex.t0, ex.h
+        self._times = ex.plan.times          # the grid's times (t_end exactly at the end)
         self._k0 = None
         self._table = None
 
@@ -47,12 +46,6 @@ class ProfileSignals:
             self._k0, j = k, 0
             self._table = self.values(self._times(k + np.arange(self._block)))
         self._view[:] = self._table[j]
-
-    def _times(self, ks):
-        t = self._t0 + ks * self._h
-        if self._ex.k_end is not None:      # the horizon's end (after a shorter last step)
-            t = np.where(ks == self._ex.k_end, self._ex.t_end, t)
-        return t
 
 
 # --------------------------------------------------------------------------- link effects
@@ -88,7 +81,8 @@ class LinkEffects:
     * loss: one draw per link and base step from ``numpy.random.default_rng`` seeded with
       ``SeedSequence(seed, spawn_key=(link number,))`` (links numbered in sorted name order), so
       a run is reproducible from ``seed`` and independent of the other links' settings;
-    * events at ``t``: from step ``k = ceil((t - t0) / h - 1e-9)``.
+    * events at ``t``: from the step :meth:`bipcons.plan.Plan.step_at` gives (the first
+      communication point ``>= t``).
 
     The buses may carry a trailing dimension (:attr:`Execution.shape`): every rule acts on whole
     entries, and :meth:`held` names the samples the FIFOs hold (the linear analysis reads and
@@ -142,8 +136,7 @@ class LinkEffects:
         evs = []
         for n, e in enumerate(E):
             for t, g, b in e.events:
-                k = int(np.ceil((t - ex.t0) / ex.h - 1e-9))
-                evs.append((max(k, 0), n, float(g), float(b)))
+                evs.append((ex.plan.step_at(t), n, float(g), float(b)))
         self._events = sorted(evs)
         self._next = 0
         self._cache = {}

@@ -14,8 +14,9 @@ Contract of :func:`run` (used by ``bipcons run``):
   Ctrl-C without handlers, stops at the next recorded communication point and raises
   :class:`~bipcons.errors.Interrupted` with ``result`` (``status="interrupted"``,
   ``meta["t_reached"]`` the time reached);
-* any step ``h > 0`` works (see :data:`HORIZON_RULE` and :data:`RECORDING_RULE`, also
-  written into meta.json with the effective values); invalid settings (a non-positive step,
+* any step ``h > 0`` works (the grid is a :class:`bipcons.plan.Plan`: see its
+  ``HORIZON_RULE``, ``RECORDING_RULE`` and ``EVENT_RULE``, written into meta.json with the
+  effective values); invalid settings (a non-positive step,
   an unknown scheme, link or instance, a loss outside [0, 1), more than
   :data:`bipcons.timing.MAX_STEPS` steps, a recording that cannot fit in memory) raise before
   anything runs: ``SimulationError``/``ValueError`` with ``result=None``;
@@ -39,7 +40,7 @@ from .. import signals
 from ..budget import check_recording
 from ..errors import DivergenceError, Interrupted, SimulationError
 from ..results import SimResult, versions
-from ..timing import integer_ratio, too_many_steps
+from ..plan import Plan
 from ..fmus.build import build_fmu, default_cache_dir, source_hash
 
 from . import algorithm as _alg
@@ -147,46 +148,6 @@ def communication(scenario, *, step=None, scheme=None, output_interval=None, fee
     return comm
 
 
-RECORDING_RULE = ("samples every round(output_interval / h) communication steps (at least 1; "
-                  "effective interval in output_interval), plus the end of the horizon")
-HORIZON_RULE = ("ceil(t_end / h) steps; when t_end is not a multiple of h the last step is "
-                "shorter (last_step) and ends exactly at t_end")
-
-
-def _tidy(v: float) -> float:
-    """A derived time without the last-bit noise of its float arithmetic (for meta.json)."""
-    return float(f"{v:.12g}")
-
-
-def _settings(scenario, step, scheme, t_end, output_interval, **links):
-    comm = communication(scenario, step=step, scheme=scheme, output_interval=output_interval,
-                         **links)
-    h = float(comm.step)
-    t_end = float(scenario.t_end if t_end is None else t_end)
-    if not (t_end > 0 and np.isfinite(t_end)):
-        raise SimulationError(f"t_end = {t_end:g} must be > 0")
-    why = too_many_steps(t_end, h, what="t_end", step="the communication step h")
-    if why:
-        raise SimulationError(why)
-    if t_end < GRID_RTOL * h:
-        raise SimulationError(f"t_end = {t_end:g} s is shorter than the time tolerance of the "
-                              f"communication grid ({GRID_RTOL:g} h = {GRID_RTOL * h:g} s)")
-    k_end = integer_ratio(t_end, h)
-    if not k_end:
-        k_end = max(int(np.ceil(t_end / h)), 1)
-    r = min(comm.output_interval / h, float(k_end))   # at most one interval: t0 and t_end
-    every = integer_ratio(comm.output_interval, h) or max(int(round(r)), 1)
-    return comm, h, t_end, every, k_end
-
-
-GRID_RTOL = 1e-9   # communication points closer than this (relative to h) are the same point
-
-
-def _n_samples(k_end: int, every: int) -> int:
-    """Samples recorded: every ``every`` steps from 0, plus the end of the horizon."""
-    return k_end // every + 1 + (1 if k_end % every else 0)
-
-
 def run(scenario, *, t_end=None, step=None, output_interval=None,
         progress: Callable[[int, int], None] | None = None, scheme=None, order=None,
         feedthrough=None, delay=None, loss=None, seed=None, links=None, periods=None,
@@ -198,7 +159,7 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     step, scheme, t_end, output_interval
         Override the scenario's communication step ``h`` (s, any value > 0),
         ``"jacobi"`` or ``"gauss-seidel"``, horizon and recording interval (rounded to
-        ``round(output_interval / h)`` steps; see :data:`RECORDING_RULE`, :data:`HORIZON_RULE`).
+        ``round(output_interval / h)`` steps; see :class:`bipcons.plan.Plan`).
     feedthrough : bool
         True (default): honour the follower's declared direct feedthrough (u on the
         neighbours' xh). False: libcosim's plain ordering (all outputs after the step).
@@ -211,14 +172,15 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
     order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
     """
-    comm, h, t_end, every, k_end = _settings(
-        scenario, step, scheme, t_end, output_interval, feedthrough=feedthrough, delay=delay,
-        loss=loss, seed=seed, links=links, periods=periods, events=events)
+    comm = communication(scenario, step=step, scheme=scheme, output_interval=output_interval,
+                         feedthrough=feedthrough, delay=delay, loss=loss, seed=seed, links=links,
+                         periods=periods, events=events)
+    plan = Plan.of(comm, float(scenario.t_end if t_end is None else t_end))
     net = network(scenario)
     algo = algorithm(net, comm, order)
     columns = [c for s in signals.SERIES for c in net.record[s.name]]
-    check_recording(_n_samples(k_end, every), len(columns) + 1, t_end=t_end,
-                    output_interval=every * h)
+    check_recording(plan.n_samples, len(columns) + 1, t_end=plan.t_end - plan.t0,
+                    output_interval=plan.every * plan.h)
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
     paths = {}
     for inst in net.instances:
@@ -226,20 +188,14 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
             paths[inst.spec] = build_fmu(inst.spec, cache)
     effects = link_effects(net, comm)
 
-    recorder = Recorder(columns, every=every, capacity=_n_samples(k_end, every))
+    recorder = Recorder(columns, every=plan.every, capacity=plan.n_samples)
     monitor = DivergenceMonitor(comm.divergence_bound)
     active = {name: {"delay": e.delay, "loss": e.loss}
               for name, L in net.links.items()
               for e in [comm.link(name, agent=L["agent"])] if e.delay or e.loss}
-    meta = {"engine": "cosim", "scheme": algo.name, "step": h, "t_end": t_end,
-            "output_interval": _tidy(every * h), "output_interval_requested": comm.output_interval,
-            "record_every": every, "recording_rule": RECORDING_RULE,
-            "n_steps": k_end, "last_step": _tidy(t_end - (k_end - 1) * h),
-            "horizon_rule": HORIZON_RULE,
+    meta = {"engine": "cosim", "scheme": algo.name, **plan.meta(),
             "feedthrough": comm.feedthrough,
             "links": active, "loss_seed": comm.seed, "periods": dict(comm.periods),
-            "events": [{"t": e.t, "link": e.link, "weight": e.weight,
-                        "from_t": _tidy(np.ceil(e.t / h - 1e-9) * h)} for e in comm.events],
             "communication": comm.to_dict(),
             "scenario": scenario.name,
             "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
@@ -256,8 +212,8 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
             meta["samples_lost"] = effects.n_lost
         return _result(scenario, recorder, meta, wall, status, message)
     try:
-        execute(net, paths, step=h, k_end=k_end, algorithm=algo, observers=[monitor, recorder],
-                progress=progress, t_end=t_end, links=effects, periods=comm.periods)
+        execute(net, paths, plan=plan, algorithm=algo, observers=[monitor, recorder],
+                progress=progress, links=effects, periods=comm.periods)
     except Interrupted as e:
         meta["t_reached"] = e.time
         raise e.with_result(finish("interrupted", str(e)))  # noqa: B904 - the caught error itself
@@ -267,10 +223,11 @@ def run(scenario, *, t_end=None, step=None, output_interval=None,
     return finish("complete", "")
 
 
-def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
-            progress: Callable[[int, int], None] | None = None,
-            t0: float = 0.0, t_end: float | None = None, links=None, periods=None) -> float:
-    """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run ``k_end`` steps.
+def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
+            progress: Callable[[int, int], None] | None = None, links=None, periods=None,
+            step: float | None = None, k_end: int | None = None) -> float:
+    """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run the ``plan``
+    (or ``k_end`` whole steps of ``step``: ``Plan.grid(step, k_end * step)``).
 
     The shared engine of :func:`run` and ``bench/cosim.py``. Extracts the FMUs into a temporary
     folder, always terminates and frees the instances and removes the folder (and the
@@ -278,6 +235,8 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
     A ``KeyboardInterrupt`` while stepping becomes :class:`~bipcons.errors.Interrupted` with
     the time reached.
     """
+    if plan is None:
+        plan = Plan.grid(step, k_end * step)
     tmp = Path(tempfile.mkdtemp(prefix="bipcons_run_"))
     ex = None
     try:
@@ -285,21 +244,17 @@ def execute(net, paths: dict, *, step: float, k_end: int, algorithm, observers,
                   for spec, path in paths.items()}
         slaves = [FMUSlave(i.name, loaded[i.spec], inputs=i.inputs, outputs=i.outputs,
                            parameters=i.parameters) for i in net.instances]
-        ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=step, t0=t0,
+        ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], plan=plan,
                        algorithm=algorithm, manipulators=[ProfileSignals(net.signals)],
                        observers=observers, links=links, periods=periods)
-        ex.set_horizon(k_end * step if t_end is None else t_end - t0)
-        if ex.k_end != k_end:
-            raise SimulationError(f"horizon {t_end:g} s with h = {step:g} s is {ex.k_end} steps, "
-                                  f"not {k_end}")
         ex.initialize()
         wall = _time.perf_counter()
         try:
             # a diverging run overflows (the monitor's |bus|^2, the FMUs' products): the monitor
             # reports it as one line, so numpy's warnings would only repeat it
             with np.errstate(over="ignore", invalid="ignore"):
-                ex.run_until(k_end, progress=(None if progress is None else
-                                              lambda _: progress(ex.k, k_end)))
+                ex.run_until(plan.k_end, progress=(None if progress is None else
+                                                   lambda _: progress(ex.k, plan.k_end)))
         except KeyboardInterrupt:
             t = ex.time(ex.k)
             raise Interrupted(f"interrupted at t = {t:.3f} s", signal=2, time=t) from None

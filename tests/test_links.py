@@ -11,6 +11,7 @@ from bipcons.orchestrator.execution import Connection, Execution
 from bipcons.orchestrator.manipulators import LinkEffects, LinkEntry
 from bipcons.orchestrator.network import event_gains
 from bipcons.orchestrator.observers import Recorder
+from bipcons.plan import Plan
 
 from test_master import Mock
 
@@ -91,9 +92,10 @@ def test_multi_rate_periods_hold_values_for_the_right_number_of_base_steps(algor
 def test_a_period_that_does_not_divide_the_horizon_ends_at_the_horizon():
     log = []
     src, d = Timed("src", "source", log), Timed("d", "delay", log)
-    ex = Execution([src, d], [Connection("src.y", "d.u")], step=0.1, periods={"d": 4})
+    ex = Execution([src, d], [Connection("src.y", "d.u")], plan=Plan.grid(0.1, 1.0),
+                   periods={"d": 4})
     with ex:
-        ex.run_until(ex.set_horizon(1.0))
+        ex.run_until(ex.plan.k_end)
     assert d.times == pytest.approx([0.0, 0.4, 0.8])
     assert d.lengths == pytest.approx([0.4, 0.4, 0.2])
 
@@ -159,8 +161,8 @@ def test_any_step_ends_with_one_shorter_step_at_the_horizon():
     log = []
     src = Timed("src", "source", log)
     rec = Recorder(["src.y"], every=3, capacity=10)
-    ex = Execution([src], [], step=0.1, observers=[rec])
-    k = ex.set_horizon(0.75)
+    ex = Execution([src], [], plan=Plan.grid(0.1, 0.75), observers=[rec])
+    k = ex.plan.k_end
     assert k == 8
     with ex:
         ex.run_until(k)

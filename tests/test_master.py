@@ -94,7 +94,7 @@ def chain(algorithm=None, n=3, log=None, **kw):
 def test_step_times_come_from_the_integer_counter():
     ex, slaves, rec, _ = chain(n=1)
     with ex:
-        ex.run_until(ex.steps_for(3.0))
+        ex.run_until(ex.plan.steps_for(3.0))
     want = [k * 0.1 for k in range(30)]
     assert slaves[0].times == want          # exactly k * h, not an accumulated sum
     assert rec.t[:rec.n].tolist() == [k * 0.1 for k in range(31)]
@@ -104,7 +104,7 @@ def test_step_times_come_from_the_integer_counter():
 def test_non_multiple_horizon_is_refused():
     ex, *_ = chain(n=1)
     with pytest.raises(SimulationError, match="t_end = 0.25 s is not an integer multiple"):
-        ex.steps_for(0.25)
+        ex.plan.steps_for(0.25)
 
 
 def test_jacobi_delays_one_step_per_connection():

@@ -22,13 +22,14 @@ import numpy as np
 
 from ._deps import dynamics as dy
 from ._deps import profiles as pf
+from ._deps import timing
 from .base import ArraySlave
 from .maps import FollowerLayout, FollowerMap, LeaderMap, PlantMap, params_only
 
 __all__ = ["Leader", "Plant", "Follower", "Source", "Null", "BLOCK", "GRID_RTOL", "grid_tol"]
 
 BLOCK = 256     # bigger blocks make the table products slower (cache)
-GRID_RTOL = 1e-9   # |t - grid| and |h - h_last| below GRID_RTOL * h are rounding, not a new time
+GRID_RTOL = timing.GRID_RTOL   # |t - grid|, |h - h_last| below GRID_RTOL h: rounding, not a new time
 _EPS = 2.0 ** -52
 
 
