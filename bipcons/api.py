@@ -7,8 +7,9 @@
     co = bipcons.cosimulate(paper, t_end=20, step=1e-3)   # FMUs stepped by the fmpy master
     co.to_pandas(); co.metrics(); co.plot("states"); co.write("results/x")
 
-Both engines take the same keywords (``t_end``, ``step``, ``output_interval``, ``progress``) and
-return a :class:`~bipcons.results.SimResult`; a run that stops part-way raises a
+Both engines take the same keywords (``t_end``, ``step``, ``output_interval``, ``progress``;
+``cosimulate`` also a :class:`~bipcons.scenario.Communication` or any of its settings by name)
+and return a :class:`~bipcons.results.SimResult`; a run that stops part-way raises a
 :class:`~bipcons.errors.SimulationError` whose ``result`` holds the samples up to there. They
 return data only: files are written by ``result.write(dir)``, and ``progress`` is a callback
 ``progress(steps_done, steps_total)`` (the CLI draws a bar with it).
@@ -17,10 +18,10 @@ return data only: files are written by ``result.write(dir)``, and ``progress`` i
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from .results import SimResult
-from .scenario import Scenario
+from .scenario import Communication, Scenario
 
 if TYPE_CHECKING:
     from .lmi import ControllerDesign, ObserverDesign
@@ -73,20 +74,20 @@ def simulate(scenario: Scenario, *, t_end: float | None = None, step: float | No
                               progress=progress)
 
 
-def cosimulate(scenario: Scenario, *, t_end: float | None = None, step: float | None = None,
+def cosimulate(scenario: Scenario, communication: Communication | None = None, *,
+               t_end: float | None = None, step: float | None = None,
                output_interval: float | None = None, progress: Progress | None = None,
-               scheme: str | None = None, order: list[str] | None = None,
-               feedthrough: bool | None = None, delay: int | None = None,
-               loss: float | None = None, seed: int | None = None, links: dict | None = None,
-               periods: dict | None = None, events: list | None = None,
-               fmu_dir=None) -> SimResult:
-    """The co-simulation: leader, plant and follower FMUs stepped by the fmpy master with the
-    communication step ``step`` (any h > 0; default ``communication.step``) and ``scheme``
-    (``"jacobi"`` or ``"gauss-seidel"``). ``feedthrough``, ``delay``, ``loss``, ``seed``,
-    ``links``, ``periods`` and ``events`` override the scenario's ``[communication]`` settings
-    of the same names (see :func:`bipcons.orchestrator.run` and ``docs/stability.md``)."""
+               order: list[str] | None = None, fmu_dir=None, **settings: Any) -> SimResult:
+    """The co-simulation: leader, plant and follower FMUs stepped by the fmpy master.
+
+    ``communication`` (a :class:`~bipcons.scenario.Communication`, default the scenario's
+    ``[communication]``) says how: the communication step ``h`` (any h > 0), ``"jacobi"`` or
+    ``"gauss-seidel"``, feedthrough, recording interval, link delays and loss, periods, weight
+    events. ``step``, ``output_interval`` and ``settings`` change any of those by name
+    (``scheme="gauss-seidel", feedthrough=False``; validated like a scenario file's table; an
+    unknown name is refused with the closest one). See :func:`bipcons.orchestrator.run` and
+    ``docs/stability.md``."""
     from . import orchestrator
-    return orchestrator.run(scenario, t_end=t_end, step=step, output_interval=output_interval,
-                            progress=progress, scheme=scheme, order=order,
-                            feedthrough=feedthrough, delay=delay, loss=loss, seed=seed,
-                            links=links, periods=periods, events=events, fmu_dir=fmu_dir)
+    return orchestrator.run(scenario, communication, t_end=t_end, step=step,
+                            output_interval=output_interval, progress=progress, order=order,
+                            fmu_dir=fmu_dir, **settings)

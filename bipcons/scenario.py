@@ -92,6 +92,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import dataclasses
 import difflib
 import json
 import math
@@ -109,13 +110,13 @@ from pydantic_core import PydanticCustomError
 from .checks import spd_problem
 from .dynamics import Params, make_params
 from .signals import Dims
-from .errors import AssumptionError, DesignError, GraphError, ScenarioError
+from .errors import AssumptionError, DesignError, GraphError, InputError, ScenarioError
 from .graph import SignedDigraph
 from .profiles import Constant, Profile, ProfileSpecError, from_spec
 from .timing import MAX_REFERENCE_DT, integer_ratio, too_many_steps
 
 __all__ = ["Scenario", "Agents", "Gains", "Leader", "Communication", "Link", "LinkEvent", "Initial",
-           "load", "loads", "from_data", "link_names", "unchecked"]
+           "load", "loads", "from_data", "link_names", "check_names", "unchecked"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,12 +213,20 @@ class LinkEvent:
 
 @dataclass(frozen=True, eq=False)
 class Communication:
-    """Settings of the co-simulation master (SPEC section 8).
+    """Settings of the co-simulation master (SPEC section 8), validated when built.
 
     ``delay``/``loss`` apply to every *agent link* (follower j -> follower i, leader ->
     follower i); ``links`` overrides them for named links (any ``"SRC->DST"`` pair of
     instances, including the local ``plant<i>->follower<i>`` and ``follower<i>->plant<i>``).
     ``periods`` maps instance names to integer multiples of ``step`` (libcosim's decimation).
+
+    Built in Python (``Communication(step=2e-3)``, :meth:`replace`) it is checked by the
+    validator of the scenario file's ``[communication]`` table, so it cannot hold what a file
+    would be refused for: :class:`~bipcons.errors.ScenarioError` naming the field
+    (``communication.loss: must be < 1, got 1.0``). ``links`` may give ``{"delay": d, "loss":
+    p}`` tables and ``events`` ``{"t", "link", "weight"}`` tables: they are stored as
+    :class:`Link` and :class:`LinkEvent` (events sorted by time). The names of links,
+    instances and edges depend on the scenario: :func:`check_names` checks them.
     """
 
     step: float = 1e-3                 # communication step h [s]
@@ -231,6 +240,31 @@ class Communication:
     links: dict = field(default_factory=dict)      # name -> Link
     periods: dict = field(default_factory=dict)    # instance name -> integer >= 1
     events: tuple = ()                             # LinkEvent, sorted by t
+
+    def __post_init__(self):
+        if _LOADING.get():      # the loader has validated the table already
+            return
+        for k, v in _communication_fields(_validated_table(self._table())).items():
+            object.__setattr__(self, k, v)
+
+    def _table(self) -> dict:
+        """The settings as the ``[communication]`` table of a file (for the validator)."""
+        links = self.links
+        if isinstance(links, dict):
+            links = {k: {"delay": v.delay, "loss": v.loss} if isinstance(v, Link) else v
+                     for k, v in links.items()}
+        events = self.events
+        if isinstance(events, (list, tuple)):
+            events = [{"t": e.t, "link": e.link, "weight": e.weight}
+                      if isinstance(e, LinkEvent) else e for e in events]
+        return _plain({f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+                      | {"links": links, "events": events})
+
+    def replace(self, **changes) -> "Communication":
+        """A copy with the given settings changed (``None``: unchanged), validated; a name that
+        is not a setting is refused (:class:`~bipcons.errors.InputError`, with "did you mean")."""
+        _known_settings(changes)
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
 
     def link(self, name: str, *, agent: bool) -> Link:
         """The effects on link ``name`` (``agent``: a link between agents gets the defaults)."""
@@ -679,7 +713,8 @@ def _pydantic_message(e: dict) -> str:
     if kind == "missing":
         return f"{field}: missing (required)"
     expected = {"float_type": "a number", "int_type": "an integer", "string_type": "a string",
-                "list_type": "an array", "model_type": "a table", "dict_type": "a table"}
+                "list_type": "an array", "model_type": "a table", "dict_type": "a table",
+                "bool_type": "true or false"}
     if kind in expected:
         return f"{field}: expected {expected[kind]}, got {_describe(got)}"
     if kind == "finite_number":
@@ -974,6 +1009,13 @@ def _timing(ref: _ReferenceT, com: _CommunicationT, graph, leader_observer: str)
         raise _FieldError("communication.output_interval", f"{com.output_interval:.12g} does not "
                           f"divide reference.t_end = {ref.t_end:.12g} (ratio "
                           f"{ref.t_end / com.output_interval:.12g})")
+    _names(com, graph, leader_observer, t_end=ref.t_end)
+    return Communication(**_communication_fields(com))
+
+
+def _names(com, graph, leader_observer: str, *, t_end: float | None = None) -> None:
+    """The link, instance and edge names of ``com`` (the table or a Communication) exist in the
+    scenario; events no later than ``t_end`` (the reference horizon) when given."""
     names = link_names(graph, leader_observer)
 
     def known(what: str, name: str, choices, kind="link") -> None:
@@ -994,16 +1036,65 @@ def _timing(ref: _ReferenceT, com: _CommunicationT, graph, leader_observer: str)
     for k, e in enumerate(com.events):
         if e.link not in edges:
             known(f"communication.events[{k}].link", e.link, edges, "graph edge")
-        if e.t > ref.t_end:
+        if t_end is not None and e.t > t_end:
             raise _FieldError(f"communication.events[{k}].t", f"{e.t:g} is after reference.t_end "
-                              f"= {ref.t_end:g}")
-    events = tuple(sorted((LinkEvent(e.t, e.link, e.weight) for e in com.events),
-                          key=lambda e: e.t))
-    return Communication(step=com.step, scheme=com.scheme, output_interval=com.output_interval,
-                         divergence_bound=com.divergence_bound, feedthrough=com.feedthrough,
-                         delay=com.delay, loss=com.loss, seed=com.seed,
-                         links={k: Link(v.delay, v.loss) for k, v in com.links.items()},
-                         periods=dict(com.periods), events=events)
+                              f"= {t_end:g}")
+
+
+def check_names(communication: Communication, scenario) -> Communication:
+    """``communication`` for ``scenario``: its link, instance and edge names checked as the
+    file loader checks them (:class:`~bipcons.errors.ScenarioError` naming the field);
+    returns it."""
+    try:
+        _names(communication, scenario.graph, scenario.gains.leader_observer)
+    except _FieldError as e:
+        raise ScenarioError(f"{e.field}: {e.message}", problems=[(e.field, e.message)]) from None
+    return communication
+
+
+def _communication_fields(com: "_CommunicationT") -> dict:
+    """The :class:`Communication` fields of a validated ``[communication]`` table."""
+    return dict(step=com.step, scheme=com.scheme, output_interval=com.output_interval,
+                divergence_bound=com.divergence_bound, feedthrough=com.feedthrough,
+                delay=com.delay, loss=com.loss, seed=com.seed,
+                links={k: Link(v.delay, v.loss) for k, v in com.links.items()},
+                periods=dict(com.periods),
+                events=tuple(sorted((LinkEvent(e.t, e.link, e.weight) for e in com.events),
+                                    key=lambda e: e.t)))
+
+
+def _validated_table(table: dict) -> "_CommunicationT":
+    """The one validator of ``[communication]`` (the file schema), for a table built in Python."""
+    try:
+        return _CommunicationT.model_validate(table)
+    except ValidationError as e:
+        problems = [_pydantic_message(dict(x, loc=("communication", *x["loc"])))
+                    for x in e.errors()]
+        raise ScenarioError("; ".join(problems), problems=[(None, p) for p in problems]) from None
+
+
+def _plain(v):
+    """Numpy scalars as Python numbers (the validator is strict about types)."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v.item() if isinstance(v, np.generic) else v
+
+
+RUN_KEYWORDS = ("t_end", "progress", "order", "fmu_dir")   # what a co-simulation takes besides
+
+
+def _known_settings(changes: dict) -> None:
+    """Refuse a keyword that is not a :class:`Communication` setting, naming the closest (a
+    co-simulation's own keywords included: ``t_ned`` is most likely ``t_end``)."""
+    settings = [f.name for f in dataclasses.fields(Communication)]
+    for k in changes:
+        if k not in settings:
+            near = difflib.get_close_matches(k, settings + list(RUN_KEYWORDS), n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise InputError(f"unknown communication setting {k!r}{hint}; the settings are "
+                             f"{', '.join(settings)}", argument=k)
 
 
 def _design_settings(t: _GainsT, agents: Agents, c0: np.ndarray) -> dict:

@@ -121,18 +121,13 @@ class LoopSettings:
 
     def communication(self, scenario, h: float):
         """The :class:`~bipcons.scenario.Communication` the master runs with: these settings,
-        loss-free, the weights in effect from t = 0."""
-        from .scenario import Communication, Link, LinkEvent, link_names
-        names = link_names(scenario.graph, scenario.gains.leader_observer)
-        for name in list(self.delays) + list(self.weights):
-            if name not in names or (name in self.weights and not (
-                    name.startswith("follower") and "->follower" in name)):
-                raise ValueError(f"no link {name!r} in the consensus loop of this scenario")
-        return Communication(step=h, scheme=self.scheme, feedthrough=self.feedthrough,
-                             links={n: Link(delay=int(d)) for n, d in self.delays.items()},
-                             periods=dict(self.periods),
-                             events=tuple(LinkEvent(0.0, n, float(w))
-                                          for n, w in self.weights.items()))
+        loss-free, the weights in effect from t = 0 (validated and its names checked:
+        :class:`~bipcons.errors.ScenarioError`)."""
+        from .scenario import Communication, Link, LinkEvent, check_names
+        return check_names(Communication(
+            step=h, scheme=self.scheme, feedthrough=self.feedthrough,
+            links={n: Link(delay=d) for n, d in self.delays.items()}, periods=dict(self.periods),
+            events=tuple(LinkEvent(0.0, n, w) for n, w in self.weights.items())), scenario)
 
 
 # =========================================================================== the step map
@@ -298,6 +293,7 @@ class _Loop:
             else:
                 if self._last is not None:
                     self._last[1].close()
+                    self._last = None
                 ex = self._execution(h, c)
                 self._last = (h, ex)
             return self._pass(ex, self.core)
@@ -328,11 +324,10 @@ def step_map(scenario, h: float, c, settings: LoopSettings | None = None) -> Ste
     docstring): the real master stepping the scenario's network of linear slaves.
 
     ``c``: one number (uniform) or one per follower; ``M`` is affine in each ``c_i`` (over one
-    base step). ``settings`` default to the scenario's.
+    base step). ``settings`` default to the scenario's. ``h`` is checked as the master checks
+    a communication step (:class:`~bipcons.errors.ScenarioError` for ``h <= 0``).
     """
     st = settings or LoopSettings.of(scenario)
-    if not (isinstance(h, (int, float, np.floating)) and math.isfinite(h) and h > 0):
-        raise ValueError(f"h = {h!r}: expected a finite number > 0")
     loop = _loop(scenario, st)
     return StepMap(M=loop.map(float(h), c), names=list(loop.names), layout=loop.layout,
                    steps=loop.steps)

@@ -38,9 +38,10 @@ import numpy as np
 
 from .. import signals
 from ..budget import check_recording
-from ..errors import DivergenceError, Interrupted, SimulationError
-from ..results import SimResult, versions
+from ..errors import DivergenceError, InputError, Interrupted, SimulationError
 from ..plan import Plan
+from ..results import SimResult, versions
+from ..scenario import Communication, check_names
 from ..fmus.build import build_fmu, default_cache_dir, source_hash
 
 from . import algorithm as _alg
@@ -50,7 +51,7 @@ from .network import link_entries, network
 from .observers import DivergenceMonitor, Recorder
 from .slave import FMUSlave, LoadedFMU
 
-__all__ = ["build_fmus", "run", "execute", "communication", "algorithm", "link_effects"]
+__all__ = ["build_fmus", "run", "execute", "communication_for", "algorithm", "link_effects"]
 
 
 def algorithm(net, comm, order=None):
@@ -93,88 +94,43 @@ def build_fmus(scenario, out_dir) -> dict[str, Path]:
     return out
 
 
-def communication(scenario, *, step=None, scheme=None, output_interval=None, feedthrough=None,
-                  delay=None, loss=None, seed=None, links=None, periods=None, events=None):
-    """The scenario's :class:`~bipcons.scenario.Communication` with the given overrides,
-    checked (``SimulationError`` naming the setting). ``links`` maps link names to
-    :class:`~bipcons.scenario.Link` or ``{"delay": d, "loss": p}``; ``events`` is a list of
-    :class:`~bipcons.scenario.LinkEvent` or ``{"t", "link", "weight"}`` dicts."""
-    import dataclasses
-
-    from ..scenario import Link, LinkEvent, link_names
-    comm = scenario.communication
-    ch = {k: v for k, v in dict(step=step, scheme=scheme, output_interval=output_interval,
-                                feedthrough=feedthrough, delay=delay, loss=loss, seed=seed,
-                                periods=periods).items() if v is not None}
-    names = link_names(scenario.graph, scenario.gains.leader_observer)
-    if links is not None:
-        ch["links"] = {}
-        for name, v in dict(links).items():
-            if name not in names:
-                raise SimulationError(f"links: no link {name!r} in this scenario (links are "
-                                      f"'SRC->DST', e.g. 'follower2->follower1')")
-            ch["links"][name] = v if isinstance(v, Link) else Link(**v)
-    if events is not None:
-        evs = [e if isinstance(e, LinkEvent) else LinkEvent(**e) for e in events]
-        for e in evs:
-            if e.link not in names or "->follower" not in e.link or e.link.startswith("leader"):
-                raise SimulationError(f"events: {e.link!r} is not a graph edge "
-                                      "'follower<j>->follower<i>' of this scenario")
-        ch["events"] = tuple(sorted(evs, key=lambda e: e.t))
-    comm = dataclasses.replace(comm, **ch)
-    for what, v in (("communication step h", comm.step), ("output_interval", comm.output_interval)):
-        if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-            raise SimulationError(f"{what} = {v!r} must be a finite number > 0 (s)")
-    for what, v in [("delay", comm.delay)] + [(f"links[{k!r}].delay", L.delay)
-                                               for k, L in comm.links.items()]:
-        if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0):
-            raise SimulationError(f"{what} = {v!r} must be a whole number of steps >= 0")
-    for what, v in [("loss", comm.loss)] + [(f"links[{k!r}].loss", L.loss)
-                                             for k, L in comm.links.items()]:
-        if not (0 <= v < 1):
-            raise SimulationError(f"{what} = {v!r} must be a probability in [0, 1)")
-    if not (isinstance(comm.seed, (int, np.integer)) and comm.seed >= 0):
-        raise SimulationError(f"seed = {comm.seed!r} must be an integer >= 0")
-    instances = {"leader"} | {f"{k}{i + 1}" for i in range(scenario.n_followers)
-                              for k in ("plant", "follower")}
-    for name, p in comm.periods.items():
-        if name not in instances:
-            raise SimulationError(f"periods: {name!r} is not an instance")
-        if not (isinstance(p, (int, np.integer)) and not isinstance(p, bool) and p >= 1):
-            raise SimulationError(f"periods[{name!r}] = {p!r} must be an integer >= 1 (a "
-                                  "multiple of the communication step)")
-    if not isinstance(comm.feedthrough, bool):
-        raise SimulationError(f"feedthrough = {comm.feedthrough!r} must be true or false")
-    return comm
+def communication_for(scenario, base: Communication | None = None, **settings) -> Communication:
+    """The :class:`~bipcons.scenario.Communication` a run uses: ``base`` (default the
+    scenario's) with ``settings`` changed by name (``None``: unchanged), validated when built
+    and its link, instance and edge names checked against ``scenario``
+    (:class:`~bipcons.errors.ScenarioError` naming the field; an unknown setting:
+    :class:`~bipcons.errors.InputError` naming the closest)."""
+    comm = scenario.communication if base is None else base
+    if not isinstance(comm, Communication):
+        raise InputError(f"communication: expected a bipcons.scenario.Communication, got "
+                         f"{type(comm).__name__}", argument="communication")
+    return check_names(comm.replace(**settings), scenario)
 
 
-def run(scenario, *, t_end=None, step=None, output_interval=None,
-        progress: Callable[[int, int], None] | None = None, scheme=None, order=None,
-        feedthrough=None, delay=None, loss=None, seed=None, links=None, periods=None,
-        events=None, fmu_dir=None) -> SimResult:
+def run(scenario, communication: Communication | None = None, *, t_end: float | None = None,
+        step: float | None = None, output_interval: float | None = None,
+        progress: Callable[[int, int], None] | None = None, order=None, fmu_dir=None,
+        **settings) -> SimResult:
     """Co-simulate ``scenario`` with FMUs stepped by the fmpy master (see the module docstring).
 
     Parameters
     ----------
-    step, scheme, t_end, output_interval
-        Override the scenario's communication step ``h`` (s, any value > 0),
-        ``"jacobi"`` or ``"gauss-seidel"``, horizon and recording interval (rounded to
-        ``round(output_interval / h)`` steps; see :class:`bipcons.plan.Plan`).
-    feedthrough : bool
-        True (default): honour the follower's declared direct feedthrough (u on the
-        neighbours' xh). False: libcosim's plain ordering (all outputs after the step).
-    delay, loss, seed, links, periods, events
-        Override the scenario's ``[communication]`` link settings (same meaning and names:
-        whole-step delays and loss probability of every agent link, the loss seed, per-link
-        ``{"SRC->DST": {"delay", "loss"}}``, per-instance periods ``{"plant1": 2}``, weight
-        events ``[{"t", "link", "weight"}]``).
+    communication : :class:`~bipcons.scenario.Communication`, default the scenario's
+        The master's settings (step ``h``, scheme, feedthrough, recording interval, link
+        delays and loss, periods, weight events; see ``docs/stability.md``).
+    step, output_interval, **settings
+        Any of those settings changed by name, e.g. ``step=2e-3, scheme="gauss-seidel",
+        feedthrough=False, links={"follower1->plant1": {"delay": 2}}, events=[{"t": 20,
+        "link": "follower2->follower1", "weight": -2}]`` (``None``: unchanged; see
+        :func:`communication_for`). The recording interval is rounded to
+        ``round(output_interval / h)`` steps (:class:`bipcons.plan.Plan`).
+    t_end : the horizon [s] (default the scenario's); any value > 0 (a shorter last step).
     progress : called as ``progress(steps_done, steps_total)`` while stepping (a progress bar).
     fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
     order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
     """
-    comm = communication(scenario, step=step, scheme=scheme, output_interval=output_interval,
-                         feedthrough=feedthrough, delay=delay, loss=loss, seed=seed, links=links,
-                         periods=periods, events=events)
+    comm = communication_for(scenario, communication, step=step,
+                             output_interval=output_interval, **settings)
     plan = Plan.of(comm, float(scenario.t_end if t_end is None else t_end))
     net = network(scenario)
     algo = algorithm(net, comm, order)

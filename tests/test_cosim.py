@@ -12,7 +12,7 @@ import pytest
 
 import bipcons
 from bipcons import metrics, orchestrator, scenario
-from bipcons.errors import DivergenceError, Interrupted, SimulationError
+from bipcons.errors import DivergenceError, Interrupted, ScenarioError, SimulationError
 from bipcons.results import SimResult
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -164,12 +164,14 @@ def test_results_round_trip_as_csv(paper, fmu_dir, tmp_path):
 
 
 def test_settings_are_checked(paper, fmu_dir):
-    with pytest.raises(SimulationError, match="periods: 'plant9' is not an instance"):
+    with pytest.raises(ScenarioError, match="communication.periods.plant9: not an instance"):
         bipcons.cosimulate(paper, t_end=1.0, periods={"plant9": 2}, fmu_dir=fmu_dir)
-    with pytest.raises(SimulationError, match="links: no link 'follower1->follower2'"):
+    with pytest.raises(ScenarioError, match="communication.links.follower1->follower2: no link "
+                                            "'follower1->follower2' in this scenario"):
         bipcons.cosimulate(paper, t_end=1.0, links={"follower1->follower2": {"delay": 1}},
-                         fmu_dir=fmu_dir)
-    with pytest.raises(ValueError, match="unknown scheme 'rk4'"):
+                           fmu_dir=fmu_dir)
+    with pytest.raises(ScenarioError, match='communication.scheme: expected "jacobi" or '
+                                            '"gauss-seidel", got string "rk4"'):
         bipcons.cosimulate(paper, t_end=1.0, scheme="rk4", fmu_dir=fmu_dir)
 
 

@@ -6,12 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bipcons.errors import InputError, ScenarioError
 from bipcons.orchestrator.algorithm import GaussSeidel, Jacobi
 from bipcons.orchestrator.execution import Connection, Execution
 from bipcons.orchestrator.manipulators import LinkEffects, LinkEntry
 from bipcons.orchestrator.network import event_gains
 from bipcons.orchestrator.observers import Recorder
 from bipcons.plan import Plan
+from bipcons.scenario import Communication, Link, LinkEvent
 
 from test_master import Mock
 
@@ -169,3 +171,52 @@ def test_any_step_ends_with_one_shorter_step_at_the_horizon():
     assert src.times == pytest.approx([0.1 * i for i in range(8)])
     assert src.lengths == pytest.approx([0.1] * 7 + [0.05])
     assert rec.t[:rec.n] == pytest.approx([0.0, 0.3, 0.6, 0.75])   # every 3 steps + the end
+
+
+# --------------------------------------------------------------------------- the settings
+@pytest.mark.parametrize("kw, message", [
+    (dict(step=-1e-3), "communication.step: must be > 0, got -0.001"),
+    (dict(step=float("nan")), "communication.step: expected a finite number, got nan"),
+    (dict(loss=1.0), "communication.loss: must be < 1, got 1.0"),
+    (dict(delay=1.5), "communication.delay: expected an integer, got 1.5"),
+    (dict(feedthrough="no"), 'communication.feedthrough: expected true or false, got string "no"'),
+    (dict(links={"follower1->plant1": {"dely": 2}}),
+     "communication.links.follower1->plant1.dely: unknown key; did you mean delay? (allowed: "
+     "delay, loss)"),
+    (dict(periods={"plant1": 0}), "communication.periods.plant1: must be >= 1, got 0"),
+    (dict(events=[{"t": 1.0, "link": "follower2->follower1"}]),
+     "communication.events[0].weight: missing (required)"),
+])
+def test_communication_is_validated_when_built(kw, message):
+    """Built in Python, a Communication is checked by the validator of the file's
+    [communication] table, with the same field paths and one error type."""
+    with pytest.raises(ScenarioError) as e:
+        Communication(**kw)
+    assert str(e.value) == message
+    with pytest.raises(ScenarioError) as e:
+        Communication().replace(**kw)
+    assert str(e.value) == message
+
+
+def test_communication_tables_become_links_and_sorted_events():
+    c = Communication(links={"follower1->plant1": {"delay": 2}},
+                      events=[{"t": 2.0, "link": "follower2->follower1", "weight": 1},
+                              LinkEvent(1.0, "follower2->follower1", -1.0)], seed=np.int64(3))
+    assert c.links == {"follower1->plant1": Link(2, 0.0)} and c.seed == 3
+    assert [e.t for e in c.events] == [1.0, 2.0] and all(isinstance(e, LinkEvent) for e in c.events)
+    assert c.replace(step=None, delay=1).step == c.step      # None: unchanged
+
+
+def test_a_run_names_an_unknown_setting_and_checks_names(paper_scenario):
+    import bipcons
+    with pytest.raises(InputError, match=r"unknown communication setting 'stp' \(did you mean "
+                                         r"'step'\?\); the settings are step, scheme, "):
+        bipcons.cosimulate(paper_scenario, stp=1e-3)
+    with pytest.raises(InputError, match=r"'t_ned' \(did you mean 't_end'\?\)"):
+        bipcons.cosimulate(paper_scenario, t_ned=1.0)
+    with pytest.raises(ScenarioError, match="communication.events.0..link: no graph edge "
+                                            "'plant1->follower1' in this scenario"):
+        bipcons.cosimulate(paper_scenario, events=[{"t": 0.0, "link": "plant1->follower1",
+                                                    "weight": 1.0}])
+    with pytest.raises(InputError, match="expected a bipcons.scenario.Communication, got dict"):
+        bipcons.cosimulate(paper_scenario, {"step": 1e-3})
