@@ -88,6 +88,6 @@ def cosimulate(scenario: Scenario, communication: Communication | None = None, *
     unknown name is refused with the closest one). See :func:`bipcons.orchestrator.run` and
     ``docs/stability.md``."""
     from . import orchestrator
-    return orchestrator.run(scenario, communication, t_end=t_end, step=step,
+    return orchestrator.run(scenario, communication=communication, t_end=t_end, step=step,
                             output_interval=output_interval, progress=progress, order=order,
                             fmu_dir=fmu_dir, **settings)

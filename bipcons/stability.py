@@ -205,14 +205,11 @@ class _Loop:
         self._last = None                        # (h, execution) of the last pass
         self.width = None
         N = scenario.n_followers
-        probe = self._execution(_GENERIC_H, np.ones(N), width=1)
-        self.cells = _cells(probe)
-        probe.close()
-        everything = np.arange(len(self.cells))
+        with self._execution(_GENERIC_H, np.ones(N), width=1) as probe:
+            self.cells = _cells(probe)
         self.width = len(self.cells)
-        full = self._pass(self._execution(_GENERIC_H, 1.0 + 0.37 * np.arange(1, N + 1) / N),
-                          everything)
-        self.core = _core(full)
+        with self._execution(_GENERIC_H, 1.0 + 0.37 * np.arange(1, N + 1) / N) as ex:
+            self.core = _core(self._pass(ex, np.arange(len(self.cells))))
         self.width = len(self.core)
         self.names = [self.cells[i][2] for i in self.core]
         layout: dict = {"slaves": {}, "bus": {}, "fifo": {}}
@@ -276,20 +273,15 @@ class _Loop:
         return out
 
     def map(self, h: float, c) -> np.ndarray:
-        """``M(h, c)`` on the core cells."""
-        from .orchestrator.linear import follower_output
+        """``M(h, c)`` on the core cells (the execution of the last ``h`` is stepped on)."""
+        from .orchestrator.linear import LinearFollower
         c = np.broadcast_to(np.asarray(c, dtype=float), (self.scenario.n_followers,))
         with self.lock:
             if self._last is not None and self._last[0] == h:
                 ex = self._last[1]
-                i = 0
-                for s, inst in zip(ex.slaves, self.net.instances):
-                    if inst.spec.kind == "follower":
-                        P, k = inst.parameters, inst.spec.k
-                        s.set_gain(*follower_output(self.params, float(c[i]),
-                                                    [P[f"a_nb[{e + 1}]"] for e in range(k)],
-                                                    P["g"]))
-                        i += 1
+                followers = [s for s in ex.slaves if isinstance(s, LinearFollower)]
+                for s, ci in zip(followers, c):
+                    s.set_c(ci)
             else:
                 if self._last is not None:
                     self._last[1].close()

@@ -204,15 +204,16 @@ class LinearPlant(LinearSlave):
 class LinearFollower(LinearSlave):
     """Follower i: observer and control law with ``c`` frozen; ``u`` latched as in the FMU.
 
-    ``Cu, Du`` (:func:`follower_output`) give ``u`` from ``w`` and the neighbour slots; the
-    inputs are located by name (``y[k]``, ``xh_nb<s>[k]``; ``x0`` and ``xh0_nb`` are exogenous),
-    outputs ``u`` first (the feedthrough outputs), then ``xh, fh`` and the exogenous ``xh0,
-    theta_hat, c`` (zero). The flags are those of :class:`~bipcons.fmus.runtime.base.ArraySlave`:
-    ``dirty`` (inputs set since ``u`` was computed), ``held`` (``u`` read since the last step).
+    ``u = Cu w + Du [xh_nb...]`` (:func:`follower_output` of ``c``, the slots' weights ``a_nb``
+    and the pinning ``g``). The inputs are located by name (``y[k]``, ``xh_nb<s>[k]``; ``x0``
+    and ``xh0_nb`` are exogenous), outputs ``u`` first (the feedthrough outputs), then ``xh,
+    fh`` and the exogenous ``xh0, theta_hat, c`` (zero). The flags are those of
+    :class:`~bipcons.fmus.runtime.base.ArraySlave`: ``dirty`` (inputs set since ``u`` was
+    computed), ``held`` (``u`` read since the last step).
     """
 
-    def __init__(self, name, inputs, outputs, *, model: LinearModel, Cu, Du, latch: bool = True,
-                 w0=None, width=None):
+    def __init__(self, name, inputs, outputs, *, model: LinearModel, c: float, a_nb, g: float,
+                 latch: bool = True, w0=None, width=None):
         super().__init__(name, inputs, outputs, width=width)
         p = model.params
         n, self._m, q = p.A.shape[0], p.B.shape[1], p.E.shape[1]
@@ -221,19 +222,21 @@ class LinearFollower(LinearSlave):
             raise ValueError(f"{name}: the outputs must start with u (its feedthrough outputs)")
         self.n_feedthrough = self._m
         self.model, self.latch, self._w0 = model, bool(latch), w0
-        self.set_gain(Cu, Du)
+        self.a_nb, self.g = [float(a) for a in a_nb], float(g)
+        self.set_c(c)
         pos = {v: k for k, v in enumerate(self.inputs)}
         self._y = np.array([pos[v] for v in element_names("y", (p.C.shape[0],))], dtype=np.intp)
         nb = []
-        for s in range(Du.shape[1] // n):
+        for s in range(len(self.a_nb)):
             nb += [pos[v] for v in element_names(f"xh_nb{s + 1}", (n,))]
         self._nb = np.array(nb, dtype=np.intp)
         self._xh = slice(self._m, self._m + n)                 # in pub: xh, then fh
         self._fh = slice(self._m + n, self._m + n + q)
 
-    def set_gain(self, Cu, Du) -> None:
-        """The control law's matrices (a new frozen ``c``), effective at the next ``u``."""
-        self.Cu, self.Du = np.asarray(Cu, dtype=float), np.asarray(Du, dtype=float)
+    def set_c(self, c: float) -> None:
+        """A new frozen gain ``c``: used from the next ``u`` the follower computes."""
+        self.c = float(c)
+        self.Cu, self.Du = follower_output(self.model.params, self.c, self.a_nb, self.g)
 
     def instantiate(self):
         self._allocate(w=self._n + self._q, vin=len(self.inputs), win=len(self.inputs),
@@ -331,11 +334,10 @@ def linear_slaves(net, params, *, c, h: float, latch: bool = True, width=None) -
                                    x0=[P[e] for e in element_names("x_init", (n,))]))
         elif kind == "follower":
             n, q, k = inst.spec.dims[0], inst.spec.dims[3], inst.spec.k
-            a_nb = [P[e] for e in element_names("a_nb", (k,))]
-            Cu, Du = follower_output(params, float(c[i]), a_nb, P["g"])
             w0 = [P[e] for e in element_names("xh_init", (n,)) + element_names("zh_init", (q,))]
-            out.append(LinearFollower(inst.name, inst.inputs, inst.outputs, model=model, Cu=Cu,
-                                      Du=Du, latch=latch, w0=w0, width=width))
+            out.append(LinearFollower(inst.name, inst.inputs, inst.outputs, model=model,
+                                      c=float(c[i]), a_nb=[P[e] for e in element_names("a_nb", (k,))],
+                                      g=P["g"], latch=latch, w0=w0, width=width))
             i += 1
         else:
             raise ValueError(f"{inst.name}: no linear model of a {kind!r} FMU")
