@@ -95,7 +95,7 @@ class Execution:
                  t0: float = 0.0, algorithm=None, manipulators=(), observers=(), links=None,
                  periods=None, width=None):
         if (plan is None) == (step is None):
-            raise TypeError("Execution: give a plan or a step, not both")
+            raise TypeError("Execution: give exactly one of plan= and step=")
         self.plan = plan if plan is not None else Plan.grid(step, t0=t0)
         self.slaves = list(slaves)
         self.by_name = {s.name: s for s in self.slaves}
