@@ -17,8 +17,8 @@ __all__ = ["ProfileSignals", "LinkEffects", "LinkEntry"]
 class ProfileSignals:
     """Signals ``name -> profile(t)`` (bipcons profiles), evaluated a block of steps at a time.
 
-    Values are computed vectorised for ``block`` communication points at once, on the same
-    grid ``t0 + k h`` as the execution; :meth:`apply` then copies one row.
+    Values are computed vectorised for ``block`` communication points at once, at the times of
+    the execution's plan; :meth:`apply` then copies one row.
     """
 
     def __init__(self, signals: dict, *, block: int = 4096):
@@ -28,8 +28,7 @@ class ProfileSignals:
 
     def setup(self, ex, view: np.ndarray):
         self._view = view
-        self._ex = ex
-        self._t0, self._h = ex.t0, ex.h
+        self._times = ex.plan.times          # the grid's times (t_end exactly at the end)
         self._k0 = None
         self._table = None
 
@@ -47,12 +46,6 @@ class ProfileSignals:
             self._k0, j = k, 0
             self._table = self.values(self._times(k + np.arange(self._block)))
         self._view[:] = self._table[j]
-
-    def _times(self, ks):
-        t = self._t0 + ks * self._h
-        if self._ex.k_end is not None:      # the horizon's end (after a shorter last step)
-            t = np.where(ks == self._ex.k_end, self._ex.t_end, t)
-        return t
 
 
 # --------------------------------------------------------------------------- link effects
@@ -88,7 +81,12 @@ class LinkEffects:
     * loss: one draw per link and base step from ``numpy.random.default_rng`` seeded with
       ``SeedSequence(seed, spawn_key=(link number,))`` (links numbered in sorted name order), so
       a run is reproducible from ``seed`` and independent of the other links' settings;
-    * events at ``t``: from step ``k = ceil((t - t0) / h - 1e-9)``.
+    * events at ``t``: from the step :meth:`bipcons.plan.Plan.step_at` gives (the first
+      communication point ``>= t``).
+
+    The buses may carry a trailing dimension (:attr:`Execution.shape`): every rule acts on whole
+    entries, and :meth:`held` names the samples the FIFOs hold (the linear analysis reads and
+    seeds them).
     """
 
     BLOCK = 4096
@@ -133,16 +131,28 @@ class LinkEffects:
         self._lost_k0 = 0
         self._gain = np.ones(len(E))
         self._own_gain = np.zeros(len(E))
+        self._column = (-1,) + (1,) * (ex.inbus.ndim - 1)   # gains broadcast over an entry's row
         self._own = np.array([ex.index[e.own] if e.own else 0 for e in E], dtype=np.intp)
         evs = []
         for n, e in enumerate(E):
             for t, g, b in e.events:
-                k = int(np.ceil((t - ex.t0) / ex.h - 1e-9))
-                evs.append((max(k, 0), n, float(g), float(b)))
+                evs.append((ex.plan.step_at(t), n, float(g), float(b)))
         self._events = sorted(evs)
         self._next = 0
         self._cache = {}
         self.n_lost = 0
+
+    @property
+    def buffer(self) -> np.ndarray:
+        """The FIFOs: ``(entry, slot)`` (plus the bus entries' trailing dimension); see :meth:`held`."""
+        return self._buf
+
+    def held(self, k: int) -> list[tuple[str, int, int]]:
+        """The samples the FIFOs hold before base step ``k``, as ``(name, entry, slot)`` into
+        :attr:`buffer`: for a connection with delay ``d``, ``"fifo:<target>[a]"`` is the sample
+        delivered at step ``k + a`` (gathered at ``k + a - d``), ``a = 0 .. d - 1``."""
+        return [(f"fifo:{e.target}[{a}]", n, (k + a) % e.delay)
+                for n, e in enumerate(self.entries) for a in range(e.delay)]
 
     def _subset(self, idx):
         key = id(idx)
@@ -187,5 +197,6 @@ class LinkEffects:
         self._last[n] = val
         g, b = self._gain[n], self._own_gain[n]
         if (b != 0).any() or (g != 1).any():
-            val = g * val + b * self._bus[self._own[n]]
+            col = self._column
+            val = g.reshape(col) * val + b.reshape(col) * self._bus[self._own[n]]
         self._inbus[pos] = val
