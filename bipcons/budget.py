@@ -1,23 +1,47 @@
-"""Will it fit? An estimate of the memory a recording needs, checked before a run starts.
+"""Will it fit, and how long will it take? Estimates checked before a run starts.
 
-A run keeps every recorded sample in memory (``samples x columns`` float64) and writing the
-results makes about :data:`COPIES` more copies of that array (the Arrow table, the Parquet
-encoder, the metrics). :func:`check_recording` refuses a run whose estimate exceeds the memory
-available (``MemAvailable`` of ``/proc/meminfo``, a cgroup ``memory.max`` and ``RLIMIT_AS``,
-whichever is smallest), naming the options that change it.
+* Memory of the recording: a run keeps every recorded sample in memory (``samples x columns``
+  float64) and writing the results makes about :data:`COPIES` more copies of that array (the
+  Arrow table, the Parquet encoder, the metrics). :func:`check_recording` refuses a run whose
+  estimate exceeds the memory available (``MemAvailable`` of ``/proc/meminfo``, a cgroup
+  ``memory.max`` and ``RLIMIT_AS``, whichever is smallest), naming the options that change it.
+* Memory of the link delays: the master keeps a FIFO of ``max delay`` values for every delayed
+  connection (:class:`bipcons.orchestrator.manipulators.LinkEffects`); :func:`check_delays`
+  refuses a delay whose FIFOs cannot fit, naming the delay (``--delay 1000000000`` is a typo
+  for a delay in seconds, not ``--t-end``'s fault). The stability analysis' step map carries one
+  state per delayed sample and is a dense square matrix: :func:`check_step_map`.
+* Time: :func:`estimate_seconds` from the cost of one step measured by the benchmarks
+  (:data:`COSIM_S_PER_FMU_STEP`, :data:`REFERENCE_S_PER_FOLLOWER_STEP`,
+  :data:`SWEEP_S_PER_POINT`); :func:`preflight` checks a co-simulation's settings, memory and
+  delays exactly as the master will, and returns an :class:`Estimate` whose
+  :meth:`~Estimate.line` the commands print when it exceeds :data:`ANNOUNCE_AFTER` s, beside
+  the memory and disk estimates.
 """
 
 from __future__ import annotations
 
 import os
 import resource
+from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import SimulationError
 
-__all__ = ["available_memory", "check_recording", "recorded_columns", "COPIES"]
+__all__ = ["available_memory", "check_recording", "check_delays", "check_step_map",
+           "recorded_columns", "estimate_seconds", "preflight", "Estimate", "COPIES",
+           "COSIM_S_PER_FMU_STEP", "REFERENCE_S_PER_FOLLOWER_STEP", "SWEEP_S_PER_POINT",
+           "ANNOUNCE_AFTER", "reference_estimate", "format_duration", "check_stability"]
 
 COPIES = 4   # the recording, the result arrays cut from it, the Arrow table, encoder + metrics
+# Measured costs (2-core machine, README "Benchmarks"): `python bench/cosim.py --t-end 20` (the
+# paper co-simulation, 9 FMUs, h = 1 ms): 15.6 us per FMU and communication step;
+# `python bench/reference.py` (paper, T = 100 s, dt = 1 ms, 4 followers): 0.844 s = 2.1 us per
+# follower and RK4 step; `python bench/sweep.py`: a point's child process costs 0.64 s.
+COSIM_S_PER_FMU_STEP = 15.6e-6
+REFERENCE_S_PER_FOLLOWER_STEP = 2.1e-6
+SWEEP_S_PER_POINT = 0.64
+ANNOUNCE_AFTER = 600.0   # [s] a longer estimate is printed before the work starts
+STEP_MAP_COPIES = 3      # the step map, one base step's matrix, the eigenvalue workspace
 
 
 def recorded_columns(scenario) -> int:
@@ -67,7 +91,7 @@ def _size(b: float) -> str:
 
 
 def check_recording(n_samples: int, n_columns: int, *, t_end: float, output_interval: float,
-                    interval_option: str = "--output-interval",
+                    interval_option: str = "--output-interval", t_end_option: str = "--t-end",
                     available: int | None = None) -> int:
     """Refuse (:class:`SimulationError`) a recording of ``n_samples x n_columns`` that cannot
     fit in memory; return the estimated bytes. ``interval_option`` names where the recording
@@ -79,5 +103,146 @@ def check_recording(n_samples: int, n_columns: int, *, t_end: float, output_inte
             f"the recording would need about {_size(need)} of memory ({n_samples:,} samples x "
             f"{n_columns} columns, {COPIES} copies while writing) but about {_size(avail)} is "
             f"available: lengthen {interval_option} (now {output_interval:g} s) or shorten "
-            f"--t-end (now {t_end:g} s)")
+            f"{t_end_option} (now {t_end:g} s)")
     return need
+
+
+def _named(option: str, value) -> str:
+    """``--delay 5`` (an option) or ``communication.delay = 5`` (a setting)."""
+    return f"{option} {value}" if option.startswith("--") else f"{option} = {value}"
+
+
+def check_delays(entries, *, option: str = "communication.delay",
+                 available: int | None = None) -> int:
+    """Refuse (:class:`SimulationError`, naming ``option``) link delays whose FIFOs cannot fit
+    in memory: the master keeps ``max delay`` float64 values for each connection with a link
+    effect (``entries``: :func:`bipcons.orchestrator.network.link_entries`). Returns bytes."""
+    effective = [e for e in entries if e.delay or e.loss or e.events]
+    dmax = max((int(e.delay) for e in effective), default=0)
+    need = 8 * len(effective) * max(dmax, 1)
+    avail = available_memory() if available is None else available
+    if avail is not None and need > avail:
+        raise SimulationError(
+            f"{_named(option, dmax)} steps: the delayed links would need about {_size(need)} of "
+            f"memory ({len(effective)} connections x {dmax:,} steps x 8 bytes) but about "
+            f"{_size(avail)} is available; a delay counts whole communication steps")
+    return need
+
+
+def check_step_map(n_delayed: int, n_base: int, *, option: str = "communication.delay",
+                   delay: int = 0, available: int | None = None) -> int:
+    """Refuse a stability analysis whose step map cannot fit in memory: one state per delayed
+    sample (``n_delayed``, the sum of the delays over the delayed connections) on top of the
+    ``n_base`` states of the loop, in a dense square matrix (:data:`STEP_MAP_COPIES` of it)."""
+    n = int(n_base) + int(n_delayed)
+    need = STEP_MAP_COPIES * 8 * n * n
+    avail = available_memory() if available is None else available
+    if avail is not None and need > avail:
+        raise SimulationError(
+            f"{_named(option, delay)} steps: the stability analysis' step map would have {n:,} "
+            f"states (one per delayed sample) and need about {_size(need)} of memory but about "
+            f"{_size(avail)} is available; a delay counts whole communication steps")
+    return need
+
+
+def estimate_seconds(kind: str, *, steps: float, agents: int) -> float:
+    """Wall time of one run from the measured cost of a step: ``kind`` ``"cosim"`` (``agents``
+    = FMUs) or ``"reference"`` (``agents`` = followers)."""
+    cost = COSIM_S_PER_FMU_STEP if kind == "cosim" else REFERENCE_S_PER_FOLLOWER_STEP
+    return float(steps) * int(agents) * cost
+
+
+def format_duration(s: float) -> str:
+    """``42 s``, ``26 min``, ``3.1 h``, ``2.0 days``."""
+    if s < 120:
+        return f"{s:.0f} s"
+    if s < 7200:
+        return f"{s / 60:.0f} min"
+    if s < 172800:
+        return f"{s / 3600:.1f} h"
+    return f"{s / 86400:.1f} days"
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What a run (or a sweep) will cost: wall time, memory and disk, and how it was made."""
+
+    seconds: float
+    memory: int
+    disk: int
+    how: str
+
+    def line(self, what: str) -> str:
+        return (f"{what}: estimated {format_duration(self.seconds)} ({self.how}), memory about "
+                f"{_size(self.memory)}, disk about {_size(self.disk)}")
+
+    @property
+    def announce(self) -> bool:
+        return self.seconds > ANNOUNCE_AFTER
+
+
+def preflight(scenario, *, fmt: str = "parquet", plots: bool = False, options: dict | None = None,
+              **settings) -> Estimate:
+    """Check a co-simulation before it runs, as the master will (settings, the memory of the
+    recording and of the delays), and estimate it. ``settings``: the keywords of
+    :func:`bipcons.orchestrator.run` (``step``, ``t_end``, ``delay``, ...); ``options``: how the
+    settings are named in messages (``{"delay": "--delay"}``). Raises
+    :class:`SimulationError`."""
+    from .orchestrator import network as _net
+    from .orchestrator.run import _n_samples, _settings   # the master's own rules
+    from .outdir import estimate_bytes
+    names = {"delay": "communication.delay", **(options or {})}
+    link_keys = ("feedthrough", "delay", "loss", "seed", "links", "periods", "events")
+    links = {k: settings.get(k) for k in link_keys}
+    comm, h, t_end, every, k_end = _settings(
+        scenario, settings.get("step"), settings.get("scheme"), settings.get("t_end"),
+        settings.get("output_interval"), **links)
+    n_samples = _n_samples(k_end, every)
+    columns = recorded_columns(scenario)
+    memory = check_recording(n_samples, columns, t_end=t_end, output_interval=every * h,
+                             interval_option=names.get("output_interval", "--output-interval"),
+                             t_end_option=names.get("t_end", "--t-end"))
+    fmus = 1 + 2 * scenario.n_followers          # the leader, a plant and a follower each
+    if comm.delay or comm.loss or comm.links or comm.events:   # the master has link effects
+        net = _net.network(scenario)
+        fmus = len(net.instances)
+        memory += check_delays(_net.link_entries(net, comm), option=names["delay"])
+    seconds = estimate_seconds("cosim", steps=k_end, agents=fmus)
+    how = (f"{k_end:,} steps x {fmus} FMUs x {COSIM_S_PER_FMU_STEP * 1e6:.3g} us per FMU-step, "
+           "measured by bench/cosim.py")
+    return Estimate(seconds, memory, estimate_bytes(n_samples, columns, fmt=fmt, plots=plots),
+                    how)
+
+
+def reference_estimate(scenario, *, t_end=None, dt=None, fmt: str = "parquet",
+                       plots: bool = False) -> Estimate:
+    """Check a reference run before it starts, as the simulator will (its grid and the memory
+    of its recording; :class:`SimulationError`), and estimate it."""
+    from .outdir import estimate_bytes
+    from .reference import _grid   # the simulator's own rules
+    t_end, dt, every_t, n_steps, every = _grid(scenario, t_end, dt, None)
+    n_samples = n_steps // every + 1
+    columns = recorded_columns(scenario)
+    memory = check_recording(n_samples, columns, t_end=t_end, output_interval=every_t,
+                             interval_option="communication.output_interval in the scenario")
+    N = scenario.n_followers
+    return Estimate(estimate_seconds("reference", steps=n_steps, agents=N), memory,
+                    estimate_bytes(n_samples, columns, fmt=fmt, plots=plots),
+                    f"{n_steps:,} RK4 steps x {N} followers x "
+                    f"{REFERENCE_S_PER_FOLLOWER_STEP * 1e6:.3g} us, measured by "
+                    "bench/reference.py")
+
+
+def check_stability(scenario, delays: dict, *, option: str = "communication.delay") -> int:
+    """Refuse a stability analysis of ``scenario`` whose step map cannot fit in memory
+    (:func:`check_step_map`): ``delays`` maps link names to whole steps (the analysis'
+    :attr:`bipcons.stability.LoopSettings.delays`); each delayed link carries one state per
+    step for each of its connections."""
+    if not delays:
+        return 0
+    from .orchestrator.network import network
+    links = network(scenario).links
+    width = {name: len(L["targets"]) for name, L in links.items()}
+    n_delayed = sum(int(d) * width.get(name, 1) for name, d in delays.items())
+    return check_step_map(n_delayed, sum(width.values()), option=option,
+                          delay=max(int(d) for d in delays.values()))

@@ -6,19 +6,22 @@
     bipcons build-fmus SCENARIO --out DIR
     bipcons export SCENARIO --out DIR [--step H] [--signed-edges]
     bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
-    bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS]
+    bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS] [--max-points N]
     bipcons report DIR [--out FILE]
     bipcons stability SCENARIO --out DIR [--h H,...] [--c C,...] [--run RESULTS_DIR ...]
 
-Exit status: 0 success; 1 a run that stopped part-way (divergence, an FMU error; its partial
-results are written and the message says where and why); 2 a user mistake (bad scenario file,
-bad option, infeasible design, an unusable output folder), one line on stderr and no
-traceback; 130 / 143 / 129 interrupted by SIGINT (Ctrl-C) / SIGTERM / SIGHUP, partial results
-written (``status = "interrupted"``).
+Exit status (every command): 0 success; 1 a run that stopped part-way (divergence, an FMU
+error; its partial results are written and the message says where and why); 2 a user mistake
+(bad scenario file, bad option, infeasible design, an unusable output folder, a damaged results
+file), one line on stderr and no traceback; 130 / 143 / 129 interrupted by SIGINT (Ctrl-C) /
+SIGTERM / SIGHUP, with one line saying what was written.
 
-``run`` and ``reference`` write through :class:`bipcons.outdir.OutputDir` (``--out`` checked
-before any work, results swapped in as a whole) inside :func:`bipcons.interrupt.deferred`
-(signals stop the run at the next communication point or chunk, never inside an FMU call).
+Every command that writes goes through :mod:`bipcons.outdir` (``--out`` checked and locked
+before any work, results written aside and swapped in), and every command runs inside
+:func:`bipcons.interrupt.deferred`: ``run``, ``reference`` and ``sweep`` poll for signals (a
+run stops at the next communication point or chunk, never inside an FMU call, and writes its
+partial results; a sweep stops within about 2 s); the other commands' work runs inside
+:func:`bipcons.interrupt.immediate` (a signal stops it at once; a write is never interrupted).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import numpy as np
 
 from . import __version__, interrupt
 from .errors import BipconsError, DesignError, Interrupted, SimulationError
-from .outdir import OutputDir, estimate_bytes
+from .outdir import EXPORT, FMUS, STABILITY, SWEEP, OutputDir
 
 __all__ = ["main", "cli"]
 
@@ -96,7 +99,12 @@ def _summary(m: dict) -> str:
             f"theta_hat(T) of follower 1: {[round(v, 3) for v in m['theta_hat_final'][0]]}")
 
 
-LONG_COMMANDS = {"run", "reference", "sweep"}   # signals stop them cleanly (see main)
+LONG_COMMANDS = {"run", "reference", "sweep"}   # they poll for signals (see main)
+# what a command that does not poll leaves when a signal stops it
+LEFT_BY_SIGNAL = {"stability": "nothing was written", "export": "nothing was written",
+                  "report": "nothing was written",
+                  "build-fmus": "every FMU in the folder is complete (the one being built was "
+                                "discarded)"}
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -313,15 +321,18 @@ def _guard(run, out: OutputDir, *, fmt: str, plots: bool, label: str):
     return m
 
 
-def _reserve(out: OutputDir, s, *, t_end, output_interval, fmt, plots):
-    """Refuse a file system that cannot hold the results (estimated from the recording)."""
-    from .timing import MAX_STEPS
-    T = s.t_end if t_end is None else t_end
-    dt = s.communication.output_interval if output_interval is None else output_interval
-    from .budget import recorded_columns
-    k = T / dt
-    if k <= MAX_STEPS:   # else the run refuses the settings itself
-        out.reserve(estimate_bytes(int(k) + 1, recorded_columns(s), fmt=fmt, plots=plots))
+def _announce(est, what: str) -> None:
+    """Print a long run's estimate (time, memory, disk) before it starts."""
+    if est.announce:
+        click.echo(est.line(what), err=True)
+
+
+def _after_write(what: str) -> None:
+    """A signal that came while the results were written (shielded): exit 128 + signal."""
+    sig = interrupt.requested()
+    if sig is not None:
+        _fail(f"interrupted by {interrupt.signal_name(sig)} while writing; {what}",
+              interrupt.exit_status(sig))
 
 
 @cli.command()
@@ -332,9 +343,15 @@ def _reserve(out: OutputDir, s, *, t_end, output_interval, fmt, plots):
 def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
     """Simulate the monolithic closed loop (RK4): the oracle the co-simulation is checked against."""
     from .api import simulate
+    from .budget import reference_estimate
     with OutputDir(out) as od:
         s = _load(scenario)
-        _reserve(od, s, t_end=t_end, output_interval=None, fmt=fmt, plots=not no_plots)
+        try:
+            est = reference_estimate(s, t_end=t_end, dt=dt, fmt=fmt, plots=not no_plots)
+        except SimulationError as e:
+            _fail(str(e))
+        od.reserve(est.disk)
+        _announce(est, "reference")
         with _Bar("reference", progress) as bar:
             _guard(lambda: simulate(s, t_end=t_end, step=dt, progress=bar),
                    od, fmt=fmt, plots=not no_plots, label="reference")
@@ -346,10 +363,12 @@ def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
 def build_fmus(scenario, out):
     """Build (or reuse) the leader, plant and follower FMUs of a scenario into DIR."""
     from . import orchestrator
-    s = _load(scenario)
-    paths = orchestrator.build_fmus(s, Path(out))
+    with OutputDir(out, FMUS) as od:
+        s = _load(scenario)
+        paths = orchestrator.build_fmus(s, od.ensure())
     for name, path in paths.items():
-        click.echo(f"{name}: {path}")
+        click.echo(f"{name}: {Path(out) / path.name}")
+    _after_write(f"the FMUs are complete in {out}")
 
 
 @cli.command("export")
@@ -366,10 +385,14 @@ def build_fmus(scenario, out):
 def export(scenario, out, step, fmu_dir, signed_edges):
     """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos)."""
     from .export import export_ssp
-    s = _load(scenario)
-    path = export_ssp(s, Path(out), step=step, fmu_dir=Path(fmu_dir) if fmu_dir else None,
-                      signed_edges=signed_edges)
-    click.echo(f"export: wrote {path}")
+    from .outdir import safe_name
+    with OutputDir(out, EXPORT) as od:
+        s = _load(scenario)
+        safe_name(s.name, where=f"{scenario}: name")      # refused before any work
+        path = export_ssp(s, od.ensure(), step=step,
+                          fmu_dir=Path(fmu_dir) if fmu_dir else None, signed_edges=signed_edges)
+    click.echo(f"export: wrote {Path(out) / path.name}")
+    _after_write(f"the archive {Path(out) / path.name} is complete")
 
 
 @cli.command()
@@ -396,10 +419,18 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, feed
         loss, seed, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from .api import cosimulate
+    from .budget import preflight
     with OutputDir(out) as od:
         s = _load(scenario)
-        _reserve(od, s, t_end=t_end, output_interval=output_interval, fmt=fmt,
-                 plots=not no_plots)
+        names = {"delay": "--delay" if delay is not None else "communication.delay"}
+        try:
+            est = preflight(s, fmt=fmt, plots=not no_plots, options=names, step=step,
+                            scheme=scheme, t_end=t_end, output_interval=output_interval,
+                            feedthrough=feedthrough, delay=delay, loss=loss, seed=seed)
+        except SimulationError as e:
+            _fail(str(e))
+        od.reserve(est.disk)
+        _announce(est, "run")
         with _Bar("co-simulation", progress) as bar:
             _guard(lambda: cosimulate(s, step=step, scheme=scheme, t_end=t_end,
                                       output_interval=output_interval, feedthrough=feedthrough,
@@ -416,30 +447,60 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, feed
               help="Dask workers of the embedded LocalCluster (default: one per core); "
                    "0 = serial, in this process.")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
-              help="Address of an existing Dask scheduler (e.g. tcp://host:8786) instead.")
+              help="Address of an existing Dask scheduler (e.g. tcp://host:8786 or "
+                   "tls://host:8786) instead.")
+@click.option("--tls-ca-file", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="With --scheduler tls://...: the CA certificate (PEM) of the cluster "
+                   "(default: Dask's configuration distributed.comm.tls.*).")
+@click.option("--tls-cert", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="With --scheduler tls://...: this client's certificate (PEM).")
+@click.option("--tls-key", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="With --scheduler tls://...: this client's private key (PEM; default: in "
+                   "--tls-cert).")
+@click.option("--max-points", type=click.IntRange(min=1), default=None,
+              help="Refuse a sweep of more points than this, counted before they are "
+                   "expanded (default 10000).")
+@click.option("--dashboard", is_flag=True,
+              help="Serve the embedded cluster's Dask dashboard (on 127.0.0.1 only).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def sweep(sweepfile, out, workers, scheduler, progress):
+def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, max_points,
+          dashboard, progress):
     """Run one co-simulation per point of a sweep file; one row per point in OUT/sweep.csv."""
     from . import sweep as W
-    spec = W.load(sweepfile)
-    try:
-        table = W.run_sweep(spec, Path(out), workers=workers, scheduler=scheduler,
-                            progress=progress and sys.stderr.isatty())
-    except Interrupted as e:   # finished points are on disk, sweep.csv lists them
-        _fail(f"{e}; finished points are in {Path(out) / 'sweep.csv'}",
-              interrupt.exit_status(e.signal))
+    security = None
+    if tls_ca_file or tls_cert or tls_key:
+        if not scheduler:
+            _fail("--tls-ca-file, --tls-cert and --tls-key go with --scheduler tls://...; the "
+                  "embedded cluster always uses TLS with temporary credentials")
+        if not (tls_ca_file and tls_cert):
+            _fail("--scheduler with TLS needs both --tls-ca-file and --tls-cert")
+        from distributed.security import Security
+        security = Security(tls_ca_file=tls_ca_file, tls_client_cert=tls_cert,
+                            tls_client_key=tls_key, require_encryption=True)
+    csv_path = Path(out) / "sweep.csv"
+    with OutputDir(out, SWEEP) as od:
+        try:
+            table = W.run_sweep(sweepfile, Path(out), workers=workers, scheduler=scheduler,
+                                progress=progress and sys.stderr.isatty(),
+                                max_points=max_points or W.MAX_POINTS, security=security,
+                                dashboard=dashboard, output=od,
+                                notice=lambda line: click.echo(line, err=True))
+        except Interrupted as e:   # finished points are on disk, sweep.csv lists them
+            _fail(f"{e}; finished points are in {csv_path}" if csv_path.is_file() else
+                  f"{e}; no point had run", interrupt.exit_status(e.signal))
     e = table.engine
     counts = {s: sum(r["status"] == s for r in table) for s in W.STATUSES}
-    click.echo(f"sweep {spec.name}: {len(table)} points "
+    click.echo(f"sweep {table.spec.name}: {len(table)} points "
                f"({', '.join(f'{n} {s}' for s, n in counts.items() if n)}); ran "
                f"{e['points_run']}, skipped {e['points_skipped']} already finished; "
                f"{e['engine']}{' ' + e.get('scheduler', '') if 'scheduler' in e else ''}; "
-               f"{e['wall_s']:.1f} s; wrote {Path(out) / 'sweep.csv'} and figures/")
-    for s in W.stability_summary(table.rows, spec):
+               f"{e['wall_s']:.1f} s; wrote {csv_path} and figures/")
+    for s in W.stability_summary(table.rows, table.spec):
         def ms(v):
             return "none" if v is None else f"{v * 1e3:g} ms"
         click.echo(f"  {s['setting']}: stable up to h = {ms(s['largest_stable_h'])}, "
                    f"first diverged at h = {ms(s['first_diverged_h'])}")
+    _after_write(f"every point ran; {csv_path} is complete")
 
 
 @cli.command()
@@ -451,6 +512,7 @@ def report(folder, out):
     from .report import write_report
     path = write_report(Path(folder), Path(out) if out else None)
     click.echo(f"report: wrote {path}")
+    _after_write(f"the page {path} is complete")
 
 
 class _Grid(click.ParamType):
@@ -498,13 +560,26 @@ class _Grid(click.ParamType):
 def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plots):
     """Sampled-data stability chart: rho(h, c) of the frozen-c loop, c*(h), h*(c), runs."""
     from . import stability as S
-    s = _load(scenario)
-    try:
-        res = S.analyse(s, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
-                        observer_u=observer_u)
-    except (ValueError, FileNotFoundError) as e:
-        _fail(str(e))
-    path = res.write(Path(out), plot=not no_plots)
+    from .budget import check_stability
+    from .results import SimResult
+    with OutputDir(out, STABILITY) as od:
+        s = _load(scenario)
+        for r in runs:           # every run folder read (validated) before any work
+            folder = Path(r)
+            table = next((folder / f"timeseries.{e}" for e in ("parquet", "csv")
+                          if (folder / f"timeseries.{e}").exists()), None)
+            if table is None:
+                _fail(f"--run {folder}: no timeseries.parquet or timeseries.csv")
+            SimResult.read(table)
+        try:
+            ls = S.LoopSettings.of(s, scheme=scheme, feedthrough=feedthrough,
+                                   observer_u=observer_u)
+            check_stability(s, ls.delays)
+            res = S.analyse(s, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
+                            observer_u=observer_u)
+        except (ValueError, FileNotFoundError) as e:
+            _fail(str(e))
+        path = od.commit(lambda folder: res.write(folder, plot=not no_plots))
     click.echo(f"stability: wrote {path.name}{'' if no_plots else ', stability_chart.png'} to {out}",
                err=True)
     for hh, cs in zip(res.h, res.c_star):
@@ -517,6 +592,7 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
                    f"observed {p['observed']}"
                    f"{' at t = %.3g s' % p['t_diverged'] if p['t_diverged'] is not None else ''}"
                    f" -> {'agrees' if p['agrees'] else 'DISAGREES'}")
+    _after_write(f"the complete analysis was written to {out}")
 
 
 def _command(argv) -> str | None:
@@ -527,11 +603,14 @@ def _command(argv) -> str | None:
 def main(argv=None):
     """Entry point: turn every :class:`BipconsError` into one line and exit status 2.
 
-    A command of :data:`LONG_COMMANDS` runs inside :func:`bipcons.interrupt.deferred` from
-    before its arguments are parsed until the process exits."""
+    Every command runs inside :func:`bipcons.interrupt.deferred` from before its arguments
+    are parsed until the process exits; those of :data:`LONG_COMMANDS` poll for signals, the
+    others run inside :func:`bipcons.interrupt.immediate` (a signal stops them at once, exit
+    128 + the signal, with one line saying what was written)."""
     os.environ.setdefault("MPLBACKEND", "Agg")  # figures go to files; no display needed
-    hard = _command(argv) in LONG_COMMANDS
-    with interrupt.deferred() if hard else contextlib.nullcontext():
+    command = _command(argv)
+    polls = command in LONG_COMMANDS
+    with interrupt.deferred(), (contextlib.nullcontext() if polls else interrupt.immediate()):
         try:
             try:
                 rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
@@ -544,17 +623,20 @@ def main(argv=None):
                 _fail(str(e))
             except KeyboardInterrupt:
                 sig = interrupt.requested() or interrupt.last_signal()
-                _fail("interrupted", interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
+                left = LEFT_BY_SIGNAL.get(command or "")
+                _fail(f"{command}: interrupted by {interrupt.signal_name(sig)}"
+                      f"{'; ' + left if left else ''}" if sig and command else "interrupted",
+                      interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
             except OSError as e:
                 name = getattr(e, "filename", None)
                 _fail(f"{name}: {e.strerror or e}" if name else str(e.strerror or e))
             except MemoryError:
-                _fail("not enough memory to hold the recorded samples: shorten --t-end or "
-                      "lengthen --output-interval")
+                _fail("not enough memory: the estimate made before the work started was too "
+                      "low; shorten --t-end, lengthen --output-interval or use fewer points")
         except SystemExit as e:
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-            _leave(code, hard=hard)
-        _leave(rv if isinstance(rv, int) else 0, hard=hard)
+            _leave(code, hard=True)
+        _leave(rv if isinstance(rv, int) else 0, hard=True)
 
 
 if __name__ == "__main__":

@@ -28,8 +28,7 @@ which is how bipcons' own master runs an ``.ssp`` (:func:`bipcons.toolchains.run
 
 from __future__ import annotations
 
-import shutil
-import tempfile
+import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -302,8 +301,14 @@ def export_ssp(scenario, out_dir, *, step: float | None = None, fmu_dir=None,
     ``step`` overrides the scenario's communication step; ``fmu_dir`` is the FMU build cache
     (default :func:`bipcons.fmus.build.default_cache_dir`). With ``validate`` the .ssd is
     checked against the SSP 1.0 schema that fmpy ships (needs ``lxml``; skipped without it).
+    The file name is :func:`bipcons.outdir.safe_name` of the scenario's (it never leaves
+    ``out_dir``; a name holding control characters is refused before any work); the archive
+    is written aside and renamed into place, never interrupted by a signal.
     """
+    from . import interrupt
     from .fmus.build import build_fmu
+    from .outdir import part_file, safe_name
+    file_name = safe_name(scenario.name, where=f"{scenario.path or 'scenario'}: name") + ".ssp"
     sysm = system(scenario, step=step, signed_edges=signed_edges)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -318,9 +323,8 @@ def export_ssp(scenario, out_dir, *, step: float | None = None, fmu_dir=None,
         if problems:
             raise ExportError("the written SystemStructure.ssd fails the SSP 1.0 schema: "
                               + "; ".join(problems[:3]))
-    target = out / f"{sysm.name}.ssp"
-    with tempfile.TemporaryDirectory(prefix="bipcons_ssp_", dir=out) as tmp:
-        part = Path(tmp) / target.name
+    target = out / file_name
+    with interrupt.shielded(), part_file(target) as part:
         with zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as z:
             z.writestr("SystemStructure.ssd", ssd)
             for c in sysm.components:
@@ -331,7 +335,7 @@ def export_ssp(scenario, out_dir, *, step: float | None = None, fmu_dir=None,
                 z.write(path, f"resources/{path.name}", compress_type=zipfile.ZIP_STORED)
             if not signed_edges:
                 z.writestr("OspSystemStructure.xml", _osp(sysm, sources))
-        shutil.move(part, target)
+        os.replace(part, target)
     return target
 
 

@@ -11,6 +11,11 @@ with the partial result; the CLI writes it and exits ``128 + signal`` (130, 143,
   one yet, nothing has polled for :data:`STALE_POLL` s and no write is under way: an escape
   hatch for work that does not poll (a first numba compilation, an FMU build). A polling loop,
   a run that is stopping and a write are never interrupted so.
+* Work that cannot poll (an FMU build, a stability chart, writing a report) runs inside
+  :func:`immediate`: there the first signal raises :class:`KeyboardInterrupt` at once (a
+  signal already recorded, on entry), so such work stops within milliseconds; a write inside
+  :func:`shielded` is still never interrupted. :func:`checkpoint` raises
+  :class:`~bipcons.errors.Interrupted` between phases of a polling command.
 * A signal the process was started ignoring (SIGHUP under ``nohup``) stays ignored.
 * Only the main thread can install handlers; elsewhere :func:`deferred` does nothing (a sweep
   worker thread polls the flag set by its main thread).
@@ -28,9 +33,8 @@ import signal
 import threading
 import time
 
-__all__ = ["SIGNALS", "deferred", "shielded", "requested", "last_signal", "exit_status",
-           "signal_name",
-           "FORCE_AFTER"]
+__all__ = ["SIGNALS", "deferred", "shielded", "immediate", "checkpoint", "requested",
+           "last_signal", "exit_status", "signal_name", "FORCE_AFTER"]
 
 SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP"))
                 if s is not None)
@@ -38,7 +42,7 @@ FORCE_AFTER = 3          # the n-th signal may raise KeyboardInterrupt (see the 
 STALE_POLL = 1.0         # [s] without a poll: the work in progress does not poll
 
 _state = {"signal": None, "count": 0, "shield": 0, "depth": 0, "polled": 0.0, "last": None,
-          "seen": False}
+          "seen": False, "immediate": 0}
 _clock = time.monotonic
 
 
@@ -72,6 +76,8 @@ def _handler(signum, _frame):
     if _state["signal"] is None:
         _state["signal"] = signum
     _state["count"] += 1
+    if _state["immediate"] and not _state["shield"]:
+        raise KeyboardInterrupt(signal_name(signum))
     if (_state["count"] >= FORCE_AFTER and not _state["shield"] and not _state["seen"]
             and _clock() - _state["polled"] > STALE_POLL):
         raise KeyboardInterrupt(f"{signal_name(signum)} received {_state['count']} times")
@@ -90,7 +96,7 @@ def deferred(signals=SIGNALS):
     outer = _state["depth"] == 0
     saved = {}
     if outer:
-        _state.update(signal=None, count=0, shield=0, polled=0.0, seen=False)
+        _state.update(signal=None, count=0, shield=0, polled=0.0, seen=False, immediate=0)
         for s in signals:
             if signal.getsignal(s) is signal.SIG_IGN:   # e.g. SIGHUP under nohup: stays ignored
                 continue
@@ -114,3 +120,26 @@ def shielded():
         yield
     finally:
         _state["shield"] -= 1
+
+
+@contextlib.contextmanager
+def immediate():
+    """Work that does not poll: inside :func:`deferred`, a signal raises
+    :class:`KeyboardInterrupt` at once (one recorded before, on entry), except inside
+    :func:`shielded`. Outside :func:`deferred` it changes nothing."""
+    if _state["signal"] is not None and not _state["shield"] and _state["depth"]:
+        raise KeyboardInterrupt(signal_name(_state["signal"]))
+    _state["immediate"] += 1
+    try:
+        yield
+    finally:
+        _state["immediate"] -= 1
+
+
+def checkpoint(what: str) -> None:
+    """Between phases of a command: raise :class:`~bipcons.errors.Interrupted` (exit status
+    128 + the signal) if a signal was recorded; ``what`` says what was done."""
+    sig = requested()
+    if sig is not None:
+        from .errors import Interrupted
+        raise Interrupted(f"interrupted by {signal_name(sig)} {what}", signal=sig)

@@ -11,13 +11,16 @@ The folder is recognised by what it holds:
   settings, the paper's claims beside its metrics, ``plots/*.png`` (drawn from the time series
   when the run was written with ``--no-plots``).
 
-Figures are embedded as base64 PNG, so the page can be sent on its own.
+Figures are embedded as base64 PNG, so the page can be sent on its own. Every file is read
+through the validated loaders of :mod:`bipcons.results`: a damaged one (truncated, binary, the
+wrong types) is one line naming it (:class:`~bipcons.results.ResultFileError`). The page is
+written like every output (:class:`bipcons.outdir.OutputFile`): the target checked before any
+work, the folder read locked against a concurrent writer, the file written aside and renamed.
 """
 
 from __future__ import annotations
 
 import base64
-import csv
 import html
 import io
 import json
@@ -25,8 +28,10 @@ import math
 from datetime import UTC, datetime
 from pathlib import Path
 
-from . import __version__
+from . import __version__, interrupt
 from .errors import BipconsError
+from .results import (ENGINE, META, METRICS, STABILITY, SWEEP, ResultFileError, read_csv_rows,
+                      read_json)
 
 __all__ = ["write_report", "render", "kind_of", "PAPER_CLAIMS", "ReportError"]
 
@@ -121,6 +126,7 @@ def _page(title: str, sections: list[tuple[str, str]]) -> str:
     now = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     body = "\n".join(f"<h2>{_e(h)}</h2>\n{content}" for h, content in sections if content)
     return (f"<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
+            f"<meta name='generator' content='bipcons {_e(__version__)}'>"
             f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
             f"<h1>{_e(title)}</h1>\n<p class='note'>bipcons {_e(__version__)}, written {now}</p>\n"
             f"{body}\n</body></html>\n")
@@ -176,8 +182,8 @@ def _claims_sweep(rows: list[dict]) -> str:
 
 # --------------------------------------------------------------------------- per kind
 def _run_sections(folder: Path) -> tuple[str, list]:
-    meta = json.loads((folder / "meta.json").read_text())
-    m = json.loads((folder / "metrics.json").read_text())
+    meta = read_json(folder / "meta.json", META, what="meta.json")
+    m = read_json(folder / "metrics.json", METRICS, what="metrics.json")
     keys = ("scenario", "scenario_path", "engine", "scheme", "step", "dt", "t_end",
             "output_interval", "leader_observer", "observer_sign", "divergence_bound", "status",
             "message", "wall_s")
@@ -218,11 +224,31 @@ def _drawn_figures(folder: Path) -> str:
     return "\n".join(out)
 
 
+_NUMERIC = ("t_diverged", "t_settle_0.05", "t_settle_0.01", "delta_max_last20s", "c_max",
+            "t_reached", "wall_s")
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _read_csv(path: Path) -> tuple[list[str], list[dict]]:
-    with open(path, newline="") as fh:
-        r = csv.DictReader(fh)
-        rows = [{k: _parse(v) for k, v in row.items()} for row in r]
-        return list(r.fieldnames or []), rows
+    """The rows of a sweep.csv, parsed and checked (point a whole number, h a number)."""
+    header, raw = read_csv_rows(path, required=("point", "status"))
+    rows = []
+    for k, r in enumerate(raw):
+        row = {c: _parse(v) for c, v in r.items()}
+        if not isinstance(row["point"], int) or isinstance(row["point"], bool):
+            raise ResultFileError(f"{path}: line {k + 2}: point = {r['point']!r} is not a "
+                                  "point number")
+        h = row.get("h")
+        if h is not None and not (_number(h) and h > 0):
+            raise ResultFileError(f"{path}: line {k + 2}: h = {r['h']!r} is not a step > 0")
+        for c, v in row.items():
+            if v is not None and (c in _NUMERIC or c.startswith("mae_f")) and not _number(v):
+                raise ResultFileError(f"{path}: line {k + 2}: {c} = {r[c]!r} is not a number")
+        rows.append(row)
+    return header, rows
 
 
 def _parse(v: str):
@@ -241,8 +267,8 @@ def _parse(v: str):
 
 
 def _sweep_sections(folder: Path) -> tuple[str, list]:
-    spec, engine = (json.loads((folder / name).read_text()) if (folder / name).is_file() else {}
-                    for name in ("sweep.json", "engine.json"))
+    spec, engine = (read_json(folder / name, schema, what=name) if (folder / name).exists()
+                    else {} for name, schema in (("sweep.json", SWEEP), ("engine.json", ENGINE)))
     columns, rows = _read_csv(folder / "sweep.csv") if (folder / "sweep.csv").is_file() \
         else ([], [])
     varying = [c for c in spec.get("settings", []) if len({json.dumps(r.get(c)) for r in rows}) > 1]
@@ -284,7 +310,12 @@ class _SpecView:
 
 
 def _stability_sections(folder: Path) -> tuple[str, list]:
-    st = json.loads((folder / "stability.json").read_text())
+    path = folder / "stability.json"
+    st = read_json(path, STABILITY, what="stability.json")
+    nh, nc = len(st["h"]), len(st["c"])
+    if len(st["c_star"]) != nh or len(st["rho"]) != nh or any(len(r) != nc for r in st["rho"]):
+        raise ResultFileError(f"{path}: rho is not {nh} x {nc} or c_star not {nh} long, as its "
+                              "h and c grids say")
     settings = [[k, v] for k, v in st.items() if not isinstance(v, (list, dict))]
     h, c = st.get("h") or [], st.get("c") or []
     settings += [["h grid", f"{len(h)} values, {_fmt(min(h))} .. {_fmt(max(h))} s" if h else None],
@@ -314,11 +345,18 @@ def render(folder) -> str:
     return _page(title, sections)
 
 
-def write_report(folder, out=None) -> Path:
-    """Write ``render(folder)`` to ``out`` (default ``folder/report.html``); return the path."""
+def write_report(folder, out=None, *, option: str = "--out") -> Path:
+    """Write ``render(folder)`` to ``out`` (default ``folder/report.html``); return the path.
+
+    The target is checked first (its folder writable; an existing file must be a page bipcons
+    wrote), ``folder`` is locked against a concurrent writer (a shared lock: reports may
+    overlap), the page is rendered (a signal stops it at once inside
+    :func:`bipcons.interrupt.deferred`) and written aside and renamed into place."""
+    from .outdir import OutputFile
     folder = Path(folder)
-    page = render(folder)
+    kind_of(folder)
     path = Path(out) if out is not None else folder / "report.html"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(page, encoding="utf-8")
-    return path
+    with OutputFile(path, source=folder, option=option if out is not None else "") as of:
+        with interrupt.immediate():
+            page = render(folder)
+        return of.write(page)

@@ -7,20 +7,167 @@ gauge ``d`` and a JSON-able ``meta`` dict (scenario, step, scheme, versions...).
 What is recorded, with its shapes and column names, is the table :data:`bipcons.signals.SERIES`:
 columns follow the FMU variables of the co-simulation (``leader.x0[1]``, ``plant2.x[1]``,
 ``follower2.theta_hat[1,1]``, ``follower2.c``; 1-based, FMI style).
+
+Reading back goes through validated loaders: :meth:`SimResult.read`, :func:`read_json` (with
+the schemas :data:`META`, :data:`METRICS`, :data:`STABILITY`, :data:`SWEEP`, :data:`ROW`,
+:data:`ENGINE`) and :func:`read_csv_rows`. A damaged file (truncated, binary, a JSON array
+where an object belongs, a field of the wrong type) raises :class:`ResultFileError`, one line
+naming the file and what is wrong, never a traceback from the parser.
 """
 
 from __future__ import annotations
 
+import csv
+import io
 import json
+import math
+import os
 import platform
+import stat
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__, signals
 from .dynamics import consensus_error, reference_error
+from .errors import BipconsError
 
-__all__ = ["SimResult", "versions"]
+__all__ = ["SimResult", "versions", "ResultFileError", "read_json", "read_csv_rows",
+           "read_text", "META", "METRICS", "STABILITY", "SWEEP", "ROW", "ENGINE"]
+
+MAX_FILE_BYTES = 1 << 30     # a results file larger than this is not one bipcons wrote
+
+
+class ResultFileError(BipconsError, ValueError):
+    """A results file is damaged or not one bipcons writes; the message names it."""
+
+
+# =========================================================================== validated loaders
+def read_text(path, *, limit: int = MAX_FILE_BYTES) -> str:
+    """The UTF-8 text of a results file: only a regular file of at most ``limit`` bytes."""
+    path = Path(path)
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise ResultFileError(f"{path}: not a regular file")
+        if st.st_size > limit:
+            raise ResultFileError(f"{path}: {st.st_size / 2**20:.0f} MiB, larger than any "
+                                  "file bipcons writes")
+        raw = path.read_bytes()
+    except OSError as e:
+        raise ResultFileError(f"{path}: cannot read the file: {e.strerror or e}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ResultFileError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}): "
+                              "damaged or not written by bipcons") from None
+
+
+_NUM = (int, float)
+
+
+def _kind(v) -> str:
+    return {dict: "an object", list: "an array", str: "a string", bool: "a boolean",
+            type(None): "null", int: "a number", float: "a number"}.get(type(v), type(v).__name__)
+
+
+def _is(v, want) -> bool:
+    """``want``: a type, a tuple of types, ``"number"`` (finite, not bool), ``"numbers"``
+    (a list of them), ``"numbers?"`` (a list of numbers or null), ``"matrix"`` (a list of
+    lists of numbers), ``"objects"`` (a list of objects), ``"strings"``."""
+    def num(x):
+        return isinstance(x, _NUM) and not isinstance(x, bool) and math.isfinite(x)
+    if want == "number":
+        return num(v)
+    if want == "number?":
+        return v is None or num(v)
+    if want == "numbers":
+        return isinstance(v, list) and all(num(x) for x in v)
+    if want == "numbers?":
+        return isinstance(v, list) and all(x is None or num(x) for x in v)
+    if want == "matrix":
+        return isinstance(v, list) and all(isinstance(r, list) and all(num(x) for x in r)
+                                           for r in v)
+    if want == "objects":
+        return isinstance(v, list) and all(isinstance(x, dict) for x in v)
+    if want == "strings":
+        return isinstance(v, list) and all(isinstance(x, str) for x in v)
+    return isinstance(v, want) and not (want is int and isinstance(v, bool))
+
+
+_WANT = {"number": "a finite number", "number?": "a finite number or null",
+         "numbers": "an array of numbers", "numbers?": "an array of numbers or nulls",
+         "matrix": "an array of arrays of numbers", "objects": "an array of objects",
+         "strings": "an array of strings", str: "a string", int: "an integer", dict: "an object",
+         list: "an array", bool: "true or false"}
+
+# schemas: key -> (expected, required)
+META = {"status": (str, True), "message": (str, True), "d": ("numbers", True),
+        "shapes": (dict, True), "n_samples": (int, True), "engine": (str, False),
+        "scenario": (str, False), "versions": (dict, False)}
+METRICS = {"t_settle_0.05": ("number?", False), "t_settle_0.01": ("number?", False),
+           "delta_max_last20s": ("number?", False), "mae_f": ("numbers?", False),
+           "t_end": ("number?", False)}
+STABILITY = {"h": ("numbers", True), "c": ("numbers", True), "rho": ("matrix", True),
+             "c_star": ("numbers?", True), "h_star": ("numbers?", False),
+             "predictions": ("objects", False), "settings": (dict, False)}
+SWEEP = {"name": (str, True), "settings": ("strings", True), "points": ("objects", True),
+         "path": (str, False), "description": (str, False), "scenario": (str, False)}
+ROW = {"point": (int, True), "key": (str, True), "status": (str, True), "folder": (str, False)}
+ENGINE = {"engine": (str, False)}
+
+
+def _reject_constant(name):
+    raise ValueError(f"{name} is not a number bipcons writes")
+
+
+def read_json(path, schema: dict | None = None, *, what: str = "file") -> dict:
+    """A JSON object read from ``path`` and checked against ``schema`` (see :data:`META`):
+    :class:`ResultFileError` naming the file, the field and what was expected."""
+    path = Path(path)
+    text = read_text(path)
+    try:
+        data = json.loads(text, parse_constant=_reject_constant)
+    except ValueError as e:
+        raise ResultFileError(f"{path}: not valid JSON ({e}): damaged or not written by "
+                              "bipcons") from None
+    if not isinstance(data, dict):
+        raise ResultFileError(f"{path}: {_kind(data)}, expected the JSON object of a bipcons "
+                              f"{what}")
+    for key, (want, required) in (schema or {}).items():
+        if key not in data:
+            if required:
+                raise ResultFileError(f"{path}: no {key!r}: not a bipcons {what}")
+            continue
+        if not _is(data[key], want):
+            raise ResultFileError(f"{path}: {key}: expected {_WANT.get(want, want)}, got "
+                                  f"{_kind(data[key])}")
+    return data
+
+
+def read_csv_rows(path, *, required: tuple = ()) -> tuple[list[str], list[dict]]:
+    """The header and rows (strings) of a CSV file bipcons wrote: UTF-8, well formed, every
+    row as long as the header, the ``required`` columns present."""
+    path = Path(path)
+    text = read_text(path)
+    if "\0" in text:
+        raise ResultFileError(f"{path}: holds NUL bytes: damaged or not written by bipcons")
+    try:
+        rows = list(csv.reader(io.StringIO(text, newline=""), strict=True))
+    except csv.Error as e:
+        raise ResultFileError(f"{path}: not a well-formed CSV table ({e})") from None
+    if not rows:
+        raise ResultFileError(f"{path}: empty, expected a header line")
+    header, body = rows[0], rows[1:]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise ResultFileError(f"{path}: no column {', '.join(missing)} in the header: not a "
+                              "table bipcons wrote")
+    for k, r in enumerate(body):
+        if len(r) != len(header):
+            raise ResultFileError(f"{path}: line {k + 2} has {len(r)} fields, the header "
+                                  f"{len(header)}")
+    return header, [dict(zip(header, r)) for r in body]
 
 
 def versions() -> dict:
@@ -202,22 +349,53 @@ class SimResult:
 
     @classmethod
     def read(cls, path) -> "SimResult":
-        """Read back a table written by :meth:`write` (``meta.json`` beside it)."""
+        """Read back a table written by :meth:`write` (``meta.json`` beside it); a damaged or
+        foreign file raises :class:`ResultFileError` naming it."""
+        import pyarrow as pa
         import pyarrow.csv as pcsv
         import pyarrow.parquet as pq
 
         path = Path(path)
-        table = pq.read_table(path) if path.suffix == ".parquet" else pcsv.read_csv(path)
-        meta = json.loads((path.parent / "meta.json").read_text())
-        cols = {name: table.column(name).to_numpy() for name in table.column_names}
+        meta = read_json(path.parent / "meta.json", META, what="meta.json")
+        try:
+            if not path.is_file():
+                raise ResultFileError(f"{path}: no such file")
+            table = pq.read_table(path) if path.suffix == ".parquet" else pcsv.read_csv(path)
+        except (pa.ArrowException, OSError) as e:
+            why = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise ResultFileError(f"{path}: cannot be read as a "
+                                  f"{'Parquet' if path.suffix == '.parquet' else 'CSV'} table "
+                                  f"({why})") from None
+        try:
+            cols = {name: table.column(name).to_numpy().astype(float)
+                    for name in table.column_names}
+        except (pa.ArrowException, ValueError, TypeError) as e:
+            raise ResultFileError(f"{path}: a column is not numeric ({e})") from None
+        if "time" not in cols:
+            raise ResultFileError(f"{path}: no column 'time': not a bipcons results table")
         K = len(cols["time"])
+        if K != meta["n_samples"]:
+            raise ResultFileError(f"{path}: {K} rows, but {path.parent / 'meta.json'} says "
+                                  f"n_samples = {meta['n_samples']}")
         status, message = str(meta.pop("status")), str(meta.pop("message"))
         d = np.asarray(meta.pop("d"))
         shapes = meta.pop("shapes")
         meta.pop("n_samples")
         series = {}
         for s in signals.SERIES:
-            shape = (K,) + tuple(shapes[s.name])
-            dims = s.dims_of(shape, len(d))
-            series[s.name] = np.stack([cols[c] for c in s.columns(dims)], axis=1).reshape(shape)
+            shape = shapes.get(s.name)
+            if not (isinstance(shape, list) and all(isinstance(x, int) and x > 0 for x in shape)):
+                raise ResultFileError(f"{path.parent / 'meta.json'}: shapes.{s.name}: expected "
+                                      "an array of positive integers")
+            shape = (K,) + tuple(shape)
+            try:
+                names = s.columns(s.dims_of(shape, len(d)))
+            except (ValueError, IndexError, KeyError) as e:
+                raise ResultFileError(f"{path.parent / 'meta.json'}: shapes.{s.name} = "
+                                      f"{list(shape[1:])} does not fit the series ({e})") from None
+            missing = [c for c in names if c not in cols]
+            if missing:
+                raise ResultFileError(f"{path}: no column {missing[0]!r}"
+                                      f"{f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''}")
+            series[s.name] = np.stack([cols[c] for c in names], axis=1).reshape(shape)
         return cls(t=cols["time"], d=d, meta=meta, status=status, message=message, **series)

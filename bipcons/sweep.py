@@ -56,6 +56,7 @@ file system); each point's output files come back as bytes and are written by th
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import difflib
@@ -67,9 +68,12 @@ import os
 import pickle
 import re
 import shutil
+import signal
+import stat
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -80,7 +84,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from . import interrupt
 from .errors import Interrupted, ScenarioError, SimulationError
-from .outdir import write_atomic
+from .outdir import SWEEP, OutputDir, write_atomic
 
 __all__ = ["SweepSpec", "Point", "SweepTable", "SweepError", "load", "loads", "run_sweep",
            "run_point", "make_row", "write_csv", "write_figures", "write_stability",
@@ -215,6 +219,8 @@ class SweepSpec:
     plots: bool = False
     stability: bool = True       # stability charts (bipcons.stability) with every point on them
     scenarios: tuple = ()        # the validated Scenario of each point
+    duplicates: tuple = ()       # ((file-order number, the earlier one it repeats, text), ...)
+    seconds: tuple = ()          # the estimated wall time of each point (bipcons.budget)
 
     @property
     def setting_paths(self) -> list[str]:
@@ -228,7 +234,20 @@ class SweepSpec:
                 "scenario": self.scenario_path, "format": self.format, "plots": self.plots,
                 "settings": self.setting_paths,
                 "points": [{"point": p.index, "key": p.key, "folder": p.folder,
-                            "block": p.block, "settings": p.settings} for p in self.points]}
+                            "block": p.block, "settings": p.settings} for p in self.points],
+                "duplicates": [{"point": a, "repeats": b, "settings": t}
+                               for a, b, t in self.duplicates]}
+
+    def duplicates_line(self) -> str:
+        """One line saying which points of the file repeat earlier ones ('' if none)."""
+        if not self.duplicates:
+            return ""
+        listed = "; ".join(f"point {a} = point {b} ({t})" for a, b, t in self.duplicates[:3])
+        more = f" and {len(self.duplicates) - 3} more" if len(self.duplicates) > 3 else ""
+        n = len(self.duplicates)
+        return (f"{self.path}: {n} point{'s' if n > 1 else ''} of the file repeat{'' if n > 1 else 's'} "
+                f"an earlier one and {'run' if n > 1 else 'runs'} once ({listed}{more}); "
+                f"{len(self.points)} distinct points")
 
 
 _PATHLIKE = re.compile(r'[."\[]')   # a top-level key that is already a dotted path
@@ -304,6 +323,26 @@ def _apply(data: dict, path: str, value) -> None:
         raise ValueError(f"{path}: the parent is not a table")
 
 
+def _block_size(b: int, blk: _BlockT) -> tuple[int, str]:
+    """The number of points of a block, counted before expanding it, and how ('grid 100 x
+    100', 'zip 5', 'points 3')."""
+    where = f"sweep[{b}]"
+    grid, zipped, at = {}, {}, {}
+    _flatten(blk.grid, "", f"{where}.grid", grid, at, leaf_lists=True)
+    _flatten(blk.zip_, "", f"{where}.zip", zipped, at, leaf_lists=True)
+    n, parts = 1, []
+    if grid:
+        n *= math.prod(len(v) for v in grid.values())
+        parts.append("grid " + " x ".join(str(len(v)) for v in grid.values()))
+    if zipped:
+        n *= max(len(v) for v in zipped.values())
+        parts.append(f"zip {max(len(v) for v in zipped.values())}")
+    if blk.points:
+        n *= len(blk.points)
+        parts.append(f"points {len(blk.points)}")
+    return n, f"{where}: {' x '.join(parts) if parts else 'one point'}"
+
+
 def _block_points(b: int, blk: _BlockT, common: dict, common_at: dict):
     where = f"sweep[{b}]"
     fixed, fixed_at = dict(common), dict(common_at)
@@ -337,9 +376,18 @@ def _block_points(b: int, blk: _BlockT, common: dict, common_at: dict):
         yield label, {**fixed, **s}, {**fixed_at, **w}
 
 
-def loads(text: str, *, path: str = "<sweep>") -> SweepSpec:
+MAX_POINTS = 10_000   # default of --max-points: loading checks each point (~5 ms a point)
+
+
+def loads(text: str, *, path: str = "<sweep>", max_points: int | None = MAX_POINTS) -> SweepSpec:
     """Parse, expand and validate a sweep from TOML text (``path`` names it in errors; the
-    base scenario is found relative to it)."""
+    base scenario is found relative to it).
+
+    The points are counted before they are expanded: more than ``max_points`` (``None``: no
+    limit) is refused with the count. Points with the same settings run once
+    (:attr:`SweepSpec.duplicates`). Every point's scenario is validated and its run settings
+    checked as the master will (:func:`bipcons.budget.preflight`), so a bad value is one
+    line before anything runs."""
     from . import scenario as S
     path = str(path)
     try:
@@ -354,14 +402,19 @@ def loads(text: str, *, path: str = "<sweep>") -> SweepSpec:
     if not base.is_absolute():
         base = Path(path).parent / base
     try:
-        base_text = base.read_text(encoding="utf-8")
-    except OSError as e:
-        raise SweepError(f"{path}: scenario: cannot read {base}: {e.strerror}") from None
-    except UnicodeDecodeError:
-        raise SweepError(f"{path}: scenario: {base} is not UTF-8 text") from None
+        base_text = S.read_text_file(base, what="scenario file", error=SweepError)
+    except SweepError as e:
+        raise SweepError(f"{path}: scenario: {e}") from None
     S.loads(base_text, path=str(base))       # the base itself must be valid
     base_data = tomllib.loads(base_text)
     try:
+        sizes = [_block_size(b, blk) for b, blk in enumerate(f.sweep)]
+        total = sum(n for n, _ in sizes) if sizes else 1
+        if max_points is not None and total > max_points:
+            how = "; ".join(t for _, t in sizes[:4]) + ("; ..." if len(sizes) > 4 else "")
+            raise SweepError(f"the sweep has {total:,} points ({how}), more than the limit of "
+                             f"{max_points:,}: split it into several sweeps or raise "
+                             "--max-points")
         common, common_at = {}, {}
         _flatten(f.set_, "", "set", common, common_at, leaf_lists=False)
         raw = []
@@ -372,21 +425,47 @@ def loads(text: str, *, path: str = "<sweep>") -> SweepSpec:
     except SweepError as e:
         raise SweepError(f"{path}: {e}") from None
     digest = hashlib.sha256(base_text.encode()).hexdigest()
-    swept = list(dict.fromkeys(p for _, settings, _ in raw for p in settings))
-    points, scenarios = [], []
+    first: dict[str, int] = {}
+    unique, duplicates = [], []
     for k, (label, settings, where) in enumerate(raw):
-        pt = Point(index=k, block=label, settings=settings, where=where,
-                   key=_key(digest, settings, f.output))
+        key = _key(digest, settings, f.output)
+        if key in first:
+            text = Point(index=k, block=label, settings=settings).text()
+            duplicates.append((k, first[key], text))
+            continue
+        first[key] = k
+        unique.append((label, settings, where, key))
+    swept = list(dict.fromkeys(p for _, settings, _, _ in unique for p in settings))
+    points, scenarios, seconds = [], [], []
+    for k, (label, settings, where, key) in enumerate(unique):
+        pt = Point(index=k, block=label, settings=settings, where=where, key=key)
         sc, data = _point_scenario(path, base, base_data, pt)
+        seconds.append(_preflight(path, sc, pt, f.output))
         values = {p: settings[p] if p in settings else _lookup(data, sc, p) for p in swept}
         scenarios.append(sc)
-        points.append(Point(index=k, block=label, settings=settings, where=where, key=pt.key,
+        points.append(Point(index=k, block=label, settings=settings, where=where, key=key,
                             values=values))
     return SweepSpec(name=f.name if f.name is not None else Path(path).stem, path=path,
                      description=f.description, scenario_path=str(base),
                      scenario_data=base_data, scenario_text=base_text, points=tuple(points),
                      format=f.output.format, plots=f.output.plots,
-                     stability=f.output.stability, scenarios=tuple(scenarios))
+                     stability=f.output.stability, scenarios=tuple(scenarios),
+                     duplicates=tuple(duplicates), seconds=tuple(seconds))
+
+
+def _preflight(path: str, scenario, pt: Point, output: _OutputT) -> float:
+    """The master's checks of one point's run (settings, memory of the recording and of the
+    link delays) before anything runs; returns its estimated wall time."""
+    from .budget import preflight
+    names = {"delay": "communication.delay",
+             "t_end": "run.t_end" if "run.t_end" in pt.settings else "reference.t_end",
+             "output_interval": "run.output_interval" if "run.output_interval" in pt.settings
+             else "communication.output_interval"}
+    try:
+        return preflight(scenario, fmt=output.format, plots=output.plots, options=names,
+                         **pt.run_settings).seconds
+    except (SimulationError, ValueError) as e:
+        raise SweepError(f"{path}: point {pt.index} ({pt.text()}): {e}") from None
 
 
 def _key(digest: str, settings: dict, output: _OutputT) -> str:
@@ -436,11 +515,12 @@ def _lookup(data: dict, scenario, path: str):
     return node
 
 
-def load(path) -> SweepSpec:
+def load(path, *, max_points: int | None = MAX_POINTS) -> SweepSpec:
     """Read (as guarded as a scenario file: a regular file of at most 10 MiB), expand and
-    validate a sweep file."""
+    validate a sweep file (see :func:`loads`)."""
     from .scenario import read_text_file
-    return loads(read_text_file(path, what="sweep file", error=SweepError), path=str(path))
+    return loads(read_text_file(path, what="sweep file", error=SweepError), path=str(path),
+                 max_points=max_points)
 
 
 # =========================================================================== one point
@@ -506,8 +586,22 @@ def make_row(point: Point, scenario, *, status: str, message: str = "", t_diverg
 
 # =========================================================================== engines
 def _child_main(argv=None) -> None:
-    """Entry of the child process that runs one point: ``TASK.pkl OUT FMU_DIR``."""
+    """Entry of the child process that runs one point: ``TASK.pkl OUT FMU_DIR``.
+
+    A watchdog thread ends the child (and removes its task folder, which also holds its
+    ``TMPDIR``) as soon as its parent, the worker, is gone: a killed worker leaves no orphan
+    running and no temporary folder behind."""
     task_path, out, fmu_dir = (argv or sys.argv[1:])[:3]
+    parent = os.getppid()
+    folder = Path(task_path).parent
+
+    def watch():
+        while True:
+            time.sleep(WATCH_S)
+            if os.getppid() != parent:
+                shutil.rmtree(folder, ignore_errors=True)
+                os._exit(3)
+    threading.Thread(target=watch, daemon=True, name="bipcons-parent-watch").start()
     code = 0
     try:
         task = pickle.loads(Path(task_path).read_bytes())
@@ -522,39 +616,107 @@ def _child_main(argv=None) -> None:
 
 
 _CHILD = [sys.executable, "-c", "from bipcons.sweep import _child_main; _child_main()"]
+WATCH_S = 0.2    # [s] how often a point's child checks its parent, and a task the stop event
 
 
-def _worker_fmu_dir(blob: dict) -> Path:
-    """Write the shipped FMUs once per machine (atomically; names carry the content hash)."""
-    uid = os.getuid() if hasattr(os, "getuid") else 0
-    d = Path(tempfile.gettempdir()) / f"bipcons-sweep-fmus-{uid}"
-    d.mkdir(parents=True, exist_ok=True)
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _private_fmus(folder: Path, blob: dict, hashes: dict) -> Path | str:
+    """Write the shipped FMUs into ``folder/fmus`` (inside the task's private temporary
+    folder, mode 0700, checked to be ours) with sidecars holding the hashes sent with the task:
+    the child loads them only if their bytes match (:func:`bipcons.fmus.build.verify`).
+    Returns the folder, or why the shipped bytes cannot be used."""
+    st = os.stat(folder)
+    if st.st_uid != os.getuid() or st.st_mode & 0o077:
+        return f"the temporary folder {folder} is not private (owner {st.st_uid}, mode " \
+               f"{stat.S_IMODE(st.st_mode):o})"
+    d = folder / "fmus"
+    d.mkdir(mode=0o700)
     for name, data in blob.items():
-        target = d / name
-        if not (target.is_file() and target.stat().st_size == len(data)):
-            write_atomic(target, data)
+        want = hashes.get(name)
+        got = _sha256(data)
+        if want != got:
+            return f"the FMU {name} shipped to the worker has SHA-256 {got[:12]}, the task " \
+                   f"expects {str(want)[:12]}"
+        (d / name).write_bytes(data)
+        (d / f"{name}.sha256").write_text(f"{want}  {name}\n")
     return d
 
 
-def _remote_point(task: bytes, blob: dict) -> tuple[dict, dict]:
-    """A Dask task: one point in a fresh child process; returns (row, {relpath: bytes})."""
-    fmu_dir = _worker_fmu_dir(blob)
+def _stop_set(stop: str | None) -> bool:
+    """Has the sweep that sent this task been stopped (its Dask event set)?"""
+    if not stop:
+        return False
+    try:
+        from distributed import Event
+        ev = _EVENTS.get(stop)
+        if ev is None:
+            ev = _EVENTS[stop] = Event(stop)
+        return bool(ev.is_set())
+    except Exception:  # noqa: BLE001 - the scheduler is gone: the sweep is over
+        return True
+
+
+_EVENTS: dict = {}
+
+
+def _kill(proc) -> None:
+    """Stop a point's child process and its process group, and reap it."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    with contextlib.suppress(ProcessLookupError):
+        proc.kill()
+    proc.wait()
+
+
+def _remote_point(task: bytes, blob: dict, hashes: dict | None = None,
+                  stop: str | None = None) -> tuple[dict | None, dict]:
+    """A Dask task: one point in a fresh child process; returns (row, {relpath: bytes}), or
+    ``(None, {})`` when the sweep was stopped (``stop``: the name of its Dask event) while
+    the point ran: the child (its own process group) is killed and reaped, and the task's
+    temporary folder removed."""
+    hashes = {n: _sha256(d) for n, d in blob.items()} if hashes is None else hashes
+    if _stop_set(stop):        # queued before the stop: nothing to do
+        return None, {}
     with tempfile.TemporaryDirectory(prefix="bipcons_point_") as tmp:
         tmp = Path(tmp)
+        t = pickle.loads(task)
+        wall = time.perf_counter()
+        fmu_dir = _private_fmus(tmp, blob, hashes)
+        if isinstance(fmu_dir, str):
+            return make_row(t["point"], t["scenario"], status="error", message=fmu_dir), {}
         (tmp / "task.pkl").write_bytes(task)
         out = tmp / "out"
-        wall = time.perf_counter()
-        # own session: a terminal Ctrl-C goes to the sweep's process only, which stops the
-        # sweep between points; a point in flight is dropped and runs again on resume
-        proc = subprocess.run(_CHILD + [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
-                              capture_output=True, text=True, check=False,
-                              start_new_session=True)
+        (tmp / "tmp").mkdir()
+        env = dict(os.environ, TMPDIR=str(tmp / "tmp"))   # the child's temporaries in here too
+        with open(tmp / "child.log", "wb") as log:
+            # own process group and session: a terminal's Ctrl-C goes to the sweep's process
+            # only, which stops the sweep; a point in flight is killed and runs again on resume
+            proc = subprocess.Popen(_CHILD + [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
+                                    stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env,
+                                    start_new_session=True)
+            try:
+                while True:
+                    try:
+                        proc.wait(timeout=WATCH_S)
+                        break
+                    except subprocess.TimeoutExpired:
+                        if _stop_set(stop):
+                            _kill(proc)
+                            return None, {}
+            finally:
+                if proc.poll() is None:
+                    _kill(proc)
         rowfile = out / "row.json"
+        row = None
         if rowfile.is_file():
-            row = json.loads(rowfile.read_text())
-        else:
-            t = pickle.loads(task)
-            why = (proc.stderr.strip().splitlines() or [""])[-1]
+            with contextlib.suppress(ValueError, OSError):
+                row = json.loads(rowfile.read_text())
+        if not isinstance(row, dict):
+            err = (tmp / "child.log").read_text(errors="replace").strip().splitlines()
+            why = err[-1] if err else ""
             row = make_row(t["point"], t["scenario"], status="error",
                            message=f"the child process exited with status {proc.returncode}"
                                    f"{': ' + why if why else ''}",
@@ -579,14 +741,16 @@ def _stop_if_requested(done: int, total: int) -> None:
                           signal=sig)
 
 
-def _serial(spec, todo, out: Path, fmu_dir: Path, on_row):
+def _serial(spec, todo, od: OutputDir, fmu_dir: Path, on_row):
     for n, k in enumerate(todo):
         _stop_if_requested(n, len(todo))
         pt = spec.points[k]
-        folder = out / "points" / pt.folder
-        shutil.rmtree(folder, ignore_errors=True)
-        on_row(run_point(spec.scenarios[k], pt, folder, fmu_dir=fmu_dir, fmt=spec.format,
-                         plots=spec.plots))
+        # the point is written aside and swapped in; the master polls for signals
+        row = od.replace_dir(f"points/{pt.folder}", lambda d, k=k, pt=pt: run_point(
+            spec.scenarios[k], pt, d, fmu_dir=fmu_dir, fmt=spec.format, plots=spec.plots),
+            during=contextlib.nullcontext)
+        on_row(row)
+    _stop_if_requested(len(todo), len(todo))   # a signal in the last point
 
 
 def _cores() -> int:
@@ -596,64 +760,153 @@ def _cores() -> int:
         return max(os.cpu_count() or 1, 1)
 
 
-def _store_remote(spec, k: int, fut, out: Path, on_row) -> None:
-    """Write a finished Dask point's files and row into its folder."""
+def _store_remote(spec, k: int, result, od: OutputDir, on_row) -> bool:
+    """Write a finished Dask point's files and row into its folder (``result``: what the task
+    returned, or the exception of a lost worker). False for a point the stop cut short."""
     pt = spec.points[k]
-    folder = out / "points" / pt.folder
-    shutil.rmtree(folder, ignore_errors=True)
-    try:
-        row, files = fut.result()
-    except Exception as e:  # noqa: BLE001 - a lost worker: an error row
+    if isinstance(result, BaseException):
         row, files = make_row(pt, spec.scenarios[k], status="error",
-                              message=f"{type(e).__name__}: {e}"), {}
-    folder.mkdir(parents=True, exist_ok=True)
-    for rel, data in files.items():
-        if rel != "row.json":
-            (folder / rel).parent.mkdir(parents=True, exist_ok=True)
-            (folder / rel).write_bytes(data)
-    write_atomic(folder / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
+                              message=f"{type(result).__name__}: {result}"), {}
+    else:
+        row, files = result
+        if row is None:
+            return False
+
+    def write(folder: Path):
+        for rel, data in files.items():
+            if rel != "row.json" and ".." not in Path(rel).parts and not Path(rel).is_absolute():
+                (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+                (folder / rel).write_bytes(data)
+        (folder / "row.json").write_text(json.dumps(row, indent=1, allow_nan=False) + "\n")
+    od.replace_dir(f"points/{pt.folder}", write)
     on_row(row)
+    return True
 
 
-def _dask(spec, todo, out: Path, blob: dict, on_row, *, workers, scheduler) -> dict:
+STOP_WAIT = 1.0   # [s] after a signal: how long the running points get to be killed and reaped
+
+
+@contextlib.contextmanager
+def _client(*, workers, scheduler, security, dashboard, notice):
+    """A Dask client: of the embedded LocalCluster (bound to 127.0.0.1, TLS with temporary
+    credentials so only this process can connect, no dashboard unless asked, its scratch
+    space in a private temporary folder, workers that a terminal's Ctrl-C does not reach), or
+    of an existing scheduler (``security``: a :class:`distributed.security.Security`, or
+    Dask's configuration ``distributed.comm.tls.*``)."""
     import logging
 
-    from distributed import Client, LocalCluster, as_completed
-    cluster = None
+    import dask
+    from distributed import Client, LocalCluster
     if scheduler:
-        client = Client(scheduler)
-        engine = {"engine": "dask", "scheduler": scheduler}
-    else:
-        n = workers or _cores()
-        # dashboard ":0": any free port (None still binds 8787 for the HTTP routes, and warns
-        # when another cluster holds it)
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                               dashboard_address=":0", silence_logs=logging.ERROR)
-        client = Client(cluster)
-        engine = {"engine": "dask", "scheduler": "LocalCluster", "workers": n}
-    engine["isolation"] = "child process per point"
+        client = Client(scheduler, security=security, timeout="20s")
+        try:
+            yield client, {"engine": "dask", "scheduler": scheduler}
+        finally:
+            client.close(timeout=5)
+        return
+    from distributed.security import Security
+    n = workers or _cores()
+    scratch = tempfile.mkdtemp(prefix="bipcons_dask_")
+    routes = {} if dashboard else {"distributed.scheduler.http.routes": ["distributed.http.health"],
+                                   "distributed.worker.http.routes": ["distributed.http.health"]}
+    blocked = {s for s in (getattr(signal, "SIGINT", None), getattr(signal, "SIGHUP", None)) if s}
+    cluster = client = None
     try:
+        with dask.config.set(routes):
+            # the cluster's thread, and the worker processes it starts, keep SIGINT/SIGHUP
+            # blocked (the mask is inherited); this thread unblocks them at once, and a signal
+            # that came meanwhile is delivered then
+            if threading.current_thread() is threading.main_thread():
+                signal.pthread_sigmask(signal.SIG_BLOCK, blocked)
+            try:
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                       host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                                       scheduler_kwargs={"dashboard": bool(dashboard)},
+                                       security=Security.temporary(), local_directory=scratch,
+                                       silence_logs=logging.ERROR)
+            finally:
+                if threading.current_thread() is threading.main_thread():
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, blocked)
+            client = Client(cluster)
+        engine = {"engine": "dask", "scheduler": "LocalCluster", "workers": n}
+        if dashboard:
+            engine["dashboard"] = cluster.dashboard_link
+            if notice:
+                notice(f"sweep: the Dask dashboard is at {cluster.dashboard_link} (this host "
+                       "only)")
+        yield client, engine
+    finally:
+        if client is not None:
+            client.close(timeout=2)
+        if cluster is not None:
+            cluster.close(timeout=5)
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, scheduler, security=None,
+          dashboard=False, notice=None) -> dict:
+    import uuid
+
+    from distributed import Event, as_completed
+    run_id = uuid.uuid4().hex[:12]
+    hashes = {name: _sha256(data) for name, data in blob.items()}
+    with interrupt.immediate():   # starting a cluster does not poll
+        ctx = _client(workers=workers, scheduler=scheduler, security=security,
+                      dashboard=dashboard, notice=notice)
+        client, engine = ctx.__enter__()
+    try:
+        engine["isolation"] = "child process per point"
+        stop = f"bipcons-stop-{run_id}"
+        event = Event(stop, client=client)
         [shipped] = client.scatter([blob], broadcast=True)
-        futures = {client.submit(_remote_point, _task(spec, k), shipped, pure=False,
-                                 key=f"bipcons-point-{spec.points[k].key}"): k for k in todo}
+        futures = {client.submit(_remote_point, _task(spec, k), shipped, hashes, stop,
+                                 pure=False, key=f"bipcons-point-{spec.points[k].key}-{run_id}"): k
+                   for k in todo}
+        stored: set = set()
+
+        def store(fut) -> bool:
+            if fut.key in stored:
+                return False
+            stored.add(fut.key)
+            try:
+                result = fut.result()
+            except Exception as e:  # noqa: BLE001 - a lost worker: an error row
+                result = e
+            return _store_remote(spec, futures[fut], result, od, on_row)
         finished = 0
         pending = as_completed(futures)
         while not pending.is_empty():
             batch = pending.next_batch(block=False)
             if not batch:       # poll: a signal stops the sweep without waiting for a point
                 if interrupt.requested() is not None:
-                    client.cancel(list(futures))
+                    event.set()            # the running points kill their children
+                    finished += _wind_down(client, futures, store)
                     _stop_if_requested(finished, len(todo))
-                time.sleep(0.1)
+                time.sleep(0.05)
                 continue
             for fut in batch:
-                finished += 1
-                _store_remote(spec, futures[fut], fut, out, on_row)
+                finished += store(fut)
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        ctx.__exit__(None, None, None)
     return engine
+
+
+def _wind_down(client, futures, store) -> int:
+    """After the stop event is set: cancel the queued points, give the running ones
+    :data:`STOP_WAIT` s to kill their children and return, keep the points that finished."""
+    from distributed import wait
+    try:
+        running = {k for keys in client.processing().values() for k in keys}
+    except Exception:  # noqa: BLE001 - the scheduler is gone
+        running = set()
+    queued = [f for f in futures if f.status == "pending" and f.key not in running]
+    if queued:
+        client.cancel(queued)
+    with contextlib.suppress(Exception):
+        wait([f for f in futures if f.key in running], timeout=STOP_WAIT)
+    n = sum(store(f) for f in futures if f.status == "finished")
+    client.cancel([f for f in futures if f.status == "pending"])
+    return n
 
 
 # =========================================================================== the table
@@ -661,9 +914,10 @@ class SweepTable:
     """The rows of a sweep (one dict per point, in point order) and the CSV they are in."""
 
     def __init__(self, rows: list[dict], columns: list[str], path: Path | None = None,
-                 engine: dict | None = None):
+                 engine: dict | None = None, spec: SweepSpec | None = None):
         self.rows, self.columns, self.path = rows, columns, path
         self.engine = engine or {}
+        self.spec = spec
 
     def __len__(self):
         return len(self.rows)
@@ -701,31 +955,42 @@ def _cell(v) -> str:
     return str(v)
 
 
-def write_csv(rows: list[dict], columns: list[str], path) -> Path:
-    """Write the rows (sorted by point) as CSV, atomically; empty cells for None."""
+def _csv_text(rows: list[dict], columns: list[str]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(columns)
     for r in sorted(rows, key=lambda r: r["point"]):
         w.writerow([_cell(r.get(c)) for c in columns])
-    write_atomic(Path(path), buf.getvalue())
+    return buf.getvalue()
+
+
+def write_csv(rows: list[dict], columns: list[str], path) -> Path:
+    """Write the rows (sorted by point) as CSV, atomically; empty cells for None."""
+    write_atomic(Path(path), _csv_text(rows, columns))
     return Path(path)
 
 
 def _finished(spec: SweepSpec, out: Path) -> dict[int, dict]:
-    """Rows of points already on disk (matched by key), except ``error`` rows."""
+    """Rows of points already on disk (matched by key), except those run again
+    (:data:`RERUN`). Each ``row.json`` is read through the validated loader: a damaged one is
+    one line naming it (:class:`~bipcons.results.ResultFileError`)."""
+    from .results import ROW, ResultFileError, read_json
     by_key = {}
-    for f in (out / "points").glob("*/row.json"):
+    for f in sorted((out / "points").glob("*/row.json")):
         try:
-            row = json.loads(f.read_text())
-        except (OSError, ValueError):
-            continue
-        if row.get("status") in STATUSES and row["status"] not in RERUN:
-            by_key[row.get("key")] = (row, f.parent)
+            row = read_json(f, ROW, what="sweep row")
+        except ResultFileError as e:
+            raise ResultFileError(f"{e}; remove {f.parent} to run that point again") from None
+        if row["status"] not in STATUSES:
+            raise ResultFileError(f"{f}: status {row['status']!r} is not one of "
+                                  f"{', '.join(STATUSES)}; remove {f.parent} to run that point "
+                                  "again")
+        if row["status"] not in RERUN:
+            by_key[row["key"]] = (row, f.parent)
     done = {}
     for pt in spec.points:
         if pt.key in by_key:
-            row, folder = by_key[pt.key]
+            row, folder = by_key.pop(pt.key)
             if folder.name != pt.folder:     # the sweep file gained or lost points before it
                 target = out / "points" / pt.folder
                 shutil.rmtree(target, ignore_errors=True)
@@ -735,31 +1000,69 @@ def _finished(spec: SweepSpec, out: Path) -> dict[int, dict]:
 
 
 def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: str | None = None,
-              progress=None, figures: bool = True) -> SweepTable:
+              progress=None, figures: bool = True, max_points: int | None = MAX_POINTS,
+              security=None, dashboard: bool = False, notice=None,
+              output: OutputDir | None = None) -> SweepTable:
     """Run a sweep (a :class:`SweepSpec` or a sweep file) into ``out_dir``; return its table.
 
     ``workers``: Dask workers of the embedded LocalCluster (default: one per core); ``0`` runs
     in this process, one point after the other. ``scheduler``: the address of an existing Dask
-    scheduler instead (``workers`` is then ignored). ``progress``: ``True`` for a tqdm bar over
-    points, or a callable given each finished row. Finished points (``row.json`` present) are
-    not run again.
+    scheduler instead (``workers`` is then ignored; ``security``: its
+    :class:`distributed.security.Security`, e.g. TLS, else Dask's configuration).
+    ``dashboard``: serve the embedded cluster's dashboard (on 127.0.0.1). ``progress``:
+    ``True`` for a tqdm bar over points, or a callable given each finished row. ``notice``: a
+    callable given lines worth telling (repeated points, a long estimate). Finished points
+    (``row.json`` present) are not run again.
+
+    ``out_dir`` is an output folder (:data:`bipcons.outdir.SWEEP`): checked and locked before
+    anything is read (``output``: one the caller has opened already), written file by file.
+    A signal (inside :func:`bipcons.interrupt.deferred`) stops the sweep within about 2 s with
+    :class:`~bipcons.errors.Interrupted`: running points are killed (their process groups,
+    reaped) and run again on resume; finished points stay in ``sweep.csv``.
     """
+    own = output is None
+    od = OutputDir(out_dir, SWEEP) if own else output
+    if own:
+        od.open()
+    try:
+        return _run_sweep(spec_or_path, od, workers=workers, scheduler=scheduler,
+                          progress=progress, figures=figures, max_points=max_points,
+                          security=security, dashboard=dashboard, notice=notice)
+    except KeyboardInterrupt:   # a signal inside work that does not poll (charts, a build)
+        sig = interrupt.requested() or interrupt.last_signal() or signal.SIGINT
+        raise Interrupted(f"sweep interrupted by {interrupt.signal_name(sig)}; run the same "
+                          "command again to resume", signal=sig) from None
+    finally:
+        if own:
+            od.close()
+
+
+def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, figures,
+               max_points, security, dashboard, notice) -> SweepTable:
     from .orchestrator import build_fmus
-    spec = spec_or_path if isinstance(spec_or_path, SweepSpec) else load(spec_or_path)
     if workers is not None and workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
-    out = Path(out_dir)
-    (out / "points").mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "sweep.json", json.dumps(spec.to_dict(), indent=1, default=str) + "\n")
+    with interrupt.immediate():     # expanding and checking the points does not poll
+        spec = spec_or_path if isinstance(spec_or_path, SweepSpec) else load(
+            spec_or_path, max_points=max_points)
+    if notice and spec.duplicates:
+        notice(spec.duplicates_line())
+    out = od.real
+    od.ensure("points")
+    od.write_file("sweep.json", json.dumps(spec.to_dict(), indent=1, default=str) + "\n")
     columns = _columns(spec)
     rows = _finished(spec, out)
-    write_csv(list(rows.values()), columns, out / "sweep.csv")
+    od.write_file("sweep.csv", _csv_text(list(rows.values()), columns))
     todo = [pt.index for pt in spec.points if pt.index not in rows]
+    n_workers = 1 if workers == 0 and not scheduler else (None if scheduler else
+                                                           workers or _cores())
+    _announce(spec, todo, n_workers, notice)
 
     fmu_dir = out / "fmus"
     paths = {}
-    for s in {id(s): s for k, s in enumerate(spec.scenarios) if k in todo}.values():
-        paths.update({p.name: p for p in build_fmus(s, fmu_dir).values()})
+    with interrupt.immediate():     # an FMU build does not poll
+        for s in {id(s): s for k, s in enumerate(spec.scenarios) if k in todo}.values():
+            paths.update({p.name: p for p in build_fmus(s, od.ensure("fmus")).values()})
 
     bar = None
     if progress is True:
@@ -768,7 +1071,7 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
 
     def on_row(row):
         rows[row["point"]] = row
-        write_csv(list(rows.values()), columns, out / "sweep.csv")
+        od.write_file("sweep.csv", _csv_text(list(rows.values()), columns))
         if bar is not None:
             bar.update(1)
         elif callable(progress):
@@ -780,10 +1083,11 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
             engine = {"engine": "none (every point was finished)"}
         elif workers == 0 and not scheduler:
             engine = {"engine": "serial", "isolation": "in-process"}
-            _serial(spec, todo, out, fmu_dir, on_row)
+            _serial(spec, todo, od, fmu_dir, on_row)
         else:
             blob = {name: p.read_bytes() for name, p in paths.items()}
-            engine = _dask(spec, todo, out, blob, on_row, workers=workers, scheduler=scheduler)
+            engine = _dask(spec, todo, od, blob, on_row, workers=workers, scheduler=scheduler,
+                           security=security, dashboard=dashboard, notice=notice)
     finally:
         if bar is not None:
             bar.close()
@@ -791,15 +1095,46 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
                   wall_s=time.perf_counter() - wall)
     ordered = [rows[k] for k in sorted(rows)]
     if todo or not (out / "engine.json").is_file():   # keep the engine that ran the points
-        write_atomic(out / "engine.json", json.dumps(engine, indent=1) + "\n")
+        od.write_file("engine.json", json.dumps(engine, indent=1) + "\n")
     if figures:
-        write_figures(ordered, out / "figures", spec=spec)
+        interrupt.checkpoint(f"after every point ran, before the figures; {od.path / 'sweep.csv'} "
+                             "holds every point")
+        preds = {}
+        with interrupt.immediate():   # the charts' analyses do not poll
+            charts = _stability_analyses(ordered, spec, out) if spec.stability else []
+
+        def draw(folder: Path):
+            write_figures(ordered, folder, spec=spec)
+            for slug, label, res, _rs in charts:
+                if not isinstance(res, Exception):
+                    stability_chart(res, f"{spec.name}: {label}",
+                                    folder / f"stability_{slug}.png")
+        od.replace_dir("figures", draw, during=interrupt.immediate)
         if spec.stability:
-            preds = write_stability(ordered, spec, out)
+            od.replace_dir("stability", lambda folder: [
+                res.write(folder / slug) for slug, _, res, _ in charts
+                if not isinstance(res, Exception)], during=interrupt.immediate)
+            preds = _predictions(ordered, charts)
             columns = columns + list(PREDICTION_COLUMNS)
             ordered = [{**r, **preds.get(r["point"], {})} for r in ordered]
-            write_csv(ordered, columns, out / "sweep.csv")
-    return SweepTable(ordered, columns, out / "sweep.csv", engine)
+            od.write_file("sweep.csv", _csv_text(ordered, columns))
+    return SweepTable(ordered, columns, out / "sweep.csv", engine, spec)
+
+
+def _announce(spec: SweepSpec, todo: list[int], workers: int | None, notice) -> None:
+    """Tell the estimated wall time of the points to run when it exceeds
+    :data:`bipcons.budget.ANNOUNCE_AFTER` (per point: its co-simulation and its child)."""
+    from .budget import ANNOUNCE_AFTER, SWEEP_S_PER_POINT, format_duration
+    if not notice or not todo:
+        return
+    total = sum(spec.seconds[k] for k in todo) + SWEEP_S_PER_POINT * len(todo)
+    seconds = total / (workers or 1)
+    if seconds > ANNOUNCE_AFTER:
+        on = f"on {workers} worker{'s' if workers != 1 else ''}" if workers else \
+            "on one worker (the scheduler's cluster may have more)"
+        notice(f"sweep: estimated {format_duration(seconds)} {on} for {len(todo)} points "
+               f"({format_duration(total)} of co-simulation from bench/cosim.py's cost per FMU-step, "
+               f"{SWEEP_S_PER_POINT:g} s per point to start its process)")
 
 
 # =========================================================================== figures
@@ -953,16 +1288,16 @@ def _loop_label(ls) -> str:
     return ", ".join(parts)
 
 
-def write_stability(rows: list[dict], spec: SweepSpec, out_dir, *, h=None, c=None) -> dict:
-    """The stability chart (:func:`bipcons.stability.analyse`) of every group of points with
-    the same loop settings (scheme, feedthrough, delays, periods, weights: what ``rho(h, c)``
-    depends on; packet loss does not enter it), with every point's trajectory
-    ``(h, max_i c_i(t))`` on it. Writes ``DIR/stability/<group>/stability.json`` and
-    ``stability_chart.png``, a copy as ``DIR/figures/stability_<group>.png``; returns the
-    prediction columns per point index."""
+def _stability_analyses(rows: list[dict], spec: SweepSpec, out_dir, *, h=None,
+                        c=None) -> list[tuple]:
+    """The stability analysis (:func:`bipcons.stability.analyse`) of every group of points
+    with the same loop settings (scheme, feedthrough, delays, periods, weights: what
+    ``rho(h, c)`` depends on; packet loss does not enter it), every point's run predicted:
+    ``[(slug, label, result or the exception that prevented it, rows), ...]``."""
     import dataclasses
 
     from . import stability as ST
+    from .budget import check_stability
     out = Path(out_dir)
     groups: dict[str, tuple] = {}
     for r in rows:
@@ -973,29 +1308,52 @@ def write_stability(rows: list[dict], spec: SweepSpec, out_dir, *, h=None, c=Non
         ls = ST.LoopSettings.of(sc)
         key = json.dumps(dataclasses.asdict(ls), sort_keys=True, default=str)
         groups.setdefault(key, (sc, ls, []))[2].append(r)
-    preds: dict[int, dict] = {}
+    charts = []
     for sc, ls, rs in groups.values():
         label = _loop_label(ls)
         slug = re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
         try:
+            check_stability(sc, ls.delays)
             res = ST.analyse(sc, h=list(h or H_GRID), c=list(c or C_GRID),
                              runs=[out / r["folder"] for r in rs])
+            res.settings["sweep_group"] = label
         except Exception as e:  # noqa: BLE001 - the points are done; say why there is no chart
+            res = e
+        charts.append((slug, label, res, rs))
+    return charts
+
+
+def _predictions(rows: list[dict], charts: list[tuple]) -> dict:
+    """The prediction columns of ``sweep.csv`` per point index."""
+    preds: dict[int, dict] = {}
+    for slug, _label, res, rs in charts:
+        if isinstance(res, Exception):
             for r in rs:
-                preds[r["point"]] = {"chart": f"none: {type(e).__name__}: {e}"}
+                preds[r["point"]] = {"chart": f"none: {type(res).__name__}: {res}"}
             continue
-        res.settings["sweep_group"] = label
-        folder = out / "stability" / slug
-        res.write(folder)
-        (out / "figures").mkdir(parents=True, exist_ok=True)
-        stability_chart(res, f"{spec.name}: {label}",
-                        out / "figures" / f"stability_{slug}.png")
         for r, p in zip(rs, res.predictions):
             preds[r["point"]] = {"c_star": p["c_star"], "t_cross_predicted":
                                  p["t_cross_predicted"], "predicted": p["predicted"],
                                  "prediction_agrees": p["agrees"],
                                  "chart": f"stability/{slug}"}
     return preds
+
+
+def write_stability(rows: list[dict], spec: SweepSpec, out_dir, *, h=None, c=None) -> dict:
+    """The stability charts of a sweep's groups (:func:`_stability_analyses`), with every
+    point's trajectory ``(h, max_i c_i(t))`` on them. Writes
+    ``DIR/stability/<group>/stability.json`` and ``stability_chart.png``, a copy as
+    ``DIR/figures/stability_<group>.png``; returns the prediction columns per point index.
+    (``bipcons sweep`` writes the same through its output folder, each folder swapped in.)"""
+    out = Path(out_dir)
+    charts = _stability_analyses(rows, spec, out, h=h, c=c)
+    for slug, label, res, _rs in charts:
+        if isinstance(res, Exception):
+            continue
+        res.write(out / "stability" / slug)
+        (out / "figures").mkdir(parents=True, exist_ok=True)
+        stability_chart(res, f"{spec.name}: {label}", out / "figures" / f"stability_{slug}.png")
+    return _predictions(rows, charts)
 
 
 def stability_chart(res, title: str, path=None):

@@ -244,9 +244,25 @@ def build_fmu(spec: FMUSpec, cache_dir=None, *, force: bool = False) -> Path:
     return target
 
 
+def _remove_stale_builds() -> None:
+    """Build folders (``bipcons_build_<pid>_*`` in TMPDIR) of our processes that no longer run:
+    left by a SIGKILL (a signal the CLI can catch removes its folder itself)."""
+    for d in Path(tempfile.gettempdir()).glob("bipcons_build_*_*"):
+        pid = d.name.split("_")[2]
+        try:
+            if not pid.isdigit() or d.stat().st_uid != os.getuid():
+                continue
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except OSError:
+            continue
+
+
 def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
     package = f"bipcons_fmu_{src_hash}"
-    with tempfile.TemporaryDirectory(prefix="bipcons_build_") as tmp:
+    _remove_stale_builds()
+    with tempfile.TemporaryDirectory(prefix=f"bipcons_build_{os.getpid()}_") as tmp:
         tmp = Path(tmp)
         src = tmp / "src"
         pkg = src / package

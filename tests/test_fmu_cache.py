@@ -77,7 +77,7 @@ def test_concurrent_builds_into_one_cache_are_safe(tmp_path):
     assert len(paths) == 1
     path = tmp_path / paths.pop().rsplit("/", 1)[1]
     assert verify(path) == ""
-    assert not list(tmp_path.glob("*.part")) and not any(e for _, e in outs)
+    assert not list(tmp_path.glob(".*.part*")) and not any(e for _, e in outs)
     assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == [
         path.name, sidecar(path).name]
 

@@ -17,6 +17,7 @@ from bipcons.errors import OutputError
 from bipcons.outdir import OutputDir
 
 P = "scenarios/paper.toml"
+META = '{"engine": "cosim", "versions": {}}'    # the meta.json of a previous bipcons result
 
 
 @pytest.fixture()
@@ -156,14 +157,14 @@ def test_read_only_file_system_fails_before_the_simulation(command, root, tmp_pa
     mnt = tmp_path / "mnt"
     mnt.mkdir()
     out = mnt / "results"
-    setup = (f"mkdir {out} && echo '{{}}' > {out}/meta.json && mount -o remount,ro {mnt}")
+    setup = (f"mkdir {out} && echo '{META}' > {out}/meta.json && mount -o remount,ro {mnt}")
     p = _in_mount(root, mnt, setup, [command, P, "--out", out], after=f"cat {out}/meta.json")
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and lines == [f"bipcons: error: --out {out}: cannot create the lock "
                                            f"file {mnt / '.results.lock'}: Read-only file "
                                            "system"], p.stderr
     assert "run:" not in p.stderr and "reference:" not in p.stderr
-    assert p.stdout == "{}\n"                     # the previous result is still there
+    assert p.stdout == META + "\n"                # the previous result is still there
 
 
 @MOUNTS
@@ -171,7 +172,7 @@ def test_full_file_system_fails_before_the_simulation_and_keeps_the_result(root,
     mnt = tmp_path / "mnt"
     mnt.mkdir()
     out = mnt / "results"
-    setup = (f"mkdir {out} && echo good > {out}/meta.json && "
+    setup = (f"mkdir {out} && echo '{META}' > {out}/meta.json && "
              f"(dd if=/dev/zero of={mnt}/filler bs=1k count=100 2>/dev/null; true)")
     p = _in_mount(root, mnt, setup, ["run", P, "--out", out, "--fmu-dir", tmp_path / "fmus"],
                   after=f"cat {out}/meta.json; ls -A {mnt}")
@@ -180,7 +181,8 @@ def test_full_file_system_fails_before_the_simulation_and_keeps_the_result(root,
     assert lines[0] == (f"bipcons: error: --out {out}: cannot write in {mnt}: No space left on "
                         "device")
     assert not (tmp_path / "fmus").exists()      # nothing was built: refused first
-    assert p.stdout.split() == ["good", ".results.lock", "filler", "results"]
+    assert p.stdout.split("\n")[0] == META
+    assert p.stdout.split("\n")[1:] == [".results.lock", "filler", "results", ""]
 
 
 @MOUNTS

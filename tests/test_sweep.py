@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from bipcons import sweep as W
+from bipcons.errors import Interrupted
 
 
 def _cli(*args):
@@ -111,7 +112,7 @@ BAD = [
     ('scenario = "{base}"\n[set]\n"run.t_end" = -1.0',
      "s.toml: point 0 (run.t_end = -1.0): run.t_end: input should be greater than 0, got -1.0"),
     ('scenario = "nowhere.toml"',
-     "s.toml: scenario: cannot read {dir}/nowhere.toml: No such file or directory"),
+     "s.toml: scenario: {dir}/nowhere.toml: cannot read the file: No such file or directory"),
     ('scenario = "{base}"\n[[sweep]\n',
      "s.toml: invalid TOML: Expected ']]' at the end of an array declaration (at line 2, column 8)"),
 ]
@@ -226,7 +227,7 @@ def test_resume_does_not_redo_finished_points(three, tmp_path, monkeypatch):
         return real(scenario, point, out_dir, **kw)
     monkeypatch.setattr(W, "run_point", counting)
     out = tmp_path / "o"
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(Interrupted):   # a KeyboardInterrupt becomes the sweep's Interrupted
         W.run_sweep(three, out, workers=0)
     assert [r["point"] for r in _csv(out / "sweep.csv")] == ["0"]   # on disk as it finished
     first = (out / "points" / W.load(three).points[0].folder / "row.json").read_text()
