@@ -595,6 +595,16 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
     _after_write(f"the complete analysis was written to {out}")
 
 
+def _stopped(command: str | None, sig: int | None):
+    """A signal stopped a command's work: one line saying what was written, exit 128 + it."""
+    sig = sig or interrupt.requested() or interrupt.last_signal()
+    left = LEFT_BY_SIGNAL.get(command or "")
+    if sig is None:
+        _fail("interrupted", EXIT_INTERRUPTED)
+    _fail(f"{command}: interrupted by {interrupt.signal_name(sig)}{'; ' + left if left else ''}",
+          interrupt.exit_status(sig))
+
+
 def _command(argv) -> str | None:
     args = sys.argv[1:] if argv is None else list(argv)
     return next((str(a) for a in args if not str(a).startswith("-")), None)
@@ -614,19 +624,17 @@ def main(argv=None):
         try:
             try:
                 rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
-            except click.exceptions.Abort:
-                _fail("interrupted", EXIT_INTERRUPTED)
+            except click.exceptions.Abort:   # a KeyboardInterrupt (the third signal)
+                _stopped(command, None)
             except click.ClickException as e:
                 e.show()
                 sys.exit(e.exit_code)
             except BipconsError as e:
                 _fail(str(e))
+            except interrupt.Stop as e:
+                _stopped(command, e.signal)
             except KeyboardInterrupt:
-                sig = interrupt.requested() or interrupt.last_signal()
-                left = LEFT_BY_SIGNAL.get(command or "")
-                _fail(f"{command}: interrupted by {interrupt.signal_name(sig)}"
-                      f"{'; ' + left if left else ''}" if sig and command else "interrupted",
-                      interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
+                _stopped(command, None)
             except OSError as e:
                 name = getattr(e, "filename", None)
                 _fail(f"{name}: {e.strerror or e}" if name else str(e.strerror or e))

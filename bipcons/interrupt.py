@@ -12,9 +12,11 @@ with the partial result; the CLI writes it and exits ``128 + signal`` (130, 143,
   hatch for work that does not poll (a first numba compilation, an FMU build). A polling loop,
   a run that is stopping and a write are never interrupted so.
 * Work that cannot poll (an FMU build, a stability chart, writing a report) runs inside
-  :func:`immediate`: there the first signal raises :class:`KeyboardInterrupt` at once (a
-  signal already recorded, on entry), so such work stops within milliseconds; a write inside
-  :func:`shielded` is still never interrupted. :func:`checkpoint` raises
+  :func:`immediate`: there the first signal raises :class:`Stop` at once (a signal already
+  recorded, on entry), so such work stops within milliseconds; a write inside
+  :func:`shielded` is still never interrupted. :class:`Stop` is a ``BaseException`` (like
+  ``KeyboardInterrupt``, but no library turns it into something else, and no
+  ``except Exception`` swallows it); ``with`` blocks and ``finally`` clauses run as usual. :func:`checkpoint` raises
   :class:`~bipcons.errors.Interrupted` between phases of a polling command.
 * A signal the process was started ignoring (SIGHUP under ``nohup``) stays ignored.
 * Only the main thread can install handlers; elsewhere :func:`deferred` does nothing (a sweep
@@ -34,7 +36,7 @@ import threading
 import time
 
 __all__ = ["SIGNALS", "deferred", "shielded", "immediate", "checkpoint", "requested",
-           "last_signal", "exit_status", "signal_name", "FORCE_AFTER"]
+           "last_signal", "exit_status", "signal_name", "FORCE_AFTER", "Stop"]
 
 SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP"))
                 if s is not None)
@@ -44,6 +46,14 @@ STALE_POLL = 1.0         # [s] without a poll: the work in progress does not pol
 _state = {"signal": None, "count": 0, "shield": 0, "depth": 0, "polled": 0.0, "last": None,
           "seen": False, "immediate": 0}
 _clock = time.monotonic
+
+
+class Stop(BaseException):
+    """A signal stopped work inside :func:`immediate`; ``signal`` is its number."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal_name(signum))
+        self.signal = signum
 
 
 def requested() -> int | None:
@@ -77,7 +87,7 @@ def _handler(signum, _frame):
         _state["signal"] = signum
     _state["count"] += 1
     if _state["immediate"] and not _state["shield"]:
-        raise KeyboardInterrupt(signal_name(signum))
+        raise Stop(_state["signal"])
     if (_state["count"] >= FORCE_AFTER and not _state["shield"] and not _state["seen"]
             and _clock() - _state["polled"] > STALE_POLL):
         raise KeyboardInterrupt(f"{signal_name(signum)} received {_state['count']} times")
@@ -124,11 +134,11 @@ def shielded():
 
 @contextlib.contextmanager
 def immediate():
-    """Work that does not poll: inside :func:`deferred`, a signal raises
-    :class:`KeyboardInterrupt` at once (one recorded before, on entry), except inside
-    :func:`shielded`. Outside :func:`deferred` it changes nothing."""
+    """Work that does not poll: inside :func:`deferred`, a signal raises :class:`Stop` at
+    once (one recorded before, on entry), except inside :func:`shielded`. Outside
+    :func:`deferred` it changes nothing."""
     if _state["signal"] is not None and not _state["shield"] and _state["depth"]:
-        raise KeyboardInterrupt(signal_name(_state["signal"]))
+        raise Stop(_state["signal"])
     _state["immediate"] += 1
     try:
         yield
@@ -136,10 +146,12 @@ def immediate():
         _state["immediate"] -= 1
 
 
-def checkpoint(what: str) -> None:
+def checkpoint(what: str, *, who: str = "") -> None:
     """Between phases of a command: raise :class:`~bipcons.errors.Interrupted` (exit status
-    128 + the signal) if a signal was recorded; ``what`` says what was done."""
+    128 + the signal) if a signal was recorded; the message is ``"{who} interrupted by
+    SIGINT {what}"``."""
     sig = requested()
     if sig is not None:
         from .errors import Interrupted
-        raise Interrupted(f"interrupted by {signal_name(sig)} {what}", signal=sig)
+        raise Interrupted(f"{who + ' ' if who else ''}interrupted by {signal_name(sig)} {what}",
+                          signal=sig)

@@ -146,7 +146,7 @@ class Layout:
                         bad.append(f"{n}: {why}")
                     break
         if self.needs and entries and self.needs not in entries:
-            ours = [n for n in entries if n not in bad]
+            ours = [n for n in entries if n not in bad and n not in self.kept]
             if ours:
                 bad.append(f"{', '.join(ours[:3])} without {self.needs}")
         return bad
@@ -162,8 +162,8 @@ STABILITY = Layout("stability", frozenset({"stability.json", "stability_chart.pn
                                            "report.html"}),
                    signatures=(("stability.json",
                                 lambda p: _json_object(p, ("h", "c", "rho"))),))
-SWEEP = Layout("sweep", frozenset({"sweep.json", "sweep.csv", "engine.json", "points", "fmus",
-                                   "figures", "stability", "report.html"}),
+SWEEP = Layout("sweep", frozenset({"sweep.json", "sweep.csv", "engine.json", "points",
+                                   "figures", "stability", "report.html"}), kept=("fmus",),
                signatures=(("sweep.json", lambda p: _json_object(p, ("points", "settings"))),),
                needs="sweep.json", in_place=True)
 EXPORT = Layout("export", patterns=("*.ssp",),

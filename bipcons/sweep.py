@@ -783,16 +783,105 @@ def _store_remote(spec, k: int, result, od: OutputDir, on_row) -> bool:
     return True
 
 
-STOP_WAIT = 1.0   # [s] after a signal: how long the running points get to be killed and reaped
+STOP_WAIT = 1.0   # [s] after a signal: how long the points of a remote cluster get to stop
+
+
+class _Workers:
+    """The worker processes of the embedded cluster: ``python -m distributed.cli.dask_worker``
+    without a nanny, each in its own session (a terminal's Ctrl-C never reaches them), with its
+    ``TMPDIR`` and scratch space inside the sweep's private folder; started and ended by us."""
+
+    def __init__(self, address: str, n: int, scratch: Path, cred: dict, *, dashboard: bool):
+        env = dict(os.environ, TMPDIR=str(scratch / "tmp"),
+                   DASK_TEMPORARY_DIRECTORY=str(scratch / "tmp"))
+        if not dashboard:
+            env["DASK_DISTRIBUTED__WORKER__HTTP__ROUTES"] = '["distributed.http.health"]'
+        (scratch / "tmp").mkdir(mode=0o700, exist_ok=True)
+        self.scratch, self.procs, self.logs = scratch, [], []
+        for i in range(n):
+            log = scratch / f"worker{i}.log"
+            self.logs.append(log)
+            with open(log, "wb") as fh:
+                self.procs.append(subprocess.Popen(
+                    [sys.executable, "-m", "distributed.cli.dask_worker", address, "--no-nanny",
+                     "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard",
+                     "--memory-limit", "0", "--name", f"bipcons-{i}",
+                     "--local-directory", str(scratch / f"w{i}"), "--death-timeout", "60",
+                     "--tls-ca-file", str(cred["ca"]), "--tls-cert", str(cred["cert"]),
+                     "--tls-key", str(cred["key"])],
+                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=fh, env=env,
+                    start_new_session=True))
+
+    def alive(self) -> bool:
+        return any(p.poll() is None for p in self.procs)
+
+    def why(self) -> str:
+        """The last line a worker logged (why it exited)."""
+        for log in self.logs:
+            lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
+            if lines:
+                return lines[-1]
+        return ""
+
+    def _points(self) -> list:
+        """The point processes started from this sweep's folder (their task file is in it)."""
+        import psutil
+        marker = str(self.scratch / "tmp" / "bipcons_point_")
+        return [q for q in psutil.process_iter(["cmdline"])
+                if any(marker in str(a) for a in (q.info.get("cmdline") or ()))]
+
+    def stop(self, *, fast: bool) -> None:
+        """End the workers (``fast``: at once) and every point process still running from
+        this sweep's folder; reap them all. The points go first, while their workers live to
+        reap them (a point runs in its own session: killing a worker does not end it)."""
+        import psutil
+        if fast:
+            kids = self._points()
+            for q in kids:
+                with contextlib.suppress(psutil.Error):
+                    q.kill()
+            psutil.wait_procs(kids, timeout=1)       # reaped by their workers
+        sig = signal.SIGKILL if fast else signal.SIGTERM
+        for p in self.procs:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p.pid, sig)
+        deadline = time.monotonic() + (0 if fast else 3.0)
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 0.01))
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        for q in self._points():       # one started meanwhile (its watchdog would end it)
+            with contextlib.suppress(psutil.Error):
+                q.kill()
+
+
+def _pem_files(scratch: Path, security) -> dict:
+    """The temporary TLS credentials as files only this user can read."""
+    out = {}
+    for name, pem in (("ca", security.tls_ca_file), ("cert", security.tls_worker_cert),
+                      ("key", security.tls_worker_key)):
+        path = scratch / f"{name}.pem"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(pem)
+        out[name] = path
+    return out
 
 
 @contextlib.contextmanager
 def _client(*, workers, scheduler, security, dashboard, notice):
-    """A Dask client: of the embedded LocalCluster (bound to 127.0.0.1, TLS with temporary
-    credentials so only this process can connect, no dashboard unless asked, its scratch
-    space in a private temporary folder, workers that a terminal's Ctrl-C does not reach), or
-    of an existing scheduler (``security``: a :class:`distributed.security.Security`, or
-    Dask's configuration ``distributed.comm.tls.*``)."""
+    """A Dask client, with ``alive()`` (are its workers still there) and ``fast`` (the
+    embedded cluster: a stop kills its workers, no need to wait for the points).
+
+    The embedded cluster: a scheduler in this process bound to 127.0.0.1, TLS with temporary
+    credentials (only this process and its workers can connect), no dashboard unless asked
+    (its HTTP server then answers only ``/health``), and :class:`_Workers` whose temporary
+    files all live in one private folder (mode 0700) removed at the end. Or an existing
+    scheduler (``security``: a :class:`distributed.security.Security`, else Dask's
+    configuration ``distributed.comm.tls.*``)."""
     import logging
 
     import dask
@@ -800,46 +889,58 @@ def _client(*, workers, scheduler, security, dashboard, notice):
     if scheduler:
         client = Client(scheduler, security=security, timeout="20s")
         try:
-            yield client, {"engine": "dask", "scheduler": scheduler}
+            yield client, {"engine": "dask", "scheduler": scheduler}, (lambda: True), False
         finally:
-            client.close(timeout=5)
+            with contextlib.suppress(Exception):
+                client.close(timeout=5)
         return
     from distributed.security import Security
     n = workers or _cores()
-    scratch = tempfile.mkdtemp(prefix="bipcons_dask_")
-    routes = {} if dashboard else {"distributed.scheduler.http.routes": ["distributed.http.health"],
-                                   "distributed.worker.http.routes": ["distributed.http.health"]}
-    blocked = {s for s in (getattr(signal, "SIGINT", None), getattr(signal, "SIGHUP", None)) if s}
-    cluster = client = None
+    scratch = Path(tempfile.mkdtemp(prefix="bipcons_dask_"))
+    config = {"temporary-directory": str(scratch / "tmp")}
+    if not dashboard:
+        config["distributed.scheduler.http.routes"] = ["distributed.http.health"]
+    cluster = client = procs = None
+    stopping = False
     try:
-        with dask.config.set(routes):
-            # the cluster's thread, and the worker processes it starts, keep SIGINT/SIGHUP
-            # blocked (the mask is inherited); this thread unblocks them at once, and a signal
-            # that came meanwhile is delivered then
-            if threading.current_thread() is threading.main_thread():
-                signal.pthread_sigmask(signal.SIG_BLOCK, blocked)
-            try:
-                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                                       scheduler_kwargs={"dashboard": bool(dashboard)},
-                                       security=Security.temporary(), local_directory=scratch,
-                                       silence_logs=logging.ERROR)
-            finally:
-                if threading.current_thread() is threading.main_thread():
-                    signal.pthread_sigmask(signal.SIG_UNBLOCK, blocked)
+        sec = Security.temporary()
+        with dask.config.set(config):
+            cluster = LocalCluster(n_workers=0, processes=True, host="127.0.0.1",
+                                   dashboard_address="127.0.0.1:0",
+                                   scheduler_kwargs={"dashboard": bool(dashboard)},
+                                   security=sec, silence_logs=logging.ERROR)
             client = Client(cluster)
+        procs = _Workers(cluster.scheduler_address, n, scratch, _pem_files(scratch, sec),
+                         dashboard=dashboard)
+        # the workers start (seconds on a loaded machine) while signals are polled
+        while len(client.scheduler_info(n_workers=-1)["workers"]) < n:
+            interrupt.checkpoint("while the Dask workers started", who="sweep")
+            if not procs.alive():
+                raise SweepError(f"the Dask workers could not start: {procs.why()}")
+            time.sleep(0.05)
         engine = {"engine": "dask", "scheduler": "LocalCluster", "workers": n}
         if dashboard:
             engine["dashboard"] = cluster.dashboard_link
             if notice:
                 notice(f"sweep: the Dask dashboard is at {cluster.dashboard_link} (this host "
                        "only)")
-        yield client, engine
+        yield client, engine, procs.alive, True
+    except BaseException:
+        stopping = True
+        raise
     finally:
-        if client is not None:
-            client.close(timeout=2)
-        if cluster is not None:
-            cluster.close(timeout=5)
+        if stopping:   # nothing more to hear from Dask: the sweep says why it stopped
+            for name in ["distributed", "tornado", "asyncio", *logging.root.manager.loggerDict]:
+                if name.split(".")[0] in ("distributed", "tornado", "asyncio"):
+                    logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+        if procs is not None:
+            procs.stop(fast=stopping)
+        with contextlib.suppress(Exception):
+            if client is not None:
+                client.close(timeout=2)
+        with contextlib.suppress(Exception):
+            if cluster is not None:
+                cluster.close(timeout=5)
         shutil.rmtree(scratch, ignore_errors=True)
 
 
@@ -850,11 +951,9 @@ def _dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, scheduler, 
     from distributed import Event, as_completed
     run_id = uuid.uuid4().hex[:12]
     hashes = {name: _sha256(data) for name, data in blob.items()}
-    with interrupt.immediate():   # starting a cluster does not poll
-        ctx = _client(workers=workers, scheduler=scheduler, security=security,
-                      dashboard=dashboard, notice=notice)
-        client, engine = ctx.__enter__()
-    try:
+    with _client(workers=workers, scheduler=scheduler, security=security,
+                 dashboard=dashboard, notice=notice) as (client, engine, alive, local):
+        # (starting the cluster polls for signals while the workers start)
         engine["isolation"] = "child process per point"
         stop = f"bipcons-stop-{run_id}"
         event = Event(stop, client=client)
@@ -864,14 +963,15 @@ def _dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, scheduler, 
                    for k in todo}
         stored: set = set()
 
-        def store(fut) -> bool:
+        def store(fut, result=None) -> bool:
             if fut.key in stored:
                 return False
             stored.add(fut.key)
-            try:
-                result = fut.result()
-            except Exception as e:  # noqa: BLE001 - a lost worker: an error row
-                result = e
+            if result is None:
+                try:
+                    result = fut.result()
+                except Exception as e:  # noqa: BLE001 - a lost worker: an error row
+                    result = e
             return _store_remote(spec, futures[fut], result, od, on_row)
         finished = 0
         pending = as_completed(futures)
@@ -880,32 +980,46 @@ def _dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, scheduler, 
             if not batch:       # poll: a signal stops the sweep without waiting for a point
                 if interrupt.requested() is not None:
                     event.set()            # the running points kill their children
-                    finished += _wind_down(client, futures, store)
+                    finished += _wind_down(client, futures, store,
+                                           wait=0.0 if local else STOP_WAIT)
                     _stop_if_requested(finished, len(todo))
+                if not alive():            # every worker process exited: say so per point
+                    why = SweepError(f"every Dask worker exited; the last said: {_why(alive)}")
+                    for fut in futures:
+                        if fut.status == "pending":
+                            finished += store(fut, why)
+                    break
                 time.sleep(0.05)
                 continue
             for fut in batch:
                 finished += store(fut)
-    finally:
-        ctx.__exit__(None, None, None)
     return engine
 
 
-def _wind_down(client, futures, store) -> int:
-    """After the stop event is set: cancel the queued points, give the running ones
-    :data:`STOP_WAIT` s to kill their children and return, keep the points that finished."""
-    from distributed import wait
-    try:
-        running = {k for keys in client.processing().values() for k in keys}
-    except Exception:  # noqa: BLE001 - the scheduler is gone
-        running = set()
-    queued = [f for f in futures if f.status == "pending" and f.key not in running]
-    if queued:
-        client.cancel(queued)
-    with contextlib.suppress(Exception):
-        wait([f for f in futures if f.key in running], timeout=STOP_WAIT)
+def _why(alive) -> str:
+    owner = getattr(alive, "__self__", None)
+    return owner.why() if owner is not None else ""
+
+
+def _wind_down(client, futures, store, *, wait: float) -> int:
+    """After the stop event is set: keep the points that finished, cancel the queued ones,
+    give the running ones ``wait`` s to kill their children and return (a remote cluster;
+    the embedded one kills its workers instead)."""
+    from distributed import wait as dask_wait
     n = sum(store(f) for f in futures if f.status == "finished")
-    client.cancel([f for f in futures if f.status == "pending"])
+    if wait > 0:
+        try:
+            running = {k for keys in client.processing().values() for k in keys}
+        except Exception:  # noqa: BLE001 - the scheduler is gone
+            running = set()
+        queued = [f for f in futures if f.status == "pending" and f.key not in running]
+        if queued:
+            client.cancel(queued)
+        with contextlib.suppress(Exception):
+            dask_wait([f for f in futures if f.key in running], timeout=wait)
+        n += sum(store(f) for f in futures if f.status == "finished")
+    with contextlib.suppress(Exception):
+        client.cancel([f for f in futures if f.status == "pending"])
     return n
 
 
@@ -1028,7 +1142,7 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
         return _run_sweep(spec_or_path, od, workers=workers, scheduler=scheduler,
                           progress=progress, figures=figures, max_points=max_points,
                           security=security, dashboard=dashboard, notice=notice)
-    except KeyboardInterrupt:   # a signal inside work that does not poll (charts, a build)
+    except (KeyboardInterrupt, interrupt.Stop):   # a signal in work that does not poll
         sig = interrupt.requested() or interrupt.last_signal() or signal.SIGINT
         raise Interrupted(f"sweep interrupted by {interrupt.signal_name(sig)}; run the same "
                           "command again to resume", signal=sig) from None
@@ -1097,8 +1211,7 @@ def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, fig
     if todo or not (out / "engine.json").is_file():   # keep the engine that ran the points
         od.write_file("engine.json", json.dumps(engine, indent=1) + "\n")
     if figures:
-        interrupt.checkpoint(f"after every point ran, before the figures; {od.path / 'sweep.csv'} "
-                             "holds every point")
+        interrupt.checkpoint("after every point ran, before the figures", who="sweep")
         preds = {}
         with interrupt.immediate():   # the charts' analyses do not poll
             charts = _stability_analyses(ordered, spec, out) if spec.stability else []
