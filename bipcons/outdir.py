@@ -193,7 +193,7 @@ def safe_name(name: str, *, where: str = "name") -> str:
         raise OutputError(f"{where}: {name!r} holds the control character U+{ord(bad.group()):04X}"
                           "; it cannot name a file: use letters, digits and . _ -")
     out = _NOT_FILE.sub("_", name).lstrip(".")[:MAX_NAME]
-    if not out.strip("_"):
+    if not any(c.isalnum() for c in out):
         raise OutputError(f"{where}: {name!r} has no letter or digit to name a file with")
     return out
 
@@ -321,6 +321,7 @@ class OutputDir:
         self.shown = f"{option} {self.path}" if option else str(self.path)
         self.tmp: Path | None = None
         self._lock_fd: int | None = None
+        self._existed = True
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> "OutputDir":
@@ -340,6 +341,7 @@ class OutputDir:
             raise OutputError(f"{shown}: is the current folder or contains it; bipcons "
                               "replaces its output folder as a whole: give a subfolder")
         self._check_entries()
+        self._existed = real.exists()
         self._lock_fd = _flock(parent / f".{real.name}.lock", shown)
         self._clean_stale(parent)
         self.tmp = parent / f".{real.name}.tmp-{os.getpid()}"
@@ -406,6 +408,9 @@ class OutputDir:
         if self.tmp is not None:
             shutil.rmtree(self.tmp, ignore_errors=True)
             self.tmp = None
+        if not self._existed:        # created here and nothing written: leave no trace
+            with contextlib.suppress(OSError):
+                self.real.rmdir()
         if self._lock_fd is not None:
             os.close(self._lock_fd)   # releases the flock
             self._lock_fd = None

@@ -805,6 +805,7 @@ class _Workers:
                 self.procs.append(subprocess.Popen(
                     [sys.executable, "-m", "distributed.cli.dask_worker", address, "--no-nanny",
                      "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard",
+                     "--dashboard-address", "127.0.0.1:0",   # its HTTP server (/health)
                      "--memory-limit", "0", "--name", f"bipcons-{i}",
                      "--local-directory", str(scratch / f"w{i}"), "--death-timeout", "60",
                      "--tls-ca-file", str(cred["ca"]), "--tls-cert", str(cred["cert"]),
