@@ -2,6 +2,15 @@
 
     python bench/interrupts.py [--trials 20] [--signal INT|TERM|HUP] [--max-delay 15] \
         [--] run scenarios/paper.toml --no-plots
+    python bench/interrupts.py --sweep [--trials 20] [--workers 2] [--max-delay 15]
+
+``--sweep``: a Dask sweep of the paper scenario (6 points of 3 s, 2 workers, the FMUs already
+in the output folder so that the moments fall in the sweep itself: the cluster starting, the
+points running, the figures); each trial sends the signal at a random moment, then checks: exit
+128 + signal within 2 s of the signal; no process left from the trial (a point's child or a
+worker, found by the trial's TMPDIR); nothing left in that TMPDIR; and the same command, run
+again, finishes with every point exactly once in ``sweep.csv``, all complete. Prints one line
+per trial, then the counts and the stop times.
 
 Each trial runs the command with ``--out`` a fresh folder, sends the signal after a uniformly
 random delay in [min-delay, max-delay] s, waits, and checks: the exit status is 128 + signal;
@@ -55,8 +64,103 @@ def check(out: Path, code: int, signum: int, tmpdir: Path) -> str:
     return ""
 
 
+SWEEP = """name = "bench-interrupts"
+scenario = "{paper}"
+output = {{ stability = false }}
+[[sweep]]
+grid = {{ "run.t_end" = [3.0, 3.1, 3.2, 3.3, 3.4, 3.5] }}
+"""
+
+
+def _left_processes(tmpdir: Path) -> list[str]:
+    """Processes started from a trial (their TMPDIR, or a path in it on the command line)."""
+    import psutil
+    out = []
+    for p in psutil.process_iter(["cmdline", "environ"]):
+        try:
+            cmd = " ".join(p.info.get("cmdline") or [])
+            env = p.info.get("environ") or {}
+        except psutil.Error:
+            continue
+        if str(tmpdir) in cmd or env.get("TMPDIR", "").startswith(str(tmpdir)):
+            out.append(f"{p.pid} {cmd[:80]}")
+    return out
+
+
+def sweep_trials(a) -> None:
+    import csv
+    import shutil
+    import statistics
+
+    from bipcons.orchestrator import build_fmus
+    from bipcons.scenario import load
+    signum = getattr(signal, f"SIG{a.signal.upper().removeprefix('SIG')}")
+    rng = random.Random(a.seed)
+    counts = dict(ok=0, late=0, orphans=0, leftovers=0, resumed=0, finished=0, trials=0)
+    stops = []
+    with tempfile.TemporaryDirectory(prefix="bipcons_sig_") as work:
+        work = Path(work)
+        fmus = work / "fmus"
+        build_fmus(load(ROOT / "scenarios" / "paper.toml"), fmus)
+        path = work / "sweep.toml"
+        path.write_text(SWEEP.format(paper=ROOT / "scenarios" / "paper.toml"))
+        for k in range(a.trials):
+            out, tmpdir = work / f"out{k}", work / f"tmp{k}"
+            tmpdir.mkdir()
+            out.mkdir()
+            shutil.copytree(fmus, out / "fmus")
+            env = dict(os.environ, TMPDIR=str(tmpdir))
+            argv = [sys.executable, "-m", "bipcons.cli", "sweep", str(path), "--out", str(out),
+                    "--workers", str(a.workers), "--no-progress"]
+            delay = rng.uniform(a.min_delay, a.max_delay)
+            p = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, text=True)
+            try:
+                p.wait(timeout=delay)
+            except subprocess.TimeoutExpired:
+                p.send_signal(signum)
+            t0 = time.monotonic()
+            err = p.communicate()[1].strip().splitlines()
+            took = time.monotonic() - t0
+            counts["trials"] += 1
+            if p.returncode == 0:
+                counts["finished"] += 1
+                print(f"trial {k + 1}: finished before the signal ({delay:.2f} s)")
+                continue
+            time.sleep(0.5)      # a point's child ends within 0.2 s of its worker
+            left = _left_processes(tmpdir)
+            files = sorted(q.name for q in tmpdir.iterdir())
+            again = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True)
+            with open(out / "sweep.csv", newline="") as fh:
+                rows = list(csv.DictReader(fh))
+            once = (again.returncode == 0 and sorted(int(r["point"]) for r in rows) == list(range(6))
+                    and {r["status"] for r in rows} == {"complete"})
+            good = p.returncode == 128 + signum and took <= 2.0
+            counts["ok"] += good
+            counts["late"] += p.returncode == 128 + signum and took > 2.0
+            counts["orphans"] += len(left)
+            counts["leftovers"] += len(files)
+            counts["resumed"] += once
+            stops.append(took)
+            print(f"trial {k + 1}: signal after {delay:.2f} s, exit {p.returncode} {took:.2f} s "
+                  f"after it; processes left {len(left)}, TMPDIR left {files}; resume "
+                  f"{'finished every point once' if once else 'FAILED: ' + again.stderr[-200:]}; "
+                  f"{err[-1][:110] if err else ''}")
+            shutil.rmtree(out, ignore_errors=True)
+    n = counts["trials"] - counts["finished"]
+    print(f"exits {128 + signum} within 2 s: {counts['ok']}/{n} (later: {counts['late']}); "
+          f"processes left: {counts['orphans']}; temporary leftovers: {counts['leftovers']}; "
+          f"resumes with every point once: {counts['resumed']}/{n}; finished before the "
+          f"signal: {counts['finished']}")
+    if stops:
+        print(f"stop time after the signal: median {statistics.median(stops):.2f} s, max "
+              f"{max(stops):.2f} s")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
+    ap.add_argument("--sweep", action="store_true", help="signals into a Dask sweep")
+    ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--signal", default="INT")
     ap.add_argument("--min-delay", type=float, default=1.0)
@@ -64,6 +168,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("command", nargs="*", default=["run", "scenarios/paper.toml", "--no-plots"])
     a = ap.parse_args(argv)
+    if a.sweep:
+        return sweep_trials(a)
     signum = getattr(signal, f"SIG{a.signal.upper().removeprefix('SIG')}")
     rng = random.Random(a.seed)
     ok = finished = 0

@@ -70,13 +70,10 @@ scenario = "{scenario}"
 
 
 def cluster_start_stop(workers: int) -> float:
-    import logging
-
-    from distributed import Client, LocalCluster
+    """Start and stop the sweep's own embedded cluster (TLS, its worker processes)."""
     t = time.perf_counter()
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      dashboard_address=":0", silence_logs=logging.ERROR) as cluster, \
-            Client(cluster) as client:
+    with W._client(workers=workers, scheduler=None, security=None, dashboard=False,
+                   notice=None) as (client, *_):
         client.submit(sum, [1, 2]).result()
     return time.perf_counter() - t
 

@@ -630,16 +630,16 @@ def _private_fmus(folder: Path, blob: dict, hashes: dict) -> Path | str:
     Returns the folder, or why the shipped bytes cannot be used."""
     st = os.stat(folder)
     if st.st_uid != os.getuid() or st.st_mode & 0o077:
-        return f"the temporary folder {folder} is not private (owner {st.st_uid}, mode " \
-               f"{stat.S_IMODE(st.st_mode):o})"
+        return (f"the temporary folder {folder} is not private (owner {st.st_uid}, mode "
+                f"{stat.S_IMODE(st.st_mode):o})")
     d = folder / "fmus"
     d.mkdir(mode=0o700)
     for name, data in blob.items():
         want = hashes.get(name)
         got = _sha256(data)
         if want != got:
-            return f"the FMU {name} shipped to the worker has SHA-256 {got[:12]}, the task " \
-                   f"expects {str(want)[:12]}"
+            return (f"the FMU {name} shipped to the worker has SHA-256 {got[:12]}, the task "
+                    f"expects {str(want)[:12]}")
         (d / name).write_bytes(data)
         (d / f"{name}.sha256").write_text(f"{want}  {name}\n")
     return d
