@@ -74,17 +74,9 @@ grid = {{ "run.t_end" = [3.0, 3.1, 3.2, 3.3, 3.4, 3.5] }}
 
 def _left_processes(tmpdir: Path) -> list[str]:
     """Processes started from a trial (their TMPDIR, or a path in it on the command line)."""
-    import psutil
-    out = []
-    for p in psutil.process_iter(["cmdline", "environ"]):
-        try:
-            cmd = " ".join(p.info.get("cmdline") or [])
-            env = p.info.get("environ") or {}
-        except psutil.Error:
-            continue
-        if str(tmpdir) in cmd or env.get("TMPDIR", "").startswith(str(tmpdir)):
-            out.append(f"{p.pid} {cmd[:80]}")
-    return out
+    from bipcons.sweep import processes_under
+    return [f"{q.pid} {' '.join(q.info.get('cmdline') or [])[:80]}"
+            for q in processes_under(tmpdir)]
 
 
 def sweep_trials(a) -> None:

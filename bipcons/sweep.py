@@ -87,6 +87,7 @@ from .errors import Interrupted, ScenarioError, SimulationError
 from .outdir import SWEEP, OutputDir, write_atomic
 
 __all__ = ["SweepSpec", "Point", "SweepTable", "SweepError", "load", "loads", "run_sweep",
+           "processes_under",
            "run_point", "make_row", "write_csv", "write_figures", "write_stability",
            "stability_summary", "stability_chart", "STATUSES", "H_PATH"]
 
@@ -826,10 +827,7 @@ class _Workers:
 
     def _points(self) -> list:
         """The point processes started from this sweep's folder (their task file is in it)."""
-        import psutil
-        marker = str(self.scratch / "tmp" / "bipcons_point_")
-        return [q for q in psutil.process_iter(["cmdline"])
-                if any(marker in str(a) for a in (q.info.get("cmdline") or ()))]
+        return processes_under(self.scratch / "tmp" / "bipcons_point_", environ=False)
 
     def stop(self, *, fast: bool) -> None:
         """End the workers (``fast``: at once) and every point process still running from
@@ -857,6 +855,24 @@ class _Workers:
         for q in self._points():       # one started meanwhile (its watchdog would end it)
             with contextlib.suppress(psutil.Error):
                 q.kill()
+
+
+def processes_under(path, *, environ: bool = True) -> list:
+    """The running processes started from ``path``: a path starting with it on their command
+    line, or (``environ``) their ``TMPDIR`` inside it (``psutil.Process`` objects). What a
+    stopped sweep must not leave behind; the benchmarks and tests look for the same."""
+    import psutil
+    marker = str(path)
+    out = []
+    for q in psutil.process_iter(["cmdline", "environ"] if environ else ["cmdline"]):
+        try:
+            cmd = q.info.get("cmdline") or ()
+            env = (q.info.get("environ") or {}) if environ else {}
+        except psutil.Error:
+            continue
+        if any(marker in str(a) for a in cmd) or env.get("TMPDIR", "").startswith(marker):
+            out.append(q)
+    return out
 
 
 def _pem_files(scratch: Path, security) -> dict:

@@ -63,17 +63,8 @@ def _cli(*args, env=None, timeout=600):
 
 def _our_processes(tmp: Path) -> list[str]:
     """Processes still running from this test's TMPDIR (a point's child, a worker)."""
-    import psutil
-    out = []
-    for p in psutil.process_iter(["cmdline", "environ"]):
-        try:
-            cmd = " ".join(p.info.get("cmdline") or [])
-            env = p.info.get("environ") or {}
-        except psutil.Error:
-            continue
-        if str(tmp) in cmd or env.get("TMPDIR", "").startswith(str(tmp)):
-            out.append(f"{p.pid} {cmd[:120]}")
-    return out
+    return [f"{q.pid} {' '.join(q.info.get('cmdline') or [])[:120]}"
+            for q in W.processes_under(tmp)]
 
 
 # --------------------------------------------------------------------------- the points
