@@ -4,13 +4,14 @@
         [--] run scenarios/paper.toml --no-plots
     python bench/interrupts.py --sweep [--trials 20] [--workers 2] [--max-delay 15]
 
-``--sweep``: a Dask sweep of the paper scenario (6 points of 3 s, 2 workers, the FMUs already
-in the output folder so that the moments fall in the sweep itself: the cluster starting, the
-points running, the figures); each trial sends the signal at a random moment, then checks: exit
+``--sweep``: one Dask sweep of the paper scenario (40 points of 2 s, 2 workers; its FMUs built
+into the output folder first, so that the moments fall in the sweep itself: the points being
+checked, the cluster starting, points running, points being stored), started again and again
+(each time resuming it) and interrupted at a random moment each time. Each trial checks: exit
 128 + signal within 2 s of the signal; no process left from the trial (a point's child or a
-worker, found by the trial's TMPDIR); nothing left in that TMPDIR; and the same command, run
-again, finishes with every point exactly once in ``sweep.csv``, all complete. Prints one line
-per trial, then the counts and the stop times.
+worker, found by the trial's own TMPDIR); nothing left in that TMPDIR. At the end the same
+command, run once more, must finish with every point exactly once in ``sweep.csv``, all
+complete. Prints one line per trial, then the counts and the stop times.
 
 Each trial runs the command with ``--out`` a fresh folder, sends the signal after a uniformly
 random delay in [min-delay, max-delay] s, waits, and checks: the exit status is 128 + signal;
@@ -36,6 +37,14 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _default_signals() -> None:
+    """In the child: SIGINT/SIGHUP as a terminal's process gets them, even when this benchmark
+    runs as a background job (which starts with them ignored, and a command keeps a signal it
+    was started ignoring)."""
+    for s in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, signal.SIG_DFL)
 
 
 def check(out: Path, code: int, signum: int, tmpdir: Path) -> str:
@@ -68,7 +77,7 @@ SWEEP = """name = "bench-interrupts"
 scenario = "{paper}"
 output = {{ stability = false }}
 [[sweep]]
-grid = {{ "run.t_end" = [3.0, 3.1, 3.2, 3.3, 3.4, 3.5] }}
+grid = {{ "run.t_end" = [{t_ends}] }}
 """
 
 
@@ -80,6 +89,8 @@ def _left_processes(tmpdir: Path) -> list[str]:
 
 
 def sweep_trials(a) -> None:
+    """One Dask sweep, interrupted ``a.trials`` times at random moments and resumed each
+    time; then resumed to its end, which must hold every point exactly once."""
     import csv
     import shutil
     import statistics
@@ -88,25 +99,25 @@ def sweep_trials(a) -> None:
     from bipcons.scenario import load
     signum = getattr(signal, f"SIG{a.signal.upper().removeprefix('SIG')}")
     rng = random.Random(a.seed)
-    counts = dict(ok=0, late=0, orphans=0, leftovers=0, resumed=0, finished=0, trials=0)
+    n_points = a.points
+    ok = late = left_procs = left_files = finished = 0
     stops = []
     with tempfile.TemporaryDirectory(prefix="bipcons_sig_") as work:
         work = Path(work)
-        fmus = work / "fmus"
-        build_fmus(load(ROOT / "scenarios" / "paper.toml"), fmus)
-        path = work / "sweep.toml"
-        path.write_text(SWEEP.format(paper=ROOT / "scenarios" / "paper.toml"))
+        out, path = work / "out", work / "sweep.toml"
+        out.mkdir()
+        build_fmus(load(ROOT / "scenarios" / "paper.toml"), out / "fmus")   # not timed
+        path.write_text(SWEEP.format(paper=ROOT / "scenarios" / "paper.toml", t_ends=", ".join(
+            f"{a.point_t_end + k / 1000:g}" for k in range(n_points))))
+        argv = [sys.executable, "-m", "bipcons.cli", "sweep", str(path), "--out", str(out),
+                "--workers", str(a.workers), "--no-progress"]
         for k in range(a.trials):
-            out, tmpdir = work / f"out{k}", work / f"tmp{k}"
+            tmpdir = work / f"tmp{k}"
             tmpdir.mkdir()
-            out.mkdir()
-            shutil.copytree(fmus, out / "fmus")
-            env = dict(os.environ, TMPDIR=str(tmpdir))
-            argv = [sys.executable, "-m", "bipcons.cli", "sweep", str(path), "--out", str(out),
-                    "--workers", str(a.workers), "--no-progress"]
             delay = rng.uniform(a.min_delay, a.max_delay)
-            p = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                                 stderr=subprocess.PIPE, text=True)
+            p = subprocess.Popen(argv, cwd=ROOT, env=dict(os.environ, TMPDIR=str(tmpdir)),
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                 preexec_fn=_default_signals)
             try:
                 p.wait(timeout=delay)
             except subprocess.TimeoutExpired:
@@ -114,36 +125,42 @@ def sweep_trials(a) -> None:
             t0 = time.monotonic()
             err = p.communicate()[1].strip().splitlines()
             took = time.monotonic() - t0
-            counts["trials"] += 1
             if p.returncode == 0:
-                counts["finished"] += 1
-                print(f"trial {k + 1}: finished before the signal ({delay:.2f} s)")
-                continue
-            time.sleep(0.5)      # a point's child ends within 0.2 s of its worker
-            left = _left_processes(tmpdir)
+                finished += 1
+                print(f"trial {k + 1}: the sweep finished before the signal ({delay:.2f} s)")
+                break
+            time.sleep(0.5)      # a point's child would end within 0.2 s of its worker
+            procs = _left_processes(tmpdir)
             files = sorted(q.name for q in tmpdir.iterdir())
-            again = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True)
-            with open(out / "sweep.csv", newline="") as fh:
-                rows = list(csv.DictReader(fh))
-            once = (again.returncode == 0 and sorted(int(r["point"]) for r in rows) == list(range(6))
-                    and {r["status"] for r in rows} == {"complete"})
             good = p.returncode == 128 + signum and took <= 2.0
-            counts["ok"] += good
-            counts["late"] += p.returncode == 128 + signum and took > 2.0
-            counts["orphans"] += len(left)
-            counts["leftovers"] += len(files)
-            counts["resumed"] += once
+            ok += good
+            late += p.returncode == 128 + signum and took > 2.0
+            left_procs += len(procs)
+            left_files += len(files)
             stops.append(took)
+            done = 0
+            if (out / "sweep.csv").is_file():
+                with open(out / "sweep.csv", newline="") as fh:
+                    done = len(list(csv.DictReader(fh)))
             print(f"trial {k + 1}: signal after {delay:.2f} s, exit {p.returncode} {took:.2f} s "
-                  f"after it; processes left {len(left)}, TMPDIR left {files}; resume "
-                  f"{'finished every point once' if once else 'FAILED: ' + again.stderr[-200:]}; "
-                  f"{err[-1][:110] if err else ''}")
-            shutil.rmtree(out, ignore_errors=True)
-    n = counts["trials"] - counts["finished"]
-    print(f"exits {128 + signum} within 2 s: {counts['ok']}/{n} (later: {counts['late']}); "
-          f"processes left: {counts['orphans']}; temporary leftovers: {counts['leftovers']}; "
-          f"resumes with every point once: {counts['resumed']}/{n}; finished before the "
-          f"signal: {counts['finished']}")
+                  f"after it; processes left {len(procs)}, TMPDIR left {files}; {done} of "
+                  f"{n_points} points done; {err[-1][16:110] if err else ''}", flush=True)
+            shutil.rmtree(tmpdir, ignore_errors=True)
+        tmpdir = work / "tmp-final"
+        tmpdir.mkdir()
+        again = subprocess.run(argv, cwd=ROOT, env=dict(os.environ, TMPDIR=str(tmpdir)),
+                               capture_output=True, text=True)
+        with open(out / "sweep.csv", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        once = (again.returncode == 0 and sorted(int(r["point"]) for r in rows)
+                == list(range(n_points)) and {r["status"] for r in rows} == {"complete"})
+        print(f"final resume: exit {again.returncode}; {len(rows)} rows, "
+              f"{'every point exactly once, all complete' if once else 'NOT every point once'}"
+              f"; {again.stdout.strip().splitlines()[0] if again.stdout.strip() else again.stderr[-200:]}")
+    n = len(stops)
+    print(f"exits {128 + signum} within 2 s: {ok}/{n} (later: {late}); processes left: "
+          f"{left_procs}; temporary leftovers: {left_files}; resume with every point once: "
+          f"{'yes' if once else 'no'}; finished before a signal: {finished}")
     if stops:
         print(f"stop time after the signal: median {statistics.median(stops):.2f} s, max "
               f"{max(stops):.2f} s")
@@ -153,6 +170,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--sweep", action="store_true", help="signals into a Dask sweep")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--points", type=int, default=40, help="--sweep: points of the sweep")
+    ap.add_argument("--point-t-end", type=float, default=2.0,
+                    help="--sweep: horizon of each point [s]")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--signal", default="INT")
     ap.add_argument("--min-delay", type=float, default=1.0)
@@ -178,7 +198,7 @@ def main(argv=None):
                 argv += ["--fmu-dir", str(work / "fmus")]
             p = subprocess.Popen(argv,
                                  cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                                 stderr=subprocess.PIPE, text=True)
+                                 stderr=subprocess.PIPE, text=True, preexec_fn=_default_signals)
             t0 = time.monotonic()
             try:
                 p.wait(timeout=delay)

@@ -108,7 +108,9 @@ def deferred(signals=SIGNALS):
     if outer:
         _state.update(signal=None, count=0, shield=0, polled=0.0, seen=False, immediate=0)
         for s in signals:
-            if signal.getsignal(s) is signal.SIG_IGN:   # e.g. SIGHUP under nohup: stays ignored
+            # e.g. SIGHUP under nohup stays ignored (inherited, it reads as the int 1, which is
+            # equal to signal.SIG_IGN but not the same object)
+            if signal.getsignal(s) == signal.SIG_IGN:
                 continue
             saved[s] = signal.signal(s, _handler)
     _state["depth"] += 1

@@ -99,15 +99,6 @@ def _zip_with(path: Path, member: str) -> str:
         return "not a zip archive"
 
 
-def _sha_file(path: Path) -> str:
-    try:
-        text = path.read_bytes()[:200].decode("ascii", "replace")
-    except OSError as e:
-        return _why(e)
-    return "" if re.fullmatch(r"[0-9a-f]{64}", text.split(" ")[0].strip()) else \
-        "not a SHA-256 sidecar"
-
-
 @dataclass(frozen=True)
 class Layout:
     """What one command writes into its output folder.
@@ -169,10 +160,9 @@ SWEEP = Layout("sweep", frozenset({"sweep.json", "sweep.csv", "engine.json", "po
 EXPORT = Layout("export", patterns=("*.ssp",),
                 signatures=(("*.ssp", lambda p: _zip_with(p, "SystemStructure.ssd")),),
                 in_place=True)
-FMUS = Layout("build-fmus", patterns=("*.fmu", "*.fmu.sha256", ".*.lock"),
-              signatures=(("*.fmu.sha256", _sha_file),
-                          ("*.fmu", lambda p: _zip_with(p, "modelDescription.xml"))),
-              in_place=True)
+# an FMU folder is a build cache: a damaged FMU or sidecar is rebuilt with a notice
+# (bipcons.fmus.build.verify), so only the names are checked
+FMUS = Layout("build-fmus", patterns=("*.fmu", "*.fmu.sha256", ".*.lock"), in_place=True)
 
 
 # =========================================================================== names

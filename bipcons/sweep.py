@@ -920,8 +920,10 @@ def _client(*, workers, scheduler, security, dashboard, notice):
     cluster = client = procs = None
     stopping = False
     try:
-        sec = Security.temporary()
-        with dask.config.set(config):
+        # the scheduler (in this process, no worker yet: nothing to leave behind if a signal
+        # cuts it short)
+        with interrupt.immediate(), dask.config.set(config):
+            sec = Security.temporary()
             cluster = LocalCluster(n_workers=0, processes=True, host="127.0.0.1",
                                    dashboard_address="127.0.0.1:0",
                                    scheduler_kwargs={"dashboard": bool(dashboard)},
@@ -952,12 +954,12 @@ def _client(*, workers, scheduler, security, dashboard, notice):
                     logging.getLogger(name).setLevel(logging.CRITICAL + 1)
         if procs is not None:
             procs.stop(fast=stopping)
-        with contextlib.suppress(Exception):
+        with contextlib.suppress(BaseException):
             if client is not None:
-                client.close(timeout=2)
-        with contextlib.suppress(Exception):
+                client.close(timeout=1 if stopping else 5)
+        with contextlib.suppress(BaseException):
             if cluster is not None:
-                cluster.close(timeout=5)
+                cluster.close(timeout=1 if stopping else 5)
         shutil.rmtree(scratch, ignore_errors=True)
 
 
@@ -1191,9 +1193,11 @@ def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, fig
 
     fmu_dir = out / "fmus"
     paths = {}
+    distinct = {json.dumps(spec.points[k].scenario_settings, sort_keys=True, default=str):
+                spec.scenarios[k] for k in todo}   # points that differ in run settings only
     with interrupt.immediate():     # an FMU build does not poll
-        for s in {id(s): s for k, s in enumerate(spec.scenarios) if k in todo}.values():
-            paths.update({p.name: p for p in build_fmus(s, od.ensure("fmus")).values()})
+        for sc in distinct.values():
+            paths.update({p.name: p for p in build_fmus(sc, od.ensure("fmus")).values()})
 
     bar = None
     if progress is True:

@@ -442,3 +442,16 @@ def test_folder_lock_is_the_lock_of_run_and_sweep(tmp_path):
         assert folder_lock(out) == tmp_path / ".o.lock"
         with pytest.raises(OutputError, match="another bipcons process is writing there"):
             OutputDir(out).open()
+
+
+def test_a_signal_ignored_from_the_start_stays_ignored(root):
+    """``nohup`` starts a process with SIGHUP ignored (a background job of a shell without job
+    control: SIGINT too); the process sees that as the int 1, which ``deferred`` used to take
+    for a handler of its own and replace: SIGHUP then stopped a run under nohup."""
+    code = ("import os, signal\nfrom bipcons import interrupt\nwith interrupt.deferred():\n"
+            "    os.kill(os.getpid(), signal.SIGHUP)\n    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "    print(interrupt.requested(), signal.getsignal(signal.SIGHUP))")
+    p = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                       preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN),
+                       timeout=60)
+    assert (p.returncode, p.stdout.split()) == (0, [str(int(signal.SIGTERM)), "1"]), p.stderr
