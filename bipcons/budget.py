@@ -189,15 +189,15 @@ def preflight(scenario, *, fmt: str = "parquet", plots: bool = False, options: d
     settings are named in messages (``{"delay": "--delay"}``). Raises
     :class:`SimulationError`."""
     from .orchestrator import network as _net
-    from .orchestrator.run import _n_samples, _settings   # the master's own rules
+    from .orchestrator.run import communication_for   # the master's own rules
     from .outdir import estimate_bytes
+    from .plan import Plan
     names = {"delay": "communication.delay", **(options or {})}
-    link_keys = ("feedthrough", "delay", "loss", "seed", "links", "periods", "events")
-    links = {k: settings.get(k) for k in link_keys}
-    comm, h, t_end, every, k_end = _settings(
-        scenario, settings.get("step"), settings.get("scheme"), settings.get("t_end"),
-        settings.get("output_interval"), **links)
-    n_samples = _n_samples(k_end, every)
+    given = {k: v for k, v in settings.items() if k != "t_end" and v is not None}
+    comm = communication_for(scenario, **given)
+    t_end = float(scenario.t_end if settings.get("t_end") is None else settings["t_end"])
+    plan = Plan.of(comm, t_end)
+    h, every, k_end, n_samples = plan.h, plan.every, plan.k_end, plan.n_samples
     columns = recorded_columns(scenario)
     memory = check_recording(n_samples, columns, t_end=t_end, output_interval=every * h,
                              interval_option=names.get("output_interval", "--output-interval"),

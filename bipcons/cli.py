@@ -36,7 +36,7 @@ import click
 import numpy as np
 
 from . import __version__, interrupt
-from .errors import BipconsError, DesignError, Interrupted, SimulationError
+from .errors import BipconsError, DesignError, InputError, Interrupted, ScenarioError, SimulationError
 from .outdir import EXPORT, FMUS, STABILITY, SWEEP, OutputDir
 
 __all__ = ["main", "cli"]
@@ -426,7 +426,7 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, feed
             est = preflight(s, fmt=fmt, plots=not no_plots, options=names, step=step,
                             scheme=scheme, t_end=t_end, output_interval=output_interval,
                             feedthrough=feedthrough, delay=delay, loss=loss, seed=seed)
-        except SimulationError as e:
+        except (SimulationError, ScenarioError, InputError) as e:
             _fail(str(e))
         od.reserve(est.disk)
         _announce(est, "run")
