@@ -4,7 +4,7 @@
     bipcons design SCENARIO [--check-paper] [--json]
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR
-    bipcons export SCENARIO --out DIR [--step H] [--signed-edges]
+    bipcons export SCENARIO --out DIR [--step H] [--signed-edges] [--shared-fmus]
     bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
     bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS]
     bipcons report DIR [--out FILE]
@@ -363,12 +363,16 @@ def build_fmus(scenario, out):
 @click.option("--signed-edges", is_flag=True,
               help="Carry sgn(a_ij) as LinearTransformation on xh connections (libcosim/ecos "
                    "apply it; FMPy does not).")
-def export(scenario, out, step, fmu_dir, signed_edges):
-    """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos)."""
+@click.option("--shared-fmus", is_flag=True,
+              help="One FMU per kind and shape (the first instance's start values) instead of "
+                   "one per instance: smaller, but then only hosts that apply the .ssv parameter "
+                   "sets run the scenario.")
+def export(scenario, out, step, fmu_dir, signed_edges, shared_fmus):
+    """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos, FMPy)."""
     from .export import export_ssp
     s = _load(scenario)
     path = export_ssp(s, Path(out), step=step, fmu_dir=Path(fmu_dir) if fmu_dir else None,
-                      signed_edges=signed_edges)
+                      signed_edges=signed_edges, shared_fmus=shared_fmus)
     click.echo(f"export: wrote {path}")
 
 

@@ -7,8 +7,11 @@
   with no script), their connectors, the connections of SPEC section 8, a ``DefaultExperiment``
   with the horizon and the communication step in the ``osp:FixedStepAlgorithm`` annotation
   (``baseStepSize``, what libcosim reads);
-* ``resources/<model identifier>.fmu``: the FMUs, built with that scenario's values as start
-  values (:meth:`bipcons.fmus.build.FMUSpec.with_start`), shared by instances of one kind/shape;
+* ``resources/<model identifier>.fmu``: the FMUs, one per instance, each built with that
+  instance's values as start values (:meth:`bipcons.fmus.build.FMUSpec.with_start`), so a
+  master that applies no parameter set (FMPy's ``simulate_ssp``, ecos without
+  ``parameter_set``) runs the same system; ``shared_fmus=True``: one per kind and shape, with the
+  first instance's values (smaller; then only the parameter sets make the instances);
 * ``resources/<component>.ssv``: one parameter set per component with every parameter of that
   instance, computed ones included (``varrho``, ``d``, ``g``, the neighbour weights ``a_nb``),
   bound by the component's ``ParameterBinding`` (bare names: what libcosim, ecos and FMPy read).
@@ -119,8 +122,14 @@ def record_columns(scenario) -> dict[str, list[str]]:
     return {s.name: [ssp(b) for b in net.record[s.name]] for s in signals.SERIES}
 
 
-def system(scenario, *, step: float | None = None, signed_edges: bool = False) -> System:
-    """The scenario's co-simulation as SSP components and connections (no files written)."""
+def system(scenario, *, step: float | None = None, signed_edges: bool = False,
+           per_instance: bool = False) -> System:
+    """The scenario's co-simulation as SSP components and connections (no files written).
+
+    Each component's FMU spec carries start values: with ``per_instance`` that instance's own
+    parameters and the values its inputs have at t0 (one FMU per instance: a host that applies
+    no parameter set still runs the scenario); otherwise those of the first instance of each
+    kind and shape (one FMU per kind and shape, the parameter sets make the instances)."""
     from .fmus.build import FMUSpec
     from .orchestrator.network import network
     net = network(scenario)
@@ -160,8 +169,11 @@ def system(scenario, *, step: float | None = None, signed_edges: bool = False) -
         inputs_t0.setdefault(comp, {})[var] = at_t0.get(a, 0.0) * (factor or 1.0)
     experiment = (0.0, float(scenario.t_end), h)
     new_spec = {}
-    for c in comps:    # the first instance of each kind and shape gives its FMU's start values
-        if c.spec not in new_spec:
+    for c in comps:
+        if per_instance:
+            c.spec = c.spec.with_start({**c.parameters, **inputs_t0.get(c.name, {})}, experiment)
+            continue
+        if c.spec not in new_spec:   # the first instance of its kind and shape
             new_spec[c.spec] = c.spec.with_start({**firsts[c.spec], **inputs_t0.get(c.name, {})},
                                                  experiment)
         c.spec = new_spec[c.spec]
@@ -296,15 +308,17 @@ def _osp(sysm: System, sources: dict) -> bytes:
 
 
 def export_ssp(scenario, out_dir, *, step: float | None = None, fmu_dir=None,
-               signed_edges: bool = False, validate: bool = True) -> Path:
+               signed_edges: bool = False, shared_fmus: bool = False,
+               validate: bool = True) -> Path:
     """Write ``out_dir/<scenario name>.ssp`` (see the module docstring); return its path.
 
     ``step`` overrides the scenario's communication step; ``fmu_dir`` is the FMU build cache
-    (default :func:`bipcons.fmus.build.default_cache_dir`). With ``validate`` the .ssd is
-    checked against the SSP 1.0 schema that fmpy ships (needs ``lxml``; skipped without it).
+    (default :func:`bipcons.fmus.build.default_cache_dir`); ``shared_fmus``: one FMU per kind
+    and shape instead of one per instance. With ``validate`` the .ssd is checked against the
+    SSP 1.0 schema that fmpy ships (needs ``lxml``; skipped without it).
     """
     from .fmus.build import build_fmu
-    sysm = system(scenario, step=step, signed_edges=signed_edges)
+    sysm = system(scenario, step=step, signed_edges=signed_edges, per_instance=not shared_fmus)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     built, sources = {}, {}

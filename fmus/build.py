@@ -18,7 +18,13 @@ start value, set by the master at instantiation. Steps of a build:
    so none depends directly on an input set afterwards), and ``InitialUnknowns`` lists every
    output (pythonfmu leaves it out; no ``dependencies`` attribute there = may depend on every
    known, which is right: at initialisation ``u`` depends on the neighbour inputs).
-5. ``fmpy.validation.validate_fmu`` must report zero problems, else :class:`BuildError`.
+5. The loader (:mod:`bipcons.fmus.loader`): compiled with the machine's C compiler into
+   ``binaries/linux64/<model identifier>.so``, pythonfmu's library moved beside it as
+   ``<model identifier>.pythonfmu.so`` (stripped), the Windows binary dropped (it needs a Python
+   the host provides, and is not guarded); every member compressed. The FMU then runs in any
+   host, with or without Python in it. Without a C compiler the FMU stays as pythonfmu makes it
+   (one line on stderr says what non-Python hosts then need).
+6. ``fmpy.validation.validate_fmu`` must report zero problems, else :class:`BuildError`.
 
 The cache key is the model identifier itself (kind, shape, source hash), so a cached file is
 reused exactly when it would be rebuilt identically. Files are written atomically, each with a
@@ -36,6 +42,7 @@ import fcntl
 import hashlib
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import zipfile
@@ -45,6 +52,7 @@ from xml.etree import ElementTree as ET
 
 from ..errors import BuildError
 from ..outdir import write_atomic
+from . import loader
 
 __all__ = ["FMUSpec", "BuildError", "build_fmu", "verify", "sidecar", "source_hash",
            "default_cache_dir",
@@ -56,7 +64,7 @@ RUNTIME_DIR = HERE / "runtime"
 # ``runtime/_deps.py``): the equations, declared once. tests/test_fmus.py checks that this list,
 # the names ``_deps`` imports and the files inside a built FMU agree.
 BUNDLED_MODULES = ("bipcons.dynamics", "bipcons.errors", "bipcons.profiles")
-BUILD_FORMAT = "1"          # bump when the build step itself changes what it writes
+BUILD_FORMAT = "2"          # bump when the build step itself changes what it writes
 KINDS = ("leader", "plant", "follower", "source", "null")
 
 
@@ -84,6 +92,7 @@ def source_hash() -> str:
     h = hashlib.sha256(f"bipcons-fmu {BUILD_FORMAT} pythonfmu {pythonfmu.__version__}\n".encode())
     h.update(_MODULE.encode() + b"\0" + Path(__file__).read_bytes() + b"\0")
     h.update((HERE / "fmudoc.py").read_bytes() + b"\0")
+    h.update(loader.fingerprint())   # the loader's sources and the Python it records
     for name, path in bundled_sources():
         h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
     return h.hexdigest()[:8]
@@ -260,7 +269,7 @@ def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
         raw = tmp / f"{ident}.fmu"
         _pythonfmu_build(script, raw, pkg, ident, package)
         final = tmp / "final.fmu"
-        _patch(raw, final, _slave_class(spec).feedthrough(spec.config), spec)
+        _patch(raw, final, _slave_class(spec).feedthrough(spec.config), spec, ident=ident)
         problems = _validate(final)
         if problems:
             raise BuildError(f"{ident}.fmu fails fmpy.validate_fmu: " + "; ".join(problems))
@@ -290,24 +299,60 @@ def _slave_class(spec: FMUSpec):
     return getattr(slaves, _CLASS[spec.kind])
 
 
-def _patch(src: Path, dst: Path, feedthrough: dict, spec: FMUSpec | None = None) -> None:
+_NOTICE = []
+
+
+def _loader_notice(why: str) -> None:
+    """Once per process: what FMUs built without their loader need."""
+    if not _NOTICE:
+        _NOTICE.append(why)
+        print(f"bipcons: {why}: the FMUs are built without their loader; "
+              f"{loader.NON_PYTHON_HOSTS}", file=sys.stderr)
+
+
+def _patch(src: Path, dst: Path, feedthrough: dict, spec: FMUSpec | None = None, *,
+           ident: str | None = None) -> None:
     """Rewrite modelDescription.xml (ModelStructure, units, DefaultExperiment), add
-    ``documentation/index.html`` and copy every other member unchanged."""
+    ``documentation/index.html`` and, with ``ident``, the loader in front of pythonfmu's
+    library (step 5 of the module docstring); copy every other member, compressed."""
     from . import fmudoc
-    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
-        md = None
-        for info in zin.infolist():
-            data = zin.read(info.filename)
-            if info.filename == "modelDescription.xml":
-                data = _patch_model_description(data, feedthrough)
-                if spec is not None:
-                    data = fmudoc.annotate(data, spec)
-                md = data
-            if info.filename.startswith("documentation/"):
-                continue
-            zout.writestr(info, data)
-        if spec is not None and md is not None:
-            zout.writestr("documentation/index.html", fmudoc.index_html(md, spec))
+    why = loader.unavailable() if ident else "no model identifier"
+    if ident and why:
+        _loader_notice(why)
+    with zipfile.ZipFile(src) as zin:
+        members = {info.filename: zin.read(info.filename) for info in zin.infolist()}
+    md = _patch_model_description(members["modelDescription.xml"], feedthrough)
+    if spec is not None:
+        md = fmudoc.annotate(md, spec, loader=not why)
+    members["modelDescription.xml"] = md
+    members = {k: v for k, v in members.items() if not k.startswith("documentation/")}
+    if spec is not None:
+        members["documentation/index.html"] = fmudoc.index_html(md, spec, loader=not why).encode()
+    if not why:
+        members = _with_loader(members, ident, md)
+    with zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
+        for name, data in members.items():
+            zout.writestr(name, data)
+
+
+def _with_loader(members: dict, ident: str, md: bytes) -> dict:
+    """pythonfmu's Linux library renamed (stripped), the loader compiled in its place, the other
+    platforms' binaries dropped."""
+    lib = f"binaries/{loader.PLATFORM}/{ident}.so"
+    if lib not in members:
+        raise BuildError(f"pythonfmu's build of {ident} has no {lib}")
+    with tempfile.TemporaryDirectory(prefix="bipcons_bin_") as tmp:
+        real = Path(tmp, f"{ident}.pythonfmu.so")
+        real.write_bytes(members[lib])
+        strip = shutil.which("strip")
+        if strip:   # symbols only a debugger reads: a quarter of the file
+            subprocess.run([strip, "--strip-unneeded", str(real)], capture_output=True, check=False)
+        front = Path(tmp, f"{ident}.so")
+        loader.compile_loader(ident, md, front)
+        out = {k: v for k, v in members.items() if not k.startswith("binaries/")}
+        out[lib] = front.read_bytes()
+        out[f"binaries/{loader.PLATFORM}/{real.name}"] = real.read_bytes()
+    return out
 
 
 def _base(name: str) -> str:

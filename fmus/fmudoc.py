@@ -12,7 +12,7 @@ from __future__ import annotations
 import html
 from xml.etree import ElementTree as ET
 
-__all__ = ["EQUATIONS", "UNITS", "annotate", "index_html"]
+__all__ = ["EQUATIONS", "HOST_NEEDS", "UNITS", "annotate", "index_html"]
 
 # The paper's states, inputs and outputs are dimensionless; the rates that multiply a state to
 # give a time derivative carry 1/s (x' = A x, xh' = ... + Lbar (y - C xh), zh' = -iota E^T E zh).
@@ -51,8 +51,9 @@ def _base(name: str) -> str:
     return name.split("[", 1)[0]
 
 
-def annotate(data: bytes, spec) -> bytes:
-    """Add units (with their UnitDefinitions) and the spec's DefaultExperiment."""
+def annotate(data: bytes, spec, *, loader: bool = False) -> bytes:
+    """Add units (with their UnitDefinitions) and the spec's DefaultExperiment; with ``loader``
+    the model description says that the binary is the bipcons loader."""
     root = ET.fromstring(data)
     used = set()
     for v in root.find("ModelVariables").findall("ScalarVariable"):
@@ -73,11 +74,21 @@ def annotate(data: bytes, spec) -> bytes:
         de = ET.Element("DefaultExperiment", startTime=repr(start), stopTime=repr(stop),
                         stepSize=repr(step))
         root.insert(list(root).index(root.find("ModelVariables")), de)
+    if loader:
+        root.set("generationTool", f"{root.get('generationTool', 'PythonFMU')} + the bipcons loader")
     ET.indent(root, space="  ")
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
 
 
-def index_html(data: bytes, spec) -> str:
+HOST_NEEDS = {
+    True: ("its binary brings up the Python it was built with (or the one named by the "
+           "environment variable BIPCONS_FMU_PYTHON) when the host has none, and shares the "
+           "host's interpreter when it has one"),
+    False: "needs Python 3 with numpy in the host process",
+}
+
+
+def index_html(data: bytes, spec, *, loader: bool = False) -> str:
     """The documentation page: what the FMU computes and every variable."""
     root = ET.fromstring(data)
     ident = root.find("CoSimulation").get("modelIdentifier")
@@ -97,7 +108,7 @@ def index_html(data: bytes, spec) -> str:
 <html><head><meta charset="utf-8"><title>{html.escape(ident)}</title></head><body>
 <h1>{html.escape(ident)}</h1>
 <p>{html.escape(root.get("description", ""))}. FMI 2.0 co-simulation, built with pythonfmu by
-bipcons (needs Python 3 with numpy on the host). Dimensions: {html.escape(repr(spec.config))}.</p>
+bipcons ({html.escape(HOST_NEEDS[loader])}). Dimensions: {html.escape(repr(spec.config))}.</p>
 <h2>Equations</h2>
 <pre>{eq}</pre>
 <p>Every input is held over a communication step; outputs are computed at the end of each step

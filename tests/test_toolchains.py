@@ -211,7 +211,7 @@ def test_archive_holds_the_system_the_parameters_and_the_fmus(paper_scenario, ar
     assert path.name == "paper.ssp"
     names = zipfile.ZipFile(path).namelist()
     assert "SystemStructure.ssd" in names and "OspSystemStructure.xml" in names
-    assert sum(n.endswith(".fmu") for n in names) == 5      # leader, plant, follower k=1/2, source
+    assert sum(n.endswith(".fmu") for n in names) == 10     # one per instance
     ssd = (folder / "SystemStructure.ssd").read_bytes()
     assert validate_ssd(ssd) == []
     from fmpy.ssp.ssd import read_ssd as fmpy_read_ssd      # FMPy reads the archive itself
@@ -240,6 +240,17 @@ def test_archive_holds_the_system_the_parameters_and_the_fmus(paper_scenario, ar
     ssv = ET.parse(folder / "resources" / "follower_4.ssv").getroot()
     assert ssv.get("name") == "paper" and len(list(ssv.iter(f"{{{SSV_NS}}}Parameter"))) == \
         len(params["follower_4"])
+
+
+def test_shared_fmus_are_one_per_kind_and_shape(paper_scenario, fmu_dir, tmp_path):
+    """--shared-fmus: today's layout, one FMU per kind and shape, the first instance's values
+    as start values (only the .ssv sets make the instances)."""
+    path = export_ssp(paper_scenario, tmp_path, fmu_dir=fmu_dir, shared_fmus=True)
+    names = zipfile.ZipFile(path).namelist()
+    assert sum(n.endswith(".fmu") for n in names) == 5      # leader, plant, follower k=1/2, source
+    sysm = read_ssd(unzip(path, tmp_path / "x"))
+    by = {c.name: c for c in sysm.components}
+    assert by["plant_1"].spec == by["plant_4"].spec and by["follower_1"].spec == by["follower_2"].spec
 
 
 def test_signed_edges_carry_only_the_edge_sign(paper_scenario, fmu_dir, tmp_path):

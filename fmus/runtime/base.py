@@ -31,6 +31,14 @@ are ``fixed``: they are compiled into the step maps) once initialisation mode is
 a finite number > 0 or a non-finite time. A refused call stores nothing and raises; pythonfmu
 0.7 turns every exception into ``fmi2Fatal`` (its wrapper has no path to ``fmi2Error`` from
 Python), with the message, which names the instance and the variable, in the FMU's log.
+A step that would make an output non-finite (every state is an output, or enters one: the
+follower's ``zh`` through ``fh = zh + K xh``) is refused too: the outputs keep their values at
+the current communication point, the message names the instance, the variable and the time,
+and ``do_step`` returns False, which pythonfmu reports as ``fmi2Discard`` (the only other
+status it lets Python return; ``fmi2GetRealStatus(fmi2LastSuccessfulTime)`` is then the
+current point). Every later step is refused the same way. A feedthrough output computed
+non-finite when it is read (the follower's ``u`` once ``c`` has overflowed) makes
+``fmi2GetReal`` raise (``fmi2Fatal``), and later steps are refused.
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ import math
 
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real, String
+from pythonfmu.enums import Fmi2Status
 
 __all__ = ["ArraySlave", "element_names"]
 
@@ -60,6 +69,11 @@ def _escaping(slave) -> None:
     """
     for obj in (type(slave), slave, slave.log_queue):
         _incref(obj)
+
+
+def _first_nonfinite(values: list, vr0: int):
+    """The value reference of the first non-finite value (``values[0]`` is ``vr0``), or None."""
+    return next((vr0 + i for i, x in enumerate(values) if not math.isfinite(x)), None)
 
 
 def element_names(name: str, shape: tuple) -> list[str]:
@@ -93,11 +107,15 @@ class ArraySlave(Fmi2Slave):
         self._held = False                 # feedthrough outputs read (latched) since the last step
         self._latch = True                 # False: recompute them from the inputs at every step
         self._has_ft = bool(self.feedthrough(self.CONFIG))
-        self._t0 = 0.0
+        self._t0 = self._t = 0.0         # start time; the last communication point reached
         self._running = False              # initialisation mode is over: parameters are fixed
         self.declare()
+        outs = [vr for vr, var in self.vars.items() if var.causality == Fmi2Causality.output]
+        self._outs = (min(outs), max(outs) + 1) if outs else (0, 0)   # contiguous (see module)
+        self._refused = ""                 # why the last step was refused (then every later one)
         ft = self.feedthrough(self.CONFIG)
         self._ft_vrs = frozenset(vr for name in ft for vr in range(*self.span(name)))
+        self._ft_span = (min(self._ft_vrs), max(self._ft_vrs) + 1) if ft else (0, 0)
 
     # ------------------------------------------------------------------ declaration
     @classmethod
@@ -183,12 +201,25 @@ class ArraySlave(Fmi2Slave):
                 if self._dirty:
                     self.refresh_feedthrough()
                     self._dirty = False
+                    if not _isfinite(sum(self._v[self._ft_span[0]:self._ft_span[1]])):
+                        self._refuse_feedthrough()
                 self._held = self._latch
             v = self._v
             return [v[i] for i in vrs]
         except BaseException:
             _escaping(self)
             raise
+
+    def _refuse_feedthrough(self) -> None:
+        """Raise when a feedthrough output just computed is not finite (huge finite values pass);
+        every later step is refused."""
+        a, b = self._ft_span
+        bad = _first_nonfinite(self._v[a:b], a)
+        if bad is not None:
+            self._refused = (f"{self.instance_name}: fmi2GetReal at t = {self._t!r}: "
+                             f"{self.vars[bad].name} = {self._v[bad]!r}, computed from the state "
+                             "and the inputs held, is not finite")
+            raise ValueError(self._refused)
 
     def _refuse_set(self, vrs, values) -> None:
         """Raise for a non-finite value or a parameter set after initialisation (see module)."""
@@ -223,6 +254,8 @@ class ArraySlave(Fmi2Slave):
 
     def do_step(self, current_time, step_size):
         try:
+            if self._refused:
+                return self._refuse_step(None, None, current_time, step_size)
             if not (step_size > 0 and math.isfinite(step_size) and math.isfinite(current_time)):
                 raise ValueError(f"{self.instance_name}: fmi2DoStep: communicationStepSize = "
                                  f"{step_size!r} at currentCommunicationPoint = "
@@ -234,14 +267,44 @@ class ArraySlave(Fmi2Slave):
                 (self.refresh_inputs if self._held else self.refresh_feedthrough)()
                 self._dirty = False
             self._held = False
+            v, (a, b) = self._v, self._outs
+            before = v[a:b]        # finite, but for a feedthrough output sampled since the step
+            if not _isfinite(sum(before)):      # a false alarm on huge finite values: exact check
+                bad = _first_nonfinite(before, a)
+                if bad is not None:
+                    return self._refuse_step(bad, before, current_time, step_size, now=True)
             self.step(current_time, step_size)
+            if not _isfinite(sum(v[a:b])):
+                bad = _first_nonfinite(v[a:b], a)
+                if bad is not None:
+                    return self._refuse_step(bad, before, current_time, step_size)
+            self._t = current_time + step_size
             return True
         except BaseException:
             _escaping(self)
             raise
 
+    def _refuse_step(self, bad, before, t: float, h: float, *, now: bool = False) -> bool:
+        """Log why the step from ``t`` is refused and keep the outputs at ``t`` (``before``, their
+        values there). ``bad``: the value reference of the first non-finite output, after the
+        step, or already at ``t`` (``now``: a feedthrough output computed when it was read);
+        None: an earlier step was refused (see the module docstring)."""
+        if bad is None:
+            msg = (f"{self.instance_name}: fmi2DoStep from t = {t!r}: refused, an earlier step "
+                   f"was refused ({self._refused})")
+        else:
+            v, (a, b) = self._v, self._outs
+            what = (f"{self.vars[bad].name} = {v[bad]!r} at t = {t!r} is not finite" if now else
+                    f"{self.vars[bad].name} would be {v[bad]!r}, not finite")
+            self._refused = f"{self.instance_name}: fmi2DoStep from t = {t!r} with h = {h!r}: {what}"
+            msg = self._refused + f": step refused, the outputs stay at t = {t!r} (fmi2Discard)"
+            v[a:b] = before
+            self._has_ft = self._dirty = False   # nor is u recomputed from the refused state
+        self.log(msg, Fmi2Status.error)
+        return False
+
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
-        self._t0 = float(start_time)
+        self._t0 = self._t = float(start_time)
 
     def enter_initialization_mode(self):
         self._init_phase = True

@@ -1,0 +1,786 @@
+/* bipcons FMU loader: the library a host loads as binaries/linux64/<modelIdentifier>.so.
+
+   pythonfmu's own library (shipped beside this one, renamed <modelIdentifier>.pythonfmu.so) does
+   not link libpython: it needs a Python interpreter already in the process. This loader
+   provides one, and guards the FMI 2.0 contract in front of it:
+
+   * Python. If the process already has a running interpreter (a Python host: fmpy, libcosimpy,
+     ecospy), the FMU shares it. Otherwise the loader dlopens the libpython recorded when the FMU
+     was built (RTLD_GLOBAL), starts it with the recorded home and program name, no site module
+     and no PYTHON* environment variables, puts the site-packages that hold numpy on sys.path,
+     and releases the GIL (pythonfmu takes it with PyGILState_Ensure). pythonfmu starts Python
+     only when Py_IsInitialized() is false, so the loader owns an interpreter it started; it
+     never finalises it (the process exit ends it: finalising with numpy loaded is where hosts
+     crash at exit). BIPCONS_FMU_PYTHON=/path/to/python names another interpreter (an FMU moved
+     to another machine): the loader runs it once with the query script of the build
+     (bipcons/fmus/loader/pyinfo.py) to learn its library, home and numpy. Without a usable
+     Python, fmi2Instantiate logs what it looked for and which variable to set, and returns
+     NULL.
+
+   * The contract. Every instance has a state (instantiated, initialisation mode, step mode,
+     step failed, terminated, error, fatal); a call not allowed in the instance's state returns
+     fmi2Error with a logger message. Handles are checked against a registry of the live
+     instances before anything is dereferenced: a freed or unknown handle is refused (a message
+     on stderr, the only channel left) and fmi2Error returned, so use after free and double
+     free cannot crash. Value references are checked against the model description (type and,
+     for a set, causality) before the call reaches Python.
+
+   Configuration (identifier, GUID, recorded Python, the variables) comes from the generated
+   header included below; bipcons/fmus/loader/__init__.py writes it and compiles this file. */
+
+#define _GNU_SOURCE
+#include <dlfcn.h>
+#include <errno.h>
+#include <limits.h>
+#include <pthread.h>
+#include <spawn.h>
+#include <stdarg.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/stat.h>
+#include <sys/wait.h>
+#include <unistd.h>
+#include <wchar.h>
+
+#include "fmi2Functions.h"
+#include "bipcons_loader_config.h"   /* generated: see the end of this comment block */
+
+/* The generated header defines:
+     BIPCONS_IDENT, BIPCONS_GUID                 strings
+     BIPCONS_PY_LIBRARY, BIPCONS_PY_HOME, BIPCONS_PY_PROGRAM, BIPCONS_PY_STDLIB, BIPCONS_PY_PATH
+     BIPCONS_PY_QUERY                            the query script (Python source)
+     BIPCONS_NVARS and  static const unsigned char bipcons_var_kind[BIPCONS_NVARS];
+                        static const char *const bipcons_var_name[BIPCONS_NVARS];      */
+
+extern char **environ;
+
+#define ENV_PYTHON "BIPCONS_FMU_PYTHON"
+
+/* variable kinds: low 3 bits the type, then what may be set */
+enum { T_NONE = 0, T_REAL = 1, T_INTEGER = 2, T_BOOLEAN = 3, T_STRING = 4 };
+#define K_TYPE(k) ((k) & 7)
+#define K_SETTABLE 8          /* parameter or input: may be set (the slave refuses a fixed
+                                 parameter after initialisation itself) */
+
+enum State { S_INSTANTIATED, S_INIT, S_STEP, S_STEP_FAILED, S_TERMINATED, S_ERROR, S_FATAL };
+static const char *const STATE_NAME[] = {
+    "instantiated", "initialization mode", "step mode", "step failed (fmi2DoStep returned fmi2Discard)",
+    "terminated", "error", "fatal"};
+#define ST(s) (1u << (s))
+#define READABLE (ST(S_INSTANTIATED) | ST(S_INIT) | ST(S_STEP) | ST(S_STEP_FAILED) | ST(S_TERMINATED) | ST(S_ERROR))
+#define WRITABLE (ST(S_INSTANTIATED) | ST(S_INIT) | ST(S_STEP))
+#define NOT_FATAL (READABLE)
+
+typedef struct Inst {
+    fmi2Component real;               /* pythonfmu's component */
+    enum State state;
+    int logging;                      /* what the host asked for (fmi2OK messages only then) */
+    char *name;
+    fmi2CallbackFunctions cb;         /* the host's callbacks, copied */
+    fmi2CallbackFunctions ours;       /* what pythonfmu gets: our logger, the host's memory */
+} Inst;
+
+/* ------------------------------------------------------------------ the real library */
+static struct {
+    fmi2InstantiateTYPE *instantiate;
+    fmi2FreeInstanceTYPE *freeInstance;
+    fmi2SetDebugLoggingTYPE *setDebugLogging;
+    fmi2SetupExperimentTYPE *setupExperiment;
+    fmi2EnterInitializationModeTYPE *enterInitializationMode;
+    fmi2ExitInitializationModeTYPE *exitInitializationMode;
+    fmi2TerminateTYPE *terminate;
+    fmi2ResetTYPE *reset;
+    fmi2GetRealTYPE *getReal;
+    fmi2GetIntegerTYPE *getInteger;
+    fmi2GetBooleanTYPE *getBoolean;
+    fmi2GetStringTYPE *getString;
+    fmi2SetRealTYPE *setReal;
+    fmi2SetIntegerTYPE *setInteger;
+    fmi2SetBooleanTYPE *setBoolean;
+    fmi2SetStringTYPE *setString;
+    fmi2DoStepTYPE *doStep;
+    fmi2GetStatusTYPE *getStatus;
+    fmi2GetRealStatusTYPE *getRealStatus;
+    fmi2GetIntegerStatusTYPE *getIntegerStatus;
+    fmi2GetBooleanStatusTYPE *getBooleanStatus;
+    fmi2GetStringStatusTYPE *getStringStatus;
+} R;
+
+static pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
+static int ready = 0;                  /* 1: Python and the real library are up; -1: failed */
+static char failure[2048];             /* why, when ready == -1 */
+
+/* registry: live instances (scanned on every call), freed ones (kept for the message; never
+   released, so a freed handle never aliases a new instance) */
+static Inst **live = NULL, **dead = NULL;
+static size_t n_live = 0, cap_live = 0, n_dead = 0, cap_dead = 0;
+
+static int push(Inst ***arr, size_t *n, size_t *cap, Inst *x) {
+    if (*n == *cap) {
+        size_t c = *cap ? 2 * *cap : 16;
+        Inst **a = realloc(*arr, c * sizeof *a);
+        if (!a) return -1;
+        *arr = a;
+        *cap = c;
+    }
+    (*arr)[(*n)++] = x;
+    return 0;
+}
+
+/* ------------------------------------------------------------------ messages */
+static void vlog(Inst *in, fmi2Status status, const char *fmt, va_list ap) {
+    char msg[2048], esc[4096];
+    vsnprintf(msg, sizeof msg, fmt, ap);
+    if (!in || !in->cb.logger) {
+        fprintf(stderr, "%s: %s\n", in && in->name ? in->name : BIPCONS_IDENT, msg);
+        return;
+    }
+    /* the logger takes a printf format: escape '%' so the text arrives as written */
+    size_t j = 0;
+    for (size_t i = 0; msg[i] && j + 2 < sizeof esc; i++) {
+        if (msg[i] == '%') esc[j++] = '%';
+        esc[j++] = msg[i];
+    }
+    esc[j] = 0;
+    in->cb.logger(in->cb.componentEnvironment, in->name, status, "bipcons", esc);
+}
+
+static void logf_(Inst *in, fmi2Status status, const char *fmt, ...) {
+    va_list ap;
+    va_start(ap, fmt);
+    vlog(in, status, fmt, ap);
+    va_end(ap);
+}
+
+/* pythonfmu's messages pass through here: always for fmi2Warning and worse, fmi2OK ones only
+   when the host turned logging on. (pythonfmu itself drops every message, errors included,
+   unless logging is on: the loader turns it on and filters.) */
+static void relay(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status,
+                  fmi2String category, fmi2String message, ...) {
+    Inst *in = (Inst *)env;
+    if (!in || !in->cb.logger || (status == fmi2OK && !in->logging)) return;
+    char esc[8192];
+    size_t j = 0;
+    for (size_t i = 0; message && message[i] && j + 2 < sizeof esc; i++) {
+        if (message[i] == '%') esc[j++] = '%';
+        esc[j++] = message[i];
+    }
+    esc[j] = 0;
+    in->cb.logger(in->cb.componentEnvironment, name ? name : in->name, status, category, esc);
+}
+
+/* ------------------------------------------------------------------ finding an instance */
+static Inst *find(fmi2Component c, const char *fn) {
+    Inst *in = NULL;
+    const char *freed = NULL;
+    pthread_mutex_lock(&lock);
+    for (size_t i = 0; i < n_live; i++)
+        if ((fmi2Component)live[i] == c) { in = live[i]; break; }
+    if (!in)
+        for (size_t i = n_dead; i-- > 0;)
+            if ((fmi2Component)dead[i] == c) { freed = dead[i]->name; break; }
+    pthread_mutex_unlock(&lock);
+    if (!in) {
+        if (freed)
+            fprintf(stderr, "%s: %s: instance %s was freed by fmi2FreeInstance: call refused "
+                    "(fmi2Error)\n", BIPCONS_IDENT, fn, freed);
+        else
+            fprintf(stderr, "%s: %s: %p is not an instance of this FMU: call refused (fmi2Error)\n",
+                    BIPCONS_IDENT, fn, c);
+    }
+    return in;
+}
+
+/* Every pythonfmu call takes the GIL with PyGILState_Ensure and gives it back with
+   PyGILState_Release. On a thread that has no Python thread state (a host's worker thread:
+   libcosim, ecos), Ensure creates one and Release destroys it again, at every call: that churn
+   (allocating the state and its frame stack, and unmapping them) cost more than the FMU's own
+   work. The first call on such a thread therefore takes the GIL once and releases it with
+   PyEval_SaveThread, which keeps the thread state: pythonfmu's Ensure/Release pairs then only
+   take and release the GIL. Skipped when the thread holds the GIL already (a host calling from
+   Python without releasing it: releasing it here would pull it from under the host). */
+typedef int (*gil_check_fn)(void);
+typedef int (*gil_ensure_fn)(void);
+static gil_check_fn gil_check = NULL;
+static gil_ensure_fn gil_ensure = NULL;
+static void *(*gil_save)(void) = NULL;
+static __thread int pinned = 0;
+
+static void pin_thread_state(void) {
+    if (pinned || !gil_save) return;
+    pinned = 1;
+    if (gil_check()) return;
+    gil_ensure();
+    gil_save();
+}
+
+/* the instance if ``fn`` is allowed in its state, else NULL (after a message) */
+static Inst *enter(fmi2Component c, const char *fn, unsigned allowed) {
+    pin_thread_state();
+    Inst *in = find(c, fn);
+    if (in && !(allowed & ST(in->state))) {
+        logf_(in, fmi2Error, "%s: %s is not allowed in state '%s' (FMI 2.0 co-simulation "
+              "state machine): call refused", in->name, fn, STATE_NAME[in->state]);
+        return NULL;
+    }
+    return in;
+}
+
+/* the state after a forwarded call returned ``st`` (``ok`` the state on success) */
+static fmi2Status after(Inst *in, fmi2Status st, enum State ok) {
+    if (st == fmi2OK || st == fmi2Warning) in->state = ok;
+    else if (st == fmi2Error) in->state = S_ERROR;
+    else if (st == fmi2Fatal) in->state = S_FATAL;
+    return st;
+}
+
+static const char *TYPE_NAME[] = {"(none)", "Real", "Integer", "Boolean", "String"};
+
+static fmi2Status check_vrs(Inst *in, const char *fn, const fmi2ValueReference vr[], size_t nvr,
+                            const void *values, int type, int set) {
+    if (nvr && (!vr || !values)) {
+        logf_(in, fmi2Error, "%s: %s: a NULL array for %zu values: call refused", in->name, fn, nvr);
+        return fmi2Error;
+    }
+    for (size_t i = 0; i < nvr; i++) {
+        unsigned v = vr[i];
+        if (v >= BIPCONS_NVARS || K_TYPE(bipcons_var_kind[v]) != type) {
+            if (v < BIPCONS_NVARS)
+                logf_(in, fmi2Error, "%s: %s: value reference %u is %s, a %s variable, not %s: "
+                      "call refused (nothing was %s)", in->name, fn, v, bipcons_var_name[v],
+                      TYPE_NAME[K_TYPE(bipcons_var_kind[v])], TYPE_NAME[type], set ? "set" : "read");
+            else
+                logf_(in, fmi2Error, "%s: %s: value reference %u is not a variable of this FMU "
+                      "(it has %u): call refused (nothing was %s)", in->name, fn, v,
+                      (unsigned)BIPCONS_NVARS, set ? "set" : "read");
+            return fmi2Error;
+        }
+        if (set && !(bipcons_var_kind[v] & K_SETTABLE)) {
+            logf_(in, fmi2Error, "%s: %s: %s is an output: only parameters and inputs can be set "
+                  "(nothing was set)", in->name, fn, bipcons_var_name[v]);
+            return fmi2Error;
+        }
+    }
+    return fmi2OK;
+}
+
+/* ------------------------------------------------------------------ bringing up Python */
+typedef struct {
+    char library[PATH_MAX], home[PATH_MAX], program[PATH_MAX], stdlib[PATH_MAX], path[PATH_MAX];
+} PyPlace;
+
+static int is_file(const char *p) {
+    struct stat st;
+    return p[0] && stat(p, &st) == 0 && S_ISREG(st.st_mode);
+}
+
+static void copy(char *dst, const char *src) {
+    snprintf(dst, PATH_MAX, "%s", src);
+}
+
+/* run ``exe -I -c QUERY`` and read key=value lines into ``pl``; 0 or -1 with ``failure`` set */
+static int query(const char *exe, PyPlace *pl) {
+    int fd[2];
+    if (pipe(fd) != 0) {
+        snprintf(failure, sizeof failure, "cannot create a pipe (%s)", strerror(errno));
+        return -1;
+    }
+    posix_spawn_file_actions_t fa;
+    posix_spawn_file_actions_init(&fa);
+    posix_spawn_file_actions_adddup2(&fa, fd[1], 1);
+    posix_spawn_file_actions_addclose(&fa, fd[0]);
+    posix_spawn_file_actions_addclose(&fa, fd[1]);
+    char *argv[] = {(char *)exe, "-I", "-c", (char *)BIPCONS_PY_QUERY, NULL};
+    pid_t pid;
+    int rc = posix_spawn(&pid, exe, &fa, NULL, argv, environ);
+    posix_spawn_file_actions_destroy(&fa);
+    close(fd[1]);
+    if (rc != 0) {
+        close(fd[0]);
+        snprintf(failure, sizeof failure, "cannot run %s=%s (%s)", ENV_PYTHON, exe, strerror(rc));
+        return -1;
+    }
+    char buf[16384];
+    size_t n = 0;
+    ssize_t k;
+    while (n + 1 < sizeof buf && (k = read(fd[0], buf + n, sizeof buf - 1 - n)) > 0) n += (size_t)k;
+    buf[n] = 0;
+    close(fd[0]);
+    int status = 0;
+    while (waitpid(pid, &status, 0) < 0 && errno == EINTR) {}
+    if (!WIFEXITED(status) || WEXITSTATUS(status) != 0) {
+        snprintf(failure, sizeof failure, "%s=%s failed to report its library and numpy (exit "
+                 "status %d; does it have numpy?)", ENV_PYTHON, exe,
+                 WIFEXITED(status) ? WEXITSTATUS(status) : -1);
+        return -1;
+    }
+    memset(pl, 0, sizeof *pl);
+    for (char *line = strtok(buf, "\n"); line; line = strtok(NULL, "\n")) {
+        char *eq = strchr(line, '=');
+        if (!eq) continue;
+        *eq = 0;
+        const char *v = eq + 1;
+        if (!strcmp(line, "library")) copy(pl->library, v);
+        else if (!strcmp(line, "home")) copy(pl->home, v);
+        else if (!strcmp(line, "program")) copy(pl->program, v);
+        else if (!strcmp(line, "stdlib")) copy(pl->stdlib, v);
+        else if (!strcmp(line, "path")) copy(pl->path, v);
+    }
+    if (!pl->library[0]) {
+        snprintf(failure, sizeof failure, "%s=%s has no shared libpython (a Python built with "
+                 "--enable-shared, or the distribution's libpython3.x package, is needed)", ENV_PYTHON, exe);
+        return -1;
+    }
+    return 0;
+}
+
+typedef int (*int_void)(void);
+typedef void (*void_int)(int);
+typedef void (*void_wchar)(wchar_t *);
+typedef wchar_t *(*decode_fn)(const char *, size_t *);
+typedef void *(*ptr_void)(void);
+typedef void *(*ptr_str)(const char *);
+typedef int (*list_insert_fn)(void *, ssize_t, void *);
+typedef void (*decref_fn)(void *);
+
+static void *sym(void *h, const char *name, int *missing) {
+    void *p = dlsym(h, name);
+    if (!p) *missing = 1;
+    return p;
+}
+
+static void set_flag(void *h, const char *name, int value) {
+    int *flag = (int *)dlsym(h, name);      /* deprecated globals: set them where they exist */
+    if (flag) *flag = value;
+}
+
+static int start_python(void) {
+    int_void initialized = (int_void)dlsym(RTLD_DEFAULT, "Py_IsInitialized");
+    if (initialized && initialized()) return 0;          /* a Python host: share its interpreter */
+
+    PyPlace pl;
+    const char *env = getenv(ENV_PYTHON);
+    const char *hint;
+    if (env && env[0]) {
+        if (query(env, &pl) != 0) return -1;
+        hint = "the interpreter named by " ENV_PYTHON;
+    } else {
+        copy(pl.library, BIPCONS_PY_LIBRARY);
+        copy(pl.home, BIPCONS_PY_HOME);
+        copy(pl.program, BIPCONS_PY_PROGRAM);
+        copy(pl.stdlib, BIPCONS_PY_STDLIB);
+        copy(pl.path, BIPCONS_PY_PATH);
+        hint = "the interpreter recorded when the FMU was built";
+    }
+    char landmark[PATH_MAX + 32], numpy[PATH_MAX + 32];
+    snprintf(landmark, sizeof landmark, "%s/os.py", pl.stdlib);
+    snprintf(numpy, sizeof numpy, "%s/numpy/__init__.py", pl.path);
+    const char *missing = !is_file(pl.library) ? pl.library : !is_file(landmark) ? landmark
+                        : !is_file(numpy) ? numpy : NULL;
+    if (missing) {
+        snprintf(failure, sizeof failure, "no Python for this FMU: %s (%s) does not exist; set %s "
+                 "to a Python 3 executable that has numpy", missing, hint, ENV_PYTHON);
+        return -1;
+    }
+    void *h = dlopen(pl.library, RTLD_NOW | RTLD_GLOBAL | RTLD_NODELETE);
+    if (!h) {
+        snprintf(failure, sizeof failure, "cannot load %s (%s): %s; set %s to a Python 3 executable "
+                 "that has numpy", pl.library, hint, dlerror(), ENV_PYTHON);
+        return -1;
+    }
+    initialized = (int_void)dlsym(h, "Py_IsInitialized");
+    if (initialized && initialized()) return 0;          /* loaded privately by the host, running */
+    int miss = 0;
+    decode_fn decode = (decode_fn)sym(h, "Py_DecodeLocale", &miss);
+    void_wchar set_home = (void_wchar)sym(h, "Py_SetPythonHome", &miss);
+    void_wchar set_program = (void_wchar)sym(h, "Py_SetProgramName", &miss);
+    void_int init = (void_int)sym(h, "Py_InitializeEx", &miss);
+    ptr_str sys_get = (ptr_str)sym(h, "PySys_GetObject", &miss);
+    ptr_str from_fs = (ptr_str)sym(h, "PyUnicode_DecodeFSDefault", &miss);
+    list_insert_fn insert = (list_insert_fn)sym(h, "PyList_Insert", &miss);
+    decref_fn decref = (decref_fn)sym(h, "Py_DecRef", &miss);
+    ptr_void save = (ptr_void)sym(h, "PyEval_SaveThread", &miss);
+    if (miss) {
+        snprintf(failure, sizeof failure, "%s lacks the initialisation functions this loader uses "
+                 "(Py_SetPythonHome, Py_SetProgramName: Python 3.8 to 3.14 have them)", pl.library);
+        return -1;
+    }
+    /* the strings must outlive the interpreter: never freed */
+    wchar_t *home = decode(pl.home, NULL), *program = decode(pl.program, NULL);
+    if (!home || !program) {
+        snprintf(failure, sizeof failure, "cannot decode the Python paths %s, %s", pl.home, pl.program);
+        return -1;
+    }
+    set_flag(h, "Py_IgnoreEnvironmentFlag", 1);   /* PYTHONHOME/PYTHONPATH of the host: not ours */
+    set_flag(h, "Py_NoSiteFlag", 1);              /* sys.path exactly: stdlib + numpy's folder */
+    set_flag(h, "Py_NoUserSiteDirectory", 1);
+    set_program(program);
+    set_home(home);
+    init(0);                                      /* 0: no signal handlers in the host */
+    void *path = sys_get("path");                 /* borrowed */
+    void *entry = from_fs(pl.path);
+    if (!path || !entry || insert(path, 0, entry) != 0) {
+        snprintf(failure, sizeof failure, "cannot put %s on sys.path", pl.path);
+        return -1;
+    }
+    decref(entry);
+    save();                                       /* release the GIL: pythonfmu takes it per call */
+    return 0;
+}
+
+/* pythonfmu 0.7 keeps its PyState in a static std::shared_ptr and resets it again from a
+   library destructor: at process exit the C++ static destructor (an atexit handler) frees it
+   first, and the library destructor (run later, by the dynamic linker) then writes to the freed
+   block. That corrupts the heap, and the process aborts later in its exit (numpy's OpenBLAS
+   joining its threads: "free(): corrupted unsorted chunks"). Resetting it through pythonfmu's own
+   finalizePythonInterpreter() from an atexit handler registered after the library was loaded
+   (so it runs before the static destructor) leaves nothing for the destructor to free twice. The
+   PyState holds no Python object: the interpreter is not touched. */
+static void (*real_release)(void) = NULL;
+
+static void release_pystate(void) {
+    if (real_release) real_release();
+}
+
+static int load_real(void) {
+    Dl_info info;
+    if (!dladdr((void *)&load_real, &info) || !info.dli_fname) {
+        snprintf(failure, sizeof failure, "cannot find the folder of this library");
+        return -1;
+    }
+    char path[PATH_MAX];
+    snprintf(path, sizeof path, "%s", info.dli_fname);
+    char *slash = strrchr(path, '/');
+    size_t dir = slash ? (size_t)(slash - path + 1) : 0;
+    snprintf(path + dir, sizeof path - dir, "%s.pythonfmu.so", BIPCONS_IDENT);
+    void *h = dlopen(path, RTLD_NOW | RTLD_LOCAL | RTLD_NODELETE);
+    if (!h) {
+        snprintf(failure, sizeof failure, "cannot load pythonfmu's library %s: %s", path, dlerror());
+        return -1;
+    }
+    int miss = 0;
+#define GET(field, name) R.field = (name##TYPE *)sym(h, #name, &miss)
+    GET(instantiate, fmi2Instantiate);
+    GET(freeInstance, fmi2FreeInstance);
+    GET(setDebugLogging, fmi2SetDebugLogging);
+    GET(setupExperiment, fmi2SetupExperiment);
+    GET(enterInitializationMode, fmi2EnterInitializationMode);
+    GET(exitInitializationMode, fmi2ExitInitializationMode);
+    GET(terminate, fmi2Terminate);
+    GET(reset, fmi2Reset);
+    GET(getReal, fmi2GetReal);
+    GET(getInteger, fmi2GetInteger);
+    GET(getBoolean, fmi2GetBoolean);
+    GET(getString, fmi2GetString);
+    GET(setReal, fmi2SetReal);
+    GET(setInteger, fmi2SetInteger);
+    GET(setBoolean, fmi2SetBoolean);
+    GET(setString, fmi2SetString);
+    GET(doStep, fmi2DoStep);
+    GET(getStatus, fmi2GetStatus);
+    GET(getRealStatus, fmi2GetRealStatus);
+    GET(getIntegerStatus, fmi2GetIntegerStatus);
+    GET(getBooleanStatus, fmi2GetBooleanStatus);
+    GET(getStringStatus, fmi2GetStringStatus);
+#undef GET
+    if (miss) {
+        snprintf(failure, sizeof failure, "%s lacks an FMI 2.0 function", path);
+        return -1;
+    }
+    real_release = (void (*)(void))dlsym(h, "finalizePythonInterpreter");
+    if (real_release) atexit(release_pystate);
+    return 0;
+}
+
+static void find_gil_functions(void) {
+    gil_check = (gil_check_fn)dlsym(RTLD_DEFAULT, "PyGILState_Check");
+    gil_ensure = (gil_ensure_fn)dlsym(RTLD_DEFAULT, "PyGILState_Ensure");
+    void *save = dlsym(RTLD_DEFAULT, "PyEval_SaveThread");
+    if (gil_check && gil_ensure && save) gil_save = (void *(*)(void))save;
+}
+
+static int ensure_ready(void) {
+    pthread_mutex_lock(&lock);
+    if (ready == 0) ready = (start_python() == 0 && load_real() == 0) ? 1 : -1;
+    if (ready == 1 && !gil_save) find_gil_functions();
+    int r = ready;
+    pthread_mutex_unlock(&lock);
+    return r;
+}
+
+/* a file:// URI as a plain path (percent-decoded), what pythonfmu opens */
+static char *resource_path(const char *uri) {
+    const char *p = uri;
+    if (!strncmp(p, "file://localhost/", 17)) p += 16;
+    else if (!strncmp(p, "file:///", 8)) p += 7;
+    else if (!strncmp(p, "file:/", 6)) p += 5;
+    char *out = malloc(strlen(p) + 1);
+    if (!out) return NULL;
+    size_t j = 0;
+    for (size_t i = 0; p[i]; i++) {
+        unsigned hi, lo;
+        if (p[i] == '%' && p[i + 1] && p[i + 2] && sscanf(p + i + 1, "%1x%1x", &hi, &lo) == 2) {
+            out[j++] = (char)(hi * 16 + lo);
+            i += 2;
+        } else {
+            out[j++] = p[i];
+        }
+    }
+    out[j] = 0;
+    while (j > 1 && out[j - 1] == '/') out[--j] = 0;
+    return out;
+}
+
+/* ================================================================== FMI 2.0 */
+FMI2_Export const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
+FMI2_Export const char *fmi2GetVersion(void) { return fmi2Version; }
+
+FMI2_Export fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType,
+                                          fmi2String fmuGUID, fmi2String fmuResourceLocation,
+                                          const fmi2CallbackFunctions *functions,
+                                          fmi2Boolean visible, fmi2Boolean loggingOn) {
+    Inst probe = {0};
+    probe.name = (char *)(instanceName ? instanceName : BIPCONS_IDENT);
+    if (functions) probe.cb = *functions;
+    if (!instanceName || !instanceName[0]) {
+        logf_(&probe, fmi2Error, "fmi2Instantiate: the instance name is empty: refused");
+        return NULL;
+    }
+    if (fmuType != fmi2CoSimulation) {
+        logf_(&probe, fmi2Error, "%s: fmi2Instantiate: this FMU is for co-simulation only "
+              "(fmuType = %d): refused", instanceName, (int)fmuType);
+        return NULL;
+    }
+    if (!fmuGUID || strcmp(fmuGUID, BIPCONS_GUID) != 0) {
+        logf_(&probe, fmi2Error, "%s: fmi2Instantiate: GUID %s does not match this FMU's %s "
+              "(a modelDescription.xml of another build?): refused", instanceName,
+              fmuGUID ? fmuGUID : "(NULL)", BIPCONS_GUID);
+        return NULL;
+    }
+    if (!fmuResourceLocation) {
+        logf_(&probe, fmi2Error, "%s: fmi2Instantiate: no resource location: refused", instanceName);
+        return NULL;
+    }
+    if (ensure_ready() != 1) {
+        logf_(&probe, fmi2Fatal, "%s: fmi2Instantiate: %s", instanceName, failure);
+        return NULL;
+    }
+    Inst *in = calloc(1, sizeof *in);
+    char *res = resource_path(fmuResourceLocation);
+    if (!in || !res || !(in->name = strdup(instanceName))) {
+        free(in);
+        free(res);
+        logf_(&probe, fmi2Fatal, "%s: fmi2Instantiate: out of memory", instanceName);
+        return NULL;
+    }
+    if (functions) in->cb = *functions;
+    in->ours = in->cb;
+    in->ours.logger = relay;
+    in->ours.componentEnvironment = in;
+    in->logging = loggingOn;
+    in->state = S_INSTANTIATED;
+    in->real = R.instantiate(instanceName, fmuType, fmuGUID, res, &in->ours, visible, fmi2True);
+    free(res);
+    if (!in->real) {
+        logf_(in, fmi2Error, "%s: fmi2Instantiate: the Python slave could not be created (see "
+              "the messages above)", instanceName);
+        free(in->name);
+        free(in);
+        return NULL;
+    }
+    pthread_mutex_lock(&lock);
+    int bad = push(&live, &n_live, &cap_live, in);
+    pthread_mutex_unlock(&lock);
+    if (bad) {
+        R.freeInstance(in->real);
+        free(in->name);
+        free(in);
+        return NULL;
+    }
+    return (fmi2Component)in;
+}
+
+FMI2_Export void fmi2FreeInstance(fmi2Component c) {
+    if (!c) return;                               /* FMI: freeing NULL does nothing */
+    Inst *in = NULL;
+    pthread_mutex_lock(&lock);
+    for (size_t i = 0; i < n_live; i++)
+        if ((fmi2Component)live[i] == c) {
+            in = live[i];
+            live[i] = live[--n_live];
+            push(&dead, &n_dead, &cap_dead, in);  /* a failed push only loses the message */
+            break;
+        }
+    pthread_mutex_unlock(&lock);
+    if (!in) {
+        find(c, "fmi2FreeInstance");              /* says why (freed twice, or unknown) */
+        return;
+    }
+    R.freeInstance(in->real);
+    in->real = NULL;
+    in->state = S_FATAL;
+}
+
+FMI2_Export fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
+                                           const fmi2String categories[]) {
+    (void)nCategories;
+    (void)categories;
+    Inst *in = enter(c, "fmi2SetDebugLogging", NOT_FATAL);
+    if (!in) return fmi2Error;
+    in->logging = loggingOn;          /* pythonfmu keeps logging on; the relay filters */
+    return fmi2OK;
+}
+
+FMI2_Export fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined,
+                                           fmi2Real tolerance, fmi2Real startTime,
+                                           fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
+    Inst *in = enter(c, "fmi2SetupExperiment", ST(S_INSTANTIATED));
+    if (!in) return fmi2Error;
+    return after(in, R.setupExperiment(in->real, toleranceDefined, tolerance, startTime,
+                                       stopTimeDefined, stopTime), S_INSTANTIATED);
+}
+
+FMI2_Export fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
+    Inst *in = enter(c, "fmi2EnterInitializationMode", ST(S_INSTANTIATED));
+    if (!in) return fmi2Error;
+    return after(in, R.enterInitializationMode(in->real), S_INIT);
+}
+
+FMI2_Export fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
+    Inst *in = enter(c, "fmi2ExitInitializationMode", ST(S_INIT));
+    if (!in) return fmi2Error;
+    return after(in, R.exitInitializationMode(in->real), S_STEP);
+}
+
+FMI2_Export fmi2Status fmi2Terminate(fmi2Component c) {
+    Inst *in = enter(c, "fmi2Terminate", ST(S_STEP) | ST(S_STEP_FAILED));
+    if (!in) return fmi2Error;
+    return after(in, R.terminate(in->real), S_TERMINATED);
+}
+
+FMI2_Export fmi2Status fmi2Reset(fmi2Component c) {
+    Inst *in = enter(c, "fmi2Reset", NOT_FATAL);
+    if (!in) return fmi2Error;
+    return after(in, R.reset(in->real), S_INSTANTIATED);
+}
+
+#define GETTER(NAME, FIELD, CTYPE, TYPE)                                                      \
+    FMI2_Export fmi2Status NAME(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,  \
+                                CTYPE value[]) {                                             \
+        Inst *in = enter(c, #NAME, READABLE);                                                \
+        if (!in || check_vrs(in, #NAME, vr, nvr, value, TYPE, 0) != fmi2OK) return fmi2Error; \
+        if (!nvr) return fmi2OK;                                                             \
+        return after(in, R.FIELD(in->real, vr, nvr, value), in->state);                      \
+    }
+#define SETTER(NAME, FIELD, CTYPE, TYPE)                                                      \
+    FMI2_Export fmi2Status NAME(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,  \
+                                const CTYPE value[]) {                                       \
+        Inst *in = enter(c, #NAME, WRITABLE);                                                \
+        if (!in || check_vrs(in, #NAME, vr, nvr, value, TYPE, 1) != fmi2OK) return fmi2Error; \
+        if (!nvr) return fmi2OK;                                                             \
+        return after(in, R.FIELD(in->real, vr, nvr, value), in->state);                      \
+    }
+GETTER(fmi2GetReal, getReal, fmi2Real, T_REAL)
+GETTER(fmi2GetInteger, getInteger, fmi2Integer, T_INTEGER)
+GETTER(fmi2GetBoolean, getBoolean, fmi2Boolean, T_BOOLEAN)
+GETTER(fmi2GetString, getString, fmi2String, T_STRING)
+SETTER(fmi2SetReal, setReal, fmi2Real, T_REAL)
+SETTER(fmi2SetInteger, setInteger, fmi2Integer, T_INTEGER)
+SETTER(fmi2SetBoolean, setBoolean, fmi2Boolean, T_BOOLEAN)
+SETTER(fmi2SetString, setString, fmi2String, T_STRING)
+
+FMI2_Export fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint,
+                                  fmi2Real communicationStepSize,
+                                  fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
+    Inst *in = enter(c, "fmi2DoStep", ST(S_STEP));
+    if (!in) return fmi2Error;
+    fmi2Status st = R.doStep(in->real, currentCommunicationPoint, communicationStepSize,
+                             noSetFMUStatePriorToCurrentPoint);
+    if (st == fmi2Discard) {          /* the slave refused the step: it stays at the current point */
+        in->state = S_STEP_FAILED;
+        return st;
+    }
+    return after(in, st, S_STEP);
+}
+
+FMI2_Export fmi2Status fmi2CancelStep(fmi2Component c) {
+    Inst *in = enter(c, "fmi2CancelStep", NOT_FATAL);
+    if (in) logf_(in, fmi2Error, "%s: fmi2CancelStep: not supported (steps are synchronous)", in->name);
+    return fmi2Error;
+}
+
+#define STATUS_FN(NAME, FIELD, CTYPE)                                                         \
+    FMI2_Export fmi2Status NAME(fmi2Component c, const fmi2StatusKind s, CTYPE *value) {     \
+        Inst *in = enter(c, #NAME, ST(S_STEP) | ST(S_STEP_FAILED) | ST(S_TERMINATED));       \
+        if (!in) return fmi2Error;                                                           \
+        if (!value) {                                                                        \
+            logf_(in, fmi2Error, "%s: %s: value is NULL: call refused", in->name, #NAME);    \
+            return fmi2Error;                                                                \
+        }                                                                                    \
+        return R.FIELD(in->real, s, value);                                                  \
+    }
+STATUS_FN(fmi2GetStatus, getStatus, fmi2Status)
+STATUS_FN(fmi2GetRealStatus, getRealStatus, fmi2Real)
+STATUS_FN(fmi2GetIntegerStatus, getIntegerStatus, fmi2Integer)
+STATUS_FN(fmi2GetBooleanStatus, getBooleanStatus, fmi2Boolean)
+STATUS_FN(fmi2GetStringStatus, getStringStatus, fmi2String)
+
+/* Not offered by these FMUs (canGetAndSetFMUstate, canSerializeFMUstate and
+   providesDirectionalDerivative are false, canInterpolateInputs is false): refused. */
+static fmi2Status unsupported(fmi2Component c, const char *fn) {
+    Inst *in = enter(c, fn, NOT_FATAL);
+    if (in) logf_(in, fmi2Error, "%s: %s: not supported by this FMU (see its modelDescription.xml)",
+                  in->name, fn);
+    return fmi2Error;
+}
+
+FMI2_Export fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    (void)s;
+    return unsupported(c, "fmi2GetFMUstate");
+}
+FMI2_Export fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) {
+    (void)s;
+    return unsupported(c, "fmi2SetFMUstate");
+}
+FMI2_Export fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    (void)s;
+    return unsupported(c, "fmi2FreeFMUstate");
+}
+FMI2_Export fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *n) {
+    (void)s;
+    (void)n;
+    return unsupported(c, "fmi2SerializedFMUstateSize");
+}
+FMI2_Export fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t n) {
+    (void)s;
+    (void)b;
+    (void)n;
+    return unsupported(c, "fmi2SerializeFMUstate");
+}
+FMI2_Export fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n,
+                                               fmi2FMUstate *s) {
+    (void)b;
+    (void)n;
+    (void)s;
+    return unsupported(c, "fmi2DeSerializeFMUstate");
+}
+FMI2_Export fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[],
+                                                    size_t nu, const fmi2ValueReference z[], size_t nz,
+                                                    const fmi2Real dv[], fmi2Real dz[]) {
+    (void)u, (void)nu, (void)z, (void)nz, (void)dv, (void)dz;
+    return unsupported(c, "fmi2GetDirectionalDerivative");
+}
+FMI2_Export fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[],
+                                                   size_t nvr, const fmi2Integer order[],
+                                                   const fmi2Real value[]) {
+    (void)vr, (void)nvr, (void)order, (void)value;
+    return unsupported(c, "fmi2SetRealInputDerivatives");
+}
+FMI2_Export fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[],
+                                                    size_t nvr, const fmi2Integer order[],
+                                                    fmi2Real value[]) {
+    (void)vr, (void)nvr, (void)order, (void)value;
+    return unsupported(c, "fmi2GetRealOutputDerivatives");
+}
