@@ -4,7 +4,7 @@
     bipcons design SCENARIO [--check-paper] [--json]
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR
-    bipcons export SCENARIO --out DIR [--step H] [--signed-edges] [--shared-fmus]
+    bipcons export SCENARIO --out DIR [--step H] [--signed-edges] [--shared-fmus] [--fmu]
     bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
     bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS]
     bipcons report DIR [--out FILE]
@@ -367,12 +367,23 @@ def build_fmus(scenario, out):
               help="One FMU per kind and shape (the first instance's start values) instead of "
                    "one per instance: smaller, but then only hosts that apply the .ssv parameter "
                    "sets run the scenario.")
-def export(scenario, out, step, fmu_dir, signed_edges, shared_fmus):
-    """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos, FMPy)."""
-    from .export import export_ssp
+@click.option("--fmu", "as_fmu", is_flag=True,
+              help="Write the whole network as one co-simulation FMU (OUT/<scenario name>.fmu, an "
+                   "fmu-manipulation-toolbox container) instead of the SSP archive.")
+def export(scenario, out, step, fmu_dir, signed_edges, shared_fmus, as_fmu):
+    """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos, FMPy),
+    or with --fmu the network as one FMU."""
     s = _load(scenario)
-    path = export_ssp(s, Path(out), step=step, fmu_dir=Path(fmu_dir) if fmu_dir else None,
-                      signed_edges=signed_edges, shared_fmus=shared_fmus)
+    fmus = Path(fmu_dir) if fmu_dir else None
+    if as_fmu:
+        if signed_edges or shared_fmus:
+            raise click.UsageError("--fmu takes neither --signed-edges nor --shared-fmus")
+        from .container import export_fmu
+        path = export_fmu(s, Path(out), step=step, fmu_dir=fmus)
+    else:
+        from .export import export_ssp
+        path = export_ssp(s, Path(out), step=step, fmu_dir=fmus, signed_edges=signed_edges,
+                          shared_fmus=shared_fmus)
     click.echo(f"export: wrote {path}")
 
 

@@ -110,7 +110,7 @@ static struct {
 
 static pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
 static int ready = 0;                  /* 1: Python and the real library are up; -1: failed */
-static char failure[2048];             /* why, when ready == -1 */
+static char failure[4 * PATH_MAX + 512]; /* why, when ready == -1 */
 
 /* registry: live instances (scanned on every call), freed ones (kept for the message; never
    released, so a freed handle never aliases a new instance) */
