@@ -14,6 +14,15 @@ time of the stepping loop. :meth:`bipcons.results.SimResult.from_flat` turns the
 * :func:`run_bipcons`: the folder read back with :func:`bipcons.export.read_ssd` and stepped by
   bipcons' master (:mod:`bipcons.orchestrator`), ``feedthrough=True`` (default: ``u`` read
   after the neighbour inputs are set) or ``False`` (libcosim's order).
+* :func:`run_fmpy`: FMPy's ``simulate_ssp`` on the archive, no parameter set (its rows realigned;
+  ``initial_exchange=True`` adds the exchange before the first step that FMPy leaves out).
+* :func:`run_container`: the network as one FMU (:func:`bipcons.container.export_fmu`) in
+  ``fmpy.simulate_fmu``; ``columns`` are then the container's output names.
+
+Hosts with no Python in them, run as programs with ``PATH`` as their only environment
+(:data:`BARE_ENV`): :func:`run_ecos_cli` (ecospy's ``ecos`` program), :func:`run_c_host` (the
+C host of ``tests/hosts/fmi2_host.c``) and :func:`run_cosim_c` (libcosim's C library from
+``tests/hosts/cosim_host.c``); the last two take the compiled program.
 
 libcosim and ecos load the FMUs into this process; pythonfmu's instances can corrupt the heap
 at interpreter exit (PythonFMU#228): callers end such processes with ``os._exit`` (the CLI and
@@ -32,7 +41,12 @@ import numpy as np
 from .errors import SimulationError
 from .export import read_ssd
 
-__all__ = ["RUNNERS", "run_bipcons", "run_ecos", "run_in_subprocess", "run_libcosim", "steps"]
+__all__ = ["BARE_ENV", "RUNNERS", "ecos_program", "run_bipcons", "run_c_host", "run_container",
+           "run_cosim_c", "run_ecos", "run_ecos_cli", "run_fmpy", "run_in_subprocess",
+           "run_libcosim", "steps"]
+
+#: the environment of the hosts without Python: what ``env -i PATH=/usr/bin:/bin`` leaves
+BARE_ENV = {"PATH": "/usr/bin:/bin"}
 
 
 def steps(t_end: float, h: float) -> int:
@@ -268,15 +282,214 @@ def run_bipcons(folder, columns, *, t_end: float, every: int = 1, step: float | 
     return rec.t[:rec.n].copy(), rec.data[:rec.n].copy(), wall
 
 
+# --------------------------------------------------------------------------- FMPy
+_FMPY_ROW_SHIFT = 1      # simulate_ssp's row k holds the values after step k + 1
+
+
+def run_fmpy(ssp, columns, *, t_end: float, every: int = 1, step: float | None = None,
+             initial_exchange: bool = False):
+    """FMPy's ``simulate_ssp`` on the zipped archive ``ssp``, no parameter set.
+
+    Its rows are one step late (row k holds the values after step k + 1, at its time t_k) and
+    it steps while its running sum of ``h`` is below ``t_end``: the samples returned are the
+    values after steps ``1..t_end/h`` (every ``every``-th) at their true times. It has no row
+    for t0, and gives every input 0.0 over the first step (it never reads the outputs after
+    initialisation); ``initial_exchange=True`` sets each input from its source output before
+    the first step instead, which is what the other masters do.
+    """
+    import zipfile
+    from xml.etree import ElementTree as ET
+
+    import fmpy.ssp.simulation as S
+
+    from .export import OSP_NS
+    with zipfile.ZipFile(ssp) as z:
+        root = ET.fromstring(z.read("SystemStructure.ssd"))
+    fsa = root.find(f".//{{{OSP_NS}}}FixedStepAlgorithm")
+    h = float(step if step is not None else fsa.get("baseStepSize"))
+    k_end = steps(t_end, h)
+    saved = S.get_connections, S.do_step
+    if initial_exchange:
+        conns, first = [], [True]
+
+        def recording(system):
+            conns[:] = saved[0](system)
+            return conns
+
+        def stepping(component, time, step_size):
+            if first[0]:
+                first[0] = False
+                for start, end in conns:
+                    end.value = S.get_value(start.parent, start.name)
+            saved[1](component, time, step_size)
+        S.get_connections, S.do_step = recording, stepping
+    try:
+        wall = _time.perf_counter()
+        r = S.simulate_ssp(str(ssp), stop_time=t_end, step_size=h)
+        wall = _time.perf_counter() - wall
+    finally:
+        S.get_connections, S.do_step = saved
+    rows = np.arange(every - _FMPY_ROW_SHIFT, k_end, every)
+    Y = np.stack([r[c][rows] for c in columns], axis=1)
+    return (rows + _FMPY_ROW_SHIFT) * h, Y, wall
+
+
+def run_container(fmu, columns, *, t_end: float, every: int = 1, step: float | None = None):
+    """The network as one FMU in ``fmpy.simulate_fmu`` (``columns``: its output names); the
+    samples at ``t = k * every * h``, ``k = 0..``, with ``h`` its DefaultExperiment step."""
+    import fmpy
+    md = fmpy.read_model_description(str(fmu))
+    h = float(step if step is not None else md.defaultExperiment.stepSize)
+    steps(t_end, h)
+    wall = _time.perf_counter()
+    r = fmpy.simulate_fmu(str(fmu), stop_time=t_end, step_size=h, output_interval=every * h,
+                          output=list(columns))
+    wall = _time.perf_counter() - wall
+    return np.asarray(r["time"]), np.stack([r[c] for c in columns], axis=1), wall
+
+
+# --------------------------------------------------------------------------- hosts without Python
+def ecos_program(dest) -> tuple[Path, str]:
+    """ecospy's ``ecos`` program copied into ``dest`` (with its run bit) and the folder of the
+    TBB library it needs; :class:`SimulationError` when ecospy or Debian's libtbb12 is missing."""
+    import importlib.util
+    import shutil
+    import subprocess
+    spec = importlib.util.find_spec("ecospy")
+    if spec is None or spec.origin is None:
+        raise SimulationError("ecospy is not installed (pip install ecospy)")
+    p = subprocess.run(["ldconfig", "-p"], capture_output=True, text=True, check=False)
+    tbb = [line.split("=>")[-1].strip() for line in p.stdout.splitlines() if "libtbb.so.12 " in line]
+    if not tbb:
+        raise SimulationError("ecos needs Debian's libtbb12 (apt-get install libtbb12)")
+    src, dest = Path(spec.origin).parent / "binaries", Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in ("ecos", "proxyfmu", "libecosc.so"):
+        shutil.copyfile(src / name, dest / name)
+        (dest / name).chmod(0o755)
+    return dest / "ecos", str(Path(tbb[0]).parent)
+
+
+def _ecos_config(columns, every: int, path: Path) -> None:
+    """ecos' CSV configuration: exactly ``columns``, every ``every``-th step."""
+    by: dict = {}
+    for col in columns:
+        comp, _, var = col.partition(".")
+        by.setdefault(comp, []).append(var)
+    rows = "\n".join(f'    <ecos:component name="{comp}">'
+                     + "".join(f'<ecos:variable name="{v}"/>' for v in names) + "</ecos:component>"
+                     for comp, names in by.items())
+    path.write_text('<?xml version="1.0" encoding="UTF-8"?>\n<ecos:CsvConfig xmlns:ecos='
+                    '"http://github.com/Ecos-platform/libecos/resources/schema/CsvConfig" '
+                    f'decimationFactor="{every}">\n  <ecos:components>\n{rows}\n'
+                    "  </ecos:components>\n</ecos:CsvConfig>\n")
+
+
+def run_ecos_cli(ssp, columns, *, t_end: float, every: int = 1, step: float | None = None,
+                 workdir, timeout: float = 1800.0):
+    """ecospy's ``ecos simulate`` program (C++, no Python) on the zipped archive ``ssp``, no
+    ``--parameterSet``, with ``PATH`` and the TBB folder as its only environment. Returns its
+    CSV (6 decimals, as ecos prints) and the wall time of the whole program. ecos dies with
+    SIGFPE for fewer than 10 steps (its progress report): ``t_end`` must be >= 10 h."""
+    import subprocess
+    from .export import read_ssd, unzip
+    workdir = Path(workdir)
+    exe, tbb = ecos_program(workdir / "ecos")
+    with tempfile.TemporaryDirectory(prefix="bipcons_ecos_") as tmp:
+        name = read_ssd(unzip(ssp, Path(tmp) / "x")).name
+        h = float(step if step is not None else read_ssd(Path(tmp) / "x").step)
+    steps(t_end, h)
+    _ecos_config(columns, every, workdir / "csv.xml")
+    out = workdir / f"{name}.csv"
+    out.unlink(missing_ok=True)
+    wall = _time.perf_counter()
+    p = subprocess.run([str(exe), "simulate", "--path", str(ssp), "--stopTime", repr(t_end),
+                        "--stepSize", repr(h), "--csvConfig", str(workdir / "csv.xml")],
+                       cwd=workdir, env={**BARE_ENV, "LD_LIBRARY_PATH": tbb}, capture_output=True,
+                       text=True, timeout=timeout, check=False)
+    wall = _time.perf_counter() - wall
+    if p.returncode != 0 or not out.is_file():
+        tail = " | ".join((p.stderr or p.stdout).strip().splitlines()[-3:])
+        raise SimulationError(f"ecos simulate failed (exit {p.returncode}): {tail}")
+    lines = out.read_text().splitlines()
+    index = {h.removesuffix("[REAL]").replace("::", ".", 1): i
+             for i, h in enumerate(lines[0].split(", "))}
+    rows = [line.split(", ") for line in lines[1:]]
+    t = np.array([float(r[1]) for r in rows])
+    Y = np.array([[float(r[index[c]]) for c in columns] for r in rows])
+    return t, Y, wall
+
+
+def run_c_host(folder, columns, *, t_end: float, program, workdir, step: float | None = None,
+               timeout: float = 1800.0):
+    """The C host (``tests/hosts/fmi2_host.c``, compiled: ``program``) on the unzipped archive
+    ``folder``: it sets no parameter (the FMUs' start values), steps in libcosim's order and
+    records every step. Returns ``(t, Y, stepping wall)``."""
+    import subprocess
+    import zipfile
+
+    import fmpy
+    sysm = read_ssd(folder)
+    h = float(sysm.step if step is None else step)
+    k_end = steps(t_end, h)
+    workdir = Path(workdir)
+    names = [c.name for c in sysm.components]
+    vrs, lines = {}, [f"step {h!r}", f"steps {k_end}"]
+    for c in sysm.components:
+        d = workdir / "fmus" / c.name
+        with zipfile.ZipFile(c.spec) as z:
+            z.extractall(d)
+        md = fmpy.read_model_description(str(d))
+        vrs[c.name] = {v.name: v.valueReference for v in md.modelVariables}
+        lines.append(f"fmu {c.name} {d} {md.coSimulation.modelIdentifier} {md.guid}")
+    for a, b, _ in sysm.connections:
+        (ca, va), (cb, vb) = a.split(".", 1), b.split(".", 1)
+        lines.append(f"connect {names.index(ca)} {vrs[ca][va]} {names.index(cb)} {vrs[cb][vb]}")
+    for col in columns:
+        comp, var = col.split(".", 1)
+        lines.append(f"record {names.index(comp)} {vrs[comp][var]}")
+    plan, out = workdir / "plan.txt", workdir / "out.csv"
+    plan.write_text("\n".join(lines) + "\n")
+    p = subprocess.run([str(program), str(plan), str(out)], env=BARE_ENV, capture_output=True,
+                       text=True, timeout=timeout, check=False)
+    if p.returncode != 0:
+        raise SimulationError(f"the C host failed (exit {p.returncode}): {p.stderr.strip()[-500:]}")
+    C = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
+    return C[:, 0], C[:, 1:], float(p.stdout.split()[1])
+
+
+def run_cosim_c(folder, columns, *, t_end: float, program, workdir, step: float | None = None,
+                timeout: float = 1800.0):
+    """libcosim's C library called from C (``tests/hosts/cosim_host.c``, compiled:
+    ``program``) on the unzipped archive ``folder``, ``PATH`` its only environment. libcosim
+    initialises on its first step: the samples are steps ``1..t_end/h``. Returns
+    ``(t, Y, stepping wall)``."""
+    import subprocess
+    h = float(read_ssd(folder).step if step is None else step)
+    k_end = steps(t_end, h)
+    out = Path(workdir) / "cosim.csv"
+    p = subprocess.run([str(program), str(folder), str(k_end), str(round(h * 1e9)), str(out),
+                        *[c.replace(".", ":", 1) for c in columns]], env=BARE_ENV,
+                       capture_output=True, text=True, timeout=timeout, check=False)
+    if p.returncode != 0:
+        raise SimulationError(f"the libcosim C host failed (exit {p.returncode}): "
+                              f"{p.stderr.strip()[-500:]}")
+    C = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
+    return C[:, 0] * h, C[:, 1:], float(p.stdout.split()[1])
+
+
 # --------------------------------------------------------------------------- subprocess entry
-RUNNERS = {"libcosim": run_libcosim, "ecos": run_ecos, "bipcons": run_bipcons}
+RUNNERS = {"libcosim": run_libcosim, "ecos": run_ecos, "bipcons": run_bipcons, "fmpy": run_fmpy,
+           "container": run_container}
 
 
 def run_in_subprocess(host: str, folder, scenario_path, *, t_end: float, every: int = 1,
                       step: float | None = None, timeout: float = 1800.0, **options):
-    """Run ``host`` on the unzipped .ssp in a fresh interpreter (a crash of a third-party
-    master, or pythonfmu's heap problem at exit, cannot take the caller down). Returns
-    ``(t, Y, wall_s, columns)``; raises :class:`SimulationError` with the child's stderr."""
+    """Run ``host`` (a key of :data:`RUNNERS`) on the unzipped .ssp in a fresh interpreter (a
+    crash of a third-party master, or pythonfmu's heap problem at exit, cannot take the caller
+    down); for ``fmpy`` ``folder`` is the zipped .ssp, for ``container`` the FMU of
+    :func:`bipcons.container.export_fmu`. Returns ``(t, Y, wall_s, columns)``; raises
+    :class:`SimulationError` with the child's stderr."""
     import json
     import subprocess
     import sys
@@ -301,7 +514,11 @@ def _main(argv) -> int:
     from .export import record_columns
     from .scenario import load
     a = json.loads(argv[0])
-    cols = [c for v in record_columns(load(a["scenario"])).values() for c in v]
+    if a["host"] == "container":
+        from .container import outputs
+        cols = [name for _, _, name in outputs(load(a["scenario"]))]
+    else:
+        cols = [c for v in record_columns(load(a["scenario"])).values() for c in v]
     try:
         t, Y, wall = RUNNERS[a["host"]](a["folder"], cols, t_end=a["t_end"], every=a["every"],
                                        step=a["step"], **a["options"])

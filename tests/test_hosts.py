@@ -12,7 +12,6 @@ all of these hosts use) on the same scenario.
 from __future__ import annotations
 
 import importlib.util
-import shutil
 import subprocess
 import sys
 import zipfile
@@ -21,14 +20,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bipcons.errors import SimulationError
 from bipcons.export import export_ssp, read_ssd, record_columns, unzip
 from bipcons.fmus import loader
 from bipcons.scenario import load
+from bipcons.toolchains import (BARE_ENV, run_c_host, run_cosim_c, run_ecos_cli,
+                                run_in_subprocess)
 
 from test_toolchains import _bipcons_run
 
 HOSTS = Path(__file__).resolve().parent / "hosts"
-BARE = {"PATH": "/usr/bin:/bin"}          # what `env -i PATH=/usr/bin:/bin` leaves
+BARE = BARE_ENV
+# the hosts without Python need the FMUs' loader (a C compiler when they are built)
+needs_loader = pytest.mark.skipif(bool(loader.unavailable()), reason=loader.unavailable() or "-")
 
 
 def _columns(scenario) -> list[str]:
@@ -93,6 +97,7 @@ def _extract(fmu: Path, dest: Path):
 
 
 # --------------------------------------------------------------------------- the FMU itself
+@needs_loader
 def test_the_fmu_binary_is_the_loader_in_front_of_pythonfmu(paper_archive):
     """linux64 only: the loader as <id>.so, pythonfmu's library beside it; no Windows binary."""
     _, folder = paper_archive
@@ -105,6 +110,7 @@ def test_the_fmu_binary_is_the_loader_in_front_of_pythonfmu(paper_archive):
     assert "BIPCONS_FMU_PYTHON" in doc
 
 
+@needs_loader
 def test_the_loader_compiles_without_warnings(tmp_path, paper_archive):
     """-Wall -Wextra -Werror on the loader with a real FMU's header."""
     import fmpy
@@ -120,41 +126,47 @@ def test_the_loader_compiles_without_warnings(tmp_path, paper_archive):
     assert p.returncode == 0 and not p.stderr.strip(), p.stderr
 
 
+def test_without_a_compiler_the_fmu_is_pythonfmus_and_one_line_says_so(tmp_path, monkeypatch,
+                                                                       capsys):
+    from bipcons.fmus import build
+    monkeypatch.setattr(loader, "compiler", lambda: None)
+    monkeypatch.setattr(build, "_NOTICE", [])
+    a = build.build_fmu(build.FMUSpec("plant", (2, 1, 2, 1)), tmp_path)
+    build.build_fmu(build.FMUSpec("leader", (2, 1, 2)), tmp_path)
+    assert capsys.readouterr().err.splitlines() == [
+        "bipcons: no C compiler (cc or gcc; $CC to name one): the FMUs are built without their "
+        "loader; a host without Python must then preload libpython3.x and set PYTHONHOME and "
+        "PYTHONPATH itself (docs/toolchains.md)"]
+    names = zipfile.ZipFile(a).namelist()
+    assert f"binaries/linux64/{a.stem}.so" in names and f"binaries/win64/{a.stem}.dll" in names
+    assert not any(n.endswith(".pythonfmu.so") for n in names)
+
+
+def test_the_cache_key_covers_the_loader(tmp_path, monkeypatch):
+    from bipcons.fmus import build
+    if loader.unavailable():
+        pytest.skip(loader.unavailable())
+    before = build.source_hash()
+    changed = tmp_path / "loader.c"
+    changed.write_text(loader.SOURCE.read_text() + "\n/* changed */\n")
+    monkeypatch.setattr(loader, "SOURCE", changed)
+    assert build.source_hash() != before
+
+
 # --------------------------------------------------------------------------- (d) our C host
-def _plan(folder: Path, scenario, steps: int, out: Path) -> Path:
-    """The C host's plan (tests/hosts/fmi2_host.c) for an unzipped archive."""
-    sysm = read_ssd(folder)
-    names = [c.name for c in sysm.components]
-    vrs, lines = {}, [f"step {sysm.step!r}", f"steps {steps}"]
-    for c in sysm.components:
-        d, ident, guid, vr = _extract(c.spec, out / "fmus" / c.name)
-        vrs[c.name] = vr
-        lines.append(f"fmu {c.name} {d} {ident} {guid}")
-    for a, b, _ in sysm.connections:
-        (ca, va), (cb, vb) = a.split(".", 1), b.split(".", 1)
-        lines.append(f"connect {names.index(ca)} {vrs[ca][va]} {names.index(cb)} {vrs[cb][vb]}")
-    for col in _columns(scenario):
-        comp, var = col.split(".", 1)
-        lines.append(f"record {names.index(comp)} {vrs[comp][var]}")
-    path = out / "plan.txt"
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
+@needs_loader
 def test_c_host_runs_the_archive_as_bipcons(paper_scenario, paper_archive, fmu_dir, programs,
                                             tmp_path):
     """A follower, a plant, the leader (all ten FMUs of the paper) dlopen'ed by a C program with
-    PATH as its only environment: 1000 steps, bit-identical to bipcons' master."""
+    PATH as its only environment, no parameter set: 1000 steps, bit-identical to bipcons'
+    master."""
     _, folder = paper_archive
-    plan = _plan(folder, paper_scenario, 1000, tmp_path)
-    p = subprocess.run([str(programs["fmi2_host"]), str(plan), str(tmp_path / "out.csv")],
-                       env=BARE, capture_output=True, text=True, timeout=600, check=False)
-    assert p.returncode == 0, p.stderr[-2000:]
-    C = np.loadtxt(tmp_path / "out.csv", delimiter=",", skiprows=1)
+    tc, C, _ = run_c_host(folder, _columns(paper_scenario), t_end=1.0,
+                          program=programs["fmi2_host"], workdir=tmp_path)
     t, Y = _bipcons_run(paper_scenario, fmu_dir, 1.0, feedthrough=False)
-    assert C.shape == (1001, 1 + Y.shape[1])
-    np.testing.assert_allclose(C[:, 0], t, rtol=0, atol=1e-15)
-    assert np.abs(C[:, 1:] - Y).max() == 0.0
+    assert C.shape == Y.shape == (1001, 50)
+    np.testing.assert_allclose(tc, t, rtol=0, atol=1e-15)
+    assert np.abs(C - Y).max() == 0.0
 
 
 # --------------------------------------------------------------------------- the contract
@@ -179,6 +191,7 @@ def _component(folder, name):
     return next(c for c in read_ssd(folder).components if c.name == name).spec
 
 
+@needs_loader
 def test_calls_out_of_order_are_refused_with_fmi2error(paper_archive, programs, tmp_path):
     _, folder = paper_archive
     fmu = _component(folder, "plant_1")
@@ -226,6 +239,7 @@ free 0
     assert "x[1] is an output: only parameters and inputs can be set (nothing was set)" in p.stdout
 
 
+@needs_loader
 def test_freed_and_unknown_handles_are_refused_never_a_crash(paper_archive, programs, tmp_path):
     """doStep after fmi2FreeInstance and fmi2FreeInstance twice (a crash and an abort before)."""
     _, folder = paper_archive
@@ -252,6 +266,7 @@ setup 1 0
     assert "fmi2FreeInstance: instance lead was freed by fmi2FreeInstance" in p.stderr
 
 
+@needs_loader
 def test_wrong_guid_is_refused(paper_archive, programs, tmp_path):
     _, folder = paper_archive
     p, _ = _calls(programs, _component(folder, "leader"), tmp_path,
@@ -260,6 +275,7 @@ def test_wrong_guid_is_refused(paper_archive, programs, tmp_path):
     assert "GUID 00000000-0000-0000-0000-000000000000 does not match" in p.stdout
 
 
+@needs_loader
 def test_a_step_that_would_be_non_finite_is_refused(paper_archive, programs, tmp_path):
     """h = 1e300 on a follower (u = NaN with fmi2OK before): fmi2Discard, the outputs stay at
     t, the log names the instance, the variable and the time; the next step is refused."""
@@ -290,6 +306,7 @@ terminate 0
             "step refused, the outputs stay at t = 0.0 (fmi2Discard)") in p.stdout
 
 
+@needs_loader
 def test_a_huge_parameter_is_refused_when_the_state_overflows(paper_archive, programs, tmp_path):
     """theta0 = 1.7e308 on both rows: u0 = theta0^T phi0 overflows once sin t + cos t > 1.06
     (t = 0.059 s), and that step is refused with the time and the variable in the log.
@@ -310,6 +327,7 @@ def test_a_huge_parameter_is_refused_when_the_state_overflows(paper_archive, pro
             "inf, not finite: step refused") in p.stdout
 
 
+@needs_loader
 def test_a_missing_interpreter_is_a_message_and_null_never_a_crash(paper_archive, programs,
                                                                     tmp_path):
     """The FMU moved to a machine without the Python it was built with: fmi2Instantiate logs
@@ -344,140 +362,66 @@ def test_a_missing_interpreter_is_a_message_and_null_never_a_crash(paper_archive
 
 
 # --------------------------------------------------------------------------- (a) ecos' program
-@pytest.fixture(scope="module")
-def ecos_program(tmp_path_factory):
-    """ecospy's `ecos` command-line program, copied out of the wheel with its run bit set, and
-    the folder of the TBB library it needs."""
-    spec = importlib.util.find_spec("ecospy")
-    if spec is None:
-        pytest.skip("ecospy is not installed")
-    p = subprocess.run(["ldconfig", "-p"], capture_output=True, text=True, check=False)
-    tbb = [line.split("=>")[-1].strip() for line in p.stdout.splitlines() if "libtbb.so.12 " in line]
-    if not tbb:
-        pytest.skip("libtbb12 is not installed (apt-get install libtbb12)")
-    src = Path(spec.origin).parent / "binaries"
-    out = tmp_path_factory.mktemp("ecos")
-    for name in ("ecos", "proxyfmu", "libecosc.so"):
-        shutil.copy(src / name, out / name)
-        (out / name).chmod(0o755)
-    return out / "ecos", str(Path(tbb[0]).parent)
-
-
-def _ecos_csv_config(columns, path: Path) -> None:
-    by = {}
-    for col in columns:
-        comp, var = col.split(".", 1)
-        by.setdefault(comp, []).append(var)
-    rows = "\n".join(f'    <ecos:component name="{comp}">'
-                     + "".join(f'<ecos:variable name="{v}"/>' for v in vs) + "</ecos:component>"
-                     for comp, vs in by.items())
-    path.write_text('<?xml version="1.0" encoding="UTF-8"?>\n'
-                    '<ecos:CsvConfig xmlns:ecos="http://github.com/Ecos-platform/libecos/resources/schema/CsvConfig">\n'
-                    f"  <ecos:components>\n{rows}\n  </ecos:components>\n</ecos:CsvConfig>\n")
-
-
+@needs_loader
 @pytest.mark.parametrize("which", ["paper", "six"])
 def test_ecos_program_runs_the_archive_without_python_or_parameter_set(
-        which, request, ecos_program, fmu_dir, tmp_path):
+        which, request, fmu_dir, tmp_path):
     """`ecos simulate` (C++, no Python) under `env -i PATH=... LD_LIBRARY_PATH=<tbb>`, no
     --parameterSet: exit 0, and every row of its CSV is bipcons' --no-feedthrough run as ecos
     prints it (6 decimals). Before: exit 139 without LD_PRELOAD/PYTHONHOME/PYTHONPATH, and the
     wrong system without --parameterSet."""
     scenario = request.getfixturevalue(f"{which}_scenario")
     ssp, _ = request.getfixturevalue(f"{which}_archive")
-    ecos, tbb = ecos_program
-    columns = _columns(scenario)
-    _ecos_csv_config(columns, tmp_path / "csv.xml")
-    p = subprocess.run([str(ecos), "simulate", "--path", str(ssp), "--stopTime", "2", "--stepSize",
-                        "0.001", "--csvConfig", str(tmp_path / "csv.xml")], cwd=tmp_path,
-                       env={**BARE, "LD_LIBRARY_PATH": tbb}, capture_output=True, text=True,
-                       timeout=900, check=False)
-    assert p.returncode == 0, (p.returncode, p.stdout[-1500:], p.stderr[-1500:])
-    lines = (tmp_path / f"{scenario.name}.csv").read_text().splitlines()
-    header = lines[0].split(", ")
-    index = {h.removesuffix("[REAL]").replace("::", ".", 1): i for i, h in enumerate(header)}
-    rows = [line.split(", ") for line in lines[1:]]
+    try:
+        te, E, _ = run_ecos_cli(ssp, _columns(scenario), t_end=2.0, workdir=tmp_path)
+    except SimulationError as e:
+        if "not installed" in str(e) or "libtbb12" in str(e):
+            pytest.skip(str(e))
+        raise
     t, Y = _bipcons_run(scenario, fmu_dir, 2.0, feedthrough=False)
-    assert len(rows) == len(t) == 2001
-    np.testing.assert_allclose([float(r[1]) for r in rows], t, rtol=0, atol=1e-9)
-    mismatched = [(k, col) for j, col in enumerate(columns) for k, r in enumerate(rows)
-                  if r[index[col]] != f"{Y[k, j]:.6f}"]
-    assert not mismatched, mismatched[:5]
+    assert E.shape == Y.shape and len(t) == 2001
+    np.testing.assert_allclose(te, t, rtol=0, atol=1e-9)
+    printed = np.vectorize(lambda v: float(f"{v:.6f}"))(Y)    # ecos writes %f
+    bad = np.argwhere(E != printed)
+    assert not len(bad), [(int(k), _columns(scenario)[j], E[k, j], Y[k, j]) for k, j in bad[:5]]
 
 
 # --------------------------------------------------------------------------- (b) FMPy's runner
-_FMPY = """
-import json, os, sys
-import numpy as np
-import fmpy.ssp.simulation as S
-a = json.loads(sys.argv[1])
-if a["initial_exchange"]:
-    # what FMPy leaves out: before the first step every input takes the value its source
-    # outputs after initialisation (FMPy gives every input 0.0 for the first step)
-    conns, first = [], [True]
-    get_connections, do_step = S.get_connections, S.do_step
-    def recording(system):
-        conns[:] = get_connections(system)
-        return conns
-    def stepping(component, time, step_size):
-        if first[0]:
-            first[0] = False
-            for start, end in conns:
-                end.value = S.get_value(start.parent, start.name)
-        do_step(component, time, step_size)
-    S.get_connections, S.do_step = recording, stepping
-r = S.simulate_ssp(a["ssp"], stop_time=a["t_end"], step_size=a["h"])
-np.savez(a["out"], time=r["time"], Y=np.stack([r[c] for c in a["columns"]], axis=1))
-sys.stdout.flush()
-os._exit(0)
-"""
-
-
-def _fmpy_ssp(ssp, columns, t_end, tmp_path, *, initial_exchange=False):
-    import json
-    args = dict(ssp=str(ssp), t_end=t_end, h=1e-3, out=str(tmp_path / "fmpy.npz"), columns=columns,
-                initial_exchange=initial_exchange)
-    p = subprocess.run([sys.executable, "-c", _FMPY, json.dumps(args)], capture_output=True,
-                       text=True, timeout=3600, check=False)
-    assert p.returncode == 0, p.stderr[-2000:]
-    z = np.load(tmp_path / "fmpy.npz")
-    return z["time"], z["Y"]
-
-
-def _fmpy_against_ours(scenario, ssp, fmu_dir, tmp_path, t_end, **kw):
-    """|FMPy - ours| per row and column. FMPy's row k holds the values after step k + 1 (its
-    rows are one step late), and it steps while its running sum of h is below t_end (one step
-    more than t_end / h): each row is compared with ours one step later."""
-    time, F = _fmpy_ssp(ssp, _columns(scenario), t_end, tmp_path, **kw)
-    t, Y = _bipcons_run(scenario, fmu_dir, t_end + 2e-3, feedthrough=False)
-    k = round(t_end / 1e-3)
-    np.testing.assert_allclose(time[:k], t[:k], rtol=0, atol=1e-9)
-    return np.abs(F - Y[1:len(F) + 1]), k
+def _fmpy_against_ours(scenario, ssp, fmu_dir, t_end, root, **kw):
+    """|FMPy - ours| after each step 1..t_end/h (the runner realigns FMPy's rows)."""
+    path = root / "scenarios" / "paper.toml" if scenario.name == "paper" else HOSTS / "six.toml"
+    tf, F, _, _ = run_in_subprocess("fmpy", ssp, path, t_end=t_end, **kw)
+    t, Y = _bipcons_run(scenario, fmu_dir, t_end, feedthrough=False)
+    np.testing.assert_allclose(tf, t[1:], rtol=0, atol=1e-12)
+    return np.abs(F - Y[1:])
 
 
 def test_fmpy_simulate_ssp_runs_the_same_system_without_a_parameter_set(
-        paper_scenario, paper_archive, fmu_dir, tmp_path):
-    """No parameter set (FMPy ignores the .ssv files): the instances' own FMUs make it the same
-    system. With the initial exchange FMPy leaves out, its run equals ours at every step; as it
-    is, its first step with every input 0.0 costs 67 at t = 2 ms, decaying (6e-3 at 2 s here;
-    2.9e-4 at 20 s in the slow test, which the adaptive gains keep). Before, every instance
-    ran with the first instance's start values: 0.58 apart at t = 20 s."""
+        paper_scenario, paper_archive, fmu_dir, root):
+    """No parameter set (FMPy ignores the .ssv files): each instance's own FMU makes it the same
+    system. With the exchange before the first step that FMPy leaves out, its run equals ours
+    at every step; as it is, its first step with every input at 0.0 costs 67 at t = 2 ms,
+    decaying (6e-3 at 2 s here; 2.9e-4 at 20 s in the slow test, kept by the adaptive gains
+    c_i). Before, every instance ran with the first instance's start values: 0.58 apart at
+    t = 20 s."""
     ssp, _ = paper_archive
-    D, k = _fmpy_against_ours(paper_scenario, ssp, fmu_dir, tmp_path, 2.0, initial_exchange=True)
+    D = _fmpy_against_ours(paper_scenario, ssp, fmu_dir, 2.0, root, initial_exchange=True)
     assert D.max() == 0.0
-    D, k = _fmpy_against_ours(paper_scenario, ssp, fmu_dir, tmp_path, 2.0)
-    assert D[:5].max() > 1.0 and D[k - 1].max() <= 1e-2
+    D = _fmpy_against_ours(paper_scenario, ssp, fmu_dir, 2.0, root)
+    assert D[:5].max() > 1.0 and D[-1].max() <= 1e-2
 
 
 @pytest.mark.slow
-def test_fmpy_simulate_ssp_agrees_at_20s(paper_scenario, paper_archive, fmu_dir, tmp_path):
+def test_fmpy_simulate_ssp_agrees_at_20s(paper_scenario, paper_archive, fmu_dir, root):
     ssp, _ = paper_archive
-    D, k = _fmpy_against_ours(paper_scenario, ssp, fmu_dir, tmp_path, 20.0)
-    assert D[k - 1].max() <= 5e-4      # FMPy's zero inputs of the first step, kept in c_i
+    D = _fmpy_against_ours(paper_scenario, ssp, fmu_dir, 20.0, root)
+    assert D[-1].max() <= 5e-4      # FMPy's inputs of 0.0 over the first step, kept in c_i
+    assert D[-1, [j for j, c in enumerate(_columns(paper_scenario)) if c.endswith(".c")]].max() \
+        == D[-1].max()
 
 
 # --------------------------------------------------------------------------- (c) one FMU
-def test_the_network_as_one_fmu_in_fmpy(paper_scenario, fmu_dir, tmp_path):
+def test_the_network_as_one_fmu_in_fmpy(paper_scenario, fmu_dir, tmp_path, root):
     """`bipcons export --fmu`: fmpy.simulate_fmu runs the container; its outputs equal bipcons'
     --no-feedthrough run at every step, delta one step late (values cross the container's FMUs
     once per step)."""
@@ -486,26 +430,16 @@ def test_the_network_as_one_fmu_in_fmpy(paper_scenario, fmu_dir, tmp_path):
     import fmpy.model_description  # noqa: F401 - importing fmpy.validation first is circular
     from fmpy.validation import validate_fmu
 
-    from bipcons.container import export_fmu, outputs
+    from bipcons.container import export_fmu
     fmu = export_fmu(paper_scenario, tmp_path, fmu_dir=fmu_dir)
     assert validate_fmu(str(fmu)) == []
-    names = [name for _, _, name in outputs(paper_scenario)]
-    script = ("import json, os, sys\nimport numpy as np\nimport fmpy\n"
-              "a = json.loads(sys.argv[1])\n"
-              "r = fmpy.simulate_fmu(a['fmu'], stop_time=1.0, step_size=1e-3, output_interval=1e-3,"
-              " output=a['names'])\n"
-              "np.savez(a['out'], time=r['time'], Y=np.stack([r[c] for c in a['names']], axis=1))\n"
-              "sys.stdout.flush()\nos._exit(0)\n")
-    import json
-    p = subprocess.run([sys.executable, "-c", script, json.dumps(
-        dict(fmu=str(fmu), names=names, out=str(tmp_path / "c.npz")))], capture_output=True,
-        text=True, timeout=900, check=False)
-    assert p.returncode == 0, p.stderr[-2000:]
-    z = np.load(tmp_path / "c.npz")
+    tc, Z, _, names = run_in_subprocess("container", fmu, root / "scenarios" / "paper.toml",
+                                        t_end=1.0)
     t, Y = _bipcons_run(paper_scenario, fmu_dir, 1.0, feedthrough=False)
     n_delta = paper_scenario.n_followers * paper_scenario.dims.n
-    C, D = z["Y"][:, :-n_delta], z["Y"][:, -n_delta:]
-    assert np.abs(z["time"] - t).max() <= 1e-12
+    assert names[:3] == ["x0[1]", "x0[2]", "x[1,1]"] and names[-1] == "delta[4,2]"
+    C, D = Z[:, :-n_delta], Z[:, -n_delta:]
+    assert np.abs(tc - t).max() <= 1e-12
     assert np.abs(C - Y).max() == 0.0
     from bipcons import orchestrator
     r = orchestrator.run(paper_scenario, t_end=1.0, output_interval=1e-3, feedthrough=False,
@@ -530,6 +464,7 @@ def test_export_fmu_cli(root, tmp_path, fmu_dir):
 
 
 # --------------------------------------------------------------------------- (e) libcosim from C
+@needs_loader
 def test_libcosim_c_library_runs_the_archive_from_c(paper_scenario, paper_archive, fmu_dir,
                                                     tmp_path):
     """libcosimc.so of the libcosimpy wheel, linked into a C program, PATH its only
@@ -538,21 +473,14 @@ def test_libcosim_c_library_runs_the_archive_from_c(paper_scenario, paper_archiv
     if spec is None:
         pytest.skip("libcosimpy is not installed")
     lib = Path(spec.origin).parent / "libcosimc"
-    cc = loader.compiler()
-    if cc is None:
-        pytest.skip("no C compiler")
     exe = tmp_path / "cosim_host"
-    p = subprocess.run([cc, "-O2", "-Wall", "-Wextra", "-Werror", str(HOSTS / "cosim_host.c"), "-o",
-                        str(exe), f"-L{lib}", "-l:libcosimc.so", f"-Wl,-rpath,{lib}"],
-                       capture_output=True, text=True, check=False)
+    p = subprocess.run([loader.compiler(), "-O2", "-Wall", "-Wextra", "-Werror",
+                        str(HOSTS / "cosim_host.c"), "-o", str(exe), f"-L{lib}", "-l:libcosimc.so",
+                        f"-Wl,-rpath,{lib}"], capture_output=True, text=True, check=False)
     assert p.returncode == 0, p.stderr
     _, folder = paper_archive
-    columns = _columns(paper_scenario)
-    p = subprocess.run([str(exe), str(folder), "1000", "1000000", str(tmp_path / "out.csv"),
-                        *[c.replace(".", ":", 1) for c in columns]], env=BARE,
-                       capture_output=True, text=True, timeout=900, check=False)
-    assert p.returncode == 0, (p.stdout[-1000:], p.stderr[-1000:])
-    C = np.loadtxt(tmp_path / "out.csv", delimiter=",", skiprows=1)
-    _, Y = _bipcons_run(paper_scenario, fmu_dir, 1.0, feedthrough=False)
-    np.testing.assert_array_equal(C[:, 0], np.arange(1, 1001))
-    assert np.abs(C[:, 1:] - Y[1:]).max() == 0.0
+    tc, C, _ = run_cosim_c(folder, _columns(paper_scenario), t_end=1.0, program=exe,
+                           workdir=tmp_path)
+    t, Y = _bipcons_run(paper_scenario, fmu_dir, 1.0, feedthrough=False)
+    np.testing.assert_allclose(tc, t[1:], rtol=0, atol=1e-12)
+    assert np.abs(C - Y[1:]).max() == 0.0
