@@ -166,8 +166,10 @@ def _first_sample(lib, ts, plan, row):
 
 # --------------------------------------------------------------------------- ecos
 def run_ecos(folder, columns, *, t_end: float, every: int = 1, step: float | None = None,
-             record: bool = True):
-    """Run the unzipped .ssp ``folder`` in ecos (see the module docstring)."""
+             record: bool = True, parameter_set: bool = True):
+    """Run the unzipped .ssp ``folder`` in ecos (see the module docstring); ``parameter_set``:
+    apply the archive's .ssv sets (``init(parameter_set=<name>)``), or none (the FMUs' own
+    start values)."""
     from ecospy import EcosSimulation
     from ecospy.lib import dll
     sysm = read_ssd(folder)
@@ -175,7 +177,10 @@ def run_ecos(folder, columns, *, t_end: float, every: int = 1, step: float | Non
     k_end = steps(t_end, h)
     sim = EcosSimulation(step_size=h, ssp_path=str(Path(folder)))
     try:
-        sim.init(parameter_set=sysm.name)   # ecos applies only the sets named here
+        if parameter_set:
+            sim.init(parameter_set=sysm.name)   # ecos applies only the sets named here
+        else:
+            sim.init()
         get = dll.ecos_simulation_get_real
         ids = [ref.replace(".", "::", 1).encode() for ref in columns]
         val = ctypes.c_double()
@@ -389,7 +394,7 @@ def run_ecos_cli(ssp, columns, *, t_end: float, every: int = 1, step: float | No
                  workdir, timeout: float = 1800.0):
     """ecospy's ``ecos simulate`` program (C++, no Python) on the zipped archive ``ssp``, no
     ``--parameterSet``, with ``PATH`` and the TBB folder as its only environment. Returns its
-    CSV (6 decimals, as ecos prints) and the wall time of the whole program. ecos dies with
+    CSV (6 decimals, as ecos prints) and the simulation's wall time as ecos reports it. ecos dies with
     SIGFPE for fewer than 10 steps (its progress report): ``t_end`` must be >= 10 h."""
     import subprocess
     from .export import read_ssd, unzip
@@ -411,6 +416,10 @@ def run_ecos_cli(ssp, columns, *, t_end: float, every: int = 1, step: float | No
     if p.returncode != 0 or not out.is_file():
         tail = " | ".join((p.stderr or p.stdout).strip().splitlines()[-3:])
         raise SimulationError(f"ecos simulate failed (exit {p.returncode}): {tail}")
+    import re
+    reports = re.findall(r"100% complete, simulated [0-9.]+s in ([0-9.]+)s", p.stdout)
+    if reports:     # its own report: the simulation alone, without loading and unzipping
+        wall = float(reports[-1])
     lines = out.read_text().splitlines()
     index = {h.removesuffix("[REAL]").replace("::", ".", 1): i
              for i, h in enumerate(lines[0].split(", "))}

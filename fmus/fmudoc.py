@@ -43,6 +43,9 @@ EQUATIONS = {
     "source": [
         "s(t_k) = profiles(t_k) at every communication point (held by whatever it drives)",
     ],
+    "consensus": [
+        "delta_i = x_i - d_i x0   (SPEC 5: the consensus errors, from the inputs it holds when read)",
+    ],
     "null": ["no dynamics (benchmark floor)"],
 }
 
