@@ -15,7 +15,10 @@ same system (T = 20 s, h = 1 ms by default, no script, no parameter set) in:
   ``fmpy.simulate_fmu``;
 * our C host (``fmi2_host.c``: dlopen and the FMI 2.0 calls, no Python, no parameter set);
 * bipcons' master again with libcosim's nanosecond times handed to the FMUs, against exact grid
-  times, alternating: ``fmu_cost_ns_over_exact`` (target <= 1.2).
+  times, alternating: ``fmu_cost_ns_over_exact`` (target <= 1.2);
+* libcosim from Python on the archive with the FMUs' loader against the same archive built
+  without it (pythonfmu's own binaries), alternating, T = 5 s: ``ratio_loader_to_pythonfmu``
+  (the loader keeps one Python thread state per host thread; ``--no-ab`` skips it).
 
 Each host records every 10 ms where it can (FMPy's runner and the C programs record every
 step); the values are compared with the reference at those times. Printed per host: whether it
@@ -108,6 +111,7 @@ def main(argv=None) -> None:
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
     ap.add_argument("--exits", type=int, default=20, help="runs of each host without Python")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each host (best kept)")
+    ap.add_argument("--no-ab", action="store_true", help="skip the loader/pythonfmu comparison")
     args = ap.parse_args(argv)
     s = load(args.scenario)
     cols = [c for v in record_columns(s).values() for c in v]
@@ -177,6 +181,8 @@ def main(argv=None) -> None:
         for name, ld, diff, wall, us in rows:
             print(f"| {name} | {ld} | {diff:.2g} | {wall:.2f} s | {us:.1f} |")
         _ns_times(args, folder, K, n_fmu)
+        if not args.no_ab:
+            _loader_ab(args, s, folder, tmp)
         if args.exits:
             _exits(args, s, ssp, folder, cols, programs, tmp)
         walls = {name: wall for name, _, _, wall, _ in rows}
@@ -196,6 +202,28 @@ def _ns_times(args, folder, K, n_fmu) -> None:
     print(f"bipcons master, exact grid times: {1e6 * e / (K * n_fmu):.2f} us/FMU-step; "
           f"libcosim's ns times: {1e6 * n / (K * n_fmu):.2f} us/FMU-step")
     print(f"fmu_cost_ns_over_exact {n / e:.3f}")
+
+
+def _loader_ab(args, s, folder, tmp) -> None:
+    """libcosim (Python), T = 5 s: the archive's FMUs with their loader against the same archive
+    built without it (as without a C compiler: pythonfmu's own binaries), alternating."""
+    from bipcons.fmus import build
+    real = loader.compiler
+    try:
+        loader.compiler = lambda: None          # the builder's fallback, as without a compiler
+        build._NOTICE.append("bench")           # (its one-line notice is not news here)
+        bare = unzip(export_ssp(s, tmp / "bare", fmu_dir=tmp / "fmus_bare"), tmp / "bare" / s.name)
+    finally:
+        loader.compiler = real
+    walls: dict = {"loader": [], "pythonfmu": []}
+    for _ in range(max(3, args.repeat)):
+        for name, where in (("loader", folder), ("pythonfmu", bare)):
+            walls[name].append(run_in_subprocess("libcosim", where, args.scenario, t_end=5.0,
+                                                 record=False)[2])
+    K = steps(5.0, read_ssd(folder).step) * len(read_ssd(folder).components)
+    print(f"libcosim (Python), T = 5 s: with the loader {1e6 * min(walls['loader']) / K:.1f} "
+          f"us/FMU-step, pythonfmu's own binaries {1e6 * min(walls['pythonfmu']) / K:.1f}")
+    print(f"ratio_loader_to_pythonfmu {min(walls['loader']) / min(walls['pythonfmu']):.3f}")
 
 
 def _exits(args, s, ssp, folder, cols, programs, tmp) -> None:

@@ -10,8 +10,10 @@
      and no PYTHON* environment variables, puts the site-packages that hold numpy on sys.path,
      and releases the GIL (pythonfmu takes it with PyGILState_Ensure). pythonfmu starts Python
      only when Py_IsInitialized() is false, so the loader owns an interpreter it started; it
-     never finalises it (the process exit ends it: finalising with numpy loaded is where hosts
-     crash at exit). BIPCONS_FMU_PYTHON=/path/to/python names another interpreter (an FMU moved
+     never finalises it: the process exit ends it. (Finalising from an exit handler exits 0 as
+     well, 10 of 10 runs of the C host of tests/hosts, but a host that unloads the FMU that
+     started Python while it goes on with others would pull the interpreter from under them.)
+     BIPCONS_FMU_PYTHON=/path/to/python names another interpreter (an FMU moved
      to another machine): the loader runs it once with the query script of the build
      (bipcons/fmus/loader/pyinfo.py) to learn its library, home and numpy. Without a usable
      Python, fmi2Instantiate logs what it looked for and which variable to set, and returns
@@ -567,6 +569,7 @@ FMI2_Export fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuT
         logf_(&probe, fmi2Fatal, "%s: fmi2Instantiate: %s", instanceName, failure);
         return NULL;
     }
+    pin_thread_state();
     Inst *in = calloc(1, sizeof *in);
     char *res = resource_path(fmuResourceLocation);
     if (!in || !res || !(in->name = strdup(instanceName))) {
