@@ -244,11 +244,13 @@ def test_freed_and_unknown_handles_are_refused_never_a_crash(paper_archive, prog
     """doStep after fmi2FreeInstance and fmi2FreeInstance twice (a crash and an abort before)."""
     _, folder = paper_archive
     fmu = _component(folder, "leader")
-    script = """instantiate 0 lead
+    _, _, _, vr = _extract(fmu, tmp_path / "probe")
+    script = f"""instantiate 0 lead
 setup 0 0
 enter 0
 exit 0
 step 0 0 0.001
+getreal 0 {vr['phi0']}
 free 0
 step 0 0.001 0.001
 getreal 0 0
@@ -259,6 +261,9 @@ setup 1 0
     p, _ = _calls(programs, fmu, tmp_path, script)
     assert p.returncode == 0 and p.stdout.rstrip().endswith("done"), (p.returncode, p.stderr)
     st = _status(p.stdout)
+    assert st[f"getreal 0 {vr['phi0']}"] == 3          # a String variable read as Real
+    assert (f"lead: fmi2GetReal: value reference {vr['phi0']} is phi0, a String variable, not "
+            "Real: call refused (nothing was read)") in p.stdout
     assert st["step 0 0.001 0.001"] == 3 and st["getreal 0 0"] == 3
     assert st["instantiate 1 second"] == 0 and st["setup 1 0"] == 0
     assert ("fmi2DoStep: instance lead was freed by fmi2FreeInstance: call refused (fmi2Error)"

@@ -406,7 +406,7 @@ static int start_python(void) {
     ptr_void save = (ptr_void)sym(h, "PyEval_SaveThread", &miss);
     if (miss) {
         snprintf(failure, sizeof failure, "%s lacks the initialisation functions this loader uses "
-                 "(Py_SetPythonHome, Py_SetProgramName: Python 3.8 to 3.14 have them)", pl.library);
+                 "(Py_SetPythonHome, Py_SetProgramName, Py_InitializeEx)", pl.library);
         return -1;
     }
     /* the strings must outlive the interpreter: never freed */
