@@ -4,7 +4,7 @@
     bipcons design SCENARIO [--check-paper] [--json]
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR
-    bipcons export SCENARIO --out DIR [--step H] [--signed-edges]
+    bipcons export SCENARIO --out DIR [--step H] [--signed-edges] [--shared-fmus] [--fmu]
     bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
     bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS] [--max-points N]
     bipcons report DIR [--out FILE]
@@ -381,17 +381,32 @@ def build_fmus(scenario, out):
 @click.option("--signed-edges", is_flag=True,
               help="Carry sgn(a_ij) as LinearTransformation on xh connections (libcosim/ecos "
                    "apply it; FMPy does not).")
-def export(scenario, out, step, fmu_dir, signed_edges):
-    """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos)."""
-    from .export import export_ssp
+@click.option("--shared-fmus", is_flag=True,
+              help="One FMU per kind and shape (the first instance's start values) instead of "
+                   "one per instance: smaller, but then only hosts that apply the .ssv parameter "
+                   "sets run the scenario.")
+@click.option("--fmu", "as_fmu", is_flag=True,
+              help="Write the whole network as one co-simulation FMU (OUT/<scenario name>.fmu, an "
+                   "fmu-manipulation-toolbox container) instead of the SSP archive.")
+def export(scenario, out, step, fmu_dir, signed_edges, shared_fmus, as_fmu):
+    """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos, FMPy),
+    or with --fmu the network as one FMU."""
     from .outdir import safe_name
+    if as_fmu and (signed_edges or shared_fmus):
+        raise click.UsageError("--fmu takes neither --signed-edges nor --shared-fmus")
     with OutputDir(out, EXPORT) as od:
         s = _load(scenario)
         safe_name(s.name, where=f"{scenario}: name")      # refused before any work
-        path = export_ssp(s, od.ensure(), step=step,
-                          fmu_dir=Path(fmu_dir) if fmu_dir else None, signed_edges=signed_edges)
+        fmus = Path(fmu_dir) if fmu_dir else None
+        if as_fmu:
+            from .container import export_fmu
+            path = export_fmu(s, od.ensure(), step=step, fmu_dir=fmus)
+        else:
+            from .export import export_ssp
+            path = export_ssp(s, od.ensure(), step=step, fmu_dir=fmus, signed_edges=signed_edges,
+                              shared_fmus=shared_fmus)
     click.echo(f"export: wrote {Path(out) / path.name}")
-    _after_write(f"the archive {Path(out) / path.name} is complete")
+    _after_write(f"the {'FMU' if as_fmu else 'archive'} {Path(out) / path.name} is complete")
 
 
 @cli.command()

@@ -157,8 +157,9 @@ SWEEP = Layout("sweep", frozenset({"sweep.json", "sweep.csv", "engine.json", "po
                                    "figures", "stability", "report.html"}), kept=("fmus",),
                signatures=(("sweep.json", lambda p: _json_object(p, ("points", "settings"))),),
                needs="sweep.json", in_place=True)
-EXPORT = Layout("export", patterns=("*.ssp",),
-                signatures=(("*.ssp", lambda p: _zip_with(p, "SystemStructure.ssd")),),
+EXPORT = Layout("export", patterns=("*.ssp", "*.fmu"),
+                signatures=(("*.ssp", lambda p: _zip_with(p, "SystemStructure.ssd")),
+                            ("*.fmu", lambda p: _zip_with(p, "modelDescription.xml"))),
                 in_place=True)
 # an FMU folder is a build cache: a damaged FMU or sidecar is rebuilt with a notice
 # (bipcons.fmus.build.verify), so only the names are checked
