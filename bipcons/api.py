@@ -53,12 +53,12 @@ def design(scenario: Scenario) -> Design:
     """Solve the LMIs of SPEC section 6 for ``scenario`` (cvxpy + CLARABEL, re-checked in numpy).
 
     Raises :class:`~bipcons.errors.InfeasibleError` naming the inequality and the scalars."""
-    from . import lmi as D
+    from . import lmi
     a, g = scenario.agents, scenario.gains
     s = g.design
-    obs = D.design_observer(a.A, a.C, a.E, g.iota, gamma=s["gamma"], beta=s["beta"],
+    obs = lmi.design_observer(a.A, a.C, a.E, g.iota, gamma=s["gamma"], beta=s["beta"],
                             alpha=s["alpha"], eps=s["eps"])
-    ctl = D.design_controller(a.A, a.B, c_n=s["c_n"], beta1=s["beta1"], W1=s["W1"], rho=g.rho,
+    ctl = lmi.design_controller(a.A, a.B, c_n=s["c_n"], beta1=s["beta1"], W1=s["W1"], rho=g.rho,
                               alpha=s["alpha_c"], eps=s["eps"])
     return Design(obs, ctl)
 

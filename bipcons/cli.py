@@ -166,21 +166,21 @@ def design(scenario, check_paper, as_json):
     """Solve Theorems 1 and 2 (LMIs, CLARABEL) and print the gains and their certificates."""
     import numpy as np
 
-    from . import lmi as D
+    from . import lmi
     s = _load(scenario)
     a, gn = s.agents, s.gains
     sc = gn.design
     with _design_errors(scenario):
-        obs = D.design_observer(a.A, a.C, a.E, gn.iota, gamma=sc["gamma"], beta=sc["beta"],
+        obs = lmi.design_observer(a.A, a.C, a.E, gn.iota, gamma=sc["gamma"], beta=sc["beta"],
                                 alpha=sc["alpha"], eps=sc["eps"])
     with _design_errors(scenario):
-        ctl = D.design_controller(a.A, a.B, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
+        ctl = lmi.design_controller(a.A, a.B, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
                                   rho=gn.rho, alpha=sc["alpha_c"], eps=sc["eps"])
     out = {"scenario": s.name, "observer": obs.to_dict(), "controller": ctl.to_dict()}
     checks = []
     if check_paper:
         with _design_errors(scenario):
-            checks = D.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
+            checks = lmi.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
                                       P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
                                       W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
         out["check"] = [c.to_dict() for c in checks]

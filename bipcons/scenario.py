@@ -1024,11 +1024,11 @@ def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
     source: dict = {k: "given" for k in want}
     if not any(want.values()):
         return out, source
-    from . import lmi as design  # cvxpy: only when a gain is designed
+    from . import lmi  # cvxpy: only when a gain is designed
     if want["Lbar"]:
         try:
             with np.errstate(all="ignore"):   # extreme scalars: the certificate check decides
-                res = design.design_observer(agents.A, agents.C, agents.E, t.iota,
+                res = lmi.design_observer(agents.A, agents.C, agents.E, t.iota,
                                              gamma=s["gamma"], beta=s["beta"], alpha=s["alpha"],
                                              eps=s["eps"])
         except (DesignError, ValueError, ArithmeticError) as e:  # Infeasible-, AssumptionError
@@ -1042,7 +1042,7 @@ def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
                               f"{s['c_n']:g} (SPEC 5 needs c_i(0) >= c_n)")
         try:
             with np.errstate(all="ignore"):
-                res = design.design_controller(agents.A, agents.B, c_n=s["c_n"],
+                res = lmi.design_controller(agents.A, agents.B, c_n=s["c_n"],
                                                beta1=s["beta1"], W1=s["W1"], rho=t.rho,
                                                alpha=s["alpha_c"], eps=s["eps"])
         except (DesignError, ValueError, ArithmeticError) as e:

@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 import pytest
 
-from bipcons import lmi as design
+from bipcons.lmi import _common as lmi_common
 from bipcons.lmi import (
     CheckResult,
     ControllerDesign,
@@ -253,20 +253,20 @@ def test_observer_infeasible_without_output():
 
 
 def test_observer_inaccurate_is_recorded(monkeypatch):
-    real = design._solve
+    real = lmi_common._solve
 
     def inaccurate(problem):
         _status, dt = real(problem)
         return "optimal_inaccurate", dt
 
-    monkeypatch.setattr(design, "_solve", inaccurate)
+    monkeypatch.setattr(lmi_common, "_solve", inaccurate)
     d = design_observer(A, C, E, IOTA)
     assert d.inaccurate and d.status == "optimal_inaccurate" and d.certified
     assert d.provenance["accepted_inaccurate"] is True
 
 
 def test_observer_inaccurate_failing_recheck_raises(monkeypatch):
-    real = design._solve
+    real = lmi_common._solve
 
     def garbage(problem):
         _status, dt = real(problem)
@@ -274,7 +274,7 @@ def test_observer_inaccurate_failing_recheck_raises(monkeypatch):
             v.value = np.zeros(v.shape)
         return "optimal_inaccurate", dt
 
-    monkeypatch.setattr(design, "_solve", garbage)
+    monkeypatch.setattr(lmi_common, "_solve", garbage)
     with pytest.raises(InfeasibleError, match=r"Theorem 1.*optimal_inaccurate.*re-check failed"):
         design_observer(A, C, E, IOTA)
 
