@@ -23,6 +23,7 @@ This module needs numpy only: it is bundled into the FMUs.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -32,7 +33,7 @@ __all__ = [
     "plant_rhs", "leader_rhs", "output",
     "fault_estimate", "observer_rhs", "observer_pi_rhs",
     "leader_error_central", "leader_error_distributed", "leader_observer_rhs",
-    "in_degree", "local_error", "control_law", "adaptive_gain_rhs",
+    "in_degree", "local_error", "control_law", "adaptive_gain_rhs", "cap_gain",
     "consensus_error", "reference_error", "fault_gain",
 ]
 
@@ -55,6 +56,7 @@ class Params(NamedTuple):
     alpha1: float
     tau2: float
     sign: float          # +1: the stabilising '+ rho B B^T P2 eps'; -1: the paper's printed sign
+    c_max: float = math.inf  # cap of the adaptive gains (gains.c_max; inf: the paper's law)
 
 
 def fault_gain(iota: float, E: np.ndarray) -> np.ndarray:
@@ -63,11 +65,13 @@ def fault_gain(iota: float, E: np.ndarray) -> np.ndarray:
 
 
 def make_params(A, B, C, E, Lbar, P1, P2, *, iota: float, varrho: float, rho: float,
-                tau1: float, alpha1: float, tau2: float, observer_sign: str = "stable") -> Params:
+                tau1: float, alpha1: float, tau2: float, observer_sign: str = "stable",
+                c_max: float | None = None) -> Params:
     """Assemble :class:`Params`; ``Ebar = pinv(B) E``, ``K = iota E^T``, ``K1 = varrho B^T P1``.
 
     ``observer_sign`` is ``"stable"`` (SPEC default, ``+ rho B B^T P2 eps``) or ``"paper"``
-    (the printed, destabilising ``- rho B B^T P2 eps``).
+    (the printed, destabilising ``- rho B B^T P2 eps``). ``c_max``: the cap of the adaptive
+    gains (:func:`cap_gain`); ``None`` is the paper's law (no cap).
     """
     f = lambda M: np.ascontiguousarray(np.asarray(M, dtype=float))  # noqa: E731
     A, B, C, E, Lbar, P1, P2 = map(f, (A, B, C, E, Lbar, P1, P2))
@@ -77,7 +81,8 @@ def make_params(A, B, C, E, Lbar, P1, P2, *, iota: float, varrho: float, rho: fl
         A=A, B=B, C=C, E=E, Ebar=f(np.linalg.pinv(B) @ E), K=f(fault_gain(iota, E)), Lbar=Lbar,
         K1=f(varrho * B.T @ P1), BtP1=f(B.T @ P1), BtP2=f(B.T @ P2),
         rho=float(rho), tau1=float(tau1), alpha1=float(alpha1), tau2=float(tau2),
-        sign=1.0 if observer_sign == "stable" else -1.0)
+        sign=1.0 if observer_sign == "stable" else -1.0,
+        c_max=math.inf if c_max is None else float(c_max))
 
 
 # --------------------------------------------------------------------------- small kernels
@@ -203,6 +208,18 @@ def adaptive_gain_rhs(p: Params, phi):
     """``c_i' = tau2 phi_i^T P1 B B^T P1 phi_i = tau2 ||B^T P1 phi_i||^2``."""
     s = apply(p.BtP1, phi)
     return p.tau2 * (s * s).sum(axis=1)
+
+
+def cap_gain(p: Params, c):
+    """The adaptive law with a cap (``gains.c_max``), by projection: ``c_i <- min(c_i, c_max)``.
+
+    The law :func:`adaptive_gain_rhs` only raises ``c_i`` (``c_i' >= 0``), so projecting it onto
+    ``c_i <= c_max`` is: ``c_i' = tau2 ||B^T P1 phi_i||^2`` while ``c_i < c_max``, and ``c_i`` stays
+    at ``c_max`` while the law would raise it. Every integrator applies it after each of its steps
+    (integrate the law over the step, then project): the reference after each RK4 step, the
+    follower FMU after each communication step. ``c_max = inf`` leaves ``c`` unchanged.
+    """
+    return np.minimum(c, p.c_max)
 
 
 # --------------------------------------------------------------------------- errors (SPEC 5)

@@ -36,7 +36,7 @@ from numba import carray, njit
 from numba.extending import register_jitable
 
 from . import _jit, dynamics, interrupt, signals
-from .dynamics import (adaptive_gain_rhs, control_law, fault_estimate, leader_error_central,
+from .dynamics import (adaptive_gain_rhs, cap_gain, control_law, fault_estimate, leader_error_central,
                        leader_error_distributed, leader_observer_rhs, leader_rhs, local_error,
                        observer_rhs, output, plant_rhs)
 from .budget import check_recording, recorded_columns
@@ -103,6 +103,7 @@ def rk4_numpy(scenario, n_steps: int) -> list[np.ndarray]:
         k4 = rhs([v + dt * kv for v, kv in zip(y, k3)], a + 2)
         y = [v + (dt / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
              for v, a1, a2, a3, a4 in zip(y, k1, k2, k3, k4)]
+        y[6] = cap_gain(p, y[6])
     return y
 
 
@@ -161,7 +162,7 @@ def _build_rk4_chunk(fingerprint: int):
         p = dynamics.Params(_unowned(p.A), _unowned(p.B), _unowned(p.C), _unowned(p.E),
                             _unowned(p.Ebar), _unowned(p.K), _unowned(p.Lbar), _unowned(p.K1),
                             _unowned(p.BtP1), _unowned(p.BtP2), p.rho, p.tau1, p.alpha1, p.tau2,
-                            p.sign)
+                            p.sign, p.c_max)
         ptr, idx, w, g, d = _unowned(ptr), _unowned(idx), _unowned(w), _unowned(g), _unowned(d)
         Y, work, f = _unowned(Y), _unowned(work), _unowned(f)
         U0, PHI0, FU, fidx = _unowned(U0), _unowned(PHI0), _unowned(FU), _unowned(fidx)
@@ -217,6 +218,8 @@ def _build_rk4_chunk(fingerprint: int):
             K1, K2, K3, K4 = K[0], K[1], K[2], K[3]
             for i in range(size):
                 Y[i] += s * (K1[i] + 2.0 * K2[i] + 2.0 * K3[i] + K4[i])
+            if p.c_max < np.inf:  # gains.c_max: the law projected after the step
+                _put(Y, o_c, cap_gain(p, Y[o_c:size]))
             for i in range(size):  # every state; 'not <=' also catches NaN
                 if not (abs(Y[i]) <= bound):
                     return k

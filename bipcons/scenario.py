@@ -38,6 +38,8 @@ from there by the file schema; ``[gains.design]`` defaults live in ``_DesignT``:
     alpha1 = 0.01                     # >= 0
     tau2 = 0.1                        # >= 0
     c0 = 1.0                          # c_i(0) > 0: one number, or N numbers
+    # c_max = 1.2                     # optional cap of the adaptive gains (projection; default
+                                      # none: the paper's law); >= every c_i(0) and >= c_n
     varrho = "auto"                   # or a number > 0; auto = 1 / min Re lambda(L_G)
     observer_sign = "stable"          # or "paper" (SPEC 4)
     leader_observer = "central"       # or "distributed"
@@ -159,6 +161,7 @@ class Gains:
     varrho: float
     observer_sign: str = "stable"          # "stable" (+) or "paper" (-), SPEC section 4
     leader_observer: str = "central"       # "central" or "distributed", SPEC section 4
+    c_max: float | None = None             # cap of the adaptive gains c_i (None: the paper's law)
     source: dict = field(default_factory=dict)  # provenance: "given" / design certificates
     design: dict = field(default_factory=dict)  # LMI scalars ([gains.design], defaults resolved)
 
@@ -291,6 +294,8 @@ class Scenario:
         gains.update(Lbar=_tolist(g.Lbar), P1=_tolist(g.P1), P2=_tolist(g.P2),
                      c0=_tolist(ini.c), varrho=g.varrho, observer_sign=g.observer_sign,
                      leader_observer=g.leader_observer)
+        if g.c_max is not None:
+            gains["c_max"] = g.c_max
         if g.design:
             gains["design"] = {k: _tolist(v) for k, v in g.design.items() if v is not None}
         return {
@@ -315,7 +320,7 @@ class Scenario:
         a, g = self.agents, self.gains
         return make_params(a.A, a.B, a.C, a.E, g.Lbar, g.P1, g.P2, iota=g.iota, varrho=g.varrho,
                            rho=g.rho, tau1=g.tau1, alpha1=g.alpha1, tau2=g.tau2,
-                           observer_sign=g.observer_sign)
+                           observer_sign=g.observer_sign, c_max=g.c_max)
 
     def fault_values(self, t) -> np.ndarray:
         """``f_i(t)`` for every follower: shape ``t.shape + (N, q)``."""
@@ -553,6 +558,7 @@ class _GainsT(_Table):
     alpha1: _NonNegative
     tau2: _NonNegative
     c0: _NumberOrVector
+    c_max: _Positive | None = _default(Gains, "c_max")
     varrho: _NumberOrAuto = "auto"
     observer_sign: Literal["stable", "paper"] = _default(Gains, "observer_sign")
     leader_observer: Literal["central", "distributed"] = _default(Gains, "leader_observer")
@@ -918,6 +924,23 @@ def _faults(faults: list[_FaultT], n_followers: int, q: int):
     return tuple(zero if f is None else f for f in out)
 
 
+def _cap(t: _GainsT, c0: np.ndarray) -> None:
+    """``gains.c_max`` keeps what the proof of Theorem 2 uses from ``c``: ``c_i(t) >= c_n``, with
+    ``c_i`` non-decreasing from ``c_i(0) >= c_n`` (SPEC 5). A cap below some ``c_i(0)`` would lower
+    that gain, one below ``c_n`` would break ``c_i >= c_n``: both are refused."""
+    if t.c_max is None:
+        return
+    i = int(np.argmax(c0))
+    if t.c_max < c0[i]:
+        raise _FieldError("gains.c_max", f"{t.c_max:g} is below c_{i + 1}(0) = {c0[i]:g} (gains.c0): "
+                          "the cap must keep every c_i at or above its start value (SPEC 5: c_i(t) "
+                          ">= c_i(0) >= c_n)")
+    c_n = t.design.c_n if t.design is not None and t.design.c_n is not None else None
+    if c_n is not None and t.c_max < c_n:
+        raise _FieldError("gains.c_max", f"{t.c_max:g} is below gains.design.c_n = {c_n:g}: the "
+                          "proof of Theorem 2 needs c_i(t) >= c_n (SPEC 5)")
+
+
 def _initial(t: _InitialT, c0: np.ndarray, n_src: str, agents: Agents, r: int) -> Initial:
     N, n, m, q = c0.shape[0], agents.n, agents.m, agents.q
     why = f"N = {N} from {n_src}, n = {n} from agents.A"
@@ -1082,6 +1105,8 @@ def _build(f: _FileT, path: str, problems: list) -> Scenario | None:
             faults = attempt(_faults, f.faults, graph.n_followers, agents.q)
     if leader is not None and faults is not None:
         attempt(_profiles_finite, f, leader, faults)
+    if c0 is not None:
+        attempt(_cap, t, c0)
     if c0 is not None and agents is not None and leader is not None:
         initial = attempt(_initial, f.initial, c0, n_src, agents, len(leader.phi))
     if problems or any(v is None for v in (agents, graph, communication, leader, c0, varrho,
@@ -1093,7 +1118,7 @@ def _build(f: _FileT, path: str, problems: list) -> Scenario | None:
     gains = Gains(Lbar=_frozen(mats["Lbar"]), P1=_frozen(mats["P1"]), P2=_frozen(mats["P2"]),
                   iota=t.iota, rho=t.rho, tau1=t.tau1, alpha1=t.alpha1, tau2=t.tau2,
                   varrho=float(varrho[0]), observer_sign=t.observer_sign,
-                  leader_observer=t.leader_observer, source=source, design=dset)
+                  leader_observer=t.leader_observer, c_max=t.c_max, source=source, design=dset)
     name = f.name if f.name is not None else Path(path).stem
     return Scenario(name=name, path=path, graph=graph, d=d, agents=agents, gains=gains,
                     leader=leader, faults=faults, initial=initial, t_end=f.reference.t_end,

@@ -36,7 +36,7 @@ EQUATIONS = {
         "eps  = x0 - xh0 (central)  or  sum_j |a_ij| (xh0_j - xh0) + g (x0 - xh0) (distributed)",
         "phi  = sum_j |a_ij| (xh - sgn(a_ij) xh_j) + g (xh - d xh0)   (xh_j: input xh_nb<j>, a_ij: a_nb[j])",
         "u    = -c K1 phi - Ebar fh + d th^T phi0(t)",
-        "c'   = tau2 phi^T P1 B B^T P1 phi",
+        "c'   = tau2 phi^T P1 B B^T P1 phi   (c_max > 0: c <- min(c, c_max) after each step)",
         ("u(t_k) is sampled from the inputs held at its first read after a step and latched "
          "until the next step; the observer integrates over [t_k, t_k + h] with exactly that u"),
     ],

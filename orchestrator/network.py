@@ -116,6 +116,7 @@ def _follower_parameters(scenario, i: int, nb: list) -> dict:
     _flat(fp, "xh0_init", ini.xh0[i])
     _flat(fp, "theta_hat_init", np.asarray(ini.theta_hat[i]).reshape(dims.r, dims.m))
     fp["c_init"] = float(ini.c[i])
+    fp["c_max"] = 0.0 if gn.c_max is None else float(gn.c_max)   # 0: no cap
     fp["phi0"] = pf.dumps(scenario.leader.phi)
     fp["observer_sign"] = gn.observer_sign
     return fp

@@ -293,6 +293,8 @@ class Follower(ArraySlave):
         self.parameter("xh0_init", (n,), 0.0, "xh0(t0)")
         self.parameter("theta_hat_init", (r, m), 0.0, "theta_hat(t0)")
         self.parameter("c_init", (), 1.0, "c(t0) > 0")
+        self.parameter("c_max", (), 0.0, "cap of c (projection: c stays at c_max while the law "
+                       "would raise it); 0: no cap, the paper's law")
         self.string_parameter("phi0", _default_phi(r),
                               "the regressor phi0(t): JSON list of r bipcons profiles")
         self.string_parameter("observer_sign", "stable",
@@ -329,7 +331,8 @@ class Follower(ArraySlave):
         self._p = dy.make_params(
             val("A"), val("B"), val("C"), val("E"), val("Lbar"), val("P1"), val("P2"),
             iota=val("iota"), varrho=val("varrho"), rho=val("rho"), tau1=val("tau1"),
-            alpha1=val("alpha1"), tau2=val("tau2"), observer_sign=sign)
+            alpha1=val("alpha1"), tau2=val("tau2"), observer_sign=sign,
+            c_max=self._cap(val("c_max"), val("c_init")))
         self._phi = _phi_profiles(self.string("phi0"), r, self.instance_name)
         L = self._lay
         self._map = FollowerMap(self._p, L, a_nb=val("a_nb").reshape(c["k"]), g=val("g"),
@@ -352,6 +355,15 @@ class Follower(ArraySlave):
         self._win = L.inputs
         self._m = m
         self._Ou = None
+
+    def _cap(self, c_max: float, c_init: float):
+        """The parameter ``c_max`` as :func:`dynamics.make_params` takes it (0: ``None``)."""
+        if c_max == 0:
+            return None
+        if not c_max >= c_init:
+            raise ValueError(f"{self.instance_name}: parameter c_max = {c_max:g} must be 0 (no cap) "
+                             f"or >= c_init = {c_init:g}")
+        return c_max
 
     def _emit(self, O):
         """Outputs at t0 from ``V`` and the output map ``O`` (u included)."""
@@ -408,7 +420,10 @@ class Follower(ArraySlave):
         else:
             dc = sum(Z[i] ** 2 + 4.0 * Z[k] ** 2 + Z[l] ** 2 for i, k, l in zip(
                 range(ia, ia + self._nr), range(im, im + self._nr), range(ib, ib + self._nr)))
-        self._c = c = self._c + h / 6.0 * dc      # Simpson's rule for c
+        c = self._c + h / 6.0 * dc                # Simpson's rule for c
+        if c > self._p.c_max:                     # the cap, by projection (gains.c_max)
+            c = float(dy.cap_gain(self._p, c))
+        self._c = c
         Z[self._ci] = c
         o, m = self._o, self._m
         self._v[o + m:o + self._nout] = Z[m:self._nout]
