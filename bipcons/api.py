@@ -17,15 +17,19 @@ return data only: files are written by ``result.write(dir)``, and ``progress`` i
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Callable
+
+from .errors import DesignError
 
 from .results import SimResult
 from .scenario import Scenario
 
 if TYPE_CHECKING:
+    from .certificate import CapDesign
     from .lmi import ControllerDesign, ObserverDesign
 
-__all__ = ["design", "simulate", "cosimulate", "Design"]
+__all__ = ["design", "design_cap", "simulate", "cosimulate", "Design"]
 
 Progress = Callable[[int, int], None]
 
@@ -33,13 +37,20 @@ Progress = Callable[[int, int], None]
 @dataclass(frozen=True)
 class Design:
     """Theorem 1 (``observer``: ``Lbar`` with its certificate) and Theorem 2 (``controller``:
-    ``P1``, ``P2`` with theirs) for a scenario's matrices and ``[gains.design]`` scalars."""
+    ``P1``, ``P2`` with theirs) for a scenario's matrices and ``[gains.design]`` scalars; with a
+    step ``h`` also the cap of the adaptive gains certified for the sampled loop (``cap``) and
+    ``scenario``: the scenario with ``communication.step = h`` and that ``gains.c_max``."""
 
     observer: ObserverDesign
     controller: ControllerDesign
+    cap: CapDesign | None = None
+    scenario: Scenario | None = None
 
     def to_dict(self) -> dict:
-        return {"observer": self.observer.to_dict(), "controller": self.controller.to_dict()}
+        d = {"observer": self.observer.to_dict(), "controller": self.controller.to_dict()}
+        if self.cap is not None:
+            d["cap"] = self.cap.to_dict()
+        return d
 
     def apply(self, scenario: Scenario) -> Scenario:
         """``scenario`` with the designed ``Lbar``, ``P1``, ``P2`` (validated)."""
@@ -48,19 +59,97 @@ class Design:
                                 P2=self.controller.P2)
         return scenario.replace(gains=g)
 
+    def write(self, path) -> Path:
+        """Write :attr:`scenario` (a design for a step) as a complete scenario file."""
+        if self.scenario is None or self.cap is None:
+            raise DesignError("this design has no scenario to write: design(scenario, step=h) makes one")
+        from .tomlfile import dumps
+        c = self.cap
+        ct = self.cap.certificate
+        assert ct is not None
+        s = self.scenario
+        header = (f"Scenario {s.name!r} written by bipcons design from {s.path or 'a scenario'}:\n"
+                  f"the step h = {c.h:g} s ({s.communication.scheme}, feedthrough "
+                  f"{'honoured' if s.communication.feedthrough else 'not honoured'}) and the cap "
+                  f"gains.c_max = {s.gains.c_max!r} of the adaptive gains, designed for it:\n"
+                  f"c_i in [c_i(0), c_max] is certified for the sampled loop (a common quadratic "
+                  f"Lyapunov function of the {ct.n_vertices} vertex step maps; every mode decays "
+                  f"at >= {c.sigma:.4g} /s, alternating modes at >= {c.sigma_alt:.4g} /s);\n"
+                  f"the uniform critical gain is c*(h) = {c.c_star:.6g}. See docs/stability.md.\n"
+                  "Everything else is the source scenario's (matrices written out).")
+        out = Path(path)
+        out.write_text(dumps(s.to_data(), header=header))
+        return out
 
-def design(scenario: Scenario) -> Design:
+
+def design(scenario: Scenario, *, step: float | None = None, scheme: str | None = None,
+           feedthrough: bool | None = None, objective: str = "decay", sigma: float | None = None,
+           sigma_alt: float | None = None) -> Design:
     """Solve the LMIs of SPEC section 6 for ``scenario`` (cvxpy + CLARABEL, re-checked in numpy).
 
-    Raises :class:`~bipcons.errors.InfeasibleError` naming the inequality and the scalars."""
+    Theorem 2's default ``objective = "decay"`` takes, per inequality, the largest decay rate
+    alpha for which it holds (``"feasibility"``: the plain problem at ``[gains.design]``'s
+    ``alpha_c``). With ``step`` (the communication step h), also the largest cap ``c_max`` of
+    the adaptive gains certified for the sampled loop at h (master ``scheme``/``feedthrough``,
+    default the scenario's; decay rates ``sigma``, ``sigma_alt`` [1/s], see
+    :func:`bipcons.certificate.design_cap`) and the scenario that runs with them.
+
+    Raises :class:`~bipcons.errors.InfeasibleError` naming the inequality and the scalars, or a
+    :class:`~bipcons.errors.DesignError` saying why no cap is certified at that step."""
     from . import lmi
     a, g = scenario.agents, scenario.gains
     s = g.design
     obs = lmi.design_observer(a.A, a.C, a.E, g.iota, gamma=s["gamma"], beta=s["beta"],
-                            alpha=s["alpha"], eps=s["eps"])
+                              alpha=s["alpha"], eps=s["eps"])
     ctl = lmi.design_controller(a.A, a.B, c_n=s["c_n"], beta1=s["beta1"], W1=s["W1"], rho=g.rho,
-                              alpha=s["alpha_c"], eps=s["eps"])
-    return Design(obs, ctl)
+                                alpha=s["alpha_c"], eps=s["eps"], objective=objective)
+    if step is None:
+        return Design(obs, ctl)
+    cap = design_cap(scenario, step, scheme=scheme, feedthrough=feedthrough, sigma=sigma,
+                     sigma_alt=sigma_alt)
+    if cap.c_max is None:
+        star = "none up to 20" if cap.c_star is None else f"{cap.c_star:.6g}"
+        why = cap.certificate.reason if cap.certificate is not None else "no certificate"
+        raise DesignError(f"no cap of the adaptive gains is certified at h = {step:g} s: {why} "
+                          f"(uniform critical gain c*(h) = {star})")
+    return Design(obs, ctl, cap, _designed(scenario, cap, scheme=scheme, feedthrough=feedthrough))
+
+
+def design_cap(scenario: Scenario, step: float, *, scheme: str | None = None,
+               feedthrough: bool | None = None, sigma: float | None = None,
+               sigma_alt: float | None = None) -> CapDesign:
+    """The cap ``c_max`` certified at the communication step ``step`` for ``scenario``'s gains
+    (:func:`bipcons.certificate.design_cap` on :func:`bipcons.stability.step_map`), with the
+    uniform critical gain ``c*(h)`` for the record."""
+    from . import certificate, stability
+    st = stability.LoopSettings.of(scenario, scheme=scheme, feedthrough=feedthrough)
+    c_star = stability.critical_gain(scenario, step, settings=st)
+    info = {"scheme": st.scheme, "feedthrough": st.feedthrough, "delays": dict(st.delays),
+            "periods": dict(st.periods), "weights": dict(st.weights)}
+    kw = {} if sigma_alt is None else {"sigma_alt": sigma_alt}
+    return certificate.design_cap(stability.gain_stepper(scenario, step, st), scenario.initial.c,
+                                  h=step, sigma=sigma, c_star=c_star, settings=info, **kw)
+
+
+def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough) -> Scenario:
+    """``scenario`` at the step of ``cap`` with its ``c_max`` (rounded down to 6 digits: a smaller
+    cap is a smaller box, still certified)."""
+    import dataclasses
+    import math
+    assert cap.c_max is not None
+    digits = 10 ** (5 - math.floor(math.log10(cap.c_max)))
+    c_max = max(math.floor(cap.c_max * digits) / digits, float(scenario.initial.c.max()))
+    comm = dataclasses.replace(scenario.communication, step=cap.h,
+                               scheme=scheme or scenario.communication.scheme,
+                               feedthrough=(scenario.communication.feedthrough if feedthrough is None
+                                            else feedthrough))
+    unspecified = tuple(scenario.unspecified) + tuple(
+        k for k in ("gains.c_max",) if k not in scenario.unspecified)
+    return scenario.replace(
+        name=f"{scenario.name}_h{cap.h * 1e3:g}ms", communication=comm,
+        gains=dataclasses.replace(scenario.gains, c_max=c_max), unspecified=unspecified,
+        description=(scenario.description + f" -- with the adaptive gains capped at c_max = "
+                     f"{c_max:g}, certified for the communication step h = {cap.h:g} s").strip(" -"))
 
 
 def simulate(scenario: Scenario, *, t_end: float | None = None, step: float | None = None,

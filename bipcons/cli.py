@@ -1,7 +1,7 @@
 """The ``bipcons`` command line.
 
     bipcons validate SCENARIO
-    bipcons design SCENARIO [--check-paper] [--json]
+    bipcons design SCENARIO [--check-paper] [--json] [--step H [--scheme S] [--no-feedthrough] [--write FILE]]
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR
     bipcons export SCENARIO --out DIR [--step H] [--signed-edges]
@@ -125,6 +125,9 @@ def validate(scenario):
                f"{s.communication.step:g} s ({s.communication.scheme})")
     for line in _communication_lines(s):
         click.echo(f"  {line}")
+    if s.gains.c_max is not None:
+        click.echo(f"  adaptive gains capped at c_max = {s.gains.c_max:g} (projection; c_i(0) = "
+                   f"{', '.join(f'{v:g}' for v in s.initial.c)})")
     if s.unspecified:
         click.echo(f"  not given by the source, chosen here: {', '.join(s.unspecified)}")
 
@@ -157,33 +160,75 @@ def _communication_lines(s) -> list[str]:
     return out
 
 
+class _Seconds(click.ParamType):
+    """A finite number of seconds > 0 (click's FLOAT takes inf and nan)."""
+
+    name = "seconds"
+
+    def convert(self, value, param, ctx):
+        v = click.FLOAT.convert(value, param, ctx)
+        if not (v > 0 and v < float("inf")):
+            self.fail(f"{value!r} is not a finite number > 0", param, ctx)
+        return v
+
+
+SECONDS = _Seconds()
+
+
 @cli.command()
 @scenario_arg
 @click.option("--check-paper", is_flag=True,
               help="Also test the scenario's given Lbar, P1, P2 against the printed and the corrected inequalities.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of text.")
-def design(scenario, check_paper, as_json):
-    """Solve Theorems 1 and 2 (LMIs, CLARABEL) and print the gains and their certificates."""
+@click.option("--objective", type=click.Choice(["decay", "feasibility"]), default="decay",
+              show_default=True,
+              help="Theorem 2: the largest decay rate alpha per inequality, or the plain problem "
+                   "at [gains.design] alpha_c.")
+@click.option("--step", "step", type=SECONDS, default=None,
+              help="Communication step h [s]: also design the cap c_max of the adaptive gains "
+                   "certified for the sampled loop at h.")
+@click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
+              help="With --step: the master algorithm (default: the scenario's).")
+@click.option("--feedthrough/--no-feedthrough", default=None,
+              help="With --step: does the master honour the follower's feedthrough (default: the "
+                   "scenario's).")
+@click.option("--sigma", type=click.FloatRange(min=0), default=None,
+              help="With --step: decay rate [1/s] certified for every mode (default: half the "
+                   "decay rate of the loop at c_i(0)).")
+@click.option("--sigma-alt", type=click.FloatRange(min=0), default=None,
+              help="With --step: decay rate [1/s] certified for the alternating modes (default 10).")
+@click.option("--write", "write", type=click.Path(dir_okay=False), default=None,
+              help="With --step: write the scenario with that step and the designed c_max to FILE.")
+def design(scenario, check_paper, as_json, objective, step, scheme, feedthrough, sigma, sigma_alt,
+           write):
+    """Solve Theorems 1 and 2 (LMIs, CLARABEL) and print the gains and their certificates;
+    with --step, the cap of the adaptive gains certified for the sampled loop at that step."""
     import numpy as np
 
     from . import lmi
+    from .api import design as design_gains
     s = _load(scenario)
     a, gn = s.agents, s.gains
     sc = gn.design
+    if write is not None and step is None:
+        _fail("--write needs --step (the design for a step is what it writes)")
+    if step is None and (scheme or feedthrough is not None or sigma is not None or sigma_alt is not None):
+        _fail("--scheme, --feedthrough, --sigma and --sigma-alt need --step")
     with _design_errors(scenario):
-        obs = lmi.design_observer(a.A, a.C, a.E, gn.iota, gamma=sc["gamma"], beta=sc["beta"],
-                                alpha=sc["alpha"], eps=sc["eps"])
-    with _design_errors(scenario):
-        ctl = lmi.design_controller(a.A, a.B, c_n=sc["c_n"], beta1=sc["beta1"], W1=sc["W1"],
-                                  rho=gn.rho, alpha=sc["alpha_c"], eps=sc["eps"])
-    out = {"scenario": s.name, "observer": obs.to_dict(), "controller": ctl.to_dict()}
+        d = design_gains(s, step=step, scheme=scheme, feedthrough=feedthrough, objective=objective,
+                         sigma=sigma, sigma_alt=sigma_alt)
+    obs, ctl = d.observer, d.controller
+    out = {"scenario": s.name, **d.to_dict()}
     checks = []
     if check_paper:
         with _design_errors(scenario):
             checks = lmi.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
-                                      P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
-                                      W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
+                                        P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
+                                        W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
         out["check"] = [c.to_dict() for c in checks]
+    if write is not None:
+        path = d.write(write)
+        out["written"] = str(path)
     if as_json:
         click.echo(json.dumps(out, indent=2, allow_nan=False))
         return
@@ -194,6 +239,9 @@ def design(scenario, check_paper, as_json):
                f"{obs.M_min_eig - 1:.3g}; error eigenvalues {np.round(obs.error_eigs, 3)}"
                f"{'; certified' if obs.certified else '; NOT certified'}")
     click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
+    if objective == "decay":
+        click.echo(f"  decay rates: alpha = {ctl.scalars['alpha39']:.4g} for (39), "
+                   f"{ctl.scalars['alpha40']:.4g} for (40) (the largest with eps I <= Q <= I)")
     click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")
     for rep in (ctl.lmi39, ctl.lmi40):
         click.echo(f"  {rep.name}: LMI max eig {rep.lmi_max_eig:.4g}, lambda(Q) in [{rep.Q_min_eig:.3g}, {rep.Q_max_eig:.3g}], "
@@ -205,6 +253,30 @@ def design(scenario, check_paper, as_json):
         for c in checks:
             click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
                        f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
+    if d.cap is not None:
+        for line in _cap_lines(d.cap, d.scenario):
+            click.echo(line)
+    if write is not None:
+        click.echo(f"design: wrote {write}", err=True)
+
+
+def _cap_lines(cap, designed) -> list[str]:
+    """What ``design --step`` prints about the cap."""
+    ct = cap.certificate
+    comm = designed.communication
+    star = "none up to 20" if cap.c_star is None else f"{cap.c_star:.6g}"
+    return [
+        f"Sampled loop at h = {cap.h * 1e3:g} ms ({comm.scheme}, feedthrough "
+        f"{'honoured' if comm.feedthrough else 'not honoured'}), the scenario's Lbar, P1, P2:",
+        f"  c*(h) = {star} (uniform gain where rho = 1: no cap above it can be certified)",
+        f"  certified c_max = {cap.c_max:.6g} (written: {designed.gains.c_max:g}): every gain "
+        f"sequence with c_i in [c_i(0), c_max] keeps the loop stable, every mode decaying at "
+        f">= {cap.sigma:.4g} /s (the loop at c_i(0): {cap.sigma0:.4g} /s), the alternating ones "
+        f"at >= {cap.sigma_alt:.4g} /s",
+        f"  certificate: a common quadratic Lyapunov function of the {ct.n_vertices} vertex step "
+        f"maps ({ct.dim} states, {ct.reduced_dim} essential), re-checked in numpy: margin "
+        f"{ct.margin:.3g}; {len(cap.tried)} boxes tried, {cap.wall:.1f} s",
+    ]
 
 
 @contextlib.contextmanager
@@ -221,21 +293,6 @@ def _design_errors(scenario: str):
         why = e.args[1] if isinstance(e, OverflowError) and len(e.args) == 2 else e
         raise DesignError(f"{scenario}: gains.design: the LMIs cannot be posed with these "
                           f"settings ({why})") from None
-
-
-class _Seconds(click.ParamType):
-    """A finite number of seconds > 0 (click's FLOAT takes inf and nan)."""
-
-    name = "seconds"
-
-    def convert(self, value, param, ctx):
-        v = click.FLOAT.convert(value, param, ctx)
-        if not (v > 0 and v < float("inf")):
-            self.fail(f"{value!r} is not a finite number > 0", param, ctx)
-        return v
-
-
-SECONDS = _Seconds()
 
 
 def _run_options(f):

@@ -41,7 +41,7 @@ import numpy as np
 import scipy.linalg
 
 __all__ = ["LoopSettings", "StepMap", "step_map", "spectral_radius", "critical_gain",
-           "critical_step", "StabilityResult", "analyse", "predict", "observer_matrices",
+           "critical_step", "StabilityResult", "analyse", "predict", "gain_stepper", "observer_matrices",
            "plant_matrices", "follower_output"]
 
 
@@ -434,13 +434,51 @@ def critical_step(scenario, c: float, *, h_min: float = 1e-4, h_max: float = 2e-
 _T_AT = re.compile(r"t = ([-+0-9.eE]+) s")
 
 
-def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None = None,
-            h: float | None = None, observer_u: str = "reported") -> dict:
-    """The prediction for one run (a :class:`~bipcons.results.SimResult` or a results folder).
+def gain_stepper(scenario, h: float, settings: LoopSettings | None = None):
+    """``step(c) -> (M, base_steps)``: the step map at the gains ``c`` (one per follower), as
+    :mod:`bipcons.certificate` takes it."""
+    st = settings or LoopSettings.of(scenario)
 
-    ``c*(h)`` at the run's step with the run's master settings (from its meta.json), the time
-    ``max_i c_i(t)`` first exceeds it (linear interpolation between samples), against the
-    time the run diverged (``None`` if it completed).
+    def step(c):
+        sm = step_map(scenario, h, c, st)
+        return sm.M, sm.steps
+    return step
+
+
+def _moments(C: np.ndarray, rtol: float) -> list[int]:
+    """The samples at which some ``c_i`` has moved by more than ``rtol`` (relative) since the
+    last sample kept, with the first and the last: where the frozen map is evaluated."""
+    if not len(C):
+        return []
+    keep, ref = [0], C[0]
+    for k in range(1, len(C)):
+        if np.any(np.abs(C[k] - ref) > rtol * np.abs(ref)):
+            keep.append(k)
+            ref = C[k]
+    if keep[-1] != len(C) - 1:
+        keep.append(len(C) - 1)
+    return keep
+
+
+def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None = None,
+            h: float | None = None, observer_u: str = "reported", certify: bool = True,
+            c_rtol: float = 1e-3) -> dict:
+    """The prediction for one run (a :class:`~bipcons.results.SimResult` or a results folder),
+    from the run's own per-follower gains ``c(t)``, with the run's step and master settings
+    (from its meta.json).
+
+    * Along the run: the spectral radius of the frozen map at the run's gains ``c(t_k)``,
+      evaluated at the samples where some ``c_i`` has moved by more than ``c_rtol`` since the
+      last evaluation (each ``c_i`` only grows, so between two evaluations the gains stay within
+      ``c_rtol`` of both). The first evaluation with ``rho >= 1`` predicts instability from that
+      time (interpolated linearly in ``rho`` from the evaluation before).
+    * Otherwise the run is predicted stable, and (``certify``) the box ``[c_i(0), max_t c_i(t)]``
+      that holds its gains is put to :func:`bipcons.certificate.certify_box`: when certified, the
+      prediction holds for every gain sequence in that box (``basis = "certified box"``), else it
+      rests on the frozen gains (``"frozen gains"``: slowly varying gains with ``rho < 1``).
+
+    ``c_star`` (the uniform critical gain, for the chart) is reported too; the time the run
+    diverged (``None`` if it completed) is the observation.
     """
     from .results import SimResult
     label = None
@@ -459,15 +497,24 @@ def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None
     if h is not None:
         step = h
     cstar = critical_gain(scenario, step, c_max=c_max, settings=st)
-    cmax = np.max(run.c, axis=1) if len(run.t) else np.zeros(0)
-    t_cross = None
-    if cstar is not None and len(cmax) and np.any(cmax > cstar):
-        k = int(np.argmax(cmax > cstar))
-        if k == 0:
-            t_cross = float(run.t[0])
-        else:
-            c0, c1 = cmax[k - 1], cmax[k]
-            t_cross = float(run.t[k - 1] + (cstar - c0) / (c1 - c0) * (run.t[k] - run.t[k - 1]))
+    C = np.asarray(run.c, dtype=float).reshape(len(run.t), -1) if len(run.t) else np.zeros((0, 0))
+    cmax = np.max(C, axis=1) if len(C) else np.zeros(0)
+    t_cross, rho_max, prev = None, None, None
+    for k in _moments(C, c_rtol):
+        r = spectral_radius(scenario, step, C[k], st)
+        rho_max = r if rho_max is None else max(rho_max, r)
+        if r >= 1.0:
+            if prev is None or prev[1] >= 1.0:
+                t_cross = float(run.t[k])
+            else:
+                kp, rp = prev
+                t_cross = float(run.t[kp] + (1.0 - rp) / (r - rp) * (run.t[k] - run.t[kp]))
+            break
+        prev = (k, r)
+    box = None
+    if t_cross is None and certify and len(C):
+        from .certificate import certify_box
+        box = certify_box(gain_stepper(scenario, step, st), C[0], C.max(axis=0), h=step)
     t_div = None
     if run.status == "diverged":
         m = _T_AT.search(run.message or "")
@@ -481,8 +528,14 @@ def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None
             "feedthrough": st.feedthrough, "c_star": cstar,
             "c_max_start": float(cmax[0]) if len(cmax) else None,
             "c_max_end": float(cmax[-1]) if len(cmax) else None,
+            "c_end": C[-1].tolist() if len(C) else None,
             "t_end": float(run.t[-1]) if len(run.t) else None,
-            "t_cross_predicted": t_cross, "t_diverged": t_div, "predicted": predicted,
+            "t_cross_predicted": t_cross, "rho_max": rho_max,
+            "basis": None if t_cross is not None else
+            ("certified box" if box is not None and box.certified else "frozen gains"),
+            "box": None if box is None else {"lo": box.lo.tolist(), "hi": box.hi.tolist(),
+                                             "certified": box.certified, "reason": box.reason},
+            "t_diverged": t_div, "predicted": predicted,
             "observed": observed, "agrees": bool(agrees),
             "trajectory": {"t": run.t.tolist(), "c_max": cmax.tolist()}}
 

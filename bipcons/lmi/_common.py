@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -108,7 +109,9 @@ def _solve(problem) -> tuple[str, float]:
 
     t0 = time.perf_counter()
     try:
-        problem.solve(solver=cp.CLARABEL)
+        with warnings.catch_warnings():   # "solution may be inaccurate": the status says it
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(solver=cp.CLARABEL)
         status = str(problem.status)
     except cp.error.SolverError as exc:
         status = f"solver_error: {exc}"

@@ -175,8 +175,9 @@ _THEOREM2_INEQUALITIES = {
 }
 
 
-def _solve_theorem2(A, B, W, *, c_n, beta1, rho, alpha, eps, tol, require_certificate):
-    """Solve (39) and (40) in Q-form; return ``((Q1, report39), (Q2, report40))``.
+def _solve_theorem2(A, B, W, *, c_n, beta1, rho, alpha, eps, tol, require_certificate, only=None):
+    """Solve (39) and (40) in Q-form; return ``((Q1, report39), (Q2, report40))`` (``only = 0`` or
+    ``1``: that one alone, a list of one).
 
     Both problems are always tried, so an :class:`InfeasibleError` names every failing inequality
     (its fields are those of the first)."""
@@ -185,10 +186,12 @@ def _solve_theorem2(A, B, W, *, c_n, beta1, rho, alpha, eps, tol, require_certif
     s39 = {"c_n": c_n, "beta1": beta1, "W1": W_out, "alpha": alpha, "eps": eps}
     s40 = {"rho": rho, "beta1": beta1, "W1": W_out, "alpha": alpha, "eps": eps}
     solved, errors = [], []
-    for name, build, scalars in (
+    for k, (name, build, scalars) in enumerate((
         ("(39)", lambda Q: _q39(A, B, Q, c_n=c_n, beta1=beta1, W1=W, alpha=alpha), s39),
         ("(40) corrected", lambda Q: _q40(A, B, Q, rho=rho, beta1=beta1, W1=W, alpha=alpha), s40),
-    ):
+    )):
+        if only is not None and k != only:
+            continue
         try:
             solved.append(
                 _solve_q_lmi(
@@ -204,6 +207,39 @@ def _solve_theorem2(A, B, W, *, c_n, beta1, rho, alpha, eps, tol, require_certif
     return solved
 
 
+def _largest_decay(A, B, W, *, c_n, beta1, rho, eps, tol, require_certificate, rtol):
+    """Per inequality, the largest ``alpha`` with a certified solution (bisection on the
+    feasibility of the shifted LMI: feasible at ``alpha`` implies feasible below it); returns the
+    two ``(Q, report)`` at those rates and ``{"alpha39": .., "alpha40": ..}``.
+
+    ``alpha = 0`` must be feasible (else the :class:`InfeasibleError` of the plain problem)."""
+    kw = dict(c_n=c_n, beta1=beta1, rho=rho, eps=eps, tol=tol, require_certificate=require_certificate)
+    base = _solve_theorem2(A, B, W, alpha=0.0, **kw)
+    out, rates = [], {}
+    for k, key in enumerate(("alpha39", "alpha40")):
+        def attempt(a, k=k):
+            try:
+                return _solve_theorem2(A, B, W, alpha=a, only=k, **kw)[0]
+            except InfeasibleError:
+                return None
+        lo, best, hi = 0.0, base[k], 1.0
+        while hi < 1e6:
+            got = attempt(hi)
+            if got is None:
+                break
+            lo, best, hi = hi, got, 2.0 * hi
+        while hi - lo > rtol * hi:
+            mid = 0.5 * (lo + hi)
+            got = attempt(mid)
+            if got is None:
+                hi = mid
+            else:
+                lo, best = mid, got
+        out.append(best)
+        rates[key] = lo
+    return out[0], out[1], rates
+
+
 def design_controller(
     A,
     B,
@@ -216,6 +252,8 @@ def design_controller(
     eps: float = 1e-3,
     tol: float = 1e-7,
     require_certificate: bool = True,
+    objective: str = "feasibility",
+    alpha_rtol: float = 1e-3,
 ) -> ControllerDesign:
     r"""Design ``P1, P2`` by the corrected Theorem 2 (SPEC section 6), in ``Q = P^-1`` form.
 
@@ -252,6 +290,16 @@ def design_controller(
         Re-check tolerance of the bounds on ``Q``.
     require_certificate : bool, optional
         Raise when the numpy re-check fails (default) instead of returning ``certified=False``.
+    objective : {"feasibility", "decay"}, optional
+        ``"feasibility"`` (default): the problems above at the given ``alpha``. For many agents
+        (e.g. ``A + A^T < 0``) ``Q = I`` is feasible and is what the solver returns: ``P1 = P2 = I``,
+        a weak design. ``"decay"``: for each inequality separately the largest ``alpha`` for which
+        it holds (shifted by ``2 alpha Q``, same normalisation), by bisection to ``alpha_rtol``
+        (``alpha`` is ignored), and the design at that ``alpha``; reported as
+        ``scalars["alpha39"]``, ``scalars["alpha40"]``. The normalisation bounds the result:
+        ``lambda(P) <= 1/eps``.
+    alpha_rtol : float, optional
+        Relative accuracy of the decay-rate bisection.
 
     Returns
     -------
@@ -272,10 +320,16 @@ def design_controller(
     if alpha is not None:
         alpha = _positive("alpha", alpha, allow_zero=True)
     W = _weight(W1, B.shape[1])
-    (Q1, r39), (Q2, r40) = _solve_theorem2(
-        A, B, W, c_n=c_n, beta1=beta1, rho=rho, alpha=alpha, eps=eps, tol=tol,
-        require_certificate=require_certificate,
-    )
+    if objective not in ("feasibility", "decay"):
+        raise InputError(f"objective must be 'feasibility' or 'decay', got {objective!r}",
+                         argument="objective")
+    kw = dict(c_n=c_n, beta1=beta1, rho=rho, eps=eps, tol=tol,
+              require_certificate=require_certificate)
+    rates: dict = {}
+    if objective == "decay":
+        (Q1, r39), (Q2, r40), rates = _largest_decay(A, B, W, rtol=alpha_rtol, **kw)
+    else:
+        (Q1, r39), (Q2, r40) = _solve_theorem2(A, B, W, alpha=alpha, **kw)
     P1 = _sym(np.linalg.inv(Q1))
     P2 = _sym(np.linalg.inv(Q2))
     return ControllerDesign(
@@ -283,7 +337,9 @@ def design_controller(
         P2=P2,
         Q1=Q1,
         Q2=Q2,
-        scalars={"c_n": c_n, "beta1": beta1, "W1": W.tolist(), "rho": rho, "alpha": alpha, "eps": eps},
+        scalars={"c_n": c_n, "beta1": beta1, "W1": W.tolist(), "rho": rho,
+                 "alpha": None if objective == "decay" else alpha, "eps": eps, "objective": objective,
+                 **rates},
         lmi39=r39,
         lmi40=r40,
         leader_error_eigs=np.linalg.eigvals(A - rho * B @ B.T @ P2),
@@ -291,7 +347,8 @@ def design_controller(
         certified=bool(r39.certified and r40.certified),
         provenance={
             "inequalities": dict(_THEOREM2_INEQUALITIES),
-            "normalisation": "eps I <= Q <= I, maximise lambda_min(Q)",
+            "normalisation": "eps I <= Q <= I, maximise lambda_min(Q)"
+            + ("; alpha of each inequality the largest feasible (bisection)" if objective == "decay" else ""),
             "solver": _SOLVER,
             "versions": _versions(),
         },

@@ -1,0 +1,513 @@
+"""The sampled-loop certificate: adaptive gains certified for the co-simulation at a step ``h``.
+
+SPEC section 9 freezes the adaptive gains: one communication step of the master is
+``z_{k+1} = M(h, c) z_k`` (:func:`bipcons.stability.step_map`). In a run the gains move, but the
+follower computes ``u_i(t_k) = -c_i(t_k) K1 phi_i - ...`` once per step and latches it, so the
+homogeneous loop is ``z_{k+1} = M(h, c(t_k)) z_k``: a linear system switched by the gains.
+
+**Why a box of gains can be certified at once.** ``c_i`` enters a step once, through ``u_i``
+(linearly), so ``M`` is *multi-affine* in ``c``: affine in each ``c_i`` (Jacobi: jointly affine;
+Gauss-Seidel: products ``c_i c_j``, a follower later in the order reads the ``xh`` of one that
+stepped with ``u_j``). On a box ``B = prod_i [lo_i, hi_i]`` a multi-affine map is the multilinear
+interpolation of its ``2^N`` vertex values, ``M(c) = sum_v w_v(c) M_v``, ``w_v >= 0``,
+``sum_v w_v = 1``: every ``M(c)``, ``c`` in ``B``, lies in the convex hull of the vertex maps. A
+common quadratic Lyapunov function of the vertices holds on the hull (``M -> (M - aI)^T P
+(M - aI)`` is matrix-convex), so it certifies the loop for *every* gain sequence in ``B``, hence
+for the adaptive law while it stays in ``B`` (with ``gains.c_max``, :func:`bipcons.dynamics.
+cap_gain`, it stays in ``[c_i(0), c_max]`` by construction). Multi-rate periods apply ``c_i``
+more than once per lifted step: such maps fail the numerical test of multi-affinity and are not
+certified.
+
+**The region.** ``(M_v - a I)^T P (M_v - a I) < r^2 P`` at every vertex (an LMI region of
+Chilali and Gahinet: the disk of centre ``a``, radius ``r``) with the disk spanning
+``[-beta, gamma]`` on the real axis: ``||M||_P < max(gamma, beta)`` for every ``M`` of the hull,
+so ``||z_k||_P <= max(gamma, beta)^k ||z_0||_P``. ``gamma = exp(-sigma h)`` bounds the slow
+(consensus) modes, ``beta = exp(-sigma_alt h)`` the alternating modes near ``-1`` (the mode by
+which the sampled high-gain loop goes unstable at ``c*(h)``; while it rings it amplifies the
+sampled signals). ``gamma = beta = 1``: plain stability.
+
+**How it is solved (scale).** The map's state carries copies (held inputs, bus values, delay
+registers) and fast observer modes beside the slow consensus modes, so the LMI is posed on the
+part of the state that matters, in well-conditioned coordinates:
+
+1. ``V = sum_v range(M_v)`` (orthonormal ``U``) is invariant and holds the state after one step;
+   on it ``R_v = U^T M_v U``. The common kernel ``K = cap_v ker R_v`` is killed in one step, so
+   the essential coordinates ``e = Y^T U^T z`` (``Y`` spans ``sum_v range(R_v^T)``) follow
+   ``e_{k+1} = A_v e_k``, ``A_v = Y^T R_v Y`` (the paper loop: 84 -> 20 states).
+2. ``P0`` solves the discrete Lyapunov equation of the disk-mapped centre map
+   ``(mean_v A_v - a I) / r`` (for a multi-affine map, the map at the box centre); in
+   ``b = T e``, ``T = chol(P0)^T``, that map is a contraction.
+3. CLARABEL: maximise ``t`` s.t. ``I <= X <= KAPPA I``, ``Ab_v^T X Ab_v - X <= -t I`` at every
+   vertex, ``Ab_v = T (A_v - a I) T^-1 / r`` (first ``X = I`` is tried in numpy: no solve when the
+   centre's Lyapunov function already works). ``optimal_inaccurate`` is accepted only through
+   the numpy re-check ``max_v lambda_max(Ab_v^T X Ab_v - X) <= -RECHECK_RTOL KAPPA``.
+4. The certificate on ``V`` (:func:`_lift`): ``P = U W S^T diag(X, I) S W^T U^T``, and the numpy
+   re-check of ``M_v^T P M_v - g^2 P < 0`` on ``V`` at every vertex (``g = max(gamma, beta)``),
+   in coordinates that keep it accurate, plus the check that no vertex map leaves ``V``.
+
+``2^N`` vertices: measured solve times decide :data:`MAX_VERTEX_GAINS`; beyond it a box is
+reported "not certified" with the uniform bound (``docs/stability.md``).
+
+The functions take the step map as a callable ``step(c) -> (M, base_steps)`` (for a scenario:
+:func:`bipcons.stability.gain_stepper`), so this module needs no master of its own.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import scipy.linalg
+
+__all__ = ["BoxCertificate", "CapDesign", "certify_box", "design_cap", "vertex_maps",
+           "multiaffine_error", "uniform_limit", "disk", "MAX_VERTEX_GAINS", "SIGMA_ALT"]
+
+StepFn = Callable[[np.ndarray], "tuple[np.ndarray, int]"]
+
+#: at most this many followers with a free gain (2^N vertex LMIs; docs/stability.md)
+MAX_VERTEX_GAINS = 6
+#: ``I <= X <= KAPPA I`` in the conditioned coordinates (bounds the certificate's condition)
+KAPPA = 1e3
+#: certified when ``max_v lambda_max(Ab_v^T X Ab_v - X) <= -RECHECK_RTOL * KAPPA`` in numpy
+RECHECK_RTOL = 1e-6
+#: relative singular-value threshold of the subspace reductions
+RANK_RTOL = 1e-10
+#: tolerance of the numerical multi-affinity test (relative to max |M_v|)
+AFFINE_RTOL = 1e-9
+#: default decay rate [1/s] the design asks of the alternating modes (docs/stability.md)
+SIGMA_ALT = 10.0
+
+
+def disk(gamma: float, beta: float) -> tuple[float, float]:
+    """Centre ``a`` and radius ``r`` of the disk spanning ``[-beta, gamma]`` on the real axis."""
+    return 0.5 * (gamma - beta), 0.5 * (gamma + beta)
+
+
+@dataclass(frozen=True, eq=False)
+class BoxCertificate:
+    """Outcome of :func:`certify_box` for ``c_i in [lo_i, hi_i]``.
+
+    ``certified``: a common quadratic Lyapunov function of the vertex maps for the disk
+    ``[-beta, gamma]`` exists and passed the numpy re-checks, so ``||z_k||_P <= g^k ||z_0||_P``
+    (``g = max(gamma, beta)`` per base step, from the first step on) for every gain sequence in
+    the box. ``P``: the certificate (rank ``dim(V)``, ``None`` if not certified); ``margin``:
+    ``max_v lambda_max(M_v^T P M_v - g^2 P) / lambda_max(P)`` on ``V`` (< 0 when certified);
+    ``reduced_margin``: that of the disk LMI in the conditioned coordinates, over ``KAPPA``;
+    ``reason``: why not, when not.
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    gamma: float
+    beta: float
+    certified: bool
+    reason: str
+    n_vertices: int
+    vertex_rho: float                 # max over the vertices of the spectral radius per base step
+    dim: int                          # state of the step map
+    reduced_dim: int = 0              # essential coordinates
+    P: np.ndarray | None = None
+    margin: float = math.nan
+    reduced_margin: float = math.nan
+    status: str = ""
+    solve_time: float = 0.0
+    affine_error: float = math.nan
+    h: float | None = None
+    settings: dict = field(default_factory=dict)
+
+    def to_dict(self, *, matrices: bool = False) -> dict:
+        """JSON-serialisable dict (``P`` only with ``matrices=True``)."""
+        from .lmi._common import _jsonable
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "P"}
+        if matrices:
+            d["P"] = self.P
+        return _jsonable(d)
+
+
+@dataclass(frozen=True, eq=False)
+class CapDesign:
+    """The designed cap (:func:`design_cap`): the largest ``c_max`` whose box
+    ``[c_i(0), c_max]`` is certified for the disk ``[-beta, gamma]``, beside the uniform bounds."""
+
+    h: float
+    c_max: float | None               # None: not even the box at c_i(0) is certified
+    c_star: float | None              # uniform critical gain (rho = 1): necessary for any cap
+    c_region: float | None            # uniform gain where the spectrum leaves the disk
+    sigma: float                      # decay rate asked of the slow modes [1/s]
+    sigma_alt: float                  # decay rate asked of the alternating modes [1/s]
+    sigma0: float                     # decay rate of the loop at c_i(0) [1/s]
+    gamma: float
+    beta: float
+    certificate: BoxCertificate | None
+    tried: list = field(default_factory=list)   # (c_max, certified, reason) per box tried
+    wall: float = 0.0
+
+    @property
+    def certified(self) -> bool:
+        return self.c_max is not None
+
+    def to_dict(self) -> dict:
+        from .lmi._common import _jsonable
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "certificate"}
+        d["certificate"] = None if self.certificate is None else self.certificate.to_dict()
+        return _jsonable(d)
+
+
+# =========================================================================== vertices
+def _box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.atleast_1d(np.asarray(lo, dtype=float))
+    hi = np.broadcast_to(np.asarray(hi, dtype=float), lo.shape).copy()
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo > 0)
+            and np.all(hi >= lo)):
+        raise ValueError(f"the gain box needs 0 < lo_i <= hi_i (finite), got lo = {lo.tolist()}, "
+                         f"hi = {hi.tolist()}")
+    return lo.copy(), hi
+
+
+def _free(lo, hi) -> np.ndarray:
+    return np.flatnonzero(hi > lo * (1 + 1e-12))
+
+
+def _corners(lo, hi, free):
+    for bits in itertools.product((False, True), repeat=len(free)):
+        c = lo.copy()
+        c[free] = np.where(bits, hi[free], lo[free])
+        yield bits, c
+
+
+def vertex_maps(step: StepFn, lo, hi):
+    """``(vertices, maps, steps)``: the gain vectors at the corners of the box (only the free
+    coordinates vary) and the step maps there."""
+    lo, hi = _box(lo, hi)
+    verts, maps, steps = [], [], 1
+    for _bits, c in _corners(lo, hi, _free(lo, hi)):
+        M, steps = step(c)
+        verts.append(c)
+        maps.append(M)
+    return verts, maps, steps
+
+
+def multiaffine_error(step: StepFn, lo, hi, *, maps=None, points: int = 2, seed: int = 0) -> float:
+    """Largest ``|M(c) - sum_v w_v(c) M_v| / max_v |M_v|`` at ``points`` random gains in the box
+    (``w_v``: multilinear weights): ~1e-16 for a multi-affine map, O(1) otherwise."""
+    lo, hi = _box(lo, hi)
+    free = _free(lo, hi)
+    if maps is None:
+        maps = vertex_maps(step, lo, hi)[1]
+    if not len(free):
+        return 0.0
+    scale = max(float(np.abs(M).max()) for M in maps) or 1.0
+    rng = np.random.default_rng(seed)
+    err = 0.0
+    for _ in range(points):
+        c = lo.copy()
+        c[free] = rng.uniform(lo[free], hi[free])
+        lam = (c[free] - lo[free]) / (hi[free] - lo[free])
+        interp = sum(float(np.prod(np.where(bits, lam, 1.0 - lam))) * Mv
+                     for (bits, _), Mv in zip(_corners(lo, hi, free), maps))
+        err = max(err, float(np.abs(step(c)[0] - interp).max()) / scale)
+    return err
+
+
+# =========================================================================== reduction
+def _basis(X: np.ndarray) -> np.ndarray:
+    U, s, _ = np.linalg.svd(X, full_matrices=False)
+    if not s.size or s[0] == 0:
+        return U[:, :0]
+    return U[:, :int(np.sum(s > RANK_RTOL * s[0]))]
+
+
+def _complement(Q: np.ndarray, n: int) -> np.ndarray:
+    """An orthonormal basis of the orthogonal complement of the columns of ``Q`` (n rows)."""
+    if Q.shape[1] == 0:
+        return np.eye(n)
+    U, _, _ = np.linalg.svd(Q, full_matrices=True)
+    return U[:, Q.shape[1]:]
+
+
+def _reduce(maps):
+    """``(U, Y, A)``: ``V = range U`` (the vertex maps' ranges), ``Y`` (in ``V``'s coordinates)
+    spanning the rows that are read, and the essential vertex maps ``A_v``."""
+    U = _basis(np.hstack(maps))
+    R = [U.T @ M @ U for M in maps]
+    Y = _basis(np.hstack([r.T for r in R]))
+    return U, Y, [Y.T @ r @ Y for r in R]
+
+
+def _leak(maps, U) -> float:
+    """``max_v ||(I - U U^T) M_v|| / ||M_v||``: how far the vertex maps leave ``V`` (~1e-15)."""
+    return max(float(np.linalg.norm(M - U @ (U.T @ M), 2)) / max(float(np.linalg.norm(M, 2)), 1e-300)
+               for M in maps)
+
+
+def _max_eig(X: np.ndarray) -> float:
+    return float(np.linalg.eigvalsh(0.5 * (X + X.T))[-1])
+
+
+def _lift(maps, U, Y, T, X, g):
+    """The certificate on ``V`` and its numpy re-check (module docstring, step 4).
+
+    In ``V``'s basis ``W = [Y, K]`` (``K``: the common kernel, killed in one step) every vertex
+    map is ``[[A, 0], [C, 0]]``. In the coordinates ``S W^T U^T z``, ``S = diag(T, sqrt(mu) I)``,
+    the candidate is ``D = diag(X, I)``; with ``Ae^T X Ae - g^2 X <= -t I`` (``Ae = T A T^-1``),
+    ``mu = t / (2 max ||C T^-1||^2)`` gives ``Rb^T D Rb - g^2 D < 0`` for ``Rb = S W^T R W S^-1``.
+    These coordinates keep the check accurate (``||D|| <= KAPPA``, ``||Rb||`` ~ 1); by congruence
+    it is that of ``M_v^T P M_v - g^2 P`` on ``V`` for ``P = U W S^T D S W^T U^T``.
+
+    Returns ``(P, margin)`` with ``margin = max_v lambda_max(Rb_v^T D Rb_v - g^2 D) / ||D||``.
+    """
+    K = _complement(Y, U.shape[1])
+    W = np.hstack([Y, K])
+    Ti = np.linalg.inv(T)
+    R = [W.T @ (U.T @ M @ U) @ W for M in maps]
+    r = Y.shape[1]
+    t = -max(_max_eig((T @ Rv[:r, :r] @ Ti).T @ X @ (T @ Rv[:r, :r] @ Ti) - g**2 * X) for Rv in R)
+    if not t > 0:
+        return None, math.nan
+    cn = max((float(np.linalg.norm(Rv[r:, :r] @ Ti, 2)) ** 2 if K.shape[1] else 0.0) for Rv in R)
+    mu = t / (2 * cn) if cn > 0 else 1.0
+    S = np.zeros((W.shape[1], W.shape[1]))
+    S[:r, :r] = T
+    S[r:, r:] = math.sqrt(mu) * np.eye(W.shape[1] - r)
+    Si = np.linalg.inv(S)
+    D = np.eye(W.shape[1])
+    D[:r, :r] = X
+    top = float(np.linalg.eigvalsh(D)[-1])
+    worst = max(_max_eig((S @ Rv @ Si).T @ D @ (S @ Rv @ Si) - g**2 * D) for Rv in R)
+    G = U @ W @ S.T
+    P = G @ D @ G.T
+    return 0.5 * (P + P.T), worst / top
+
+
+# =========================================================================== the LMI
+def _lmi(Ab, *, kappa: float):
+    """max t s.t. I <= X <= kappa I, Ab_v^T X Ab_v - X <= -t I (CLARABEL): (X, status, time);
+    X is None when the optimal t is below the re-check's margin (then no X can pass it)."""
+    import cvxpy as cp
+
+    from .lmi import _common
+    r = Ab[0].shape[0]
+    X = cp.Variable((r, r), symmetric=True)
+    t = cp.Variable()
+    Ir = np.eye(r)
+    cons = [X >> Ir, X << kappa * Ir]
+    for A in Ab:
+        F = A.T @ X @ A - X
+        cons.append((F + F.T) / 2 << -t * Ir)
+    prob = cp.Problem(cp.Maximize(t), cons)
+    status, dt = _common._solve(prob)
+    usable, _ = _common._status_ok(status)
+    if not usable or X.value is None:
+        return None, status, dt
+    if not float(t.value) >= RECHECK_RTOL * kappa:   # not even these vertices: stop
+        return None, f"{status}, best margin {float(t.value):.3g}", dt
+    return 0.5 * (X.value + X.value.T), status, dt
+
+
+def _disk_margin(Ab, X) -> float:
+    return max(_vertex_margins(Ab, X))
+
+
+def _vertex_margins(Ab, X) -> list[float]:
+    return [_max_eig(A.T @ X @ A - X) for A in Ab]
+
+
+def _common_lyapunov(Ab, *, kappa: float, add: int = 4):
+    """A common ``X`` for every map of ``Ab``, by constraint generation: ``X = I`` (the centre
+    map's Lyapunov function) is checked in numpy first; then the LMI is solved over an active
+    set of vertices (the last two, which include the top corner, and the worst under ``X``),
+    every vertex re-checked in numpy, the ``add`` worst violators joined to the set, until all
+    pass or all are in it. Returns ``(X or None, status, solve time)``."""
+    tol = -RECHECK_RTOL * kappa
+    X = np.eye(Ab[0].shape[0])
+    margins = _vertex_margins(Ab, X)
+    if max(margins) <= tol:
+        return X, "numpy: X = I (the centre map's Lyapunov function)", 0.0
+    active: list[int] = []
+    total, rounds, status = 0.0, 0, ""
+    while True:
+        worst = [k for k in np.argsort(margins)[::-1] if k not in active and margins[k] > tol]
+        new = ([len(Ab) - 1, 0] if not active else []) + worst[:add]
+        active += [k for k in dict.fromkeys(new) if k not in active]
+        X_new, status, dt = _lmi([Ab[k] for k in active], kappa=kappa)
+        total += dt
+        rounds += 1
+        if X_new is None:
+            return None, f"{status} ({len(active)} of {len(Ab)} vertices)", total
+        X = X_new
+        margins = _vertex_margins(Ab, X)
+        if max(margins) <= tol or len(active) == len(Ab):
+            return X, f"{status} ({rounds} solves, {len(active)} of {len(Ab)} vertices active)", total
+
+
+def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None = None,
+                kappa: float = KAPPA, max_gains: int = MAX_VERTEX_GAINS, h: float | None = None,
+                settings: dict | None = None) -> BoxCertificate:
+    """Certify the sampled loop for every gain sequence in ``prod_i [lo_i, hi_i]``.
+
+    ``step(c) -> (M, base_steps)``: the step map at the gains ``c``. The region is the disk
+    ``[-beta, gamma]`` per base step (``beta`` default ``gamma``: every mode decays at least by
+    ``gamma`` per step; ``gamma = beta = 1``: plain stability). ``h`` and ``settings`` are recorded
+    only. Never raises for a box that cannot be certified: the result says why (``reason``).
+    """
+    beta = gamma if beta is None else beta
+    if not (0 < gamma <= 1 and 0 < beta <= 1):
+        raise ValueError(f"the disk [-beta, gamma] needs 0 < gamma, beta <= 1, got gamma = {gamma}, "
+                         f"beta = {beta}")
+    lo, hi = _box(lo, hi)
+    free = _free(lo, hi)
+    base = dict(lo=lo, hi=hi, gamma=float(gamma), beta=float(beta), h=h, settings=settings or {})
+    if len(free) > max_gains:
+        return BoxCertificate(**base, certified=False, n_vertices=2 ** len(free),
+                              reason=f"not certified: {len(free)} free gains give 2^{len(free)} "
+                                     f"vertex LMIs (more than 2^{max_gains}); the uniform bound "
+                                     "c*(h) is necessary only", vertex_rho=math.nan,
+                              dim=step(hi)[0].shape[0])
+    verts, maps, steps = vertex_maps(step, lo, hi)
+    a, r = disk(gamma ** steps, beta ** steps)       # the lifted map spans `steps` base steps
+    g = max(gamma, beta) ** steps
+    eigs = [np.linalg.eigvals(M) for M in maps]
+    rhos = [float(np.abs(e).max()) ** (1.0 / steps) for e in eigs]
+    outside = [float(np.abs(e - a).max()) / r for e in eigs]
+    k = int(np.argmax(outside))
+    common = dict(base, n_vertices=len(maps), vertex_rho=max(rhos), dim=maps[0].shape[0])
+    if outside[k] >= 1.0:
+        return BoxCertificate(**common, certified=False,
+                              reason=f"not certified: at the vertex c = {np.round(verts[k], 6).tolist()} "
+                                     f"the spectrum leaves the disk [-{beta:.6g}, {gamma:.6g}] "
+                                     f"(rho = {rhos[k]:.6f}, min Re = {float(eigs[k].real.min()):.4f})")
+    aff = multiaffine_error(step, lo, hi, maps=maps)
+    common["affine_error"] = aff
+    if aff > AFFINE_RTOL:
+        return BoxCertificate(**common, certified=False,
+                              reason=f"not certified: the step map is not multi-affine in c "
+                                     f"(interpolation error {aff:.2g}; multi-rate periods apply "
+                                     "c_i more than once per lifted step)")
+    U, Y, A = _reduce(maps)
+    n_e = len(A[0])
+    common["reduced_dim"] = n_e
+    if n_e == 0:
+        return BoxCertificate(**common, certified=True, reason="certified (nilpotent in one step)",
+                              P=np.zeros_like(maps[0]), margin=-g**2, reduced_margin=-1.0)
+    Ad = [(Av - a * np.eye(n_e)) / r for Av in A]
+    centre = sum(Ad) / len(Ad)
+    if float(np.abs(np.linalg.eigvals(centre)).max()) >= 1.0:   # the centre is in the box
+        return BoxCertificate(**common, certified=False,
+                              reason="not certified: at the box centre the spectrum leaves the disk")
+    P0 = scipy.linalg.solve_discrete_lyapunov(centre.T, np.eye(n_e))
+    T = np.linalg.cholesky(0.5 * (P0 + P0.T)).T
+    Ti = np.linalg.inv(T)
+    Ab = [T @ Av @ Ti for Av in Ad]
+    X, status, dt = _common_lyapunov(Ab, kappa=kappa)
+    common.update(status=status, solve_time=dt)
+    if X is None:
+        return BoxCertificate(**common, certified=False,
+                              reason=f"not certified: no common Lyapunov function (solver: {status})")
+    red = _disk_margin(Ab, X)
+    common["reduced_margin"] = red / kappa
+    if not red <= -RECHECK_RTOL * kappa:
+        return BoxCertificate(**common, certified=False,
+                              reason=f"not certified: the numpy re-check of the vertex LMIs gives "
+                                     f"lambda_max = {red:.3g} > -{RECHECK_RTOL * kappa:g} "
+                                     f"(solver: {status})")
+    P, margin = _lift(maps, U, Y, T, X, g)
+    leak = _leak(maps, U)
+    if not (margin < 0 and leak <= 1e-9):
+        return BoxCertificate(**common, certified=False, margin=margin,
+                              reason=f"not certified: the re-check on the invariant subspace gives "
+                                     f"lambda_max(M^T P M - g^2 P) / lambda_max(P) = {margin:.3g} "
+                                     f"(leak out of it {leak:.2g})")
+    return BoxCertificate(**common, certified=True, reason="certified", P=P, margin=margin)
+
+
+# =========================================================================== the cap
+def _outside(step: StepFn, c, gamma: float, beta: float) -> float:
+    """``max |lambda - a| / r`` of the step map at the gains ``c`` (>= 1: outside the disk)."""
+    M, steps = step(c)
+    a, r = disk(gamma ** steps, beta ** steps)
+    return float(np.abs(np.linalg.eigvals(M) - a).max()) / r
+
+
+def uniform_limit(step: StepFn, n: int, *, gamma: float = 1.0, beta: float | None = None,
+                  c_from: float = 1.0, c_hi: float = 20.0, rtol: float = 1e-4) -> float | None:
+    """The smallest uniform gain ``c >= c_from`` (up to ``c_hi``; ``n`` followers) at which the
+    spectrum leaves the disk ``[-beta, gamma]``, or None. Small gains are slow (``rho`` near 1),
+    so the scan starts at ``c_from``, the initial gains; ``gamma = beta = 1`` gives ``c*(h)``
+    when that crossing is above ``c_from``."""
+    beta = gamma if beta is None else beta
+    f = lambda c: _outside(step, np.full(n, c), gamma, beta)  # noqa: E731
+    if f(c_from) >= 1.0:
+        return float(c_from)
+    lo = float(c_from)
+    for c in np.geomspace(c_from, c_hi, 48)[1:]:
+        if f(c) >= 1.0:
+            hi = float(c)
+            while hi - lo > rtol * hi:
+                mid = 0.5 * (lo + hi)
+                lo, hi = (lo, mid) if f(mid) >= 1.0 else (mid, hi)
+            return 0.5 * (lo + hi)
+        lo = float(c)
+    return None
+
+
+def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
+               sigma_alt: float = SIGMA_ALT, decay_fraction: float = 0.5,
+               c_star: float | None = None, rtol: float = 1e-3, c_limit: float = 20.0,
+               kappa: float = KAPPA, settings: dict | None = None) -> CapDesign:
+    """The largest ``c_max`` such that the box ``c_i in [c_i(0), c_max]`` is certified at the
+    step ``h`` for the disk ``[-exp(-sigma_alt h), exp(-sigma h)]``.
+
+    ``sigma`` [1/s] default: ``decay_fraction`` of ``sigma0 = -ln rho(h, c(0)) / h``, the decay
+    rate of the loop at the initial gains (its slow consensus modes); ``sigma_alt`` [1/s]: the
+    decay asked of the alternating modes (0: none). ``c_star``: the uniform critical gain, for the
+    record. Bisection between ``max_i c_i(0)`` and ``c_region``, the uniform gain where the
+    spectrum leaves the disk (the vertex ``c_max (1, .., 1)`` is in the box, so
+    ``c_max < c_region`` is necessary), to ``rtol``; the first box tried after ``c_i(0)`` is
+    ``c_region (1 - rtol)``, where the answer often is.
+    """
+    t0 = time.perf_counter()
+    c0 = np.atleast_1d(np.asarray(c0, dtype=float))
+    M0, steps = step(c0)
+    rho0 = float(np.abs(np.linalg.eigvals(M0)).max()) ** (1.0 / steps)
+    sigma0 = -math.log(rho0) / h if rho0 > 0 else math.inf
+    if sigma is None:
+        sigma = max(decay_fraction * sigma0, 0.0)
+    gamma, beta = math.exp(-sigma * h), math.exp(-sigma_alt * h)
+    c_reg = uniform_limit(step, len(c0), gamma=gamma, beta=beta, c_from=float(c0.max()),
+                          c_hi=c_limit)
+    tried: list = []
+
+    def cert(top):
+        res = certify_box(step, c0, np.maximum(c0, top), gamma=gamma, beta=beta, kappa=kappa,
+                          h=h, settings=settings)
+        tried.append((float(top), res.certified, res.reason))
+        return res
+
+    def done(c_max, res):
+        return CapDesign(h=float(h), c_max=c_max, c_star=c_star, c_region=c_reg,
+                         sigma=float(sigma), sigma_alt=float(sigma_alt), sigma0=float(sigma0),
+                         gamma=gamma, beta=beta, certificate=res, tried=tried,
+                         wall=time.perf_counter() - t0)
+
+    low = float(c0.max())
+    best = cert(low)
+    if not best.certified:
+        return done(None, best)
+    high = c_limit if c_reg is None else c_reg * (1 - rtol)
+    if high <= low:
+        return done(low, best)
+    first = cert(high)
+    if first.certified:
+        return done(float(high), first)
+    while high - low > rtol * high:
+        mid = 0.5 * (low + high)
+        res = cert(mid)
+        if res.certified:
+            low, best = mid, res
+        else:
+            high = mid
+    return done(float(low), best)
