@@ -7,8 +7,10 @@ co-simulated.
 For each communication step h (ms) it co-simulates the scenario (real FMUs, fmpy master,
 recording every step), then computes the stability chart of the frozen-c loop
 (:func:`bipcons.stability.analyse`) with every run on it, and prints per h: c*(h), max_i c_i
-reached, the predicted time of instability (first t with max_i c_i(t) > c*(h)), the time the
-run diverged, and whether prediction and outcome agree. The chart goes to ``--chart``.
+reached, the predicted time of instability (:func:`bipcons.stability.predict`: the first time
+the frozen map at the run's own gains c(t) has rho >= 1), the time the run diverged, the basis
+of a "stable" prediction (the run's gain box certified, or the frozen gains) and whether
+prediction and outcome agree. The chart goes to ``--chart``.
 """
 
 from __future__ import annotations
@@ -60,7 +62,8 @@ def main(argv=None) -> int:
             return "-" if v is None else fmt.format(v)
         print(f"{p['h'] * 1e3:7.3g} {f(p['c_star'], '{:7.4f}')} {p['c_max_end']:9.4g} "
               f"{f(p['t_cross_predicted'], '{:9.4f}')} {f(p['t_diverged'], '{:8.4f}')}  "
-              f"predicted {p['predicted']}, observed {p['observed']}: "
+              f"predicted {p['predicted']}{' (' + p['basis'] + ')' if p['basis'] else ''}, "
+              f"observed {p['observed']}: "
               f"{'agrees' if p['agrees'] else 'DISAGREES'}")
         ok &= p["agrees"]
     print(f"\nall agree: {ok}; chart: {a.chart}; json: {out / 'stability.json'}")

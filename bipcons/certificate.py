@@ -78,6 +78,9 @@ RECHECK_RTOL = 1e-6
 RANK_RTOL = 1e-10
 #: tolerance of the numerical multi-affinity test (relative to max |M_v|)
 AFFINE_RTOL = 1e-9
+#: CLARABEL's tolerances for the vertex LMI: the numpy re-check decides, and 1e-6 saves about a
+#: third of the iterations of the default 1e-8 (measured on the paper's 16 vertices)
+_SETTINGS = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas": 1e-6}
 #: default decay rate [1/s] the design asks of the alternating modes (docs/stability.md)
 SIGMA_ALT = 10.0
 
@@ -299,7 +302,7 @@ def _lmi(Ab, *, kappa: float):
         F = A.T @ X @ A - X
         cons.append((F + F.T) / 2 << -t * Ir)
     prob = cp.Problem(cp.Maximize(t), cons)
-    status, dt = _common._solve(prob)
+    status, dt = _common._solve(prob, **_SETTINGS)
     usable, _ = _common._status_ok(status)
     if not usable or X.value is None:
         return None, status, dt

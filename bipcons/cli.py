@@ -274,8 +274,9 @@ def _cap_lines(cap, designed) -> list[str]:
         f">= {cap.sigma:.4g} /s (the loop at c_i(0): {cap.sigma0:.4g} /s), the alternating ones "
         f"at >= {cap.sigma_alt:.4g} /s",
         f"  certificate: a common quadratic Lyapunov function of the {ct.n_vertices} vertex step "
-        f"maps ({ct.dim} states, {ct.reduced_dim} essential), re-checked in numpy: margin "
-        f"{ct.margin:.3g}; {len(cap.tried)} boxes tried, {cap.wall:.1f} s",
+        f"maps ({ct.dim} states, {ct.reduced_dim} essential), re-checked in numpy at every "
+        f"vertex: margin {ct.reduced_margin:.3g} (essential), {ct.margin:.3g} (the state); "
+        f"{len(cap.tried)} boxes tried, {cap.wall:.1f} s",
     ]
 
 

@@ -46,7 +46,8 @@ from there by the file schema; ``[gains.design]`` defaults live in ``_DesignT``:
     [gains.design]                    # optional, used by "design" (defaults in brackets):
     # gamma [1], beta [1], alpha [none] (observer decay rate), eps [1e-3, < 1],
     # c_n [min c_i(0)], beta1 [1], W1 [1: a number w means w I_m, or an (m, m) matrix],
-    # alpha_c [none] (controller decay rate)
+    # alpha_c [none] (controller decay rate), objective ["feasibility"; "decay": the largest
+    # decay rate of each of (39), (40), see bipcons.lmi.design_controller]
 
     [leader]                          # u_0 = theta_0^T phi_0(t)
     x0 = [...]                        # (n,)
@@ -546,6 +547,7 @@ class _DesignT(_Table):
     beta1: _Positive = 1.0
     W1: _NumberOrMatrix = 1.0
     alpha_c: _NonNegative | None = None
+    objective: Literal["feasibility", "decay"] = "feasibility"
 
 
 class _GainsT(_Table):
@@ -1037,7 +1039,8 @@ def _design_settings(t: _GainsT, agents: Agents, c0: np.ndarray) -> dict:
     W1 = s.W1 * np.eye(m) if not isinstance(s.W1, np.ndarray) else s.W1
     _spd("gains.design.W1", W1, m, f"m = {m} from agents.B")
     return {"gamma": s.gamma, "beta": s.beta, "alpha": s.alpha, "eps": s.eps, "c_n": c_n,
-            "beta1": s.beta1, "W1": _frozen(np.asarray(W1, dtype=float)), "alpha_c": s.alpha_c}
+            "beta1": s.beta1, "W1": _frozen(np.asarray(W1, dtype=float)), "alpha_c": s.alpha_c,
+            "objective": s.objective}
 
 
 def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
@@ -1067,7 +1070,8 @@ def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
             with np.errstate(all="ignore"):
                 res = lmi.design_controller(agents.A, agents.B, c_n=s["c_n"],
                                                beta1=s["beta1"], W1=s["W1"], rho=t.rho,
-                                               alpha=s["alpha_c"], eps=s["eps"])
+                                               alpha=s["alpha_c"], eps=s["eps"],
+                                               objective=s["objective"])
         except (DesignError, ValueError, ArithmeticError) as e:
             raise _FieldError(where, str(e)) from None
         for k in ("P1", "P2"):

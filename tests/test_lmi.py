@@ -421,3 +421,49 @@ def test_to_dict_is_json(obs, ctrl, paper_check):
 def test_results_are_frozen(obs):
     with pytest.raises(AttributeError):
         obs.Lbar = None
+
+
+# ---------------------------------------------------------------------------------- decay objective
+
+
+def test_the_decay_objective_gives_the_largest_rate_of_each_inequality():
+    """(39)/(40) shifted by 2 alpha Q: the design's closed loops decay faster than alpha, and a
+    rate 1 % above the one found is infeasible (the bisection found the edge)."""
+    d = design_controller(A, B, objective="decay")
+    a39, a40 = d.scalars["alpha39"], d.scalars["alpha40"]
+    assert d.certified and a39 > 1.0 and a40 > 1.0 and d.scalars["objective"] == "decay"
+    assert np.linalg.eigvals(A - d.scalars["c_n"] * B @ B.T @ d.P1).real.max() < -a39
+    assert np.linalg.eigvals(A - d.scalars["rho"] * B @ B.T @ d.P2).real.max() < -a40
+    _check_controller(dataclass_replace_alpha(d, None))      # the plain inequalities hold too
+    with pytest.raises(InfeasibleError, match=r"\(39\)"):
+        design_controller(A, B, alpha=1.01 * a39)
+    with pytest.raises(InfeasibleError, match=r"\(40\) corrected"):
+        design_controller(A, B, alpha=1.01 * a40)
+    # the plain problem returns the trivial point for this A (A + A^T < 0): P1 = P2 = I
+    plain = design_controller(A, B)
+    np.testing.assert_allclose(plain.P1, np.eye(2), atol=1e-6)
+    with pytest.raises(InputError, match="objective must be 'feasibility' or 'decay'"):
+        design_controller(A, B, objective="fast")
+
+
+def dataclass_replace_alpha(d, alpha):
+    import dataclasses
+    return dataclasses.replace(d, scalars={**d.scalars, "alpha": alpha})
+
+
+def test_three_state_agent_reaches_the_band_with_the_decay_design(root):
+    """A 3-state, 2-input agent with 4 followers (scenarios/three_state.toml): with the decay
+    design the reference settles into the 0.01 band within 7 s (6.44 s measured); with the
+    plain problem's P1 = P2 = I it never does in 60 s (residual 0.083 over the last 20 s)."""
+    import dataclasses
+
+    import bipcons
+    s = bipcons.load(root / "scenarios" / "three_state.toml")
+    assert s.gains.source["P1"]["scalars"]["objective"] == "decay"
+    m = bipcons.simulate(s).metrics()
+    assert m["t_settle_0.01"] is not None and m["t_settle_0.01"] <= 7.0
+    weak = s.replace(gains=dataclasses.replace(s.gains, P1=np.eye(3), P2=np.eye(3)))
+    np.testing.assert_allclose(design_controller(s.agents.A, s.agents.B, eps=0.01).P1, np.eye(3),
+                               atol=1e-6)                 # what the plain problem returns
+    mw = bipcons.simulate(weak).metrics()
+    assert mw["t_settle_0.01"] is None and mw["delta_max_last20s"] > 0.05

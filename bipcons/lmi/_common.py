@@ -103,15 +103,16 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _solve(problem) -> tuple[str, float]:
-    """Solve with CLARABEL; return (status, wall time). Solver failures become a status string."""
+def _solve(problem, **options) -> tuple[str, float]:
+    """Solve with CLARABEL (``options``: its settings); return (status, wall time). Solver
+    failures become a status string."""
     import cvxpy as cp
 
     t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():   # "solution may be inaccurate": the status says it
             warnings.simplefilter("ignore", UserWarning)
-            problem.solve(solver=cp.CLARABEL)
+            problem.solve(solver=cp.CLARABEL, **options)
         status = str(problem.status)
     except cp.error.SolverError as exc:
         status = f"solver_error: {exc}"

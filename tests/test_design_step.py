@@ -1,0 +1,105 @@
+"""Design for a step: `bipcons design SCENARIO --step H --write FILE` and bipcons.design(step=H)
+write a scenario that `validate` and `run` accept; the designed paper runs at 5, 6 and 8 ms
+(where the paper's gains diverge) are stable and settle; predictions from the run's own gains."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import bipcons
+from bipcons import stability as S
+
+# the 1 ms paper co-simulation over 100 s (README): fault MAE per follower
+MAE_1MS = np.array([0.01377, 0.01596, 0.00306, 0.01058])
+
+
+@pytest.fixture(scope="module")
+def fmu_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("fmus_design")
+
+
+def test_design_write_validate_run(root, tmp_path, cli_inprocess, fmu_dir):
+    out = tmp_path / "paper_h8ms.toml"
+    code, err = cli_inprocess("design", root / "scenarios" / "paper.toml", "--step", "0.008",
+                              "--write", out)
+    assert code == 0 and err == [f"design: wrote {out}"], err
+    s = bipcons.load(out)
+    c_star = S.critical_gain(bipcons.load(root / "scenarios" / "paper.toml"), 8e-3)
+    assert s.communication.step == 8e-3 and 1.0 < s.gains.c_max < c_star
+    assert "gains.c_max" in s.unspecified and s.name == "paper_h8ms"
+    code, err = cli_inprocess("validate", out)
+    assert code == 0 and err == []
+    r = bipcons.cosimulate(s, t_end=20.0, fmu_dir=fmu_dir)
+    m = r.metrics()
+    assert r.status == "complete" and r.c.max() <= s.gains.c_max
+    assert m["t_settle_0.05"] <= 10.0
+
+
+def test_design_json_reports_the_cap(root, capsys, monkeypatch):
+    import sys
+
+    import bipcons.cli as cli
+    monkeypatch.setattr(cli, "_leave", lambda code, **_: sys.exit(code))
+    with pytest.raises(SystemExit) as e:
+        cli.main(["design", str(root / "scenarios" / "paper.toml"), "--step", "0.006", "--json",
+                  "--objective", "feasibility"])
+    assert e.value.code == 0
+    d = json.loads(capsys.readouterr().out)
+    cap = d["cap"]
+    assert cap["certificate"]["certified"] and cap["c_max"] < cap["c_region"] <= cap["c_star"]
+    assert cap["c_star"] == pytest.approx(1.1203, abs=2e-4)
+    assert d["controller"]["scalars"]["objective"] == "feasibility"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--write", "x.toml"], "--write needs --step"),
+    (["--scheme", "gauss-seidel"], "--scheme, --feedthrough, --sigma and --sigma-alt need --step"),
+    (["--step", "0.012"], "no cap of the adaptive gains is certified at h = 0.012 s: not certified: "
+                          "at the vertex c = [1.0, 1.0, 1.0, 1.0] the spectrum leaves the disk"),
+])
+def test_design_errors_are_one_line(root, tmp_path, cli_inprocess, argv, message):
+    code, err = cli_inprocess("design", root / "scenarios" / "paper.toml", *argv)
+    assert code == 2 and len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "x.toml").exists()
+
+
+# --------------------------------------------------------------------------- the designed runs
+@pytest.mark.slow
+@pytest.mark.parametrize("h", [5e-3, 6e-3, 8e-3])
+def test_designed_paper_runs_are_stable_and_settle(root, paper_scenario, fmu_dir, h):
+    """The paper's gains diverge at these steps (README); the design for the step (the API,
+    the same as the committed scenarios/paper_h<ms>ms.toml) runs 100 s: stable, in the 0.05
+    band within 10 s, residual <= 0.02 over the last 20 s, fault MAE within 20 % of the 1 ms
+    run for f1, f2, f4. f3's is not (+31 %, +41 %, +63 %): it comes from the held y in the
+    observer, whatever c does (docs/stability.md)."""
+    d = bipcons.design(paper_scenario, step=h)
+    committed = bipcons.load(root / "scenarios" / f"paper_h{h * 1e3:g}ms.toml")
+    assert committed.gains.c_max == pytest.approx(d.scenario.gains.c_max, rel=1e-4)
+    r = bipcons.cosimulate(d.scenario, fmu_dir=fmu_dir)
+    m = r.metrics()
+    assert r.status == "complete" and r.c.max() <= d.scenario.gains.c_max
+    assert m["t_settle_0.05"] <= 10.0 and m["delta_max_last20s"] <= 0.02
+    ratio = np.array(m["mae_f"]) / MAE_1MS
+    assert np.all(ratio[[0, 1, 3]] <= 1.2), ratio
+    assert ratio[2] > 1.2                                  # f3: the number that fails
+
+
+# --------------------------------------------------------------------------- predictions
+def test_predictions_use_the_run_s_own_gains(paper_scenario, fmu_dir):
+    """Gauss-Seidel at 8 ms: max c reaches 2.23 > c*(8 ms) = 1.46, and the run is stable; the
+    box [c(0), max_t c(t)] of its own gains is certified. Jacobi at 5 ms diverges at 0.235 s,
+    predicted from the frozen map at its own gains before that."""
+    s = paper_scenario.replace(t_end=40.0)
+    gs = bipcons.cosimulate(s, step=8e-3, scheme="gauss-seidel", fmu_dir=fmu_dir)
+    p = S.predict(gs, s)
+    assert p["c_max_end"] > p["c_star"]                   # the old max-c rule said unstable
+    assert p["predicted"] == "stable" and p["basis"] == "certified box" and p["agrees"]
+    assert p["rho_max"] < 1.0
+    with pytest.raises(bipcons.SimulationError) as e:
+        bipcons.cosimulate(s, step=5e-3, fmu_dir=fmu_dir)
+    q = S.predict(e.value.result, s)
+    assert q["predicted"] == "unstable" and q["observed"] == "diverged" and q["agrees"]
+    assert q["t_cross_predicted"] < q["t_diverged"] == pytest.approx(0.235)
