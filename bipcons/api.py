@@ -83,16 +83,17 @@ class Design:
 
 
 def design(scenario: Scenario, *, step: float | None = None, scheme: str | None = None,
-           feedthrough: bool | None = None, objective: str = "decay", sigma: float | None = None,
-           sigma_alt: float | None = None) -> Design:
+           feedthrough: bool | None = None, objective: str | None = None,
+           sigma: float | None = None, sigma_alt: float | None = None) -> Design:
     """Solve the LMIs of SPEC section 6 for ``scenario`` (cvxpy + CLARABEL, re-checked in numpy).
 
-    Theorem 2's default ``objective = "decay"`` takes, per inequality, the largest decay rate
-    alpha for which it holds (``"feasibility"``: the plain problem at ``[gains.design]``'s
-    ``alpha_c``). With ``step`` (the communication step h), also the largest cap ``c_max`` of
-    the adaptive gains certified for the sampled loop at h (master ``scheme``/``feedthrough``,
-    default the scenario's; decay rates ``sigma``, ``sigma_alt`` [1/s], see
-    :func:`bipcons.certificate.design_cap`) and the scenario that runs with them.
+    Theorem 2's ``objective``: ``"decay"`` takes, per inequality, the largest decay rate alpha
+    for which it holds; ``"feasibility"`` the plain problem at ``[gains.design]``'s ``alpha_c``.
+    Default: ``"decay"``, unless the scenario fixes ``alpha_c``. With ``step`` (the
+    communication step h), also the largest cap ``c_max`` of the adaptive gains certified for
+    the sampled loop at h (master ``scheme``/``feedthrough``, default the scenario's; decay
+    rates ``sigma``, ``sigma_alt`` [1/s], see :func:`bipcons.certificate.design_cap`) and the
+    scenario that runs with them.
 
     Raises :class:`~bipcons.errors.InfeasibleError` naming the inequality and the scalars, or a
     :class:`~bipcons.errors.DesignError` saying why no cap is certified at that step."""
@@ -101,6 +102,8 @@ def design(scenario: Scenario, *, step: float | None = None, scheme: str | None 
     s = g.design
     obs = lmi.design_observer(a.A, a.C, a.E, g.iota, gamma=s["gamma"], beta=s["beta"],
                               alpha=s["alpha"], eps=s["eps"])
+    if objective is None:
+        objective = "decay" if s["alpha_c"] is None else "feasibility"
     ctl = lmi.design_controller(a.A, a.B, c_n=s["c_n"], beta1=s["beta1"], W1=s["W1"], rho=g.rho,
                                 alpha=s["alpha_c"], eps=s["eps"], objective=objective)
     if step is None:

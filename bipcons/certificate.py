@@ -68,8 +68,9 @@ __all__ = ["BoxCertificate", "CapDesign", "certify_box", "design_cap", "vertex_m
 
 StepFn = Callable[[np.ndarray], "tuple[np.ndarray, int]"]
 
-#: at most this many followers with a free gain (2^N vertex LMIs; docs/stability.md)
-MAX_VERTEX_GAINS = 6
+#: at most this many followers with a free gain (2^N vertex maps): measured, one box of 2^8
+#: vertices takes about 2 min (bench/certificate.py, docs/stability.md), a design several boxes
+MAX_VERTEX_GAINS = 8
 #: ``I <= X <= KAPPA I`` in the conditioned coordinates (bounds the certificate's condition)
 KAPPA = 1e3
 #: certified when ``max_v lambda_max(Ab_v^T X Ab_v - X) <= -RECHECK_RTOL * KAPPA`` in numpy

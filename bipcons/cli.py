@@ -180,10 +180,9 @@ SECONDS = _Seconds()
 @click.option("--check-paper", is_flag=True,
               help="Also test the scenario's given Lbar, P1, P2 against the printed and the corrected inequalities.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of text.")
-@click.option("--objective", type=click.Choice(["decay", "feasibility"]), default="decay",
-              show_default=True,
+@click.option("--objective", type=click.Choice(["decay", "feasibility"]), default=None,
               help="Theorem 2: the largest decay rate alpha per inequality, or the plain problem "
-                   "at [gains.design] alpha_c.")
+                   "at [gains.design] alpha_c (default: decay, unless the scenario sets alpha_c).")
 @click.option("--step", "step", type=SECONDS, default=None,
               help="Communication step h [s]: also design the cap c_max of the adaptive gains "
                    "certified for the sampled loop at h.")
@@ -239,7 +238,7 @@ def design(scenario, check_paper, as_json, objective, step, scheme, feedthrough,
                f"{obs.M_min_eig - 1:.3g}; error eigenvalues {np.round(obs.error_eigs, 3)}"
                f"{'; certified' if obs.certified else '; NOT certified'}")
     click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
-    if objective == "decay":
+    if ctl.scalars["objective"] == "decay":
         click.echo(f"  decay rates: alpha = {ctl.scalars['alpha39']:.4g} for (39), "
                    f"{ctl.scalars['alpha40']:.4g} for (40) (the largest with eps I <= Q <= I)")
     click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")

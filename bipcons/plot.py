@@ -156,8 +156,9 @@ def stability_chart(stab):
 
     Colour: ``rho(h, c)`` of the frozen-c loop (green < 1 < red); black line: ``rho = 1``
     (``c*(h)``, refined); for each run of ``stab.predictions``: its ``max_i c_i(t)`` at its
-    ``h`` (the vertical stroke goes from ``c(0)`` to the largest value reached), a cross where
-    it crosses ``c*(h)``, and the outcome (stable, or the divergence time).
+    ``h`` (the vertical stroke goes from ``c(0)`` to the largest value reached), a cross at
+    ``c*(h)`` when it is predicted unstable (the frozen map at the run's own gains reaches
+    ``rho >= 1``), and the outcome (stable, or the divergence time).
     """
     plt = _plt()
     from matplotlib.colors import TwoSlopeNorm
@@ -189,7 +190,7 @@ def stability_chart(stab):
         line = f"h = {p['h'] * 1e3:g} ms: max c {p['c_max_end']:.3g}, c* {p['c_star']:.3g}" \
             if p["c_star"] is not None else f"h = {p['h'] * 1e3:g} ms: c* out of range"
         if p["t_cross_predicted"] is not None:
-            line += f"; crosses c* at {p['t_cross_predicted']:.3g} s"
+            line += f"; rho >= 1 at its gains from {p['t_cross_predicted']:.3g} s"
         line += (f", diverged at {p['t_diverged']:.3g} s" if p["t_diverged"] is not None
                  else f", {p['observed']}")
         lines.append(line)
@@ -201,7 +202,7 @@ def stability_chart(stab):
     if stab.predictions:
         ax.plot([], [], "-", color="tab:blue", lw=3, label=r"run: $\max_i c_i(t)$, stayed stable")
         ax.plot([], [], "-", color="tab:red", lw=3, label=r"run: $\max_i c_i(t)$, diverged")
-        ax.plot([], [], "x", color="k", ms=8, mew=2, label=r"predicted: crosses $c^*(h)$")
+        ax.plot([], [], "x", color="k", ms=8, mew=2, label=r"predicted unstable ($\rho \geq 1$ at its gains)")
     ax.set_xlabel("communication step h [ms]")
     ax.set_ylabel("uniform coupling gain c (all $c_i$ = c)")
     if c.max() / c.min() > 8:

@@ -172,6 +172,7 @@ def test_a_degenerate_box_is_one_map(paper):
 
 
 # --------------------------------------------------------------------------- the designed cap
+@pytest.mark.slow
 def test_design_cap_is_certified_and_below_the_uniform_bounds(paper):
     h = 6e-3
     step = S.gain_stepper(paper, h)

@@ -38,6 +38,7 @@ def test_design_write_validate_run(root, tmp_path, cli_inprocess, fmu_dir):
     assert m["t_settle_0.05"] <= 10.0
 
 
+@pytest.mark.slow
 def test_design_json_reports_the_cap(root, capsys, monkeypatch):
     import sys
 

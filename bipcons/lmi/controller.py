@@ -214,7 +214,7 @@ def _largest_decay(A, B, W, *, c_n, beta1, rho, eps, tol, require_certificate, r
 
     ``alpha = 0`` must be feasible (else the :class:`InfeasibleError` of the plain problem)."""
     kw = dict(c_n=c_n, beta1=beta1, rho=rho, eps=eps, tol=tol, require_certificate=require_certificate)
-    base = _solve_theorem2(A, B, W, alpha=0.0, **kw)
+    base = _solve_theorem2(A, B, W, alpha=None, **kw)   # unshifted: its error is the plain one
     out, rates = [], {}
     for k, key in enumerate(("alpha39", "alpha40")):
         def attempt(a, k=k):
