@@ -38,13 +38,16 @@ from there by the file schema; ``[gains.design]`` defaults live in ``_DesignT``:
     alpha1 = 0.01                     # >= 0
     tau2 = 0.1                        # >= 0
     c0 = 1.0                          # c_i(0) > 0: one number, or N numbers
+    # c_max = 1.2                     # optional cap of the adaptive gains (projection; default
+                                      # none: the paper's law); >= every c_i(0) and >= c_n
     varrho = "auto"                   # or a number > 0; auto = 1 / min Re lambda(L_G)
     observer_sign = "stable"          # or "paper" (SPEC 4)
     leader_observer = "central"       # or "distributed"
     [gains.design]                    # optional, used by "design" (defaults in brackets):
     # gamma [1], beta [1], alpha [none] (observer decay rate), eps [1e-3, < 1],
     # c_n [min c_i(0)], beta1 [1], W1 [1: a number w means w I_m, or an (m, m) matrix],
-    # alpha_c [none] (controller decay rate)
+    # alpha_c [none] (controller decay rate), objective ["feasibility"; "decay": the largest
+    # decay rate of each of (39), (40), see bipcons.lmi.design_controller]
 
     [leader]                          # u_0 = theta_0^T phi_0(t)
     x0 = [...]                        # (n,)
@@ -160,6 +163,7 @@ class Gains:
     varrho: float
     observer_sign: str = "stable"          # "stable" (+) or "paper" (-), SPEC section 4
     leader_observer: str = "central"       # "central" or "distributed", SPEC section 4
+    c_max: float | None = None             # cap of the adaptive gains c_i (None: the paper's law)
     source: dict = field(default_factory=dict)  # provenance: "given" / design certificates
     design: dict = field(default_factory=dict)  # LMI scalars ([gains.design], defaults resolved)
 
@@ -325,6 +329,8 @@ class Scenario:
         gains.update(Lbar=_tolist(g.Lbar), P1=_tolist(g.P1), P2=_tolist(g.P2),
                      c0=_tolist(ini.c), varrho=g.varrho, observer_sign=g.observer_sign,
                      leader_observer=g.leader_observer)
+        if g.c_max is not None:
+            gains["c_max"] = g.c_max
         if g.design:
             gains["design"] = {k: _tolist(v) for k, v in g.design.items() if v is not None}
         return {
@@ -349,7 +355,7 @@ class Scenario:
         a, g = self.agents, self.gains
         return make_params(a.A, a.B, a.C, a.E, g.Lbar, g.P1, g.P2, iota=g.iota, varrho=g.varrho,
                            rho=g.rho, tau1=g.tau1, alpha1=g.alpha1, tau2=g.tau2,
-                           observer_sign=g.observer_sign)
+                           observer_sign=g.observer_sign, c_max=g.c_max)
 
     def fault_values(self, t) -> np.ndarray:
         """``f_i(t)`` for every follower: shape ``t.shape + (N, q)``."""
@@ -575,6 +581,7 @@ class _DesignT(_Table):
     beta1: _Positive = 1.0
     W1: _NumberOrMatrix = 1.0
     alpha_c: _NonNegative | None = None
+    objective: Literal["feasibility", "decay"] = "feasibility"
 
 
 class _GainsT(_Table):
@@ -587,6 +594,7 @@ class _GainsT(_Table):
     alpha1: _NonNegative
     tau2: _NonNegative
     c0: _NumberOrVector
+    c_max: _Positive | None = _default(Gains, "c_max")
     varrho: _NumberOrAuto = "auto"
     observer_sign: Literal["stable", "paper"] = _default(Gains, "observer_sign")
     leader_observer: Literal["central", "distributed"] = _default(Gains, "leader_observer")
@@ -953,6 +961,23 @@ def _faults(faults: list[_FaultT], n_followers: int, q: int):
     return tuple(zero if f is None else f for f in out)
 
 
+def _cap(t: _GainsT, c0: np.ndarray) -> None:
+    """``gains.c_max`` keeps what the proof of Theorem 2 uses from ``c``: ``c_i(t) >= c_n``, with
+    ``c_i`` non-decreasing from ``c_i(0) >= c_n`` (SPEC 5). A cap below some ``c_i(0)`` would lower
+    that gain, one below ``c_n`` would break ``c_i >= c_n``: both are refused."""
+    if t.c_max is None:
+        return
+    i = int(np.argmax(c0))
+    if t.c_max < c0[i]:
+        raise _FieldError("gains.c_max", f"{t.c_max:g} is below c_{i + 1}(0) = {c0[i]:g} (gains.c0): "
+                          "the cap must keep every c_i at or above its start value (SPEC 5: c_i(t) "
+                          ">= c_i(0) >= c_n)")
+    c_n = t.design.c_n if t.design is not None and t.design.c_n is not None else None
+    if c_n is not None and t.c_max < c_n:
+        raise _FieldError("gains.c_max", f"{t.c_max:g} is below gains.design.c_n = {c_n:g}: the "
+                          "proof of Theorem 2 needs c_i(t) >= c_n (SPEC 5)")
+
+
 def _initial(t: _InitialT, c0: np.ndarray, n_src: str, agents: Agents, r: int) -> Initial:
     N, n, m, q = c0.shape[0], agents.n, agents.m, agents.q
     why = f"N = {N} from {n_src}, n = {n} from agents.A"
@@ -1105,7 +1130,8 @@ def _design_settings(t: _GainsT, agents: Agents, c0: np.ndarray) -> dict:
     W1 = s.W1 * np.eye(m) if not isinstance(s.W1, np.ndarray) else s.W1
     _spd("gains.design.W1", W1, m, f"m = {m} from agents.B")
     return {"gamma": s.gamma, "beta": s.beta, "alpha": s.alpha, "eps": s.eps, "c_n": c_n,
-            "beta1": s.beta1, "W1": _frozen(np.asarray(W1, dtype=float)), "alpha_c": s.alpha_c}
+            "beta1": s.beta1, "W1": _frozen(np.asarray(W1, dtype=float)), "alpha_c": s.alpha_c,
+            "objective": s.objective}
 
 
 def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
@@ -1115,11 +1141,11 @@ def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
     source: dict = {k: "given" for k in want}
     if not any(want.values()):
         return out, source
-    from . import lmi as design  # cvxpy: only when a gain is designed
+    from . import lmi  # cvxpy: only when a gain is designed
     if want["Lbar"]:
         try:
             with np.errstate(all="ignore"):   # extreme scalars: the certificate check decides
-                res = design.design_observer(agents.A, agents.C, agents.E, t.iota,
+                res = lmi.design_observer(agents.A, agents.C, agents.E, t.iota,
                                              gamma=s["gamma"], beta=s["beta"], alpha=s["alpha"],
                                              eps=s["eps"])
         except (DesignError, ValueError, ArithmeticError) as e:  # Infeasible-, AssumptionError
@@ -1133,9 +1159,10 @@ def _design(t: _GainsT, agents: Agents, c0: np.ndarray, s: dict):
                               f"{s['c_n']:g} (SPEC 5 needs c_i(0) >= c_n)")
         try:
             with np.errstate(all="ignore"):
-                res = design.design_controller(agents.A, agents.B, c_n=s["c_n"],
+                res = lmi.design_controller(agents.A, agents.B, c_n=s["c_n"],
                                                beta1=s["beta1"], W1=s["W1"], rho=t.rho,
-                                               alpha=s["alpha_c"], eps=s["eps"])
+                                               alpha=s["alpha_c"], eps=s["eps"],
+                                               objective=s["objective"])
         except (DesignError, ValueError, ArithmeticError) as e:
             raise _FieldError(where, str(e)) from None
         for k in ("P1", "P2"):
@@ -1173,6 +1200,8 @@ def _build(f: _FileT, path: str, problems: list) -> Scenario | None:
             faults = attempt(_faults, f.faults, graph.n_followers, agents.q)
     if leader is not None and faults is not None:
         attempt(_profiles_finite, f, leader, faults)
+    if c0 is not None:
+        attempt(_cap, t, c0)
     if c0 is not None and agents is not None and leader is not None:
         initial = attempt(_initial, f.initial, c0, n_src, agents, len(leader.phi))
     if problems or any(v is None for v in (agents, graph, communication, leader, c0, varrho,
@@ -1184,7 +1213,7 @@ def _build(f: _FileT, path: str, problems: list) -> Scenario | None:
     gains = Gains(Lbar=_frozen(mats["Lbar"]), P1=_frozen(mats["P1"]), P2=_frozen(mats["P2"]),
                   iota=t.iota, rho=t.rho, tau1=t.tau1, alpha1=t.alpha1, tau2=t.tau2,
                   varrho=float(varrho[0]), observer_sign=t.observer_sign,
-                  leader_observer=t.leader_observer, source=source, design=dset)
+                  leader_observer=t.leader_observer, c_max=t.c_max, source=source, design=dset)
     name = f.name if f.name is not None else Path(path).stem
     return Scenario(name=name, path=path, graph=graph, d=d, agents=agents, gains=gains,
                     leader=leader, faults=faults, initial=initial, t_end=f.reference.t_end,
