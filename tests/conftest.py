@@ -1,10 +1,20 @@
 import os
+import signal
 from pathlib import Path
 
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 ROOT = Path(__file__).resolve().parents[1]
+
+# The tests send SIGINT/SIGTERM/SIGHUP to bipcons (in this process and in the commands they
+# start) and expect an interactive shell's dispositions. A test session started in the
+# background without job control (`cmd &`, nohup, some CI runners) inherits SIGINT and SIGHUP
+# *ignored*, and bipcons keeps an inherited ignore as documented (tests/test_every_command.py
+# checks that case explicitly), so give the session and its children the usual dispositions.
+signal.signal(signal.SIGINT, signal.default_int_handler)
+for _sig in (signal.SIGTERM, signal.SIGHUP):
+    signal.signal(_sig, signal.SIG_DFL)
 
 
 @pytest.fixture(scope="session")
