@@ -1,27 +1,37 @@
 """Benchmark of the reference simulator (numba RK4), side by side with plain numpy.
 
-    python bench/reference.py [--numpy-horizon 2] [--repeat 3] [--sizes 64 256] [--keep-cache]
+    python bench/reference.py [--numpy-horizon 2] [--repeat 3] [--sizes 64 256] [--breakdown]
+    python bench/reference.py --quick      # the smallest setting (seconds, with a warm cache)
 
 Prints, in one run:
 
-* the cold compile time of the jitted RK4 loop (this process uses a fresh, empty numba cache
-  directory unless ``--keep-cache``) and the start-up time of a second process that loads the
-  compiled code from that cache;
+* ``cold_compile_s``: a fresh Python process with an empty numba cache directory (a new
+  temporary ``NUMBA_CACHE_DIR``) imports ``bipcons.reference`` and simulates 0.01 s of the paper
+  scenario: the wall time from its start to the answer, i.e. what the first run on a new machine
+  waits, with the child's CPU time beside it (the two differ when other work shares the cores);
+  ``--breakdown`` adds the compile time of each numba function, inclusive of what it calls;
+* the start-up time of a second process that loads the compiled code from that cache, and the
+  cache load of this process;
 * the wall time of the paper scenario (SPEC section 7, T = 100 s, dt = 1 ms) and of random balanced
   digraphs with N = 64 and 256 followers (the paper's agent matrices and gains, varrho from the
   graph, random initial states, the paper's faults f1..f4 cycled, T = 100 s, dt = 1 ms, recorded
-  every 0.1 s);
+  every 0.1 s); they share the paper's compiled loop (one per agent dimensions and
+  leader-observer form; N is a run-time value);
 * for each, the wall time of a plain-numpy RK4 over the *same* ``closed_loop_rhs`` (the dynamics
   functions called as numpy, not jitted) over a short horizon, extrapolated to T, the ratio, and how
   far the two agree at the end of the short horizon.
 
-The last line is ``paper_wall_s <seconds>``. Benchmarks are not tests: nothing here asserts.
+``--quick`` keeps the normal numba cache (so the first-call line is a cache load once the cache is
+warm, and is printed as ``first_call_s`` instead of ``cold_compile_s``), one N = 16 case, one
+repeat and a 0.05 s numpy horizon. The last line is ``paper_wall_s <seconds>``. Benchmarks are
+not tests: nothing here asserts.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -30,6 +40,72 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+# run in a child process: import, first call (compile or cache load), optional numba compile events
+_FIRST_CALL = r"""
+import json, sys, time
+t0 = time.perf_counter()
+sys.path.insert(0, {root!r})
+events = []
+if {breakdown!r}:
+    from numba.core import event
+
+    class _Timer(event.Listener):
+        def __init__(self):
+            self.open = []
+
+        def on_start(self, ev):
+            self.open.append(time.perf_counter())
+
+        def on_end(self, ev):
+            d = ev.data or {{}}
+            fn = getattr(d.get("dispatcher"), "py_func", None)
+            events.append((getattr(fn, "__qualname__", "?"), time.perf_counter() - self.open.pop(),
+                           len(self.open)))
+
+    event.register("numba:compile", _Timer())
+from bipcons import reference
+from bipcons.scenario import load
+t_import = time.perf_counter() - t0
+paper = load({paper!r})
+t = time.perf_counter()
+reference.simulate(paper, t_end=0.01)
+t_first = time.perf_counter() - t
+hits = sum(sum(loop.stats.cache_hits.values()) for loop in reference._LOOPS.values())
+print(json.dumps({{"import": t_import, "first": t_first, "cpu": time.process_time(),
+                  "cache_hits": hits, "events": events}}))
+"""
+
+
+def first_call(cache_dir: str | None, *, breakdown: bool = False) -> dict:
+    """A fresh process: import + first call of the reference, with ``NUMBA_CACHE_DIR=cache_dir``
+    (``None``: numba's normal cache). Adds ``wall``, the child's whole life as seen from here."""
+    env = dict(os.environ)
+    if cache_dir is None:
+        env.pop("NUMBA_CACHE_DIR", None)
+    else:
+        env["NUMBA_CACHE_DIR"] = cache_dir
+    code = _FIRST_CALL.format(root=str(ROOT), paper=str(PAPER), breakdown=breakdown)
+    t = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
+                         env=env).stdout
+    res = json.loads(out.strip().splitlines()[-1])
+    res["wall"] = time.perf_counter() - t
+    return res
+
+
+def print_breakdown(events: list) -> None:
+    """Inclusive compile seconds per numba function (top level first), as recorded by numba's
+    ``numba:compile`` events; nested entries are part of their caller's time."""
+    totals: dict = {}
+    for name, seconds, depth in events:
+        n, s, d = totals.get(name, (0, 0.0, depth))
+        totals[name] = (n + 1, s + seconds, min(d, depth))
+    print(f"\n{'numba function (inclusive compile time)':48s} {'calls':>5s} {'s':>7s}")
+    for name, (n, s, _d) in sorted(totals.items(), key=lambda kv: -kv[1][1])[:25]:
+        if s >= 0.05:
+            print(f"  {name[:46]:46s} {n:5d} {s:7.2f}")
 
 
 def main(argv=None) -> None:
@@ -41,32 +117,39 @@ def main(argv=None) -> None:
                     help="follower counts of the random-graph cases")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--keep-cache", action="store_true",
-                    help="use the normal numba cache (the compile time is then a cache load)")
+                    help="use the normal numba cache (the first call is then a cache load)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="print the compile time of each numba function of the cold compile")
+    ap.add_argument("--quick", action="store_true",
+                    help="smallest setting: --keep-cache --sizes 16 --repeat 1 --numpy-horizon 0.05")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.keep_cache, args.sizes, args.repeat, args.numpy_horizon = True, [16], 1, 0.05
 
     cache = None
     if not args.keep_cache:
         cache = tempfile.TemporaryDirectory(prefix="bipcons-bench-numba-")
-        os.environ["NUMBA_CACHE_DIR"] = cache.name  # before numba is imported
+    cold = first_call(cache and cache.name, breakdown=args.breakdown)
+    compiled = not cold["cache_hits"]
+    print(f"fresh process: import {cold['import']:6.2f} s, first call {cold['first']:6.2f} s "
+          f"({'compile' if compiled else 'cache load'}), whole process {cold['wall']:6.2f} s wall, "
+          f"{cold['cpu']:6.2f} s CPU")
+    if args.breakdown:
+        print_breakdown(cold["events"])
+    if cache is not None:
+        warm = first_call(cache.name)
+        print(f"second process, cached start   {warm['wall']:8.2f} s"
+              "   (python start + import + cache load + first call)")
+        os.environ["NUMBA_CACHE_DIR"] = cache.name  # before numba is imported: load from it
     sys.path.insert(0, str(ROOT))
-
-    t = time.perf_counter()
 
     from bipcons import reference
     from bipcons.scenario import load
-    t_import = time.perf_counter() - t
 
-    paper = load(ROOT / "scenarios" / "paper.toml")
+    paper = load(PAPER)
     t = time.perf_counter()
     reference.simulate(paper, t_end=0.01)
-    t_first = time.perf_counter() - t
-    hits = sum(reference._rk4_chunk.stats.cache_hits.values())
-    print(f"import bipcons.reference        {t_import:8.2f} s")
-    print(f"first call ({'cache load' if hits else 'cold compile'})    {t_first:8.2f} s"
-          + ("" if hits else "   <- compile time"))
-    if cache is not None:
-        print(f"second process, cached start   {_cached_start(cache.name):8.2f} s"
-              "   (python start + import + cache load + first call)")
+    print(f"this process, first call       {time.perf_counter() - t:8.2f} s   (cache load)")
 
     cases = [("paper", paper)] + [(f"N={n}", random_case(paper, n, args.seed)) for n in args.sizes]
     walls = {}
@@ -91,6 +174,7 @@ def main(argv=None) -> None:
     print(f"\n(numpy: {args.numpy_horizon:g} s simulated, extrapolated to T; agree = max |state| "
           "difference jit vs numpy at its end; jit: best of "
           f"{args.repeat}; T = 100 s, dt = 1 ms; {os.cpu_count()} cores)")
+    print(f"{'cold_compile_s' if compiled else 'first_call_s'} {cold['wall']:.2f}")
     print(f"paper_wall_s {walls['paper']:.3f}")
 
 
@@ -108,7 +192,7 @@ def random_case(paper, n: int, seed: int):
     nx, q = ini.x.shape[1], ini.zh.shape[1]
     r, m = ini.theta_hat.shape[1:]
     initial = Initial(x=rng.uniform(-2, 2, (n, nx)), xh=np.zeros((n, nx)), zh=np.zeros((n, q)),
-                      xh0=np.zeros((n, nx)), th=np.zeros((n, r, m)), c=np.ones(n))
+                      xh0=np.zeros((n, nx)), theta_hat=np.zeros((n, r, m)), c=np.ones(n))
     return dataclasses.replace(
         paper, name=f"random{n}", path="<bench>", graph=graph, d=d, initial=initial,
         gains=dataclasses.replace(paper.gains, varrho=graph.varrho()),
@@ -133,17 +217,6 @@ def numpy_rk4_time(s, horizon: float) -> tuple[float, float]:
     jit = (ref.x0[-1], ref.x[-1], ref.xh[-1], ref.xh0[-1], ref.theta_hat[-1], ref.c[-1])
     mine = (y[0], y[1], y[2], y[4], y[5], y[6])
     return wall, max(float(np.max(np.abs(a - b))) for a, b in zip(jit, mine))
-
-
-def _cached_start(cache_dir: str) -> float:
-    code = ("import time; t = time.perf_counter(); import sys; sys.path.insert(0, %r); "
-            "from bipcons import reference; from bipcons.scenario import load; "
-            "reference.simulate(load(%r), t_end=0.01); print(time.perf_counter() - t)"
-            % (str(ROOT), str(ROOT / "scenarios" / "paper.toml")))
-    t = time.perf_counter()
-    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
-                   env={**os.environ, "NUMBA_CACHE_DIR": cache_dir})
-    return time.perf_counter() - t
 
 
 if __name__ == "__main__":

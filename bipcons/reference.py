@@ -10,14 +10,22 @@ back into Python.
 What is recorded is the table :data:`bipcons.signals.SERIES`: the loop writes the series of
 :data:`RECORDED` (the state blocks and the algebraic ``fh, u, f`` at each sample) into buffers
 made from the table; any other registered series is derived from them afterwards (its
-``derive``). The loop keeps the state as one flat vector (stage states are reshaped slices of a
-work vector) and is compiled once per process with plain ``@njit`` and cached on disk
-(``cache=True``, keyed also on the sources of ``dynamics`` and ``_jit``). It works on unowned
-views of its arguments (:func:`_unowned`: numba's ``carray`` over cffi's ``from_buffer``, both
-public), on which the many reference-count updates of the dynamics functions are no-ops: that
-alone makes it about 3x faster. What it costs is the dynamics functions' own work: ~49 small
-arrays allocated per right-hand side.
-``bench/reference.py`` measures it.
+``derive``). The loop keeps the state as one flat vector (stage states are views of slices of a
+work vector) and is compiled with plain ``@njit`` and cached on disk (``cache=True``, keyed also
+on the sources of ``dynamics`` and ``_jit``). It works on unowned views of its arguments
+(:func:`_unowned`: numba's ``carray`` over cffi's ``from_buffer``, both public), on which the many
+reference-count updates of the dynamics functions are no-ops: that alone makes it about 3x
+faster. What it costs is the dynamics functions' own work: ~49 small arrays allocated per
+right-hand side.
+
+One compiled loop serves every scenario with the same agent dimensions (the shape of every
+parameter matrix); the follower count ``N`` and the leader-observer form stay run-time values
+(:func:`_loop_for`). The dimensions are compile-time constants of the loop (closure variables),
+and every array the dynamics functions see has a constant inner shape (the views are ``carray``
+views of a given shape, not reshapes). So LLVM, after inlining the dynamics functions, keeps only
+the kernels' branch for these dimensions and drops the broadcasting checks of numpy's operators
+on the small axes: a quarter of the machine code of the loop written for any shape, compiled in
+less than half the time, and faster (``bench/reference.py`` measures both).
 
 ``dt <= 2e-3`` is enforced: the consensus loop of the paper's example is about 475 rad/s and a
 literal RK4 diverges for ``dt >= 5e-3`` (SPEC section 7).
@@ -116,27 +124,39 @@ _FFI = cffi.FFI()
 
 
 @njit(inline="always")
-def _unowned(a):
-    """A view of ``a`` that does not own (or reference-count) its memory: numba's ``carray``
-    over cffi's ``from_buffer`` (both public). Reference counting an owned array is an atomic
+def _unowned(a, shape):
+    """A C-contiguous view of shape ``shape`` of the memory of ``a`` (C-contiguous, with as many
+    elements) that does not own (or reference-count) it: numba's ``carray`` over cffi's
+    ``from_buffer`` (both public). Reference counting an owned array is an atomic
     read-modify-write, and the dynamics functions take hundreds of references per call; on an
-    unowned array, and every view of it, these are no-ops. The caller keeps ``a`` alive."""
-    return carray(_FFI.from_buffer(a), a.shape)
+    unowned array, and every view of it, these are no-ops. The caller keeps ``a`` alive.
+
+    Compile-time constants in ``shape`` are constants of the view's shape and strides for LLVM
+    (a ``reshape`` computes its strides in a call LLVM cannot see into)."""
+    return carray(_FFI.from_buffer(a), shape)
 
 
 @njit(inline="always")
 def _put(dst, off, src):
     """``dst[off:off + src.size] = src.ravel()`` (src C-contiguous) without numba's broadcasting."""
-    s = src.reshape(src.size)
+    s = _unowned(src, (src.size,))
     for i in range(s.size):
         dst[off + i] = s[i]
 
 
-def _build_rk4_chunk(fingerprint: int):
-    """The jitted RK4 loop. numba's on-disk cache checks only the file defining a function (this
-    one), not what it calls; ``fingerprint`` (of :mod:`.dynamics` and :mod:`._jit`, see
-    :func:`_fingerprint`) is a closure variable, and so part of the cache key: editing the
-    equations or the kernels recompiles instead of reusing stale machine code."""
+def _build_rk4_chunk(fingerprint: int, shapes: tuple):
+    """The jitted RK4 loop for parameter matrices of the shapes ``shapes[:10]`` (in the order of
+    :class:`~.dynamics.Params`) and agent dimensions ``shapes[10] = (n, q, r, m)``, for any
+    follower count and either leader-observer form.
+
+    Closure variables are compile-time constants of the loop and part of numba's cache key, so
+    each combination is compiled (and cached on disk) once. numba's on-disk cache checks only
+    the file defining a function (this one), not what it calls; ``fingerprint`` (of
+    :mod:`.dynamics` and :mod:`._jit`, see :func:`_fingerprint`) is a closure variable for that
+    reason: editing the equations or the kernels recompiles instead of reusing stale machine
+    code."""
+    (s_A, s_B, s_C, s_E, s_Ebar, s_K, s_Lbar, s_K1, s_BtP1, s_BtP2), (n, q, r, m) = \
+        shapes[:10], shapes[10]
 
     @njit(cache=True)
     def _rk4_chunk(p, ptr, idx, w, g, d, central, dims, dt, n_steps, every, bound, Y, work,
@@ -156,26 +176,31 @@ def _build_rk4_chunk(fingerprint: int):
         stage states are views of one work vector, so only the dynamics functions allocate.
         """
         fingerprint  # noqa: B018  (makes it a closure variable: see _build_rk4_chunk)
-        N, n, q, r, m = dims
+        N = dims[0]  # n, q, r, m are the closure's constants
         o_x, o_xh, o_zh, o_xh0, o_th, o_c, size = _offsets(N, n, q, r, m)
-        # unowned views of the arguments (the caller owns them until this returns)
-        p = dynamics.Params(_unowned(p.A), _unowned(p.B), _unowned(p.C), _unowned(p.E),
-                            _unowned(p.Ebar), _unowned(p.K), _unowned(p.Lbar), _unowned(p.K1),
-                            _unowned(p.BtP1), _unowned(p.BtP2), p.rho, p.tau1, p.alpha1, p.tau2,
-                            p.sign, p.c_max)
-        ptr, idx, w, g, d = _unowned(ptr), _unowned(idx), _unowned(w), _unowned(g), _unowned(d)
-        Y, work, f = _unowned(Y), _unowned(work), _unowned(f)
-        U0, PHI0, FU, fidx = _unowned(U0), _unowned(PHI0), _unowned(FU), _unowned(fidx)
+        # unowned views of the arguments (the caller owns them until this returns), of constant
+        # inner shapes (the caller checked the shapes: _loop_for, _check_inputs)
+        p = dynamics.Params(_unowned(p.A, s_A), _unowned(p.B, s_B), _unowned(p.C, s_C),
+                            _unowned(p.E, s_E), _unowned(p.Ebar, s_Ebar), _unowned(p.K, s_K),
+                            _unowned(p.Lbar, s_Lbar), _unowned(p.K1, s_K1),
+                            _unowned(p.BtP1, s_BtP1), _unowned(p.BtP2, s_BtP2),
+                            p.rho, p.tau1, p.alpha1, p.tau2, p.sign, p.c_max)
+        ptr, idx, w = _unowned(ptr, ptr.shape), _unowned(idx, idx.shape), _unowned(w, w.shape)
+        g, d, fidx = _unowned(g, (N,)), _unowned(d, (N,)), _unowned(fidx, (N,))
+        Y, work, f = _unowned(Y, (size,)), _unowned(work, (5, size)), _unowned(f, (N, q))
+        U0 = _unowned(U0, (U0.shape[0], m))
+        PHI0 = _unowned(PHI0, (PHI0.shape[0], r))
+        FU = _unowned(FU, (FU.shape[0], FU.shape[1], q))
         Z = work[0]
         K = work[1:]
         # the stage state's blocks: views of Z made once (Z is rewritten in place every stage)
-        x0 = Z[0:n]
-        x = Z[o_x:o_xh].reshape((N, n))
-        xh = Z[o_xh:o_zh].reshape((N, n))
-        zh = Z[o_zh:o_xh0].reshape((N, q))
-        xh0 = Z[o_xh0:o_th].reshape((N, n))
-        th = Z[o_th:o_c].reshape((N, r, m))
-        c = Z[o_c:size]
+        x0 = _unowned(Z[0:n], (n,))
+        x = _unowned(Z[o_x:o_xh], (N, n))
+        xh = _unowned(Z[o_xh:o_zh], (N, n))
+        zh = _unowned(Z[o_zh:o_xh0], (N, q))
+        xh0 = _unowned(Z[o_xh0:o_th], (N, n))
+        th = _unowned(Z[o_th:o_c], (N, r, m))
+        c = _unowned(Z[o_c:size], (N,))
         for k in range(n_steps + 1):
             for st in range(4):
                 if st == 0:
@@ -236,7 +261,34 @@ def _fingerprint() -> int:
     return int(h.hexdigest()[:15], 16)
 
 
-_rk4_chunk = _build_rk4_chunk(_fingerprint())
+_FINGERPRINT = _fingerprint()
+#: the parameter matrices of :class:`~.dynamics.Params`, in its order (their shapes key the loop)
+_MATRICES = ("A", "B", "C", "E", "Ebar", "K", "Lbar", "K1", "BtP1", "BtP2")
+_LOOPS: dict = {}  # shapes -> the RK4 loop built for them
+
+
+def _loop_for(p, dims):
+    """The RK4 loop for the shapes of ``p``'s matrices and the dimensions ``dims = (N, n, q, r,
+    m)`` (any ``N``): built once per process, compiled by numba on its first call or loaded from
+    numba's disk cache."""
+    shapes = tuple(tuple(int(v) for v in np.shape(getattr(p, name))) for name in _MATRICES)
+    shapes += (tuple(int(v) for v in dims[1:]),)
+    loop = _LOOPS.get(shapes)
+    if loop is None:
+        loop = _LOOPS[shapes] = _build_rk4_chunk(_FINGERPRINT, shapes)
+    return loop
+
+
+def _check_inputs(U0, PHI0, FU, fidx, dims) -> None:
+    """The loop views its inputs with the compiled inner shapes and indexes ``FU`` by ``fidx``
+    unchecked: refuse anything else."""
+    N, n, q, r, m = dims
+    rows = U0.shape[0]
+    if (U0.shape != (rows, m) or PHI0.shape != (rows, r) or FU.ndim != 3 or FU.shape[0] != rows
+            or FU.shape[2] != q or fidx.shape != (N,)
+            or (N and not 0 <= fidx.min() <= fidx.max() < FU.shape[1])):
+        raise SimulationError(f"inputs of inconsistent shapes: u_0 {U0.shape}, phi_0 {PHI0.shape}, "
+                              f"faults {FU.shape} for N = {N}, m = {m}, r = {r}, q = {q}")
 
 
 @register_jitable
@@ -298,8 +350,10 @@ def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
     per_step = 2 * 8 * (r + m + len(fidx if unique is None else unique) * q)
     chunk = max(every, (min(chunk_steps, _INPUT_BYTES // per_step) // every) * every)
     U0, PHI0, FU = _inputs(scenario, unique, 0, min(chunk, n_steps), dt)
+    _check_inputs(U0, PHI0, FU, fidx, dims)
+    loop = _loop_for(args[0], dims)
     # compiles (or loads from the cache) once per process; records sample 0
-    _rk4_chunk(*args, 0, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat, 0)
+    loop(*args, 0, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat, 0)
     wall = _time.perf_counter()
     done = 0
     size = min(chunk, max(every, (_FIRST_CHUNK // every) * every))  # grows to ~CHUNK_WALL s
@@ -315,8 +369,9 @@ def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
         todo = min(size, n_steps - done)
         if done:  # the first chunk reuses the inputs of the compiling call (as long or longer)
             U0, PHI0, FU = _inputs(scenario, unique, done, todo, dt)
+            _check_inputs(U0, PHI0, FU, fidx, dims)
         t_chunk = _time.perf_counter()
-        got = _rk4_chunk(*args, todo, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat,
+        got = loop(*args, todo, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat,
                          done // every)
         if got < todo:
             k_bad = done + got + 1
@@ -356,10 +411,11 @@ def _grid(scenario, t_end, step, output_interval) -> tuple[float, float, float, 
 
 
 def _kernel_arguments(scenario, dt: float):
-    """The fixed arguments of :func:`_rk4_chunk` ``(p, ptr, idx, w, g, d, central, dims, dt)``
-    and the initial flat state ``Y`` (layout :func:`_offsets`).
+    """The fixed arguments of the RK4 loop ``(p, ptr, idx, w, g, d, central, dims, dt)`` and the
+    initial flat state ``Y`` (layout :func:`_offsets`).
 
-    Uniform argument types, so that one numba specialisation serves every scenario: writeable
+    Uniform argument types, so that one numba specialisation serves every scenario of the loop's
+    dimensions: writeable
     (scenario arrays may be read-only, a different numba type), C-contiguous float64 / int64."""
     p = scenario.params()
     p = p._replace(**{name: np.array(v, dtype=float, order="C") for name, v in zip(p._fields, p)
@@ -372,11 +428,12 @@ def _kernel_arguments(scenario, dt: float):
     N, n = np.shape(ini.x)
     q, (r, m) = np.shape(ini.zh)[1], np.shape(ini.theta_hat)[1:]
     dims = (int(N), int(n), int(q), int(r), int(m))
-    # the flat state [x0 | x | xh | zh | xh0 | theta_hat | c], advanced in place by _rk4_chunk
+    # the flat state [x0 | x | xh | zh | xh0 | theta_hat | c], advanced in place by the loop
     Y = np.concatenate([np.ravel(np.asarray(v, dtype=float)) for v in
                         (scenario.leader.x0, ini.x, ini.xh, ini.zh, ini.xh0, ini.theta_hat, ini.c)])
-    if Y.size != _offsets(*dims)[-1]:
-        raise SimulationError("initial states have inconsistent shapes")
+    if Y.size != _offsets(*dims)[-1] or ptr.shape != (N + 1,) or g.shape != (N,) \
+            or d.shape != (N,):
+        raise SimulationError("initial states, graph and partition have inconsistent shapes")
     return (p, ptr, idx, w, g, d, central, dims, dt), Y
 
 

@@ -2,11 +2,13 @@
 
 pythonfmu's default ``get_real``/``set_real`` look every value reference up in a dict, check its
 type and call a per-variable getter (about 0.3 us per value). Here all Real values live in one
-Python list indexed by value reference, and ``get_real``/``set_real`` are list comprehensions
-over it; each kind of slave declares its variables so that its inputs and its outputs each
-occupy one contiguous range of value references, so a step reads its inputs and publishes its
-outputs with one slice each. The do-nothing slave of the benchmark floor uses exactly the same
-machinery (:class:`~.slaves.Null`), so the floor measures the same I/O plumbing.
+Python list indexed by value reference; each kind of slave declares its variables so that its
+inputs and its outputs each occupy one contiguous range of value references, so a step reads its
+inputs and publishes its outputs with one slice each, and ``get_real``/``set_real`` of such a
+range (what a master asks for: the outputs or inputs of one FMU, in order) are one list slice
+too (:meth:`ArraySlave._contiguous`); any other list of value references goes value by value. The
+do-nothing slave of the benchmark floor uses exactly the same machinery (:class:`~.slaves.Null`),
+so the floor measures the same I/O plumbing.
 
 Lifecycle (FMI 2.0 co-simulation): parameters are set before or during initialisation mode;
 outputs are computed on ``exit_initialization_mode`` (and, in initialisation mode, lazily before a
@@ -109,6 +111,7 @@ class ArraySlave(Fmi2Slave):
         self._has_ft = bool(self.feedthrough(self.CONFIG))
         self._t0 = self._t = 0.0         # start time; the last communication point reached
         self._running = False              # initialisation mode is over: parameters are fixed
+        self._spans: dict = {}             # first vr -> a contiguous vr list starting there
         self.declare()
         outs = [vr for vr, var in self.vars.items() if var.causality == Fmi2Causality.output]
         self._outs = (min(outs), max(outs) + 1) if outs else (0, 0)   # contiguous (see module)
@@ -190,6 +193,24 @@ class ArraySlave(Fmi2Slave):
     # ------------------------------------------------------------------ FMI 2.0 entry points
     # Every method the C++ wrapper calls catches what escapes it (see _escaping); the try
     # blocks cost nothing on the normal path.
+    def _contiguous(self, vrs) -> bool:
+        """Whether the list ``vrs`` is ``[a, a + 1, .., a + len(vrs) - 1]`` inside the value store;
+        if so it is remembered under ``a``. get/set first compare ``vrs`` with the list remembered
+        under its first value reference (one C-level comparison: a master asks for the same lists
+        every step) and then read or write one slice; any other list goes value by value, with
+        its errors."""
+        n = len(vrs)
+        if not n or type(vrs) is not list:
+            return False
+        a = vrs[0]
+        if type(a) is not int or a < 0 or a + n > len(self._v):
+            return False
+        span = list(range(a, a + n))  # our own list: the caller's may change after the call
+        if vrs != span:
+            return False
+        self._spans[a] = span
+        return True
+
     def get_real(self, vrs):
         try:
             if self._pending:
@@ -205,6 +226,8 @@ class ArraySlave(Fmi2Slave):
                         self._refuse_feedthrough()
                 self._held = self._latch
             v = self._v
+            if (type(vrs) is list and vrs and vrs == self._spans.get(vrs[0])) or self._contiguous(vrs):
+                return v[vrs[0]:vrs[0] + len(vrs)]
             return [v[i] for i in vrs]
         except BaseException:
             _escaping(self)
@@ -234,14 +257,20 @@ class ArraySlave(Fmi2Slave):
 
     def set_real(self, vrs, values):
         try:
+            n = len(vrs)
+            span = n == len(values) and ((type(vrs) is list and n and vrs == self._spans.get(vrs[0]))
+                                         or self._contiguous(vrs))
             # one C-level sum catches NaN and inf (a false alarm on huge finite values only
-            # costs the exact check); min(vrs) a parameter among the value references
-            if not _isfinite(sum(values)) or (self._running and vrs
-                                              and min(vrs) < self._n_param):
+            # costs the exact check); the smallest value reference a parameter
+            if not _isfinite(sum(values)) or (self._running and vrs and (
+                    vrs[0] if span else min(vrs)) < self._n_param):
                 self._refuse_set(vrs, values)
             v = self._v
-            for i, x in zip(vrs, values):
-                v[i] = x
+            if span:
+                v[vrs[0]:vrs[0] + n] = values
+            else:
+                for i, x in zip(vrs, values):
+                    v[i] = x
             if self._init_phase:
                 self._pending = True
                 if any(i < self._n_param for i in vrs):
