@@ -1,25 +1,45 @@
-"""Benchmark: the paper scenario co-simulated, against a do-nothing floor, in one run.
+"""Benchmark: the paper scenario co-simulated, against two floors, in one run; and its scaling.
 
-    python bench/cosim.py [--t-end 100] [--step 1e-3] [--scheme jacobi] [--scenario PATH]
+    python bench/cosim.py [--t-end 20] [--step 1e-3] [--scheme jacobi] [--repeat 1]
+                          [--sizes 4 16 50] [--scaling-t-end 1] [--smoke]
 
-The *floor* has the same instances (one do-nothing pythonfmu FMU per leader, plant and
-follower), each with the same number of inputs, outputs and feedthrough outputs, the same
-connections and fault signals, the same observers (recorder, divergence monitor) and the same
-master code path (``bipcons.orchestrator.run.execute``); its FMUs share the slave base class (value
-store, get/set) of the real ones and only their ``do_step`` is empty. So the ratio measures what
-the bipcons FMUs' own work costs on top of the FMI/pythonfmu plumbing. The two runs alternate
-``--repeat`` times and the best of each is reported. Prints both wall times, microseconds per
-FMU-step and, as the last line, ``ratio_to_floor <x>``.
+Measured side by side, alternating, ``--repeat`` times (the best of each is kept), as thread
+CPU time of the stepping loop (from the observation at k = 0 to the last one; what other work
+on the machine does to the wall clock is left out) and wall time:
+
+* ``cosim``: the paper co-simulation as ``bipcons run`` makes it (``run.execute``: the master's
+  compiled step, the recorder and the divergence monitor, the fault signals);
+* ``cosim_python``: the same with the master's Python step (FMPy's ctypes functions one by
+  one), for comparison;
+* ``floor``: the same instances, connections, signals, observers and master code path, on
+  do-nothing FMUs (:class:`~bipcons.fmus.runtime.slaves.Null`: the slave base class of the real
+  FMUs, its value store and get/set, an empty ``do_step``), each with the same numbers of
+  inputs, outputs and feedthrough outputs;
+* ``physical_floor``: those do-nothing FMUs stepped by the compiled step alone, all steps in
+  one compiled loop (no observer, no signal, no Python between steps): the FMI calls the
+  paper network makes per step (``calls_per_step``), through pythonfmu, and nothing else.
+  What this design cannot go below.
+
+Prints microseconds per FMU-step of each, then ``us_per_fmu_step`` (cosim),
+``ratio_to_physical_floor`` (cosim / physical_floor), ``ratio_to_floor`` (cosim / floor, the
+earlier figure, kept for continuity: it rises when the shared plumbing gets cheaper) and
+``ratio_python_to_compiled`` (cosim_python / cosim). Then the scaling: random balanced digraphs
+with N followers (the paper's agents and gains, :func:`reference.random_case`), cosim and
+physical floor per FMU-step. ``--smoke`` is the smallest setting (seconds). Benchmarks are not
+tests: nothing here asserts.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 from bipcons import scenario as _scenario
-from bipcons.fmus.build import FMUSpec, build_fmu
+from bipcons.fmus.build import FMUSpec, build_fmu, default_cache_dir
 from bipcons.fmus.runtime.base import element_names
 from bipcons.orchestrator import algorithm as _alg
 from bipcons.orchestrator.network import Instance, Network, network
@@ -27,6 +47,8 @@ from bipcons.orchestrator.observers import DivergenceMonitor, Recorder
 from bipcons.orchestrator.run import execute
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+from reference import random_case  # noqa: E402  (bench/reference.py)
 
 
 def floor_network(net: Network, feedthrough: dict) -> Network:
@@ -49,50 +71,156 @@ def floor_network(net: Network, feedthrough: dict) -> Network:
     return Network(instances=ins, connections=conns, signals=net.signals, record=record)
 
 
+class _Clock:
+    """An observer that reads the thread CPU clock and the wall clock at k = 0 and at the end."""
+
+    def __init__(self, k_end: int):
+        self.every = k_end
+        self.marks = []
+
+    def setup(self, view):
+        self.marks = []
+
+    def observe(self, k, t):
+        self.marks.append((time.thread_time(), time.perf_counter()))
+
+    def spans(self) -> tuple[float, float]:
+        (c0, w0), (c1, w1) = self.marks[0], self.marks[-1]
+        return c1 - c0, w1 - w0
+
+
+def _slaves(net, fmu_paths, tmp: Path):
+    from bipcons.orchestrator.slave import FMUSlave, LoadedFMU
+    loaded = {spec: LoadedFMU(path, tmp / spec.model_identifier())
+              for spec, path in fmu_paths.items()}
+    return [FMUSlave(i.name, loaded[i.spec], inputs=i.inputs, outputs=i.outputs,
+                     parameters=i.parameters) for i in net.instances]
+
+
+def physical_floor(net, fmu_paths, *, h: float, k_end: int, scheme: str,
+                   tmp: Path) -> tuple[float, float, int]:
+    """(thread CPU s, wall s, FMI calls per step) of ``k_end`` steps of the compiled step alone."""
+    from bipcons.orchestrator.execution import Connection, Execution
+    from bipcons.orchestrator.manipulators import ProfileSignals
+    # a new folder each time: extracting over a library loaded before crashes the process
+    tmp = Path(tempfile.mkdtemp(dir=tmp))
+    ex = Execution(_slaves(net, fmu_paths, tmp), [Connection(a, b) for a, b in net.connections],
+                   step=h, algorithm=_alg.make(scheme, compiled=True),
+                   manipulators=[ProfileSignals(net.signals)])   # signals held at t0
+    try:
+        ex.initialize()
+        step = ex.algorithm.step
+        calls = int(sum(op != 0 for op in step._ops[:, 0]))
+        step.run_steps(0.0, h, 0)            # compiled (or loaded from the cache) now
+        c, w = time.thread_time(), time.perf_counter()
+        step.run_steps(0.0, h, k_end)
+        return time.thread_time() - c, time.perf_counter() - w, calls
+    finally:
+        ex.close()
+
+
+def _run(net, fmu_paths, *, sc, h, k_end, scheme, compiled):
+    every = max(1, round(sc.communication.output_interval / h))
+    cols = [c for v in net.record.values() for c in v]
+    rec = Recorder(cols, every=every, capacity=k_end // every + 1)
+    mon = DivergenceMonitor(sc.communication.divergence_bound)
+    clock = _Clock(k_end)
+    execute(net, fmu_paths, step=h, k_end=k_end, observers=[mon, rec, clock],
+            algorithm=_alg.make(scheme, compiled=compiled))
+    return clock.spans()
+
+
+def _setup(sc, cache: Path, tmp: Path):
+    """The real network and its do-nothing twin, with their FMU files."""
+    from bipcons.orchestrator.slave import LoadedFMU
+    real = network(sc)
+    paths = {i.spec: build_fmu(i.spec, cache) for i in real.instances}
+    ft, probed = {}, {}
+    for i in real.instances:
+        if i.spec not in probed:
+            probed[i.spec] = LoadedFMU(paths[i.spec], tmp / "probe" / i.spec.model_identifier())
+        ft[i.name] = probed[i.spec].feedthrough()
+    floor = floor_network(real, ft)
+    fpaths = {i.spec: build_fmu(i.spec, cache) for i in floor.instances}
+    return real, paths, floor, fpaths
+
+
+def measure(sc, *, h, k_end, scheme, repeat, cache, tmp, kinds) -> tuple[dict, int, int]:
+    """Best thread CPU and wall seconds of each kind, the number of FMUs, FMI calls per step."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    real, paths, floor, fpaths = _setup(sc, cache, tmp)
+    best: dict = {}
+    # warm-up: the compiled step compiled or loaded from numba's cache before anything is timed
+    _, _, calls = physical_floor(floor, fpaths, h=h, k_end=1, scheme=scheme, tmp=tmp)
+    for _ in range(repeat):
+        for kind in kinds:
+            if kind == "physical_floor":
+                cpu, wall, calls = physical_floor(floor, fpaths, h=h, k_end=k_end, scheme=scheme,
+                                                  tmp=tmp)
+            else:
+                net, p = (floor, fpaths) if kind == "floor" else (real, paths)
+                cpu, wall = _run(net, p, sc=sc, h=h, k_end=k_end, scheme=scheme,
+                                 compiled=kind != "cosim_python")
+            c0, w0 = best.get(kind, (cpu, wall))
+            best[kind] = (min(c0, cpu), min(w0, wall))
+    return best, len(real.instances), calls
+
+
 def main(argv=None) -> float:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
-    ap.add_argument("--t-end", type=float, default=100.0)
+    ap.add_argument("--t-end", type=float, default=20.0)
     ap.add_argument("--step", type=float, default=1e-3)
     ap.add_argument("--scheme", default="jacobi")
     ap.add_argument("--repeat", type=int, default=1)
-    ap.add_argument("--fmu-dir", default=None, help="FMU cache (default: a temporary folder)")
+    ap.add_argument("--sizes", type=int, nargs="*", default=[4, 16, 50],
+                    help="follower counts of the scaling cases (none: skip)")
+    ap.add_argument("--scaling-t-end", type=float, default=1.0)
+    ap.add_argument("--smoke", action="store_true",
+                    help="smallest setting: --t-end 0.05 --sizes 4 --scaling-t-end 0.02")
+    ap.add_argument("--fmu-dir", default=None,
+                    help="FMU cache (default: the one bipcons run uses)")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.t_end, args.sizes, args.scaling_t_end, args.repeat = 0.05, [4], 0.02, 1
 
     sc = _scenario.load(args.scenario)
     h = args.step
     k_end = round(args.t_end / h)
-    every = max(1, round(sc.communication.output_interval / h))
+    kinds = ("physical_floor", "floor", "cosim", "cosim_python")
     with tempfile.TemporaryDirectory(prefix="bipcons_bench_") as tmp:
-        cache = Path(args.fmu_dir) if args.fmu_dir else Path(tmp) / "fmus"
-        real = network(sc)
-        paths = {i.spec: build_fmu(i.spec, cache) for i in real.instances}
-        from bipcons.orchestrator.slave import LoadedFMU
-        ft = {}
-        for i in real.instances:
-            lf = LoadedFMU(paths[i.spec], Path(tmp) / "probe" / i.name)
-            ft[i.name] = lf.feedthrough()
-        floor = floor_network(real, ft)
-        fpaths = {i.spec: build_fmu(i.spec, cache) for i in floor.instances}
+        tmp = Path(tmp)
+        cache = Path(args.fmu_dir) if args.fmu_dir else default_cache_dir()
+        best, n_fmu, calls = measure(sc, h=h, k_end=k_end, scheme=args.scheme,
+                                     repeat=args.repeat, cache=cache, tmp=tmp, kinds=kinds)
+        scaling = []
+        for n in args.sizes:
+            case = random_case(sc, n, 1)
+            kk = max(1, round(args.scaling_t_end / h))
+            b, nf, nc = measure(case, h=h, k_end=kk, scheme=args.scheme, repeat=args.repeat,
+                                cache=cache, tmp=tmp / f"n{n}", kinds=("physical_floor", "cosim"))
+            scaling.append((n, nf, nc, kk, b))
 
-        def once(net, fmu_paths):
-            cols = [c for v in net.record.values() for c in v]
-            rec = Recorder(cols, every=every, capacity=k_end // every + 1)
-            mon = DivergenceMonitor(sc.communication.divergence_bound)
-            return execute(net, fmu_paths, step=h, k_end=k_end,
-                           algorithm=_alg.make(args.scheme), observers=[mon, rec])
-
-        walls = {"cosim": [], "floor": []}
-        for _ in range(args.repeat):
-            walls["floor"].append(once(floor, fpaths))
-            walls["cosim"].append(once(real, paths))
-    n_fmu = len(real.instances)
-    best = {k: min(v) for k, v in walls.items()}
-    print(f"scenario {sc.name}: {n_fmu} FMUs, {k_end} steps of h = {h:g} s, {args.scheme}")
-    for k in ("cosim", "floor"):
-        us = best[k] / (n_fmu * k_end) * 1e6
-        print(f"{k:6s} wall {best[k]:8.2f} s   {us:6.2f} us per FMU-step")
-    ratio = best["cosim"] / best["floor"]
+    def us(seconds, nf, kk):
+        return seconds / (nf * kk) * 1e6
+    print(f"scenario {sc.name}: {n_fmu} FMUs, {k_end} steps of h = {h:g} s, {args.scheme}, "
+          f"{calls} FMI calls per step; best of {args.repeat}; load {os.getloadavg()[0]:.2f} "
+          f"on {os.cpu_count()} cores")
+    for k in kinds:
+        cpu, wall = best[k]
+        print(f"{k:15s} cpu {cpu:8.3f} s  wall {wall:8.3f} s   {us(cpu, n_fmu, k_end):6.2f} us "
+              f"per FMU-step (cpu)")
+    if scaling:
+        print(f"\n{'N':>4s} {'FMUs':>5s} {'calls/step':>10s} {'cosim us':>9s} "
+              f"{'physical us':>11s} {'ratio':>6s}   (per FMU-step, thread CPU)")
+        for n, nf, nc, kk, b in scaling:
+            c, p = us(b["cosim"][0], nf, kk), us(b["physical_floor"][0], nf, kk)
+            print(f"{n:4d} {nf:5d} {nc:10d} {c:9.2f} {p:11.2f} {c / p:6.2f}")
+    cosim = best["cosim"][0]
+    print(f"\nus_per_fmu_step {us(cosim, n_fmu, k_end):.2f}")
+    print(f"ratio_python_to_compiled {best['cosim_python'][0] / cosim:.3f}")
+    print(f"ratio_to_physical_floor {cosim / best['physical_floor'][0]:.3f}")
+    ratio = cosim / best["floor"][0]
     print(f"ratio_to_floor {ratio:.3f}")
     return ratio
 

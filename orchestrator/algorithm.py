@@ -45,8 +45,24 @@ class _Base:
     its source value for that step is final.
     """
 
-    def __init__(self, *, feedthrough: bool = True):
+    def __init__(self, *, feedthrough: bool = True, compiled: bool | None = None):
         self.feedthrough = bool(feedthrough)
+        self.compiled = compiled
+
+    def _select_step(self, ex, simple: bool):
+        """Use the compiled step (:mod:`.compiled`: the same FMI calls in the same order, one
+        compiled call) when ``compiled`` is not False and the execution allows it (FMU slaves,
+        no link effects, no periods); ``compiled=True`` requires it. Sets :attr:`uses_compiled`."""
+        self.__dict__.pop("step", None)
+        self.uses_compiled = False
+        if self.compiled is False:
+            return
+        from . import compiled as _compiled
+        if simple and _compiled.supported(ex):
+            self.step = _compiled.CompiledStep(self, ex)
+            self.uses_compiled = True
+        elif self.compiled:
+            raise ValueError("the compiled step needs FMU slaves without link effects or periods")
 
     def _setup_common(self, ex):
         self._ex = ex
@@ -101,6 +117,7 @@ class Jacobi(_Base):
         self._ft_after = [] if self.feedthrough else [
             s for s in ex.slaves if getattr(s, "n_feedthrough", 0)]
         self._simple = self._links is None and not self._multirate
+        self._select_step(ex, self._simple)
 
     def step(self, t: float, h: float, k: int = 0):
         bus, inbus, links = self._bus, self._inbus, self._links
@@ -164,8 +181,8 @@ class GaussSeidel(_Base):
 
     name = "gauss-seidel"
 
-    def __init__(self, order=None, *, feedthrough: bool = True):
-        super().__init__(feedthrough=feedthrough)
+    def __init__(self, order=None, *, feedthrough: bool = True, compiled: bool | None = None):
+        super().__init__(feedthrough=feedthrough, compiled=compiled)
         self.order = None if order is None else list(order)
 
     def setup(self, ex):
@@ -181,6 +198,7 @@ class GaussSeidel(_Base):
             plan.append((s, ex.route[sl], ex.inbus[sl], np.arange(sl.start, sl.stop),
                          bool(s.inputs), ft and self.feedthrough, ft and not self.feedthrough))
         self._plan = plan
+        self._select_step(ex, self._links is None and not self._multirate)
 
     def step(self, t: float, h: float, k: int = 0):
         bus, links = self._bus, self._links
@@ -224,13 +242,14 @@ class GaussSeidel(_Base):
             raise SlaveFailure(s, call, exception=e) from e
 
 
-def make(scheme: str, order=None, *, feedthrough: bool = True):
-    """``"jacobi"`` or ``"gauss-seidel"`` (``order`` only for Gauss-Seidel)."""
+def make(scheme: str, order=None, *, feedthrough: bool = True, compiled: bool | None = None):
+    """``"jacobi"`` or ``"gauss-seidel"`` (``order`` only for Gauss-Seidel); ``compiled``: see
+    :meth:`_Base._select_step` (default: the compiled step where it applies)."""
     key = scheme.lower().replace("_", "-")
     if key == "jacobi":
         if order is not None:
             raise ValueError("an explicit order applies to Gauss-Seidel only")
-        return Jacobi(feedthrough=feedthrough)
+        return Jacobi(feedthrough=feedthrough, compiled=compiled)
     if key in ("gauss-seidel", "gaussseidel", "gs"):
-        return GaussSeidel(order, feedthrough=feedthrough)
+        return GaussSeidel(order, feedthrough=feedthrough, compiled=compiled)
     raise ValueError(f"unknown scheme {scheme!r}; expected 'jacobi' or 'gauss-seidel'")

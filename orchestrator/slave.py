@@ -184,22 +184,39 @@ class FMUSlave:
         dbl = ctypes.POINTER(ctypes.c_double)
         self._views = (outputs, inputs)
         nft = self.n_feedthrough
-        self._vra = []
+        self._vra = {}
+        # the same calls as integers, for the compiled step (orchestrator/compiled.py):
+        # (value-reference array, count, buffer) of the other outputs, feedthrough outputs, inputs
+        parts = {"out": (0, 0, 0), "ft": (0, 0, 0), "in": (0, 0, 0)}
 
-        def getter(vrs, view):
+        def raw(kind, vrs, view):
             vr = (ctypes.c_uint * len(vrs))(*vrs)
-            self._vra.append(vr)
-            return functools.partial(fn["fmi2GetReal"], comp, vr, len(vrs), view.ctypes.data_as(dbl))
+            self._vra[kind] = vr
+            parts[kind] = (ctypes.addressof(vr), len(vrs), view.ctypes.data)
+            return vr
+
+        def getter(kind, vrs, view):
+            return functools.partial(fn["fmi2GetReal"], comp, raw(kind, vrs, view), len(vrs),
+                                     view.ctypes.data_as(dbl))
         if len(self._vr_out) > nft:
-            self.get_outputs = getter(self._vr_out[nft:], outputs[nft:])
+            self.get_outputs = getter("out", self._vr_out[nft:], outputs[nft:])
         if nft:
-            self.get_feedthrough = getter(self._vr_out[:nft], outputs[:nft])
+            self.get_feedthrough = getter("ft", self._vr_out[:nft], outputs[:nft])
         if self._vr_in:
-            vr = (ctypes.c_uint * len(self._vr_in))(*self._vr_in)
-            self._vra_in = vr
-            self.set_inputs = functools.partial(fn["fmi2SetReal"], comp, vr, len(self._vr_in),
+            self.set_inputs = functools.partial(fn["fmi2SetReal"], comp,
+                                                raw("in", self._vr_in, inputs), len(self._vr_in),
                                                 inputs.ctypes.data_as(dbl))
         self.do_step = functools.partial(fn["fmi2DoStep"], comp)
+        addr = (lambda f: ctypes.cast(f, ctypes.c_void_p).value)
+        self._row = ((int(comp), addr(fn["fmi2GetReal"]), addr(fn["fmi2SetReal"]),
+                      addr(fn["fmi2DoStep"])) + parts["out"] + parts["ft"] + parts["in"])
+
+    def fmi_row(self) -> tuple:
+        """The bound calls as integers (after :meth:`bind`): component, the addresses of
+        fmi2GetReal, fmi2SetReal, fmi2DoStep, then (value-reference array, count, buffer) of
+        the other outputs, the feedthrough outputs and the inputs (zeros when empty). The
+        arrays are this object's; it keeps them alive."""
+        return self._row
 
     def terminate(self):
         if self._slave is not None and self._initialized and not self.failed:

@@ -1,0 +1,204 @@
+"""The master's step as one compiled call over the FMUs' FMI functions, the interpreter lock held.
+
+The Python algorithms (:mod:`.algorithm`) make every FMI call of a step through FMPy's ctypes
+functions: per call a ctypes dispatch, and the interpreter lock released before it and taken
+back after it (pythonfmu's wrapper takes it again inside). Here the same calls, in the same
+order, are one :func:`numba.njit` function that calls the FMUs' C functions through their
+addresses (a numba intrinsic emitting an indirect call; no C compiler at run time, the machine
+code cached on disk by numba like the reference simulator's), holding the lock throughout.
+
+A step is a *program*: rows ``(op, a, b)`` of an integer array, executed in order:
+
+* ``GATHER a b``: ``inbus[dst[j]] = bus[src[j]]`` for ``j`` in ``a:b`` (the routing);
+* ``SET i``, ``GET_FT i``, ``STEP i``, ``GET_OUT i``: ``fmi2SetReal`` of slave ``i``'s inputs,
+  ``fmi2GetReal`` of its feedthrough outputs or of its other outputs, ``fmi2DoStep(t, h, 1)``,
+  with the value-reference arrays and bus views :meth:`.slave.FMUSlave.bind` made.
+
+:func:`program` writes the program of a :class:`~.algorithm.Jacobi` or
+:class:`~.algorithm.GaussSeidel` step from the very lists the Python path iterates, so both
+make the same FMI calls in the same order, and the numbers are the same bits (a test runs
+both). The first status above ``fmi2Warning`` stops the step where the Python path stops
+(nothing after it is called) and is reported as the same :class:`~bipcons.errors.SlaveFailure`
+(slave, call, status), so the messages and the partial results are the same too.
+
+It applies to FMU slaves (:class:`~.slave.FMUSlave`) on a plain grid: no link effects, no
+multi-rate periods, a bus of numbers (those keep the Python path, as do mock slaves).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
+
+from ..errors import SlaveFailure
+
+__all__ = ["CompiledStep", "program", "supported", "GATHER", "SET", "GET_FT", "STEP", "GET_OUT"]
+
+GATHER, SET, GET_FT, STEP, GET_OUT = range(5)
+_CALL = {SET: "fmi2SetReal", GET_FT: "fmi2GetReal", STEP: "fmi2DoStep", GET_OUT: "fmi2GetReal"}
+# columns of the slave table (FMUSlave.fmi_row): component, the three functions, then
+# (value references, count, buffer) of the other outputs, the feedthrough outputs, the inputs
+_COLUMNS = ("comp", "get", "set", "step", "out_vr", "out_n", "out_buf", "ft_vr", "ft_n",
+            "ft_buf", "in_vr", "in_n", "in_buf")
+
+@intrinsic
+def _fmi2_real(typingctx, fn, comp, vr, n, buf):
+    """``fn(comp, vr, n, buf)`` for fmi2GetReal/fmi2SetReal at the address ``fn``."""
+    sig = types.int32(types.intp, types.intp, types.intp, types.intp, types.intp)
+
+    def codegen(context, builder, signature, args):
+        ptr = ir.IntType(8).as_pointer()
+        size_t = context.get_value_type(types.uintp)
+        fnty = ir.FunctionType(ir.IntType(32), [ptr, ptr, size_t, ptr])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        return builder.call(f, [builder.inttoptr(args[1], ptr), builder.inttoptr(args[2], ptr),
+                                args[3], builder.inttoptr(args[4], ptr)])
+    return sig, codegen
+
+
+@intrinsic
+def _fmi2_do_step(typingctx, fn, comp, t, h):
+    """``fn(comp, t, h, fmi2True)`` for fmi2DoStep at the address ``fn``."""
+    sig = types.int32(types.intp, types.intp, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        ptr = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(i32, [ptr, ir.DoubleType(), ir.DoubleType(), i32])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        return builder.call(f, [builder.inttoptr(args[1], ptr), args[2], args[3],
+                                ir.Constant(i32, 1)])
+    return sig, codegen
+
+
+@njit(cache=True)
+def _run(ops, tab, dst, src, bus, inbus, t, h):
+    """Execute the program ``ops`` (rows ``(op, a, b)``, see the module docstring) with the slave
+    table ``tab`` (columns :data:`_COLUMNS`); ``(-1, 0)``, or ``(row, status)`` of the first call
+    that returned a status above fmi2Warning (nothing after it is called)."""
+    for r in range(ops.shape[0]):
+        op, a, b = ops[r, 0], ops[r, 1], ops[r, 2]
+        if op == 0:        # GATHER
+            for j in range(a, b):
+                inbus[dst[j]] = bus[src[j]]
+            continue
+        row = tab[a]
+        if op == 1:        # SET
+            st = _fmi2_real(row[2], row[0], row[10], row[11], row[12])
+        elif op == 2:      # GET_FT
+            st = _fmi2_real(row[1], row[0], row[7], row[8], row[9])
+        elif op == 3:      # STEP
+            st = _fmi2_do_step(row[3], row[0], t, h)
+        else:              # GET_OUT
+            st = _fmi2_real(row[1], row[0], row[4], row[5], row[6])
+        if st > 1:
+            return r, st
+    return -1, 0
+
+
+@njit(cache=True)
+def _run_steps(ops, tab, dst, src, bus, inbus, t0, h, n_steps):
+    """``n_steps`` steps of the program from ``t0`` (``t = t0 + k h``) and nothing else: no
+    observer, no manipulator, no Python between the steps (the benchmarks' physical floor)."""
+    for k in range(n_steps):
+        r, st = _run(ops, tab, dst, src, bus, inbus, t0 + k * h, h)
+        if r >= 0:
+            return k, r, st
+    return n_steps, -1, 0
+
+
+def supported(ex) -> bool:
+    """Whether the execution ``ex`` can be stepped by the compiled step: FMU slaves only, a bus
+    of numbers, no link effects, no periods."""
+    from .slave import FMUSlave
+    return (all(type(s) is FMUSlave for s in ex.slaves) and ex.bus.ndim == 1
+            and getattr(ex, "links", None) is None
+            and not any(int(p) > 1 for p in (getattr(ex, "periods", None) or {}).values()))
+
+
+class _Writer:
+    """Collects the program rows and the gather index pairs."""
+
+    def __init__(self, index):
+        self.rows, self.dst, self.src = [], [], []
+        self._index = index          # slave -> its row in the table
+
+    def gather(self, dst, src):
+        dst, src = np.asarray(dst, dtype=np.intp).ravel(), np.asarray(src, dtype=np.intp).ravel()
+        if len(dst):
+            a = sum(len(d) for d in self.dst)
+            self.dst.append(dst)
+            self.src.append(src)
+            self.rows.append((GATHER, a, a + len(dst)))
+
+    def call(self, op, s):
+        self.rows.append((op, self._index[s.name], 0))
+
+
+def program(algo, ex):
+    """The program ``(ops, dst, src)`` of one step of ``algo`` (set up on ``ex``), written from
+    the lists the algorithm's Python ``step`` iterates (see :mod:`.algorithm`)."""
+    from .algorithm import GaussSeidel, Jacobi
+    w = _Writer({s.name: i for i, s in enumerate(ex.slaves)})
+    if isinstance(algo, Jacobi):
+        w.gather(np.arange(len(ex.route)), ex.route)
+        for setters, ft, dst, src in algo._levels:
+            w.gather(dst, src)
+            for s in setters:
+                w.call(SET, s)
+            for s in ft:
+                w.call(GET_FT, s)
+        for s in algo._all:
+            w.call(STEP, s)
+        for s in algo._all:
+            if len(s.outputs) > s.n_feedthrough:   # else get_outputs does nothing
+                w.call(GET_OUT, s)
+        for s in algo._ft_after:
+            w.call(GET_FT, s)
+    elif isinstance(algo, GaussSeidel):
+        for s, route, _inbus, idx, has_inputs, ft_before, ft_after in algo._plan:
+            w.gather(idx, route)
+            if has_inputs:
+                w.call(SET, s)
+            if ft_before:
+                w.call(GET_FT, s)
+            w.call(STEP, s)
+            if len(s.outputs) > s.n_feedthrough:
+                w.call(GET_OUT, s)
+            if ft_after:
+                w.call(GET_FT, s)
+    else:
+        raise TypeError(f"no compiled step for {type(algo).__name__}")
+    ops = np.array(w.rows, dtype=np.intp).reshape(-1, 3)
+    cat = (lambda parts: np.concatenate(parts) if parts else np.zeros(0, dtype=np.intp))
+    return ops, cat(w.dst), cat(w.src)
+
+
+class CompiledStep:
+    """``step(t, h, k)`` of ``algo`` on ``ex`` as one compiled call (see the module docstring);
+    raises the :class:`~bipcons.errors.SlaveFailure` the Python step would."""
+
+    def __init__(self, algo, ex):
+        self._ops, self._dst, self._src = program(algo, ex)
+        self._tab = np.array([s.fmi_row() for s in ex.slaves], dtype=np.intp).reshape(
+            len(ex.slaves), len(_COLUMNS))
+        self._slaves = list(ex.slaves)
+        self._bus, self._inbus = ex.bus, ex.inbus
+
+    def __call__(self, t: float, h: float, k: int = 0):
+        r, st = _run(self._ops, self._tab, self._dst, self._src, self._bus, self._inbus,
+                          t, h)
+        if r >= 0:
+            op, i, _ = self._ops[r]
+            raise SlaveFailure(self._slaves[i], _CALL[int(op)], int(st))
+
+    def run_steps(self, t0: float, h: float, n_steps: int) -> None:
+        """``n_steps`` steps from ``t0`` in one compiled loop, nothing between them (what the
+        benchmarks call the physical floor: the FMI calls alone)."""
+        _k, r, st = _run_steps(self._ops, self._tab, self._dst, self._src, self._bus,
+                               self._inbus, t0, h, n_steps)
+        if r >= 0:
+            op, i, _ = self._ops[r]
+            raise SlaveFailure(self._slaves[i], _CALL[int(op)], int(st))

@@ -1,0 +1,135 @@
+"""The master's compiled step (orchestrator/compiled.py) against the Python step it replaces:
+the same FMI calls in the same order, so the same numbers (max difference 0.0), the same
+failures (slave, call, status, message) and the same partial results."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import bipcons
+from bipcons import scenario, signals
+from bipcons.errors import SimulationError
+
+ROOT = Path(__file__).resolve().parent.parent
+run_module = importlib.import_module("bipcons.orchestrator.run")
+compiled = importlib.import_module("bipcons.orchestrator.compiled")
+_SERIES = [s.name for s in signals.SERIES]
+
+
+@pytest.fixture(scope="module")
+def fmu_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("fmus")
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return scenario.load(ROOT / "scenarios" / "paper.toml")
+
+
+def _cosim(monkeypatch, flag, *args, **kw):
+    """``bipcons.cosimulate`` with the compiled step forced on (True) or off (False); returns
+    the result (or the error) and whether the compiled step ran."""
+    real = run_module.algorithm
+    used = []
+
+    def algorithm(net, comm, order=None):
+        algo = real(net, comm, order)
+        algo.compiled = flag
+        used.append(algo)
+        return algo
+    monkeypatch.setattr(run_module, "algorithm", algorithm)
+    try:
+        out = bipcons.cosimulate(*args, **kw)
+    except SimulationError as e:
+        out = e
+    finally:
+        monkeypatch.setattr(run_module, "algorithm", real)
+    return out, used[0].uses_compiled
+
+
+def _max_difference(a, b) -> float:
+    assert len(a.t) == len(b.t) and np.array_equal(a.t, b.t)
+    return max(float(np.max(np.abs(getattr(a, s) - getattr(b, s)))) for s in _SERIES
+               if getattr(a, s, None) is not None and np.size(getattr(a, s)))
+
+
+@pytest.mark.parametrize("settings", [dict(), dict(scheme="gauss-seidel"),
+                                      dict(feedthrough=False),
+                                      dict(scheme="gauss-seidel", feedthrough=False)])
+def test_the_compiled_step_gives_the_same_numbers(paper, fmu_dir, monkeypatch, settings):
+    py, used_py = _cosim(monkeypatch, False, paper, t_end=1.0, fmu_dir=fmu_dir, **settings)
+    co, used_co = _cosim(monkeypatch, True, paper, t_end=1.0, fmu_dir=fmu_dir, **settings)
+    assert (used_py, used_co) == (False, True)
+    assert _max_difference(py, co) == 0.0
+
+
+def test_the_default_uses_the_compiled_step_where_it_applies(paper, fmu_dir, monkeypatch):
+    _, used = _cosim(monkeypatch, None, paper, t_end=0.01, fmu_dir=fmu_dir)
+    assert used
+    delayed = dict(links={"follower1->plant1": {"delay": 2}})
+    _, used = _cosim(monkeypatch, None, paper, t_end=0.01, fmu_dir=fmu_dir, **delayed)
+    assert not used          # link effects: the Python step
+    with pytest.raises(ValueError, match="compiled step needs FMU slaves without link effects"):
+        _cosim(monkeypatch, True, paper, t_end=0.01, fmu_dir=fmu_dir, **delayed)
+
+
+@pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel"])
+def test_a_refused_step_fails_the_same_way(paper, fmu_dir, monkeypatch, scheme):
+    """theta0 = 1.7e308 on the leader (the divergence bound out of the way): a follower's gain
+    would overflow and it refuses its step with fmi2Discard, in the middle of the master's
+    step loop; both steps stop there with the same message and the same samples."""
+    real = run_module.network
+
+    def huge(sc):
+        net = real(sc)
+        net.instances[0].parameters.update({"theta0[1,1]": 1.7e308, "theta0[2,1]": 1.7e308})
+        return net
+    monkeypatch.setattr(run_module, "network", huge)
+    py, _ = _cosim(monkeypatch, False, paper, t_end=0.2, fmu_dir=fmu_dir, scheme=scheme,
+                   output_interval=1e-3, divergence_bound=1e308)
+    co, used = _cosim(monkeypatch, True, paper, t_end=0.2, fmu_dir=fmu_dir, scheme=scheme,
+                      output_interval=1e-3, divergence_bound=1e308)
+    assert used and isinstance(py, SimulationError) and isinstance(co, SimulationError)
+    assert str(co) == str(py)
+    assert "(fmi2DoStep) returned fmi2Discard: " in str(co) and "step refused" in str(co)
+    assert (co.instance, co.time) == (py.instance, py.time)
+    assert co.result.status == py.result.status == "stopped"
+    assert len(co.result.t) >= 1
+    assert _max_difference(py.result, co.result) == 0.0
+
+
+def test_the_program_names_every_call_once_per_slave(paper, fmu_dir):
+    """The Jacobi program of the paper network: one routing gather, then per feedthrough level
+    a gather, the sets and the feedthrough reads, then every step, then every output read."""
+    from bipcons.orchestrator import algorithm as alg
+    from bipcons.orchestrator.execution import Connection, Execution
+    from bipcons.orchestrator.manipulators import ProfileSignals
+    from bipcons.orchestrator.slave import FMUSlave, LoadedFMU
+
+    net = run_module.network(paper)
+    paths = {i.spec: run_module.build_fmu(i.spec, fmu_dir) for i in net.instances}
+    loaded = {spec: LoadedFMU(p, fmu_dir / "x" / spec.model_identifier())
+              for spec, p in paths.items()}
+    slaves = [FMUSlave(i.name, loaded[i.spec], inputs=i.inputs, outputs=i.outputs,
+                       parameters=i.parameters) for i in net.instances]
+    ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=1e-3,
+                   algorithm=alg.Jacobi(compiled=False), manipulators=[ProfileSignals(net.signals)])
+    try:
+        ex.initialize()
+        ops, dst, src = compiled.program(ex.algorithm, ex)
+        codes = ops[:, 0].tolist()
+        n = len(slaves)
+        assert codes.count(compiled.STEP) == n
+        assert codes.count(compiled.SET) == sum(bool(s.inputs) for s in slaves)
+        assert codes.count(compiled.GET_FT) == sum(bool(s.n_feedthrough) for s in slaves)
+        assert ops[0].tolist() == [compiled.GATHER, 0, len(ex.route)]
+        assert np.array_equal(src[:len(ex.route)], ex.route)
+        first_step = codes.index(compiled.STEP)
+        assert codes[first_step:first_step + n] == [compiled.STEP] * n
+        assert compiled.SET not in codes[first_step:]
+    finally:
+        ex.close()
