@@ -167,7 +167,7 @@ def test_follower_step_matches_the_dynamics_functions(distributed):
         s = _follower(distributed=distributed)
         L = s._lay
         inputs = [0.4, -0.3, 1.0, -1.0, 0.2, 0.1] + ([0.5, -0.4] if distributed else [])
-        s.set_real(list(range(s._in[0], s._in[1])), inputs)
+        s.set_real(list(range(s._input_range[0], s._input_range[1])), inputs)
         u = s.get_real([s._o])[0]
         # u is the control law at the state and the inputs just set
         p = dy.make_params(A, B, C, E, LBAR, P1, P2, **GAINS)

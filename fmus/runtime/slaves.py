@@ -117,7 +117,7 @@ class Leader(ArraySlave):
         self._phi = _phi_profiles(self.string("phi0"), r, self.instance_name)
         self._X = np.ones(n + 1)                 # [x0; 1]: a step is one affine map
         self._X[:n] = self.value("x0_init").reshape(n)
-        self._X2 = self._X.copy()
+        self._states = None                      # [x0; 1] after each step of the block
         self._grid = _Grid()
         self._h = None
 
@@ -129,6 +129,8 @@ class Leader(ArraySlave):
         g = self._grid
         j = g.j
         if (h != g.h or j + 1 >= g.nt or t != g.tl[j]) and not g.follows(t, h):
+            if self._states is not None:         # the state reached: the last step taken
+                self._X = self._states[g.j - 1].copy()
             times, h = g.locate(self._t0, t, h)
             n = self.CONFIG["n"]
             if h != self._h:
@@ -139,14 +141,19 @@ class Leader(ArraySlave):
             T[:, :n, :n] = self._map.Ad
             T[:, :n, n] = self._map.drive(u0)
             T[:, n, n] = 1.0
-            self._T = list(T)
+            # the whole block at once (the leader has no inputs): the same products, in the
+            # same order, as one step at a time
+            S = np.empty((T.shape[0], n + 1))
+            x = self._X
+            for i in range(T.shape[0]):
+                np.dot(T[i], x, out=S[i])
+                x = S[i]
+            self._states = S
+            self._outputs = S[:, :n].tolist()
             j = 0
         g.j = j + 1
-        X, Xn = self._X, self._X2
-        np.dot(self._T[j], X, out=Xn)
-        self._X, self._X2 = Xn, X
-        n = Xn.shape[0] - 1
-        self._v[self._o:self._o + n] = Xn.tolist()[:n]
+        n = len(self._outputs[j])
+        self._v[self._o:self._o + n] = self._outputs[j]
 
 
 # --------------------------------------------------------------------------- plant
@@ -336,26 +343,30 @@ class Follower(ArraySlave):
             c_max=self._cap(val("c_max"), val("c_init")))
         self._phi = _phi_profiles(self.string("phi0"), r, self.instance_name)
         L = self._lay
-        self._map = FollowerMap(self._p, L, a_nb=val("a_nb").reshape(c["k"]), g=val("g"),
-                                d=val("d"))
-        V = np.zeros(self._map.ne)              # [X; W; scratch], see maps.FollowerMap
+        M = self._map = FollowerMap(self._p, L, a_nb=val("a_nb").reshape(c["k"]), g=val("g"),
+                                    d=val("d"))
+        V = np.zeros(M.ne)                       # [X; W; scratch], see maps.FollowerMap
         V[L.xh] = val("xh_init").ravel()
         V[L.zh] = val("zh_init").ravel()
         V[L.xh0] = val("xh0_init").ravel()
         V[L.th] = val("theta_hat_init").ravel()
-        self._V, self._V2 = V, V.copy()
+        self._V, self._V_next = V, V.copy()     # a step maps one into the other
         self._c = float(val("c_init"))
         self._grid = _Grid()
         m = L.m
-        self._in = (self._i, self._i + (L.inputs.stop - L.inputs.start))
-        self._u, self._usl, self._k1, self._rphi = slice(0, m), L.u, self._map.k1, self._map.rphi
-        self._ci, self._nout = self._map.c_index, L.n_out
-        nr = self._nr = self._map.nr
-        sc = self._map.scratch
-        self._ir = (sc.start, sc.start + nr, self._map.rphi.start)   # R phi at t_a, mid, t_b
-        self._win = L.inputs
+        self._input_range = (self._i, self._i + (L.inputs.stop - L.inputs.start))
+        self._work_inputs = L.inputs              # where the inputs sit in V
+        self._work_u = L.u                        # where u sits in V (the u the step uses)
+        self._u_out = slice(0, m)                 # u in Z
+        self._k1_phi = M.k1                       # K1 phi in Z
+        self._c_index = M.c_index                 # c in Z
+        self._n_out = L.n_out
+        self._n_r_phi = M.nr
+        sc = M.scratch
+        # where R phi at t_a, at the midpoint and at t_b sit in Z (Simpson's rule on c)
+        self._simpson = (sc.start, sc.start + M.nr, M.rphi.start)
         self._m = m
-        self._Ou = None
+        self._u_map = None                        # the rows of u0 and K1 phi, on V
 
     def _cap(self, c_max: float, c_init: float):
         """The parameter ``c_max`` as :func:`dynamics.make_params` takes it (0: ``None``)."""
@@ -370,31 +381,31 @@ class Follower(ArraySlave):
         """Outputs at t0 from ``V`` and the output map ``O`` (u included)."""
         Z = O @ self._V
         c = self._c
-        Z[self._u] -= c * Z[self._k1]
-        Z[self._ci] = c
-        self._V[self._usl] = Z[self._u]
-        self._v[self._o:self._o + self._nout] = Z[:self._nout].tolist()
+        Z[self._u_out] -= c * Z[self._k1_phi]
+        Z[self._c_index] = c
+        self._V[self._work_u] = Z[self._u_out]
+        self._v[self._o:self._o + self._n_out] = Z[:self._n_out].tolist()
 
     def initial_outputs(self, t0):
         V = self._V
-        V[self._lay.inputs] = self._v[self._in[0]:self._in[1]]
+        V[self._work_inputs] = self._v[self._input_range[0]:self._input_range[1]]
         O = self._map.outputs_at(pf.evaluate_vector(self._phi, np.array([t0]))[0])
-        self._Ou = np.ascontiguousarray(O[self._map.u_rows])
+        self._u_map = np.ascontiguousarray(O[self._map.u_rows])
         self._emit(O)
 
     def refresh_feedthrough(self):
         """``u(t_k) = u0(phi0(t_k)) - c K1 phi`` from the state and the inputs just set."""
         V = self._V
-        V[self._win] = self._v[self._in[0]:self._in[1]]
-        w = np.dot(self._Ou, V).tolist()
+        V[self._work_inputs] = self._v[self._input_range[0]:self._input_range[1]]
+        w = np.dot(self._u_map, V).tolist()
         c, m = self._c, self._m
         u = [w[0] - c * w[1]] if m == 1 else [w[i] - c * w[m + i] for i in range(m)]
-        V[self._usl] = u
+        V[self._work_u] = u
         self._v[self._o:self._o + m] = u
 
     def refresh_inputs(self):
         """The inputs just set, ``u`` as latched (what the plant was given)."""
-        self._V[self._win] = self._v[self._in[0]:self._in[1]]
+        self._V[self._work_inputs] = self._v[self._input_range[0]:self._input_range[1]]
 
     def step(self, t, h):
         # the inputs are in V already: copied by refresh_feedthrough/refresh_inputs when set
@@ -406,29 +417,31 @@ class Follower(ArraySlave):
             if h != M.h:
                 M.set_step(h)
             # lists of the per-step matrices: indexing a list makes no array view
-            self._TR, self._O, self._Out = map(list, M.tables(pf.evaluate_vector(self._phi, times)))
+            self._step_maps, self._output_maps, self._u_maps = map(
+                list, M.tables(pf.evaluate_vector(self._phi, times)))
             j = 0
         g.j = j + 1
         h = g.h                                  # the tabulated step (h up to rounding)
-        V, Vn = self._V, self._V2
-        np.dot(self._TR[j], V, out=Vn)           # [X(t_b); W; R phi(t_a); R phi(t_mid)]
-        self._V, self._V2 = Vn, V
-        Z = np.dot(self._O[j + 1], Vn).tolist()  # outputs at t_b (u provisional), R phi(t_b)
-        ia, im, ib = self._ir
-        if self._nr == 1:
+        V, Vn = self._V, self._V_next
+        np.dot(self._step_maps[j], V, out=Vn)    # [X(t_b); W; R phi(t_a); R phi(t_mid)]
+        self._V, self._V_next = Vn, V
+        Z = np.dot(self._output_maps[j + 1], Vn).tolist()  # outputs at t_b (u provisional)
+        ia, im, ib = self._simpson
+        if self._n_r_phi == 1:
             ra, rm, rb = Z[ia], Z[im], Z[ib]
             dc = ra * ra + 4.0 * rm * rm + rb * rb
         else:
+            nr = self._n_r_phi
             dc = sum(Z[i] ** 2 + 4.0 * Z[k] ** 2 + Z[l] ** 2 for i, k, l in zip(
-                range(ia, ia + self._nr), range(im, im + self._nr), range(ib, ib + self._nr)))
+                range(ia, ia + nr), range(im, im + nr), range(ib, ib + nr)))
         c = self._c + h / 6.0 * dc                # Simpson's rule for c
         if c > self._p.c_max:                     # the cap, by projection (gains.c_max)
             c = float(dy.cap_gain(self._p, c))
         self._c = c
-        Z[self._ci] = c
+        Z[self._c_index] = c
         o, m = self._o, self._m
-        self._v[o + m:o + self._nout] = Z[m:self._nout]
-        self._Ou = self._Out[j + 1]
+        self._v[o + m:o + self._n_out] = Z[m:self._n_out]
+        self._u_map = self._u_maps[j + 1]
         # u(t_b) needs the inputs sampled at t_b: computed when they are set (or, if the master
         # sets none, from the held ones before the next get or step)
         self._dirty = True
