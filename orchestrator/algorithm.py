@@ -15,15 +15,35 @@ inputs come from:
   An order with a plant before its follower would feed the plant the previous step's ``u``
   while the observer uses the new one: allowed (it is a valid Gauss-Seidel order) but it breaks
   SPEC 3's "driven by exactly the input the plant receives".
+
+Both step FMU slaves through one compiled call per step when they can (:mod:`.compiled`: the
+same FMI calls in the same order, hence the same numbers; FMU slaves, no link effects, no
+periods); ``compiled=False`` keeps the Python step below, which mock slaves, link effects and
+multi-rate runs always use.
 """
 
 from __future__ import annotations
+
+import sys
 
 import numpy as np
 
 from ..errors import SlaveFailure
 
 __all__ = ["Jacobi", "GaussSeidel", "SlaveFailure", "make"]
+
+
+#: with ``compiled=None``, a run of fewer FMU-steps (steps x slaves) than this keeps the Python
+#: step unless numba is imported already: importing numba and loading the compiled step cost
+#: ~0.5 s of CPU in a fresh process, what the compiled step saves in ~60000 FMU-steps
+#: (docs/performance.md), e.g. a sweep point's child process running a short horizon
+AUTO_MIN_FMU_STEPS = 60_000
+
+
+def _worth_compiling(ex) -> bool:
+    k_end = ex.plan.k_end
+    return ("numba" in sys.modules or k_end is None
+            or k_end * len(ex.slaves) >= AUTO_MIN_FMU_STEPS)
 
 
 class _Base:
@@ -51,11 +71,13 @@ class _Base:
 
     def _select_step(self, ex, simple: bool):
         """Use the compiled step (:mod:`.compiled`: the same FMI calls in the same order, one
-        compiled call) when ``compiled`` is not False and the execution allows it (FMU slaves,
-        no link effects, no periods); ``compiled=True`` requires it. Sets :attr:`uses_compiled`."""
+        compiled call) when the execution allows it (FMU slaves, no link effects, no periods):
+        ``compiled=True`` requires it, ``None`` (default) uses it for runs of at least
+        :data:`AUTO_MIN_FMU_STEPS` (or once numba is imported), ``False`` never. Sets
+        :attr:`uses_compiled`."""
         self.__dict__.pop("step", None)
         self.uses_compiled = False
-        if self.compiled is False:
+        if self.compiled is False or (self.compiled is None and not _worth_compiling(ex)):
             return
         from . import compiled as _compiled
         if simple and _compiled.supported(ex):

@@ -133,3 +133,17 @@ def test_the_program_names_every_call_once_per_slave(paper, fmu_dir):
         assert compiled.SET not in codes[first_step:]
     finally:
         ex.close()
+
+
+def test_short_runs_in_a_fresh_process_keep_the_python_step():
+    """Importing numba costs more than the compiled step saves on a short run: without numba
+    imported, runs below AUTO_MIN_FMU_STEPS keep the Python step (a sweep point's child)."""
+    import subprocess
+    import sys
+    code = ("import sys; from types import SimpleNamespace as S; "
+            "from bipcons.orchestrator import algorithm as a; "
+            "n = a.AUTO_MIN_FMU_STEPS; ex = lambda k: S(plan=S(k_end=k), slaves=[0] * 9); "
+            "print(a._worth_compiling(ex(10)), a._worth_compiling(ex(n // 9 + 1)), "
+            "a._worth_compiling(ex(None)), 'numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "True", "True", "False"]
