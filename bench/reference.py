@@ -8,7 +8,9 @@ Prints, in one run:
 * ``cold_compile_s``: a fresh Python process with an empty numba cache directory (a new
   temporary ``NUMBA_CACHE_DIR``) imports ``bipcons.reference`` and simulates 0.01 s of the paper
   scenario: the wall time from its start to the answer, i.e. what the first run on a new machine
-  waits, with the child's CPU time beside it (the two differ when other work shares the cores);
+  waits, with the child's CPU time beside it (the two differ when other work shares the cores),
+  at the LLVM optimisation level the ``bipcons`` command sets (``NUMBA_OPT=1`` unless the
+  environment says otherwise);
   ``--breakdown`` adds the compile time of each numba function, inclusive of what it calls;
 * the start-up time of a second process that loads the compiled code from that cache, and the
   cache load of this process;
@@ -82,6 +84,7 @@ def first_call(cache_dir: str | None, *, breakdown: bool = False) -> dict:
     """A fresh process: import + first call of the reference, with ``NUMBA_CACHE_DIR=cache_dir``
     (``None``: numba's normal cache). Adds ``wall``, the child's whole life as seen from here."""
     env = dict(os.environ)
+    env.setdefault("NUMBA_OPT", "1")   # what the bipcons command runs with (its main sets it)
     if cache_dir is None:
         env.pop("NUMBA_CACHE_DIR", None)
     else:

@@ -689,6 +689,7 @@ def main(argv=None):
     others run inside :func:`bipcons.interrupt.immediate` (a signal stops them at once, exit
     128 + the signal, with one line saying what was written)."""
     os.environ.setdefault("MPLBACKEND", "Agg")  # figures go to files; no display needed
+    os.environ.setdefault("NUMBA_OPT", "1")  # half the cold compile, same speed and bits (docs/performance.md)
     command = _command(argv)
     polls = command in LONG_COMMANDS
     with interrupt.deferred(), (contextlib.nullcontext() if polls else interrupt.immediate()):
