@@ -108,8 +108,8 @@ def test_u_never_read_is_computed_from_the_held_inputs_at_the_step():
     b.get_real(_vrs(b, "u"))                            # read after the set: same u as a's
     a.do_step(1e-3, 1e-3)
     b.do_step(1e-3, 1e-3)
-    assert a.get_real(list(range(a._o, a._o + a._nout))) == \
-        b.get_real(list(range(b._o, b._o + b._nout)))
+    assert a.get_real(list(range(a._o, a._o + a._n_out))) == \
+        b.get_real(list(range(b._o, b._o + b._n_out)))
 
 
 # --------------------------------------------------------------------------- time on a tolerance
