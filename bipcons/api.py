@@ -29,6 +29,7 @@ from .scenario import Communication, Scenario
 if TYPE_CHECKING:
     from .certificate import CapDesign
     from .lmi import ControllerDesign, ObserverDesign
+    from .lmi.step_observer import StepObserverDesign
 
 __all__ = ["design", "design_cap", "simulate", "cosimulate", "Design"]
 
@@ -46,11 +47,14 @@ class Design:
     controller: ControllerDesign
     cap: CapDesign | None = None
     scenario: Scenario | None = None
+    step_observer: StepObserverDesign | None = None   # the Lbar chosen for the step (if any)
 
     def to_dict(self) -> dict:
         d = {"observer": self.observer.to_dict(), "controller": self.controller.to_dict()}
         if self.cap is not None:
             d["cap"] = self.cap.to_dict()
+        if self.step_observer is not None:
+            d["step_observer"] = self.step_observer.to_dict()
         return d
 
     def apply(self, scenario: Scenario) -> Scenario:
@@ -77,7 +81,10 @@ class Design:
                   f"Lyapunov function of the {ct.n_vertices} vertex step maps; every mode decays "
                   f"at >= {c.sigma:.4g} /s, alternating modes at >= {c.sigma_alt:.4g} /s);\n"
                   f"the uniform critical gain is c*(h) = {c.c_star:.6g}. See docs/stability.md.\n"
-                  "Everything else is the source scenario's (matrices written out).")
+                  + (f"gains.Lbar is the observer gain chosen for the step (predicted fault MAE "
+                     f"{self.step_observer.ratio:.3g} x that of the source's Lbar at worst).\n"
+                     if self.step_observer is not None and self.step_observer.changed else "")
+                  + "Everything else is the source scenario's (matrices written out).")
         out = Path(path)
         out.write_text(dumps(s.to_data(), header=header))
         return out
@@ -85,7 +92,8 @@ class Design:
 
 def design(scenario: Scenario, *, step: float | None = None, scheme: str | None = None,
            feedthrough: bool | None = None, objective: str | None = None,
-           sigma: float | None = None, sigma_alt: float | None = None) -> Design:
+           sigma: float | None = None, sigma_alt: float | None = None,
+           observer: str = "step") -> Design:
     """Solve the LMIs of SPEC section 6 for ``scenario`` (cvxpy + CLARABEL, re-checked in numpy).
 
     Theorem 2's ``objective``: ``"decay"`` takes, per inequality, the largest decay rate alpha
@@ -94,7 +102,10 @@ def design(scenario: Scenario, *, step: float | None = None, scheme: str | None 
     communication step h), also the largest cap ``c_max`` of the adaptive gains certified for
     the sampled loop at h (master ``scheme``/``feedthrough``, default the scenario's; decay
     rates ``sigma``, ``sigma_alt`` [1/s], see :func:`bipcons.certificate.design_cap`) and the
-    scenario that runs with them.
+    scenario that runs with them. ``observer = "step"`` (default) first chooses the observer
+    gain ``Lbar`` for the step (:func:`bipcons.lmi.step_observer.design_step_observer`: the
+    smallest predicted fault MAE with the step map at ``c_i(0)`` inside the cap's region) and
+    certifies the cap for that gain; ``"scenario"`` keeps the scenario's ``Lbar``.
 
     Raises :class:`~bipcons.errors.InfeasibleError` naming the inequality and the scalars, or a
     :class:`~bipcons.errors.DesignError` saying why no cap is certified at that step."""
@@ -109,14 +120,57 @@ def design(scenario: Scenario, *, step: float | None = None, scheme: str | None 
                                 alpha=s["alpha_c"], eps=s["eps"], objective=objective)
     if step is None:
         return Design(obs, ctl)
-    cap = design_cap(scenario, step, scheme=scheme, feedthrough=feedthrough, sigma=sigma,
+    if observer not in ("step", "scenario"):
+        raise DesignError(f"observer must be 'step' or 'scenario', got {observer!r}")
+    base, chosen = scenario, None
+    if observer == "step":
+        chosen = _step_observer(scenario, step, scheme=scheme, feedthrough=feedthrough,
+                                sigma=sigma, sigma_alt=sigma_alt)
+        if chosen is not None and chosen.changed:
+            import dataclasses
+            base = scenario.replace(gains=dataclasses.replace(g, Lbar=chosen.Lbar))
+    cap = design_cap(base, step, scheme=scheme, feedthrough=feedthrough, sigma=sigma,
                      sigma_alt=sigma_alt)
     if cap.c_max is None:
         star = "none up to 20" if cap.c_star is None else f"{cap.c_star:.6g}"
         why = cap.certificate.reason if cap.certificate is not None else "no certificate"
         raise DesignError(f"no cap of the adaptive gains is certified at h = {step:g} s: {why} "
                           f"(uniform critical gain c*(h) = {star})")
-    return Design(obs, ctl, cap, _designed(scenario, cap, scheme=scheme, feedthrough=feedthrough))
+    return Design(obs, ctl, cap, _designed(base, cap, scheme=scheme, feedthrough=feedthrough,
+                                           observer=chosen), step_observer=chosen)
+
+
+def _step_observer(scenario: Scenario, step: float, *, scheme, feedthrough, sigma, sigma_alt):
+    """The observer gain for the step (:mod:`bipcons.lmi.step_observer`) with the constraint of
+    :func:`bipcons.certificate.design_cap`'s region (the same ``sigma``, ``sigma_alt``), or None
+    when no follower has a fault (nothing to estimate)."""
+    import dataclasses
+    import math
+
+    import numpy as np
+
+    from . import certificate, stability
+    from .lmi import step_observer as so
+    a, g = scenario.agents, scenario.gains
+    st = stability.LoopSettings.of(scenario, scheme=scheme, feedthrough=feedthrough)
+    c0 = scenario.initial.c
+    f = so.sample_faults(scenario.faults, scenario.t_end, q=a.E.shape[1])
+    if not np.any(f):
+        return None
+    M0, steps = stability.gain_stepper(scenario, step, st)(c0)
+    rho0 = float(np.abs(np.linalg.eigvals(M0)).max()) ** (1.0 / steps)
+    if sigma is None:
+        sigma = max(0.5 * -math.log(rho0) / step, 0.0) if 0 < rho0 < 1 else 0.0
+    s_alt = certificate.SIGMA_ALT if sigma_alt is None else sigma_alt
+    gamma, beta = math.exp(-sigma * step), math.exp(-s_alt * step)
+
+    def outside(L, scale):
+        sc = scenario.replace(gains=dataclasses.replace(g, Lbar=L))
+        return certificate._outside(stability.gain_stepper(sc, step, st), c0 * scale, gamma, beta)
+
+    return so.design_step_observer(a.A, a.C, a.E, g.Lbar, g.iota, f,
+                                   scenario.initial.x - scenario.initial.xh, h=step,
+                                   outside=outside)
 
 
 def design_cap(scenario: Scenario, step: float, *, scheme: str | None = None,
@@ -135,9 +189,11 @@ def design_cap(scenario: Scenario, step: float, *, scheme: str | None = None,
                                   h=step, sigma=sigma, c_star=c_star, settings=info, **kw)
 
 
-def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough) -> Scenario:
-    """``scenario`` at the step of ``cap`` with its ``c_max`` (rounded down to 6 digits: a smaller
-    cap is a smaller box, still certified)."""
+def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough,
+              observer=None) -> Scenario:
+    """``scenario`` (with the observer gain chosen for the step, when ``observer`` changed it) at
+    the step of ``cap`` with its ``c_max`` (rounded down to 6 digits: a smaller cap is a smaller
+    box, still certified)."""
     import dataclasses
     import math
     assert cap.c_max is not None
@@ -147,13 +203,17 @@ def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough) -> Sce
                                scheme=scheme or scenario.communication.scheme,
                                feedthrough=(scenario.communication.feedthrough if feedthrough is None
                                             else feedthrough))
+    keys = ("gains.c_max", "gains.Lbar") if observer is not None and observer.changed else (
+        "gains.c_max",)
     unspecified = tuple(scenario.unspecified) + tuple(
-        k for k in ("gains.c_max",) if k not in scenario.unspecified)
+        k for k in keys if k not in scenario.unspecified)
+    lbar = (" and the observer gain Lbar chosen" if observer is not None and observer.changed
+            else "")
     return scenario.replace(
         name=f"{scenario.name}_h{cap.h * 1e3:g}ms", communication=comm,
         gains=dataclasses.replace(scenario.gains, c_max=c_max), unspecified=unspecified,
         description=(scenario.description + f" -- with the adaptive gains capped at c_max = "
-                     f"{c_max:g}, certified for the communication step h = {cap.h:g} s").strip(" -"))
+                     f"{c_max:g}{lbar}, certified for the communication step h = {cap.h:g} s").strip(" -"))
 
 
 def simulate(scenario: Scenario, *, t_end: float | None = None, step: float | None = None,
