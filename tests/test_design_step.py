@@ -1,6 +1,7 @@
 """Design for a step: `bipcons design SCENARIO --step H --write FILE` and bipcons.design(step=H)
 write a scenario that `validate` and `run` accept; the designed paper runs at 5, 6 and 8 ms
-(where the paper's gains diverge) are stable and settle; predictions from the run's own gains."""
+(where the paper's gains diverge) are stable, settle and estimate the faults as well as the 1 ms
+run; predictions from the run's own gains."""
 
 from __future__ import annotations
 
@@ -21,15 +22,21 @@ def fmu_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("fmus_design")
 
 
+@pytest.mark.slow
 def test_design_write_validate_run(root, tmp_path, cli_inprocess, fmu_dir):
+    """The whole design for a step through the CLI (3-4 min: the observer search and the cap);
+    the fast representative is test_design_observer.py's check of the committed 8 ms file."""
     out = tmp_path / "paper_h8ms.toml"
     code, err = cli_inprocess("design", root / "scenarios" / "paper.toml", "--step", "0.008",
                               "--write", out)
     assert code == 0 and err == [f"design: wrote {out}"], err
     s = bipcons.load(out)
-    c_star = S.critical_gain(bipcons.load(root / "scenarios" / "paper.toml"), 8e-3)
+    c_star = S.critical_gain(s, 8e-3)
     assert s.communication.step == 8e-3 and 1.0 < s.gains.c_max < c_star
-    assert "gains.c_max" in s.unspecified and s.name == "paper_h8ms"
+    assert "gains.c_max" in s.unspecified and "gains.Lbar" in s.unspecified
+    assert s.name == "paper_h8ms"
+    committed = bipcons.load(root / "scenarios" / "paper_h8ms.toml")
+    np.testing.assert_allclose(s.gains.Lbar, committed.gains.Lbar, rtol=1e-3)
     code, err = cli_inprocess("validate", out)
     assert code == 0 and err == []
     r = bipcons.cosimulate(s, t_end=20.0, fmu_dir=fmu_dir)
@@ -58,8 +65,9 @@ def test_design_json_reports_the_cap(root, capsys, monkeypatch):
 @pytest.mark.parametrize("argv, message", [
     (["--write", "x.toml"], "--write needs --step"),
     (["--scheme", "gauss-seidel"], "--scheme, --feedthrough, --sigma and --sigma-alt need --step"),
-    (["--step", "0.012"], "no cap of the adaptive gains is certified at h = 0.012 s: not certified: "
-                          "at the vertex c = [1.0, 1.0, 1.0, 1.0] the spectrum leaves the disk"),
+    pytest.param(["--step", "0.012"], "no cap of the adaptive gains is certified at h = 0.012 s: "
+                 "not certified: at the vertex c = [1.0, 1.0, 1.0, 1.0] the spectrum leaves the disk",
+                 marks=pytest.mark.slow),         # the observer search first: about 2.5 min
 ])
 def test_design_errors_are_one_line(root, tmp_path, cli_inprocess, argv, message):
     code, err = cli_inprocess("design", root / "scenarios" / "paper.toml", *argv)
@@ -67,25 +75,50 @@ def test_design_errors_are_one_line(root, tmp_path, cli_inprocess, argv, message
     assert not (tmp_path / "x.toml").exists()
 
 
+def test_no_cap_below_c0_with_the_scenario_s_observer(paper_scenario):
+    """At 12 ms the loop at c(0) = 1 is unstable with the paper's Lbar: no cap is certified
+    (the observer search finds no gain that helps either: the slow case above)."""
+    with pytest.raises(bipcons.errors.DesignError, match=r"no cap of the adaptive gains is "
+                       r"certified at h = 0.012 s: not certified: at the vertex c = \[1.0, 1.0, "
+                       r"1.0, 1.0\] the spectrum leaves the disk"):
+        bipcons.design(paper_scenario, step=0.012, observer="scenario")
+    with pytest.raises(bipcons.errors.DesignError, match="observer must be 'step' or 'scenario'"):
+        bipcons.design(paper_scenario, step=0.008, observer="theorem1")
+
+
 # --------------------------------------------------------------------------- the designed runs
 @pytest.mark.slow
 @pytest.mark.parametrize("h", [5e-3, 6e-3, 8e-3])
 def test_designed_paper_runs_are_stable_and_settle(root, paper_scenario, fmu_dir, h):
     """The paper's gains diverge at these steps (README); the design for the step (the API,
-    the same as the committed scenarios/paper_h<ms>ms.toml) runs 100 s: stable, in the 0.05
-    band within 10 s, residual <= 0.02 over the last 20 s, fault MAE within 20 % of the 1 ms
-    run for f1, f2, f4. f3's is not (+31 %, +41 %, +63 %): it comes from the held y in the
-    observer, whatever c does (docs/stability.md)."""
+    the same as the committed scenarios/paper_h<ms>ms.toml: the observer gain chosen for h and
+    the cap certified for it) runs 100 s: stable, in the 0.05 band within 10 s, residual
+    <= 0.02 over the last 20 s, every fault MAE within 20 % of the paper's 1 ms run (measured:
+    25-91 % below it). With the paper's Lbar f3's missed it (+32 / +42 / +63 %,
+    docs/stability.md)."""
     d = bipcons.design(paper_scenario, step=h)
     committed = bipcons.load(root / "scenarios" / f"paper_h{h * 1e3:g}ms.toml")
-    assert committed.gains.c_max == pytest.approx(d.scenario.gains.c_max, rel=1e-4)
+    np.testing.assert_allclose(d.scenario.gains.Lbar, committed.gains.Lbar, rtol=1e-3)
+    assert committed.gains.c_max == pytest.approx(d.scenario.gains.c_max, rel=1e-3)
+    assert d.step_observer is not None and d.step_observer.changed
     r = bipcons.cosimulate(d.scenario, fmu_dir=fmu_dir)
     m = r.metrics()
     assert r.status == "complete" and r.c.max() <= d.scenario.gains.c_max
     assert m["t_settle_0.05"] <= 10.0 and m["delta_max_last20s"] <= 0.02
     ratio = np.array(m["mae_f"]) / MAE_1MS
-    assert np.all(ratio[[0, 1, 3]] <= 1.2), ratio
-    assert ratio[2] > 1.2                                  # f3: the number that fails
+    assert np.all(ratio <= 1.2), ratio
+
+
+@pytest.mark.slow
+def test_the_paper_s_observer_gain_misses_f3(paper_scenario, fmu_dir):
+    """The design with the paper's Lbar kept (observer="scenario"): stable at 8 ms, but f3's
+    MAE is +63 % over the 1 ms run: the held y in the observer (docs/stability.md)."""
+    d = bipcons.design(paper_scenario, step=8e-3, observer="scenario")
+    assert d.step_observer is None
+    np.testing.assert_array_equal(d.scenario.gains.Lbar, paper_scenario.gains.Lbar)
+    r = bipcons.cosimulate(d.scenario, fmu_dir=fmu_dir)
+    ratio = np.array(r.metrics()["mae_f"]) / MAE_1MS
+    assert r.status == "complete" and ratio[2] > 1.5 and np.all(ratio[[0, 1, 3]] <= 1.2), ratio
 
 
 # --------------------------------------------------------------------------- predictions
