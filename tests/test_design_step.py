@@ -58,7 +58,11 @@ def test_design_json_reports_the_cap(root, capsys, monkeypatch):
     d = json.loads(capsys.readouterr().out)
     cap = d["cap"]
     assert cap["certificate"]["certified"] and cap["c_max"] < cap["c_region"] <= cap["c_star"]
-    assert cap["c_star"] == pytest.approx(1.1203, abs=2e-4)
+    assert cap["c_star"] == pytest.approx(1.1309, abs=2e-4)     # with the Lbar chosen for 6 ms
+    so = d["step_observer"]
+    assert so["ratio"] < 1.0 and max(so["outside"]) < 1.0 and so["h"] == 0.006
+    committed = bipcons.load(root / "scenarios" / "paper_h6ms.toml")
+    np.testing.assert_allclose(so["Lbar"], committed.gains.Lbar, rtol=1e-3)
     assert d["controller"]["scalars"]["objective"] == "feasibility"
 
 
