@@ -40,8 +40,10 @@ Progress = Callable[[int, int], None]
 class Design:
     """Theorem 1 (``observer``: ``Lbar`` with its certificate) and Theorem 2 (``controller``:
     ``P1``, ``P2`` with theirs) for a scenario's matrices and ``[gains.design]`` scalars; with a
-    step ``h`` also the cap of the adaptive gains certified for the sampled loop (``cap``) and
-    ``scenario``: the scenario with ``communication.step = h`` and that ``gains.c_max``."""
+    step ``h`` also the cap of the adaptive gains certified for the sampled loop (``cap``),
+    the observer gain chosen for the step (``step_observer``; None with ``observer="scenario"``)
+    and ``scenario``: the scenario with ``communication.step = h``, that ``gains.Lbar`` and
+    that ``gains.c_max``."""
 
     observer: ObserverDesign
     controller: ControllerDesign
