@@ -6,7 +6,9 @@ h = 20 ms, the box c_i in [1, 1 + 0.5 (c*(h) - 1)] (certified for every N here),
 and wall time of bipcons.certificate.certify_box; the last line is the largest N whose box was
 certified within the time budget.
 
-    python bench/certificate.py [--max-n 8] [--budget 300]
+    python bench/certificate.py [--max-n 8] [--budget 300] [--smoke]
+
+``--smoke``: the smallest case only (N = 2), to check that the script runs.
 """
 
 from __future__ import annotations
@@ -63,10 +65,12 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--max-n", type=int, default=8)
     ap.add_argument("--budget", type=float, default=300.0, help="stop once a case takes longer [s]")
+    ap.add_argument("--smoke", action="store_true", help="the smallest case only (N = 2)")
     args = ap.parse_args()
-    case("paper, 5 ms", bipcons.load(ROOT / "scenarios" / "paper.toml"), 5e-3, 0.9)
+    if not args.smoke:
+        case("paper, 5 ms", bipcons.load(ROOT / "scenarios" / "paper.toml"), 5e-3, 0.9)
     largest = None
-    for N in range(2, args.max_n + 1):
+    for N in range(2, 2 + 1 if args.smoke else args.max_n + 1):
         ok, wall = case("scalar cycle, 20 ms", cycle(N), 0.02, 0.5)
         if ok and wall <= args.budget:
             largest = N

@@ -3,6 +3,7 @@
     python bench/interrupts.py [--trials 20] [--signal INT|TERM|HUP] [--max-delay 15] \
         [--] run scenarios/paper.toml --no-plots
     python bench/interrupts.py --sweep [--trials 20] [--workers 2] [--max-delay 15]
+    python bench/interrupts.py --smoke      # one trial into a reference run: does it run
 
 ``--sweep``: one Dask sweep of the paper scenario (40 points of 2 s, 2 workers; its FMUs built
 into the output folder first, so that the moments fall in the sweep itself: the points being
@@ -178,8 +179,14 @@ def main(argv=None):
     ap.add_argument("--min-delay", type=float, default=1.0)
     ap.add_argument("--max-delay", type=float, default=15.0)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--smoke", action="store_true",
+                    help="one trial, a signal after 1 s into a short reference run, to check "
+                         "that the script runs")
     ap.add_argument("command", nargs="*", default=["run", "scenarios/paper.toml", "--no-plots"])
     a = ap.parse_args(argv)
+    if a.smoke:
+        a.sweep, a.trials, a.min_delay, a.max_delay = False, 1, 1.0, 1.0
+        a.command = ["reference", "scenarios/paper.toml", "--no-plots", "--no-progress"]
     if a.sweep:
         return sweep_trials(a)
     signum = getattr(signal, f"SIG{a.signal.upper().removeprefix('SIG')}")

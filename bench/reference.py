@@ -108,7 +108,7 @@ def random_case(paper, n: int, seed: int):
     nx, q = ini.x.shape[1], ini.zh.shape[1]
     r, m = ini.theta_hat.shape[1:]
     initial = Initial(x=rng.uniform(-2, 2, (n, nx)), xh=np.zeros((n, nx)), zh=np.zeros((n, q)),
-                      xh0=np.zeros((n, nx)), th=np.zeros((n, r, m)), c=np.ones(n))
+                      xh0=np.zeros((n, nx)), theta_hat=np.zeros((n, r, m)), c=np.ones(n))
     return dataclasses.replace(
         paper, name=f"random{n}", path="<bench>", graph=graph, d=d, initial=initial,
         gains=dataclasses.replace(paper.gains, varrho=graph.varrho()),

@@ -3,6 +3,7 @@ co-simulated.
 
     python bench/stability.py [--t-end 5] [--steps 1,2,3,4,5,6,8] [--out bench/out/stability]
                               [--scheme jacobi] [--no-feedthrough] [--chart docs/img/stability_chart.png]
+                              [--smoke]
 
 For each communication step h (ms) it co-simulates the scenario (real FMUs, fmpy master,
 recording every step), then computes the stability chart of the frozen-c loop
@@ -20,7 +21,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from bipcons import orchestrator, scenario as _scenario, stability
+from bipcons import orchestrator, stability
+from bipcons import scenario as _scenario
 from bipcons.errors import SimulationError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,7 +38,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "bench" / "out" / "stability"))
     ap.add_argument("--chart", default=str(ROOT / "docs" / "img" / "stability_chart.png"))
     ap.add_argument("--fmu-dir", default=None)
+    ap.add_argument("--smoke", action="store_true",
+                    help="the smallest setting (one 50 ms run at h = 5 ms, a 1 x 2 grid, no chart "
+                         "copied), to check that the script runs")
     a = ap.parse_args(argv)
+    grid = {}
+    if a.smoke:
+        a.steps, a.t_end, a.chart, grid = "5", 0.05, "", {"h": [5e-3], "c": [1.0, 2.0]}
     s = _scenario.load(a.scenario)
     out = Path(a.out)
     ft = False if a.no_feedthrough else None
@@ -44,13 +52,13 @@ def main(argv=None) -> int:
     for ms in [float(v) for v in a.steps.split(",")]:
         h = ms * 1e-3
         try:
-            r = orchestrator.run(s, step=h, t_end=a.t_end, output_interval=h, scheme=a.scheme,
+            r = orchestrator.run(s, h=h, t_end=a.t_end, output_interval=h, scheme=a.scheme,
                                  feedthrough=ft, fmu_dir=a.fmu_dir)
         except SimulationError as e:
             r = e.result
         runs.append(r)
         print(f"ran h = {ms:g} ms: {r.status} {r.message}", flush=True)
-    res = stability.analyse(s, scheme=a.scheme, feedthrough=ft, runs=runs)
+    res = stability.analyse(s, scheme=a.scheme, feedthrough=ft, runs=runs, **grid)
     res.write(out)
     if a.chart:
         Path(a.chart).parent.mkdir(parents=True, exist_ok=True)
@@ -67,7 +75,7 @@ def main(argv=None) -> int:
               f"{'agrees' if p['agrees'] else 'DISAGREES'}")
         ok &= p["agrees"]
     print(f"\nall agree: {ok}; chart: {a.chart}; json: {out / 'stability.json'}")
-    return 0 if ok else 1
+    return 0 if ok or a.smoke else 1   # a 50 ms smoke run predicts nothing worth checking
 
 
 if __name__ == "__main__":

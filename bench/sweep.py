@@ -1,6 +1,6 @@
 """Benchmark: an 8-point sweep on a LocalCluster of 2 workers against the serial path, in one run.
 
-    python bench/sweep.py [--t-end 100] [--workers 2] [--repeat 2] [--scenario PATH]
+    python bench/sweep.py [--t-end 100] [--workers 2] [--repeat 2] [--scenario PATH] [--smoke]
 
 The sweep is the paper scenario, both schemes x tau2 in {0.05, 0.1, 0.15, 0.2} at h = 1 ms
 (eight co-simulations of ``--t-end`` seconds each). Into fresh folders, alternating
@@ -56,7 +56,7 @@ def child_overhead(spec, tmp: Path) -> float:
         W.run_point(short.scenarios[0], short.points[0], tmp / f"in{k}", fmu_dir=fmu)
         inproc.append(time.perf_counter() - t)
         t = time.perf_counter()
-        row, _ = W._remote_point(W._task(short, 0), blob)
+        row, _ = W.remote_point(W.engine.point_task(short, 0), blob)
         assert row["status"] == "complete", row
         child.append(time.perf_counter() - t)
     return min(child) - min(inproc)
@@ -72,7 +72,7 @@ scenario = "{scenario}"
 def cluster_start_stop(workers: int) -> float:
     """Start and stop the sweep's own embedded cluster (TLS, its worker processes)."""
     t = time.perf_counter()
-    with W._client(workers=workers, scheduler=None, security=None, dashboard=False,
+    with W.engine.dask_client(workers=workers, scheduler=None, security=None, dashboard=False,
                    notice=None) as (client, *_):
         client.submit(sum, [1, 2]).result()
     return time.perf_counter() - t
@@ -92,7 +92,12 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=2, help="alternate serial/dask this many times")
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
+    ap.add_argument("--smoke", action="store_true",
+                    help="the smallest setting (20 ms points, one round, one worker, no overhead "
+                         "measurements), to check that the script runs")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.t_end, args.repeat, args.workers = 0.02, 1, 1
     with tempfile.TemporaryDirectory(prefix="bipcons_bench_sweep_") as tmp:
         tmp = Path(tmp)
         path = tmp / "bench-sweep.toml"
@@ -116,9 +121,10 @@ def main(argv=None):
         print(f"best serial (in-process):  {best['serial']:7.1f} s")
         print(f"best dask, {args.workers} workers:      {best['dask']:7.1f} s  (including cluster "
               "start/stop and shipping the FMUs)")
-        print(f"LocalCluster start + stop: {cluster_start_stop(args.workers):7.2f} s")
-        print(f"child process per point:   {child_overhead(spec, tmp):7.2f} s "
-              "(child minus in-process, 0.01 s point)")
+        if not args.smoke:
+            print(f"LocalCluster start + stop: {cluster_start_stop(args.workers):7.2f} s")
+            print(f"child process per point:   {child_overhead(spec, tmp):7.2f} s "
+                  "(child minus in-process, 0.01 s point)")
         print(f"load average {os.getloadavg()[0]:.2f} at the end (other processes share the CPU)")
         print(f"speedup {best['serial'] / best['dask']:.2f}")
 

@@ -1,6 +1,6 @@
 """Benchmark: the exported archive in every host we can reach, side by side in one run.
 
-    python bench/toolchains.py [--t-end 20] [--scenario PATH] [--exits 20] [--repeat 1]
+    python bench/toolchains.py [--t-end 20] [--scenario PATH] [--exits 20] [--repeat 1] [--smoke]
 
 Exports the scenario (``bipcons export``: one FMU per instance) and, as one FMU, the whole
 network (``bipcons export --fmu``), compiles the C programs of ``tests/hosts``, then runs the
@@ -45,11 +45,11 @@ from bipcons.errors import SimulationError
 from bipcons.export import ExportError, export_ssp, read_ssd, record_columns, unzip
 from bipcons.fmus import loader
 from bipcons.scenario import load
-from bipcons.toolchains import (run_c_host, run_cosim_c, run_ecos_cli, run_in_subprocess,
-                                steps)
+from bipcons.toolchains import run_c_host, run_cosim_c, run_ecos_cli, run_in_subprocess, steps
 
 ROOT = Path(__file__).resolve().parent.parent
 HOSTS = ROOT / "tests" / "hosts"
+SMOKE_HOSTS = ("bipcons", "libcosim (C)", "C host (tests/hosts)")   # --smoke: no Python host
 
 
 def _compile(tmp: Path) -> dict:
@@ -93,7 +93,7 @@ def _loads_zip(host: str, ssp: Path, h: float, cols, programs: dict, tmp: Path) 
     import sys
     if host == "libcosim (C)":
         try:
-            run_cosim_c(ssp, cols[:1], t_end=10 * h, step=h, program=programs["cosim_host"],
+            run_cosim_c(ssp, cols[:1], t_end=10 * h, h=h, program=programs["cosim_host"],
                         workdir=tmp)
         except (SimulationError, ExportError, KeyError):
             return "no: unzip it first"
@@ -112,15 +112,21 @@ def main(argv=None) -> None:
     ap.add_argument("--exits", type=int, default=20, help="runs of each host without Python")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each host (best kept)")
     ap.add_argument("--no-ab", action="store_true", help="skip the loader/pythonfmu comparison")
+    ap.add_argument("--smoke", action="store_true",
+                    help="the smallest setting, to check that the script runs: T = 20 ms, FMUs "
+                         "from the bipcons cache, bipcons' master and the two C hosts only")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.t_end, args.exits, args.no_ab, args.repeat = 0.02, 0, True, 1
     s = load(args.scenario)
     cols = [c for v in record_columns(s).values() for c in v]
     with tempfile.TemporaryDirectory(prefix="bench_toolchains_") as tmp:
         tmp = Path(tmp)
-        ssp = export_ssp(s, tmp, fmu_dir=tmp / "fmus")
-        container = export_fmu(s, tmp / "container", fmu_dir=tmp / "fmus")
+        fmus = None if args.smoke else tmp / "fmus"     # None: the bipcons FMU cache
+        ssp = export_ssp(s, tmp, fmu_dir=fmus)
+        container = export_fmu(s, tmp / "container", fmu_dir=fmus)
         folder = unzip(ssp, tmp / s.name)
-        h, n_fmu = read_ssd(folder).step, len(read_ssd(folder).components)
+        h, n_fmu = read_ssd(folder).h, len(read_ssd(folder).components)
         K = steps(args.t_end, h)
         every = max(1, round(s.communication.output_interval / h))
         programs = _compile(tmp)
@@ -155,6 +161,8 @@ def main(argv=None) -> None:
                  "libcosim (C)": None, "ecos (Python)": None, "ecos CLI": "yes",
                  "FMPy simulate_ssp": "yes", "container in FMPy": "yes (one FMU)",
                  "C host (tests/hosts)": "the unzipped FMUs (its plan)"}
+        if args.smoke:
+            hosts = {k: v for k, v in hosts.items() if k in SMOKE_HOSTS}
         rows = []
         for name, run in hosts.items():
             walls, result = [], None
@@ -180,7 +188,8 @@ def main(argv=None) -> None:
               "| us per FMU-step |\n|---|---|---|---|---|")
         for name, ld, diff, wall, us in rows:
             print(f"| {name} | {ld} | {diff:.2g} | {wall:.2f} s | {us:.1f} |")
-        _ns_times(args, folder, K, n_fmu)
+        if not args.smoke:
+            _ns_times(args, folder, K, n_fmu)
         if not args.no_ab:
             _loader_ab(args, s, folder, tmp)
         if args.exits:
@@ -220,7 +229,7 @@ def _loader_ab(args, s, folder, tmp) -> None:
         for name, where in (("loader", folder), ("pythonfmu", bare)):
             walls[name].append(run_in_subprocess("libcosim", where, args.scenario, t_end=5.0,
                                                  record=False)[2])
-    K = steps(5.0, read_ssd(folder).step) * len(read_ssd(folder).components)
+    K = steps(5.0, read_ssd(folder).h) * len(read_ssd(folder).components)
     print(f"libcosim (Python), T = 5 s: with the loader {1e6 * min(walls['loader']) / K:.1f} "
           f"us/FMU-step, pythonfmu's own binaries {1e6 * min(walls['pythonfmu']) / K:.1f}")
     print(f"ratio_loader_to_pythonfmu {min(walls['loader']) / min(walls['pythonfmu']):.3f}")

@@ -15,11 +15,10 @@ See :mod:`bipcons.api` for the calls and :mod:`bipcons.signals` for what a resul
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING
 
-__version__ = "0.2.0"
+from .version import __version__
 
-# name -> module that defines it
+# The front door, listed once: name -> the module that defines it (imported on first use).
 _EXPORTS = {
     "load": "scenario", "loads": "scenario", "from_data": "scenario", "Scenario": "scenario",
     "design": "api", "simulate": "api", "cosimulate": "api", "Design": "api",
@@ -46,26 +45,3 @@ def __getattr__(name):
 def __dir__():
     return sorted(set(globals()) | set(_EXPORTS))
 
-
-if TYPE_CHECKING:  # for type checkers and IDEs
-    from .api import Design as Design
-    from .api import cosimulate as cosimulate
-    from .api import design as design
-    from .api import simulate as simulate
-    from .errors import AssumptionError as AssumptionError
-    from .errors import BipconsError as BipconsError
-    from .errors import BuildError as BuildError
-    from .errors import DesignError as DesignError
-    from .errors import DivergenceError as DivergenceError
-    from .errors import GraphError as GraphError
-    from .errors import InfeasibleError as InfeasibleError
-    from .errors import ScenarioError as ScenarioError
-    from .errors import SimulationError as SimulationError
-    from .results import SimResult as SimResult
-    from .scenario import Scenario as Scenario
-    from .scenario import from_data as from_data
-    from .scenario import load as load
-    from .scenario import loads as loads
-    from .signals import SERIES as SERIES
-    from .signals import Dims as Dims
-    from .stability import analyse as analyse_stability  # noqa: F401 - in __all__ via _EXPORTS

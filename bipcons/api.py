@@ -4,7 +4,7 @@
     paper = bipcons.load("scenarios/paper.toml")       # validated Scenario
     gains = bipcons.design(paper)                      # Theorems 1 and 2 (LMIs, CLARABEL)
     ref = bipcons.simulate(paper, t_end=20)            # the monolithic reference (RK4)
-    co = bipcons.cosimulate(paper, t_end=20, step=1e-3)   # FMUs stepped by the fmpy master
+    co = bipcons.cosimulate(paper, t_end=20, h=1e-3)   # FMUs stepped by the fmpy master
     co.to_pandas(); co.metrics(); co.plot("states"); co.write("results/x")
 
 Both engines take the same keywords (``t_end``, ``step``, ``output_interval``, ``progress``;
@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 from .errors import DesignError
-
+from .renames import keywords
 from .results import SimResult
 from .scenario import Communication, Scenario
 
@@ -40,7 +40,7 @@ class Design:
     """Theorem 1 (``observer``: ``Lbar`` with its certificate) and Theorem 2 (``controller``:
     ``P1``, ``P2`` with theirs) for a scenario's matrices and ``[gains.design]`` scalars; with a
     step ``h`` also the cap of the adaptive gains certified for the sampled loop (``cap``) and
-    ``scenario``: the scenario with ``communication.step = h`` and that ``gains.c_max``."""
+    ``scenario``: the scenario with ``communication.h = h`` and that ``gains.c_max``."""
 
     observer: ObserverDesign
     controller: ControllerDesign
@@ -83,56 +83,56 @@ class Design:
         return out
 
 
-def design(scenario: Scenario, *, step: float | None = None, scheme: str | None = None,
+@keywords(step="h")
+def design(scenario: Scenario, *, h: float | None = None, scheme: str | None = None,
            feedthrough: bool | None = None, objective: str | None = None,
            sigma: float | None = None, sigma_alt: float | None = None) -> Design:
     """Solve the LMIs of SPEC section 6 for ``scenario`` (cvxpy + CLARABEL, re-checked in numpy).
 
     Theorem 2's ``objective``: ``"decay"`` takes, per inequality, the largest decay rate alpha
     for which it holds; ``"feasibility"`` the plain problem at ``[gains.design]``'s ``alpha_c``.
-    Default: ``"decay"``, unless the scenario fixes ``alpha_c``. With ``step`` (the
-    communication step h), also the largest cap ``c_max`` of the adaptive gains certified for
+    Default: ``"decay"``, unless the scenario fixes ``alpha_c``. With ``h`` (the
+    communication step [s]), also the largest cap ``c_max`` of the adaptive gains certified for
     the sampled loop at h (master ``scheme``/``feedthrough``, default the scenario's; decay
     rates ``sigma``, ``sigma_alt`` [1/s], see :func:`bipcons.certificate.design_cap`) and the
     scenario that runs with them.
 
     Raises :class:`~bipcons.errors.InfeasibleError` naming the inequality and the scalars, or a
     :class:`~bipcons.errors.DesignError` saying why no cap is certified at that step."""
-    from . import lmi
+    from .gains import design_controller, design_observer
     a, g = scenario.agents, scenario.gains
     s = g.design
-    obs = lmi.design_observer(a.A, a.C, a.E, g.iota, gamma=s["gamma"], beta=s["beta"],
-                              alpha=s["alpha"], eps=s["eps"])
+    obs = design_observer(a.A, a.C, a.E, g.iota, s)
     if objective is None:
         objective = "decay" if s["alpha_c"] is None else "feasibility"
-    ctl = lmi.design_controller(a.A, a.B, c_n=s["c_n"], beta1=s["beta1"], W1=s["W1"], rho=g.rho,
-                                alpha=s["alpha_c"], eps=s["eps"], objective=objective)
-    if step is None:
+    ctl = design_controller(a.A, a.B, g.rho, s, objective=objective)
+    if h is None:
         return Design(obs, ctl)
-    cap = design_cap(scenario, step, scheme=scheme, feedthrough=feedthrough, sigma=sigma,
+    cap = design_cap(scenario, h, scheme=scheme, feedthrough=feedthrough, sigma=sigma,
                      sigma_alt=sigma_alt)
     if cap.c_max is None:
         star = "none up to 20" if cap.c_star is None else f"{cap.c_star:.6g}"
         why = cap.certificate.reason if cap.certificate is not None else "no certificate"
-        raise DesignError(f"no cap of the adaptive gains is certified at h = {step:g} s: {why} "
+        raise DesignError(f"no cap of the adaptive gains is certified at h = {h:g} s: {why} "
                           f"(uniform critical gain c*(h) = {star})")
     return Design(obs, ctl, cap, _designed(scenario, cap, scheme=scheme, feedthrough=feedthrough))
 
 
-def design_cap(scenario: Scenario, step: float, *, scheme: str | None = None,
+@keywords(step="h")
+def design_cap(scenario: Scenario, h: float, *, scheme: str | None = None,
                feedthrough: bool | None = None, sigma: float | None = None,
                sigma_alt: float | None = None) -> CapDesign:
-    """The cap ``c_max`` certified at the communication step ``step`` for ``scenario``'s gains
+    """The cap ``c_max`` certified at the communication step ``h`` for ``scenario``'s gains
     (:func:`bipcons.certificate.design_cap` on :func:`bipcons.stability.step_map`), with the
     uniform critical gain ``c*(h)`` for the record."""
     from . import certificate, stability
     st = stability.LoopSettings.of(scenario, scheme=scheme, feedthrough=feedthrough)
-    c_star = stability.critical_gain(scenario, step, settings=st)
+    c_star = stability.critical_gain(scenario, h, settings=st)
     info = {"scheme": st.scheme, "feedthrough": st.feedthrough, "delays": dict(st.delays),
             "periods": dict(st.periods), "weights": dict(st.weights)}
     kw = {} if sigma_alt is None else {"sigma_alt": sigma_alt}
-    return certificate.design_cap(stability.gain_stepper(scenario, step, st), scenario.initial.c,
-                                  h=step, sigma=sigma, c_star=c_star, settings=info, **kw)
+    return certificate.design_cap(stability.gain_stepper(scenario, h, st), scenario.initial.c,
+                                  h=h, sigma=sigma, c_star=c_star, settings=info, **kw)
 
 
 def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough) -> Scenario:
@@ -143,7 +143,7 @@ def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough) -> Sce
     assert cap.c_max is not None
     digits = 10 ** (5 - math.floor(math.log10(cap.c_max)))
     c_max = max(math.floor(cap.c_max * digits) / digits, float(scenario.initial.c.max()))
-    comm = dataclasses.replace(scenario.communication, step=cap.h,
+    comm = dataclasses.replace(scenario.communication, h=cap.h,
                                scheme=scheme or scenario.communication.scheme,
                                feedthrough=(scenario.communication.feedthrough if feedthrough is None
                                             else feedthrough))
@@ -156,18 +156,20 @@ def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough) -> Sce
                      f"{c_max:g}, certified for the communication step h = {cap.h:g} s").strip(" -"))
 
 
-def simulate(scenario: Scenario, *, t_end: float | None = None, step: float | None = None,
+@keywords(step="dt")
+def simulate(scenario: Scenario, *, t_end: float | None = None, dt: float | None = None,
              output_interval: float | None = None,
              progress: Progress | None = None) -> SimResult:
-    """The reference: the whole closed loop as one ODE, fixed-step RK4 with ``step`` (default
+    """The reference: the whole closed loop as one ODE, fixed-step RK4 with step ``dt`` (default
     ``reference.dt``, at most 2e-3 s). See :func:`bipcons.reference.simulate`."""
     from . import reference
-    return reference.simulate(scenario, t_end=t_end, step=step, output_interval=output_interval,
+    return reference.simulate(scenario, t_end=t_end, step=dt, output_interval=output_interval,
                               progress=progress)
 
 
+@keywords(step="h")
 def cosimulate(scenario: Scenario, communication: Communication | None = None, *,
-               t_end: float | None = None, step: float | None = None,
+               t_end: float | None = None, h: float | None = None,
                output_interval: float | None = None, progress: Progress | None = None,
                order: list[str] | None = None, fmu_dir=None, **settings: Any) -> SimResult:
     """The co-simulation: leader, plant and follower FMUs stepped by the fmpy master.
@@ -175,11 +177,11 @@ def cosimulate(scenario: Scenario, communication: Communication | None = None, *
     ``communication`` (a :class:`~bipcons.scenario.Communication`, default the scenario's
     ``[communication]``) says how: the communication step ``h`` (any h > 0), ``"jacobi"`` or
     ``"gauss-seidel"``, feedthrough, recording interval, link delays and loss, periods, weight
-    events. ``step``, ``output_interval`` and ``settings`` change any of those by name
+    events. ``h``, ``output_interval`` and ``settings`` change any of those by name
     (``scheme="gauss-seidel", feedthrough=False``; validated like a scenario file's table; an
     unknown name is refused with the closest one). See :func:`bipcons.orchestrator.run` and
     ``docs/stability.md``."""
-    from . import orchestrator
-    return orchestrator.run(scenario, communication=communication, t_end=t_end, step=step,
-                            output_interval=output_interval, progress=progress, order=order,
-                            fmu_dir=fmu_dir, **settings)
+    from .orchestrator.run import run
+    return run(scenario, communication=communication, t_end=t_end, h=h,
+               output_interval=output_interval, progress=progress, order=order, fmu_dir=fmu_dir,
+               **settings)

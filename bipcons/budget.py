@@ -30,7 +30,7 @@ from .errors import SimulationError
 __all__ = ["available_memory", "check_recording", "check_delays", "check_step_map",
            "recorded_columns", "estimate_seconds", "preflight", "Estimate", "COPIES",
            "COSIM_S_PER_FMU_STEP", "REFERENCE_S_PER_FOLLOWER_STEP", "SWEEP_S_PER_POINT",
-           "ANNOUNCE_AFTER", "reference_estimate", "format_duration", "check_stability"]
+           "ANNOUNCE_AFTER", "format_duration", "check_stability"]
 
 COPIES = 4   # the recording, the result arrays cut from it, the Arrow table, encoder + metrics
 # Measured costs (2-core machine, README "Benchmarks"): `python bench/cosim.py --t-end 20` (the
@@ -189,7 +189,7 @@ def preflight(scenario, *, fmt: str = "parquet", plots: bool = False, options: d
     settings are named in messages (``{"delay": "--delay"}``). Raises
     :class:`SimulationError`."""
     from .orchestrator import network as _net
-    from .orchestrator.run import communication_for   # the master's own rules
+    from .orchestrator.run import communication_for  # the master's own rules
     from .outdir import estimate_bytes
     from .plan import Plan
     names = {"delay": "communication.delay", **(options or {})}
@@ -212,25 +212,6 @@ def preflight(scenario, *, fmt: str = "parquet", plots: bool = False, options: d
            "measured by bench/cosim.py")
     return Estimate(seconds, memory, estimate_bytes(n_samples, columns, fmt=fmt, plots=plots),
                     how)
-
-
-def reference_estimate(scenario, *, t_end=None, dt=None, fmt: str = "parquet",
-                       plots: bool = False) -> Estimate:
-    """Check a reference run before it starts, as the simulator will (its grid and the memory
-    of its recording; :class:`SimulationError`), and estimate it."""
-    from .outdir import estimate_bytes
-    from .reference import _grid   # the simulator's own rules
-    t_end, dt, every_t, n_steps, every = _grid(scenario, t_end, dt, None)
-    n_samples = n_steps // every + 1
-    columns = recorded_columns(scenario)
-    memory = check_recording(n_samples, columns, t_end=t_end, output_interval=every_t,
-                             interval_option="communication.output_interval in the scenario")
-    N = scenario.n_followers
-    return Estimate(estimate_seconds("reference", steps=n_steps, agents=N), memory,
-                    estimate_bytes(n_samples, columns, fmt=fmt, plots=plots),
-                    f"{n_steps:,} RK4 steps x {N} followers x "
-                    f"{REFERENCE_S_PER_FOLLOWER_STEP * 1e6:.3g} us, measured by "
-                    "bench/reference.py")
 
 
 def check_stability(scenario, delays: dict, *, option: str = "communication.delay") -> int:

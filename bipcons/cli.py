@@ -1,11 +1,11 @@
 """The ``bipcons`` command line.
 
     bipcons validate SCENARIO
-    bipcons design SCENARIO [--check-paper] [--json] [--step H [--scheme S] [--no-feedthrough] [--write FILE]]
+    bipcons design SCENARIO [--check-paper] [--json] [--h H [--scheme S] [--no-feedthrough] [--write FILE]]
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR
-    bipcons export SCENARIO --out DIR [--step H] [--signed-edges] [--shared-fmus] [--fmu]
-    bipcons run SCENARIO --out DIR [--step H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
+    bipcons export SCENARIO --out DIR [--h H] [--signed-edges] [--shared-fmus] [--fmu]
+    bipcons run SCENARIO --out DIR [--h H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
     bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS] [--max-points N]
     bipcons report DIR [--out FILE]
     bipcons stability SCENARIO --out DIR [--h H,...] [--c C,...] [--run RESULTS_DIR ...]
@@ -30,73 +30,40 @@ import contextlib
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import click
 import numpy as np
 
-from . import __version__, interrupt
-from .errors import BipconsError, DesignError, InputError, Interrupted, ScenarioError, SimulationError
+from . import interrupt
+from .console import (
+    EXIT_INTERRUPTED,
+    SECONDS,
+    Bar,
+    Grid,
+    after_write,
+    announce,
+    cap_lines,
+    communication_lines,
+    design_errors,
+    fail,
+    guard,
+    h_option,
+    leave,
+    reference_estimate,
+    show_warning,
+)
+from .errors import BipconsError, InputError, Interrupted, ScenarioError, SimulationError
 from .outdir import EXPORT, FMUS, STABILITY, SWEEP, OutputDir
+from .version import __version__
 
 __all__ = ["main", "cli"]
-
-EXIT_STOPPED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
-
-
-def _fail(message: str, code: int = EXIT_USAGE):
-    click.echo(f"bipcons: error: {message}", err=True)
-    sys.exit(code)
-
-
-def _leave(code: int, *, hard: bool = False):
-    """Exit with ``code``. After FMUs were loaded, skip the interpreter's teardown: pythonfmu 0.7's
-    C++ wrapper can corrupt the heap when the interpreter is finalised after its instances were
-    freed ("free(): corrupted ..." after a finished simulation, NTNU-IHB/PythonFMU#228), which
-    would turn a finished run into a crash. Everything is written and flushed by then.
-    ``hard`` (a long command, still inside :func:`interrupt.deferred`): skip it too, so a
-    signal after the results are written finds the handlers still in place, not a teardown."""
-    if hard or "bipcons.orchestrator" in sys.modules:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
-    sys.exit(code)
 
 
 def _load(path: str):
     from .scenario import load
     return load(path)
-
-
-def _finish_run(result, out: OutputDir, *, fmt: str, plots: bool, label: str) -> dict | None:
-    """Write a (complete or partial) result into ``out`` as a whole: table + meta.json,
-    metrics.json (when there is a sample), plots (when asked and there are two)."""
-    from . import metrics
-    plots = plots and len(result.t) > 1
-
-    def write(folder: Path):
-        nonlocal plots
-        table = result.write(folder, fmt=fmt)
-        m = metrics.write(result, folder) if len(result.t) else None
-        plots = plots and interrupt.requested() is None   # a signal while writing: skip them
-        if plots:
-            from .plot import write_all
-            write_all(result, folder / "plots")
-        return table.name, m
-    name, m = out.commit(write)
-    click.echo(f"{label}: wrote {name}, meta.json{', metrics.json' if m else ''}"
-               f"{', plots/*.png' if plots else ''} to {out.path}", err=True)
-    return m
-
-
-def _summary(m: dict) -> str:
-    def f(v, fmt="{:.3g}"):
-        return "never" if v is None else fmt.format(v)
-    mae = ", ".join(f(v, "{:.4f}") for v in m["mae_f"])
-    return (f"settling (max_i |delta_i| < 0.05 / 0.01): {f(m['t_settle_0.05'], '{:.2f}')} s / "
-            f"{f(m['t_settle_0.01'], '{:.2f}')} s; residual last 20 s: "
-            f"{f(m['delta_max_last20s'], '{:.2g}')}; fault MAE per follower: [{mae}]; "
-            f"theta_hat(T) of follower 1: {[round(v, 3) for v in m['theta_hat_final'][0]]}")
 
 
 LONG_COMMANDS = {"run", "reference", "sweep"}   # they poll for signals (see main)
@@ -130,56 +97,14 @@ def validate(scenario):
                f"(min Re lambda(L_G) = {g.spectrum().real.min():.4g})")
     click.echo(f"  leader observer: {s.gains.leader_observer}, sign: {s.gains.observer_sign}; "
                f"T = {s.t_end:g} s, reference dt = {s.dt:g} s, communication step = "
-               f"{s.communication.step:g} s ({s.communication.scheme})")
-    for line in _communication_lines(s):
+               f"{s.communication.h:g} s ({s.communication.scheme})")
+    for line in communication_lines(s):
         click.echo(f"  {line}")
     if s.gains.c_max is not None:
         click.echo(f"  adaptive gains capped at c_max = {s.gains.c_max:g} (projection; c_i(0) = "
                    f"{', '.join(f'{v:g}' for v in s.initial.c)})")
     if s.unspecified:
         click.echo(f"  not given by the source, chosen here: {', '.join(s.unspecified)}")
-
-
-def _communication_lines(s) -> list[str]:
-    """What the master will do with the communication (the effective rules)."""
-    from .plan import Plan
-    from .scenario import link_names
-    c = s.communication
-    plan = Plan.of(c, s.t_end)          # the grid the run uses
-    h = plan.h
-    out = [f"master: feedthrough {'honoured' if c.feedthrough else 'not honoured (plain ordering)'}"
-           f"; recording every {plan.every} steps = {plan.every * h:.6g} s (requested "
-           f"{c.output_interval:g} s); {plan.k_end} steps"
-           + (f", the last one {plan.last_step:.6g} s" if plan.shorter_last_step else "")]
-    names = link_names(s.graph, s.gains.leader_observer)
-    eff = {n: c.link(n, agent=a) for n, a in names.items()}
-    eff = {n: e for n, e in eff.items() if e.delay or e.loss}
-    if eff:
-        out.append("links: " + "; ".join(
-            f"{n} delay {e.delay} steps" + (f", loss {e.loss:g}" if e.loss else "")
-            for n, e in eff.items()) + (f" (loss seed {c.seed})" if any(e.loss for e in eff.values()) else ""))
-    if c.periods:
-        out.append("periods: " + ", ".join(f"{n} every {p} steps ({p * h:g} s)"
-                                            for n, p in c.periods.items()))
-    for e, t in zip(plan.events, plan.event_times):
-        out.append(f"event: at t = {e.t:g} s (from {t:g} s) "
-                   f"{e.link} weight -> {e.weight:g}" + (" (drops out)" if e.weight == 0 else ""))
-    return out
-
-
-class _Seconds(click.ParamType):
-    """A finite number of seconds > 0 (click's FLOAT takes inf and nan)."""
-
-    name = "seconds"
-
-    def convert(self, value, param, ctx):
-        v = click.FLOAT.convert(value, param, ctx)
-        if not (v > 0 and v < float("inf")):
-            self.fail(f"{value!r} is not a finite number > 0", param, ctx)
-        return v
-
-
-SECONDS = _Seconds()
 
 
 @cli.command()
@@ -190,44 +115,42 @@ SECONDS = _Seconds()
 @click.option("--objective", type=click.Choice(["decay", "feasibility"]), default=None,
               help="Theorem 2: the largest decay rate alpha per inequality, or the plain problem "
                    "at [gains.design] alpha_c (default: decay, unless the scenario sets alpha_c).")
-@click.option("--step", "step", type=SECONDS, default=None,
-              help="Communication step h [s]: also design the cap c_max of the adaptive gains "
+@h_option("Communication step h [s]: also design the cap c_max of the adaptive gains "
                    "certified for the sampled loop at h.")
 @click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
-              help="With --step: the master algorithm (default: the scenario's).")
+              help="With --h: the master algorithm (default: the scenario's).")
 @click.option("--feedthrough/--no-feedthrough", default=None,
-              help="With --step: does the master honour the follower's feedthrough (default: the "
+              help="With --h: does the master honour the follower's feedthrough (default: the "
                    "scenario's).")
 @click.option("--sigma", type=click.FloatRange(min=0), default=None,
-              help="With --step: decay rate [1/s] certified for every mode (default: half the "
+              help="With --h: decay rate [1/s] certified for every mode (default: half the "
                    "decay rate of the loop at c_i(0)).")
 @click.option("--sigma-alt", type=click.FloatRange(min=0), default=None,
-              help="With --step: decay rate [1/s] certified for the alternating modes (default 10).")
+              help="With --h: decay rate [1/s] certified for the alternating modes (default 10).")
 @click.option("--write", "write", type=click.Path(dir_okay=False), default=None,
-              help="With --step: write the scenario with that step and the designed c_max to FILE.")
-def design(scenario, check_paper, as_json, objective, step, scheme, feedthrough, sigma, sigma_alt,
+              help="With --h: write the scenario with that step and the designed c_max to FILE.")
+def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, sigma, sigma_alt,
            write):
     """Solve Theorems 1 and 2 (LMIs, CLARABEL) and print the gains and their certificates;
-    with --step, the cap of the adaptive gains certified for the sampled loop at that step."""
-    import numpy as np
+    with --h, the cap of the adaptive gains certified for the sampled loop at that step."""
 
     from . import lmi
     from .api import design as design_gains
     s = _load(scenario)
     a, gn = s.agents, s.gains
     sc = gn.design
-    if write is not None and step is None:
-        _fail("--write needs --step (the design for a step is what it writes)")
-    if step is None and (scheme or feedthrough is not None or sigma is not None or sigma_alt is not None):
-        _fail("--scheme, --feedthrough, --sigma and --sigma-alt need --step")
-    with _design_errors(scenario):
-        d = design_gains(s, step=step, scheme=scheme, feedthrough=feedthrough, objective=objective,
+    if write is not None and h is None:
+        fail("--write needs --h (the design for a step is what it writes)")
+    if h is None and (scheme or feedthrough is not None or sigma is not None or sigma_alt is not None):
+        fail("--scheme, --feedthrough, --sigma and --sigma-alt need --h")
+    with design_errors(scenario):
+        d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
                          sigma=sigma, sigma_alt=sigma_alt)
     obs, ctl = d.observer, d.controller
     out = {"scenario": s.name, **d.to_dict()}
     checks = []
     if check_paper:
-        with _design_errors(scenario):
+        with design_errors(scenario):
             checks = lmi.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
                                         P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
                                         W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
@@ -260,46 +183,10 @@ def design(scenario, check_paper, as_json, objective, step, scheme, feedthrough,
             click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
                        f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
     if d.cap is not None:
-        for line in _cap_lines(d.cap, d.scenario):
+        for line in cap_lines(d.cap, d.scenario):
             click.echo(line)
     if write is not None:
         click.echo(f"design: wrote {write}", err=True)
-
-
-def _cap_lines(cap, designed) -> list[str]:
-    """What ``design --step`` prints about the cap."""
-    ct = cap.certificate
-    comm = designed.communication
-    star = "none up to 20" if cap.c_star is None else f"{cap.c_star:.6g}"
-    return [
-        f"Sampled loop at h = {cap.h * 1e3:g} ms ({comm.scheme}, feedthrough "
-        f"{'honoured' if comm.feedthrough else 'not honoured'}), the scenario's Lbar, P1, P2:",
-        f"  c*(h) = {star} (uniform gain where rho = 1: no cap above it can be certified)",
-        f"  certified c_max = {cap.c_max:.6g} (written: {designed.gains.c_max:g}): every gain "
-        f"sequence with c_i in [c_i(0), c_max] keeps the loop stable, every mode decaying at "
-        f">= {cap.sigma:.4g} /s (the loop at c_i(0): {cap.sigma0:.4g} /s), the alternating ones "
-        f"at >= {cap.sigma_alt:.4g} /s",
-        f"  certificate: a common quadratic Lyapunov function of the {ct.n_vertices} vertex step "
-        f"maps ({ct.dim} states, {ct.reduced_dim} essential), re-checked in numpy at every "
-        f"vertex: margin {ct.reduced_margin:.3g} (essential), {ct.margin:.3g} (the state); "
-        f"{len(cap.tried)} boxes tried, {cap.wall:.1f} s",
-    ]
-
-
-@contextlib.contextmanager
-def _design_errors(scenario: str):
-    """The LMI design of ``bipcons design``: numpy warnings silenced (the numpy re-check of
-    every certificate decides), any failure one line naming the scenario and [gains.design]."""
-    import numpy as np
-    try:
-        with np.errstate(all="ignore"):
-            yield
-    except BipconsError as e:   # infeasible, not certified
-        raise DesignError(f"{scenario}: gains.design: {e}") from None
-    except (ValueError, ArithmeticError) as e:   # cvxpy refusing NaN/inf data, overflow
-        why = e.args[1] if isinstance(e, OverflowError) and len(e.args) == 2 else e
-        raise DesignError(f"{scenario}: gains.design: the LMIs cannot be posed with these "
-                          f"settings ({why})") from None
 
 
 def _run_options(f):
@@ -312,85 +199,6 @@ def _run_options(f):
     return f
 
 
-class _Bar:
-    """A tqdm progress bar as an engine's ``progress(done, total)`` callback (on a terminal)."""
-
-    def __init__(self, desc: str, enabled: bool):
-        self.desc, self.enabled, self.bar = desc, enabled and sys.stderr.isatty(), None
-
-    def __call__(self, done: int, total: int):
-        if not self.enabled:
-            return
-        if self.bar is None:
-            from tqdm.auto import tqdm
-            self.bar = tqdm(total=total, unit="step", unit_scale=True, desc=self.desc,
-                            leave=False)
-        self.bar.update(done - self.bar.n)
-
-    def __enter__(self):
-        return self if self.enabled else None
-
-    def __exit__(self, *exc):
-        if self.bar is not None:
-            self.bar.close()
-
-
-def _guard(run, out: OutputDir, *, fmt: str, plots: bool, label: str):
-    """Run, then write results; on a stop or a signal write what exists and exit non-zero.
-
-    Called inside :func:`bipcons.interrupt.deferred` (entered by :func:`main` for
-    :data:`LONG_COMMANDS`):
-    signals (SIGINT, SIGTERM, SIGHUP) are only recorded; the run stops at its next
-    communication point or chunk and the partial result is written as a whole, so a second
-    signal never interrupts the write. Exit status 128 + the signal number.
-    """
-    try:
-        result = run()
-    except Interrupted as e:
-        status = interrupt.exit_status(e.signal)
-        if e.result is None:
-            _fail(f"{e}; nothing was written", status)
-        _finish_run(e.result, out, fmt=fmt, plots=False, label=label)
-        t_last = f"{e.result.t[-1]:.3f} s" if len(e.result.t) else "none"
-        _fail(f"{e}; partial results (last sample t = {t_last}) written to {out.path}",
-              status)
-    except SimulationError as e:
-        partial = e.result
-        if partial is None:  # refused before anything ran (a bad step, horizon or scheme)
-            _fail(str(e), EXIT_USAGE)
-        _finish_run(partial, out, fmt=fmt, plots=plots, label=label)
-        _fail(str(e), EXIT_STOPPED)
-    except KeyboardInterrupt as e:   # the third signal, or no handler could be installed
-        partial = getattr(e, "result", None)
-        if partial is not None:
-            _finish_run(partial, out, fmt=fmt, plots=False, label=label)
-        sig = interrupt.requested()
-        _fail(f"interrupted; partial results written to {out.path}" if partial is not None
-              else "interrupted; nothing was written",
-              interrupt.exit_status(sig) if sig else EXIT_INTERRUPTED)
-    m = _finish_run(result, out, fmt=fmt, plots=plots, label=label)
-    sig = interrupt.requested()
-    if sig is not None:   # came after the last step, while writing
-        _fail(f"interrupted by {interrupt.signal_name(sig)} while writing; the complete "
-              f"results were written to {out.path}", interrupt.exit_status(sig))
-    click.echo(_summary(m))
-    return m
-
-
-def _announce(est, what: str) -> None:
-    """Print a long run's estimate (time, memory, disk) before it starts."""
-    if est.announce:
-        click.echo(est.line(what), err=True)
-
-
-def _after_write(what: str) -> None:
-    """A signal that came while the results were written (shielded): exit 128 + signal."""
-    sig = interrupt.requested()
-    if sig is not None:
-        _fail(f"interrupted by {interrupt.signal_name(sig)} while writing; {what}",
-              interrupt.exit_status(sig))
-
-
 @cli.command()
 @scenario_arg
 @_run_options
@@ -399,17 +207,16 @@ def _after_write(what: str) -> None:
 def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
     """Simulate the monolithic closed loop (RK4): the oracle the co-simulation is checked against."""
     from .api import simulate
-    from .budget import reference_estimate
     with OutputDir(out) as od:
         s = _load(scenario)
         try:
             est = reference_estimate(s, t_end=t_end, dt=dt, fmt=fmt, plots=not no_plots)
         except SimulationError as e:
-            _fail(str(e))
+            fail(str(e))
         od.reserve(est.disk)
-        _announce(est, "reference")
-        with _Bar("reference", progress) as bar:
-            _guard(lambda: simulate(s, t_end=t_end, step=dt, progress=bar),
+        announce(est, "reference")
+        with Bar("reference", progress) as bar:
+            guard(lambda: simulate(s, t_end=t_end, dt=dt, progress=bar),
                    od, fmt=fmt, plots=not no_plots, label="reference")
 
 
@@ -424,15 +231,14 @@ def build_fmus(scenario, out):
         paths = orchestrator.build_fmus(s, od.ensure())
     for name, path in paths.items():
         click.echo(f"{name}: {Path(out) / path.name}")
-    _after_write(f"the FMUs are complete in {out}")
+    after_write(f"the FMUs are complete in {out}")
 
 
 @cli.command("export")
 @scenario_arg
 @click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
               help="Output folder (created); writes OUT/<scenario name>.ssp.")
-@click.option("--step", "step", type=SECONDS, default=None,
-              help="Communication step h [s] written into the archive (default: the scenario's).")
+@h_option("Communication step h [s] written into the archive (default: the scenario's).")
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
               help="Where built FMUs are cached (default: the bipcons FMU cache).")
 @click.option("--signed-edges", is_flag=True,
@@ -445,7 +251,7 @@ def build_fmus(scenario, out):
 @click.option("--fmu", "as_fmu", is_flag=True,
               help="Write the whole network as one co-simulation FMU (OUT/<scenario name>.fmu, an "
                    "fmu-manipulation-toolbox container) instead of the SSP archive.")
-def export(scenario, out, step, fmu_dir, signed_edges, shared_fmus, as_fmu):
+def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
     """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos, FMPy),
     or with --fmu the network as one FMU."""
     from .outdir import safe_name
@@ -457,20 +263,19 @@ def export(scenario, out, step, fmu_dir, signed_edges, shared_fmus, as_fmu):
         fmus = Path(fmu_dir) if fmu_dir else None
         if as_fmu:
             from .container import export_fmu
-            path = export_fmu(s, od.ensure(), step=step, fmu_dir=fmus)
+            path = export_fmu(s, od.ensure(), h=h, fmu_dir=fmus)
         else:
             from .export import export_ssp
-            path = export_ssp(s, od.ensure(), step=step, fmu_dir=fmus, signed_edges=signed_edges,
+            path = export_ssp(s, od.ensure(), h=h, fmu_dir=fmus, signed_edges=signed_edges,
                               shared_fmus=shared_fmus)
     click.echo(f"export: wrote {Path(out) / path.name}")
-    _after_write(f"the {'FMU' if as_fmu else 'archive'} {Path(out) / path.name} is complete")
+    after_write(f"the {'FMU' if as_fmu else 'archive'} {Path(out) / path.name} is complete")
 
 
 @cli.command()
 @scenario_arg
 @_run_options
-@click.option("--step", "step", type=SECONDS, default=None,
-              help="Communication step h [s] (default: the scenario's, 1 ms).")
+@h_option("Communication step h [s] (default: the scenario's, 1 ms).")
 @click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
               help="Master algorithm (default: the scenario's, jacobi).")
 @click.option("--output-interval", type=SECONDS, default=None,
@@ -486,7 +291,7 @@ def export(scenario, out, step, fmu_dir, signed_edges, shared_fmus, as_fmu):
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
               help="Where built FMUs are cached (default: OUT/fmus).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, feedthrough, delay,
+def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthrough, delay,
         loss, seed, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from .api import cosimulate
@@ -495,15 +300,15 @@ def run(scenario, out, t_end, fmt, no_plots, step, scheme, output_interval, feed
         s = _load(scenario)
         names = {"delay": "--delay" if delay is not None else "communication.delay"}
         try:
-            est = preflight(s, fmt=fmt, plots=not no_plots, options=names, step=step,
+            est = preflight(s, fmt=fmt, plots=not no_plots, options=names, h=h,
                             scheme=scheme, t_end=t_end, output_interval=output_interval,
                             feedthrough=feedthrough, delay=delay, loss=loss, seed=seed)
         except (SimulationError, ScenarioError, InputError) as e:
-            _fail(str(e))
+            fail(str(e))
         od.reserve(est.disk)
-        _announce(est, "run")
-        with _Bar("co-simulation", progress) as bar:
-            _guard(lambda: cosimulate(s, step=step, scheme=scheme, t_end=t_end,
+        announce(est, "run")
+        with Bar("co-simulation", progress) as bar:
+            guard(lambda: cosimulate(s, h=h, scheme=scheme, t_end=t_end,
                                       output_interval=output_interval, feedthrough=feedthrough,
                                       delay=delay, loss=loss, seed=seed, progress=bar,
                                       fmu_dir=Path(fmu_dir) if fmu_dir else od.real / "fmus"),
@@ -541,10 +346,10 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
     security = None
     if tls_ca_file or tls_cert or tls_key:
         if not scheduler:
-            _fail("--tls-ca-file, --tls-cert and --tls-key go with --scheduler tls://...; the "
+            fail("--tls-ca-file, --tls-cert and --tls-key go with --scheduler tls://...; the "
                   "embedded cluster always uses TLS with temporary credentials")
         if not (tls_ca_file and tls_cert):
-            _fail("--scheduler with TLS needs both --tls-ca-file and --tls-cert")
+            fail("--scheduler with TLS needs both --tls-ca-file and --tls-cert")
         from distributed.security import Security
         security = Security(tls_ca_file=tls_ca_file, tls_client_cert=tls_cert,
                             tls_client_key=tls_key, require_encryption=True)
@@ -557,7 +362,7 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
                                 dashboard=dashboard, output=od,
                                 notice=lambda line: click.echo(line, err=True))
         except Interrupted as e:   # finished points are on disk, sweep.csv lists them
-            _fail(f"{e}; finished points are in {csv_path}" if csv_path.is_file() else
+            fail(f"{e}; finished points are in {csv_path}" if csv_path.is_file() else
                   f"{e}; no point had run", interrupt.exit_status(e.signal))
     e = table.engine
     counts = {s: sum(r["status"] == s for r in table) for s in W.STATUSES}
@@ -571,7 +376,7 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
             return "none" if v is None else f"{v * 1e3:g} ms"
         click.echo(f"  {s['setting']}: stable up to h = {ms(s['largest_stable_h'])}, "
                    f"first diverged at h = {ms(s['first_diverged_h'])}")
-    _after_write(f"every point ran; {csv_path} is complete")
+    after_write(f"every point ran; {csv_path} is complete")
 
 
 @cli.command()
@@ -583,38 +388,17 @@ def report(folder, out):
     from .report import write_report
     path = write_report(Path(folder), Path(out) if out else None)
     click.echo(f"report: wrote {path}")
-    _after_write(f"the page {path} is complete")
-
-
-class _Grid(click.ParamType):
-    """A list of numbers > 0: ``0.001,0.002`` or ``start:stop:count`` (linear)."""
-
-    name = "grid"
-
-    def convert(self, value, param, ctx):
-        if not isinstance(value, str):
-            return value
-        try:
-            if ":" in value:
-                a, b, k = value.split(":")
-                vals = list(np.linspace(float(a), float(b), int(k)))
-            else:
-                vals = [float(v) for v in value.split(",") if v.strip()]
-        except ValueError:
-            self.fail(f"{value!r} is not a comma-separated list or start:stop:count", param, ctx)
-        if not vals or not all(np.isfinite(v) and v > 0 for v in vals):
-            self.fail(f"{value!r}: expected finite numbers > 0", param, ctx)
-        return vals
+    after_write(f"the page {path} is complete")
 
 
 @cli.command()
 @scenario_arg
 @click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
               help="Output folder: stability.json, stability_chart.png.")
-@click.option("--h", "h", type=_Grid(), default=None,
+@click.option("--h", "h", type=Grid(), default=None,
               help="Communication steps [s]: 0.001,0.002,... or start:stop:count "
                    "(default 0.0005:0.01:40).")
-@click.option("--c", "c", type=_Grid(), default=None,
+@click.option("--c", "c", type=Grid(), default=None,
               help="Uniform coupling gains (default: 60 log-spaced in [0.5, 10]).")
 @click.option("--scheme", type=click.Choice(["jacobi", "gauss-seidel"]), default=None,
               help="Master algorithm (default: the scenario's).")
@@ -640,7 +424,7 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
             table = next((folder / f"timeseries.{e}" for e in ("parquet", "csv")
                           if (folder / f"timeseries.{e}").exists()), None)
             if table is None:
-                _fail(f"--run {folder}: no timeseries.parquet or timeseries.csv")
+                fail(f"--run {folder}: no timeseries.parquet or timeseries.csv")
             SimResult.read(table)
         try:
             ls = S.LoopSettings.of(s, scheme=scheme, feedthrough=feedthrough,
@@ -649,7 +433,7 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
             res = S.analyse(s, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
                             observer_u=observer_u)
         except (ValueError, FileNotFoundError) as e:
-            _fail(str(e))
+            fail(str(e))
         path = od.commit(lambda folder: res.write(folder, plot=not no_plots))
     click.echo(f"stability: wrote {path.name}{'' if no_plots else ', stability_chart.png'} to {out}",
                err=True)
@@ -663,7 +447,7 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
                    f"observed {p['observed']}"
                    f"{' at t = %.3g s' % p['t_diverged'] if p['t_diverged'] is not None else ''}"
                    f" -> {'agrees' if p['agrees'] else 'DISAGREES'}")
-    _after_write(f"the complete analysis was written to {out}")
+    after_write(f"the complete analysis was written to {out}")
 
 
 def _stopped(command: str | None, sig: int | None):
@@ -671,8 +455,8 @@ def _stopped(command: str | None, sig: int | None):
     sig = sig or interrupt.requested() or interrupt.last_signal()
     left = LEFT_BY_SIGNAL.get(command or "")
     if sig is None:
-        _fail("interrupted", EXIT_INTERRUPTED)
-    _fail(f"{command}: interrupted by {interrupt.signal_name(sig)}{'; ' + left if left else ''}",
+        fail("interrupted", EXIT_INTERRUPTED)
+    fail(f"{command}: interrupted by {interrupt.signal_name(sig)}{'; ' + left if left else ''}",
           interrupt.exit_status(sig))
 
 
@@ -689,6 +473,7 @@ def main(argv=None):
     others run inside :func:`bipcons.interrupt.immediate` (a signal stops them at once, exit
     128 + the signal, with one line saying what was written)."""
     os.environ.setdefault("MPLBACKEND", "Agg")  # figures go to files; no display needed
+    warnings.showwarning = show_warning         # "bipcons: warning: ..." (a renamed key, ...)
     command = _command(argv)
     polls = command in LONG_COMMANDS
     with interrupt.deferred(), (contextlib.nullcontext() if polls else interrupt.immediate()):
@@ -701,21 +486,21 @@ def main(argv=None):
                 e.show()
                 sys.exit(e.exit_code)
             except BipconsError as e:
-                _fail(str(e))
+                fail(str(e))
             except interrupt.Stop as e:
                 _stopped(command, e.signal)
             except KeyboardInterrupt:
                 _stopped(command, None)
             except OSError as e:
                 name = getattr(e, "filename", None)
-                _fail(f"{name}: {e.strerror or e}" if name else str(e.strerror or e))
+                fail(f"{name}: {e.strerror or e}" if name else str(e.strerror or e))
             except MemoryError:
-                _fail("not enough memory: the estimate made before the work started was too "
+                fail("not enough memory: the estimate made before the work started was too "
                       "low; shorten --t-end, lengthen --output-interval or use fewer points")
         except SystemExit as e:
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-            _leave(code, hard=True)
-        _leave(rv if isinstance(rv, int) else 0, hard=True)
+            leave(code, hard=True)
+        leave(rv if isinstance(rv, int) else 0, hard=True)
 
 
 if __name__ == "__main__":

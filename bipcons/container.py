@@ -26,14 +26,15 @@ Values cross between its FMUs once per step, so ``delta[i,j]`` reported at ``t_k
 from __future__ import annotations
 
 import json
-import os
 import logging
+import os
 import re
 import shutil
 import tempfile
 from pathlib import Path
 
 from .errors import BipconsError
+from .renames import keywords
 
 __all__ = ["CONSENSUS", "ContainerError", "description", "export_fmu", "outputs"]
 
@@ -75,12 +76,12 @@ def outputs(scenario) -> list[tuple[str, str, str]]:
     return out
 
 
-def description(scenario, *, step: float | None = None) -> tuple[dict, dict]:
+def description(scenario, *, h: float | None = None) -> tuple[dict, dict]:
     """The container description (the toolbox's JSON) and the FMU spec of each embedded FMU
     (``{file name: FMUSpec}``)."""
     from .export import system
     from .fmus.build import FMUSpec
-    sysm = system(scenario, step=step, per_instance=True)
+    sysm = system(scenario, h=h, per_instance=True)
     N, n = scenario.n_followers, scenario.dims.n
     specs = {f"{c.name}.fmu": c.spec for c in sysm.components}
     d = {f"d[{i + 1}]": float(scenario.d[i]) for i in range(N)}
@@ -101,7 +102,7 @@ def description(scenario, *, step: float | None = None) -> tuple[dict, dict]:
     start += [[f"{CONSENSUS}.fmu", k, repr(v)] for k, v in d.items()]
     desc = {
         "name": f"{_ident(scenario.name)}.fmu",
-        "step_size": sysm.step,
+        "step_size": sysm.h,
         "mt": False, "profiling": False, "sequential": False,
         "auto_link": False, "auto_input": False, "auto_output": False,
         "auto_parameter": False, "auto_local": False,
@@ -113,10 +114,11 @@ def description(scenario, *, step: float | None = None) -> tuple[dict, dict]:
     return desc, specs
 
 
-def export_fmu(scenario, out_dir, *, step: float | None = None, fmu_dir=None) -> Path:
+@keywords(step="h")
+def export_fmu(scenario, out_dir, *, h: float | None = None, fmu_dir=None) -> Path:
     """Write ``out_dir/<scenario name>.fmu`` (see the module docstring); return its path.
 
-    ``step`` overrides the scenario's communication step; ``fmu_dir`` is the FMU build cache."""
+    ``h`` overrides the scenario's communication step; ``fmu_dir`` is the FMU build cache."""
     try:
         from fmu_manipulation_toolbox.assembly import Assembly
     except ImportError:
@@ -126,7 +128,7 @@ def export_fmu(scenario, out_dir, *, step: float | None = None, fmu_dir=None) ->
     from .fmus.build import build_fmu
     from .outdir import part_file, safe_name
     name = safe_name(scenario.name, where=f"{scenario.path or 'scenario'}: name")
-    desc, specs = description(scenario, step=step)
+    desc, specs = description(scenario, h=h)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     target = out / f"{name}.fmu"

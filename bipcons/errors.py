@@ -28,6 +28,7 @@ __all__ = [
     "InputError",
     "DimensionError",
     "OutputError",
+    "RenamedKeyWarning",
 ]
 
 
@@ -187,3 +188,9 @@ class InputError(BipconsError, ValueError):
 class DimensionError(InputError):
     """An array argument of the wrong number of dimensions or shape (python-control's
     ``ControlDimension``); ``argument`` names it."""
+
+
+class RenamedKeyWarning(FutureWarning):
+    """A scenario file uses a key's old name (``communication.step``, now
+    ``communication.h``): it is read as the new one; the message names both
+    (:data:`bipcons.renames.FILE_KEYS`)."""

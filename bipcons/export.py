@@ -41,6 +41,7 @@ import numpy as np
 
 from . import profiles as pf
 from .errors import BipconsError
+from .renames import keywords
 
 __all__ = [
     "SSD_NS",
@@ -83,7 +84,7 @@ class System:
     name: str
     components: list                 # of Component
     connections: list                # of (source "comp.var", target "comp.var", factor or None)
-    step: float
+    h: float                         # the communication step [s]
     t_end: float
     signals: dict = field(default_factory=dict)   # none: every signal comes from an FMU
 
@@ -121,7 +122,8 @@ def record_columns(scenario) -> dict[str, list[str]]:
     return {s.name: [ssp(b) for b in net.record[s.name]] for s in signals.SERIES}
 
 
-def system(scenario, *, step: float | None = None, signed_edges: bool = False,
+@keywords(step="h")
+def system(scenario, *, h: float | None = None, signed_edges: bool = False,
            per_instance: bool = False) -> System:
     """The scenario's co-simulation as SSP components and connections (no files written).
 
@@ -133,7 +135,7 @@ def system(scenario, *, step: float | None = None, signed_edges: bool = False,
     from .orchestrator.network import network
     from .plan import Plan
     net = network(scenario)
-    plan = Plan.grid(scenario.communication.step if step is None else step, scenario.t_end)
+    plan = Plan.grid(scenario.communication.h if h is None else h, scenario.t_end)
     h = plan.h
     sig_index = {name: i for i, name in enumerate(net.signals)}
     comps = []
@@ -266,7 +268,7 @@ def _ssd(sysm: System, sources: dict) -> bytes:
     ann = ET.SubElement(ET.SubElement(de, f"{d}Annotations"), f"{{{SSC_NS}}}Annotation",
                         type="com.opensimulationplatform")
     alg = ET.SubElement(ann, f"{{{OSP_NS}}}Algorithm")
-    ET.SubElement(alg, f"{{{OSP_NS}}}FixedStepAlgorithm", baseStepSize=_num(sysm.step))
+    ET.SubElement(alg, f"{{{OSP_NS}}}FixedStepAlgorithm", baseStepSize=_num(sysm.h))
     ET.indent(root, space="  ")
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
 
@@ -286,7 +288,7 @@ def _osp(sysm: System, sources: dict) -> bytes:
     o = f"{{{OSP_SYS_NS}}}"
     root = ET.Element(f"{o}OspSystemStructure", version="0.1")
     ET.SubElement(root, f"{o}StartTime").text = "0.0"
-    ET.SubElement(root, f"{o}BaseStepSize").text = _num(sysm.step)
+    ET.SubElement(root, f"{o}BaseStepSize").text = _num(sysm.h)
     ET.SubElement(root, f"{o}Algorithm").text = "fixedStep"
     sims = ET.SubElement(root, f"{o}Simulators")
     for c in sysm.components:
@@ -308,12 +310,13 @@ def _osp(sysm: System, sources: dict) -> bytes:
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
 
 
-def export_ssp(scenario, out_dir, *, step: float | None = None, fmu_dir=None,
+@keywords(step="h")
+def export_ssp(scenario, out_dir, *, h: float | None = None, fmu_dir=None,
                signed_edges: bool = False, shared_fmus: bool = False,
                validate: bool = True) -> Path:
     """Write ``out_dir/<scenario name>.ssp`` (see the module docstring); return its path.
 
-    ``step`` overrides the scenario's communication step; ``fmu_dir`` is the FMU build cache
+    ``h`` overrides the scenario's communication step; ``fmu_dir`` is the FMU build cache
     (default :func:`bipcons.fmus.build.default_cache_dir`); ``shared_fmus``: one FMU per kind
     and shape instead of one per instance. With ``validate`` the .ssd is checked against the
     SSP 1.0 schema that fmpy ships (needs ``lxml``; skipped without it). The file name is
@@ -325,7 +328,7 @@ def export_ssp(scenario, out_dir, *, step: float | None = None, fmu_dir=None,
     from .fmus.build import build_fmu
     from .outdir import part_file, safe_name
     file_name = safe_name(scenario.name, where=f"{scenario.path or 'scenario'}: name") + ".ssp"
-    sysm = system(scenario, step=step, signed_edges=signed_edges, per_instance=not shared_fmus)
+    sysm = system(scenario, h=h, signed_edges=signed_edges, per_instance=not shared_fmus)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     built, sources = {}, {}

@@ -67,7 +67,7 @@ class Plan:
     def of(cls, communication, t_end: float | None = None, *, t0: float = 0.0) -> "Plan":
         """The plan of a :class:`~bipcons.scenario.Communication` over ``t_end`` s from ``t0``
         (open-ended without ``t_end``)."""
-        return cls.grid(communication.step, t_end, t0=t0,
+        return cls.grid(communication.h, t_end, t0=t0,
                         output_interval=communication.output_interval,
                         events=communication.events)
 
@@ -160,7 +160,7 @@ class Plan:
 
     def meta(self) -> dict:
         """The plan's part of ``meta.json`` (effective values and the rules)."""
-        return {"step": self.h, "t_end": self.t_end - self.t0, "output_interval": self.output_interval,
+        return {"h": self.h, "t_end": self.t_end - self.t0, "output_interval": self.output_interval,
                 "output_interval_requested": self.output_interval_requested,
                 "record_every": self.every, "recording_rule": RECORDING_RULE,
                 "n_steps": self.k_end, "last_step": self.last_step, "horizon_rule": HORIZON_RULE,

@@ -28,10 +28,10 @@ import math
 from datetime import UTC, datetime
 from pathlib import Path
 
-from . import __version__, interrupt
+from . import interrupt
 from .errors import BipconsError
-from .results import (ENGINE, META, METRICS, STABILITY, SWEEP, ResultFileError, read_csv_rows,
-                      read_json)
+from .results import ENGINE, META, METRICS, STABILITY, SWEEP, ResultFileError, read_csv_rows, read_json
+from .version import __version__
 
 __all__ = ["write_report", "render", "kind_of", "PAPER_CLAIMS", "ReportError"]
 
@@ -203,7 +203,7 @@ def _run_sections(folder: Path) -> tuple[str, list]:
 
 def _drawn_figures(folder: Path) -> str:
     """Figures of a run written without plots, drawn from its time series."""
-    from .plot import FIGURES, _plt
+    from .plot import FIGURES, save
     from .results import SimResult
     table = next((p for p in (folder / "timeseries.parquet", folder / "timeseries.csv")
                   if p.is_file()), None)
@@ -212,14 +212,10 @@ def _drawn_figures(folder: Path) -> str:
     result = SimResult.read(table)
     if len(result.t) < 2:
         return "<p class='note'>Too few samples to draw.</p>"
-    plt = _plt()
     out = []
     for name, make in FIGURES.items():
-        fig = make(result)
-        fig.tight_layout()
         buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=90)
-        plt.close(fig)
+        save(make(result), buf, dpi=90)
         out.append(_figure(buf.getvalue(), name))
     return "\n".join(out)
 

@@ -21,16 +21,16 @@ import csv
 import io
 import json
 import math
-import os
 import platform
-import stat
 from pathlib import Path
 
 import numpy as np
 
-from . import __version__, signals
+from . import signals
 from .dynamics import consensus_error, reference_error
 from .errors import BipconsError
+from .tomlfile import read_text_file
+from .version import __version__
 
 __all__ = ["SimResult", "versions", "ResultFileError", "read_json", "read_csv_rows",
            "read_text", "META", "METRICS", "STABILITY", "SWEEP", "ROW", "ENGINE"]
@@ -45,22 +45,8 @@ class ResultFileError(BipconsError, ValueError):
 # =========================================================================== validated loaders
 def read_text(path, *, limit: int = MAX_FILE_BYTES) -> str:
     """The UTF-8 text of a results file: only a regular file of at most ``limit`` bytes."""
-    path = Path(path)
-    try:
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            raise ResultFileError(f"{path}: not a regular file")
-        if st.st_size > limit:
-            raise ResultFileError(f"{path}: {st.st_size / 2**20:.0f} MiB, larger than any "
-                                  "file bipcons writes")
-        raw = path.read_bytes()
-    except OSError as e:
-        raise ResultFileError(f"{path}: cannot read the file: {e.strerror or e}") from None
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise ResultFileError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}): "
-                              "damaged or not written by bipcons") from None
+    return read_text_file(Path(path), what="results file", error=ResultFileError, limit=limit,
+                          not_text=": damaged or not written by bipcons")
 
 
 _NUM = (int, float)
@@ -294,9 +280,11 @@ class SimResult:
     def plot(self, which: str = "consensus", *, ax=None):
         """Draw one of the paper's figures and return its matplotlib ``Figure``: ``which`` is
         ``"states"`` (Fig. 2), ``"faults"`` (3), ``"leader_estimates"`` (4), ``"leader_errors"``
-        (5), ``"state_errors"`` (6), ``"reference_errors"`` (7) or ``"consensus"``."""
+        (5), ``"state_errors"`` (6), ``"reference_errors"`` (7) or ``"consensus"``. ``ax``: the
+        axes to draw into (one per panel: per component, or per follower for ``"faults"``;
+        see :mod:`bipcons.plot`)."""
         from . import plot
-        return plot.figure(self, which)
+        return plot.figure(self, which, ax=ax)
 
     # ------------------------------------------------------------------ tables
     def columns(self) -> dict[str, np.ndarray]:

@@ -86,7 +86,7 @@ class LoopSettings:
     @classmethod
     def of(cls, scenario, *, at: float = 0.0, **over) -> "LoopSettings":
         """The scenario's ``[communication]`` (events up to time ``at``), with overrides."""
-        from .scenario import link_names
+        from .orchestrator.network import link_names
         comm = scenario.communication
         names = link_names(scenario.graph, scenario.gains.leader_observer)
         delays = {n: comm.link(n, agent=a).delay for n, a in names.items()
@@ -103,7 +103,7 @@ class LoopSettings:
         links = meta.get("links") or {}
         delays = {n: int(v.get("delay", 0)) for n, v in links.items()
                   if not n.startswith("leader") and int(v.get("delay", 0))}
-        step = float(meta.get("step", scenario.communication.step))
+        step = float(meta.get("h", meta.get("step", scenario.communication.h)))  # "step": before 0.3
         weights = {}
         for e in meta.get("events") or []:
             weights[e["link"]] = e["weight"]   # the last one wins (the chart is for late times)
@@ -123,9 +123,10 @@ class LoopSettings:
         """The :class:`~bipcons.scenario.Communication` the master runs with: these settings,
         loss-free, the weights in effect from t = 0 (validated and its names checked:
         :class:`~bipcons.errors.ScenarioError`)."""
-        from .scenario import Communication, Link, LinkEvent, check_names
-        return check_names(Communication(
-            step=h, scheme=self.scheme, feedthrough=self.feedthrough,
+        from .orchestrator.network import checked
+        from .scenario import Communication, Link, LinkEvent
+        return checked(Communication(
+            h=h, scheme=self.scheme, feedthrough=self.feedthrough,
             links={n: Link(delay=d) for n, d in self.delays.items()}, periods=dict(self.periods),
             events=tuple(LinkEvent(0.0, n, w) for n, w in self.weights.items())), scenario)
 
@@ -228,7 +229,7 @@ class _Loop:
         from .orchestrator.linear import ZeroSignals, linear_slaves
         from .orchestrator.run import algorithm, link_effects
         from .plan import Plan
-        net, comm = self.net, dataclasses.replace(self.comm, step=h)
+        net, comm = self.net, dataclasses.replace(self.comm, h=h)
         width = self.width if width is None else width
         slaves = linear_slaves(net, self.params, c=c, h=h, latch=self.st.observer_u == "reported",
                                width=width)
@@ -510,10 +511,11 @@ class StabilityResult:
             self.plot(out / "stability_chart.png")
         return path
 
-    def plot(self, path=None):
-        """The stability chart (see :func:`bipcons.plot.stability_chart`)."""
+    def plot(self, path=None, *, ax=None):
+        """The stability chart (:func:`bipcons.plot.stability_chart`, drawn into ``ax`` when
+        given); with ``path`` also saved there as PNG."""
         from .plot import stability_chart
-        fig = stability_chart(self)
+        fig = stability_chart(self, ax=ax)
         if path is not None:
             fig.savefig(path, dpi=130, bbox_inches="tight")
         return fig

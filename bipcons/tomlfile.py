@@ -1,5 +1,8 @@
-"""Write scenario data as TOML (the reader is the standard library's ``tomllib``).
+"""TOML files: a user's file read with guards, parsed with one-line errors, data written back.
 
+:func:`read_text_file` reads only a regular file of at most :data:`MAX_BYTES` (a FIFO or a device
+is refused before it is opened for reading); :func:`parse` turns ``tomllib``'s errors into one line
+naming the file, the line and the column (scenario and sweep files read through both).
 :func:`dumps` turns the data of a scenario file (:meth:`bipcons.scenario.Scenario.to_data`:
 nested dicts, lists, strings, numbers, booleans) into TOML text that ``tomllib`` reads back as
 the same data: top-level tables become ``[table]`` sections (their sub-tables ``[table.sub]``),
@@ -11,9 +14,71 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
+import stat
+import tomllib
 
-__all__ = ["dumps"]
+__all__ = ["dumps", "parse", "read_text_file", "MAX_BYTES", "MAX_DEPTH"]
+
+MAX_BYTES = 10 * 2**20      # an input file is at most 10 MiB
+MAX_DEPTH = 32              # arrays and tables nested at most this deep (bipcons.schema.scan)
+
+_TOML_AT = re.compile(r"^(.*?)\s*\(at line (\d+), column (\d+)\)$")
+
+
+def _kind(mode: int) -> str:
+    for test, what in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return what
+    return "not a regular file"
+
+
+def read_text_file(path, *, what: str = "scenario file", error=ValueError, limit: int = MAX_BYTES,
+                   not_text: str = "") -> str:
+    """The UTF-8 text of a user's input file; problems raise ``error`` naming ``path``.
+
+    Only a regular file of at most ``limit`` bytes is read (a FIFO or a device is refused
+    before it is opened for reading, so neither blocks nor streams forever). ``what`` names
+    the kind of file in messages (``"scenario file"``, ``"sweep file"``, ``"results file"``);
+    ``not_text`` is added to the message about a file that is not UTF-8."""
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise error(f"{path}: is {_kind(st.st_mode)}, not a {what}")
+        if st.st_size > limit:
+            raise error(f"{path}: is {st.st_size / 2**20:.1f} MiB; a {what} may "
+                        f"be at most {limit // 2**20} MiB")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        with os.fdopen(fd, "rb") as fh:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):   # replaced since the stat
+                raise error(f"{path}: is {_kind(os.fstat(fd).st_mode)}, not a {what}")
+            raw = fh.read(limit + 1)
+        if len(raw) > limit:
+            raise error(f"{path}: is larger than {limit // 2**20} MiB, the limit for "
+                        f"a {what}")
+    except OSError as e:
+        raise error(f"{path}: cannot read the file: {e.strerror}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise error(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}){not_text}") from None
+
+
+def parse(text: str, path: str, *, error=ValueError) -> dict:
+    """``tomllib.loads(text)``; invalid TOML raises ``error`` as one line naming ``path``, the
+    line and the column."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        m = _TOML_AT.match(str(e))
+        where = f"line {m.group(2)}, column {m.group(3)}: " if m else ""
+        raise error(f"{path}: {where}invalid TOML: {m.group(1) if m else e}") from None
+    except RecursionError:
+        raise error(f"{path}: invalid TOML: arrays or tables nested too deeply to "
+                    f"parse (at most {MAX_DEPTH} levels are allowed)") from None
 
 _BARE = re.compile(r"^[A-Za-z0-9_-]+$")
 

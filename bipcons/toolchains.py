@@ -69,7 +69,7 @@ def _group(columns):
 
 
 # --------------------------------------------------------------------------- libcosim
-def run_libcosim(folder, columns, *, t_end: float, every: int = 1, step: float | None = None,
+def run_libcosim(folder, columns, *, t_end: float, every: int = 1, h: float | None = None,
                  record: bool = True, osp: bool = False):
     """Run the unzipped .ssp ``folder`` in libcosim (see the module docstring).
 
@@ -85,7 +85,7 @@ def run_libcosim(folder, columns, *, t_end: float, every: int = 1, step: float |
 
     CosimLogging.log_output_level(CosimLogLevel.ERROR)   # DEBUG to stdout otherwise
     sysm = read_ssd(folder)
-    h = float(sysm.step if step is None else step)
+    h = float(sysm.h if h is None else h)
     k_end = steps(t_end, h)
     h_ns = round(h * 1e9)
     if osp:
@@ -165,7 +165,7 @@ def _first_sample(lib, ts, plan, row):
 
 
 # --------------------------------------------------------------------------- ecos
-def run_ecos(folder, columns, *, t_end: float, every: int = 1, step: float | None = None,
+def run_ecos(folder, columns, *, t_end: float, every: int = 1, h: float | None = None,
              record: bool = True, parameter_set: bool = True):
     """Run the unzipped .ssp ``folder`` in ecos (see the module docstring); ``parameter_set``:
     apply the archive's .ssv sets (``init(parameter_set=<name>)``), or none (the FMUs' own
@@ -173,7 +173,7 @@ def run_ecos(folder, columns, *, t_end: float, every: int = 1, step: float | Non
     from ecospy import EcosSimulation
     from ecospy.lib import dll
     sysm = read_ssd(folder)
-    h = float(sysm.step if step is None else step)
+    h = float(sysm.h if h is None else h)
     k_end = steps(t_end, h)
     sim = EcosSimulation(step_size=h, ssp_path=str(Path(folder)))
     try:
@@ -256,7 +256,7 @@ class NanosecondTimes:
         self.inner.step(a * 1e-9, (b - a) * 1e-9, *rest)
 
 
-def run_bipcons(folder, columns, *, t_end: float, every: int = 1, step: float | None = None,
+def run_bipcons(folder, columns, *, t_end: float, every: int = 1, h: float | None = None,
                 feedthrough: bool = True, divergence_bound: float = 1e6,
                 nanosecond_times: bool = False):
     """Run the unzipped .ssp ``folder`` with bipcons' master (Jacobi).
@@ -273,7 +273,7 @@ def run_bipcons(folder, columns, *, t_end: float, every: int = 1, step: float | 
     if any(f is not None and f != 1.0 for _, _, f in sysm.connections):
         raise SimulationError(f"{folder}: bipcons' master does not apply LinearTransformation "
                               "(export without signed_edges)")
-    h = float(sysm.step if step is None else step)
+    h = float(sysm.h if h is None else h)
     k_end = steps(t_end, h)
     insts = [_Instance(c) for c in sysm.components]
     net = _Net(insts, [(a, b) for a, b, _ in sysm.connections])
@@ -291,7 +291,7 @@ def run_bipcons(folder, columns, *, t_end: float, every: int = 1, step: float | 
 _FMPY_ROW_SHIFT = 1      # simulate_ssp's row k holds the values after step k + 1
 
 
-def run_fmpy(ssp, columns, *, t_end: float, every: int = 1, step: float | None = None,
+def run_fmpy(ssp, columns, *, t_end: float, every: int = 1, h: float | None = None,
              initial_exchange: bool = False):
     """FMPy's ``simulate_ssp`` on the zipped archive ``ssp``, no parameter set.
 
@@ -311,7 +311,7 @@ def run_fmpy(ssp, columns, *, t_end: float, every: int = 1, step: float | None =
     with zipfile.ZipFile(ssp) as z:
         root = ET.fromstring(z.read("SystemStructure.ssd"))
     fsa = root.find(f".//{{{OSP_NS}}}FixedStepAlgorithm")
-    h = float(step if step is not None else fsa.get("baseStepSize"))
+    h = float(h if h is not None else fsa.get("baseStepSize"))
     k_end = steps(t_end, h)
     saved = S.get_connections, S.do_step
     if initial_exchange:
@@ -339,12 +339,12 @@ def run_fmpy(ssp, columns, *, t_end: float, every: int = 1, step: float | None =
     return (rows + _FMPY_ROW_SHIFT) * h, Y, wall
 
 
-def run_container(fmu, columns, *, t_end: float, every: int = 1, step: float | None = None):
+def run_container(fmu, columns, *, t_end: float, every: int = 1, h: float | None = None):
     """The network as one FMU in ``fmpy.simulate_fmu`` (``columns``: its output names); the
     samples at ``t = k * every * h``, ``k = 0..``, with ``h`` its DefaultExperiment step."""
     import fmpy
     md = fmpy.read_model_description(str(fmu))
-    h = float(step if step is not None else md.defaultExperiment.stepSize)
+    h = float(h if h is not None else md.defaultExperiment.stepSize)
     steps(t_end, h)
     wall = _time.perf_counter()
     r = fmpy.simulate_fmu(str(fmu), stop_time=t_end, step_size=h, output_interval=every * h,
@@ -390,19 +390,20 @@ def _ecos_config(columns, every: int, path: Path) -> None:
                     "  </ecos:components>\n</ecos:CsvConfig>\n")
 
 
-def run_ecos_cli(ssp, columns, *, t_end: float, every: int = 1, step: float | None = None,
+def run_ecos_cli(ssp, columns, *, t_end: float, every: int = 1, h: float | None = None,
                  workdir, timeout: float = 1800.0):
     """ecospy's ``ecos simulate`` program (C++, no Python) on the zipped archive ``ssp``, no
     ``--parameterSet``, with ``PATH`` and the TBB folder as its only environment. Returns its
     CSV (6 decimals, as ecos prints) and the simulation's wall time as ecos reports it. ecos dies with
     SIGFPE for fewer than 10 steps (its progress report): ``t_end`` must be >= 10 h."""
     import subprocess
+
     from .export import read_ssd, unzip
     workdir = Path(workdir)
     exe, tbb = ecos_program(workdir / "ecos")
     with tempfile.TemporaryDirectory(prefix="bipcons_ecos_") as tmp:
         name = read_ssd(unzip(ssp, Path(tmp) / "x")).name
-        h = float(step if step is not None else read_ssd(Path(tmp) / "x").step)
+        h = float(h if h is not None else read_ssd(Path(tmp) / "x").h)
     steps(t_end, h)
     _ecos_config(columns, every, workdir / "csv.xml")
     out = workdir / f"{name}.csv"
@@ -429,7 +430,7 @@ def run_ecos_cli(ssp, columns, *, t_end: float, every: int = 1, step: float | No
     return t, Y, wall
 
 
-def run_c_host(folder, columns, *, t_end: float, program, workdir, step: float | None = None,
+def run_c_host(folder, columns, *, t_end: float, program, workdir, h: float | None = None,
                timeout: float = 1800.0):
     """The C host (``tests/hosts/fmi2_host.c``, compiled: ``program``) on the unzipped archive
     ``folder``: it sets no parameter (the FMUs' start values), steps in libcosim's order and
@@ -439,7 +440,7 @@ def run_c_host(folder, columns, *, t_end: float, program, workdir, step: float |
 
     import fmpy
     sysm = read_ssd(folder)
-    h = float(sysm.step if step is None else step)
+    h = float(sysm.h if h is None else h)
     k_end = steps(t_end, h)
     workdir = Path(workdir)
     names = [c.name for c in sysm.components]
@@ -467,14 +468,14 @@ def run_c_host(folder, columns, *, t_end: float, program, workdir, step: float |
     return C[:, 0], C[:, 1:], float(p.stdout.split()[1])
 
 
-def run_cosim_c(folder, columns, *, t_end: float, program, workdir, step: float | None = None,
+def run_cosim_c(folder, columns, *, t_end: float, program, workdir, h: float | None = None,
                 timeout: float = 1800.0):
     """libcosim's C library called from C (``tests/hosts/cosim_host.c``, compiled:
     ``program``) on the unzipped archive ``folder``, ``PATH`` its only environment. libcosim
     initialises on its first step: the samples are steps ``1..t_end/h``. Returns
     ``(t, Y, stepping wall)``."""
     import subprocess
-    h = float(read_ssd(folder).step if step is None else step)
+    h = float(read_ssd(folder).h if h is None else h)
     k_end = steps(t_end, h)
     out = Path(workdir) / "cosim.csv"
     p = subprocess.run([str(program), str(folder), str(k_end), str(round(h * 1e9)), str(out),
@@ -493,7 +494,7 @@ RUNNERS = {"libcosim": run_libcosim, "ecos": run_ecos, "bipcons": run_bipcons, "
 
 
 def run_in_subprocess(host: str, folder, scenario_path, *, t_end: float, every: int = 1,
-                      step: float | None = None, timeout: float = 1800.0, **options):
+                      h: float | None = None, timeout: float = 1800.0, **options):
     """Run ``host`` (a key of :data:`RUNNERS`) on the unzipped .ssp in a fresh interpreter (a
     crash of a third-party master, or pythonfmu's heap problem at exit, cannot take the caller
     down); for ``fmpy`` ``folder`` is the zipped .ssp, for ``container`` the FMU of
@@ -505,7 +506,7 @@ def run_in_subprocess(host: str, folder, scenario_path, *, t_end: float, every: 
     with tempfile.TemporaryDirectory(prefix="bipcons_host_") as tmp:
         out = Path(tmp) / "out.npz"
         args = dict(host=host, folder=str(folder), scenario=str(scenario_path), t_end=t_end,
-                    every=every, step=step, out=str(out), options=options)
+                    every=every, h=h, out=str(out), options=options)
         p = subprocess.run([sys.executable, "-m", "bipcons.toolchains", json.dumps(args)],
                            capture_output=True, text=True, timeout=timeout, check=False)
         if p.returncode != 0 or not out.is_file():
@@ -530,7 +531,7 @@ def _main(argv) -> int:
         cols = [c for v in record_columns(load(a["scenario"])).values() for c in v]
     try:
         t, Y, wall = RUNNERS[a["host"]](a["folder"], cols, t_end=a["t_end"], every=a["every"],
-                                       step=a["step"], **a["options"])
+                                       h=a["h"], **a["options"])
         np.savez(a["out"], t=t, Y=Y, wall=wall, columns=np.array(cols))
         code = 0
     except Exception as e:  # noqa: BLE001 - reported to the parent on stderr

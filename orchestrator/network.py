@@ -10,21 +10,97 @@ Instances: ``leader``, ``plant1..N``, ``follower1..N`` (1-based like the paper).
   (``g_i > 0``, distributed form);
 * the fault profile ``f_i`` (a manipulator signal ``fault:plant<i>.f[k]``) ``-> plant<i>.f``.
 
-Every matrix, gain, weight and initial state is passed as an FMU parameter.
+Every matrix, gain, weight and initial state is passed as an FMU parameter. The names of
+instances and links are written here once (:func:`instance_names`, :func:`link_names`): the
+scenario loader checks ``[communication]`` against them (:func:`check_names`) and the master,
+the stability analysis and ``bipcons validate`` use them.
 """
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .. import profiles as pf
 from .. import signals
+from ..errors import ScenarioError
+from ..fieldpath import FieldError
 from ..fmus.build import FMUSpec
-from ..fmus.runtime.base import element_names
+from ..signals import element_names
 
-__all__ = ["Instance", "Network", "network", "link_entries"]
+__all__ = ["Instance", "Network", "network", "link_entries", "instance_names", "link_names",
+           "edge_names", "check_names", "checked"]
+
+
+# --------------------------------------------------------------------------- names
+def instance_names(n_followers: int) -> list[str]:
+    """``leader``, then ``plant<i>``, ``follower<i>`` for every follower (1-based)."""
+    return ["leader"] + [f"{k}{i + 1}" for i in range(n_followers) for k in ("plant", "follower")]
+
+
+def link_names(graph, leader_observer: str = "central") -> dict[str, bool]:
+    """Every link of the co-simulation: ``{"SRC->DST": is an agent link}`` (SPEC section 8)."""
+    out = {}
+    for i in range(graph.n_followers):
+        fo = f"follower{i + 1}"
+        if leader_observer == "central" or graph.g[i] > 0:
+            out[f"leader->{fo}"] = True
+        for j in graph.in_neighbours(i):
+            out[f"follower{int(j) + 1}->{fo}"] = True
+        out[f"plant{i + 1}->{fo}"] = False
+        out[f"{fo}->plant{i + 1}"] = False
+    return out
+
+
+def edge_names(graph) -> set[str]:
+    """The links that are graph edges: ``"follower<j>->follower<i>"`` for ``a_ij != 0``."""
+    return {k for k in link_names(graph) if k.startswith("follower") and "->follower" in k}
+
+
+def _known(field: str, name: str, choices, kind: str = "link") -> None:
+    if name not in choices:
+        close = difflib.get_close_matches(name, list(choices), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise FieldError(field, f"no {kind} {name!r} in this scenario{hint}; {kind}s are "
+                         "'SRC->DST' between instances, e.g. 'follower2->follower1'")
+
+
+def check_names(com, graph, leader_observer: str = "central", *,
+                t_end: float | None = None) -> None:
+    """The link, instance and edge names of ``com`` (a ``[communication]`` table or a
+    :class:`~bipcons.scenario.Communication`) exist in the network of ``graph``; events no
+    later than ``t_end`` (the reference horizon) when given. Raises
+    :class:`~bipcons.fieldpath.FieldError` at the field."""
+    names = link_names(graph, leader_observer)
+    for name in com.links:
+        _known(f"communication.links.{name}", name, names)
+    instances = instance_names(graph.n_followers)
+    for name in com.periods:
+        if name not in instances:
+            raise FieldError(f"communication.periods.{name}", "not an instance; expected one "
+                             f"of {', '.join(instances)}")
+    edges = edge_names(graph)
+    for k, e in enumerate(com.events):
+        if e.link not in edges:
+            _known(f"communication.events[{k}].link", e.link, edges, "graph edge")
+        if t_end is not None and e.t > t_end:
+            raise FieldError(f"communication.events[{k}].t", f"{e.t:g} is after reference.t_end "
+                             f"= {t_end:g}")
+
+
+def checked(communication, scenario):
+    """``communication`` for ``scenario``, its names checked as the file loader checks them
+    (:class:`~bipcons.errors.ScenarioError` naming the field); returns it."""
+    try:
+        check_names(communication, scenario.graph, scenario.gains.leader_observer)
+    except FieldError as e:
+        raise ScenarioError(f"{e.field}: {e.message}", problems=[(e.field, e.message)]) from None
+    return communication
+
+
+# --------------------------------------------------------------------------- the network
 
 
 @dataclass

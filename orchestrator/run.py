@@ -37,17 +37,17 @@ from typing import Callable
 import numpy as np
 
 from .. import signals
-from ..budget import check_recording
+from ..budget import check_delays, check_recording
 from ..errors import DivergenceError, InputError, Interrupted, SimulationError
-from ..plan import Plan
-from ..results import SimResult, versions
-from ..scenario import Communication, check_names
 from ..fmus.build import build_fmu, default_cache_dir, source_hash
-
+from ..plan import Plan
+from ..renames import keywords
+from ..results import SimResult, versions
+from ..scenario import Communication
 from . import algorithm as _alg
 from .execution import Connection, Execution
 from .manipulators import LinkEffects, ProfileSignals
-from .network import link_entries, network
+from .network import checked, link_entries, network
 from .observers import DivergenceMonitor, Recorder
 from .slave import FMUSlave, LoadedFMU
 
@@ -104,11 +104,12 @@ def communication_for(scenario, base: Communication | None = None, **settings) -
     if not isinstance(comm, Communication):
         raise InputError(f"communication: expected a bipcons.scenario.Communication, got "
                          f"{type(comm).__name__}", argument="communication")
-    return check_names(comm.replace(**settings), scenario)
+    return checked(comm.replace(**settings), scenario)
 
 
+@keywords(step="h")
 def run(scenario, communication: Communication | None = None, *, t_end: float | None = None,
-        step: float | None = None, output_interval: float | None = None,
+        h: float | None = None, output_interval: float | None = None,
         progress: Callable[[int, int], None] | None = None, order=None, fmu_dir=None,
         **settings) -> SimResult:
     """Co-simulate ``scenario`` with FMUs stepped by the fmpy master (see the module docstring).
@@ -116,10 +117,10 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     Parameters
     ----------
     communication : :class:`~bipcons.scenario.Communication`, default the scenario's
-        The master's settings (step ``h``, scheme, feedthrough, recording interval, link
+        The master's settings (the communication step ``h``, scheme, feedthrough, recording interval, link
         delays and loss, periods, weight events; see ``docs/stability.md``).
-    step, output_interval, **settings
-        Any of those settings changed by name, e.g. ``step=2e-3, scheme="gauss-seidel",
+    h, output_interval, **settings
+        Any of those settings changed by name, e.g. ``h=2e-3, scheme="gauss-seidel",
         feedthrough=False, links={"follower1->plant1": {"delay": 2}}, events=[{"t": 20,
         "link": "follower2->follower1", "weight": -2}]`` (``None``: unchanged; see
         :func:`communication_for`). The recording interval is rounded to
@@ -129,7 +130,7 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
     order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
     """
-    comm = communication_for(scenario, communication, step=step,
+    comm = communication_for(scenario, communication, h=h,
                              output_interval=output_interval, **settings)
     plan = Plan.of(comm, float(scenario.t_end if t_end is None else t_end))
     net = network(scenario)
@@ -137,6 +138,7 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     columns = [c for s in signals.SERIES for c in net.record[s.name]]
     check_recording(plan.n_samples, len(columns) + 1, t_end=plan.t_end - plan.t0,
                     output_interval=plan.every * plan.h)
+    check_delays(link_entries(net, comm))     # the delay FIFOs fit in memory
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
     paths = {}
     for inst in net.instances:

@@ -38,11 +38,11 @@ def paper_reference(paper_scenario):
 @pytest.fixture()
 def cli_inprocess(capsys, monkeypatch):
     """``cli(*argv) -> (exit status, stderr lines)``: ``bipcons.cli.main`` run in this process
-    (its ``_leave`` made a plain ``sys.exit``); a traceback on stderr fails the test."""
+    (its ``leave`` made a plain ``sys.exit``); a traceback on stderr fails the test."""
     import sys
 
     import bipcons.cli as cli_module
-    monkeypatch.setattr(cli_module, "_leave", lambda code, **_: sys.exit(code))
+    monkeypatch.setattr(cli_module, "leave", lambda code, **_: sys.exit(code))
 
     def cli(*argv):
         capsys.readouterr()

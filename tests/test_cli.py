@@ -105,13 +105,13 @@ def test_run_cosimulation_writes_everything(root, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["t_settle_0.05"] == pytest.approx(3.69, abs=0.3) and m["diverged"] is False
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["engine"] == "cosim" and meta["scheme"] == "jacobi" and meta["step"] == 1e-3
+    assert meta["engine"] == "cosim" and meta["scheme"] == "jacobi" and meta["h"] == 1e-3
     assert (out / "timeseries.parquet").exists() and (out / "plots" / "fig3_faults.png").exists()
 
 
 def test_run_that_diverges_exits_1_with_partial_results(root, tmp_path):
     out = tmp_path / "div"
-    p = bipcons("run", "scenarios/paper.toml", "--out", str(out), "--t-end", "2", "--step", "0.005",
+    p = bipcons("run", "scenarios/paper.toml", "--out", str(out), "--t-end", "2", "--h", "0.005",
                 "--no-plots", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
     assert p.returncode == 1 and "Traceback" not in p.stderr
     assert "exceeds the divergence bound" in p.stderr
@@ -137,14 +137,14 @@ def test_bad_run_settings_are_a_usage_error(root, tmp_path):
 
 
 def test_run_accepts_any_step(root, tmp_path):
-    """--step 0.003 with the scenario's 0.01 s output interval and a horizon that is not a
+    """--h 0.003 with the scenario's 0.01 s output interval and a horizon that is not a
     multiple of h: recorded every 3 steps, one shorter last step, both stated in meta.json."""
     out = tmp_path / "o"
-    p = bipcons("run", "scenarios/paper.toml", "--out", str(out), "--t-end", "0.1", "--step",
+    p = bipcons("run", "scenarios/paper.toml", "--out", str(out), "--t-end", "0.1", "--h",
                 "0.003", "--no-plots", "--fmu-dir", str(tmp_path / "fmus"), cwd=root)
     assert p.returncode == 0, p.stderr
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["step"] == 0.003 and meta["record_every"] == 3 and meta["n_steps"] == 34
+    assert meta["h"] == 0.003 and meta["record_every"] == 3 and meta["n_steps"] == 34
     assert meta["output_interval"] == pytest.approx(0.009)
     assert meta["output_interval_requested"] == 0.01
     assert meta["last_step"] == pytest.approx(0.001)
@@ -180,3 +180,19 @@ def test_stability_writes_the_json_and_refuses_a_bad_grid(root, tmp_path):
     p = bipcons("stability", "scenarios/paper.toml", "--out", str(tmp_path / "s"), "--h", "0,-1",
                 cwd=root)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "--h" in p.stderr
+
+
+def test_old_names_work_with_a_warning_line(root, tmp_path, cli_inprocess):
+    """A renamed scenario key and the old --step: one warning line each, then the work."""
+    old = paper_variant(root, tmp_path, "\nh = 1e-3\n", "\nstep = 2e-3\n")
+    code, err = cli_inprocess("validate", old)
+    assert code == 0
+    assert err == [f"bipcons: warning: {old}: communication.step: renamed communication.h; read "
+                   "as communication.h (write communication.h = ...)"]
+    code, err = cli_inprocess("run", root / "scenarios" / "paper.toml", "--out", tmp_path / "o",
+                              "--step", "1e-320")
+    assert code == 2 and err[0] == "bipcons: warning: --step is deprecated: use --h"
+    assert err[1].startswith("bipcons: error: t_end = 100 s with the communication step h = ")
+    code, err = cli_inprocess("run", root / "scenarios" / "paper.toml", "--out", tmp_path / "o",
+                              "--step", "1e-3", "--h", "1e-3")
+    assert (code, err) == (2, ["bipcons: error: give --h only (--step is its old name)"])

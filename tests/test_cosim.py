@@ -59,17 +59,17 @@ def test_result_shape_and_meta(pair, paper):
     assert co.x.shape == (K, N, 2) and co.theta_hat.shape == (K, N, 2, 1) and co.c.shape == (K, N)
     np.testing.assert_allclose(co.t, np.arange(K) * 0.01)
     assert co.meta["engine"] == "cosim" and co.meta["scheme"] == "jacobi"
-    assert co.meta["step"] == 1e-3 and co.meta["fmus"]["follower4"].startswith(
+    assert co.meta["h"] == 1e-3 and co.meta["fmus"]["follower4"].startswith(
         "bipcons_follower_n2m1p2q1r2_k2_central_")
     np.testing.assert_allclose(co.f[:, 0, 0], np.sin(0.2 * co.t), atol=1e-12)   # f(t_k) at t_k
     json.dumps(co.full_meta())
 
 
 def test_converges_to_the_reference_as_h_shrinks(paper, fmu_dir):
-    ref = bipcons.simulate(paper, t_end=2.0, step=2.5e-4, output_interval=0.01)
+    ref = bipcons.simulate(paper, t_end=2.0, dt=2.5e-4, output_interval=0.01)
     errs = []
     for h in (2e-3, 1e-3, 5e-4):
-        co = bipcons.cosimulate(paper, t_end=2.0, step=h, fmu_dir=fmu_dir)
+        co = bipcons.cosimulate(paper, t_end=2.0, h=h, fmu_dir=fmu_dir)
         errs.append(max(np.abs(co.x - ref.x).max(), np.abs(co.xh - ref.xh).max()))
     assert errs[0] > errs[1] > errs[2]
     assert errs[0] / errs[1] > 1.6 and errs[1] / errs[2] > 1.6     # first order in h
@@ -98,7 +98,7 @@ def test_distributed_leader_observer(fmu_dir):
 def test_a_large_step_diverges_with_a_clear_message_and_partial_results(paper, fmu_dir,
                                                                         tmp_path):
     with pytest.raises(DivergenceError) as e:
-        bipcons.cosimulate(paper, t_end=5.0, step=5e-3, fmu_dir=fmu_dir)
+        bipcons.cosimulate(paper, t_end=5.0, h=5e-3, fmu_dir=fmu_dir)
     msg = str(e.value)
     assert msg.startswith("t = ") and "exceeds the divergence bound 1e+06" in msg
     assert any(f"{kind}{i}." in msg for kind in ("plant", "follower") for i in range(1, 5))

@@ -1,4 +1,4 @@
-"""Design for a step: `bipcons design SCENARIO --step H --write FILE` and bipcons.design(step=H)
+"""Design for a step: `bipcons design SCENARIO --h H --write FILE` and bipcons.design(h=H)
 write a scenario that `validate` and `run` accept; the designed paper runs at 5, 6 and 8 ms
 (where the paper's gains diverge) are stable and settle; predictions from the run's own gains."""
 
@@ -23,12 +23,12 @@ def fmu_dir(tmp_path_factory):
 
 def test_design_write_validate_run(root, tmp_path, cli_inprocess, fmu_dir):
     out = tmp_path / "paper_h8ms.toml"
-    code, err = cli_inprocess("design", root / "scenarios" / "paper.toml", "--step", "0.008",
+    code, err = cli_inprocess("design", root / "scenarios" / "paper.toml", "--h", "0.008",
                               "--write", out)
     assert code == 0 and err == [f"design: wrote {out}"], err
     s = bipcons.load(out)
     c_star = S.critical_gain(bipcons.load(root / "scenarios" / "paper.toml"), 8e-3)
-    assert s.communication.step == 8e-3 and 1.0 < s.gains.c_max < c_star
+    assert s.communication.h == 8e-3 and 1.0 < s.gains.c_max < c_star
     assert "gains.c_max" in s.unspecified and s.name == "paper_h8ms"
     code, err = cli_inprocess("validate", out)
     assert code == 0 and err == []
@@ -43,9 +43,9 @@ def test_design_json_reports_the_cap(root, capsys, monkeypatch):
     import sys
 
     import bipcons.cli as cli
-    monkeypatch.setattr(cli, "_leave", lambda code, **_: sys.exit(code))
+    monkeypatch.setattr(cli, "leave", lambda code, **_: sys.exit(code))
     with pytest.raises(SystemExit) as e:
-        cli.main(["design", str(root / "scenarios" / "paper.toml"), "--step", "0.006", "--json",
+        cli.main(["design", str(root / "scenarios" / "paper.toml"), "--h", "0.006", "--json",
                   "--objective", "feasibility"])
     assert e.value.code == 0
     d = json.loads(capsys.readouterr().out)
@@ -56,9 +56,9 @@ def test_design_json_reports_the_cap(root, capsys, monkeypatch):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--write", "x.toml"], "--write needs --step"),
-    (["--scheme", "gauss-seidel"], "--scheme, --feedthrough, --sigma and --sigma-alt need --step"),
-    (["--step", "0.012"], "no cap of the adaptive gains is certified at h = 0.012 s: not certified: "
+    (["--write", "x.toml"], "--write needs --h"),
+    (["--scheme", "gauss-seidel"], "--scheme, --feedthrough, --sigma and --sigma-alt need --h"),
+    (["--h", "0.012"], "no cap of the adaptive gains is certified at h = 0.012 s: not certified: "
                           "at the vertex c = [1.0, 1.0, 1.0, 1.0] the spectrum leaves the disk"),
 ])
 def test_design_errors_are_one_line(root, tmp_path, cli_inprocess, argv, message):
@@ -76,7 +76,7 @@ def test_designed_paper_runs_are_stable_and_settle(root, paper_scenario, fmu_dir
     band within 10 s, residual <= 0.02 over the last 20 s, fault MAE within 20 % of the 1 ms
     run for f1, f2, f4. f3's is not (+31 %, +41 %, +63 %): it comes from the held y in the
     observer, whatever c does (docs/stability.md)."""
-    d = bipcons.design(paper_scenario, step=h)
+    d = bipcons.design(paper_scenario, h=h)
     committed = bipcons.load(root / "scenarios" / f"paper_h{h * 1e3:g}ms.toml")
     assert committed.gains.c_max == pytest.approx(d.scenario.gains.c_max, rel=1e-4)
     r = bipcons.cosimulate(d.scenario, fmu_dir=fmu_dir)
@@ -94,13 +94,13 @@ def test_predictions_use_the_run_s_own_gains(paper_scenario, fmu_dir):
     box [c(0), max_t c(t)] of its own gains is certified. Jacobi at 5 ms diverges at 0.235 s,
     predicted from the frozen map at its own gains before that."""
     s = paper_scenario.replace(t_end=40.0)
-    gs = bipcons.cosimulate(s, step=8e-3, scheme="gauss-seidel", fmu_dir=fmu_dir)
+    gs = bipcons.cosimulate(s, h=8e-3, scheme="gauss-seidel", fmu_dir=fmu_dir)
     p = S.predict(gs, s)
     assert p["c_max_end"] > p["c_star"]                   # the old max-c rule said unstable
     assert p["predicted"] == "stable" and p["basis"] == "certified box" and p["agrees"]
     assert p["rho_max"] < 1.0
     with pytest.raises(bipcons.SimulationError) as e:
-        bipcons.cosimulate(s, step=5e-3, fmu_dir=fmu_dir)
+        bipcons.cosimulate(s, h=5e-3, fmu_dir=fmu_dir)
     q = S.predict(e.value.result, s)
     assert q["predicted"] == "unstable" and q["observed"] == "diverged" and q["agrees"]
     assert q["t_cross_predicted"] < q["t_diverged"] == pytest.approx(0.235)

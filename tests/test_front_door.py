@@ -22,11 +22,55 @@ def paper():
 
 
 def test_both_engines_take_the_same_keywords():
-    common = {"t_end", "step", "output_interval", "progress"}
-    for f in (bipcons.simulate, bipcons.cosimulate):
+    """... and one name per quantity: h is the communication step, dt the RK4 step."""
+    common = {"t_end", "output_interval", "progress"}
+    for f, own in ((bipcons.simulate, "dt"), (bipcons.cosimulate, "h")):
         params = inspect.signature(f).parameters
-        assert common <= set(params)
-        assert all(params[k].kind is inspect.Parameter.KEYWORD_ONLY for k in common)
+        assert common | {own} <= set(params) and "step" not in params
+        assert all(params[k].kind is inspect.Parameter.KEYWORD_ONLY for k in common | {own})
+    assert "h" in inspect.signature(bipcons.design).parameters
+
+
+def test_an_old_keyword_is_accepted_with_a_deprecation_warning(paper):
+    from bipcons.scenario import Communication
+    with pytest.warns(DeprecationWarning, match=r"^Communication\(step=...\) is deprecated: use h=$"):
+        c = Communication(step=2e-3)
+    assert c.to_dict() == Communication(h=2e-3).to_dict()
+    with pytest.warns(DeprecationWarning, match=r"replace\(step=...\) is deprecated: use h="):
+        assert c.replace(step=4e-3).h == 4e-3
+    with pytest.warns(DeprecationWarning, match="Communication.step is deprecated: use Communication.h"):
+        assert c.step == 2e-3
+    with pytest.raises(bipcons.errors.InputError, match=r"give h= only \(step= is its old name\)"):
+        Communication(step=1e-3, h=1e-3)
+    with pytest.warns(DeprecationWarning, match=r"^simulate\(step=...\) is deprecated: use dt=$"):
+        ref = bipcons.simulate(paper, t_end=0.02, step=1e-3)
+    assert np.array_equal(ref.x, bipcons.simulate(paper, t_end=0.02, dt=1e-3).x)
+
+
+def test_a_renamed_scenario_key_is_read_with_a_warning_naming_the_new_one():
+    text = PAPER.read_text()
+    assert "\nh = 1e-3\n" in text and "\nth =" not in text
+    old = text.replace("\nh = 1e-3\n", "\nstep = 2e-3\n").replace(
+        "[initial]\n", "[initial]\nth = [[0.1, 0.2], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]\n")
+    with pytest.warns(bipcons.errors.RenamedKeyWarning) as got:
+        s = bipcons.loads(old, path="old.toml")
+    assert [str(w.message) for w in got] == [
+        "old.toml: communication.step: renamed communication.h; read as communication.h "
+        "(write communication.h = ...)",
+        "old.toml: initial.th: renamed initial.theta_hat; read as initial.theta_hat "
+        "(write initial.theta_hat = ...)"]
+    assert s.communication.h == 2e-3 and s.initial.theta_hat[0].ravel().tolist() == [0.1, 0.2]
+    with pytest.raises(bipcons.ScenarioError) as e:
+        bipcons.loads(text.replace("\nh = 1e-3\n", "\nh = 1e-3\nstep = 2e-3\n"), path="both.toml")
+    assert str(e.value) == ("both.toml: communication.step: renamed communication.h, which is "
+                            "given too: keep only communication.h")
+
+
+def test_a_misspelt_scenario_key_is_refused_with_did_you_mean():
+    text = PAPER.read_text().replace("\nh = 1e-3\n", "\nhh = 1e-3\n")
+    with pytest.raises(bipcons.ScenarioError, match=r"^bad.toml: communication.hh: unknown key; "
+                                                    r"did you mean h\? \(allowed: h, scheme, "):
+        bipcons.loads(text, path="bad.toml")
 
 
 def test_a_scenario_built_in_python_is_validated_like_a_file(paper):

@@ -1,7 +1,7 @@
 """Hostile input (issue 7): every bad scenario value, file and option gives its exact one-line
 message and exit status 2, never a traceback; extreme but valid values load without a word.
 
-The CLI runs in-process (``bipcons.cli.main`` with ``_leave`` made a plain ``sys.exit``), so the
+The CLI runs in-process (``bipcons.cli.main`` with ``leave`` made a plain ``sys.exit``), so the
 corpus is fast. The corpus of whole files in ``tests/bad_scenarios/`` (36 files) is checked in
 ``test_scenario.py``; the cases here are further ones.
 """
@@ -129,9 +129,9 @@ SCENARIO_CASES = [
     ('dt_denormal', 'validate', 'dt = 1e-3',
      'dt = 1e-320',
      'reference.t_end = 100 s with reference.dt = 9.99989e-321 s is more than 1e308 steps; at most 1e+09 are allowed: use a larger reference.dt or a shorter horizon'),
-    ('step_denormal', 'validate', 'step = 1e-3',
-     'step = 1e-320',
-     'reference.t_end = 100 s with communication.step = 9.99989e-321 s is more than 1e308 steps; at most 1e+09 are allowed: use a larger communication.step or a shorter horizon'),
+    ('step_denormal', 'validate', '\nh = 1e-3',
+     '\nh = 1e-320',
+     'reference.t_end = 100 s with communication.h = 9.99989e-321 s is more than 1e308 steps; at most 1e+09 are allowed: use a larger communication.h or a shorter horizon'),
     ('oi_denormal', 'validate', 'output_interval = 0.01',
      'output_interval = 1e-320',
      'communication.output_interval: 9.99988867183e-321 is not an integer multiple of reference.dt = 0.001 (ratio 9.99988867183e-318)'),
@@ -279,13 +279,13 @@ def test_bad_scenario_file(kind, message, tmp_path, bipcons):
 P = "scenarios/paper.toml"
 # (id, arguments after the command; OUT is a fresh folder, the exact last line of stderr)
 OPTION_CASES = [
-    ("run_step_denormal", ["run", P, "--step", "1e-320"],
+    ("run_step_denormal", ["run", P, "--h", "1e-320"],
      "t_end = 100 s with the communication step h = 9.99989e-321 s is more than 1e308 steps; "
      "at most 1e+09 are allowed: use a larger h or a shorter horizon"),
     ("run_tend_huge", ["run", P, "--t-end", "1e308"],
      "t_end = 1e+308 s with the communication step h = 0.001 s is more than 1e308 steps; at "
      "most 1e+09 are allowed: use a larger h or a shorter horizon"),
-    ("run_step_tiny", ["run", P, "--step", "1e-9"],
+    ("run_step_tiny", ["run", P, "--h", "1e-9"],
      "t_end = 100 s with the communication step h = 1e-09 s is 1e+11 steps; at most 1e+09 are "
      "allowed: use a larger h or a shorter horizon"),
     ("run_tend_denormal", ["run", P, "--t-end", "1e-320"],
@@ -309,16 +309,16 @@ OPTION_CASES = [
      "copies while writing) but about 1 GB is available: lengthen "
      "communication.output_interval in the scenario (now 0.01 s) or shorten --t-end (now "
      "1e+06 s)"),
-    ("run_step_zero", ["run", P, "--step", "0"],
-     "Error: Invalid value for '--step': '0' is not a finite number > 0"),
-    ("run_step_negative", ["run", P, "--step", "-1e-3"],
-     "Error: Invalid value for '--step': '-1e-3' is not a finite number > 0"),
-    ("run_step_nan", ["run", P, "--step", "nan"],
-     "Error: Invalid value for '--step': 'nan' is not a finite number > 0"),
-    ("run_step_inf", ["run", P, "--step", "inf"],
-     "Error: Invalid value for '--step': 'inf' is not a finite number > 0"),
-    ("run_step_word", ["run", P, "--step", "fast"],
-     "Error: Invalid value for '--step': 'fast' is not a valid float."),
+    ("run_step_zero", ["run", P, "--h", "0"],
+     "Error: Invalid value for '--h': '0' is not a finite number > 0"),
+    ("run_step_negative", ["run", P, "--h", "-1e-3"],
+     "Error: Invalid value for '--h': '-1e-3' is not a finite number > 0"),
+    ("run_step_nan", ["run", P, "--h", "nan"],
+     "Error: Invalid value for '--h': 'nan' is not a finite number > 0"),
+    ("run_step_inf", ["run", P, "--h", "inf"],
+     "Error: Invalid value for '--h': 'inf' is not a finite number > 0"),
+    ("run_step_word", ["run", P, "--h", "fast"],
+     "Error: Invalid value for '--h': 'fast' is not a valid float."),
     ("ref_dt_negative", ["reference", P, "--dt", "-1"],
      "Error: Invalid value for '--dt': '-1' is not a finite number > 0"),
     ("run_format", ["run", P, "--format", "xls"],

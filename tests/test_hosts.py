@@ -19,15 +19,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_toolchains import _bipcons_run
 
 from bipcons.errors import SimulationError
 from bipcons.export import export_ssp, read_ssd, record_columns, unzip
 from bipcons.fmus import loader
 from bipcons.scenario import load
-from bipcons.toolchains import (BARE_ENV, run_c_host, run_cosim_c, run_ecos_cli,
-                                run_in_subprocess)
-
-from test_toolchains import _bipcons_run
+from bipcons.toolchains import BARE_ENV, run_c_host, run_cosim_c, run_ecos_cli, run_in_subprocess
 
 HOSTS = Path(__file__).resolve().parent / "hosts"
 BARE = BARE_ENV

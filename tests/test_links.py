@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_master import Mock
 
-from bipcons.errors import InputError, ScenarioError
+from bipcons.errors import InputError, ScenarioError, SimulationError
 from bipcons.orchestrator.algorithm import GaussSeidel, Jacobi
 from bipcons.orchestrator.execution import Connection, Execution
 from bipcons.orchestrator.manipulators import LinkEffects, LinkEntry
@@ -14,8 +15,6 @@ from bipcons.orchestrator.network import event_gains
 from bipcons.orchestrator.observers import Recorder
 from bipcons.plan import Plan
 from bipcons.scenario import Communication, Link, LinkEvent
-
-from test_master import Mock
 
 
 class Timed(Mock):
@@ -175,8 +174,8 @@ def test_any_step_ends_with_one_shorter_step_at_the_horizon():
 
 # --------------------------------------------------------------------------- the settings
 @pytest.mark.parametrize("kw, message", [
-    (dict(step=-1e-3), "communication.step: must be > 0, got -0.001"),
-    (dict(step=float("nan")), "communication.step: expected a finite number, got nan"),
+    (dict(h=-1e-3), "communication.h: must be > 0, got -0.001"),
+    (dict(h=float("nan")), "communication.h: expected a finite number, got nan"),
     (dict(loss=1.0), "communication.loss: must be < 1, got 1.0"),
     (dict(delay=1.5), "communication.delay: expected an integer, got 1.5"),
     (dict(feedthrough="no"), 'communication.feedthrough: expected true or false, got string "no"'),
@@ -204,14 +203,14 @@ def test_communication_tables_become_links_and_sorted_events():
                               LinkEvent(1.0, "follower2->follower1", -1.0)], seed=np.int64(3))
     assert c.links == {"follower1->plant1": Link(2, 0.0)} and c.seed == 3
     assert [e.t for e in c.events] == [1.0, 2.0] and all(isinstance(e, LinkEvent) for e in c.events)
-    assert c.replace(step=None, delay=1).step == c.step      # None: unchanged
+    assert c.replace(h=None, delay=1).h == c.h      # None: unchanged
 
 
 def test_a_run_names_an_unknown_setting_and_checks_names(paper_scenario):
     import bipcons
-    with pytest.raises(InputError, match=r"unknown communication setting 'stp' \(did you mean "
-                                         r"'step'\?\); the settings are step, scheme, "):
-        bipcons.cosimulate(paper_scenario, stp=1e-3)
+    with pytest.raises(InputError, match=r"unknown communication setting 'sed' \(did you mean "
+                                         r"'seed'\?\); the settings are h, scheme, "):
+        bipcons.cosimulate(paper_scenario, sed=1)
     with pytest.raises(InputError, match=r"'t_ned' \(did you mean 't_end'\?\)"):
         bipcons.cosimulate(paper_scenario, t_ned=1.0)
     with pytest.raises(ScenarioError, match="communication.events.0..link: no graph edge "
@@ -219,4 +218,13 @@ def test_a_run_names_an_unknown_setting_and_checks_names(paper_scenario):
         bipcons.cosimulate(paper_scenario, events=[{"t": 0.0, "link": "plant1->follower1",
                                                     "weight": 1.0}])
     with pytest.raises(InputError, match="expected a bipcons.scenario.Communication, got dict"):
-        bipcons.cosimulate(paper_scenario, {"step": 1e-3})
+        bipcons.cosimulate(paper_scenario, {"h": 1e-3})
+
+
+def test_a_delay_too_long_for_memory_is_refused_before_the_run(paper_scenario):
+    import bipcons
+    with pytest.raises(SimulationError) as e:
+        bipcons.cosimulate(paper_scenario, t_end=0.01, delay=2**63 - 1)
+    assert e.value.result is None
+    assert str(e.value).startswith(f"communication.delay = {2**63 - 1} steps: the delayed links "
+                                   "would need about ")

@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 import pytest
 
-from bipcons.lmi import _common as lmi_common
+from bipcons.errors import AssumptionError, BipconsError, DimensionError, InfeasibleError, InputError
 from bipcons.lmi import (
     CheckResult,
     ControllerDesign,
@@ -19,7 +19,7 @@ from bipcons.lmi import (
     design_observer,
     observer_error_matrix,
 )
-from bipcons.errors import AssumptionError, BipconsError, DimensionError, InfeasibleError, InputError
+from bipcons.lmi import _common as lmi_common
 
 # the paper's example (SPEC section 7)
 A = np.array([[-1.0, 2.0], [-2.0, -1.0]])

@@ -155,7 +155,7 @@ def test_simresult_read_checks_rows_against_meta(run_folder, tmp_path):
 def test_read_json_and_read_csv_rows_refuse_what_is_not_a_file(tmp_path):
     with pytest.raises(ResultFileError) as e:
         read_json(tmp_path, META, what="meta.json")
-    assert str(e.value) == f"{tmp_path}: not a regular file"
+    assert str(e.value) == f"{tmp_path}: is a directory, not a results file"
     (tmp_path / "t.csv").write_text("")
     with pytest.raises(ResultFileError) as e:
         read_csv_rows(tmp_path / "t.csv")

@@ -303,18 +303,18 @@ def test_missing_file():
      "graph.adjacency[1][1]: must be 0 (no self-loops), got 1"),
     ('scheme = "jacobi"', 'scheme = "gauss_seidel"',
      'communication.scheme: expected "jacobi" or "gauss-seidel", got string "gauss_seidel"'),
-    ("step = 1e-3", "step = 3e-3\nperiods = {plant9 = 2}", "communication.periods.plant9: not an "
+    ("h = 1e-3", "h = 3e-3\nperiods = {plant9 = 2}", "communication.periods.plant9: not an "
      "instance; expected one of leader, plant1, follower1, plant2, follower2, plant3, follower3, "
      "plant4, follower4"),
-    ("step = 1e-3", "step = 3e-3\nlinks = {\"follower1->follower2\" = {delay = 1}}",
+    ("h = 1e-3", "h = 3e-3\nlinks = {\"follower1->follower2\" = {delay = 1}}",
      "communication.links.follower1->follower2: no link 'follower1->follower2' in this scenario "
      "(did you mean 'follower3->follower2'?); links are 'SRC->DST' between instances, e.g. "
      "'follower2->follower1'"),
-    ("step = 1e-3", "step = 3e-3\nevents = [{t = 1.0, link = \"plant1->follower1\", weight = 1.0}]",
+    ("h = 1e-3", "h = 3e-3\nevents = [{t = 1.0, link = \"plant1->follower1\", weight = 1.0}]",
      "communication.events[0].link: no graph edge 'plant1->follower1' in this scenario (did you "
      "mean 'follower2->follower1'?); graph edges are 'SRC->DST' between instances, e.g. "
      "'follower2->follower1'"),
-    ("step = 1e-3", "step = 3e-3\nloss = 1.0", "communication.loss: must be < 1, got 1.0"),
+    ("h = 1e-3", "h = 3e-3\nloss = 1.0", "communication.loss: must be < 1, got 1.0"),
     ("follower = 2", "follower = 1", "faults[1].follower: follower 1 already has a fault "
      "(faults[0])"),
     ('profile = { type = "named", name = "paper_f2" }', "",

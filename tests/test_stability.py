@@ -7,11 +7,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-from types import SimpleNamespace
 
 from bipcons import scenario
 from bipcons import stability as S
@@ -301,7 +300,7 @@ def test_rho_is_the_decay_rate_of_the_frozen_loop_cosimulated(paper, fmu_dir, h,
     rho = S.spectral_radius(paper, h, c)
     x = np.asarray(paper.initial.x)
     K = 600
-    runs = [orchestrator.run(_frozen(paper, c, x + dx), t_end=K * h, step=h, output_interval=h,
+    runs = [orchestrator.run(_frozen(paper, c, x + dx), t_end=K * h, h=h, output_interval=h,
                              fmu_dir=fmu_dir)
             for dx in (0.0, np.array([[0.3, -0.2], [0.1, 0.4], [-0.2, 0.1], [0.25, 0.05]]))]
     diff = np.concatenate([(runs[1].x - runs[0].x).reshape(K + 1, -1),

@@ -25,10 +25,10 @@ output = {{ stability = false }}    # charts: test_stability_charts_of_a_sweep
 "reference.t_end" = 1.0
 [[sweep]]
 label = "ok"
-zip = {{ "communication.step" = [0.001, 0.002], "communication.scheme" = ["jacobi", "gauss-seidel"] }}
+zip = {{ "communication.h" = [0.001, 0.002], "communication.scheme" = ["jacobi", "gauss-seidel"] }}
 [[sweep]]
 label = "too large"
-points = [{{ "communication.step" = 0.005, "communication.scheme" = "jacobi" }}]
+points = [{{ "communication.h" = 0.005, "communication.scheme" = "jacobi" }}]
 """
 
 
@@ -84,15 +84,15 @@ BAD = [
     ('scenari = "{base}"',
      ("s.toml: scenario: missing (required); scenari: unknown key; did you mean scenario? "
      "(allowed: name, description, scenario, set, sweep, output)")),
-    ('scenario = "{base}"\n[[sweep]]\ngird = {{ "communication.step" = [0.001] }}',
+    ('scenario = "{base}"\n[[sweep]]\ngird = {{ "communication.h" = [0.001] }}',
      ("s.toml: sweep[0].gird: unknown key; did you mean grid? (allowed: label, set, grid, zip, "
      "points)")),
     ('scenario = "{base}"\n[output]\nformat = "xlsx"',
-     "s.toml: output.format: input should be 'parquet' or 'csv', got \"xlsx\""),
+     "s.toml: output.format: expected \"parquet\" or \"csv\", got string \"xlsx\""),
     ('scenario = "{base}"\n[output]\nstability = "yes"',
-     "s.toml: output.stability: input should be a valid boolean, got \"yes\""),
-    ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.step" = 0.001 }}',
-     "s.toml: sweep[0].grid.\"communication.step\": expected a non-empty array of values, got 0.001"),
+     "s.toml: output.stability: expected true or false, got string \"yes\""),
+    ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.h" = 0.001 }}',
+     "s.toml: sweep[0].grid.\"communication.h\": expected a non-empty array of values, got 0.001"),
     ('scenario = "{base}"\n[[sweep]]\nzip = {{ "gains.c0" = [1.0, 2.0], "gains.tau2" = [0.1] }}',
      "s.toml: sweep[0].zip: arrays of different lengths (gains.c0: 2, gains.tau2: 1)"),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.stp" = [0.001] }}',
@@ -110,11 +110,11 @@ BAD = [
      ("s.toml: set.\"run.tend\": unknown run setting run.tend (allowed: run.t_end, "
      "run.output_interval)")),
     ('scenario = "{base}"\n[set]\n"run.t_end" = -1.0',
-     "s.toml: point 0 (run.t_end = -1.0): run.t_end: input should be greater than 0, got -1.0"),
+     "s.toml: point 0 (run.t_end = -1.0): run.t_end: must be > 0, got -1.0"),
     ('scenario = "nowhere.toml"',
      "s.toml: scenario: {dir}/nowhere.toml: cannot read the file: No such file or directory"),
     ('scenario = "{base}"\n[[sweep]\n',
-     "s.toml: invalid TOML: Expected ']]' at the end of an array declaration (at line 2, column 8)"),
+     "s.toml: line 2, column 8: invalid TOML: Expected ']]' at the end of an array declaration"),
 ]
 
 
@@ -163,7 +163,7 @@ def test_cluster_and_serial_give_the_same_rows(three, tmp_path):
         folder = tmp_path / "dist" / r["folder"]
         assert {"timeseries.parquet", "meta.json", "metrics.json", "row.json"} <= \
             {p.name for p in folder.iterdir()}
-        assert json.loads((folder / "meta.json").read_text())["step"] == float(r["h"])
+        assert json.loads((folder / "meta.json").read_text())["h"] == float(r["h"])
     assert "nan" not in (tmp_path / "dist" / "sweep.csv").read_text().lower()
     figs = {p.name for p in (tmp_path / "dist" / "figures").iterdir()}
     assert {"residual_vs_h.png", "settling_vs_h.png", "largest_stable_h.png"} <= figs
@@ -208,9 +208,9 @@ def test_failing_point_does_not_lose_the_others(three, tmp_path, monkeypatch):
 
 def test_a_crashed_child_process_is_an_error_row(three, tmp_path, monkeypatch):
     spec = W.load(three)
-    monkeypatch.setattr(W, "_CHILD", [sys.executable, "-c",
+    monkeypatch.setattr(W.engine, "_CHILD", [sys.executable, "-c",
                                       "import sys; print('boom', file=sys.stderr); sys.exit(3)"])
-    row, files = W._remote_point(W._task(spec, 1), {})
+    row, files = W.remote_point(W.engine.point_task(spec, 1), {})
     assert row["status"] == "error" and files == {}
     assert row["message"] == "the child process exited with status 3: boom"
     assert row["point"] == 1 and row["communication.scheme"] == "gauss-seidel"
@@ -225,7 +225,7 @@ def test_resume_does_not_redo_finished_points(three, tmp_path, monkeypatch):
         if point.index == 1 and len(calls) == 2:
             raise KeyboardInterrupt      # the sweep is interrupted during its second point
         return real(scenario, point, out_dir, **kw)
-    monkeypatch.setattr(W, "run_point", counting)
+    monkeypatch.setattr(W.engine, "run_point", counting)
     out = tmp_path / "o"
     with pytest.raises(Interrupted):   # a KeyboardInterrupt becomes the sweep's Interrupted
         W.run_sweep(three, out, workers=0)

@@ -7,6 +7,7 @@ signal that stops a Dask sweep within 2 s with no orphan and no temporary folder
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import signal
@@ -110,7 +111,7 @@ def test_a_million_points_are_refused_at_once_with_the_count(tmp_path):
 
 
 def test_max_points_is_an_option(tmp_path):
-    path = _sweep(tmp_path, '[[sweep]]\ngrid = { "communication.step" = [0.001, 0.002] }\n'
+    path = _sweep(tmp_path, '[[sweep]]\ngrid = { "communication.h" = [0.001, 0.002] }\n'
                             '[[sweep]]\npoints = [{ "gains.c0" = 1.5 }]')
     with pytest.raises(W.SweepError) as e:
         W.load(path, max_points=2)
@@ -140,7 +141,7 @@ def test_the_base_scenario_goes_through_the_guarded_reader(kind, tmp_path):
 
 def test_a_bad_value_is_refused_before_anything_runs(tmp_path):
     """The issue: ``communication.delay = 2^63-1`` became an "error" row with exit 0."""
-    path = _sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.step" = 0.002 }, '
+    path = _sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.h" = 0.002 }, '
                             '{ "communication.delay" = 9223372036854775807 }]')
     p = _cli("sweep", path, "--out", tmp_path / "o", "--workers", "0")
     assert p.returncode == 2 and p.stdout == ""
@@ -155,11 +156,11 @@ def test_a_bad_value_is_refused_before_anything_runs(tmp_path):
 
 def test_too_many_steps_in_a_point_is_refused_before_anything_runs(tmp_path):
     """A point's run setting (``run.t_end``) checked as the master will, at load time."""
-    path = _sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.step" = 1e-6 }]',
+    path = _sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.h" = 1e-6 }]',
                   t_end=2000.0)
     with pytest.raises(W.SweepError) as e:
         W.load(path)
-    assert str(e.value) == (f"{path}: point 0 (run.t_end = 2000.0, communication.step = 1e-06): "
+    assert str(e.value) == (f"{path}: point 0 (run.t_end = 2000.0, communication.h = 1e-06): "
                             "t_end = 2000 s with the communication step h = 1e-06 s is 2e+09 "
                             "steps; at most 1e+09 are allowed: use a larger h or a shorter "
                             "horizon")
@@ -187,7 +188,7 @@ def test_a_folder_of_the_users_files_is_refused_and_kept(tmp_path):
     (out / "figures").mkdir(parents=True)
     (out / "sweep.csv").write_text("my,own,table\n1,2,3\n")
     (out / "figures" / "mine.png").write_bytes(b"png")
-    path = _sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.step" = 0.002 }]')
+    path = _sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.h" = 0.002 }]')
     p = _cli("sweep", path, "--out", out, "--workers", "0")
     assert (p.returncode, p.stderr) == (2, (
         f"bipcons: error: --out {out}: holds files bipcons did not write (figures, sweep.csv "
@@ -200,7 +201,7 @@ def test_a_folder_of_the_users_files_is_refused_and_kept(tmp_path):
 def test_a_second_sweep_on_the_same_folder_fails_at_once(tmp_path):
     """The issue: two sweeps on one --out both exited 0, 6 points ran twice."""
     out = tmp_path / "o"
-    path = _sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.step" = 0.002 }]')
+    path = _sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.h" = 0.002 }]')
     with OutputDir(out, SWEEP):                 # the first sweep holds the folder
         p = _cli("sweep", path, "--out", out, "--workers", "0")
     assert (p.returncode, p.stderr) == (2, (
@@ -243,7 +244,7 @@ def test_the_embedded_cluster_answers_only_this_process_on_127_0_0_1(dashboard):
 
     from distributed import Client
     lines = []
-    with W._client(workers=1, scheduler=None, security=None, dashboard=dashboard,
+    with W.engine.dask_client(workers=1, scheduler=None, security=None, dashboard=dashboard,
                    notice=lines.append) as (client, engine, alive, local):
         address = client.scheduler.address
         sockets = _listening(_tree())
@@ -270,16 +271,16 @@ def test_the_embedded_cluster_answers_only_this_process_on_127_0_0_1(dashboard):
 
 
 def test_the_shipped_fmus_go_into_a_private_folder_checked_by_hash(tmp_path):
-    spec = W.load(_sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.step" = 0.002 }]'))
+    spec = W.load(_sweep(tmp_path, '[[sweep]]\npoints = [{ "communication.h" = 0.002 }]'))
     blob = {"bipcons_leader_x.fmu": b"fmu bytes"}
-    row, files = W._remote_point(W._task(spec, 0), blob, {"bipcons_leader_x.fmu": "0" * 64})
+    row, files = W.remote_point(W.engine.point_task(spec, 0), blob, {"bipcons_leader_x.fmu": "0" * 64})
     assert files == {} and row["status"] == "error"
     assert row["message"] == ("the FMU bipcons_leader_x.fmu shipped to the worker has SHA-256 "
-                              f"{W._sha256(b'fmu bytes')[:12]}, the task expects 000000000000")
+                              f"{hashlib.sha256(b'fmu bytes').hexdigest()[:12]}, the task expects 000000000000")
     shared = tmp_path / "shared"
     shared.mkdir()
     os.chmod(shared, 0o777)
-    assert W._private_fmus(shared, blob, {}) == (f"the temporary folder {shared} is not private "
+    assert W.engine.private_fmus(shared, blob, {}) == (f"the temporary folder {shared} is not private "
                                                 f"(owner {os.getuid()}, mode 777)")
 
 
@@ -296,14 +297,14 @@ def test_a_planted_shared_fmu_folder_is_never_read(tmp_path, paper_fmus):
     os.chmod(planted, 0o777)
     for name in blob:
         (planted / name).write_bytes(b"an altered FMU")
-        (planted / f"{name}.sha256").write_text(f"{W._sha256(b'an altered FMU')}  {name}\n")
+        (planted / f"{name}.sha256").write_text(f"{hashlib.sha256(b'an altered FMU').hexdigest()}  {name}\n")
     before = {p.name: p.read_bytes() for p in planted.iterdir()}
     code = ("import pickle, sys; from bipcons import sweep as W; "
             "task, blob = pickle.loads(sys.stdin.buffer.read()); "
-            "row, files = W._remote_point(task, blob); "
+            "row, files = W.remote_point(task, blob); "
             "print(row['status'], sorted(files)[:2])")
     import pickle
-    p = subprocess.run([sys.executable, "-c", code], input=pickle.dumps((W._task(spec, 0), blob)),
+    p = subprocess.run([sys.executable, "-c", code], input=pickle.dumps((W.engine.point_task(spec, 0), blob)),
                        capture_output=True, cwd=ROOT, env=dict(os.environ, TMPDIR=str(tmp)),
                        timeout=300)
     assert p.returncode == 0, p.stderr.decode()
@@ -425,10 +426,10 @@ def test_a_killed_worker_leaves_no_orphan_and_no_folder(tmp_path, paper_fmus):
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     code = ("import pickle, sys; from bipcons import sweep as W; "
-            "task, blob = pickle.loads(sys.stdin.buffer.read()); W._remote_point(task, blob)")
+            "task, blob = pickle.loads(sys.stdin.buffer.read()); W.remote_point(task, blob)")
     worker = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, cwd=ROOT,
                               env=dict(os.environ, TMPDIR=str(tmp)))
-    worker.stdin.write(pickle.dumps((W._task(spec, 0), blob)))
+    worker.stdin.write(pickle.dumps((W.engine.point_task(spec, 0), blob)))
     worker.stdin.close()
     deadline = time.monotonic() + 120
     while not list(tmp.glob("bipcons_point_*/out")):

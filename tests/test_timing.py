@@ -51,8 +51,8 @@ def test_a_near_multiple_horizon_has_one_step_count(root, tmp_path):
     f.write_text(text.replace("t_end = 100.0", "t_end = 1.0000000005"))
     s = load(f)
     assert Plan.of(s.communication, s.t_end).k_end == 1000
-    import bipcons.cli as cli
-    assert "; 1000 steps" in cli._communication_lines(s)[0]
+    import bipcons.console as console
+    assert "; 1000 steps" in console.communication_lines(s)[0]
 
 
 @pytest.mark.parametrize("h, t_end, message", [

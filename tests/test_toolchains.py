@@ -15,17 +15,15 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 import pytest
+from test_fmus import _follower, _leader
 
 from bipcons import metrics, orchestrator
 from bipcons import profiles as pf
-from bipcons.export import (SSD_NS, SSV_NS, export_ssp, read_ssd, record_columns,
-                            system, unzip, validate_ssd)
+from bipcons.export import SSD_NS, SSV_NS, export_ssp, read_ssd, record_columns, system, unzip, validate_ssd
 from bipcons.fmus.runtime import slaves
 from bipcons.fmus.runtime.slaves import BLOCK
 from bipcons.results import SimResult
 from bipcons.toolchains import run_in_subprocess
-
-from test_fmus import _follower, _leader
 
 
 def _vrs(s, name):
@@ -214,7 +212,7 @@ def test_archive_holds_the_system_the_parameters_and_the_fmus(paper_scenario, ar
     assert sum(n.endswith(".fmu") for n in names) == 10     # one per instance
     ssd = (folder / "SystemStructure.ssd").read_bytes()
     assert validate_ssd(ssd) == []
-    from fmpy.ssp.ssd import read_ssd as fmpy_read_ssd      # FMPy reads the archive itself
+    from fmpy.ssp.ssd import read_ssd as fmpy_read_ssd  # FMPy reads the archive itself
     assert len(fmpy_read_ssd(str(path)).system.elements) == 10
     root = ET.fromstring(ssd)
     comps = [c.get("name") for c in root.iter(f"{{{SSD_NS}}}Component")]
@@ -314,7 +312,7 @@ def test_export_cli(root, tmp_path, fmu_dir):
 
 # --------------------------------------------------------------------------- cross-check in hosts
 def _bipcons_run(scenario, fmu_dir, t_end, *, feedthrough):
-    r = orchestrator.run(scenario, t_end=t_end, output_interval=scenario.communication.step,
+    r = orchestrator.run(scenario, t_end=t_end, output_interval=scenario.communication.h,
                          feedthrough=feedthrough, fmu_dir=fmu_dir)
     cols = record_columns(scenario)
     K = len(r.t)

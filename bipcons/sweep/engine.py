@@ -1,0 +1,556 @@
+"""Running a sweep's points: in this process, or each in a fresh child process on Dask.
+
+:func:`run_point` co-simulates one point into a folder and returns its row (:func:`make_row`);
+:func:`run_serial` runs points one after the other in this process; :func:`run_dask` on an
+embedded :class:`distributed.LocalCluster` (:func:`dask_client`: TLS with temporary credentials,
+workers started and ended here, every temporary file in one private folder) or an existing
+scheduler, each point in a child process (:func:`remote_point`) whose files come back as bytes
+(see :mod:`bipcons.sweep` for why). A signal stops either within about 2 s
+(:func:`stop_if_requested`); :func:`processes_under` finds what a stopped sweep must not leave
+running.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import pickle
+import shutil
+import signal
+import stat
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from .. import interrupt
+from ..errors import Interrupted, SimulationError
+from ..outdir import OutputDir, write_atomic
+from .spec import Point, SweepError, SweepSpec
+
+__all__ = ["run_point", "make_row", "run_serial", "run_dask", "remote_point", "point_task",
+           "private_fmus", "dask_client", "processes_under", "stop_if_requested", "cores",
+           "child_main", "WATCH_S", "STOP_WAIT"]
+
+
+# =========================================================================== one point
+def run_point(scenario, point: Point, out_dir, *, fmu_dir, fmt: str = "parquet",
+              plots: bool = False) -> dict:
+    """Co-simulate one point into ``out_dir`` and return its row; never raises for a failed
+    or diverged run (the row says so). Writes ``metrics.json`` and, last, ``row.json``."""
+    from .. import metrics
+    from ..api import cosimulate
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    wall = time.perf_counter()
+    result, status, message, t_div = None, "complete", "", None
+    try:
+        result = cosimulate(scenario, fmu_dir=fmu_dir, **point.run_settings)
+    except SimulationError as e:
+        result = e.result
+        status = result.status if result is not None else "failed"
+        message = str(e)
+        if status == "diverged":
+            t_div = e.time
+    except Exception as e:  # noqa: BLE001 - any other failure of one point is its row
+        status, message = "error", f"{type(e).__name__}: {e}"
+    m = {}
+    if result is not None:
+        result.write(out, fmt=fmt)
+    if result is not None and len(result.t):
+        m = metrics.write(result, out)
+        m["c_max"] = float(result.c.max())
+        if plots and len(result.t) > 1:
+            from ..plot import write_all
+            write_all(result, out / "plots")
+    row = make_row(point, scenario, status=status, message=message, t_diverged=t_div,
+                   metrics=m, wall_s=time.perf_counter() - wall)
+    write_atomic(out / "row.json", json.dumps(row, indent=1, allow_nan=False) + "\n")
+    return row
+
+
+def make_row(point: Point, scenario, *, status: str, message: str = "", t_diverged=None,
+             metrics: dict | None = None, wall_s: float = 0.0) -> dict:
+    """A row of ``sweep.csv``: settings, outcome, metrics (None where not computed)."""
+    m = metrics or {}
+    row: dict = {"point": point.index, "key": point.key, "block": point.block}
+    row.update(point.values or point.settings)
+    row["h"] = float(scenario.communication.h) if scenario is not None else None
+    row["status"] = status
+    row["diverged"] = status == "diverged"
+    row["t_diverged"] = t_diverged
+    for k in ("t_settle_0.05", "t_settle_0.01", "delta_max_last20s"):
+        row[k] = m.get(k)
+    n = scenario.n_followers if scenario is not None else len(m.get("mae_f") or [])
+    mae = m.get("mae_f") or [None] * n
+    for i, v in enumerate(mae):
+        row[f"mae_f{i + 1}"] = v
+    row["c_max"] = m.get("c_max")
+    row["t_reached"] = m.get("t_end")
+    row["wall_s"] = wall_s
+    row["message"] = message.replace("\n", " ")
+    row["folder"] = f"points/{point.folder}"
+    return {k: (v if not (isinstance(v, float) and not math.isfinite(v)) else None)
+            for k, v in row.items()}
+
+
+# =========================================================================== engines
+def child_main(argv=None) -> None:
+    """Entry of the child process that runs one point: ``TASK.pkl OUT FMU_DIR``.
+
+    A watchdog thread ends the child (and removes its task folder, which also holds its
+    ``TMPDIR``) as soon as its parent, the worker, is gone: a killed worker leaves no orphan
+    running and no temporary folder behind."""
+    task_path, out, fmu_dir = (argv or sys.argv[1:])[:3]
+    parent = os.getppid()
+    folder = Path(task_path).parent
+
+    def watch():
+        while True:
+            time.sleep(WATCH_S)
+            if os.getppid() != parent:
+                shutil.rmtree(folder, ignore_errors=True)
+                os._exit(3)
+    threading.Thread(target=watch, daemon=True, name="bipcons-parent-watch").start()
+    code = 0
+    try:
+        task = pickle.loads(Path(task_path).read_bytes())
+        run_point(task["scenario"], task["point"], out, fmu_dir=fmu_dir, fmt=task["format"],
+                  plots=task["plots"])
+    except BaseException as e:  # noqa: BLE001 - reported by the parent as an error row
+        print(f"{type(e).__name__}: {e}", file=sys.stderr)
+        code = 1
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)  # skip interpreter teardown after FMUs were loaded (PythonFMU#228)
+
+
+_CHILD = [sys.executable, "-c", "from bipcons.sweep.engine import child_main; child_main()"]
+WATCH_S = 0.2    # [s] how often a point's child checks its parent, and a task the stop event
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def private_fmus(folder: Path, blob: dict, hashes: dict) -> Path | str:
+    """Write the shipped FMUs into ``folder/fmus`` (inside the task's private temporary
+    folder, mode 0700, checked to be ours) with sidecars holding the hashes sent with the task:
+    the child loads them only if their bytes match (:func:`bipcons.fmus.build.verify`).
+    Returns the folder, or why the shipped bytes cannot be used."""
+    st = os.stat(folder)
+    if st.st_uid != os.getuid() or st.st_mode & 0o077:
+        return (f"the temporary folder {folder} is not private (owner {st.st_uid}, mode "
+                f"{stat.S_IMODE(st.st_mode):o})")
+    d = folder / "fmus"
+    d.mkdir(mode=0o700)
+    for name, data in blob.items():
+        want = hashes.get(name)
+        got = _sha256(data)
+        if want != got:
+            return (f"the FMU {name} shipped to the worker has SHA-256 {got[:12]}, the task "
+                    f"expects {str(want)[:12]}")
+        (d / name).write_bytes(data)
+        (d / f"{name}.sha256").write_text(f"{want}  {name}\n")
+    return d
+
+
+def _stop_set(stop: str | None) -> bool:
+    """Has the sweep that sent this task been stopped (its Dask event set)?"""
+    if not stop:
+        return False
+    try:
+        from distributed import Event
+        ev = _EVENTS.get(stop)
+        if ev is None:
+            ev = _EVENTS[stop] = Event(stop)
+        return bool(ev.is_set())
+    except Exception:  # noqa: BLE001 - the scheduler is gone: the sweep is over
+        return True
+
+
+_EVENTS: dict = {}
+
+
+def _kill(proc) -> None:
+    """Stop a point's child process and its process group, and reap it."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    with contextlib.suppress(ProcessLookupError):
+        proc.kill()
+    proc.wait()
+
+
+def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
+                  stop: str | None = None) -> tuple[dict | None, dict]:
+    """A Dask task: one point in a fresh child process; returns (row, {relpath: bytes}), or
+    ``(None, {})`` when the sweep was stopped (``stop``: the name of its Dask event) while
+    the point ran: the child (its own process group) is killed and reaped, and the task's
+    temporary folder removed."""
+    hashes = {n: _sha256(d) for n, d in blob.items()} if hashes is None else hashes
+    if _stop_set(stop):        # queued before the stop: nothing to do
+        return None, {}
+    with tempfile.TemporaryDirectory(prefix="bipcons_point_") as tmp:
+        tmp = Path(tmp)
+        t = pickle.loads(task)
+        wall = time.perf_counter()
+        fmu_dir = private_fmus(tmp, blob, hashes)
+        if isinstance(fmu_dir, str):
+            return make_row(t["point"], t["scenario"], status="error", message=fmu_dir), {}
+        (tmp / "task.pkl").write_bytes(task)
+        out = tmp / "out"
+        (tmp / "tmp").mkdir()
+        env = dict(os.environ, TMPDIR=str(tmp / "tmp"))   # the child's temporaries in here too
+        with open(tmp / "child.log", "wb") as log:
+            # own process group and session: a terminal's Ctrl-C goes to the sweep's process
+            # only, which stops the sweep; a point in flight is killed and runs again on resume
+            proc = subprocess.Popen(_CHILD + [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
+                                    stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env,
+                                    start_new_session=True)
+            try:
+                while True:
+                    try:
+                        proc.wait(timeout=WATCH_S)
+                        break
+                    except subprocess.TimeoutExpired:
+                        if _stop_set(stop):
+                            _kill(proc)
+                            return None, {}
+            finally:
+                if proc.poll() is None:
+                    _kill(proc)
+        rowfile = out / "row.json"
+        row = None
+        if rowfile.is_file():
+            with contextlib.suppress(ValueError, OSError):
+                row = json.loads(rowfile.read_text())
+        if not isinstance(row, dict):
+            err = (tmp / "child.log").read_text(errors="replace").strip().splitlines()
+            why = err[-1] if err else ""
+            row = make_row(t["point"], t["scenario"], status="error",
+                           message=f"the child process exited with status {proc.returncode}"
+                                   f"{': ' + why if why else ''}",
+                           wall_s=time.perf_counter() - wall)
+        files = {str(p.relative_to(out)): p.read_bytes()
+                 for p in sorted(out.rglob("*")) if p.is_file()} if out.is_dir() else {}
+    return row, files
+
+
+def point_task(spec: SweepSpec, k: int) -> bytes:
+    return pickle.dumps({"scenario": spec.scenarios[k], "point": spec.points[k],
+                         "format": spec.format, "plots": spec.plots})
+
+
+def stop_if_requested(done: int, total: int) -> None:
+    """Between points: a signal recorded by :func:`bipcons.interrupt.deferred` ends the sweep
+    (the finished points are on disk; a resumed sweep runs the rest)."""
+    sig = interrupt.requested()
+    if sig is not None:
+        raise Interrupted(f"sweep interrupted by {interrupt.signal_name(sig)} after {done} of "
+                          f"{total} points to run; run the same command again to resume",
+                          signal=sig)
+
+
+def run_serial(spec, todo, od: OutputDir, fmu_dir: Path, on_row):
+    for n, k in enumerate(todo):
+        stop_if_requested(n, len(todo))
+        pt = spec.points[k]
+        # the point is written aside and swapped in; the master polls for signals
+        row = od.replace_dir(f"points/{pt.folder}", lambda d, k=k, pt=pt: run_point(
+            spec.scenarios[k], pt, d, fmu_dir=fmu_dir, fmt=spec.format, plots=spec.plots),
+            during=contextlib.nullcontext)
+        on_row(row)
+    stop_if_requested(len(todo), len(todo))   # a signal in the last point
+
+
+def cores() -> int:
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:
+        return max(os.cpu_count() or 1, 1)
+
+
+def _store_remote(spec, k: int, result, od: OutputDir, on_row) -> bool:
+    """Write a finished Dask point's files and row into its folder (``result``: what the task
+    returned, or the exception of a lost worker). False for a point the stop cut short."""
+    pt = spec.points[k]
+    if isinstance(result, BaseException):
+        row, files = make_row(pt, spec.scenarios[k], status="error",
+                              message=f"{type(result).__name__}: {result}"), {}
+    else:
+        row, files = result
+        if row is None:
+            return False
+
+    def write(folder: Path):
+        for rel, data in files.items():
+            if rel != "row.json" and ".." not in Path(rel).parts and not Path(rel).is_absolute():
+                (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+                (folder / rel).write_bytes(data)
+        (folder / "row.json").write_text(json.dumps(row, indent=1, allow_nan=False) + "\n")
+    od.replace_dir(f"points/{pt.folder}", write)
+    on_row(row)
+    return True
+
+
+STOP_WAIT = 1.0   # [s] after a signal: how long the points of a remote cluster get to stop
+
+
+class _Workers:
+    """The worker processes of the embedded cluster: ``python -m distributed.cli.dask_worker``
+    without a nanny, each in its own session (a terminal's Ctrl-C never reaches them), with its
+    ``TMPDIR`` and scratch space inside the sweep's private folder; started and ended by us."""
+
+    def __init__(self, address: str, n: int, scratch: Path, cred: dict, *, dashboard: bool):
+        env = dict(os.environ, TMPDIR=str(scratch / "tmp"),
+                   DASK_TEMPORARY_DIRECTORY=str(scratch / "tmp"))
+        if not dashboard:
+            env["DASK_DISTRIBUTED__WORKER__HTTP__ROUTES"] = '["distributed.http.health"]'
+        (scratch / "tmp").mkdir(mode=0o700, exist_ok=True)
+        self.scratch, self.procs, self.logs = scratch, [], []
+        for i in range(n):
+            log = scratch / f"worker{i}.log"
+            self.logs.append(log)
+            with open(log, "wb") as fh:
+                self.procs.append(subprocess.Popen(
+                    [sys.executable, "-m", "distributed.cli.dask_worker", address, "--no-nanny",
+                     "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard",
+                     "--dashboard-address", "127.0.0.1:0",   # its HTTP server (/health)
+                     "--memory-limit", "0", "--name", f"bipcons-{i}",
+                     "--local-directory", str(scratch / f"w{i}"), "--death-timeout", "60",
+                     "--tls-ca-file", str(cred["ca"]), "--tls-cert", str(cred["cert"]),
+                     "--tls-key", str(cred["key"])],
+                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=fh, env=env,
+                    start_new_session=True))
+
+    def alive(self) -> bool:
+        return any(p.poll() is None for p in self.procs)
+
+    def why(self) -> str:
+        """The last line a worker logged (why it exited)."""
+        for log in self.logs:
+            lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
+            if lines:
+                return lines[-1]
+        return ""
+
+    def _points(self) -> list:
+        """The point processes started from this sweep's folder (their task file is in it)."""
+        return processes_under(self.scratch / "tmp" / "bipcons_point_", environ=False)
+
+    def stop(self, *, fast: bool) -> None:
+        """End the workers (``fast``: at once) and every point process still running from
+        this sweep's folder; reap them all. The points go first, while their workers live to
+        reap them (a point runs in its own session: killing a worker does not end it)."""
+        import psutil
+        if fast:
+            kids = self._points()
+            for q in kids:
+                with contextlib.suppress(psutil.Error):
+                    q.kill()
+            psutil.wait_procs(kids, timeout=1)       # reaped by their workers
+        sig = signal.SIGKILL if fast else signal.SIGTERM
+        for p in self.procs:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p.pid, sig)
+        deadline = time.monotonic() + (0 if fast else 3.0)
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 0.01))
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        for q in self._points():       # one started meanwhile (its watchdog would end it)
+            with contextlib.suppress(psutil.Error):
+                q.kill()
+
+
+def processes_under(path, *, environ: bool = True) -> list:
+    """The running processes started from ``path``: a path starting with it on their command
+    line, or (``environ``) their ``TMPDIR`` inside it (``psutil.Process`` objects). What a
+    stopped sweep must not leave behind; the benchmarks and tests look for the same."""
+    import psutil
+    marker = str(path)
+    out = []
+    for q in psutil.process_iter(["cmdline", "environ"] if environ else ["cmdline"]):
+        try:
+            cmd = q.info.get("cmdline") or ()
+            env = (q.info.get("environ") or {}) if environ else {}
+        except psutil.Error:
+            continue
+        if any(marker in str(a) for a in cmd) or env.get("TMPDIR", "").startswith(marker):
+            out.append(q)
+    return out
+
+
+def _pem_files(scratch: Path, security) -> dict:
+    """The temporary TLS credentials as files only this user can read."""
+    out = {}
+    for name, pem in (("ca", security.tls_ca_file), ("cert", security.tls_worker_cert),
+                      ("key", security.tls_worker_key)):
+        path = scratch / f"{name}.pem"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(pem)
+        out[name] = path
+    return out
+
+
+@contextlib.contextmanager
+def dask_client(*, workers, scheduler, security, dashboard, notice):
+    """A Dask client, with ``alive()`` (are its workers still there) and ``fast`` (the
+    embedded cluster: a stop kills its workers, no need to wait for the points).
+
+    The embedded cluster: a scheduler in this process bound to 127.0.0.1, TLS with temporary
+    credentials (only this process and its workers can connect), no dashboard unless asked
+    (its HTTP server then answers only ``/health``), and :class:`_Workers` whose temporary
+    files all live in one private folder (mode 0700) removed at the end. Or an existing
+    scheduler (``security``: a :class:`distributed.security.Security`, else Dask's
+    configuration ``distributed.comm.tls.*``)."""
+    import logging
+
+    import dask
+    from distributed import Client, LocalCluster
+    if scheduler:
+        client = Client(scheduler, security=security, timeout="20s")
+        try:
+            yield client, {"engine": "dask", "scheduler": scheduler}, (lambda: True), False
+        finally:
+            with contextlib.suppress(Exception):
+                client.close(timeout=5)
+        return
+    from distributed.security import Security
+    n = workers or cores()
+    scratch = Path(tempfile.mkdtemp(prefix="bipcons_dask_"))
+    config = {"temporary-directory": str(scratch / "tmp")}
+    if not dashboard:
+        config["distributed.scheduler.http.routes"] = ["distributed.http.health"]
+    cluster = client = procs = None
+    stopping = False
+    try:
+        # the scheduler (in this process, no worker yet: nothing to leave behind if a signal
+        # cuts it short)
+        with interrupt.immediate(), dask.config.set(config):
+            sec = Security.temporary()
+            cluster = LocalCluster(n_workers=0, processes=True, host="127.0.0.1",
+                                   dashboard_address="127.0.0.1:0",
+                                   scheduler_kwargs={"dashboard": bool(dashboard)},
+                                   security=sec, silence_logs=logging.ERROR)
+            client = Client(cluster)
+        procs = _Workers(cluster.scheduler_address, n, scratch, _pem_files(scratch, sec),
+                         dashboard=dashboard)
+        # the workers start (seconds on a loaded machine) while signals are polled
+        while len(client.scheduler_info(n_workers=-1)["workers"]) < n:
+            interrupt.checkpoint("while the Dask workers started", who="sweep")
+            if not procs.alive():
+                raise SweepError(f"the Dask workers could not start: {procs.why()}")
+            time.sleep(0.05)
+        engine = {"engine": "dask", "scheduler": "LocalCluster", "workers": n}
+        if dashboard:
+            engine["dashboard"] = cluster.dashboard_link
+            if notice:
+                notice(f"sweep: the Dask dashboard is at {cluster.dashboard_link} (this host "
+                       "only)")
+        yield client, engine, procs.alive, True
+    except BaseException:
+        stopping = True
+        raise
+    finally:
+        if stopping:   # nothing more to hear from Dask: the sweep says why it stopped
+            for name in ["distributed", "tornado", "asyncio", *logging.root.manager.loggerDict]:
+                if name.split(".")[0] in ("distributed", "tornado", "asyncio"):
+                    logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+        if procs is not None:
+            procs.stop(fast=stopping)
+        with contextlib.suppress(BaseException):
+            if client is not None:
+                client.close(timeout=1 if stopping else 5)
+        with contextlib.suppress(BaseException):
+            if cluster is not None:
+                cluster.close(timeout=1 if stopping else 5)
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def run_dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, scheduler, security=None,
+          dashboard=False, notice=None) -> dict:
+    import uuid
+
+    from distributed import Event, as_completed
+    run_id = uuid.uuid4().hex[:12]
+    hashes = {name: _sha256(data) for name, data in blob.items()}
+    with dask_client(workers=workers, scheduler=scheduler, security=security,
+                 dashboard=dashboard, notice=notice) as (client, engine, alive, local):
+        # (starting the cluster polls for signals while the workers start)
+        engine["isolation"] = "child process per point"
+        stop = f"bipcons-stop-{run_id}"
+        event = Event(stop, client=client)
+        [shipped] = client.scatter([blob], broadcast=True)
+        futures = {client.submit(remote_point, point_task(spec, k), shipped, hashes, stop,
+                                 pure=False, key=f"bipcons-point-{spec.points[k].key}-{run_id}"): k
+                   for k in todo}
+        stored: set = set()
+
+        def store(fut, result=None) -> bool:
+            if fut.key in stored:
+                return False
+            stored.add(fut.key)
+            if result is None:
+                try:
+                    result = fut.result()
+                except Exception as e:  # noqa: BLE001 - a lost worker: an error row
+                    result = e
+            return _store_remote(spec, futures[fut], result, od, on_row)
+        finished = 0
+        pending = as_completed(futures)
+        while not pending.is_empty():
+            batch = pending.next_batch(block=False)
+            if not batch:       # poll: a signal stops the sweep without waiting for a point
+                if interrupt.requested() is not None:
+                    event.set()            # the running points kill their children
+                    finished += _wind_down(client, futures, store,
+                                           wait=0.0 if local else STOP_WAIT)
+                    stop_if_requested(finished, len(todo))
+                if not alive():            # every worker process exited: say so per point
+                    why = SweepError(f"every Dask worker exited; the last said: {_why(alive)}")
+                    for fut in futures:
+                        if fut.status == "pending":
+                            finished += store(fut, why)
+                    break
+                time.sleep(0.05)
+                continue
+            for fut in batch:
+                finished += store(fut)
+    return engine
+
+
+def _why(alive) -> str:
+    owner = getattr(alive, "__self__", None)
+    return owner.why() if owner is not None else ""
+
+
+def _wind_down(client, futures, store, *, wait: float) -> int:
+    """After the stop event is set: keep the points that finished, cancel the queued ones,
+    give the running ones ``wait`` s to kill their children and return (a remote cluster;
+    the embedded one kills its workers instead)."""
+    from distributed import wait as dask_wait
+    n = sum(store(f) for f in futures if f.status == "finished")
+    if wait > 0:
+        try:
+            running = {k for keys in client.processing().values() for k in keys}
+        except Exception:  # noqa: BLE001 - the scheduler is gone
+            running = set()
+        queued = [f for f in futures if f.status == "pending" and f.key not in running]
+        if queued:
+            client.cancel(queued)
+        with contextlib.suppress(Exception):
+            dask_wait([f for f in futures if f.key in running], timeout=wait)
+        n += sum(store(f) for f in futures if f.status == "finished")
+    with contextlib.suppress(Exception):
+        client.cancel([f for f in futures if f.status == "pending"])
+    return n
