@@ -207,6 +207,7 @@ def preflight(scenario, *, fmt: str = "parquet", plots: bool = False, options: d
         net = _net.network(scenario)
         fmus = len(net.instances)
         memory += check_delays(_net.link_entries(net, comm), option=names["delay"])
+    assert k_end is not None      # a plan with a horizon
     seconds = estimate_seconds("cosim", steps=k_end, agents=fmus)
     how = (f"{k_end:,} steps x {fmus} FMUs x {COSIM_S_PER_FMU_STEP * 1e6:.3g} us per FMU-step, "
            "measured by bench/cosim.py")

@@ -12,9 +12,10 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import signal
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import click
 import numpy as np
@@ -33,7 +34,7 @@ __all__ = ["EXIT_STOPPED", "EXIT_USAGE", "EXIT_INTERRUPTED", "fail", "leave", "f
 EXIT_STOPPED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 
 
-def fail(message: str, code: int = EXIT_USAGE):
+def fail(message: str, code: int = EXIT_USAGE) -> NoReturn:
     click.echo(f"bipcons: error: {message}", err=True)
     sys.exit(code)
 
@@ -45,7 +46,7 @@ def show_warning(message, category, filename, lineno, file=None, line=None) -> N
     click.echo(f"bipcons: warning: {message}", err=True)
 
 
-def leave(code: int, *, hard: bool = False):
+def leave(code: int, *, hard: bool = False) -> NoReturn:
     """Exit with ``code``. After FMUs were loaded, skip the interpreter's teardown: pythonfmu 0.7's
     C++ wrapper can corrupt the heap when the interpreter is finalised after its instances were
     freed ("free(): corrupted ..." after a finished simulation, NTNU-IHB/PythonFMU#228), which
@@ -172,7 +173,8 @@ class Bar:
     """A tqdm progress bar as an engine's ``progress(done, total)`` callback (on a terminal)."""
 
     def __init__(self, desc: str, enabled: bool):
-        self.desc, self.enabled, self.bar = desc, enabled and sys.stderr.isatty(), None
+        self.desc, self.enabled = desc, enabled and sys.stderr.isatty()
+        self.bar: Any = None   # a tqdm bar, made on the first call
 
     def __call__(self, done: int, total: int):
         if not self.enabled:
@@ -203,7 +205,7 @@ def guard(run, out: OutputDir, *, fmt: str, plots: bool, label: str):
     try:
         result = run()
     except Interrupted as e:
-        status = interrupt.exit_status(e.signal)
+        status = interrupt.exit_status(e.signal or signal.SIGINT)
         if e.result is None:
             fail(f"{e}; nothing was written", status)
         finish_run(e.result, out, fmt=fmt, plots=False, label=label)
@@ -229,7 +231,8 @@ def guard(run, out: OutputDir, *, fmt: str, plots: bool, label: str):
     if sig is not None:   # came after the last step, while writing
         fail(f"interrupted by {interrupt.signal_name(sig)} while writing; the complete "
               f"results were written to {out.path}", interrupt.exit_status(sig))
-    click.echo(summary(m))
+    if m is not None:
+        click.echo(summary(m))
     return m
 
 

@@ -132,8 +132,8 @@ def export_fmu(scenario, out_dir, *, h: float | None = None, fmu_dir=None) -> Pa
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     target = out / f"{name}.fmu"
-    with tempfile.TemporaryDirectory(prefix="bipcons_container_") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="bipcons_container_") as tmp_name:
+        tmp = Path(tmp_name)
         for name, spec in specs.items():
             shutil.copyfile(build_fmu(spec, fmu_dir), tmp / name)
         json_name = f"{scenario.name}.json"

@@ -126,7 +126,7 @@ _BOUNDS = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
            "less_than_equal": "<="}
 
 
-def _pydantic_line(e: dict, root, prefix: tuple) -> str:
+def _pydantic_line(e: typing.Any, root, prefix: tuple) -> str:
     loc, kind, ctx, got = e["loc"], e["type"], e.get("ctx") or {}, e.get("input")
     field = path_text(prefix + tuple(loc))
     if kind == "bipcons":          # a value parser of bipcons.schema: its own words

@@ -208,7 +208,7 @@ class SignedDigraph:
         n = self.n_followers
         und = (self.adj != 0) | (self.adj.T != 0)
         label = np.full(n, -1)
-        comps = []
+        comps: list = []
         for r in range(n):
             if label[r] >= 0:
                 continue

@@ -62,12 +62,13 @@ def requested() -> int | None:
     sig = _state["signal"]
     if sig is not None:
         _state["seen"] = True      # the program is stopping: no escape hatch any more
-    return sig
+    return None if sig is None else int(sig)
 
 
 def last_signal() -> int | None:
     """The first signal recorded by the last :func:`deferred` block that has ended."""
-    return _state["last"]
+    last = _state["last"]
+    return None if last is None else int(last)
 
 
 def exit_status(signum: int) -> int:

@@ -275,7 +275,7 @@ def _sweep_sections(folder: Path) -> tuple[str, list]:
                 ["varied", ", ".join(varying)]]
     settings += [[f"fixed: {c}", rows[0].get(c) if rows else None] for c in fixed]
     settings += [[f"engine: {k}", v] for k, v in engine.items()]
-    counts = {}
+    counts: dict = {}
     for r in rows:
         counts[r.get("status")] = counts.get(r.get("status"), 0) + 1
     settings.append(["outcome", ", ".join(f"{n} {s}" for s, n in counts.items())])

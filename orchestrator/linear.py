@@ -323,7 +323,8 @@ def linear_slaves(net, params, *, c, h: float, latch: bool = True, width=None) -
     states); ``c``: the frozen gain of each follower (in follower order)."""
     model = LinearModel(params, h)
     c = np.asarray(c, dtype=float)
-    out, i = [], 0
+    out: list = []
+    i = 0
     for inst in net.instances:
         kind, P = inst.spec.kind, inst.parameters
         if kind == "leader":

@@ -250,7 +250,8 @@ def _wire_follower(scenario, i: int, nb: list, w: _Wiring, sources: dict) -> Non
 def network(scenario) -> Network:
     """The instances, connections, fault signals and recorded columns of a scenario."""
     instances = [_leader(scenario)]
-    wiring, sources = _Wiring(), {}
+    wiring = _Wiring()
+    sources: dict = {}    # fault signal name -> its profile
     for i in range(scenario.n_followers):
         nb = [int(j) for j in scenario.graph.in_neighbours(i)]
         instances += [_follower(scenario, i, nb), _plant(scenario, i)]

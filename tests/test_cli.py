@@ -158,7 +158,7 @@ def test_time_options_must_be_finite_and_positive(root, tmp_path, value):
 
 
 def test_validate_shows_the_communication_effects(root, tmp_path):
-    v = paper_variant(root, tmp_path, "step = 1e-3", 'step = 3e-3\ndelay = 2\nperiods = {plant1 = 2}\n'
+    v = paper_variant(root, tmp_path, "\nh = 1e-3", '\nh = 3e-3\ndelay = 2\nperiods = {plant1 = 2}\n'
                       'events = [{t = 20.0, link = "follower2->follower1", weight = -2.0}]')
     p = bipcons("validate", str(v), cwd=root)
     assert p.returncode == 0, p.stderr

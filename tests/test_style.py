@@ -1,5 +1,5 @@
 """The tools that keep the style run with the tests (and so in CI): ruff on the whole tree,
-mypy on the public API."""
+mypy over the whole package."""
 
 from __future__ import annotations
 
@@ -11,8 +11,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PUBLIC_API = ["bipcons/__init__.py", "bipcons/api.py", "bipcons/signals.py",
-              "bipcons/results.py", "bipcons/errors.py"]
 
 
 def _tool(name):
@@ -31,6 +29,29 @@ def test_ruff():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def test_mypy_on_the_public_api():
-    out = subprocess.run([_tool("mypy"), *PUBLIC_API], cwd=ROOT, capture_output=True, text=True)
+def _package_tree() -> Path:
+    """The installed layout (``bipcons/``, with ``orchestrator/`` and ``fmus/`` inside it) as a
+    tree of symbolic links, so that mypy sees the package as Python imports it. A fixed folder
+    per checkout: mypy's cache in it stays valid between runs."""
+    import hashlib
+    import tempfile
+    tree = Path(tempfile.gettempdir()) / f"bipcons_mypy_{hashlib.sha256(str(ROOT).encode()).hexdigest()[:10]}"
+    pkg = tree / "bipcons"
+    shutil.rmtree(pkg, ignore_errors=True)
+    pkg.mkdir(parents=True)
+    for entry in (ROOT / "bipcons").iterdir():
+        (pkg / entry.name).symlink_to(entry)
+    for sub in ("orchestrator", "fmus"):
+        (pkg / sub).symlink_to(ROOT / sub)
+    return tree
+
+
+def test_mypy_on_the_whole_package():
+    """bipcons, bipcons.orchestrator and bipcons.fmus (the modules still listed in
+    pyproject.toml's override are skipped until their findings are fixed)."""
+    tree = _package_tree()
+    out = subprocess.run([_tool("mypy"), "--config-file", str(ROOT / "pyproject.toml"),
+                          "--cache-dir", str(tree / ".mypy_cache"), "-p", "bipcons"],
+                         cwd=tree, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+    assert "checked" in out.stdout and "source files" in out.stdout

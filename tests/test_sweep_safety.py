@@ -436,7 +436,7 @@ def test_a_killed_worker_leaves_no_orphan_and_no_folder(tmp_path, paper_fmus):
         assert time.monotonic() < deadline and worker.poll() is None
         time.sleep(0.05)
     time.sleep(1.0)                                  # the child is stepping now
-    assert any("_child_main" in p for p in _our_processes(tmp))
+    assert any("child_main()" in p for p in _our_processes(tmp))
     worker.kill()
     worker.wait()
     deadline = time.monotonic() + 3

@@ -25,7 +25,7 @@ def _unstable_pbh(A: np.ndarray, X: np.ndarray, *, side: str, tol: float, rank_t
     ``rank [A - sI; X] = n`` (detectability).
     """
     n = A.shape[0]
-    bad = []
+    bad: list = []
     for s in np.linalg.eigvals(A):
         if s.real < -tol:
             continue
@@ -77,7 +77,7 @@ def _assumption1_violations(A, C, E, *, tol: float, rank_tol: float, seed: int =
             continue  # unlucky R made the squared-down pencil singular: draw again
         finite = np.abs(beta) > 1e-10 * np.abs(alpha)
         cand = alpha[finite] / beta[finite]
-        bad = []
+        bad: list = []
         for s in cand:
             if s.real < -tol:
                 continue

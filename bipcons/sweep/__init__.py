@@ -373,7 +373,7 @@ def _short(v) -> str:
     return json.dumps(v) if isinstance(v, (list, dict)) else str(v)
 
 
-def stability_summary(rows: list[dict], spec: SweepSpec) -> list[dict]:
+def stability_summary(rows: list[dict], spec) -> list[dict]:
     """Per group of settings: the largest h up to which every point is stable, the smallest
     h that diverged."""
     out = []
