@@ -93,15 +93,18 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=2, help="alternate serial/dask this many times")
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
     ap.add_argument("--smoke", action="store_true",
-                    help="the smallest setting (20 ms points, one round, one worker, no overhead "
-                         "measurements), to check that the script runs")
+                    help="the smallest setting (2 points of 20 ms, one round, one worker, no "
+                         "overhead measurements), to check that the script runs")
     args = ap.parse_args(argv)
     if args.smoke:
         args.t_end, args.repeat, args.workers = 0.02, 1, 1
     with tempfile.TemporaryDirectory(prefix="bipcons_bench_sweep_") as tmp:
         tmp = Path(tmp)
         path = tmp / "bench-sweep.toml"
-        path.write_text(SWEEP.format(scenario=Path(args.scenario).resolve(), t_end=args.t_end))
+        text = SWEEP.format(scenario=Path(args.scenario).resolve(), t_end=args.t_end)
+        if args.smoke:   # two points: one per scheme
+            text = text.replace('"gains.tau2" = [0.05, 0.1, 0.15, 0.2]', '"gains.tau2" = [0.1]')
+        path.write_text(text)
         spec = W.load(path)
         print(f"{len(spec.points)} points, T = {args.t_end:g} s each, h = 1 ms; "
               f"{os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f} at the start")

@@ -391,6 +391,14 @@ def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None 
                               reason=f"not certified: the step map is not multi-affine in c "
                                      f"(interpolation error {aff:.2g}; multi-rate periods apply "
                                      "c_i more than once per lifted step)")
+    return _common_certificate(common, maps, a=a, r=r, g=g, kappa=kappa)
+
+
+def _common_certificate(common: dict, maps, *, a: float, r: float, g: float,
+                        kappa: float) -> BoxCertificate:
+    """The last stage of :func:`certify_box`: the vertex maps reduced to their essential
+    states, mapped onto the unit disk (centre ``a``, radius ``r``), a common quadratic Lyapunov
+    function solved for and re-checked in numpy, then lifted back to the whole state."""
     U, Y, A = _reduce(maps)
     n_e = len(A[0])
     common["reduced_dim"] = n_e

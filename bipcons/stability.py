@@ -98,12 +98,14 @@ class LoopSettings:
         return cls(**kw)
 
     @classmethod
-    def of_run(cls, meta: dict, scenario) -> "LoopSettings":
-        """The settings a run used, from its meta.json (scheme, feedthrough, links, ...)."""
+    def of_run(cls, meta: dict, scenario) -> tuple["LoopSettings", float]:
+        """The settings a run used and its step h, from its meta.json (scheme, feedthrough,
+        links, ...)."""
         links = meta.get("links") or {}
         delays = {n: int(v.get("delay", 0)) for n, v in links.items()
                   if not n.startswith("leader") and int(v.get("delay", 0))}
-        step = float(meta.get("h", meta.get("step", scenario.communication.h)))  # "step": before 0.3
+        # a results folder whose meta.json names the step "step" (its old name) is still read
+        step = float(meta.get("h", meta.get("step", scenario.communication.h)))
         weights = {}
         for e in meta.get("events") or []:
             weights[e["link"]] = e["weight"]   # the last one wins (the chart is for late times)
@@ -401,6 +403,38 @@ def _moments(C: np.ndarray, rtol: float) -> list[int]:
     return keep
 
 
+def _read_run(run):
+    """``(label, SimResult)`` of a run given as a result or as its results folder."""
+    from .results import SimResult
+    if isinstance(run, SimResult):
+        return None, run
+    folder = Path(run)
+    table = next((folder / f"timeseries.{e}" for e in ("parquet", "csv")
+                  if (folder / f"timeseries.{e}").exists()), None)
+    if table is None:
+        raise FileNotFoundError(f"{folder}: no timeseries.parquet or timeseries.csv")
+    return str(folder), SimResult.read(table)
+
+
+def _first_crossing(scenario, step: float, st: LoopSettings, t, C, c_rtol: float):
+    """``(t_cross, rho_max)``: the first time the frozen map at the gains ``C[k]`` (evaluated
+    where they moved by ``c_rtol``) has ``rho >= 1``, interpolated linearly in ``rho`` from the
+    evaluation before (``None``: never), and the largest ``rho`` evaluated."""
+    t_cross, rho_max, prev = None, None, None
+    for k in _moments(C, c_rtol):
+        r = spectral_radius(scenario, step, C[k], st)
+        rho_max = r if rho_max is None else max(rho_max, r)
+        if r >= 1.0:
+            if prev is None or prev[1] >= 1.0:
+                t_cross = float(t[k])
+            else:
+                kp, rp = prev
+                t_cross = float(t[kp] + (1.0 - rp) / (r - rp) * (t[k] - t[kp]))
+            break
+        prev = (k, r)
+    return t_cross, rho_max
+
+
 def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None = None,
             h: float | None = None, observer_u: str = "reported", certify: bool = True,
             c_rtol: float = 1e-3) -> dict:
@@ -421,16 +455,7 @@ def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None
     ``c_star`` (the uniform critical gain, for the chart) is reported too; the time the run
     diverged (``None`` if it completed) is the observation.
     """
-    from .results import SimResult
-    label = None
-    if not isinstance(run, SimResult):
-        folder = Path(run)
-        label = str(folder)
-        table = next((folder / f"timeseries.{e}" for e in ("parquet", "csv")
-                      if (folder / f"timeseries.{e}").exists()), None)
-        if table is None:
-            raise FileNotFoundError(f"{folder}: no timeseries.parquet or timeseries.csv")
-        run = SimResult.read(table)
+    label, run = _read_run(run)
     st, step = LoopSettings.of_run(run.meta, scenario)
     st = dataclasses.replace(st, observer_u=observer_u)
     if settings is not None:
@@ -440,18 +465,7 @@ def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None
     cstar = critical_gain(scenario, step, c_max=c_max, settings=st)
     C = np.asarray(run.c, dtype=float).reshape(len(run.t), -1) if len(run.t) else np.zeros((0, 0))
     cmax = np.max(C, axis=1) if len(C) else np.zeros(0)
-    t_cross, rho_max, prev = None, None, None
-    for k in _moments(C, c_rtol):
-        r = spectral_radius(scenario, step, C[k], st)
-        rho_max = r if rho_max is None else max(rho_max, r)
-        if r >= 1.0:
-            if prev is None or prev[1] >= 1.0:
-                t_cross = float(run.t[k])
-            else:
-                kp, rp = prev
-                t_cross = float(run.t[kp] + (1.0 - rp) / (r - rp) * (run.t[k] - run.t[kp]))
-            break
-        prev = (k, r)
+    t_cross, rho_max = _first_crossing(scenario, step, st, run.t, C, c_rtol)
     box = None
     if t_cross is None and certify and len(C):
         from .certificate import certify_box

@@ -92,32 +92,7 @@ def run_libcosim(folder, columns, *, t_end: float, every: int = 1, h: float | No
         ex = CosimExecution.from_osp_config_file(str(Path(folder)))
     else:
         ex = CosimExecution.from_ssp_file(str(Path(folder)), step_size=h_ns)
-    obs = CosimObserver.create_last_value()
-    if not ex.add_observer(obs):
-        raise SimulationError("libcosim: could not add the observer")
-    plan = []
-    for comp, items in _group(columns).items():
-        idx = ex.slave_index_from_instance_name(comp)
-        refs = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}
-        missing = [var for _, var in items if var not in refs]
-        if missing:
-            raise SimulationError(f"libcosim: {comp} has no variable {missing[0]!r}")
-        n = len(items)
-        vr = (ctypes.c_uint32 * n)(*[refs[var] for _, var in items])
-        out = (ctypes.c_double * n)()
-        plan.append((idx, vr, n, out, np.array([i for i, _ in items], dtype=np.intp)))
-    get = libcosimc().cosim_observer_slave_get_real
-    get.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t,
-                    ctypes.c_void_p]
-    get.restype = ctypes.c_int
-    optr = ctypes.cast(obs.ptr(), ctypes.c_void_p)
-
-    def sample(row):
-        for idx, vr, n, out, cols in plan:
-            if get(optr, idx, vr, n, out) != 0:
-                raise SimulationError(f"libcosim: reading slave {idx} failed")
-            row[cols] = out[:]
-
+    plan, sample = _libcosim_reader(ex, columns)
     n_rows = k_end // every + 1 if record else 1
     Y = np.empty((n_rows, len(columns)))
     t = h * every * np.arange(n_rows) if record else np.array([k_end * h])
@@ -165,6 +140,41 @@ def _first_sample(lib, ts, plan, row):
 
 
 # --------------------------------------------------------------------------- ecos
+def _libcosim_reader(ex, columns):
+    """``(plan, sample)``: the value references of ``columns`` per slave of the libcosim
+    execution ``ex``, and ``sample(row)`` that reads them all into ``row`` through a
+    last-value observer (one C call per slave)."""
+    from libcosimpy._internal import libcosimc
+    from libcosimpy.CosimObserver import CosimObserver
+    obs = CosimObserver.create_last_value()
+    if not ex.add_observer(obs):
+        raise SimulationError("libcosim: could not add the observer")
+    plan = []
+    for comp, items in _group(columns).items():
+        idx = ex.slave_index_from_instance_name(comp)
+        refs = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}
+        missing = [var for _, var in items if var not in refs]
+        if missing:
+            raise SimulationError(f"libcosim: {comp} has no variable {missing[0]!r}")
+        n = len(items)
+        vr = (ctypes.c_uint32 * n)(*[refs[var] for _, var in items])
+        out = (ctypes.c_double * n)()
+        plan.append((idx, vr, n, out, np.array([i for i, _ in items], dtype=np.intp)))
+    get = libcosimc().cosim_observer_slave_get_real
+    get.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t,
+                    ctypes.c_void_p]
+    get.restype = ctypes.c_int
+    optr = ctypes.cast(obs.ptr(), ctypes.c_void_p)
+
+    def sample(row):
+        for idx, vr, n, out, cols in plan:
+            if get(optr, idx, vr, n, out) != 0:
+                raise SimulationError(f"libcosim: reading slave {idx} failed")
+            row[cols] = out[:]
+    sample.observer = obs   # type: ignore[attr-defined]  # alive as long as the reader: its C side is read
+    return plan, sample
+
+
 def run_ecos(folder, columns, *, t_end: float, every: int = 1, h: float | None = None,
              record: bool = True, parameter_set: bool = True):
     """Run the unzipped .ssp ``folder`` in ecos (see the module docstring); ``parameter_set``:

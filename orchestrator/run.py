@@ -148,20 +148,7 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
 
     recorder = Recorder(columns, every=plan.every, capacity=plan.n_samples)
     monitor = DivergenceMonitor(comm.divergence_bound)
-    active = {name: {"delay": e.delay, "loss": e.loss}
-              for name, L in net.links.items()
-              for e in [comm.link(name, agent=L["agent"])] if e.delay or e.loss}
-    meta = {"engine": "cosim", "scheme": algo.name, **plan.meta(),
-            "feedthrough": comm.feedthrough,
-            "links": active, "loss_seed": comm.seed, "periods": dict(comm.periods),
-            "communication": comm.to_dict(),
-            "scenario": scenario.name,
-            "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
-            "observer_sign": scenario.gains.observer_sign,
-            "order": list(algo.order) if algo.name == "gauss-seidel" else None,
-            "fmus": {i.name: i.spec.model_identifier() for i in net.instances},
-            "fmu_sources": source_hash(), "divergence_bound": monitor.bound,
-            "versions": versions()}
+    meta = _meta(scenario, net, comm, plan, algo, monitor)
 
     wall = _time.perf_counter()
 
@@ -179,6 +166,25 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
         raise e.with_result(finish(  # noqa: B904 - the caught error itself
             "diverged" if isinstance(e, DivergenceError) else "stopped", str(e)))
     return finish("complete", "")
+
+
+def _meta(scenario, net, comm: Communication, plan: Plan, algo, monitor) -> dict:
+    """What ``meta.json`` says about a co-simulation: the plan's effective values and rules,
+    the master's settings, the links with an effect, the FMUs and the versions."""
+    active = {name: {"delay": e.delay, "loss": e.loss}
+              for name, L in net.links.items()
+              for e in [comm.link(name, agent=L["agent"])] if e.delay or e.loss}
+    return {"engine": "cosim", "scheme": algo.name, **plan.meta(),
+            "feedthrough": comm.feedthrough,
+            "links": active, "loss_seed": comm.seed, "periods": dict(comm.periods),
+            "communication": comm.to_dict(),
+            "scenario": scenario.name,
+            "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
+            "observer_sign": scenario.gains.observer_sign,
+            "order": list(algo.order) if algo.name == "gauss-seidel" else None,
+            "fmus": {i.name: i.spec.model_identifier() for i in net.instances},
+            "fmu_sources": source_hash(), "divergence_bound": monitor.bound,
+            "versions": versions()}
 
 
 def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,

@@ -121,6 +121,33 @@ def test_simresult_methods(paper, tmp_path):
     assert "reference" in repr(r)
 
 
+def test_plot_draws_into_the_axes_it_is_given(paper):
+    """SimResult.plot and the stability chart take ``ax``: they draw there and return its
+    figure; the wrong number of axes for a figure's panels is refused by name."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bipcons import plot
+    r = bipcons.simulate(paper, t_end=0.5)
+    fig, (a, b) = plt.subplots(2, 1)
+    assert r.plot("consensus", ax=a) is fig and len(a.lines) > 0 and len(b.lines) == 0
+    assert r.plot("states", ax=[a, b]) is fig and len(b.lines) > 0   # one axes per component
+    with pytest.raises(bipcons.errors.InputError, match="ax: this figure has 2 panels, got 1 axes"):
+        r.plot("states", ax=a)
+    stab = bipcons.analyse_stability(paper, h=[2e-3, 4e-3], c=[1.0, 2.0])
+    fig2, ax = plt.subplots()
+    assert plot.stability_chart(stab, ax=ax) is fig2 and ax.get_title()
+    plt.close("all")
+
+
+def test_library_code_leaves_the_matplotlib_backend_to_the_caller():
+    root = PAPER.parent.parent
+    users = [str(p.relative_to(root)) for d in ("bipcons", "orchestrator", "fmus")
+             for p in (root / d).rglob("*.py") if "matplotlib.use(" in p.read_text()]
+    assert users == []
+
+
 def test_simulation_errors_carry_declared_fields_through_pickle(paper):
     bad = paper.replace(gains=dataclasses.replace(paper.gains, observer_sign="paper"),
                         t_end=60.0)

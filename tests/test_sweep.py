@@ -95,9 +95,9 @@ BAD = [
      "s.toml: sweep[0].grid.\"communication.h\": expected a non-empty array of values, got 0.001"),
     ('scenario = "{base}"\n[[sweep]]\nzip = {{ "gains.c0" = [1.0, 2.0], "gains.tau2" = [0.1] }}',
      "s.toml: sweep[0].zip: arrays of different lengths (gains.c0: 2, gains.tau2: 1)"),
-    ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.stp" = [0.001] }}',
-     ("s.toml: point 0 (communication.stp = 0.001): {base}: communication.stp: unknown key; did "
-     "you mean step? (allowed: step, scheme, ...")),
+    ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.schme" = ["jacobi"] }}',
+     ("s.toml: point 0 (communication.schme = \"jacobi\"): {base}: communication.schme: unknown "
+     "key; did you mean scheme? (allowed: h, scheme, ...")),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "gains.tau2" = [0.1, -1.0] }}',
      "s.toml: point 1 (gains.tau2 = -1.0): {base}: gains.tau2: must be >= 0, got -1.0"),
     ('scenario = "{base}"\n[[sweep]]\ngrid = {{ "communication.scheme" = ["jacobi", "gs"] }}',

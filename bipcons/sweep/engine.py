@@ -418,12 +418,8 @@ def dask_client(*, workers, scheduler, security, dashboard, notice):
     import dask
     from distributed import Client, LocalCluster
     if scheduler:
-        client = Client(scheduler, security=security, timeout="20s")
-        try:
-            yield client, {"engine": "dask", "scheduler": scheduler}, (lambda: True), False
-        finally:
-            with contextlib.suppress(Exception):
-                client.close(timeout=5)
+        with _remote_client(scheduler, security) as remote:
+            yield remote
         return
     from distributed.security import Security
     n = workers or cores()
@@ -462,19 +458,38 @@ def dask_client(*, workers, scheduler, security, dashboard, notice):
         stopping = True
         raise
     finally:
-        if stopping:   # nothing more to hear from Dask: the sweep says why it stopped
-            for name in ["distributed", "tornado", "asyncio", *logging.root.manager.loggerDict]:
-                if name.split(".")[0] in ("distributed", "tornado", "asyncio"):
-                    logging.getLogger(name).setLevel(logging.CRITICAL + 1)
-        if procs is not None:
-            procs.stop(fast=stopping)
-        with contextlib.suppress(BaseException):
-            if client is not None:
-                client.close(timeout=1 if stopping else 5)
-        with contextlib.suppress(BaseException):
-            if cluster is not None:
-                cluster.close(timeout=1 if stopping else 5)
-        shutil.rmtree(scratch, ignore_errors=True)
+        _close_cluster(procs, client, cluster, scratch, stopping=stopping)
+
+
+@contextlib.contextmanager
+def _remote_client(scheduler: str, security):
+    """:func:`dask_client` on an existing scheduler (its workers are not ours to watch)."""
+    from distributed import Client
+    client = Client(scheduler, security=security, timeout="20s")
+    try:
+        yield client, {"engine": "dask", "scheduler": scheduler}, (lambda: True), False
+    finally:
+        with contextlib.suppress(Exception):
+            client.close(timeout=5)
+
+
+def _close_cluster(procs, client, cluster, scratch: Path, *, stopping: bool) -> None:
+    """Stop the embedded cluster's workers, client and scheduler and remove its folder;
+    ``stopping`` (a signal or an error): quickly, and without Dask's last words."""
+    import logging
+    if stopping:   # nothing more to hear from Dask: the sweep says why it stopped
+        for name in ["distributed", "tornado", "asyncio", *logging.root.manager.loggerDict]:
+            if name.split(".")[0] in ("distributed", "tornado", "asyncio"):
+                logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+    if procs is not None:
+        procs.stop(fast=stopping)
+    with contextlib.suppress(BaseException):
+        if client is not None:
+            client.close(timeout=1 if stopping else 5)
+    with contextlib.suppress(BaseException):
+        if cluster is not None:
+            cluster.close(timeout=1 if stopping else 5)
+    shutil.rmtree(scratch, ignore_errors=True)
 
 
 def run_dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, scheduler, security=None,

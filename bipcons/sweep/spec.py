@@ -308,33 +308,10 @@ def loads(text: str, *, path: str = "<sweep>", max_points: int | None = MAX_POIN
         warnings.simplefilter("ignore", RenamedKeyWarning)
         base_data = file_keys(tomllib.loads(base_text), str(base))   # the new names, as the points'
     try:
-        sizes = [_block_size(b, blk) for b, blk in enumerate(f.sweep)]
-        total = sum(n for n, _ in sizes) if sizes else 1
-        if max_points is not None and total > max_points:
-            how = "; ".join(t for _, t in sizes[:4]) + ("; ..." if len(sizes) > 4 else "")
-            raise SweepError(f"the sweep has {total:,} points ({how}), more than the limit of "
-                             f"{max_points:,}: split it into several sweeps or raise "
-                             "--max-points")
-        common, common_at = {}, {}
-        _flatten(f.set_, "", "set", common, common_at, leaf_lists=False)
-        raw = []
-        for b, blk in enumerate(f.sweep):
-            raw += list(_block_points(b, blk, common, common_at))
-        if not f.sweep:
-            raw = [("base", common, common_at)]
+        raw = _expand(f, max_points)
     except SweepError as e:
         raise SweepError(f"{path}: {e}") from None
-    digest = hashlib.sha256(base_text.encode()).hexdigest()
-    first: dict[str, int] = {}
-    unique, duplicates = [], []
-    for k, (label, settings, where) in enumerate(raw):
-        key = _key(digest, settings, f.output)
-        if key in first:
-            text = Point(index=k, block=label, settings=settings).text()
-            duplicates.append((k, first[key], text))
-            continue
-        first[key] = k
-        unique.append((label, settings, where, key))
+    unique, duplicates = _distinct(raw, hashlib.sha256(base_text.encode()).hexdigest(), f.output)
     swept = list(dict.fromkeys(p for _, settings, _, _ in unique for p in settings))
     points, scenarios, seconds = [], [], []
     for k, (label, settings, where, key) in enumerate(unique):
@@ -351,6 +328,41 @@ def loads(text: str, *, path: str = "<sweep>", max_points: int | None = MAX_POIN
                      format=f.output.format, plots=f.output.plots,
                      stability=f.output.stability, scenarios=tuple(scenarios),
                      duplicates=tuple(duplicates), seconds=tuple(seconds))
+
+
+def _expand(f: _FileT, max_points: int | None) -> list:
+    """Every point of the file as ``(block label, settings, where each was set)``, counted
+    before it is expanded (more than ``max_points`` is refused with the count)."""
+    sizes = [_block_size(b, blk) for b, blk in enumerate(f.sweep)]
+    total = sum(n for n, _ in sizes) if sizes else 1
+    if max_points is not None and total > max_points:
+        how = "; ".join(t for _, t in sizes[:4]) + ("; ..." if len(sizes) > 4 else "")
+        raise SweepError(f"the sweep has {total:,} points ({how}), more than the limit of "
+                         f"{max_points:,}: split it into several sweeps or raise "
+                         "--max-points")
+    common: dict = {}
+    common_at: dict = {}
+    _flatten(f.set_, "", "set", common, common_at, leaf_lists=False)
+    raw = []
+    for b, blk in enumerate(f.sweep):
+        raw += list(_block_points(b, blk, common, common_at))
+    return raw if f.sweep else [("base", common, common_at)]
+
+
+def _distinct(raw: list, digest: str, output: _OutputT) -> tuple[list, list]:
+    """The points with distinct settings ``(label, settings, where, key)``, and the repeats
+    ``(index, index of the first, text)`` (a repeat runs once)."""
+    first: dict[str, int] = {}
+    unique, duplicates = [], []
+    for k, (label, settings, where) in enumerate(raw):
+        key = _key(digest, settings, output)
+        if key in first:
+            text = Point(index=k, block=label, settings=settings).text()
+            duplicates.append((k, first[key], text))
+            continue
+        first[key] = k
+        unique.append((label, settings, where, key))
+    return unique, duplicates
 
 
 def _preflight(path: str, scenario, pt: Point, output: _OutputT) -> float:
