@@ -199,6 +199,11 @@ def _run_lines(predictions) -> list[str]:
     return lines
 
 
+# a run's stroke on the chart: its outcome (stopped, failed or interrupted early: grey)
+_OUTCOME_COLOUR = {"stable": "tab:blue", "diverged": "tab:red"}
+_OUTCOME_LABEL = {"stable": "stayed stable", "diverged": "diverged"}
+
+
 def _strokes(ax, predictions, h_ms, top: float) -> None:
     """Each run's ``max_i c_i(t)`` at its ``h`` (runs at the same ``h`` side by side), a cross
     at ``c*(h)`` where it is predicted unstable."""
@@ -210,7 +215,7 @@ def _strokes(ax, predictions, h_ms, top: float) -> None:
     for hx, ps in by_h.items():
         for j, p in enumerate(ps):
             x = hx + (j - (len(ps) - 1) / 2) * width / max(len(ps), 1)
-            col = "tab:blue" if p["observed"] == "stable" else "tab:red"
+            col = _OUTCOME_COLOUR.get(p["observed"], "tab:gray")
             ax.plot([x, x], [p["c_max_start"], min(p["c_max_end"], top)], "-", color=col, lw=3,
                     alpha=0.8, solid_capstyle="butt")
             if p["t_cross_predicted"] is not None:
@@ -245,9 +250,14 @@ def stability_chart(stab, *, ax=None, title: str | None = None, run_lines: bool 
         a.text(0.99, 0.02, "\n".join(lines), transform=a.transAxes, ha="right", va="bottom",
                multialignment="left", fontsize=7, family="monospace",
                bbox=dict(boxstyle="round", facecolor="white", alpha=0.85))
-    if stab.predictions:
-        a.plot([], [], "-", color="tab:blue", lw=3, label=r"run: $\max_i c_i(t)$, stayed stable")
-        a.plot([], [], "-", color="tab:red", lw=3, label=r"run: $\max_i c_i(t)$, diverged")
+    what = "run" if run_lines else "point"    # a sweep's chart shows its points
+    seen = {p["observed"] for p in stab.predictions if p["c_max_start"] is not None}
+    for outcome in [*_OUTCOME_LABEL, "other"]:
+        if outcome in seen or (outcome == "other" and seen - set(_OUTCOME_LABEL)):
+            a.plot([], [], "-", color=_OUTCOME_COLOUR.get(outcome, "tab:gray"), lw=3,
+                   label=rf"{what}: $\max_i c_i(t)$, "
+                         f"{_OUTCOME_LABEL.get(outcome, 'stopped before its end')}")
+    if any(p["t_cross_predicted"] is not None for p in stab.predictions):
         a.plot([], [], "x", color="k", ms=8, mew=2,
                label=r"predicted unstable ($\rho \geq 1$ at its gains)")
     a.set_xlabel("communication step h [ms]")

@@ -447,7 +447,7 @@ def _stability_analyses(rows: list[dict], spec: SweepSpec, out_dir, *, h=None,
     ``[(slug, label, result or the exception that prevented it, rows), ...]``."""
     import dataclasses
 
-    from .. import stability as ST
+    from .. import stability as S
     from ..budget import check_stability
     out = Path(out_dir)
     groups: dict[str, tuple] = {}
@@ -456,7 +456,7 @@ def _stability_analyses(rows: list[dict], spec: SweepSpec, out_dir, *, h=None,
         if not any((folder / f"timeseries.{e}").is_file() for e in ("parquet", "csv")):
             continue
         sc = spec.scenarios[r["point"]]
-        ls = ST.LoopSettings.of(sc)
+        ls = S.LoopSettings.of(sc)
         key = json.dumps(dataclasses.asdict(ls), sort_keys=True, default=str)
         groups.setdefault(key, (sc, ls, []))[2].append(r)
     charts = []
@@ -465,7 +465,7 @@ def _stability_analyses(rows: list[dict], spec: SweepSpec, out_dir, *, h=None,
         slug = re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
         try:
             check_stability(sc, ls.delays)
-            res = ST.analyse(sc, h=list(h or H_GRID), c=list(c or C_GRID),
+            res = S.analyse(sc, h=list(h or H_GRID), c=list(c or C_GRID),
                              runs=[out / r["folder"] for r in rs])
             res.settings["sweep_group"] = label
         except Exception as e:  # noqa: BLE001 - the points are done; say why there is no chart
