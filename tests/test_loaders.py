@@ -57,8 +57,8 @@ SWEEP_JSON = '{"name": "x", "settings": [], "points": []}'
 # (id, how the folder is damaged, the expected line after "bipcons: error: " with {d})
 CASES = [
     ("truncated meta.json", lambda d: (d / "meta.json").write_text((d / "meta.json").read_text()[:50]),
-     "{d}/meta.json: not valid JSON (Unterminated string starting at: line 4 column 3 (char "
-     "47)): damaged or not written by bipcons"),
+     "{d}/meta.json: not valid JSON (Expecting ':' delimiter: line 4 column 6 (char 50)): "
+     "damaged or not written by bipcons"),
     ("list meta.json", lambda d: (d / "meta.json").write_text("[]"),
      "{d}/meta.json: an array, expected the JSON object of a bipcons meta.json"),
     ("meta.json without status", lambda d: (d / "meta.json").write_text('{"engine": "cosim"}'),

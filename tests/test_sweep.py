@@ -187,7 +187,8 @@ def test_existing_scheduler_by_address(three, tmp_path):
 
 
 def test_failing_point_does_not_lose_the_others(three, tmp_path, monkeypatch):
-    import bipcons.orchestrator as O
+    import importlib
+    O = importlib.import_module("bipcons.orchestrator.run")   # the module cosimulate calls
     real = O.run
 
     def flaky(scenario, **kw):
