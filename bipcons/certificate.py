@@ -305,7 +305,7 @@ def _lmi(Ab, *, kappa: float):
     prob = cp.Problem(cp.Maximize(t), cons)
     status, dt = _common._solve(prob, **_SETTINGS)
     usable, _ = _common._status_ok(status)
-    if not usable or X.value is None:
+    if not usable or X.value is None or t.value is None:
         return None, status, dt
     if not float(t.value) >= RECHECK_RTOL * kappa:   # not even these vertices: stop
         return None, f"{status}, best margin {float(t.value):.3g}", dt

@@ -113,7 +113,7 @@ class Plan:
     def times(self, ks: np.ndarray) -> np.ndarray:
         """:meth:`time` of an array of steps."""
         t = self.t0 + ks * self.h
-        if self.k_end is not None:
+        if self.k_end is not None and self.t_end is not None:
             t = np.where(ks == self.k_end, self.t_end, t)
         return t
 
@@ -130,17 +130,24 @@ class Plan:
         return k
 
     # ------------------------------------------------------------------ derived facts
+    def horizon(self) -> tuple[int, float]:
+        """``(k_end, t_end)``; an open-ended plan has none (:class:`ValueError`)."""
+        if self.k_end is None or self.t_end is None:
+            raise ValueError("an open-ended plan has no horizon")
+        return self.k_end, self.t_end
+
     @property
     def last_step(self) -> float | None:
         """The length of the last step (``h`` unless ``t_end`` is not a multiple of it)."""
         if self.k_end is None:
             return None
-        return _tidy(self.t_end - self.t0 - (self.k_end - 1) * self.h)
+        k_end, t_end = self.horizon()
+        return _tidy(t_end - self.t0 - (k_end - 1) * self.h)
 
     @property
     def shorter_last_step(self) -> bool:
         """``t_end`` is not on the grid: the last step is shorter than ``h``."""
-        return self.k_end is not None and integer_ratio(self.t_end - self.t0, self.h) is None
+        return self.t_end is not None and integer_ratio(self.t_end - self.t0, self.h) is None
 
     @property
     def output_interval(self) -> float:
@@ -150,7 +157,7 @@ class Plan:
     @property
     def n_samples(self) -> int:
         """Samples recorded: every ``every`` steps from 0, plus the end of the horizon."""
-        k, e = self.k_end, self.every
+        k, e = self.horizon()[0], self.every
         return k // e + 1 + (1 if k % e else 0)
 
     @property
@@ -160,7 +167,7 @@ class Plan:
 
     def meta(self) -> dict:
         """The plan's part of ``meta.json`` (effective values and the rules)."""
-        return {"h": self.h, "t_end": self.t_end - self.t0, "output_interval": self.output_interval,
+        return {"h": self.h, "t_end": self.horizon()[1] - self.t0, "output_interval": self.output_interval,
                 "output_interval_requested": self.output_interval_requested,
                 "record_every": self.every, "recording_rule": RECORDING_RULE,
                 "n_steps": self.k_end, "last_step": self.last_step, "horizon_rule": HORIZON_RULE,

@@ -136,7 +136,7 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     net = network(scenario)
     algo = algorithm(net, comm, order)
     columns = [c for s in signals.SERIES for c in net.record[s.name]]
-    check_recording(plan.n_samples, len(columns) + 1, t_end=plan.t_end - plan.t0,
+    check_recording(plan.n_samples, len(columns) + 1, t_end=plan.horizon()[1] - plan.t0,
                     output_interval=plan.every * plan.h)
     check_delays(link_entries(net, comm))     # the delay FIFOs fit in memory
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
@@ -200,7 +200,10 @@ def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
     the time reached.
     """
     if plan is None:
+        if step is None or k_end is None:
+            raise TypeError("execute: give plan=, or step= and k_end=")
         plan = Plan.grid(step, k_end * step)
+    k_last = plan.horizon()[0]
     tmp = Path(tempfile.mkdtemp(prefix="bipcons_run_"))
     ex = None
     try:
@@ -217,8 +220,8 @@ def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
             # a diverging run overflows (the monitor's |bus|^2, the FMUs' products): the monitor
             # reports it as one line, so numpy's warnings would only repeat it
             with np.errstate(over="ignore", invalid="ignore"):
-                ex.run_until(plan.k_end, progress=(None if progress is None else
-                                                   lambda _: progress(ex.k, plan.k_end)))
+                ex.run_until(k_last, progress=(None if progress is None else
+                                               lambda _: progress(ex.k, k_last)))
         except KeyboardInterrupt:
             t = ex.time(ex.k)
             raise Interrupted(f"interrupted at t = {t:.3f} s", signal=2, time=t) from None
