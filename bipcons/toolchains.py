@@ -35,6 +35,7 @@ import ctypes
 import tempfile
 import time as _time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -289,7 +290,7 @@ def run_bipcons(folder, columns, *, t_end: float, every: int = 1, h: float | Non
     net = _Net(insts, [(a, b) for a, b, _ in sysm.connections])
     paths = {i.spec: i.spec.path for i in insts}
     rec = Recorder(list(columns), every=every, capacity=k_end // every + 1)
-    algo = alg.Jacobi(feedthrough=feedthrough)
+    algo: Any = alg.Jacobi(feedthrough=feedthrough)
     if nanosecond_times:
         algo = NanosecondTimes(algo, h)
     wall = execute(net, paths, step=h, k_end=k_end, algorithm=algo,
@@ -321,11 +322,15 @@ def run_fmpy(ssp, columns, *, t_end: float, every: int = 1, h: float | None = No
     with zipfile.ZipFile(ssp) as z:
         root = ET.fromstring(z.read("SystemStructure.ssd"))
     fsa = root.find(f".//{{{OSP_NS}}}FixedStepAlgorithm")
-    h = float(h if h is not None else fsa.get("baseStepSize"))
+    base = None if fsa is None else fsa.get("baseStepSize")
+    if h is None and base is None:
+        raise SimulationError(f"{ssp}: no osp:FixedStepAlgorithm baseStepSize in the .ssd")
+    h = float(h if h is not None else str(base))
     k_end = steps(t_end, h)
     saved = S.get_connections, S.do_step
     if initial_exchange:
-        conns, first = [], [True]
+        conns: list = []
+        first = [True]
 
         def recording(system):
             conns[:] = saved[0](system)
@@ -499,8 +504,8 @@ def run_cosim_c(folder, columns, *, t_end: float, program, workdir, h: float | N
 
 
 # --------------------------------------------------------------------------- subprocess entry
-RUNNERS = {"libcosim": run_libcosim, "ecos": run_ecos, "bipcons": run_bipcons, "fmpy": run_fmpy,
-           "container": run_container}
+RUNNERS: dict[str, Any] = {"libcosim": run_libcosim, "ecos": run_ecos, "bipcons": run_bipcons,
+                           "fmpy": run_fmpy, "container": run_container}
 
 
 def run_in_subprocess(host: str, folder, scenario_path, *, t_end: float, every: int = 1,
