@@ -4,12 +4,13 @@
     paper = bipcons.load("scenarios/paper.toml")       # validated Scenario
     gains = bipcons.design(paper)                      # Theorems 1 and 2 (LMIs, CLARABEL)
     ref = bipcons.simulate(paper, t_end=20)            # the monolithic reference (RK4)
-    co = bipcons.cosimulate(paper, t_end=20, step=1e-3)   # FMUs stepped by the fmpy master
+    co = bipcons.cosimulate(paper, t_end=20, h=1e-3)   # FMUs stepped by the fmpy master
     co.to_pandas(); co.metrics(); co.plot("states"); co.write("results/x")
 
-Both engines take the same keywords (``t_end``, ``step``, ``output_interval``, ``progress``;
-``cosimulate`` also a :class:`~bipcons.scenario.Communication` or any of its settings by name)
-and return a :class:`~bipcons.results.SimResult`; a run that stops part-way raises a
+Both engines take the same keywords (``t_end``, ``output_interval``, ``progress``; the step is
+``dt`` for the reference, ``h`` for the co-simulation; ``cosimulate`` also a
+:class:`~bipcons.scenario.Communication` or any of its settings by name) and return a
+:class:`~bipcons.results.SimResult`; a run that stops part-way raises a
 :class:`~bipcons.errors.SimulationError` whose ``result`` holds the samples up to there. They
 return data only: files are written by ``result.write(dir)``, and ``progress`` is a callback
 ``progress(steps_done, steps_total)`` (the CLI draws a bar with it).
@@ -22,7 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 from .errors import DesignError
-
+from .renames import keywords
 from .results import SimResult
 from .scenario import Communication, Scenario
 
@@ -42,7 +43,7 @@ class Design:
     ``P1``, ``P2`` with theirs) for a scenario's matrices and ``[gains.design]`` scalars; with a
     step ``h`` also the cap of the adaptive gains certified for the sampled loop (``cap``),
     the observer gain chosen for the step (``step_observer``; None with ``observer="scenario"``)
-    and ``scenario``: the scenario with ``communication.step = h``, that ``gains.Lbar`` and
+    and ``scenario``: the scenario with ``communication.h = h``, that ``gains.Lbar`` and
     that ``gains.c_max``."""
 
     observer: ObserverDesign
@@ -69,7 +70,7 @@ class Design:
     def write(self, path) -> Path:
         """Write :attr:`scenario` (a design for a step) as a complete scenario file."""
         if self.scenario is None or self.cap is None:
-            raise DesignError("this design has no scenario to write: design(scenario, step=h) makes one")
+            raise DesignError("this design has no scenario to write: design(scenario, h=...) makes one")
         from .tomlfile import dumps
         c = self.cap
         ct = self.cap.certificate
@@ -92,7 +93,8 @@ class Design:
         return out
 
 
-def design(scenario: Scenario, *, step: float | None = None, scheme: str | None = None,
+@keywords(step="h")
+def design(scenario: Scenario, *, h: float | None = None, scheme: str | None = None,
            feedthrough: bool | None = None, objective: str | None = None,
            sigma: float | None = None, sigma_alt: float | None = None,
            observer: str = "step") -> Design:
@@ -100,8 +102,8 @@ def design(scenario: Scenario, *, step: float | None = None, scheme: str | None 
 
     Theorem 2's ``objective``: ``"decay"`` takes, per inequality, the largest decay rate alpha
     for which it holds; ``"feasibility"`` the plain problem at ``[gains.design]``'s ``alpha_c``.
-    Default: ``"decay"``, unless the scenario fixes ``alpha_c``. With ``step`` (the
-    communication step h), also the largest cap ``c_max`` of the adaptive gains certified for
+    Default: ``"decay"``, unless the scenario fixes ``alpha_c``. With ``h`` (the
+    communication step [s]), also the largest cap ``c_max`` of the adaptive gains certified for
     the sampled loop at h (master ``scheme``/``feedthrough``, default the scenario's; decay
     rates ``sigma``, ``sigma_alt`` [1/s], see :func:`bipcons.certificate.design_cap`) and the
     scenario that runs with them. ``observer = "step"`` (default) first chooses the observer
@@ -111,38 +113,36 @@ def design(scenario: Scenario, *, step: float | None = None, scheme: str | None 
 
     Raises :class:`~bipcons.errors.InfeasibleError` naming the inequality and the scalars, or a
     :class:`~bipcons.errors.DesignError` saying why no cap is certified at that step."""
-    from . import lmi
+    from .gains import design_controller, design_observer
     a, g = scenario.agents, scenario.gains
     s = g.design
-    obs = lmi.design_observer(a.A, a.C, a.E, g.iota, gamma=s["gamma"], beta=s["beta"],
-                              alpha=s["alpha"], eps=s["eps"])
+    obs = design_observer(a.A, a.C, a.E, g.iota, s)
     if objective is None:
         objective = "decay" if s["alpha_c"] is None else "feasibility"
-    ctl = lmi.design_controller(a.A, a.B, c_n=s["c_n"], beta1=s["beta1"], W1=s["W1"], rho=g.rho,
-                                alpha=s["alpha_c"], eps=s["eps"], objective=objective)
-    if step is None:
+    ctl = design_controller(a.A, a.B, g.rho, s, objective=objective)
+    if h is None:
         return Design(obs, ctl)
     if observer not in ("step", "scenario"):
         raise DesignError(f"observer must be 'step' or 'scenario', got {observer!r}")
     base, chosen = scenario, None
     if observer == "step":
-        chosen = _step_observer(scenario, step, scheme=scheme, feedthrough=feedthrough,
+        chosen = _step_observer(scenario, h, scheme=scheme, feedthrough=feedthrough,
                                 sigma=sigma, sigma_alt=sigma_alt)
         if chosen is not None and chosen.changed:
             import dataclasses
             base = scenario.replace(gains=dataclasses.replace(g, Lbar=chosen.Lbar))
-    cap = design_cap(base, step, scheme=scheme, feedthrough=feedthrough, sigma=sigma,
+    cap = design_cap(base, h, scheme=scheme, feedthrough=feedthrough, sigma=sigma,
                      sigma_alt=sigma_alt)
     if cap.c_max is None:
         star = "none up to 20" if cap.c_star is None else f"{cap.c_star:.6g}"
         why = cap.certificate.reason if cap.certificate is not None else "no certificate"
-        raise DesignError(f"no cap of the adaptive gains is certified at h = {step:g} s: {why} "
+        raise DesignError(f"no cap of the adaptive gains is certified at h = {h:g} s: {why} "
                           f"(uniform critical gain c*(h) = {star})")
     return Design(obs, ctl, cap, _designed(base, cap, scheme=scheme, feedthrough=feedthrough,
                                            observer=chosen), step_observer=chosen)
 
 
-def _step_observer(scenario: Scenario, step: float, *, scheme, feedthrough, sigma, sigma_alt):
+def _step_observer(scenario: Scenario, h: float, *, scheme, feedthrough, sigma, sigma_alt):
     """The observer gain for the step (:mod:`bipcons.lmi.step_observer`) with the constraint of
     :func:`bipcons.certificate.design_cap`'s region (the same ``sigma``, ``sigma_alt``), or None
     when no follower has a fault (nothing to estimate)."""
@@ -159,36 +159,37 @@ def _step_observer(scenario: Scenario, step: float, *, scheme, feedthrough, sigm
     f = so.sample_faults(scenario.faults, scenario.t_end, q=a.E.shape[1])
     if not np.any(f):
         return None
-    M0, steps = stability.gain_stepper(scenario, step, st)(c0)
+    M0, steps = stability.gain_stepper(scenario, h, st)(c0)
     rho0 = float(np.abs(np.linalg.eigvals(M0)).max()) ** (1.0 / steps)
     if sigma is None:
-        sigma = max(0.5 * -math.log(rho0) / step, 0.0) if 0 < rho0 < 1 else 0.0
+        sigma = max(0.5 * -math.log(rho0) / h, 0.0) if 0 < rho0 < 1 else 0.0
     s_alt = certificate.SIGMA_ALT if sigma_alt is None else sigma_alt
-    gamma, beta = math.exp(-sigma * step), math.exp(-s_alt * step)
+    gamma, beta = math.exp(-sigma * h), math.exp(-s_alt * h)
 
     def outside(L, scale):
         sc = scenario.replace(gains=dataclasses.replace(g, Lbar=L))
-        return certificate._outside(stability.gain_stepper(sc, step, st), c0 * scale, gamma, beta)
+        return certificate._outside(stability.gain_stepper(sc, h, st), c0 * scale, gamma, beta)
 
     return so.design_step_observer(a.A, a.C, a.E, g.Lbar, g.iota, f,
-                                   scenario.initial.x - scenario.initial.xh, h=step,
+                                   scenario.initial.x - scenario.initial.xh, h=h,
                                    outside=outside)
 
 
-def design_cap(scenario: Scenario, step: float, *, scheme: str | None = None,
+@keywords(step="h")
+def design_cap(scenario: Scenario, h: float, *, scheme: str | None = None,
                feedthrough: bool | None = None, sigma: float | None = None,
                sigma_alt: float | None = None) -> CapDesign:
-    """The cap ``c_max`` certified at the communication step ``step`` for ``scenario``'s gains
+    """The cap ``c_max`` certified at the communication step ``h`` for ``scenario``'s gains
     (:func:`bipcons.certificate.design_cap` on :func:`bipcons.stability.step_map`), with the
     uniform critical gain ``c*(h)`` for the record."""
     from . import certificate, stability
     st = stability.LoopSettings.of(scenario, scheme=scheme, feedthrough=feedthrough)
-    c_star = stability.critical_gain(scenario, step, settings=st)
+    c_star = stability.critical_gain(scenario, h, settings=st)
     info = {"scheme": st.scheme, "feedthrough": st.feedthrough, "delays": dict(st.delays),
             "periods": dict(st.periods), "weights": dict(st.weights)}
     kw = {} if sigma_alt is None else {"sigma_alt": sigma_alt}
-    return certificate.design_cap(stability.gain_stepper(scenario, step, st), scenario.initial.c,
-                                  h=step, sigma=sigma, c_star=c_star, settings=info, **kw)
+    return certificate.design_cap(stability.gain_stepper(scenario, h, st), scenario.initial.c,
+                                  h=h, sigma=sigma, c_star=c_star, settings=info, **kw)
 
 
 def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough,
@@ -201,7 +202,7 @@ def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough,
     assert cap.c_max is not None
     digits = 10 ** (5 - math.floor(math.log10(cap.c_max)))
     c_max = max(math.floor(cap.c_max * digits) / digits, float(scenario.initial.c.max()))
-    comm = dataclasses.replace(scenario.communication, step=cap.h,
+    comm = dataclasses.replace(scenario.communication, h=cap.h,
                                scheme=scheme or scenario.communication.scheme,
                                feedthrough=(scenario.communication.feedthrough if feedthrough is None
                                             else feedthrough))
@@ -218,18 +219,20 @@ def _designed(scenario: Scenario, cap: CapDesign, *, scheme, feedthrough,
                      f"{c_max:g}{lbar}, certified for the communication step h = {cap.h:g} s").strip(" -"))
 
 
-def simulate(scenario: Scenario, *, t_end: float | None = None, step: float | None = None,
+@keywords(step="dt")
+def simulate(scenario: Scenario, *, t_end: float | None = None, dt: float | None = None,
              output_interval: float | None = None,
              progress: Progress | None = None) -> SimResult:
-    """The reference: the whole closed loop as one ODE, fixed-step RK4 with ``step`` (default
+    """The reference: the whole closed loop as one ODE, fixed-step RK4 with step ``dt`` (default
     ``reference.dt``, at most 2e-3 s). See :func:`bipcons.reference.simulate`."""
     from . import reference
-    return reference.simulate(scenario, t_end=t_end, step=step, output_interval=output_interval,
+    return reference.simulate(scenario, t_end=t_end, step=dt, output_interval=output_interval,
                               progress=progress)
 
 
+@keywords(step="h")
 def cosimulate(scenario: Scenario, communication: Communication | None = None, *,
-               t_end: float | None = None, step: float | None = None,
+               t_end: float | None = None, h: float | None = None,
                output_interval: float | None = None, progress: Progress | None = None,
                order: list[str] | None = None, fmu_dir=None, **settings: Any) -> SimResult:
     """The co-simulation: leader, plant and follower FMUs stepped by the fmpy master.
@@ -237,11 +240,11 @@ def cosimulate(scenario: Scenario, communication: Communication | None = None, *
     ``communication`` (a :class:`~bipcons.scenario.Communication`, default the scenario's
     ``[communication]``) says how: the communication step ``h`` (any h > 0), ``"jacobi"`` or
     ``"gauss-seidel"``, feedthrough, recording interval, link delays and loss, periods, weight
-    events. ``step``, ``output_interval`` and ``settings`` change any of those by name
+    events. ``h``, ``output_interval`` and ``settings`` change any of those by name
     (``scheme="gauss-seidel", feedthrough=False``; validated like a scenario file's table; an
     unknown name is refused with the closest one). See :func:`bipcons.orchestrator.run` and
     ``docs/stability.md``."""
-    from . import orchestrator
-    return orchestrator.run(scenario, communication=communication, t_end=t_end, step=step,
-                            output_interval=output_interval, progress=progress, order=order,
-                            fmu_dir=fmu_dir, **settings)
+    from .orchestrator.run import run
+    return run(scenario, communication=communication, t_end=t_end, h=h,
+               output_interval=output_interval, progress=progress, order=order, fmu_dir=fmu_dir,
+               **settings)

@@ -38,16 +38,27 @@ import time as _time
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import cffi
+import numpy as np
 from numba import carray, njit
 from numba.extending import register_jitable
 
 from . import _jit, dynamics, interrupt, signals
-from .dynamics import (adaptive_gain_rhs, cap_gain, control_law, fault_estimate, leader_error_central,
-                       leader_error_distributed, leader_observer_rhs, leader_rhs, local_error,
-                       observer_rhs, output, plant_rhs)
 from .budget import check_recording, recorded_columns
+from .dynamics import (
+    adaptive_gain_rhs,
+    cap_gain,
+    control_law,
+    fault_estimate,
+    leader_error_central,
+    leader_error_distributed,
+    leader_observer_rhs,
+    leader_rhs,
+    local_error,
+    observer_rhs,
+    output,
+    plant_rhs,
+)
 from .errors import DivergenceError, Interrupted, SimulationError
 from .profiles import evaluate_vector
 from .results import SimResult, versions

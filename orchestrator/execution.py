@@ -32,7 +32,6 @@ import numpy as np
 from .. import interrupt
 from ..errors import Interrupted, SimulationError, SlaveFailure
 from ..plan import Plan
-
 from .algorithm import Jacobi
 from .slave import STATUS
 

@@ -37,17 +37,17 @@ from typing import Callable
 import numpy as np
 
 from .. import signals
-from ..budget import check_recording
+from ..budget import check_delays, check_recording
 from ..errors import DivergenceError, InputError, Interrupted, SimulationError
-from ..plan import Plan
-from ..results import SimResult, versions
-from ..scenario import Communication, check_names
 from ..fmus.build import build_fmu, default_cache_dir, source_hash
-
+from ..plan import Plan
+from ..renames import keywords
+from ..results import SimResult, versions
+from ..scenario import Communication
 from . import algorithm as _alg
 from .execution import Connection, Execution
 from .manipulators import LinkEffects, ProfileSignals
-from .network import link_entries, network
+from .network import checked, link_entries, network
 from .observers import DivergenceMonitor, Recorder
 from .slave import FMUSlave, LoadedFMU
 
@@ -104,11 +104,12 @@ def communication_for(scenario, base: Communication | None = None, **settings) -
     if not isinstance(comm, Communication):
         raise InputError(f"communication: expected a bipcons.scenario.Communication, got "
                          f"{type(comm).__name__}", argument="communication")
-    return check_names(comm.replace(**settings), scenario)
+    return checked(comm.replace(**settings), scenario)
 
 
+@keywords(step="h")
 def run(scenario, communication: Communication | None = None, *, t_end: float | None = None,
-        step: float | None = None, output_interval: float | None = None,
+        h: float | None = None, output_interval: float | None = None,
         progress: Callable[[int, int], None] | None = None, order=None, fmu_dir=None,
         **settings) -> SimResult:
     """Co-simulate ``scenario`` with FMUs stepped by the fmpy master (see the module docstring).
@@ -116,10 +117,10 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     Parameters
     ----------
     communication : :class:`~bipcons.scenario.Communication`, default the scenario's
-        The master's settings (step ``h``, scheme, feedthrough, recording interval, link
+        The master's settings (the communication step ``h``, scheme, feedthrough, recording interval, link
         delays and loss, periods, weight events; see ``docs/stability.md``).
-    step, output_interval, **settings
-        Any of those settings changed by name, e.g. ``step=2e-3, scheme="gauss-seidel",
+    h, output_interval, **settings
+        Any of those settings changed by name, e.g. ``h=2e-3, scheme="gauss-seidel",
         feedthrough=False, links={"follower1->plant1": {"delay": 2}}, events=[{"t": 20,
         "link": "follower2->follower1", "weight": -2}]`` (``None``: unchanged; see
         :func:`communication_for`). The recording interval is rounded to
@@ -129,14 +130,15 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
     order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
     """
-    comm = communication_for(scenario, communication, step=step,
+    comm = communication_for(scenario, communication, h=h,
                              output_interval=output_interval, **settings)
     plan = Plan.of(comm, float(scenario.t_end if t_end is None else t_end))
     net = network(scenario)
     algo = algorithm(net, comm, order)
     columns = [c for s in signals.SERIES for c in net.record[s.name]]
-    check_recording(plan.n_samples, len(columns) + 1, t_end=plan.t_end - plan.t0,
+    check_recording(plan.n_samples, len(columns) + 1, t_end=plan.horizon()[1] - plan.t0,
                     output_interval=plan.every * plan.h)
+    check_delays(link_entries(net, comm))     # the delay FIFOs fit in memory
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
     paths = {}
     for inst in net.instances:
@@ -146,20 +148,7 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
 
     recorder = Recorder(columns, every=plan.every, capacity=plan.n_samples)
     monitor = DivergenceMonitor(comm.divergence_bound)
-    active = {name: {"delay": e.delay, "loss": e.loss}
-              for name, L in net.links.items()
-              for e in [comm.link(name, agent=L["agent"])] if e.delay or e.loss}
-    meta = {"engine": "cosim", "scheme": algo.name, **plan.meta(),
-            "feedthrough": comm.feedthrough,
-            "links": active, "loss_seed": comm.seed, "periods": dict(comm.periods),
-            "communication": comm.to_dict(),
-            "scenario": scenario.name,
-            "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
-            "observer_sign": scenario.gains.observer_sign,
-            "order": list(algo.order) if algo.name == "gauss-seidel" else None,
-            "fmus": {i.name: i.spec.model_identifier() for i in net.instances},
-            "fmu_sources": source_hash(), "divergence_bound": monitor.bound,
-            "versions": versions()}
+    meta = _meta(scenario, net, comm, plan, algo, monitor)
 
     wall = _time.perf_counter()
 
@@ -179,6 +168,25 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     return finish("complete", "")
 
 
+def _meta(scenario, net, comm: Communication, plan: Plan, algo, monitor) -> dict:
+    """What ``meta.json`` says about a co-simulation: the plan's effective values and rules,
+    the master's settings, the links with an effect, the FMUs and the versions."""
+    active = {name: {"delay": e.delay, "loss": e.loss}
+              for name, L in net.links.items()
+              for e in [comm.link(name, agent=L["agent"])] if e.delay or e.loss}
+    return {"engine": "cosim", "scheme": algo.name, **plan.meta(),
+            "feedthrough": comm.feedthrough,
+            "links": active, "loss_seed": comm.seed, "periods": dict(comm.periods),
+            "communication": comm.to_dict(),
+            "scenario": scenario.name,
+            "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
+            "observer_sign": scenario.gains.observer_sign,
+            "order": list(algo.order) if algo.name == "gauss-seidel" else None,
+            "fmus": {i.name: i.spec.model_identifier() for i in net.instances},
+            "fmu_sources": source_hash(), "divergence_bound": monitor.bound,
+            "versions": versions()}
+
+
 def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
             progress: Callable[[int, int], None] | None = None, links=None, periods=None,
             step: float | None = None, k_end: int | None = None) -> float:
@@ -192,7 +200,10 @@ def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
     the time reached.
     """
     if plan is None:
+        if step is None or k_end is None:
+            raise TypeError("execute: give plan=, or step= and k_end=")
         plan = Plan.grid(step, k_end * step)
+    k_last = plan.horizon()[0]
     tmp = Path(tempfile.mkdtemp(prefix="bipcons_run_"))
     ex = None
     try:
@@ -209,8 +220,8 @@ def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
             # a diverging run overflows (the monitor's |bus|^2, the FMUs' products): the monitor
             # reports it as one line, so numpy's warnings would only repeat it
             with np.errstate(over="ignore", invalid="ignore"):
-                ex.run_until(plan.k_end, progress=(None if progress is None else
-                                                   lambda _: progress(ex.k, plan.k_end)))
+                ex.run_until(k_last, progress=(None if progress is None else
+                                               lambda _: progress(ex.k, k_last)))
         except KeyboardInterrupt:
             t = ex.time(ex.k)
             raise Interrupted(f"interrupted at t = {t:.3f} s", signal=2, time=t) from None

@@ -58,13 +58,13 @@ def test_search_respects_its_constraint_and_falls_back(paper_scenario):
 
 
 def test_committed_8ms_design_is_certified_and_runs(root, paper_scenario, tmp_path):
-    """scenarios/paper_h8ms.toml (written by `bipcons design --step 0.008 --write`): its Lbar is
+    """scenarios/paper_h8ms.toml (written by `bipcons design --h 0.008 --write`): its Lbar is
     inside the cap's region at c(0) and predicts a smaller fault MAE than the paper's; its box
     [c(0), c_max] is certified at 8 ms (the numpy re-checks included); 20 s of co-simulation
     stay in the box and settle. The 100 s runs: the slow tests of test_design_step.py."""
     s = bipcons.load(root / "scenarios" / "paper_h8ms.toml")
     a, g = s.agents, s.gains
-    assert s.communication.step == 8e-3 and "gains.Lbar" in s.unspecified
+    assert s.communication.h == 8e-3 and "gains.Lbar" in s.unspecified
     assert not np.allclose(g.Lbar, paper_scenario.gains.Lbar)
     f = _faults(s)
     ex0 = s.initial.x - s.initial.xh

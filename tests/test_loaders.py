@@ -57,8 +57,8 @@ SWEEP_JSON = '{"name": "x", "settings": [], "points": []}'
 # (id, how the folder is damaged, the expected line after "bipcons: error: " with {d})
 CASES = [
     ("truncated meta.json", lambda d: (d / "meta.json").write_text((d / "meta.json").read_text()[:50]),
-     "{d}/meta.json: not valid JSON (Unterminated string starting at: line 4 column 3 (char "
-     "47)): damaged or not written by bipcons"),
+     "{d}/meta.json: not valid JSON (Expecting ':' delimiter: line 4 column 6 (char 50)): "
+     "damaged or not written by bipcons"),
     ("list meta.json", lambda d: (d / "meta.json").write_text("[]"),
      "{d}/meta.json: an array, expected the JSON object of a bipcons meta.json"),
     ("meta.json without status", lambda d: (d / "meta.json").write_text('{"engine": "cosim"}'),
@@ -155,7 +155,7 @@ def test_simresult_read_checks_rows_against_meta(run_folder, tmp_path):
 def test_read_json_and_read_csv_rows_refuse_what_is_not_a_file(tmp_path):
     with pytest.raises(ResultFileError) as e:
         read_json(tmp_path, META, what="meta.json")
-    assert str(e.value) == f"{tmp_path}: not a regular file"
+    assert str(e.value) == f"{tmp_path}: is a directory, not a results file"
     (tmp_path / "t.csv").write_text("")
     with pytest.raises(ResultFileError) as e:
         read_csv_rows(tmp_path / "t.csv")
