@@ -9,8 +9,9 @@ The sweep is the paper scenario, both schemes x tau2 in {0.05, 0.1, 0.15, 0.2} a
 of a worker); the best of each is compared. The distributed wall time includes starting and
 stopping the cluster and shipping the FMUs. Each round also prints the CPU seconds used and the
 share of the machine that they represent (other processes on a shared machine take the rest).
-The rows of the two runs must agree (except ``wall_s``). Also printed: the cluster's start + stop time, and the cost of the
-child process per point (a 0.01 s point run in a child minus the same point in-process). On a
+The rows of the two runs must agree (except ``wall_s``). Also printed: the cluster's start + stop
+time, and the cost of the child process per point (a 0.01 s point run in a child minus the same
+point in-process), forked from the worker's template and as a new interpreter. On a
 2-core machine the ideal speedup is 2; the target is >= 1.8. Last line ``speedup <x>``.
 """
 
@@ -44,12 +45,16 @@ def _rows(path):
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(fh)]
 
 
-def child_overhead(spec, tmp: Path) -> float:
-    """Seconds a child process adds to one point (best of 3): a 0.01 s run both ways."""
-    from bipcons.orchestrator import build_fmus
+def child_overhead(spec, tmp: Path, mode: str = "fork") -> float:
+    """Seconds a point's process adds to one point (best of 3): a 0.01 s run in it and in this
+    process. ``mode``: forked from the worker's template, or ``exec`` (a new interpreter)."""
+    from bipcons.orchestrator.run import run_fmus
+    from bipcons.sweep import pointproc
+    os.environ[pointproc.MODE_VARIABLE] = mode
+    tmp.mkdir(exist_ok=True)
     short = W.loads(SWEEP_SHORT.format(scenario=spec.scenario_path), path=str(tmp / "short.toml"))
     fmu = tmp / "fmus"
-    blob = {p.name: p.read_bytes() for p in build_fmus(short.scenarios[0], fmu).values()}
+    blob = {n: p.read_bytes() for n, p in run_fmus(short.scenarios[0], fmu).items()}
     inproc, child = [], []
     for k in range(3):
         t = time.perf_counter()
@@ -126,8 +131,10 @@ def main(argv=None):
               "start/stop and shipping the FMUs)")
         if not args.smoke:
             print(f"LocalCluster start + stop: {cluster_start_stop(args.workers):7.2f} s")
-            print(f"child process per point:   {child_overhead(spec, tmp):7.2f} s "
-                  "(child minus in-process, 0.01 s point)")
+            fork, exec_ = (child_overhead(spec, tmp / m, m) for m in ("fork", "exec"))
+            print(f"child process per point:   {fork:7.2f} s forked from the template, {exec_:.2f} s "
+                  f"as a new interpreter (x{exec_ / max(fork, 1e-3):.1f}; child minus in-process, "
+                  "0.01 s point)")
         print(f"load average {os.getloadavg()[0]:.2f} at the end (other processes share the CPU)")
         print(f"speedup {best['serial'] / best['dask']:.2f}")
 

@@ -51,7 +51,7 @@ from .network import checked, link_entries, network
 from .observers import DivergenceMonitor, Recorder
 from .slave import FMUSlave, LoadedFMU
 
-__all__ = ["build_fmus", "run", "execute", "communication_for", "algorithm", "link_effects"]
+__all__ = ["build_fmus", "run_fmus", "run", "execute", "communication_for", "algorithm", "link_effects"]
 
 
 def algorithm(net, comm, order=None):
@@ -92,6 +92,22 @@ def build_fmus(scenario, out_dir) -> dict[str, Path]:
             built[spec] = build_fmu(spec, out_dir)
         out[inst.name] = built[spec]
     return out
+
+
+def run_fmus(scenario, fmu_dir=None) -> dict[str, Path]:
+    """The FMUs :func:`run` steps for ``scenario`` with ``fmu_dir``, built or reused:
+    ``{file name: path}``. They have neutral start values (``run`` sets every parameter), so
+    scenarios of the same shapes share them. A sweep ships these to its workers."""
+    return {p.name: p for p in _fmus_of(network(scenario), fmu_dir).values()}
+
+
+def _fmus_of(net, fmu_dir) -> dict:
+    cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
+    paths = {}
+    for inst in net.instances:
+        if inst.spec not in paths:
+            paths[inst.spec] = build_fmu(inst.spec, cache)
+    return paths
 
 
 def communication_for(scenario, base: Communication | None = None, **settings) -> Communication:
@@ -139,11 +155,7 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     check_recording(plan.n_samples, len(columns) + 1, t_end=plan.horizon()[1] - plan.t0,
                     output_interval=plan.every * plan.h)
     check_delays(link_entries(net, comm))     # the delay FIFOs fit in memory
-    cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
-    paths = {}
-    for inst in net.instances:
-        if inst.spec not in paths:
-            paths[inst.spec] = build_fmu(inst.spec, cache)
+    paths = _fmus_of(net, fmu_dir)
     effects = link_effects(net, comm)
 
     recorder = Recorder(columns, every=plan.every, capacity=plan.n_samples)

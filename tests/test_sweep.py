@@ -209,8 +209,10 @@ def test_failing_point_does_not_lose_the_others(three, tmp_path, monkeypatch):
 
 def test_a_crashed_child_process_is_an_error_row(three, tmp_path, monkeypatch):
     spec = W.load(three)
-    monkeypatch.setattr(W.engine, "_CHILD", [sys.executable, "-c",
-                                      "import sys; print('boom', file=sys.stderr); sys.exit(3)"])
+    from bipcons.sweep import pointproc
+    monkeypatch.setenv(pointproc.MODE_VARIABLE, "exec")
+    monkeypatch.setattr(pointproc, "EXEC", [sys.executable, "-c",
+                                            "import sys; print('boom', file=sys.stderr); sys.exit(3)"])
     row, files = W.remote_point(W.engine.point_task(spec, 1), {})
     assert row["status"] == "error" and files == {}
     assert row["message"] == "the child process exited with status 3: boom"

@@ -36,10 +36,10 @@ def _sweep(tmp_path, body: str, *, t_end: float = 0.05, name: str = "s.toml", st
 def paper_fmus(tmp_path_factory):
     """The FMUs a sweep of the base paper scenario builds (points varying only run
     settings share them), built once; copied into a sweep's folder to save the build."""
-    from bipcons.orchestrator import build_fmus
+    from bipcons.orchestrator.run import run_fmus
     from bipcons.scenario import load
     d = tmp_path_factory.mktemp("paper_fmus")
-    build_fmus(load(PAPER), d)
+    run_fmus(load(PAPER), d)
     return d
 
 
@@ -436,7 +436,9 @@ def test_a_killed_worker_leaves_no_orphan_and_no_folder(tmp_path, paper_fmus):
         assert time.monotonic() < deadline and worker.poll() is None
         time.sleep(0.05)
     time.sleep(1.0)                                  # the child is stepping now
-    assert any("child_main()" in p for p in _our_processes(tmp))
+    import psutil
+    kids = psutil.Process(worker.pid).children(recursive=True)
+    assert any(os.getsid(k.pid) == k.pid for k in kids)     # the point, in its own session
     worker.kill()
     worker.wait()
     deadline = time.monotonic() + 3

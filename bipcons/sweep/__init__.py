@@ -275,15 +275,16 @@ def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, fig
 
 
 def _build_fmus(spec: SweepSpec, todo: list[int], od: OutputDir) -> dict:
-    """Build the FMUs of the points to run into ``DIR/fmus`` once per distinct scenario (points
-    that differ in run settings only share them); ``{file name: path}``."""
-    from ..orchestrator import build_fmus
+    """Build the FMUs the points' runs step into ``DIR/fmus``, once per distinct scenario
+    (points that differ in run settings only share them; scenarios of the same shapes share the
+    files too); ``{file name: path}``."""
+    from ..orchestrator.run import run_fmus
     paths = {}
     distinct = {json.dumps(spec.points[k].scenario_settings, sort_keys=True, default=str):
                 spec.scenarios[k] for k in todo}
     with interrupt.immediate():     # an FMU build does not poll
         for sc in distinct.values():
-            paths.update({p.name: p for p in build_fmus(sc, od.ensure("fmus")).values()})
+            paths.update(run_fmus(sc, od.ensure("fmus")))
     return paths
 
 

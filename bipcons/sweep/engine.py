@@ -31,6 +31,7 @@ from pathlib import Path
 from .. import interrupt
 from ..errors import Interrupted, SimulationError
 from ..outdir import OutputDir, write_atomic
+from . import pointproc
 from .spec import Point, SweepError, SweepSpec
 
 __all__ = ["run_point", "make_row", "run_serial", "run_dask", "remote_point", "point_task",
@@ -100,14 +101,15 @@ def make_row(point: Point, scenario, *, status: str, message: str = "", t_diverg
 
 
 # =========================================================================== engines
-def child_main(argv=None) -> None:
+def child_main(argv=None, *, parent: int | None = None) -> None:
     """Entry of the child process that runs one point: ``TASK.pkl OUT FMU_DIR``.
 
     A watchdog thread ends the child (and removes its task folder, which also holds its
     ``TMPDIR``) as soon as its parent, the worker, is gone: a killed worker leaves no orphan
-    running and no temporary folder behind."""
+    running and no temporary folder behind. ``parent``: the process to follow (default the
+    parent now; a forked point is given its template's, which may be gone already)."""
     task_path, out, fmu_dir = (argv or sys.argv[1:])[:3]
-    parent = os.getppid()
+    parent = os.getppid() if parent is None else parent
     folder = Path(task_path).parent
 
     def watch():
@@ -130,7 +132,6 @@ def child_main(argv=None) -> None:
     os._exit(code)  # skip interpreter teardown after FMUs were loaded (PythonFMU#228)
 
 
-_CHILD = [sys.executable, "-c", "from bipcons.sweep.engine import child_main; child_main()"]
 WATCH_S = 0.2    # [s] how often a point's child checks its parent, and a task the stop event
 
 
@@ -205,25 +206,24 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
         (tmp / "task.pkl").write_bytes(task)
         out = tmp / "out"
         (tmp / "tmp").mkdir()
-        env = dict(os.environ, TMPDIR=str(tmp / "tmp"))   # the child's temporaries in here too
-        with open(tmp / "child.log", "wb") as log:
-            # own process group and session: a terminal's Ctrl-C goes to the sweep's process
-            # only, which stops the sweep; a point in flight is killed and runs again on resume
-            proc = subprocess.Popen(_CHILD + [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
-                                    stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env,
-                                    start_new_session=True)
-            try:
-                while True:
-                    try:
-                        proc.wait(timeout=WATCH_S)
-                        break
-                    except subprocess.TimeoutExpired:
-                        if _stop_set(stop):
-                            _kill(proc)
-                            return None, {}
-            finally:
-                if proc.poll() is None:
-                    _kill(proc)
+        # own process group and session: a terminal's Ctrl-C goes to the sweep's process only,
+        # which stops the sweep; a point in flight is killed and runs again on resume. Its
+        # temporaries go into the task's folder too. Forked from the worker's template
+        # (bipcons.sweep.pointproc), or a new interpreter with BIPCONS_SWEEP_CHILD=exec.
+        proc = pointproc.start([str(tmp / "task.pkl"), str(out), str(fmu_dir)],
+                               log=tmp / "child.log", tmpdir=str(tmp / "tmp"), env=os.environ)
+        try:
+            while True:
+                try:
+                    proc.wait(timeout=WATCH_S)
+                    break
+                except subprocess.TimeoutExpired:
+                    if _stop_set(stop):
+                        _kill(proc)
+                        return None, {}
+        finally:
+            if proc.poll() is None:
+                _kill(proc)
         rowfile = out / "row.json"
         row = None
         if rowfile.is_file():
@@ -340,8 +340,16 @@ class _Workers:
         return ""
 
     def _points(self) -> list:
-        """The point processes started from this sweep's folder (their task file is in it)."""
-        return processes_under(self.scratch / "tmp" / "bipcons_point_", environ=False)
+        """The point processes of this sweep's workers (forked from each worker's template, or
+        started from a task file in this sweep's folder) and the templates."""
+        import psutil
+        out = []
+        for p in self.procs:
+            with contextlib.suppress(psutil.Error):
+                out += psutil.Process(p.pid).children(recursive=True)
+        seen = {q.pid for q in out}
+        return out + [q for q in processes_under(self.scratch / "tmp" / "bipcons_point_",
+                                                 environ=False) if q.pid not in seen]
 
     def stop(self, *, fast: bool) -> None:
         """End the workers (``fast``: at once) and every point process still running from
@@ -366,8 +374,8 @@ class _Workers:
                 with contextlib.suppress(ProcessLookupError, PermissionError):
                     os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
-        for q in self._points():       # one started meanwhile (its watchdog would end it)
-            with contextlib.suppress(psutil.Error):
+        for q in processes_under(self.scratch):   # one started meanwhile (its watchdog would
+            with contextlib.suppress(psutil.Error):  # end it), a template left by a worker
                 q.kill()
 
 

@@ -1,0 +1,209 @@
+"""The process each sweep point runs in on a Dask worker, forked from a warm template.
+
+A point needs a fresh process: pythonfmu's FMUs share the interpreter they are loaded into, so a
+point that crashes or leaves state behind must take nothing down with it. Starting that process
+as a new interpreter costs the imports of numpy, fmpy, pydantic and bipcons for every point.
+Instead a worker keeps one *template* process (started on the worker's first point) that has
+imported those modules once, has never loaded an FMU and runs no thread; each point is a
+``fork`` of it. The point starts with the modules in memory and an interpreter that has not
+seen an FMU: the state a new interpreter would give it, without the imports.
+
+:func:`start` returns a handle with the part of :class:`subprocess.Popen`'s interface that the
+sweep uses (``pid``, ``poll``, ``wait``, ``kill``, ``returncode``). The point is the leader of
+its own session (a terminal's Ctrl-C reaches only the sweep), writes its output to the point's
+log file and keeps its temporary files in the point's folder. The template is in the worker's
+process group and ends when the worker does (its request pipe closes); a point whose template
+is gone ends itself (its watchdog follows its parent).
+
+``BIPCONS_SWEEP_CHILD=exec`` starts each point as a new interpreter instead (slower; for
+comparison, and where ``fork`` does not exist).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+
+__all__ = ["start", "PRELOAD", "MODE_VARIABLE", "EXEC"]
+
+MODE_VARIABLE = "BIPCONS_SWEEP_CHILD"
+# what a point imports, loaded once into the template (never an FMU)
+PRELOAD = ("numpy", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.sweep", "bipcons.api",
+           "bipcons.metrics", "bipcons.orchestrator.run", "bipcons.results")
+# a point as a new interpreter (``exec`` mode): the point's arguments follow
+EXEC = [sys.executable, "-c", "from bipcons.sweep.engine import child_main; child_main()"]
+_POLL_S = 0.02       # [s] how often the template reaps its points
+
+
+def _point_main(argv: list[str], log: str, tmpdir: str, parent: int) -> None:
+    """In the forked point: its own session, its output into ``log``, its temporaries in
+    ``tmpdir``, then the point itself (which ends the process with its exit status, and ends
+    it early once ``parent``, its template, is gone)."""
+    os.setsid()
+    signal.signal(signal.SIGINT, signal.default_int_handler)   # as a new interpreter has them
+    for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGCHLD):
+        signal.signal(sig, signal.SIG_DFL)
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    os.environ["TMPDIR"] = tmpdir
+    tempfile.tempdir = None
+    from .engine import child_main
+    child_main(argv, parent=parent)
+
+
+def _template() -> None:
+    """The template: import :data:`PRELOAD`, then fork one point per request line read from
+    stdin (``{"argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
+    ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input."""
+    for name in PRELOAD:
+        importlib.import_module(name)
+    answer = os.dup(1)                       # the protocol's channel; prints go elsewhere
+    devnull = os.open(os.devnull, os.O_RDWR)
+    os.dup2(devnull, 1)
+
+    def say(text: str) -> None:
+        os.write(answer, (text + "\n").encode())
+
+    buf = b""
+    while True:
+        ready, _, _ = select.select([0], [], [], _POLL_S)
+        if ready:
+            chunk = os.read(0, 1 << 16)
+            if not chunk:                    # the worker is gone: end at once (no teardown
+                os._exit(0)                  # of the imported modules; the points end themselves)
+            buf += chunk
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                req = json.loads(line)
+                me = os.getpid()
+                pid = os.fork()
+                if pid == 0:                 # the point
+                    code = 70
+                    try:
+                        os.close(answer)
+                        os.dup2(devnull, 0)
+                        _point_main(req["argv"], req["log"], req["tmpdir"], me)
+                    except BaseException:  # noqa: BLE001 - said in the point's log
+                        import traceback
+                        traceback.print_exc()
+                    finally:
+                        os._exit(code)
+                say(f"started {pid}")
+        while True:
+            try:
+                pid, status = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                break
+            if pid == 0:
+                break
+            say(f"exited {pid} {os.waitstatus_to_exitcode(status)}")
+
+
+class _Template:
+    """The worker's side of its template: one request at a time, a thread reading the answers."""
+
+    def __init__(self):
+        self.proc = subprocess.Popen([sys.executable, "-c",
+                                      "from bipcons.sweep.pointproc import _template; _template()"],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+        self.lock = threading.Lock()
+        self.started: list[int] = []
+        self.cv = threading.Condition()
+        self.points: dict[int, _Forked] = {}
+        self.alive = True
+        threading.Thread(target=self._read, daemon=True, name="bipcons-template").start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            what, *rest = line.decode().split()
+            with self.cv:
+                if what == "started":
+                    self.started.append(int(rest[0]))
+                elif what == "exited":
+                    pid, code = int(rest[0]), int(rest[1])
+                    p = self.points.pop(pid, None)
+                    if p is not None:
+                        p._done(code)
+                self.cv.notify_all()
+        with self.cv:                        # the template is gone: so are its answers
+            self.alive = False
+            for p in self.points.values():
+                p._done(None)
+            self.points.clear()
+            self.cv.notify_all()
+
+    def fork(self, argv: list[str], log: str, tmpdir: str) -> _Forked:
+        with self.lock:
+            with self.cv:
+                if not self.alive:
+                    raise OSError("the sweep's point template has exited")
+            req = json.dumps({"argv": argv, "log": log, "tmpdir": tmpdir}) + "\n"
+            self.proc.stdin.write(req.encode())
+            with self.cv:
+                self.cv.wait_for(lambda: self.started or not self.alive)
+                if not self.started:
+                    raise OSError("the sweep's point template exited before it forked")
+                pid = self.started.pop(0)
+                p = self.points[pid] = _Forked(pid, self.cv)
+                return p
+
+
+class _Forked:
+    """A forked point with the :class:`subprocess.Popen` calls the sweep makes."""
+
+    def __init__(self, pid: int, cv: threading.Condition):
+        self.pid, self._cv = pid, cv
+        self.returncode: int | None = None
+        self._lost = False
+
+    def _done(self, code: int | None) -> None:          # under the condition's lock
+        if code is None:
+            self._lost, code = True, -signal.SIGKILL
+        self.returncode = code
+
+    def poll(self) -> int | None:
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        with self._cv:
+            if not self._cv.wait_for(lambda: self.returncode is not None, timeout):
+                raise subprocess.TimeoutExpired("sweep point", timeout)
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.returncode is None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(self.pid, signal.SIGKILL)
+
+
+_lock = threading.Lock()
+_templates: list[_Template] = []
+
+
+def _template_of_this_process() -> _Template:
+    with _lock:
+        if not _templates or not _templates[0].alive:
+            _templates[:] = [_Template()]
+        return _templates[0]
+
+
+def start(argv: list[str], *, log, tmpdir: str, env: dict):
+    """Start one point's process running ``child_main(argv)``; ``log`` is the path of its
+    output file, ``tmpdir`` its ``TMPDIR``, ``env`` the environment of a new interpreter (in
+    ``exec`` mode; a fork has its template's, which is the worker's)."""
+    argv = [str(a) for a in argv]
+    if os.environ.get(MODE_VARIABLE, "fork") == "exec" or not hasattr(os, "fork"):
+        with open(log, "ab") as fh:
+            return subprocess.Popen(EXEC + argv, stdin=subprocess.DEVNULL, stdout=fh, stderr=fh,
+                                    env=dict(env, TMPDIR=tmpdir), start_new_session=True)
+    return _template_of_this_process().fork(argv, str(log), str(tmpdir))
