@@ -1,6 +1,6 @@
 """Benchmark: the paper scenario co-simulated, against two floors, in one run; and its scaling.
 
-    python bench/cosim.py [--t-end 20] [--step 1e-3] [--scheme jacobi] [--repeat 1]
+    python bench/cosim.py [--t-end 20] [--h 1e-3] [--scheme jacobi] [--repeat 1]
                           [--sizes 4 16 50] [--scaling-t-end 1] [--smoke]
 
 Measured side by side, alternating, ``--repeat`` times (the best of each is kept), as thread
@@ -105,7 +105,7 @@ def physical_floor(net, fmu_paths, *, h: float, k_end: int, scheme: str,
     # a new folder each time: extracting over a library loaded before crashes the process
     tmp = Path(tempfile.mkdtemp(dir=tmp))
     ex = Execution(_slaves(net, fmu_paths, tmp), [Connection(a, b) for a, b in net.connections],
-                   step=h, algorithm=_alg.make(scheme, compiled=True),
+                   h=h, algorithm=_alg.make(scheme, compiled=True),
                    manipulators=[ProfileSignals(net.signals)])   # signals held at t0
     try:
         ex.initialize()
@@ -125,7 +125,7 @@ def _run(net, fmu_paths, *, sc, h, k_end, scheme, compiled):
     rec = Recorder(cols, every=every, capacity=k_end // every + 1)
     mon = DivergenceMonitor(sc.communication.divergence_bound)
     clock = _Clock(k_end)
-    execute(net, fmu_paths, step=h, k_end=k_end, observers=[mon, rec, clock],
+    execute(net, fmu_paths, h=h, k_end=k_end, observers=[mon, rec, clock],
             algorithm=_alg.make(scheme, compiled=compiled))
     return clock.spans()
 
@@ -170,7 +170,8 @@ def main(argv=None) -> float:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
     ap.add_argument("--t-end", type=float, default=20.0)
-    ap.add_argument("--step", type=float, default=1e-3)
+    ap.add_argument("--h", "--step", dest="h", type=float, default=1e-3,
+                    help="the communication step [s] (--step: its old name)")
     ap.add_argument("--scheme", default="jacobi")
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--sizes", type=int, nargs="*", default=[4, 16, 50],
@@ -185,7 +186,7 @@ def main(argv=None) -> float:
         args.t_end, args.sizes, args.scaling_t_end, args.repeat = 0.05, [4], 0.02, 1
 
     sc = _scenario.load(args.scenario)
-    h = args.step
+    h = args.h
     k_end = round(args.t_end / h)
     kinds = ("physical_floor", "floor", "cosim", "cosim_python")
     with tempfile.TemporaryDirectory(prefix="bipcons_bench_") as tmp:

@@ -226,7 +226,7 @@ def simulate(scenario: Scenario, *, t_end: float | None = None, dt: float | None
     """The reference: the whole closed loop as one ODE, fixed-step RK4 with step ``dt`` (default
     ``reference.dt``, at most 2e-3 s). See :func:`bipcons.reference.simulate`."""
     from . import reference
-    return reference.simulate(scenario, t_end=t_end, step=dt, output_interval=output_interval,
+    return reference.simulate(scenario, t_end=t_end, dt=dt, output_interval=output_interval,
                               progress=progress)
 
 

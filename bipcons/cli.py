@@ -127,10 +127,14 @@ def validate(scenario):
                    "decay rate of the loop at c_i(0)).")
 @click.option("--sigma-alt", type=click.FloatRange(min=0), default=None,
               help="With --h: decay rate [1/s] certified for the alternating modes (default 10).")
+@click.option("--observer", type=click.Choice(["step", "scenario"]), default="step",
+              show_default=True,
+              help="With --h: choose the observer gain Lbar for the step (the smallest predicted "
+                   "fault MAE, the cap then certified for it), or keep the scenario's.")
 @click.option("--write", "write", type=click.Path(dir_okay=False), default=None,
               help="With --h: write the scenario with that step and the designed c_max to FILE.")
 def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, sigma, sigma_alt,
-           write):
+           observer, write):
     """Solve Theorems 1 and 2 (LMIs, CLARABEL) and print the gains and their certificates;
     with --h, the cap of the adaptive gains certified for the sampled loop at that step."""
 
@@ -145,7 +149,7 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
         fail("--scheme, --feedthrough, --sigma and --sigma-alt need --h")
     with design_errors(scenario):
         d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
-                         sigma=sigma, sigma_alt=sigma_alt)
+                         sigma=sigma, sigma_alt=sigma_alt, observer=observer)
     obs, ctl = d.observer, d.controller
     out = {"scenario": s.name, **d.to_dict()}
     checks = []
@@ -183,7 +187,7 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
             click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
                        f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
     if d.cap is not None:
-        for line in cap_lines(d.cap, d.scenario):
+        for line in cap_lines(d.cap, d.scenario, d.step_observer):
             click.echo(line)
     if write is not None:
         click.echo(f"design: wrote {write}", err=True)

@@ -133,14 +133,25 @@ class Seconds(click.ParamType):
 SECONDS = Seconds()
 
 
-def cap_lines(cap, designed) -> list[str]:
-    """What ``design --h`` prints about the cap."""
+def cap_lines(cap, designed, step_observer=None) -> list[str]:
+    """What ``design --h`` prints about the cap (and the observer gain chosen for the step,
+    ``step_observer``, when it changed the scenario's)."""
+    import numpy as np
     ct = cap.certificate
     comm = designed.communication
     star = "none up to 20" if cap.c_star is None else f"{cap.c_star:.6g}"
-    return [
+    chosen = step_observer is not None and step_observer.changed
+    head = []
+    if chosen:
+        so = step_observer
+        head = [f"Observer gain for h = {cap.h * 1e3:g} ms: Lbar = "
+                f"{np.array2string(so.Lbar, precision=4, separator=', ')} (predicted fault MAE "
+                f"at most {so.ratio:.3g} x the scenario's Lbar's; {so.evaluations} evaluations, "
+                f"{so.wall:.1f} s)"]
+    gains = "that Lbar and the scenario's P1, P2" if chosen else "the scenario's Lbar, P1, P2"
+    return head + [
         f"Sampled loop at h = {cap.h * 1e3:g} ms ({comm.scheme}, feedthrough "
-        f"{'honoured' if comm.feedthrough else 'not honoured'}), the scenario's Lbar, P1, P2:",
+        f"{'honoured' if comm.feedthrough else 'not honoured'}), {gains}:",
         f"  c*(h) = {star} (uniform gain where rho = 1: no cap above it can be certified)",
         f"  certified c_max = {cap.c_max:.6g} (written: {designed.gains.c_max:g}): every gain "
         f"sequence with c_i in [c_i(0), c_max] keeps the loop stable, every mode decaying at "
@@ -294,8 +305,8 @@ def reference_estimate(scenario, *, t_end=None, dt=None, fmt: str = "parquet",
     of its recording; :class:`SimulationError`), and estimate it."""
     from .budget import REFERENCE_S_PER_FOLLOWER_STEP, Estimate, check_recording, estimate_seconds, recorded_columns
     from .outdir import estimate_bytes
-    from .reference import _grid  # the simulator's own rules (not public there yet)
-    t_end, dt, every_t, n_steps, every = _grid(scenario, t_end, dt, None)
+    from .reference import grid  # the simulator's own rules
+    t_end, dt, every_t, n_steps, every = grid(scenario, t_end, dt, None)
     n_samples = n_steps // every + 1
     columns = recorded_columns(scenario)
     memory = check_recording(n_samples, columns, t_end=t_end, output_interval=every_t,

@@ -61,10 +61,11 @@ from .dynamics import (
 )
 from .errors import DivergenceError, Interrupted, SimulationError
 from .profiles import evaluate_vector
+from .renames import keywords
 from .results import SimResult, versions
 from .timing import MAX_REFERENCE_DT, integer_ratio, too_many_steps
 
-__all__ = ["simulate", "closed_loop_rhs", "rk4_numpy", "MAX_DT", "RECORDED"]
+__all__ = ["simulate", "grid", "closed_loop_rhs", "rk4_numpy", "MAX_DT", "RECORDED"]
 
 MAX_DT = MAX_REFERENCE_DT
 
@@ -314,7 +315,8 @@ def _offsets(N, n, q, r, m):
     return o_x, o_xh, o_zh, o_xh0, o_th, o_c, o_c + N
 
 
-def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
+@keywords(step="dt")
+def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
              output_interval: float | None = None,
              progress: Callable[[int, int], None] | None = None,
              chunk_steps: int = 20000) -> SimResult:
@@ -323,7 +325,7 @@ def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
     Parameters
     ----------
     scenario : bipcons.scenario.Scenario
-    t_end, step, output_interval : float, optional
+    t_end, dt, output_interval : float, optional
         Override the scenario's horizon, RK4 step ``dt`` (``<= 2e-3``; default
         ``reference.dt``) and recording interval (an integer multiple of the step; default:
         the scenario's communication output interval).
@@ -342,7 +344,7 @@ def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
         end of the current chunk (chunks are sized to about :data:`CHUNK_WALL` s of wall time);
         ``.result`` holds the samples up to there (``status="interrupted"``).
     """
-    t_end, dt, every_t, n_steps, every = _grid(scenario, t_end, step, output_interval)
+    t_end, dt, every_t, n_steps, every = grid(scenario, t_end, dt, output_interval)
     args, Y = _kernel_arguments(scenario, dt)
     dims = args[7]
     N, n, q, r, m = dims
@@ -401,10 +403,11 @@ def simulate(scenario, *, t_end: float | None = None, step: float | None = None,
     return _result(scenario, rec, K, every_t, meta)
 
 
-def _grid(scenario, t_end, step, output_interval) -> tuple[float, float, float, int, int]:
-    """``(t_end, dt, output interval, steps, steps per sample)``, checked."""
+def grid(scenario, t_end, dt, output_interval) -> tuple[float, float, float, int, int]:
+    """The reference's grid for ``scenario`` with these overrides (``None``: the scenario's):
+    ``(t_end, dt, output interval, steps, steps per sample)``, checked (SimulationError)."""
     t_end = float(scenario.t_end if t_end is None else t_end)
-    dt = float(scenario.dt if step is None else step)
+    dt = float(scenario.dt if dt is None else dt)
     every_t = float(scenario.communication.output_interval if output_interval is None
                     else output_interval)
     if not (0 < dt <= MAX_DT):

@@ -293,7 +293,7 @@ def run_bipcons(folder, columns, *, t_end: float, every: int = 1, h: float | Non
     algo: Any = alg.Jacobi(feedthrough=feedthrough)
     if nanosecond_times:
         algo = NanosecondTimes(algo, h)
-    wall = execute(net, paths, step=h, k_end=k_end, algorithm=algo,
+    wall = execute(net, paths, h=h, k_end=k_end, algorithm=algo,
                    observers=[DivergenceMonitor(divergence_bound), rec])
     return rec.t[:rec.n].copy(), rec.data[:rec.n].copy(), wall
 

@@ -32,6 +32,7 @@ import numpy as np
 from .. import interrupt
 from ..errors import Interrupted, SimulationError, SlaveFailure
 from ..plan import Plan
+from ..renames import keywords
 from .algorithm import Jacobi
 from .slave import STATUS
 
@@ -68,6 +69,7 @@ class Observable:
     t0: float
 
 
+@keywords(step="h")
 class Execution:
     """A co-simulation: slaves, connections, an algorithm, observers and manipulators.
 
@@ -77,8 +79,8 @@ class Execution:
     connections : sequence of :class:`Connection`; every input a slave lists must be driven once.
     plan : :class:`~bipcons.plan.Plan`
         The time grid (step, horizon, the step of each event); or ``step``:
-    step : float
-        A communication step ``h`` > 0 alone (an open-ended grid, ``Plan.grid(step, t0=t0)``).
+    h : float
+        A communication step ``h`` > 0 alone (an open-ended grid, ``Plan.grid(h, t0=t0)``).
     algorithm : default :class:`~.algorithm.Jacobi`.
     manipulators, observers : sequences (see their modules).
     links : optional :class:`~.manipulators.LinkEffects` (delays, loss, weight events).
@@ -90,12 +92,12 @@ class Execution:
         algorithms act on whole entries.
     """
 
-    def __init__(self, slaves, connections, *, plan: Plan | None = None, step: float | None = None,
+    def __init__(self, slaves, connections, *, plan: Plan | None = None, h: float | None = None,
                  t0: float = 0.0, algorithm=None, manipulators=(), observers=(), links=None,
                  periods=None, width=None):
-        if (plan is None) == (step is None):
-            raise TypeError("Execution: give exactly one of plan= and step=")
-        self.plan = plan if plan is not None else Plan.grid(step, t0=t0)
+        if (plan is None) == (h is None):
+            raise TypeError("Execution: give exactly one of plan= and h=")
+        self.plan = plan if plan is not None else Plan.grid(h, t0=t0)
         self.slaves = list(slaves)
         self.by_name = {s.name: s for s in self.slaves}
         if len(self.by_name) != len(self.slaves):

@@ -199,11 +199,12 @@ def _meta(scenario, net, comm: Communication, plan: Plan, algo, monitor) -> dict
             "versions": versions()}
 
 
+@keywords(step="h")
 def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
             progress: Callable[[int, int], None] | None = None, links=None, periods=None,
-            step: float | None = None, k_end: int | None = None) -> float:
+            h: float | None = None, k_end: int | None = None) -> float:
     """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run the ``plan``
-    (or ``k_end`` whole steps of ``step``: ``Plan.grid(step, k_end * step)``).
+    (or ``k_end`` whole steps of ``h``: ``Plan.grid(h, k_end * h)``).
 
     The shared engine of :func:`run` and ``bench/cosim.py``. Extracts the FMUs into a temporary
     folder, always terminates and frees the instances and removes the folder (and the
@@ -212,9 +213,9 @@ def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
     the time reached.
     """
     if plan is None:
-        if step is None or k_end is None:
-            raise TypeError("execute: give plan=, or step= and k_end=")
-        plan = Plan.grid(step, k_end * step)
+        if h is None or k_end is None:
+            raise TypeError("execute: give plan=, or h= and k_end=")
+        plan = Plan.grid(h, k_end * h)
     k_last = plan.horizon()[0]
     tmp = Path(tempfile.mkdtemp(prefix="bipcons_run_"))
     ex = None

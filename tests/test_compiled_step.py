@@ -116,7 +116,7 @@ def test_the_program_names_every_call_once_per_slave(paper, fmu_dir):
               for spec, p in paths.items()}
     slaves = [FMUSlave(i.name, loaded[i.spec], inputs=i.inputs, outputs=i.outputs,
                        parameters=i.parameters) for i in net.instances]
-    ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=1e-3,
+    ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], h=1e-3,
                    algorithm=alg.Jacobi(compiled=False), manipulators=[ProfileSignals(net.signals)])
     try:
         ex.initialize()

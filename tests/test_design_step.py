@@ -72,6 +72,8 @@ def test_design_json_reports_the_cap(root, capsys, monkeypatch):
     pytest.param(["--h", "0.012"], "no cap of the adaptive gains is certified at h = 0.012 s: "
                  "not certified: at the vertex c = [1.0, 1.0, 1.0, 1.0] the spectrum leaves the disk",
                  marks=pytest.mark.slow),         # the observer search first: about 2.5 min
+    (["--h", "0.012", "--observer", "scenario"], "no cap of the adaptive gains is certified at "
+     "h = 0.012 s: not certified: at the vertex c = [1.0, 1.0, 1.0, 1.0] the spectrum leaves the disk"),
 ])
 def test_design_errors_are_one_line(root, tmp_path, cli_inprocess, argv, message):
     code, err = cli_inprocess("design", root / "scenarios" / "paper.toml", *argv)
@@ -141,3 +143,24 @@ def test_predictions_use_the_run_s_own_gains(paper_scenario, fmu_dir):
     q = S.predict(e.value.result, s)
     assert q["predicted"] == "unstable" and q["observed"] == "diverged" and q["agrees"]
     assert q["t_cross_predicted"] < q["t_diverged"] == pytest.approx(0.235)
+
+
+def test_the_printed_cap_names_the_observer_gain_it_was_certified_for():
+    """``design --h`` prints which Lbar the cap holds for: the one chosen for the step, or the
+    scenario's (``--observer scenario``)."""
+    from types import SimpleNamespace as NS
+
+    from bipcons.console import cap_lines
+    ct = NS(n_vertices=16, dim=84, reduced_dim=20, reduced_margin=1e-3, margin=1e-4)
+    cap = NS(certificate=ct, h=8e-3, c_star=1.1491, c_max=1.1106, sigma=1.0, sigma0=2.0,
+             sigma_alt=10.0, tried=[1, 2], wall=3.0)
+    designed = NS(communication=NS(scheme="jacobi", feedthrough=True), gains=NS(c_max=1.11063))
+    so = NS(changed=True, Lbar=np.array([[83.79, 13.66], [-46.24, -4.53]]), ratio=0.75,
+            evaluations=300, wall=12.0)
+    chosen = cap_lines(cap, designed, so)
+    assert chosen[0].startswith("Observer gain for h = 8 ms: Lbar = [[ 83.79,  13.66],")
+    assert "at most 0.75 x the scenario's Lbar's" in chosen[0]
+    assert chosen[1].endswith("feedthrough honoured), that Lbar and the scenario's P1, P2:")
+    kept = cap_lines(cap, designed, None)
+    assert kept[0].endswith("feedthrough honoured), the scenario's Lbar, P1, P2:")
+    assert kept[1:] == chosen[2:]

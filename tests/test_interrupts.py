@@ -111,7 +111,7 @@ class Counter:
 @pytest.mark.parametrize("signal_at, every", [(37, 10), (40, 10), (1, 7), (5, 1)])
 def test_master_stops_at_the_next_recorded_point(signal_at, every):
     rec = Recorder(["src.y"], every=every, capacity=1000)
-    ex = Execution([Counter(signal_at)], [], step=0.01, observers=[rec])
+    ex = Execution([Counter(signal_at)], [], h=0.01, observers=[rec])
     with interrupt.deferred(), ex, pytest.raises(Interrupted) as info:
         ex.run_until(1000)
     e = info.value

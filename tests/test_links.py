@@ -35,7 +35,7 @@ def pair(entries=(), *, algorithm=None, seed=0, periods=None, step=0.1, k=40):
     src, d = Timed("src", "source", log), Timed("d", "delay", log)
     rec = Recorder(["src.y", "d.y"], every=1, capacity=k + 2)
     links = LinkEffects(list(entries), seed=seed) if entries else None
-    ex = Execution([src, d], [Connection("src.y", "d.u")], step=step, algorithm=algorithm,
+    ex = Execution([src, d], [Connection("src.y", "d.u")], h=step, algorithm=algorithm,
                    observers=[rec], links=links, periods=periods)
     with ex:
         ex.run_until(k)
@@ -142,7 +142,7 @@ def test_feedthrough_false_is_the_plain_ordering(algorithm):
         slaves = [Mock("src", "source", log), Mock("ft", "ft", log), Mock("d1", "delay", log)]
         conns = [Connection("src.y", "ft.u"), Connection("ft.y", "d1.u")]
         rec = Recorder(["src.y", "d1.y"], every=1, capacity=10)
-        ex = Execution(slaves, conns, step=1.0, observers=[rec],
+        ex = Execution(slaves, conns, h=1.0, observers=[rec],
                        algorithm=algorithm(feedthrough=feedthrough))
         with ex:
             ex.run_until(6)

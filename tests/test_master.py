@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bipcons.errors import DivergenceError, SimulationError
+from bipcons.errors import DivergenceError, InputError, SimulationError
 from bipcons.orchestrator.algorithm import GaussSeidel, Jacobi
 from bipcons.orchestrator.execution import Connection, Execution
 from bipcons.orchestrator.manipulators import ProfileSignals
@@ -87,7 +87,7 @@ def chain(algorithm=None, n=3, log=None, **kw):
                                              for i in range(1, n + 1)]
     conns = [Connection(f"{a.name}.y", f"{b.name}.u") for a, b in zip(slaves, slaves[1:])]
     rec = Recorder([f"{s.name}.y" for s in slaves], every=1, capacity=100)
-    ex = Execution(slaves, conns, step=0.1, algorithm=algorithm, observers=[rec])
+    ex = Execution(slaves, conns, h=0.1, algorithm=algorithm, observers=[rec])
     return ex, slaves, rec, log
 
 
@@ -144,7 +144,7 @@ def test_feedthrough_outputs_are_read_after_their_inputs_are_set():
     slaves = [Mock("src", "source", log), Mock("ft", "ft", log), Mock("d1", "delay", log)]
     conns = [Connection("src.y", "ft.u"), Connection("ft.y", "d1.u")]
     rec = Recorder(["src.y", "ft.y", "d1.y"], every=1, capacity=10)
-    ex = Execution(slaves, conns, step=1.0, observers=[rec])
+    ex = Execution(slaves, conns, h=1.0, observers=[rec])
     assert [[s.name for s in members] for members, _, _ in ex.levels] == [["src", "ft"], ["d1"]]
     with ex:
         ex.run_until(3)
@@ -156,18 +156,30 @@ def test_feedthrough_cycle_is_an_algebraic_loop():
     log = []
     a, b = Mock("a", "ft", log), Mock("b", "ft", log)
     with pytest.raises(SimulationError, match="algebraic loop .*: a -> b -> a"):
-        Execution([a, b], [Connection("a.y", "b.u"), Connection("b.y", "a.u")], step=1.0)
+        Execution([a, b], [Connection("a.y", "b.u"), Connection("b.y", "a.u")], h=1.0)
+
+
+def test_the_step_is_h_and_the_old_keyword_warns_once():
+    """The communication step is ``h`` in the master as everywhere (issue 15); ``step=`` still
+    works with a DeprecationWarning naming ``h``; both at once are refused."""
+    log = []
+    src = Mock("src", "source", log)
+    with pytest.warns(DeprecationWarning, match=r"Execution\(step=\.\.\.\) is deprecated: use h="):
+        ex = Execution([src], [], step=0.5)
+    assert ex.h == 0.5
+    with pytest.raises(InputError, match="give h= only"):
+        Execution([src], [], step=0.5, h=0.5)
 
 
 def test_connections_are_checked():
     log = []
     src, d = Mock("src", "source", log), Mock("d", "delay", log)
     with pytest.raises(SimulationError, match="input d.u is not connected"):
-        Execution([src, d], [], step=1.0)
+        Execution([src, d], [], h=1.0)
     with pytest.raises(SimulationError, match="no such output or signal"):
-        Execution([src, d], [Connection("src.z", "d.u")], step=1.0)
+        Execution([src, d], [Connection("src.z", "d.u")], h=1.0)
     with pytest.raises(SimulationError, match="driven twice"):
-        Execution([src, d], [Connection("src.y", "d.u"), Connection("src.y", "d.u")], step=1.0)
+        Execution([src, d], [Connection("src.y", "d.u"), Connection("src.y", "d.u")], h=1.0)
 
 
 @pytest.mark.parametrize("algorithm", [Jacobi, GaussSeidel])
@@ -207,13 +219,13 @@ def test_teardown_survives_a_failing_terminate():
 def test_divergence_monitor_names_the_variable():
     log = []
     src = Mock("src", "source", log)
-    ex = Execution([src], [], step=0.5, observers=[DivergenceMonitor(2.5)])
+    ex = Execution([src], [], h=0.5, observers=[DivergenceMonitor(2.5)])
     with pytest.raises(DivergenceError, match=r"t = 1.500 s: src.y = 3 exceeds the divergence bound 2.5"):
         with ex:
             ex.run_until(10)
     src2 = Mock("src", "source", [])
     src2.get_outputs = lambda: (src2.out.__setitem__(0, np.nan), 0)[1]
-    ex = Execution([src2], [], step=0.5, observers=[DivergenceMonitor(1e6)])
+    ex = Execution([src2], [], h=0.5, observers=[DivergenceMonitor(1e6)])
     with pytest.raises(DivergenceError, match=r"t = 0.000 s: src.y = nan is not finite"):
         with ex:
             ex.run_until(2)
@@ -225,7 +237,7 @@ def test_manipulator_signals_are_held_over_the_step():
     d = Mock("d", "delay", log)
     sig = ProfileSignals({"fault:d.u": Ramp(0.0, 1.0)}, block=3)   # small block: refills
     rec = Recorder(["d.y", "fault:d.u"], every=1, capacity=20)
-    ex = Execution([d], [Connection("fault:d.u", "d.u")], step=0.25, manipulators=[sig],
+    ex = Execution([d], [Connection("fault:d.u", "d.u")], h=0.25, manipulators=[sig],
                    observers=[rec])
     with ex:
         ex.run_until(8)
@@ -246,7 +258,7 @@ def test_observers_get_a_read_only_view():
             pass
 
     src = Mock("s", "source", [])
-    ex = Execution([src], [], step=0.5, observers=[Peek()])
+    ex = Execution([src], [], h=0.5, observers=[Peek()])
     with ex:
         ex.run_until(2)
     view = seen["view"]

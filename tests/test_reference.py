@@ -52,7 +52,7 @@ def test_leader_is_exact(paper_reference):
 def test_dt_limit_is_enforced(paper_scenario):
     with pytest.raises(SimulationError, match=r"reference dt = 0.005 is too large: fixed-step RK4 "
                        r"needs dt <= 0.002 \(the consensus loop is about 475 rad/s\)"):
-        simulate(paper_scenario, step=5e-3, t_end=1.0)
+        simulate(paper_scenario, dt=5e-3, t_end=1.0)
     with pytest.raises(SimulationError, match="is not a positive integer multiple of dt"):
         simulate(paper_scenario, t_end=1.0005)
 

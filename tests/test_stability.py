@@ -142,7 +142,7 @@ def _homogeneous(paper, c, *, seed=5):
 def _master(net, comm, slaves, h, columns, K):
     """``K`` steps of the master as ``run`` assembles it; the recorded columns, every step."""
     rec = Recorder(columns, every=1, capacity=K + 1)
-    ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], step=h,
+    ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], h=h,
                    algorithm=algorithm(net, comm), manipulators=[ZeroSignals(net.signals)],
                    observers=[rec], links=link_effects(net, comm), periods=comm.periods)
     return ex, rec
