@@ -366,7 +366,7 @@ def test_a_missing_interpreter_is_a_message_and_null_never_a_crash(paper_archive
 
 # --------------------------------------------------------------------------- (a) ecos' program
 @needs_loader
-@pytest.mark.parametrize("which", ["paper", "six"])
+@pytest.mark.parametrize("which", ["paper", pytest.param("six", marks=pytest.mark.slow)])
 def test_ecos_program_runs_the_archive_without_python_or_parameter_set(
         which, request, fmu_dir, tmp_path):
     """`ecos simulate` (C++, no Python) under `env -i PATH=... LD_LIBRARY_PATH=<tbb>`, no

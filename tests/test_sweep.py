@@ -313,7 +313,8 @@ def test_stability_charts_of_a_sweep(three, tmp_path):
     assert (out / "figures" / "stability_gauss-seidel.png").is_file()
 
 
-@pytest.mark.parametrize("workers", ["0", "2"])
+# the Dask sweep's signals: test_sweep_safety (its exit within 2 s, nothing left, the resume)
+@pytest.mark.parametrize("workers", ["0", pytest.param("2", marks=pytest.mark.slow)])
 def test_a_signal_stops_the_sweep_between_points_and_resume_finishes_it(three, tmp_path,
                                                                           workers):
     """SIGINT during `bipcons sweep`: exit 130, the finished points stay in sweep.csv, a point

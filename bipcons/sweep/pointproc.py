@@ -177,8 +177,10 @@ class _Forked:
     def wait(self, timeout: float | None = None) -> int:
         with self._cv:
             if not self._cv.wait_for(lambda: self.returncode is not None, timeout):
-                raise subprocess.TimeoutExpired("sweep point", timeout)
-        return self.returncode
+                raise subprocess.TimeoutExpired("sweep point", timeout or 0.0)
+            code = self.returncode
+        assert code is not None
+        return code
 
     def kill(self) -> None:
         if self.returncode is None:
