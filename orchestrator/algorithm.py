@@ -193,6 +193,25 @@ class Jacobi(_Base):
             raise SlaveFailure(s, call, exception=e) from e
 
 
+    def write_program(self, w) -> None:
+        """This step as the compiled step's program (:func:`.compiled.program`): the calls of
+        :meth:`step` (without plans or link effects), in its order, from the same lists."""
+        w.gather(np.arange(len(self._route)), self._route)
+        for setters, ft, dst, src in self._levels:
+            w.gather(dst, src)
+            for s in setters:
+                w.set_inputs(s)
+            for s in ft:
+                w.get_feedthrough(s)
+        for s in self._all:
+            w.do_step(s)
+        for s in self._all:
+            if len(s.outputs) > s.n_feedthrough:   # else get_outputs does nothing
+                w.get_outputs(s)
+        for s in self._ft_after:
+            w.get_feedthrough(s)
+
+
 class GaussSeidel(_Base):
     """Step the slaves in ``order`` (names; default: as given), each with the freshest inputs.
 
@@ -221,6 +240,21 @@ class GaussSeidel(_Base):
                          bool(s.inputs), ft and self.feedthrough, ft and not self.feedthrough))
         self._plan = plan
         self._select_step(ex, self._links is None and not self._multirate)
+
+    def write_program(self, w) -> None:
+        """This step as the compiled step's program (:func:`.compiled.program`): the calls of
+        :meth:`step` (single-rate, without link effects), in its order, from the same plan."""
+        for s, route, _inbus, idx, has_inputs, ft_before, ft_after in self._plan:
+            w.gather(idx, route)
+            if has_inputs:
+                w.set_inputs(s)
+            if ft_before:
+                w.get_feedthrough(s)
+            w.do_step(s)
+            if len(s.outputs) > s.n_feedthrough:
+                w.get_outputs(s)
+            if ft_after:
+                w.get_feedthrough(s)
 
     def step(self, t: float, h: float, k: int = 0):
         bus, links = self._bus, self._links

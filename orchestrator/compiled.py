@@ -14,8 +14,8 @@ A step is a *program*: rows ``(op, a, b)`` of an integer array, executed in orde
   ``fmi2GetReal`` of its feedthrough outputs or of its other outputs, ``fmi2DoStep(t, h, 1)``,
   with the value-reference arrays and bus views :meth:`.slave.FMUSlave.bind` made.
 
-:func:`program` writes the program of a :class:`~.algorithm.Jacobi` or
-:class:`~.algorithm.GaussSeidel` step from the very lists the Python path iterates, so both
+:func:`program` has a :class:`~.algorithm.Jacobi` or :class:`~.algorithm.GaussSeidel`
+step write its program from the very lists its Python path iterates, so both
 make the same FMI calls in the same order, and the numbers are the same bits (a test runs
 both). The first status above ``fmi2Warning`` stops the step where the Python path stops
 (nothing after it is called) and is reported as the same :class:`~bipcons.errors.SlaveFailure`
@@ -136,41 +136,29 @@ class _Writer:
     def call(self, op, s):
         self.rows.append((op, self._index[s.name], 0))
 
+    # the calls an algorithm's program is written with (one row each)
+    def set_inputs(self, s):
+        self.call(SET, s)
+
+    def get_feedthrough(self, s):
+        self.call(GET_FT, s)
+
+    def do_step(self, s):
+        self.call(STEP, s)
+
+    def get_outputs(self, s):
+        self.call(GET_OUT, s)
+
 
 def program(algo, ex):
-    """The program ``(ops, dst, src)`` of one step of ``algo`` (set up on ``ex``), written from
-    the lists the algorithm's Python ``step`` iterates (see :mod:`.algorithm`)."""
-    from .algorithm import GaussSeidel, Jacobi
+    """The program ``(ops, dst, src)`` of one step of ``algo`` (set up on ``ex``): the algorithm
+    writes it (``algo.write_program(writer)``) from the lists its Python ``step`` iterates (see
+    :mod:`.algorithm`), so the two cannot make different calls."""
     w = _Writer({s.name: i for i, s in enumerate(ex.slaves)})
-    if isinstance(algo, Jacobi):
-        w.gather(np.arange(len(ex.route)), ex.route)
-        for setters, ft, dst, src in algo._levels:
-            w.gather(dst, src)
-            for s in setters:
-                w.call(SET, s)
-            for s in ft:
-                w.call(GET_FT, s)
-        for s in algo._all:
-            w.call(STEP, s)
-        for s in algo._all:
-            if len(s.outputs) > s.n_feedthrough:   # else get_outputs does nothing
-                w.call(GET_OUT, s)
-        for s in algo._ft_after:
-            w.call(GET_FT, s)
-    elif isinstance(algo, GaussSeidel):
-        for s, route, _inbus, idx, has_inputs, ft_before, ft_after in algo._plan:
-            w.gather(idx, route)
-            if has_inputs:
-                w.call(SET, s)
-            if ft_before:
-                w.call(GET_FT, s)
-            w.call(STEP, s)
-            if len(s.outputs) > s.n_feedthrough:
-                w.call(GET_OUT, s)
-            if ft_after:
-                w.call(GET_FT, s)
-    else:
+    write = getattr(algo, "write_program", None)
+    if write is None:
         raise TypeError(f"no compiled step for {type(algo).__name__}")
+    write(w)
     ops = np.array(w.rows, dtype=np.intp).reshape(-1, 3)
     cat = (lambda parts: np.concatenate(parts) if parts else np.zeros(0, dtype=np.intp))
     return ops, cat(w.dst), cat(w.src)

@@ -5,6 +5,9 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# numba's LLVM at -O1, as the bipcons command runs it (docs/performance.md: half the compile, the
+# same bits); set before anything imports numba, and inherited by the commands the tests start
+os.environ.setdefault("NUMBA_OPT", "1")
 ROOT = Path(__file__).resolve().parents[1]
 
 # The tests send SIGINT/SIGTERM/SIGHUP to bipcons (in this process and in the commands they

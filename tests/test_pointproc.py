@@ -79,7 +79,7 @@ def test_a_forked_point_is_its_own_session_with_the_tasks_tmpdir(tmp_path):
         f"import os, tempfile; open({str(marker)!r}, 'w').write("
         "f'{os.getsid(0) == os.getpid()} {tempfile.gettempdir()}'); os._exit(0)")))
     (tmp_path / "tmp").mkdir()
-    p = pointproc.start([task, tmp_path / "out", tmp_path], log=tmp_path / "log",
+    p = pointproc.start(W.engine.CHILD_ENTRY, [task, tmp_path / "out", tmp_path], log=tmp_path / "log",
                         tmpdir=str(tmp_path / "tmp"), env=dict(os.environ))
     assert p.wait(timeout=30) == 0
     assert marker.read_text() == f"True {tmp_path / 'tmp'}"
@@ -94,7 +94,7 @@ def test_a_point_ends_when_its_template_does(tmp_path):
     helper = subprocess.Popen([sys.executable, "-c", f"""
 import sys, time
 from bipcons.sweep import pointproc
-p = pointproc.start([{str(task)!r}, {str(tmp_path / 'out')!r}, {str(tmp_path)!r}],
+p = pointproc.start("bipcons.sweep.engine:child_main", [{str(task)!r}, {str(tmp_path / 'out')!r}, {str(tmp_path)!r}],
                     log={str(tmp_path / 'log')!r}, tmpdir={str(tmp_path)!r}, env={{}})
 print(p.pid, pointproc._templates[0].proc.pid, flush=True)
 time.sleep(60)

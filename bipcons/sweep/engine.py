@@ -101,6 +101,9 @@ def make_row(point: Point, scenario, *, status: str, message: str = "", t_diverg
 
 
 # =========================================================================== engines
+CHILD_ENTRY = "bipcons.sweep.engine:child_main"   # a point's process runs this
+
+
 def child_main(argv=None, *, parent: int | None = None) -> None:
     """Entry of the child process that runs one point: ``TASK.pkl OUT FMU_DIR``.
 
@@ -210,7 +213,7 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
         # which stops the sweep; a point in flight is killed and runs again on resume. Its
         # temporaries go into the task's folder too. Forked from the worker's template
         # (bipcons.sweep.pointproc), or a new interpreter with BIPCONS_SWEEP_CHILD=exec.
-        proc = pointproc.start([str(tmp / "task.pkl"), str(out), str(fmu_dir)],
+        proc = pointproc.start(CHILD_ENTRY, [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
                                log=tmp / "child.log", tmpdir=str(tmp / "tmp"), env=os.environ)
         try:
             while True:

@@ -1,5 +1,8 @@
 """The process each sweep point runs in on a Dask worker, forked from a warm template.
 
+The template knows nothing of sweeps: it runs the entry it is given (``"module:function"``),
+here :func:`bipcons.sweep.engine.child_main`.
+
 A point needs a fresh process: pythonfmu's FMUs share the interpreter they are loaded into, so a
 point that crashes or leaves state behind must take nothing down with it. Starting that process
 as a new interpreter costs the imports of numpy, fmpy, pydantic and bipcons for every point.
@@ -38,12 +41,13 @@ MODE_VARIABLE = "BIPCONS_SWEEP_CHILD"
 # what a point imports, loaded once into the template (never an FMU)
 PRELOAD = ("numpy", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.sweep", "bipcons.api",
            "bipcons.metrics", "bipcons.orchestrator.run", "bipcons.results")
-# a point as a new interpreter (``exec`` mode): the point's arguments follow
-EXEC = [sys.executable, "-c", "from bipcons.sweep.engine import child_main; child_main()"]
+# the command line of a point as a new interpreter (``exec`` mode), when set (tests); else
+# ``python -c "from MODULE import FUNCTION; FUNCTION()"`` for the entry, its arguments after it
+EXEC: list[str] | None = None
 _POLL_S = 0.02       # [s] how often the template reaps its points
 
 
-def _point_main(argv: list[str], log: str, tmpdir: str, parent: int) -> None:
+def _point_main(entry: str, argv: list[str], log: str, tmpdir: str, parent: int) -> None:
     """In the forked point: its own session, its output into ``log``, its temporaries in
     ``tmpdir``, then the point itself (which ends the process with its exit status, and ends
     it early once ``parent``, its template, is gone)."""
@@ -57,13 +61,13 @@ def _point_main(argv: list[str], log: str, tmpdir: str, parent: int) -> None:
     os.close(fd)
     os.environ["TMPDIR"] = tmpdir
     tempfile.tempdir = None
-    from .engine import child_main
-    child_main(argv, parent=parent)
+    module, function = entry.split(":")
+    getattr(importlib.import_module(module), function)(argv, parent=parent)
 
 
 def _template() -> None:
     """The template: import :data:`PRELOAD`, then fork one point per request line read from
-    stdin (``{"argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
+    stdin (``{"entry", "argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
     ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input."""
     for name in PRELOAD:
         importlib.import_module(name)
@@ -92,7 +96,7 @@ def _template() -> None:
                     try:
                         os.close(answer)
                         os.dup2(devnull, 0)
-                        _point_main(req["argv"], req["log"], req["tmpdir"], me)
+                        _point_main(req["entry"], req["argv"], req["log"], req["tmpdir"], me)
                     except BaseException:  # noqa: BLE001 - said in the point's log
                         import traceback
                         traceback.print_exc()
@@ -142,12 +146,12 @@ class _Template:
             self.points.clear()
             self.cv.notify_all()
 
-    def fork(self, argv: list[str], log: str, tmpdir: str) -> _Forked:
+    def fork(self, entry: str, argv: list[str], log: str, tmpdir: str) -> _Forked:
         with self.lock:
             with self.cv:
                 if not self.alive:
                     raise OSError("the sweep's point template has exited")
-            req = json.dumps({"argv": argv, "log": log, "tmpdir": tmpdir}) + "\n"
+            req = json.dumps({"entry": entry, "argv": argv, "log": log, "tmpdir": tmpdir}) + "\n"
             self.proc.stdin.write(req.encode())
             with self.cv:
                 self.cv.wait_for(lambda: self.started or not self.alive)
@@ -199,13 +203,18 @@ def _template_of_this_process() -> _Template:
         return _templates[0]
 
 
-def start(argv: list[str], *, log, tmpdir: str, env: dict):
-    """Start one point's process running ``child_main(argv)``; ``log`` is the path of its
-    output file, ``tmpdir`` its ``TMPDIR``, ``env`` the environment of a new interpreter (in
-    ``exec`` mode; a fork has its template's, which is the worker's)."""
+def start(entry: str, argv: list[str], *, log, tmpdir: str, env: dict):
+    """Start one point's process running ``entry`` (``"module:function"``): forked, it calls
+    ``function(argv, parent=TEMPLATE_PID)``; as a new interpreter, ``function()`` with ``argv``
+    as its arguments. ``log`` is the path of its output file, ``tmpdir`` its ``TMPDIR``, ``env``
+    the environment of a new interpreter (in ``exec`` mode; a fork has its template's, which is
+    the worker's)."""
     argv = [str(a) for a in argv]
     if os.environ.get(MODE_VARIABLE, "fork") == "exec" or not hasattr(os, "fork"):
+        module, function = entry.split(":")
+        command = list(EXEC) if EXEC is not None else [
+            sys.executable, "-c", f"from {module} import {function}; {function}()"]
         with open(log, "ab") as fh:
-            return subprocess.Popen(EXEC + argv, stdin=subprocess.DEVNULL, stdout=fh, stderr=fh,
+            return subprocess.Popen(command + argv, stdin=subprocess.DEVNULL, stdout=fh, stderr=fh,
                                     env=dict(env, TMPDIR=tmpdir), start_new_session=True)
-    return _template_of_this_process().fork(argv, str(log), str(tmpdir))
+    return _template_of_this_process().fork(entry, argv, str(log), str(tmpdir))
