@@ -192,7 +192,6 @@ class Jacobi(_Base):
         except Exception as e:  # noqa: BLE001 - a mock or a Python error
             raise SlaveFailure(s, call, exception=e) from e
 
-
     def write_program(self, w) -> None:
         """This step as the compiled step's program (:func:`.compiled.program`): the calls of
         :meth:`step` (without plans or link effects), in its order, from the same lists."""

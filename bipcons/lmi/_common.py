@@ -66,6 +66,11 @@ def _rank(X: np.ndarray, rank_tol: float) -> int:
     return int(np.sum(s > rank_tol * max(1.0, s[0])))
 
 
+def fields_jsonable(record) -> dict:
+    """A result dataclass's fields as JSON-serialisable Python (its ``to_dict``)."""
+    return _jsonable({k: getattr(record, k) for k in record.__dataclass_fields__})
+
+
 def _jsonable(x: Any) -> Any:
     """Turn numpy values into JSON-serialisable Python (complex -> [re, im], nan -> None)."""
     if isinstance(x, dict):

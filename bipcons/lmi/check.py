@@ -12,7 +12,7 @@ from ..checks import matrix as _matrix
 from ..checks import positive as _positive
 from ..checks import spd as _spd
 from . import _common
-from ._common import _fmt, _jsonable, _max_eig, _min_eig, _status_ok, _sym, _system, _weight
+from ._common import _fmt, _max_eig, _min_eig, _status_ok, _sym, _system, _weight, fields_jsonable
 from .controller import _q39, _q40
 from .observer import _theorem1_blocks, _theorem1_numeric, observer_error_matrix
 
@@ -49,7 +49,7 @@ class CheckResult:
 
     def to_dict(self) -> dict:
         """JSON-serialisable dict."""
-        return _jsonable({k: getattr(self, k) for k in self.__dataclass_fields__})
+        return fields_jsonable(self)
 
 
 def _result(name: str, form: str, max_eig: float, note: str, formula: str) -> CheckResult:

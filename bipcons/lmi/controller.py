@@ -9,7 +9,7 @@ import numpy as np
 from ..checks import positive as _positive
 from ..errors import InfeasibleError, InputError
 from . import _common
-from ._common import _SOLVER, _jsonable, _max_eig, _scalars_text, _status_ok, _sym, _system, _versions, _weight
+from ._common import _SOLVER, _max_eig, _scalars_text, _status_ok, _sym, _system, _versions, _weight, fields_jsonable
 
 __all__ = ["LMIReport", "ControllerDesign", "design_controller"]
 
@@ -67,7 +67,7 @@ class LMIReport:
 
     def to_dict(self) -> dict:
         """JSON-serialisable dict."""
-        return _jsonable({k: getattr(self, k) for k in self.__dataclass_fields__})
+        return fields_jsonable(self)
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,7 +116,7 @@ class ControllerDesign:
 
     def to_dict(self) -> dict:
         """JSON-serialisable dict (arrays as lists, complex as ``[re, im]``)."""
-        return _jsonable({k: getattr(self, k) for k in self.__dataclass_fields__})
+        return fields_jsonable(self)
 
 
 def _q_certificate(Q, build, *, eps, tol) -> tuple[float, np.ndarray, bool]:

@@ -13,7 +13,7 @@ from ..checks import matrix as _matrix
 from ..checks import positive as _positive
 from ..errors import InfeasibleError, InputError
 from . import _common
-from ._common import _SOLVER, _fmt, _jsonable, _max_eig, _min_eig, _status_ok, _sym, _system, _versions
+from ._common import _SOLVER, _fmt, _max_eig, _min_eig, _status_ok, _sym, _system, _versions, fields_jsonable
 
 __all__ = ["observer_error_matrix", "ObserverDesign", "design_observer"]
 
@@ -106,7 +106,7 @@ class ObserverDesign:
 
     def to_dict(self) -> dict:
         """JSON-serialisable dict (arrays as lists, complex as ``[re, im]``)."""
-        return _jsonable({k: getattr(self, k) for k in self.__dataclass_fields__})
+        return fields_jsonable(self)
 
 
 def _observer_candidates(gamma, beta, grid) -> list[tuple[float, float]]:

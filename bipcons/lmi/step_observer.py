@@ -116,8 +116,8 @@ class StepObserverDesign:
         return not np.array_equal(self.Lbar, self.Lbar0)
 
     def to_dict(self) -> dict:
-        from ._common import _jsonable
-        return _jsonable({k: getattr(self, k) for k in self.__dataclass_fields__})
+        from ._common import fields_jsonable
+        return fields_jsonable(self)
 
 
 def design_step_observer(A, C, E, Lbar0, iota: float, f: np.ndarray, ex0: np.ndarray, *,

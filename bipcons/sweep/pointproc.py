@@ -142,7 +142,7 @@ class _Template:
         with self.cv:                        # the template is gone: so are its answers
             self.alive = False
             for p in self.points.values():
-                p._done(None)
+                p._done(-signal.SIGKILL)   # its exit is unknown: reported as killed
             self.points.clear()
             self.cv.notify_all()
 
@@ -168,11 +168,8 @@ class _Forked:
     def __init__(self, pid: int, cv: threading.Condition):
         self.pid, self._cv = pid, cv
         self.returncode: int | None = None
-        self._lost = False
 
-    def _done(self, code: int | None) -> None:          # under the condition's lock
-        if code is None:
-            self._lost, code = True, -signal.SIGKILL
+    def _done(self, code: int) -> None:          # under the condition's lock
         self.returncode = code
 
     def poll(self) -> int | None:
