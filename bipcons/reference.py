@@ -34,6 +34,7 @@ literal RK4 diverges for ``dt >= 5e-3`` (SPEC section 7).
 from __future__ import annotations
 
 import hashlib
+import inspect
 import time as _time
 from pathlib import Path
 from typing import Callable
@@ -269,7 +270,7 @@ def _fingerprint() -> int:
     """A 60-bit hash of the sources compiled into the RK4 loop besides this file."""
     h = hashlib.sha256()
     for mod in (dynamics, _jit):
-        h.update(Path(mod.__file__).read_bytes())
+        h.update(Path(inspect.getfile(mod)).read_bytes())
     return int(h.hexdigest()[:15], 16)
 
 

@@ -56,6 +56,84 @@ def _split(ref: str) -> tuple[str, str]:
     return name, var
 
 
+def _plan_of(plan: Plan | None, h: float | None, t0: float) -> Plan:
+    """The execution's plan: ``plan`` itself, or the open-ended grid of a bare step ``h``."""
+    if plan is not None and h is None:
+        return plan
+    if plan is None and h is not None:
+        return Plan.grid(h, t0=t0)
+    raise TypeError("Execution: give exactly one of plan= and h=")
+
+
+def _checked_periods(periods, by_name: dict) -> dict:
+    """``{slave name: p}`` with every name a slave's and every ``p`` an integer >= 1."""
+    periods = dict(periods or {})
+    for name, p in periods.items():
+        if name not in by_name:
+            raise SimulationError(f"period for {name!r}: no such slave")
+        if not (isinstance(p, (int, np.integer)) and p >= 1):
+            raise SimulationError(f"period of {name} = {p!r} must be an integer >= 1 "
+                                  "(a multiple of the base step)")
+    return periods
+
+
+def _output_bus(slaves, manipulators) -> tuple[list[str], dict[str, slice], list[slice]]:
+    """The names of the output bus (every slave's outputs, then every manipulator's signals),
+    each slave's slice of it and each manipulator's."""
+    names: list[str] = []
+    out_slices = {}
+    for s in slaves:
+        a = len(names)
+        names += [f"{s.name}.{v}" for v in s.outputs]
+        out_slices[s.name] = slice(a, len(names))
+    signal_slices = []
+    for m in manipulators:
+        a = len(names)
+        names += list(m.signals)
+        signal_slices.append(slice(a, len(names)))
+    return names, out_slices, signal_slices
+
+
+def _driven_inputs(connections, index: dict, by_name: dict) -> dict[str, str]:
+    """``{target input: source}`` of the connections, each source on the bus, each target a
+    known slave's and driven once."""
+    driven: dict[str, str] = {}
+    for c in connections:
+        if c.source not in index:
+            raise SimulationError(f"connection {c.source} -> {c.target}: no such output or "
+                                  "signal")
+        if c.target in driven:
+            raise SimulationError(f"input {c.target} is driven twice ({driven[c.target]} and "
+                                  f"{c.source})")
+        sname, _ = _split(c.target)
+        if sname not in by_name:
+            raise SimulationError(f"connection {c.source} -> {c.target}: no slave {sname!r}")
+        driven[c.target] = c.source
+    return driven
+
+
+def _route_table(slaves, driven: dict[str, str], index: dict) -> tuple[np.ndarray, dict[str, slice]]:
+    """The routing (per input-bus entry, in the order of the slaves' inputs, the output-bus
+    index of its source) and each slave's slice of the input bus. Every input a slave lists must
+    be driven, and every connection must end at one."""
+    driven = dict(driven)
+    route: list[int] = []
+    in_slices = {}
+    for s in slaves:
+        a = len(route)
+        for v in s.inputs:
+            ref = f"{s.name}.{v}"
+            if ref not in driven:
+                raise SimulationError(f"input {ref} is not connected")
+            route.append(index[driven.pop(ref)])
+        in_slices[s.name] = slice(a, len(route))
+    if driven:
+        extra = next(iter(driven))
+        raise SimulationError(f"connection {driven[extra]} -> {extra}: {extra} is not an "
+                              "input the slave drives")
+    return np.array(route, dtype=np.intp), in_slices
+
+
 @dataclass(frozen=True)
 class Observable:
     """What an observer may look at (libcosim's ``observable`` split): the output bus as a
@@ -95,9 +173,7 @@ class Execution:
     def __init__(self, slaves, connections, *, plan: Plan | None = None, h: float | None = None,
                  t0: float = 0.0, algorithm=None, manipulators=(), observers=(), links=None,
                  periods=None, width=None):
-        if (plan is None) == (h is None):
-            raise TypeError("Execution: give exactly one of plan= and h=")
-        self.plan = plan if plan is not None else Plan.grid(h, t0=t0)
+        self.plan = _plan_of(plan, h, t0)
         self.slaves = list(slaves)
         self.by_name = {s.name: s for s in self.slaves}
         if len(self.by_name) != len(self.slaves):
@@ -109,62 +185,21 @@ class Execution:
         self.manipulators = list(manipulators)
         self.observers = list(observers)
         self.links = links
-        self.periods = dict(periods or {})
-        for name, p in self.periods.items():
-            if name not in self.by_name:
-                raise SimulationError(f"period for {name!r}: no such slave")
-            if not (isinstance(p, (int, np.integer)) and p >= 1):
-                raise SimulationError(f"period of {name} = {p!r} must be an integer >= 1 "
-                                      "(a multiple of the base step)")
+        self.periods = _checked_periods(periods, self.by_name)
 
-        # ---- output bus: slave outputs, then manipulator signals
-        names, self.out_slices = [], {}
-        for s in self.slaves:
-            a = len(names)
-            names += [f"{s.name}.{v}" for v in s.outputs]
-            self.out_slices[s.name] = slice(a, len(names))
-        self.signal_slices = []
-        for m in self.manipulators:
-            a = len(names)
-            names += list(m.signals)
-            self.signal_slices.append(slice(a, len(names)))
-        self.bus_names = names
-        self.index = {n: i for i, n in enumerate(names)}
-        if len(self.index) != len(names):
+        self.bus_names, self.out_slices, self.signal_slices = _output_bus(self.slaves,
+                                                                          self.manipulators)
+        self.index = {n: i for i, n in enumerate(self.bus_names)}
+        if len(self.index) != len(self.bus_names):
             raise SimulationError("duplicate output or signal names on the bus")
         self.shape = () if width is None else (int(width),)   # of one bus entry
-        self.bus = np.zeros((len(names),) + self.shape)
+        self.bus = np.zeros((len(self.bus_names),) + self.shape)
 
-        # ---- input bus and routing
-        driven = {}
-        for c in connections:
-            if c.source not in self.index:
-                raise SimulationError(f"connection {c.source} -> {c.target}: no such output or "
-                                      "signal")
-            if c.target in driven:
-                raise SimulationError(f"input {c.target} is driven twice ({driven[c.target]} and "
-                                      f"{c.source})")
-            sname, _ = _split(c.target)
-            if sname not in self.by_name:
-                raise SimulationError(f"connection {c.source} -> {c.target}: no slave {sname!r}")
-            driven[c.target] = c.source
-        route, self.in_slices = [], {}
-        for s in self.slaves:
-            a = len(route)
-            for v in s.inputs:
-                ref = f"{s.name}.{v}"
-                if ref not in driven:
-                    raise SimulationError(f"input {ref} is not connected")
-                route.append(self.index[driven.pop(ref)])
-            self.in_slices[s.name] = slice(a, len(route))
-        if driven:
-            extra = next(iter(driven))
-            raise SimulationError(f"connection {driven[extra]} -> {extra}: {extra} is not an "
-                                  "input the slave drives")
-        self.route = np.array(route, dtype=np.intp)
-        self.inbus = np.zeros((len(route),) + self.shape)
-        self._live = []
-        self._failed = set()
+        driven = _driven_inputs(connections, self.index, self.by_name)
+        self.route, self.in_slices = _route_table(self.slaves, driven, self.index)
+        self.inbus = np.zeros((len(self.route),) + self.shape)
+        self._live: list = []
+        self._failed: set[str] = set()
         self._initialized = False
         self._plan_feedthrough()
 
@@ -324,7 +359,7 @@ class Execution:
         requested, deadline = interrupt.requested, None
         k = self.k
         last = k
-        final = self.k_end
+        final, t_end = self.k_end, self.t_end
         if final is not None and k_end > final:
             raise SimulationError(f"run_until({k_end}) goes beyond the horizon of {final} steps")
         try:
@@ -335,14 +370,14 @@ class Execution:
                         deadline = _time.monotonic() + STOP_GRACE
                     if k % stop_every == 0 or _time.monotonic() >= deadline:
                         raise self.interrupted(k, sig)
-                if k + 1 == final:          # the last step: it ends at t_end (maybe shorter)
-                    ta = t0 + k * h
-                    step(ta, self.t_end - ta, k)
+                if k + 1 == final and t_end is not None:   # the last step: it ends at t_end
+                    ta = t0 + k * h                           # (maybe shorter)
+                    step(ta, t_end - ta, k)
                 else:
                     step(t0 + k * h, h, k)
                 k += 1
                 self.k = k
-                t = t0 + k * h if k != final else self.t_end
+                t = t0 + k * h if k != final else t_end
                 # signals for the step from t_k: written now, so observers see f(t_k) at t_k
                 for apply in manips:
                     apply(k, t)

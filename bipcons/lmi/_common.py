@@ -84,7 +84,8 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, (int, np.integer)):
         return int(x)
     if isinstance(x, (complex, np.complexfloating)):
-        return [_jsonable(float(np.real(x))), _jsonable(float(np.imag(x)))]
+        z = complex(x)
+        return [_jsonable(z.real), _jsonable(z.imag)]
     if isinstance(x, (float, np.floating)):
         v = float(x)
         return v if math.isfinite(v) else None
