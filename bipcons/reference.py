@@ -346,62 +346,115 @@ def simulate(scenario, *, t_end: float | None = None, dt: float | None = None,
         ``.result`` holds the samples up to there (``status="interrupted"``).
     """
     t_end, dt, every_t, n_steps, every = grid(scenario, t_end, dt, output_interval)
-    args, Y = _kernel_arguments(scenario, dt)
-    dims = args[7]
-    N, n, q, r, m = dims
-    work = np.empty((5, Y.size))  # RK4 stage state and the four stage derivatives
-    f = np.empty((N, q))  # the faults at a stage
-    K = n_steps // every + 1
+    run = _Run(scenario, t_end=t_end, dt=dt, every_t=every_t, n_steps=n_steps, every=every,
+               chunk_steps=chunk_steps)
+    return run.march(progress)
+
+
+class _Run:
+    """One reference run: the compiled RK4 loop with its fixed arguments, the flat state ``Y``
+    it advances in place, its scratch space, the recording buffers and the fault table; it
+    steps in chunks of whole recording intervals (:meth:`march`)."""
+
+    def __init__(self, scenario, *, t_end: float, dt: float, every_t: float, n_steps: int,
+                 every: int, chunk_steps: int):
+        self.scenario = scenario
+        self.t_end, self.dt, self.every_t, self.n_steps, self.every = t_end, dt, every_t, n_steps, every
+        self.args, self.Y = _kernel_arguments(scenario, dt)
+        self.dims = N, n, q, r, m = self.args[7]
+        self.work = np.empty((5, self.Y.size))  # RK4 stage state and the four stage derivatives
+        self.f = np.empty((N, q))  # the faults at a stage
+        self.K = n_steps // every + 1
+        self.rec, self.flat = _recording(scenario, self.K, t_end=t_end, every_t=every_t)
+        self.bound = float(scenario.communication.divergence_bound)
+        self.unique, self.fidx = _fault_table(scenario)
+        distinct = len(self.fidx if self.unique is None else self.unique)
+        self.chunk = _chunk_cap(every, chunk_steps, r + m + distinct * q)
+        self.wall = 0.0   # set when stepping starts: wall_s leaves the compilation out
+
+    def inputs(self, done: int, todo: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``u_0, phi_0`` and the faults of steps ``done .. done + todo`` (:func:`_inputs`),
+        checked against the loop's shapes."""
+        U0, PHI0, FU = _inputs(self.scenario, self.unique, done, todo, self.dt)
+        _check_inputs(U0, PHI0, FU, self.fidx, self.dims)
+        return U0, PHI0, FU
+
+    def march(self, progress: Callable[[int, int], None] | None) -> SimResult:
+        """Compile (or load) the loop, record sample 0, then step to the horizon in chunks
+        sized to about :data:`CHUNK_WALL` s, stopping early for a signal or a divergence."""
+        every, n_steps = self.every, self.n_steps
+        inputs = self.inputs(0, min(self.chunk, n_steps))
+        loop = _loop_for(self.args[0], self.dims)
+
+        def advance(steps: int, inputs: tuple, sample: int) -> int:
+            """Up to ``steps`` steps recorded from sample ``sample`` on; the steps made."""
+            return loop(*self.args, steps, every, self.bound, self.Y, self.work, self.f, *inputs,
+                        self.fidx, *self.flat, sample)
+
+        advance(0, inputs, 0)   # compiles (or loads from the cache) once per process; records sample 0
+        self.wall = _time.perf_counter()
+        done = 0
+        size = min(self.chunk, max(every, (_FIRST_CHUNK // every) * every))  # grows to ~CHUNK_WALL s
+        while done < n_steps:
+            sig = interrupt.requested()
+            if sig is not None:
+                raise self.interrupted(sig, done)
+            todo = min(size, n_steps - done)
+            if done:  # the first chunk reuses the inputs of the compiling call (as long or longer)
+                inputs = self.inputs(done, todo)
+            t_chunk = _time.perf_counter()
+            got = advance(todo, inputs, done // every)
+            if got < todo:
+                raise self.diverged(done + got)
+            done += todo
+            size = _next_chunk(size, _time.perf_counter() - t_chunk, every, self.chunk)
+            if progress is not None:
+                progress(done, n_steps)
+        return self.result(self.K, self.meta())
+
+    def meta(self) -> dict:
+        return _meta(self.scenario, self.dt, self.t_end, self.every_t,
+                     _time.perf_counter() - self.wall)
+
+    def result(self, kept: int, meta: dict, **status) -> SimResult:
+        """The first ``kept`` samples as a :class:`SimResult` (``status``: its status and message)."""
+        return _result(self.scenario, self.rec, kept, self.every_t, meta, **status)
+
+    def interrupted(self, sig: int, done: int) -> Interrupted:
+        """The error of the run stopped by signal ``sig`` after ``done`` steps, with its samples."""
+        t = done * self.dt
+        meta = self.meta()
+        meta["t_reached"] = t
+        msg = f"interrupted by {interrupt.signal_name(sig)} at t = {t:.3f} s"
+        return Interrupted(msg, signal=sig, time=t, result=self.result(
+            done // self.every + 1, meta, status="interrupted", message=msg))
+
+    def diverged(self, good: int) -> DivergenceError:
+        """The error of the run whose state left the bound in the step after ``good`` good
+        steps, with the samples up to the last good one."""
+        t = (good + 1) * self.dt
+        kept = good // self.every + 1
+        msg = (f"t = {t:.3f} s: the reference diverged: {_offender(self.Y, self.dims, self.bound)}; "
+               f"results up to t = {(kept - 1) * self.every_t:.3f} s kept")
+        return DivergenceError(msg, time=t, result=self.result(
+            kept, self.meta(), status="diverged", message=msg))
+
+
+def _recording(scenario, K: int, *, t_end: float, every_t: float) -> tuple[dict, list]:
+    """Buffers for ``K`` samples of every :data:`RECORDED` series (checked against the
+    recording budget) and their flat views, in the order of the loop's ``rec_*`` arguments."""
     check_recording(K, recorded_columns(scenario), t_end=t_end, output_interval=every_t,
                     interval_option="communication.output_interval in the scenario")
     sdims = scenario.dims
     rec = {name: np.empty(signals.get(name).array_shape(sdims, K)) for name in RECORDED}
-    flat = [rec[name].reshape(-1) for name in RECORDED]
-    bound = float(scenario.communication.divergence_bound)
+    return rec, [rec[name].reshape(-1) for name in RECORDED]
 
-    # chunks of whole recording intervals; a chunk's inputs (2 values per step) stay ~16 MB
-    unique, fidx = _fault_table(scenario)
-    per_step = 2 * 8 * (r + m + len(fidx if unique is None else unique) * q)
-    chunk = max(every, (min(chunk_steps, _INPUT_BYTES // per_step) // every) * every)
-    U0, PHI0, FU = _inputs(scenario, unique, 0, min(chunk, n_steps), dt)
-    _check_inputs(U0, PHI0, FU, fidx, dims)
-    loop = _loop_for(args[0], dims)
-    # compiles (or loads from the cache) once per process; records sample 0
-    loop(*args, 0, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat, 0)
-    wall = _time.perf_counter()
-    done = 0
-    size = min(chunk, max(every, (_FIRST_CHUNK // every) * every))  # grows to ~CHUNK_WALL s
-    while done < n_steps:
-        sig = interrupt.requested()
-        if sig is not None:
-            kept = done // every + 1
-            meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
-            meta["t_reached"] = done * dt
-            msg = f"interrupted by {interrupt.signal_name(sig)} at t = {done * dt:.3f} s"
-            raise Interrupted(msg, signal=sig, time=done * dt, result=_result(
-                scenario, rec, kept, every_t, meta, status="interrupted", message=msg))
-        todo = min(size, n_steps - done)
-        if done:  # the first chunk reuses the inputs of the compiling call (as long or longer)
-            U0, PHI0, FU = _inputs(scenario, unique, done, todo, dt)
-            _check_inputs(U0, PHI0, FU, fidx, dims)
-        t_chunk = _time.perf_counter()
-        got = loop(*args, todo, every, bound, Y, work, f, U0, PHI0, FU, fidx, *flat,
-                         done // every)
-        if got < todo:
-            k_bad = done + got + 1
-            kept = (done + got) // every + 1
-            msg = (f"t = {k_bad * dt:.3f} s: the reference diverged: "
-                   f"{_offender(Y, dims, bound)}; results up to "
-                   f"t = {(kept - 1) * every_t:.3f} s kept")
-            meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
-            raise DivergenceError(msg, time=k_bad * dt, result=_result(
-                scenario, rec, kept, every_t, meta, status="diverged", message=msg))
-        done += todo
-        size = _next_chunk(size, _time.perf_counter() - t_chunk, every, chunk)
-        if progress is not None:
-            progress(done, n_steps)
-    meta = _meta(scenario, dt, t_end, every_t, _time.perf_counter() - wall)
-    return _result(scenario, rec, K, every_t, meta)
+
+def _chunk_cap(every: int, chunk_steps: int, values: int) -> int:
+    """The most steps of one chunk: whole recording intervals, at most ``chunk_steps``, and
+    inputs (``values`` per half step, two half steps per step) of about :data:`_INPUT_BYTES`."""
+    per_step = 2 * 8 * values
+    return max(every, (min(chunk_steps, _INPUT_BYTES // per_step) // every) * every)
 
 
 def grid(scenario, t_end, dt, output_interval) -> tuple[float, float, float, int, int]:
