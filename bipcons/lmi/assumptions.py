@@ -141,8 +141,16 @@ def check_assumptions(A, B, C, E, *, tol: float = 1e-9, rank_tol: float = 1e-8) 
         When an assumption fails.
     """
     A, B, C, E = _system(A, B, C, E)
-    n = A.shape[0]
-    q = E.shape[1]
+    Ebar = _fault_input_matrix(B, E, tol=tol, rank_tol=rank_tol)
+    _check_stabilisable_detectable(A, B, C, tol=tol, rank_tol=rank_tol)
+    _check_rank_condition(A, C, E, tol=tol, rank_tol=rank_tol)
+    return Ebar
+
+
+def _fault_input_matrix(B, E, *, tol: float, rank_tol: float) -> np.ndarray:
+    """``Ebar = pinv(B) E`` after checking that ``E`` has full column rank (Assumption 1, first
+    part) and that ``B Ebar = E`` holds (Assumption 2: the faults act through the actuators)."""
+    n, q = E.shape
     rE = _rank(E, rank_tol)
     if rE < q:
         raise AssumptionError(
@@ -155,6 +163,12 @@ def check_assumptions(A, B, C, E, *, tol: float = 1e-9, rank_tol: float = 1e-8) 
             "Assumption 2 (actuator faults): B Ebar = E has no solution; with Ebar = pinv(B) E the "
             f"residual is ||B Ebar - E|| = {res:.6g} (E must lie in the range of B)"
         )
+    return Ebar
+
+
+def _check_stabilisable_detectable(A, B, C, *, tol: float, rank_tol: float) -> None:
+    """PBH tests at the eigenvalues of A with ``Re >= -tol``: ``(A, B)`` stabilisable, then
+    ``(A, C)`` detectable."""
     bad = _unstable_pbh(A, B, side="B", tol=tol, rank_tol=rank_tol)
     if bad:
         raise AssumptionError(
@@ -165,6 +179,13 @@ def check_assumptions(A, B, C, E, *, tol: float = 1e-9, rank_tol: float = 1e-8) 
         raise AssumptionError(
             f"(A, C) is not detectable: {_modes(bad)} unobservable (rank [A - sI; C] < n)"
         )
+
+
+def _check_rank_condition(A, C, E, *, tol: float, rank_tol: float) -> None:
+    """The rank condition of Assumption 1 (:func:`_assumption1_violations`), with a message for
+    each way it fails: too few outputs, a pencil rank deficient everywhere, or invariant zeros in
+    the closed right half-plane."""
+    n, q = E.shape
     kind, points, r = _assumption1_violations(A, C, E, tol=tol, rank_tol=rank_tol)
     if kind == "dimension":
         raise AssumptionError(
@@ -182,4 +203,3 @@ def check_assumptions(A, B, C, E, *, tol: float = 1e-9, rank_tol: float = 1e-8) 
             f"Assumption 1 (rank condition): rank [[A - sI, E], [C, 0]] < n + q = {n + q} at {pts} "
             "(Re >= 0): (A, E, C) has an invariant zero in the closed right half-plane"
         )
-    return Ebar

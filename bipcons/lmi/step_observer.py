@@ -135,11 +135,8 @@ def design_step_observer(A, C, E, Lbar0, iota: float, f: np.ndarray, ex0: np.nda
     factors in [0.7, 1.5]; on the paper at 8 ms three starts reached 0.428, 0.436 and 0.934, the
     first from ``Lbar0``), at most ``max_evaluations`` evaluations per start; the result is
     rounded to ``digits`` significant digits and re-evaluated. ``Lbar0`` itself is returned when nothing feasible is better."""
-    import scipy.optimize
-
     t0 = time.perf_counter()
     Lbar0 = np.asarray(Lbar0, dtype=float)
-    shape = Lbar0.shape
     count = [0]
 
     def mae(L):
@@ -162,8 +159,31 @@ def design_step_observer(A, C, E, Lbar0, iota: float, f: np.ndarray, ex0: np.nda
         m = mae(L)
         return float(np.max(m[has] / mae0[has])), out, m
 
+    best_L, record = _multistart(lambda L: evaluate(L)[0], Lbar0, starts=starts, seed=seed,
+                                 max_evaluations=max_evaluations)
+    L = np.array([[float(f"{v:.{digits}g}") for v in row] for row in best_L])
+    v, out, m = evaluate(L)
+    v0, out0, _ = evaluate(Lbar0)
+    if m is None or not (v < 1.0 or max(out0) >= 1.0):   # nothing feasible beats Lbar0
+        L, v, out, m = Lbar0, v0, out0, mae0
+    return StepObserverDesign(
+        h=float(h), Lbar=L, Lbar0=Lbar0, mae=m if m is not None else np.full(len(mae0), math.nan),
+        mae0=mae0, ratio=float(v), outside=tuple(float(o) for o in out), margin=float(margin),
+        error_eigs=np.linalg.eigvals(observer_error_matrix(A, C, E, L, iota)),
+        evaluations=count[0], wall=time.perf_counter() - t0, starts=record)
+
+
+def _multistart(value: Callable[[np.ndarray], float], Lbar0: np.ndarray, *, starts: int, seed: int,
+                max_evaluations: int) -> tuple[np.ndarray, list]:
+    """Nelder-Mead on ``value`` from ``Lbar0`` and ``starts - 1`` seeded perturbations of it
+    (entries scaled by factors in [0.7, 1.5]), at most ``max_evaluations`` evaluations each: the
+    best point (``Lbar0`` if none is finite) and ``(start, value reached)`` per start."""
+    import scipy.optimize
+
+    shape = Lbar0.shape
+
     def objective(p):
-        return evaluate(p.reshape(shape))[0]
+        return value(p.reshape(shape))
 
     rng = np.random.default_rng(seed)
     points = [Lbar0] + [Lbar0 * rng.uniform(0.7, 1.5, shape) for _ in range(max(starts, 1) - 1)]
@@ -176,16 +196,7 @@ def design_step_observer(A, C, E, Lbar0, iota: float, f: np.ndarray, ex0: np.nda
         record.append((x0.tolist(), float(res.fun)))
         if res.fun < best_v:
             best_v, best_L = float(res.fun), res.x.reshape(shape)
-    L = np.array([[float(f"{v:.{digits}g}") for v in row] for row in best_L])
-    v, out, m = evaluate(L)
-    v0, out0, _ = evaluate(Lbar0)
-    if m is None or not (v < 1.0 or max(out0) >= 1.0):   # nothing feasible beats Lbar0
-        L, v, out, m = Lbar0, v0, out0, mae0
-    return StepObserverDesign(
-        h=float(h), Lbar=L, Lbar0=Lbar0, mae=m if m is not None else np.full(len(mae0), math.nan),
-        mae0=mae0, ratio=float(v), outside=tuple(float(o) for o in out), margin=float(margin),
-        error_eigs=np.linalg.eigvals(observer_error_matrix(A, C, E, L, iota)),
-        evaluations=count[0], wall=time.perf_counter() - t0, starts=record)
+    return best_L, record
 
 
 def sample_faults(profiles: Sequence, t_end: float, *, dt: float = DT, q: int = 1) -> np.ndarray:
