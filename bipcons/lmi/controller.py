@@ -1,4 +1,13 @@
-"""SPEC section 6, Theorem 2: ``P1``, ``P2`` from the corrected (39) and (40) in ``Q = P^-1`` form."""
+"""SPEC section 6, Theorem 2: ``P1``, ``P2`` from the corrected (39) and (40) in ``Q = P^-1`` form.
+
+:func:`design_controller` solves (39) and (40) in Q-form, where they are linear in ``Q``. By
+congruence with ``P = Q^-1`` they are ``P A + A^T P - 2 c_n P B B^T P + (1/beta1) P B W1 B^T P < 0``
+and ``P A + A^T P - 2 rho P B B^T P + beta1 rho^2 P B W1^-1 B^T P < 0``. They imply that
+``A - c_n B B^T P1`` and ``A - rho B B^T P2`` (the leader-observer error matrix, SPEC section 4)
+have all eigenvalues with ``Re < -alpha`` (``< 0`` without alpha). (40) needs
+``beta1 rho^2 W1^-1 - 2 rho I`` to be negative on the unstable directions of A, i.e. roughly
+``rho < 2 W1 / beta1``.
+"""
 
 from __future__ import annotations
 
@@ -240,35 +249,16 @@ def _largest_decay(A, B, W, *, c_n, beta1, rho, eps, tol, require_certificate, r
     return out[0], out[1], rates
 
 
-def design_controller(
-    A,
-    B,
-    *,
-    c_n: float = 1.0,
-    beta1: float = 1.0,
-    W1=None,
-    rho: float = 0.1,
-    alpha: float | None = None,
-    eps: float = 1e-3,
-    tol: float = 1e-7,
-    require_certificate: bool = True,
-    objective: str = "feasibility",
-    alpha_rtol: float = 1e-3,
-) -> ControllerDesign:
-    r"""Design ``P1, P2`` by the corrected Theorem 2 (SPEC section 6), in ``Q = P^-1`` form.
-
-    Two independent problems, each ``maximise t`` subject to ``eps I <= Q <= I``, ``Q >= t I``::
+def design_controller(A, B, *, c_n: float = 1.0, beta1: float = 1.0, W1=None, rho: float = 0.1,
+                      alpha: float | None = None, eps: float = 1e-3, tol: float = 1e-7,
+                      require_certificate: bool = True, objective: str = "feasibility",
+                      alpha_rtol: float = 1e-3) -> ControllerDesign:
+    r"""Design ``P1 = Q1^-1``, ``P2 = Q2^-1`` by the corrected Theorem 2 (SPEC section 6; the
+    module docstring gives the P-form and the eigenvalues it places): two independent problems,
+    each ``maximise t`` subject to ``eps I <= Q <= I``, ``Q >= t I`` and::
 
         (39)  A Q1 + Q1 A^T - 2 c_n B B^T + (1/beta1) B W1 B^T            (+ 2 alpha Q1) <= -eps I
         (40)  A Q2 + Q2 A^T + B (beta1 rho^2 W1^-1 - 2 rho I) B^T          (+ 2 alpha Q2) <= -eps I
-
-    and ``P1 = Q1^-1``, ``P2 = Q2^-1``. By congruence with ``P`` these are
-    ``P A + A^T P - 2 c_n P B B^T P + (1/beta1) P B W1 B^T P < 0`` and
-    ``P A + A^T P - 2 rho P B B^T P + beta1 rho^2 P B W1^-1 B^T P < 0``. They imply that
-    ``A - c_n B B^T P1`` and ``A - rho B B^T P2`` (the leader-observer error matrix, SPEC section 4)
-    have all eigenvalues with ``Re < -alpha`` (``< 0`` without alpha). (40) needs
-    ``beta1 rho^2 W1^-1 - 2 rho I`` to be negative on the unstable directions of A, i.e. roughly
-    ``rho < 2 W1 / beta1``.
 
     Parameters
     ----------
@@ -291,13 +281,11 @@ def design_controller(
     require_certificate : bool, optional
         Raise when the numpy re-check fails (default) instead of returning ``certified=False``.
     objective : {"feasibility", "decay"}, optional
-        ``"feasibility"`` (default): the problems above at the given ``alpha``. For many agents
-        (e.g. ``A + A^T < 0``) ``Q = I`` is feasible and is what the solver returns: ``P1 = P2 = I``,
-        a weak design. ``"decay"``: for each inequality separately the largest ``alpha`` for which
-        it holds (shifted by ``2 alpha Q``, same normalisation), by bisection to ``alpha_rtol``
-        (``alpha`` is ignored), and the design at that ``alpha``; reported as
-        ``scalars["alpha39"]``, ``scalars["alpha40"]``. The normalisation bounds the result:
-        ``lambda(P) <= 1/eps``.
+        ``"feasibility"`` (default): the problems above at the given ``alpha``; for many agents
+        (e.g. ``A + A^T < 0``) the solver then returns ``Q = I``, a weak design. ``"decay"``: for
+        each inequality separately the largest ``alpha`` for which it holds (same normalisation,
+        so ``lambda(P) <= 1/eps``), by bisection to ``alpha_rtol`` (``alpha`` is ignored), and
+        the design at that ``alpha``; reported as ``scalars["alpha39"]``, ``scalars["alpha40"]``.
     alpha_rtol : float, optional
         Relative accuracy of the decay-rate bisection.
 
@@ -310,26 +298,41 @@ def design_controller(
     InfeasibleError
         Naming ``"(39)"`` or ``"(40) corrected"`` and the scalars.
     """
+    A, B, W, checked, alpha = _theorem2_inputs(A, B, W1, c_n=c_n, beta1=beta1, rho=rho, eps=eps,
+                                               alpha=alpha, objective=objective)
+    kw = dict(checked, tol=tol, require_certificate=require_certificate)
+    rates: dict = {}
+    if objective == "decay":
+        (Q1, r39), (Q2, r40), rates = _largest_decay(A, B, W, rtol=alpha_rtol, **kw)
+    else:
+        (Q1, r39), (Q2, r40) = _solve_theorem2(A, B, W, alpha=alpha, **kw)
+    return _controller_design(A, B, W, (Q1, r39), (Q2, r40), alpha=alpha, objective=objective,
+                              rates=rates, **checked)
+
+
+def _theorem2_inputs(A, B, W1, *, c_n, beta1, rho, eps, alpha, objective):
+    """Checked ``A, B``, the m x m weight, ``{c_n, beta1, rho, eps}`` (each > 0, ``eps < 1``) and
+    ``alpha`` (``>= 0`` or None); ``objective`` must be "feasibility" or "decay"."""
     A, B, _, _ = _system(A, B, None, None)
-    c_n = _positive("c_n", c_n)
-    beta1 = _positive("beta1", beta1)
-    rho = _positive("rho", rho)
-    eps = _positive("eps", eps)
-    if eps >= 1:
-        raise InputError(f"eps must be < 1 (normalisation eps I <= Q <= I), got {eps}", argument="eps")
+    checked = {"c_n": _positive("c_n", c_n), "beta1": _positive("beta1", beta1),
+               "rho": _positive("rho", rho), "eps": _positive("eps", eps)}
+    if checked["eps"] >= 1:
+        raise InputError(f"eps must be < 1 (normalisation eps I <= Q <= I), got {checked['eps']}",
+                         argument="eps")
     if alpha is not None:
         alpha = _positive("alpha", alpha, allow_zero=True)
     W = _weight(W1, B.shape[1])
     if objective not in ("feasibility", "decay"):
         raise InputError(f"objective must be 'feasibility' or 'decay', got {objective!r}",
                          argument="objective")
-    kw = dict(c_n=c_n, beta1=beta1, rho=rho, eps=eps, tol=tol,
-              require_certificate=require_certificate)
-    rates: dict = {}
-    if objective == "decay":
-        (Q1, r39), (Q2, r40), rates = _largest_decay(A, B, W, rtol=alpha_rtol, **kw)
-    else:
-        (Q1, r39), (Q2, r40) = _solve_theorem2(A, B, W, alpha=alpha, **kw)
+    return A, B, W, checked, alpha
+
+
+def _controller_design(A, B, W, solved39, solved40, *, c_n, beta1, rho, eps, alpha, objective,
+                       rates) -> ControllerDesign:
+    """The :class:`ControllerDesign` of the solved ``(Q1, report39)`` and ``(Q2, report40)``:
+    ``P = Q^-1``, the eigenvalues they place, the scalars used and the provenance."""
+    (Q1, r39), (Q2, r40) = solved39, solved40
     P1 = _sym(np.linalg.inv(Q1))
     P2 = _sym(np.linalg.inv(Q2))
     return ControllerDesign(

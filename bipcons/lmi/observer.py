@@ -1,5 +1,11 @@
 """SPEC section 6, Theorem 1: the intermediate-observer gain ``Lbar`` (and the augmented error
-matrix of SPEC section 3)."""
+matrix of SPEC section 3).
+
+The LMI that :func:`design_observer` solves is ``V' <= -2 alpha V - eps |e|^2 + beta gamma^2 |f'|^2``
+for ``V = e_x^T M e_x + gamma e_zeta^T e_zeta``, so the augmented error matrix
+``[[A - Lbar C, E], [-iota E^T Lbar C, 0]]`` has all eigenvalues with real part ``< -alpha``
+(``< 0`` without alpha); the bound actually certified is ``ObserverDesign.decay_bound``.
+"""
 
 from __future__ import annotations
 
@@ -192,34 +198,18 @@ def _observer_infeasible(attempts, candidates, *, iota, alpha, eps) -> Infeasibl
     )
 
 
-def design_observer(
-    A,
-    C,
-    E,
-    iota: float,
-    *,
-    gamma: float = 1.0,
-    beta: float = 1.0,
-    alpha: float | None = None,
-    eps: float = 1e-3,
-    grid: Iterable[tuple[float, float]] | None = None,
-    objective: str = "feasibility",
-    tol: float = 1e-7,
-    require_certificate: bool = True,
-) -> ObserverDesign:
-    r"""Design the intermediate-observer gain ``Lbar`` by Theorem 1 (SPEC section 6).
-
-    Solves, for ``M = M^T`` (n x n) and a general ``S`` (n x p), with fixed ``iota, gamma, beta``::
+def design_observer(A, C, E, iota: float, *, gamma: float = 1.0, beta: float = 1.0,
+                    alpha: float | None = None, eps: float = 1e-3,
+                    grid: Iterable[tuple[float, float]] | None = None, objective: str = "feasibility",
+                    tol: float = 1e-7, require_certificate: bool = True) -> ObserverDesign:
+    r"""Design the intermediate-observer gain ``Lbar`` by Theorem 1 (SPEC section 6; the module
+    docstring says what it guarantees): for ``M = M^T`` (n x n) and a general ``S`` (n x p), with
+    fixed ``iota, gamma, beta``::
 
         O11 = A^T M - C^T S^T + M A - S C + iota (M E E^T + E E^T M)   (+ 2 alpha M)
         O12 = M E - iota gamma A^T E - iota^2 gamma E E^T E
         O22 = -2 iota gamma E^T E + (1/beta) I_q                          (+ 2 alpha gamma I_q)
         [[O11, O12], [O12^T, O22]] <= -eps I,     M >= I,     Lbar = M^-1 S.
-
-    This is ``V' <= -2 alpha V - eps |e|^2 + beta gamma^2 |f'|^2`` for
-    ``V = e_x^T M e_x + gamma e_zeta^T e_zeta``, so the augmented error matrix
-    ``[[A - Lbar C, E], [-iota E^T Lbar C, 0]]`` has all eigenvalues with real part
-    ``< -alpha`` (``< 0`` without alpha); the bound actually certified is ``decay_bound``.
 
     Parameters
     ----------
@@ -237,17 +227,14 @@ def design_observer(
     grid : iterable of (gamma, beta), optional
         Further pairs tried in order after ``(gamma, beta)`` until one is feasible.
     objective : {"feasibility", "min_gain"}, optional
-        ``"feasibility"`` (default): a pure feasibility problem; CLARABEL then returns a well
-        centred interior point, which gave the smallest gains in our tests (||Lbar|| ~ 7 for the
-        paper's example). ``"min_gain"``: minimise ``||S||_F`` (this bounds
-        ``||Lbar||_F <= ||S||_F`` because ``M >= I``) -- it pins ``M`` to its bound and, because
-        ``O12`` has a constant part, ends up with *larger* gains (~110 for the paper's example) and
-        a slow pole; offered for comparison.
+        ``"feasibility"`` (default): CLARABEL returns a well centred interior point, which gave
+        the smallest gains in our tests (||Lbar|| ~ 7 for the paper's example). ``"min_gain"``:
+        minimise ``||S||_F >= ||Lbar||_F`` (as ``M >= I``); it pins ``M`` to its bound and, as
+        ``O12`` has a constant part, gives *larger* gains (~110 for the paper's) and a slow pole.
     tol : float, optional
         Tolerance of the re-check of ``M >= I``.
     require_certificate : bool, optional
-        If True (default) a solution whose numpy re-check fails raises instead of being returned
-        with ``certified=False``.
+        Raise when the numpy re-check fails (default) instead of returning ``certified=False``.
 
     Returns
     -------
@@ -256,12 +243,38 @@ def design_observer(
     Raises
     ------
     InfeasibleError
-        No (gamma, beta) candidate gave an accepted solution; the message names
-        "Theorem 1 (observer LMI)" and the scalars.
+        No (gamma, beta) gave an accepted solution; names "Theorem 1 (observer LMI)", the scalars.
     ValueError
-        Malformed inputs (:class:`~bipcons.errors.InputError` or its subclass
-        :class:`~bipcons.errors.DimensionError`, naming the argument).
+        Malformed inputs, naming the argument (:class:`~bipcons.errors.InputError`, or its
+        subclass :class:`~bipcons.errors.DimensionError`).
     """
+    A, C, E, iota, eps, alpha = _theorem1_inputs(A, C, E, iota=iota, eps=eps, alpha=alpha,
+                                                 objective=objective)
+    accepted, (g, b), attempts = _first_accepted(A, C, E, _observer_candidates(gamma, beta, grid),
+                                                 iota=iota, alpha=alpha, eps=eps, objective=objective,
+                                                 tol=tol, require_certificate=require_certificate)
+    return _observer_design(accepted, K=iota * E.T, attempts=attempts, objective=objective,
+                            scalars={"iota": iota, "gamma": g, "beta": b, "alpha": alpha, "eps": eps})
+
+
+def _first_accepted(A, C, E, candidates, *, iota, alpha, eps, objective, tol, require_certificate):
+    """Theorem 1 for each ``(gamma, beta)`` of ``candidates`` in turn: the first accepted
+    solution's fields, its pair and the record of every attempt so far (else the
+    :class:`InfeasibleError` naming them all)."""
+    attempts = []
+    for g, b in candidates:
+        attempt, accepted = _observer_attempt(A, C, E, iota=iota, gamma=g, beta=b, alpha=alpha, eps=eps,
+                                              objective=objective, tol=tol,
+                                              require_certificate=require_certificate)
+        attempts.append(attempt)
+        if accepted is not None:
+            return accepted, (g, b), attempts
+    raise _observer_infeasible(attempts, candidates, iota=iota, alpha=alpha, eps=eps)
+
+
+def _theorem1_inputs(A, C, E, *, iota, eps, alpha, objective):
+    """Checked ``A, C, E``, ``iota > 0``, ``eps > 0`` and ``alpha`` (``>= 0`` or None);
+    ``objective`` must be "feasibility" or "min_gain"."""
     A, _, C, E = _system(A, None, C, E)
     iota = _positive("iota", iota)
     eps = _positive("eps", eps)
@@ -270,36 +283,32 @@ def design_observer(
     if objective not in ("feasibility", "min_gain"):
         raise InputError(f"objective must be 'feasibility' or 'min_gain', got {objective!r}",
                          argument="objective")
-    candidates = _observer_candidates(gamma, beta, grid)
-    attempts = []
-    for g, b in candidates:
-        attempt, accepted = _observer_attempt(A, C, E, iota=iota, gamma=g, beta=b, alpha=alpha, eps=eps,
-                                              objective=objective, tol=tol,
-                                              require_certificate=require_certificate)
-        attempts.append(attempt)
-        if accepted is None:
-            continue
-        return ObserverDesign(
-            Lbar=accepted["Lbar"],
-            M=accepted["M"],
-            S=accepted["S"],
-            K=iota * E.T,
-            status=accepted["status"],
-            solver=_SOLVER,
-            scalars={"iota": iota, "gamma": g, "beta": b, "alpha": alpha, "eps": eps},
-            lmi_max_eig=accepted["lmi_max_eig"],
-            M_min_eig=accepted["M_min_eig"],
-            error_eigs=accepted["error_eigs"],
-            decay_bound=accepted["decay_bound"],
-            inaccurate=accepted["inaccurate"],
-            certified=accepted["certified"],
-            solve_time=accepted["solve_time"],
-            provenance={
-                "inequality": "Theorem 1 (observer LMI), SPEC section 6",
-                "objective": objective,
-                "accepted_inaccurate": accepted["inaccurate"],
-                "attempts": attempts,
-                "versions": _versions(),
-            },
-        )
-    raise _observer_infeasible(attempts, candidates, iota=iota, alpha=alpha, eps=eps)
+    return A, C, E, iota, eps, alpha
+
+
+def _observer_design(accepted: dict, *, K, scalars: dict, attempts: list, objective: str) -> ObserverDesign:
+    """The :class:`ObserverDesign` of an accepted attempt (:func:`_observer_attempt`) with the
+    scalars it used and the record of every attempt."""
+    return ObserverDesign(
+        Lbar=accepted["Lbar"],
+        M=accepted["M"],
+        S=accepted["S"],
+        K=K,
+        status=accepted["status"],
+        solver=_SOLVER,
+        scalars=scalars,
+        lmi_max_eig=accepted["lmi_max_eig"],
+        M_min_eig=accepted["M_min_eig"],
+        error_eigs=accepted["error_eigs"],
+        decay_bound=accepted["decay_bound"],
+        inaccurate=accepted["inaccurate"],
+        certified=accepted["certified"],
+        solve_time=accepted["solve_time"],
+        provenance={
+            "inequality": "Theorem 1 (observer LMI), SPEC section 6",
+            "objective": objective,
+            "accepted_inaccurate": accepted["inaccurate"],
+            "attempts": attempts,
+            "versions": _versions(),
+        },
+    )
