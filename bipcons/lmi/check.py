@@ -1,5 +1,44 @@
 """Check mode (SPEC section 6): given matrices (e.g. the paper's) tested against each printed and
-corrected inequality, with the largest eigenvalue of each."""
+corrected inequality, with the largest eigenvalue of each.
+
+:func:`check_matrices` returns, for every matrix given, these results in this order
+(``satisfied`` means ``max_eig < 0``):
+
+``Lbar`` (with ``iota, gamma, beta``):
+
+* ``"Theorem 1"``, printed: exists ``M`` with ``I <= M <= M_bound I`` such that ``S = M Lbar``
+  is symmetric positive definite (the paper's "S > 0") and ``Omega(M, S) < 0`` (the blocks of
+  SPEC section 6, which are the paper's (12) with its minus signs restored). ``max_eig`` is
+  the smallest achievable ``max(lambda_max(Omega), -lambda_min(S))`` (solved as an SDP;
+  +inf-like if ``M Lbar`` cannot be symmetric). Only when ``p == n`` (else ``S > 0`` is
+  meaningless and the entry is omitted).
+* ``"Theorem 1"``, corrected: the same without ``S > 0`` (S general); ``max_eig`` is
+  ``min_M lambda_max(Omega(M, M Lbar))`` over ``I <= M <= M_bound I``. Since ``Lbar`` is given,
+  ``S = M Lbar`` is linear in ``M``, so this is a convex problem.
+* ``"observer error matrix"``, corrected: max real part of the eigenvalues of
+  ``[[A - Lbar C, E], [-iota E^T Lbar C, 0]]`` (SPEC section 3).
+
+``P1`` (with ``c_n, beta1, W1``):
+
+* ``"(39)"``, printed: ``P1 A + A^T P1 - 2 c_n B B^T + (1/beta1) P1 B W1 B^T P1`` -- the paper's
+  (39) with the lost minus restored before ``2 c_n``; note the middle term is in Q-form
+  (``B B^T`` without ``P1``) while the others are in P-form.
+* ``"(39)"``, corrected, Q-form with ``Q1 = P1^-1``:
+  ``A Q1 + Q1 A^T - 2 c_n B B^T + (1/beta1) B W1 B^T``. (The congruent P-form
+  ``P1 (...) P1`` has the same inertia; its largest eigenvalue is given in the note.)
+
+``P2`` (with ``rho, beta1, W1``):
+
+* ``"(40)"``, printed: ``P2 A + A^T P2 + beta1 P2 B W1^-1 B^T P2 + 2 rho P2 B B^T P2`` -- as
+  printed: both ``+`` signs survive in the extracted text. The ``2 rho`` term has the
+  destabilising sign of the printed observer (27) and ``rho^2`` is missing from the Young term.
+  Both added terms are positive semidefinite, so if ``P2 A + A^T P2`` is not negative definite
+  the printed (40) fails for every ``beta1, W1 > 0`` and ``rho >= 0`` (said in the note).
+* ``"(40)"``, corrected, Q-form with ``Q2 = P2^-1``:
+  ``A Q2 + Q2 A^T + B (beta1 rho^2 W1^-1 - 2 rho I) B^T`` (P-form in the note).
+* ``"leader observer error matrix"``, printed: max real part of eig(``A + rho B B^T P2``)
+  (the printed ``- rho B B^T P2 (x_0 - xh0)`` in (27)); corrected: eig(``A - rho B B^T P2``).
+"""
 
 from __future__ import annotations
 
@@ -214,62 +253,15 @@ def _check_leader_observer(A, B, P2, *, rho) -> list[CheckResult]:
     return out
 
 
-def check_matrices(
-    A,
-    B,
-    C,
-    E,
-    *,
-    iota: float,
-    Lbar=None,
-    P1=None,
-    P2=None,
-    c_n: float = 1.0,
-    beta1: float = 1.0,
-    W1=None,
-    rho: float = 0.1,
-    gamma: float = 1.0,
-    beta: float = 1.0,
-    M_bound: float = 1e4,
-) -> list[CheckResult]:
+def check_matrices(A, B, C, E, *, iota: float, Lbar=None, P1=None, P2=None, c_n: float = 1.0,
+                   beta1: float = 1.0, W1=None, rho: float = 0.1, gamma: float = 1.0,
+                   beta: float = 1.0, M_bound: float = 1e4) -> list[CheckResult]:
     r"""Test given matrices (e.g. the paper's) against each printed and corrected inequality.
 
-    For every matrix given, the results are, in this order (``satisfied`` means ``max_eig < 0``):
-
-    ``Lbar`` (with ``iota, gamma, beta``):
-
-    * ``"Theorem 1"``, printed: exists ``M`` with ``I <= M <= M_bound I`` such that ``S = M Lbar``
-      is symmetric positive definite (the paper's "S > 0") and ``Omega(M, S) < 0`` (the blocks of
-      SPEC section 6, which are the paper's (12) with its minus signs restored). ``max_eig`` is
-      the smallest achievable ``max(lambda_max(Omega), -lambda_min(S))`` (solved as an SDP;
-      +inf-like if ``M Lbar`` cannot be symmetric). Only when ``p == n`` (else ``S > 0`` is
-      meaningless and the entry is omitted).
-    * ``"Theorem 1"``, corrected: the same without ``S > 0`` (S general); ``max_eig`` is
-      ``min_M lambda_max(Omega(M, M Lbar))`` over ``I <= M <= M_bound I``. Since ``Lbar`` is given,
-      ``S = M Lbar`` is linear in ``M``, so this is a convex problem.
-    * ``"observer error matrix"``, corrected: max real part of the eigenvalues of
-      ``[[A - Lbar C, E], [-iota E^T Lbar C, 0]]`` (SPEC section 3).
-
-    ``P1`` (with ``c_n, beta1, W1``):
-
-    * ``"(39)"``, printed: ``P1 A + A^T P1 - 2 c_n B B^T + (1/beta1) P1 B W1 B^T P1`` -- the paper's
-      (39) with the lost minus restored before ``2 c_n``; note the middle term is in Q-form
-      (``B B^T`` without ``P1``) while the others are in P-form.
-    * ``"(39)"``, corrected, Q-form with ``Q1 = P1^-1``:
-      ``A Q1 + Q1 A^T - 2 c_n B B^T + (1/beta1) B W1 B^T``. (The congruent P-form
-      ``P1 (...) P1`` has the same inertia; its largest eigenvalue is given in the note.)
-
-    ``P2`` (with ``rho, beta1, W1``):
-
-    * ``"(40)"``, printed: ``P2 A + A^T P2 + beta1 P2 B W1^-1 B^T P2 + 2 rho P2 B B^T P2`` -- as
-      printed: both ``+`` signs survive in the extracted text. The ``2 rho`` term has the
-      destabilising sign of the printed observer (27) and ``rho^2`` is missing from the Young term.
-      Both added terms are positive semidefinite, so if ``P2 A + A^T P2`` is not negative definite
-      the printed (40) fails for every ``beta1, W1 > 0`` and ``rho >= 0`` (said in the note).
-    * ``"(40)"``, corrected, Q-form with ``Q2 = P2^-1``:
-      ``A Q2 + Q2 A^T + B (beta1 rho^2 W1^-1 - 2 rho I) B^T`` (P-form in the note).
-    * ``"leader observer error matrix"``, printed: max real part of eig(``A + rho B B^T P2``)
-      (the printed ``- rho B B^T P2 (x_0 - xh0)`` in (27)); corrected: eig(``A - rho B B^T P2``).
+    The results, per matrix given, are those listed in the module docstring, in that order:
+    for ``Lbar`` Theorem 1 printed (only when ``p == n``) and corrected and the observer error
+    matrix; for ``P1`` (39) printed and corrected; for ``P2`` (40) printed and corrected and the
+    leader-observer error matrix with the printed and the corrected sign.
 
     Parameters
     ----------
