@@ -413,12 +413,14 @@ class _Run:
         return self.result(self.K, self.meta())
 
     def meta(self) -> dict:
+        """The result's metadata, ``wall_s`` counted from the start of stepping."""
         return _meta(self.scenario, self.dt, self.t_end, self.every_t,
                      _time.perf_counter() - self.wall)
 
-    def result(self, kept: int, meta: dict, **status) -> SimResult:
-        """The first ``kept`` samples as a :class:`SimResult` (``status``: its status and message)."""
-        return _result(self.scenario, self.rec, kept, self.every_t, meta, **status)
+    def result(self, kept: int, meta: dict, *, status: str = "complete", message: str = "") -> SimResult:
+        """The first ``kept`` samples as a :class:`SimResult`."""
+        return _result(self.scenario, self.rec, kept, self.every_t, meta, status=status,
+                       message=message)
 
     def interrupted(self, sig: int, done: int) -> Interrupted:
         """The error of the run stopped by signal ``sig`` after ``done`` steps, with its samples."""
