@@ -86,6 +86,18 @@ def element_names(name: str, shape: tuple) -> list[str]:
             for idx in itertools.product(*(range(s) for s in shape))]
 
 
+def _guarded(name: str):
+    """pythonfmu's ``Fmi2Slave.<name>`` behind the same exception guard as the other entry points."""
+    def method(self, *args):
+        try:
+            return getattr(Fmi2Slave, name)(self, *args)
+        except BaseException:
+            _escaping(self)
+            raise
+    method.__name__ = name
+    return method
+
+
 class ArraySlave(Fmi2Slave):
     """Base class: declare variables in :meth:`declare`, compute in :meth:`compile`,
     :meth:`initial_outputs` and :meth:`step`. ``CONFIG`` (a class attribute set by the generated
@@ -356,23 +368,12 @@ class ArraySlave(Fmi2Slave):
         self.initial_outputs(self._t0)
         self._pending = False
 
-    def _guarded(name):  # noqa: N805 - a decorator factory used in the class body
-        def method(self, *args):
-            try:
-                return getattr(Fmi2Slave, name)(self, *args)
-            except BaseException:
-                _escaping(self)
-                raise
-        method.__name__ = name
-        return method
-
     get_string = _guarded("get_string")
     _set_string = _guarded("set_string")
     get_integer = _guarded("get_integer")
     set_integer = _guarded("set_integer")
     get_boolean = _guarded("get_boolean")
     set_boolean = _guarded("set_boolean")
-    del _guarded
 
     def set_string(self, vrs, values):
         if self._running and vrs:

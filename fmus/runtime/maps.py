@@ -189,8 +189,8 @@ class FollowerMap:
         self._R = R = quadratic_factor(lambda V: dy.adaptive_gain_rhs(p, fn.local(V))[0],
                                        lay.nv, name="adaptive_gain_rhs")
         self.nr = R.shape[0]
-        self.h = None
-        self.TR = None
+        self.h: float | None = None
+        self.TR: np.ndarray = np.empty((0, 0, 0))   # set_step fills it
         self._assemble_outputs(fn, rng)
 
     def _probe_observer(self, fn) -> np.ndarray:
@@ -279,6 +279,7 @@ class FollowerMap:
         Oe[:, :o, :nv] = O
         Oe[0, self.scratch, nv:] = np.eye(2 * nr)
         self.O = Oe
+        self._O_varying = _varying_rows(Oe)
         self.nz = Oe.shape[1]
         self.u_rows = np.r_[0:m, self.k1]   # the rows u needs: u0(phi0) and K1 phi
 
@@ -338,6 +339,7 @@ class FollowerMap:
         Te[0, L.nx:nv, L.nx:nv] = np.eye(nv - L.nx)
         Te[:, nv:, :nv] = TR[:, L.nx:]
         self.TR = Te
+        self._TR_varying = _varying_rows(Te)
         self.h = h
 
     def outputs_at(self, phi: np.ndarray) -> np.ndarray:
@@ -345,13 +347,34 @@ class FollowerMap:
         a1 = np.concatenate([[1.0], np.asarray(phi, dtype=float)])
         return np.tensordot(a1, self.O, 1)
 
-    def tables(self, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def tables(self, phi: np.ndarray, out: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per-step maps for ``phi0`` at B + 1 consecutive points: TR (B, ...), O (B + 1, ...)
-        and its ``u`` rows Ou (B + 1, 2 m, nv)."""
+        and its ``u`` rows Ou (B + 1, 2 m, nv).
+
+        Only the rows that depend on ``phi0`` are computed (the others are ``TR[0]`` and
+        ``O[0]``: the product would add exact zeros to them), into ``out`` if given: buffers
+        from :meth:`table_buffers` for the same ``B + 1``, whose other rows stay as they are."""
         B1 = phi.shape[0]
         a1 = np.concatenate([np.ones((B1, 1)), phi], axis=1)        # (B + 1, r + 1)
         mono = (a1[1:, :, None] * a1[:-1, None, :]).reshape(B1 - 1, -1)
-        M, rows, ne = self.TR.shape
-        TR = matmul_rows(mono, self.TR.reshape(M, -1)).reshape(B1 - 1, rows, ne)
-        O = matmul_rows(a1, self.O.reshape(self.O.shape[0], -1)).reshape(B1, self.nz, ne)
-        return TR, O, np.ascontiguousarray(O[:, self.u_rows])
+        TR, O, Ou = self.table_buffers(B1) if out is None else out
+        rows, TRv = self._TR_varying
+        TR[:, rows] = matmul_rows(mono, TRv).reshape(B1 - 1, rows.shape[0], -1)
+        rows, Ov = self._O_varying
+        O[:, rows] = matmul_rows(a1, Ov).reshape(B1, rows.shape[0], -1)
+        np.take(O, self.u_rows, axis=1, out=Ou)
+        return TR, O, Ou
+
+    def table_buffers(self, B1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arrays for :meth:`tables` at ``B1`` points, the rows that do not depend on ``phi0``
+        filled in."""
+        _, rows, ne = self.TR.shape
+        return (np.repeat(self.TR[:1], B1 - 1, axis=0), np.repeat(self.O[:1], B1, axis=0),
+                np.empty((B1, self.u_rows.shape[0], ne)))
+
+
+def _varying_rows(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of a stack ``T[0] + sum_i w_i T[i]`` that depend on the weights (nonzero in some
+    ``T[i]``, ``i >= 1``), and those rows of every ``T[i]`` as one ``(M, rows * columns)`` matrix."""
+    rows = np.flatnonzero(np.any(T[1:] != 0, axis=(0, 2)))
+    return rows, np.ascontiguousarray(T[:, rows]).reshape(T.shape[0], -1)

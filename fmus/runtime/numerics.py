@@ -26,14 +26,14 @@ __all__ = ["StructureError", "expm", "affine", "quadratic_factor", "zoh", "foh",
 _GEMM_BUDGET = 1 << 17
 
 
-def matmul_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a @ b`` (2-D) computed in row blocks small enough to stay on the calling thread."""
+def matmul_rows(a: np.ndarray, b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``a @ b`` (2-D) computed in row blocks small enough to stay on the calling thread;
+    into ``out`` (C-contiguous, ``(m, n)``) if given."""
     m, k = a.shape
     n = b.shape[1]
     rows = max(1, _GEMM_BUDGET // max(1, k * n))
-    if m <= rows:
-        return a @ b
-    out = np.empty((m, n))
+    if out is None:
+        out = np.empty((m, n))
     for i in range(0, m, rows):
         np.matmul(a[i:i + rows], b, out=out[i:i + rows])
     return out

@@ -367,6 +367,7 @@ class Follower(ArraySlave):
         self._simpson = (sc.start, sc.start + M.nr, M.rphi.start)
         self._m = m
         self._u_map = None                        # the rows of u0 and K1 phi, on V
+        self._blocks = None                       # (TR it was made for, table buffers, their rows)
 
     def _cap(self, c_max: float, c_init: float):
         """The parameter ``c_max`` as :func:`dynamics.make_params` takes it (0: ``None``)."""
@@ -399,13 +400,31 @@ class Follower(ArraySlave):
         V[self._work_inputs] = self._v[self._input_range[0]:self._input_range[1]]
         w = np.dot(self._u_map, V).tolist()
         c, m = self._c, self._m
-        u = [w[0] - c * w[1]] if m == 1 else [w[i] - c * w[m + i] for i in range(m)]
+        if m == 1:                                # one element: no list, no array conversion
+            u0 = w[0] - c * w[1]
+            V[self._work_u.start] = u0
+            self._v[self._o] = u0
+            return
+        u = [w[i] - c * w[m + i] for i in range(m)]
         V[self._work_u] = u
         self._v[self._o:self._o + m] = u
 
     def refresh_inputs(self):
         """The inputs just set, ``u`` as latched (what the plant was given)."""
         self._V[self._work_inputs] = self._v[self._input_range[0]:self._input_range[1]]
+
+    def _block_tables(self, M: FollowerMap, times: np.ndarray) -> tuple:
+        """The per-step matrices of a block as lists (indexing a list makes no array view).
+        A whole block is written into buffers and lists of their rows made once per step size
+        (a new block overwrites them: the previous block is done with by then)."""
+        phi = pf.evaluate_vector(self._phi, times)
+        if times.shape[0] != BLOCK + 1:                       # a step off the grid
+            return tuple(map(list, M.tables(phi)))
+        if self._blocks is None or self._blocks[0] is not M.TR:
+            bufs = M.table_buffers(BLOCK + 1)
+            self._blocks = (M.TR, bufs, tuple(map(list, bufs)))
+        M.tables(phi, out=self._blocks[1])
+        return self._blocks[2]
 
     def step(self, t, h):
         # the inputs are in V already: copied by refresh_feedthrough/refresh_inputs when set
@@ -416,9 +435,7 @@ class Follower(ArraySlave):
             times, h = g.locate(self._t0, t, h)
             if h != M.h:
                 M.set_step(h)
-            # lists of the per-step matrices: indexing a list makes no array view
-            self._step_maps, self._output_maps, self._u_maps = map(
-                list, M.tables(pf.evaluate_vector(self._phi, times)))
+            self._step_maps, self._output_maps, self._u_maps = self._block_tables(M, times)
             j = 0
         g.j = j + 1
         h = g.h                                  # the tabulated step (h up to rounding)
