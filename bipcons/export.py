@@ -35,6 +35,7 @@ import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 from xml.etree import ElementTree as ET
 
 import numpy as np
@@ -42,6 +43,9 @@ import numpy as np
 from . import profiles as pf
 from .errors import BipconsError
 from .renames import keywords
+
+if TYPE_CHECKING:
+    from .fmus.build import FMUSpec
 
 __all__ = [
     "SSD_NS",
@@ -72,7 +76,7 @@ class Component:
     """One FMU instance of the exported system."""
 
     name: str
-    spec: object                     # FMUSpec (what to build) or the FMU file when read back
+    spec: FMUSpec | Path             # what to build, or the FMU file when read back
     parameters: dict = field(default_factory=dict)   # element name -> float or str
     inputs: list = field(default_factory=list)
     outputs: list = field(default_factory=list)
@@ -139,7 +143,7 @@ def system(scenario, *, h: float | None = None, signed_edges: bool = False,
     h = plan.h
     sig_index = {name: i for i, name in enumerate(net.signals)}
     comps = []
-    firsts = {}
+    firsts: dict[FMUSpec, dict] = {}
     for inst in net.instances:
         params = dict(inst.parameters)
         if inst.spec.kind == "follower":   # every parameter, the defaults the master leaves too
@@ -149,12 +153,12 @@ def system(scenario, *, h: float | None = None, signed_edges: bool = False,
         firsts.setdefault(inst.spec, params)
     profiles = list(net.signals.values())
     if profiles:
-        src = FMUSpec("source", (len(profiles),))
-        comps.append(Component(FAULTS, src, {"profiles": pf.dumps(profiles)}, [],
+        source = FMUSpec("source", (len(profiles),))
+        comps.append(Component(FAULTS, source, {"profiles": pf.dumps(profiles)}, [],
                                [f"s[{i + 1}]" for i in range(len(profiles))]))
-        firsts[src] = comps[-1].parameters
+        firsts[source] = comps[-1].parameters
     by_name = {c.name: c for c in comps}
-    conns = []
+    conns: list[list] = []   # [source, target, factor]: _move_signs sets the factor
     for a, b in net.connections:
         src, dst = _ref(a, sig_index), _ref(b, sig_index)
         conns.append([src, dst, None])
@@ -166,21 +170,24 @@ def system(scenario, *, h: float | None = None, signed_edges: bool = False,
     # have at t0 (so the FMU alone, e.g. in fmpy.simulate_fmu, runs that instance with its
     # neighbourhood frozen at t0)
     at_t0 = _initial_values(scenario, profiles)
-    inputs_t0 = {}
+    inputs_t0: dict[str, dict[str, float]] = {}
     for a, b, factor in conns:
         comp, _, var = b.partition(".")
         inputs_t0.setdefault(comp, {})[var] = at_t0.get(a, 0.0) * (factor or 1.0)
-    experiment = (plan.t0, plan.t_end, h)
-    new_spec = {}
+    _, t_end = plan.horizon()
+    experiment = (plan.t0, t_end, h)
+    new_spec: dict[FMUSpec, FMUSpec] = {}
     for c in comps:
+        spec = c.spec
+        assert isinstance(spec, FMUSpec)   # every component above is built from its spec
         if per_instance:
-            c.spec = c.spec.with_start({**c.parameters, **inputs_t0.get(c.name, {})}, experiment)
+            c.spec = spec.with_start({**c.parameters, **inputs_t0.get(c.name, {})}, experiment)
             continue
-        if c.spec not in new_spec:   # the first instance of its kind and shape
-            new_spec[c.spec] = c.spec.with_start({**firsts[c.spec], **inputs_t0.get(c.name, {})},
-                                                 experiment)
-        c.spec = new_spec[c.spec]
-    return System(scenario.name, comps, [tuple(c) for c in conns], h, plan.t_end)
+        if spec not in new_spec:   # the first instance of its kind and shape
+            new_spec[spec] = spec.with_start({**firsts[spec], **inputs_t0.get(c.name, {})},
+                                             experiment)
+        c.spec = new_spec[spec]
+    return System(scenario.name, comps, [tuple(c) for c in conns], plan.h, t_end)
 
 
 def _initial_values(scenario, profiles) -> dict:
@@ -392,12 +399,13 @@ def read_ssd(folder) -> System:
                 continue
             for p in ET.parse(folder / src).getroot().iter(f"{v}Parameter"):
                 val = next(iter(p))
-                params[p.get("name")] = (val.get("value") if val.tag == f"{v}String"
-                                         else float(val.get("value")))
+                value = _attribute(val, "value", folder / src)
+                params[p.get("name")] = value if val.tag == f"{v}String" else float(value)
         ins = [x.get("name") for x in el.iter(f"{d}Connector") if x.get("kind") == "input"]
         outs = [x.get("name") for x in el.iter(f"{d}Connector") if x.get("kind") == "output"]
-        comps.append(Component(el.get("name"), folder / el.get("source"), params, ins, outs,
-                               el.get("source")))
+        source = _attribute(el, "source", ssd_path)
+        comps.append(Component(_attribute(el, "name", ssd_path), folder / source, params, ins,
+                               outs, source))
     conns = []
     for el in root.iter(f"{d}Connection"):
         lt = el.find(f"{c_}LinearTransformation")
@@ -410,8 +418,18 @@ def read_ssd(folder) -> System:
     if fsa is None:
         raise ExportError(f"{ssd_path}: no osp:FixedStepAlgorithm baseStepSize")
     de = root.find(f"{d}DefaultExperiment")
-    t_end = float(de.get("stopTime")) if de is not None and de.get("stopTime") else float("nan")
-    return System(root.get("name"), comps, conns, float(fsa.get("baseStepSize")), t_end)
+    stop = None if de is None else de.get("stopTime")
+    t_end = float(stop) if stop else float("nan")
+    return System(_attribute(root, "name", ssd_path), comps, conns,
+                  float(_attribute(fsa, "baseStepSize", ssd_path)), t_end)
+
+
+def _attribute(el: ET.Element, name: str, path) -> str:
+    """An attribute an SSP element must have (:class:`ExportError` naming the file without it)."""
+    value = el.get(name)
+    if value is None:
+        raise ExportError(f"{path}: a {el.tag.rpartition('}')[2]} element has no {name!r} attribute")
+    return value
 
 
 def unzip(ssp, dest) -> Path:

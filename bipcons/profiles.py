@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import MISSING, dataclass, fields
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -38,6 +38,8 @@ class Profile:
     """Base class: ``p(t)`` works on floats and arrays and returns the same shape."""
 
     kind: str = ""
+    # Every concrete profile is a dataclass; declared here so that to_spec's fields(self) types.
+    __dataclass_fields__: ClassVar[dict[str, Any]]
 
     def __call__(self, t):
         raise NotImplementedError
@@ -241,14 +243,14 @@ def from_spec(spec, path: str = "") -> Profile:
         names = {f.name for f in fields(cls)}
         required = {f.name for f in fields(cls) if f.default is MISSING}
         _keys(spec, names | {"type"}, required | {"type"}, path)
-        kw = {}
+        kw: dict[str, Any] = {}
         for k in names & spec.keys():
             v = spec[k]
             kw[k] = None if v is None else _num(v, sub + k)
         obj = cls(**kw)
-        if kind == "exp_approach" and obj.rate <= 0:
+        if isinstance(obj, ExpApproach) and obj.rate <= 0:
             raise ProfileSpecError(sub + "rate", f"must be > 0, got {obj.rate:g}")
-        if kind == "ramp" and obj.t1 is not None and obj.t1 < obj.t0:
+        if isinstance(obj, Ramp) and obj.t1 is not None and obj.t1 < obj.t0:
             raise ProfileSpecError(sub + "t1", f"must be >= t0 = {obj.t0:g}, got {obj.t1:g}")
         return obj
     if kind == "sum":

@@ -96,12 +96,11 @@ def check_agents(t: AgentsT) -> tuple[np.ndarray, ...]:
     return tuple(map(frozen, (A, B, C, E)))
 
 
-def _adjacency(t: GraphT) -> np.ndarray:
-    """The adjacency matrix as given (``graph.adjacency``)."""
+def _adjacency(t: GraphT, adj: np.ndarray) -> np.ndarray:
+    """The adjacency matrix as given (``graph.adjacency``, ``adj``)."""
     if t.n_followers is not None:
         raise FieldError("graph.n_followers", "only used with graph.edges (the size of "
                          "graph.adjacency gives N)")
-    adj = t.adjacency
     if adj.shape[0] != adj.shape[1]:
         raise FieldError("graph.adjacency", f"expected a square (N, N) matrix, got shape "
                          f"{adj.shape}")
@@ -156,7 +155,7 @@ def check_graph(t: GraphT) -> tuple[SignedDigraph, np.ndarray, str]:
         raise FieldError("graph", "give either adjacency = [[...]] or edges = [...] with "
                          "n_followers" + (", not both" if t.edges is not None else ""))
     if t.adjacency is not None:
-        where, n_src, adj = "graph.adjacency", "graph.adjacency", _adjacency(t)
+        where, n_src, adj = "graph.adjacency", "graph.adjacency", _adjacency(t, t.adjacency)
     else:
         where, n_src, adj = "graph.edges", "graph.n_followers", _edges(t)
     n = adj.shape[0]
@@ -269,19 +268,20 @@ def check_faults(faults: list[FaultT], n_followers: int, q: int) -> tuple:
             raise FieldError(f"{where}.follower", f"follower {t.follower} already has a fault "
                              f"(faults[{seen[t.follower]}])")
         seen[t.follower] = k
-        if (t.profile is None) == (t.profiles is None):
-            raise FieldError(where, "give either profile = {...} (q = 1) or profiles = [...] "
-                             f"(q profiles){', not both' if t.profile is not None else ''}")
-        if t.profile is not None:
+        prof: tuple[Profile, ...]
+        if t.profile is not None and t.profiles is None:
             if q != 1:
                 raise FieldError(f"{where}.profile", f"one profile needs q = 1, but agents.E has "
                                  f"q = {q} columns: give profiles = [...] with {q} entries")
             prof = (_profile(t.profile, f"{where}.profile"),)
-        else:
+        elif t.profiles is not None and t.profile is None:
             if len(t.profiles) != q:
                 raise FieldError(f"{where}.profiles", f"expected q = {q} profiles (the columns of "
                                  f"agents.E), got {len(t.profiles)}")
             prof = tuple(_profile(s, f"{where}.profiles[{j}]") for j, s in enumerate(t.profiles))
+        else:
+            raise FieldError(where, "give either profile = {...} (q = 1) or profiles = [...] "
+                             f"(q profiles){', not both' if t.profile is not None else ''}")
         out[t.follower - 1] = prof
     zero = tuple(Constant(0.0) for _ in range(q))
     return tuple(zero if f is None else f for f in out)
