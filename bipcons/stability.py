@@ -44,10 +44,14 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .orchestrator.linear import follower_output, observer_matrices, plant_matrices
+
+if TYPE_CHECKING:
+    from .orchestrator.execution import Execution
 
 __all__ = ["LoopSettings", "StepMap", "step_map", "spectral_radius", "critical_gain",
            "critical_step", "StabilityResult", "analyse", "predict", "gain_stepper", "observer_matrices",
@@ -162,9 +166,13 @@ class StepMap:
 _GENERIC_H = 1.1e-3      # where the cells that matter are found: any h > 0 and c > 0 would do
 
 
-def _cells(ex) -> list[tuple[tuple, object, str]]:
+# a memory cell: (array key, row index or (link, slot) of a fifo, name)
+_Cell = tuple[tuple, int | tuple[int, int], str]
+
+
+def _cells(ex) -> list[_Cell]:
     """Every memory cell of an execution of linear slaves: ``(array key, index, name)``."""
-    out = []
+    out: list[_Cell] = []
     for s in ex.slaves:
         for mem, arr in s.memory.items():
             labels = (s.inputs if mem in ("vin", "win") else s.outputs if mem == "pub" else
@@ -205,7 +213,7 @@ class _Loop:
         for v in self.comm.periods.values():
             self.steps = self.steps * int(v) // math.gcd(self.steps, int(v))
         self.lock = threading.Lock()
-        self._last = None                        # (h, execution) of the last pass
+        self._last: tuple[float, Execution] | None = None   # (h, execution) of the last pass
         self.width = None
         N = scenario.n_followers
         with self._execution(_GENERIC_H, np.ones(N), width=1) as probe:
@@ -244,7 +252,7 @@ class _Loop:
         return ex
 
     def _arrays(self, ex) -> dict:
-        out = {("slave", s.name, m): a for s in ex.slaves for m, a in s.memory.items()}
+        out: dict[tuple, np.ndarray] = {("slave", s.name, m): a for s in ex.slaves for m, a in s.memory.items()}
         out[("bus",)] = ex.bus
         if ex.links is not None:
             out[("fifo",)] = ex.links.buffer
@@ -252,7 +260,7 @@ class _Loop:
 
     def _index(self, ex, k: int, i: int):
         key, r, _ = self.cells[i]
-        if key[0] != "fifo":
+        if not isinstance(r, tuple):   # a slave's or the bus's row (a fifo slot is (link, slot))
             return key, r
         n, a = r
         return key, (n, (k + a) % ex.links.entries[n].delay)

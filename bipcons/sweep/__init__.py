@@ -115,11 +115,16 @@ class SweepTable:
 
     def groups(self) -> dict[str, list[dict]]:
         """The rows grouped by every varying setting except h and the recording interval."""
-        return _groups(self.rows, self.spec)
+        return _groups(self.rows, self._spec())
 
     def summary(self) -> list[dict]:
         """:func:`stability_summary` of the rows."""
-        return stability_summary(self.rows, self.spec)
+        return stability_summary(self.rows, self._spec())
+
+    def _spec(self) -> SweepSpec:
+        if self.spec is None:
+            raise ValueError("a SweepTable built without its SweepSpec cannot group its rows")
+        return self.spec
 
     def plot(self, which: str = "residual_vs_h", *, ax=None):
         """Draw ``"residual_vs_h"``, ``"settling_vs_h"`` or ``"largest_stable_h"``
@@ -212,9 +217,11 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
     reaped) and run again on resume; finished points stay in ``sweep.csv``.
     """
     own = output is None
-    od = OutputDir(out_dir, SWEEP) if own else output
-    if own:
+    if output is None:
+        od = OutputDir(out_dir, SWEEP)
         od.open()
+    else:
+        od = output
     try:
         return _run_sweep(spec_or_path, od, workers=workers, scheduler=scheduler,
                           progress=progress, figures=figures, max_points=max_points,
@@ -254,6 +261,7 @@ def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, fig
         od.write_file("sweep.csv", _csv_text(list(rows.values()), columns))
 
     wall = time.perf_counter()
+    engine: dict[str, object]
     with _progress(progress, len(spec.points), len(rows), on_row) as report:
         if not todo:
             engine = {"engine": "none (every point was finished)"}
@@ -464,6 +472,7 @@ def _stability_analyses(rows: list[dict], spec: SweepSpec, out_dir, *, h=None,
     for sc, ls, rs in groups.values():
         label = _loop_label(ls)
         slug = re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
+        res: S.StabilityResult | Exception
         try:
             check_stability(sc, ls.delays)
             res = S.analyse(sc, h=list(h or H_GRID), c=list(c or C_GRID),

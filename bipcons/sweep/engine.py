@@ -199,8 +199,8 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
     hashes = {n: _sha256(d) for n, d in blob.items()} if hashes is None else hashes
     if _stop_set(stop):        # queued before the stop: nothing to do
         return None, {}
-    with tempfile.TemporaryDirectory(prefix="bipcons_point_") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="bipcons_point_") as tmp_name:
+        tmp = Path(tmp_name)
         t = pickle.loads(task)
         wall = time.perf_counter()
         fmu_dir = private_fmus(tmp, blob, hashes)

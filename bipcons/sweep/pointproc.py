@@ -34,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+from collections.abc import Mapping
 
 __all__ = ["start", "PRELOAD", "MODE_VARIABLE", "EXEC"]
 
@@ -200,7 +201,7 @@ def _template_of_this_process() -> _Template:
         return _templates[0]
 
 
-def start(entry: str, argv: list[str], *, log, tmpdir: str, env: dict):
+def start(entry: str, argv: list[str], *, log, tmpdir: str, env: Mapping[str, str]):
     """Start one point's process running ``entry`` (``"module:function"``): forked, it calls
     ``function(argv, parent=TEMPLATE_PID)``; as a new interpreter, ``function()`` with ``argv``
     as its arguments. ``log`` is the path of its output file, ``tmpdir`` its ``TMPDIR``, ``env``

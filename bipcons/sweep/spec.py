@@ -228,7 +228,9 @@ def _block_size(b: int, blk: _BlockT) -> tuple[int, str]:
     """The number of points of a block, counted before expanding it, and how ('grid 100 x
     100', 'zip 5', 'points 3')."""
     where = f"sweep[{b}]"
-    grid, zipped, at = {}, {}, {}
+    grid: dict[str, list] = {}     # dotted path -> its values
+    zipped: dict[str, list] = {}
+    at: dict[str, str] = {}        # dotted path -> where in the file
     _flatten(blk.grid, "", f"{where}.grid", grid, at, leaf_lists=True)
     _flatten(blk.zip_, "", f"{where}.zip", zipped, at, leaf_lists=True)
     n, parts = 1, []
@@ -248,9 +250,11 @@ def _block_points(b: int, blk: _BlockT, common: dict, common_at: dict):
     where = f"sweep[{b}]"
     fixed, fixed_at = dict(common), dict(common_at)
     _flatten(blk.set_, "", f"{where}.set", fixed, fixed_at, leaf_lists=False)
-    grid, grid_at = {}, {}
+    grid: dict[str, list] = {}     # dotted path -> its values
+    grid_at: dict[str, str] = {}   # dotted path -> where in the file
     _flatten(blk.grid, "", f"{where}.grid", grid, grid_at, leaf_lists=True)
-    zipped, zip_at = {}, {}
+    zipped: dict[str, list] = {}
+    zip_at: dict[str, str] = {}
     _flatten(blk.zip_, "", f"{where}.zip", zipped, zip_at, leaf_lists=True)
     lengths = {len(v) for v in zipped.values()}
     if len(lengths) > 1:
@@ -268,7 +272,8 @@ def _block_points(b: int, blk: _BlockT, common: dict, common_at: dict):
     if blk.points:
         rows = []
         for i, pt in enumerate(blk.points):
-            s, w = {}, {}
+            s: dict[str, object] = {}
+            w: dict[str, str] = {}
             _flatten(pt, "", f"{where}.points[{i}]", s, w, leaf_lists=False)
             rows.append((s, w))
         combos = [({**s, **ps}, {**w, **pw}) for s, w in combos for ps, pw in rows]
