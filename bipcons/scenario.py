@@ -184,7 +184,7 @@ class Communication:
         if isinstance(links, dict):
             links = {k: {"delay": v.delay, "loss": v.loss} if isinstance(v, Link) else v
                      for k, v in links.items()}
-        events = self.events
+        events: object = self.events
         if isinstance(events, (list, tuple)):
             events = [{"t": e.t, "link": e.link, "weight": e.weight}
                       if isinstance(e, LinkEvent) else e for e in events]
@@ -406,7 +406,8 @@ def _build(f: FileT, path: str, problems: list) -> Scenario | None:
         got = attempt(V.check_initial, f.initial, c0, n_src, n=agents.n, m=agents.m,
                       q=agents.q, r=len(leader.phi))
         initial = Initial(**got) if got is not None else None
-    if problems or any(v is None for v in (agents, graph, leader, c0, varrho, faults, initial)):
+    if (problems or agents is None or graph is None or leader is None or c0 is None
+            or varrho is None or faults is None or initial is None):
         return None
     return _assemble(f, path, agents, graph, d, leader, faults, initial, varrho)
 
@@ -448,9 +449,9 @@ def from_data(data: dict, *, path: str = "<data>") -> Scenario:
     try:
         parsed = FileT.model_validate(data)
     except ValidationError as e:
-        problems = pydantic_problems(e, FileT)
-        raise ScenarioError(f"{path}: " + "; ".join(problems),
-                            problems=[(None, p) for p in problems]) from None
+        messages = pydantic_problems(e, FileT)
+        raise ScenarioError(f"{path}: " + "; ".join(messages),
+                            problems=[(None, p) for p in messages]) from None
     problems: list[FieldError] = []
     token = _LOADING.set(True)
     try:
@@ -463,6 +464,7 @@ def from_data(data: dict, *, path: str = "<data>") -> Scenario:
     if problems:
         pairs = [(e.field, e.message) for e in problems]
         raise ScenarioError(joined(path, pairs), problems=pairs)
+    assert scenario is not None   # _build returns None only with a problem recorded
     return scenario
 
 

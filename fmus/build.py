@@ -53,6 +53,7 @@ from xml.etree import ElementTree as ET
 from ..errors import BuildError
 from ..outdir import write_atomic
 from . import loader
+from .modeldesc import attribute, base_name, child, scalar_variables
 
 __all__ = ["FMUSpec", "BuildError", "build_fmu", "verify", "sidecar", "source_hash",
            "default_cache_dir",
@@ -278,8 +279,8 @@ def _remove_stale_builds() -> None:
 def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
     package = f"bipcons_fmu_{src_hash}"
     _remove_stale_builds()
-    with tempfile.TemporaryDirectory(prefix=f"bipcons_build_{os.getpid()}_") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix=f"bipcons_build_{os.getpid()}_") as tmp_name:
+        tmp = Path(tmp_name)
         src = tmp / "src"
         pkg = src / package
         pkg.mkdir(parents=True)
@@ -329,7 +330,7 @@ def _slave_class(spec: FMUSpec):
     return getattr(importlib.import_module(f"{__package__}.runtime.{module}"), name)
 
 
-_NOTICE = []
+_NOTICE: list[str] = []
 
 
 def _loader_notice(why: str) -> None:
@@ -358,7 +359,7 @@ def _patch(src: Path, dst: Path, feedthrough: dict, spec: FMUSpec | None = None,
     members = {k: v for k, v in members.items() if not k.startswith("documentation/")}
     if spec is not None:
         members["documentation/index.html"] = fmudoc.index_html(md, spec, loader=not why).encode()
-    if not why:
+    if ident and not why:   # (no ident: why says so)
         members = _with_loader(members, ident, md)
     with zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
         for name, data in members.items():
@@ -385,10 +386,6 @@ def _with_loader(members: dict, ident: str, md: bytes) -> dict:
     return out
 
 
-def _base(name: str) -> str:
-    return name.split("[", 1)[0]
-
-
 def _matches(base: str, prefix: str) -> bool:
     return base == prefix or (base.startswith(prefix) and base[len(prefix):].isdigit())
 
@@ -397,19 +394,18 @@ def _patch_model_description(data: bytes, feedthrough: dict) -> bytes:
     """``Outputs``: ``dependencies`` = the inputs an output depends on directly (``""``: none);
     ``InitialUnknowns``: every output (no ``dependencies`` = may depend on every known)."""
     root = ET.fromstring(data)
-    cs = root.find("CoSimulation")
-    cs.set("needsExecutionTool", "false")
-    variables = root.find("ModelVariables").findall("ScalarVariable")
+    child(root, "CoSimulation").set("needsExecutionTool", "false")
+    variables = scalar_variables(root)
     outputs = [i + 1 for i, v in enumerate(variables) if v.get("causality") == "output"]
-    inputs = [(i + 1, _base(v.get("name"))) for i, v in enumerate(variables)
+    inputs = [(i + 1, base_name(attribute(v, "name"))) for i, v in enumerate(variables)
               if v.get("causality") == "input"]
-    structure = root.find("ModelStructure")
-    for child in list(structure):
-        structure.remove(child)
+    structure = child(root, "ModelStructure")
+    for old in list(structure):
+        structure.remove(old)
     if outputs:
         out = ET.SubElement(structure, "Outputs")
         for i in outputs:
-            prefixes = feedthrough.get(_base(variables[i - 1].get("name")), ())
+            prefixes = feedthrough.get(base_name(attribute(variables[i - 1], "name")), ())
             deps = [j for j, b in inputs if any(_matches(b, p) for p in prefixes)]
             ET.SubElement(out, "Unknown", index=str(i), dependencies=" ".join(map(str, deps)))
         init = ET.SubElement(structure, "InitialUnknowns")

@@ -12,6 +12,8 @@ from __future__ import annotations
 import html
 from xml.etree import ElementTree as ET
 
+from .modeldesc import attribute, base_name, child, scalar_variables
+
 __all__ = ["EQUATIONS", "HOST_NEEDS", "UNITS", "annotate", "index_html"]
 
 # The paper's states, inputs and outputs are dimensionless; the rates that multiply a state to
@@ -50,17 +52,13 @@ EQUATIONS = {
 }
 
 
-def _base(name: str) -> str:
-    return name.split("[", 1)[0]
-
-
 def annotate(data: bytes, spec, *, loader: bool = False) -> bytes:
     """Add units (with their UnitDefinitions) and the spec's DefaultExperiment; with ``loader``
     the model description says that the binary is the bipcons loader."""
     root = ET.fromstring(data)
     used = set()
-    for v in root.find("ModelVariables").findall("ScalarVariable"):
-        unit = UNITS.get(_base(v.get("name")))
+    for v in scalar_variables(root):
+        unit = UNITS.get(base_name(attribute(v, "name")))
         real = v.find("Real")
         if unit and real is not None:
             real.set("unit", unit)
@@ -71,12 +69,12 @@ def annotate(data: bytes, spec, *, loader: bool = False) -> bytes:
         for unit in sorted(used):
             u = ET.SubElement(ud, "Unit", name=unit)
             ET.SubElement(u, "BaseUnit", s="-1" if unit == "1/s" else "0")
-        root.insert(children.index(root.find("CoSimulation")) + 1, ud)
+        root.insert(children.index(child(root, "CoSimulation")) + 1, ud)
     if spec.experiment and root.find("DefaultExperiment") is None:
         start, stop, step = spec.experiment
         de = ET.Element("DefaultExperiment", startTime=repr(start), stopTime=repr(stop),
                         stepSize=repr(step))
-        root.insert(list(root).index(root.find("ModelVariables")), de)
+        root.insert(list(root).index(child(root, "ModelVariables")), de)
     if loader:
         root.set("generationTool", f"{root.get('generationTool', 'PythonFMU')} + the bipcons loader")
     ET.indent(root, space="  ")
@@ -94,9 +92,9 @@ HOST_NEEDS = {
 def index_html(data: bytes, spec, *, loader: bool = False) -> str:
     """The documentation page: what the FMU computes and every variable."""
     root = ET.fromstring(data)
-    ident = root.find("CoSimulation").get("modelIdentifier")
+    ident = attribute(child(root, "CoSimulation"), "modelIdentifier")
     rows = []
-    for v in root.find("ModelVariables").findall("ScalarVariable"):
+    for v in scalar_variables(root):
         typ = next(iter(v))
         start = typ.get("start", "")
         rows.append("<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in (

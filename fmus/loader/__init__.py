@@ -27,6 +27,7 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from ...errors import BuildError
+from ..modeldesc import attribute, scalar_variables
 
 __all__ = ["ENV_PYTHON", "PLATFORM", "compile_loader", "compiler", "fingerprint", "python_place",
            "unavailable"]
@@ -99,13 +100,13 @@ def _variables(md: bytes) -> tuple[str, list[tuple[int, str, int]]]:
     """(GUID, [(value reference, name, kind)]) of a model description."""
     root = ET.fromstring(md)
     out = []
-    for v in root.find("ModelVariables").findall("ScalarVariable"):
+    for v in scalar_variables(root):
         typ = next(iter(v)).tag
         kind = _TYPES.get(typ, 0)
         if v.get("causality") in ("parameter", "input"):
             kind |= _SETTABLE
-        out.append((int(v.get("valueReference")), v.get("name"), kind))
-    return root.get("guid"), out
+        out.append((int(attribute(v, "valueReference")), attribute(v, "name"), kind))
+    return attribute(root, "guid"), out
 
 
 def _header(ident: str, md: bytes, place: dict) -> str:
