@@ -16,6 +16,8 @@ Tests check that the jitted and the plain numpy forms agree (``tests/test_dynami
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numba.extending import overload, register_jitable
 
@@ -25,8 +27,9 @@ __all__ = ["EQUATIONS"]
 
 _KERNELS = ("apply", "regress", "outer", "neighbour_sum")
 # Kernels and equations are only ever called from jitted code: inline them there (LLVM level) and
-# skip the Python / C entry points numba would otherwise generate for each.
-_OPTIONS = {"forceinline": True, "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+# skip the Python / C entry points numba would otherwise generate for each. Any: numba's type
+# stubs (its TypedDict of jit options) lack the two wrapper flags that its jit accepts.
+_OPTIONS: Any = {"forceinline": True, "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
 
 
 @overload(dynamics.apply, jit_options=_OPTIONS)

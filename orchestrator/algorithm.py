@@ -25,6 +25,7 @@ multi-rate runs always use.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 
 import numpy as np
 
@@ -64,6 +65,9 @@ class _Base:
     input bus: every entry is gathered and passed through them once per base step, as soon as
     its source value for that step is final.
     """
+
+    # ``step(t, h, k)``: each algorithm's method, or the compiled step set on the instance
+    step: Callable[[float, float, int], object]
 
     def __init__(self, *, feedthrough: bool = True, compiled: bool | None = None):
         self.feedthrough = bool(feedthrough)

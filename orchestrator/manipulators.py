@@ -29,8 +29,8 @@ class ProfileSignals:
     def setup(self, ex, view: np.ndarray):
         self._view = view
         self._times = ex.plan.times          # the grid's times (t_end exactly at the end)
-        self._k0 = None
-        self._table = None
+        self._k0: int | None = None             # the first step of the block in the table
+        self._table: np.ndarray | None = None   # the values over that block of steps
 
     def values(self, t) -> np.ndarray:
         """Signal values at times ``t`` (array): shape ``t.shape + (n_signals,)``."""
@@ -42,10 +42,11 @@ class ProfileSignals:
 
     def apply(self, k: int, t: float):
         j = k - self._k0 if self._k0 is not None else -1
-        if not 0 <= j < self._block:
+        table = self._table
+        if table is None or not 0 <= j < self._block:
             self._k0, j = k, 0
-            self._table = self.values(self._times(k + np.arange(self._block)))
-        self._view[:] = self._table[j]
+            table = self._table = self.values(self._times(k + np.arange(self._block)))
+        self._view[:] = table[j]
 
 
 # --------------------------------------------------------------------------- link effects

@@ -29,10 +29,14 @@ from __future__ import annotations
 import collections
 import ctypes
 import functools
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import SimulationError
+
+if TYPE_CHECKING:
+    from fmpy.fmi2 import FMU2Slave
 
 __all__ = ["FMUSlave", "LoadedFMU", "STATUS", "OK"]
 
@@ -128,8 +132,9 @@ class FMUSlave:
         self._params = dict(parameters or {})
         for p in self._params:
             fmu.vr(p, name)
-        self._log = collections.deque(maxlen=20)
-        self._slave = None
+        # the FMU's last messages: (status, category, message)
+        self._log: collections.deque[tuple[int, str, str]] = collections.deque(maxlen=20)
+        self._slave: FMU2Slave | None = None
         self._initialized = False
         self.failed = False
         self.get_outputs = self.get_feedthrough = self.set_inputs = self.do_step = _ok
@@ -154,6 +159,12 @@ class FMUSlave:
             raise SimulationError(f"{self.name} ({what}) failed: {e}" + (f": {log}" if log else "")) from e
 
     # ------------------------------------------------------------------ lifecycle
+    def _instance(self) -> FMU2Slave:
+        """fmpy's slave (after :meth:`instantiate`)."""
+        if self._slave is None:
+            raise SimulationError(f"{self.name}: the FMU is not instantiated")
+        return self._slave
+
     def instantiate(self):
         from fmpy.fmi2 import FMU2Slave
         md = self.fmu.md
@@ -170,11 +181,12 @@ class FMUSlave:
                         [self.fmu.vr(k, self.name) for k in strings], list(strings.values()))
 
     def enter_initialization(self, t0: float):
-        self._check("fmi2SetupExperiment", self._slave.setupExperiment, None, float(t0))
-        self._check("fmi2EnterInitializationMode", self._slave.enterInitializationMode)
+        slave = self._instance()
+        self._check("fmi2SetupExperiment", slave.setupExperiment, None, float(t0))
+        self._check("fmi2EnterInitializationMode", slave.enterInitializationMode)
 
     def exit_initialization(self):
-        self._check("fmi2ExitInitializationMode", self._slave.exitInitializationMode)
+        self._check("fmi2ExitInitializationMode", self._instance().exitInitializationMode)
         self._initialized = True
 
     def bind(self, outputs: np.ndarray, inputs: np.ndarray):
@@ -183,12 +195,13 @@ class FMUSlave:
         # ~0.65 us per call (bench/fmpy_calls.py: 4.76 vs 5.41 us for a 4-output fmi2GetReal,
         # ratio 1.14), three calls per FMU-step, ~14 % of the paper co-simulation. The status
         # the raw calls return is checked by the algorithm, as the wrappers would.
-        fn = self._slave._functions
-        comp = self._slave.component
+        slave = self._instance()
+        fn = slave._functions
+        comp = slave.component
         dbl = ctypes.POINTER(ctypes.c_double)
         self._views = (outputs, inputs)
         nft = self.n_feedthrough
-        self._vra = {}
+        self._vra: dict[str, ctypes.Array] = {}
         # the same calls as integers, for the compiled step (orchestrator/compiled.py):
         # (value-reference array, count, buffer) of the other outputs, feedthrough outputs, inputs
         parts = {"out": (0, 0, 0), "ft": (0, 0, 0), "in": (0, 0, 0)}
