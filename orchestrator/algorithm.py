@@ -127,6 +127,7 @@ class Jacobi(_Base):
 
     def setup(self, ex):
         self._setup_common(ex)
+        late: np.ndarray | list
         if self.feedthrough:
             self._levels = [([s for s in members if s.inputs],
                              [s for s in members if getattr(s, "n_feedthrough", 0)], dst, src)

@@ -435,7 +435,7 @@ def dask_client(*, workers, scheduler, security, dashboard, notice):
     from distributed.security import Security
     n = workers or cores()
     scratch = Path(tempfile.mkdtemp(prefix="bipcons_dask_"))
-    config = {"temporary-directory": str(scratch / "tmp")}
+    config: dict[str, object] = {"temporary-directory": str(scratch / "tmp")}
     if not dashboard:
         config["distributed.scheduler.http.routes"] = ["distributed.http.health"]
     cluster = client = procs = None
