@@ -199,8 +199,8 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
     hashes = {n: _sha256(d) for n, d in blob.items()} if hashes is None else hashes
     if _stop_set(stop):        # queued before the stop: nothing to do
         return None, {}
-    with tempfile.TemporaryDirectory(prefix="bipcons_point_") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="bipcons_point_") as tmp_name:
+        tmp = Path(tmp_name)
         t = pickle.loads(task)
         wall = time.perf_counter()
         fmu_dir = private_fmus(tmp, blob, hashes)
@@ -435,7 +435,7 @@ def dask_client(*, workers, scheduler, security, dashboard, notice):
     from distributed.security import Security
     n = workers or cores()
     scratch = Path(tempfile.mkdtemp(prefix="bipcons_dask_"))
-    config = {"temporary-directory": str(scratch / "tmp")}
+    config: dict[str, object] = {"temporary-directory": str(scratch / "tmp")}
     if not dashboard:
         config["distributed.scheduler.http.routes"] = ["distributed.http.health"]
     cluster = client = procs = None
