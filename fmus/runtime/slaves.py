@@ -146,7 +146,7 @@ class Leader(ArraySlave):
             S = np.empty((T.shape[0], n + 1))
             x = self._X
             for i in range(T.shape[0]):
-                np.dot(T[i], x, out=S[i])
+                T[i].dot(x, S[i])
                 x = S[i]
             self._states = S
             self._outputs = S[:, :n].tolist()
@@ -202,7 +202,7 @@ class Plant(ArraySlave):
             self._T = T
             self._h = h
         V[no:] = self._v[self._i:self._i + self._ni]
-        np.dot(self._T, V, out=Vn)
+        self._T.dot(V, Vn)   # ndarray.dot: np.dot without its dispatch (0.2 us less a call)
         self._V, self._V2 = Vn, V
         self._v[self._o:self._o + no] = Vn.tolist()[:no]
 
@@ -368,6 +368,7 @@ class Follower(ArraySlave):
         self._m = m
         self._u_map = None                        # the rows of u0 and K1 phi, on V
         self._blocks = None                       # (TR it was made for, table buffers, their rows)
+        self._Z = np.empty(M.nz)                  # the outputs at t_b, before they are listed
 
     def _cap(self, c_max: float, c_init: float):
         """The parameter ``c_max`` as :func:`dynamics.make_params` takes it (0: ``None``)."""
@@ -398,7 +399,7 @@ class Follower(ArraySlave):
         """``u(t_k) = u0(phi0(t_k)) - c K1 phi`` from the state and the inputs just set."""
         V = self._V
         V[self._work_inputs] = self._v[self._input_range[0]:self._input_range[1]]
-        w = np.dot(self._u_map, V).tolist()
+        w = self._u_map.dot(V).tolist()
         c, m = self._c, self._m
         if m == 1:                                # one element: no list, no array conversion
             u0 = w[0] - c * w[1]
@@ -440,9 +441,9 @@ class Follower(ArraySlave):
         g.j = j + 1
         h = g.h                                  # the tabulated step (h up to rounding)
         V, Vn = self._V, self._V_next
-        np.dot(self._step_maps[j], V, out=Vn)    # [X(t_b); W; R phi(t_a); R phi(t_mid)]
+        self._step_maps[j].dot(V, Vn)            # [X(t_b); W; R phi(t_a); R phi(t_mid)]
         self._V, self._V_next = Vn, V
-        Z = np.dot(self._output_maps[j + 1], Vn).tolist()  # outputs at t_b (u provisional)
+        Z = self._output_maps[j + 1].dot(Vn, self._Z).tolist()  # outputs at t_b (u provisional)
         ia, im, ib = self._simpson
         if self._n_r_phi == 1:
             ra, rm, rb = Z[ia], Z[im], Z[ib]
