@@ -33,13 +33,15 @@ __all__ = ["available_memory", "check_recording", "check_delays", "check_step_ma
            "ANNOUNCE_AFTER", "format_duration", "check_stability"]
 
 COPIES = 4   # the recording, the result arrays cut from it, the Arrow table, encoder + metrics
-# Measured costs (2-core machine, README "Benchmarks"): `python bench/cosim.py --t-end 20` (the
-# paper co-simulation, 9 FMUs, h = 1 ms): 15.6 us per FMU and communication step;
-# `python bench/reference.py` (paper, T = 100 s, dt = 1 ms, 4 followers): 0.844 s = 2.1 us per
-# follower and RK4 step; `python bench/sweep.py`: a point's child process costs 0.64 s.
-COSIM_S_PER_FMU_STEP = 15.6e-6
+# Measured costs (2-core machine, quiet, 17 December 2026; docs/performance.md):
+# `python bench/cosim.py --repeat 3`: 11.4 us per FMU and communication step on the paper network
+# (9 FMUs, h = 1 ms), 14.1 us on its N = 50 case (101 FMUs, more neighbour slots per follower):
+# the larger is the estimate's; `python bench/reference.py` (paper, T = 100 s, dt = 1 ms, 4
+# followers): 0.856 s = 2.1 us per follower and RK4 step; `python bench/sweep.py`: a point's
+# process, forked from its worker's template, costs 0.61 s.
+COSIM_S_PER_FMU_STEP = 14.1e-6
 REFERENCE_S_PER_FOLLOWER_STEP = 2.1e-6
-SWEEP_S_PER_POINT = 0.64
+SWEEP_S_PER_POINT = 0.61
 ANNOUNCE_AFTER = 600.0   # [s] a longer estimate is printed before the work starts
 STEP_MAP_COPIES = 3      # the step map, one base step's matrix, the eigenvalue workspace
 

@@ -292,7 +292,7 @@ def test_a_long_run_prints_its_estimate_before_it_starts(tmp_path, bipcons, monk
     monkeypatch.setattr(A, "cosimulate", stop)
     code, lines = bipcons("run", _ring(tmp_path, 500), "--out", tmp_path / "o")
     assert code == 2 and lines == [
-        "run: estimated 26 min (100,000 steps x 1001 FMUs x 15.6 us per FMU-step, measured by "
+        "run: estimated 24 min (100,000 steps x 1001 FMUs x 14.1 us per FMU-step, measured by "
         "bench/cosim.py), memory about 1.92 GB, disk about 486 MB",
         "bipcons: error: stopped by the test before anything ran"]
 

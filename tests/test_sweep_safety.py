@@ -167,14 +167,14 @@ def test_too_many_steps_in_a_point_is_refused_before_anything_runs(tmp_path):
 
 
 def test_a_long_sweep_announces_its_estimate(tmp_path):
-    """Ten points of 1000 s at 1 ms: 1e6 steps x 9 FMUs x 15.6 us = 140 s each, plus 0.64 s
+    """Ten points of 1000 s at 1 ms: 1e6 steps x 9 FMUs x 14.1 us = 127 s each, plus 0.61 s
     to start each point's process, on 2 workers."""
     spec = W.load(_sweep(tmp_path, '[[sweep]]\ngrid = { "gains.c0" = [1.0, 1.1, 1.2, 1.3, '
                                    '1.4, 1.5, 1.6, 1.7, 1.8, 1.9] }', t_end=1000.0))
     lines = []
     W._announce(spec, list(range(10)), 2, lines.append)
-    assert lines == ["sweep: estimated 12 min on 2 workers for 10 points (24 min of "
-                     "co-simulation from bench/cosim.py's cost per FMU-step, 0.64 s per point "
+    assert lines == ["sweep: estimated 11 min on 2 workers for 10 points (21 min of "
+                     "co-simulation from bench/cosim.py's cost per FMU-step, 0.61 s per point "
                      "to start its process)"]
     lines.clear()
     W._announce(spec, [0, 1], 2, lines.append)             # 2.4 minutes: nothing to say
