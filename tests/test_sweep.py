@@ -2,6 +2,7 @@
 
 import csv
 import json
+import logging
 import subprocess
 import sys
 
@@ -144,11 +145,15 @@ def test_cli_bad_sweep_file_exit_2_one_line(tmp_path, root):
 
 
 # --------------------------------------------------------------------------- engines
-def test_cluster_and_serial_give_the_same_rows(three, tmp_path):
+def test_cluster_and_serial_give_the_same_rows(three, tmp_path, capfd, caplog):
     """A 3-point sweep on a LocalCluster of 2 workers, then the serial path: the same rows
-    (except the wall time); the diverging point is a row."""
+    (except the wall time); the diverging point is a row. The cluster's stop says nothing (it
+    once logged that the shipped FMUs were lost, an ERROR line after a good sweep)."""
     dist = W.run_sweep(three, tmp_path / "dist", workers=2)
     assert dist.engine["engine"] == "dask" and dist.engine["workers"] == 2
+    err = capfd.readouterr().err + "".join(r.getMessage() for r in caplog.records
+                                            if r.levelno >= logging.ERROR)
+    assert "ERROR" not in err and "scattered" not in err, err
     serial = W.run_sweep(three, tmp_path / "serial", workers=0)
     assert serial.engine["engine"] == "serial"
     a, b = _csv(tmp_path / "dist" / "sweep.csv"), _csv(tmp_path / "serial" / "sweep.csv")

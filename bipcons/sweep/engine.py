@@ -492,11 +492,13 @@ def _close_cluster(procs, client, cluster, scratch: Path, *, stopping: bool) -> 
         for name in ["distributed", "tornado", "asyncio", *logging.root.manager.loggerDict]:
             if name.split(".")[0] in ("distributed", "tornado", "asyncio"):
                 logging.getLogger(name).setLevel(logging.CRITICAL + 1)
-    if procs is not None:
-        procs.stop(fast=stopping)
+    # the client first: the scheduler forgets the data it scattered (the shipped FMUs) before
+    # the workers holding it go, instead of logging that it was lost
     with contextlib.suppress(BaseException):
         if client is not None:
             client.close(timeout=1 if stopping else 5)
+    if procs is not None:
+        procs.stop(fast=stopping)
     with contextlib.suppress(BaseException):
         if cluster is not None:
             cluster.close(timeout=1 if stopping else 5)
