@@ -34,6 +34,7 @@ import contextlib
 import signal
 import threading
 import time
+from typing import TypedDict
 
 __all__ = ["SIGNALS", "deferred", "shielded", "immediate", "checkpoint", "requested",
            "last_signal", "exit_status", "signal_name", "FORCE_AFTER", "Stop"]
@@ -43,7 +44,20 @@ SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTER
 FORCE_AFTER = 3          # the n-th signal may raise KeyboardInterrupt (see the module docstring)
 STALE_POLL = 1.0         # [s] without a poll: the work in progress does not poll
 
-_state = {"signal": None, "count": 0, "shield": 0, "depth": 0, "polled": 0.0, "last": None,
+
+
+class _State(TypedDict):
+    signal: int | None     # the first signal recorded in the current deferred() block
+    count: int             # signals recorded in it
+    shield: int            # depth of shielded() blocks
+    depth: int             # depth of deferred() blocks
+    polled: float          # the clock at the last requested()
+    last: int | None       # the first signal of the last deferred() block that has ended
+    seen: bool             # a poll has seen the signal: the program is stopping
+    immediate: int         # depth of immediate() blocks
+
+
+_state: _State = {"signal": None, "count": 0, "shield": 0, "depth": 0, "polled": 0.0, "last": None,
           "seen": False, "immediate": 0}
 _clock = time.monotonic
 
@@ -83,12 +97,13 @@ def signal_name(signum: int) -> str:
         return f"signal {signum}"
 
 
-def _handler(signum, _frame):
-    if _state["signal"] is None:
-        _state["signal"] = signum
+def _handler(signum: int, _frame: object) -> None:
+    first = _state["signal"]
+    if first is None:
+        first = _state["signal"] = signum
     _state["count"] += 1
     if _state["immediate"] and not _state["shield"]:
-        raise Stop(_state["signal"])
+        raise Stop(first)
     if (_state["count"] >= FORCE_AFTER and not _state["shield"] and not _state["seen"]
             and _clock() - _state["polled"] > STALE_POLL):
         raise KeyboardInterrupt(f"{signal_name(signum)} received {_state['count']} times")
@@ -107,7 +122,8 @@ def deferred(signals=SIGNALS):
     outer = _state["depth"] == 0
     saved = {}
     if outer:
-        _state.update(signal=None, count=0, shield=0, polled=0.0, seen=False, immediate=0)
+        _state.update({"signal": None, "count": 0, "shield": 0, "polled": 0.0, "seen": False,
+                       "immediate": 0})
         for s in signals:
             # e.g. SIGHUP under nohup stays ignored (inherited, it reads as the int 1, which is
             # equal to signal.SIG_IGN but not the same object)
