@@ -129,7 +129,9 @@ class _Template:
         threading.Thread(target=self._read, daemon=True, name="bipcons-template").start()
 
     def _read(self) -> None:
-        for line in self.proc.stdout:
+        answers = self.proc.stdout
+        assert answers is not None           # opened with stdout=PIPE
+        for line in answers:
             what, *rest = line.decode().split()
             with self.cv:
                 if what == "started":
@@ -153,7 +155,9 @@ class _Template:
                 if not self.alive:
                     raise OSError("the sweep's point template has exited")
             req = json.dumps({"entry": entry, "argv": argv, "log": log, "tmpdir": tmpdir}) + "\n"
-            self.proc.stdin.write(req.encode())
+            requests = self.proc.stdin
+            assert requests is not None      # opened with stdin=PIPE
+            requests.write(req.encode())
             with self.cv:
                 self.cv.wait_for(lambda: self.started or not self.alive)
                 if not self.started:
