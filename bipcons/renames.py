@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import warnings
+from typing import Any
 
 from .errors import InputError, RenamedKeyWarning
 from .fieldpath import FieldError
@@ -30,7 +31,10 @@ def keywords(**renamed: str):
     ``renamed`` (``old="new"``) is still accepted, with a :class:`DeprecationWarning` naming
     the new one; both at once raise :class:`~bipcons.errors.InputError`."""
     def wrap(target):
-        fn = target.__init__ if isinstance(target, type) else target
+        is_class = isinstance(target, type)
+        # a class of any kind, whose own __init__ is replaced (mypy types `type.__init__` only)
+        cls: Any = target
+        fn = cls.__init__ if is_class else target
         what = target.__qualname__
 
         @functools.wraps(fn)
@@ -44,9 +48,9 @@ def keywords(**renamed: str):
                                   DeprecationWarning, stacklevel=2)
                     kw[new] = kw.pop(old)
             return fn(*args, **kw)
-        if isinstance(target, type):
-            target.__init__ = call
-            return target
+        if is_class:
+            cls.__init__ = call
+            return cls
         return call
     return wrap
 
