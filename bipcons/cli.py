@@ -367,15 +367,17 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
                                 notice=lambda line: click.echo(line, err=True))
         except Interrupted as e:   # finished points are on disk, sweep.csv lists them
             fail(f"{e}; finished points are in {csv_path}" if csv_path.is_file() else
-                  f"{e}; no point had run", interrupt.exit_status(e.signal))
-    eng = table.engine
+                  f"{e}; no point had run",
+                  interrupt.exit_status(e.signal) if e.signal else EXIT_INTERRUPTED)
+    eng, spec = table.engine, table.spec
+    assert spec is not None                # run_sweep's table carries its spec
     counts = {s: sum(r["status"] == s for r in table) for s in W.STATUSES}
-    click.echo(f"sweep {table.spec.name}: {len(table)} points "
+    click.echo(f"sweep {spec.name}: {len(table)} points "
                f"({', '.join(f'{n} {s}' for s, n in counts.items() if n)}); ran "
                f"{eng['points_run']}, skipped {eng['points_skipped']} already finished; "
                f"{eng['engine']}{' ' + eng.get('scheduler', '') if 'scheduler' in eng else ''}; "
                f"{eng['wall_s']:.1f} s; wrote {csv_path} and figures/")
-    for s in W.stability_summary(table.rows, table.spec):
+    for s in W.stability_summary(table.rows, spec):
         def ms(v):
             return "none" if v is None else f"{v * 1e3:g} ms"
         click.echo(f"  {s['setting']}: stable up to h = {ms(s['largest_stable_h'])}, "
