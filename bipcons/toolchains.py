@@ -62,7 +62,7 @@ def steps(t_end: float, h: float) -> int:
 
 def _group(columns):
     """{component: [(column index, variable), ...]} in column order."""
-    out = {}
+    out: dict[str, list[tuple[int, str]]] = {}
     for i, ref in enumerate(columns):
         comp, _, var = ref.partition(".")
         out.setdefault(comp, []).append((i, var))

@@ -149,7 +149,7 @@ def _solve_q_lmi(name, build, n, *, eps, scalars, tol, require_certificate):
     prob = cp.Problem(cp.Maximize(t), cons)
     status, dt = _common._solve(prob)
     usable, inaccurate = _status_ok(status)
-    if usable and Qv.value is not None:
+    if usable and Qv.value is not None and t.value is not None:   # t is solved with Q
         Q = _sym(np.asarray(Qv.value))
         lmi_max, qe, certified = _q_certificate(Q, build, eps=eps, tol=tol)
         if certified or not (inaccurate or require_certificate):
