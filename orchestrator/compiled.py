@@ -85,14 +85,17 @@ def _run(ops, tab, dst, src, bus, inbus, t, h):
                 inbus[dst[j]] = bus[src[j]]
             continue
         row = tab[a]
+        # numba's stub types a call of an @intrinsic with the definition's typingctx argument,
+        # which a call in nopython code never passes (numba supplies it): hence the ignores
+        st: int
         if op == 1:        # SET
-            st = _fmi2_real(row[2], row[0], row[10], row[11], row[12])
+            st = _fmi2_real(row[2], row[0], row[10], row[11], row[12])  # type: ignore[call-arg]
         elif op == 2:      # GET_FT
-            st = _fmi2_real(row[1], row[0], row[7], row[8], row[9])
+            st = _fmi2_real(row[1], row[0], row[7], row[8], row[9])  # type: ignore[call-arg]
         elif op == 3:      # STEP
-            st = _fmi2_do_step(row[3], row[0], t, h)
+            st = _fmi2_do_step(row[3], row[0], t, h)  # type: ignore[call-arg]
         else:              # GET_OUT
-            st = _fmi2_real(row[1], row[0], row[4], row[5], row[6])
+            st = _fmi2_real(row[1], row[0], row[4], row[5], row[6])  # type: ignore[call-arg]
         if st > 1:
             return r, st
     return -1, 0
