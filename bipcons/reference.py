@@ -114,7 +114,8 @@ def rk4_numpy(scenario, n_steps: int) -> list[np.ndarray]:
     U0, F = PHI0 @ scenario.leader.theta0, scenario.fault_values(tt)
 
     def rhs(state, a):
-        return closed_loop_rhs(p, ptr, idx, w, g, d, central, *state, U0[a], PHI0[a], F[a])[:7]
+        x0, x, xh, zh, xh0, th, c = state
+        return closed_loop_rhs(p, ptr, idx, w, g, d, central, x0, x, xh, zh, xh0, th, c, U0[a], PHI0[a], F[a])[:7]
 
     for k in range(n_steps):
         a = 2 * k

@@ -216,8 +216,8 @@ class Execution:
             sl = self.out_slices[s.name]
             for i in range(sl.start, sl.start + getattr(s, "n_feedthrough", 0)):
                 owner[i] = s.name
-        deps = {s.name: set() for s in self.slaves}
-        ft_inputs = {s.name: [] for s in self.slaves}
+        deps: dict[str, set[str]] = {s.name: set() for s in self.slaves}
+        ft_inputs: dict[str, list[int]] = {s.name: [] for s in self.slaves}
         for s in self.slaves:
             sl = self.in_slices[s.name]
             for j in range(sl.start, sl.stop):
@@ -225,7 +225,7 @@ class Execution:
                 if src in owner:
                     deps[s.name].add(owner[src])
                     ft_inputs[s.name].append(j)
-        level = {}
+        level: dict[str, int] = {}
 
         def visit(name, stack):
             if name in level:
