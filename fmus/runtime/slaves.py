@@ -68,22 +68,24 @@ class _Grid:
     """
 
     def __init__(self):
-        self.h = None
-        self.times = np.empty(0)
-        self.tl, self.nt = [], 0
+        self.h: float | None = None               # the step of the current block (None: none yet)
+        self.times: np.ndarray = np.empty(0)
+        self.tl: list[float] = []
+        self.nt = 0
         self.j = 0
 
     def follows(self, t: float, h: float) -> bool:
         """``t, h`` are the next row of the current block up to rounding."""
-        j = self.j
-        return (j + 1 < self.nt and same_step(h, self.h)
-                and abs(t - self.tl[j]) <= grid_tol(t, self.h))
+        j, h_last = self.j, self.h
+        return (j + 1 < self.nt and h_last is not None and same_step(h, h_last)
+                and abs(t - self.tl[j]) <= grid_tol(t, h_last))
 
     def locate(self, t0: float, t: float, h: float) -> tuple[np.ndarray, float]:
         """The times of a new block starting at ``t`` and the step it uses (``h``, or the last
         step when ``h`` differs from it by rounding only)."""
-        if same_step(h, self.h):
-            h = self.h
+        h_last = self.h
+        if h_last is not None and same_step(h, h_last):
+            h = h_last
         k = round((t - t0) / h)
         if abs(t0 + k * h - t) <= grid_tol(t - t0, h):
             times = t0 + (k + np.arange(BLOCK + 1)) * h
@@ -340,7 +342,7 @@ class Follower(ArraySlave):
             val("A"), val("B"), val("C"), val("E"), val("Lbar"), val("P1"), val("P2"),
             iota=val("iota"), varrho=val("varrho"), rho=val("rho"), tau1=val("tau1"),
             alpha1=val("alpha1"), tau2=val("tau2"), observer_sign=sign,
-            c_max=self._cap(val("c_max"), val("c_init")))
+            c_max=self._cap(float(val("c_max")), float(val("c_init"))))
         self._phi = _phi_profiles(self.string("phi0"), r, self.instance_name)
         L = self._lay
         M = self._map = FollowerMap(self._p, L, a_nb=val("a_nb").reshape(c["k"]), g=val("g"),
@@ -366,11 +368,11 @@ class Follower(ArraySlave):
         # where R phi at t_a, at the midpoint and at t_b sit in Z (Simpson's rule on c)
         self._simpson = (sc.start, sc.start + M.nr, M.rphi.start)
         self._m = m
-        self._u_map = None                        # the rows of u0 and K1 phi, on V
+        self._u_map: np.ndarray                   # the rows of u0 and K1 phi, on V (initial_outputs)
         self._blocks = None                       # (TR it was made for, table buffers, their rows)
         self._Z = np.empty(M.nz)                  # the outputs at t_b, before they are listed
 
-    def _cap(self, c_max: float, c_init: float):
+    def _cap(self, c_max: float, c_init: float) -> float | None:
         """The parameter ``c_max`` as :func:`dynamics.make_params` takes it (0: ``None``)."""
         if c_max == 0:
             return None
