@@ -47,11 +47,13 @@ def _package_tree() -> Path:
 
 
 def test_mypy_on_the_whole_package():
-    """bipcons, bipcons.orchestrator and bipcons.fmus (the modules still listed in
-    pyproject.toml's override are skipped until their findings are fixed)."""
+    """bipcons, bipcons.orchestrator and bipcons.fmus, the bodies of unannotated functions
+    included (``check_untyped_defs`` in pyproject.toml)."""
     tree = _package_tree()
     out = subprocess.run([_tool("mypy"), "--config-file", str(ROOT / "pyproject.toml"),
                           "--cache-dir", str(tree / ".mypy_cache"), "-p", "bipcons"],
                          cwd=tree, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "checked" in out.stdout and "source files" in out.stdout
+    # every module was read (not only those some import reaches)
+    modules = sum(1 for d in ("bipcons", "orchestrator", "fmus") for _ in (ROOT / d).rglob("*.py"))
+    assert f"no issues found in {modules} source files" in out.stdout, out.stdout
