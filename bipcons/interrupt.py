@@ -45,7 +45,6 @@ FORCE_AFTER = 3          # the n-th signal may raise KeyboardInterrupt (see the 
 STALE_POLL = 1.0         # [s] without a poll: the work in progress does not poll
 
 
-
 class _State(TypedDict):
     signal: int | None     # the first signal recorded in the current deferred() block
     count: int             # signals recorded in it
@@ -57,8 +56,8 @@ class _State(TypedDict):
     immediate: int         # depth of immediate() blocks
 
 
-_state: _State = {"signal": None, "count": 0, "shield": 0, "depth": 0, "polled": 0.0, "last": None,
-          "seen": False, "immediate": 0}
+_state: _State = {"signal": None, "count": 0, "shield": 0, "depth": 0, "polled": 0.0,
+                  "last": None, "seen": False, "immediate": 0}
 _clock = time.monotonic
 
 
