@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import DimensionError, InputError
 
-__all__ = ["matrix", "spd", "spd_problem", "positive", "SYMMETRY_RTOL"]
+__all__ = ["matrix", "spd", "spd_problem", "positive", "one_of", "SYMMETRY_RTOL"]
 
 #: ``X`` counts as symmetric when ``|X[i, j] - X[j, i]| <= SYMMETRY_RTOL * max(1, max |X|)``
 SYMMETRY_RTOL = 1e-9
@@ -93,3 +93,12 @@ def positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
         raise InputError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {value!r}",
                          argument=name)
     return v
+
+
+def one_of(name: str, value: Any, allowed: tuple[str, ...]) -> str:
+    """``value`` if it is one of ``allowed``, else :class:`InputError` (``"<name> must be 'a' or
+    'b', got ..."``)."""
+    if value not in allowed:
+        choices = ", ".join(repr(a) for a in allowed[:-1]) + f" or {allowed[-1]!r}"
+        raise InputError(f"{name} must be {choices}, got {value!r}", argument=name)
+    return value

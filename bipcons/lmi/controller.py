@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..checks import one_of
 from ..checks import positive as _positive
 from ..errors import InfeasibleError, InputError
 from . import _common
@@ -322,9 +323,7 @@ def _theorem2_inputs(A, B, W1, *, c_n, beta1, rho, eps, alpha, objective):
     if alpha is not None:
         alpha = _positive("alpha", alpha, allow_zero=True)
     W = _weight(W1, B.shape[1])
-    if objective not in ("feasibility", "decay"):
-        raise InputError(f"objective must be 'feasibility' or 'decay', got {objective!r}",
-                         argument="objective")
+    one_of("objective", objective, ("feasibility", "decay"))
     return A, B, W, checked, alpha
 
 

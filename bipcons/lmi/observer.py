@@ -16,8 +16,9 @@ from typing import Iterable
 import numpy as np
 
 from ..checks import matrix as _matrix
+from ..checks import one_of
 from ..checks import positive as _positive
-from ..errors import InfeasibleError, InputError
+from ..errors import InfeasibleError
 from . import _common
 from ._common import _SOLVER, _fmt, _max_eig, _min_eig, _status_ok, _sym, _system, _versions, fields_jsonable
 
@@ -280,9 +281,7 @@ def _theorem1_inputs(A, C, E, *, iota, eps, alpha, objective):
     eps = _positive("eps", eps)
     if alpha is not None:
         alpha = _positive("alpha", alpha, allow_zero=True)
-    if objective not in ("feasibility", "min_gain"):
-        raise InputError(f"objective must be 'feasibility' or 'min_gain', got {objective!r}",
-                         argument="objective")
+    one_of("objective", objective, ("feasibility", "min_gain"))
     return A, C, E, iota, eps, alpha
 
 
