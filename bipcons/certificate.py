@@ -57,7 +57,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -364,13 +364,15 @@ def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None 
                          f"beta = {beta}")
     lo, hi = _box(lo, hi)
     free = _free(lo, hi)
-    base = dict(lo=lo, hi=hi, gamma=float(gamma), beta=float(beta), h=h, settings=settings or {})
+    # the record so far, completed with dataclasses.replace (each field checked by name)
+    base = BoxCertificate(lo=lo, hi=hi, gamma=float(gamma), beta=float(beta), certified=False,
+                          reason="", n_vertices=0, vertex_rho=math.nan, dim=0, h=h,
+                          settings=settings or {})
     if len(free) > max_gains:
-        return BoxCertificate(**base, certified=False, n_vertices=2 ** len(free),
-                              reason=f"not certified: {len(free)} free gains give 2^{len(free)} "
-                                     f"vertex LMIs (more than 2^{max_gains}); the uniform bound "
-                                     "c*(h) is necessary only", vertex_rho=math.nan,
-                              dim=step(hi)[0].shape[0])
+        return replace(base, n_vertices=2 ** len(free),
+                       reason=f"not certified: {len(free)} free gains give 2^{len(free)} "
+                              f"vertex LMIs (more than 2^{max_gains}); the uniform bound "
+                              "c*(h) is necessary only", dim=step(hi)[0].shape[0])
     verts, maps, steps = vertex_maps(step, lo, hi)
     a, r = disk(gamma ** steps, beta ** steps)       # the lifted map spans `steps` base steps
     g = max(gamma, beta) ** steps
@@ -378,62 +380,62 @@ def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None 
     rhos = [float(np.abs(e).max()) ** (1.0 / steps) for e in eigs]
     outside = [float(np.abs(e - a).max()) / r for e in eigs]
     k = int(np.argmax(outside))
-    common = dict(base, n_vertices=len(maps), vertex_rho=max(rhos), dim=maps[0].shape[0])
+    common = replace(base, n_vertices=len(maps), vertex_rho=max(rhos), dim=maps[0].shape[0])
     if outside[k] >= 1.0:
-        return BoxCertificate(**common, certified=False,
-                              reason=f"not certified: at the vertex c = {np.round(verts[k], 6).tolist()} "
-                                     f"the spectrum leaves the disk [-{beta:.6g}, {gamma:.6g}] "
-                                     f"(rho = {rhos[k]:.6f}, min Re = {float(eigs[k].real.min()):.4f})")
+        return replace(common,
+                       reason=f"not certified: at the vertex c = {np.round(verts[k], 6).tolist()} "
+                              f"the spectrum leaves the disk [-{beta:.6g}, {gamma:.6g}] "
+                              f"(rho = {rhos[k]:.6f}, min Re = {float(eigs[k].real.min()):.4f})")
     aff = multiaffine_error(step, lo, hi, maps=maps)
-    common["affine_error"] = aff
+    common = replace(common, affine_error=aff)
     if aff > AFFINE_RTOL:
-        return BoxCertificate(**common, certified=False,
-                              reason=f"not certified: the step map is not multi-affine in c "
-                                     f"(interpolation error {aff:.2g}; multi-rate periods apply "
-                                     "c_i more than once per lifted step)")
+        return replace(common,
+                       reason=f"not certified: the step map is not multi-affine in c "
+                              f"(interpolation error {aff:.2g}; multi-rate periods apply "
+                              "c_i more than once per lifted step)")
     return _common_certificate(common, maps, a=a, r=r, g=g, kappa=kappa)
 
 
-def _common_certificate(common: dict, maps, *, a: float, r: float, g: float,
+def _common_certificate(common: BoxCertificate, maps, *, a: float, r: float, g: float,
                         kappa: float) -> BoxCertificate:
     """The last stage of :func:`certify_box`: the vertex maps reduced to their essential
     states, mapped onto the unit disk (centre ``a``, radius ``r``), a common quadratic Lyapunov
     function solved for and re-checked in numpy, then lifted back to the whole state."""
     U, Y, A = _reduce(maps)
     n_e = len(A[0])
-    common["reduced_dim"] = n_e
+    common = replace(common, reduced_dim=n_e)
     if n_e == 0:
-        return BoxCertificate(**common, certified=True, reason="certified (nilpotent in one step)",
-                              P=np.zeros_like(maps[0]), margin=-g**2, reduced_margin=-1.0)
+        return replace(common, certified=True, reason="certified (nilpotent in one step)",
+                       P=np.zeros_like(maps[0]), margin=-g**2, reduced_margin=-1.0)
     Ad = [(Av - a * np.eye(n_e)) / r for Av in A]
-    centre = sum(Ad) / len(Ad)
+    centre = np.asarray(sum(Ad)) / len(Ad)
     if float(np.abs(np.linalg.eigvals(centre)).max()) >= 1.0:   # the centre is in the box
-        return BoxCertificate(**common, certified=False,
-                              reason="not certified: at the box centre the spectrum leaves the disk")
+        return replace(common,
+                       reason="not certified: at the box centre the spectrum leaves the disk")
     P0 = scipy.linalg.solve_discrete_lyapunov(centre.T, np.eye(n_e))
     T = np.linalg.cholesky(0.5 * (P0 + P0.T)).T
     Ti = np.linalg.inv(T)
     Ab = [T @ Av @ Ti for Av in Ad]
     X, status, dt = _common_lyapunov(Ab, kappa=kappa)
-    common.update(status=status, solve_time=dt)
+    common = replace(common, status=status, solve_time=dt)
     if X is None:
-        return BoxCertificate(**common, certified=False,
-                              reason=f"not certified: no common Lyapunov function (solver: {status})")
+        return replace(common,
+                       reason=f"not certified: no common Lyapunov function (solver: {status})")
     red = _disk_margin(Ab, X)
-    common["reduced_margin"] = red / kappa
+    common = replace(common, reduced_margin=red / kappa)
     if not red <= -RECHECK_RTOL * kappa:
-        return BoxCertificate(**common, certified=False,
-                              reason=f"not certified: the numpy re-check of the vertex LMIs gives "
-                                     f"lambda_max = {red:.3g} > -{RECHECK_RTOL * kappa:g} "
-                                     f"(solver: {status})")
+        return replace(common,
+                       reason=f"not certified: the numpy re-check of the vertex LMIs gives "
+                              f"lambda_max = {red:.3g} > -{RECHECK_RTOL * kappa:g} "
+                              f"(solver: {status})")
     P, margin = _lift(maps, U, Y, T, X, g)
     leak = _leak(maps, U)
     if not (margin < 0 and leak <= 1e-9):
-        return BoxCertificate(**common, certified=False, margin=margin,
-                              reason=f"not certified: the re-check on the invariant subspace gives "
-                                     f"lambda_max(M^T P M - g^2 P) / lambda_max(P) = {margin:.3g} "
-                                     f"(leak out of it {leak:.2g})")
-    return BoxCertificate(**common, certified=True, reason="certified", P=P, margin=margin)
+        return replace(common, margin=margin,
+                       reason=f"not certified: the re-check on the invariant subspace gives "
+                              f"lambda_max(M^T P M - g^2 P) / lambda_max(P) = {margin:.3g} "
+                              f"(leak out of it {leak:.2g})")
+    return replace(common, certified=True, reason="certified", P=P, margin=margin)
 
 
 # =========================================================================== the cap
