@@ -79,6 +79,8 @@ class LoopSettings:
     weights: dict = field(default_factory=dict)
     order: tuple | None = None
     observer_u: str = "reported"
+    #: links whose per-step delivery :mod:`bipcons.mss` forces (held values join the state)
+    lossy: tuple = ()
 
     def __post_init__(self):
         if self.scheme not in ("jacobi", "gauss-seidel"):
@@ -123,7 +125,8 @@ class LoopSettings:
         """A hashable summary (the cache key of the analysis' master)."""
         return (self.scheme, self.feedthrough, tuple(sorted(self.delays.items())),
                 tuple(sorted(self.periods.items())), tuple(sorted(self.weights.items())),
-                None if self.order is None else tuple(self.order), self.observer_u)
+                None if self.order is None else tuple(self.order), self.observer_u) + \
+            ((tuple(self.lossy),) if self.lossy else ())
 
     def communication(self, scenario, h: float):
         """The :class:`~bipcons.scenario.Communication` the master runs with: these settings,
@@ -133,7 +136,8 @@ class LoopSettings:
         from .scenario import Communication, Link, LinkEvent
         return checked(Communication(
             h=h, scheme=self.scheme, feedthrough=self.feedthrough,
-            links={n: Link(delay=d) for n, d in self.delays.items()}, periods=dict(self.periods),
+            links={n: Link(delay=self.delays.get(n, 0), loss=0.5 if n in self.lossy else 0.0)
+                   for n in set(self.delays) | set(self.lossy)}, periods=dict(self.periods),
             events=tuple(LinkEvent(0.0, n, w) for n, w in self.weights.items())), scenario)
 
 
@@ -183,6 +187,8 @@ def _cells(ex) -> list[_Cell]:
     out += [(("bus",), r, f"bus:{name}") for r, name in enumerate(ex.bus_names)]
     if ex.links is not None:       # held(0): the slot of the sample due in a steps is a
         out += [(("fifo",), (n, a), name) for name, n, a in ex.links.held(0)]
+        # the value a lossy entry holds (only when some link loses samples: bipcons.mss)
+        out += [(("last",), n, f"last:{e.target}") for n, e in enumerate(ex.links.entries) if e.loss]
     return out
 
 
@@ -214,13 +220,18 @@ class _Loop:
             self.steps = self.steps * int(v) // math.gcd(self.steps, int(v))
         self.lock = threading.Lock()
         self._last: tuple[float, Execution] | None = None   # (h, execution) of the last pass
+        # bipcons.mss: per analysed link (st.lossy order) is the sample of this step delivered
+        self.delivered: np.ndarray | None = None
         self.width = None
         N = scenario.n_followers
         with self._execution(_GENERIC_H, np.ones(N), width=1) as probe:
             self.cells = _cells(probe)
         self.width = len(self.cells)
         with self._execution(_GENERIC_H, 1.0 + 0.37 * np.arange(1, N + 1) / N) as ex:
-            self.core = _core(self._pass(ex, np.arange(len(self.cells))))
+            seeds = np.arange(len(self.cells))
+            # with forced links: the cells that matter under some delivery pattern (all
+            # delivered, all lost and a few mixed ones); without: the one loss-free map
+            self.core = _core(sum(np.abs(self._pass(ex, seeds)) for _ in self._patterns()))
         self.width = len(self.core)
         self.names = [self.cells[i][2] for i in self.core]
         layout: dict = {"slaves": {}, "bus": {}, "fifo": {}}
@@ -229,8 +240,31 @@ class _Loop:
             if key[0] == "slave":
                 layout["slaves"].setdefault(key[1], {}).setdefault(key[2], []).append(j)
             else:
-                layout[key[0]][name[len(key[0]) + 1:]] = j
+                layout.setdefault(key[0], {})[name[len(key[0]) + 1:]] = j
         self.layout = layout
+
+    def _patterns(self):
+        """Set :attr:`delivered` to each probe pattern in turn (none without forced links)."""
+        L = len(self.st.lossy)
+        if not L:
+            yield None
+            return
+        rng = np.random.default_rng(1)
+        for pat in [np.ones(L, bool), np.zeros(L, bool)] + [rng.random(L) < 0.5 for _ in range(4)]:
+            self.delivered = pat
+            yield pat
+        self.delivered = None
+
+    def _lost(self, names):
+        """``LinkEffects.lost`` forced from :attr:`delivered` (links in ``names`` order)."""
+        at = np.array([names.index(n) for n in self.st.lossy], dtype=np.intp)
+
+        def lost(k):
+            out = np.zeros(len(names), dtype=bool)
+            if self.delivered is not None:
+                out[at] = ~np.asarray(self.delivered, dtype=bool)
+            return out
+        return lost
 
     def _execution(self, h: float, c, *, width=None):
         """The scenario's master on linear slaves, initialised and stepped through one
@@ -247,6 +281,8 @@ class _Loop:
                        algorithm=algorithm(net, comm, self.st.order),
                        manipulators=[ZeroSignals(net.signals)], links=link_effects(net, comm),
                        periods=comm.periods, width=width)
+        if self.st.lossy and ex.links is not None:
+            ex.links.lost = self._lost(list(ex.links.links))   # type: ignore[method-assign]
         ex.initialize()
         ex.run_until(self.steps)
         return ex
@@ -256,6 +292,8 @@ class _Loop:
         out[("bus",)] = ex.bus
         if ex.links is not None:
             out[("fifo",)] = ex.links.buffer
+            if self.st.lossy:       # the held values (LinkEffects has no public name for them yet)
+                out[("last",)] = ex.links._last
         return out
 
     def _index(self, ex, k: int, i: int):

@@ -1,0 +1,870 @@
+"""Mean-square stability of the co-simulation under lossy, bursty and scheduled links (issue 23).
+
+The same step map as :mod:`bipcons.stability` (the real :class:`~bipcons.orchestrator.execution.
+Execution` stepping linear slaves on row-buses, SPEC 9), now with the per-step *delivery* of
+each analysed link forced: ``A(theta)`` is the map of one base step when the links with
+``theta_e = 1`` deliver the sample of that step and the others hold their last value (the
+master's rule for a lost sample). The held value of every analysed entry joins the state
+(``"last:<target>"``).
+
+**Structure of A(theta).** Indicators enter the step where the master delivers the link's
+entries (:meth:`~bipcons.orchestrator.manipulators.LinkEffects.deliver`). When every analysed
+link is delivered in the same call of a step (Jacobi: all agent links; one Gauss-Seidel slave),
+``A(theta) = G1 (L0 + sum_e theta_e L_e) G0`` is *affine*: ``A = A0 + sum_e theta_e B_e`` with
+``A0`` the all-lost map and ``B_e = A(1_e) - A0``. Otherwise (Gauss-Seidel over several slaves,
+loss on the actuation link beside the agent links under Jacobi with feedthrough) a slave later
+in the step reads what an earlier one computed from its own delivered inputs: ``A`` is
+multi-affine (products of indicators along the step) and the analysis enumerates the ``2^L``
+patterns (at most :data:`MAX_PATTERNS`; beyond, it refuses rather than approximate).
+
+**Exact numbers** (per base step; ``q_e = 1 - p_e`` the delivery probability):
+
+* i.i.d. loss: ``rho_ms = rho(E[A kron A])``, applied matrix-free as
+  ``P -> Abar P Abar^T + sum_e q_e (1 - q_e) B_e P B_e^T`` (affine) or
+  ``P -> sum_theta pi(theta) A_theta P A_theta^T`` (enumerated), with ARPACK on a
+  ``LinearOperator``; ``E||z_k||^2`` decays like ``rho_ms^k``, so the mean-square decay rate is
+  ``-ln(rho_ms) / (2 h)`` [1/s]. ``p = 0`` gives ``rho(A)^2``.
+* Gilbert-Elliott loss per link (a two-state chain, first the transition, then the loss drawn
+  in the new state): the Markov jump linear system over the joint chain state ``s`` (Costa,
+  Fragoso, Marques 2005, Thm 3.9): ``X_s' <- E_s'[A (sum_s P(s, s') X_s) A^T]``; MSS iff its
+  spectral radius is < 1 (``2^L`` joint states, at most :data:`MAX_CHAIN_STATES`).
+* periodic delivery schedules: exact over the hyper-period ``T``:
+  ``rho = rho(A(theta_{T-1}) ... A(theta_0))^(1/T)`` (and the second-moment operators composed
+  when random links are present too).
+* worst case over arbitrary delivery sequences in the support: a bracket of the joint spectral
+  radius, ``lower = max rho(product)^(1/len)`` over products (each one a periodic schedule that
+  reproduces it), ``upper = min_X max_theta ||A_theta||_X`` with ``X`` from an SDP (CLARABEL;
+  common quadratic Lyapunov function) when it is small enough, else from the second-moment
+  eigenvector; every upper bound is the norm evaluated in numpy.
+
+Not modelled here: multi-rate periods together with forced links (refused), random delays and
+quantisation (the link models of issue 23 item 1 that this module does not yet analyse).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse.linalg as spla
+
+from . import stability as S
+
+__all__ = ["Burst", "Schedule", "LinkLaws", "PatternMaps", "MeanSquare", "rho_ms", "critical_loss",
+           "critical_gain_ms", "worst_case", "WorstCase", "certify_box_ms", "design_cap_ms",
+           "MAX_PATTERNS", "MAX_CHAIN_STATES"]
+
+#: most delivery patterns enumerated for a multi-affine step map (2^12)
+MAX_PATTERNS = 4096
+#: most joint states of the Gilbert-Elliott chains (2^10)
+MAX_CHAIN_STATES = 1024
+#: the affine structure is re-checked numerically: |A(1) - A0 - sum B_e| <= this * max|A|
+AFFINE_RTOL = 1e-9
+#: the loss grid scanned for p_star before bisection (rho_ms need not be monotone in p)
+P_SCAN = tuple(np.round(np.linspace(0.0, 0.95, 20), 6)) + (0.98, 0.99, 0.995, 0.999)
+
+
+# =========================================================================== link laws
+def _prob(name: str, v) -> float:
+    v = float(v)
+    if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+        raise ValueError(f"{name} must be a probability in [0, 1], got {v!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class Burst:
+    """Gilbert-Elliott loss: ``P(good -> bad) = p_gb``, ``P(bad -> good) = p_bg``, loss
+    probability ``e_g`` in good, ``e_b`` in bad; per base step the state moves first, then the
+    loss is drawn in the new state; stationary start."""
+
+    p_gb: float
+    p_bg: float
+    e_g: float = 0.0
+    e_b: float = 1.0
+
+    def __post_init__(self):
+        for k in ("p_gb", "p_bg", "e_g", "e_b"):
+            object.__setattr__(self, k, _prob(k, getattr(self, k)))
+        if self.p_gb + self.p_bg <= 0:
+            raise ValueError("p_gb + p_bg must be > 0 (a chain that never moves has no stationary law)")
+
+    @property
+    def transition(self) -> np.ndarray:
+        return np.array([[1 - self.p_gb, self.p_gb], [self.p_bg, 1 - self.p_bg]])
+
+    @property
+    def stationary(self) -> np.ndarray:
+        return np.array([self.p_bg, self.p_gb]) / (self.p_gb + self.p_bg)
+
+    @property
+    def loss(self) -> np.ndarray:
+        """Loss probability in (good, bad)."""
+        return np.array([self.e_g, self.e_b])
+
+    @property
+    def mean_loss(self) -> float:
+        return float(self.stationary @ self.loss)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Deterministic delivery: the sample of base step ``k`` is delivered iff
+    ``(k - offset) mod period`` is in ``slots``; otherwise the receiver holds."""
+
+    period: int
+    slots: tuple
+    offset: int = 0
+
+    def __post_init__(self):
+        if not (isinstance(self.period, (int, np.integer)) and self.period >= 1):
+            raise ValueError(f"schedule period must be an integer >= 1, got {self.period!r}")
+        slots = tuple(sorted({int(s) for s in self.slots}))
+        if any(not 0 <= s < self.period for s in slots):
+            raise ValueError(f"schedule slots must lie in [0, {self.period - 1}], got {list(self.slots)}")
+        object.__setattr__(self, "slots", slots)
+        object.__setattr__(self, "offset", int(self.offset))
+
+    def delivered(self, k: int) -> bool:
+        return (k - self.offset) % self.period in self.slots
+
+
+@dataclass(frozen=True)
+class LinkLaws:
+    """What the analysis assumes of each link: i.i.d. ``loss`` (probability per base step),
+    Gilbert-Elliott ``bursts`` or a periodic ``schedule``; links not named deliver every sample.
+    Links from the leader are dropped: its outputs are exogenous (zero in the linear map)."""
+
+    loss: dict = field(default_factory=dict)
+    bursts: dict = field(default_factory=dict)
+    schedules: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "loss", {k: _prob(f"loss of {k}", v) for k, v in dict(self.loss).items()
+                                          if not k.startswith("leader")})
+        object.__setattr__(self, "bursts", {k: v for k, v in dict(self.bursts).items()
+                                            if not k.startswith("leader")})
+        object.__setattr__(self, "schedules", {k: v for k, v in dict(self.schedules).items()
+                                               if not k.startswith("leader")})
+        seen: dict = {}
+        for kind in ("loss", "bursts", "schedules"):
+            for k in getattr(self, kind):
+                if k in seen:
+                    raise ValueError(f"link {k}: given both {seen[k]} and {kind}")
+                seen[k] = kind
+
+    @property
+    def links(self) -> tuple:
+        """The analysed links (sorted): those whose delivery is not always 'every sample'."""
+        return tuple(sorted({k for k, v in self.loss.items() if v > 0} | set(self.bursts)
+                            | set(self.schedules)))
+
+    @property
+    def empty(self) -> bool:
+        return not self.links
+
+    @classmethod
+    def of(cls, scenario, *, loss: float | None = None, links=None) -> "LinkLaws":
+        """The scenario's i.i.d. loss per link (``[communication]``); ``loss`` overrides it on
+        ``links`` (default: every agent link, as ``bipcons run --loss`` does)."""
+        from .orchestrator.network import link_names
+        comm = scenario.communication
+        names = link_names(scenario.graph, scenario.gains.leader_observer)
+        out = {n: comm.link(n, agent=a).loss for n, a in names.items()}
+        if loss is not None:
+            for n in (links if links is not None else [n for n, a in names.items() if a]):
+                out[n] = float(loss)
+        return cls(loss={n: p for n, p in out.items() if p > 0})
+
+    def replace_loss(self, p: float, links) -> "LinkLaws":
+        """These laws with i.i.d. loss ``p`` on ``links``."""
+        return dataclasses.replace(self, loss={**self.loss, **{n: float(p) for n in links}})
+
+    def to_dict(self) -> dict:
+        return {"loss": dict(self.loss),
+                "bursts": {k: dataclasses.asdict(v) for k, v in self.bursts.items()},
+                "schedules": {k: {"period": v.period, "slots": list(v.slots), "offset": v.offset}
+                              for k, v in self.schedules.items()}}
+
+
+# =========================================================================== the maps
+def _bits(L: int) -> np.ndarray:
+    """Every delivery pattern of L links, ``(2^L, L)`` booleans (pattern j: bit e of j)."""
+    j = np.arange(2 ** L)
+    return ((j[:, None] >> np.arange(L)[None, :]) & 1).astype(bool)
+
+
+@dataclass
+class PatternMaps:
+    """The step maps of one ``(h, c)`` under every delivery pattern of ``links``.
+
+    ``affine``: ``A(theta) = A0 + sum_e theta_e B[e]`` (``B`` stacked ``(L, n, n)``); else
+    ``maps[j]`` is ``A`` at pattern ``bits[j]`` (every pattern enumerated). ``stages``: how many
+    deliver calls of a step carry analysed links (1: affine by construction). ``V`` (orthonormal
+    columns) spans the essential coordinates of the whole family (:func:`bipcons.certificate.
+    _reduce`: the sum of the maps' ranges, then the rows read there); the second moments are
+    computed on ``V^T A V``, which has the same nonzero spectrum of ``E[A kron A]``."""
+
+    links: tuple
+    A0: np.ndarray
+    B: np.ndarray
+    affine: bool
+    stages: int
+    maps: np.ndarray | None = None
+    affine_error: float = 0.0
+    names: list = field(default_factory=list)
+    V: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.V is None:
+            from .certificate import _basis
+            fam = [self.A0] + ([self.A0 + Be for Be in self.B] if self.maps is None else list(self.maps))
+            U = _basis(np.hstack(fam))
+            Y = _basis(np.hstack([(U.T @ M @ U).T for M in fam]))
+            self.V = U @ Y
+        V = self.V
+        self.rA0 = V.T @ self.A0 @ V
+        self.rB = np.stack([V.T @ Be @ V for Be in self.B]) if len(self.B) else np.zeros((0,) + self.rA0.shape)
+        self.rmaps = None if self.maps is None else np.stack([V.T @ M @ V for M in self.maps])
+
+    @property
+    def n(self) -> int:
+        """States of the full map."""
+        return self.A0.shape[0]
+
+    @property
+    def dim(self) -> int:
+        """Essential coordinates (where the second moments are computed)."""
+        return self.rA0.shape[0]
+
+    def at(self, delivered) -> np.ndarray:
+        """``A`` (full) at one pattern (booleans per link)."""
+        d = np.asarray(delivered, dtype=bool)
+        if self.maps is not None:
+            return self.maps[int(np.sum(d.astype(np.int64) << np.arange(len(d))))]
+        return self.A0 + np.tensordot(d.astype(float), self.B, axes=1)
+
+    def all_maps(self, *, reduced: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """``(bits, maps)``: every pattern and its map (full, or on the essential coordinates)."""
+        bits = _bits(len(self.links))
+        A0, B, maps = (self.rA0, self.rB, self.rmaps) if reduced else (self.A0, self.B, self.maps)
+        if maps is not None:
+            return bits, maps
+        return bits, A0[None] + np.tensordot(bits.astype(float), B, axes=1)
+
+    # ------------------------------------------------------------ second moments
+    def operator(self, q: np.ndarray, *, reduced: bool = True):
+        """``P -> E[A P A^T]`` for independent deliveries with probabilities ``q`` (per link),
+        on the essential coordinates (``reduced``) or the full state."""
+        q = np.asarray(q, dtype=float)
+        A0, B, maps = (self.rA0, self.rB, self.rmaps) if reduced else (self.A0, self.B, self.maps)
+        if maps is None:
+            Abar = A0 + np.tensordot(q, B, axes=1)
+            w = q * (1.0 - q)
+            live = [(float(w[e]), *_lowrank(B[e])) for e in range(len(q)) if w[e] > 0]
+
+            def apply(P):
+                out = Abar @ P @ Abar.T
+                for we, F, G in live:
+                    out += we * (F @ (G.T @ P @ G) @ F.T)
+                return out
+            return apply
+        Ms, ws = self._weighted(q, maps)
+
+        def apply_enum(P):
+            AP = np.matmul(Ms, P)
+            return np.einsum("k,kij,klj->il", ws, AP, Ms, optimize=True)
+        return apply_enum
+
+
+    @staticmethod
+    def _weighted(q, maps):
+        bits = _bits(len(q))
+        pi = np.prod(np.where(bits, q, 1.0 - q), axis=1)
+        keep = pi > 0
+        return maps[keep], pi[keep]
+
+    def kron(self, q: np.ndarray) -> np.ndarray:
+        """``E[A kron A]`` on the essential coordinates, formed (small cases and tests)."""
+        q = np.asarray(q, dtype=float)
+        if self.rmaps is None:
+            Abar = self.rA0 + np.tensordot(q, self.rB, axes=1)
+            K = np.kron(Abar, Abar)
+            for e in range(len(q)):
+                K += q[e] * (1 - q[e]) * np.kron(self.rB[e], self.rB[e])
+            return K
+        Ms, ws = self._weighted(q, self.rmaps)
+        return sum(w * np.kron(M, M) for w, M in zip(ws, Ms))
+
+
+def _lowrank(B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``B = F G^T`` with the rank of ``B`` (``B_e`` touches the receiver's cells only)."""
+    U, s, Vt = np.linalg.svd(B)
+    r = int(np.sum(s > 1e-14 * max(float(s[0]) if s.size else 0.0, 1e-300)))
+    return U[:, :r] * s[:r], Vt[:r].T
+
+
+#: below this many unknowns (blocks x n (n + 1) / 2) the second-moment operator is formed and
+#: its eigenvalues computed densely; above, ARPACK on the matrix-free operator
+DENSE_MAX = 1200
+
+
+def _radius(apply, n: int, *, blocks: int = 1, dense=None) -> float:
+    """Spectral radius of a positive linear map on ``blocks`` stacked symmetric ``n x n``
+    matrices (``P -> sum A P A^T`` maps the PSD cone into itself; its radius is an eigenvalue
+    with a PSD eigenvector (Krein-Rutman), so the symmetric matrices suffice: ``n (n + 1) / 2``
+    unknowns per block). ``dense``: a callable forming the matrix on ``vec``, used when small."""
+    iu = np.tril_indices(n)
+    m = len(iu[0])
+    dim = blocks * m
+    if dim == 0:
+        return 0.0
+    if dense is not None and dim <= DENSE_MAX and blocks == 1:
+        K = dense()
+        lin = np.arange(n * n).reshape(n, n)
+        D = np.zeros((n * n, m))                 # vech -> vec (duplication)
+        D[lin[iu], np.arange(m)] = 1.0
+        D[lin.T[iu], np.arange(m)] = 1.0
+        Ks = K[lin[iu]] @ D                     # vec -> vech: the lower triangle
+        return float(np.abs(np.linalg.eigvals(Ks)).max())
+
+    def unpack(v):
+        X = np.zeros((blocks, n, n))
+        X[:, iu[0], iu[1]] = v.reshape(blocks, m)
+        X = X + np.swapaxes(X, 1, 2)
+        X[:, np.arange(n), np.arange(n)] *= 0.5
+        return X
+
+    def mv(v):
+        v = np.asarray(v)
+        if np.iscomplexobj(v):
+            return mv(v.real) + 1j * mv(v.imag)
+        X = unpack(v)
+        Y = np.asarray(apply(X if blocks > 1 else X[0])).reshape(blocks, n, n)
+        return Y[:, iu[0], iu[1]].reshape(-1)
+    op = spla.LinearOperator((dim, dim), matvec=mv, dtype=float)
+    k = min(6, dim - 2)
+    v0 = np.tile(np.eye(n)[iu], blocks)
+    try:
+        ev = spla.eigs(op, k=k, which="LM", tol=1e-9, ncv=min(dim - 1, 64), maxiter=50 * dim, v0=v0,
+                       return_eigenvectors=False)
+        top = float(np.abs(ev).max())
+    except spla.ArpackNoConvergence as e:
+        top = float(np.abs(e.eigenvalues).max()) if len(e.eigenvalues) else math.nan
+    # Collatz-Wielandt on the PSD cone from a power iterate X > 0: lo X <= L(X) <= up X gives
+    # lo <= rho <= up; a clustered top of the spectrum (many near-equal local modes) is where
+    # Krylov methods converge slowly, so the radius is never reported outside this bracket
+    lo, up = _cw_bracket(lambda X: np.asarray(apply(X if blocks > 1 else X[0])).reshape(blocks, n, n),
+                         n, blocks)
+    if not (lo <= top <= up):
+        top = min(max(top, lo), up) if math.isfinite(top) else 0.5 * (lo + up)
+    return top
+
+
+def _cw_bracket(apply, n: int, blocks: int, iters: int = 200) -> tuple[float, float]:
+    """``(lo, up)`` with ``lo <= rho <= up`` (Collatz-Wielandt on the PSD cone, block-diagonal
+    PSD matrices for a Markov jump system) from ``iters`` power steps started at the identity."""
+    X = np.broadcast_to(np.eye(n), (blocks, n, n)).copy()
+    for _ in range(iters):
+        Y = apply(X)
+        X = Y / max(float(np.abs(Y).max()), 1e-300)
+    X = 0.5 * (X + np.swapaxes(X, 1, 2)) + 1e-12 * np.eye(n)
+    Y = apply(X)
+    lo, up = math.inf, -math.inf
+    for b in range(blocks):
+        w, U = np.linalg.eigh(X[b])
+        if w.min() <= 0:
+            return 0.0, math.inf
+        R = U / np.sqrt(w)
+        ev = np.linalg.eigvalsh(R.T @ (0.5 * (Y[b] + Y[b].T)) @ R)
+        lo, up = min(lo, float(ev[0])), max(up, float(ev[-1]))
+    return max(lo, 0.0), up
+
+
+class MeanSquare:
+    """The analysis of one scenario, master settings and link laws: pattern maps per
+    ``(h, c)`` (cached), ``rho_ms``, ``rho`` over a schedule's hyper-period."""
+
+    def __init__(self, scenario, laws: LinkLaws, settings: S.LoopSettings | None = None):
+        self.scenario, self.laws = scenario, laws
+        st = settings or S.LoopSettings.of(scenario)
+        self.links = laws.links
+        self.st = dataclasses.replace(st, lossy=self.links)
+        self.loop = S._loop(scenario, self.st)
+        if self.links and self.loop.steps != 1:
+            raise ValueError("multi-rate periods together with lossy or scheduled links are not analysed "
+                             "(the lifted map would switch inside its hyper-period)")
+        n_chain = 2 ** len(laws.bursts)
+        if n_chain > MAX_CHAIN_STATES:
+            raise ValueError(f"{len(laws.bursts)} Gilbert-Elliott links give {n_chain} joint chain "
+                             f"states (more than {MAX_CHAIN_STATES}): not analysed exactly")
+        self._cache: dict = {}
+        self._stages: int | None = None
+
+    @property
+    def names(self) -> list:
+        return list(self.loop.names)
+
+    def stages(self) -> int:
+        """How many deliver calls of one base step carry an analysed link."""
+        if self._stages is None:
+            self._stages = _count_stages(self.loop, self.links)
+        return self._stages
+
+    def _map(self, h: float, c, delivered) -> np.ndarray:
+        self.loop.delivered = np.asarray(delivered, dtype=bool)
+        try:
+            return self.loop.map(float(h), c)
+        finally:
+            self.loop.delivered = None
+
+    def maps(self, h: float, c) -> PatternMaps:
+        """The pattern maps at ``(h, c)`` (``c`` uniform or per follower)."""
+        cv = tuple(np.broadcast_to(np.asarray(c, dtype=float), (self.scenario.n_followers,)).tolist())
+        key = (float(h), cv)
+        got = self._cache.get(key)
+        if got is not None:
+            return got
+        L = len(self.links)
+        A0 = self._map(h, cv, np.zeros(L, bool))
+        B = np.stack([self._map(h, cv, np.eye(L, dtype=bool)[e]) - A0 for e in range(L)]) if L else \
+            np.zeros((0,) + A0.shape)
+        stages = self.stages() if L else 0
+        A1 = self._map(h, cv, np.ones(L, bool))
+        scale = max(float(np.abs(A1).max()), float(np.abs(A0).max()), 1e-300)
+        err = float(np.abs(A1 - A0 - B.sum(axis=0)).max()) / scale if L else 0.0
+        if stages <= 1:
+            if err > AFFINE_RTOL:      # the structural argument and the numbers must agree
+                raise RuntimeError(f"the step map should be affine in the deliveries (one stage) but "
+                                   f"A(1) - A0 - sum B_e = {err:.3g} (relative)")
+            pm = PatternMaps(self.links, A0, B, True, stages, affine_error=err, names=self.names)
+        else:
+            if 2 ** L > MAX_PATTERNS:
+                raise ValueError(f"{L} lossy links delivered at {stages} points of a step make the step map "
+                                 f"multi-affine; {2 ** L} patterns exceed the {MAX_PATTERNS} enumerated "
+                                 "exactly (use Jacobi or fewer lossy links)")
+            bits = _bits(L)
+            maps = np.stack([self._map(h, cv, b) for b in bits])
+            pm = PatternMaps(self.links, A0, B, False, stages, maps=maps, affine_error=err, names=self.names)
+        if len(self._cache) > 64:
+            self._cache.clear()
+        self._cache[key] = pm
+        return pm
+
+    # ------------------------------------------------------------ numbers
+    def q_static(self, laws: LinkLaws | None = None) -> np.ndarray:
+        """Delivery probabilities of the i.i.d. links (1 for the others)."""
+        laws = laws or self.laws
+        return np.array([1.0 - laws.loss.get(n, 0.0) for n in self.links])
+
+    def rho_ms(self, h: float, c, laws: LinkLaws | None = None) -> float:
+        """Spectral radius of the second-moment operator per base step (see the module docstring)."""
+        laws = laws or self.laws
+        if tuple(laws.links) != tuple(self.links) and not set(laws.links) <= set(self.links):
+            raise ValueError("laws name links this analysis was not built for")
+        pm = self.maps(h, c)
+        n = pm.dim
+        if not self.links:
+            return float(np.abs(np.linalg.eigvals(pm.A0)).max()) ** 2 if pm.n else 0.0
+        if laws.schedules:
+            return self._scheduled_ms(pm, laws)
+        if laws.bursts:
+            return self._markov_ms(pm, laws)
+        q = self.q_static(laws)
+        return _radius(pm.operator(q), n, dense=lambda: pm.kron(q))
+
+    def _chain(self, laws: LinkLaws):
+        """Joint Gilbert-Elliott chain: ``(links, transitions, q per joint state (S, L))``."""
+        bl = sorted(laws.bursts)
+        base = self.q_static(laws)
+        idx = [self.links.index(n) for n in bl]
+        states = _bits(len(bl))          # True: bad
+        Q = np.repeat(base[None], len(states), axis=0)
+        for j, n in enumerate(bl):
+            b = laws.bursts[n]
+            Q[:, idx[j]] = 1.0 - np.where(states[:, j], b.e_b, b.e_g)
+        return bl, [laws.bursts[n].transition for n in bl], Q
+
+    def _markov_ms(self, pm: PatternMaps, laws: LinkLaws) -> float:
+        bl, Ps, Q = self._chain(laws)
+        ops = [pm.operator(q) for q in Q]
+        nb, n = len(bl), pm.dim
+
+        def apply(X):          # X: (S, n, n), S = 2^nb, state j has bit e = chain e is bad
+            Y = X.reshape((2,) * nb + (n, n))  # axis nb-1-e is chain e (C order of bits)
+            for e, P in enumerate(Ps):
+                ax = nb - 1 - e
+                Y = np.moveaxis(np.tensordot(P, Y, axes=([0], [ax])), 0, ax)
+            Y = Y.reshape(X.shape)
+            return np.stack([op(Y[s]) for s, op in enumerate(ops)])
+        return _radius(apply, n, blocks=2 ** nb)
+
+    def schedule_patterns(self, laws: LinkLaws | None = None) -> np.ndarray:
+        """Per base step of the hyper-period: which scheduled links deliver (``(T, L)``; the
+        other links: True)."""
+        laws = laws or self.laws
+        T = 1
+        for sc in laws.schedules.values():
+            T = T * sc.period // math.gcd(T, sc.period)
+        out = np.ones((T, len(self.links)), dtype=bool)
+        for n, sc in laws.schedules.items():
+            e = self.links.index(n)
+            out[:, e] = [sc.delivered(k) for k in range(T)]
+        return out
+
+    def hyper_rho(self, h: float, c, laws: LinkLaws | None = None) -> float:
+        """Deterministic schedules only: ``rho(A_{T-1} ... A_0)^(1/T)`` per base step."""
+        laws = laws or self.laws
+        if laws.loss and any(v > 0 for v in laws.loss.values()) or laws.bursts:
+            raise ValueError("hyper_rho is for deterministic schedules; with random links use rho_ms")
+        pm = self.maps(h, c)
+        pats = self.schedule_patterns(laws)
+        M = np.eye(pm.n)
+        for d in pats:
+            M = pm.at(d) @ M
+        return float(np.abs(np.linalg.eigvals(M)).max()) ** (1.0 / len(pats))
+
+    def _scheduled_ms(self, pm: PatternMaps, laws: LinkLaws) -> float:
+        if laws.bursts:
+            raise ValueError("schedules together with Gilbert-Elliott links are not analysed")
+        pats = self.schedule_patterns(laws)
+        q0 = self.q_static(laws)
+        ops = [pm.operator(np.where(d, q0, 0.0)) for d in pats]
+
+        def apply(P):
+            for op in ops:
+                P = op(P)
+            return P
+        return _radius(apply, pm.dim) ** (1.0 / len(pats))
+
+
+def _count_stages(loop, links) -> int:
+    """Run one base step of ``loop``'s master and count the deliver calls that carry an entry
+    of ``links`` (the structure of ``A(theta)``: 1 call = affine)."""
+    ex = loop._execution(S._GENERIC_H, np.ones(loop.scenario.n_followers))
+    try:
+        fx = ex.links
+        calls: list = []
+        inner = fx.deliver
+
+        def deliver(k, idx):
+            n = fx._subset(idx)
+            names = {fx.entries[i].link for i in n} & set(links)
+            if names:
+                calls.append(names)
+            return inner(k, idx)
+        fx.deliver = deliver              # type: ignore[method-assign]
+        ex.run_until(ex.k + 1)
+    finally:
+        ex.close()
+    return len(calls)
+
+
+# =========================================================================== front doors
+def _settings(scenario, settings):
+    return settings or S.LoopSettings.of(scenario)
+
+
+def rho_ms(scenario, h: float, c, laws: LinkLaws | None = None, *, loss: float | None = None,
+           settings: S.LoopSettings | None = None) -> float:
+    """``rho_ms(h, c)`` of ``scenario`` under ``laws`` (default: its own links, or ``loss`` on
+    every agent link)."""
+    laws = laws if laws is not None else LinkLaws.of(scenario, loss=loss)
+    return MeanSquare(scenario, laws, _settings(scenario, settings)).rho_ms(h, c)
+
+
+def _bisect_p(f, lo: float, hi: float, rtol: float = 1e-4) -> float:
+    for _ in range(60):
+        if hi - lo <= rtol * max(hi, 1e-12):
+            break
+        mid = 0.5 * (lo + hi)
+        if f(mid) >= 1.0:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
+
+
+def critical_loss(scenario, h: float, c, *, links=None, laws: LinkLaws | None = None,
+                  settings: S.LoopSettings | None = None, scan=P_SCAN) -> float | None:
+    """``p_star(h, c)``: the smallest i.i.d. loss ``p`` on ``links`` (default every agent link)
+    with ``rho_ms >= 1``: the first point of ``scan`` where it holds, refined by bisection
+    from the point before (rtol 1e-4); ``None`` when ``rho_ms < 1`` on the whole scan."""
+    from .orchestrator.network import link_names
+    names = link_names(scenario.graph, scenario.gains.leader_observer)
+    links = tuple(sorted(links if links is not None else [n for n, a in names.items() if a]))
+    base = laws or LinkLaws()
+    top = base.replace_loss(0.5, links)
+    ms = MeanSquare(scenario, top, _settings(scenario, settings))
+    f = lambda p: ms.rho_ms(h, c, base.replace_loss(p, links))  # noqa: E731
+    prev = None
+    for p in scan:
+        if f(float(p)) >= 1.0:
+            return float(p) if prev is None else _bisect_p(f, prev, float(p))
+        prev = float(p)
+    return None
+
+
+def critical_gain_ms(scenario, h: float, laws: LinkLaws, *, c_min: float = 1e-3, c_max: float = 20.0,
+                     settings: S.LoopSettings | None = None, n_scan: int = 48) -> float | None:
+    """``c_star(h, p)``: the smallest uniform ``c`` in ``[c_min, c_max]`` with ``rho_ms >= 1``."""
+    ms = MeanSquare(scenario, laws, _settings(scenario, settings))
+    f = lambda cc: ms.rho_ms(h, cc)  # noqa: E731
+    prev = None
+    for cc in np.geomspace(c_min, c_max, n_scan):
+        if f(cc) >= 1.0:
+            return float(cc) if prev is None else S._bisect(f, prev, float(cc))
+        prev = float(cc)
+    return None
+
+
+# =========================================================================== worst case
+@dataclass
+class WorstCase:
+    """A bracket of the joint spectral radius (per base step) over arbitrary delivery sequences
+    of ``links`` (each analysed link free to deliver or hold at every step)."""
+
+    lower: float
+    upper: float
+    upper_from: str
+    schedule: dict            # link -> Schedule reproducing ``lower`` (period = product length)
+    product_length: int
+    n_maps: int
+    wall: float
+
+    def to_dict(self) -> dict:
+        return {"lower": self.lower, "upper": self.upper, "upper_from": self.upper_from,
+                "product_length": self.product_length, "n_maps": self.n_maps, "wall_s": self.wall,
+                "schedule": {k: {"period": v.period, "slots": list(v.slots), "offset": v.offset}
+                             for k, v in self.schedule.items()}}
+
+
+def _norm_bound(maps: np.ndarray, X: np.ndarray) -> float:
+    """``max_i ||A_i||_X`` with ``||z||_X = sqrt(z^T X z)`` (an upper bound of the JSR)."""
+    T = np.linalg.cholesky(0.5 * (X + X.T)).T
+    Ti = np.linalg.inv(T)
+    return max(float(np.linalg.norm(T @ A @ Ti, 2)) for A in maps)
+
+
+def _reduced(maps):
+    """The maps on their essential coordinates (:func:`bipcons.certificate._reduce`): the JSR
+    and the second moments are those of the reduced maps."""
+    from .certificate import _reduce
+    _, _, A = _reduce(list(maps))
+    return np.stack(A)
+
+
+def worst_case(ms: MeanSquare, h: float, c, *, max_len: int = 6, beam: int = 64,
+               sdp_max: int = 6000) -> WorstCase:
+    """Bracket the JSR of ``{A(theta)}`` (every delivery pattern of the analysed links).
+
+    Lower: beam search over products (all of length 1 and 2 when the beam holds them, then the
+    ``beam`` best extended by every map) of ``rho(product)^(1/len)``. Upper: ``max_i ||A_i||_X``
+    for ``X`` = identity, the Lyapunov matrix of the worst single map mix, and (when ``n^2 *
+    patterns <= sdp_max * n``) the SDP ``min gamma: A_i^T X A_i <= gamma^2 X`` by bisection;
+    each bound evaluated in numpy."""
+    t0 = time.perf_counter()
+    pm = ms.maps(h, c)
+    bits, maps = pm.all_maps()
+    red = _reduced(maps)
+    K = len(red)
+    best, best_seq = 0.0, (0,)
+    level = [((i,), red[i]) for i in range(K)]
+    for length in range(1, max_len + 1):
+        scored = []
+        for seq, P in level:
+            r = float(np.abs(np.linalg.eigvals(P)).max()) ** (1.0 / length) if P.size else 0.0
+            scored.append((r, seq, P))
+            if r > best + 1e-12:
+                best, best_seq = r, seq
+        if length == max_len:
+            break
+        scored.sort(key=lambda t: -t[0])
+        keep = scored[:beam]
+        level = [(seq + (i,), red[i] @ P) for _, seq, P in keep for i in range(K)]
+    # upper bounds
+    n = red.shape[1]
+    cands = [("identity", np.eye(n))]
+    try:
+        Abar = red.mean(axis=0)
+        if float(np.abs(np.linalg.eigvals(Abar)).max()) < 1:
+            cands.append(("Lyapunov of the mean map", scipy.linalg.solve_discrete_lyapunov(Abar.T, np.eye(n))))
+    except (np.linalg.LinAlgError, ValueError):
+        pass
+    up, up_from = math.inf, ""
+    for name, X in cands:
+        try:
+            v = _norm_bound(red, X)
+        except np.linalg.LinAlgError:
+            continue
+        if v < up:
+            up, up_from = v, f"max-norm bound ({name})"
+    if n * K <= sdp_max:
+        X = _sdp_bound(red, best, up)
+        if X is not None:
+            v = _norm_bound(red, X)
+            if v < up:
+                up, up_from = v, "common quadratic Lyapunov function (SDP, CLARABEL; norm re-checked in numpy)"
+    seq = best_seq[::-1]      # applied first to last
+    sched = {}
+    for e, name in enumerate(pm.links):
+        sched[name] = Schedule(period=len(seq), slots=tuple(j for j, i in enumerate(seq) if bits[i][e]))
+    return WorstCase(lower=best, upper=up, upper_from=up_from, schedule=sched, product_length=len(seq),
+                     n_maps=K, wall=time.perf_counter() - t0)
+
+
+def _sdp_bound(maps, lo: float, hi: float, *, iters: int = 8, kappa: float = 1e4):
+    """The ``X`` of the smallest ``gamma`` in ``[lo, hi]`` (bisection) with ``A_i^T X A_i <=
+    gamma^2 X``, ``I <= X <= kappa I`` feasible (CLARABEL), or None."""
+    import cvxpy as cp
+
+    from .lmi import _common
+    n = maps.shape[1]
+    X = cp.Variable((n, n), symmetric=True)
+    g2 = cp.Parameter(nonneg=True)
+    t = cp.Variable()
+    cons = [X >> np.eye(n), X << kappa * np.eye(n)]
+    for A in maps:
+        F = A.T @ X @ A - g2 * X
+        cons.append((F + F.T) / 2 << -t * np.eye(n))
+    prob = cp.Problem(cp.Maximize(t), cons)
+    best = None
+    a, b = lo, hi if math.isfinite(hi) else lo * 2 + 1
+    for _ in range(iters):
+        mid = 0.5 * (a + b)
+        g2.value = mid ** 2
+        try:
+            status, _ = _common._solve(prob)
+        except Exception:  # noqa: BLE001 - a solver failure leaves the numpy bounds
+            break
+        ok = X.value is not None and t.value is not None and float(t.value) > 0 and \
+            _common._status_ok(status)[0]
+        if ok:
+            best, b = 0.5 * (X.value + X.value.T), mid
+        else:
+            a = mid
+    return best
+
+
+# =========================================================================== design
+def certify_box_ms(ms: MeanSquare, h: float, lo, hi, *, kappa: float = 1e3):
+    """Mean-square certificate of the gain box ``prod_i [lo_i, hi_i]`` under ``ms.laws``
+    (i.i.d. loss): ``P > 0`` with ``sum_theta pi(theta) A_theta(c_v)^T P A_theta(c_v) < P`` at
+    every vertex ``c_v``. ``A_theta(c)`` is multi-affine in ``c`` with weights that do not
+    depend on ``theta``, so the condition at the vertices holds on the whole box (convexity of
+    ``A -> A^T P A``), for every gain sequence in it: ``E[V(z_{k+1}) | z_k] < V(z_k)``.
+
+    Returns ``(certified, reason, margin)``; ``margin = max_v lambda_max(E_v[A^T P A] - P) /
+    lambda_max(P)`` re-checked in numpy on the essential coordinates (certificate.py's
+    reduction of all vertex and pattern maps)."""
+    from . import certificate as CE
+    if ms.laws.bursts or ms.laws.schedules:
+        raise ValueError("the mean-square cap is designed for i.i.d. loss only")
+    lo, hi = CE._box(lo, hi)
+    free = CE._free(lo, hi)
+    if len(free) > CE.MAX_VERTEX_GAINS:
+        return False, f"not certified: {len(free)} free gains (more than {CE.MAX_VERTEX_GAINS})", math.nan
+    q = ms.q_static()
+    bits = _bits(len(ms.links))
+    pi = np.prod(np.where(bits, q, 1.0 - q), axis=1)
+    keep = pi > 0
+    vert_maps = []
+    for _b, c in CE._corners(lo, hi, free):
+        _, maps = ms.maps(h, c).all_maps()
+        vert_maps.append(maps[keep])
+    w = pi[keep]
+    flat = [M for Ms in vert_maps for M in Ms]
+    U, Y, _ = CE._reduce(flat)
+    red = [[Y.T @ (U.T @ M @ U) @ Y for M in Ms] for Ms in vert_maps]
+    n = Y.shape[1]
+    if n == 0:
+        return True, "certified (nilpotent in one step)", -1.0
+
+    def adj(Ms, P):
+        return sum(wk * (M.T @ P @ M) for wk, M in zip(w, Ms))
+    # conditioning: the stochastic Lyapunov equation at the box centre's vertex mean
+    centre = [sum(Ms[k] for Ms in red) / len(red) for k in range(len(w))]
+    P0 = _stoch_lyap(centre, w)
+    if P0 is None:
+        return False, "not certified: the box centre is not mean-square stable", math.nan
+    T = np.linalg.cholesky(0.5 * (P0 + P0.T)).T
+    Ti = np.linalg.inv(T)
+    tred = [[T @ M @ Ti for M in Ms] for Ms in red]
+
+    def margin_of(X):
+        return max(float(np.linalg.eigvalsh(0.5 * (F + F.T))[-1]) for F in
+                   (adj(Ms, X) - X for Ms in tred)) / float(np.linalg.eigvalsh(X)[-1])
+    X = np.eye(n)
+    m = margin_of(X)
+    if m > -1e-9:
+        import cvxpy as cp
+
+        from .lmi import _common
+        Xv = cp.Variable((n, n), symmetric=True)
+        t = cp.Variable()
+        cons = [Xv >> np.eye(n), Xv << kappa * np.eye(n)]
+        for Ms in tred:
+            F = sum(wk * (M.T @ Xv @ M) for wk, M in zip(w, Ms)) - Xv
+            cons.append((F + F.T) / 2 << -t * np.eye(n))
+        prob = cp.Problem(cp.Maximize(t), cons)
+        status, _ = _common._solve(prob, **CE._SETTINGS)
+        if Xv.value is None:
+            return False, f"not certified: no stochastic Lyapunov function (solver: {status})", math.nan
+        X = 0.5 * (Xv.value + Xv.value.T)
+        m = margin_of(X)
+    if not m < -CE.RECHECK_RTOL:
+        return False, (f"not certified: the numpy re-check gives lambda_max(E[A^T P A] - P) / "
+                       f"lambda_max(P) = {m:.3g}"), m
+    # the re-check in the reduced coordinates themselves (P = T^T X T)
+    P = T.T @ X @ T
+    m2 = max(float(np.linalg.eigvalsh(0.5 * (F + F.T))[-1]) for F in (adj(Ms, P) - P for Ms in red))
+    if not m2 < 0:
+        return False, f"not certified: the re-check in the essential coordinates gives {m2:.3g}", m
+    return True, "certified", m
+
+
+def _stoch_lyap(maps, w) -> np.ndarray | None:
+    """``P`` with ``sum_k w_k A_k^T P A_k - P = -I`` (None if the mean-square operator is not stable)."""
+    n = maps[0].shape[0]
+    K = sum(wk * np.kron(A.T, A.T) for wk, A in zip(w, maps))
+    if float(np.abs(np.linalg.eigvals(K)).max()) >= 1.0:
+        return None
+    P = np.linalg.solve(np.eye(n * n) - K, np.eye(n).reshape(-1)).reshape(n, n)
+    return 0.5 * (P + P.T)
+
+
+def design_cap_ms(scenario, h: float, laws: LinkLaws, *, settings: S.LoopSettings | None = None,
+                  rtol: float = 1e-3, c_limit: float = 20.0) -> dict:
+    """The largest ``c_max`` with the box ``[c_i(0), c_max]`` mean-square certified
+    (:func:`certify_box_ms`) under ``laws``: bisection between ``max_i c_i(0)`` and the uniform
+    ``c_star(h, p)`` (``rho_ms >= 1`` at a uniform vertex: necessary). ``c_max`` None: no cap
+    works (not even the box at ``c_i(0)``)."""
+    t0 = time.perf_counter()
+    ms = MeanSquare(scenario, laws, _settings(scenario, settings))
+    c0 = np.atleast_1d(np.asarray(scenario.initial.c, dtype=float))
+    cst = critical_gain_ms(scenario, h, laws, c_min=float(c0.max()), c_max=c_limit, settings=settings)
+    tried = []
+
+    def cert(top):
+        ok, why, m = certify_box_ms(ms, h, c0, np.maximum(c0, top))
+        tried.append({"c_max": float(top), "certified": ok, "reason": why, "margin": m})
+        return ok
+    low = float(c0.max())
+    out = {"h": float(h), "laws": laws.to_dict(), "c_star_ms": cst, "rho_ms_c0": ms.rho_ms(h, c0),
+           "tried": tried}
+    if not cert(low):
+        return {**out, "c_max": None, "wall_s": time.perf_counter() - t0}
+    high = c_limit if cst is None else cst * (1 - rtol)
+    if high > low and cert(high):
+        return {**out, "c_max": float(high), "wall_s": time.perf_counter() - t0}
+    while high - low > rtol * high:
+        mid = 0.5 * (low + high)
+        if cert(mid):
+            low = mid
+        else:
+            high = mid
+    return {**out, "c_max": float(low), "wall_s": time.perf_counter() - t0}
