@@ -659,7 +659,7 @@ def _reduced(maps):
 
 
 def worst_case(ms: MeanSquare, h: float, c, *, max_len: int = 6, beam: int = 64,
-               sdp_max: int = 6000) -> WorstCase:
+               sdp_max: int = 6000, sdp_iters: int = 8) -> WorstCase:
     """Bracket the JSR of ``{A(theta)}`` (every delivery pattern of the analysed links).
 
     Lower: beam search over products (all of length 1 and 2 when the beam holds them, then the
@@ -704,7 +704,7 @@ def worst_case(ms: MeanSquare, h: float, c, *, max_len: int = 6, beam: int = 64,
         if v < up:
             up, up_from = v, f"max-norm bound ({name})"
     if n * K <= sdp_max:
-        X = _sdp_bound(red, best, up)
+        X = _sdp_bound(red, best, up, iters=sdp_iters)
         if X is not None:
             v = _norm_bound(red, X)
             if v < up:

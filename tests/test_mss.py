@@ -1,0 +1,265 @@
+"""Mean-square stability under lossy, bursty and scheduled links (bipcons.mss), each number
+checked by a second route: p = 0 against today's rho, the affine formula against brute-force
+enumeration of every delivery pattern, rho_ms and the second-moment operator against a
+vectorised Monte Carlo of the linear map (maps taken from the real master one pattern at a
+time), the hyper-period rho against a direct product, the JSR lower bound's schedule against
+the growth it reproduces."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bipcons import mss as Q
+from bipcons import stability as S
+from bipcons.scenario import load
+
+ACT = [f"follower{i}->plant{i}" for i in range(1, 5)]     # the paper's actuation links
+H3, C3 = 3e-3, 1.5425531754645159                        # 0.9 c*(3 ms): loss there destabilises
+
+
+@pytest.fixture(scope="module")
+def paper(paper_scenario):
+    return paper_scenario
+
+
+@pytest.fixture(scope="module")
+def six(root):
+    return load(root / "tests" / "hosts" / "six.toml")
+
+
+def _fresh_maps(ms, h, c):
+    """Every delivery pattern's map straight from the master (no affine structure used)."""
+    L = len(ms.links)
+    bits = Q._bits(L)
+    return bits, np.stack([ms._map(h, c, b) for b in bits])
+
+
+def _mc_second_moment(bits, maps, probs, z0, steps, *, n_seq=100_000, seed=0, chain=None):
+    """E||z_k||^2 at ``steps`` (k values) and its standard error, by simulation: each sequence
+    draws its own delivery pattern per step (i.i.d. with ``probs`` per link, or from ``chain``:
+    ``(links, P, loss per state)`` Gilbert-Elliott per link, stationary start, move then draw).
+    Sequences are exchangeable, so each step sorts them by pattern and applies each pattern's
+    map to one contiguous block."""
+    rng = np.random.default_rng(seed)
+    L = bits.shape[1]
+    code_of = {int(np.sum(b.astype(np.int64) << np.arange(L))): j for j, b in enumerate(bits)}
+    code = 1 << np.arange(L)
+    Z = np.repeat(z0[None, :], n_seq, axis=0)
+    state = None
+    if chain is not None:
+        idx, P, loss = chain
+        stay_bad = np.array([Pj[1, 1] for Pj in P])[:, None]
+        go_bad = np.array([Pj[0, 1] for Pj in P])[:, None]
+        pi_bad = go_bad / (go_bad + 1 - stay_bad)
+        state = rng.random((len(idx), n_seq)) < pi_bad          # True: bad
+    out = {}
+    for k in range(1, max(steps) + 1):
+        deliv = rng.random((L, n_seq)) < probs[:, None]
+        if chain is not None:
+            u = rng.random(state.shape)
+            state = np.where(state, u < stay_bad, u < go_bad)
+            e = np.where(state, loss[:, 1:2], loss[:, 0:1])
+            deliv[idx] = rng.random(state.shape) >= e
+        pat = code @ deliv
+        order = np.argsort(pat, kind="stable")
+        Z, pat = Z[order], pat[order]
+        if state is not None:
+            state = state[:, order]
+        starts = np.flatnonzero(np.r_[True, pat[1:] != pat[:-1]])
+        for a, b in zip(starts, list(starts[1:]) + [n_seq]):
+            Z[a:b] = Z[a:b] @ maps[code_of[int(pat[a])]].T
+        if k in steps:
+            v = np.einsum("ij,ij->i", Z, Z)
+            out[k] = (float(v.mean()), float(v.std(ddof=1) / np.sqrt(n_seq)))
+    return out
+
+
+def _exact_second_moment(apply, z0, steps):
+    P = np.outer(z0, z0)
+    out = {}
+    for k in range(1, max(steps) + 1):
+        P = apply(P)
+        if k in steps:
+            out[k] = float(np.trace(P))
+    return out
+
+
+# --------------------------------------------------------------------------- p = 0
+@pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel"])
+def test_no_loss_gives_rho_squared(paper, scheme):
+    st = S.LoopSettings.of(paper, scheme=scheme)
+    ms = Q.MeanSquare(paper, Q.LinkLaws.of(paper, loss=0.5), st)
+    rho = S.spectral_radius(paper, 1e-3, 1.0, st)
+    r0 = ms.rho_ms(1e-3, 1.0, Q.LinkLaws.of(paper, loss=0.0).replace_loss(0.0, ms.links))
+    assert abs(r0 - rho ** 2) <= 1e-12 * rho ** 2
+    # and the loss-free analysis itself is untouched by the held-value cells
+    assert S.spectral_radius(paper, 1e-3, 1.0, st) == rho
+
+
+# --------------------------------------------------------------------------- structure
+def test_affine_formula_against_every_pattern(paper):
+    """Jacobi, loss on the four actuation links (one deliver call): E[A kron A] from
+    Abar kron Abar + sum q(1-q) B kron B equals the sum over the 16 patterns' own maps."""
+    laws = Q.LinkLaws.of(paper, loss=0.4, links=ACT)
+    ms = Q.MeanSquare(paper, laws)
+    pm = ms.maps(H3, C3)
+    assert pm.affine and pm.stages == 1
+    bits, maps = _fresh_maps(ms, H3, C3)
+    q = np.array([0.6, 0.5, 0.8, 0.3])
+    pi = np.prod(np.where(bits, q, 1 - q), axis=1)
+    V = pm.V
+    brute = sum(w * np.kron(V.T @ M @ V, V.T @ M @ V) for w, M in zip(pi, maps))
+    assert np.abs(pm.kron(q) - brute).max() <= 1e-12 * np.abs(brute).max()
+
+
+def test_gauss_seidel_is_multi_affine_and_enumerated(paper):
+    st = S.LoopSettings.of(paper, scheme="gauss-seidel")
+    ms = Q.MeanSquare(paper, Q.LinkLaws.of(paper, loss=0.3), st)
+    pm = ms.maps(1e-3, 2.0)
+    assert not pm.affine and pm.stages > 1
+    assert pm.affine_error > 1e-8          # products of indicators along the sweep: not affine
+    bits, maps = _fresh_maps(ms, 1e-3, 2.0)
+    assert np.array_equal(pm.maps, maps)
+
+
+# --------------------------------------------------------------------------- Monte Carlo
+def test_iid_loss_against_monte_carlo_paper(paper):
+    laws = Q.LinkLaws.of(paper, loss=0.6, links=ACT)
+    ms = Q.MeanSquare(paper, laws)
+    r = ms.rho_ms(H3, C3)
+    assert r > 1.1 > S.spectral_radius(paper, H3, C3) ** 2       # loss destabilises here
+    bits, maps = _fresh_maps(ms, H3, C3)
+    z0 = np.random.default_rng(3).standard_normal(maps.shape[1])
+    steps = (10, 30)
+    mc = _mc_second_moment(bits, maps, np.full(4, 0.4), z0, steps)
+    ex = _exact_second_moment(ms.maps(H3, C3).operator(np.full(4, 0.4), reduced=False), z0, steps)
+    for k in steps:
+        m, se = mc[k]
+        assert abs(m - ex[k]) <= 4 * se, (k, m, ex[k], se)
+    # the growth of the exact second moment is rho_ms (late steps)
+    P = np.outer(z0, z0)
+    op = ms.maps(H3, C3).operator(np.full(4, 0.4), reduced=False)
+    tr = []
+    for _ in range(400):
+        P = op(P)
+        P /= np.trace(P)
+        tr.append(np.trace(op(P)))
+    assert abs(tr[-1] - r) <= 1e-6 * r
+
+
+def test_iid_loss_against_monte_carlo_six(six):
+    act = [f"follower{i}->plant{i}" for i in range(1, 7)][:3]
+    laws = Q.LinkLaws.of(six, loss=0.5, links=act)
+    ms = Q.MeanSquare(six, laws)
+    h, c = 3e-3, 0.9 * S.critical_gain(six, 3e-3)
+    bits, maps = _fresh_maps(ms, h, c)
+    z0 = np.random.default_rng(4).standard_normal(maps.shape[1])
+    steps = (10, 30)
+    mc = _mc_second_moment(bits, maps, np.full(3, 0.5), z0, steps)
+    ex = _exact_second_moment(ms.maps(h, c).operator(np.full(3, 0.5), reduced=False), z0, steps)
+    for k in steps:
+        m, se = mc[k]
+        assert abs(m - ex[k]) <= 4 * se, (k, m, ex[k], se)
+    assert ms.rho_ms(h, c) > 0
+
+
+def test_gilbert_elliott_against_monte_carlo(paper):
+    b = Q.Burst(p_gb=0.2, p_bg=0.1, e_g=0.05, e_b=1.0)     # long bursts: they destabilise
+    laws = Q.LinkLaws(bursts={ACT[0]: b, ACT[1]: b})
+    ms = Q.MeanSquare(paper, laws)
+    r = ms.rho_ms(H3, C3)
+    bits, maps = _fresh_maps(ms, H3, C3)
+    z0 = np.random.default_rng(5).standard_normal(maps.shape[1])
+    steps = (10, 30)
+    mc = _mc_second_moment(bits, maps, np.ones(2), z0, steps,
+                           chain=(np.array([0, 1]), [b.transition] * 2, np.array([b.loss] * 2)))
+    # exact: the Markov jump system's second moments from the stationary joint state
+    bl, Ps, Qs = ms._chain(laws)
+    pm = ms.maps(H3, C3)
+    ops = [pm.operator(q, reduced=False) for q in Qs]
+    Pj = np.kron(Ps[1], Ps[0])      # joint state j: bit e = chain e bad (chain 0 = low bit)
+    pi = np.kron(b.stationary, b.stationary)
+    X = np.array([p * np.outer(z0, z0) for p in pi])
+    ex = {}
+    for k in range(1, max(steps) + 1):
+        Y = np.einsum("st,sij->tij", Pj, X)
+        X = np.array([op(Y[t]) for t, op in enumerate(ops)])
+        if k in steps:
+            ex[k] = float(sum(np.trace(x) for x in X))
+    for k in steps:
+        m, se = mc[k]
+        assert abs(m - ex[k]) <= 4 * se, (k, m, ex[k], se)
+    assert r > 1.05
+    # the radius: growth of the exact recursion
+    for _ in range(400):
+        Y = np.einsum("st,sij->tij", Pj, X)
+        X = np.array([op(Y[t]) for t, op in enumerate(ops)])
+        X /= sum(np.trace(x) for x in X)
+    Y = np.einsum("st,sij->tij", Pj, X)
+    growth = sum(np.trace(op(Y[t])) for t, op in enumerate(ops))
+    assert abs(growth - r) <= 1e-6 * r
+
+
+def test_memoryless_burst_is_iid_loss(paper):
+    laws = Q.LinkLaws.of(paper, loss=0.35, links=ACT[:2])
+    iid = Q.MeanSquare(paper, laws).rho_ms(H3, C3)
+    b = Q.Burst(p_gb=0.3, p_bg=0.7, e_g=0.35, e_b=0.35)
+    ge = Q.MeanSquare(paper, Q.LinkLaws(bursts={ACT[0]: b, ACT[1]: b})).rho_ms(H3, C3)
+    assert abs(ge - iid) <= 1e-8 * iid
+
+
+# --------------------------------------------------------------------------- schedules, worst case
+def test_hyper_period_rho_against_direct_product(paper):
+    laws = Q.LinkLaws(schedules={ACT[0]: Q.Schedule(3, (0,)), ACT[2]: Q.Schedule(2, (1,), offset=1)})
+    ms = Q.MeanSquare(paper, laws)
+    r = ms.hyper_rho(H3, C3)
+    names = list(ms.links)
+    M = np.eye(ms.maps(H3, C3).n)
+    for k in range(6):
+        d = np.array([laws.schedules[n].delivered(k) for n in names])
+        M = ms._map(H3, C3, d) @ M
+    assert abs(r - np.abs(np.linalg.eigvals(M)).max() ** (1 / 6)) <= 1e-12
+    assert abs(ms.rho_ms(H3, C3) - r ** 2) <= 1e-9 * r ** 2
+
+
+def test_worst_case_bracket_and_its_schedule(paper):
+    laws = Q.LinkLaws.of(paper, loss=0.5, links=ACT[:2])
+    ms = Q.MeanSquare(paper, laws)
+    wc = Q.worst_case(ms, H3, C3, max_len=3, beam=8, sdp_max=0)     # numpy norm bounds only
+    assert wc.lower <= wc.upper + 1e-12
+    assert wc.lower >= S.spectral_radius(paper, H3, C3) - 1e-12     # the all-delivered product
+    sched = Q.MeanSquare(paper, Q.LinkLaws(schedules=wc.schedule))
+    # (held values never decay: losing a link for ever is marginal, rho = 1, a defective
+    # eigenvalue whose rounding differs between the full and the reduced maps by ~1e-8)
+    assert abs(sched.hyper_rho(H3, C3) - wc.lower) <= 1e-6 * wc.lower
+    # and the schedule, run on the master's maps from the product's top eigenvector, grows at
+    # that rate period after period
+    pm = ms.maps(H3, C3)
+    T = wc.product_length
+    M = np.eye(pm.n)
+    for k in range(T):
+        M = pm.at([wc.schedule[n].delivered(k) for n in ms.links]) @ M
+    w, V = np.linalg.eig(M)
+    z = V[:, int(np.argmax(np.abs(w)))]
+    z0 = np.linalg.norm(z)
+    for k in range(T * 100):
+        z = pm.at([wc.schedule[n].delivered(k) for n in ms.links]) @ z
+    assert abs((np.linalg.norm(z) / z0) ** (1 / (T * 100)) - wc.lower) <= 1e-6
+
+
+def test_bad_laws_are_refused():
+    with pytest.raises(ValueError, match="probability in"):
+        Q.LinkLaws(loss={"follower2->follower1": 1.5})
+    with pytest.raises(ValueError, match="p_gb"):
+        Q.Burst(p_gb=-0.1, p_bg=0.2)
+    with pytest.raises(ValueError, match="slots"):
+        Q.Schedule(3, (3,))
+
+
+@pytest.mark.slow
+def test_worst_case_sdp_bound_is_an_upper_bound(paper):
+    ms = Q.MeanSquare(paper, Q.LinkLaws.of(paper, loss=0.5, links=ACT[:2]))
+    wc = Q.worst_case(ms, 1e-3, 1.0, max_len=3, beam=8)
+    assert wc.lower <= wc.upper
+    assert wc.lower >= 1.0 - 1e-6        # losing a link for ever holds its value: marginal
