@@ -117,10 +117,10 @@ def _named(option: str, value) -> str:
 def check_delays(entries, *, option: str = "communication.delay",
                  available: int | None = None) -> int:
     """Refuse (:class:`SimulationError`, naming ``option``) link delays whose FIFOs cannot fit
-    in memory: the master keeps ``max delay`` float64 values for each connection with a link
-    effect (``entries``: :func:`bipcons.orchestrator.network.link_entries`). Returns bytes."""
-    effective = [e for e in entries if e.delay or e.loss or e.events]
-    dmax = max((int(e.delay) for e in effective), default=0)
+    in memory: the master keeps ``max delay`` float64 values (a delay pmf: its largest delay)
+    for each connection with a link effect (``entries``: :func:`bipcons.orchestrator.network.link_entries`). Returns bytes."""
+    effective = [e for e in entries if e.active]
+    dmax = max((e.depth for e in effective), default=0)
     need = 8 * len(effective) * max(dmax, 1)
     avail = available_memory() if available is None else available
     if avail is not None and need > avail:
@@ -205,7 +205,7 @@ def preflight(scenario, *, fmt: str = "parquet", plots: bool = False, options: d
                              interval_option=names.get("output_interval", "--output-interval"),
                              t_end_option=names.get("t_end", "--t-end"))
     fmus = 1 + 2 * scenario.n_followers          # the leader, a plant and a follower each
-    if comm.delay or comm.loss or comm.links or comm.events:   # the master has link effects
+    if comm.agent_link().active or comm.links or comm.events:   # the master has link effects
         net = _net.network(scenario)
         fmus = len(net.instances)
         memory += check_delays(_net.link_entries(net, comm), option=names["delay"])

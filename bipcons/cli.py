@@ -42,6 +42,7 @@ from .console import (
     SECONDS,
     Bar,
     Grid,
+    LinkModel,
     after_write,
     announce,
     cap_lines,
@@ -291,22 +292,42 @@ def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
               help="Delay of every agent link, in whole steps (default: the scenario's).")
 @click.option("--loss", type=click.FloatRange(0, 1, max_open=True), default=None,
               help="Packet-loss probability of every agent link (default: the scenario's).")
-@click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the loss draws.")
+@click.option("--seed", type=click.IntRange(min=0), default=None,
+              help="Seed of the loss and delay draws.")
+@click.option("--delay-pmf", type=LinkModel("delay"), default=None,
+              help="Random delay of every agent link: a pmf over whole steps, e.g. "
+                   "0:0.7,1:0.2,3:0.1 (instead of --delay; docs/links.md).")
+@click.option("--burst", type=LinkModel("loss"), default=None,
+              help="Gilbert-Elliott bursty loss of every agent link: P_GB,P_BG[,LOSS_GOOD,"
+                   "LOSS_BAD] (default losses 0 and 1; instead of --loss).")
+@click.option("--schedule", type=LinkModel("schedule"), default=None,
+              help="Every agent link delivers only at steps k with (k - OFFSET) mod PERIOD in "
+                   "STEPS: PERIOD:STEP,STEP,...[@OFFSET], e.g. 4:0,1.")
+@click.option("--quantizer", type=LinkModel("quantizer"), default=None,
+              help="Quantize the values every agent link sends: uniform:STEP or "
+                   "log:DENSITY,U0.")
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
               help="Where built FMUs are cached (default: OUT/fmus).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthrough, delay,
-        loss, seed, fmu_dir, progress):
+        loss, seed, delay_pmf, burst, schedule, quantizer, fmu_dir, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from .api import cosimulate
     from .budget import preflight
+    for a, b, x, y in (("--delay", "--delay-pmf", delay, delay_pmf), ("--loss", "--burst", loss, burst)):
+        if x is not None and y is not None:
+            fail(f"{a} and {b} both set the agent links' {a[2:]}: give one")
+    links = {"delay": delay_pmf if delay_pmf is not None else delay,
+             "loss": burst if burst is not None else loss, "schedule": schedule,
+             "quantizer": quantizer}
     with OutputDir(out) as od:
         s = _load(scenario)
-        names = {"delay": "--delay" if delay is not None else "communication.delay"}
+        names = {"delay": ("--delay" if delay is not None else "--delay-pmf" if delay_pmf is not None
+                           else "communication.delay")}
         try:
             est = preflight(s, fmt=fmt, plots=not no_plots, options=names, h=h,
                             scheme=scheme, t_end=t_end, output_interval=output_interval,
-                            feedthrough=feedthrough, delay=delay, loss=loss, seed=seed)
+                            feedthrough=feedthrough, seed=seed, **links)
         except (SimulationError, ScenarioError, InputError) as e:
             fail(str(e))
         od.reserve(est.disk)
@@ -314,7 +335,7 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
         with Bar("co-simulation", progress) as bar:
             guard(lambda: cosimulate(s, h=h, scheme=scheme, t_end=t_end,
                                       output_interval=output_interval, feedthrough=feedthrough,
-                                      delay=delay, loss=loss, seed=seed, progress=bar,
+                                      seed=seed, progress=bar, **links,
                                       fmu_dir=Path(fmu_dir) if fmu_dir else od.real / "fmus"),
                    od, fmt=fmt, plots=not no_plots, label="run")
 

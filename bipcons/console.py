@@ -104,13 +104,14 @@ def communication_lines(s) -> list[str]:
            + (f", the last one {plan.last_step:.6g} s" if plan.shorter_last_step else "")]
     names = link_names(s.graph, s.gains.leader_observer)
     eff = {n: c.link(n, agent=a) for n, a in names.items()}
-    eff = {n: e for n, e in eff.items() if e.delay or e.loss}
+    eff = {n: e for n, e in eff.items() if e.active}
     if eff:
-        out.append("links: " + "; ".join(
-            f"{n} delay {e.delay} steps" + (f", loss {e.loss:g}" if e.loss else "")
-            for n, e in eff.items()) + (f" (loss seed {c.seed})" if any(e.loss for e in eff.values()) else ""))
+        random = any(e.loss or e.burst or e.delay_pmf for e in eff.values())
+        out.append("links: " + "; ".join(f"{n} {e.text()}" for n, e in eff.items())
+                   + (f" (loss seed {c.seed})" if random else ""))
     if c.periods:
         out.append("periods: " + ", ".join(f"{n} every {p} steps ({p * h:g} s)"
+                                            + (f", offset {c.offsets[n]} steps" if c.offsets.get(n) else "")
                                             for n, p in c.periods.items()))
     for e, t in zip(plan.events, plan.event_times):
         out.append(f"event: at t = {e.t:g} s (from {t:g} s) "
@@ -131,6 +132,93 @@ class Seconds(click.ParamType):
 
 
 SECONDS = Seconds()
+
+
+def _numbers(text: str, what: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise ValueError(f"expected {what}") from None
+
+
+def _pmf(text: str) -> dict:
+    out = {}
+    for item in text.split(","):
+        d, sep, p = item.partition(":")
+        try:
+            out[d.strip()] = float(p)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ValueError("expected DELAY:PROBABILITY pairs separated by commas, e.g. "
+                             "0:0.7,1:0.2,3:0.1")
+    return out
+
+
+def _burst(text: str) -> dict:
+    v = _numbers(text, "P_GB,P_BG or P_GB,P_BG,LOSS_GOOD,LOSS_BAD (numbers), e.g. 0.01,0.25")
+    if len(v) not in (2, 4):
+        raise ValueError(f"expected 2 or 4 numbers (P_GB,P_BG[,LOSS_GOOD,LOSS_BAD]), got {len(v)}")
+    return {"model": "gilbert-elliott", "p_gb": v[0], "p_bg": v[1],
+            **({"loss_good": v[2], "loss_bad": v[3]} if len(v) == 4 else {})}
+
+
+def _schedule(text: str) -> dict:
+    body, _, offset = text.partition("@")
+    period, sep, steps = body.partition(":")
+    try:
+        out = {"period": int(period), "deliver": [int(s) for s in steps.split(",")]}
+        if offset:
+            out["offset"] = int(offset)
+    except ValueError:
+        sep = ""
+    if not sep:
+        raise ValueError("expected PERIOD:STEP,STEP,...[@OFFSET] (whole base steps), e.g. 4:0,1")
+    return out
+
+
+def _quantizer(text: str) -> dict:
+    kind, _, rest = text.partition(":")
+    if kind == "uniform":
+        v = _numbers(rest, "uniform:STEP, e.g. uniform:0.01")
+        if len(v) == 1:
+            return {"kind": "uniform", "step": v[0]}
+    elif kind == "log":
+        v = _numbers(rest, "log:DENSITY,U0, e.g. log:0.9,1e-3")
+        if len(v) == 2:
+            return {"kind": "log", "density": v[0], "u0": v[1]}
+    raise ValueError("expected uniform:STEP or log:DENSITY,U0, e.g. uniform:0.01 or log:0.9,1e-3")
+
+
+class LinkModel(click.ParamType):
+    """A link model given on the command line (``bipcons run --delay-pmf 0:0.7,1:0.3``): parsed
+    into the table a scenario file would hold and checked by the scenario schema's own check of
+    that key (:data:`bipcons.schema.LINK_VALUES`), so the two refuse the same values."""
+
+    PARSERS = {"delay": ("PMF", _pmf), "loss": ("P_GB,P_BG", _burst),
+               "schedule": ("PERIOD:STEPS", _schedule), "quantizer": ("KIND:PARAMS", _quantizer)}
+
+    def __init__(self, key: str):
+        self.key = key
+        self.name, self._parse = self.PARSERS[key]
+
+    def convert(self, value, param, ctx):
+        if not isinstance(value, str):
+            return value
+        from pydantic_core import PydanticCustomError
+
+        from .schema import LINK_VALUES
+        try:
+            table = self._parse(value)
+            LINK_VALUES[self.key](table)
+        except PydanticCustomError as e:      # (a ValueError too)
+            ctx_ = e.context or {}
+            sub = str(ctx_.get("sub", "")).lstrip(".")
+            sub = f"delay {sub}" if sub and self.key == "delay" else sub
+            self.fail(f"{value!r}: {sub + ': ' if sub else ''}{ctx_.get('detail', e)}", param, ctx)
+        except ValueError as e:
+            self.fail(f"{value!r}: {e}", param, ctx)
+        return table
 
 
 def cap_lines(cap, designed, step_observer=None) -> list[str]:

@@ -62,6 +62,10 @@ class DelayPMF:
         idx = np.searchsorted(cdf, rng.random(n), side="right")
         return self.support[np.minimum(idx, len(self.pmf) - 1)]
 
+    def text(self) -> str:
+        pmf = ", ".join(f"{d}: {p:g}" for d, p in self.pmf)
+        return f"delay pmf {{{pmf}}} steps (mean {self.mean:.4g}, at most {self.max})"
+
     def to_dict(self) -> dict:
         """As the TOML table ``{d = p_d, ...}`` (keys are strings in TOML)."""
         return {str(d): p for d, p in self.pmf}
@@ -121,6 +125,11 @@ class GilbertElliott:
         in the good one (``u``: one uniform per step, the link's loss stream)."""
         return u < np.where(bad, self.loss_bad, self.loss_good)
 
+    def text(self) -> str:
+        return (f"Gilbert-Elliott loss (p_gb {self.p_gb:g}, p_bg {self.p_bg:g}, loss_good "
+                f"{self.loss_good:g}, loss_bad {self.loss_bad:g}: loss rate {self.loss_rate:.4g}, "
+                f"mean bad stay {self.mean_burst:.4g} steps)")
+
     def to_dict(self) -> dict:
         return {"model": "gilbert-elliott", "p_gb": self.p_gb, "p_bg": self.p_bg,
                 "loss_good": self.loss_good, "loss_bad": self.loss_bad}
@@ -137,6 +146,10 @@ class Schedule:
     def open(self, k) -> np.ndarray:
         """Whether the link delivers at base step(s) ``k``."""
         return np.isin((np.asarray(k) - self.offset) % self.period, self.deliver)
+
+    def text(self) -> str:
+        return (f"schedule: delivers at k mod {self.period} in {list(self.deliver)}"
+                + (f" (k - {self.offset})" if self.offset else ""))
 
     def to_dict(self) -> dict:
         return {"period": self.period, "deliver": list(self.deliver), "offset": self.offset}
@@ -174,7 +187,47 @@ class Quantizer:
         i = np.where(a > lev / (1 - d), i - 1, np.where(a <= lev / (1 + d), i + 1, i))
         return np.where(pos, np.sign(v) * u0 * rho ** i, 0.0)
 
+    def text(self) -> str:
+        if self.kind == "uniform":
+            return f"uniform quantizer step {self.step:g}"
+        return f"log quantizer density {self.density:g}, u0 {self.u0:g} (sector bound {self.delta:.4g})"
+
     def to_dict(self) -> dict:
         if self.kind == "uniform":
             return {"kind": "uniform", "step": self.step}
         return {"kind": "log", "density": self.density, "u0": self.u0}
+
+
+#: The rule of each model as the master applies it (written into meta.json, for the models a run
+#: uses; ``docs/links.md`` states the same)
+RULES = {
+    "mode": "per link and base step k the receiver gets the sample gathered at step k - a "
+            "(mode a >= 0; before step 0 the value of the initial exchange) or keeps the value "
+            "last delivered to it (mode -1, hold)",
+    "streams": "link number i = the index of the link in sorted name order (link_numbers); "
+               "numpy.random.default_rng(SeedSequence(loss_seed, spawn_key=(i,))): one uniform "
+               "per base step for the loss draw; spawn_key=(i, 1): one uniform per sample for its "
+               "delay; spawn_key=(i, 2): the Gilbert-Elliott start state, then one uniform per "
+               "base step for its transition; drawn in blocks of 4096 steps",
+    "delay": "fixed delay d: mode d (the sample gathered d steps before), -1 at a closed step",
+    "loss": "i.i.d. loss p: the delivery of base step k is dropped (the step is closed) iff "
+            "its loss uniform < p",
+    "delay_pmf": "sample j gets delay d_j drawn from the pmf (inverse CDF of its uniform) and "
+                 "arrives at step j + d_j unless that step is closed; the receiver uses the "
+                 "freshest sample arrived (an older one arriving later is discarded): a newer "
+                 "sample j than the one held arriving at k gives mode k - j; otherwise -1 on a "
+                 "link with loss or a schedule, k - j* (j* the one held) on a link without; -1 "
+                 "before the first arrival",
+    "burst": "Gilbert-Elliott: the chain starts bad with probability p_gb / (p_gb + p_bg); at "
+             "each base step it first moves (good -> bad iff its transition uniform < p_gb, "
+             "bad -> good iff < p_bg), then the step is closed iff the loss uniform < loss_bad "
+             "(bad) or loss_good (good)",
+    "schedule": "the link delivers only at base steps k with (k - offset) mod period in "
+                "deliver; other steps are closed",
+    "quantizer": "applied to the value sent, before the FIFO and the hold: uniform q(v) = "
+                 "step * round(v / step) (halves to even); log: levels +-u0 density^i (i any "
+                 "integer) and 0, v > 0 to u_i with u_i/(1 + delta) < v <= u_i/(1 - delta), "
+                 "delta = (1 - density)/(1 + density), odd",
+    "offsets": "an instance with period p and offset o steps at k = 0 over o base steps, then "
+               "at k with (k - o) mod p == 0 over p; its outputs are read at the end of each step",
+}

@@ -36,6 +36,7 @@ from .errors import InputError, ScenarioError
 from .fieldpath import FieldError, joined, pydantic_problems
 from .gains import design_given, design_settings
 from .graph import SignedDigraph
+from .linkmodels import DelayPMF, GilbertElliott, Quantizer, Schedule
 from .profiles import Profile
 from .renames import file_keys, keywords
 from .schema import CommunicationT, FileT, GainsT, LinkT, ReferenceT, default, scan
@@ -124,10 +125,63 @@ class Initial:
 
 @dataclass(frozen=True)
 class Link:
-    """Effects on one link (all connections from one instance to another)."""
+    """Effects on one link (all connections from one instance to another).
+
+    The file's ``delay`` is a whole number (``delay``) or a pmf (``delay_pmf``), its ``loss`` a
+    probability (``loss``) or a Gilbert-Elliott table (``burst``); the models are those of
+    :mod:`bipcons.linkmodels`, applied by the master as ``docs/links.md`` states."""
 
     delay: int = default(LinkT, "delay")     # whole communication steps (a FIFO per connection)
     loss: float = default(LinkT, "loss")     # Bernoulli probability that a sample is lost
+    delay_pmf: DelayPMF | None = None        # a random delay per sample (instead of delay)
+    burst: GilbertElliott | None = None      # bursty loss (instead of loss)
+    schedule: Schedule | None = None         # delivered at the steps of a period only
+    quantizer: Quantizer | None = None       # of the value sent
+
+    @property
+    def active(self) -> bool:
+        """Whether the link has any effect."""
+        return bool(self.delay or self.loss) or any(
+            v is not None for v in (self.delay_pmf, self.burst, self.schedule, self.quantizer))
+
+    def to_dict(self) -> dict:
+        """The link's table as a file writes it (``delay``/``loss`` a number or a table)."""
+        out: dict = {"delay": self.delay if self.delay_pmf is None else self.delay_pmf.to_dict(),
+                     "loss": self.loss if self.burst is None else self.burst.to_dict()}
+        if self.schedule is not None:
+            out["schedule"] = self.schedule.to_dict()
+        if self.quantizer is not None:
+            out["quantizer"] = self.quantizer.to_dict()
+        return out
+
+    def text(self) -> str:
+        """One phrase: ``delay 2 steps, loss 0.1`` or the models' own words."""
+        parts = [self.delay_pmf.text() if self.delay_pmf is not None else f"delay {self.delay} steps"]
+        if self.burst is not None:
+            parts.append(self.burst.text())
+        elif self.loss:
+            parts.append(f"loss {self.loss:g}")
+        parts += [m.text() for m in (self.schedule, self.quantizer) if m is not None]
+        return ", ".join(parts)
+
+    def rules(self) -> dict:
+        """For meta.json: ``delay`` and ``loss`` always numbers (the fixed delay, the i.i.d.
+        probability; 0 when a model replaces them), each model under its own key."""
+        out: dict = {"delay": self.delay, "loss": self.loss}
+        for key, m in (("delay_pmf", self.delay_pmf), ("burst", self.burst),
+                       ("schedule", self.schedule), ("quantizer", self.quantizer)):
+            if m is not None:
+                out[key] = m.to_dict()
+        return out
+
+    @classmethod
+    def of(cls, t) -> "Link":
+        """The Link of a validated table (:class:`~bipcons.schema.LinkT` or the link keys of
+        :class:`~bipcons.schema.CommunicationT`)."""
+        pmf = t.delay if isinstance(t.delay, DelayPMF) else None
+        burst = t.loss if isinstance(t.loss, GilbertElliott) else None
+        return cls(delay=0 if pmf else t.delay, loss=0.0 if burst else t.loss, delay_pmf=pmf,
+                   burst=burst, schedule=t.schedule, quantizer=t.quantizer)
 
 
 @dataclass(frozen=True)
@@ -171,6 +225,11 @@ class Communication:
     links: dict = field(default_factory=dict)      # name -> Link
     periods: dict = field(default_factory=dict)    # instance name -> integer >= 1
     events: tuple = ()                             # LinkEvent, sorted by t
+    delay_pmf: DelayPMF | None = None              # every agent link (the file's delay = {...})
+    burst: GilbertElliott | None = None            # every agent link (the file's loss = {...})
+    schedule: Schedule | None = None               # every agent link
+    quantizer: Quantizer | None = None             # every agent link
+    offsets: dict = field(default_factory=dict)    # instance name -> 0 <= offset < its period
 
     def __post_init__(self):
         if _LOADING.get():      # the loader has validated the table already
@@ -182,14 +241,23 @@ class Communication:
         """The settings as the ``[communication]`` table of a file (for the validator)."""
         links = self.links
         if isinstance(links, dict):
-            links = {k: {"delay": v.delay, "loss": v.loss} if isinstance(v, Link) else v
-                     for k, v in links.items()}
+            links = {k: v.to_dict() if isinstance(v, Link) else v for k, v in links.items()}
         events: object = self.events
         if isinstance(events, (list, tuple)):
             events = [{"t": e.t, "link": e.link, "weight": e.weight}
                       if isinstance(e, LinkEvent) else e for e in events]
-        return _plain({f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-                      | {"links": links, "events": events})
+        table = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for key, model in (("delay", table.pop("delay_pmf")), ("loss", table.pop("burst"))):
+            if model is not None:
+                if table[key]:
+                    raise ScenarioError(f"communication.{key}: give a number or a "
+                                        f"{'pmf' if key == 'delay' else 'Gilbert-Elliott'} "
+                                        f"table, not both (got {table[key]!r} and {model!r})")
+                table[key] = model
+        for key in ("schedule", "quantizer"):
+            if table[key] is None:
+                del table[key]
+        return _plain(table | {"links": links, "events": events})
 
     @property
     def step(self) -> float:
@@ -203,21 +271,33 @@ class Communication:
         """A copy with the given settings changed (``None``: unchanged), validated; a name that
         is not a setting is refused (:class:`~bipcons.errors.InputError`, with "did you mean")."""
         _known_settings(changes)
-        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+        changes = {k: v for k, v in changes.items() if v is not None}
+        # delay (loss) and delay_pmf (burst) are one setting of the file: a new one replaces both
+        for key, model in (("delay", "delay_pmf"), ("loss", "burst")):
+            if key in changes and model not in changes:
+                changes[model] = None
+            elif model in changes and key not in changes:
+                changes[key] = 0
+        return dataclasses.replace(self, **changes)
 
     def link(self, name: str, *, agent: bool) -> Link:
         """The effects on link ``name`` (``agent``: a link between agents gets the defaults)."""
         if name in self.links:
             return self.links[name]
-        return Link(self.delay, self.loss) if agent else Link()
+        return self.agent_link() if agent else Link()
+
+    def agent_link(self) -> Link:
+        """The effects every agent link gets unless ``links`` names it."""
+        return Link(self.delay, self.loss, self.delay_pmf, self.burst, self.schedule,
+                    self.quantizer)
 
     def to_dict(self) -> dict:
         """Plain values (for meta.json)."""
         return {"h": self.h, "scheme": self.scheme, "feedthrough": self.feedthrough,
                 "output_interval": self.output_interval, "divergence_bound": self.divergence_bound,
-                "delay": self.delay, "loss": self.loss, "seed": self.seed,
-                "links": {k: {"delay": v.delay, "loss": v.loss} for k, v in self.links.items()},
-                "periods": dict(self.periods),
+                **self.agent_link().to_dict(), "seed": self.seed,
+                "links": {k: v.to_dict() for k, v in self.links.items()},
+                "periods": dict(self.periods), "offsets": dict(self.offsets),
                 "events": [{"t": e.t, "link": e.link, "weight": e.weight} for e in self.events]}
 
 
@@ -327,9 +407,9 @@ def _communication_fields(com: CommunicationT) -> dict:
     """The :class:`Communication` fields of a validated ``[communication]`` table."""
     return dict(h=com.h, scheme=com.scheme, output_interval=com.output_interval,
                 divergence_bound=com.divergence_bound, feedthrough=com.feedthrough,
-                delay=com.delay, loss=com.loss, seed=com.seed,
-                links={k: Link(v.delay, v.loss) for k, v in com.links.items()},
-                periods=dict(com.periods),
+                seed=com.seed, **vars(Link.of(com)),
+                links={k: Link.of(v) for k, v in com.links.items()},
+                periods=dict(com.periods), offsets=dict(com.offsets),
                 events=tuple(sorted((LinkEvent(e.t, e.link, e.weight) for e in com.events),
                                     key=lambda e: e.t)))
 

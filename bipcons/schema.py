@@ -94,15 +94,16 @@ import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PlainValidator
+from pydantic import BaseModel, ConfigDict, Field, PlainValidator, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
-from .fieldpath import FieldError, describe
+from .fieldpath import FieldError, describe, pydantic_problems
+from .linkmodels import DelayPMF, GilbertElliott, Quantizer, Schedule
 from .tomlfile import MAX_DEPTH
 
 __all__ = ["FileT", "AgentsT", "GraphT", "GainsT", "DesignT", "LeaderT", "FaultT", "InitialT",
-           "ReferenceT", "LinkT", "EventT", "CommunicationT", "default", "scan", "MAX_INT",
-           "MAX_DEPTH", "MAX_FOLLOWERS"]
+           "ReferenceT", "LinkT", "GilbertElliottT", "ScheduleT", "QuantizerT", "EventT",
+           "CommunicationT", "default", "scan", "MAX_INT", "MAX_DEPTH", "MAX_FOLLOWERS", "LINK_VALUES"]
 
 MAX_INT = 2**63 - 1                          # any integer in a file: |v| <= MAX_INT
 MAX_FOLLOWERS = 10_000                       # the graph is held as a dense N x N matrix
@@ -222,7 +223,6 @@ _NumberOrMatrix = Annotated[Any, PlainValidator(_number_or_matrix)]
 _Positive = Annotated[float, Field(gt=0)]
 _NonNegative = Annotated[float, Field(ge=0)]
 _Count = Annotated[int, Field(ge=0)]
-_Probability = Annotated[float, Field(ge=0, lt=1)]
 _ProfileSpec = Any            # checked by bipcons.profiles.from_spec, which names the sub-path
 
 
@@ -306,9 +306,159 @@ class ReferenceT(_Table):
     dt: _Positive = 1e-3
 
 
+# ----------------------------------------------------------- link models (bipcons.linkmodels)
+_PMF_TOL = 1e-9      # a delay pmf's probabilities sum to 1 within this
+
+
+def _probability(v, sub: str, *, below_one: bool = False) -> float:
+    p = _number(v, sub)
+    if p < 0 or p > 1 or (below_one and p == 1):
+        raise _custom(sub, f"must be in [0, {'1)' if below_one else '1]'}, got {describe(v)}")
+    return p
+
+
+def _delay(v):
+    """``delay``: whole base steps ``>= 0``, or a pmf ``{d = p_d, ...}`` over whole steps
+    (:class:`~bipcons.linkmodels.DelayPMF`)."""
+    if isinstance(v, DelayPMF):
+        v = v.to_dict()
+    if isinstance(v, dict):
+        if not v:
+            raise _custom("", "expected at least one delay = probability entry, got an empty table")
+        pmf = {}
+        for key, p in v.items():
+            text = str(key)
+            if text.startswith("-") and text[1:].isdigit():
+                raise _custom(f".{text}", f"a delay must be >= 0 (whole base steps), got {text}")
+            if not (isinstance(key, int) and not isinstance(key, bool)
+                    or text.isascii() and text.isdigit()):
+                raise _custom(f".{json.dumps(text)}", "expected a delay in whole base steps "
+                              f"(0, 1, 2, ...) as the key, got {json.dumps(text)}")
+            d = int(text)
+            if d > MAX_INT:
+                raise _custom(f".{text}", f"a delay must be at most 2^63 - 1 steps, got {text}")
+            pmf[d] = _probability(p, f".{text}")
+        total = math.fsum(pmf.values())
+        if abs(total - 1) > _PMF_TOL:
+            raise _custom("", f"the probabilities sum to {total:.12g}, expected 1 (within 1e-9)")
+        return DelayPMF(tuple(sorted(pmf.items())))
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise _custom("", "expected an integer" + ("" if _is_number(v) or isinstance(v, bool) else
+                                                   " or a pmf table {d = p_d, ...}") + f", got {describe(v)}")
+    if v < 0:
+        raise _custom("", f"must be >= 0, got {v}")
+    return v
+
+
+def _sub_table(model: type[BaseModel], v, what: str):
+    """``v`` validated by the table ``model``; its first finding as this field's sub-path."""
+    if not isinstance(v, dict):
+        raise _custom("", f"expected {what}, got {describe(v)}")
+    try:
+        return model.model_validate(v)
+    except ValidationError as e:
+        sub, _, detail = pydantic_problems(e, model)[0].partition(": ")
+        raise _custom(f".{sub}" if sub else "", detail) from None
+
+
+class GilbertElliottT(_Table):
+    model: Literal["gilbert-elliott"]
+    p_gb: Annotated[float, Field(ge=0, le=1)]
+    p_bg: Annotated[float, Field(ge=0, le=1)]
+    loss_good: Annotated[float, Field(ge=0, le=1)] = 0.0
+    loss_bad: Annotated[float, Field(ge=0, le=1)] = 1.0
+
+
+def _loss(v):
+    """``loss``: an i.i.d. probability in [0, 1), or a Gilbert-Elliott table
+    (:class:`~bipcons.linkmodels.GilbertElliott`)."""
+    if isinstance(v, GilbertElliott):
+        v = v.to_dict()
+    if isinstance(v, dict):
+        t = _sub_table(GilbertElliottT, v, "a table")
+        if t.p_gb + t.p_bg == 0:
+            raise _custom("", "p_gb + p_bg must be > 0 (a chain that never moves has no "
+                          "stationary law)")
+        ge = GilbertElliott(t.p_gb, t.p_bg, t.loss_good, t.loss_bad)
+        if ge.loss_rate >= 1:
+            raise _custom("", "loses every delivery in the long run (its loss rate is 1)")
+        return ge
+    if not _is_number(v):
+        raise _custom("", 'expected a number or a table {model = "gilbert-elliott", p_gb = .., '
+                      f"p_bg = ..}}, got {describe(v)}")
+    p = _number(v)
+    if p < 0:
+        raise _custom("", f"must be >= 0, got {describe(v)}")
+    if p >= 1:
+        raise _custom("", f"must be < 1, got {describe(v)}")
+    return p
+
+
+class ScheduleT(_Table):
+    period: Annotated[int, Field(ge=1)]
+    deliver: list[Annotated[int, Field(ge=0)]]
+    offset: Annotated[int, Field(ge=0)] = 0
+
+
+def _schedule(v):
+    """``schedule = {period = T, deliver = [s, ...], offset = o}``
+    (:class:`~bipcons.linkmodels.Schedule`)."""
+    if v is None:
+        return None
+    if isinstance(v, Schedule):
+        v = v.to_dict()
+    t = _sub_table(ScheduleT, v, "a table {period = T, deliver = [s, ...]}")
+    if not t.deliver:
+        raise _custom(".deliver", "expected at least one step of the period (the link would "
+                      "never deliver)")
+    for i, s in enumerate(t.deliver):
+        if s >= t.period:
+            raise _custom(f".deliver[{i}]", f"must be < period = {t.period}, got {s}")
+    return Schedule(t.period, tuple(sorted(set(t.deliver))), t.offset)
+
+
+class QuantizerT(_Table):
+    kind: Literal["uniform", "log"]
+    step: _Positive | None = None
+    density: Annotated[float, Field(gt=0, lt=1)] | None = None
+    u0: _Positive | None = None
+
+
+def _quantizer(v):
+    """``quantizer = {kind = "uniform", step = ..}`` or ``{kind = "log", density = .., u0 = ..}``
+    (:class:`~bipcons.linkmodels.Quantizer`)."""
+    if v is None:
+        return None
+    if isinstance(v, Quantizer):
+        v = v.to_dict()
+    t = _sub_table(QuantizerT, v, 'a table {kind = "uniform", step = ..}')
+    need, other = (("step",), ("density", "u0")) if t.kind == "uniform" else (("density", "u0"), ("step",))
+    for k in need:
+        if getattr(t, k) is None:
+            raise _custom(f".{k}", f"missing (required by kind = {json.dumps(t.kind)})")
+    for k in other:
+        if getattr(t, k) is not None:
+            raise _custom(f".{k}", f"not a key of kind = {json.dumps(t.kind)} (it takes "
+                          f"{' and '.join(need)})")
+    return Quantizer(t.kind, step=t.step, density=t.density, u0=t.u0)
+
+
+#: the value checks of the link keys (for options that give the same values, e.g. ``bipcons
+#: run --delay-pmf``): each returns the model or raises a ``PydanticCustomError`` whose context
+#: holds ``sub`` (a path below the key) and ``detail``
+LINK_VALUES = {"delay": _delay, "loss": _loss, "schedule": _schedule, "quantizer": _quantizer}
+
+_Delay = Annotated[Any, PlainValidator(_delay)]
+_Loss = Annotated[Any, PlainValidator(_loss)]
+_ScheduleV = Annotated[Any, PlainValidator(_schedule)]
+_QuantizerV = Annotated[Any, PlainValidator(_quantizer)]
+
+
 class LinkT(_Table):
-    delay: _Count = 0
-    loss: _Probability = 0.0
+    delay: _Delay = 0
+    loss: _Loss = 0.0
+    schedule: _ScheduleV = None
+    quantizer: _QuantizerV = None
 
 
 class EventT(_Table):
@@ -323,12 +473,26 @@ class CommunicationT(_Table):
     output_interval: _Positive = 1e-2
     divergence_bound: _Positive = 1e6
     feedthrough: bool = True
-    delay: _Count = 0
-    loss: _Probability = 0.0
+    delay: _Delay = 0
+    loss: _Loss = 0.0
+    schedule: _ScheduleV = None
+    quantizer: _QuantizerV = None
     seed: _Count = 0
     links: dict[str, LinkT] = Field(default_factory=dict)
     periods: dict[str, Annotated[int, Field(ge=1)]] = Field(default_factory=dict)
+    offsets: dict[str, Annotated[int, Field(ge=0)]] = Field(default_factory=dict)
     events: list[EventT] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _offsets_within_periods(self):
+        for name, o in self.offsets.items():
+            if o and name not in self.periods:
+                raise _custom(f".offsets.{name}", f"an offset needs a period: set "
+                              f"communication.periods.{name} (an offset is < the period), got {o}")
+            if o >= self.periods.get(name, 1):
+                raise _custom(f".offsets.{name}", f"must be < the instance's period "
+                              f"communication.periods.{name} = {self.periods[name]}, got {o}")
+        return self
 
 
 class FileT(_Table):

@@ -79,6 +79,7 @@ class LoopSettings:
     weights: dict = field(default_factory=dict)
     order: tuple | None = None
     observer_u: str = "reported"
+    offsets: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if self.scheme not in ("jacobi", "gauss-seidel"):
@@ -97,7 +98,7 @@ class LoopSettings:
                   if not n.startswith("leader") and comm.link(n, agent=a).delay}
         weights = {e.link: e.weight for e in comm.events if e.t <= at}
         kw = dict(scheme=comm.scheme, feedthrough=comm.feedthrough, delays=delays,
-                  periods=dict(comm.periods), weights=weights)
+                  periods=dict(comm.periods), weights=weights, offsets=dict(comm.offsets))
         kw.update({k: v for k, v in over.items() if v is not None})
         return cls(**kw)
 
@@ -117,13 +118,15 @@ class LoopSettings:
         return cls(scheme=meta.get("scheme", "jacobi"),
                    feedthrough=bool(meta.get("feedthrough", True)), delays=delays,
                    periods=dict(meta.get("periods") or {}), weights=weights,
-                   order=tuple(order) if order else None), step
+                   order=tuple(order) if order else None,
+                   offsets=dict(meta.get("offsets") or {})), step
 
     def key(self) -> tuple:
         """A hashable summary (the cache key of the analysis' master)."""
         return (self.scheme, self.feedthrough, tuple(sorted(self.delays.items())),
                 tuple(sorted(self.periods.items())), tuple(sorted(self.weights.items())),
-                None if self.order is None else tuple(self.order), self.observer_u)
+                None if self.order is None else tuple(self.order), self.observer_u,
+                tuple(sorted(self.offsets.items())))
 
     def communication(self, scenario, h: float):
         """The :class:`~bipcons.scenario.Communication` the master runs with: these settings,
@@ -134,6 +137,7 @@ class LoopSettings:
         return checked(Communication(
             h=h, scheme=self.scheme, feedthrough=self.feedthrough,
             links={n: Link(delay=d) for n, d in self.delays.items()}, periods=dict(self.periods),
+            offsets=dict(self.offsets),
             events=tuple(LinkEvent(0.0, n, w) for n, w in self.weights.items())), scenario)
 
 
@@ -246,7 +250,7 @@ class _Loop:
         ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], plan=Plan.of(comm),
                        algorithm=algorithm(net, comm, self.st.order),
                        manipulators=[ZeroSignals(net.signals)], links=link_effects(net, comm),
-                       periods=comm.periods, width=width)
+                       periods=comm.periods, offsets=comm.offsets, width=width)
         ex.initialize()
         ex.run_until(self.steps)
         return ex
@@ -586,10 +590,11 @@ def analyse(scenario, *, h=None, c=None, scheme=None, feedthrough=None, runs=(),
     h_star = [refine_h(j) for j in range(len(cs))]
     preds = [predict(r, scenario, c_max=max(top, 20.0), observer_u=st.observer_u) for r in runs]
     settings = {"scheme": st.scheme, "feedthrough": st.feedthrough, "delays": dict(st.delays),
-                "periods": dict(st.periods), "weights": dict(st.weights),
+                "periods": dict(st.periods), "offsets": dict(st.offsets), "weights": dict(st.weights),
                 "observer_u": st.observer_u, "scenario": scenario.name,
                 "frozen": "c_i uniform = c; leader observer, theta_hat, leader and faults "
-                          "exogenous; loss-free links",
+                          "exogenous; loss-free links (fixed delays only: delay pmfs, bursty "
+                          "loss, schedules and quantizers are not in rho)",
                 "c_star_rule": "smallest c on the grid with rho >= 1, refined by bisection "
                                "(rtol 1e-4); null if rho < 1 on the whole c grid",
                 "h_star_rule": "smallest h on the grid with rho >= 1, refined by bisection; "

@@ -59,7 +59,10 @@ class _Base:
     Multi-rate (libcosim's decimation convention): a slave with period ``p`` (an integer number
     of base steps, :attr:`Execution.periods`) sets its inputs and steps at base steps with
     ``k % p == 0``, over ``p h`` (cut at the end of the horizon), and its outputs are read (and
-    so seen by the others) at the end of its step, when ``(k + 1) % p == 0``.
+    so seen by the others) at the end of its step, when ``(k + 1) % p == 0``. With a clock
+    offset ``o`` (``0 < o < p``, :attr:`Execution.offsets`) it steps at ``k = 0`` over ``o``
+    base steps, then at every ``k`` with ``(k - o) % p == 0`` over ``p``; its outputs are read
+    at the end of each of its steps.
 
     Link effects (delay, loss, weight events; :class:`~.manipulators.LinkEffects`) act on the
     input bus: every entry is gathered and passed through them once per base step, as soon as
@@ -96,6 +99,7 @@ class _Base:
         self._links = getattr(ex, "links", None)
         periods = getattr(ex, "periods", None) or {}
         self._period = {s.name: int(periods.get(s.name, 1)) for s in ex.slaves}
+        self._offset = dict(getattr(ex, "offsets", None) or {})
         self._multirate = any(p > 1 for p in self._period.values())
 
     def _span(self, s, k: int, t: float, h: float) -> tuple[bool, bool, float, float]:
@@ -105,11 +109,25 @@ class _Base:
             return True, True, t, h
         plan = self._ex.plan
         last = plan.k_end if plan.k_end is not None else k + p
+        o = self._offset.get(s.name, 0)
+        if o:
+            return self._span_offset(p, o, k, t, last)
         steps = k % p == 0
         reads = (k + 1) % p == 0 or k + 1 >= last
         if not steps:
             return False, reads, t, 0.0
         tb = plan.time(min(k + p, last))
+        return True, reads, t, tb - t
+
+    def _span_offset(self, p: int, o: int, k: int, t: float, last: int):
+        """:meth:`_span` of a slave with period ``p`` and clock offset ``0 < o < p``: it steps at
+        ``k = 0`` (to ``k = o``) and at ``k = o, o + p, ...``."""
+        steps = k == 0 or (k - o) % p == 0
+        reads = (k + 1 - o) % p == 0 or k + 1 >= last
+        if not steps:
+            return False, reads, t, 0.0
+        nxt = o if k == 0 else k + p
+        tb = self._ex.plan.time(min(nxt, last))
         return True, reads, t, tb - t
 
 

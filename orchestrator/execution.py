@@ -77,6 +77,19 @@ def _checked_periods(periods, by_name: dict) -> dict:
     return periods
 
 
+def _checked_offsets(offsets, periods: dict, by_name: dict) -> dict:
+    """``{slave name: o}`` with every name a slave's and ``0 <= o <`` its period."""
+    offsets = dict(offsets or {})
+    for name, o in offsets.items():
+        if name not in by_name:
+            raise SimulationError(f"offset for {name!r}: no such slave")
+        p = periods.get(name, 1)
+        if not (isinstance(o, (int, np.integer)) and 0 <= o < p):
+            raise SimulationError(f"offset of {name} = {o!r} must be an integer in 0 .. {p - 1} "
+                                  f"(below its period {p})")
+    return {k: int(v) for k, v in offsets.items() if v}
+
+
 def _output_bus(slaves, manipulators) -> tuple[list[str], dict[str, slice], list[slice]]:
     """The names of the output bus (every slave's outputs, then every manipulator's signals),
     each slave's slice of it and each manipulator's."""
@@ -163,6 +176,7 @@ class Execution:
     manipulators, observers : sequences (see their modules).
     links : optional :class:`~.manipulators.LinkEffects` (delays, loss, weight events).
     periods : optional ``{slave name: p}``, ``p`` an integer >= 1 (multi-rate).
+    offsets : optional ``{slave name: o}``, ``0 <= o < p`` (its clock's phase, in base steps).
     width : optional int
         Each bus entry is a row of ``width`` numbers instead of one number (the buses have
         shape ``(entries, width)``): the linear analysis (:mod:`.linear`) steps slaves whose
@@ -172,7 +186,7 @@ class Execution:
 
     def __init__(self, slaves, connections, *, plan: Plan | None = None, h: float | None = None,
                  t0: float = 0.0, algorithm=None, manipulators=(), observers=(), links=None,
-                 periods=None, width=None):
+                 periods=None, width=None, offsets=None):
         self.plan = _plan_of(plan, h, t0)
         self.slaves = list(slaves)
         self.by_name = {s.name: s for s in self.slaves}
@@ -186,6 +200,7 @@ class Execution:
         self.observers = list(observers)
         self.links = links
         self.periods = _checked_periods(periods, self.by_name)
+        self.offsets = _checked_offsets(offsets, self.periods, self.by_name)
 
         self.bus_names, self.out_slices, self.signal_slices = _output_bus(self.slaves,
                                                                           self.manipulators)

@@ -77,10 +77,11 @@ def check_names(com, graph, leader_observer: str = "central", *,
     for name in com.links:
         _known(f"communication.links.{name}", name, names)
     instances = instance_names(graph.n_followers)
-    for name in com.periods:
-        if name not in instances:
-            raise FieldError(f"communication.periods.{name}", "not an instance; expected one "
-                             f"of {', '.join(instances)}")
+    for key in ("periods", "offsets"):
+        for name in getattr(com, key):
+            if name not in instances:
+                raise FieldError(f"communication.{key}.{name}", "not an instance; expected one "
+                                 f"of {', '.join(instances)}")
     edges = edge_names(graph)
     for k, e in enumerate(com.events):
         if e.link not in edges:
@@ -313,5 +314,7 @@ def link_entries(net: Network, comm) -> list:
             evs = tuple((ev.t, *event_gains(L["weight"], ev.weight, kind))
                         for ev in events.get(name, ()))
             out.append(LinkEntry(target, name, delay=eff.delay, loss=eff.loss,
-                                 own=own if evs else None, events=evs))
+                                 own=own if evs else None, events=evs, delay_pmf=eff.delay_pmf,
+                                 burst=eff.burst, schedule=eff.schedule,
+                                 quantizer=eff.quantizer))
     return out

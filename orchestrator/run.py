@@ -40,6 +40,7 @@ from .. import signals
 from ..budget import check_delays, check_recording
 from ..errors import DivergenceError, InputError, Interrupted, SimulationError
 from ..fmus.build import build_fmu, default_cache_dir, source_hash
+from ..linkmodels import RULES
 from ..plan import Plan
 from ..renames import keywords
 from ..results import SimResult, versions
@@ -170,7 +171,7 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
         return _result(scenario, recorder, meta, wall, status, message)
     try:
         execute(net, paths, plan=plan, algorithm=algo, observers=[monitor, recorder],
-                progress=progress, links=effects, periods=comm.periods)
+                progress=progress, links=effects, periods=comm.periods, offsets=comm.offsets)
     except Interrupted as e:
         meta["t_reached"] = e.time
         raise e.with_result(finish("interrupted", str(e)))  # noqa: B904 - the caught error itself
@@ -183,12 +184,16 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
 def _meta(scenario, net, comm: Communication, plan: Plan, algo, monitor) -> dict:
     """What ``meta.json`` says about a co-simulation: the plan's effective values and rules,
     the master's settings, the links with an effect, the FMUs and the versions."""
-    active = {name: {"delay": e.delay, "loss": e.loss}
-              for name, L in net.links.items()
-              for e in [comm.link(name, agent=L["agent"])] if e.delay or e.loss}
+    links = {name: comm.link(name, agent=L["agent"]) for name, L in net.links.items()}
+    active = {name: e.rules() for name, e in links.items() if e.active}
+    used = {key for r in active.values() for key, v in r.items() if v} | (
+        {"offsets"} if comm.offsets else set())
+    rules = {k: v for k, v in RULES.items() if k in used or (k in ("mode", "streams") and used)}
     return {"engine": "cosim", "scheme": algo.name, **plan.meta(),
             "feedthrough": comm.feedthrough,
             "links": active, "loss_seed": comm.seed, "periods": dict(comm.periods),
+            **({"offsets": dict(comm.offsets)} if comm.offsets else {}),
+            **({"link_rules": rules, "link_numbers": sorted(links)} if rules else {}),
             "communication": comm.to_dict(),
             "scenario": scenario.name,
             "scenario_path": scenario.path, "leader_observer": scenario.gains.leader_observer,
@@ -202,7 +207,7 @@ def _meta(scenario, net, comm: Communication, plan: Plan, algo, monitor) -> dict
 @keywords(step="h")
 def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
             progress: Callable[[int, int], None] | None = None, links=None, periods=None,
-            h: float | None = None, k_end: int | None = None) -> float:
+            h: float | None = None, k_end: int | None = None, offsets=None) -> float:
     """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run the ``plan``
     (or ``k_end`` whole steps of ``h``: ``Plan.grid(h, k_end * h)``).
 
@@ -226,7 +231,7 @@ def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
                            parameters=i.parameters) for i in net.instances]
         ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], plan=plan,
                        algorithm=algorithm, manipulators=[ProfileSignals(net.signals)],
-                       observers=observers, links=links, periods=periods)
+                       observers=observers, links=links, periods=periods, offsets=offsets)
         ex.initialize()
         wall = _time.perf_counter()
         try:

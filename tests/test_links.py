@@ -181,7 +181,7 @@ def test_any_step_ends_with_one_shorter_step_at_the_horizon():
     (dict(feedthrough="no"), 'communication.feedthrough: expected true or false, got string "no"'),
     (dict(links={"follower1->plant1": {"dely": 2}}),
      "communication.links.follower1->plant1.dely: unknown key; did you mean delay? (allowed: "
-     "delay, loss)"),
+     "delay, loss, schedule, quantizer)"),
     (dict(periods={"plant1": 0}), "communication.periods.plant1: must be >= 1, got 0"),
     (dict(events=[{"t": 1.0, "link": "follower2->follower1"}]),
      "communication.events[0].weight: missing (required)"),

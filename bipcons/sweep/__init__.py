@@ -27,10 +27,13 @@ TOML, with 0-based ``[i]`` indices into arrays (``communication.h``, ``communica
 ``gains.tau2``, ``gains.c0``, ``gains.leader_observer``, ``initial.x[2]``), or a run setting
 (``run.t_end``, ``run.output_interval``: the keywords of :func:`bipcons.orchestrator.run`).
 Nested tables are read as more path components (``grid.communication.h = [...]`` is
-``grid."communication.h"``). Later settings of the same path win (file ``set``, block ``set``,
-grid, zip, points). Every point's scenario is the base file's data with its settings applied,
-validated by :func:`bipcons.scenario.from_data`, so a bad setting gets the loader's field-path
-message; the whole sweep is checked before anything runs.
+``grid."communication.h"``), except the table value of a link key (a delay pmf, a loss model, a
+schedule, a quantizer: ``set.communication.delay = {0 = 0.7, 1 = 0.3}``), which is one value, set
+whole. ``grid."communication.seed" = [0, 1, ...]`` is a Monte Carlo over the seeds of the link
+draws. Later settings of the same path win (file ``set``, block ``set``, grid, zip, points).
+Every point's scenario is the base file's data with its settings applied, validated by
+:func:`bipcons.scenario.from_data`, so a bad setting gets the loader's field-path message; the
+whole sweep is checked before anything runs.
 
 Outputs in ``DIR``: ``sweep.json`` (the expanded points), ``sweep.csv`` (one row per finished
 point, rewritten atomically as points finish), ``points/pNNN-KEY/`` (each point's time series,

@@ -148,6 +148,10 @@ class SweepSpec:
 
 
 _PATHLIKE = re.compile(r'[."\[]')   # a top-level key that is already a dotted path
+# a link key whose value may be a table (a delay pmf, a loss model, a schedule, a quantizer):
+# a table there is one value, set whole, not a set of keys to merge into the base scenario's
+_VALUE_TABLE = re.compile(r'communication(\.links\.("[^"]+"|[A-Za-z0-9_-]+))?\.'
+                          r'(delay|loss|schedule|quantizer)')
 
 
 def _flatten(table: dict, prefix: str, where: str, out: dict, locs: dict, *, leaf_lists: bool):
@@ -155,7 +159,7 @@ def _flatten(table: dict, prefix: str, where: str, out: dict, locs: dict, *, lea
     for k, v in table.items():
         path = _join(prefix, k) if prefix or not _PATHLIKE.search(k) else k
         loc = f"{where}.{json.dumps(path) if not _BARE.fullmatch(path) else path}"
-        if isinstance(v, dict):
+        if isinstance(v, dict) and not _VALUE_TABLE.fullmatch(path):
             _flatten(v, path, where, out, locs, leaf_lists=leaf_lists)
             continue
         if leaf_lists and not (isinstance(v, list) and v):
