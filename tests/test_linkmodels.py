@@ -273,3 +273,248 @@ def test_clock_offsets_shift_an_instance_s_steps():
     assert d.lengths == pytest.approx([0.1, 0.3, 0.3, 0.3, 0.2])
     with pytest.raises(SimulationError, match="offset of d = 3 must be an integer in 0 .. 2"):
         Execution([src, d], [Connection("src.y", "d.u")], h=0.1, periods={"d": 3}, offsets={"d": 3})
+
+
+# --------------------------------------------------------------------------- scenario keys
+from test_scenario import error_of, paper_text  # noqa: E402
+
+from bipcons.scenario import Communication, loads  # noqa: E402
+
+GE = '{model = "gilbert-elliott", p_gb = 0.1, p_bg = 0.4}'
+
+
+def with_comm(lines: str) -> str:
+    """paper.toml with ``lines`` in [communication]; a sub-table from its header on at the end."""
+    top, head, tables = lines.partition("\n[")
+    if lines.startswith("["):
+        top, head, tables = "", "\n", lines
+    return paper_text("h = 1e-3", "h = 1e-3\n" + top) + (head + tables + "\n" if head else "")
+
+
+def test_the_keys_load_as_models():
+    s = loads(with_comm(f'delay = {{0 = 0.7, 1 = 0.2, 3 = 0.1}}\nloss = {GE}\n'
+                        'schedule = {period = 4, deliver = [1, 0]}\n'
+                        'quantizer = {kind = "log", density = 0.9, u0 = 1e-3}\n'
+                        'periods = {follower2 = 2}\noffsets = {follower2 = 1}\n'
+                        '[communication.links."follower2->follower1"]\ndelay = 2\nloss = 0.1\n'
+                        'quantizer = {kind = "uniform", step = 0.01}'))
+    c = s.communication
+    assert c.delay == 0 and c.delay_pmf == DelayPMF(((0, 0.7), (1, 0.2), (3, 0.1)))
+    assert c.loss == 0.0 and c.burst == GilbertElliott(0.1, 0.4, 0.0, 1.0)
+    assert c.schedule == Schedule(4, (0, 1), 0) and c.offsets == {"follower2": 1}
+    assert c.quantizer == Quantizer("log", density=0.9, u0=1e-3)
+    own = c.link("follower2->follower1", agent=True)     # a link's table replaces the defaults
+    assert (own.delay, own.loss, own.delay_pmf, own.burst, own.schedule) == (2, 0.1, None, None, None)
+    assert own.quantizer == Quantizer("uniform", step=0.01)
+    assert c.link("follower3->follower2", agent=True).burst == c.burst
+    assert not c.link("plant1->follower1", agent=False).active
+    # the file form round-trips (Scenario.to_data -> from_data) and Python builds the same
+    assert Communication(**{k: getattr(c, k) for k in ("delay_pmf", "burst", "schedule",
+                                                       "quantizer", "periods", "offsets")}) \
+        .to_dict() == {**c.to_dict(), "links": {}}
+    assert s.replace(t_end=1.0).communication.to_dict() == c.to_dict()
+    # replace: a number replaces a model of the same key and back
+    assert c.replace(delay=2).delay_pmf is None and c.replace(delay=2).delay == 2
+    assert c.replace(loss={"model": "gilbert-elliott", "p_gb": 0.2, "p_bg": 0.2}).burst.p_gb == 0.2
+
+
+@pytest.mark.parametrize("lines, message", [
+    ("delay = {0 = 0.7, 1 = 0.2}", "communication.delay: the probabilities sum to 0.9, expected 1 "
+     "(within 1e-9)"),
+    ("delay = {0 = 1.2, 1 = -0.2}", "communication.delay.0: must be in [0, 1], got 1.2"),
+    ('delay = {"-1" = 1.0}', "communication.delay.-1: a delay must be >= 0 (whole base steps), "
+     "got -1"),
+    ('delay = {a = 1.0}', 'communication.delay."a": expected a delay in whole base steps (0, 1, '
+     '2, ...) as the key, got "a"'),
+    ("delay = {}", "communication.delay: expected at least one delay = probability entry, got an "
+     "empty table"),
+    ("delay = -1", "communication.delay: must be >= 0, got -1"),
+    ('delay = "3"', 'communication.delay: expected an integer or a pmf table {d = p_d, ...}, got '
+     'string "3"'),
+    ("loss = 1.5", "communication.loss: must be < 1, got 1.5"),
+    ('loss = {model = "gilbert-elliott", p_gb = 1.1, p_bg = 0.4}',
+     "communication.loss.p_gb: must be <= 1, got 1.1"),
+    ('loss = {model = "gilbert-elliott", p_gb = 0.1, p_bg = 0.4, loss_bad = -0.5}',
+     "communication.loss.loss_bad: must be >= 0, got -0.5"),
+    ('loss = {model = "gilbert-elliott", p_gb = 0.1}', "communication.loss.p_bg: missing (required)"),
+    ('loss = {model = "gilbert", p_gb = 0.1, p_bg = 0.4}',
+     'communication.loss.model: expected "gilbert-elliott", got string "gilbert"'),
+    ('loss = {model = "gilbert-elliott", p_gb = 0.1, p_bg = 0.4, loss_bd = 1.0}',
+     "communication.loss.loss_bd: unknown key; did you mean loss_bad? (allowed: model, p_gb, p_bg, "
+     "loss_good, loss_bad)"),
+    ('loss = {model = "gilbert-elliott", p_gb = 0.0, p_bg = 0.0}',
+     "communication.loss: p_gb + p_bg must be > 0 (a chain that never moves has no stationary law)"),
+    ('loss = {model = "gilbert-elliott", p_gb = 0.1, p_bg = 0.0}',
+     "communication.loss: loses every delivery in the long run (its loss rate is 1)"),
+    ("schedule = {period = 4, deliver = [0, 4]}",
+     "communication.schedule.deliver[1]: must be < period = 4, got 4"),
+    ("schedule = {period = 0, deliver = [0]}", "communication.schedule.period: must be >= 1, got 0"),
+    ("schedule = {period = 4, deliver = []}", "communication.schedule.deliver: expected at least "
+     "one step of the period (the link would never deliver)"),
+    ("schedule = {period = 4, deliver = [0], offset = -1}",
+     "communication.schedule.offset: must be >= 0, got -1"),
+    ("schedule = 4", "communication.schedule: expected a table {period = T, deliver = [s, ...]}, got 4"),
+    ('quantizer = {kind = "uniform"}', 'communication.quantizer.step: missing (required by kind = '
+     '"uniform")'),
+    ('quantizer = {kind = "uniform", step = 0.0}', "communication.quantizer.step: must be > 0, got 0.0"),
+    ('quantizer = {kind = "log", density = 1.0, u0 = 1e-3}',
+     "communication.quantizer.density: must be < 1, got 1.0"),
+    ('quantizer = {kind = "log", density = 0.9}',
+     'communication.quantizer.u0: missing (required by kind = "log")'),
+    ('quantizer = {kind = "log", density = 0.9, u0 = 1e-3, step = 0.1}',
+     'communication.quantizer.step: not a key of kind = "log" (it takes density and u0)'),
+    ('quantizer = {kind = "round", step = 0.1}',
+     'communication.quantizer.kind: expected "uniform" or "log", got string "round"'),
+    ("offsets = {follower2 = 1}", "communication.offsets.follower2: an offset needs a period: set "
+     "communication.periods.follower2 (an offset is < the period), got 1"),
+    ("periods = {follower2 = 2}\noffsets = {follower2 = 2}",
+     "communication.offsets.follower2: must be < the instance's period communication.periods."
+     "follower2 = 2, got 2"),
+    ("periods = {follower9 = 2}\noffsets = {follower9 = 1}", "communication.periods.follower9: not "
+     "an instance; expected one of leader, plant1, follower1, plant2, follower2, plant3, follower3, "
+     "plant4, follower4"),
+    ('[communication.links."follower2->follower1"]\ndelay = {0 = 0.5, 2 = 0.4}',
+     "communication.links.follower2->follower1.delay: the probabilities sum to 0.9, expected 1 "
+     "(within 1e-9)"),
+    ('[communication.links."follower9->follower1"]\nschedule = {period = 2, deliver = [0]}',
+     "communication.links.follower9->follower1: no link 'follower9->follower1' in this scenario "
+     "(did you mean 'follower2->follower1'?); links are 'SRC->DST' between instances, e.g. "
+     "'follower2->follower1'"),
+])
+def test_every_malformed_key_is_one_line_naming_the_field(lines, message):
+    assert error_of(with_comm(lines)) == f"<string>: {message}"
+
+
+def test_a_pmf_sums_to_one_within_1e_9():
+    ok = loads(with_comm("delay = {0 = 0.3333333333, 1 = 0.6666666667}")).communication
+    assert ok.delay_pmf.max == 1
+    with pytest.raises(Exception, match="sum to 0.999999998"):
+        loads(with_comm("delay = {0 = 0.333333333, 1 = 0.666666665}"))
+
+
+# --------------------------------------------------------------------------- co-simulations
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import bipcons  # noqa: E402
+from bipcons.fmus.build import default_cache_dir  # noqa: E402
+from bipcons.results import SimResult  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+PMF = {"0": 0.6, "1": 0.3, "3": 0.1}
+BURST = {"model": "gilbert-elliott", "p_gb": 0.2, "p_bg": 0.3}
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return bipcons.load(ROOT / "scenarios" / "paper.toml")
+
+
+def test_every_model_in_one_cosimulation(paper):
+    """One model per link (and clock offsets): the run completes and the rules are in meta.json
+    (the same seed gives the same run: the next test)."""
+    links = {"follower2->follower1": {"delay": PMF},
+             "follower3->follower2": {"loss": BURST},
+             "follower4->follower3": {"schedule": {"period": 3, "deliver": [0]}, "delay": 1},
+             "follower1->follower4": {"quantizer": {"kind": "log", "density": 0.8, "u0": 1e-3}},
+             "leader->follower1": {"quantizer": {"kind": "uniform", "step": 0.05}}}
+    kw = dict(t_end=0.1, links=links, seed=4, periods={"follower2": 2}, offsets={"follower2": 1})
+    a = bipcons.cosimulate(paper, **kw)
+    assert a.status == "complete" and all(np.isfinite(v).all() for v in a.columns().values())
+    m = a.meta
+    assert m["links"]["follower2->follower1"] == {"delay": 0, "loss": 0.0, "delay_pmf": PMF}
+    assert m["links"]["follower3->follower2"]["burst"] == {**BURST, "loss_good": 0.0, "loss_bad": 1.0}
+    assert m["links"]["follower4->follower3"]["schedule"] == {"period": 3, "deliver": [0], "offset": 0}
+    assert set(m["link_rules"]) == {"mode", "streams", "delay", "delay_pmf", "burst", "schedule",
+                                    "quantizer", "offsets"}
+    assert m["offsets"] == {"follower2": 1} and m["link_numbers"] == sorted(m["link_numbers"])
+    assert m["samples_lost"] > 0                       # the bursts' losses (40 % of the steps)
+
+
+def test_the_run_options_are_the_same_run_as_the_api(paper, tmp_path):
+    """``bipcons run --delay-pmf --burst --schedule --quantizer`` = ``cosimulate`` with those
+    tables on every agent link; ``bipcons validate`` prints them; a bad value is one line."""
+    out = tmp_path / "run"
+    args = ["--delay-pmf", "0:0.6,1:0.3,3:0.1", "--burst", "0.2,0.3", "--schedule", "2:0,1@1",
+            "--quantizer", "uniform:0.01", "--seed", "9"]
+    p = subprocess.run([sys.executable, "-m", "bipcons.cli", "run", "scenarios/paper.toml", "--out",
+                        str(out), "--t-end", "0.1", "--no-plots", "--no-progress", "--format", "csv",
+                        "--fmu-dir", str(default_cache_dir()), *args], cwd=ROOT, capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    got = SimResult.read(out / "timeseries.csv")
+    api = bipcons.cosimulate(paper, t_end=0.1, delay=PMF, loss={"model": "gilbert-elliott",
+                             "p_gb": 0.2, "p_bg": 0.3}, schedule={"period": 2, "deliver": [0, 1],
+                             "offset": 1}, quantizer={"kind": "uniform", "step": 0.01}, seed=9)
+    np.testing.assert_allclose(got.x, api.x, rtol=1e-12, atol=0)   # csv: 17 significant digits
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["links"]["follower2->follower1"]["delay_pmf"] == PMF
+    assert meta["samples_lost"] == api.meta["samples_lost"] > 0
+    assert meta["communication"]["quantizer"] == {"kind": "uniform", "step": 0.01}
+
+
+def test_validate_prints_the_models(capsys, monkeypatch, tmp_path):
+    import bipcons.cli as cli_module
+    monkeypatch.setattr(cli_module, "leave", lambda code, **_: sys.exit(code))
+    path = tmp_path / "s.toml"
+    path.write_text(with_comm(f"delay = {{0 = 0.7, 1 = 0.3}}\nperiods = {{follower2 = 2}}\n"
+                              f"offsets = {{follower2 = 1}}\n"
+                              f'[communication.links."follower2->follower1"]\nloss = {GE}\n'
+                              "schedule = {period = 4, deliver = [0, 1]}\n"
+                              'quantizer = {kind = "uniform", step = 0.01}'))
+    with pytest.raises(SystemExit) as info:
+        cli_module.main(["validate", str(path)])
+    out = capsys.readouterr().out
+    assert info.value.code in (0, None), out
+    assert ("follower2->follower1 delay 0 steps, Gilbert-Elliott loss (p_gb 0.1, p_bg 0.4, "
+            "loss_good 0, loss_bad 1: loss rate 0.2, mean bad stay 2.5 steps), schedule: delivers "
+            "at k mod 4 in [0, 1], uniform quantizer step 0.01") in out
+    assert "leader->follower1 delay pmf {0: 0.7, 1: 0.3} steps (mean 0.3, at most 1)" in out
+    assert "periods: follower2 every 2 steps (0.002 s), offset 1 steps" in out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--delay-pmf", "0:0.7"], "Invalid value for '--delay-pmf': '0:0.7': the probabilities sum "
+     "to 0.7, expected 1 (within 1e-9)"),
+    (["--delay-pmf", "0:1.5,1:-0.5"], "Invalid value for '--delay-pmf': '0:1.5,1:-0.5': delay 0: "
+     "must be in [0, 1], got 1.5"),
+    (["--delay-pmf", "0.5"], "Invalid value for '--delay-pmf': '0.5': expected DELAY:PROBABILITY "
+     "pairs separated by commas, e.g. 0:0.7,1:0.2,3:0.1"),
+    (["--burst", "0.1,1.5"], "Invalid value for '--burst': '0.1,1.5': p_bg: must be <= 1, got 1.5"),
+    (["--burst", "0.1"], "Invalid value for '--burst': '0.1': expected 2 or 4 numbers (P_GB,P_BG"
+     "[,LOSS_GOOD,LOSS_BAD]), got 1"),
+    (["--schedule", "4:0,5"], "Invalid value for '--schedule': '4:0,5': deliver[1]: must be < "
+     "period = 4, got 5"),
+    (["--quantizer", "log:0.9"], "Invalid value for '--quantizer': 'log:0.9': expected "
+     "uniform:STEP or log:DENSITY,U0, e.g. uniform:0.01 or log:0.9,1e-3"),
+    (["--delay", "1", "--delay-pmf", "0:1"], "bipcons: error: --delay and --delay-pmf both set the "
+     "agent links' delay: give one"),
+])
+def test_a_bad_run_option_is_one_line_naming_it(cli_inprocess, tmp_path, args, message):
+    code, err = cli_inprocess("run", str(ROOT / "scenarios" / "paper.toml"), "--out",
+                              str(tmp_path / "o"), *args)
+    assert code == 2 and message in err[-1]
+    assert not (tmp_path / "o").exists()
+
+
+def test_sweep_settings_take_tables_and_seeds(tmp_path):
+    """A link key's table is one sweep value (set whole), and seeds are a grid axis."""
+    from bipcons.sweep import spec
+    (tmp_path / "paper.toml").write_text(with_comm("delay = 2"))
+    text = ('scenario = "paper.toml"\n[set]\n"run.t_end" = 0.1\n'
+            'communication.delay = {0 = 0.5, 3 = 0.5}\n'
+            '[[sweep]]\ngrid = { "communication.seed" = [0, 1, 2], "communication.loss" = '
+            f'[0.1, {GE}] }}\n'
+            '[[sweep]]\nset = { "communication.links.\\"follower2->follower1\\".schedule" = '
+            '{period = 2, deliver = [1]} }\n')
+    sw = spec.loads(text, path=str(tmp_path / "sweep.toml"))
+    assert len(sw.points) == 7
+    comms = [s.communication for s in sw.scenarios]
+    assert [c.seed for c in comms[:6]] == [0, 0, 1, 1, 2, 2]
+    assert all(c.delay_pmf == DelayPMF(((0, 0.5), (3, 0.5))) and c.delay == 0 for c in comms)
+    assert comms[0].loss == 0.1 and comms[1].burst == GilbertElliott(0.1, 0.4)
+    assert comms[6].links["follower2->follower1"].schedule == Schedule(2, (1,))
+    with pytest.raises(spec.SweepError, match=r"communication.delay: the probabilities sum to 0.5"):
+        spec.loads(text.replace("{0 = 0.5, 3 = 0.5}", "{0 = 0.5}"), path=str(tmp_path / "s.toml"))
