@@ -72,12 +72,17 @@ are written once, in the table models below, and taken from there by the datacla
                                       # every round(output_interval / h) steps (and t_end)
     divergence_bound = 1e6            # > 0
     delay = 0                         # whole steps, every agent link (follower->follower, leader->follower)
-    loss = 0.0                        # packet-loss probability in [0, 1), every agent link
-    seed = 0                          # seed of the loss draws (integer >= 0)
+                                      # or a pmf over whole steps: {0 = 0.7, 1 = 0.2, 3 = 0.1}
+    loss = 0.0                        # packet-loss probability in [0, 1), every agent link, or
+                                      # {model = "gilbert-elliott", p_gb = .., p_bg = .., loss_good = 0, loss_bad = 1}
+    # schedule = {period = 4, deliver = [0, 1], offset = 0}     # optional: delivered at those steps only
+    # quantizer = {kind = "uniform", step = 0.01}  # or {kind = "log", density = 0.9, u0 = 1e-3}
+    seed = 0                          # seed of the loss and delay draws (integer >= 0)
     periods = {plant1 = 2}            # optional: per-instance period, an integer multiple of h
+    offsets = {plant1 = 1}            # optional: per-instance clock offset, 0 <= o < its period
     [communication.links."follower2->follower1"]   # optional, one table per link (overrides)
     delay = 3                         # any link "SRC->DST" between instances, e.g. "follower1->plant1"
-    loss = 0.1
+    loss = 0.1                        # (and schedule, quantizer; the rules: docs/links.md)
     [[communication.events]]          # optional: a neighbour link changes weight at time t
     t = 20.0                          # from the first communication point >= t
     link = "follower2->follower1"     # a graph edge (follower j -> follower i)

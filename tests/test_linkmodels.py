@@ -518,3 +518,17 @@ def test_sweep_settings_take_tables_and_seeds(tmp_path):
     assert comms[6].links["follower2->follower1"].schedule == Schedule(2, (1,))
     with pytest.raises(spec.SweepError, match=r"communication.delay: the probabilities sum to 0.5"):
         spec.loads(text.replace("{0 = 0.5, 3 = 0.5}", "{0 = 0.5}"), path=str(tmp_path / "s.toml"))
+
+
+def test_stability_steps_the_offsets(paper):
+    """rho over the hyper-period with clock offsets: shifting every multi-rate instance by the
+    same offset only rotates the product of the steps (the same eigenvalues), a relative offset
+    changes the loop (stability.py was blind to offsets before)."""
+    from bipcons.stability import LoopSettings, spectral_radius
+    per = {"follower2": 4, "plant2": 4}
+    rho = {tuple(o.items()): spectral_radius(paper, 3e-3, 3.0, LoopSettings(periods=per, offsets=o))
+           for o in ({}, {"follower2": 1, "plant2": 1}, {"follower2": 2})}
+    assert rho[()] == pytest.approx(rho[(("follower2", 1), ("plant2", 1))], rel=1e-12)
+    assert abs(rho[(("follower2", 2),)] - rho[()]) > 1e-6 * rho[()]
+    assert LoopSettings.of(paper.replace(communication=paper.communication.replace(
+        periods=per, offsets={"follower2": 2}))).offsets == {"follower2": 2}
