@@ -344,14 +344,13 @@ class LinkEffects:
         elif not self._any_general:
             val = self._fast(k, n, val)
         else:
-            gen = self._general[n]
-            if gen.all():
+            gen, n_gen, fast, n_fast = self._split_of(n)
+            if not len(n_fast):
                 val = self._by_modes(k, n, val, self.modes(k))
             else:
-                if (~gen).any():
-                    val[~gen] = self._fast(k, n[~gen], val[~gen])
-                if gen.any():
-                    val[gen] = self._by_modes(k, n[gen], val[gen], self.modes(k))
+                val[fast] = self._fast(k, n_fast, val[fast])
+                if len(n_gen):
+                    val[gen] = self._by_modes(k, n_gen, val[gen], self.modes(k))
         g, b = self._gain[n], self._own_gain[n]
         if (b != 0).any() or (g != 1).any():
             col = self._column
@@ -380,12 +379,10 @@ class LinkEffects:
     def _by_modes(self, k: int, n: np.ndarray, val: np.ndarray, modes: np.ndarray) -> np.ndarray:
         """Every model through the modes: quantize the sample sent, deliver the sample of mode
         ``a`` (or hold), put the sample sent into the FIFO."""
-        for idx, q in self._quant:
-            sel = np.isin(n, idx)
-            if sel.any():
-                val[sel] = q(val[sel])
-        a = modes[self._link[n]]
-        D = self._depth[n]
+        link, D, nf, Df, quant = self._plan_of(n)
+        for sel, q in quant:
+            val[sel] = q(val[sel])
+        a = modes[link]
         out = val.copy()
         old = a > 0
         if old.any():
@@ -393,10 +390,32 @@ class LinkEffects:
         hold = a < 0
         if hold.any():
             out[hold] = self._last[n[hold]]
-        fifo = D > 0
-        if fifo.any():
-            self._buf[n[fifo], k % D[fifo]] = val[fifo]
+        if len(nf):
+            self._buf[nf, k % Df] = val[D > 0]
         if self._forced is None:
-            self.n_lost += int(self.lost(k)[self._link[n]].sum())
+            self.n_lost += int(self.lost(k)[link].sum())
         self._last[n] = out
         return out
+
+    def _split_of(self, n: np.ndarray) -> tuple:
+        """The entries of a subset on the modes' path and on the fast path (cached per subset,
+        so that the arrays passed on are the same objects every step)."""
+        key = ("split", id(n))
+        got = self._cache.get(key)
+        if got is None or got[0] is not n:
+            gen = self._general[n]
+            got = (n, (gen, n[gen], ~gen, n[~gen]))
+            self._cache[key] = got
+        return got[1]
+
+    def _plan_of(self, n: np.ndarray) -> tuple:
+        """Per subset of entries (cached: the algorithms pass the same subsets every step): their
+        links, FIFO depths, the entries with a FIFO and theirs, each quantizer's selection."""
+        key = ("modes", id(n))
+        got = self._cache.get(key)
+        if got is None or got[0] is not n:
+            D = self._depth[n]
+            quant = [(sel, q) for idx, q in self._quant for sel in [np.isin(n, idx)] if sel.any()]
+            got = (n, (self._link[n], D, n[D > 0], D[D > 0], quant))
+            self._cache[key] = got
+        return got[1]

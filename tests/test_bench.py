@@ -24,6 +24,7 @@ CASES = {
     "cosim.py": (["--t-end", "0.05", "--repeat", "1", "--fmu-dir", "{fmus}"], ()),
     "fmpy_calls.py": (["--calls", "1000"], ()),
     "interrupts.py": ([], ()),
+    "links.py": ([], ()),
     "reference.py": (["--numpy-horizon", "0.01", "--repeat", "1", "--sizes", "4",
                       "--keep-cache"], ()),
     "stability.py": ([], ()),

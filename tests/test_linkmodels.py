@@ -532,3 +532,23 @@ def test_stability_steps_the_offsets(paper):
     assert abs(rho[(("follower2", 2),)] - rho[()]) > 1e-6 * rho[()]
     assert LoopSettings.of(paper.replace(communication=paper.communication.replace(
         periods=per, offsets={"follower2": 2}))).offsets == {"follower2": 2}
+
+
+def test_fast_and_modes_paths_mixed_in_one_delivery():
+    """Jacobi delivers every entry at once: a fast-path link (fixed delay, i.i.d. loss) and a
+    modes-path link in one call each give what they give alone."""
+    def run(entries):
+        log: list = []
+        src, d1, d2 = Timed("src", "source", log), Timed("d1", "delay", log), Timed("d2", "delay", log)
+        rec = Recorder(["d1.y", "d2.y"], every=1, capacity=202)
+        fx = LinkEffects(entries, seed=3)
+        with Execution([src, d1, d2], [Connection("src.y", "d1.u"), Connection("src.y", "d2.u")],
+                       h=0.1, observers=[rec], links=fx) as ex:
+            ex.run_until(200)
+        return rec.data[:rec.n], fx
+    fast = LinkEntry("d1.u", "src->d1", delay=2, loss=0.3)
+    gen = LinkEntry("d2.u", "src->d2", delay_pmf=DelayPMF(((0, 0.5), (2, 0.5))), loss=0.2)
+    both, fx = run([fast, gen])
+    np.testing.assert_array_equal(both[:, 0], run([fast, LinkEntry("d2.u", "src->d2")])[0][:, 0])
+    np.testing.assert_array_equal(both[:, 1], run([LinkEntry("d1.u", "src->d1"), gen])[0][:, 1])
+    assert len(fx._cache) <= 8                    # per-subset plans, not one per step
