@@ -263,11 +263,13 @@ class _Loop:
         return out
 
     def _index(self, ex, k: int, i: int):
-        key, r, _ = self.cells[i]
+        key, r, name = self.cells[i]
         if not isinstance(r, tuple):   # a slave's or the bus's row (a fifo slot is (link, slot))
             return key, r
         n, a = r
-        return key, (n, (k + a) % ex.links.entries[n].delay)
+        if name.startswith("last:"):   # the held value (LinkEffects.held): a fixed column
+            return key, r
+        return key, (n, (k + a) % ex.links.entries[n].depth)
 
     def _pass(self, ex, seeds: np.ndarray) -> np.ndarray:
         """Seed cell ``seeds[j]`` with unit row j (every other cell 0), step one hyper-period,
