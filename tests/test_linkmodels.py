@@ -552,3 +552,25 @@ def test_fast_and_modes_paths_mixed_in_one_delivery():
     np.testing.assert_array_equal(both[:, 0], run([fast, LinkEntry("d2.u", "src->d2")])[0][:, 0])
     np.testing.assert_array_equal(both[:, 1], run([LinkEntry("d1.u", "src->d1"), gen])[0][:, 1])
     assert len(fx._cache) <= 8                    # per-subset plans, not one per step
+
+
+def test_a_monte_carlo_sweep_over_seeds(tmp_path, root):
+    """Seeds as a grid axis with a link table set for every point: each point's run has its
+    own draws (serial engine, two points of 0.05 s)."""
+    from bipcons import sweep as W
+    path = tmp_path / "mc.toml"
+    path.write_text(f'scenario = "{root / "scenarios" / "paper.toml"}"\noutput = {{ stability = false }}\n'
+                    '[set]\n"reference.t_end" = 0.05\n'
+                    f'communication.loss = {GE}\n'
+                    '[[sweep]]\ngrid = { "communication.seed" = [1, 2] }\n')
+    W.run_sweep(path, tmp_path / "out", workers=0, progress=False, figures=False)
+    with open(tmp_path / "out" / "sweep.csv", newline="") as fh:
+        import csv
+        rows = list(csv.DictReader(fh))
+    assert [r["communication.seed"] for r in rows] == ["1", "2"]
+    assert all(r["status"] == "complete" for r in rows)
+    metas = [json.loads(next((tmp_path / "out" / "points").glob(f"p00{i}-*")).joinpath("meta.json")
+                        .read_text()) for i in range(2)]
+    assert [m["loss_seed"] for m in metas] == [1, 2]
+    assert all(m["links"]["follower2->follower1"]["burst"]["p_gb"] == 0.1 for m in metas)
+    assert metas[0]["samples_lost"] != metas[1]["samples_lost"]
