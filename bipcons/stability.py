@@ -79,7 +79,8 @@ class LoopSettings:
     weights: dict = field(default_factory=dict)
     order: tuple | None = None
     observer_u: str = "reported"
-    #: links whose per-step delivery :mod:`bipcons.mss` forces (held values join the state)
+    offsets: dict = field(default_factory=dict)
+    #: links whose per-step delivery :mod:`bipcons.mss` forces (their held values join the state)
     lossy: tuple = ()
 
     def __post_init__(self):
@@ -99,7 +100,7 @@ class LoopSettings:
                   if not n.startswith("leader") and comm.link(n, agent=a).delay}
         weights = {e.link: e.weight for e in comm.events if e.t <= at}
         kw = dict(scheme=comm.scheme, feedthrough=comm.feedthrough, delays=delays,
-                  periods=dict(comm.periods), weights=weights)
+                  periods=dict(comm.periods), weights=weights, offsets=dict(comm.offsets))
         kw.update({k: v for k, v in over.items() if v is not None})
         return cls(**kw)
 
@@ -119,14 +120,15 @@ class LoopSettings:
         return cls(scheme=meta.get("scheme", "jacobi"),
                    feedthrough=bool(meta.get("feedthrough", True)), delays=delays,
                    periods=dict(meta.get("periods") or {}), weights=weights,
-                   order=tuple(order) if order else None), step
+                   order=tuple(order) if order else None,
+                   offsets=dict(meta.get("offsets") or {})), step
 
     def key(self) -> tuple:
         """A hashable summary (the cache key of the analysis' master)."""
         return (self.scheme, self.feedthrough, tuple(sorted(self.delays.items())),
                 tuple(sorted(self.periods.items())), tuple(sorted(self.weights.items())),
-                None if self.order is None else tuple(self.order), self.observer_u) + \
-            ((tuple(self.lossy),) if self.lossy else ())
+                None if self.order is None else tuple(self.order), self.observer_u,
+                tuple(sorted(self.offsets.items()))) + ((tuple(self.lossy),) if self.lossy else ())
 
     def communication(self, scenario, h: float):
         """The :class:`~bipcons.scenario.Communication` the master runs with: these settings,
@@ -138,6 +140,7 @@ class LoopSettings:
             h=h, scheme=self.scheme, feedthrough=self.feedthrough,
             links={n: Link(delay=self.delays.get(n, 0), loss=0.5 if n in self.lossy else 0.0)
                    for n in set(self.delays) | set(self.lossy)}, periods=dict(self.periods),
+            offsets=dict(self.offsets),
             events=tuple(LinkEvent(0.0, n, w) for n, w in self.weights.items())), scenario)
 
 
@@ -187,8 +190,6 @@ def _cells(ex) -> list[_Cell]:
     out += [(("bus",), r, f"bus:{name}") for r, name in enumerate(ex.bus_names)]
     if ex.links is not None:       # held(0): the slot of the sample due in a steps is a
         out += [(("fifo",), (n, a), name) for name, n, a in ex.links.held(0)]
-        # the value a lossy entry holds (only when some link loses samples: bipcons.mss)
-        out += [(("last",), n, f"last:{e.target}") for n, e in enumerate(ex.links.entries) if e.loss]
     return out
 
 
@@ -255,16 +256,19 @@ class _Loop:
             yield pat
         self.delivered = None
 
-    def _lost(self, names):
-        """``LinkEffects.lost`` forced from :attr:`delivered` (links in ``names`` order)."""
+    def _modes(self, links):
+        """The modes forced from :attr:`delivered` (per analysed link: its fixed delay when
+        delivered, -1 when held; the other links: their fixed delay)."""
+        names = list(links.links)
+        base = np.array([self.st.delays.get(n, 0) for n in names], dtype=np.intp)
         at = np.array([names.index(n) for n in self.st.lossy], dtype=np.intp)
 
-        def lost(k):
-            out = np.zeros(len(names), dtype=bool)
+        def modes(k):
+            out = base.copy()
             if self.delivered is not None:
-                out[at] = ~np.asarray(self.delivered, dtype=bool)
+                out[at] = np.where(np.asarray(self.delivered, dtype=bool), base[at], -1)
             return out
-        return lost
+        return modes
 
     def _execution(self, h: float, c, *, width=None):
         """The scenario's master on linear slaves, initialised and stepped through one
@@ -280,9 +284,9 @@ class _Loop:
         ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], plan=Plan.of(comm),
                        algorithm=algorithm(net, comm, self.st.order),
                        manipulators=[ZeroSignals(net.signals)], links=link_effects(net, comm),
-                       periods=comm.periods, width=width)
+                       periods=comm.periods, offsets=comm.offsets, width=width)
         if self.st.lossy and ex.links is not None:
-            ex.links.lost = self._lost(list(ex.links.links))   # type: ignore[method-assign]
+            ex.links.force_modes(self._modes(ex.links))
         ex.initialize()
         ex.run_until(self.steps)
         return ex
@@ -292,16 +296,16 @@ class _Loop:
         out[("bus",)] = ex.bus
         if ex.links is not None:
             out[("fifo",)] = ex.links.buffer
-            if self.st.lossy:       # the held values (LinkEffects has no public name for them yet)
-                out[("last",)] = ex.links._last
         return out
 
     def _index(self, ex, k: int, i: int):
-        key, r, _ = self.cells[i]
+        key, r, name = self.cells[i]
         if not isinstance(r, tuple):   # a slave's or the bus's row (a fifo slot is (link, slot))
             return key, r
         n, a = r
-        return key, (n, (k + a) % ex.links.entries[n].delay)
+        if name.startswith("last:"):   # the held value (LinkEffects.held): a fixed column
+            return key, r
+        return key, (n, (k + a) % ex.links.entries[n].depth)
 
     def _pass(self, ex, seeds: np.ndarray) -> np.ndarray:
         """Seed cell ``seeds[j]`` with unit row j (every other cell 0), step one hyper-period,
@@ -624,10 +628,11 @@ def analyse(scenario, *, h=None, c=None, scheme=None, feedthrough=None, runs=(),
     h_star = [refine_h(j) for j in range(len(cs))]
     preds = [predict(r, scenario, c_max=max(top, 20.0), observer_u=st.observer_u) for r in runs]
     settings = {"scheme": st.scheme, "feedthrough": st.feedthrough, "delays": dict(st.delays),
-                "periods": dict(st.periods), "weights": dict(st.weights),
+                "periods": dict(st.periods), "offsets": dict(st.offsets), "weights": dict(st.weights),
                 "observer_u": st.observer_u, "scenario": scenario.name,
                 "frozen": "c_i uniform = c; leader observer, theta_hat, leader and faults "
-                          "exogenous; loss-free links",
+                          "exogenous; loss-free links (fixed delays only: delay pmfs, bursty "
+                          "loss, schedules and quantizers are not in rho)",
                 "c_star_rule": "smallest c on the grid with rho >= 1, refined by bisection "
                                "(rtol 1e-4); null if rho < 1 on the whole c grid",
                 "h_star_rule": "smallest h on the grid with rho >= 1, refined by bisection; "
