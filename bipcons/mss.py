@@ -324,12 +324,7 @@ def _radius(apply, n: int, *, blocks: int = 1, dense=None) -> float:
     if dim == 0:
         return 0.0
     if dense is not None and dim <= DENSE_MAX and blocks == 1:
-        K = dense()
-        lin = np.arange(n * n).reshape(n, n)
-        D = np.zeros((n * n, m))                 # vech -> vec (duplication)
-        D[lin[iu], np.arange(m)] = 1.0
-        D[lin.T[iu], np.arange(m)] = 1.0
-        Ks = K[lin[iu]] @ D                     # vec -> vech: the lower triangle
+        Ks, _ = _vech(dense(), n)
         return float(np.abs(np.linalg.eigvals(Ks)).max())
 
     def unpack(v):
@@ -363,6 +358,18 @@ def _radius(apply, n: int, *, blocks: int = 1, dense=None) -> float:
     if not (lo <= top <= up):
         top = min(max(top, lo), up) if math.isfinite(top) else 0.5 * (lo + up)
     return top
+
+
+def _vech(K: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``K`` (on ``vec``) restricted to the symmetric matrices, in ``vech`` (lower triangle)
+    coordinates, and the duplication matrix."""
+    iu = np.tril_indices(n)
+    m = len(iu[0])
+    lin = np.arange(n * n).reshape(n, n)
+    D = np.zeros((n * n, m))
+    D[lin[iu], np.arange(m)] = 1.0
+    D[lin.T[iu], np.arange(m)] = 1.0
+    return K[lin[iu]] @ D, D
 
 
 def _cw_bracket(apply, n: int, blocks: int, iters: int = 200) -> tuple[float, float]:
@@ -476,6 +483,30 @@ class MeanSquare:
             return self._markov_ms(pm, laws)
         q = self.q_static(laws)
         return _radius(pm.operator(q), n, dense=lambda: pm.kron(q))
+
+    def unstable(self, h: float, c, laws: LinkLaws | None = None) -> bool:
+        """``rho_ms >= 1``, decided without the eigenvalue when the operator is small: for a
+        positive operator ``rho(L) < 1`` iff ``P - L(P) = I`` has a positive definite solution
+        (``P = sum_k L^k(I)``; if ``rho >= 1`` the PSD left eigenvector ``Y`` would give
+        ``(1 - rho) <Y, P> = tr Y > 0``), one LU on the symmetric matrices."""
+        laws = laws or self.laws
+        if laws.schedules or laws.bursts or not self.links:
+            return self.rho_ms(h, c, laws) >= 1.0
+        pm = self.maps(h, c)
+        n = pm.dim
+        iu = np.tril_indices(n)
+        m = len(iu[0])
+        if m > DENSE_MAX:
+            return self.rho_ms(h, c, laws) >= 1.0
+        Ks, D = _vech(pm.kron(self.q_static(laws)), n)
+        try:
+            x = np.linalg.solve(np.eye(m) - Ks, np.eye(n)[iu])
+        except np.linalg.LinAlgError:
+            return True
+        P = np.zeros((n, n))
+        P[iu] = x
+        P = P + P.T - np.diag(np.diag(P))
+        return not float(np.linalg.eigvalsh(P)[0]) > 0
 
     def _chain(self, laws: LinkLaws):
         """Joint Gilbert-Elliott chain: ``(links, transitions, q per joint state (S, L))``."""
@@ -600,7 +631,7 @@ def critical_loss(scenario, h: float, c, *, links=None, laws: LinkLaws | None = 
     base = laws or LinkLaws()
     top = base.replace_loss(0.5, links)
     ms = MeanSquare(scenario, top, _settings(scenario, settings))
-    f = lambda p: ms.rho_ms(h, c, base.replace_loss(p, links))  # noqa: E731
+    f = lambda p: 1.0 if ms.unstable(h, c, base.replace_loss(p, links)) else 0.0  # noqa: E731
     prev = None
     for p in scan:
         if f(float(p)) >= 1.0:
@@ -613,7 +644,7 @@ def critical_gain_ms(scenario, h: float, laws: LinkLaws, *, c_min: float = 1e-3,
                      settings: S.LoopSettings | None = None, n_scan: int = 48) -> float | None:
     """``c_star(h, p)``: the smallest uniform ``c`` in ``[c_min, c_max]`` with ``rho_ms >= 1``."""
     ms = MeanSquare(scenario, laws, _settings(scenario, settings))
-    f = lambda cc: ms.rho_ms(h, cc)  # noqa: E731
+    f = lambda cc: 1.0 if ms.unstable(h, cc) else 0.0  # noqa: E731
     prev = None
     for cc in np.geomspace(c_min, c_max, n_scan):
         if f(cc) >= 1.0:
