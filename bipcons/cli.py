@@ -439,13 +439,38 @@ def report(folder, out):
               help="Without feedthrough: the follower's observer integrates the u it reported to "
                    "the master (SPEC 9) or one recomputed from the new inputs.")
 @click.option("--no-plots", is_flag=True, help="Skip the PNG chart.")
-def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plots):
-    """Sampled-data stability chart: rho(h, c) of the frozen-c loop, c*(h), h*(c), runs."""
+@click.option("--loss", type=click.FloatRange(0, 1, max_open=True), default=None,
+              help="I.i.d. packet loss of every agent link: also rho_ms, the mean-square radius "
+                   "(default: the scenario's links; docs/stability.md).")
+@click.option("--burst", type=LinkModel("loss"), default=None,
+              help="Gilbert-Elliott loss of every agent link: P_GB,P_BG[,LOSS_GOOD,LOSS_BAD] "
+                   "(instead of --loss).")
+@click.option("--schedule", type=LinkModel("schedule"), default=None,
+              help="Every agent link delivers only at steps k with (k - OFFSET) mod PERIOD in "
+                   "STEPS: PERIOD:STEP,STEP,...[@OFFSET].")
+@click.option("--critical-loss", is_flag=True,
+              help="Also p_star(h), the smallest loss with rho_ms >= 1, and the rho_ms(p, h) "
+                   "chart (mss_chart.png).")
+def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plots, loss, burst,
+              schedule, critical_loss):
+    """Sampled-data stability chart: rho(h, c) of the frozen-c loop, c*(h), h*(c), runs;
+    under lossy links also rho_ms, the mean-square radius, and with --critical-loss p_star."""
+    from . import mss as Q
     from . import stability as S
     from .budget import check_stability
     from .results import SimResult
+    if loss is not None and burst is not None:
+        fail("--loss and --burst both set the agent links' loss: give one")
     with OutputDir(out, STABILITY) as od:
         s = _load(scenario)
+        over = {k: v for k, v in (("loss", burst if burst is not None else loss),
+                                  ("schedule", schedule)) if v is not None}
+        try:
+            from .orchestrator.run import communication_for
+            s_links = s.replace(communication=communication_for(s, **over)) if over else s
+            laws = Q.LinkLaws.of(s_links)
+        except (ValueError, ScenarioError, InputError) as e:
+            fail(str(e))
         for r in runs:           # every run folder read (validated) before any work
             folder = Path(r)
             table = next((folder / f"timeseries.{e}" for e in ("parquet", "csv")
@@ -457,15 +482,22 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
             ls = S.LoopSettings.of(s, scheme=scheme, feedthrough=feedthrough,
                                    observer_u=observer_u)
             check_stability(s, ls.delays)
-            res = S.analyse(s, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
-                            observer_u=observer_u)
+            res = Q.analyse(s, laws=laws, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
+                            observer_u=observer_u, critical_loss=critical_loss)
         except (ValueError, FileNotFoundError) as e:
             fail(str(e))
         path = od.commit(lambda folder: res.write(folder, plot=not no_plots))
     click.echo(f"stability: wrote {path.name}{'' if no_plots else ', stability_chart.png'} to {out}",
                err=True)
-    for hh, cs in zip(res.h, res.c_star):
-        click.echo(f"  h = {hh * 1e3:7.3f} ms: c* = {'none in range' if cs is None else f'{cs:.4g}'}")
+    for k, (hh, cs) in enumerate(zip(res.h, res.c_star)):
+        ms_text = ""
+        if res.rho_ms is not None:
+            ms_text = f"; rho_ms in [{res.rho_ms[k].min():.6g}, {res.rho_ms[k].max():.6g}] over c"
+        click.echo(f"  h = {hh * 1e3:7.3f} ms: c* = {'none in range' if cs is None else f'{cs:.4g}'}{ms_text}")
+    if res.mss is not None and res.mss.get("p_star") is not None:
+        for hh, ps in zip(res.mss["h"], res.mss["p_star"]):
+            click.echo(f"  h = {hh * 1e3:7.3f} ms, c = {res.mss['c']:.4g}: p* = "
+                       f"{'none below 0.999' if ps is None else f'{ps:.4g}'} (loss on {res.mss['on']})")
     for p in res.predictions:
         cross = p["t_cross_predicted"]
         click.echo(f"  run {p['run']}: h = {p['h'] * 1e3:g} ms, c* = {p['c_star']:.4g}, "

@@ -53,9 +53,11 @@ import scipy.linalg
 import scipy.sparse.linalg as spla
 
 from . import stability as S
+from .linkmodels import GilbertElliott, Schedule
 
-__all__ = ["Burst", "Schedule", "LinkLaws", "PatternMaps", "MeanSquare", "rho_ms", "critical_loss",
-           "critical_gain_ms", "worst_case", "WorstCase", "certify_box_ms", "design_cap_ms",
+__all__ = ["LinkLaws", "PatternMaps", "MeanSquare", "rho_ms", "critical_loss",
+           "critical_gain_ms", "worst_case", "WorstCase", "certify_box_ms", "design_cap_ms", "analyse",
+           "critical_loss_of",
            "MAX_PATTERNS", "MAX_CHAIN_STATES"]
 
 #: most delivery patterns enumerated for a multi-affine step map (2^12)
@@ -76,61 +78,27 @@ def _prob(name: str, v) -> float:
     return v
 
 
-@dataclass(frozen=True)
-class Burst:
-    """Gilbert-Elliott loss: ``P(good -> bad) = p_gb``, ``P(bad -> good) = p_bg``, loss
-    probability ``e_g`` in good, ``e_b`` in bad; per base step the state moves first, then the
-    loss is drawn in the new state; stationary start."""
-
-    p_gb: float
-    p_bg: float
-    e_g: float = 0.0
-    e_b: float = 1.0
-
-    def __post_init__(self):
-        for k in ("p_gb", "p_bg", "e_g", "e_b"):
-            object.__setattr__(self, k, _prob(k, getattr(self, k)))
-        if self.p_gb + self.p_bg <= 0:
-            raise ValueError("p_gb + p_bg must be > 0 (a chain that never moves has no stationary law)")
-
-    @property
-    def transition(self) -> np.ndarray:
-        return np.array([[1 - self.p_gb, self.p_gb], [self.p_bg, 1 - self.p_bg]])
-
-    @property
-    def stationary(self) -> np.ndarray:
-        return np.array([self.p_bg, self.p_gb]) / (self.p_gb + self.p_bg)
-
-    @property
-    def loss(self) -> np.ndarray:
-        """Loss probability in (good, bad)."""
-        return np.array([self.e_g, self.e_b])
-
-    @property
-    def mean_loss(self) -> float:
-        return float(self.stationary @ self.loss)
+def _transition(b: GilbertElliott) -> np.ndarray:
+    """The chain's transition matrix over (good, bad)."""
+    return np.array([[1 - b.p_gb, b.p_gb], [b.p_bg, 1 - b.p_bg]])
 
 
-@dataclass(frozen=True)
-class Schedule:
-    """Deterministic delivery: the sample of base step ``k`` is delivered iff
-    ``(k - offset) mod period`` is in ``slots``; otherwise the receiver holds."""
+def _stationary(b: GilbertElliott) -> np.ndarray:
+    return np.array([1 - b.stationary_bad, b.stationary_bad])
 
-    period: int
-    slots: tuple
-    offset: int = 0
 
-    def __post_init__(self):
-        if not (isinstance(self.period, (int, np.integer)) and self.period >= 1):
-            raise ValueError(f"schedule period must be an integer >= 1, got {self.period!r}")
-        slots = tuple(sorted({int(s) for s in self.slots}))
-        if any(not 0 <= s < self.period for s in slots):
-            raise ValueError(f"schedule slots must lie in [0, {self.period - 1}], got {list(self.slots)}")
-        object.__setattr__(self, "slots", slots)
-        object.__setattr__(self, "offset", int(self.offset))
+def _check_burst(name: str, b: GilbertElliott) -> None:
+    for k in ("p_gb", "p_bg", "loss_good", "loss_bad"):
+        _prob(f"{name}.{k}", getattr(b, k))
+    if b.p_gb + b.p_bg <= 0:
+        raise ValueError(f"{name}: p_gb + p_bg must be > 0 (a chain that never moves has no stationary law)")
 
-    def delivered(self, k: int) -> bool:
-        return (k - self.offset) % self.period in self.slots
+
+def _check_schedule(name: str, sc: Schedule) -> None:
+    if not (isinstance(sc.period, (int, np.integer)) and sc.period >= 1):
+        raise ValueError(f"{name}.period must be an integer >= 1, got {sc.period!r}")
+    if any(not 0 <= int(d) < sc.period for d in sc.deliver):
+        raise ValueError(f"{name}.deliver must lie in [0, {sc.period - 1}], got {list(sc.deliver)}")
 
 
 @dataclass(frozen=True)
@@ -150,6 +118,10 @@ class LinkLaws:
                                             if not k.startswith("leader")})
         object.__setattr__(self, "schedules", {k: v for k, v in dict(self.schedules).items()
                                                if not k.startswith("leader")})
+        for k, v in self.bursts.items():
+            _check_burst(f"burst of {k}", v)
+        for k, v in self.schedules.items():
+            _check_schedule(f"schedule of {k}", v)
         seen: dict = {}
         for kind in ("loss", "bursts", "schedules"):
             for k in getattr(self, kind):
@@ -168,17 +140,43 @@ class LinkLaws:
         return not self.links
 
     @classmethod
-    def of(cls, scenario, *, loss: float | None = None, links=None) -> "LinkLaws":
-        """The scenario's i.i.d. loss per link (``[communication]``); ``loss`` overrides it on
-        ``links`` (default: every agent link, as ``bipcons run --loss`` does)."""
+    def of(cls, scenario, *, loss: float | None = None, burst: GilbertElliott | None = None,
+           schedule: Schedule | None = None, links=None) -> "LinkLaws":
+        """The scenario's link models (``[communication]``: i.i.d. ``loss``, Gilbert-Elliott
+        ``burst``, ``schedule`` per link); ``loss``/``burst``/``schedule`` override them on
+        ``links`` (default: every agent link, as ``bipcons run --loss`` does). Delay pmfs and
+        quantizers are refused (not analysed here)."""
         from .orchestrator.network import link_names
         comm = scenario.communication
         names = link_names(scenario.graph, scenario.gains.leader_observer)
-        out = {n: comm.link(n, agent=a).loss for n, a in names.items()}
-        if loss is not None:
-            for n in (links if links is not None else [n for n, a in names.items() if a]):
-                out[n] = float(loss)
-        return cls(loss={n: p for n, p in out.items() if p > 0})
+        iid, bursts, scheds = {}, {}, {}
+        for n, a in names.items():
+            lk = comm.link(n, agent=a)
+            if getattr(lk, "delay_pmf", None) is not None or getattr(lk, "quantizer", None) is not None:
+                if not n.startswith("leader"):
+                    raise ValueError(f"communication.links.{n}: delay pmfs and quantizers are not analysed "
+                                     "by the mean-square analysis")
+            if getattr(lk, "burst", None) is not None:
+                bursts[n] = lk.burst
+            elif lk.loss:
+                iid[n] = lk.loss
+            if getattr(lk, "schedule", None) is not None:
+                scheds[n] = lk.schedule
+        over = links if links is not None else [n for n, a in names.items() if a]
+        for n in over:
+            if loss is not None or burst is not None:
+                iid.pop(n, None)
+                bursts.pop(n, None)
+            if loss is not None:
+                iid[n] = float(loss)
+            if burst is not None:
+                bursts[n] = burst
+            if schedule is not None:
+                scheds[n] = schedule
+        both = (set(iid) | set(bursts)) & set(scheds)
+        if both - {n for n in both if n.startswith("leader")}:
+            raise ValueError(f"link {sorted(both)[0]}: a loss model together with a schedule is not analysed")
+        return cls(loss={n: p for n, p in iid.items() if p > 0}, bursts=bursts, schedules=scheds)
 
     def replace_loss(self, p: float, links) -> "LinkLaws":
         """These laws with i.i.d. loss ``p`` on ``links``."""
@@ -186,9 +184,8 @@ class LinkLaws:
 
     def to_dict(self) -> dict:
         return {"loss": dict(self.loss),
-                "bursts": {k: dataclasses.asdict(v) for k, v in self.bursts.items()},
-                "schedules": {k: {"period": v.period, "slots": list(v.slots), "offset": v.offset}
-                              for k, v in self.schedules.items()}}
+                "bursts": {k: v.to_dict() for k, v in self.bursts.items()},
+                "schedules": {k: v.to_dict() for k, v in self.schedules.items()}}
 
 
 # =========================================================================== the maps
@@ -517,8 +514,8 @@ class MeanSquare:
         Q = np.repeat(base[None], len(states), axis=0)
         for j, n in enumerate(bl):
             b = laws.bursts[n]
-            Q[:, idx[j]] = 1.0 - np.where(states[:, j], b.e_b, b.e_g)
-        return bl, [laws.bursts[n].transition for n in bl], Q
+            Q[:, idx[j]] = 1.0 - np.where(states[:, j], b.loss_bad, b.loss_good)
+        return bl, [_transition(laws.bursts[n]) for n in bl], Q
 
     def _markov_ms(self, pm: PatternMaps, laws: LinkLaws) -> float:
         bl, Ps, Q = self._chain(laws)
@@ -544,7 +541,7 @@ class MeanSquare:
         out = np.ones((T, len(self.links)), dtype=bool)
         for n, sc in laws.schedules.items():
             e = self.links.index(n)
-            out[:, e] = [sc.delivered(k) for k in range(T)]
+            out[:, e] = sc.open(np.arange(T))
         return out
 
     def hyper_rho(self, h: float, c, laws: LinkLaws | None = None) -> float:
@@ -670,8 +667,7 @@ class WorstCase:
     def to_dict(self) -> dict:
         return {"lower": self.lower, "upper": self.upper, "upper_from": self.upper_from,
                 "product_length": self.product_length, "n_maps": self.n_maps, "wall_s": self.wall,
-                "schedule": {k: {"period": v.period, "slots": list(v.slots), "offset": v.offset}
-                             for k, v in self.schedule.items()}}
+                "schedule": {k: v.to_dict() for k, v in self.schedule.items()}}
 
 
 def _norm_bound(maps: np.ndarray, X: np.ndarray) -> float:
@@ -743,7 +739,7 @@ def worst_case(ms: MeanSquare, h: float, c, *, max_len: int = 6, beam: int = 64,
     seq = best_seq[::-1]      # applied first to last
     sched = {}
     for e, name in enumerate(pm.links):
-        sched[name] = Schedule(period=len(seq), slots=tuple(j for j, i in enumerate(seq) if bits[i][e]))
+        sched[name] = Schedule(period=len(seq), deliver=tuple(j for j, i in enumerate(seq) if bits[i][e]))
     return WorstCase(lower=best, upper=up, upper_from=up_from, schedule=sched, product_length=len(seq),
                      n_maps=K, wall=time.perf_counter() - t0)
 
@@ -899,3 +895,90 @@ def design_cap_ms(scenario, h: float, laws: LinkLaws, *, settings: S.LoopSetting
         else:
             high = mid
     return {**out, "c_max": float(low), "wall_s": time.perf_counter() - t0}
+
+
+# =========================================================================== the chart
+#: the loss grid of the rho_ms(p, h) chart, and its largest number of steps h
+P_CHART = tuple(np.round(np.linspace(0.0, 0.95, 12), 6))
+H_CHART = 10
+
+
+def _run_loss(run, links) -> dict | None:
+    """``{"h", "loss"}`` of a run (a results folder or SimResult): its step and the mean loss
+    of ``links`` (from its meta.json)."""
+    label, res = S._read_run(run)
+    meta = res.meta
+    step = float(meta.get("h", meta.get("step", 0.0)))
+    lk = meta.get("links") or {}
+    vals = []
+    for n in links:
+        v = (lk.get(n) or {}).get("loss", 0.0)
+        vals.append(float(v) if isinstance(v, (int, float)) else float(v.get("loss_rate", 0.0))
+                    if isinstance(v, dict) else 0.0)
+    return {"run": label or meta.get("scenario", ""), "h": step, "loss": float(np.mean(vals)) if vals else 0.0}
+
+
+def analyse(scenario, *, laws: LinkLaws | None = None, h=None, c=None, scheme=None, feedthrough=None,
+            runs=(), observer_u=None, critical_loss: bool = False, c_chart: float | None = None):
+    """:func:`bipcons.stability.analyse` (``rho`` loss-free, unchanged) with, under the link
+    laws (default the scenario's own), ``rho_ms`` on the same ``(h, c)`` grid and the
+    mean-square decay rate; with ``critical_loss``: ``p_star(h)`` at the uniform gain
+    ``c_chart`` (default ``max_i c_i(0)``) on a subsample of at most :data:`H_CHART` steps of
+    the grid, and ``rho_ms(p, h)`` there for the chart (:func:`bipcons.plot.mss_chart`). The
+    loss ``p`` is put on the links of the laws' i.i.d. loss, or every agent link when none.
+    """
+    from .orchestrator.network import link_names
+    res = S.analyse(scenario, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
+                    observer_u=observer_u)
+    laws = laws if laws is not None else LinkLaws.of(scenario)
+    st = S.LoopSettings.of(scenario, scheme=scheme, feedthrough=feedthrough, observer_u=observer_u)
+    names = link_names(scenario.graph, scenario.gains.leader_observer)
+    on = tuple(sorted(laws.loss)) or tuple(sorted(n for n, a in names.items() if a and not n.startswith("leader")))
+    if laws.empty and not critical_loss:
+        res.settings["links"] = "loss-free: rho_ms = rho^2 (no link option, none in the scenario)"
+        return res
+    t0 = time.perf_counter()
+    ms = MeanSquare(scenario, laws if not laws.empty else laws.replace_loss(0.5, on), st)
+    rms = np.array([[ms.rho_ms(hh, cc, laws) if not laws.empty else
+                     S.spectral_radius(scenario, hh, cc, st) ** 2 for cc in res.c] for hh in res.h])
+    res.rho_ms = rms
+    mss: dict = {"laws": laws.to_dict(), "rule": "rho_ms = spectral radius of E[A kron A] per base step "
+                 "(Markov jump operator for Gilbert-Elliott links, composed over the hyper-period for "
+                 "schedules); mean-square stable iff rho_ms < 1; E||z_k||^2 ~ rho_ms^k",
+                 "decay_ms": [[(-math.log(v) / (2 * hh) if 0 < v < 1 else None) for v in row]
+                              for hh, row in zip(res.h.tolist(), rms.tolist())],
+                 "decay_rule": "mean-square decay rate -ln(rho_ms) / (2 h) [1/s] (null when rho_ms >= 1)",
+                 "structure": "affine in the deliveries" if ms.stages() <= 1 else
+                 "multi-affine (every pattern enumerated)"}
+    if critical_loss:
+        cc = float(np.max(scenario.initial.c)) if c_chart is None else float(c_chart)
+        idx = np.unique(np.linspace(0, len(res.h) - 1, min(H_CHART, len(res.h))).round().astype(int))
+        hs = res.h[idx]
+        base = dataclasses.replace(laws, loss={k: v for k, v in laws.loss.items() if k not in on})
+        top = base.replace_loss(0.5, on)
+        msp = MeanSquare(scenario, top, st)
+        grid = [[msp.rho_ms(hh, cc, base.replace_loss(p, on)) for p in P_CHART] for hh in hs]
+        pst = [critical_loss_of(msp, hh, cc, base, on) for hh in hs]
+        mss.update({"c": cc, "h": hs.tolist(), "p": list(P_CHART), "rho_ms_ph": grid, "p_star": pst,
+                    "on": ", ".join(on) if len(on) <= 3 else f"{len(on)} links",
+                    "links_p": list(on),
+                    "p_star_rule": "smallest i.i.d. loss p on the links_p with rho_ms >= 1 at uniform c, "
+                                   "scanned on P_SCAN then bisected (rtol 1e-4); null if none below 0.999",
+                    "runs": [q for q in (_run_loss(r, on) for r in runs) if q is not None]})
+    mss["wall_s"] = time.perf_counter() - t0
+    res.mss = mss
+    res.settings["frozen"] = (res.settings["frozen"].split(";")[0] + "; leader observer, theta_hat, leader "
+                              "and faults exogenous; rho: loss-free links; rho_ms: under the link laws "
+                              "in mss.laws")
+    return res
+
+
+def critical_loss_of(ms: MeanSquare, h: float, c, base: LinkLaws, on, scan=P_SCAN) -> float | None:
+    """:func:`critical_loss` on an analysis already built (``ms`` with ``on`` among its links)."""
+    f = lambda p: 1.0 if ms.unstable(h, c, base.replace_loss(p, on)) else 0.0  # noqa: E731
+    prev = None
+    for p in scan:
+        if f(float(p)) >= 1.0:
+            return float(p) if prev is None else _bisect_p(f, prev, float(p))
+        prev = float(p)
+    return None

@@ -274,6 +274,35 @@ def stability_chart(stab, *, ax=None, title: str | None = None, run_lines: bool 
     return fig
 
 
+def mss_chart(stab, *, ax=None, title: str | None = None):
+    """``rho_ms(p, h)`` of a :class:`~bipcons.stability.StabilityResult` analysed under lossy
+    links (:func:`bipcons.mss.analyse` with ``critical_loss``): colour the mean-square spectral
+    radius per base step at the uniform gain ``c`` (green < 1 < red), black: the critical loss
+    ``p_star(h)``, dots: the runs' own ``(h, loss)`` (the mean loss of their links)."""
+    from matplotlib.colors import TwoSlopeNorm
+    m = stab.mss or {}
+    fig, (a,) = _axes(ax, 1, size=(8, 5.2))
+    h_ms, p, r = np.asarray(m["h"]) * 1e3, np.asarray(m["p"]), np.asarray(m["rho_ms_ph"])
+    norm = TwoSlopeNorm(vmin=min(float(r.min()), 0.999), vcenter=1.0, vmax=max(min(float(r.max()), 2.0), 1.001))
+    mesh = a.pcolormesh(h_ms, p, np.clip(r.T, None, 2.0), shading="nearest", cmap="RdYlGn_r", norm=norm)
+    fig.colorbar(mesh, ax=a, label=r"mean-square radius $\rho_{ms}(p, h)$ per step (clipped at 2)")
+    ps = [(hh, v) for hh, v in zip(h_ms, m.get("p_star") or []) if v is not None]
+    if ps:
+        a.plot(*zip(*ps), "k-", lw=2, label=r"$p^*(h)$: $\rho_{ms} = 1$ (refined)")
+    pts = m.get("runs") or []
+    if pts:
+        a.plot([q["h"] * 1e3 for q in pts], [q["loss"] for q in pts], "o", color="k", mfc="white",
+               label="runs (h, loss)")
+    a.set_xlabel("communication step h [ms]")
+    a.set_ylabel(f"i.i.d. loss p on {m.get('on', 'the agent links')}")
+    a.set_ylim(0, 1)
+    a.set_title(title or f"mean-square stability at c = {m.get('c', 0):.4g} — {stab.settings.get('scenario', '')}",
+                fontsize=10)
+    if a.get_legend_handles_labels()[0]:
+        a.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    return fig
+
+
 # =========================================================================== a sweep
 def _against_h(table, keys, ylabel: str, title: str, *, log: bool, ax):
     """A metric of every complete point against h, a line per group of settings; points that

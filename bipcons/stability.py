@@ -557,13 +557,21 @@ class StabilityResult:
     h_star: list                    # per c: float or None
     predictions: list = field(default_factory=list)
     settings: dict = field(default_factory=dict)
+    #: under lossy links (bipcons.mss.analyse): rho_ms on the same grid, and its extra numbers
+    rho_ms: np.ndarray | None = None
+    mss: dict | None = None
 
     def to_dict(self, *, trajectories: bool = False) -> dict:
         preds = [dict(p) if trajectories else {k: v for k, v in p.items() if k != "trajectory"}
                  for p in self.predictions]
-        return {"h": self.h.tolist(), "c": self.c.tolist(), "rho": self.rho.tolist(),
-                "c_star": list(self.c_star), "h_star": list(self.h_star), "predictions": preds,
-                "settings": self.settings}
+        out = {"h": self.h.tolist(), "c": self.c.tolist(), "rho": self.rho.tolist(),
+               "c_star": list(self.c_star), "h_star": list(self.h_star), "predictions": preds,
+               "settings": self.settings}
+        if self.rho_ms is not None:
+            out["rho_ms"] = self.rho_ms.tolist()
+        if self.mss is not None:
+            out["mss"] = self.mss
+        return out
 
     def write(self, out_dir, *, plot: bool = True) -> Path:
         """``stability.json`` (and ``stability_chart.png``) in ``out_dir``; returns the json path."""
@@ -573,6 +581,9 @@ class StabilityResult:
         path.write_text(json.dumps(self.to_dict(), indent=1, allow_nan=False))
         if plot:
             self.plot(out / "stability_chart.png")
+            if self.mss is not None and self.mss.get("rho_ms_ph") is not None:
+                from .plot import mss_chart, save
+                save(mss_chart(self), out / "mss_chart.png", dpi=130)
         return path
 
     def plot(self, path=None, *, ax=None):

@@ -12,6 +12,7 @@ import pytest
 
 from bipcons import mss as Q
 from bipcons import stability as S
+from bipcons.linkmodels import GilbertElliott, Schedule
 from bipcons.scenario import load
 
 ACT = [f"follower{i}->plant{i}" for i in range(1, 5)]     # the paper's actuation links
@@ -165,7 +166,7 @@ def test_iid_loss_against_monte_carlo_six(six):
 
 
 def test_gilbert_elliott_against_monte_carlo(paper):
-    b = Q.Burst(p_gb=0.2, p_bg=0.1, e_g=0.05, e_b=1.0)     # long bursts: they destabilise
+    b = GilbertElliott(p_gb=0.2, p_bg=0.1, loss_good=0.05, loss_bad=1.0)     # long bursts: they destabilise
     laws = Q.LinkLaws(bursts={ACT[0]: b, ACT[1]: b})
     ms = Q.MeanSquare(paper, laws)
     r = ms.rho_ms(H3, C3)
@@ -173,13 +174,14 @@ def test_gilbert_elliott_against_monte_carlo(paper):
     z0 = np.random.default_rng(5).standard_normal(maps.shape[1])
     steps = (10, 30)
     mc = _mc_second_moment(bits, maps, np.ones(2), z0, steps,
-                           chain=(np.array([0, 1]), [b.transition] * 2, np.array([b.loss] * 2)))
+                           chain=(np.array([0, 1]), [Q._transition(b)] * 2,
+                                  np.array([[b.loss_good, b.loss_bad]] * 2)))
     # exact: the Markov jump system's second moments from the stationary joint state
     bl, Ps, Qs = ms._chain(laws)
     pm = ms.maps(H3, C3)
     ops = [pm.operator(q, reduced=False) for q in Qs]
     Pj = np.kron(Ps[1], Ps[0])      # joint state j: bit e = chain e bad (chain 0 = low bit)
-    pi = np.kron(b.stationary, b.stationary)
+    pi = np.kron(Q._stationary(b), Q._stationary(b))
     X = np.array([p * np.outer(z0, z0) for p in pi])
     ex = {}
     for k in range(1, max(steps) + 1):
@@ -204,20 +206,20 @@ def test_gilbert_elliott_against_monte_carlo(paper):
 def test_memoryless_burst_is_iid_loss(paper):
     laws = Q.LinkLaws.of(paper, loss=0.35, links=ACT[:2])
     iid = Q.MeanSquare(paper, laws).rho_ms(H3, C3)
-    b = Q.Burst(p_gb=0.3, p_bg=0.7, e_g=0.35, e_b=0.35)
+    b = GilbertElliott(p_gb=0.3, p_bg=0.7, loss_good=0.35, loss_bad=0.35)
     ge = Q.MeanSquare(paper, Q.LinkLaws(bursts={ACT[0]: b, ACT[1]: b})).rho_ms(H3, C3)
     assert abs(ge - iid) <= 1e-8 * iid
 
 
 # --------------------------------------------------------------------------- schedules, worst case
 def test_hyper_period_rho_against_direct_product(paper):
-    laws = Q.LinkLaws(schedules={ACT[0]: Q.Schedule(3, (0,)), ACT[2]: Q.Schedule(2, (1,), offset=1)})
+    laws = Q.LinkLaws(schedules={ACT[0]: Schedule(3, (0,)), ACT[2]: Schedule(2, (1,), offset=1)})
     ms = Q.MeanSquare(paper, laws)
     r = ms.hyper_rho(H3, C3)
     names = list(ms.links)
     M = np.eye(ms.maps(H3, C3).n)
     for k in range(6):
-        d = np.array([laws.schedules[n].delivered(k) for n in names])
+        d = np.array([bool(laws.schedules[n].open(k)) for n in names])
         M = ms._map(H3, C3, d) @ M
     assert abs(r - np.abs(np.linalg.eigvals(M)).max() ** (1 / 6)) <= 1e-12
     assert abs(ms.rho_ms(H3, C3) - r ** 2) <= 1e-9 * r ** 2
@@ -239,12 +241,12 @@ def test_worst_case_bracket_and_its_schedule(paper):
     T = wc.product_length
     M = np.eye(pm.n)
     for k in range(T):
-        M = pm.at([wc.schedule[n].delivered(k) for n in ms.links]) @ M
+        M = pm.at([bool(wc.schedule[n].open(k)) for n in ms.links]) @ M
     w, V = np.linalg.eig(M)
     z = V[:, int(np.argmax(np.abs(w)))]
     z0 = np.linalg.norm(z)
     for k in range(T * 100):
-        z = pm.at([wc.schedule[n].delivered(k) for n in ms.links]) @ z
+        z = pm.at([bool(wc.schedule[n].open(k)) for n in ms.links]) @ z
     assert abs((np.linalg.norm(z) / z0) ** (1 / (T * 100)) - wc.lower) <= 1e-6
 
 
@@ -252,9 +254,9 @@ def test_bad_laws_are_refused():
     with pytest.raises(ValueError, match="probability in"):
         Q.LinkLaws(loss={"follower2->follower1": 1.5})
     with pytest.raises(ValueError, match="p_gb"):
-        Q.Burst(p_gb=-0.1, p_bg=0.2)
-    with pytest.raises(ValueError, match="slots"):
-        Q.Schedule(3, (3,))
+        Q.LinkLaws(bursts={"follower2->follower1": GilbertElliott(p_gb=-0.1, p_bg=0.2)})
+    with pytest.raises(ValueError, match="deliver must lie"):
+        Q.LinkLaws(schedules={"follower2->follower1": Schedule(3, (3,))})
 
 
 @pytest.mark.slow
