@@ -134,14 +134,22 @@ def validate(scenario):
                    "fault MAE, the cap then certified for it), or keep the scenario's.")
 @click.option("--write", "write", type=click.Path(dir_okay=False), default=None,
               help="With --h: write the scenario with that step and the designed c_max to FILE.")
+@click.option("--loss", type=click.FloatRange(0, 1, max_open=True), default=None,
+              help="With --h: certify the cap for mean-square stability under this i.i.d. loss "
+                   "of every agent link (E[A^T P A] < P on the gain box vertices).")
 def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, sigma, sigma_alt,
-           observer, write):
+           observer, write, loss):
     """Solve Theorems 1 and 2 (LMIs, CLARABEL) and print the gains and their certificates;
-    with --h, the cap of the adaptive gains certified for the sampled loop at that step."""
+    with --h, the cap of the adaptive gains certified for the sampled loop at that step
+    (with --loss: in mean square under that loss)."""
 
     from . import lmi
     from .api import design as design_gains
     s = _load(scenario)
+    if loss is not None:
+        _design_ms(s, scenario, h, loss, scheme=scheme, feedthrough=feedthrough, write=write,
+                   as_json=as_json)
+        return
     a, gn = s.agents, s.gains
     sc = gn.design
     if write is not None and h is None:
@@ -191,6 +199,39 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
         for line in cap_lines(d.cap, d.scenario, d.step_observer):
             click.echo(line)
     if write is not None:
+        click.echo(f"design: wrote {write}", err=True)
+
+
+def _design_ms(s, scenario, h, loss, *, scheme, feedthrough, write, as_json):
+    """``design --h H --loss P``: the mean-square cap (bipcons.mss.design_cap_ms)."""
+    from . import mss as Q
+    from . import stability as S
+    if h is None:
+        fail("--loss needs --h (the cap is certified for a step)")
+    try:
+        laws = Q.LinkLaws.of(s, loss=loss)
+        st = S.LoopSettings.of(s, scheme=scheme, feedthrough=feedthrough)
+        d = Q.design_cap_ms(s, h, laws, settings=st)
+    except (ValueError, ScenarioError) as e:
+        fail(f"{scenario}: {e}")
+    if write is not None and d["c_max"] is not None:
+        d["written"] = str(Q.write_design(s, d, write))
+    if as_json:
+        click.echo(json.dumps(d, indent=2, allow_nan=False, default=float))
+    else:
+        c0 = float(np.max(s.initial.c))
+        click.echo(f"mean-square cap at h = {h:g} s, i.i.d. loss {loss:g} on {len(laws.loss)} agent links "
+                   f"(rho_ms at c_i(0) = {d['rho_ms_c0']:.6g}; uniform c*(h, p) = "
+                   f"{'none below 20' if d['c_star_ms'] is None else format(d['c_star_ms'], '.6g')}):")
+        if d["c_max"] is None:
+            click.echo(f"  no cap works: even the box at c_i(0) = {c0:g} is not mean-square certified "
+                       f"({d['tried'][0]['reason']})")
+        else:
+            click.echo(f"  c_max = {d['c_max']:.6g}: c_i in [c_i(0), c_max] certified in mean square "
+                       f"(margin {d['tried'][-1]['margin']:.3g}; {len(d['tried'])} boxes tried, {d['wall_s']:.1f} s)")
+    if write is not None:
+        if d["c_max"] is None:
+            fail(f"--write {write}: nothing written, no cap is certified")
         click.echo(f"design: wrote {write}", err=True)
 
 
