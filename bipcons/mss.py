@@ -296,7 +296,7 @@ class PatternMaps:
                 K += q[e] * (1 - q[e]) * np.kron(self.rB[e], self.rB[e])
             return K
         Ms, ws = self._weighted(q, self.rmaps)
-        return sum(w * np.kron(M, M) for w, M in zip(ws, Ms))
+        return np.sum([w * np.kron(M, M) for w, M in zip(ws, Ms)], axis=0)
 
 
 def _lowrank(B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -700,8 +700,9 @@ def worst_case(ms: MeanSquare, h: float, c, *, max_len: int = 6, beam: int = 64,
     bits, maps = pm.all_maps()
     red = _reduced(maps)
     K = len(red)
-    best, best_seq = 0.0, (0,)
-    level = [((i,), red[i]) for i in range(K)]
+    best: float = 0.0
+    best_seq: tuple[int, ...] = (0,)
+    level: list[tuple[tuple[int, ...], np.ndarray]] = [((i,), red[i]) for i in range(K)]
     for length in range(1, max_len + 1):
         scored = []
         for seq, P in level:
@@ -772,7 +773,8 @@ def _sdp_bound(maps, lo: float, hi: float, *, iters: int = 8, kappa: float = 1e4
         ok = X.value is not None and t.value is not None and float(t.value) > 0 and \
             _common._status_ok(status)[0]
         if ok:
-            best, b = 0.5 * (X.value + X.value.T), mid
+            Xv = np.asarray(X.value)
+            best, b = 0.5 * (Xv + Xv.T), mid
         else:
             a = mid
     return best

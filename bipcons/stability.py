@@ -232,7 +232,7 @@ class _Loop:
             seeds = np.arange(len(self.cells))
             # with forced links: the cells that matter under some delivery pattern (all
             # delivered, all lost and a few mixed ones); without: the one loss-free map
-            self.core = _core(sum(np.abs(self._pass(ex, seeds)) for _ in self._patterns()))
+            self.core = _core(np.sum([np.abs(self._pass(ex, seeds)) for _ in self._patterns()], axis=0))
         self.width = len(self.core)
         self.names = [self.cells[i][2] for i in self.core]
         layout: dict = {"slaves": {}, "bus": {}, "fifo": {}}
