@@ -265,3 +265,57 @@ def test_worst_case_sdp_bound_is_an_upper_bound(paper):
     wc = Q.worst_case(ms, 1e-3, 1.0, max_len=3, beam=8)
     assert wc.lower <= wc.upper
     assert wc.lower >= 1.0 - 1e-6        # losing a link for ever holds its value: marginal
+
+
+# --------------------------------------------------------------------------- the commands
+def _bipcons(*args, cwd):
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, "-m", "bipcons.cli", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=600)
+
+
+@pytest.mark.parametrize("critical", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_stability_command_writes_rho_ms_beside_rho(root, tmp_path, critical):
+    import json
+    out = tmp_path / "st"
+    r = _bipcons("stability", str(root / "scenarios" / "paper.toml"), "--out", str(out), "--h", "0.003",
+                 "--c", "1,1.5", "--loss", "0.5", "--no-plots", *(["--critical-loss"] if critical else []),
+                 cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    d = json.loads((out / "stability.json").read_text())
+    assert np.shape(d["rho_ms"]) == np.shape(d["rho"]) == (1, 2)
+    paper = load(root / "scenarios" / "paper.toml")
+    assert d["rho"][0][1] == S.spectral_radius(paper, 3e-3, 1.5)        # rho: loss-free, unchanged
+    assert d["rho_ms"][0][1] >= d["rho"][0][1] ** 2 - 1e-12
+    if critical:
+        assert "p* = none below 0.999" in r.stdout
+        assert d["mss"]["p_star"] == [None]         # agent-link loss never destabilises this loop
+        assert len(d["mss"]["rho_ms_ph"][0]) == len(Q.P_CHART)
+    assert "NaN" not in (out / "stability.json").read_text()
+
+
+def test_stability_command_refuses_bad_link_options(root, tmp_path):
+    r = _bipcons("stability", str(root / "scenarios" / "paper.toml"), "--out", str(tmp_path / "x"),
+                 "--loss", "0.2", "--burst", "0.1,0.3", cwd=tmp_path)
+    assert r.returncode == 2
+    assert "--loss and --burst both set" in r.stderr and "Traceback" not in r.stderr
+    r = _bipcons("design", str(root / "scenarios" / "paper.toml"), "--loss", "0.2", cwd=tmp_path)
+    assert r.returncode == 2 and "--loss needs --h" in r.stderr
+
+
+def test_mean_square_certificate_at_one_vertex(paper):
+    """One gain vertex: certified below p_star, refused above (where rho_ms >= 1)."""
+    laws = Q.LinkLaws.of(paper, loss=0.5, links=ACT[:2])
+    ms = Q.MeanSquare(paper, laws)
+    c0 = np.full(4, C3)
+    ps = Q.critical_loss(paper, H3, C3, links=ACT[:2])
+    assert ps is not None
+    lo = Q.MeanSquare(paper, laws.replace_loss(0.5 * ps, ACT[:2]))
+    ok, why, m = Q.certify_box_ms(lo, H3, c0, c0)
+    assert ok and m < 0, why
+    hi = Q.MeanSquare(paper, laws.replace_loss(min(0.97, 1.3 * ps), ACT[:2]))
+    assert hi.rho_ms(H3, C3) > 1
+    ok, why, _ = Q.certify_box_ms(hi, H3, c0, c0)
+    assert not ok and "not certified" in why
+    assert ms.rho_ms(H3, C3) > 0
