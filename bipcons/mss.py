@@ -54,7 +54,7 @@ import scipy.linalg
 import scipy.sparse.linalg as spla
 
 from . import stability as S
-from .linkmodels import GilbertElliott, Schedule
+from .linkmodels import DelayPMF, GilbertElliott, Schedule
 
 __all__ = ["LinkLaws", "PatternMaps", "MeanSquare", "rho_ms", "critical_loss",
            "critical_gain_ms", "worst_case", "WorstCase", "certify_box_ms", "design_cap_ms", "analyse",
@@ -111,6 +111,7 @@ class LinkLaws:
     loss: dict = field(default_factory=dict)
     bursts: dict = field(default_factory=dict)
     schedules: dict = field(default_factory=dict)
+    delays: dict = field(default_factory=dict)      # link -> DelayPMF (freshest sample wins)
 
     def __post_init__(self):
         object.__setattr__(self, "loss", {k: _prob(f"loss of {k}", v) for k, v in dict(self.loss).items()
@@ -119,12 +120,22 @@ class LinkLaws:
                                             if not k.startswith("leader")})
         object.__setattr__(self, "schedules", {k: v for k, v in dict(self.schedules).items()
                                                if not k.startswith("leader")})
+        object.__setattr__(self, "delays", {k: v for k, v in dict(self.delays).items()
+                                            if not k.startswith("leader")})
+        for k, v in self.delays.items():
+            pr = v.probabilities
+            if not (np.all(pr >= 0) and abs(float(pr.sum()) - 1.0) <= 1e-9 and np.all(v.support >= 0)):
+                raise ValueError(f"delay pmf of {k}: probabilities >= 0 summing to 1 over delays >= 0 expected")
+            if self.loss.get(k) or k in self.bursts or k in self.schedules:
+                raise ValueError(f"link {k}: a delay pmf together with loss or a schedule is not analysed")
+        if self.delays and (any(v > 0 for v in self.loss.values()) or self.bursts or self.schedules):
+            raise ValueError("delay pmfs together with lossy or scheduled links are not analysed")
         for k, v in self.bursts.items():
             _check_burst(f"burst of {k}", v)
         for k, v in self.schedules.items():
             _check_schedule(f"schedule of {k}", v)
         seen: dict = {}
-        for kind in ("loss", "bursts", "schedules"):
+        for kind in ("loss", "bursts", "schedules", "delays"):
             for k in getattr(self, kind):
                 if k in seen:
                     raise ValueError(f"link {k}: given both {seen[k]} and {kind}")
@@ -134,7 +145,7 @@ class LinkLaws:
     def links(self) -> tuple:
         """The analysed links (sorted): those whose delivery is not always 'every sample'."""
         return tuple(sorted({k for k, v in self.loss.items() if v > 0} | set(self.bursts)
-                            | set(self.schedules)))
+                            | set(self.schedules) | set(self.delays)))
 
     @property
     def empty(self) -> bool:
@@ -150,13 +161,14 @@ class LinkLaws:
         from .orchestrator.network import link_names
         comm = scenario.communication
         names = link_names(scenario.graph, scenario.gains.leader_observer)
-        iid, bursts, scheds = {}, {}, {}
+        iid, bursts, scheds, pmfs = {}, {}, {}, {}
         for n, a in names.items():
             lk = comm.link(n, agent=a)
-            if getattr(lk, "delay_pmf", None) is not None or getattr(lk, "quantizer", None) is not None:
-                if not n.startswith("leader"):
-                    raise ValueError(f"communication.links.{n}: delay pmfs and quantizers are not analysed "
-                                     "by the mean-square analysis")
+            if getattr(lk, "quantizer", None) is not None and not n.startswith("leader"):
+                raise ValueError(f"communication.links.{n}: quantizers are not analysed by the mean-square "
+                                 "analysis (the sector bound is not implemented)")
+            if getattr(lk, "delay_pmf", None) is not None:
+                pmfs[n] = lk.delay_pmf
             if getattr(lk, "burst", None) is not None:
                 bursts[n] = lk.burst
             elif lk.loss:
@@ -177,14 +189,15 @@ class LinkLaws:
         both = (set(iid) | set(bursts)) & set(scheds)
         if both - {n for n in both if n.startswith("leader")}:
             raise ValueError(f"link {sorted(both)[0]}: a loss model together with a schedule is not analysed")
-        return cls(loss={n: p for n, p in iid.items() if p > 0}, bursts=bursts, schedules=scheds)
+        return cls(loss={n: p for n, p in iid.items() if p > 0}, bursts=bursts, schedules=scheds,
+                   delays=pmfs)
 
     def replace_loss(self, p: float, links) -> "LinkLaws":
         """These laws with i.i.d. loss ``p`` on ``links``."""
         return dataclasses.replace(self, loss={**self.loss, **{n: float(p) for n in links}})
 
     def to_dict(self) -> dict:
-        return {"loss": dict(self.loss),
+        return {"delays": {k: v.to_dict() for k, v in self.delays.items()}, "loss": dict(self.loss),
                 "bursts": {k: v.to_dict() for k, v in self.bursts.items()},
                 "schedules": {k: v.to_dict() for k, v in self.schedules.items()}}
 
@@ -398,7 +411,8 @@ class MeanSquare:
         self.scenario, self.laws = scenario, laws
         st = settings or S.LoopSettings.of(scenario)
         self.links = laws.links
-        self.st = dataclasses.replace(st, lossy=self.links)
+        self.st = dataclasses.replace(st, lossy=self.links,
+                                      delays={**st.delays, **{n: v.max for n, v in laws.delays.items()}})
         self.loop = S._loop(scenario, self.st)
         if self.links and self.loop.steps != 1:
             raise ValueError("multi-rate periods together with lossy or scheduled links are not analysed "
@@ -475,6 +489,8 @@ class MeanSquare:
         n = pm.dim
         if not self.links:
             return float(np.abs(np.linalg.eigvals(pm.A0)).max()) ** 2 if pm.n else 0.0
+        if laws.delays:
+            return self._delay_ms(h, c, laws)
         if laws.schedules:
             return self._scheduled_ms(pm, laws)
         if laws.bursts:
@@ -505,6 +521,47 @@ class MeanSquare:
         P[iu] = x
         P = P + P.T - np.diag(np.diag(P))
         return not float(np.linalg.eigvalsh(P)[0]) > 0
+
+    def delay_chain(self, laws: LinkLaws | None = None):
+        """The joint freshest-sample chain of the delay-pmf links: ``(P, modes)`` with ``P``
+        the transition matrix over joint states and ``modes[s]`` the forced modes (per
+        analysed link, in :attr:`links` order) of joint state ``s``; the start (the state
+        before step 0) is joint state 0 for every link (:func:`_freshest_chain`)."""
+        laws = laws or self.laws
+        chains = [_freshest_chain(laws.delays[n]) for n in self.links]
+        P = np.ones((1, 1))
+        modes = np.zeros((1, 0), dtype=np.intp)
+        for Pl, ml in chains:
+            P = np.kron(P, Pl)
+            modes = np.array([np.r_[m, x] for m in modes for x in ml], dtype=np.intp)
+        if len(P) > MAX_CHAIN_STATES:
+            raise ValueError(f"{len(P)} joint freshest-sample states (more than {MAX_CHAIN_STATES})")
+        return P, modes
+
+    def mode_map(self, h: float, c, modes) -> np.ndarray:
+        """The step map with the analysed links' modes forced (``-1`` hold, ``a >= 0``)."""
+        self.loop.forced = np.asarray(modes, dtype=np.intp)
+        try:
+            return self.loop.map(float(h), c)
+        finally:
+            self.loop.forced = None
+
+    def _delay_ms(self, h: float, c, laws: LinkLaws) -> float:
+        from .certificate import _basis
+        P, modes = self.delay_chain(laws)
+        uniq = {tuple(m): None for m in modes}
+        maps = {m: self.mode_map(h, c, m) for m in uniq}
+        fam = list(maps.values())
+        U = _basis(np.hstack(fam))
+        Y = _basis(np.hstack([(U.T @ M @ U).T for M in fam]))
+        V = U @ Y
+        R = [V.T @ maps[tuple(m)] @ V for m in modes]
+        n = V.shape[1]
+
+        def apply(X):
+            Yt = np.einsum("st,sij->tij", P, X)
+            return np.stack([Rt @ Yt[t] @ Rt.T for t, Rt in enumerate(R)])
+        return _radius(apply, n, blocks=len(P))
 
     def _chain(self, laws: LinkLaws):
         """Joint Gilbert-Elliott chain: ``(links, transitions, q per joint state (S, L))``."""
@@ -569,6 +626,39 @@ class MeanSquare:
                 P = op(P)
             return P
         return _radius(apply, pm.dim) ** (1.0 / len(pats))
+
+
+def _freshest_chain(pmf) -> tuple[np.ndarray, np.ndarray]:
+    """The freshest-sample rule of one link with delay pmf ``p_d`` (``d = 0 .. D``, no loss) as
+    a Markov chain: state ``(a, fresh)``, ``a`` the age of the freshest sample arrived (0 .. D),
+    ``fresh``: it arrived at this step. Every sample younger than ``a`` is still in flight, so
+    at the next step the candidates are ages ``0 .. a`` (the new sample and those), each
+    arriving now independently with the hazard ``p_b / P(d >= b)``; the youngest arriving one
+    is the new freshest (mode: its age), else nothing new (mode -1: hold, the age grows by one).
+    Returns ``(P, modes)`` over the states ``(0, T), (0, F), (1, T), (1, F), ...`` (state 0,
+    ``(0, T)``, is also the start: before step 0 nothing older than sample 0 is pending)."""
+    D = pmf.max
+    p = np.zeros(D + 1)
+    for d, pd in pmf.pmf:
+        p[int(d)] += float(pd)
+    tail = np.cumsum(p[::-1])[::-1]                  # P(d >= b)
+    haz = np.where(tail > 0, p / np.where(tail > 0, tail, 1.0), 1.0)
+    S = 2 * (D + 1)
+    P = np.zeros((S, S))
+
+    def idx(a, fresh):
+        return 2 * a + (0 if fresh else 1)
+    for a in range(D + 1):
+        for fresh in (True, False):
+            s = idx(a, fresh)
+            none = 1.0
+            for b in range(a + 1):
+                P[s, idx(b, True)] += none * haz[b]
+                none *= 1.0 - haz[b]
+            if none > 0:
+                P[s, idx(min(a + 1, D), False)] += none
+    modes = np.array([a if fresh else -1 for a in range(D + 1) for fresh in (True, False)], dtype=np.intp)
+    return P, modes
 
 
 def _count_stages(loop, links) -> int:

@@ -223,6 +223,7 @@ class _Loop:
         self._last: tuple[float, Execution] | None = None   # (h, execution) of the last pass
         # bipcons.mss: per analysed link (st.lossy order) is the sample of this step delivered
         self.delivered: np.ndarray | None = None
+        self.forced: np.ndarray | None = None      # or the modes per analysed link
         self.width = None
         N = scenario.n_followers
         with self._execution(_GENERIC_H, np.ones(N), width=1) as probe:
@@ -265,7 +266,9 @@ class _Loop:
 
         def modes(k):
             out = base.copy()
-            if self.delivered is not None:
+            if self.forced is not None:            # the modes themselves (delay pmfs)
+                out[at] = self.forced
+            elif self.delivered is not None:
                 out[at] = np.where(np.asarray(self.delivered, dtype=bool), base[at], -1)
             return out
         return modes

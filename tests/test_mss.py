@@ -319,3 +319,54 @@ def test_mean_square_certificate_at_one_vertex(paper):
     ok, why, _ = Q.certify_box_ms(hi, H3, c0, c0)
     assert not ok and "not certified" in why
     assert ms.rho_ms(H3, C3) > 0
+
+
+def test_delay_pmf_against_monte_carlo_of_the_freshest_sample_rule(paper):
+    """A delay pmf on one actuation link: the exact second moments of the Markov jump system
+    over the freshest-sample chain against 1e5 sequences that draw a delay per sample and apply
+    the rule itself (the freshest arrived sample is used; older late ones are discarded)."""
+    from bipcons.linkmodels import DelayPMF
+    pmf = DelayPMF(((0, 0.3), (1, 0.2), (3, 0.5)))
+    ms = Q.MeanSquare(paper, Q.LinkLaws(delays={ACT[0]: pmf}))
+    h, c = H3, C3
+    D = pmf.max
+    maps = {m: ms.mode_map(h, c, [m]) for m in range(-1, D + 1)}
+    n = maps[0].shape[0]
+    z0 = np.random.default_rng(6).standard_normal(n)
+    steps = (10, 30)
+    # Monte Carlo of the rule
+    rng = np.random.default_rng(7)
+    n_seq = 100_000
+    Z = np.repeat(z0[None, :], n_seq, axis=0)
+    arrive = np.full((n_seq, D + 1), -10**9)        # arrival step of sample j at slot j % (D + 1)
+    fresh = np.full(n_seq, -1)                       # the freshest sample arrived
+    mc = {}
+    for k in range(max(steps)):
+        arrive[:, k % (D + 1)] = k + pmf.draw(rng, n_seq)
+        js = k - np.arange(D + 1)                   # samples k - D .. k (their slots)
+        got = np.where(arrive[:, js % (D + 1)] == k, js[None, :], -1).max(axis=1)
+        mode = np.where(got > fresh, k - got, -1)
+        fresh = np.maximum(fresh, got)
+        order = np.argsort(mode, kind="stable")
+        Z, mode, arrive, fresh = Z[order], mode[order], arrive[order], fresh[order]
+        starts = np.flatnonzero(np.r_[True, mode[1:] != mode[:-1]])
+        for a, b in zip(starts, list(starts[1:]) + [n_seq]):
+            Z[a:b] = Z[a:b] @ maps[int(mode[a])].T
+        if k + 1 in steps:
+            v = np.einsum("ij,ij->i", Z, Z)
+            mc[k + 1] = (float(v.mean()), float(v.std(ddof=1) / np.sqrt(n_seq)))
+    # the exact recursion over the chain, from its start state
+    P, modes = ms.delay_chain()
+    A = [maps[int(m[0])] for m in modes]
+    X = np.zeros((len(P), n, n))
+    X[0] = np.outer(z0, z0)
+    for k in range(1, max(steps) + 1):
+        Y = np.einsum("st,sij->tij", P, X)
+        X = np.stack([At @ Y[t] @ At.T for t, At in enumerate(A)])
+        if k in steps:
+            m, se = mc[k]
+            assert abs(m - np.trace(X.sum(axis=0))) <= 4 * se, (k, m, np.trace(X.sum(axis=0)), se)
+    # pmf {0: 1} is no delay: rho_ms = rho^2
+    one = Q.MeanSquare(paper, Q.LinkLaws(delays={ACT[0]: DelayPMF(((0, 1.0),))}))
+    assert abs(one.rho_ms(h, c) - S.spectral_radius(paper, h, c) ** 2) <= 1e-12
+    assert ms.rho_ms(h, c) > 0
