@@ -54,7 +54,7 @@ import scipy.linalg
 import scipy.sparse.linalg as spla
 
 from . import stability as S
-from .linkmodels import DelayPMF, GilbertElliott, Schedule
+from .linkmodels import GilbertElliott, Schedule
 
 __all__ = ["LinkLaws", "PatternMaps", "MeanSquare", "rho_ms", "critical_loss",
            "critical_gain_ms", "worst_case", "WorstCase", "certify_box_ms", "design_cap_ms", "analyse",
