@@ -950,11 +950,13 @@ def certify_box_ms(ms: MeanSquare, h: float, lo, hi, *, kappa: float = 1e3):
 def _stoch_lyap(maps, w) -> np.ndarray | None:
     """``P`` with ``sum_k w_k A_k^T P A_k - P = -I`` (None if the mean-square operator is not stable)."""
     n = maps[0].shape[0]
-    K = sum(wk * np.kron(A.T, A.T) for wk, A in zip(w, maps))
-    if float(np.abs(np.linalg.eigvals(K)).max()) >= 1.0:
+    K = np.sum([wk * np.kron(A.T, A.T) for wk, A in zip(w, maps)], axis=0)
+    try:      # stable in mean square iff the solution is positive definite (see MeanSquare.unstable)
+        P = np.linalg.solve(np.eye(n * n) - K, np.eye(n).reshape(-1)).reshape(n, n)
+    except np.linalg.LinAlgError:
         return None
-    P = np.linalg.solve(np.eye(n * n) - K, np.eye(n).reshape(-1)).reshape(n, n)
-    return 0.5 * (P + P.T)
+    P = 0.5 * (P + P.T)
+    return P if float(np.linalg.eigvalsh(P)[0]) > 0 else None
 
 
 def design_cap_ms(scenario, h: float, laws: LinkLaws, *, settings: S.LoopSettings | None = None,

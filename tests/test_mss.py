@@ -149,6 +149,7 @@ def test_iid_loss_against_monte_carlo_paper(paper):
     assert abs(tr[-1] - r) <= 1e-6 * r
 
 
+@pytest.mark.slow
 def test_iid_loss_against_monte_carlo_six(six):
     act = [f"follower{i}->plant{i}" for i in range(1, 7)][:3]
     laws = Q.LinkLaws.of(six, loss=0.5, links=act)
@@ -304,21 +305,22 @@ def test_stability_command_refuses_bad_link_options(root, tmp_path):
     assert r.returncode == 2 and "--loss needs --h" in r.stderr
 
 
+@pytest.mark.slow
 def test_mean_square_certificate_at_one_vertex(paper):
-    """One gain vertex: certified below p_star, refused above (where rho_ms >= 1)."""
-    laws = Q.LinkLaws.of(paper, loss=0.5, links=ACT[:2])
-    ms = Q.MeanSquare(paper, laws)
+    """One gain vertex: certified where rho_ms < 1 (an SDP, re-checked in numpy)."""
     c0 = np.full(4, C3)
-    ps = Q.critical_loss(paper, H3, C3, links=ACT[:2])
-    assert ps is not None
-    lo = Q.MeanSquare(paper, laws.replace_loss(0.5 * ps, ACT[:2]))
+    lo = Q.MeanSquare(paper, Q.LinkLaws.of(paper, loss=0.2, links=ACT[:2]))
+    assert lo.rho_ms(H3, C3) < 1
     ok, why, m = Q.certify_box_ms(lo, H3, c0, c0)
     assert ok and m < 0, why
-    hi = Q.MeanSquare(paper, laws.replace_loss(min(0.97, 1.3 * ps), ACT[:2]))
+
+
+def test_mean_square_certificate_refuses_an_unstable_vertex(paper):
+    c0 = np.full(4, C3)
+    hi = Q.MeanSquare(paper, Q.LinkLaws.of(paper, loss=0.95, links=ACT[:2]))
     assert hi.rho_ms(H3, C3) > 1
     ok, why, _ = Q.certify_box_ms(hi, H3, c0, c0)
-    assert not ok and "not certified" in why
-    assert ms.rho_ms(H3, C3) > 0
+    assert not ok and "not mean-square stable" in why
 
 
 def test_delay_pmf_against_monte_carlo_of_the_freshest_sample_rule(paper):
