@@ -37,8 +37,12 @@ patterns (at most :data:`MAX_PATTERNS`; beyond, it refuses rather than approxima
   common quadratic Lyapunov function) when it is small enough, else from the second-moment
   eigenvector; every upper bound is the norm evaluated in numpy.
 
-Not modelled here: multi-rate periods together with forced links (refused), random delays and
-quantisation (the link models of issue 23 item 1 that this module does not yet analyse).
+* random delays (a pmf per link, the freshest sample wins): the Markov jump system over the
+  freshest-sample chain (:func:`_freshest_chain`), modes forced per chain state.
+
+Not modelled here (refused in one line): multi-rate periods together with forced links, a delay
+pmf together with loss on the same link or with other random links, quantizers (the sector bound
+of a logarithmic quantizer is not implemented).
 """
 
 from __future__ import annotations
@@ -156,8 +160,8 @@ class LinkLaws:
            schedule: Schedule | None = None, links=None) -> "LinkLaws":
         """The scenario's link models (``[communication]``: i.i.d. ``loss``, Gilbert-Elliott
         ``burst``, ``schedule`` per link); ``loss``/``burst``/``schedule`` override them on
-        ``links`` (default: every agent link, as ``bipcons run --loss`` does). Delay pmfs and
-        quantizers are refused (not analysed here)."""
+        ``links`` (default: every agent link, as ``bipcons run --loss`` does). Quantizers are
+        refused (not analysed here)."""
         from .orchestrator.network import link_names
         comm = scenario.communication
         names = link_names(scenario.graph, scenario.gains.leader_observer)
