@@ -116,6 +116,8 @@ class LinkLaws:
     bursts: dict = field(default_factory=dict)
     schedules: dict = field(default_factory=dict)
     delays: dict = field(default_factory=dict)      # link -> DelayPMF (freshest sample wins)
+    #: links whose models the analysis leaves out (quantizers), named in the results
+    unmodelled: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "loss", {k: _prob(f"loss of {k}", v) for k, v in dict(self.loss).items()
@@ -161,16 +163,16 @@ class LinkLaws:
         """The scenario's link models (``[communication]``: i.i.d. ``loss``, Gilbert-Elliott
         ``burst``, ``schedule`` per link); ``loss``/``burst``/``schedule`` override them on
         ``links`` (default: every agent link, as ``bipcons run --loss`` does). Quantizers are
-        refused (not analysed here)."""
+        left out (named in :attr:`unmodelled`: the sector bound is not implemented)."""
         from .orchestrator.network import link_names
         comm = scenario.communication
         names = link_names(scenario.graph, scenario.gains.leader_observer)
         iid, bursts, scheds, pmfs = {}, {}, {}, {}
+        skipped: list = []
         for n, a in names.items():
             lk = comm.link(n, agent=a)
             if getattr(lk, "quantizer", None) is not None and not n.startswith("leader"):
-                raise ValueError(f"communication.links.{n}: quantizers are not analysed by the mean-square "
-                                 "analysis (the sector bound is not implemented)")
+                skipped.append(n)
             if getattr(lk, "delay_pmf", None) is not None:
                 pmfs[n] = lk.delay_pmf
             if getattr(lk, "burst", None) is not None:
@@ -194,14 +196,15 @@ class LinkLaws:
         if both - {n for n in both if n.startswith("leader")}:
             raise ValueError(f"link {sorted(both)[0]}: a loss model together with a schedule is not analysed")
         return cls(loss={n: p for n, p in iid.items() if p > 0}, bursts=bursts, schedules=scheds,
-                   delays=pmfs)
+                   delays=pmfs, unmodelled=tuple(skipped))
 
     def replace_loss(self, p: float, links) -> "LinkLaws":
         """These laws with i.i.d. loss ``p`` on ``links``."""
         return dataclasses.replace(self, loss={**self.loss, **{n: float(p) for n in links}})
 
     def to_dict(self) -> dict:
-        return {"delays": {k: v.to_dict() for k, v in self.delays.items()}, "loss": dict(self.loss),
+        return {"unmodelled": list(self.unmodelled),
+                "delays": {k: v.to_dict() for k, v in self.delays.items()}, "loss": dict(self.loss),
                 "bursts": {k: v.to_dict() for k, v in self.bursts.items()},
                 "schedules": {k: v.to_dict() for k, v in self.schedules.items()}}
 
@@ -1017,24 +1020,29 @@ def _run_loss(run, links) -> dict | None:
     return {"run": label or meta.get("scenario", ""), "h": step, "loss": float(np.mean(vals)) if vals else 0.0}
 
 
-def analyse(scenario, *, laws: LinkLaws | None = None, h=None, c=None, scheme=None, feedthrough=None,
-            runs=(), observer_u=None, critical_loss: bool = False, c_chart: float | None = None):
+def analyse(scenario, *, laws: LinkLaws | None = None, loss: float | None = None, h=None, c=None,
+            scheme=None, feedthrough=None, runs=(), observer_u=None, critical_loss: bool = False,
+            c_chart: float | None = None):
     """:func:`bipcons.stability.analyse` (``rho`` loss-free, unchanged) with, under the link
     laws (default the scenario's own), ``rho_ms`` on the same ``(h, c)`` grid and the
     mean-square decay rate; with ``critical_loss``: ``p_star(h)`` at the uniform gain
     ``c_chart`` (default ``max_i c_i(0)``) on a subsample of at most :data:`H_CHART` steps of
     the grid, and ``rho_ms(p, h)`` there for the chart (:func:`bipcons.plot.mss_chart`). The
     loss ``p`` is put on the links of the laws' i.i.d. loss, or every agent link when none.
+    ``loss``: i.i.d. loss on every agent link (instead of ``laws``). Without link laws (and
+    without ``critical_loss``) the result is exactly :func:`bipcons.stability.analyse`'s.
     """
     from .orchestrator.network import link_names
     res = S.analyse(scenario, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
                     observer_u=observer_u)
-    laws = laws if laws is not None else LinkLaws.of(scenario)
+    laws = laws if laws is not None else LinkLaws.of(scenario, loss=loss)
     st = S.LoopSettings.of(scenario, scheme=scheme, feedthrough=feedthrough, observer_u=observer_u)
     names = link_names(scenario.graph, scenario.gains.leader_observer)
     on = tuple(sorted(laws.loss)) or tuple(sorted(n for n, a in names.items() if a and not n.startswith("leader")))
+    if laws.unmodelled:
+        res.settings["unmodelled"] = (f"quantizers on {', '.join(laws.unmodelled)}: not in rho_ms (the "
+                                      "sector bound is not implemented)")
     if laws.empty and not critical_loss:
-        res.settings["links"] = "loss-free: rho_ms = rho^2 (no link option, none in the scenario)"
         return res
     t0 = time.perf_counter()
     ms = MeanSquare(scenario, laws if not laws.empty else laws.replace_loss(0.5, on), st)
