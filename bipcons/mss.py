@@ -762,6 +762,18 @@ class WorstCase:
     n_maps: int
     wall: float
 
+    def scenario(self, scenario):
+        """``scenario`` with the destabilising schedule on its links (a co-simulation of it
+        reproduces ``lower``); the scenario's other link settings kept. A schedule that never
+        delivers on some link (losing it for ever) is refused by the scenario schema
+        (:class:`~bipcons.errors.ScenarioError` naming the link)."""
+        from .orchestrator.run import communication_for
+        comm = scenario.communication
+        links = {k: v.to_dict() for k, v in comm.links.items()}
+        for n, sc in self.schedule.items():
+            links[n] = {**links.get(n, {}), "loss": 0.0, "schedule": sc.to_dict()}
+        return scenario.replace(communication=communication_for(scenario, links=links))
+
     def to_dict(self) -> dict:
         return {"lower": self.lower, "upper": self.upper, "upper_from": self.upper_from,
                 "product_length": self.product_length, "n_maps": self.n_maps, "wall_s": self.wall,

@@ -233,6 +233,17 @@ def test_worst_case_bracket_and_its_schedule(paper):
     assert wc.lower <= wc.upper + 1e-12
     assert wc.lower >= S.spectral_radius(paper, H3, C3) - 1e-12     # the all-delivered product
     sched = Q.MeanSquare(paper, Q.LinkLaws(schedules=wc.schedule))
+    # written as a scenario, its link settings are that schedule
+    try:
+        written = wc.scenario(paper)
+    except Exception as e:  # noqa: BLE001 - the schema's word on a schedule that never delivers
+        # a link the schedule never delivers cannot be a scenario (the schema refuses it)
+        assert "never deliver" in str(e) and not all(sc.deliver for sc in wc.schedule.values()), e
+    else:
+        assert Q.LinkLaws.of(written).schedules == wc.schedule
+    import dataclasses
+    other = dataclasses.replace(wc, schedule={ACT[0]: Schedule(2, (0,)), ACT[1]: Schedule(3, (1, 2))})
+    assert Q.LinkLaws.of(other.scenario(paper)).schedules == other.schedule
     # (held values never decay: losing a link for ever is marginal, rho = 1, a defective
     # eigenvalue whose rounding differs between the full and the reduced maps by ~1e-8)
     assert abs(sched.hyper_rho(H3, C3) - wc.lower) <= 1e-6 * wc.lower
