@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=50)
     ap.add_argument("--h", type=float, default=3e-3)
     ap.add_argument("--c", type=float, default=1.0)
-    ap.add_argument("--smoke", action="store_true", help="N = 3")
+    ap.add_argument("--smoke", action="store_true", help="N = 3, no p_star")
     a = ap.parse_args(argv)
     if a.smoke:
         a.n = 3
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     r0 = ms.rho_ms(a.h, a.c, Q.LinkLaws.of(s, loss=0.0, links=act).replace_loss(0.0, act))
     t3 = time.perf_counter()
     rho = S.spectral_radius(s, a.h, a.c)
-    ps = Q.critical_loss(s, a.h, a.c, links=act)
+    ps = None if a.smoke else Q.critical_loss(s, a.h, a.c, links=act)
     t4 = time.perf_counter()
     print(f"N = {a.n}: {pm.n} states, {pm.dim} essential, {len(act)} lossy links "
           f"({'affine' if pm.affine else 'enumerated'})")

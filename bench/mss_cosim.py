@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     ap.add_argument("--t-end", type=float, default=3.0)
     ap.add_argument("--workers", type=int, default=0)
     ap.add_argument("--steps", default="2,3", help="h values in ms")
-    ap.add_argument("--smoke", action="store_true", help="one scenario, one h, two p, one seed, 0.1 s")
+    ap.add_argument("--smoke", action="store_true", help="one scenario, one h, no p_star, three p, one seed, 0.1 s")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
         act = [f"follower{i}->plant{i}" for i in range(1, s.n_followers + 1)]
         for ms_ in [float(v) for v in a.steps.split(",")]:
             h = ms_ * 1e-3
-            pstar = Q.critical_loss(s, h, C, links=act)
+            pstar = None if a.smoke else Q.critical_loss(s, h, C, links=act)   # smoke: a fixed grid
             ps = [min(0.97, f * pstar) for f in factors] if pstar is not None else [0.3, 0.6, 0.9]
             ana = Q.MeanSquare(s, Q.LinkLaws.of(s, loss=0.5, links=act))
             for p in ps:

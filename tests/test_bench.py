@@ -25,6 +25,8 @@ CASES = {
     "fmpy_calls.py": (["--calls", "1000"], ()),
     "interrupts.py": ([], ()),
     "links.py": ([], ()),
+    "mss.py": ([], ()),
+    "mss_cosim.py": ([], ()),
     "reference.py": (["--numpy-horizon", "0.01", "--repeat", "1", "--sizes", "4",
                       "--keep-cache"], ()),
     "stability.py": ([], ()),
@@ -51,8 +53,8 @@ def test_the_bench_script_runs_at_its_smallest_setting(name, tmp_path):
     script = BENCH / name
     args = ["--smoke"] if _has_smoke(script) else [
         a.format(fmus=default_cache_dir()) for a in fallback]
-    if name == "stability.py":
-        args += ["--out", str(tmp_path / "stability")]
+    if name in ("stability.py", "mss_cosim.py"):
+        args += ["--out", str(tmp_path / "out")]
     env = dict(os.environ, MPLBACKEND="Agg")
     p = subprocess.run([sys.executable, str(script), *args], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=900)

@@ -316,7 +316,6 @@ def test_stability_command_refuses_bad_link_options(root, tmp_path):
     assert r.returncode == 2 and "--loss needs --h" in r.stderr
 
 
-@pytest.mark.slow
 def test_mean_square_certificate_at_one_vertex(paper):
     """One gain vertex: certified where rho_ms < 1 (an SDP, re-checked in numpy)."""
     c0 = np.full(4, C3)
