@@ -3,7 +3,7 @@
     bipcons validate SCENARIO
     bipcons design SCENARIO [--check-paper] [--json] [--h H [--scheme S] [--no-feedthrough] [--write FILE]]
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
-    bipcons build-fmus SCENARIO --out DIR
+    bipcons build-fmus SCENARIO --out DIR [--fmi 2|3]
     bipcons export SCENARIO --out DIR [--h H] [--signed-edges] [--shared-fmus] [--fmu]
     bipcons run SCENARIO --out DIR [--h H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
     bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS] [--max-points N]
@@ -227,12 +227,14 @@ def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
 @cli.command("build-fmus")
 @scenario_arg
 @click.option("--out", "-o", required=True, type=click.Path(file_okay=False))
-def build_fmus(scenario, out):
+@click.option("--fmi", type=click.Choice(["2", "3"]), default="2", show_default=True,
+              help="FMI version: 2.0 (pythonfmu) or 3.0 (pythonfmu3: vectors as arrays).")
+def build_fmus(scenario, out, fmi):
     """Build (or reuse) the leader, plant and follower FMUs of a scenario into DIR."""
     from . import orchestrator
     with OutputDir(out, FMUS) as od:
         s = _load(scenario)
-        paths = orchestrator.build_fmus(s, od.ensure())
+        paths = orchestrator.build_fmus(s, od.ensure(), fmi=int(fmi))
     for name, path in paths.items():
         click.echo(f"{name}: {Path(out) / path.name}")
     after_write(f"the FMUs are complete in {out}")

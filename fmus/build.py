@@ -46,7 +46,7 @@ import subprocess
 import sys
 import tempfile
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
@@ -67,6 +67,7 @@ RUNTIME_DIR = HERE / "runtime"
 BUNDLED_MODULES = ("bipcons.dynamics", "bipcons.errors", "bipcons.profiles", "bipcons.timing")
 BUILD_FORMAT = "2"          # bump when the build step itself changes what it writes
 KINDS = ("leader", "plant", "follower", "source", "consensus", "null")
+FMI_VERSIONS = (2, 3)
 
 
 
@@ -89,10 +90,17 @@ def _module_file(name: str) -> Path:
 
 def source_hash() -> str:
     """8 hex digits over the bundled sources, the pythonfmu version and the build format."""
+    import importlib.metadata
+
     import pythonfmu
-    h = hashlib.sha256(f"bipcons-fmu {BUILD_FORMAT} pythonfmu {pythonfmu.__version__}\n".encode())
+    try:
+        fmu3 = importlib.metadata.version("pythonfmu3")
+    except importlib.metadata.PackageNotFoundError:
+        fmu3 = "none"
+    h = hashlib.sha256(f"bipcons-fmu {BUILD_FORMAT} pythonfmu {pythonfmu.__version__} pythonfmu3 {fmu3}\n".encode())
     h.update(_MODULE.encode() + b"\0" + Path(__file__).read_bytes() + b"\0")
-    h.update((HERE / "fmudoc.py").read_bytes() + b"\0")
+    for name in ("fmudoc.py", "build3.py"):
+        h.update((HERE / name).read_bytes() + b"\0")
     h.update(loader.fingerprint())   # the loader's sources and the Python it records
     for name, path in bundled_sources():
         h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
@@ -119,17 +127,23 @@ class FMUSpec:
     # DefaultExperiment (start, stop, step) or (). Both are part of the model identifier.
     start: tuple = ()
     experiment: tuple = ()
+    fmi: int = 2                   # FMI version: 2 (pythonfmu) or 3 (pythonfmu3, :mod:`.build3`)
 
     def __post_init__(self):
         if self.kind not in KINDS:
             raise ValueError(f"unknown FMU kind {self.kind!r}; expected one of {', '.join(KINDS)}")
+        if self.fmi not in FMI_VERSIONS:
+            raise ValueError(f"unknown FMI version {self.fmi!r}; expected 2 or 3")
 
     def with_start(self, parameters: dict, experiment=()) -> "FMUSpec":
         """The same FMU with ``parameters`` ({element name: value}) as start values."""
         start = tuple(sorted((k, v if isinstance(v, str) else float(v))
                              for k, v in parameters.items()))
-        return FMUSpec(self.kind, self.dims, self.k, self.distributed, start,
-                       tuple(float(x) for x in experiment))
+        return replace(self, start=start, experiment=tuple(float(x) for x in experiment))
+
+    def as_fmi(self, fmi: int) -> "FMUSpec":
+        """The same FMU for FMI version ``fmi`` (2 or 3)."""
+        return self if fmi == self.fmi else replace(self, fmi=int(fmi))
 
     def start_hash(self) -> str:
         """8 hex digits over the start values and the experiment ('' when there are none)."""
@@ -164,7 +178,8 @@ class FMUSpec:
         if self.kind == "follower":
             shape += f"_k{self.k}_{'distributed' if self.distributed else 'central'}"
         start = self.start_hash()
-        return f"bipcons_{self.kind}_{shape}_{src_hash}" + (f"_s{start}" if start else "")
+        return (f"bipcons_{self.kind}_{shape}_{src_hash}" + ("_fmi3" if self.fmi == 3 else "")
+                + (f"_s{start}" if start else ""))
 
 
 # kind -> (runtime module, slave class)
@@ -277,6 +292,9 @@ def _remove_stale_builds() -> None:
 
 
 def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
+    if spec.fmi == 3:
+        from . import build3
+        return build3.build(spec, target, ident, src_hash)
     package = f"bipcons_fmu_{src_hash}"
     _remove_stale_builds()
     with tempfile.TemporaryDirectory(prefix=f"bipcons_build_{os.getpid()}_") as tmp_name:
@@ -303,9 +321,13 @@ def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
         write_atomic(sidecar(target), f"{digest}  {target.name}\n".encode())
 
 
-def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: str) -> None:
-    """Run pythonfmu's builder in-process, then undo what it leaves in sys.path/sys.modules."""
-    from pythonfmu.builder import FmuBuilder
+def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: str, *,
+                     builder=None, project_files=(), **options) -> None:
+    """Run pythonfmu's builder (or pythonfmu3's, ``builder``) in-process, then undo what it
+    leaves in sys.path/sys.modules."""
+    if builder is None:
+        from pythonfmu.builder import FmuBuilder as builder
+        options = {"needsExecutionTool": False}
     path_before = list(sys.path)
     ours = [name for name in sys.modules if name == package or name.startswith(package + ".")]
     # FMUs running in this process may have imported the package from their own folders:
@@ -313,9 +335,9 @@ def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: s
     running = {name: sys.modules.pop(name) for name in ours}
     mods_before = set(sys.modules)
     try:
-        FmuBuilder.build_FMU(script, dest=dest, project_files=[pkg], needsExecutionTool=False)
+        builder.build_FMU(script, dest=dest, project_files=[pkg, *project_files], **options)
     except Exception as e:  # noqa: BLE001 - any builder failure is a build error
-        raise BuildError(f"pythonfmu could not build {ident}: {type(e).__name__}: {e}") from e
+        raise BuildError(f"{builder.__module__.split('.')[0]} could not build {ident}: {type(e).__name__}: {e}") from e
     finally:
         sys.path[:] = path_before
         for name in set(sys.modules) - mods_before:

@@ -71,7 +71,7 @@ def link_effects(net, comm):
     return effects if effects else None
 
 
-def build_fmus(scenario, out_dir) -> dict[str, Path]:
+def build_fmus(scenario, out_dir, *, fmi: int = 2) -> dict[str, Path]:
     """Build (or reuse) every FMU the scenario needs into ``out_dir``.
 
     Returns ``{instance name: FMU path}`` (``leader``, ``plant1``.., ``follower1``..); instances
@@ -80,11 +80,11 @@ def build_fmus(scenario, out_dir) -> dict[str, Path]:
     scenario's horizon and step (:func:`bipcons.export.system`), so the FMU alone, e.g. in
     ``fmpy.simulate_fmu``, simulates that instance with its neighbourhood frozen at t0. ``run``
     itself uses FMUs with neutral start values (it sets every parameter), cached across
-    scenarios.
+    scenarios. ``fmi``: 2 (FMI 2.0, pythonfmu) or 3 (FMI 3.0, pythonfmu3; the same slaves).
     """
     from ..export import system
     net = network(scenario)
-    specs = [c.spec for c in system(scenario).components]   # net.instances first, in order
+    specs = [c.spec.as_fmi(fmi) for c in system(scenario).components]   # net.instances first
     out = {}
     built = {}
     for inst, spec in zip(net.instances, specs):

@@ -1,0 +1,283 @@
+"""The FMI 3.0 wrapper of the bipcons slaves (pythonfmu3): one array variable per declared array.
+
+The slaves of :mod:`.slaves` declare their variables and compute their steps once, as FMI 2.0
+slaves of pythonfmu (:class:`~.base.ArraySlave`: one Real per array element). An FMI 3.0 FMU of
+the same kind is :class:`Front`, a pythonfmu3 slave that holds one instance of that class (the
+*core*) and does nothing of its own but translate:
+
+* every array the core declares (``A``, ``x``, ``theta_hat``...) is one ``Float64`` variable with
+  its ``Dimension`` elements (scalars stay scalars), with the same causality, variability,
+  description and start values; every string parameter one ``String``; their value references
+  are 0, 1, ... in declaration order; then the independent variable ``time`` (pythonfmu3 does not
+  declare one, and FMI 3.0 requires exactly one);
+* ``fmi3GetFloat64``/``fmi3SetFloat64`` of a list of arrays are the core's ``get_real``/
+  ``set_real`` of their elements, in order (a master's list of consecutive arrays is one
+  contiguous run of elements: the core's one-slice path); ``nValues`` must be the number of
+  elements (else the call is refused, nothing set);
+* the lifecycle calls go to the core unchanged (``do_step`` returns what the core's does:
+  True, or False for a refused step, which pythonfmu3 reports as ``fmi3Discard``).
+
+The core's numerics, checks and messages are the FMI 2.0 ones; a message that names an FMI 2.0
+function names its FMI 3.0 counterpart here (:data:`RENAMED`).
+
+Start time: pythonfmu3's ``fmi3EnterInitializationMode`` drops ``startTime`` (it never calls
+``setup_experiment``). bipcons' loader in front of the library (:mod:`bipcons.fmus.loader`)
+passes it by setting the undeclared value reference :data:`START_TIME_VR` before it enters
+initialisation mode. Without the loader the FMU starts at the model description's
+``DefaultExperiment`` start time (0 without one), and a first ``fmi3DoStep`` from another time is
+refused with a message saying so, never stepped from the wrong initial outputs.
+
+Every entry point pythonfmu3's C++ wrapper calls catches what escapes it (:func:`_escaping`: the
+wrapper releases its references to the class, the instance and the log queue on an exception and
+again when the instance is freed, as pythonfmu 0.7's does); the types this FMU has no variable of
+(Int32, Int64, UInt64, Boolean) are refused with a message naming the value reference.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+from pythonfmu3 import Dimension, Float64, Fmi3Causality, Fmi3Slave, Fmi3Status, Fmi3Variability, String
+
+__all__ = ["Front", "START_TIME_VR", "RENAMED"]
+
+START_TIME_VR = 0xFFFFFFF0      # set by the loader before fmi3EnterInitializationMode: startTime
+TIME = "time"                   # the independent variable
+RENAMED = (("fmi2SetReal", "fmi3SetFloat64"), ("fmi2GetReal", "fmi3GetFloat64"),
+           ("fmi2SetString", "fmi3SetString"), ("fmi2DoStep", "fmi3DoStep"),
+           ("fmi2Discard", "fmi3Discard"), ("fmi2ExitInitializationMode", "fmi3ExitInitializationMode"),
+           ("fmi2GetRealStatus(fmi2LastSuccessfulTime)", "lastSuccessfulTime"))
+
+_incref = ctypes.pythonapi.Py_IncRef
+_incref.argtypes = [ctypes.py_object]
+_incref.restype = None
+
+_CAUSALITY = {"parameter": Fmi3Causality.parameter, "input": Fmi3Causality.input,
+              "output": Fmi3Causality.output}
+_VARIABILITY = {"fixed": Fmi3Variability.fixed, "continuous": Fmi3Variability.continuous}
+
+
+def _escaping(front) -> None:
+    """pythonfmu3's wrapper releases one reference each to the class, the instance and the log
+    queue when an exception leaves a call, and again when the instance is freed: one more each."""
+    for obj in (type(front), front, front.log_queue):
+        _incref(obj)
+
+
+def _renamed(text: str) -> str:
+    for old, new in RENAMED:
+        text = text.replace(old, new)
+    return text
+
+
+def _rethrow(front, e: BaseException, *, again: bool = False):
+    """The exception ``e`` with its message in FMI 3.0 names (the same type when it can be);
+    the first call takes the references the wrapper will release (:func:`_escaping`)."""
+    if not again:
+        _escaping(front)
+    text = _renamed(str(e))
+    if text == str(e) or not isinstance(e, (ValueError, TypeError, KeyError, RuntimeError)):
+        return e
+    return type(e)(text)
+
+
+def _name(enum_value) -> str:
+    return getattr(enum_value, "name", str(enum_value))
+
+
+class Front(Fmi3Slave):
+    """An FMI 3.0 slave in front of one bipcons FMI 2.0 slave (``CORE``, set by the generated
+    module together with the default start time ``T0``); see the module docstring."""
+
+    CORE: type
+    T0 = 0.0
+    author = "bipcons"
+    license = "MIT"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        core = self._core = self.CORE(instance_name=kwargs["instance_name"],
+                                      resources=kwargs.get("resources"), visible=kwargs.get("visible", False))
+        core.log = self._relay                  # the core's messages go to this FMU's log
+        self.description = getattr(core, "description", None)
+        self.author, self.license = core.author, core.license
+        self._t0 = float(self.T0)
+        self._t0_given = False
+        self._stepped = False
+        # front vr -> the core's element value references (a list), or a string's core vr
+        self._reals: dict[int, list[int]] = {}
+        self._strs: dict[int, int] = {}
+        groups: list[tuple[int, str]] = [(vr0, name) for name, (vr0, _) in core._arrays.items()]
+        groups += [(vr, var.name) for vr, var in core.vars.items() if var.name in core._strings]
+        for vr0, name in sorted(groups):
+            var = core.vars[vr0]
+            causality, variability = _CAUSALITY[_name(var.causality)], _VARIABILITY[_name(var.variability)]
+            vr = len(self.vars)
+            if name in core._strings:
+                self.register_variable(String(name, causality=causality, variability=variability,
+                                              description=var.description, start=core._strings[name]))
+                self._strs[vr] = vr0
+                continue
+            _, shape = core._arrays[name]
+            a, b = core.span(name)
+            dims = [Dimension(start=str(s)) for s in shape]
+            start = None
+            if causality != Fmi3Causality.output:
+                start = core._v[a:b] if shape else core._v[a]
+            self.register_variable(Float64(name, causality=causality, variability=variability,
+                                           description=var.description, dimensions=dims, start=start))
+            self._reals[vr] = list(range(a, b))
+        self._time_vr = len(self.vars)
+        self.register_variable(Float64(TIME, causality=Fmi3Causality.independent,
+                                       variability=Fmi3Variability.continuous,
+                                       description="simulation time"))
+        self._known: dict[int, tuple[list, list]] = {}   # first vr -> (vrs, element vrs)
+
+    # ------------------------------------------------------------------ helpers
+    def _relay(self, msg, status=Fmi3Status.ok, category=None, debug=False):
+        self.log(_renamed(str(msg)), Fmi3Status(int(status)), category, bool(debug))
+
+    def _elements(self, vrs, fn: str) -> list:
+        """The core's element value references of the Float64 arrays ``vrs`` (remembered under
+        the first one: a master asks for the same lists every step)."""
+        if type(vrs) is list and vrs:
+            known = self._known.get(vrs[0])
+            if known is not None and known[0] == vrs:
+                return known[1]
+        out: list[int] = []
+        for vr in vrs:
+            els = self._reals.get(vr)
+            if els is None:
+                what = ("the independent variable time" if vr == self._time_vr else
+                        "a String variable" if vr in self._strs else "not a variable of this FMU")
+                raise ValueError(f"{self.instance_name}: {fn}: value reference {vr} is {what}: "
+                                 "call refused (nothing was set or read)")
+            out += els
+        if type(vrs) is list and vrs:
+            self._known[vrs[0]] = (list(vrs), out)
+        return out
+
+    # ------------------------------------------------------------------ Float64, String
+    def get_float64(self, vrs):
+        try:
+            if self._time_vr in vrs:            # time alone, or among the arrays
+                core = self._core
+                out: list = []
+                for vr in vrs:
+                    out += [core._t] if vr == self._time_vr else core.get_real(self._elements([vr], "fmi3GetFloat64"))
+                return out
+            return self._core.get_real(self._elements(vrs, "fmi3GetFloat64"))
+        except BaseException as e:
+            if _rethrow(self, e) is e:
+                raise
+            raise _rethrow(self, e, again=True) from None
+
+    def set_float64(self, vrs, values):
+        try:
+            if len(vrs) == 1 and vrs[0] == START_TIME_VR:
+                if self._core._running or self._core._init_phase:
+                    raise ValueError(f"{self.instance_name}: the start time can be given only before "
+                                     "fmi3EnterInitializationMode")
+                self._t0, self._t0_given = float(values[0]), True
+                return
+            els = self._elements(vrs, "fmi3SetFloat64")
+            if len(values) != len(els):
+                raise ValueError(f"{self.instance_name}: fmi3SetFloat64: {len(values)} values for "
+                                 f"{len(els)} array elements of value references {list(vrs)}: call "
+                                 "refused (nothing was set)")
+            self._core.set_real(els, values)
+        except BaseException as e:
+            if _rethrow(self, e) is e:
+                raise
+            raise _rethrow(self, e, again=True) from None
+
+    def _string_vrs(self, vrs, fn: str) -> list:
+        out = []
+        for vr in vrs:
+            if vr not in self._strs:
+                raise ValueError(f"{self.instance_name}: {fn}: value reference {vr} is not a String "
+                                 "variable of this FMU: call refused")
+            out.append(self._strs[vr])
+        return out
+
+    def get_string(self, vrs):
+        try:
+            return self._core.get_string(self._string_vrs(vrs, "fmi3GetString"))
+        except BaseException as e:
+            if _rethrow(self, e) is e:
+                raise
+            raise _rethrow(self, e, again=True) from None
+
+    def set_string(self, vrs, values):
+        try:
+            core_vrs = self._string_vrs(vrs, "fmi3SetString")
+            if len(values) != len(core_vrs):
+                raise ValueError(f"{self.instance_name}: fmi3SetString: {len(values)} values for "
+                                 f"{len(core_vrs)} variables: call refused (nothing was set)")
+            self._core.set_string(core_vrs, list(values))
+        except BaseException as e:
+            if _rethrow(self, e) is e:
+                raise
+            raise _rethrow(self, e, again=True) from None
+
+    # ------------------------------------------------------------------ lifecycle
+    def enter_initialization_mode(self):
+        try:
+            self._core.setup_experiment(self._t0)
+            self._core.enter_initialization_mode()
+        except BaseException as e:
+            if _rethrow(self, e) is e:
+                raise
+            raise _rethrow(self, e, again=True) from None
+
+    def exit_initialization_mode(self):
+        try:
+            self._core.exit_initialization_mode()
+        except BaseException as e:
+            if _rethrow(self, e) is e:
+                raise
+            raise _rethrow(self, e, again=True) from None
+
+    def do_step(self, current_time, step_size):
+        try:
+            if not self._stepped:
+                self._stepped = True
+                if not self._t0_given and current_time != self._t0:
+                    self._core._refused = (
+                        f"{self.instance_name}: fmi3DoStep from t = {current_time!r}: the FMU was "
+                        f"initialised at t = {self._t0!r} (pythonfmu3 drops the startTime of "
+                        "fmi3EnterInitializationMode; bipcons' loader passes it)")
+                    self.log(self._core._refused, Fmi3Status.error)
+                    return False
+            return self._core.do_step(current_time, step_size)
+        except BaseException as e:
+            if _rethrow(self, e) is e:
+                raise
+            raise _rethrow(self, e, again=True) from None
+
+    def terminate(self):
+        try:
+            self._core.terminate()
+        except BaseException as e:
+            if _rethrow(self, e) is e:
+                raise
+            raise _rethrow(self, e, again=True) from None
+
+
+def _refused(type_name: str, setter: bool):
+    fn = f"fmi3{'Set' if setter else 'Get'}{type_name}"
+
+    def method(self, vrs, *values):
+        try:
+            raise ValueError(f"{self.instance_name}: {fn}: this FMU has no {type_name} variable "
+                             f"(value references {list(vrs)}): call refused")
+        except BaseException:
+            _escaping(self)
+            raise
+    method.__name__ = f"{'set' if setter else 'get'}_{type_name.lower()}"
+    return method
+
+
+for _type in ("Int32", "Int64", "UInt64", "Boolean"):
+    setattr(Front, f"get_{_type.lower()}", _refused(_type, False))
+    setattr(Front, f"set_{_type.lower()}", _refused(_type, True))

@@ -1,0 +1,173 @@
+"""FMI 3.0 beside FMI 2.0 (issue 24): the same slaves built with pythonfmu3, vectors as arrays.
+
+Checked against the FMI 2.0 FMUs of the same scenario (a second, independent route: pythonfmu's
+wrapper and scalar names), never against the FMI 3.0 FMUs themselves."""
+
+from __future__ import annotations
+
+import ctypes
+import zipfile
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pytest
+
+from bipcons.fmus.build import FMUSpec, build_fmu
+from bipcons.fmus.runtime.base import element_names
+
+pytest.importorskip("pythonfmu3")
+
+
+@pytest.fixture(scope="module")
+def paper_fmus(paper_scenario, tmp_path_factory):
+    """{instance: (FMI 2.0 path, FMI 3.0 path)} of the paper's build-fmus."""
+    from bipcons import orchestrator
+    out = tmp_path_factory.mktemp("fmi3")
+    two = orchestrator.build_fmus(paper_scenario, out / "2")
+    three = orchestrator.build_fmus(paper_scenario, out / "3", fmi=3)
+    return {name: (two[name], three[name]) for name in two}
+
+
+def _md(path) -> ET.Element:
+    with zipfile.ZipFile(path) as z:
+        return ET.fromstring(z.read("modelDescription.xml"))
+
+
+def test_every_fmi3_fmu_validates_with_zero_problems(paper_fmus):
+    from fmpy.validation import validate_fmu
+    files = sorted({p3 for _, p3 in paper_fmus.values()})
+    assert len(files) == 4          # leader, plant, follower with 1 and with 2 neighbour slots
+    for f in files:
+        assert validate_fmu(str(f)) == [], f.name
+        assert _md(f).get("fmiVersion") == "3.0"
+
+
+def test_arrays_with_dimensions_and_every_start_value_of_the_fmi2_fmu(paper_fmus, paper_scenario):
+    """Each FMI 2.0 scalar element is one element of an FMI 3.0 array of the declared shape, and
+    every parameter and input carries the FMI 2.0 start value: exactly the scenario's (17
+    digits; pythonfmu writes FMI 2.0 start values with 16, so those agree to 1e-15)."""
+    from bipcons.export import system
+    from bipcons.orchestrator.network import network
+    given = {inst.name: dict(c.spec.start) for inst, c in zip(network(paper_scenario).instances,
+                                                                system(paper_scenario).components)}
+    firsts = {}
+    for name, (_, p3) in paper_fmus.items():      # a shared FMU holds its first instance's values
+        firsts.setdefault(p3, given[name])
+    for name, (p2, p3) in paper_fmus.items():
+        starts2 = {}
+        for v in _md(p2).find("ModelVariables"):
+            real = v.find("Real")
+            if real is not None and v.get("causality") != "output":
+                starts2[v.get("name")] = float(real.get("start"))
+        names2 = {v.get("name") for v in _md(p2).find("ModelVariables")}
+        seen = set()
+        root = _md(p3)
+        independent = [v for v in root.find("ModelVariables") if v.get("causality") == "independent"]
+        assert [v.get("name") for v in independent] == ["time"]
+        for v in root.find("ModelVariables"):
+            if v.tag != "Float64" or v.get("causality") == "independent":
+                continue
+            shape = tuple(int(d.get("start")) for d in v.findall("Dimension"))
+            elements = element_names(v.get("name"), shape)
+            seen.update(elements)
+            if v.get("causality") in ("parameter", "input"):
+                start = [float(x) for x in v.get("start").split()]
+                np.testing.assert_allclose(start, [starts2[e] for e in elements], rtol=1e-15, atol=0)
+                exact = [firsts[p3][e] for e in elements if e in firsts[p3]]
+                assert [x for x, e in zip(start, elements) if e in firsts[p3]] == exact
+        strings2 = {v.get("name") for v in _md(p2).find("ModelVariables") if v.find("String") is not None}
+        assert seen | strings2 == names2, name
+        assert {v.get("name") for v in root.find("ModelVariables") if v.tag == "String"} == strings2
+
+
+def test_fmi3_fmus_in_fmpy_equal_the_fmi2_fmus(paper_fmus):
+    """fmpy.simulate_fmu on each FMU alone (its neighbourhood frozen at the start values):
+    every output of the FMI 3.0 FMU equals the FMI 2.0 FMU's to the bit."""
+    import fmpy
+    for name in ("leader", "plant1", "follower1", "follower4"):
+        p2, p3 = paper_fmus[name]
+        outs3 = [v.get("name") for v in _md(p3).find("ModelVariables") if v.get("causality") == "output"]
+        outs2 = [v.get("name") for v in _md(p2).find("ModelVariables") if v.get("causality") == "output"]
+        r2 = fmpy.simulate_fmu(str(p2), stop_time=0.2, output=outs2)
+        r3 = fmpy.simulate_fmu(str(p3), stop_time=0.2, output=outs3)
+        a2 = np.column_stack([r2[n] for n in outs2])
+        a3 = np.column_stack([r3[n].reshape(len(r3), -1) for n in outs3])
+        assert a2.shape == a3.shape and a2.shape[0] == 201
+        assert np.array_equal(a2, a3), name
+
+
+def test_the_follower_u_depends_on_the_neighbour_arrays_only(paper_fmus):
+    root = _md(paper_fmus["follower4"][1])
+    by_vr = {v.get("valueReference"): v.get("name") for v in root.find("ModelVariables")}
+    deps = {by_vr[o.get("valueReference")]: sorted(by_vr[d] for d in o.get("dependencies").split())
+            for o in root.find("ModelStructure").findall("Output")}
+    assert deps["u"] == ["xh_nb1", "xh_nb2"]
+    assert all(d == [] for k, d in deps.items() if k != "u")
+    assert root.find("CoSimulation").get("canHandleVariableCommunicationStepSize") == "true"
+
+
+def _instance(path, tmp_path, name="p"):
+    import fmpy
+    from fmpy.fmi3 import FMU3Slave
+    md = fmpy.read_model_description(str(path))
+    unzip = fmpy.extract(str(path), unzipdir=str(tmp_path / name))
+    fmu = FMU3Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=md.coSimulation.modelIdentifier,
+                    instanceName=name)
+    fmu.instantiate()
+    return md, fmu
+
+
+def test_a_wrong_array_size_or_an_unknown_value_reference_is_refused(tmp_path):
+    """nValues must be the number of elements; a value reference must name a Float64 array:
+    refused (never fmi3OK), nothing set."""
+    from fmpy.fmi3 import fmi3Float64, fmi3ValueReference
+    path = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), tmp_path)
+    md, fmu = _instance(path, tmp_path)
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    fmu.enterInitializationMode()
+    vrs = (fmi3ValueReference * 1)(vr["x_init"])
+    three = (fmi3Float64 * 3)(1.0, 2.0, 3.0)
+    with pytest.raises(Exception, match="status [34]"):
+        fmu.fmi3SetFloat64(fmu.component, vrs, 1, three, 3)
+    with pytest.raises(Exception, match="status [34]"):
+        fmu.setFloat64([99], [1.0])
+    with pytest.raises(Exception, match="status [34]"):
+        fmu.setFloat64([vr["time"]], [1.0])
+    fmu.freeInstance()               # after the refusals: freed without a crash
+    md, fmu = _instance(path, tmp_path, "q")
+    fmu.enterInitializationMode()
+    fmu.setFloat64([vr["x_init"]], [1.0, -2.0])
+    fmu.exitInitializationMode()
+    assert fmu.getFloat64([vr["x"]], nValues=2) == [1.0, -2.0]
+    fmu.terminate()
+    fmu.freeInstance()
+
+
+def test_build_fmus_cli_fmi3(tmp_path, paper_scenario, cli_inprocess):
+    code, err = cli_inprocess("build-fmus", paper_scenario.path, "--out", str(tmp_path / "f"), "--fmi", "3")
+    assert code == 0, err
+    assert all("_fmi3" in p.name for p in (tmp_path / "f").glob("*.fmu"))
+    assert sorted(p.name.split("_")[1] for p in (tmp_path / "f").glob("*.fmu")) == ["follower", "follower",
+                                                                                  "leader", "plant"]
+
+
+def test_unknown_fmi_version_is_refused():
+    with pytest.raises(ValueError, match="FMI version"):
+        FMUSpec("plant", (2, 1, 2, 1), fmi=4)
+
+
+def test_a_first_step_from_another_start_time_is_refused_not_run(tmp_path):
+    """pythonfmu3 drops fmi3EnterInitializationMode's startTime: the FMU starts at its
+    DefaultExperiment start, and a first step from another time is refused (fmi3Discard)."""
+    from fmpy.fmi3 import fmi3Boolean, fmi3Float64
+    path = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), tmp_path)
+    for t0, want in ((0.0, 0), (1.0, 2)):
+        md, fmu = _instance(path, tmp_path, f"t{int(t0)}")
+        fmu.enterInitializationMode(startTime=t0)
+        fmu.exitInitializationMode()
+        flags = [fmi3Boolean(False) for _ in range(3)]
+        last = fmi3Float64(0.0)
+        st = fmu._functions["fmi3DoStep"](fmu.component, t0, 0.1, fmi3Boolean(True),
+                                          *[ctypes.byref(f) for f in flags], ctypes.byref(last))
+        assert st == want, (t0, st)
+        fmu.freeInstance()
