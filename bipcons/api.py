@@ -234,7 +234,7 @@ def simulate(scenario: Scenario, *, t_end: float | None = None, dt: float | None
 def cosimulate(scenario: Scenario, communication: Communication | None = None, *,
                t_end: float | None = None, h: float | None = None,
                output_interval: float | None = None, progress: Progress | None = None,
-               order: list[str] | None = None, fmu_dir=None, **settings: Any) -> SimResult:
+               order: list[str] | None = None, fmu_dir=None, fmi: int = 2, **settings: Any) -> SimResult:
     """The co-simulation: leader, plant and follower FMUs stepped by the fmpy master.
 
     ``communication`` (a :class:`~bipcons.scenario.Communication`, default the scenario's
@@ -242,9 +242,10 @@ def cosimulate(scenario: Scenario, communication: Communication | None = None, *
     ``"gauss-seidel"``, feedthrough, recording interval, link delays and loss, periods, weight
     events. ``h``, ``output_interval`` and ``settings`` change any of those by name
     (``scheme="gauss-seidel", feedthrough=False``; validated like a scenario file's table; an
-    unknown name is refused with the closest one). See :func:`bipcons.orchestrator.run` and
+    unknown name is refused with the closest one). ``fmi=3``: the FMI 3.0 FMUs (pythonfmu3, the
+    same slaves) through ``fmpy.fmi3``. See :func:`bipcons.orchestrator.run` and
     ``docs/stability.md``."""
     from .orchestrator.run import run
     return run(scenario, communication=communication, t_end=t_end, h=h,
                output_interval=output_interval, progress=progress, order=order, fmu_dir=fmu_dir,
-               **settings)
+               fmi=fmi, **settings)

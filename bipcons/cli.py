@@ -296,9 +296,11 @@ def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the loss draws.")
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
               help="Where built FMUs are cached (default: OUT/fmus).")
+@click.option("--fmi", type=click.Choice(["2", "3"]), default="2", show_default=True,
+              help="FMI version of the FMUs: 2.0 (pythonfmu) or 3.0 (pythonfmu3; the same numbers).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthrough, delay,
-        loss, seed, fmu_dir, progress):
+        loss, seed, fmu_dir, fmi, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from .api import cosimulate
     from .budget import preflight
@@ -317,7 +319,8 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
             guard(lambda: cosimulate(s, h=h, scheme=scheme, t_end=t_end,
                                       output_interval=output_interval, feedthrough=feedthrough,
                                       delay=delay, loss=loss, seed=seed, progress=bar,
-                                      fmu_dir=Path(fmu_dir) if fmu_dir else od.real / "fmus"),
+                                      fmu_dir=Path(fmu_dir) if fmu_dir else od.real / "fmus",
+                                      fmi=int(fmi)),
                    od, fmt=fmt, plots=not no_plots, label="run")
 
 

@@ -12,7 +12,10 @@ A step is a *program*: rows ``(op, a, b)`` of an integer array, executed in orde
 * ``GATHER a b``: ``inbus[dst[j]] = bus[src[j]]`` for ``j`` in ``a:b`` (the routing);
 * ``SET i``, ``GET_FT i``, ``STEP i``, ``GET_OUT i``: ``fmi2SetReal`` of slave ``i``'s inputs,
   ``fmi2GetReal`` of its feedthrough outputs or of its other outputs, ``fmi2DoStep(t, h, 1)``,
-  with the value-reference arrays and bus views :meth:`.slave.FMUSlave.bind` made.
+  with the value-reference arrays and bus views :meth:`.slave.FMUSlave.bind` made; for an FMI 3.0
+  slave (:class:`~.slave.FMU3Slave`) ``fmi3SetFloat64``, ``fmi3GetFloat64`` (with ``nValues``) and
+  ``fmi3DoStep(t, h, true, ...)`` with the four result pointers the slave allocated. A table row
+  says which (its last column), so one program can step FMUs of both versions.
 
 :func:`program` has a :class:`~.algorithm.Jacobi` or :class:`~.algorithm.GaussSeidel`
 step write its program from the very lists its Python path iterates, so both
@@ -38,10 +41,14 @@ __all__ = ["CompiledStep", "program", "supported", "GATHER", "SET", "GET_FT", "S
 
 GATHER, SET, GET_FT, STEP, GET_OUT = range(5)
 _CALL = {SET: "fmi2SetReal", GET_FT: "fmi2GetReal", STEP: "fmi2DoStep", GET_OUT: "fmi2GetReal"}
+_CALL3 = {SET: "fmi3SetFloat64", GET_FT: "fmi3GetFloat64", STEP: "fmi3DoStep", GET_OUT: "fmi3GetFloat64"}
 # columns of the slave table (FMUSlave.fmi_row): component, the three functions, then
-# (value references, count, buffer) of the other outputs, the feedthrough outputs, the inputs
+# (value references, count, buffer) of the other outputs, the feedthrough outputs, the inputs;
+# FMI 3.0 (FMU3Slave.fmi_row) adds nValues of the three, the address of fmi3DoStep's three flags
+# and of its lastSuccessfulTime (zeros for FMI 2.0); the last column is the FMI version
 _COLUMNS = ("comp", "get", "set", "step", "out_vr", "out_n", "out_buf", "ft_vr", "ft_n",
-            "ft_buf", "in_vr", "in_n", "in_buf")
+            "ft_buf", "in_vr", "in_n", "in_buf", "out_nv", "ft_nv", "in_nv", "flags", "last", "fmi")
+_FMI = len(_COLUMNS) - 1
 
 @intrinsic
 def _fmi2_real(typingctx, fn, comp, vr, n, buf):
@@ -73,6 +80,41 @@ def _fmi2_do_step(typingctx, fn, comp, t, h):
     return sig, codegen
 
 
+@intrinsic
+def _fmi3_float64(typingctx, fn, comp, vr, n, buf, nv):
+    """``fn(comp, vr, n, buf, nv)`` for fmi3GetFloat64/fmi3SetFloat64 at the address ``fn``."""
+    sig = types.int32(types.intp, types.intp, types.intp, types.intp, types.intp, types.intp)
+
+    def codegen(context, builder, signature, args):
+        ptr = ir.IntType(8).as_pointer()
+        size_t = context.get_value_type(types.uintp)
+        fnty = ir.FunctionType(ir.IntType(32), [ptr, ptr, size_t, ptr, size_t])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        return builder.call(f, [builder.inttoptr(args[1], ptr), builder.inttoptr(args[2], ptr),
+                                args[3], builder.inttoptr(args[4], ptr), args[5]])
+    return sig, codegen
+
+
+@intrinsic
+def _fmi3_do_step(typingctx, fn, comp, t, h, flags, last):
+    """``fn(comp, t, h, true, &flags[0], &flags[1], &flags[2], last)`` for fmi3DoStep at ``fn``
+    (the fmi3Boolean argument passed in a full 32-bit register: 1, whatever the callee reads)."""
+    sig = types.int32(types.intp, types.intp, types.float64, types.float64, types.intp, types.intp)
+
+    def codegen(context, builder, signature, args):
+        ptr = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(i32, [ptr, ir.DoubleType(), ir.DoubleType(), i32, ptr, ptr, ptr, ptr])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        flags = builder.inttoptr(args[4], ptr)
+        one = ir.Constant(ir.IntType(64), 1)
+        two = ir.Constant(ir.IntType(64), 2)
+        return builder.call(f, [builder.inttoptr(args[1], ptr), args[2], args[3], ir.Constant(i32, 1),
+                                flags, builder.gep(flags, [one]), builder.gep(flags, [two]),
+                                builder.inttoptr(args[5], ptr)])
+    return sig, codegen
+
+
 @njit(cache=True)
 def _run(ops, tab, dst, src, bus, inbus, t, h):
     """Execute the program ``ops`` (rows ``(op, a, b)``, see the module docstring) with the slave
@@ -88,7 +130,16 @@ def _run(ops, tab, dst, src, bus, inbus, t, h):
         # numba's stub types a call of an @intrinsic with the definition's typingctx argument,
         # which a call in nopython code never passes (numba supplies it): hence the ignores
         st: int
-        if op == 1:        # SET
+        if row[18] == 3:   # FMI 3.0
+            if op == 1:
+                st = _fmi3_float64(row[2], row[0], row[10], row[11], row[12], row[15])  # type: ignore[call-arg]
+            elif op == 2:
+                st = _fmi3_float64(row[1], row[0], row[7], row[8], row[9], row[14])  # type: ignore[call-arg]
+            elif op == 3:
+                st = _fmi3_do_step(row[3], row[0], t, h, row[16], row[17])  # type: ignore[call-arg]
+            else:
+                st = _fmi3_float64(row[1], row[0], row[4], row[5], row[6], row[13])  # type: ignore[call-arg]
+        elif op == 1:      # SET
             st = _fmi2_real(row[2], row[0], row[10], row[11], row[12])  # type: ignore[call-arg]
         elif op == 2:      # GET_FT
             st = _fmi2_real(row[1], row[0], row[7], row[8], row[9])  # type: ignore[call-arg]
@@ -115,10 +166,18 @@ def _run_steps(ops, tab, dst, src, bus, inbus, t0, h, n_steps):
 def supported(ex) -> bool:
     """Whether the execution ``ex`` can be stepped by the compiled step: FMU slaves only, a bus
     of numbers, no link effects, no periods."""
-    from .slave import FMUSlave
-    return (all(type(s) is FMUSlave for s in ex.slaves) and ex.bus.ndim == 1
+    from .slave import FMU3Slave, FMUSlave
+    return (all(type(s) in (FMUSlave, FMU3Slave) for s in ex.slaves) and ex.bus.ndim == 1
             and getattr(ex, "links", None) is None
             and not any(int(p) > 1 for p in (getattr(ex, "periods", None) or {}).values()))
+
+
+def _table_row(s) -> tuple:
+    """The slave's row of the table (:data:`_COLUMNS`)."""
+    row = tuple(s.fmi_row())
+    if len(row) == 13:                    # FMI 2.0
+        return row + (0, 0, 0, 0, 0, 2)
+    return row + (3,)
 
 
 class _Writer:
@@ -173,7 +232,7 @@ class CompiledStep:
 
     def __init__(self, algo, ex):
         self._ops, self._dst, self._src = program(algo, ex)
-        self._tab = np.array([s.fmi_row() for s in ex.slaves], dtype=np.intp).reshape(
+        self._tab = np.array([_table_row(s) for s in ex.slaves], dtype=np.intp).reshape(
             len(ex.slaves), len(_COLUMNS))
         self._slaves = list(ex.slaves)
         self._bus, self._inbus = ex.bus, ex.inbus
@@ -182,8 +241,12 @@ class CompiledStep:
         r, st = _run(self._ops, self._tab, self._dst, self._src, self._bus, self._inbus,
                           t, h)
         if r >= 0:
-            op, i, _ = self._ops[r]
-            raise SlaveFailure(self._slaves[i], _CALL[int(op)], int(st))
+            raise self._failure(r, st)
+
+    def _failure(self, r: int, st: int) -> SlaveFailure:
+        op, i, _ = self._ops[r]
+        names = _CALL3 if self._tab[i, _FMI] == 3 else _CALL
+        return SlaveFailure(self._slaves[i], names[int(op)], int(st))
 
     def run_steps(self, t0: float, h: float, n_steps: int) -> None:
         """``n_steps`` steps from ``t0`` in one compiled loop, nothing between them (what the
@@ -191,5 +254,4 @@ class CompiledStep:
         _k, r, st = _run_steps(self._ops, self._tab, self._dst, self._src, self._bus,
                                self._inbus, t0, h, n_steps)
         if r >= 0:
-            op, i, _ = self._ops[r]
-            raise SlaveFailure(self._slaves[i], _CALL[int(op)], int(st))
+            raise self._failure(r, st)

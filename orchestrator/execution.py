@@ -34,7 +34,7 @@ from ..errors import Interrupted, SimulationError, SlaveFailure
 from ..plan import Plan
 from ..renames import keywords
 from .algorithm import Jacobi
-from .slave import STATUS
+from .slave import STATUS, fmi3_names
 
 __all__ = ["Connection", "Execution", "Observable", "STOP_GRACE"]
 
@@ -259,11 +259,14 @@ class Execution:
             text = f"raised {type(f.exception).__name__}: {f.exception}"
         else:
             text = f"returned {STATUS[f.status] if 0 <= f.status < len(STATUS) else f.status}"
+        call = f.call
+        if getattr(getattr(s, "fmu", None), "fmi", 2) == 3:    # the algorithms name FMI 2.0 calls
+            call, text = fmi3_names(call), fmi3_names(text)
         self._failed.add(s.name)
         if hasattr(s, "failed"):
             s.failed = True
         log = s.log_tail() if hasattr(s, "log_tail") else ""
-        return SimulationError(f"t = {t:.3f} s: {s.name} ({f.call}) {text}"
+        return SimulationError(f"t = {t:.3f} s: {s.name} ({call}) {text}"
                                + (f": {log}" if log else ""), time=t, instance=s.name)
 
     # ------------------------------------------------------------------ lifecycle

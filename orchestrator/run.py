@@ -49,7 +49,7 @@ from .execution import Connection, Execution
 from .manipulators import LinkEffects, ProfileSignals
 from .network import checked, link_entries, network
 from .observers import DivergenceMonitor, Recorder
-from .slave import FMUSlave, LoadedFMU
+from .slave import LoadedFMU, fmu_slave
 
 __all__ = ["build_fmus", "run_fmus", "run", "execute", "communication_for", "algorithm", "link_effects"]
 
@@ -101,12 +101,13 @@ def run_fmus(scenario, fmu_dir=None) -> dict[str, Path]:
     return {p.name: p for p in _fmus_of(network(scenario), fmu_dir).values()}
 
 
-def _fmus_of(net, fmu_dir) -> dict:
+def _fmus_of(net, fmu_dir, fmi: int = 2) -> dict:
+    """{instance spec: the FMU file of that spec for FMI version ``fmi``}."""
     cache = Path(fmu_dir) if fmu_dir is not None else default_cache_dir()
     paths = {}
     for inst in net.instances:
         if inst.spec not in paths:
-            paths[inst.spec] = build_fmu(inst.spec, cache)
+            paths[inst.spec] = build_fmu(inst.spec.as_fmi(fmi), cache)
     return paths
 
 
@@ -127,7 +128,7 @@ def communication_for(scenario, base: Communication | None = None, **settings) -
 def run(scenario, communication: Communication | None = None, *, t_end: float | None = None,
         h: float | None = None, output_interval: float | None = None,
         progress: Callable[[int, int], None] | None = None, order=None, fmu_dir=None,
-        **settings) -> SimResult:
+        fmi: int = 2, **settings) -> SimResult:
     """Co-simulate ``scenario`` with FMUs stepped by the fmpy master (see the module docstring).
 
     Parameters
@@ -145,7 +146,11 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     progress : called as ``progress(steps_done, steps_total)`` while stepping (a progress bar).
     fmu_dir : where FMUs are built/reused (default :func:`bipcons.fmus.build.default_cache_dir`).
     order : Gauss-Seidel order (instance names); default leader, follower1, plant1, follower2, ...
+    fmi : the FMUs' FMI version, 2 (pythonfmu) or 3 (pythonfmu3, stepped through fmpy.fmi3; the
+        same slaves, the same numbers).
     """
+    if fmi not in (2, 3):
+        raise InputError(f"fmi: expected 2 or 3, got {fmi!r}", argument="fmi")
     comm = communication_for(scenario, communication, h=h,
                              output_interval=output_interval, **settings)
     plan = Plan.of(comm, float(scenario.t_end if t_end is None else t_end))
@@ -155,12 +160,15 @@ def run(scenario, communication: Communication | None = None, *, t_end: float | 
     check_recording(plan.n_samples, len(columns) + 1, t_end=plan.horizon()[1] - plan.t0,
                     output_interval=plan.every * plan.h)
     check_delays(link_entries(net, comm))     # the delay FIFOs fit in memory
-    paths = _fmus_of(net, fmu_dir)
+    paths = _fmus_of(net, fmu_dir, fmi)
     effects = link_effects(net, comm)
 
     recorder = Recorder(columns, every=plan.every, capacity=plan.n_samples)
     monitor = DivergenceMonitor(comm.divergence_bound)
     meta = _meta(scenario, net, comm, plan, algo, monitor)
+    if fmi != 2:       # (an FMI 2.0 run's meta.json as before)
+        meta["fmi"] = fmi
+        meta["fmus"] = {i.name: i.spec.as_fmi(fmi).model_identifier() for i in net.instances}
 
     wall = _time.perf_counter()
 
@@ -222,8 +230,8 @@ def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
     try:
         loaded = {spec: LoadedFMU(path, tmp / spec.model_identifier())
                   for spec, path in paths.items()}
-        slaves = [FMUSlave(i.name, loaded[i.spec], inputs=i.inputs, outputs=i.outputs,
-                           parameters=i.parameters) for i in net.instances]
+        slaves = [fmu_slave(i.name, loaded[i.spec], inputs=i.inputs, outputs=i.outputs,
+                            parameters=i.parameters) for i in net.instances]
         ex = Execution(slaves, [Connection(a, b) for a, b in net.connections], plan=plan,
                        algorithm=algorithm, manipulators=[ProfileSignals(net.signals)],
                        observers=observers, links=links, periods=periods)

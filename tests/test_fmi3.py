@@ -171,3 +171,99 @@ def test_a_first_step_from_another_start_time_is_refused_not_run(tmp_path):
                                           *[ctypes.byref(f) for f in flags], ctypes.byref(last))
         assert st == want, (t0, st)
         fmu.freeInstance()
+
+
+# --------------------------------------------------------------------------- the master (item 2)
+_SERIES = None
+
+
+def _cosim(monkeypatch, compiled, *args, **kw):
+    """``bipcons.cosimulate`` with the compiled step forced on/off; (result or error, used it)."""
+    import importlib
+
+    import bipcons
+    from bipcons.errors import SimulationError
+    run_module = importlib.import_module("bipcons.orchestrator.run")
+    real = run_module.algorithm
+    used = []
+
+    def algorithm(net, comm, order=None):
+        algo = real(net, comm, order)
+        algo.compiled = compiled
+        used.append(algo)
+        return algo
+    monkeypatch.setattr(run_module, "algorithm", algorithm)
+    try:
+        out = bipcons.cosimulate(*args, **kw)
+    except SimulationError as e:
+        out = e
+    finally:
+        monkeypatch.setattr(run_module, "algorithm", real)
+    return out, used[0].uses_compiled
+
+
+def _same(a, b) -> float:
+    assert np.array_equal(a.t, b.t) and len(a.t) > 1
+    assert set(a.series) == set(b.series)
+    return max(float(np.max(np.abs(a.series[k] - b.series[k]))) for k in a.series)
+
+
+@pytest.fixture(scope="module")
+def run_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("run_fmus")
+
+
+@pytest.mark.parametrize("settings", [dict(), dict(scheme="gauss-seidel"), dict(feedthrough=False),
+                                      dict(scheme="gauss-seidel", feedthrough=False)])
+def test_fmi3_run_equals_the_fmi2_run_python_and_compiled_step(paper_scenario, run_cache, monkeypatch, settings):
+    """The FMI 3.0 FMUs through fmpy.fmi3 give the FMI 2.0 run's numbers to the bit, with the
+    Python step and with the compiled step (which steps both versions)."""
+    two, used2 = _cosim(monkeypatch, False, paper_scenario, t_end=0.5, fmu_dir=run_cache, **settings)
+    three, used3 = _cosim(monkeypatch, False, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3, **settings)
+    three_c, used3c = _cosim(monkeypatch, True, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3, **settings)
+    assert (used2, used3, used3c) == (False, False, True)
+    assert _same(two, three) == 0.0
+    assert _same(two, three_c) == 0.0
+    assert three.meta["fmi"] == 3 and all(v.endswith("_fmi3") for v in three.meta["fmus"].values())
+    assert "fmi" not in two.meta
+
+
+@pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel"])
+def test_fmi3_run_with_delay_and_loss_equals_fmi2(paper_scenario, run_cache, monkeypatch, scheme):
+    kw = dict(t_end=0.5, fmu_dir=run_cache, scheme=scheme, delay=2, loss=0.3, seed=7)
+    two, _ = _cosim(monkeypatch, None, paper_scenario, **kw)
+    three, _ = _cosim(monkeypatch, None, paper_scenario, fmi=3, **kw)
+    assert two.meta["samples_lost"] == three.meta["samples_lost"] > 0
+    assert _same(two, three) == 0.0
+
+
+def test_a_refused_fmi3_step_fails_as_the_fmi2_one_in_fmi3_names(paper_scenario, run_cache, monkeypatch):
+    """theta0 = 1.7e308: a follower refuses its step (fmi3Discard) in both steps, with the FMI
+    2.0 run's message in FMI 3.0 names and the same partial results."""
+    import importlib
+    run_module = importlib.import_module("bipcons.orchestrator.run")
+    real = run_module.network
+
+    def huge(sc):
+        net = real(sc)
+        net.instances[0].parameters.update({"theta0[1,1]": 1.7e308, "theta0[2,1]": 1.7e308})
+        return net
+    monkeypatch.setattr(run_module, "network", huge)
+    kw = dict(t_end=0.2, fmu_dir=run_cache, output_interval=1e-3, divergence_bound=1e308)
+    two, _ = _cosim(monkeypatch, False, paper_scenario, **kw)
+    py, _ = _cosim(monkeypatch, False, paper_scenario, fmi=3, **kw)
+    co, used = _cosim(monkeypatch, True, paper_scenario, fmi=3, **kw)
+    assert used and str(py) == str(co)
+    assert "(fmi3DoStep) returned fmi3Discard: " in str(co) and "step refused" in str(co)
+    assert str(co).replace("fmi3", "fmi2") == str(two).replace("fmi3", "fmi2")
+    assert (co.instance, co.time) == (two.instance, two.time)
+    assert _same(two.result, co.result) == 0.0
+
+
+def test_run_cli_fmi3(tmp_path, paper_scenario, cli_inprocess):
+    code, err = cli_inprocess("run", paper_scenario.path, "--out", str(tmp_path / "r"), "--t-end", "0.05",
+                              "--fmi", "3", "--no-plots", "--no-progress", "--fmu-dir", str(tmp_path / "f"))
+    assert code == 0, err
+    import json
+    meta = json.loads((tmp_path / "r" / "meta.json").read_text())
+    assert meta["fmi"] == 3
