@@ -388,10 +388,11 @@ def _patch(src: Path, dst: Path, feedthrough: dict, spec: FMUSpec | None = None,
             zout.writestr(name, data)
 
 
-def _with_loader(members: dict, ident: str, md: bytes) -> dict:
+def _with_loader(members: dict, ident: str, md: bytes, platform: str = loader.PLATFORM) -> dict:
     """pythonfmu's Linux library renamed (stripped), the loader compiled in its place, the other
-    platforms' binaries dropped."""
-    lib = f"binaries/{loader.PLATFORM}/{ident}.so"
+    platforms' binaries dropped (``platform``: FMI 2.0's ``linux64``, FMI 3.0's ``x86_64-linux``;
+    the model description says which loader)."""
+    lib = f"binaries/{platform}/{ident}.so"
     if lib not in members:
         raise BuildError(f"pythonfmu's build of {ident} has no {lib}")
     with tempfile.TemporaryDirectory(prefix="bipcons_bin_") as tmp:
@@ -404,7 +405,7 @@ def _with_loader(members: dict, ident: str, md: bytes) -> dict:
         loader.compile_loader(ident, md, front)
         out = {k: v for k, v in members.items() if not k.startswith("binaries/")}
         out[lib] = front.read_bytes()
-        out[f"binaries/{loader.PLATFORM}/{real.name}"] = real.read_bytes()
+        out[f"binaries/{platform}/{real.name}"] = real.read_bytes()
     return out
 
 

@@ -22,9 +22,14 @@ the sidecar and the locking are the FMI 2.0 ones. Steps:
      feedthrough of the core (the follower's ``u`` on the ``xh_nb`` arrays), ``""`` for the rest;
    * the units of ``A``, ``Lbar`` and ``iota`` (1/s) and the spec's ``DefaultExperiment``, as
      for FMI 2.0.
-4. ``fmpy.validation.validate_fmu`` must report zero problems, else :class:`BuildError`.
+4. The loader (:mod:`bipcons.fmus.loader`, ``loader3.c``) compiled into
+   ``binaries/x86_64-linux/<model identifier>.so`` in front of pythonfmu3's library (moved beside it
+   as ``<model identifier>.pythonfmu.so``), as for FMI 2.0: hosts without Python run the FMU, and
+   the FMI 3.0 contract is guarded (call order, freed instances, value references, array sizes,
+   the functions pythonfmu3 leaves unimplemented or lets throw). Without a C compiler the FMU stays
+   as pythonfmu3 makes it (one line on stderr says so).
+5. ``fmpy.validation.validate_fmu`` must report zero problems, else :class:`BuildError`.
 
-No loader is put in front yet (the FMU's binaries are pythonfmu3's: a Python host runs them).
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from xml.etree import ElementTree as ET
 from ..errors import BuildError
 from ..outdir import write_atomic
 from . import build as b2
+from . import loader
 from .fmudoc import UNITS
 from .modeldesc import attribute, child
 
@@ -93,7 +99,7 @@ def build(spec, target: Path, ident: str, src_hash: str) -> None:
                             needsExecutionTool=False)
         final = tmp / "final.fmu"
         core = b2._slave_class(spec)
-        _patch(raw / f"{ident}.fmu", final, spec, core)
+        _patch(raw / f"{ident}.fmu", final, spec, core, ident)
         problems = b2._validate(final)
         if problems:
             raise BuildError(f"{ident}.fmu fails fmpy.validate_fmu: " + "; ".join(problems))
@@ -108,11 +114,22 @@ def _core_instance(spec, core_class):
     return cls(instance_name="build")
 
 
-def _patch(src: Path, dst: Path, spec, core_class) -> None:
+PLATFORM = "x86_64-linux"       # FMI 3.0's name of linux64
+
+
+def _patch(src: Path, dst: Path, spec, core_class, ident: str) -> None:
     with zipfile.ZipFile(src) as zin:
         members = {info.filename: zin.read(info.filename) for info in zin.infolist()}
-    members["modelDescription.xml"] = patch_model_description(members["modelDescription.xml"], spec,
-                                                              core_class)
+    why = loader.unavailable()
+    if why:
+        b2._loader_notice(why)
+    md = patch_model_description(members["modelDescription.xml"], spec, core_class, loader=not why)
+    members["modelDescription.xml"] = md
+    if not why:
+        # the loader in front (loader3.c); pythonfmu3's C++ sources no longer build what the FMU
+        # runs, and its Windows library is not guarded: both dropped, as for FMI 2.0
+        members = b2._with_loader({k: v for k, v in members.items() if not k.startswith("sources/")},
+                                  ident, md, PLATFORM)
     with zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
         for name, data in members.items():
             zout.writestr(name, data)
@@ -122,9 +139,11 @@ def _matches(base: str, prefix: str) -> bool:
     return base == prefix or (base.startswith(prefix) and base[len(prefix):].isdigit())
 
 
-def patch_model_description(data: bytes, spec, core_class) -> bytes:
-    """Step 3 of the module docstring."""
+def patch_model_description(data: bytes, spec, core_class, *, loader: bool = False) -> bytes:
+    """Step 3 of the module docstring (``loader``: the generation tool says so)."""
     root = ET.fromstring(data)
+    if loader:
+        root.set("generationTool", f"{root.get('generationTool', 'PythonFMU3')} + the bipcons loader")
     cs = child(root, "CoSimulation")
     cs.set("needsExecutionTool", "false")
     cs.set("canHandleVariableCommunicationStepSize", "true")

@@ -283,7 +283,8 @@ class FMU3Slave(FMUSlave):
     a run of whole arrays, each in row-major order (bipcons' networks are): it is then one call
     on the arrays' value references with ``nValues`` = the view's length, into or from the same
     bus memory, so the numbers moved are the FMI 2.0 run's. Parameters given by element are set
-    array by array, the elements not given keeping the FMU's values.
+    array by array, the elements not given keeping their start values (from the model
+    description: FMI 3.0 allows no get before initialisation mode).
     """
 
     def __init__(self, name: str, fmu: LoadedFMU, *, inputs=(), outputs=(), parameters=None):
@@ -357,8 +358,11 @@ class FMU3Slave(FMUSlave):
                 continue
             from ..fmus.runtime.base import element_names
             els = element_names(base, _shape(var))
-            values = self._check("fmi3GetFloat64", slave.getFloat64, [var.valueReference], len(els))
-            values = [float(given.get(e, x)) for e, x in zip(els, values)]   # type: ignore[arg-type]
+            starts = str(var.start or "").split()    # the elements not given keep their start
+            if len(starts) != len(els) and any(e not in given for e in els):
+                raise SimulationError(f"{self.name}: the FMU {self.fmu.model_identifier} gives no start "
+                                      f"value for every element of {base}")
+            values = [float(given.get(e, x)) for e, x in zip(els, starts or els)]   # type: ignore[arg-type]
             self._check("fmi3SetFloat64", slave.setFloat64, [var.valueReference], values)
 
     def enter_initialization(self, t0: float):

@@ -156,21 +156,36 @@ def test_unknown_fmi_version_is_refused():
         FMUSpec("plant", (2, 1, 2, 1), fmi=4)
 
 
-def test_a_first_step_from_another_start_time_is_refused_not_run(tmp_path):
-    """pythonfmu3 drops fmi3EnterInitializationMode's startTime: the FMU starts at its
-    DefaultExperiment start, and a first step from another time is refused (fmi3Discard)."""
+def test_the_start_time_reaches_the_slave_through_the_loader_and_without_it_a_step_is_refused(
+        tmp_path, monkeypatch):
+    """pythonfmu3 drops fmi3EnterInitializationMode's startTime: the loader passes it (the FMU
+    starts at t0 = 1 and steps from there); an FMU built without the loader starts at its
+    DefaultExperiment start and refuses a first step from another time (fmi3Discard)."""
     from fmpy.fmi3 import fmi3Boolean, fmi3Float64
-    path = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), tmp_path)
-    for t0, want in ((0.0, 0), (1.0, 2)):
-        md, fmu = _instance(path, tmp_path, f"t{int(t0)}")
+
+    from bipcons.fmus import loader
+
+    def first_step(path, name, t0):
+        md, fmu = _instance(path, tmp_path, name)
+        vr = {v.name: v.valueReference for v in md.modelVariables}
         fmu.enterInitializationMode(startTime=t0)
         fmu.exitInitializationMode()
-        flags = [fmi3Boolean(False) for _ in range(3)]
-        last = fmi3Float64(0.0)
+        flags = [fmi3Boolean(True) for _ in range(3)]
+        last = fmi3Float64(-1.0)
         st = fmu._functions["fmi3DoStep"](fmu.component, t0, 0.1, fmi3Boolean(True),
                                           *[ctypes.byref(f) for f in flags], ctypes.byref(last))
-        assert st == want, (t0, st)
+        time = fmu.getFloat64([vr["time"]])[0]
         fmu.freeInstance()
+        return st, [f.value for f in flags], last.value, time
+
+    guarded = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), tmp_path / "g")
+    assert first_step(guarded, "a", 1.0) == (0, [False, False, False], 1.1, 1.1)
+    monkeypatch.setattr(loader, "unavailable", lambda: "no C compiler (test)")
+    bare = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), tmp_path / "b")
+    with zipfile.ZipFile(bare) as z:
+        assert not any(n.endswith(".pythonfmu.so") for n in z.namelist())
+    assert first_step(bare, "b", 0.0)[0] == 0
+    assert first_step(bare, "c", 1.0)[0] == 2          # fmi3Discard: never stepped from t0 = 0
 
 
 # --------------------------------------------------------------------------- the master (item 2)
@@ -260,9 +275,9 @@ def test_a_refused_fmi3_step_fails_as_the_fmi2_one_in_fmi3_names(paper_scenario,
     assert _same(two.result, co.result) == 0.0
 
 
-def test_run_cli_fmi3(tmp_path, paper_scenario, cli_inprocess):
+def test_run_cli_fmi3(tmp_path, paper_scenario, cli_inprocess, run_cache):
     code, err = cli_inprocess("run", paper_scenario.path, "--out", str(tmp_path / "r"), "--t-end", "0.05",
-                              "--fmi", "3", "--no-plots", "--no-progress", "--fmu-dir", str(tmp_path / "f"))
+                              "--fmi", "3", "--no-plots", "--no-progress", "--fmu-dir", str(run_cache))
     assert code == 0, err
     import json
     meta = json.loads((tmp_path / "r" / "meta.json").read_text())

@@ -41,7 +41,8 @@ from pythonfmu3 import Dimension, Float64, Fmi3Causality, Fmi3Slave, Fmi3Status,
 
 __all__ = ["Front", "START_TIME_VR", "RENAMED"]
 
-START_TIME_VR = 0xFFFFFFF0      # set by the loader before fmi3EnterInitializationMode: startTime
+START_TIME_VR = 0x7FFFFFF0      # set by the loader before fmi3EnterInitializationMode: startTime
+# (pythonfmu3 hands value references to Python as C ints: below 2**31)
 TIME = "time"                   # the independent variable
 RENAMED = (("fmi2SetReal", "fmi3SetFloat64"), ("fmi2GetReal", "fmi3GetFloat64"),
            ("fmi2SetString", "fmi3SetString"), ("fmi2DoStep", "fmi3DoStep"),
