@@ -4,7 +4,7 @@
     bipcons design SCENARIO [--check-paper] [--json] [--h H [--scheme S] [--no-feedthrough] [--write FILE]]
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
     bipcons build-fmus SCENARIO --out DIR [--fmi 2|3]
-    bipcons export SCENARIO --out DIR [--h H] [--signed-edges] [--shared-fmus] [--fmu]
+    bipcons export SCENARIO --out DIR [--h H] [--signed-edges] [--shared-fmus] [--fmu] [--fmi 2|3] [--verify]
     bipcons run SCENARIO --out DIR [--h H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
     bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS] [--max-points N]
     bipcons report DIR [--out FILE]
@@ -257,7 +257,13 @@ def build_fmus(scenario, out, fmi):
 @click.option("--fmu", "as_fmu", is_flag=True,
               help="Write the whole network as one co-simulation FMU (OUT/<scenario name>.fmu, an "
                    "fmu-manipulation-toolbox container) instead of the SSP archive.")
-def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
+@click.option("--fmi", type=click.Choice(["2", "3"]), default="2", show_default=True,
+              help="FMI version of the FMUs in the archive: 2.0 (pythonfmu) or 3.0 (pythonfmu3).")
+@click.option("--verify", is_flag=True,
+              help="After writing, run it in every host installed here over a short horizon "
+                   "(0.5 s) and print a table: host, FMI version, ran/failed, max difference "
+                   "against bipcons' master in the host's ordering, us per FMU-step.")
+def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu, fmi, verify):
     """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos, FMPy),
     or with --fmu the network as one FMU."""
     from .outdir import safe_name
@@ -269,12 +275,19 @@ def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
         fmus = Path(fmu_dir) if fmu_dir else None
         if as_fmu:
             from .container import export_fmu
-            path = export_fmu(s, od.ensure(), h=h, fmu_dir=fmus)
+            path = export_fmu(s, od.ensure(), h=h, fmu_dir=fmus, fmi=int(fmi))
         else:
             from .export import export_ssp
             path = export_ssp(s, od.ensure(), h=h, fmu_dir=fmus, signed_edges=signed_edges,
-                              shared_fmus=shared_fmus)
+                              shared_fmus=shared_fmus, fmi=int(fmi))
     click.echo(f"export: wrote {Path(out) / path.name}")
+    if verify:
+        from .verify import table
+        from .verify import verify as run_hosts
+        final = Path(out) / path.name
+        rows = run_hosts(s, None if as_fmu else final, fmi=int(fmi), fmu_dir=fmus,
+                         container=final if as_fmu else None)
+        click.echo(table(rows))
     after_write(f"the {'FMU' if as_fmu else 'archive'} {Path(out) / path.name} is complete")
 
 

@@ -115,10 +115,11 @@ def description(scenario, *, h: float | None = None) -> tuple[dict, dict]:
 
 
 @keywords(step="h")
-def export_fmu(scenario, out_dir, *, h: float | None = None, fmu_dir=None) -> Path:
+def export_fmu(scenario, out_dir, *, h: float | None = None, fmu_dir=None, fmi: int = 2) -> Path:
     """Write ``out_dir/<scenario name>.fmu`` (see the module docstring); return its path.
 
-    ``h`` overrides the scenario's communication step; ``fmu_dir`` is the FMU build cache."""
+    ``h`` overrides the scenario's communication step; ``fmu_dir`` is the FMU build cache;
+    ``fmi=3``: the embedded FMUs are the FMI 3.0 ones."""
     try:
         from fmu_manipulation_toolbox.assembly import Assembly
     except ImportError:
@@ -127,6 +128,12 @@ def export_fmu(scenario, out_dir, *, h: float | None = None, fmu_dir=None) -> Pa
     from . import interrupt
     from .fmus.build import build_fmu
     from .outdir import part_file, safe_name
+    if fmi == 3:
+        # its links address FMU variables by name, and the network's are element-wise
+        # (plant_1.f[1] <- faults.s[1], xh_nb1[2] <- xh[2]): an FMI 3.0 FMU has the arrays only
+        raise ContainerError("the network as one FMU is written with FMI 2.0 FMUs only: its links are "
+                             "element-wise (faults.s[1] -> plant_1.f[1]) and an FMI 3.0 FMU's variables "
+                             "are whole arrays; use --fmi 2 with --fmu")
     name = safe_name(scenario.name, where=f"{scenario.path or 'scenario'}: name")
     desc, specs = description(scenario, h=h)
     out = Path(out_dir)
@@ -135,7 +142,7 @@ def export_fmu(scenario, out_dir, *, h: float | None = None, fmu_dir=None) -> Pa
     with tempfile.TemporaryDirectory(prefix="bipcons_container_") as tmp_name:
         tmp = Path(tmp_name)
         for name, spec in specs.items():
-            shutil.copyfile(build_fmu(spec, fmu_dir), tmp / name)
+            shutil.copyfile(build_fmu(spec.as_fmi(fmi), fmu_dir), tmp / name)
         json_name = f"{scenario.name}.json"
         (tmp / json_name).write_text(json.dumps(desc, indent=1))
         log = logging.getLogger("fmu_manipulation_toolbox")

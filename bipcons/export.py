@@ -320,7 +320,7 @@ def _osp(sysm: System, sources: dict) -> bytes:
 @keywords(step="h")
 def export_ssp(scenario, out_dir, *, h: float | None = None, fmu_dir=None,
                signed_edges: bool = False, shared_fmus: bool = False,
-               validate: bool = True) -> Path:
+               validate: bool = True, fmi: int = 2) -> Path:
     """Write ``out_dir/<scenario name>.ssp`` (see the module docstring); return its path.
 
     ``h`` overrides the scenario's communication step; ``fmu_dir`` is the FMU build cache
@@ -329,10 +329,13 @@ def export_ssp(scenario, out_dir, *, h: float | None = None, fmu_dir=None,
     SSP 1.0 schema that fmpy ships (needs ``lxml``; skipped without it). The file name is
     :func:`bipcons.outdir.safe_name` of the scenario's (it never leaves ``out_dir``; a name
     holding control characters is refused before any work); the archive is written aside and
-    renamed into place, never interrupted by a signal.
+    renamed into place, never interrupted by a signal. ``fmi=3``: the FMUs are the FMI 3.0 ones
+    (pythonfmu3, the same slaves); the .ssd is the same SSP 1.0 description, its connectors the
+    arrays' elements in FMI's structured names (``x[1]``), which SSP 1.0 readers look up as
+    scalar variables (docs/toolchains.md says which readers take it).
     """
     from . import interrupt
-    from .fmus.build import build_fmu
+    from .fmus.build import FMUSpec, build_fmu
     from .outdir import part_file, safe_name
     file_name = safe_name(scenario.name, where=f"{scenario.path or 'scenario'}: name") + ".ssp"
     sysm = system(scenario, h=h, signed_edges=signed_edges, per_instance=not shared_fmus)
@@ -341,7 +344,8 @@ def export_ssp(scenario, out_dir, *, h: float | None = None, fmu_dir=None,
     built, sources = {}, {}
     for c in sysm.components:
         if c.spec not in built:
-            built[c.spec] = build_fmu(c.spec, fmu_dir)
+            assert isinstance(c.spec, FMUSpec)      # built from the scenario, never a file here
+            built[c.spec] = build_fmu(c.spec.as_fmi(fmi), fmu_dir)
         sources[c.name] = f"resources/{built[c.spec].name}"
     ssd = _ssd(sysm, sources)
     if validate:

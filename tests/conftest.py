@@ -38,6 +38,12 @@ def paper_reference(paper_scenario):
     return simulate(paper_scenario)
 
 
+@pytest.fixture(scope="session")
+def fmi3_fmu_cache(tmp_path_factory):
+    """One FMU cache for the FMI 3.0 tests (test_fmi3*.py, test_verify.py): each FMU built once."""
+    return tmp_path_factory.mktemp("fmi3_fmus")
+
+
 @pytest.fixture()
 def cli_inprocess(capsys, monkeypatch):
     """``cli(*argv) -> (exit status, stderr lines)``: ``bipcons.cli.main`` run in this process

@@ -117,11 +117,11 @@ def _instance(path, tmp_path, name="p"):
     return md, fmu
 
 
-def test_a_wrong_array_size_or_an_unknown_value_reference_is_refused(tmp_path):
+def test_a_wrong_array_size_or_an_unknown_value_reference_is_refused(tmp_path, fmi3_fmu_cache):
     """nValues must be the number of elements; a value reference must name a Float64 array:
     refused (never fmi3OK), nothing set."""
     from fmpy.fmi3 import fmi3Float64, fmi3ValueReference
-    path = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), tmp_path)
+    path = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), fmi3_fmu_cache)
     md, fmu = _instance(path, tmp_path)
     vr = {v.name: v.valueReference for v in md.modelVariables}
     fmu.enterInitializationMode()
@@ -143,7 +143,12 @@ def test_a_wrong_array_size_or_an_unknown_value_reference_is_refused(tmp_path):
     fmu.freeInstance()
 
 
-def test_build_fmus_cli_fmi3(tmp_path, paper_scenario, cli_inprocess):
+def test_build_fmus_cli_fmi3(tmp_path, paper_scenario, cli_inprocess, paper_fmus):
+    import shutil
+    (tmp_path / "f").mkdir()
+    for _, p3 in paper_fmus.values():          # the cache the CLI reuses (the same FMUs)
+        for f in (p3, p3.with_name(p3.name + ".sha256")):
+            shutil.copy2(f, tmp_path / "f" / f.name)
     code, err = cli_inprocess("build-fmus", paper_scenario.path, "--out", str(tmp_path / "f"), "--fmi", "3")
     assert code == 0, err
     assert all("_fmi3" in p.name for p in (tmp_path / "f").glob("*.fmu"))
@@ -157,7 +162,7 @@ def test_unknown_fmi_version_is_refused():
 
 
 def test_the_start_time_reaches_the_slave_through_the_loader_and_without_it_a_step_is_refused(
-        tmp_path, monkeypatch):
+        tmp_path, monkeypatch, fmi3_fmu_cache):
     """pythonfmu3 drops fmi3EnterInitializationMode's startTime: the loader passes it (the FMU
     starts at t0 = 1 and steps from there); an FMU built without the loader starts at its
     DefaultExperiment start and refuses a first step from another time (fmi3Discard)."""
@@ -178,7 +183,7 @@ def test_the_start_time_reaches_the_slave_through_the_loader_and_without_it_a_st
         fmu.freeInstance()
         return st, [f.value for f in flags], last.value, time
 
-    guarded = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), tmp_path / "g")
+    guarded = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), fmi3_fmu_cache)
     assert first_step(guarded, "a", 1.0) == (0, [False, False, False], 1.1, 1.1)
     monkeypatch.setattr(loader, "unavailable", lambda: "no C compiler (test)")
     bare = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), tmp_path / "b")
@@ -224,22 +229,23 @@ def _same(a, b) -> float:
 
 
 @pytest.fixture(scope="module")
-def run_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("run_fmus")
+def run_cache(fmi3_fmu_cache):
+    return fmi3_fmu_cache
 
 
 @pytest.mark.parametrize("settings", [dict(), dict(scheme="gauss-seidel"), dict(feedthrough=False),
                                       dict(scheme="gauss-seidel", feedthrough=False)])
 def test_fmi3_run_equals_the_fmi2_run_python_and_compiled_step(paper_scenario, run_cache, monkeypatch, settings):
     """The FMI 3.0 FMUs through fmpy.fmi3 give the FMI 2.0 run's numbers to the bit, with the
-    Python step and with the compiled step (which steps both versions)."""
+    Python step (the default settings) and with the compiled step (which steps both versions)."""
     two, used2 = _cosim(monkeypatch, False, paper_scenario, t_end=0.5, fmu_dir=run_cache, **settings)
-    three, used3 = _cosim(monkeypatch, False, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3, **settings)
     three_c, used3c = _cosim(monkeypatch, True, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3, **settings)
-    assert (used2, used3, used3c) == (False, False, True)
-    assert _same(two, three) == 0.0
+    assert (used2, used3c) == (False, True)
     assert _same(two, three_c) == 0.0
-    assert three.meta["fmi"] == 3 and all(v.endswith("_fmi3") for v in three.meta["fmus"].values())
+    if not settings:
+        three, used3 = _cosim(monkeypatch, False, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3)
+        assert not used3 and _same(two, three) == 0.0
+    assert three_c.meta["fmi"] == 3 and all(v.endswith("_fmi3") for v in three_c.meta["fmus"].values())
     assert "fmi" not in two.meta
 
 

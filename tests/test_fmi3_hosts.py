@@ -53,16 +53,16 @@ def _unpack(fmu: Path, dest: Path):
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory, paper_scenario):
+def fmus(tmp_path_factory, paper_scenario, fmi3_fmu_cache):
     """The plant with neutral start values (FMI 2.0 and 3.0) and the paper's follower1 with its
     start values (FMI 3.0: it steps from its defaults)."""
     from bipcons.export import system
-    cache = tmp_path_factory.mktemp("fmus3h")
+    cache, unpacked = fmi3_fmu_cache, tmp_path_factory.mktemp("fmus3h")
     out = {}
     for fmi in (2, 3):
-        out["plant", fmi] = _unpack(build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=fmi), cache), cache / f"plant{fmi}")
+        out["plant", fmi] = _unpack(build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=fmi), cache), unpacked / f"plant{fmi}")
     follower = next(c.spec for c in system(paper_scenario).components if c.spec.kind == "follower")
-    out["follower", 3] = _unpack(build_fmu(follower.as_fmi(3), cache), cache / "follower3")
+    out["follower", 3] = _unpack(build_fmu(follower.as_fmi(3), cache), unpacked / "follower3")
     return out
 
 
