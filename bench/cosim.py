@@ -1,7 +1,7 @@
 """Benchmark: the paper scenario co-simulated, against two floors, in one run; and its scaling.
 
     python bench/cosim.py [--t-end 20] [--h 1e-3] [--scheme jacobi] [--repeat 1]
-                          [--sizes 4 16 50] [--scaling-t-end 1] [--smoke]
+                          [--sizes 4 16 50] [--scaling-t-end 1] [--smoke] [--fmi 2|3]
 
 Measured side by side, alternating, ``--repeat`` times (the best of each is kept), as thread
 CPU time of the stepping loop (from the observation at k = 0 to the last one; what other work
@@ -25,8 +25,10 @@ Prints microseconds per FMU-step of each, then ``us_per_fmu_step`` (cosim),
 earlier figure, kept for continuity: it rises when the shared plumbing gets cheaper) and
 ``ratio_python_to_compiled`` (cosim_python / cosim). Then the scaling: random balanced digraphs
 with N followers (the paper's agents and gains, :func:`reference.random_case`), cosim and
-physical floor per FMU-step. ``--smoke`` is the smallest setting (seconds). Benchmarks are not
-tests: nothing here asserts.
+physical floor per FMU-step. ``--smoke`` is the smallest setting (seconds). ``--fmi 3``: the
+same four measurements on the FMI 3.0 FMUs (pythonfmu3, stepped through fmpy.fmi3) too, each
+repeat alternating the two versions, then ``ratio_fmi3_to_fmi2`` (cosim, thread CPU). Benchmarks
+are not tests: nothing here asserts.
 """
 
 from __future__ import annotations
@@ -55,8 +57,9 @@ def floor_network(net: Network, feedthrough: dict) -> Network:
     """The same wiring with do-nothing FMUs: inputs ``in[k]``, outputs ``ft[k]``/``out[k]``."""
     rename, ins = {}, []
     for inst in net.instances:
-        ft = [v for v in inst.outputs if v in feedthrough[inst.name]]
-        other = [v for v in inst.outputs if v not in feedthrough[inst.name]]
+        fts = feedthrough[inst.name]            # output names (FMI 2.0) or arrays (FMI 3.0)
+        ft = [v for v in inst.outputs if v in fts or _base(v) in fts]
+        other = [v for v in inst.outputs if not (v in fts or _base(v) in fts)]
         new_in = element_names("in", (len(inst.inputs),))
         new_ft = element_names("ft", (len(ft),)) if ft else []
         new_out = element_names("out", (len(other),)) if other else []
@@ -90,11 +93,11 @@ class _Clock:
 
 
 def _slaves(net, fmu_paths, tmp: Path):
-    from bipcons.orchestrator.slave import FMUSlave, LoadedFMU
+    from bipcons.orchestrator.slave import LoadedFMU, fmu_slave
     loaded = {spec: LoadedFMU(path, tmp / spec.model_identifier())
               for spec, path in fmu_paths.items()}
-    return [FMUSlave(i.name, loaded[i.spec], inputs=i.inputs, outputs=i.outputs,
-                     parameters=i.parameters) for i in net.instances]
+    return [fmu_slave(i.name, loaded[i.spec], inputs=i.inputs, outputs=i.outputs,
+                      parameters=i.parameters) for i in net.instances]
 
 
 def physical_floor(net, fmu_paths, *, h: float, k_end: int, scheme: str,
@@ -130,25 +133,29 @@ def _run(net, fmu_paths, *, sc, h, k_end, scheme, compiled):
     return clock.spans()
 
 
-def _setup(sc, cache: Path, tmp: Path):
-    """The real network and its do-nothing twin, with their FMU files."""
+def _setup(sc, cache: Path, tmp: Path, fmi: int = 2):
+    """The real network and its do-nothing twin, with their FMU files (FMI version ``fmi``)."""
     from bipcons.orchestrator.slave import LoadedFMU
     real = network(sc)
-    paths = {i.spec: build_fmu(i.spec, cache) for i in real.instances}
+    paths = {i.spec: build_fmu(i.spec.as_fmi(fmi), cache) for i in real.instances}
     ft, probed = {}, {}
     for i in real.instances:
         if i.spec not in probed:
             probed[i.spec] = LoadedFMU(paths[i.spec], tmp / "probe" / i.spec.model_identifier())
         ft[i.name] = probed[i.spec].feedthrough()
     floor = floor_network(real, ft)
-    fpaths = {i.spec: build_fmu(i.spec, cache) for i in floor.instances}
+    fpaths = {i.spec: build_fmu(i.spec.as_fmi(fmi), cache) for i in floor.instances}
     return real, paths, floor, fpaths
 
 
-def measure(sc, *, h, k_end, scheme, repeat, cache, tmp, kinds) -> tuple[dict, int, int]:
+def _base(name: str) -> str:
+    return name.split("[", 1)[0]
+
+
+def measure(sc, *, h, k_end, scheme, repeat, cache, tmp, kinds, fmi: int = 2) -> tuple[dict, int, int]:
     """Best thread CPU and wall seconds of each kind, the number of FMUs, FMI calls per step."""
     tmp.mkdir(parents=True, exist_ok=True)
-    real, paths, floor, fpaths = _setup(sc, cache, tmp)
+    real, paths, floor, fpaths = _setup(sc, cache, tmp, fmi)
     best: dict = {}
     # warm-up: the compiled step compiled or loaded from numba's cache before anything is timed
     _, _, calls = physical_floor(floor, fpaths, h=h, k_end=1, scheme=scheme, tmp=tmp)
@@ -181,6 +188,8 @@ def main(argv=None) -> float:
                     help="smallest setting: --t-end 0.05 --sizes 4 --scaling-t-end 0.02")
     ap.add_argument("--fmu-dir", default=None,
                     help="FMU cache (default: the one bipcons run uses)")
+    ap.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                    help="3: measure the FMI 3.0 FMUs beside the FMI 2.0 ones (ratio_fmi3_to_fmi2)")
     args = ap.parse_args(argv)
     if args.smoke:
         args.t_end, args.sizes, args.scaling_t_end, args.repeat = 0.05, [4], 0.02, 1
@@ -194,6 +203,18 @@ def main(argv=None) -> float:
         cache = Path(args.fmu_dir) if args.fmu_dir else default_cache_dir()
         best, n_fmu, calls = measure(sc, h=h, k_end=k_end, scheme=args.scheme,
                                      repeat=args.repeat, cache=cache, tmp=tmp, kinds=kinds)
+        best3: dict = {}
+        if args.fmi == 3:         # the two versions alternating, the best of each kept
+            for r in range(args.repeat):
+                b3, _, calls3 = measure(sc, h=h, k_end=k_end, scheme=args.scheme, repeat=1,
+                                        cache=cache, tmp=tmp / f"fmi3_{r}", kinds=kinds, fmi=3)
+                for k, (c, w) in b3.items():
+                    c0, w0 = best3.get(k, (c, w))
+                    best3[k] = (min(c0, c), min(w0, w))
+                if r + 1 < args.repeat:
+                    b2, _, _ = measure(sc, h=h, k_end=k_end, scheme=args.scheme, repeat=1,
+                                       cache=cache, tmp=tmp / f"fmi2_{r}", kinds=kinds)
+                    best = {k: (min(best[k][0], b2[k][0]), min(best[k][1], b2[k][1])) for k in best}
         scaling = []
         for n in args.sizes:
             case = random_case(sc, n, 1)
@@ -211,6 +232,10 @@ def main(argv=None) -> float:
         cpu, wall = best[k]
         print(f"{k:15s} cpu {cpu:8.3f} s  wall {wall:8.3f} s   {us(cpu, n_fmu, k_end):6.2f} us "
               f"per FMU-step (cpu)")
+    for k in kinds if best3 else ():
+        cpu, wall = best3[k]
+        print(f"{k + ' fmi3':15s} cpu {cpu:8.3f} s  wall {wall:8.3f} s   {us(cpu, n_fmu, k_end):6.2f} us "
+              f"per FMU-step (cpu)")
     if scaling:
         print(f"\n{'N':>4s} {'FMUs':>5s} {'calls/step':>10s} {'cosim us':>9s} "
               f"{'physical us':>11s} {'ratio':>6s}   (per FMU-step, thread CPU)")
@@ -223,6 +248,11 @@ def main(argv=None) -> float:
     print(f"ratio_to_physical_floor {cosim / best['physical_floor'][0]:.3f}")
     ratio = cosim / best["floor"][0]
     print(f"ratio_to_floor {ratio:.3f}")
+    if best3:
+        print(f"us_per_fmu_step_fmi3 {us(best3['cosim'][0], n_fmu, k_end):.2f}")
+        print(f"ratio_fmi3_to_fmi2 {best3['cosim'][0] / cosim:.3f}")
+        print(f"ratio_fmi3_to_fmi2_python {best3['cosim_python'][0] / best['cosim_python'][0]:.3f}")
+        print(f"ratio_fmi3_to_fmi2_physical_floor {best3['physical_floor'][0] / best['physical_floor'][0]:.3f}")
     return ratio
 
 

@@ -14,8 +14,8 @@ the same kind is :class:`Front`, a pythonfmu3 slave that holds one instance of t
   ``set_real`` of their elements, in order (a master's list of consecutive arrays is one
   contiguous run of elements: the core's one-slice path); ``nValues`` must be the number of
   elements (else the call is refused, nothing set);
-* the lifecycle calls go to the core unchanged (``do_step`` returns what the core's does:
-  True, or False for a refused step, which pythonfmu3 reports as ``fmi3Discard``).
+* the lifecycle calls go to the core unchanged (``do_step``: the core's True, or False for a
+  refused step, as pythonfmu3's result with status ``fmi3OK`` or ``fmi3Discard``).
 
 The core's numerics, checks and messages are the FMI 2.0 ones; a message that names an FMI 2.0
 function names its FMI 3.0 counterpart here (:data:`RENAMED`).
@@ -37,7 +37,16 @@ from __future__ import annotations
 
 import ctypes
 
-from pythonfmu3 import Dimension, Float64, Fmi3Causality, Fmi3Slave, Fmi3Status, Fmi3Variability, String
+from pythonfmu3 import (
+    Dimension,
+    Float64,
+    Fmi3Causality,
+    Fmi3Slave,
+    Fmi3Status,
+    Fmi3StepResult,
+    Fmi3Variability,
+    String,
+)
 
 __all__ = ["Front", "START_TIME_VR", "RENAMED"]
 
@@ -52,6 +61,11 @@ RENAMED = (("fmi2SetReal", "fmi3SetFloat64"), ("fmi2GetReal", "fmi3GetFloat64"),
 _incref = ctypes.pythonapi.Py_IncRef
 _incref.argtypes = [ctypes.py_object]
 _incref.restype = None
+
+# what do_step returns: pythonfmu3 reads ``status`` and ``terminateSimulation`` from it (looking
+# them up on a bool raises and clears two AttributeErrors per step)
+_STEPPED = Fmi3StepResult(status=Fmi3Status.ok)
+_REFUSED = Fmi3StepResult(status=Fmi3Status.discard)
 
 _CAUSALITY = {"parameter": Fmi3Causality.parameter, "input": Fmi3Causality.input,
               "output": Fmi3Causality.output}
@@ -161,6 +175,9 @@ class Front(Fmi3Slave):
     # ------------------------------------------------------------------ Float64, String
     def get_float64(self, vrs):
         try:
+            known = self._known.get(vrs[0]) if vrs else None
+            if known is not None and known[0] == vrs:       # a list asked for before: one lookup
+                return self._core.get_real(known[1])
             if self._time_vr in vrs:            # time alone, or among the arrays
                 core = self._core
                 out: list = []
@@ -175,6 +192,10 @@ class Front(Fmi3Slave):
 
     def set_float64(self, vrs, values):
         try:
+            known = self._known.get(vrs[0]) if vrs else None
+            if known is not None and known[0] == vrs and len(values) == len(known[1]):
+                self._core.set_real(known[1], values)       # a list set before: one lookup
+                return
             if len(vrs) == 1 and vrs[0] == START_TIME_VR:
                 if self._core._running or self._core._init_phase:
                     raise ValueError(f"{self.instance_name}: the start time can be given only before "
@@ -249,8 +270,8 @@ class Front(Fmi3Slave):
                         f"initialised at t = {self._t0!r} (pythonfmu3 drops the startTime of "
                         "fmi3EnterInitializationMode; bipcons' loader passes it)")
                     self.log(self._core._refused, Fmi3Status.error)
-                    return False
-            return self._core.do_step(current_time, step_size)
+                    return _REFUSED
+            return _STEPPED if self._core.do_step(current_time, step_size) else _REFUSED
         except BaseException as e:
             if _rethrow(self, e) is e:
                 raise
