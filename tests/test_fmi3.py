@@ -288,3 +288,14 @@ def test_run_cli_fmi3(tmp_path, paper_scenario, cli_inprocess, run_cache):
     import json
     meta = json.loads((tmp_path / "r" / "meta.json").read_text())
     assert meta["fmi"] == 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel"])
+def test_six_followers_fmi3_equals_fmi2(root, run_cache, monkeypatch, scheme):
+    """The six-follower scenario of tests/hosts (other shapes, more neighbour slots)."""
+    from bipcons.scenario import load
+    six = load(root / "tests" / "hosts" / "six.toml")
+    two, _ = _cosim(monkeypatch, None, six, t_end=0.5, fmu_dir=run_cache, scheme=scheme)
+    three, _ = _cosim(monkeypatch, None, six, t_end=0.5, fmu_dir=run_cache, scheme=scheme, fmi=3)
+    assert _same(two, three) == 0.0

@@ -147,6 +147,49 @@ class Front(Fmi3Slave):
                                        variability=Fmi3Variability.continuous,
                                        description="simulation time"))
         self._known: dict[int, tuple[list, list]] = {}   # first vr -> (vrs, element vrs)
+        self._bind_fast_paths()
+
+    def _bind_fast_paths(self) -> None:
+        """Per-instance closures for the calls a master makes every step (pythonfmu3 looks the
+        method up on the instance first): a value-reference list asked for before is one dict
+        lookup and one list comparison, then the core's call; anything else goes the general
+        way (the methods of the class)."""
+        known, core = self._known, self._core
+        core_get, core_set, core_step = core.get_real, core.set_real, core.do_step
+        slow_get, slow_set, slow_step = Front.get_float64, Front.set_float64, Front.do_step
+
+        def get_float64(vrs):
+            k = known.get(vrs[0]) if vrs else None
+            if k is None or k[0] != vrs:
+                return slow_get(self, vrs)
+            try:
+                return core_get(k[1])
+            except BaseException as e:
+                if _rethrow(self, e) is e:
+                    raise
+                raise _rethrow(self, e, again=True) from None
+
+        def set_float64(vrs, values):
+            k = known.get(vrs[0]) if vrs else None
+            if k is None or k[0] != vrs or len(values) != len(k[1]):
+                return slow_set(self, vrs, values)
+            try:
+                core_set(k[1], values)
+            except BaseException as e:
+                if _rethrow(self, e) is e:
+                    raise
+                raise _rethrow(self, e, again=True) from None
+
+        def do_step(current_time, step_size):
+            if not self._stepped:
+                return slow_step(self, current_time, step_size)
+            try:
+                return _STEPPED if core_step(current_time, step_size) else _REFUSED
+            except BaseException as e:
+                if _rethrow(self, e) is e:
+                    raise
+                raise _rethrow(self, e, again=True) from None
+        self.get_float64, self.set_float64, self.do_step = get_float64, set_float64, do_step  # type: ignore[method-assign]
 
     # ------------------------------------------------------------------ helpers
     def _relay(self, msg, status=Fmi3Status.ok, category=None, debug=False):
@@ -175,9 +218,6 @@ class Front(Fmi3Slave):
     # ------------------------------------------------------------------ Float64, String
     def get_float64(self, vrs):
         try:
-            known = self._known.get(vrs[0]) if vrs else None
-            if known is not None and known[0] == vrs:       # a list asked for before: one lookup
-                return self._core.get_real(known[1])
             if self._time_vr in vrs:            # time alone, or among the arrays
                 core = self._core
                 out: list = []
@@ -192,10 +232,6 @@ class Front(Fmi3Slave):
 
     def set_float64(self, vrs, values):
         try:
-            known = self._known.get(vrs[0]) if vrs else None
-            if known is not None and known[0] == vrs and len(values) == len(known[1]):
-                self._core.set_real(known[1], values)       # a list set before: one lookup
-                return
             if len(vrs) == 1 and vrs[0] == START_TIME_VR:
                 if self._core._running or self._core._init_phase:
                     raise ValueError(f"{self.instance_name}: the start time can be given only before "
