@@ -85,8 +85,9 @@ def test_export_fmi3_fmu_is_refused_with_the_reason(paper_scenario, tmp_path, cl
 @pytest.mark.slow
 def test_export_verify_cli_every_host(root, tmp_path):
     """The whole table on the paper archive, in under 60 s: every installed host that runs FMI
-    2.0 at max difference 0.0, but FMPy as it is (its inputs of 0.0 over the first step) and
-    ecos' program (6 decimals)."""
+    2.0 at max difference 0.0, but FMPy as it is (its inputs of 0.0 over the first step), ecos'
+    program (6 decimals) and the two hosts without Python (9e-14, as on main: see
+    docs/toolchains.md)."""
     import subprocess
     import sys
     import time
@@ -98,5 +99,7 @@ def test_export_verify_cli_every_host(root, tmp_path):
     lines = p.stdout.splitlines()
     assert lines[1].startswith("host") and wall < 60
     for line in lines[2:]:
-        if " ran " in line and "FMPy simulate_ssp  " not in line and "ecos (its program" not in line:
-            assert line.split()[line.split().index("ran") + 1] == "0", line
+        if " ran " not in line or "FMPy simulate_ssp  " in line or "ecos (its program" in line:
+            continue
+        diff = float(line.split()[line.split().index("ran") + 1])
+        assert diff <= (1e-12 if "no Python" in line else 0.0), line
