@@ -326,7 +326,8 @@ def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: s
     """Run pythonfmu's builder (or pythonfmu3's, ``builder``) in-process, then undo what it
     leaves in sys.path/sys.modules."""
     if builder is None:
-        from pythonfmu.builder import FmuBuilder as builder
+        from pythonfmu.builder import FmuBuilder
+        builder = FmuBuilder
         options = {"needsExecutionTool": False}
     path_before = list(sys.path)
     ours = [name for name in sys.modules if name == package or name.startswith(package + ".")]

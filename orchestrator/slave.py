@@ -133,6 +133,8 @@ class LoadedFMU:
 class FMUSlave:
     """One FMU instance (see the module docstring for the interface)."""
 
+    _row: tuple          # the bound calls as integers (fmi_row)
+
     def __init__(self, name: str, fmu: LoadedFMU, *, inputs=(), outputs=(), parameters=None):
         self.name = name
         self.fmu = fmu
