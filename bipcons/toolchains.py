@@ -21,7 +21,8 @@ time of the stepping loop. :meth:`bipcons.results.SimResult.from_flat` turns the
 
 Hosts with no Python in them, run as programs with ``PATH`` as their only environment
 (:data:`BARE_ENV`): :func:`run_ecos_cli` (ecospy's ``ecos`` program), :func:`run_c_host` (the
-C host of ``tests/hosts/fmi2_host.c``) and :func:`run_cosim_c` (libcosim's C library from
+C host of ``tests/hosts/fmi2_host.c``; :func:`run_c_host3` its FMI 3.0 twin, ``fmi3_host.c``)
+and :func:`run_cosim_c` (libcosim's C library from
 ``tests/hosts/cosim_host.c``); the last two take the compiled program.
 
 libcosim and ecos load the FMUs into this process; pythonfmu's instances can corrupt the heap
@@ -42,7 +43,7 @@ import numpy as np
 from .errors import SimulationError
 from .export import read_ssd
 
-__all__ = ["BARE_ENV", "RUNNERS", "ecos_program", "run_bipcons", "run_c_host", "run_container",
+__all__ = ["BARE_ENV", "RUNNERS", "ecos_program", "run_bipcons", "run_c_host", "run_c_host3", "run_container",
            "run_cosim_c", "run_ecos", "run_ecos_cli", "run_fmpy", "run_in_subprocess",
            "run_libcosim", "steps"]
 
@@ -479,6 +480,68 @@ def run_c_host(folder, columns, *, t_end: float, program, workdir, h: float | No
                        text=True, timeout=timeout, check=False)
     if p.returncode != 0:
         raise SimulationError(f"the C host failed (exit {p.returncode}): {p.stderr.strip()[-500:]}")
+    C = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
+    return C[:, 0], C[:, 1:], float(p.stdout.split()[1])
+
+
+def run_c_host3(folder, columns, *, t_end: float, program, workdir, h: float | None = None,
+                timeout: float = 1800.0):
+    """The FMI 3.0 C host (``tests/hosts/fmi3_host.c``, compiled: ``program``) on the unzipped
+    archive ``folder`` of ``bipcons export --fmi 3``: as :func:`run_c_host`, its plan naming the
+    arrays the connectors' elements (``x[1]``) belong to and each element's index."""
+    import subprocess
+    import zipfile
+
+    import fmpy
+
+    from .fmus.modeldesc import base_name
+    from .fmus.runtime.base import element_names
+    sysm = read_ssd(folder)
+    h = float(sysm.h if h is None else h)
+    k_end = steps(t_end, h)
+    workdir = Path(workdir)
+    names = [c.name for c in sysm.components]
+    arrays: dict = {}                # component -> {array: (vr, [element names], start)}
+    lines = [f"step {h!r}", f"steps {k_end}"]
+    for c in sysm.components:
+        d = workdir / "fmus" / c.name
+        with zipfile.ZipFile(c.spec) as z:
+            z.extractall(d)
+        md = fmpy.read_model_description(str(d))
+        arrays[c.name] = {v.name: (v.valueReference,
+                                   element_names(v.name, tuple(int(x.start) for x in (v.dimensions or ()))),
+                                   str(v.start or "").split())
+                          for v in md.modelVariables}
+        lines.append(f"fmu {c.name} {d} {md.coSimulation.modelIdentifier} {md.guid}")
+
+    def element(comp: str, var: str) -> tuple[int, int]:
+        vr, els, _ = arrays[comp][base_name(var)]
+        return vr, els.index(var)
+    outs: dict = {n: [] for n in names}
+    for c in sysm.components:
+        for a in dict.fromkeys(base_name(v) for v in c.inputs):
+            vr, els, start = arrays[c.name][a]
+            lines.append(f"in {names.index(c.name)} {vr} {len(els)} " + " ".join(start or ["0"] * len(els)))
+    refs = [a for a, _, _ in sysm.connections] + list(columns)
+    for ref in refs:
+        comp, var = ref.split(".", 1)
+        if base_name(var) not in outs[comp]:
+            outs[comp].append(base_name(var))
+            vr, els, _ = arrays[comp][base_name(var)]
+            lines.append(f"out {names.index(comp)} {vr} {len(els)}")
+    for a, b, _ in sysm.connections:
+        (ca, va), (cb, vb) = a.split(".", 1), b.split(".", 1)
+        lines.append(f"connect {names.index(ca)} {' '.join(map(str, element(ca, va)))} "
+                     f"{names.index(cb)} {' '.join(map(str, element(cb, vb)))}")
+    for col in columns:
+        comp, var = col.split(".", 1)
+        lines.append(f"record {names.index(comp)} {' '.join(map(str, element(comp, var)))}")
+    plan, out = workdir / "plan3.txt", workdir / "out3.csv"
+    plan.write_text("\n".join(lines) + "\n")
+    p = subprocess.run([str(program), str(plan), str(out)], env=BARE_ENV, capture_output=True,
+                       text=True, timeout=timeout, check=False)
+    if p.returncode != 0:
+        raise SimulationError(f"the FMI 3.0 C host failed (exit {p.returncode}): {p.stderr.strip()[-500:]}")
     C = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
     return C[:, 0], C[:, 1:], float(p.stdout.split()[1])
 

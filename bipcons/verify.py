@@ -93,7 +93,7 @@ def verify(scenario, archive: Path | None, *, fmi: int = 2, fmu_dir=None, t_end:
     one :class:`Row` each."""
     from . import orchestrator
     from .export import read_ssd, record_columns, unzip
-    from .toolchains import run_bipcons, run_c_host, run_cosim_c, run_ecos_cli, run_in_subprocess
+    from .toolchains import run_bipcons, run_c_host, run_c_host3, run_cosim_c, run_ecos_cli, run_in_subprocess
     t_end = float(min(T_VERIFY, scenario.t_end) if t_end is None else t_end)
     columns = [c for v in record_columns(scenario).values() for c in v]
     scenario_path = scenario.path
@@ -164,21 +164,19 @@ def verify(scenario, archive: Path | None, *, fmi: int = 2, fmu_dir=None, t_end:
                  "FMPy sets every input to 0.0 over the first step and ignores the .ssv bindings")
             host("FMPy simulate_ssp + initial exchange", True, sub("fmpy", archive, initial_exchange=True),
                  "the exchange before the first step that FMPy leaves out, added")
-            c_src = REPO_HOSTS / "fmi2_host.c"
-            if fmi != 2 and "c-host" in hosts:
-                rows.append(Row("C host (tests/hosts, no Python)", fmi, "missing",
-                                "fmi2_host.c runs FMI 2.0 networks only (tests/hosts/fmi3_calls.c drives one "
-                                "FMI 3.0 FMU)"))
-            elif {"c-host", "libcosim-c"} & set(hosts):
+            c_src = REPO_HOSTS / ("fmi3_host.c" if fmi == 3 else "fmi2_host.c")
+            if {"c-host", "libcosim-c"} & set(hosts):
                 try:
-                    prog = _compile(c_src, tmp / "fmi2_host")
+                    prog = _compile(c_src, tmp / c_src.stem)
                     why = True if prog is not None else "needs a C compiler and a source checkout (tests/hosts)"
                 except SimulationError as e:
                     prog, why = None, _short(e)
 
                 def c_host():
-                    return run_c_host(folder, columns, t_end=t_end, program=prog, workdir=tmp / "c")
+                    run = run_c_host3 if fmi == 3 else run_c_host
+                    return run(folder, columns, t_end=t_end, program=prog, workdir=tmp / "c")
                 host("C host (tests/hosts, no Python)", why, c_host)
+            if fmi == 2 and "libcosim-c" in hosts:
                 spec = importlib.util.find_spec("libcosimpy") if _installed("libcosimpy") else None
                 origin = spec.origin if spec is not None else None
                 why = "not installed (pip install libcosimpy)" if origin is None else True

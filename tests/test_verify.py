@@ -64,7 +64,7 @@ def test_verify_fmi2_archive(paper_scenario, fmu_dir, tmp_path, monkeypatch):
 def test_verify_fmi3_archive(paper_scenario, fmu_dir, tmp_path):
     """An SSP 1.0 archive of FMI 3.0 FMUs: bipcons reads it back (0.0 against its FMI 3.0 run);
     libcosim, which runs FMI 1.0/2.0 only, is a failed row with its message, never a crash of
-    the caller; the FMI 2.0 C host is listed as missing."""
+    the caller; the FMI 3.0 C host of tests/hosts (fmi3_host.c, no Python) runs it."""
     ssp = export_ssp(paper_scenario, tmp_path, fmu_dir=fmu_dir, fmi=3)
     rows = verify_mod.verify(paper_scenario, ssp, fmi=3, fmu_dir=fmu_dir, t_end=0.05,
                              hosts=("bipcons", "libcosim", "c-host"))
@@ -74,7 +74,9 @@ def test_verify_fmi3_archive(paper_scenario, fmu_dir, tmp_path):
     if verify_mod._installed("libcosimpy"):
         lc = by["libcosim (libcosimpy)"]
         assert lc.status == "failed" and lc.message and lc.max_diff is None
-    assert by["C host (tests/hosts, no Python)"].status == "missing"
+    c = by["C host (tests/hosts, no Python)"]
+    if not loader.unavailable():
+        assert c.status == "ran" and c.max_diff is not None and c.max_diff <= 1e-12
 
 
 def test_export_fmi3_fmu_is_refused_with_the_reason(paper_scenario, tmp_path, cli_inprocess):
