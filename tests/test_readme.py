@@ -12,8 +12,9 @@ def test_readme_opens_with_two_commands(root):
     cmds = _commands(root)
     assert len(cmds) >= 2
     main, tests = cmds[0], cmds[1]
-    assert "bipcons run scenarios/paper.toml --out" in main and "pip install" in main
-    assert tests.endswith("python -m pytest") and "pip install" in tests
+    # both install from the repository's own files, the lock (tools/install.py), then act
+    assert main.startswith("python3 tools/install.py && ") and "bipcons run scenarios/paper.toml --out" in main
+    assert tests.startswith("python3 tools/install.py && ") and tests.endswith("python -m pytest")
 
 
 def test_ci_runs_exactly_the_readme_test_command(root):

@@ -23,10 +23,36 @@ def _tool(name):
     return found
 
 
+def _locked(name: str) -> str:
+    """The version of ``name`` in requirements.lock (the tested set, see the README)."""
+    import re
+    m = re.search(rf"^{re.escape(name)}==(\S+)", (ROOT / "requirements.lock").read_text(), re.M)
+    assert m, f"{name} is not pinned in requirements.lock"
+    return m.group(1)
+
+
+def _expect_locked(name: str) -> str:
+    """The verdicts of ruff and mypy change with their versions: the installed one must be the
+    locked one. Returns what to say beside a finding."""
+    import importlib.metadata as md
+    import json
+    want, have = _locked(name), md.version(name)
+    marker = Path(sys.prefix) / "bipcons-install.json"       # written by tools/install.py
+    mode = json.loads(marker.read_text()).get("mode") if marker.is_file() else None
+    if mode == "latest":                                     # today's releases, on purpose
+        return f"\n({name} {have}, installed with tools/install.py --latest; requirements.lock pins {want})"
+    if have != want:
+        pytest.fail(f"{name} {have} is installed, requirements.lock pins {want}: its verdict depends on "
+                    "its version; install the lock (python3 tools/install.py) or upgrade it on purpose "
+                    "(python3 tools/upgrade_lock.py)")
+    return f"\n({name} {want}, as pinned in requirements.lock)"
+
+
 def test_ruff():
+    said = _expect_locked("ruff")
     out = subprocess.run([_tool("ruff"), "check", "bipcons", "fmus", "orchestrator", "tests",
-                          "bench"], cwd=ROOT, capture_output=True, text=True)
-    assert out.returncode == 0, out.stdout + out.stderr
+                          "bench", "tools"], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr + said
 
 
 def _package_tree() -> Path:
@@ -49,11 +75,12 @@ def _package_tree() -> Path:
 def test_mypy_on_the_whole_package():
     """bipcons, bipcons.orchestrator and bipcons.fmus, the bodies of unannotated functions
     included (``check_untyped_defs`` in pyproject.toml)."""
+    said = _expect_locked("mypy")
     tree = _package_tree()
     out = subprocess.run([_tool("mypy"), "--config-file", str(ROOT / "pyproject.toml"),
                           "--cache-dir", str(tree / ".mypy_cache"), "-p", "bipcons"],
                          cwd=tree, capture_output=True, text=True)
-    assert out.returncode == 0, out.stdout + out.stderr
+    assert out.returncode == 0, out.stdout + out.stderr + said
     # every module was read (not only those some import reaches)
     modules = sum(1 for d in ("bipcons", "orchestrator", "fmus") for _ in (ROOT / d).rglob("*.py"))
     assert f"no issues found in {modules} source files" in out.stdout, out.stdout
