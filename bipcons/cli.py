@@ -56,7 +56,6 @@ from .console import (
 )
 from .errors import BipconsError, InputError, Interrupted, ScenarioError, SimulationError
 from .outdir import EXPORT, FMUS, STABILITY, SWEEP, OutputDir
-from .version import __version__
 
 __all__ = ["main", "cli"]
 
@@ -74,8 +73,16 @@ LEFT_BY_SIGNAL = {"stability": "nothing was written", "export": "nothing was wri
                                 "discarded)"}
 
 
+def _print_version(ctx, _param, value):
+    if value and not ctx.resilient_parsing:
+        from .version import version_text
+        click.echo(version_text())
+        ctx.exit()
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="bipcons")
+@click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=_print_version,
+              help="Show the versions of bipcons and of the numerical stack it runs on, and exit.")
 def cli():
     """Bipartite fault-tolerant consensus over signed digraphs: design, reference, co-simulation."""
 

@@ -21,7 +21,6 @@ import csv
 import io
 import json
 import math
-import platform
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,7 @@ from . import signals
 from .dynamics import consensus_error, reference_error
 from .errors import BipconsError
 from .tomlfile import read_text_file
-from .version import __version__
+from .version import versions
 
 __all__ = ["SimResult", "versions", "ResultFileError", "read_json", "read_csv_rows",
            "read_text", "META", "METRICS", "STABILITY", "SWEEP", "ROW", "ENGINE"]
@@ -154,18 +153,6 @@ def read_csv_rows(path, *, required: tuple = ()) -> tuple[list[str], list[dict]]
             raise ResultFileError(f"{path}: line {k + 2} has {len(r)} fields, the header "
                                   f"{len(header)}")
     return header, [dict(zip(header, r)) for r in body]
-
-
-def versions() -> dict:
-    """Versions of the things that shape a result."""
-    import importlib.metadata as md
-    out = {"bipcons": __version__, "python": platform.python_version()}
-    for name in ("numpy", "scipy", "fmpy", "pythonfmu", "numba"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            pass
-    return out
 
 
 class SimResult:

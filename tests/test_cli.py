@@ -91,8 +91,13 @@ def test_design_check_paper_json(root):
 
 
 def test_version_and_help(root):
+    import importlib.metadata as md
     p = bipcons("--version", cwd=root)
-    assert p.returncode == 0 and "bipcons" in p.stdout
+    assert p.returncode == 0 and p.stdout.startswith("bipcons ")
+    printed = dict(ln.split() for ln in p.stdout.splitlines()[1:])
+    # the numerical stack a result rests on, as installed (issue 22)
+    for name in ("numpy", "scipy", "cvxpy", "clarabel", "fmpy", "pythonfmu", "numba"):
+        assert printed[name] == md.version(name), (name, printed)
     p = bipcons("--help", cwd=root)
     assert p.returncode == 0 and "reference" in p.stdout and "run" in p.stdout
 
@@ -102,6 +107,9 @@ def test_run_cosimulation_writes_everything(root, tmp_path):
     p = bipcons("run", "scenarios/paper.toml", "--out", str(out), "--t-end", "5", "--fmu-dir",
                 str(tmp_path / "fmus"), cwd=root)
     assert p.returncode == 0, p.stderr
+    meta = json.loads((out / "meta.json").read_text())
+    from bipcons.version import STACK, versions
+    assert set(STACK) <= set(meta["versions"]) and meta["versions"] == versions()
     m = json.loads((out / "metrics.json").read_text())
     assert m["t_settle_0.05"] == pytest.approx(3.69, abs=0.3) and m["diverged"] is False
     meta = json.loads((out / "meta.json").read_text())

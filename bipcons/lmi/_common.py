@@ -97,16 +97,9 @@ def _jsonable(x: Any) -> Any:
 
 
 def _versions() -> dict[str, str]:
-    import cvxpy as cp
+    from ..version import versions
 
-    out = {"cvxpy": cp.__version__, "numpy": np.__version__}
-    try:
-        import clarabel
-
-        out["clarabel"] = getattr(clarabel, "__version__", "unknown")
-    except ImportError:  # pragma: no cover - cvxpy would not offer CLARABEL either
-        out["clarabel"] = "missing"
-    return out
+    return versions()
 
 
 def _solve(problem, **options) -> tuple[str, float]:
