@@ -32,6 +32,7 @@ the test session do), or run these in a subprocess.
 from __future__ import annotations
 
 import ctypes
+import os
 import tempfile
 import time as _time
 from pathlib import Path
@@ -46,8 +47,12 @@ __all__ = ["BARE_ENV", "RUNNERS", "ecos_program", "run_bipcons", "run_c_host", "
            "run_cosim_c", "run_ecos", "run_ecos_cli", "run_fmpy", "run_in_subprocess",
            "run_libcosim", "steps"]
 
-#: the environment of the hosts without Python: what ``env -i PATH=/usr/bin:/bin`` leaves
-BARE_ENV = {"PATH": "/usr/bin:/bin"}
+#: the environment of the hosts without Python: what ``env -i PATH=/usr/bin:/bin`` leaves, plus
+#: the caller's OpenBLAS kernel selection (``OPENBLAS_CORETYPE``, ``OPENBLAS_L2_SIZE``, ...) when
+#: it has one: those pick the kernels numpy's OpenBLAS computes with inside the FMUs (not the
+#: interpreter), and the same bits need the same kernel (numpy 2.4's OpenBLAS picks another
+#: kernel than OPENBLAS_CORETYPE=Haswell on an AVX-512 machine: 1.3e-13 apart over 1 s of the paper)
+BARE_ENV = {"PATH": "/usr/bin:/bin", **{k: v for k, v in os.environ.items() if k.startswith("OPENBLAS_")}}
 
 
 def steps(t_end: float, h: float) -> int:

@@ -156,7 +156,8 @@ def test_the_cache_key_covers_the_loader(tmp_path, monkeypatch):
 def test_c_host_runs_the_archive_as_bipcons(paper_scenario, paper_archive, fmu_dir, programs,
                                             tmp_path):
     """A follower, a plant, the leader (all ten FMUs of the paper) dlopen'ed by a C program with
-    PATH as its only environment, no parameter set: 1000 steps, bit-identical to bipcons'
+    PATH as its only environment (and OPENBLAS_* when the suite has them: BARE_ENV), no parameter
+    set: 1000 steps, bit-identical to bipcons'
     master."""
     _, folder = paper_archive
     tc, C, _ = run_c_host(folder, _columns(paper_scenario), t_end=1.0,
