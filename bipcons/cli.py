@@ -42,6 +42,7 @@ from .console import (
     SECONDS,
     Bar,
     Grid,
+    LinkModel,
     after_write,
     announce,
     cap_lines,
@@ -56,7 +57,6 @@ from .console import (
 )
 from .errors import BipconsError, InputError, Interrupted, ScenarioError, SimulationError
 from .outdir import EXPORT, FMUS, STABILITY, SWEEP, OutputDir
-from .version import __version__
 
 __all__ = ["main", "cli"]
 
@@ -74,8 +74,16 @@ LEFT_BY_SIGNAL = {"stability": "nothing was written", "export": "nothing was wri
                                 "discarded)"}
 
 
+def _print_version(ctx, _param, value):
+    if value and not ctx.resilient_parsing:
+        from .version import version_text
+        click.echo(version_text())
+        ctx.exit()
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="bipcons")
+@click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=_print_version,
+              help="Show the versions of bipcons and of the numerical stack it runs on, and exit.")
 def cli():
     """Bipartite fault-tolerant consensus over signed digraphs: design, reference, co-simulation."""
 
@@ -306,24 +314,44 @@ def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu, fmi, ve
               help="Delay of every agent link, in whole steps (default: the scenario's).")
 @click.option("--loss", type=click.FloatRange(0, 1, max_open=True), default=None,
               help="Packet-loss probability of every agent link (default: the scenario's).")
-@click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the loss draws.")
+@click.option("--seed", type=click.IntRange(min=0), default=None,
+              help="Seed of the loss and delay draws.")
+@click.option("--delay-pmf", type=LinkModel("delay"), default=None,
+              help="Random delay of every agent link: a pmf over whole steps, e.g. "
+                   "0:0.7,1:0.2,3:0.1 (instead of --delay; docs/links.md).")
+@click.option("--burst", type=LinkModel("loss"), default=None,
+              help="Gilbert-Elliott bursty loss of every agent link: P_GB,P_BG[,LOSS_GOOD,"
+                   "LOSS_BAD] (default losses 0 and 1; instead of --loss).")
+@click.option("--schedule", type=LinkModel("schedule"), default=None,
+              help="Every agent link delivers only at steps k with (k - OFFSET) mod PERIOD in "
+                   "STEPS: PERIOD:STEP,STEP,...[@OFFSET], e.g. 4:0,1.")
+@click.option("--quantizer", type=LinkModel("quantizer"), default=None,
+              help="Quantize the values every agent link sends: uniform:STEP or "
+                   "log:DENSITY,U0.")
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
               help="Where built FMUs are cached (default: OUT/fmus).")
 @click.option("--fmi", type=click.Choice(["2", "3"]), default="2", show_default=True,
               help="FMI version of the FMUs: 2.0 (pythonfmu) or 3.0 (pythonfmu3; the same numbers).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthrough, delay,
-        loss, seed, fmu_dir, fmi, progress):
+        loss, seed, delay_pmf, burst, schedule, quantizer, fmu_dir, fmi, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from .api import cosimulate
     from .budget import preflight
+    for a, b, x, y in (("--delay", "--delay-pmf", delay, delay_pmf), ("--loss", "--burst", loss, burst)):
+        if x is not None and y is not None:
+            fail(f"{a} and {b} both set the agent links' {a[2:]}: give one")
+    links = {"delay": delay_pmf if delay_pmf is not None else delay,
+             "loss": burst if burst is not None else loss, "schedule": schedule,
+             "quantizer": quantizer}
     with OutputDir(out) as od:
         s = _load(scenario)
-        names = {"delay": "--delay" if delay is not None else "communication.delay"}
+        names = {"delay": ("--delay" if delay is not None else "--delay-pmf" if delay_pmf is not None
+                           else "communication.delay")}
         try:
             est = preflight(s, fmt=fmt, plots=not no_plots, options=names, h=h,
                             scheme=scheme, t_end=t_end, output_interval=output_interval,
-                            feedthrough=feedthrough, delay=delay, loss=loss, seed=seed)
+                            feedthrough=feedthrough, seed=seed, **links)
         except (SimulationError, ScenarioError, InputError) as e:
             fail(str(e))
         od.reserve(est.disk)
@@ -331,7 +359,7 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
         with Bar("co-simulation", progress) as bar:
             guard(lambda: cosimulate(s, h=h, scheme=scheme, t_end=t_end,
                                       output_interval=output_interval, feedthrough=feedthrough,
-                                      delay=delay, loss=loss, seed=seed, progress=bar,
+                                      seed=seed, progress=bar, **links,
                                       fmu_dir=Path(fmu_dir) if fmu_dir else od.real / "fmus",
                                       fmi=int(fmi)),
                    od, fmt=fmt, plots=not no_plots, label="run")
