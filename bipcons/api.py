@@ -68,7 +68,17 @@ class Design:
         return scenario.replace(gains=g)
 
     def write(self, path) -> Path:
-        """Write :attr:`scenario` (a design for a step) as a complete scenario file."""
+        """Write :attr:`scenario` (a design for a step) as a complete scenario file, by the rule
+        of :class:`bipcons.outdir.OutputFile`: an existing file must be one ``design`` wrote
+        (:func:`written_by_design`), never the source scenario, never through a symbolic
+        link; replaced atomically."""
+        from .outdir import OutputFile
+        with OutputFile(path, check=written_by_design, option="",
+                        protect=[self.scenario.path] if self.scenario and self.scenario.path else []) as f:
+            return f.write(self.text())
+
+    def text(self) -> str:
+        """:attr:`scenario` (a design for a step) as the text of a complete scenario file."""
         if self.scenario is None or self.cap is None:
             raise DesignError("this design has no scenario to write: design(scenario, h=...) makes one")
         from .tomlfile import dumps
@@ -88,9 +98,25 @@ class Design:
                      f"{self.step_observer.ratio:.3g} x that of the source's Lbar at worst).\n"
                      if self.step_observer is not None and self.step_observer.changed else "")
                   + "Everything else is the source scenario's (matrices written out).")
-        out = Path(path)
-        out.write_text(dumps(s.to_data(), header=header))
-        return out
+        return dumps(s.to_data(), header=header)
+
+
+DESIGN_HEADER = b"# Scenario "
+DESIGN_MARK = b" written by bipcons design from "
+
+
+def written_by_design(path) -> str:
+    """``''`` if ``path`` is a scenario file :meth:`Design.write` wrote (its header), else why
+    not (for :class:`bipcons.outdir.OutputFile`)."""
+    from .errors import OutputError
+    from .tomlfile import read_bytes_file
+    try:
+        head = read_bytes_file(path, what="scenario file", error=OutputError, limit=10 << 20)[:4096]
+    except OutputError as e:
+        return str(e).removeprefix(f"{path}: ")
+    first = head.split(b"\n", 1)[0]
+    return "" if first.startswith(DESIGN_HEADER) and DESIGN_MARK in first else \
+        "its first line is not the header bipcons design writes"
 
 
 @keywords(step="h")

@@ -147,6 +147,12 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
         fail("--write needs --h (the design for a step is what it writes)")
     if h is None and (scheme or feedthrough is not None or sigma is not None or sigma_alt is not None):
         fail("--scheme, --feedthrough, --sigma and --sigma-alt need --h")
+    target = None
+    if write is not None:      # checked before any work (bipcons.outdir.OutputFile)
+        from .api import written_by_design
+        from .outdir import OutputFile
+        target = OutputFile(write, check=written_by_design, option="--write",
+                            protect=[scenario]).open()
     with design_errors(scenario):
         d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
                          sigma=sigma, sigma_alt=sigma_alt, observer=observer)
@@ -159,9 +165,9 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
                                         P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
                                         W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
         out["check"] = [c.to_dict() for c in checks]
-    if write is not None:
-        path = d.write(write)
-        out["written"] = str(path)
+    if target is not None:
+        out["written"] = str(target.write(d.text()))
+        target.close()
     if as_json:
         click.echo(json.dumps(out, indent=2, allow_nan=False))
         return

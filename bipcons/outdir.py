@@ -10,9 +10,11 @@ one file (:class:`OutputFile`).
    patterns; a file that identifies a kind of folder, such as ``meta.json`` or ``sweep.json``,
    must be one bipcons wrote), so a typo such as ``--out .`` never replaces or mixes into a
    folder of other files; a lock (``.DIR.lock`` beside it, ``fcntl.flock``) makes a second
-   concurrent writer fail at once; a temporary sibling ``.DIR.tmp-<pid>`` is created and a probe
-   file written and synced into it (a read-only or full file system fails here, before any
-   work); the free space must hold the estimated size of the results (:meth:`OutputDir.reserve`).
+   concurrent writer fail at once; a temporary sibling ``.DIR.tmp-<pid>-<random>`` is created,
+   marked as bipcons' (:data:`MARKER` inside) and a probe file written and synced into it (a
+   read-only or full file system fails here, before any work); the free space must hold the
+   estimated size of the results (:meth:`OutputDir.reserve`). An entry that is a symbolic link is
+   never bipcons' (it is refused, never written through).
 2. Writing, inside :func:`bipcons.interrupt.shielded` (a signal never interrupts it):
 
    * a layout replaced as a whole (run, reference, stability): :meth:`OutputDir.commit` writes
@@ -25,8 +27,16 @@ one file (:class:`OutputFile`).
      hidden part file and ``os.replace``, :meth:`OutputDir.replace_dir` one subfolder
      (``figures/``, a point's folder) through a hidden sibling swapped in as a whole.
 
-3. :meth:`OutputDir.close` removes what is left of the temporaries and releases the lock.
-   Temporaries left by a killed process are removed by the next one (it holds the lock).
+3. :meth:`OutputDir.close` removes what is left of the temporaries and releases the lock; a
+   command that wrote nothing leaves nothing (the folder, the parents and the lock file it
+   created are removed). Temporaries left by a killed process are removed by the next one (it
+   holds the lock) only if they carry the marker: a sibling bipcons did not create is never
+   deleted, whatever its name.
+
+The same rule for one file (:class:`OutputFile`: ``report --out``, ``design --write``): an
+existing file bipcons did not write is refused with one line naming it, a symbolic link or a
+special file is never written through, the files given as ``protect`` (the source scenario)
+are never overwritten, and the file is replaced atomically (written aside, synced, renamed).
 
 Every I/O failure raises :class:`~bipcons.errors.OutputError` naming the path.
 :func:`safe_name` turns a scenario's name into a file name that stays inside ``DIR``.
@@ -39,29 +49,58 @@ import ctypes
 import errno
 import fcntl
 import fnmatch
-import json
 import os
 import re
+import secrets
 import shutil
+import stat
 import zipfile
 from dataclasses import dataclass, field
+from glob import escape as glob_escape
 from pathlib import Path
 from typing import Callable
 
 from . import interrupt
 from .errors import OutputError
+from .tomlfile import kind_of, load_json, read_bytes_file
 
 __all__ = ["OutputDir", "OutputFile", "Layout", "RUN", "STABILITY", "SWEEP", "EXPORT", "FMUS",
            "RESULT_NAMES", "KEPT_NAMES", "estimate_bytes", "write_atomic", "safe_name",
-           "folder_lock", "part_file"]
+           "folder_lock", "part_file", "MARKER"]
 
 PLOTS_BYTES = 4 << 20    # six PNG figures, generously
 PROBE_BYTES = 64 << 10
 SIGNATURE_BYTES = 256 << 20   # an identifying JSON file larger than this is not ours
+ZIP_MEMBER_BYTES = 16 << 20   # the identifying member of an archive is read only up to this
+MARKER = ".bipcons-temporary"  # inside every temporary folder bipcons creates
 
 _RENAME_EXCHANGE = 2
 _AT_FDCWD = -100
-_TEMP = re.compile(r"^\..+\.(part|tmp)-\d+$")   # our hidden temporaries inside a folder
+# our hidden temporaries inside a folder: .NAME.part-<pid>-<8 hex>, .NAME.tmp-<pid>-<8 hex>
+_TEMP = re.compile(r"^\..+\.(part|tmp)-\d+-[0-9a-f]{8}$")
+
+
+def _unique() -> str:
+    """The tail of a temporary's name: the pid and 8 random hex digits."""
+    return f"{os.getpid()}-{secrets.token_hex(4)}"
+
+
+def _mark(folder: Path) -> None:
+    """Mark ``folder`` as a temporary bipcons created (removed before it is swapped in)."""
+    (folder / MARKER).write_bytes(b"")
+
+
+def _marked(folder: Path) -> bool:
+    try:
+        return (not folder.is_symlink() and folder.is_dir()
+                and stat.S_ISREG(os.lstat(folder / MARKER).st_mode))
+    except OSError:
+        return False
+
+
+def _unmark(folder: Path) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(folder / MARKER)
 
 
 def estimate_bytes(n_samples: int, n_columns: int, *, fmt: str, plots: bool) -> int:
@@ -75,28 +114,48 @@ def _why(e: OSError) -> str:
 
 
 # =========================================================================== what is ours
+class _Why(Exception):
+    pass
+
+
 def _json_object(path: Path, keys: tuple) -> str:
-    """'' if ``path`` is a JSON object holding ``keys``, else why not."""
+    """'' if ``path`` is a JSON object holding ``keys``, else why not (read through the guarded
+    reader: a FIFO, a device, a huge or deeply nested file is not ours)."""
     try:
-        if path.stat().st_size > SIGNATURE_BYTES:
-            return "too large"
-        data = json.loads(path.read_bytes())
-    except OSError as e:
-        return _why(e)
-    except ValueError:
-        return "not JSON"
+        raw = read_bytes_file(path, what="file bipcons writes", error=_Why, limit=SIGNATURE_BYTES)
+        data = load_json(raw.decode("utf-8"), path, error=_Why)
+    except _Why as e:
+        return str(e).removeprefix(f"{path}: ")
+    except UnicodeDecodeError:
+        return "not UTF-8 text"
     if not isinstance(data, dict):
         return f"a JSON {type(data).__name__}, not an object"
     missing = [k for k in keys if k not in data]
     return f"no {', '.join(missing)}" if missing else ""
 
 
-def _zip_with(path: Path, member: str) -> str:
+def _zip_with(path: Path, member: str, signature: bytes) -> str:
+    """'' if ``path`` is a zip archive bipcons wrote: its ``member`` holds ``signature`` in its
+    first 64 KiB. Only a regular file is opened; the member is read only if it claims at most
+    :data:`ZIP_MEMBER_BYTES` (no archive is decompressed beyond that)."""
     try:
+        st = os.lstat(path)
+        if not stat.S_ISREG(st.st_mode):
+            return f"{kind_of(st.st_mode)}, not an archive"
         with zipfile.ZipFile(path) as z:
-            return "" if member in z.namelist() else f"a zip without {member}"
-    except (OSError, zipfile.BadZipFile):
+            try:
+                info = z.getinfo(member)
+            except KeyError:
+                return f"a zip without {member}"
+            if info.file_size > ZIP_MEMBER_BYTES or info.compress_size > ZIP_MEMBER_BYTES:
+                return f"its {member} is larger than {ZIP_MEMBER_BYTES >> 20} MiB"
+            with z.open(info) as fh:
+                head = fh.read(64 << 10)
+    except OSError as e:
+        return _why(e)
+    except Exception:  # noqa: BLE001 - zipfile raises many types on a foreign archive
         return "not a zip archive"
+    return "" if signature in head else f"its {member} was not written by bipcons"
 
 
 @dataclass(frozen=True)
@@ -124,11 +183,14 @@ class Layout:
                 or any(fnmatch.fnmatchcase(name, p) for p in self.patterns))
 
     def check(self, folder: Path) -> list[str]:
-        """The entries of ``folder`` this command did not write (with why, where known)."""
+        """The entries of ``folder`` this command did not write (with why, where known); a
+        symbolic link is never one bipcons wrote (bipcons never writes through one)."""
         entries = [n for n in sorted(os.listdir(folder)) if not _TEMP.match(n)]
         bad = [n for n in entries if not self.owns(n)]
+        bad += [f"{n}: a symbolic link" for n in entries
+                if n not in bad and n not in self.kept and os.path.islink(folder / n)]
         for n in entries:
-            if n in bad:
+            if any(b == n or b.startswith(f"{n}: ") for b in bad):
                 continue
             for pat, check in self.signatures:
                 if fnmatch.fnmatchcase(n, pat):
@@ -147,19 +209,28 @@ class Layout:
 RESULT_NAMES = frozenset({"timeseries.parquet", "timeseries.csv", "meta.json", "metrics.json",
                           "plots", "report.html"})
 KEPT_NAMES = ("fmus",)   # carried over into the new folder (the default FMU cache of `run`)
+# a folder holding names bipcons writes must hold the file that identifies it too (needs=):
+# a user's own timeseries.csv or report.html is not taken for bipcons'
 RUN = Layout("run", RESULT_NAMES, kept=KEPT_NAMES,
-             signatures=(("meta.json", lambda p: _json_object(p, ("engine", "versions"))),))
+             signatures=(("meta.json", lambda p: _json_object(p, ("engine", "versions"))),),
+             needs="meta.json")
 STABILITY = Layout("stability", frozenset({"stability.json", "stability_chart.png",
                                            "report.html"}),
                    signatures=(("stability.json",
-                                lambda p: _json_object(p, ("h", "c", "rho"))),))
+                                lambda p: _json_object(p, ("h", "c", "rho"))),),
+                   needs="stability.json")
 SWEEP = Layout("sweep", frozenset({"sweep.json", "sweep.csv", "engine.json", "points",
                                    "figures", "stability", "report.html"}), kept=("fmus",),
                signatures=(("sweep.json", lambda p: _json_object(p, ("points", "settings"))),),
                needs="sweep.json", in_place=True)
-EXPORT = Layout("export", patterns=("*.ssp", "*.fmu"),
-                signatures=(("*.ssp", lambda p: _zip_with(p, "SystemStructure.ssd")),
-                            ("*.fmu", lambda p: _zip_with(p, "modelDescription.xml"))),
+# an archive bipcons wrote: its .ssd says generationTool="bipcons", its FMU's model is named
+# bipcons_* (an export, or the FMU cache when --fmu-dir is the same folder: its sidecars and
+# build locks are then there too)
+EXPORT = Layout("export", patterns=("*.ssp", "*.fmu", "*.fmu.sha256", ".*.lock"),
+                signatures=(("*.ssp", lambda p: _zip_with(p, "SystemStructure.ssd",
+                                                          b'generationTool="bipcons"')),
+                            ("*.fmu", lambda p: _zip_with(p, "modelDescription.xml",
+                                                          b'"bipcons_'))),
                 in_place=True)
 # an FMU folder is a build cache: a damaged FMU or sidecar is rebuilt with a notice
 # (bipcons.fmus.build.verify), so only the names are checked
@@ -190,17 +261,23 @@ def safe_name(name: str, *, where: str = "name") -> str:
 
 
 # =========================================================================== low level
+def _part(target: Path) -> Path:
+    """A hidden part file beside ``target``, named uniquely (never a file of someone else)."""
+    return target.with_name(f".{target.name}.part-{_unique()}")
+
+
 def write_atomic(path, data: bytes | str) -> Path:
     """Write ``data`` to ``path`` through a hidden sibling and ``os.replace``: a reader sees the
-    old file or the whole new one, never a part (one writer per process: the sibling is named
-    by the pid); the sibling is removed when the write fails."""
+    old file or the whole new one, never a part (the sibling is named uniquely and created
+    exclusively, so it is never someone else's file); the sibling is removed when the write
+    fails."""
     path = Path(path)
-    part = path.with_name(f".{path.name}.part-{os.getpid()}")
+    part = _part(path)
     try:
-        if isinstance(data, str):
-            part.write_text(data, encoding="utf-8")
-        else:
-            part.write_bytes(data)
+        raw = data.encode("utf-8") if isinstance(data, str) else data
+        fd = os.open(part, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(raw)
         os.replace(part, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -214,7 +291,7 @@ def part_file(target):
     """The hidden part file beside ``target`` to write it through (``os.replace`` it onto
     ``target`` at the end); removed if the block fails or leaves it behind."""
     target = Path(target)
-    part = target.with_name(f".{target.name}.part-{os.getpid()}")
+    part = _part(target)
     try:
         yield part
     finally:
@@ -257,7 +334,9 @@ def _fsync_tree(root: Path) -> None:
 
 def _swap_in(tmp: Path, target: Path, kept=()) -> None:
     """Put the folder ``tmp`` at ``target`` as a whole (the ``kept`` entries of an existing
-    ``target`` moved across first); the previous one is removed."""
+    ``target`` moved across first; :data:`MARKER` removed from ``tmp``); the previous one is
+    removed."""
+    _unmark(tmp)
     if target.is_dir():
         for name in kept:
             if (target / name).exists() and not (tmp / name).exists():
@@ -267,8 +346,10 @@ def _swap_in(tmp: Path, target: Path, kept=()) -> None:
     elif _exchange(tmp, target):
         shutil.rmtree(tmp, ignore_errors=True)       # tmp now holds the previous folder
     else:
-        old = target.parent / f".{target.name}.old-{os.getpid()}"
+        old = target.parent / f".{target.name}.old-{_unique()}"
         os.rename(target, old)
+        with contextlib.suppress(OSError):
+            _mark(old)                    # a leftover (killed here) is ours to remove later
         os.rename(tmp, target)
         shutil.rmtree(old, ignore_errors=True)
     _fsync(target.parent)
@@ -282,7 +363,12 @@ def folder_lock(folder) -> Path:
 
 def _flock(path: Path, shown, *, shared: bool = False, create_ok: bool = True) -> int | None:
     """An fcntl lock on ``path`` (exclusive, or shared for readers), taken at once or refused
-    with one line; ``None`` when a reader cannot create the lock file (a read-only folder)."""
+    with one line; ``None`` when a reader cannot create the lock file (a read-only folder).
+    The lock must be on the file still at ``path`` (a writer that wrote nothing removes the
+    lock file it created, while it holds it)."""
+    if os.path.islink(path):
+        raise OutputError(f"{shown}: the lock file {path} is a symbolic link; bipcons never "
+                          "writes through one: remove it")
     try:
         fd = os.open(path, os.O_RDWR | os.O_CREAT if create_ok else os.O_RDONLY, 0o644)
     except OSError as e:
@@ -295,7 +381,35 @@ def _flock(path: Path, shown, *, shared: bool = False, create_ok: bool = True) -
         os.close(fd)
         raise OutputError(f"{shown}: another bipcons process is writing there (it holds "
                           f"{path}); wait for it or choose another folder") from None
+    try:
+        same = os.fstat(fd).st_ino == os.stat(path).st_ino
+    except OSError:
+        same = False
+    if not same:        # removed by the writer that held it: another one may hold its successor
+        os.close(fd)
+        raise OutputError(f"{shown}: another bipcons process is writing there (it holds "
+                          f"{path}); wait for it or choose another folder")
     return fd
+
+
+def _make_parents(folder: Path) -> list[Path]:
+    """Create ``folder`` and its missing parents; return the ones created (deepest last)."""
+    missing = []
+    p = folder
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    return missing[::-1]
+
+
+def _remove_created(created: list[Path]) -> None:
+    """Remove the folders :func:`_make_parents` created, deepest first, if still empty."""
+    for p in reversed(created):
+        try:
+            p.rmdir()
+        except OSError:
+            return
 
 
 # =========================================================================== the folder
@@ -313,6 +427,9 @@ class OutputDir:
         self.tmp: Path | None = None
         self._lock_fd: int | None = None
         self._existed = True
+        self._created: list[Path] = []     # parents created by open()
+        self._lock_made: Path | None = None   # the lock file, when open() created it
+        self.wrote = False                 # anything written into the folder
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> "OutputDir":
@@ -321,7 +438,7 @@ class OutputDir:
             raise OutputError(f"{shown}: cannot be the root of the file system")
         parent = real.parent
         try:
-            parent.mkdir(parents=True, exist_ok=True)
+            self._created = _make_parents(parent)
         except OSError as e:
             raise OutputError(f"{shown}: cannot create the folder {e.filename or parent}: "
                               f"{_why(e)}") from None
@@ -331,20 +448,33 @@ class OutputDir:
         if not self.layout.in_place and (cwd == real or real in cwd.parents):
             raise OutputError(f"{shown}: is the current folder or contains it; bipcons "
                               "replaces its output folder as a whole: give a subfolder")
-        self._check_entries()
+        try:
+            self._check_entries()
+        except OutputError:
+            _remove_created(self._created)
+            raise
         self._existed = real.exists()
-        self._lock_fd = _flock(parent / f".{real.name}.lock", shown)
+        lock = parent / f".{real.name}.lock"
+        made = not os.path.lexists(lock)
+        try:
+            self._lock_fd = _flock(lock, shown)
+        except OutputError:
+            _remove_created(self._created)
+            raise
+        self._lock_made = lock if made else None
         self._clean_stale(parent)
-        self.tmp = parent / f".{real.name}.tmp-{os.getpid()}"
+        self.tmp = parent / f".{real.name}.tmp-{_unique()}"
         probe = self.tmp / ".probe"
         try:
             self.tmp.mkdir()
+            _mark(self.tmp)
             with open(probe, "wb") as fh:
                 fh.write(b"\0" * PROBE_BYTES)
                 fh.flush()
                 os.fsync(fh.fileno())
             probe.unlink()
             if self.layout.in_place:     # written file by file: the sibling was only a probe
+                _unmark(self.tmp)
                 self.tmp.rmdir()
                 self.tmp = None
         except OSError as e:
@@ -381,15 +511,19 @@ class OutputDir:
                               f"but only {free / 1e6:.3g} MB are free in {parent}")
 
     def _clean_stale(self, parent: Path) -> None:
-        """Temporaries left by a killed process (we hold the lock: nobody else is writing)."""
+        """Temporaries left by a killed process (we hold the lock: nobody else is writing):
+        only folders that carry :data:`MARKER` (a sibling of the same name that bipcons did not
+        create is left alone) and, inside a folder written in place, part files."""
         for prefix in (f".{self.real.name}.tmp-", f".{self.real.name}.old-"):
-            for p in parent.glob(prefix + "*"):
-                shutil.rmtree(p, ignore_errors=True)
+            for p in parent.glob(glob_escape(prefix) + "*"):
+                if _marked(p):
+                    shutil.rmtree(p, ignore_errors=True)
         if self.layout.in_place and self.real.is_dir():
             for dirpath, dirs, files in os.walk(self.real):
                 for name in [n for n in dirs if _TEMP.match(n)]:
-                    shutil.rmtree(os.path.join(dirpath, name), ignore_errors=True)
                     dirs.remove(name)
+                    if _marked(Path(dirpath, name)):
+                        shutil.rmtree(os.path.join(dirpath, name), ignore_errors=True)
                 for name in files:
                     if _TEMP.match(name):
                         with contextlib.suppress(OSError):
@@ -402,9 +536,16 @@ class OutputDir:
         if not self._existed:        # created here and nothing written: leave no trace
             with contextlib.suppress(OSError):
                 self.real.rmdir()
+        left = self.wrote or (not self._existed and self.real.exists())
         if self._lock_fd is not None:
+            if self._lock_made is not None and not left:   # removed while we hold it
+                with contextlib.suppress(OSError):
+                    os.unlink(self._lock_made)
             os.close(self._lock_fd)   # releases the flock
             self._lock_fd = None
+        if not left:
+            _remove_created(self._created)
+        self._created, self._lock_made = [], None
 
     def __enter__(self):
         return self.open()
@@ -419,9 +560,11 @@ class OutputDir:
         what ``write`` returns. On failure the previous folder is left as it was."""
         if self.tmp is None:
             raise RuntimeError("OutputDir.commit before open (or on a folder written in place)")
+        self.wrote = True
         with interrupt.shielded():
             try:
                 out = write(self.tmp)
+                _unmark(self.tmp)
                 _fsync_tree(self.tmp)
             except OSError as e:
                 where = e.filename or _newest(self.tmp)
@@ -441,6 +584,7 @@ class OutputDir:
     def ensure(self, rel: str = "") -> Path:
         """The folder (or its subfolder ``rel``), created if missing."""
         target = self.real / rel if rel else self.real
+        self.wrote = True
         try:
             target.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -453,7 +597,7 @@ class OutputDir:
         given. Returns the path; on failure the previous file is left as it was."""
         target = self.real / rel
         self.ensure(str(Path(rel).parent) if Path(rel).parent != Path(".") else "")
-        part = target.with_name(f".{target.name}.part-{os.getpid()}")
+        part = _part(target)
         with interrupt.shielded():
             try:
                 if callable(data):
@@ -483,13 +627,14 @@ class OutputDir:
         itself is always shielded."""
         target = self.real / rel
         self.ensure(str(Path(rel).parent) if Path(rel).parent != Path(".") else "")
-        tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
+        tmp = target.with_name(f".{target.name}.tmp-{_unique()}")
         try:
             tmp.mkdir()
+            _mark(tmp)
             with (during or interrupt.shielded)():
                 out = write(tmp)
             with interrupt.shielded():
+                _unmark(tmp)
                 _fsync_tree(tmp)
                 _swap_in(tmp, target)
         except OSError as e:
@@ -520,43 +665,78 @@ def _is_report(path: Path) -> str:
 
 
 class OutputFile:
-    """One output file (``bipcons report --out FILE``): its folder is checked (created,
-    test-written) before any work, an existing file must be one bipcons wrote (``check``),
-    the folder the command reads is locked against a concurrent writer (shared: readers may
-    overlap; ``source``), and the file is written aside and renamed into place."""
+    """One output file (``bipcons report --out FILE``, ``bipcons design --write FILE``): checked
+    before any work, locked, written aside and renamed into place.
+
+    * an empty name, a folder, a symbolic link (never written through) or a special file (a
+      FIFO, a device) is refused; so is any of the files ``protect`` (the source scenario);
+    * an existing file must be one bipcons wrote (``check(path) == ''``, read through the
+      guarded reader);
+    * its folder is created (and removed again when the command writes nothing) and
+      test-written; the folder the command reads is locked against a concurrent writer
+      (shared: readers may overlap; ``source``);
+    * :meth:`write` replaces the file atomically (a part file synced, then renamed): a reader,
+      or a full disk, sees the old file or the whole new one."""
 
     def __init__(self, path, *, check: Callable[[Path], str] = _is_report,
-                 source=None, option: str = "--out"):
+                 source=None, option: str = "--out", protect=()):
         self.path = Path(path)
-        self.real = Path(os.path.realpath(path))
+        self.given = str(path)
+        self.real = Path(os.path.realpath(path)) if self.given else Path()
         self.check, self.source = check, source
-        self.shown = f"{option} {self.path}" if option else str(self.path)
+        self.protect = [Path(p) for p in protect]
+        self.shown = f"{option} {path if self.given else repr('')}" if option else str(path)
         self._fds: list[int] = []
+        self._created: list[Path] = []
+        self._written = False
+
+    def _refuse(self, why: str):
+        self.close()
+        return OutputError(f"{self.shown}: {why}")
 
     def open(self) -> "OutputFile":
         real, shown = self.real, self.shown
+        if not self.given:
+            raise OutputError(f"{shown}: is not a file name")
         if self.source is not None:
             fd = _flock(folder_lock(self.source), self.source, shared=True)
             if fd is not None:
                 self._fds.append(fd)
         try:
-            real.parent.mkdir(parents=True, exist_ok=True)
+            st = os.lstat(self.path)
+        except OSError:
+            st = None
+        if st is not None:
+            if stat.S_ISLNK(st.st_mode):
+                raise self._refuse(f"is a symbolic link (to {os.readlink(self.path)}); bipcons "
+                                   "never writes through one: give the file's own name")
+            if stat.S_ISDIR(st.st_mode):
+                raise self._refuse("is a folder; give a file name")
+            if not stat.S_ISREG(st.st_mode):
+                raise self._refuse(f"is {kind_of(st.st_mode)}; bipcons writes only regular files")
+            for p in self.protect:
+                try:
+                    same = os.path.samefile(p, self.path)
+                except OSError:
+                    same = False
+                if same:
+                    raise self._refuse(f"is the scenario file {p} this command reads; "
+                                           "bipcons never overwrites its input: give another "
+                                           "file name")
+            why = self.check(real)
+            if why:
+                raise self._refuse(f"exists and bipcons did not write it ({why}); choose "
+                                   "another file name")
+        try:
+            self._created = _make_parents(real.parent)
         except OSError as e:
             self.close()
             raise OutputError(f"{shown}: cannot create the folder {e.filename or real.parent}: "
                               f"{_why(e)}") from None
-        if real.is_dir():
-            self.close()
-            raise OutputError(f"{shown}: is a folder; give a file name")
-        if real.exists():
-            why = self.check(real)
-            if why:
-                self.close()
-                raise OutputError(f"{shown}: exists and bipcons did not write it ({why}); "
-                                  "choose another file name")
-        probe = real.with_name(f".{real.name}.part-{os.getpid()}")
+        probe = _part(real)
         try:
-            with open(probe, "wb") as fh:
+            fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            with os.fdopen(fd, "wb") as fh:
                 fh.write(b"\0" * PROBE_BYTES)
                 fh.flush()
                 os.fsync(fh.fileno())
@@ -569,14 +749,16 @@ class OutputFile:
         return self
 
     def write(self, data: bytes | str) -> Path:
-        part = self.real.with_name(f".{self.real.name}.part-{os.getpid()}")
+        self._written = True
         with interrupt.shielded():
             try:
                 write_atomic(self.real, data)
                 _fsync(self.real)
+                _fsync(self.real.parent)
             except OSError as e:
-                with contextlib.suppress(OSError):
-                    part.unlink()
+                for part in self.real.parent.glob(glob_escape(f".{self.real.name}.part-{os.getpid()}") + "*"):
+                    with contextlib.suppress(OSError):
+                        part.unlink()
                 raise OutputError(f"cannot write {self.path}: {_why(e)}; the previous file "
                                   "(if any) was left as it was") from None
         return self.path
@@ -585,6 +767,9 @@ class OutputFile:
         for fd in self._fds:
             os.close(fd)
         self._fds = []
+        if not self._written:
+            _remove_created(self._created)
+        self._created = []
 
     def __enter__(self):
         return self.open()

@@ -31,6 +31,7 @@ from pathlib import Path
 from . import interrupt
 from .errors import BipconsError
 from .results import ENGINE, META, METRICS, STABILITY, SWEEP, ResultFileError, read_csv_rows, read_json
+from .tomlfile import read_bytes_file
 from .version import __version__
 
 __all__ = ["write_report", "render", "kind_of", "PAPER_CLAIMS", "ReportError"]
@@ -118,8 +119,15 @@ def _figure(png: bytes, caption: str) -> str:
             f"<figcaption>{_e(caption)}</figcaption></figure>")
 
 
+MAX_PNG_BYTES = 64 << 20   # a figure bipcons draws is well under 1 MiB
+
+
 def _pngs(folder: Path) -> str:
-    return "\n".join(_figure(p.read_bytes(), p.stem) for p in sorted(Path(folder).glob("*.png")))
+    """The figures of a folder, each read through the guarded reader (a regular file of at most
+    :data:`MAX_PNG_BYTES`: a FIFO or ``/dev/zero`` under a figure's name is refused)."""
+    return "\n".join(_figure(read_bytes_file(p, what="figure", error=ResultFileError,
+                                             limit=MAX_PNG_BYTES), p.stem)
+                     for p in sorted(Path(folder).glob("*.png")))
 
 
 def _page(title: str, sections: list[tuple[str, str]]) -> str:

@@ -21,7 +21,9 @@ import csv
 import io
 import json
 import math
+import os
 import platform
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +31,7 @@ import numpy as np
 from . import signals
 from .dynamics import consensus_error, reference_error
 from .errors import BipconsError
-from .tomlfile import read_text_file
+from .tomlfile import kind_of, load_json, read_text_file
 from .version import __version__
 
 __all__ = ["SimResult", "versions", "ResultFileError", "read_json", "read_csv_rows",
@@ -111,12 +113,7 @@ def read_json(path, schema: dict | None = None, *, what: str = "file") -> dict:
     """A JSON object read from ``path`` and checked against ``schema`` (see :data:`META`):
     :class:`ResultFileError` naming the file, the field and what was expected."""
     path = Path(path)
-    text = read_text(path)
-    try:
-        data = json.loads(text, parse_constant=_reject_constant)
-    except ValueError as e:
-        raise ResultFileError(f"{path}: not valid JSON ({e}): damaged or not written by "
-                              "bipcons") from None
+    data = load_json(read_text(path), path, error=ResultFileError, parse_constant=_reject_constant)
     if not isinstance(data, dict):
         raise ResultFileError(f"{path}: {_kind(data)}, expected the JSON object of a bipcons "
                               f"{what}")
@@ -166,6 +163,21 @@ def versions() -> dict:
         except md.PackageNotFoundError:
             pass
     return out
+
+
+def _regular(path: Path) -> None:
+    """A results table must be a regular file (a FIFO or a device would block or never end)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ResultFileError(f"{path}: no such file") from None
+    except OSError as e:
+        raise ResultFileError(f"{path}: cannot read the file: {e.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ResultFileError(f"{path}: is {kind_of(st.st_mode)}, not a results file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise ResultFileError(f"{path}: is {st.st_size / 2**20:.1f} MiB; a results file may be "
+                              f"at most {MAX_FILE_BYTES // 2**20} MiB")
 
 
 class SimResult:
@@ -345,9 +357,8 @@ class SimResult:
 
         path = Path(path)
         meta = read_json(path.parent / "meta.json", META, what="meta.json")
+        _regular(path)
         try:
-            if not path.is_file():
-                raise ResultFileError(f"{path}: no such file")
             table = pq.read_table(path) if path.suffix == ".parquet" else pcsv.read_csv(path)
         except (pa.ArrowException, OSError) as e:
             why = (str(e).strip().splitlines() or [type(e).__name__])[0]
@@ -372,9 +383,15 @@ class SimResult:
         series = {}
         for s in signals.SERIES:
             shape = shapes.get(s.name)
-            if not (isinstance(shape, list) and all(isinstance(x, int) and x > 0 for x in shape)):
+            if not (isinstance(shape, list) and shape
+                    and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in shape)):
                 raise ResultFileError(f"{path.parent / 'meta.json'}: shapes.{s.name}: expected "
-                                      "an array of positive integers")
+                                      "a non-empty array of positive integers")
+            # checked against the table before any column name is made
+            if math.prod(shape) > len(cols):
+                raise ResultFileError(f"{path.parent / 'meta.json'}: shapes.{s.name} = {shape} "
+                                      f"asks for {math.prod(shape):,} columns but {path} has "
+                                      f"{len(cols):,}")
             shape = (K,) + tuple(shape)
             try:
                 names = s.columns(s.dims_of(shape, len(d)))

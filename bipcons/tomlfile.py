@@ -1,8 +1,12 @@
-"""TOML files: a user's file read with guards, parsed with one-line errors, data written back.
+"""Files read with guards (a user's, or bipcons' own read back), parsed with one-line errors.
 
-:func:`read_text_file` reads only a regular file of at most :data:`MAX_BYTES` (a FIFO or a device
-is refused before it is opened for reading); :func:`parse` turns ``tomllib``'s errors into one line
-naming the file, the line and the column (scenario and sweep files read through both).
+:func:`read_bytes_file` and :func:`read_text_file` read only a regular file of at most a size
+cap (:data:`MAX_BYTES` by default; a FIFO, a device or a socket is refused before it is opened
+for reading, so nothing blocks or streams forever; the size is checked before reading);
+:func:`parse` turns ``tomllib``'s errors into one line naming the file, the line and the column
+(scenario and sweep files read through both); :func:`load_json` parses JSON with a nesting cap
+(:data:`MAX_JSON_DEPTH`) and a cap on integer literals (:data:`MAX_INT_DIGITS`), one line naming
+the file (every JSON file bipcons reads back: :func:`bipcons.results.read_json`).
 :func:`dumps` turns the data of a scenario file (:meth:`bipcons.scenario.Scenario.to_data`:
 nested dicts, lists, strings, numbers, booleans) into TOML text that ``tomllib`` reads back as
 the same data: top-level tables become ``[table]`` sections (their sub-tables ``[table.sub]``),
@@ -19,10 +23,13 @@ import re
 import stat
 import tomllib
 
-__all__ = ["dumps", "parse", "read_text_file", "MAX_BYTES", "MAX_DEPTH"]
+__all__ = ["dumps", "parse", "read_text_file", "read_bytes_file", "load_json", "kind_of",
+           "MAX_BYTES", "MAX_DEPTH", "MAX_JSON_DEPTH", "MAX_INT_DIGITS"]
 
 MAX_BYTES = 10 * 2**20      # an input file is at most 10 MiB
 MAX_DEPTH = 32              # arrays and tables nested at most this deep (bipcons.schema.scan)
+MAX_JSON_DEPTH = 64         # a JSON file bipcons writes nests 4 levels; 64 is generous
+MAX_INT_DIGITS = 20         # an integer literal longer than 2^63 is not a number bipcons writes
 
 _TOML_AT = re.compile(r"^(.*?)\s*\(at line (\d+), column (\d+)\)$")
 
@@ -36,6 +43,34 @@ def _kind(mode: int) -> str:
     return "not a regular file"
 
 
+def kind_of(mode: int) -> str:
+    """What a file of ``st_mode`` ``mode`` is, for messages (``"a FIFO (named pipe)"``, ...)."""
+    return _kind(mode)
+
+
+def read_bytes_file(path, *, what: str = "file", error=ValueError, limit: int = MAX_BYTES) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes; problems raise ``error`` naming
+    ``path`` (see :func:`read_text_file`)."""
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise error(f"{path}: is {_kind(st.st_mode)}, not a {what}")
+        if st.st_size > limit:
+            raise error(f"{path}: is {_size(st.st_size)}; a {what} may "
+                        f"be at most {_size(limit)}")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        with os.fdopen(fd, "rb") as fh:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):   # replaced since the stat
+                raise error(f"{path}: is {_kind(os.fstat(fd).st_mode)}, not a {what}")
+            raw = fh.read(limit + 1)
+        if len(raw) > limit:
+            raise error(f"{path}: is larger than {_size(limit)}, the limit for "
+                        f"a {what}")
+    except OSError as e:
+        raise error(f"{path}: cannot read the file: {e.strerror}") from None
+    return raw
+
+
 def read_text_file(path, *, what: str = "scenario file", error=ValueError, limit: int = MAX_BYTES,
                    not_text: str = "") -> str:
     """The UTF-8 text of a user's input file; problems raise ``error`` naming ``path``.
@@ -44,27 +79,60 @@ def read_text_file(path, *, what: str = "scenario file", error=ValueError, limit
     before it is opened for reading, so neither blocks nor streams forever). ``what`` names
     the kind of file in messages (``"scenario file"``, ``"sweep file"``, ``"results file"``);
     ``not_text`` is added to the message about a file that is not UTF-8."""
-    try:
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            raise error(f"{path}: is {_kind(st.st_mode)}, not a {what}")
-        if st.st_size > limit:
-            raise error(f"{path}: is {st.st_size / 2**20:.1f} MiB; a {what} may "
-                        f"be at most {limit // 2**20} MiB")
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-        with os.fdopen(fd, "rb") as fh:
-            if not stat.S_ISREG(os.fstat(fd).st_mode):   # replaced since the stat
-                raise error(f"{path}: is {_kind(os.fstat(fd).st_mode)}, not a {what}")
-            raw = fh.read(limit + 1)
-        if len(raw) > limit:
-            raise error(f"{path}: is larger than {limit // 2**20} MiB, the limit for "
-                        f"a {what}")
-    except OSError as e:
-        raise error(f"{path}: cannot read the file: {e.strerror}") from None
+    raw = read_bytes_file(path, what=what, error=error, limit=limit)
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise error(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}){not_text}") from None
+
+
+def _size(n: int) -> str:
+    return f"{n / 2**20:.1f} MiB" if n >= 2**20 else f"{n:,} bytes"
+
+
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+_LONG_INT = re.compile(r"(?<![\w.])[+-]?\d{%d,}(?![\w.])" % 4300)
+
+
+def _json_depth(text: str) -> int:
+    """How deeply the arrays and objects of a JSON text nest (strings skipped)."""
+    depth = deepest = 0
+    for ch in re.findall(r"[\[\]{}]", _STRING.sub("", text)):
+        if ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        else:
+            depth -= 1
+    return deepest
+
+
+def _json_int(literal: str) -> int:
+    if len(literal.lstrip("-")) > MAX_INT_DIGITS:
+        raise _IntTooLong(len(literal.lstrip("-")))
+    return int(literal)
+
+
+class _IntTooLong(ValueError):
+    pass
+
+
+def load_json(text: str, path, *, error=ValueError, parse_constant=None):
+    """``json.loads(text)`` with guards: nesting deeper than :data:`MAX_JSON_DEPTH` levels and
+    an integer literal of more than :data:`MAX_INT_DIGITS` digits raise ``error`` naming
+    ``path`` (before anything deep is built); invalid JSON too."""
+    if _json_depth(text) > MAX_JSON_DEPTH:
+        raise error(f"{path}: arrays or objects nested more than {MAX_JSON_DEPTH} levels deep: "
+                    "damaged or not written by bipcons")
+    try:
+        return json.loads(text, parse_int=_json_int, parse_constant=parse_constant)
+    except _IntTooLong as e:
+        raise error(f"{path}: an integer literal of {e.args[0]} digits (at most "
+                    f"{MAX_INT_DIGITS}): damaged or not written by bipcons") from None
+    except RecursionError:
+        raise error(f"{path}: arrays or objects nested too deeply: damaged or not written by "
+                    "bipcons") from None
+    except ValueError as e:
+        raise error(f"{path}: not valid JSON ({e}): damaged or not written by bipcons") from None
 
 
 def parse(text: str, path: str, *, error=ValueError) -> dict:
@@ -79,6 +147,15 @@ def parse(text: str, path: str, *, error=ValueError) -> dict:
     except RecursionError:
         raise error(f"{path}: invalid TOML: arrays or tables nested too deeply to "
                     f"parse (at most {MAX_DEPTH} levels are allowed)") from None
+    except ValueError as e:    # int() of a literal beyond Python's 4300-digit limit
+        m = _LONG_INT.search(text)
+        if m is None:
+            raise error(f"{path}: invalid TOML: {e}") from None
+        line = text.count("\n", 0, m.start()) + 1
+        digits = len(m.group().lstrip("+-"))
+        raise error(f"{path}: line {line}: an integer of {digits} digits is out of range (at "
+                    "most 2^63 - 1 in magnitude; write a float such as 1e20 for a large "
+                    "number)") from None
 
 _BARE = re.compile(r"^[A-Za-z0-9_-]+$")
 

@@ -167,8 +167,10 @@ def test_a_failed_stability_write_names_the_path_and_keeps_the_previous(tmp_path
         (Path(folder) / "stability.json").write_text('{"h": [0.0')
         raise OSError(errno.ENOSPC, "No space left on device", str(Path(folder) / "stability.json"))
     monkeypatch.setattr(S.StabilityResult, "write", full)
+    import bipcons.outdir as O
+    monkeypatch.setattr(O, "_unique", lambda: f"{os.getpid()}-0000abcd")
     code, lines = bipcons("stability", P, "--out", out, "--h", "0.002", "--c", "1")
-    tmp = tmp_path / f".st.tmp-{os.getpid()}"
+    tmp = tmp_path / f".st.tmp-{os.getpid()}-0000abcd"
     assert (code, lines) == (2, [f"bipcons: error: cannot write the results to {out} "
                                  f"({tmp / 'stability.json'}): No space left on device; {out} was "
                                  "left as it was"])
@@ -184,7 +186,7 @@ def test_a_failed_report_write_names_the_path_and_keeps_the_previous(tmp_path, b
     page = (out / "report.html").read_bytes()
 
     def full(path, data):
-        Path(path).with_name(f".{Path(path).name}.part-{os.getpid()}").write_text(str(data)[:100])
+        O._part(Path(path)).write_text(str(data)[:100])
         raise OSError(errno.ENOSPC, "No space left on device")
     monkeypatch.setattr(O, "write_atomic", full)
     code, lines = bipcons("report", out)

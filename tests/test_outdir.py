@@ -76,8 +76,10 @@ def test_a_failed_write_names_the_path_and_leaves_the_previous_result(where, pat
         monkeypatch.setattr(metrics, "write", patch)
     else:
         monkeypatch.setattr(SimResult, "write", patch)
+    import bipcons.outdir as O
+    monkeypatch.setattr(O, "_unique", lambda: f"{os.getpid()}-0000abcd")
     code, lines = bipcons("reference", P, "--out", good, "--t-end", "2")
-    tmp = good.parent / f".out.tmp-{os.getpid()}"
+    tmp = good.parent / f".out.tmp-{os.getpid()}-0000abcd"
     assert (code, lines[-1]) == (2, f"bipcons: error: cannot write the results to {good} "
                                     f"({tmp / file}): {why}; {good} was left as it was")
     assert _snapshot(good) == before and not tmp.exists()
@@ -112,9 +114,10 @@ def test_a_second_writer_fails_at_once(good, bipcons, monkeypatch):
 
 def test_stale_siblings_of_a_killed_run_are_removed(tmp_path):
     out = tmp_path / "r"
-    stale = tmp_path / ".r.tmp-999999"
+    stale = tmp_path / ".r.tmp-999999-0123abcd"
     stale.mkdir()
     (stale / "timeseries.parquet").write_bytes(b"half")
+    (stale / ".bipcons-temporary").write_bytes(b"")
     with OutputDir(out) as od:
         assert not stale.exists() and od.tmp.is_dir()
     assert not od.real.exists() and not list(tmp_path.glob(".r.tmp-*"))
@@ -182,7 +185,8 @@ def test_full_file_system_fails_before_the_simulation_and_keeps_the_result(root,
                         "device")
     assert not (tmp_path / "fmus").exists()      # nothing was built: refused first
     assert p.stdout.split("\n")[0] == META
-    assert p.stdout.split("\n")[1:] == [".results.lock", "filler", "results", ""]
+    # the refused command leaves nothing, not even its lock file (issue 26)
+    assert p.stdout.split("\n")[1:] == ["filler", "results", ""]
 
 
 @MOUNTS
