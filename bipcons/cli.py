@@ -41,6 +41,7 @@ from .console import (
     EXIT_INTERRUPTED,
     SECONDS,
     Bar,
+    Finite,
     Grid,
     after_write,
     announce,
@@ -53,6 +54,8 @@ from .console import (
     leave,
     reference_estimate,
     show_warning,
+    usage_line,
+    with_options,
 )
 from .errors import BipconsError, InputError, Interrupted, ScenarioError, SimulationError
 from .outdir import EXPORT, FMUS, STABILITY, SWEEP, OutputDir
@@ -122,10 +125,10 @@ def validate(scenario):
 @click.option("--feedthrough/--no-feedthrough", default=None,
               help="With --h: does the master honour the follower's feedthrough (default: the "
                    "scenario's).")
-@click.option("--sigma", type=click.FloatRange(min=0), default=None,
+@click.option("--sigma", type=Finite(0), default=None,
               help="With --h: decay rate [1/s] certified for every mode (default: half the "
                    "decay rate of the loop at c_i(0)).")
-@click.option("--sigma-alt", type=click.FloatRange(min=0), default=None,
+@click.option("--sigma-alt", type=Finite(0), default=None,
               help="With --h: decay rate [1/s] certified for the alternating modes (default 10).")
 @click.option("--observer", type=click.Choice(["step", "scenario"]), default="step",
               show_default=True,
@@ -222,7 +225,7 @@ def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
         try:
             est = reference_estimate(s, t_end=t_end, dt=dt, fmt=fmt, plots=not no_plots)
         except SimulationError as e:
-            fail(str(e))
+            fail(with_options(str(e), {"--t-end": t_end, "--dt": dt}))
         od.reserve(est.disk)
         announce(est, "reference")
         with Bar("reference", progress) as bar:
@@ -295,7 +298,7 @@ def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
                    "--no-feedthrough is libcosim's plain ordering.")
 @click.option("--delay", type=click.IntRange(min=0), default=None,
               help="Delay of every agent link, in whole steps (default: the scenario's).")
-@click.option("--loss", type=click.FloatRange(0, 1, max_open=True), default=None,
+@click.option("--loss", type=Finite(0, 1, hi_open=True), default=None,
               help="Packet-loss probability of every agent link (default: the scenario's).")
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the loss draws.")
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
@@ -314,7 +317,8 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
                             scheme=scheme, t_end=t_end, output_interval=output_interval,
                             feedthrough=feedthrough, delay=delay, loss=loss, seed=seed)
         except (SimulationError, ScenarioError, InputError) as e:
-            fail(str(e))
+            fail(with_options(str(e), {"--h": h, "--t-end": t_end, "--output-interval":
+                                       output_interval, "--loss": loss, "--seed": seed}))
         od.reserve(est.disk)
         announce(est, "run")
         with Bar("co-simulation", progress) as bar:
@@ -495,9 +499,10 @@ def main(argv=None):
                 rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
             except click.exceptions.Abort:   # a KeyboardInterrupt (the third signal)
                 _stopped(command, None)
+            except click.UsageError as e:     # one line naming the option (exit 2)
+                fail(usage_line(e), e.exit_code)
             except click.ClickException as e:
-                e.show()
-                sys.exit(e.exit_code)
+                fail(e.format_message(), e.exit_code)
             except BipconsError as e:
                 fail(str(e))
             except interrupt.Stop as e:

@@ -27,7 +27,7 @@ from .outdir import OutputDir
 if TYPE_CHECKING:
     from .budget import Estimate
 
-__all__ = ["EXIT_STOPPED", "EXIT_USAGE", "EXIT_INTERRUPTED", "fail", "leave", "finish_run",
+__all__ = ["Finite", "usage_line", "with_options", "OPTION_FIELDS", "EXIT_STOPPED", "EXIT_USAGE", "EXIT_INTERRUPTED", "fail", "leave", "finish_run",
            "summary", "communication_lines", "Seconds", "SECONDS", "Grid", "cap_lines",
            "design_errors", "h_option", "Bar", "guard", "announce", "after_write", "reference_estimate", "show_warning"]
 
@@ -131,6 +131,58 @@ class Seconds(click.ParamType):
 
 
 SECONDS = Seconds()
+
+
+class Finite(click.ParamType):
+    """A finite number (click's FLOAT and FloatRange take nan and inf) in [``lo``, ``hi``]
+    (``hi_open``: below ``hi``)."""
+
+    name = "number"
+
+    def __init__(self, lo: float | None = None, hi: float | None = None, *, hi_open: bool = False):
+        self.lo, self.hi, self.hi_open = lo, hi, hi_open
+
+    def convert(self, value, param, ctx):
+        v = click.FLOAT.convert(value, param, ctx)
+        lo = -np.inf if self.lo is None else self.lo
+        hi = np.inf if self.hi is None else self.hi
+        inside = np.isfinite(v) and lo <= v and (v < hi if self.hi_open else v <= hi)
+        if not inside:
+            rng = (f" in [{lo:g}, {hi:g}{')' if self.hi_open else ']'}" if self.hi is not None
+                   else f" >= {lo:g}" if self.lo is not None else "")
+            self.fail(f"{value!r} is not a finite number{rng}", param, ctx)
+        return v
+
+
+def usage_line(e: click.UsageError) -> str:
+    """A click usage error as the one line of :func:`fail`, naming the option (``--h: '0' is
+    not a finite number > 0``) and where to read more."""
+    msg = e.format_message()
+    if isinstance(e, click.BadParameter) and not isinstance(e, click.MissingParameter):
+        hint = e.param_hint if e.param_hint is not None else (
+            e.param.get_error_hint(e.ctx) if e.param is not None and e.ctx is not None else None)
+        if isinstance(hint, (list, tuple)):
+            hint = " / ".join(hint)
+        if hint:
+            msg = f"{str(hint).replace(chr(39), '').replace(chr(34), '')}: {e.message}"
+    where = e.ctx.command_path if e.ctx is not None else "bipcons"
+    return f"{msg.rstrip('.')} (see {where} --help)"
+
+
+# the scenario fields an option sets: its name is added to a message about them
+OPTION_FIELDS = {"--h": ("communication step h", "communication.h"), "--t-end": ("t_end",),
+                 "--dt": ("dt",), "--output-interval": ("output_interval", "recording interval"),
+                 "--delay": ("delay",), "--loss": ("loss",), "--seed": ("seed",)}
+
+
+def with_options(message: str, given: dict) -> str:
+    """``message`` (about the settings of a run) prefixed with the options the user gave that
+    it is about (``given``: option -> value, None when not given): ``--h 1e-300: ...``."""
+    named = [f"{opt} {v!r}" if isinstance(v, float) else f"{opt} {v}"
+             for opt, v in given.items()
+             if v is not None and opt not in message
+             and any(w in message for w in OPTION_FIELDS.get(opt, ()))]
+    return f"{', '.join(named)}: {message}" if named else message
 
 
 def cap_lines(cap, designed, step_observer=None) -> list[str]:

@@ -57,14 +57,14 @@ def read_bytes_file(path, *, what: str = "file", error=ValueError, limit: int = 
             raise error(f"{path}: is {_kind(st.st_mode)}, not a {what}")
         if st.st_size > limit:
             raise error(f"{path}: is {_size(st.st_size)}; a {what} may "
-                        f"be at most {_size(limit)}")
+                        f"be at most {_size(limit, limit=True)}")
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
         with os.fdopen(fd, "rb") as fh:
             if not stat.S_ISREG(os.fstat(fd).st_mode):   # replaced since the stat
                 raise error(f"{path}: is {_kind(os.fstat(fd).st_mode)}, not a {what}")
             raw = fh.read(limit + 1)
         if len(raw) > limit:
-            raise error(f"{path}: is larger than {_size(limit)}, the limit for "
+            raise error(f"{path}: is larger than {_size(limit, limit=True)}, the limit for "
                         f"a {what}")
     except OSError as e:
         raise error(f"{path}: cannot read the file: {e.strerror}") from None
@@ -86,8 +86,10 @@ def read_text_file(path, *, what: str = "scenario file", error=ValueError, limit
         raise error(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}){not_text}") from None
 
 
-def _size(n: int) -> str:
-    return f"{n / 2**20:.1f} MiB" if n >= 2**20 else f"{n:,} bytes"
+def _size(n: int, *, limit: bool = False) -> str:
+    if n >= 2**20:
+        return f"{n // 2**20} MiB" if limit and n % 2**20 == 0 else f"{n / 2**20:.1f} MiB"
+    return f"{n:,} bytes"
 
 
 _STRING = re.compile(r'"(?:[^"\\]|\\.)*"')

@@ -192,7 +192,7 @@ def test_old_names_work_with_a_warning_line(root, tmp_path, cli_inprocess):
     code, err = cli_inprocess("run", root / "scenarios" / "paper.toml", "--out", tmp_path / "o",
                               "--step", "1e-320")
     assert code == 2 and err[0] == "bipcons: warning: --step is deprecated: use --h"
-    assert err[1].startswith("bipcons: error: t_end = 100 s with the communication step h = ")
+    assert err[1].startswith("bipcons: error: --h 1e-320: t_end = 100 s with the communication step h = ")
     code, err = cli_inprocess("run", root / "scenarios" / "paper.toml", "--out", tmp_path / "o",
                               "--step", "1e-3", "--h", "1e-3")
     assert (code, err) == (2, ["bipcons: error: give --h only (--step is its old name)"])

@@ -280,29 +280,29 @@ P = "scenarios/paper.toml"
 # (id, arguments after the command; OUT is a fresh folder, the exact last line of stderr)
 OPTION_CASES = [
     ("run_step_denormal", ["run", P, "--h", "1e-320"],
-     "t_end = 100 s with the communication step h = 9.99989e-321 s is more than 1e308 steps; "
+     "--h 1e-320: t_end = 100 s with the communication step h = 9.99989e-321 s is more than 1e308 steps; "
      "at most 1e+09 are allowed: use a larger h or a shorter horizon"),
     ("run_tend_huge", ["run", P, "--t-end", "1e308"],
-     "t_end = 1e+308 s with the communication step h = 0.001 s is more than 1e308 steps; at "
+     "--t-end 1e+308: t_end = 1e+308 s with the communication step h = 0.001 s is more than 1e308 steps; at "
      "most 1e+09 are allowed: use a larger h or a shorter horizon"),
     ("run_step_tiny", ["run", P, "--h", "1e-9"],
-     "t_end = 100 s with the communication step h = 1e-09 s is 1e+11 steps; at most 1e+09 are "
+     "--h 1e-09: t_end = 100 s with the communication step h = 1e-09 s is 1e+11 steps; at most 1e+09 are "
      "allowed: use a larger h or a shorter horizon"),
     ("run_tend_denormal", ["run", P, "--t-end", "1e-320"],
-     "t_end = 9.99989e-321 s is shorter than the time tolerance of the communication grid "
+     "--t-end 1e-320: t_end = 9.99989e-321 s is shorter than the time tolerance of the communication grid "
      "(1e-09 h = 1e-12 s)"),
     ("run_memory", ["run", P, "--t-end", "20000", "--output-interval", "0.001"],
      "the recording would need about 32.6 GB of memory (20,000,001 samples x 51 columns, 4 "
      "copies while writing) but about 1 GB is available: lengthen --output-interval (now "
      "0.001 s) or shorten --t-end (now 20000 s)"),
     ("ref_dt_denormal", ["reference", P, "--dt", "1e-320"],
-     "t_end = 100 s with the RK4 step dt = 9.99989e-321 s is more than 1e308 steps; at most "
+     "--dt 1e-320: t_end = 100 s with the RK4 step dt = 9.99989e-321 s is more than 1e308 steps; at most "
      "1e+09 are allowed: use a larger dt or a shorter horizon"),
     ("ref_tend_huge", ["reference", P, "--t-end", "1e308"],
-     "t_end = 1e+308 s with the RK4 step dt = 0.001 s is more than 1e308 steps; at most 1e+09 "
+     "--t-end 1e+308: t_end = 1e+308 s with the RK4 step dt = 0.001 s is more than 1e308 steps; at most 1e+09 "
      "are allowed: use a larger dt or a shorter horizon"),
     ("ref_dt_big", ["reference", P, "--dt", "3e-3"],
-     "reference dt = 0.003 is too large: fixed-step RK4 needs dt <= 0.002 (the consensus loop "
+     "--dt 0.003: reference dt = 0.003 is too large: fixed-step RK4 needs dt <= 0.002 (the consensus loop "
      "is about 475 rad/s)"),
     ("ref_memory", ["reference", P, "--t-end", "1e6"],
      "the recording would need about 163 GB of memory (100,000,001 samples x 51 columns, 4 "
@@ -310,22 +310,22 @@ OPTION_CASES = [
      "communication.output_interval in the scenario (now 0.01 s) or shorten --t-end (now "
      "1e+06 s)"),
     ("run_step_zero", ["run", P, "--h", "0"],
-     "Error: Invalid value for '--h': '0' is not a finite number > 0"),
+     "--h: '0' is not a finite number > 0 (see bipcons {cmd} --help)"),
     ("run_step_negative", ["run", P, "--h", "-1e-3"],
-     "Error: Invalid value for '--h': '-1e-3' is not a finite number > 0"),
+     "--h: '-1e-3' is not a finite number > 0 (see bipcons {cmd} --help)"),
     ("run_step_nan", ["run", P, "--h", "nan"],
-     "Error: Invalid value for '--h': 'nan' is not a finite number > 0"),
+     "--h: 'nan' is not a finite number > 0 (see bipcons {cmd} --help)"),
     ("run_step_inf", ["run", P, "--h", "inf"],
-     "Error: Invalid value for '--h': 'inf' is not a finite number > 0"),
+     "--h: 'inf' is not a finite number > 0 (see bipcons {cmd} --help)"),
     ("run_step_word", ["run", P, "--h", "fast"],
-     "Error: Invalid value for '--h': 'fast' is not a valid float."),
+     "--h: 'fast' is not a valid float (see bipcons {cmd} --help)"),
     ("ref_dt_negative", ["reference", P, "--dt", "-1"],
-     "Error: Invalid value for '--dt': '-1' is not a finite number > 0"),
+     "--dt: '-1' is not a finite number > 0 (see bipcons {cmd} --help)"),
     ("run_format", ["run", P, "--format", "xls"],
-     "Error: Invalid value for '--format': 'xls' is not one of 'parquet', 'csv'."),
+     "--format: 'xls' is not one of 'parquet', 'csv' (see bipcons {cmd} --help)"),
     ("run_scheme", ["run", P, "--scheme", "zigzag"],
-     "Error: Invalid value for '--scheme': 'zigzag' is not one of 'jacobi', 'gauss-seidel'."),
-    ("unknown_command", ["frobnicate"], "Error: No such command 'frobnicate'."),
+     "--scheme: 'zigzag' is not one of 'jacobi', 'gauss-seidel' (see bipcons {cmd} --help)"),
+    ("unknown_command", ["frobnicate"], "No such command 'frobnicate' (see bipcons --help)"),
 ]
 
 
@@ -338,10 +338,8 @@ def test_bad_option(case, tmp_path, bipcons, monkeypatch):
     if args[0] in ("run", "reference"):
         args = args + ["--out", tmp_path / "out", "--no-plots"]
     code, lines = bipcons(*args)
-    assert code == 2 and lines[-1] == (last if last.startswith("Error: ")
-                                       else f"bipcons: error: {last}")
-    if not last.startswith("Error: "):
-        assert len(lines) == 1
+    # click's usage errors too: one line naming the option (issue 26)
+    assert (code, lines) == (2, [f"bipcons: error: {last.format(cmd=args[0])}"])
     assert not (tmp_path / "out").exists()      # refused before anything was written
 
 
