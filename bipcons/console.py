@@ -27,7 +27,8 @@ from .outdir import OutputDir
 if TYPE_CHECKING:
     from .budget import Estimate
 
-__all__ = ["Finite", "usage_line", "with_options", "OPTION_FIELDS", "EXIT_STOPPED", "EXIT_USAGE", "EXIT_INTERRUPTED", "fail", "leave", "finish_run",
+__all__ = ["Finite", "usage_line", "with_options", "OPTION_FIELDS",
+           "EXIT_STOPPED", "EXIT_USAGE", "EXIT_INTERRUPTED", "fail", "leave", "finish_run",
            "summary", "communication_lines", "Seconds", "SECONDS", "Grid", "cap_lines",
            "design_errors", "h_option", "Bar", "guard", "announce", "after_write", "reference_estimate", "show_warning"]
 
