@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -503,6 +504,10 @@ def main(argv=None):
                 fail(usage_line(e), e.exit_code)
             except click.ClickException as e:
                 fail(e.format_message(), e.exit_code)
+            except Interrupted as e:          # e.g. a signal while the FMU loader compiled
+                fail(f"{command}: {e}; {LEFT_BY_SIGNAL.get(command or '', 'nothing was written')}"
+                     if command in LEFT_BY_SIGNAL else f"{e}; nothing was written",
+                     interrupt.exit_status(e.signal) if e.signal else EXIT_INTERRUPTED)
             except BipconsError as e:
                 fail(str(e))
             except interrupt.Stop as e:
@@ -517,8 +522,36 @@ def main(argv=None):
                       "low; shorten --t-end, lengthen --output-interval or use fewer points")
         except SystemExit as e:
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-            leave(code, hard=True)
-        leave(rv if isinstance(rv, int) else 0, hard=True)
+            _leave(command, code)
+        _leave(command, rv if isinstance(rv, int) else 0)
+
+
+def _leave(command: str | None, code: int) -> None:
+    """Exit with ``code``, decided with the signals blocked (:func:`_last_word`); the mask is
+    restored only if ``leave`` returns (the in-process tests)."""
+    old = None
+    with contextlib.suppress(AttributeError, ValueError, OSError):
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, interrupt.SIGNALS)
+    try:
+        leave(_last_word(command, code), hard=True)
+    finally:
+        if old is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _last_word(command: str | None, code: int) -> int:
+    """The exit status of a command that succeeded (signals blocked): a signal recorded after
+    the command's own last check (while it printed its summary) makes it 128 + the signal
+    with one line (its results are complete); one that comes later stays pending and dies
+    with the process."""
+    if code != 0:
+        return code
+    sig = interrupt.requested()
+    if sig is None:
+        return 0
+    click.echo(f"bipcons: error: {command}: interrupted by {interrupt.signal_name(sig)} after "
+               "its work was done; what it wrote is complete", err=True)
+    return interrupt.exit_status(sig)
 
 
 if __name__ == "__main__":

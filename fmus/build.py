@@ -42,6 +42,7 @@ import fcntl
 import hashlib
 import os
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
@@ -208,26 +209,34 @@ def sidecar(target: Path) -> Path:
 def verify(target: Path) -> str:
     """``""`` if the cached FMU ``target`` can be used, else why not (``"missing"``, ...).
 
-    With a sidecar the bytes must hash to it; without one the zip must pass its CRC check
-    (``zipfile.testzip``) and contain ``modelDescription.xml``, and a sidecar is then written.
+    Only a regular file whose bytes hash to its sidecar (written by the build that made it) is
+    used. An FMU without a valid sidecar is rebuilt: a zip check is no proof of where a file
+    came from (a valid FMU of another model copied under the name passes it) and would
+    decompress an untrusted archive; nothing in the file is opened before its hash matches.
     """
-    if not target.is_file():
+    try:
+        st = os.lstat(target)
+    except FileNotFoundError:
         return "missing"
+    except OSError as e:
+        return e.strerror or str(e)
+    if not stat.S_ISREG(st.st_mode):
+        return "it is not a regular file"
     side = sidecar(target)
     try:
-        if side.is_file():
-            want = side.read_text().split()[0] if side.stat().st_size else ""
-            return "" if want == _sha256(target) else "its SHA-256 does not match " + side.name
-        with zipfile.ZipFile(target) as z:
-            bad = z.testzip()
-            if bad is not None:
-                return f"member {bad} fails its CRC check"
-            if "modelDescription.xml" not in z.namelist():
-                return "it has no modelDescription.xml"
-    except (OSError, zipfile.BadZipFile, IndexError) as e:
-        return f"not a valid zip file ({e})" if isinstance(e, zipfile.BadZipFile) else str(e)
-    write_atomic(side, f"{_sha256(target)}  {target.name}\n".encode())
-    return ""
+        sst = os.lstat(side)
+    except FileNotFoundError:
+        return f"it has no {side.name} (the SHA-256 its build wrote)"
+    except OSError as e:
+        return e.strerror or str(e)
+    if not stat.S_ISREG(sst.st_mode) or sst.st_size > 4096:
+        return f"{side.name} is not a sidecar bipcons writes"
+    try:
+        words = side.read_text(errors="replace").split()
+        want = words[0] if words else ""
+        return "" if want == _sha256(target) else "its SHA-256 does not match " + side.name
+    except OSError as e:
+        return e.strerror or str(e)
 
 
 @contextlib.contextmanager

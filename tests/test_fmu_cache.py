@@ -1,5 +1,5 @@
-"""The FMU cache (issue 7): a cached file is used only if it matches its SHA-256 sidecar (or,
-from an older cache without one, passes the zip CRC check); a damaged one is rebuilt with a
+"""The FMU cache (issue 7, 26): a cached file is used only if it matches its SHA-256 sidecar
+(one without a sidecar is rebuilt, never trusted on a zip check); a damaged one is rebuilt with a
 one-line notice; concurrent builders of one FMU into one cache are safe."""
 
 from __future__ import annotations
@@ -53,15 +53,42 @@ def test_damaged_fmu_is_rebuilt_with_a_notice(built, how, capsys):
     assert len(built.read_bytes()) == pytest.approx(len(good), rel=0.01)
 
 
-def test_cache_without_sidecars_is_checked_and_adopted(built, capsys):
+def test_cache_without_sidecars_is_rebuilt(built, capsys):
+    """Issue 26: an FMU without its sidecar is never trusted on a zip check (a valid FMU of
+    another model under the name passed it): it is rebuilt, with the one-line notice."""
     sidecar(built).unlink()
-    mtime = built.stat().st_mtime_ns
+    assert verify(built) == f"it has no {sidecar(built).name} (the SHA-256 its build wrote)"
+    good = built.read_bytes()
+    built.write_bytes(good)
     assert build_fmu(SPEC, built.parent) == built
-    assert built.stat().st_mtime_ns == mtime and sidecar(built).is_file()   # reused, not rebuilt
-    assert capsys.readouterr().err == ""
+    assert sidecar(built).is_file() and verify(built) == ""
+    assert capsys.readouterr().err.splitlines() == [
+        f"bipcons: the cached FMU {built} is damaged (it has no {sidecar(built).name} (the "
+        "SHA-256 its build wrote)); rebuilding it"]
+
+
+def test_another_model_under_the_name_is_rebuilt(built, tmp_path, capsys):
+    other = build_fmu(FMUSpec("plant", (3, 1, 2, 1)), tmp_path / "other")
     sidecar(built).unlink()
-    _damage(built, "truncated")                          # no sidecar and a broken zip
-    assert verify(built).startswith("not a valid zip file")
+    built.write_bytes(other.read_bytes())                 # a valid FMU, but not this one
+    assert build_fmu(SPEC, built.parent) == built
+    import zipfile as Z
+    with Z.ZipFile(built) as z:
+        assert built.stem.encode() in z.read("modelDescription.xml")
+    assert "rebuilding it" in capsys.readouterr().err
+
+
+def test_a_zip_bomb_without_sidecar_is_not_opened(built, capsys):
+    """Overlapping entries (a zip bomb): refused at once, by its missing sidecar, without any
+    decompression."""
+    import time
+    import zlib
+    sidecar(built).unlink()
+    data = zlib.compress(b"\0" * (64 << 20), 9)
+    built.write_bytes(b"PK\x03\x04" + data)
+    t0 = time.perf_counter()
+    assert verify(built).startswith("it has no ")
+    assert time.perf_counter() - t0 < 1.0
 
 
 def test_concurrent_builds_into_one_cache_are_safe(tmp_path):

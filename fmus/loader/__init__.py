@@ -129,6 +129,55 @@ def _header(ident: str, md: bytes, place: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run_tool(cmd: list, tmp: Path, *, what: str) -> tuple[int, str]:
+    """Run a build tool (the C compiler) as bipcons' child: ``(exit status, stderr)``.
+
+    Its temporary files (``cc*.s``, ``cc*.o``, ...) go to ``tmp`` (``TMPDIR``), a folder the
+    caller owns and removes; it runs in a session of its own, so a Ctrl-C at the terminal
+    reaches bipcons only: a signal ends the tool's whole process group (at once inside
+    :func:`bipcons.interrupt.immediate`; within 0.1 s when it is only recorded, by a polling
+    command), then stops the command as an interrupt (exit 128 + the signal), never as a
+    failed compile."""
+    from ... import interrupt
+    from ...errors import Interrupted
+    env = dict(os.environ, TMPDIR=str(tmp), TMP=str(tmp), TEMP=str(tmp))
+    p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    try:
+        while True:
+            try:
+                _out, err = p.communicate(timeout=0.1)
+                break
+            except subprocess.TimeoutExpired:
+                if interrupt.requested() is not None:   # a polling command: stop the tool
+                    _end_group(p)
+                    _out, err = p.communicate()
+                    break
+    except BaseException:
+        _end_group(p)
+        raise
+    sig = interrupt.requested()
+    if sig is None and p.returncode < 0 and -p.returncode in interrupt.SIGNALS:
+        sig = -p.returncode          # killed from outside its session
+    if sig is not None:
+        raise Interrupted(f"interrupted by {interrupt.signal_name(sig)} {what}", signal=sig)
+    return p.returncode, err
+
+
+def _end_group(p: subprocess.Popen) -> None:
+    import signal
+    for how, wait in ((signal.SIGTERM, 2.0), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(p.pid, how)
+        except OSError:
+            pass
+        try:
+            p.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def compile_loader(ident: str, md: bytes, dest: Path, *, place: dict | None = None) -> None:
     """Compile the loader of the FMU ``ident`` (model description ``md``) into ``dest``.
 
@@ -143,8 +192,8 @@ def compile_loader(ident: str, md: bytes, dest: Path, *, place: dict | None = No
         Path(tmp, "bipcons_loader_config.h").write_text(_header(ident, md, place or python_place()))
         cmd = [cc, "-shared", "-fPIC", "-O2", "-std=gnu11", "-fvisibility=hidden", "-Wall", "-Wextra",
                "-I", tmp, "-I", str(headers), str(SOURCE), "-o", str(dest), "-ldl", "-lpthread"]
-        p = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if p.returncode != 0 or not dest.is_file():
-        tail = " | ".join(p.stderr.strip().splitlines()[-3:])
+        code, err = run_tool(cmd, Path(tmp), what="while compiling the FMU loader")
+    if code != 0 or not dest.is_file():
+        tail = " | ".join(err.strip().splitlines()[-3:])
         raise BuildError(f"cannot compile the FMU loader for {ident} ({Path(cc).name} exit "
-                         f"{p.returncode}): {tail}")
+                         f"{code}): {tail}")
