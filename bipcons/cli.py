@@ -433,7 +433,12 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
     """Sampled-data stability chart: rho(h, c) of the frozen-c loop, c*(h), h*(c), runs."""
     from . import stability as S
     from .budget import check_stability
+    from .console import MAX_GRID_POINTS
     from .results import SimResult
+    n_h, n_c = len(h) if h else 40, len(c) if c else 60     # the defaults: 40 x 60
+    if n_h * n_c > MAX_GRID_POINTS:        # counted before any work or folder
+        fail(f"--h x --c: {n_h:,} x {n_c:,} = {n_h * n_c:,} points; at most "
+             f"{MAX_GRID_POINTS:,} are allowed (each is an eigenvalue problem)")
     with OutputDir(out, STABILITY) as od:
         s = _load(scenario)
         for r in runs:           # every run folder read (validated) before any work
@@ -442,7 +447,7 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
                           if (folder / f"timeseries.{e}").exists()), None)
             if table is None:
                 fail(f"--run {folder}: no timeseries.parquet or timeseries.csv")
-            SimResult.read(table)
+            S.check_run(f"--run {folder}", SimResult.read(table), s)   # one of this scenario
         try:
             ls = S.LoopSettings.of(s, scheme=scheme, feedthrough=feedthrough,
                                    observer_u=observer_u)

@@ -27,7 +27,7 @@ from .outdir import OutputDir
 if TYPE_CHECKING:
     from .budget import Estimate
 
-__all__ = ["Finite", "usage_line", "with_options", "OPTION_FIELDS",
+__all__ = ["MAX_GRID", "MAX_GRID_POINTS", "Finite", "usage_line", "with_options", "OPTION_FIELDS",
            "EXIT_STOPPED", "EXIT_USAGE", "EXIT_INTERRUPTED", "fail", "leave", "finish_run",
            "summary", "communication_lines", "Seconds", "SECONDS", "Grid", "cap_lines",
            "design_errors", "h_option", "Bar", "guard", "announce", "after_write", "reference_estimate", "show_warning"]
@@ -86,8 +86,8 @@ def summary(m: dict) -> str:
     def f(v, fmt="{:.3g}"):
         return "never" if v is None else fmt.format(v)
     mae = ", ".join(f(v, "{:.4f}") for v in m["mae_f"])
-    return (f"settling (max_i |delta_i| < 0.05 / 0.01): {f(m['t_settle_0.05'], '{:.2f}')} s / "
-            f"{f(m['t_settle_0.01'], '{:.2f}')} s; residual last 20 s: "
+    return (f"settling (max_i |delta_i| < 0.05 / 0.01): {f(m['t_settle_0.05'], '{:.2f} s')} / "
+            f"{f(m['t_settle_0.01'], '{:.2f} s')}; residual last 20 s: "
             f"{f(m['delta_max_last20s'], '{:.2g}')}; fault MAE per follower: [{mae}]; "
             f"theta_hat(T) of follower 1: {[round(v, 3) for v in m['theta_hat_final'][0]]}")
 
@@ -331,8 +331,13 @@ def h_option(help: str):
     return decorate
 
 
+MAX_GRID = 10_000          # values of one grid option (counted before they are expanded)
+MAX_GRID_POINTS = 100_000  # points of a chart (h x c), each an eigenvalue problem
+
+
 class Grid(click.ParamType):
-    """A list of numbers > 0: ``0.001,0.002`` or ``start:stop:count`` (linear)."""
+    """A list of numbers > 0: ``0.001,0.002`` or ``start:stop:count`` (linear), of at most
+    :data:`MAX_GRID` values, counted before anything is expanded."""
 
     name = "grid"
 
@@ -342,7 +347,14 @@ class Grid(click.ParamType):
         try:
             if ":" in value:
                 a, b, k = value.split(":")
-                vals = list(np.linspace(float(a), float(b), int(k)))
+                count = int(k)
+            else:
+                count = sum(1 for v in value.split(",") if v.strip())
+            if count > MAX_GRID:
+                self.fail(f"{value!r} is {count:,} values; at most {MAX_GRID:,} are allowed",
+                          param, ctx)
+            if ":" in value:
+                vals = list(np.linspace(float(a), float(b), count))
             else:
                 vals = [float(v) for v in value.split(",") if v.strip()]
         except ValueError:

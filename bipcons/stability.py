@@ -424,6 +424,72 @@ def _read_run(run):
     return str(folder), SimResult.read(table)
 
 
+def check_run(label, run, scenario) -> None:
+    """Refuse a run that is not one of ``scenario`` (its name, dimensions, partition and
+    network), or whose meta.json fields the prediction reads are not what bipcons writes:
+    :class:`~bipcons.results.ResultFileError` naming the folder and the field. The run's own
+    step, master and links are what it is predicted with (a run at another step of the same
+    scenario is the point of ``--run``), so they are checked for type, not against the
+    scenario's."""
+    import math
+
+    from .orchestrator.network import link_names
+    from .results import ResultFileError
+    where = label or "the run"
+    meta = run.meta
+
+    def bad(field, why):
+        raise ResultFileError(f"{where}: meta.json: {field}: {why}")
+    if not len(run.t):
+        bad("n_samples", "0: a run without a sample cannot be predicted")
+    name = meta.get("scenario")
+    if name is not None and name != scenario.name:
+        bad("scenario", f"a run of scenario {name!r}, not {scenario.name!r}")
+    N, n = scenario.n_followers, scenario.dims.n
+    if len(run.d) != N or not np.array_equal(np.asarray(run.d, dtype=float), np.asarray(scenario.d, dtype=float)):
+        bad("d", f"the partition {np.asarray(run.d).tolist()} is not the scenario's "
+                 f"{np.asarray(scenario.d).tolist()}")
+    if run.x.shape[1:] != (N, n):
+        bad("shapes.x", f"{list(run.x.shape[1:])} is not the scenario's [{N}, {n}] (followers, states)")
+    for key in ("h", "step"):
+        if key in meta:
+            v = meta[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                bad(key, f"expected a finite number > 0 (the communication step), got {v!r}")
+            break
+    if meta.get("scheme", "jacobi") not in ("jacobi", "gauss-seidel"):
+        bad("scheme", f"expected 'jacobi' or 'gauss-seidel', got {meta.get('scheme')!r}")
+    if not isinstance(meta.get("feedthrough", True), bool):
+        bad("feedthrough", f"expected true or false, got {meta.get('feedthrough')!r}")
+    links = meta.get("links") or {}
+    if not isinstance(links, dict) or not all(
+            isinstance(v, dict) and isinstance(v.get("delay", 0), int) and not isinstance(v.get("delay", 0), bool)
+            and 0 <= v.get("delay", 0) <= 10**6 for v in links.values()):
+        bad("links", "expected an object of links, each with a whole delay in [0, 1e6] steps")
+    agent = {k for k, a in link_names(scenario.graph, scenario.gains.leader_observer).items() if a}
+    if links and set(links) != agent:
+        extra, missing = sorted(set(links) - agent), sorted(agent - set(links))
+        bad("links", "another network: " + "; ".join(
+            ([f"{', '.join(extra[:3])} not in the scenario's graph"] if extra else [])
+            + ([f"no {', '.join(missing[:3])}"] if missing else [])))
+    for e in meta.get("events") or []:
+        if not (isinstance(e, dict) and isinstance(e.get("link"), str) and isinstance(e.get("weight"), (int, float))
+                and not isinstance(e.get("weight"), bool) and math.isfinite(e["weight"])):
+            bad("events", "expected objects with a link name and a finite weight")
+    periods = meta.get("periods") or {}
+    if not (isinstance(periods, dict) and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1
+                                              for v in periods.values())):
+        bad("periods", "expected an object of whole periods >= 1")
+    order = meta.get("order")
+    if order is not None and not (isinstance(order, list) and all(isinstance(x, str) for x in order)):
+        bad("order", "expected an array of instance names")
+    C = np.asarray(run.c, dtype=float)
+    if not np.all(np.isfinite(C)):
+        k, i = np.argwhere(~np.isfinite(C.reshape(len(run.t), -1)))[0]
+        raise ResultFileError(f"{where}: the gain follower{i + 1}.c is {C.reshape(len(run.t), -1)[k, i]} at t = "
+                              f"{run.t[k]:g} s; the gains of a run must be finite to predict it")
+
+
 def _first_crossing(scenario, step: float, st: LoopSettings, t, C, c_rtol: float):
     """``(t_cross, rho_max)``: the first time the frozen map at the gains ``C[k]`` (evaluated
     where they moved by ``c_rtol``) has ``rho >= 1``, interpolated linearly in ``rho`` from the
@@ -464,6 +530,7 @@ def predict(run, scenario, *, c_max: float = 20.0, settings: LoopSettings | None
     diverged (``None`` if it completed) is the observation.
     """
     label, run = _read_run(run)
+    check_run(label, run, scenario)
     st, step = LoopSettings.of_run(run.meta, scenario)
     st = dataclasses.replace(st, observer_u=observer_u)
     if settings is not None:
