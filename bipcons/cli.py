@@ -368,6 +368,15 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
         from distributed.security import Security
         security = Security(tls_ca_file=tls_ca_file, tls_client_cert=tls_cert,
                             tls_client_key=tls_key, require_encryption=True)
+    # checked before any work or folder: the address, the TLS files, a scheduler that answers
+    from .sweep.engine import capped_workers, check_scheduler
+    if scheduler:
+        if not scheduler.startswith("tls://") and security is not None:
+            fail(f"--tls-ca-file, --tls-cert and --tls-key go with a tls:// scheduler, not "
+                 f"{scheduler}")
+        check_scheduler(scheduler, security)
+    elif workers != 0:
+        workers = capped_workers(workers, lambda line: click.echo(line, err=True))
     csv_path = Path(out) / "sweep.csv"
     with OutputDir(out, SWEEP) as od:
         try:

@@ -278,6 +278,103 @@ def cores() -> int:
         return max(os.cpu_count() or 1, 1)
 
 
+WORKER_BYTES = 768 << 20   # a Dask worker, its point process and an FMU network, generously
+
+
+def capped_workers(requested: int | None, notice=None) -> int:
+    """The embedded cluster's workers: ``requested`` (default: one per core) reduced to the
+    cores and to what the available memory holds (:data:`WORKER_BYTES` each), with a notice
+    saying so; never below 1."""
+    from ..budget import available_memory
+    n = requested or cores()
+    free = available_memory()
+    by_memory = max(int(free // WORKER_BYTES), 1) if free else n
+    cap = max(min(cores(), by_memory), 1)
+    if n > cap and notice is not None:
+        why = (f"the {cores()} cores" if cap == cores() else
+               f"what {free / 2**30:.1f} GiB of free memory holds ({WORKER_BYTES >> 20} MiB a worker)")
+        notice(f"bipcons: --workers {n} is more than {why}: using {cap}")
+    return min(n, cap)
+
+
+def check_scheduler(address: str, security, *, timeout: float = 3.0) -> None:
+    """Refuse, before any work, a ``--scheduler`` address that is not ``tcp://HOST:PORT`` or
+    ``tls://HOST:PORT``, a ``tls://`` one without TLS credentials, unreadable or garbage PEM
+    files, or one where nothing answers within ``timeout`` s: :class:`SweepError` naming the
+    option (and the file)."""
+    import ssl
+
+    from distributed.comm.addressing import parse_address, parse_host_port
+    try:
+        scheme, loc = parse_address(address)
+        host, port = parse_host_port(loc)
+    except (ValueError, TypeError) as e:
+        raise SweepError(f"--scheduler {address!r}: not a scheduler address ({e}); expected "
+                         "tcp://HOST:PORT or tls://HOST:PORT") from None
+    if scheme not in ("tcp", "tls"):
+        raise SweepError(f"--scheduler {address!r}: the protocol {scheme}:// is not supported; "
+                         "expected tcp://HOST:PORT or tls://HOST:PORT")
+    if not isinstance(port, int) or not 0 < port < 65536:
+        raise SweepError(f"--scheduler {address!r}: the port must be in 1..65535")
+    if scheme == "tls":
+        import dask
+        ca = security.tls_ca_file if security is not None else dask.config.get("distributed.comm.tls.ca-file", None)
+        cert = (security.tls_client_cert if security is not None
+                else dask.config.get("distributed.comm.tls.client.cert", None))
+        key = (security.tls_client_key if security is not None
+               else dask.config.get("distributed.comm.tls.client.key", None))
+        if not ca or not cert:
+            raise SweepError(f"--scheduler {address}: a tls:// scheduler needs --tls-ca-file and "
+                             "--tls-cert (or Dask's distributed.comm.tls.* configuration)")
+        for option, path in (("--tls-ca-file", ca), ("--tls-cert", cert), ("--tls-key", key)):
+            if path:
+                from ..tomlfile import read_bytes_file
+                read_bytes_file(path, what="PEM file", error=SweepError, limit=1 << 20)
+        try:
+            ctx = ssl.create_default_context(cafile=ca)
+        except (ssl.SSLError, OSError, ValueError) as e:
+            raise SweepError(f"--tls-ca-file {ca}: not a CA certificate in PEM ({e})") from None
+        try:
+            ctx.load_cert_chain(cert, key)
+        except (ssl.SSLError, OSError, ValueError) as e:
+            raise SweepError(f"--tls-cert {cert}{f' / --tls-key {key}' if key else ''}: not a "
+                             f"certificate and its private key in PEM ({e})") from None
+    why = _identity(address, security, timeout)
+    if why:
+        raise SweepError(f"--scheduler {address}: no Dask scheduler answers there within "
+                         f"{timeout:g} s ({why})")
+
+
+def _identity(address: str, security, timeout: float) -> str:
+    """'' if a Dask scheduler at ``address`` answers its ``identity`` call within ``timeout``
+    s, else why not (a port that accepts connections is not a scheduler)."""
+    import asyncio
+
+    from distributed.comm import connect
+    from distributed.security import Security
+
+    async def ask():
+        args = (security or Security()).get_connection_args("client")
+        comm = await connect(address, timeout=timeout, **args)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    try:
+        reply = asyncio.run(asyncio.wait_for(ask(), timeout))
+    except (TimeoutError, asyncio.TimeoutError):
+        return "no answer"
+    except MemoryError:       # garbage read as a frame length
+        return "something answered, but not as a Dask scheduler"
+    except Exception as e:  # noqa: BLE001 - refused, reset, TLS, garbage: all say "not one"
+        return (str(e).splitlines() or [type(e).__name__])[0][:200] or type(e).__name__
+    if not (isinstance(reply, dict) and reply.get("type") == "Scheduler"):
+        return "something answered, but not as a Dask scheduler"
+    return ""
+
+
 def _store_remote(spec, k: int, result, od: OutputDir, on_row) -> bool:
     """Write a finished Dask point's files and row into its folder (``result``: what the task
     returned, or the exception of a lost worker). False for a point the stop cut short."""
@@ -476,7 +573,7 @@ def dask_client(*, workers, scheduler, security, dashboard, notice):
 def _remote_client(scheduler: str, security):
     """:func:`dask_client` on an existing scheduler (its workers are not ours to watch)."""
     from distributed import Client
-    client = Client(scheduler, security=security, timeout="20s")
+    client = Client(scheduler, security=security, timeout="5s")
     try:
         yield client, {"engine": "dask", "scheduler": scheduler}, (lambda: True), False
     finally:
