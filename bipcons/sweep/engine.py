@@ -326,7 +326,7 @@ def check_scheduler(address: str, security, *, timeout: float = 3.0) -> None:
         if not ca or not cert:
             raise SweepError(f"--scheduler {address}: a tls:// scheduler needs --tls-ca-file and "
                              "--tls-cert (or Dask's distributed.comm.tls.* configuration)")
-        for option, path in (("--tls-ca-file", ca), ("--tls-cert", cert), ("--tls-key", key)):
+        for path in (ca, cert, key):
             if path:
                 from ..tomlfile import read_bytes_file
                 read_bytes_file(path, what="PEM file", error=SweepError, limit=1 << 20)
