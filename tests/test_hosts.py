@@ -190,6 +190,33 @@ def _component(folder, name):
 
 
 @needs_loader
+def test_getters_before_initialisation_are_refused(paper_archive, programs, tmp_path):
+    """Issue 26: fmi2GetReal (and the other getters) in state 'instantiated' is refused, as the
+    FMI 2.0 co-simulation state machine (section 4.2.4) and the Reference FMUs say; from
+    initialisation mode on it is answered."""
+    _, folder = paper_archive
+    fmu = _component(folder, "plant_1")
+    _, _, _, vr = _extract(fmu, tmp_path / "probe")
+    x1 = vr["x[1]"]
+    script = f"""instantiate 0 plant1
+getreal 0 {x1}
+setup 0 0
+getreal 0 {x1}
+enter 0
+getreal 0 {x1}
+free 0
+"""
+    p, _ = _calls(programs, fmu, tmp_path, script)
+    assert p.returncode == 0, p.stderr
+    lines = [line.split(" = ")[0] for line in p.stdout.splitlines()]
+    refused = ("log plant1 3 plant1: fmi2GetReal is not allowed in state 'instantiated' (FMI 2.0 "
+               "co-simulation state machine): call refused")
+    assert lines[:7] == ["instantiate 0 plant1 -> 0", refused, f"getreal 0 {x1} -> 3",
+                         "setup 0 0 -> 0", refused, f"getreal 0 {x1} -> 3", "enter 0 -> 0"], p.stdout
+    assert lines[7].startswith(f"getreal 0 {x1} -> 0"), p.stdout
+
+
+@needs_loader
 def test_calls_out_of_order_are_refused_with_fmi2error(paper_archive, programs, tmp_path):
     _, folder = paper_archive
     fmu = _component(folder, "plant_1")

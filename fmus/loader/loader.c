@@ -71,9 +71,13 @@ static const char *const STATE_NAME[] = {
     "instantiated", "initialization mode", "step mode", "step failed (fmi2DoStep returned fmi2Discard)",
     "terminated", "error", "fatal"};
 #define ST(s) (1u << (s))
-#define READABLE (ST(S_INSTANTIATED) | ST(S_INIT) | ST(S_STEP) | ST(S_STEP_FAILED) | ST(S_TERMINATED) | ST(S_ERROR))
+/* The getters: from initialisation mode on, as the FMI 2.0 co-simulation state machine says
+   (section 4.2.4: fmi2GetXXX is not allowed in "instantiated"; the Reference FMUs refuse it
+   too). */
+#define READABLE (ST(S_INIT) | ST(S_STEP) | ST(S_STEP_FAILED) | ST(S_TERMINATED) | ST(S_ERROR))
+#define RESETTABLE (ST(S_INSTANTIATED) | READABLE)
 #define WRITABLE (ST(S_INSTANTIATED) | ST(S_INIT) | ST(S_STEP))
-#define NOT_FATAL (READABLE)
+#define NOT_FATAL (RESETTABLE)
 
 typedef struct Inst {
     fmi2Component real;               /* pythonfmu's component */
