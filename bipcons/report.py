@@ -25,6 +25,7 @@ import html
 import io
 import json
 import math
+import os
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -71,11 +72,14 @@ figcaption { font-size: 0.85em; color: #555; } .note { color: #555; font-size: 0
 def kind_of(folder: Path) -> str:
     """``"sweep"``, ``"stability"`` or ``"run"``."""
     folder = Path(folder)
-    if (folder / "sweep.json").is_file() or (folder / "sweep.csv").is_file():
+
+    def there(name):   # any entry of the name (a FIFO too: the guarded reader then names it)
+        return os.path.lexists(folder / name) and not (folder / name).is_dir()
+    if there("sweep.json") or there("sweep.csv"):
         return "sweep"
-    if (folder / "stability.json").is_file():
+    if there("stability.json"):
         return "stability"
-    if (folder / "meta.json").is_file() and (folder / "metrics.json").is_file():
+    if there("meta.json") and there("metrics.json"):
         return "run"
     raise ReportError(f"{folder}: not a run (meta.json + metrics.json), a stability analysis "
                       "(stability.json) or a sweep (sweep.json) folder")
@@ -214,7 +218,7 @@ def _drawn_figures(folder: Path) -> str:
     from .plot import FIGURES, save
     from .results import SimResult
     table = next((p for p in (folder / "timeseries.parquet", folder / "timeseries.csv")
-                  if p.is_file()), None)
+                  if os.path.lexists(p)), None)    # a FIFO too: SimResult.read names it
     if table is None:
         return "<p class='note'>No plots/ and no time series in this folder.</p>"
     result = SimResult.read(table)

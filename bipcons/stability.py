@@ -467,11 +467,9 @@ def check_run(label, run, scenario) -> None:
             and 0 <= v.get("delay", 0) <= 10**6 for v in links.values()):
         bad("links", "expected an object of links, each with a whole delay in [0, 1e6] steps")
     agent = {k for k, a in link_names(scenario.graph, scenario.gains.leader_observer).items() if a}
-    if links and set(links) != agent:
-        extra, missing = sorted(set(links) - agent), sorted(agent - set(links))
-        bad("links", "another network: " + "; ".join(
-            ([f"{', '.join(extra[:3])} not in the scenario's graph"] if extra else [])
-            + ([f"no {', '.join(missing[:3])}"] if missing else [])))
+    extra = sorted(set(links) - agent)      # meta.json lists the links with a delay or loss
+    if extra:
+        bad("links", f"another network: {', '.join(extra[:3])} not in the scenario's graph")
     for e in meta.get("events") or []:
         if not (isinstance(e, dict) and isinstance(e.get("link"), str) and isinstance(e.get("weight"), (int, float))
                 and not isinstance(e.get("weight"), bool) and math.isfinite(e["weight"])):

@@ -160,3 +160,144 @@ def test_read_json_and_read_csv_rows_refuse_what_is_not_a_file(tmp_path):
     with pytest.raises(ResultFileError) as e:
         read_csv_rows(tmp_path / "t.csv")
     assert str(e.value) == f"{tmp_path / 't.csv'}: empty, expected a header line"
+
+
+# --------------------------------------------------------------------------- issue 26
+# Every file bipcons reads back goes through the guarded reader: regular files only (a FIFO or
+# /dev/zero under its name is refused at once, never read), a size cap, a JSON nesting cap
+# (64), integer literals of at most 20 digits; shapes checked against the table before any
+# column name is made. Each case: one line naming the file, exit 2, in well under a second.
+def _fifo(p: Path):
+    import os
+    p.unlink(missing_ok=True)
+    os.mkfifo(p)
+
+
+def _zero(p: Path):
+    p.unlink(missing_ok=True)
+    p.symlink_to("/dev/zero")
+
+
+def _meta(folder: Path, **changes):
+    d = folder
+    meta = json.loads((d / "meta.json").read_text())
+    for k, v in changes.items():
+        if "." in k:
+            a, b = k.split(".")
+            meta[a][b] = v
+        else:
+            meta[k] = v
+    (d / "meta.json").write_text(json.dumps(meta))
+
+
+DEEP = "[" * 100_000 + "]" * 100_000
+READ_CASES = [
+    ("fifo meta.json", lambda d: _fifo(d / "meta.json"),
+     "{d}/meta.json: is a FIFO (named pipe), not a results file"),
+    ("/dev/zero meta.json", lambda d: _zero(d / "meta.json"),
+     "{d}/meta.json: is a character device, not a results file"),
+    ("fifo png", lambda d: ((d / "plots").mkdir(), _fifo(d / "plots" / "x.png")),
+     "{d}/plots/x.png: is a FIFO (named pipe), not a figure"),
+    ("/dev/zero png", lambda d: ((d / "plots").mkdir(), _zero(d / "plots" / "x.png")),
+     "{d}/plots/x.png: is a character device, not a figure"),
+    ("fifo chart", lambda d: (_only(d, {"stability.json": json.dumps(
+        {"h": [0.001], "c": [1.0], "rho": [[0.5]], "c_star": [None]})}),
+        _fifo(d / "stability_chart.png")),
+     "{d}/stability_chart.png: is a FIFO (named pipe), not a figure"),
+    ("fifo table", lambda d: _fifo(d / "timeseries.parquet"),
+     "{d}/timeseries.parquet: is a FIFO (named pipe), not a results file"),
+    ("deep meta.json", lambda d: (d / "meta.json").write_text(DEEP),
+     "{d}/meta.json: arrays or objects nested more than 64 levels deep: damaged or not "
+     "written by bipcons"),
+    ("long integer in metrics.json", lambda d: (d / "metrics.json").write_text(
+        '{"t_end": 1' + "0" * 5000 + "}"),
+     "{d}/metrics.json: an integer literal of 5001 digits (at most 20): damaged or not "
+     "written by bipcons"),
+    ("absurd shape", lambda d: _meta(d, **{"shapes.x": [4, 10**8]}),
+     "{d}/meta.json: shapes.x = [4, 100000000] asks for 400,000,000 columns but "
+     "{d}/timeseries.parquet has 51"),
+    ("empty shape", lambda d: _meta(d, **{"shapes.x0": []}),
+     "{d}/meta.json: shapes.x0: expected a non-empty array of positive integers"),
+    ("fifo stability.json", lambda d: (_only(d, {}), _fifo(d / "stability.json")),
+     "{d}/stability.json: is a FIFO (named pipe), not a results file"),
+    ("fifo sweep.json", lambda d: (_only(d, {"sweep.csv": "point,status\n"}), _fifo(d / "sweep.json")),
+     "{d}/sweep.json: is a FIFO (named pipe), not a results file"),
+    ("deep sweep.json", lambda d: _only(d, {"sweep.json": DEEP, "sweep.csv": "point,status\n"}),
+     "{d}/sweep.json: arrays or objects nested more than 64 levels deep: damaged or not "
+     "written by bipcons"),
+]
+
+
+@pytest.mark.parametrize("damage, message", [c[1:] for c in READ_CASES], ids=[c[0] for c in READ_CASES])
+def test_report_reads_back_through_the_guarded_reader(damage, message, run_folder, tmp_path, bipcons):
+    import time
+    d = _copy(run_folder, tmp_path)
+    damage(d)
+    t0 = time.perf_counter()
+    code, lines = bipcons("report", d)
+    assert (code, lines) == (2, [f"bipcons: error: {message.format(d=d)}"])
+    assert time.perf_counter() - t0 < 5
+
+
+def _nan_gain(d: Path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    t = pq.read_table(d / "timeseries.parquet")
+    k = t.column_names.index("follower2.c")
+    col = t.column(k).to_numpy().copy()
+    col[3] = float("nan")
+    pq.write_table(t.set_column(k, "follower2.c", pa.array(col)), d / "timeseries.parquet")
+
+
+def _no_sample(d: Path):
+    import pyarrow.parquet as pq
+    t = pq.read_table(d / "timeseries.parquet")
+    pq.write_table(t.slice(0, 0), d / "timeseries.parquet")
+    _meta(d, n_samples=0)
+
+
+RUN_CASES = [
+    ("another scenario", lambda d: _meta(d, scenario="three_state"),
+     "--run {d}: meta.json: scenario: a run of scenario 'three_state', not 'paper'"),
+    ("another partition", lambda d: _meta(d, d=[1, -1, -1, -1]),
+     "--run {d}: meta.json: d: the partition [1, -1, -1, -1] is not the scenario's [1, 1, -1, -1]"),
+    ("another network", lambda d: _meta(d, links={"follower2->follower1": {"delay": 1, "loss": 0.0},
+                                                  "follower1->follower2": {"delay": 1, "loss": 0.0}}),
+     "--run {d}: meta.json: links: another network: follower1->follower2 not in the scenario's graph"),
+    ("a word for h", lambda d: _meta(d, h="fast"),
+     "--run {d}: meta.json: h: expected a finite number > 0 (the communication step), got 'fast'"),
+    ("a bogus scheme", lambda d: _meta(d, scheme="warp"),
+     "--run {d}: meta.json: scheme: expected 'jacobi' or 'gauss-seidel', got 'warp'"),
+    ("a word for a delay", lambda d: _meta(d, links={"leader->follower1": {"delay": "x"}}),
+     "--run {d}: meta.json: links: expected an object of links, each with a whole delay in "
+     "[0, 1e6] steps"),
+    ("NaN gains", _nan_gain,
+     "--run {d}: the gain follower2.c is nan at t = 0.03 s; the gains of a run must be finite to "
+     "predict it"),
+    ("no sample", _no_sample,
+     "--run {d}: meta.json: n_samples: 0: a run without a sample cannot be predicted"),
+]
+
+
+@pytest.mark.parametrize("damage, message", [c[1:] for c in RUN_CASES], ids=[c[0] for c in RUN_CASES])
+def test_stability_refuses_a_run_that_is_not_the_scenarios(damage, message, run_folder, tmp_path,
+                                                          bipcons, monkeypatch):
+    """Issue 26: a run of another scenario (or network, partition) was predicted, exit 0; a bad
+    field of its meta.json gave a message naming neither the folder nor the field."""
+    import bipcons.stability as S
+    monkeypatch.setattr(S, "analyse", lambda *a, **k: pytest.fail("computed"))
+    d = _copy(run_folder, tmp_path)
+    damage(d)
+    code, lines = bipcons("stability", P, "--out", tmp_path / "st", "--run", d)
+    assert (code, lines) == (2, [f"bipcons: error: {message.format(d=d)}"])
+    assert not (tmp_path / "st").exists()
+
+
+def test_a_run_of_the_scenario_at_another_step_is_accepted(run_folder, tmp_path):
+    """Leniency (documented): a run at another step of the same scenario is what --run is for
+    (each run is predicted at its own step: README, `--run results/h5`)."""
+    from bipcons.scenario import load
+    from bipcons.stability import check_run
+    d = _copy(run_folder, tmp_path)
+    _meta(d, h=0.005)
+    check_run(str(d), SimResult.read(d / "timeseries.parquet"), load(P))
