@@ -157,50 +157,54 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
         from .outdir import OutputFile
         target = OutputFile(write, check=written_by_design, option="--write",
                             protect=[scenario]).open()
-    with design_errors(scenario):
-        d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
-                         sigma=sigma, sigma_alt=sigma_alt, observer=observer)
-    obs, ctl = d.observer, d.controller
-    out = {"scenario": s.name, **d.to_dict()}
-    checks = []
-    if check_paper:
+    try:
         with design_errors(scenario):
-            checks = lmi.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
-                                        P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
-                                        W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
-        out["check"] = [c.to_dict() for c in checks]
-    if target is not None:
-        out["written"] = str(target.write(d.text()))
-        target.close()
-    if as_json:
-        click.echo(json.dumps(out, indent=2, allow_nan=False))
-        return
-    np.set_printoptions(precision=4, suppress=True)
-    click.echo(f"Theorem 1 (observer), {obs.solver} {obs.status}, scalars {obs.scalars}:")
-    click.echo(f"  Lbar =\n{obs.Lbar}")
-    click.echo(f"  certificate: LMI max eig {obs.lmi_max_eig:.4g} (<= -eps), lambda_min(M) - 1 = "
-               f"{obs.M_min_eig - 1:.3g}; error eigenvalues {np.round(obs.error_eigs, 3)}"
-               f"{'; certified' if obs.certified else '; NOT certified'}")
-    click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
-    if ctl.scalars["objective"] == "decay":
-        click.echo(f"  decay rates: alpha = {ctl.scalars['alpha39']:.4g} for (39), "
-                   f"{ctl.scalars['alpha40']:.4g} for (40) (the largest with eps I <= Q <= I)")
-    click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")
-    for rep in (ctl.lmi39, ctl.lmi40):
-        click.echo(f"  {rep.name}: LMI max eig {rep.lmi_max_eig:.4g}, lambda(Q) in [{rep.Q_min_eig:.3g}, {rep.Q_max_eig:.3g}], "
-                   f"{rep.status}{', certified' if rep.certified else ', NOT certified'}")
-    click.echo(f"  leader-observer error eigenvalues (A - rho B B^T P2): "
-               f"{np.round(ctl.leader_error_eigs, 3)}")
-    if checks:
-        click.echo("Check of the scenario's given matrices:")
-        for c in checks:
-            click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
-                       f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
-    if d.cap is not None:
-        for line in cap_lines(d.cap, d.scenario, d.step_observer):
-            click.echo(line)
-    if write is not None:
-        click.echo(f"design: wrote {write}", err=True)
+            d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
+                             sigma=sigma, sigma_alt=sigma_alt, observer=observer)
+        obs, ctl = d.observer, d.controller
+        out = {"scenario": s.name, **d.to_dict()}
+        checks = []
+        if check_paper:
+            with design_errors(scenario):
+                checks = lmi.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
+                                            P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
+                                            W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
+            out["check"] = [c.to_dict() for c in checks]
+        if target is not None:
+            out["written"] = str(target.write(d.text()))
+        if as_json:
+            click.echo(json.dumps(out, indent=2, allow_nan=False))
+            return
+        np.set_printoptions(precision=4, suppress=True)
+        click.echo(f"Theorem 1 (observer), {obs.solver} {obs.status}, scalars {obs.scalars}:")
+        click.echo(f"  Lbar =\n{obs.Lbar}")
+        click.echo(f"  certificate: LMI max eig {obs.lmi_max_eig:.4g} (<= -eps), lambda_min(M) - 1 = "
+                   f"{obs.M_min_eig - 1:.3g}; error eigenvalues {np.round(obs.error_eigs, 3)}"
+                   f"{'; certified' if obs.certified else '; NOT certified'}")
+        click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
+        if ctl.scalars["objective"] == "decay":
+            click.echo(f"  decay rates: alpha = {ctl.scalars['alpha39']:.4g} for (39), "
+                       f"{ctl.scalars['alpha40']:.4g} for (40) (the largest with eps I <= Q <= I)")
+        click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")
+        for rep in (ctl.lmi39, ctl.lmi40):
+            click.echo(f"  {rep.name}: LMI max eig {rep.lmi_max_eig:.4g}, lambda(Q) in "
+                       f"[{rep.Q_min_eig:.3g}, {rep.Q_max_eig:.3g}], {rep.status}"
+                       f"{', certified' if rep.certified else ', NOT certified'}")
+        click.echo(f"  leader-observer error eigenvalues (A - rho B B^T P2): "
+                   f"{np.round(ctl.leader_error_eigs, 3)}")
+        if checks:
+            click.echo("Check of the scenario's given matrices:")
+            for c in checks:
+                click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
+                           f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
+        if d.cap is not None:
+            for line in cap_lines(d.cap, d.scenario, d.step_observer):
+                click.echo(line)
+        if write is not None:
+            click.echo(f"design: wrote {write}", err=True)
+    finally:
+        if target is not None:
+            target.close()
 
 
 def _run_options(f):
