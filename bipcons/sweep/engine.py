@@ -230,8 +230,9 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
         rowfile = out / "row.json"
         row = None
         if rowfile.is_file():
-            with contextlib.suppress(ValueError, OSError):
-                row = json.loads(rowfile.read_text())
+            from ..results import ROW, ResultFileError, read_json
+            with contextlib.suppress(ResultFileError):     # the guarded reader (issue 26)
+                row = read_json(rowfile, ROW, what="sweep row")
         if not isinstance(row, dict):
             err = (tmp / "child.log").read_text(errors="replace").strip().splitlines()
             why = err[-1] if err else ""
@@ -292,7 +293,7 @@ def capped_workers(requested: int | None, notice=None) -> int:
     cap = max(min(cores(), by_memory), 1)
     if n > cap and notice is not None:
         why = (f"the {cores()} cores" if cap == cores() else
-               f"what {free / 2**30:.1f} GiB of free memory holds ({WORKER_BYTES >> 20} MiB a worker)")
+               f"what {(free or 0) / 2**30:.1f} GiB of free memory holds ({WORKER_BYTES >> 20} MiB a worker)")
         notice(f"bipcons: --workers {n} is more than {why}: using {cap}")
     return min(n, cap)
 
