@@ -303,6 +303,9 @@ OPTION_CASES = [
       "--tls-ca-file", "{pem}", "--tls-cert", "{pem}"],
      "--tls-ca-file, --tls-cert and --tls-key go with a tls:// scheduler, not tcp://127.0.0.1:8786"),
     (["sweep", SWEEP, "--out", "{out}", "--scheduler", "tls://127.0.0.1:8786",
+      "--tls-ca-file", "{fifo}", "--tls-cert", "{pem}"],
+     "--tls-ca-file {fifo}: is a FIFO (named pipe), not a PEM file"),
+    (["sweep", SWEEP, "--out", "{out}", "--scheduler", "tls://127.0.0.1:8786",
       "--tls-ca-file", "{pem}", "--tls-cert", "{pem}"],
      "--tls-ca-file {pem}: not a CA certificate in PEM ([X509: NO_CERTIFICATE_OR_CRL_FOUND] no "
      "certificate or crl found (_ssl.c:"),
@@ -313,8 +316,9 @@ OPTION_CASES = [
 def test_an_option_value_is_one_line_naming_the_option(args, message, tmp_path, bipcons):
     pem = tmp_path / "garbage.pem"
     pem.write_text("garbage\n")
+    os.mkfifo(tmp_path / "ca.pem")
     out = tmp_path / "out"
-    fill = {"out": out, "pem": pem}
+    fill = {"out": out, "pem": pem, "fifo": tmp_path / "ca.pem"}
     code, lines = bipcons(*[str(a).format(**fill) for a in args])
     expected = f"bipcons: error: {message.format(**fill)}"
     assert code == 2 and len(lines) == 1, lines

@@ -327,10 +327,13 @@ def check_scheduler(address: str, security, *, timeout: float = 3.0) -> None:
         if not ca or not cert:
             raise SweepError(f"--scheduler {address}: a tls:// scheduler needs --tls-ca-file and "
                              "--tls-cert (or Dask's distributed.comm.tls.* configuration)")
-        for path in (ca, cert, key):
-            if path:
-                from ..tomlfile import read_bytes_file
-                read_bytes_file(path, what="PEM file", error=SweepError, limit=1 << 20)
+        from ..tomlfile import read_bytes_file
+        for option, path in (("--tls-ca-file", ca), ("--tls-cert", cert), ("--tls-key", key)):
+            if path:                  # a FIFO or a device would block the TLS setup
+                try:
+                    read_bytes_file(path, what="PEM file", error=SweepError, limit=1 << 20)
+                except SweepError as e:
+                    raise SweepError(f"{option} {e}") from None
         try:
             ctx = ssl.create_default_context(cafile=ca)
         except (ssl.SSLError, OSError, ValueError) as e:
