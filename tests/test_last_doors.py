@@ -204,6 +204,16 @@ def _folder(tmp_path, kind) -> tuple[str, list, str]:
     if kind == "fifo_meta":
         os.mkfifo(mine / "meta.json")
         return "run", ["meta.json: is a FIFO (named pipe), not a file bipcons writes"], "replace"
+    if kind == "fifo_ssp":
+        os.mkfifo(mine / "paper.ssp")
+        return "export", ["paper.ssp: a FIFO (named pipe), not an archive"], "export"
+    if kind == "zero_sweep_json":
+        (mine / "sweep.json").symlink_to("/dev/zero")
+        (mine / "sweep.csv").write_text("point,status\n")
+        return "sweep", ["sweep.json: a symbolic link"], "sweep"
+    if kind == "fifo_sweep_json":
+        os.mkfifo(mine / "sweep.json")
+        return "sweep", ["sweep.json: is a FIFO (named pipe), not a file bipcons writes"], "sweep"
     if kind == "foreign_ssp":
         _foreign_zip(mine / "paper.ssp", "SystemStructure.ssd", '<ssd generationTool="other"/>')
         return "export", ["paper.ssp: its SystemStructure.ssd was not written by bipcons"], "export"
@@ -220,7 +230,8 @@ def _folder(tmp_path, kind) -> tuple[str, list, str]:
     raise AssertionError(kind)
 
 
-FOLDER_CASES = ["run_names", "stability_chart", "symlink", "fifo_meta", "foreign_ssp",
+FOLDER_CASES = ["run_names", "stability_chart", "symlink", "fifo_meta", "fifo_ssp", "zero_sweep_json",
+                "fifo_sweep_json", "foreign_ssp",
                 "foreign_fmu", "big_member", "not_utf8_names"]
 
 
@@ -230,16 +241,17 @@ def test_an_output_folder_of_someone_else_is_refused(kind, tmp_path, bipcons):
     files in among a user's own timeseries.csv, plots/, report.html, metrics.json."""
     command, listed, how = _folder(tmp_path, kind)
     mine = tmp_path / "mine"
-    before = {p.name: p.read_bytes() for p in mine.iterdir() if p.is_file() and not p.is_fifo()}
-    args = [command, P, "--out", mine] + (["--h", "0.001", "--c", "1"] if command == "stability" else [])
+    before = {p.name: p.read_bytes() for p in mine.iterdir() if p.is_file() and not p.is_symlink()}
+    args = [command, SWEEP if command == "sweep" else P, "--out", mine] + (
+        ["--h", "0.001", "--c", "1"] if command == "stability" else [])
     t0 = time.perf_counter()
     code, lines = bipcons(*args)
     why = ("bipcons replaces its output folder as a whole" if how == "replace"
-           else "bipcons export writes only its own files there")
+           else f"bipcons {how} writes only its own files there")
     assert (code, lines) == (2, [f"bipcons: error: --out {mine}: holds files bipcons did not write "
                                  f"({', '.join(listed)}); {why}: choose a new or empty folder"])
     assert time.perf_counter() - t0 < 5
-    assert {p.name: p.read_bytes() for p in mine.iterdir() if p.is_file() and not p.is_fifo()} == before
+    assert {p.name: p.read_bytes() for p in mine.iterdir() if p.is_file() and not p.is_symlink()} == before
 
 
 def test_export_accepts_its_own_fmu_cache_in_the_folder(tmp_path):
