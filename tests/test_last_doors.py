@@ -416,10 +416,12 @@ def test_a_signal_after_the_last_check_is_not_exit_0(monkeypatch, capsys):
 
 # --------------------------------------------------------------------------- signals in a compile
 FAKE_CC = """#!/bin/sh
-# a compiler that leaves its temporary files in $TMPDIR and takes its time
+# a compiler that leaves its temporary files in $TMPDIR, takes its time and fails (as cc does
+# when a signal reaches it)
 echo $$ > "{pidfile}"
 touch "$TMPDIR/ccFAKE.s" "$TMPDIR/ccFAKE.o"
-exec sleep 60
+sleep {sleep}
+exit 1
 """
 
 
@@ -432,7 +434,9 @@ def test_a_signal_while_the_loader_compiles_is_an_interrupt(command, signum, tmp
     if loader.unavailable():
         pytest.skip(loader.unavailable())
     cc, pidfile, tmp = tmp_path / "cc", tmp_path / "cc.pid", tmp_path / "tmp"
-    cc.write_text(FAKE_CC.format(pidfile=pidfile))
+    # build-fmus (immediate): the signal ends the compiler at once; run (polling): the compile
+    # finishes (here: fails), and that failure is reported as the interrupt it is
+    cc.write_text(FAKE_CC.format(pidfile=pidfile, sleep=60 if command == "build-fmus" else 1))
     cc.chmod(0o755)
     tmp.mkdir()
     env = dict(os.environ, CC=str(cc), TMPDIR=str(tmp))

@@ -134,9 +134,11 @@ def run_tool(cmd: list, tmp: Path, *, what: str) -> tuple[int, str]:
 
     Its temporary files (``cc*.s``, ``cc*.o``, ...) go to ``tmp`` (``TMPDIR``), a folder the
     caller owns and removes; it runs in a session of its own, so a Ctrl-C at the terminal
-    reaches bipcons only: a signal ends the tool's whole process group (at once inside
-    :func:`bipcons.interrupt.immediate`; within 0.1 s when it is only recorded, by a polling
-    command), then stops the command as an interrupt (exit 128 + the signal), never as a
+    reaches bipcons only. Inside :func:`bipcons.interrupt.immediate` a signal ends the tool's
+    whole process group at once; in a polling command (``run``, a sweep) it is only recorded:
+    the tool finishes (a second or so; its FMU is complete and cached) and the command stops at
+    its next poll. A tool that fails because of a signal (killed, or failing with one recorded)
+    is an interrupt (:class:`~bipcons.errors.Interrupted`, exit 128 + the signal), never a
     failed compile."""
     from ... import interrupt
     from ...errors import Interrupted
@@ -144,23 +146,16 @@ def run_tool(cmd: list, tmp: Path, *, what: str) -> tuple[int, str]:
     p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
     try:
-        while True:
-            try:
-                _out, err = p.communicate(timeout=0.1)
-                break
-            except subprocess.TimeoutExpired:
-                if interrupt.requested() is not None:   # a polling command: stop the tool
-                    _end_group(p)
-                    _out, err = p.communicate()
-                    break
-    except BaseException:
+        _out, err = p.communicate()
+    except BaseException:            # interrupt.Stop (immediate()), KeyboardInterrupt
         _end_group(p)
         raise
-    sig = interrupt.requested()
-    if sig is None and p.returncode < 0 and -p.returncode in interrupt.SIGNALS:
-        sig = -p.returncode          # killed from outside its session
-    if sig is not None:
-        raise Interrupted(f"interrupted by {interrupt.signal_name(sig)} {what}", signal=sig)
+    if p.returncode != 0:            # failed: because of a signal, it is an interrupt
+        sig = interrupt.requested()
+        if sig is None and p.returncode < 0 and -p.returncode in interrupt.SIGNALS:
+            sig = -p.returncode      # killed from outside its session
+        if sig is not None:
+            raise Interrupted(f"interrupted by {interrupt.signal_name(sig)} {what}", signal=sig)
     return p.returncode, err
 
 
