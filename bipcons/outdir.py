@@ -70,7 +70,7 @@ __all__ = ["OutputDir", "OutputFile", "Layout", "RUN", "STABILITY", "SWEEP", "EX
 
 PLOTS_BYTES = 4 << 20    # six PNG figures, generously
 PROBE_BYTES = 64 << 10
-SIGNATURE_BYTES = 256 << 20   # an identifying JSON file larger than this is not ours
+SIGNATURE_BYTES = 64 << 20    # an identifying JSON file larger than this is not ours
 ZIP_MEMBER_BYTES = 16 << 20   # the identifying member of an archive is read only up to this
 MARKER = ".bipcons-temporary"  # inside every temporary folder bipcons creates
 

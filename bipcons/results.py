@@ -38,6 +38,8 @@ __all__ = ["SimResult", "versions", "ResultFileError", "read_json", "read_csv_ro
            "read_text", "META", "METRICS", "STABILITY", "SWEEP", "ROW", "ENGINE"]
 
 MAX_FILE_BYTES = 1 << 30     # a results file larger than this is not one bipcons wrote
+MAX_JSON_BYTES = 64 << 20    # a JSON file bipcons writes is at most a few MB (a chart of 1e5 points)
+MAX_CSV_BYTES = 256 << 20    # sweep.csv: 1e4 rows of a few hundred bytes
 
 
 class ResultFileError(BipconsError, ValueError):
@@ -113,7 +115,8 @@ def read_json(path, schema: dict | None = None, *, what: str = "file") -> dict:
     """A JSON object read from ``path`` and checked against ``schema`` (see :data:`META`):
     :class:`ResultFileError` naming the file, the field and what was expected."""
     path = Path(path)
-    data = load_json(read_text(path), path, error=ResultFileError, parse_constant=_reject_constant)
+    data = load_json(read_text(path, limit=MAX_JSON_BYTES), path, error=ResultFileError,
+                     parse_constant=_reject_constant)
     if not isinstance(data, dict):
         raise ResultFileError(f"{path}: {_kind(data)}, expected the JSON object of a bipcons "
                               f"{what}")
@@ -132,7 +135,7 @@ def read_csv_rows(path, *, required: tuple = ()) -> tuple[list[str], list[dict]]
     """The header and rows (strings) of a CSV file bipcons wrote: UTF-8, well formed, every
     row as long as the header, the ``required`` columns present."""
     path = Path(path)
-    text = read_text(path)
+    text = read_text(path, limit=MAX_CSV_BYTES)
     if "\0" in text:
         raise ResultFileError(f"{path}: holds NUL bytes: damaged or not written by bipcons")
     try:

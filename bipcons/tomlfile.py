@@ -92,20 +92,18 @@ def _size(n: int, *, limit: bool = False) -> str:
     return f"{n:,} bytes"
 
 
-_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
 _LONG_INT = re.compile(r"(?<![\w.])[+-]?\d{%d,}(?![\w.])" % 4300)
 
 
-def _json_depth(text: str) -> int:
-    """How deeply the arrays and objects of a JSON text nest (strings skipped)."""
-    depth = deepest = 0
-    for ch in re.findall(r"[\[\]{}]", _STRING.sub("", text)):
-        if ch in "[{":
-            depth += 1
-            deepest = max(deepest, depth)
-        else:
-            depth -= 1
-    return deepest
+def _too_deep(value, limit: int) -> bool:
+    """Do the arrays and objects of a parsed JSON value nest more than ``limit`` levels?"""
+    level = [value]
+    for _ in range(limit):
+        level = [x for v in level for x in (v.values() if isinstance(v, dict) else v)
+                 if isinstance(x, (dict, list))]
+        if not level:
+            return False
+    return True
 
 
 def _json_int(literal: str) -> int:
@@ -122,19 +120,20 @@ def load_json(text: str, path, *, error=ValueError, parse_constant=None):
     """``json.loads(text)`` with guards: nesting deeper than :data:`MAX_JSON_DEPTH` levels and
     an integer literal of more than :data:`MAX_INT_DIGITS` digits raise ``error`` naming
     ``path`` (before anything deep is built); invalid JSON too."""
-    if _json_depth(text) > MAX_JSON_DEPTH:
-        raise error(f"{path}: arrays or objects nested more than {MAX_JSON_DEPTH} levels deep: "
-                    "damaged or not written by bipcons")
+    deep = error(f"{path}: arrays or objects nested more than {MAX_JSON_DEPTH} levels deep: "
+                 "damaged or not written by bipcons")
     try:
-        return json.loads(text, parse_int=_json_int, parse_constant=parse_constant)
+        data = json.loads(text, parse_int=_json_int, parse_constant=parse_constant)
+    except RecursionError:        # deeper than the interpreter's limit: refused as too deep
+        raise deep from None
     except _IntTooLong as e:
         raise error(f"{path}: an integer literal of {e.args[0]} digits (at most "
                     f"{MAX_INT_DIGITS}): damaged or not written by bipcons") from None
-    except RecursionError:
-        raise error(f"{path}: arrays or objects nested too deeply: damaged or not written by "
-                    "bipcons") from None
     except ValueError as e:
         raise error(f"{path}: not valid JSON ({e}): damaged or not written by bipcons") from None
+    if isinstance(data, (dict, list)) and _too_deep(data, MAX_JSON_DEPTH):
+        raise deep
+    return data
 
 
 def parse(text: str, path: str, *, error=ValueError) -> dict:

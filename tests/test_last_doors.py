@@ -147,6 +147,33 @@ def test_a_file_design_wrote_is_replaced_atomically(tmp_path, monkeypatch):
     assert p.read_bytes() == old and sorted(q.name for q in tmp_path.iterdir()) == ["mine.toml"]
 
 
+def test_report_out_never_writes_through_a_link_or_into_a_special_file(tmp_path):
+    """`report --out FILE` follows the same rule as --write (bipcons.outdir.OutputFile)."""
+    page = tmp_path / "page.html"
+    page.write_text("<!DOCTYPE html><meta name='generator' content='bipcons 1'>")
+    (tmp_path / "link.html").symlink_to(page)
+    with pytest.raises(OutputError) as e:
+        O.OutputFile(tmp_path / "link.html").open()
+    assert str(e.value) == (f"--out {tmp_path / 'link.html'}: is a symbolic link (to {page}); "
+                            "bipcons never writes through one: give the file's own name")
+    with pytest.raises(OutputError) as e:
+        O.OutputFile("/dev/null").open()
+    assert str(e.value) == "--out /dev/null: is a character device; bipcons writes only regular files"
+    with O.OutputFile(page) as f:                 # a page bipcons wrote: replaced
+        f.write("<!DOCTYPE html>new")
+    assert page.read_text() == "<!DOCTYPE html>new"
+
+
+def test_a_large_json_result_is_refused_before_it_is_read(tmp_path):
+    from bipcons.results import META, ResultFileError, read_json
+    big = tmp_path / "meta.json"
+    with open(big, "wb") as fh:
+        fh.truncate((64 << 20) + 1)               # sparse: no disk used
+    with pytest.raises(ResultFileError) as e:
+        read_json(big, META, what="meta.json")
+    assert str(e.value) == f"{big}: is 64.0 MiB; a results file may be at most 64 MiB"
+
+
 # --------------------------------------------------------------------------- output folders
 def test_a_lookalike_sibling_is_never_deleted(tmp_path):
     """The issue: `run --out DIR` removed the user's `.DIR.tmp-2024/` (a backup). Only marked
