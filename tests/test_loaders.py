@@ -269,8 +269,11 @@ RUN_CASES = [
     ("a bogus scheme", lambda d: _meta(d, scheme="warp"),
      "--run {d}: meta.json: scheme: expected 'jacobi' or 'gauss-seidel', got 'warp'"),
     ("a word for a delay", lambda d: _meta(d, links={"leader->follower1": {"delay": "x"}}),
-     "--run {d}: meta.json: links: expected an object of links, each with a whole delay in "
-     "[0, 1e6] steps"),
+     "--run {d}: meta.json: links.leader->follower1.delay: expected a whole number of steps in "
+     "[0, 1e6], got 'x'"),
+    ("a delay distribution", lambda d: _meta(d, links={"leader->follower1": {"delay": {"0": 0.5, "1": 0.5}}}),
+     "--run {d}: meta.json: links.leader->follower1.delay: a delay distribution; the chart "
+     "predicts runs whose links have fixed delays"),
     ("NaN gains", _nan_gain,
      "--run {d}: the gain follower2.c is nan at t = 0.03 s; the gains of a run must be finite to "
      "predict it"),
