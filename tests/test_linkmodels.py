@@ -476,18 +476,18 @@ def test_validate_prints_the_models(capsys, monkeypatch, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--delay-pmf", "0:0.7"], "Invalid value for '--delay-pmf': '0:0.7': the probabilities sum "
+    (["--delay-pmf", "0:0.7"], "--delay-pmf: '0:0.7': the probabilities sum "
      "to 0.7, expected 1 (within 1e-9)"),
-    (["--delay-pmf", "0:1.5,1:-0.5"], "Invalid value for '--delay-pmf': '0:1.5,1:-0.5': delay 0: "
+    (["--delay-pmf", "0:1.5,1:-0.5"], "--delay-pmf: '0:1.5,1:-0.5': delay 0: "
      "must be in [0, 1], got 1.5"),
-    (["--delay-pmf", "0.5"], "Invalid value for '--delay-pmf': '0.5': expected DELAY:PROBABILITY "
+    (["--delay-pmf", "0.5"], "--delay-pmf: '0.5': expected DELAY:PROBABILITY "
      "pairs separated by commas, e.g. 0:0.7,1:0.2,3:0.1"),
-    (["--burst", "0.1,1.5"], "Invalid value for '--burst': '0.1,1.5': p_bg: must be <= 1, got 1.5"),
-    (["--burst", "0.1"], "Invalid value for '--burst': '0.1': expected 2 or 4 numbers (P_GB,P_BG"
+    (["--burst", "0.1,1.5"], "--burst: '0.1,1.5': p_bg: must be <= 1, got 1.5"),
+    (["--burst", "0.1"], "--burst: '0.1': expected 2 or 4 numbers (P_GB,P_BG"
      "[,LOSS_GOOD,LOSS_BAD]), got 1"),
-    (["--schedule", "4:0,5"], "Invalid value for '--schedule': '4:0,5': deliver[1]: must be < "
+    (["--schedule", "4:0,5"], "--schedule: '4:0,5': deliver[1]: must be < "
      "period = 4, got 5"),
-    (["--quantizer", "log:0.9"], "Invalid value for '--quantizer': 'log:0.9': expected "
+    (["--quantizer", "log:0.9"], "--quantizer: 'log:0.9': expected "
      "uniform:STEP or log:DENSITY,U0, e.g. uniform:0.01 or log:0.9,1e-3"),
     (["--delay", "1", "--delay-pmf", "0:1"], "bipcons: error: --delay and --delay-pmf both set the "
      "agent links' delay: give one"),
@@ -495,7 +495,7 @@ def test_validate_prints_the_models(capsys, monkeypatch, tmp_path):
 def test_a_bad_run_option_is_one_line_naming_it(cli_inprocess, tmp_path, args, message):
     code, err = cli_inprocess("run", str(ROOT / "scenarios" / "paper.toml"), "--out",
                               str(tmp_path / "o"), *args)
-    assert code == 2 and message in err[-1]
+    assert code == 2 and len(err) == 1 and message in err[-1]    # one line (issue 26)
     assert not (tmp_path / "o").exists()
 
 
