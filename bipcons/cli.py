@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -41,6 +42,7 @@ from .console import (
     EXIT_INTERRUPTED,
     SECONDS,
     Bar,
+    Finite,
     Grid,
     LinkModel,
     after_write,
@@ -54,6 +56,8 @@ from .console import (
     leave,
     reference_estimate,
     show_warning,
+    usage_line,
+    with_options,
 )
 from .errors import BipconsError, InputError, Interrupted, ScenarioError, SimulationError
 from .outdir import EXPORT, FMUS, STABILITY, SWEEP, OutputDir
@@ -130,10 +134,10 @@ def validate(scenario):
 @click.option("--feedthrough/--no-feedthrough", default=None,
               help="With --h: does the master honour the follower's feedthrough (default: the "
                    "scenario's).")
-@click.option("--sigma", type=click.FloatRange(min=0), default=None,
+@click.option("--sigma", type=Finite(0), default=None,
               help="With --h: decay rate [1/s] certified for every mode (default: half the "
                    "decay rate of the loop at c_i(0)).")
-@click.option("--sigma-alt", type=click.FloatRange(min=0), default=None,
+@click.option("--sigma-alt", type=Finite(0), default=None,
               help="With --h: decay rate [1/s] certified for the alternating modes (default 10).")
 @click.option("--observer", type=click.Choice(["step", "scenario"]), default="step",
               show_default=True,
@@ -155,50 +159,60 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
         fail("--write needs --h (the design for a step is what it writes)")
     if h is None and (scheme or feedthrough is not None or sigma is not None or sigma_alt is not None):
         fail("--scheme, --feedthrough, --sigma and --sigma-alt need --h")
-    with design_errors(scenario):
-        d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
-                         sigma=sigma, sigma_alt=sigma_alt, observer=observer)
-    obs, ctl = d.observer, d.controller
-    out = {"scenario": s.name, **d.to_dict()}
-    checks = []
-    if check_paper:
+    target = None
+    if write is not None:      # checked before any work (bipcons.outdir.OutputFile)
+        from .api import written_by_design
+        from .outdir import OutputFile
+        target = OutputFile(write, check=written_by_design, option="--write",
+                            protect=[scenario]).open()
+    try:
         with design_errors(scenario):
-            checks = lmi.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
-                                        P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
-                                        W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
-        out["check"] = [c.to_dict() for c in checks]
-    if write is not None:
-        path = d.write(write)
-        out["written"] = str(path)
-    if as_json:
-        click.echo(json.dumps(out, indent=2, allow_nan=False))
-        return
-    np.set_printoptions(precision=4, suppress=True)
-    click.echo(f"Theorem 1 (observer), {obs.solver} {obs.status}, scalars {obs.scalars}:")
-    click.echo(f"  Lbar =\n{obs.Lbar}")
-    click.echo(f"  certificate: LMI max eig {obs.lmi_max_eig:.4g} (<= -eps), lambda_min(M) - 1 = "
-               f"{obs.M_min_eig - 1:.3g}; error eigenvalues {np.round(obs.error_eigs, 3)}"
-               f"{'; certified' if obs.certified else '; NOT certified'}")
-    click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
-    if ctl.scalars["objective"] == "decay":
-        click.echo(f"  decay rates: alpha = {ctl.scalars['alpha39']:.4g} for (39), "
-                   f"{ctl.scalars['alpha40']:.4g} for (40) (the largest with eps I <= Q <= I)")
-    click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")
-    for rep in (ctl.lmi39, ctl.lmi40):
-        click.echo(f"  {rep.name}: LMI max eig {rep.lmi_max_eig:.4g}, lambda(Q) in [{rep.Q_min_eig:.3g}, {rep.Q_max_eig:.3g}], "
-                   f"{rep.status}{', certified' if rep.certified else ', NOT certified'}")
-    click.echo(f"  leader-observer error eigenvalues (A - rho B B^T P2): "
-               f"{np.round(ctl.leader_error_eigs, 3)}")
-    if checks:
-        click.echo("Check of the scenario's given matrices:")
-        for c in checks:
-            click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
-                       f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
-    if d.cap is not None:
-        for line in cap_lines(d.cap, d.scenario, d.step_observer):
-            click.echo(line)
-    if write is not None:
-        click.echo(f"design: wrote {write}", err=True)
+            d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
+                             sigma=sigma, sigma_alt=sigma_alt, observer=observer)
+        obs, ctl = d.observer, d.controller
+        out = {"scenario": s.name, **d.to_dict()}
+        checks = []
+        if check_paper:
+            with design_errors(scenario):
+                checks = lmi.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
+                                            P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
+                                            W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
+            out["check"] = [c.to_dict() for c in checks]
+        if target is not None:
+            out["written"] = str(target.write(d.text()))
+        if as_json:
+            click.echo(json.dumps(out, indent=2, allow_nan=False))
+            return
+        np.set_printoptions(precision=4, suppress=True)
+        click.echo(f"Theorem 1 (observer), {obs.solver} {obs.status}, scalars {obs.scalars}:")
+        click.echo(f"  Lbar =\n{obs.Lbar}")
+        click.echo(f"  certificate: LMI max eig {obs.lmi_max_eig:.4g} (<= -eps), lambda_min(M) - 1 = "
+                   f"{obs.M_min_eig - 1:.3g}; error eigenvalues {np.round(obs.error_eigs, 3)}"
+                   f"{'; certified' if obs.certified else '; NOT certified'}")
+        click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
+        if ctl.scalars["objective"] == "decay":
+            click.echo(f"  decay rates: alpha = {ctl.scalars['alpha39']:.4g} for (39), "
+                       f"{ctl.scalars['alpha40']:.4g} for (40) (the largest with eps I <= Q <= I)")
+        click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")
+        for rep in (ctl.lmi39, ctl.lmi40):
+            click.echo(f"  {rep.name}: LMI max eig {rep.lmi_max_eig:.4g}, lambda(Q) in "
+                       f"[{rep.Q_min_eig:.3g}, {rep.Q_max_eig:.3g}], {rep.status}"
+                       f"{', certified' if rep.certified else ', NOT certified'}")
+        click.echo(f"  leader-observer error eigenvalues (A - rho B B^T P2): "
+                   f"{np.round(ctl.leader_error_eigs, 3)}")
+        if checks:
+            click.echo("Check of the scenario's given matrices:")
+            for c in checks:
+                click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
+                           f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
+        if d.cap is not None:
+            for line in cap_lines(d.cap, d.scenario, d.step_observer):
+                click.echo(line)
+        if write is not None:
+            click.echo(f"design: wrote {write}", err=True)
+    finally:
+        if target is not None:
+            target.close()
 
 
 def _run_options(f):
@@ -224,7 +238,7 @@ def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
         try:
             est = reference_estimate(s, t_end=t_end, dt=dt, fmt=fmt, plots=not no_plots)
         except SimulationError as e:
-            fail(str(e))
+            fail(with_options(str(e), {"--t-end": t_end, "--dt": dt}))
         od.reserve(est.disk)
         announce(est, "reference")
         with Bar("reference", progress) as bar:
@@ -312,7 +326,7 @@ def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu, fmi, ve
                    "--no-feedthrough is libcosim's plain ordering.")
 @click.option("--delay", type=click.IntRange(min=0), default=None,
               help="Delay of every agent link, in whole steps (default: the scenario's).")
-@click.option("--loss", type=click.FloatRange(0, 1, max_open=True), default=None,
+@click.option("--loss", type=Finite(0, 1, hi_open=True), default=None,
               help="Packet-loss probability of every agent link (default: the scenario's).")
 @click.option("--seed", type=click.IntRange(min=0), default=None,
               help="Seed of the loss and delay draws.")
@@ -353,7 +367,8 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
                             scheme=scheme, t_end=t_end, output_interval=output_interval,
                             feedthrough=feedthrough, seed=seed, **links)
         except (SimulationError, ScenarioError, InputError) as e:
-            fail(str(e))
+            fail(with_options(str(e), {"--h": h, "--t-end": t_end, "--output-interval":
+                                       output_interval, "--loss": loss, "--seed": seed}))
         od.reserve(est.disk)
         announce(est, "run")
         with Bar("co-simulation", progress) as bar:
@@ -403,6 +418,15 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
         from distributed.security import Security
         security = Security(tls_ca_file=tls_ca_file, tls_client_cert=tls_cert,
                             tls_client_key=tls_key, require_encryption=True)
+    # checked before any work or folder: the address, the TLS files, a scheduler that answers
+    from .sweep.engine import capped_workers, check_scheduler
+    if scheduler:
+        if not scheduler.startswith("tls://") and security is not None:
+            fail(f"--tls-ca-file, --tls-cert and --tls-key go with a tls:// scheduler, not "
+                 f"{scheduler}")
+        check_scheduler(scheduler, security)
+    elif workers != 0:
+        workers = capped_workers(workers, lambda line: click.echo(line, err=True))
     csv_path = Path(out) / "sweep.csv"
     with OutputDir(out, SWEEP) as od:
         try:
@@ -468,7 +492,12 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
     """Sampled-data stability chart: rho(h, c) of the frozen-c loop, c*(h), h*(c), runs."""
     from . import stability as S
     from .budget import check_stability
+    from .console import MAX_GRID_POINTS
     from .results import SimResult
+    n_h, n_c = len(h) if h else 40, len(c) if c else 60     # the defaults: 40 x 60
+    if n_h * n_c > MAX_GRID_POINTS:        # counted before any work or folder
+        fail(f"--h x --c: {n_h:,} x {n_c:,} = {n_h * n_c:,} points; at most "
+             f"{MAX_GRID_POINTS:,} are allowed (each is an eigenvalue problem)")
     with OutputDir(out, STABILITY) as od:
         s = _load(scenario)
         for r in runs:           # every run folder read (validated) before any work
@@ -477,7 +506,7 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
                           if (folder / f"timeseries.{e}").exists()), None)
             if table is None:
                 fail(f"--run {folder}: no timeseries.parquet or timeseries.csv")
-            SimResult.read(table)
+            S.check_run(f"--run {folder}", SimResult.read(table), s)   # one of this scenario
         try:
             ls = S.LoopSettings.of(s, scheme=scheme, feedthrough=feedthrough,
                                    observer_u=observer_u)
@@ -535,9 +564,14 @@ def main(argv=None):
                 rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
             except click.exceptions.Abort:   # a KeyboardInterrupt (the third signal)
                 _stopped(command, None)
+            except click.UsageError as e:     # one line naming the option (exit 2)
+                fail(usage_line(e), e.exit_code)
             except click.ClickException as e:
-                e.show()
-                sys.exit(e.exit_code)
+                fail(e.format_message(), e.exit_code)
+            except Interrupted as e:          # e.g. a signal while the FMU loader compiled
+                fail(f"{command}: {e}; {LEFT_BY_SIGNAL.get(command or '', 'nothing was written')}"
+                     if command in LEFT_BY_SIGNAL else f"{e}; nothing was written",
+                     interrupt.exit_status(e.signal) if e.signal else EXIT_INTERRUPTED)
             except BipconsError as e:
                 fail(str(e))
             except interrupt.Stop as e:
@@ -552,8 +586,36 @@ def main(argv=None):
                       "low; shorten --t-end, lengthen --output-interval or use fewer points")
         except SystemExit as e:
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-            leave(code, hard=True)
-        leave(rv if isinstance(rv, int) else 0, hard=True)
+            _leave(command, code)
+        _leave(command, rv if isinstance(rv, int) else 0)
+
+
+def _leave(command: str | None, code: int) -> None:
+    """Exit with ``code``, decided with the signals blocked (:func:`_last_word`); the mask is
+    restored only if ``leave`` returns (the in-process tests)."""
+    old = None
+    with contextlib.suppress(AttributeError, ValueError, OSError):
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, interrupt.SIGNALS)
+    try:
+        leave(_last_word(command, code), hard=True)
+    finally:
+        if old is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _last_word(command: str | None, code: int) -> int:
+    """The exit status of a command that succeeded (signals blocked): a signal recorded after
+    the command's own last check (while it printed its summary) makes it 128 + the signal
+    with one line (its results are complete); one that comes later stays pending and dies
+    with the process."""
+    if code != 0:
+        return code
+    sig = interrupt.requested()
+    if sig is None:
+        return 0
+    click.echo(f"bipcons: error: {command}: interrupted by {interrupt.signal_name(sig)} after "
+               "its work was done; what it wrote is complete", err=True)
+    return interrupt.exit_status(sig)
 
 
 if __name__ == "__main__":

@@ -176,6 +176,50 @@ def _header(ident: str, md: bytes, place: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run_tool(cmd: list, tmp: Path, *, what: str) -> tuple[int, str]:
+    """Run a build tool (the C compiler) as bipcons' child: ``(exit status, stderr)``.
+
+    Its temporary files (``cc*.s``, ``cc*.o``, ...) go to ``tmp`` (``TMPDIR``), a folder the
+    caller owns and removes; it runs in a session of its own, so a Ctrl-C at the terminal
+    reaches bipcons only. Inside :func:`bipcons.interrupt.immediate` a signal ends the tool's
+    whole process group at once; in a polling command (``run``, a sweep) it is only recorded:
+    the tool finishes (a second or so; its FMU is complete and cached) and the command stops at
+    its next poll. A tool that fails because of a signal (killed, or failing with one recorded)
+    is an interrupt (:class:`~bipcons.errors.Interrupted`, exit 128 + the signal), never a
+    failed compile."""
+    from ... import interrupt
+    from ...errors import Interrupted
+    env = dict(os.environ, TMPDIR=str(tmp), TMP=str(tmp), TEMP=str(tmp))
+    p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    try:
+        _out, err = p.communicate()
+    except BaseException:            # interrupt.Stop (immediate()), KeyboardInterrupt
+        _end_group(p)
+        raise
+    if p.returncode != 0:            # failed: because of a signal, it is an interrupt
+        sig = interrupt.requested()
+        if sig is None and p.returncode < 0 and -p.returncode in interrupt.SIGNALS:
+            sig = -p.returncode      # killed from outside its session
+        if sig is not None:
+            raise Interrupted(f"interrupted by {interrupt.signal_name(sig)} {what}", signal=sig)
+    return p.returncode, err
+
+
+def _end_group(p: subprocess.Popen) -> None:
+    import signal
+    for how, wait in ((signal.SIGTERM, 2.0), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(p.pid, how)
+        except OSError:
+            pass
+        try:
+            p.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def compile_loader(ident: str, md: bytes, dest: Path, *, place: dict | None = None) -> None:
     """Compile the loader of the FMU ``ident`` (model description ``md``) into ``dest``.
 
@@ -193,8 +237,8 @@ def compile_loader(ident: str, md: bytes, dest: Path, *, place: dict | None = No
         cmd = [cc, "-shared", "-fPIC", "-O2", "-std=gnu11", "-fvisibility=hidden", "-Wall", "-Wextra",
                "-I", tmp, "-I", str(headers), str(SOURCE3 if three else SOURCE), "-o", str(dest),
                "-ldl", "-lpthread"]
-        p = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if p.returncode != 0 or not dest.is_file():
-        tail = " | ".join(p.stderr.strip().splitlines()[-3:])
+        code, err = run_tool(cmd, Path(tmp), what="while compiling the FMU loader")
+    if code != 0 or not dest.is_file():
+        tail = " | ".join(err.strip().splitlines()[-3:])
         raise BuildError(f"cannot compile the FMU loader for {ident} ({Path(cc).name} exit "
-                         f"{p.returncode}): {tail}")
+                         f"{code}): {tail}")
