@@ -3,8 +3,8 @@
     bipcons validate SCENARIO
     bipcons design SCENARIO [--check-paper] [--json] [--h H [--scheme S] [--no-feedthrough] [--write FILE]]
     bipcons reference SCENARIO --out DIR [--t-end T] [--dt DT] [--format parquet|csv] [--no-plots]
-    bipcons build-fmus SCENARIO --out DIR
-    bipcons export SCENARIO --out DIR [--h H] [--signed-edges] [--shared-fmus] [--fmu]
+    bipcons build-fmus SCENARIO --out DIR [--fmi 2|3]
+    bipcons export SCENARIO --out DIR [--h H] [--signed-edges] [--shared-fmus] [--fmu] [--fmi 2|3] [--verify]
     bipcons run SCENARIO --out DIR [--h H] [--scheme jacobi|gauss-seidel] [--t-end T] ...
     bipcons sweep SWEEPFILE --out DIR [--workers N] [--scheduler ADDRESS] [--max-points N]
     bipcons report DIR [--out FILE]
@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -41,6 +42,7 @@ from .console import (
     EXIT_INTERRUPTED,
     SECONDS,
     Bar,
+    Finite,
     Grid,
     LinkModel,
     after_write,
@@ -54,10 +56,11 @@ from .console import (
     leave,
     reference_estimate,
     show_warning,
+    usage_line,
+    with_options,
 )
 from .errors import BipconsError, InputError, Interrupted, ScenarioError, SimulationError
 from .outdir import EXPORT, FMUS, STABILITY, SWEEP, OutputDir
-from .version import __version__
 
 __all__ = ["main", "cli"]
 
@@ -75,8 +78,16 @@ LEFT_BY_SIGNAL = {"stability": "nothing was written", "export": "nothing was wri
                                 "discarded)"}
 
 
+def _print_version(ctx, _param, value):
+    if value and not ctx.resilient_parsing:
+        from .version import version_text
+        click.echo(version_text())
+        ctx.exit()
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="bipcons")
+@click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=_print_version,
+              help="Show the versions of bipcons and of the numerical stack it runs on, and exit.")
 def cli():
     """Bipartite fault-tolerant consensus over signed digraphs: design, reference, co-simulation."""
 
@@ -123,10 +134,10 @@ def validate(scenario):
 @click.option("--feedthrough/--no-feedthrough", default=None,
               help="With --h: does the master honour the follower's feedthrough (default: the "
                    "scenario's).")
-@click.option("--sigma", type=click.FloatRange(min=0), default=None,
+@click.option("--sigma", type=Finite(0), default=None,
               help="With --h: decay rate [1/s] certified for every mode (default: half the "
                    "decay rate of the loop at c_i(0)).")
-@click.option("--sigma-alt", type=click.FloatRange(min=0), default=None,
+@click.option("--sigma-alt", type=Finite(0), default=None,
               help="With --h: decay rate [1/s] certified for the alternating modes (default 10).")
 @click.option("--observer", type=click.Choice(["step", "scenario"]), default="step",
               show_default=True,
@@ -156,50 +167,60 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
         fail("--write needs --h (the design for a step is what it writes)")
     if h is None and (scheme or feedthrough is not None or sigma is not None or sigma_alt is not None):
         fail("--scheme, --feedthrough, --sigma and --sigma-alt need --h")
-    with design_errors(scenario):
-        d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
-                         sigma=sigma, sigma_alt=sigma_alt, observer=observer)
-    obs, ctl = d.observer, d.controller
-    out = {"scenario": s.name, **d.to_dict()}
-    checks = []
-    if check_paper:
+    target = None
+    if write is not None:      # checked before any work (bipcons.outdir.OutputFile)
+        from .api import written_by_design
+        from .outdir import OutputFile
+        target = OutputFile(write, check=written_by_design, option="--write",
+                            protect=[scenario]).open()
+    try:
         with design_errors(scenario):
-            checks = lmi.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
-                                        P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
-                                        W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
-        out["check"] = [c.to_dict() for c in checks]
-    if write is not None:
-        path = d.write(write)
-        out["written"] = str(path)
-    if as_json:
-        click.echo(json.dumps(out, indent=2, allow_nan=False))
-        return
-    np.set_printoptions(precision=4, suppress=True)
-    click.echo(f"Theorem 1 (observer), {obs.solver} {obs.status}, scalars {obs.scalars}:")
-    click.echo(f"  Lbar =\n{obs.Lbar}")
-    click.echo(f"  certificate: LMI max eig {obs.lmi_max_eig:.4g} (<= -eps), lambda_min(M) - 1 = "
-               f"{obs.M_min_eig - 1:.3g}; error eigenvalues {np.round(obs.error_eigs, 3)}"
-               f"{'; certified' if obs.certified else '; NOT certified'}")
-    click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
-    if ctl.scalars["objective"] == "decay":
-        click.echo(f"  decay rates: alpha = {ctl.scalars['alpha39']:.4g} for (39), "
-                   f"{ctl.scalars['alpha40']:.4g} for (40) (the largest with eps I <= Q <= I)")
-    click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")
-    for rep in (ctl.lmi39, ctl.lmi40):
-        click.echo(f"  {rep.name}: LMI max eig {rep.lmi_max_eig:.4g}, lambda(Q) in [{rep.Q_min_eig:.3g}, {rep.Q_max_eig:.3g}], "
-                   f"{rep.status}{', certified' if rep.certified else ', NOT certified'}")
-    click.echo(f"  leader-observer error eigenvalues (A - rho B B^T P2): "
-               f"{np.round(ctl.leader_error_eigs, 3)}")
-    if checks:
-        click.echo("Check of the scenario's given matrices:")
-        for c in checks:
-            click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
-                       f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
-    if d.cap is not None:
-        for line in cap_lines(d.cap, d.scenario, d.step_observer):
-            click.echo(line)
-    if write is not None:
-        click.echo(f"design: wrote {write}", err=True)
+            d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
+                             sigma=sigma, sigma_alt=sigma_alt, observer=observer)
+        obs, ctl = d.observer, d.controller
+        out = {"scenario": s.name, **d.to_dict()}
+        checks = []
+        if check_paper:
+            with design_errors(scenario):
+                checks = lmi.check_matrices(a.A, a.B, a.C, a.E, iota=gn.iota, Lbar=gn.Lbar,
+                                            P1=gn.P1, P2=gn.P2, c_n=sc["c_n"], beta1=sc["beta1"],
+                                            W1=sc["W1"], rho=gn.rho, gamma=sc["gamma"], beta=sc["beta"])
+            out["check"] = [c.to_dict() for c in checks]
+        if target is not None:
+            out["written"] = str(target.write(d.text()))
+        if as_json:
+            click.echo(json.dumps(out, indent=2, allow_nan=False))
+            return
+        np.set_printoptions(precision=4, suppress=True)
+        click.echo(f"Theorem 1 (observer), {obs.solver} {obs.status}, scalars {obs.scalars}:")
+        click.echo(f"  Lbar =\n{obs.Lbar}")
+        click.echo(f"  certificate: LMI max eig {obs.lmi_max_eig:.4g} (<= -eps), lambda_min(M) - 1 = "
+                   f"{obs.M_min_eig - 1:.3g}; error eigenvalues {np.round(obs.error_eigs, 3)}"
+                   f"{'; certified' if obs.certified else '; NOT certified'}")
+        click.echo(f"Theorem 2 (controller), scalars {ctl.scalars}:")
+        if ctl.scalars["objective"] == "decay":
+            click.echo(f"  decay rates: alpha = {ctl.scalars['alpha39']:.4g} for (39), "
+                       f"{ctl.scalars['alpha40']:.4g} for (40) (the largest with eps I <= Q <= I)")
+        click.echo(f"  P1 =\n{ctl.P1}\n  P2 =\n{ctl.P2}")
+        for rep in (ctl.lmi39, ctl.lmi40):
+            click.echo(f"  {rep.name}: LMI max eig {rep.lmi_max_eig:.4g}, lambda(Q) in "
+                       f"[{rep.Q_min_eig:.3g}, {rep.Q_max_eig:.3g}], {rep.status}"
+                       f"{', certified' if rep.certified else ', NOT certified'}")
+        click.echo(f"  leader-observer error eigenvalues (A - rho B B^T P2): "
+                   f"{np.round(ctl.leader_error_eigs, 3)}")
+        if checks:
+            click.echo("Check of the scenario's given matrices:")
+            for c in checks:
+                click.echo(f"  {c.name:<28} {c.form:<10} max eig {c.max_eig:+.4g}  "
+                           f"{'satisfied' if c.satisfied else 'FAILS'}  {c.note}")
+        if d.cap is not None:
+            for line in cap_lines(d.cap, d.scenario, d.step_observer):
+                click.echo(line)
+        if write is not None:
+            click.echo(f"design: wrote {write}", err=True)
+    finally:
+        if target is not None:
+            target.close()
 
 
 def _design_ms(s, scenario, h, loss, *, scheme, feedthrough, write, as_json):
@@ -258,7 +279,7 @@ def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
         try:
             est = reference_estimate(s, t_end=t_end, dt=dt, fmt=fmt, plots=not no_plots)
         except SimulationError as e:
-            fail(str(e))
+            fail(with_options(str(e), {"--t-end": t_end, "--dt": dt}))
         od.reserve(est.disk)
         announce(est, "reference")
         with Bar("reference", progress) as bar:
@@ -269,12 +290,14 @@ def reference(scenario, out, t_end, fmt, no_plots, dt, progress):
 @cli.command("build-fmus")
 @scenario_arg
 @click.option("--out", "-o", required=True, type=click.Path(file_okay=False))
-def build_fmus(scenario, out):
+@click.option("--fmi", type=click.Choice(["2", "3"]), default="2", show_default=True,
+              help="FMI version: 2.0 (pythonfmu) or 3.0 (pythonfmu3: vectors as arrays).")
+def build_fmus(scenario, out, fmi):
     """Build (or reuse) the leader, plant and follower FMUs of a scenario into DIR."""
     from . import orchestrator
     with OutputDir(out, FMUS) as od:
         s = _load(scenario)
-        paths = orchestrator.build_fmus(s, od.ensure())
+        paths = orchestrator.build_fmus(s, od.ensure(), fmi=int(fmi))
     for name, path in paths.items():
         click.echo(f"{name}: {Path(out) / path.name}")
     after_write(f"the FMUs are complete in {out}")
@@ -297,7 +320,13 @@ def build_fmus(scenario, out):
 @click.option("--fmu", "as_fmu", is_flag=True,
               help="Write the whole network as one co-simulation FMU (OUT/<scenario name>.fmu, an "
                    "fmu-manipulation-toolbox container) instead of the SSP archive.")
-def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
+@click.option("--fmi", type=click.Choice(["2", "3"]), default="2", show_default=True,
+              help="FMI version of the FMUs in the archive: 2.0 (pythonfmu) or 3.0 (pythonfmu3).")
+@click.option("--verify", is_flag=True,
+              help="After writing, run it in every host installed here over a short horizon "
+                   "(0.5 s) and print a table: host, FMI version, ran/failed, max difference "
+                   "against bipcons' master in the host's ordering, us per FMU-step.")
+def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu, fmi, verify):
     """Write a self-contained SSP 1.0 archive of the co-simulation (runs in libcosim, ecos, FMPy),
     or with --fmu the network as one FMU."""
     from .outdir import safe_name
@@ -309,12 +338,19 @@ def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
         fmus = Path(fmu_dir) if fmu_dir else None
         if as_fmu:
             from .container import export_fmu
-            path = export_fmu(s, od.ensure(), h=h, fmu_dir=fmus)
+            path = export_fmu(s, od.ensure(), h=h, fmu_dir=fmus, fmi=int(fmi))
         else:
             from .export import export_ssp
             path = export_ssp(s, od.ensure(), h=h, fmu_dir=fmus, signed_edges=signed_edges,
-                              shared_fmus=shared_fmus)
+                              shared_fmus=shared_fmus, fmi=int(fmi))
     click.echo(f"export: wrote {Path(out) / path.name}")
+    if verify:
+        from .verify import table
+        from .verify import verify as run_hosts
+        final = Path(out) / path.name
+        rows = run_hosts(s, None if as_fmu else final, fmi=int(fmi), fmu_dir=fmus,
+                         container=final if as_fmu else None)
+        click.echo(table(rows))
     after_write(f"the {'FMU' if as_fmu else 'archive'} {Path(out) / path.name} is complete")
 
 
@@ -331,7 +367,7 @@ def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
                    "--no-feedthrough is libcosim's plain ordering.")
 @click.option("--delay", type=click.IntRange(min=0), default=None,
               help="Delay of every agent link, in whole steps (default: the scenario's).")
-@click.option("--loss", type=click.FloatRange(0, 1, max_open=True), default=None,
+@click.option("--loss", type=Finite(0, 1, hi_open=True), default=None,
               help="Packet-loss probability of every agent link (default: the scenario's).")
 @click.option("--seed", type=click.IntRange(min=0), default=None,
               help="Seed of the loss and delay draws.")
@@ -349,9 +385,11 @@ def export(scenario, out, h, fmu_dir, signed_edges, shared_fmus, as_fmu):
                    "log:DENSITY,U0.")
 @click.option("--fmu-dir", type=click.Path(file_okay=False), default=None,
               help="Where built FMUs are cached (default: OUT/fmus).")
+@click.option("--fmi", type=click.Choice(["2", "3"]), default="2", show_default=True,
+              help="FMI version of the FMUs: 2.0 (pythonfmu) or 3.0 (pythonfmu3; the same numbers).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthrough, delay,
-        loss, seed, delay_pmf, burst, schedule, quantizer, fmu_dir, progress):
+        loss, seed, delay_pmf, burst, schedule, quantizer, fmu_dir, fmi, progress):
     """Co-simulate the scenario: FMUs stepped by the fmpy master (the main job)."""
     from .api import cosimulate
     from .budget import preflight
@@ -370,14 +408,16 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
                             scheme=scheme, t_end=t_end, output_interval=output_interval,
                             feedthrough=feedthrough, seed=seed, **links)
         except (SimulationError, ScenarioError, InputError) as e:
-            fail(str(e))
+            fail(with_options(str(e), {"--h": h, "--t-end": t_end, "--output-interval":
+                                       output_interval, "--loss": loss, "--seed": seed}))
         od.reserve(est.disk)
         announce(est, "run")
         with Bar("co-simulation", progress) as bar:
             guard(lambda: cosimulate(s, h=h, scheme=scheme, t_end=t_end,
                                       output_interval=output_interval, feedthrough=feedthrough,
                                       seed=seed, progress=bar, **links,
-                                      fmu_dir=Path(fmu_dir) if fmu_dir else od.real / "fmus"),
+                                      fmu_dir=Path(fmu_dir) if fmu_dir else od.real / "fmus",
+                                      fmi=int(fmi)),
                    od, fmt=fmt, plots=not no_plots, label="run")
 
 
@@ -419,6 +459,15 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
         from distributed.security import Security
         security = Security(tls_ca_file=tls_ca_file, tls_client_cert=tls_cert,
                             tls_client_key=tls_key, require_encryption=True)
+    # checked before any work or folder: the address, the TLS files, a scheduler that answers
+    from .sweep.engine import capped_workers, check_scheduler
+    if scheduler:
+        if not scheduler.startswith("tls://") and security is not None:
+            fail(f"--tls-ca-file, --tls-cert and --tls-key go with a tls:// scheduler, not "
+                 f"{scheduler}")
+        check_scheduler(scheduler, security)
+    elif workers != 0:
+        workers = capped_workers(workers, lambda line: click.echo(line, err=True))
     csv_path = Path(out) / "sweep.csv"
     with OutputDir(out, SWEEP) as od:
         try:
@@ -499,9 +548,14 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
     from . import mss as Q
     from . import stability as S
     from .budget import check_stability
+    from .console import MAX_GRID_POINTS
     from .results import SimResult
     if loss is not None and burst is not None:
         fail("--loss and --burst both set the agent links' loss: give one")
+    n_h, n_c = len(h) if h else 40, len(c) if c else 60     # the defaults: 40 x 60
+    if n_h * n_c > MAX_GRID_POINTS:        # counted before any work or folder
+        fail(f"--h x --c: {n_h:,} x {n_c:,} = {n_h * n_c:,} points; at most "
+             f"{MAX_GRID_POINTS:,} are allowed (each is an eigenvalue problem)")
     with OutputDir(out, STABILITY) as od:
         s = _load(scenario)
         over = {k: v for k, v in (("loss", burst if burst is not None else loss),
@@ -518,7 +572,7 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
                           if (folder / f"timeseries.{e}").exists()), None)
             if table is None:
                 fail(f"--run {folder}: no timeseries.parquet or timeseries.csv")
-            SimResult.read(table)
+            S.check_run(f"--run {folder}", SimResult.read(table), s)   # one of this scenario
         try:
             ls = S.LoopSettings.of(s, scheme=scheme, feedthrough=feedthrough,
                                    observer_u=observer_u)
@@ -583,9 +637,14 @@ def main(argv=None):
                 rv = cli.main(args=argv, prog_name="bipcons", standalone_mode=False)
             except click.exceptions.Abort:   # a KeyboardInterrupt (the third signal)
                 _stopped(command, None)
+            except click.UsageError as e:     # one line naming the option (exit 2)
+                fail(usage_line(e), e.exit_code)
             except click.ClickException as e:
-                e.show()
-                sys.exit(e.exit_code)
+                fail(e.format_message(), e.exit_code)
+            except Interrupted as e:          # e.g. a signal while the FMU loader compiled
+                fail(f"{command}: {e}; {LEFT_BY_SIGNAL.get(command or '', 'nothing was written')}"
+                     if command in LEFT_BY_SIGNAL else f"{e}; nothing was written",
+                     interrupt.exit_status(e.signal) if e.signal else EXIT_INTERRUPTED)
             except BipconsError as e:
                 fail(str(e))
             except interrupt.Stop as e:
@@ -600,8 +659,36 @@ def main(argv=None):
                       "low; shorten --t-end, lengthen --output-interval or use fewer points")
         except SystemExit as e:
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-            leave(code, hard=True)
-        leave(rv if isinstance(rv, int) else 0, hard=True)
+            _leave(command, code)
+        _leave(command, rv if isinstance(rv, int) else 0)
+
+
+def _leave(command: str | None, code: int) -> None:
+    """Exit with ``code``, decided with the signals blocked (:func:`_last_word`); the mask is
+    restored only if ``leave`` returns (the in-process tests)."""
+    old = None
+    with contextlib.suppress(AttributeError, ValueError, OSError):
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, interrupt.SIGNALS)
+    try:
+        leave(_last_word(command, code), hard=True)
+    finally:
+        if old is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _last_word(command: str | None, code: int) -> int:
+    """The exit status of a command that succeeded (signals blocked): a signal recorded after
+    the command's own last check (while it printed its summary) makes it 128 + the signal
+    with one line (its results are complete); one that comes later stays pending and dies
+    with the process."""
+    if code != 0:
+        return code
+    sig = interrupt.requested()
+    if sig is None:
+        return 0
+    click.echo(f"bipcons: error: {command}: interrupted by {interrupt.signal_name(sig)} after "
+               "its work was done; what it wrote is complete", err=True)
+    return interrupt.exit_status(sig)
 
 
 if __name__ == "__main__":

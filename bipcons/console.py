@@ -27,7 +27,8 @@ from .outdir import OutputDir
 if TYPE_CHECKING:
     from .budget import Estimate
 
-__all__ = ["EXIT_STOPPED", "EXIT_USAGE", "EXIT_INTERRUPTED", "fail", "leave", "finish_run",
+__all__ = ["MAX_GRID", "MAX_GRID_POINTS", "Finite", "usage_line", "with_options", "OPTION_FIELDS",
+           "EXIT_STOPPED", "EXIT_USAGE", "EXIT_INTERRUPTED", "fail", "leave", "finish_run",
            "summary", "communication_lines", "Seconds", "SECONDS", "Grid", "cap_lines",
            "design_errors", "h_option", "Bar", "guard", "announce", "after_write", "reference_estimate", "show_warning"]
 
@@ -85,8 +86,8 @@ def summary(m: dict) -> str:
     def f(v, fmt="{:.3g}"):
         return "never" if v is None else fmt.format(v)
     mae = ", ".join(f(v, "{:.4f}") for v in m["mae_f"])
-    return (f"settling (max_i |delta_i| < 0.05 / 0.01): {f(m['t_settle_0.05'], '{:.2f}')} s / "
-            f"{f(m['t_settle_0.01'], '{:.2f}')} s; residual last 20 s: "
+    return (f"settling (max_i |delta_i| < 0.05 / 0.01): {f(m['t_settle_0.05'], '{:.2f} s')} / "
+            f"{f(m['t_settle_0.01'], '{:.2f} s')}; residual last 20 s: "
             f"{f(m['delta_max_last20s'], '{:.2g}')}; fault MAE per follower: [{mae}]; "
             f"theta_hat(T) of follower 1: {[round(v, 3) for v in m['theta_hat_final'][0]]}")
 
@@ -132,6 +133,58 @@ class Seconds(click.ParamType):
 
 
 SECONDS = Seconds()
+
+
+class Finite(click.ParamType):
+    """A finite number (click's FLOAT and FloatRange take nan and inf) in [``lo``, ``hi``]
+    (``hi_open``: below ``hi``)."""
+
+    name = "number"
+
+    def __init__(self, lo: float | None = None, hi: float | None = None, *, hi_open: bool = False):
+        self.lo, self.hi, self.hi_open = lo, hi, hi_open
+
+    def convert(self, value, param, ctx):
+        v = click.FLOAT.convert(value, param, ctx)
+        lo = -np.inf if self.lo is None else self.lo
+        hi = np.inf if self.hi is None else self.hi
+        inside = np.isfinite(v) and lo <= v and (v < hi if self.hi_open else v <= hi)
+        if not inside:
+            rng = (f" in [{lo:g}, {hi:g}{')' if self.hi_open else ']'}" if self.hi is not None
+                   else f" >= {lo:g}" if self.lo is not None else "")
+            self.fail(f"{value!r} is not a finite number{rng}", param, ctx)
+        return v
+
+
+def usage_line(e: click.UsageError) -> str:
+    """A click usage error as the one line of :func:`fail`, naming the option (``--h: '0' is
+    not a finite number > 0``) and where to read more."""
+    msg = e.format_message()
+    if isinstance(e, click.BadParameter) and not isinstance(e, click.MissingParameter):
+        hint = e.param_hint if e.param_hint is not None else (
+            e.param.get_error_hint(e.ctx) if e.param is not None and e.ctx is not None else None)
+        if isinstance(hint, (list, tuple)):
+            hint = " / ".join(hint)
+        if hint:
+            msg = f"{str(hint).replace(chr(39), '').replace(chr(34), '')}: {e.message}"
+    where = e.ctx.command_path if e.ctx is not None else "bipcons"
+    return f"{msg.rstrip('.')} (see {where} --help)"
+
+
+# the scenario fields an option sets: its name is added to a message about them
+OPTION_FIELDS = {"--h": ("communication step h", "communication.h"), "--t-end": ("t_end",),
+                 "--dt": ("dt",), "--output-interval": ("output_interval", "recording interval"),
+                 "--delay": ("delay",), "--loss": ("loss",), "--seed": ("seed",)}
+
+
+def with_options(message: str, given: dict) -> str:
+    """``message`` (about the settings of a run) prefixed with the options the user gave that
+    it is about (``given``: option -> value, None when not given): ``--h 1e-300: ...``."""
+    named = [f"{opt} {v!r}" if isinstance(v, float) else f"{opt} {v}"
+             for opt, v in given.items()
+             if v is not None and opt not in message
+             and any(w in message for w in OPTION_FIELDS.get(opt, ()))]
+    return f"{', '.join(named)}: {message}" if named else message
 
 
 def _numbers(text: str, what: str) -> list[float]:
@@ -366,8 +419,13 @@ def h_option(help: str):
     return decorate
 
 
+MAX_GRID = 10_000          # values of one grid option (counted before they are expanded)
+MAX_GRID_POINTS = 100_000  # points of a chart (h x c), each an eigenvalue problem
+
+
 class Grid(click.ParamType):
-    """A list of numbers > 0: ``0.001,0.002`` or ``start:stop:count`` (linear)."""
+    """A list of numbers > 0: ``0.001,0.002`` or ``start:stop:count`` (linear), of at most
+    :data:`MAX_GRID` values, counted before anything is expanded."""
 
     name = "grid"
 
@@ -377,7 +435,14 @@ class Grid(click.ParamType):
         try:
             if ":" in value:
                 a, b, k = value.split(":")
-                vals = list(np.linspace(float(a), float(b), int(k)))
+                count = int(k)
+            else:
+                count = sum(1 for v in value.split(",") if v.strip())
+            if count > MAX_GRID:
+                self.fail(f"{value!r} is {count:,} values; at most {MAX_GRID:,} are allowed",
+                          param, ctx)
+            if ":" in value:
+                vals = list(np.linspace(float(a), float(b), count))
             else:
                 vals = [float(v) for v in value.split(",") if v.strip()]
         except ValueError:

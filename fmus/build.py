@@ -42,11 +42,12 @@ import fcntl
 import hashlib
 import os
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
@@ -67,6 +68,7 @@ RUNTIME_DIR = HERE / "runtime"
 BUNDLED_MODULES = ("bipcons.dynamics", "bipcons.errors", "bipcons.profiles", "bipcons.timing")
 BUILD_FORMAT = "2"          # bump when the build step itself changes what it writes
 KINDS = ("leader", "plant", "follower", "source", "consensus", "null")
+FMI_VERSIONS = (2, 3)
 
 
 
@@ -89,10 +91,17 @@ def _module_file(name: str) -> Path:
 
 def source_hash() -> str:
     """8 hex digits over the bundled sources, the pythonfmu version and the build format."""
+    import importlib.metadata
+
     import pythonfmu
-    h = hashlib.sha256(f"bipcons-fmu {BUILD_FORMAT} pythonfmu {pythonfmu.__version__}\n".encode())
+    try:
+        fmu3 = importlib.metadata.version("pythonfmu3")
+    except importlib.metadata.PackageNotFoundError:
+        fmu3 = "none"
+    h = hashlib.sha256(f"bipcons-fmu {BUILD_FORMAT} pythonfmu {pythonfmu.__version__} pythonfmu3 {fmu3}\n".encode())
     h.update(_MODULE.encode() + b"\0" + Path(__file__).read_bytes() + b"\0")
-    h.update((HERE / "fmudoc.py").read_bytes() + b"\0")
+    for name in ("fmudoc.py", "build3.py"):
+        h.update((HERE / name).read_bytes() + b"\0")
     h.update(loader.fingerprint())   # the loader's sources and the Python it records
     for name, path in bundled_sources():
         h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
@@ -119,17 +128,23 @@ class FMUSpec:
     # DefaultExperiment (start, stop, step) or (). Both are part of the model identifier.
     start: tuple = ()
     experiment: tuple = ()
+    fmi: int = 2                   # FMI version: 2 (pythonfmu) or 3 (pythonfmu3, :mod:`.build3`)
 
     def __post_init__(self):
         if self.kind not in KINDS:
             raise ValueError(f"unknown FMU kind {self.kind!r}; expected one of {', '.join(KINDS)}")
+        if self.fmi not in FMI_VERSIONS:
+            raise ValueError(f"unknown FMI version {self.fmi!r}; expected 2 or 3")
 
     def with_start(self, parameters: dict, experiment=()) -> "FMUSpec":
         """The same FMU with ``parameters`` ({element name: value}) as start values."""
         start = tuple(sorted((k, v if isinstance(v, str) else float(v))
                              for k, v in parameters.items()))
-        return FMUSpec(self.kind, self.dims, self.k, self.distributed, start,
-                       tuple(float(x) for x in experiment))
+        return replace(self, start=start, experiment=tuple(float(x) for x in experiment))
+
+    def as_fmi(self, fmi: int) -> "FMUSpec":
+        """The same FMU for FMI version ``fmi`` (2 or 3)."""
+        return self if fmi == self.fmi else replace(self, fmi=int(fmi))
 
     def start_hash(self) -> str:
         """8 hex digits over the start values and the experiment ('' when there are none)."""
@@ -164,7 +179,8 @@ class FMUSpec:
         if self.kind == "follower":
             shape += f"_k{self.k}_{'distributed' if self.distributed else 'central'}"
         start = self.start_hash()
-        return f"bipcons_{self.kind}_{shape}_{src_hash}" + (f"_s{start}" if start else "")
+        return (f"bipcons_{self.kind}_{shape}_{src_hash}" + ("_fmi3" if self.fmi == 3 else "")
+                + (f"_s{start}" if start else ""))
 
 
 # kind -> (runtime module, slave class)
@@ -208,26 +224,34 @@ def sidecar(target: Path) -> Path:
 def verify(target: Path) -> str:
     """``""`` if the cached FMU ``target`` can be used, else why not (``"missing"``, ...).
 
-    With a sidecar the bytes must hash to it; without one the zip must pass its CRC check
-    (``zipfile.testzip``) and contain ``modelDescription.xml``, and a sidecar is then written.
+    Only a regular file whose bytes hash to its sidecar (written by the build that made it) is
+    used. An FMU without a valid sidecar is rebuilt: a zip check is no proof of where a file
+    came from (a valid FMU of another model copied under the name passes it) and would
+    decompress an untrusted archive; nothing in the file is opened before its hash matches.
     """
-    if not target.is_file():
+    try:
+        st = os.lstat(target)
+    except FileNotFoundError:
         return "missing"
+    except OSError as e:
+        return e.strerror or str(e)
+    if not stat.S_ISREG(st.st_mode):
+        return "it is not a regular file"
     side = sidecar(target)
     try:
-        if side.is_file():
-            want = side.read_text().split()[0] if side.stat().st_size else ""
-            return "" if want == _sha256(target) else "its SHA-256 does not match " + side.name
-        with zipfile.ZipFile(target) as z:
-            bad = z.testzip()
-            if bad is not None:
-                return f"member {bad} fails its CRC check"
-            if "modelDescription.xml" not in z.namelist():
-                return "it has no modelDescription.xml"
-    except (OSError, zipfile.BadZipFile, IndexError) as e:
-        return f"not a valid zip file ({e})" if isinstance(e, zipfile.BadZipFile) else str(e)
-    write_atomic(side, f"{_sha256(target)}  {target.name}\n".encode())
-    return ""
+        sst = os.lstat(side)
+    except FileNotFoundError:
+        return f"it has no {side.name} (the SHA-256 its build wrote)"
+    except OSError as e:
+        return e.strerror or str(e)
+    if not stat.S_ISREG(sst.st_mode) or sst.st_size > 4096:
+        return f"{side.name} is not a sidecar bipcons writes"
+    try:
+        words = side.read_text(errors="replace").split()
+        want = words[0] if words else ""
+        return "" if want == _sha256(target) else "its SHA-256 does not match " + side.name
+    except OSError as e:
+        return e.strerror or str(e)
 
 
 @contextlib.contextmanager
@@ -277,6 +301,9 @@ def _remove_stale_builds() -> None:
 
 
 def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
+    if spec.fmi == 3:
+        from . import build3
+        return build3.build(spec, target, ident, src_hash)
     package = f"bipcons_fmu_{src_hash}"
     _remove_stale_builds()
     with tempfile.TemporaryDirectory(prefix=f"bipcons_build_{os.getpid()}_") as tmp_name:
@@ -303,9 +330,14 @@ def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
         write_atomic(sidecar(target), f"{digest}  {target.name}\n".encode())
 
 
-def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: str) -> None:
-    """Run pythonfmu's builder in-process, then undo what it leaves in sys.path/sys.modules."""
-    from pythonfmu.builder import FmuBuilder
+def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: str, *,
+                     builder=None, project_files=(), **options) -> None:
+    """Run pythonfmu's builder (or pythonfmu3's, ``builder``) in-process, then undo what it
+    leaves in sys.path/sys.modules."""
+    if builder is None:
+        from pythonfmu.builder import FmuBuilder
+        builder = FmuBuilder
+        options = {"needsExecutionTool": False}
     path_before = list(sys.path)
     ours = [name for name in sys.modules if name == package or name.startswith(package + ".")]
     # FMUs running in this process may have imported the package from their own folders:
@@ -313,9 +345,9 @@ def _pythonfmu_build(script: Path, dest: Path, pkg: Path, ident: str, package: s
     running = {name: sys.modules.pop(name) for name in ours}
     mods_before = set(sys.modules)
     try:
-        FmuBuilder.build_FMU(script, dest=dest, project_files=[pkg], needsExecutionTool=False)
+        builder.build_FMU(script, dest=dest, project_files=[pkg, *project_files], **options)
     except Exception as e:  # noqa: BLE001 - any builder failure is a build error
-        raise BuildError(f"pythonfmu could not build {ident}: {type(e).__name__}: {e}") from e
+        raise BuildError(f"{builder.__module__.split('.')[0]} could not build {ident}: {type(e).__name__}: {e}") from e
     finally:
         sys.path[:] = path_before
         for name in set(sys.modules) - mods_before:
@@ -366,10 +398,11 @@ def _patch(src: Path, dst: Path, feedthrough: dict, spec: FMUSpec | None = None,
             zout.writestr(name, data)
 
 
-def _with_loader(members: dict, ident: str, md: bytes) -> dict:
+def _with_loader(members: dict, ident: str, md: bytes, platform: str = loader.PLATFORM) -> dict:
     """pythonfmu's Linux library renamed (stripped), the loader compiled in its place, the other
-    platforms' binaries dropped."""
-    lib = f"binaries/{loader.PLATFORM}/{ident}.so"
+    platforms' binaries dropped (``platform``: FMI 2.0's ``linux64``, FMI 3.0's ``x86_64-linux``;
+    the model description says which loader)."""
+    lib = f"binaries/{platform}/{ident}.so"
     if lib not in members:
         raise BuildError(f"pythonfmu's build of {ident} has no {lib}")
     with tempfile.TemporaryDirectory(prefix="bipcons_bin_") as tmp:
@@ -382,7 +415,7 @@ def _with_loader(members: dict, ident: str, md: bytes) -> dict:
         loader.compile_loader(ident, md, front)
         out = {k: v for k, v in members.items() if not k.startswith("binaries/")}
         out[lib] = front.read_bytes()
-        out[f"binaries/{loader.PLATFORM}/{real.name}"] = real.read_bytes()
+        out[f"binaries/{platform}/{real.name}"] = real.read_bytes()
     return out
 
 

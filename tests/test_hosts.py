@@ -156,7 +156,8 @@ def test_the_cache_key_covers_the_loader(tmp_path, monkeypatch):
 def test_c_host_runs_the_archive_as_bipcons(paper_scenario, paper_archive, fmu_dir, programs,
                                             tmp_path):
     """A follower, a plant, the leader (all ten FMUs of the paper) dlopen'ed by a C program with
-    PATH as its only environment, no parameter set: 1000 steps, bit-identical to bipcons'
+    PATH as its only environment (and OPENBLAS_* when the suite has them: BARE_ENV), no parameter
+    set: 1000 steps, bit-identical to bipcons'
     master."""
     _, folder = paper_archive
     tc, C, _ = run_c_host(folder, _columns(paper_scenario), t_end=1.0,
@@ -187,6 +188,33 @@ def _status(stdout: str) -> dict:
 
 def _component(folder, name):
     return next(c for c in read_ssd(folder).components if c.name == name).spec
+
+
+@needs_loader
+def test_getters_before_initialisation_are_refused(paper_archive, programs, tmp_path):
+    """Issue 26: fmi2GetReal (and the other getters) in state 'instantiated' is refused, as the
+    FMI 2.0 co-simulation state machine (section 4.2.4) and the Reference FMUs say; from
+    initialisation mode on it is answered."""
+    _, folder = paper_archive
+    fmu = _component(folder, "plant_1")
+    _, _, _, vr = _extract(fmu, tmp_path / "probe")
+    x1 = vr["x[1]"]
+    script = f"""instantiate 0 plant1
+getreal 0 {x1}
+setup 0 0
+getreal 0 {x1}
+enter 0
+getreal 0 {x1}
+free 0
+"""
+    p, _ = _calls(programs, fmu, tmp_path, script)
+    assert p.returncode == 0, p.stderr
+    lines = [line.split(" = ")[0] for line in p.stdout.splitlines()]
+    refused = ("log plant1 3 plant1: fmi2GetReal is not allowed in state 'instantiated' (FMI 2.0 "
+               "co-simulation state machine): call refused")
+    assert lines[:7] == ["instantiate 0 plant1 -> 0", refused, f"getreal 0 {x1} -> 3",
+                         "setup 0 0 -> 0", refused, f"getreal 0 {x1} -> 3", "enter 0 -> 0"], p.stdout
+    assert lines[7].startswith(f"getreal 0 {x1} -> 0"), p.stdout
 
 
 @needs_loader

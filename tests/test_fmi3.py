@@ -1,0 +1,301 @@
+"""FMI 3.0 beside FMI 2.0 (issue 24): the same slaves built with pythonfmu3, vectors as arrays.
+
+Checked against the FMI 2.0 FMUs of the same scenario (a second, independent route: pythonfmu's
+wrapper and scalar names), never against the FMI 3.0 FMUs themselves."""
+
+from __future__ import annotations
+
+import ctypes
+import zipfile
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pytest
+
+from bipcons.fmus.build import FMUSpec, build_fmu
+from bipcons.fmus.runtime.base import element_names
+
+pytest.importorskip("pythonfmu3")
+
+
+@pytest.fixture(scope="module")
+def paper_fmus(paper_scenario, tmp_path_factory):
+    """{instance: (FMI 2.0 path, FMI 3.0 path)} of the paper's build-fmus."""
+    from bipcons import orchestrator
+    out = tmp_path_factory.mktemp("fmi3")
+    two = orchestrator.build_fmus(paper_scenario, out / "2")
+    three = orchestrator.build_fmus(paper_scenario, out / "3", fmi=3)
+    return {name: (two[name], three[name]) for name in two}
+
+
+def _md(path) -> ET.Element:
+    with zipfile.ZipFile(path) as z:
+        return ET.fromstring(z.read("modelDescription.xml"))
+
+
+def test_every_fmi3_fmu_validates_with_zero_problems(paper_fmus):
+    from fmpy.validation import validate_fmu
+    files = sorted({p3 for _, p3 in paper_fmus.values()})
+    assert len(files) == 4          # leader, plant, follower with 1 and with 2 neighbour slots
+    for f in files:
+        assert validate_fmu(str(f)) == [], f.name
+        assert _md(f).get("fmiVersion") == "3.0"
+
+
+def test_arrays_with_dimensions_and_every_start_value_of_the_fmi2_fmu(paper_fmus, paper_scenario):
+    """Each FMI 2.0 scalar element is one element of an FMI 3.0 array of the declared shape, and
+    every parameter and input carries the FMI 2.0 start value: exactly the scenario's (17
+    digits; pythonfmu writes FMI 2.0 start values with 16, so those agree to 1e-15)."""
+    from bipcons.export import system
+    from bipcons.orchestrator.network import network
+    given = {inst.name: dict(c.spec.start) for inst, c in zip(network(paper_scenario).instances,
+                                                                system(paper_scenario).components)}
+    firsts = {}
+    for name, (_, p3) in paper_fmus.items():      # a shared FMU holds its first instance's values
+        firsts.setdefault(p3, given[name])
+    for name, (p2, p3) in paper_fmus.items():
+        starts2 = {}
+        for v in _md(p2).find("ModelVariables"):
+            real = v.find("Real")
+            if real is not None and v.get("causality") != "output":
+                starts2[v.get("name")] = float(real.get("start"))
+        names2 = {v.get("name") for v in _md(p2).find("ModelVariables")}
+        seen = set()
+        root = _md(p3)
+        independent = [v for v in root.find("ModelVariables") if v.get("causality") == "independent"]
+        assert [v.get("name") for v in independent] == ["time"]
+        for v in root.find("ModelVariables"):
+            if v.tag != "Float64" or v.get("causality") == "independent":
+                continue
+            shape = tuple(int(d.get("start")) for d in v.findall("Dimension"))
+            elements = element_names(v.get("name"), shape)
+            seen.update(elements)
+            if v.get("causality") in ("parameter", "input"):
+                start = [float(x) for x in v.get("start").split()]
+                np.testing.assert_allclose(start, [starts2[e] for e in elements], rtol=1e-15, atol=0)
+                exact = [firsts[p3][e] for e in elements if e in firsts[p3]]
+                assert [x for x, e in zip(start, elements) if e in firsts[p3]] == exact
+        strings2 = {v.get("name") for v in _md(p2).find("ModelVariables") if v.find("String") is not None}
+        assert seen | strings2 == names2, name
+        assert {v.get("name") for v in root.find("ModelVariables") if v.tag == "String"} == strings2
+
+
+def test_fmi3_fmus_in_fmpy_equal_the_fmi2_fmus(paper_fmus):
+    """fmpy.simulate_fmu on each FMU alone (its neighbourhood frozen at the start values):
+    every output of the FMI 3.0 FMU equals the FMI 2.0 FMU's to the bit."""
+    import fmpy
+    for name in ("leader", "plant1", "follower1", "follower4"):
+        p2, p3 = paper_fmus[name]
+        outs3 = [v.get("name") for v in _md(p3).find("ModelVariables") if v.get("causality") == "output"]
+        outs2 = [v.get("name") for v in _md(p2).find("ModelVariables") if v.get("causality") == "output"]
+        r2 = fmpy.simulate_fmu(str(p2), stop_time=0.2, output=outs2)
+        r3 = fmpy.simulate_fmu(str(p3), stop_time=0.2, output=outs3)
+        a2 = np.column_stack([r2[n] for n in outs2])
+        a3 = np.column_stack([r3[n].reshape(len(r3), -1) for n in outs3])
+        assert a2.shape == a3.shape and a2.shape[0] == 201
+        assert np.array_equal(a2, a3), name
+
+
+def test_the_follower_u_depends_on_the_neighbour_arrays_only(paper_fmus):
+    root = _md(paper_fmus["follower4"][1])
+    by_vr = {v.get("valueReference"): v.get("name") for v in root.find("ModelVariables")}
+    deps = {by_vr[o.get("valueReference")]: sorted(by_vr[d] for d in o.get("dependencies").split())
+            for o in root.find("ModelStructure").findall("Output")}
+    assert deps["u"] == ["xh_nb1", "xh_nb2"]
+    assert all(d == [] for k, d in deps.items() if k != "u")
+    assert root.find("CoSimulation").get("canHandleVariableCommunicationStepSize") == "true"
+
+
+def _instance(path, tmp_path, name="p"):
+    import fmpy
+    from fmpy.fmi3 import FMU3Slave
+    md = fmpy.read_model_description(str(path))
+    unzip = fmpy.extract(str(path), unzipdir=str(tmp_path / name))
+    fmu = FMU3Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=md.coSimulation.modelIdentifier,
+                    instanceName=name)
+    fmu.instantiate()
+    return md, fmu
+
+
+def test_a_wrong_array_size_or_an_unknown_value_reference_is_refused(tmp_path, fmi3_fmu_cache):
+    """nValues must be the number of elements; a value reference must name a Float64 array:
+    refused (never fmi3OK), nothing set."""
+    from fmpy.fmi3 import fmi3Float64, fmi3ValueReference
+    path = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), fmi3_fmu_cache)
+    md, fmu = _instance(path, tmp_path)
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    fmu.enterInitializationMode()
+    vrs = (fmi3ValueReference * 1)(vr["x_init"])
+    three = (fmi3Float64 * 3)(1.0, 2.0, 3.0)
+    with pytest.raises(Exception, match="status [34]"):
+        fmu.fmi3SetFloat64(fmu.component, vrs, 1, three, 3)
+    with pytest.raises(Exception, match="status [34]"):
+        fmu.setFloat64([99], [1.0])
+    with pytest.raises(Exception, match="status [34]"):
+        fmu.setFloat64([vr["time"]], [1.0])
+    fmu.freeInstance()               # after the refusals: freed without a crash
+    md, fmu = _instance(path, tmp_path, "q")
+    fmu.enterInitializationMode()
+    fmu.setFloat64([vr["x_init"]], [1.0, -2.0])
+    fmu.exitInitializationMode()
+    assert fmu.getFloat64([vr["x"]], nValues=2) == [1.0, -2.0]
+    fmu.terminate()
+    fmu.freeInstance()
+
+
+def test_build_fmus_cli_fmi3(tmp_path, paper_scenario, cli_inprocess, paper_fmus):
+    import shutil
+    (tmp_path / "f").mkdir()
+    for _, p3 in paper_fmus.values():          # the cache the CLI reuses (the same FMUs)
+        for f in (p3, p3.with_name(p3.name + ".sha256")):
+            shutil.copy2(f, tmp_path / "f" / f.name)
+    code, err = cli_inprocess("build-fmus", paper_scenario.path, "--out", str(tmp_path / "f"), "--fmi", "3")
+    assert code == 0, err
+    assert all("_fmi3" in p.name for p in (tmp_path / "f").glob("*.fmu"))
+    assert sorted(p.name.split("_")[1] for p in (tmp_path / "f").glob("*.fmu")) == ["follower", "follower",
+                                                                                  "leader", "plant"]
+
+
+def test_unknown_fmi_version_is_refused():
+    with pytest.raises(ValueError, match="FMI version"):
+        FMUSpec("plant", (2, 1, 2, 1), fmi=4)
+
+
+def test_the_start_time_reaches_the_slave_through_the_loader_and_without_it_a_step_is_refused(
+        tmp_path, monkeypatch, fmi3_fmu_cache):
+    """pythonfmu3 drops fmi3EnterInitializationMode's startTime: the loader passes it (the FMU
+    starts at t0 = 1 and steps from there); an FMU built without the loader starts at its
+    DefaultExperiment start and refuses a first step from another time (fmi3Discard)."""
+    from fmpy.fmi3 import fmi3Boolean, fmi3Float64
+
+    from bipcons.fmus import loader
+
+    def first_step(path, name, t0):
+        md, fmu = _instance(path, tmp_path, name)
+        vr = {v.name: v.valueReference for v in md.modelVariables}
+        fmu.enterInitializationMode(startTime=t0)
+        fmu.exitInitializationMode()
+        flags = [fmi3Boolean(True) for _ in range(3)]
+        last = fmi3Float64(-1.0)
+        st = fmu._functions["fmi3DoStep"](fmu.component, t0, 0.1, fmi3Boolean(True),
+                                          *[ctypes.byref(f) for f in flags], ctypes.byref(last))
+        time = fmu.getFloat64([vr["time"]])[0]
+        fmu.freeInstance()
+        return st, [f.value for f in flags], last.value, time
+
+    guarded = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), fmi3_fmu_cache)
+    assert first_step(guarded, "a", 1.0) == (0, [False, False, False], 1.1, 1.1)
+    monkeypatch.setattr(loader, "unavailable", lambda: "no C compiler (test)")
+    bare = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), tmp_path / "b")
+    with zipfile.ZipFile(bare) as z:
+        assert not any(n.endswith(".pythonfmu.so") for n in z.namelist())
+    assert first_step(bare, "b", 0.0)[0] == 0
+    assert first_step(bare, "c", 1.0)[0] == 2          # fmi3Discard: never stepped from t0 = 0
+
+
+# --------------------------------------------------------------------------- the master (item 2)
+_SERIES = None
+
+
+def _cosim(monkeypatch, compiled, *args, **kw):
+    """``bipcons.cosimulate`` with the compiled step forced on/off; (result or error, used it)."""
+    import importlib
+
+    import bipcons
+    from bipcons.errors import SimulationError
+    run_module = importlib.import_module("bipcons.orchestrator.run")
+    real = run_module.algorithm
+    used = []
+
+    def algorithm(net, comm, order=None):
+        algo = real(net, comm, order)
+        algo.compiled = compiled
+        used.append(algo)
+        return algo
+    monkeypatch.setattr(run_module, "algorithm", algorithm)
+    try:
+        out = bipcons.cosimulate(*args, **kw)
+    except SimulationError as e:
+        out = e
+    finally:
+        monkeypatch.setattr(run_module, "algorithm", real)
+    return out, used[0].uses_compiled
+
+
+def _same(a, b) -> float:
+    assert np.array_equal(a.t, b.t) and len(a.t) > 1
+    assert set(a.series) == set(b.series)
+    return max(float(np.max(np.abs(a.series[k] - b.series[k]))) for k in a.series)
+
+
+@pytest.fixture(scope="module")
+def run_cache(fmi3_fmu_cache):
+    return fmi3_fmu_cache
+
+
+@pytest.mark.parametrize("settings", [dict(), dict(scheme="gauss-seidel"), dict(feedthrough=False),
+                                      dict(scheme="gauss-seidel", feedthrough=False)])
+def test_fmi3_run_equals_the_fmi2_run_python_and_compiled_step(paper_scenario, run_cache, monkeypatch, settings):
+    """The FMI 3.0 FMUs through fmpy.fmi3 give the FMI 2.0 run's numbers to the bit, with the
+    Python step (the default settings) and with the compiled step (which steps both versions)."""
+    two, used2 = _cosim(monkeypatch, False, paper_scenario, t_end=0.5, fmu_dir=run_cache, **settings)
+    three_c, used3c = _cosim(monkeypatch, True, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3, **settings)
+    assert (used2, used3c) == (False, True)
+    assert _same(two, three_c) == 0.0
+    if not settings:
+        three, used3 = _cosim(monkeypatch, False, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3)
+        assert not used3 and _same(two, three) == 0.0
+    assert three_c.meta["fmi"] == 3 and all(v.endswith("_fmi3") for v in three_c.meta["fmus"].values())
+    assert "fmi" not in two.meta
+
+
+@pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel"])
+def test_fmi3_run_with_delay_and_loss_equals_fmi2(paper_scenario, run_cache, monkeypatch, scheme):
+    kw = dict(t_end=0.5, fmu_dir=run_cache, scheme=scheme, delay=2, loss=0.3, seed=7)
+    two, _ = _cosim(monkeypatch, None, paper_scenario, **kw)
+    three, _ = _cosim(monkeypatch, None, paper_scenario, fmi=3, **kw)
+    assert two.meta["samples_lost"] == three.meta["samples_lost"] > 0
+    assert _same(two, three) == 0.0
+
+
+def test_a_refused_fmi3_step_fails_as_the_fmi2_one_in_fmi3_names(paper_scenario, run_cache, monkeypatch):
+    """theta0 = 1.7e308: a follower refuses its step (fmi3Discard) in both steps, with the FMI
+    2.0 run's message in FMI 3.0 names and the same partial results."""
+    import importlib
+    run_module = importlib.import_module("bipcons.orchestrator.run")
+    real = run_module.network
+
+    def huge(sc):
+        net = real(sc)
+        net.instances[0].parameters.update({"theta0[1,1]": 1.7e308, "theta0[2,1]": 1.7e308})
+        return net
+    monkeypatch.setattr(run_module, "network", huge)
+    kw = dict(t_end=0.2, fmu_dir=run_cache, output_interval=1e-3, divergence_bound=1e308)
+    two, _ = _cosim(monkeypatch, False, paper_scenario, **kw)
+    py, _ = _cosim(monkeypatch, False, paper_scenario, fmi=3, **kw)
+    co, used = _cosim(monkeypatch, True, paper_scenario, fmi=3, **kw)
+    assert used and str(py) == str(co)
+    assert "(fmi3DoStep) returned fmi3Discard: " in str(co) and "step refused" in str(co)
+    assert str(co).replace("fmi3", "fmi2") == str(two).replace("fmi3", "fmi2")
+    assert (co.instance, co.time) == (two.instance, two.time)
+    assert _same(two.result, co.result) == 0.0
+
+
+def test_run_cli_fmi3(tmp_path, paper_scenario, cli_inprocess, run_cache):
+    code, err = cli_inprocess("run", paper_scenario.path, "--out", str(tmp_path / "r"), "--t-end", "0.05",
+                              "--fmi", "3", "--no-plots", "--no-progress", "--fmu-dir", str(run_cache))
+    assert code == 0, err
+    import json
+    meta = json.loads((tmp_path / "r" / "meta.json").read_text())
+    assert meta["fmi"] == 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel"])
+def test_six_followers_fmi3_equals_fmi2(root, run_cache, monkeypatch, scheme):
+    """The six-follower scenario of tests/hosts (other shapes, more neighbour slots)."""
+    from bipcons.scenario import load
+    six = load(root / "tests" / "hosts" / "six.toml")
+    two, _ = _cosim(monkeypatch, None, six, t_end=0.5, fmu_dir=run_cache, scheme=scheme)
+    three, _ = _cosim(monkeypatch, None, six, t_end=0.5, fmu_dir=run_cache, scheme=scheme, fmi=3)
+    assert _same(two, three) == 0.0
