@@ -159,20 +159,24 @@ def _step_observer(scenario: Scenario, h: float, *, scheme, feedthrough, sigma, 
     f = so.sample_faults(scenario.faults, scenario.t_end, q=a.E.shape[1])
     if not np.any(f):
         return None
-    M0, steps = stability.gain_stepper(scenario, h, st)(c0)
-    rho0 = float(np.abs(np.linalg.eigvals(M0)).max()) ** (1.0 / steps)
+    rho0 = stability.spectral_radius(scenario, h, c0, st)
     if sigma is None:
         sigma = max(0.5 * -math.log(rho0) / h, 0.0) if 0 < rho0 < 1 else 0.0
     s_alt = certificate.SIGMA_ALT if sigma_alt is None else sigma_alt
     gamma, beta = math.exp(-sigma * h), math.exp(-s_alt * h)
 
+    from . import agentmap
+    fast = scenario.n_followers > agentmap.DECOMPOSE_ABOVE and agentmap.exact_for(scenario, st) is None
+
     def outside(L, scale):
+        if fast:     # N small eigenproblems, the same spectrum (bipcons.agentmap)
+            return agentmap.outside(scenario, h, c0 * scale, st, gamma, beta, Lbar=L)
         sc = scenario.replace(gains=dataclasses.replace(g, Lbar=L))
         return certificate._outside(stability.gain_stepper(sc, h, st), c0 * scale, gamma, beta)
 
     return so.design_step_observer(a.A, a.C, a.E, g.Lbar, g.iota, f,
                                    scenario.initial.x - scenario.initial.xh, h=h,
-                                   outside=outside)
+                                   outside=outside, modal=fast)
 
 
 @keywords(step="h")
@@ -187,7 +191,10 @@ def design_cap(scenario: Scenario, h: float, *, scheme: str | None = None,
     c_star = stability.critical_gain(scenario, h, settings=st)
     info = {"scheme": st.scheme, "feedthrough": st.feedthrough, "delays": dict(st.delays),
             "periods": dict(st.periods), "weights": dict(st.weights)}
-    kw = {} if sigma_alt is None else {"sigma_alt": sigma_alt}
+    kw: dict = {} if sigma_alt is None else {"sigma_alt": sigma_alt}
+    from . import agentmap
+    if scenario.n_followers > agentmap.DECOMPOSE_ABOVE and agentmap.exact_for(scenario, st) is None:
+        kw["spectrum"] = lambda c: agentmap.spectrum(scenario, h, c, st)   # N small eigenproblems
     return certificate.design_cap(stability.gain_stepper(scenario, h, st), scenario.initial.c,
                                   h=h, sigma=sigma, c_star=c_star, settings=info, **kw)
 

@@ -10,6 +10,13 @@
   refuses a delay whose FIFOs cannot fit, naming the delay (``--delay 1000000000`` is a typo
   for a delay in seconds, not ``--t-end``'s fault). The stability analysis' step map carries one
   state per delayed sample and is a dense square matrix: :func:`check_step_map`.
+* Memory and time of heavy numerics (issue 25): :func:`guard_dense` before a dense matrix
+  of ``n x n`` is built or decomposed (an eigen-decomposition of a large step map, a Kronecker
+  or second-moment operator), :func:`guard_sdp` before an LMI is handed to CLARABEL. Each
+  estimates from the sizes and measured constants, and refuses (:class:`BudgetError`, one line:
+  the problem size, the estimate, what to do) past the memory available or the limit of
+  :func:`set_max_memory` (``bipcons --max-memory``, or the environment variable
+  ``BIPCONS_MAX_MEMORY``), before anything is allocated.
 * Time: :func:`estimate_seconds` from the cost of one step measured by the benchmarks
   (:data:`COSIM_S_PER_FMU_STEP`, :data:`REFERENCE_S_PER_FOLLOWER_STEP`,
   :data:`SWEEP_S_PER_POINT`); :func:`preflight` checks a co-simulation's settings, memory and
@@ -20,6 +27,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import resource
 from dataclasses import dataclass
@@ -30,7 +38,9 @@ from .errors import SimulationError
 __all__ = ["available_memory", "check_recording", "check_delays", "check_step_map",
            "recorded_columns", "estimate_seconds", "preflight", "Estimate", "COPIES",
            "COSIM_S_PER_FMU_STEP", "REFERENCE_S_PER_FOLLOWER_STEP", "SWEEP_S_PER_POINT",
-           "ANNOUNCE_AFTER", "format_duration", "check_stability"]
+           "ANNOUNCE_AFTER", "format_duration", "check_stability", "BudgetError", "guard",
+           "guard_dense", "guard_sdp", "set_max_memory", "max_memory", "parse_bytes",
+           "SDP_BYTES_PER_DIM4", "SDP_S_PER_DIM4", "DENSE_S_PER_FLOP"]
 
 COPIES = 4   # the recording, the result arrays cut from it, the Arrow table, encoder + metrics
 # Measured costs (2-core machine, quiet, 17 December 2026; docs/performance.md):
@@ -230,3 +240,115 @@ def check_stability(scenario, delays: dict, *, option: str = "communication.dela
     n_delayed = sum(int(d) * width.get(name, 1) for name, d in delays.items())
     return check_step_map(n_delayed, sum(width.values()), option=option,
                           delay=max(int(d) for d in delays.values()))
+
+
+# =========================================================================== heavy numerics
+# Measured (this 2-core machine, 25 December 2026, loaded by other work; issue 25): CLARABEL via
+# cvxpy on `maximise t: I <= X <= kappa I, A^T X A - X <= -t I` (three PSD cones of size n):
+# n = 20 / 40 / 60 took 0.8 / 82 / 412 s and 0.12 / 0.36 / 1.43 GB peak RSS (the interpreter
+# with numpy and cvxpy: 0.12 GB). Memory above the interpreter grows like sum_b n_b^4 (the
+# dense barrier blocks of the PSD cones: (n^2/2)^2 doubles each) with 34 bytes per n^4 at
+# n = 40 and 60; time like 1.1e-5 s per n^4 there (smaller problems are faster per n^4).
+SDP_BYTES_PER_DIM4 = 34.0
+SDP_S_PER_DIM4 = 1.1e-5
+#: LAPACK on this machine: a nonsymmetric eigen-decomposition of n = 442 in 0.09 s, about
+#: 10 n^3 flops, i.e. about 1.1e-10 s per flop
+DENSE_S_PER_FLOP = 1.1e-10
+_BASE_RSS = 150e6        # what the interpreter holds before the work (numpy, scipy, cvxpy)
+
+_LIMIT: list[int | None] = [None]
+
+
+class BudgetError(SimulationError):
+    """A heavy computation refused before it starts: it would not fit (:func:`guard`)."""
+
+
+_UNITS = {"": 1, "B": 1, "K": 1e3, "KB": 1e3, "M": 1e6, "MB": 1e6, "G": 1e9, "GB": 1e9,
+          "T": 1e12, "TB": 1e12, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30, "TIB": 2**40}
+
+
+def parse_bytes(text: str, *, option: str = "--max-memory") -> int:
+    """``"4G"``, ``"500MB"``, ``"2GiB"``, ``"1e9"`` -> bytes (> 0); :class:`~bipcons.errors.InputError`
+    naming ``option`` otherwise."""
+    import re
+
+    from .errors import InputError
+    m = re.fullmatch(r"\s*([0-9.eE+]+)\s*([A-Za-z]*)\s*", str(text))
+    unit = m.group(2).upper() if m else ""
+    try:
+        value = float(m.group(1)) * _UNITS[unit] if m else math.nan
+    except (KeyError, ValueError):
+        value = math.nan
+    if not (value > 0 and math.isfinite(value)):
+        raise InputError(f"{option}: expected a memory size such as 4G, 500MB or 2GiB, got {text!r}")
+    return int(value)
+
+
+def set_max_memory(limit: int | str | None) -> None:
+    """Limit every :func:`guard` to ``limit`` bytes (besides the memory available); ``None``:
+    no limit of bipcons' own (``BIPCONS_MAX_MEMORY`` is read when none was set)."""
+    _LIMIT[0] = None if limit is None else (parse_bytes(limit) if isinstance(limit, str) else int(limit))
+
+
+def max_memory() -> int | None:
+    """The limit in force: :func:`set_max_memory`, else ``BIPCONS_MAX_MEMORY``, else None."""
+    if _LIMIT[0] is not None:
+        return _LIMIT[0]
+    env = os.environ.get("BIPCONS_MAX_MEMORY")
+    return parse_bytes(env, option="BIPCONS_MAX_MEMORY") if env else None
+
+
+def guard(need: float, *, what: str, size: str, advice: str, seconds: float | None = None,
+          available: int | None = None) -> float:
+    """Refuse (:class:`BudgetError`) work estimated at ``need`` bytes when that exceeds the memory
+    available (:func:`available_memory`) or :func:`max_memory`; return ``need``. ``what`` names
+    the work, ``size`` the problem size, ``advice`` what to do instead; ``seconds`` (an
+    estimate) goes into the message."""
+    avail = available_memory() if available is None else available
+    limit = max_memory()
+    caps = [(a, "available") for a in (avail,) if a is not None]
+    caps += [(limit, "the limit (--max-memory)")] if limit is not None else []
+    for cap, name in sorted(caps, key=lambda x: x[0]):
+        if need > cap:
+            took = f", about {format_duration(seconds)}" if seconds is not None else ""
+            raise BudgetError(f"{what} ({size}) would need about {_size(need)} of memory{took}, "
+                              f"more than {name} ({_size(cap)}): {advice}")
+    return need
+
+
+def guard_dense(n: int, *, what: str, copies: float = 3, complex_: bool = False,
+                flops_per_n3: float = 10.0, advice: str = "use a smaller problem or another machine",
+                available: int | None = None) -> float:
+    """Before building or decomposing ``copies`` dense ``n x n`` matrices (float64, or complex128
+    with ``complex_``; an eigen-decomposition needs about 3: the matrix, LAPACK's copy and its
+    workspace, eigenvectors one more): refuse when they would not fit (:func:`guard`). Returns
+    the estimated seconds (``flops_per_n3 n^3`` flops at :data:`DENSE_S_PER_FLOP`).
+
+    For other modules (e.g. a second-moment operator of ``n`` states is ``n^2 x n^2``: call
+    ``guard_dense(n * n, what="the second-moment operator", advice=...)`` before ``np.kron``)::
+
+        from bipcons import budget
+        budget.guard_dense(n, what="the eigen-decomposition of the step map", copies=4)
+    """
+    n = int(n)
+    need = float(copies) * n * n * (16 if complex_ else 8)
+    seconds = flops_per_n3 * float(n) ** 3 * DENSE_S_PER_FLOP
+    guard(need, what=what, size=f"{n:,} x {n:,} dense", advice=advice, seconds=seconds,
+          available=available)
+    return seconds
+
+
+def guard_sdp(cones, *, what: str, advice: str = "use a smaller problem or another machine",
+              available: int | None = None) -> float:
+    """Before an LMI with PSD cones of the sizes ``cones`` (a list of ints: one per matrix
+    inequality) is solved by CLARABEL: refuse when the estimate (:data:`SDP_BYTES_PER_DIM4`
+    ``sum n^4`` above the interpreter's) exceeds the memory (:func:`guard`). Returns the estimated
+    seconds (:data:`SDP_S_PER_DIM4` ``sum n^4``)."""
+    dims = [int(c) for c in cones]
+    work = float(sum(float(d) ** 4 for d in dims))
+    need = SDP_BYTES_PER_DIM4 * work
+    seconds = SDP_S_PER_DIM4 * work
+    size = (f"{len(dims)} matrix inequalities of {max(dims, default=0)} x {max(dims, default=0)}"
+            if len(set(dims)) <= 1 else f"matrix inequalities of sizes {sorted(set(dims))}")
+    guard(need, what=what, size=size, advice=advice, seconds=seconds, available=available)
+    return seconds

@@ -62,8 +62,9 @@ from typing import Callable
 
 import numpy as np
 import scipy.linalg
+from scipy.optimize import minimize as _minimize
 
-__all__ = ["BoxCertificate", "CapDesign", "certify_box", "design_cap", "vertex_maps",
+__all__ = ["BoxCertificate", "CapDesign", "certify_box", "certify_box_small_gain", "design_cap", "vertex_maps",
            "multiaffine_error", "uniform_limit", "disk", "MAX_VERTEX_GAINS", "SIGMA_ALT"]
 
 StepFn = Callable[[np.ndarray], "tuple[np.ndarray, int]"]
@@ -337,6 +338,10 @@ def _common_lyapunov(Ab, *, kappa: float, add: int = 4):
         worst = [k for k in np.argsort(margins)[::-1] if k not in active and margins[k] > tol]
         new = ([len(Ab) - 1, 0] if not active else []) + worst[:add]
         active += [k for k in dict.fromkeys(new) if k not in active]
+        from . import budget
+        budget.guard_sdp([Ab[0].shape[0]] * (len(active) + 2), what="the vertex certificate's LMI",
+                         advice="a smaller network (the vertex LMI is posed on every essential state) "
+                                "or design_cap(..., method='small-gain')")
         X_new, status, dt = _lmi([Ab[k] for k in active], kappa=kappa)
         total += dt
         rounds += 1
@@ -350,14 +355,21 @@ def _common_lyapunov(Ab, *, kappa: float, add: int = 4):
 
 def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None = None,
                 kappa: float = KAPPA, max_gains: int = MAX_VERTEX_GAINS, h: float | None = None,
-                settings: dict | None = None) -> BoxCertificate:
+                settings: dict | None = None, method: str = "vertex") -> BoxCertificate:
     """Certify the sampled loop for every gain sequence in ``prod_i [lo_i, hi_i]``.
 
     ``step(c) -> (M, base_steps)``: the step map at the gains ``c``. The region is the disk
     ``[-beta, gamma]`` per base step (``beta`` default ``gamma``: every mode decays at least by
     ``gamma`` per step; ``gamma = beta = 1``: plain stability). ``h`` and ``settings`` are recorded
-    only. Never raises for a box that cannot be certified: the result says why (``reason``).
+    only. ``method``: ``"vertex"`` (the common Lyapunov function of the ``2^N`` vertex maps, at
+    most ``max_gains`` free gains) or ``"small-gain"`` (:func:`certify_box_small_gain`: any N, more
+    conservative). Never raises for a box that cannot be certified: the result says why
+    (``reason``).
     """
+    if method == "small-gain":
+        return certify_box_small_gain(step, lo, hi, gamma=gamma, beta=beta, h=h, settings=settings)
+    if method != "vertex":
+        raise ValueError(f"method must be 'vertex' or 'small-gain', got {method!r}")
     beta = gamma if beta is None else beta
     if not (0 < gamma <= 1 and 0 < beta <= 1):
         raise ValueError(f"the disk [-beta, gamma] needs 0 < gamma, beta <= 1, got gamma = {gamma}, "
@@ -438,6 +450,226 @@ def _common_certificate(common: BoxCertificate, maps, *, a: float, r: float, g: 
     return replace(common, certified=True, reason="certified", P=P, margin=margin)
 
 
+# =========================================================================== any N
+#: frequencies of the grid on which the D-scaling of :func:`certify_box_small_gain` is chosen
+SMALL_GAIN_FREQUENCIES = 160
+
+
+def _affine_parts(step: StepFn, lo, hi, free):
+    """``(M0, steps, B, F, rad, blocks)``: the map at the box centre and the rank factors of
+    ``M(c) - M0 = sum_i (c_i - centre_i) B_i F_i`` (one block per free gain; jointly affine)."""
+    centre = 0.5 * (lo + hi)
+    M0, steps = step(centre)
+    Bs, Fs, rad, blocks = [], [], [], []
+    for j, i in enumerate(free):
+        c = centre.copy()
+        c[i] = hi[i]
+        r_i = 0.5 * (hi[i] - lo[i])
+        G = (step(c)[0] - M0) / r_i
+        rows = np.flatnonzero(np.abs(G).max(axis=1) > 0)       # c_i moves a few rows only
+        Ur, sv, Vt = np.linalg.svd(G[rows], full_matrices=False)
+        k = int(np.sum(sv > RANK_RTOL * max(float(sv[0]) if sv.size else 0.0, 1e-300)))
+        U = np.zeros((G.shape[0], k))
+        U[rows] = Ur[:, :k]
+        Bs.append(U * np.sqrt(sv[:k]))
+        Fs.append(np.sqrt(sv[:k])[:, None] * Vt[:k])
+        rad += [r_i] * k
+        blocks += [j] * k
+    n = M0.shape[0]
+    B = np.hstack(Bs) if Bs else np.zeros((n, 0))
+    F = np.vstack(Fs) if Fs else np.zeros((0, n))
+    return centre, M0, steps, B, F, np.asarray(rad, dtype=float), np.asarray(blocks, dtype=int)
+
+
+def _scaled_peak(H, rad, blocks, x):
+    """``max_theta sigma_max(diag(rad) D^1/2 H(theta) D^-1/2)`` with ``D = diag(exp(x))`` per
+    block, a soft-max of it and the soft-max's gradient in ``x``."""
+    d = np.exp(x)[blocks]
+    S = (rad * np.sqrt(d))[None, :, None] * H / np.sqrt(d)[None, None, :]
+    u, sig, vh = np.linalg.svd(S)
+    top = sig[:, 0]
+    peak = float(top.max())
+    beta = 40.0 / max(peak, 1e-300)
+    w = np.exp(beta * (top - peak))
+    w /= w.sum()
+    soft = peak + float(np.log(np.sum(np.exp(beta * (top - peak))))) / beta
+    du = np.abs(u[:, :, 0]) ** 2
+    dv = np.abs(vh[:, 0, :]) ** 2
+    g_col = 0.5 * (top[:, None] * (du - dv))            # d sigma / d log d per column
+    grad_col = (w[:, None] * g_col).sum(axis=0)
+    grad = np.zeros(len(x))
+    np.add.at(grad, blocks, grad_col)
+    return peak, soft, grad
+
+
+def _bounded_real(A, B, Q):
+    """The stabilising ``P = A^T P A + Q + A^T P B (I - B^T P B)^-1 B^T P A`` (scipy's DARE with
+    ``R = -I``; without balancing when the balanced pencil fails its symmetry check)."""
+    R = -np.eye(B.shape[1])
+    try:
+        P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+        np.linalg.cholesky(0.5 * (P + P.T))
+        return P
+    except (np.linalg.LinAlgError, ValueError):
+        return scipy.linalg.solve_discrete_are(A, B, Q, R, balanced=False)
+
+
+def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None = None,
+                           h: float | None = None, settings: dict | None = None,
+                           n_freq: int = SMALL_GAIN_FREQUENCIES) -> BoxCertificate:
+    """The box certified by a structured small-gain condition whose cost grows like ``N^3``
+    (not ``2^N``): docs/stability.md, "Any number of followers".
+
+    For a jointly affine map (Jacobi), ``M(c) = M0 + B Delta F`` with ``M0`` the map at the box
+    centre, ``Delta = diag(delta_i I)``, ``|delta_i| <= r_i`` (the half-widths) and ``B_i F_i``
+    the rank factors of ``dM/dc_i``. With one multiplier ``d_i > 0`` per follower (the
+    S-procedure on ``|w_i|^2 <= r_i^2 |F_i z|^2``), the disk condition holds for every gain
+    sequence in the box if the D-scaled system ``(Ad, B D^-1/2, diag(r) D^1/2 F)``, ``Ad = (M0 -
+    aI)/r``, has ``H_inf`` norm < 1 (the bounded-real lemma): ``D`` is chosen on a frequency grid,
+    then ``P`` is the solution of the bounded-real Riccati equation (on the invariant subspace
+    ``V = range[M0, B]``) and the LMI ``[[Ad^T P Ad - P + C^T C, Ad^T P B], [B^T P Ad, B^T P B -
+    I]] < 0`` is re-checked in numpy (that, not the grid, is the proof). The map at a random gain
+    vector is checked against ``M0 + B Delta F`` (jointly affine: Gauss-Seidel maps are not and
+    are not certified). ``P`` is returned on the whole state (``U P_V U^T``)."""
+    from . import budget
+    t0 = time.perf_counter()
+    beta = gamma if beta is None else beta
+    if not (0 < gamma <= 1 and 0 < beta <= 1):
+        raise ValueError(f"the disk [-beta, gamma] needs 0 < gamma, beta <= 1, got gamma = {gamma}, "
+                         f"beta = {beta}")
+    lo, hi = _box(lo, hi)
+    free = _free(lo, hi)
+    base = BoxCertificate(lo=lo, hi=hi, gamma=float(gamma), beta=float(beta), certified=False,
+                          reason="", n_vertices=2 ** len(free), vertex_rho=math.nan, dim=0, h=h,
+                          settings=dict(settings or {}, method="small-gain"))
+    probe, _ = step(lo)
+    n = probe.shape[0]
+    budget.guard_dense(n, what="the small-gain certificate's step maps", copies=8 + 2 * len(free) / max(n, 1),
+                       advice="a smaller network, or another machine")
+    centre, M0, steps, B, F, rad, blocks = _affine_parts(step, lo, hi, free)
+    common = replace(base, dim=n)
+    if steps != 1:
+        return replace(common, reason="not certified: multi-rate periods apply c_i more than once per "
+                                      "lifted step (the map is not affine in c)")
+    a, r = disk(gamma, beta)
+    ev0 = np.linalg.eigvals(M0)
+    common = replace(common, vertex_rho=float(np.abs(ev0).max()))
+    if float(np.abs(ev0 - a).max()) / r >= 1.0:
+        return replace(common, reason=f"not certified: at the box centre the spectrum leaves the disk "
+                                      f"[-{beta:.6g}, {gamma:.6g}]")
+    rng = np.random.default_rng(0)
+    c = lo + rng.uniform(size=len(lo)) * (hi - lo)
+    delta = (c - centre)[blocks]
+    scale = max(float(np.abs(M0).max()), 1e-300)
+    aff = float(np.abs(step(c)[0] - (M0 + (B * delta) @ F)).max()) / scale if len(free) else 0.0
+    common = replace(common, affine_error=aff)
+    if aff > AFFINE_RTOL:
+        return replace(common, reason=f"not certified: the step map is not jointly affine in c "
+                                      f"(error {aff:.2g}; Gauss-Seidel maps multiply gains): the "
+                                      "small-gain certificate needs the Jacobi master")
+    # V = range[M0, B] holds the state after one step; inside it the common kernel of the rows
+    # read (of M0 and F) is killed in one step: the essential coordinates e = Y^T U^T z
+    U = _basis(np.hstack([M0, B]))
+    R0 = U.T @ M0 @ U
+    Y = _basis(np.hstack([R0.T, (F @ U).T]))
+    U = U @ Y
+    k = U.shape[1]
+    common = replace(common, reduced_dim=k)
+    A = (U.T @ M0 @ U - a * np.eye(k)) / r
+    Bu = U.T @ B / r
+    Fu = F @ U
+    x = np.zeros(len(free))
+    peak = 0.0
+    if len(free):
+        # H(z) = Fu (zI - A)^-1 Bu from one eigen-decomposition of A (it only chooses D: the
+        # Riccati solution and the numpy re-check below are the proof)
+        lam, V = np.linalg.eig(A)
+        thetas = np.unique(np.r_[np.linspace(0.0, math.pi, n_freq), np.abs(np.angle(lam))])
+        z = np.exp(1j * thetas)
+        if np.linalg.cond(V) < 1e6:
+            FV, VB = Fu @ V, np.linalg.solve(V, Bu)
+            H = np.einsum("ik,fk,kj->fij", FV, 1.0 / (z[:, None] - lam[None, :]), VB, optimize=True)
+        else:      # a defective A (the master's copies): one solve per frequency
+            H = np.stack([Fu @ np.linalg.solve(zz * np.eye(k) - A, Bu) for zz in z])
+
+        # D is chosen on the worst frequencies (the peaks), then the whole grid is evaluated
+        top = np.linalg.svd(rad[None, :, None] * H, compute_uv=False)[:, 0]
+        active = set(np.argsort(top)[::-1][:48].tolist())
+        for _ in range(3):
+            Ha = H[sorted(active)]
+
+            def obj(xx, Ha=Ha):
+                _, soft, grad = _scaled_peak(Ha, rad, blocks, xx)
+                return soft, grad
+            res = _minimize(obj, x, jac=True, method="L-BFGS-B", options={"maxiter": 100})
+            x = res.x - res.x.mean()
+            d_ = np.exp(x)[blocks]
+            allt = np.linalg.svd((rad * np.sqrt(d_))[None, :, None] * H / np.sqrt(d_)[None, None, :],
+                                 compute_uv=False)[:, 0]
+            worst = set(np.argsort(allt)[::-1][:16].tolist())
+            if worst <= active:
+                break
+            active |= worst
+        peak = float(allt.max())
+        if not peak < 1.0:
+            return replace(common, status=f"D-scaled gain {peak:.4g} on the grid",
+                           solve_time=time.perf_counter() - t0,
+                           reason=f"not certified: the D-scaled small-gain bound is {peak:.4g} >= 1 "
+                                  f"(a box of this width is beyond what the small-gain certificate "
+                                  "proves; the vertex certificate is less conservative)")
+    d = np.exp(x)[blocks]
+    Bt = Bu / np.sqrt(d)[None, :]
+    Ct = (rad * np.sqrt(d))[:, None] * Fu
+    Q = Ct.T @ Ct
+    eps = 1e-6 * max(1.0, float(np.linalg.norm(Q, 2)))
+    m = Bt.shape[1]
+
+    def recheck(P):
+        """``lambda_max`` of the small-gain LMI in the coordinates of ``P = T^T T``, cond(P)."""
+        P = 0.5 * (P + P.T)
+        T = np.linalg.cholesky(P).T
+        Ti = np.linalg.inv(T)
+        Ab, Bb, Ci = T @ A @ Ti, T @ Bt, Ct @ Ti
+        Om = np.block([[Ab.T @ Ab - np.eye(k) + Ci.T @ Ci, Ab.T @ Bb], [Bb.T @ Ab, Bb.T @ Bb - np.eye(m)]])
+        return _max_eig(Om), float(np.linalg.cond(P)), P
+
+    # candidates: the bounded-real Riccati solution, then Lyapunov functions of A with a weight
+    # alpha on C^T C (the small-gain route); the first that passes the numpy re-check is kept
+    candidates = []
+    for rel in ((1e-6, 1e-4, 1e-2, 1e-1) if m else (1e-6,)):
+        e_ = rel * max(1.0, float(np.linalg.norm(Q, 2)))
+        candidates.append((f"Riccati, eps {rel:g}",
+                           lambda e_=e_: _bounded_real(A, Bt, Q + e_ * np.eye(k)) if m else
+                           scipy.linalg.solve_discrete_lyapunov(A.T, Q + e_ * np.eye(k))))
+    for alpha in (2.0, 4.0, 10.0, 30.0):
+        candidates.append((f"Lyapunov, alpha {alpha:g}",
+                           lambda alpha=alpha: scipy.linalg.solve_discrete_lyapunov(
+                               A.T, alpha * Q + eps * np.eye(k))))
+    got, tries = None, []
+    for name, make in candidates:
+        try:
+            worst, cond, P = recheck(make())
+        except (np.linalg.LinAlgError, ValueError) as e:
+            tries.append(f"{name}: {str(e)[:60]}")
+            continue
+        tries.append(f"{name}: {worst:.3g}")
+        if worst <= -1e-9 and math.isfinite(cond):
+            got = (name, worst, cond, P)
+            break
+    common = replace(common, solve_time=time.perf_counter() - t0,
+                     status=f"small-gain: D-scaled gain {peak:.4g} on {n_freq} frequencies, "
+                            f"{len(free)} multipliers")
+    if got is None:
+        return replace(common, reason="not certified: no quadratic function passed the numpy re-check of "
+                                      f"the small-gain LMI ({'; '.join(tries)})")
+    name, worst, cond, P = got
+    common = replace(common, reduced_margin=worst,
+                     status=common.status + f", P by {name}, cond(P) {cond:.3g}")
+    Pfull = U @ P @ U.T
+    return replace(common, certified=True, reason="certified (small-gain, D-scaled)",
+                   P=0.5 * (Pfull + Pfull.T), margin=worst)
+
+
 # =========================================================================== the cap
 def _outside(step: StepFn, c, gamma: float, beta: float) -> float:
     """``max |lambda - a| / r`` of the step map at the gains ``c`` (>= 1: outside the disk)."""
@@ -446,14 +678,24 @@ def _outside(step: StepFn, c, gamma: float, beta: float) -> float:
     return float(np.abs(np.linalg.eigvals(M) - a).max()) / r
 
 
+def _outside_of(ev: np.ndarray, gamma: float, beta: float) -> float:
+    """:func:`_outside` from the eigenvalues per base step (a zero eigenvalue included)."""
+    a, r = disk(gamma, beta)
+    return float(max(np.abs(ev - a).max(), abs(a))) / r
+
+
 def uniform_limit(step: StepFn, n: int, *, gamma: float = 1.0, beta: float | None = None,
-                  c_from: float = 1.0, c_hi: float = 20.0, rtol: float = 1e-4) -> float | None:
+                  c_from: float = 1.0, c_hi: float = 20.0, rtol: float = 1e-4,
+                  spectrum: Callable[[np.ndarray], np.ndarray] | None = None) -> float | None:
     """The smallest uniform gain ``c >= c_from`` (up to ``c_hi``; ``n`` followers) at which the
     spectrum leaves the disk ``[-beta, gamma]``, or None. Small gains are slow (``rho`` near 1),
     so the scan starts at ``c_from``, the initial gains; ``gamma = beta = 1`` gives ``c*(h)``
-    when that crossing is above ``c_from``."""
+    when that crossing is above ``c_from``. ``spectrum``: as :func:`design_cap`'s."""
     beta = gamma if beta is None else beta
-    f = lambda c: _outside(step, np.full(n, c), gamma, beta)  # noqa: E731
+    if spectrum is None:
+        f = lambda c: _outside(step, np.full(n, c), gamma, beta)  # noqa: E731
+    else:
+        f = lambda c: _outside_of(spectrum(np.full(n, c)), gamma, beta)  # noqa: E731
     if f(c_from) >= 1.0:
         return float(c_from)
     lo = float(c_from)
@@ -471,7 +713,8 @@ def uniform_limit(step: StepFn, n: int, *, gamma: float = 1.0, beta: float | Non
 def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
                sigma_alt: float = SIGMA_ALT, decay_fraction: float = 0.5,
                c_star: float | None = None, rtol: float = 1e-3, c_limit: float = 20.0,
-               kappa: float = KAPPA, settings: dict | None = None) -> CapDesign:
+               kappa: float = KAPPA, settings: dict | None = None, method: str = "auto",
+               spectrum: Callable[[np.ndarray], np.ndarray] | None = None) -> CapDesign:
     """The largest ``c_max`` such that the box ``c_i in [c_i(0), c_max]`` is certified at the
     step ``h`` for the disk ``[-exp(-sigma_alt h), exp(-sigma h)]``.
 
@@ -482,22 +725,34 @@ def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
     spectrum leaves the disk (the vertex ``c_max (1, .., 1)`` is in the box, so
     ``c_max < c_region`` is necessary), to ``rtol``; the first box tried after ``c_i(0)`` is
     ``c_region (1 - rtol)``, where the answer often is.
+
+    ``method``: ``"vertex"`` (:func:`certify_box`'s vertex certificate), ``"small-gain"``
+    (:func:`certify_box_small_gain`, any N) or ``"auto"``: the vertex certificate up to
+    :data:`MAX_VERTEX_GAINS` followers, the small-gain one beyond. ``spectrum(c)``: the
+    eigenvalues of the map at ``c`` per base step, where something cheaper than
+    ``eigvals(step(c))`` gives them (:mod:`bipcons.agentmap`); default the latter.
     """
     t0 = time.perf_counter()
     c0 = np.atleast_1d(np.asarray(c0, dtype=float))
-    M0, steps = step(c0)
-    rho0 = float(np.abs(np.linalg.eigvals(M0)).max()) ** (1.0 / steps)
+    if method == "auto":
+        method = "vertex" if len(c0) <= MAX_VERTEX_GAINS else "small-gain"
+    if spectrum is None:
+        M0, steps = step(c0)
+        rho0 = float(np.abs(np.linalg.eigvals(M0)).max()) ** (1.0 / steps)
+    else:
+        steps = 1
+        rho0 = float(np.abs(spectrum(c0)).max())
     sigma0 = -math.log(rho0) / h if rho0 > 0 else math.inf
     if sigma is None:
         sigma = max(decay_fraction * sigma0, 0.0)
     gamma, beta = math.exp(-sigma * h), math.exp(-sigma_alt * h)
     c_reg = uniform_limit(step, len(c0), gamma=gamma, beta=beta, c_from=float(c0.max()),
-                          c_hi=c_limit)
+                          c_hi=c_limit, spectrum=spectrum)
     tried: list = []
 
     def cert(top):
         res = certify_box(step, c0, np.maximum(c0, top), gamma=gamma, beta=beta, kappa=kappa,
-                          h=h, settings=settings)
+                          h=h, settings=settings, method=method)
         tried.append((float(top), res.certified, res.reason))
         return res
 

@@ -76,8 +76,17 @@ LEFT_BY_SIGNAL = {"stability": "nothing was written", "export": "nothing was wri
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="bipcons")
-def cli():
+@click.option("--max-memory", default=None, metavar="SIZE",
+              help="Refuse heavy numerics (LMIs, large eigen-decompositions) estimated above SIZE "
+                   "(4G, 500MB), besides the memory available (bipcons.budget).")
+def cli(max_memory):
     """Bipartite fault-tolerant consensus over signed digraphs: design, reference, co-simulation."""
+    if max_memory is not None:
+        from . import budget
+        try:
+            budget.set_max_memory(budget.parse_bytes(max_memory))
+        except BipconsError as e:
+            fail(str(e))
 
 
 scenario_arg = click.argument("scenario", type=click.Path(dir_okay=False))
@@ -467,8 +476,10 @@ def _stopped(command: str | None, sig: int | None):
 
 
 def _command(argv) -> str | None:
-    args = sys.argv[1:] if argv is None else list(argv)
-    return next((str(a) for a in args if not str(a).startswith("-")), None)
+    args = [str(a) for a in (sys.argv[1:] if argv is None else list(argv))]
+    if args[:1] == ["--max-memory"]:   # the group's one option with a value
+        args = args[2:]
+    return next((a for a in args if not a.startswith("-")), None)
 
 
 def main(argv=None):

@@ -337,8 +337,15 @@ def step_map(scenario, h: float, c, settings: LoopSettings | None = None) -> Ste
 
 
 def spectral_radius(scenario, h: float, c, settings: LoopSettings | None = None) -> float:
-    """``rho(h, c)`` per base step (see :func:`step_map`)."""
-    return step_map(scenario, h, c, settings).rho
+    """``rho(h, c)`` per base step (see :func:`step_map`). Above
+    :data:`bipcons.agentmap.DECOMPOSE_ABOVE` followers, where the master has the Kronecker form
+    (:func:`bipcons.agentmap.exact_for`), from its ``N`` small eigenproblems (the same spectrum,
+    :mod:`bipcons.agentmap`); otherwise from the whole map."""
+    from . import agentmap
+    st = settings or LoopSettings.of(scenario)
+    if scenario.n_followers > agentmap.DECOMPOSE_ABOVE and agentmap.exact_for(scenario, st) is None:
+        return agentmap.spectral_radius(scenario, h, c, st)
+    return step_map(scenario, h, c, st).rho
 
 
 def _bisect(f, lo: float, hi: float, *, rtol: float = 1e-4) -> float:

@@ -24,6 +24,7 @@ CASES = {
     "cosim.py": (["--t-end", "0.05", "--repeat", "1", "--fmu-dir", "{fmus}"], ()),
     "fmpy_calls.py": (["--calls", "1000"], ()),
     "interrupts.py": ([], ()),
+    "make_network.py": (["--smoke", "--out", "{tmp}"], ()),
     "reference.py": (["--numpy-horizon", "0.01", "--repeat", "1", "--sizes", "4",
                       "--keep-cache"], ()),
     "stability.py": ([], ()),
@@ -48,8 +49,8 @@ def test_the_bench_script_runs_at_its_smallest_setting(name, tmp_path):
             pytest.skip(f"{module} is not installed (a host of {name})")
     from bipcons.fmus.build import default_cache_dir
     script = BENCH / name
-    args = ["--smoke"] if _has_smoke(script) else [
-        a.format(fmus=default_cache_dir()) for a in fallback]
+    args = ["--smoke", "--out", str(tmp_path)] if name == "make_network.py" else (
+        ["--smoke"] if _has_smoke(script) else [a.format(fmus=default_cache_dir()) for a in fallback])
     if name == "stability.py":
         args += ["--out", str(tmp_path / "stability")]
     env = dict(os.environ, MPLBACKEND="Agg")

@@ -55,17 +55,67 @@ def _discrete(F: np.ndarray, n: int, q: int, dt: float):
     return Ph[:k, :k], Ph[:k, k:k + q], Ph[:k, k + q:]
 
 
+def _modal_response(Ad, G0, G1, f, z0, n):
+    """The recursion of :func:`fault_error_response` in the modal coordinates of ``Ad``, each
+    mode a first-order filter (``scipy.signal.lfilter``, a C loop): ``(e_f, e_x)`` equal to the
+    loop's to rounding, or None when ``Ad``'s eigenvectors are ill-conditioned."""
+    lam, V = np.linalg.eig(Ad)
+    if not np.linalg.cond(V) < 1e8:
+        return None
+    Vi = np.linalg.inv(V)
+    # linear in (z0, f): the forced responses of the distinct fault rows and the free responses
+    # of the unit initial states, combined per follower (a network cycles a few fault profiles)
+    Nf, K, q = f.shape
+    k0 = z0.shape[1]
+    first: dict = {}
+    back = np.array([first.setdefault(f[i].tobytes(), len(first)) for i in range(Nf)], dtype=int)
+    uniq = f[[int(np.flatnonzero(back == j)[0]) for j in range(len(first))]]
+    fu = np.concatenate([uniq, np.zeros((k0, K, q))])
+    zu = np.concatenate([np.zeros((len(uniq), k0)), np.eye(k0)])
+    zz = _modal_rows(lam, V, Vi, G0, G1, fu, zu)
+    zz = zz[back] + np.einsum("ij,jkl->ikl", z0, zz[len(uniq):])
+    ef = f - zz[:, :, n:]
+    return ef, zz[:, :, :n].copy()
+
+
+def _modal_rows(lam, V, Vi, G0, G1, f, z0):
+    """The states ``z_k`` (``(N, K, k)``) of the recursion for each row of ``f``, ``z0``."""
+    import scipy.signal
+    N, K, q = f.shape
+    k = len(lam)
+    f2 = f[:, :-1].reshape(-1, q)
+    df = np.diff(f, axis=1).reshape(-1, q)
+    # z_{k+1} = Ad z_k + u_k, u_k = G0 f_k + G1 (f_{k+1} - f_k); in modal coordinates (2-D products)
+    uw = ((f2 @ G0.T + df @ G1.T) @ Vi.T).reshape(N, K - 1, k)
+    w0 = z0 @ Vi.T                                             # (N, k)
+    w = np.empty((N, K, k), dtype=complex)
+    w[:, 0] = w0
+    for j, lj in enumerate(lam):
+        # w_{k+1} = lam w_k + uw_k from w_0: filter the inputs with the initial state
+        zi = (lj * w0[:, j])[:, None]
+        out, _ = scipy.signal.lfilter([1.0], [1.0, -lj], np.ascontiguousarray(uw[:, :, j]),
+                                      axis=1, zi=zi)
+        w[:, 1:, j] = out
+    return (w.reshape(-1, k) @ V.T).real.reshape(N, K, k)
+
+
 def fault_error_response(A, C, E, Lbar, iota: float, f: np.ndarray, ex0: np.ndarray, *,
-                         dt: float = DT):
+                         dt: float = DT, modal: bool = False):
     """The observer's errors of the continuous-time loop, per follower: ``(e_f, e_x)`` at the
     samples ``k dt`` of ``f`` (shape ``(N, K, q)``), from ``e_x(0) = ex0`` (``(N, n)``; the
     observer starts at ``xh = 0``, ``fh = 0``). Exact for faults linear between the samples;
-    ``u`` does not enter (SPEC 3), so this is what the reference computes for ``e_f``."""
+    ``u`` does not enter (SPEC 3), so this is what the reference computes for ``e_f``.
+    ``modal``: the same recursion by :func:`_modal_response` (one C loop per mode; used for large
+    networks, where the Python loop over the samples costs 0.3 s per call at N = 50)."""
     F = observer_error_matrix(A, C, E, Lbar, iota)
     n, q = np.shape(E)
     Ad, G0, G1 = _discrete(F, n, q, dt)
     N, K, _ = f.shape
     z = np.hstack([np.asarray(ex0, float), np.zeros((N, q))])
+    if modal:
+        got = _modal_response(Ad, G0, G1, f, z, n)
+        if got is not None:
+            return got
     ef = np.empty((N, K, q))
     ex = np.empty((N, K, n))
     for k in range(K):
@@ -124,7 +174,7 @@ def design_step_observer(A, C, E, Lbar0, iota: float, f: np.ndarray, ex0: np.nda
                          h: float, outside: Callable[[np.ndarray, float], float],
                          margin: float = 0.1, starts: int = 1, seed: int = 0,
                          max_evaluations: int = 300, digits: int = 4,
-                         dt: float = DT) -> StepObserverDesign:
+                         dt: float = DT, modal: bool = False) -> StepObserverDesign:
     """The ``Lbar`` with the smallest worst predicted fault MAE relative to ``Lbar0``
     (``max_i mae_i(Lbar) / mae_i(Lbar0)``), subject to ``outside(Lbar, s) < 1`` for ``s = 1`` and
     ``s = 1 + margin``: the step map at ``s c_i(0)`` has its spectrum inside the disk of the cap
@@ -140,7 +190,7 @@ def design_step_observer(A, C, E, Lbar0, iota: float, f: np.ndarray, ex0: np.nda
     count = [0]
 
     def mae(L):
-        ef, _ = fault_error_response(A, C, E, L, iota, f, ex0, dt=dt)
+        ef, _ = fault_error_response(A, C, E, L, iota, f, ex0, dt=dt, modal=modal)
         return fault_mae(ef, f)
 
     mae0 = mae(Lbar0)

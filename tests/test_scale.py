@@ -1,0 +1,157 @@
+"""Networks of 12 to 200 followers (issue 25): the decomposed spectrum against the whole step
+map, the small-gain certificate against the vertex inequalities, the memory guard, and the
+50-follower scenario through validate, stability and a short co-simulation."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bipcons import agentmap, budget, scenario
+from bipcons import certificate as CE
+from bipcons import stability as S
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def n12():
+    return scenario.load(ROOT / "scenarios" / "n12.toml")
+
+
+@pytest.fixture(scope="module")
+def n50():
+    return scenario.load(ROOT / "scenarios" / "n50.toml")
+
+
+def test_the_generated_files_are_what_the_generator_writes():
+    from bipcons.networks import network_text
+    for n in (6, 12, 50, 200):
+        assert (ROOT / "scenarios" / f"n{n}.toml").read_text() == network_text(n, seed=0, pinned=2)
+
+
+@pytest.mark.parametrize("h", [1e-3, 4e-3])
+def test_the_decomposed_spectrum_is_the_whole_maps(n12, h):
+    """Independent route: eigenvalues of the whole master's step map (N = 12, 100+ states)."""
+    st = S.LoopSettings.of(n12)
+    rng = np.random.default_rng(3)
+    for c in (1.0, 2.5, rng.uniform(1.0, 3.0, 12)):
+        full = np.linalg.eigvals(S.step_map(n12, h, c, st).M)
+        part = agentmap.spectrum(n12, h, c, st)
+        assert abs(np.abs(full).max() - np.abs(part).max()) < 1e-12
+        # every nonzero eigenvalue of the whole map is one of the union's (and back)
+        big = full[np.abs(full) > 1e-6]
+        assert np.abs(big[:, None] - part[None, :]).min(axis=1).max() < 1e-6
+        mine = part[np.abs(part) > 1e-6]
+        assert np.abs(mine[:, None] - full[None, :]).min(axis=1).max() < 1e-6
+
+
+def test_the_decomposition_is_refused_where_the_master_reads_late(n12):
+    assert agentmap.exact_for(n12, S.LoopSettings(feedthrough=False)) is not None
+    assert agentmap.exact_for(n12, S.LoopSettings(scheme="gauss-seidel")) is not None
+    with pytest.raises(ValueError, match="no Kronecker form"):
+        agentmap.agent_map(n12, 1e-3, S.LoopSettings(delays={"follower2->follower1": 1}))
+
+
+def test_the_critical_gain_of_a_large_network_agrees_with_the_whole_map(n12):
+    st = S.LoopSettings.of(n12)
+    fast = S.critical_gain(n12, 4e-3, settings=st)          # N > 8: decomposed
+    f = lambda c: S.step_map(n12, 4e-3, c, st).rho  # noqa: E731
+    assert fast is not None
+    assert f(fast * (1 - 1e-3)) < 1.0 <= f(fast * (1 + 1e-3))
+
+
+def test_the_small_gain_certificate_holds_at_every_vertex_of_the_paper(paper_scenario):
+    """The box [1, 0.999 c_region] at 5 ms: certified, and the P it returns satisfies the disk
+    inequality at all 16 vertex maps (the vertex certificate's condition, checked directly)."""
+    h = 5e-3
+    step = S.gain_stepper(paper_scenario, h)
+    M0, _ = step(np.ones(4))
+    sigma = 0.5 * -math.log(float(np.abs(np.linalg.eigvals(M0)).max())) / h
+    gam, bet = math.exp(-sigma * h), math.exp(-CE.SIGMA_ALT * h)
+    creg = CE.uniform_limit(step, 4, gamma=gam, beta=bet)
+    top = 0.999 * creg
+    res = CE.certify_box(step, np.ones(4), np.full(4, top), gamma=gam, beta=bet, method="small-gain")
+    assert res.certified, res.reason
+    a, r = CE.disk(gam, bet)
+    U = CE._basis(res.P)
+    Li = np.linalg.inv(np.linalg.cholesky(U.T @ res.P @ U))
+    for bits in itertools.product((False, True), repeat=4):
+        M = step(np.where(bits, top, 1.0))[0] - a * np.eye(res.P.shape[0])
+        W = U.T @ (M.T @ res.P @ M - r ** 2 * res.P) @ U
+        assert np.linalg.eigvalsh(Li @ W @ Li.T)[-1] < 0
+    # beyond the uniform limit the top corner leaves the disk: never certified
+    assert not CE.certify_box_small_gain(step, np.ones(4), np.full(4, 1.01 * creg), gamma=gam,
+                                         beta=bet).certified
+
+
+def test_the_small_gain_certificate_at_twelve_followers(n12):
+    """A box at N = 12 (4096 vertices): certified by the small-gain condition; the disk
+    inequality checked at 24 random vertices and the top corner. (Wider boxes here fail the
+    Riccati solve numerically although the D-scaled gain on the grid is far below 1: issue 25.)"""
+    h = 2e-3
+    st = S.LoopSettings.of(n12)
+    step = S.gain_stepper(n12, h, st)
+    rho0 = S.spectral_radius(n12, h, 1.0, st)
+    gam, bet = math.exp(0.5 * math.log(rho0)), math.exp(-CE.SIGMA_ALT * h)   # design's disk
+    a, r = CE.disk(gam, bet)
+    res = CE.certify_box_small_gain(step, np.ones(12), np.full(12, 1.01), gamma=gam, beta=bet)
+    assert res.certified, res.reason
+    rng = np.random.default_rng(0)
+    U = CE._basis(res.P)
+    Li = np.linalg.inv(np.linalg.cholesky(U.T @ res.P @ U))
+    for k in range(25):
+        bits = np.ones(12, bool) if k == 0 else rng.random(12) < 0.5
+        M = step(np.where(bits, 1.01, 1.0))[0] - a * np.eye(res.P.shape[0])
+        W = U.T @ (M.T @ res.P @ M - r ** 2 * res.P) @ U
+        assert np.linalg.eigvalsh(Li @ W @ Li.T)[-1] < 0
+
+
+def test_the_guard_refuses_an_oversized_problem_with_the_estimate():
+    with pytest.raises(budget.BudgetError, match=r"3 matrix inequalities of 400 x 400.*B of memory.*more than available.*: use"):
+        budget.guard_sdp([400] * 3, what="the LMI", advice="use the small-gain method")
+    with pytest.raises(budget.BudgetError, match=r"100,000 x 100,000 dense"):
+        budget.guard_dense(100_000, what="the step map's eigenvalues")
+    budget.set_max_memory("1MB")
+    try:
+        with pytest.raises(budget.BudgetError, match=r"the limit \(--max-memory\) \(1 MB\)"):
+            budget.guard_dense(1000, what="x")
+    finally:
+        budget.set_max_memory(None)
+    assert budget.guard_dense(10, what="x") >= 0.0
+    with pytest.raises(Exception, match="--max-memory: expected a memory size"):
+        budget.parse_bytes("lots")
+
+
+def test_the_cli_refuses_a_bad_max_memory(tmp_path):
+    from click.testing import CliRunner
+
+    from bipcons.cli import cli
+    r = CliRunner().invoke(cli, ["--max-memory", "lots", "validate", str(ROOT / "scenarios" / "n6.toml")])
+    assert r.exit_code != 0 and "--max-memory" in r.output
+
+
+def test_fifty_followers_validate_and_stability_at_one_step(n50):
+    assert n50.n_followers == 50
+    res = S.analyse(n50, h=[1e-3], c=[1.0, 4.0, 8.0])
+    assert res.rho.shape == (1, 3) and res.rho[0, 0] < 1.0
+    assert res.c_star[0] is not None and 4.0 < res.c_star[0] < 8.0
+
+
+def test_fifty_followers_cosimulate_for_a_tenth_of_a_second(n50):
+    from bipcons import cosimulate
+    r = cosimulate(n50, t_end=0.1)
+    assert r.status == "complete" and np.all(np.isfinite(r.x))
+
+
+@pytest.mark.slow
+def test_two_hundred_followers_stability_and_cosimulation():
+    s = scenario.load(ROOT / "scenarios" / "n200.toml")
+    res = S.analyse(s, h=[1e-3, 2e-3], c=[1.0, 2.0])
+    assert np.all(res.rho < 1.0)
+    from bipcons import cosimulate
+    assert cosimulate(s, t_end=0.05).status == "complete"
