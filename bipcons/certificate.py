@@ -453,6 +453,9 @@ def _common_certificate(common: BoxCertificate, maps, *, a: float, r: float, g: 
 # =========================================================================== any N
 #: frequencies of the grid on which the D-scaling of :func:`certify_box_small_gain` is chosen
 SMALL_GAIN_FREQUENCIES = 160
+#: the last D-scaling chosen (log d per free gain), by step function and free set: the boxes
+#: of one bisection start from it (it only chooses D; the re-check is the proof)
+_WARM: dict = {}
 
 
 def _affine_parts(step: StepFn, lo, hi, free):
@@ -578,7 +581,8 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
     A = (U.T @ M0 @ U - a * np.eye(k)) / r
     Bu = U.T @ B / r
     Fu = F @ U
-    x = np.zeros(len(free))
+    warm = _WARM.get((id(step), tuple(free.tolist())))
+    x = warm.copy() if warm is not None else np.zeros(len(free))
     peak = 0.0
     if len(free):
         # H(z) = Fu (zI - A)^-1 Bu from one eigen-decomposition of A (it only chooses D: the
@@ -601,7 +605,8 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
             def obj(xx, Ha=Ha):
                 _, soft, grad = _scaled_peak(Ha, rad, blocks, xx)
                 return soft, grad
-            res = _minimize(obj, x, jac=True, method="L-BFGS-B", options={"maxiter": 100})
+            res = _minimize(obj, x, jac=True, method="L-BFGS-B",
+                            options={"maxiter": 100 if warm is None else 40})
             x = res.x - res.x.mean()
             d_ = np.exp(x)[blocks]
             allt = np.linalg.svd((rad * np.sqrt(d_))[None, :, None] * H / np.sqrt(d_)[None, None, :],
@@ -611,6 +616,8 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
                 break
             active |= worst
         peak = float(allt.max())
+        _WARM.clear()
+        _WARM[(id(step), tuple(free.tolist()))] = x      # the next box of a bisection starts here
         if not peak < 1.0:
             return replace(common, status=f"D-scaled gain {peak:.4g} on the grid",
                            solve_time=time.perf_counter() - t0,
@@ -636,12 +643,12 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
     # candidates: the bounded-real Riccati solution, then Lyapunov functions of A with a weight
     # alpha on C^T C (the small-gain route); the first that passes the numpy re-check is kept
     candidates = []
-    for rel in ((1e-6, 1e-4, 1e-2, 1e-1) if m else (1e-6,)):
+    for rel in ((1e-6, 1e-2) if m else (1e-6,)):
         e_ = rel * max(1.0, float(np.linalg.norm(Q, 2)))
         candidates.append((f"Riccati, eps {rel:g}",
                            lambda e_=e_: _bounded_real(A, Bt, Q + e_ * np.eye(k)) if m else
                            scipy.linalg.solve_discrete_lyapunov(A.T, Q + e_ * np.eye(k))))
-    for alpha in (2.0, 4.0, 10.0, 30.0):
+    for alpha in (4.0,):
         candidates.append((f"Lyapunov, alpha {alpha:g}",
                            lambda alpha=alpha: scipy.linalg.solve_discrete_lyapunov(
                                A.T, alpha * Q + eps * np.eye(k))))
