@@ -61,12 +61,18 @@ class AgentMap:
     Gamma: np.ndarray
     L_G: np.ndarray
     steps: int = 1
+    _cache: dict = dataclasses.field(default_factory=dict, repr=False)
 
     def eigvals(self, c) -> np.ndarray:
         """Every eigenvalue of ``M(h, c)`` but the zeros of the master's copies: the union over
         the eigenvalues ``mu_k`` of ``diag(c) L_G`` of those of ``Phi + mu_k Gamma``."""
         c = np.broadcast_to(np.asarray(c, dtype=float), (self.L_G.shape[0],))
-        mu = np.linalg.eigvals(c[:, None] * self.L_G)
+        if np.all(c == c[0]):        # uniform: c lambda(L_G), the eigenvalues of L_G kept
+            if "lam" not in self._cache:
+                self._cache["lam"] = np.linalg.eigvals(self.L_G)
+            mu = c[0] * self._cache["lam"]
+        else:
+            mu = np.linalg.eigvals(c[:, None] * self.L_G)
         blocks = self.Phi[None, :, :] + mu[:, None, None] * self.Gamma[None, :, :]
         return np.linalg.eigvals(blocks).ravel()
 

@@ -219,6 +219,11 @@ class _Loop:
         with self._execution(_GENERIC_H, np.ones(N), width=1) as probe:
             self.cells = _cells(probe)
         self.width = len(self.cells)
+        if self.width > 256:   # every cell carries a row over all the cells, then the map
+            from . import budget
+            budget.guard_dense(self.width, what="the step map's rows", copies=4,
+                               advice="fewer followers, or the Jacobi master with the feedthrough "
+                                      "honoured (its map decomposes: docs/stability.md)")
         with self._execution(_GENERIC_H, 1.0 + 0.37 * np.arange(1, N + 1) / N) as ex:
             self.core = _core(self._pass(ex, np.arange(len(self.cells))))
         self.width = len(self.core)
@@ -345,7 +350,13 @@ def spectral_radius(scenario, h: float, c, settings: LoopSettings | None = None)
     st = settings or LoopSettings.of(scenario)
     if scenario.n_followers > agentmap.DECOMPOSE_ABOVE and agentmap.exact_for(scenario, st) is None:
         return agentmap.spectral_radius(scenario, h, c, st)
-    return step_map(scenario, h, c, st).rho
+    sm = step_map(scenario, h, c, st)
+    if len(sm.M) > 256:     # LAPACK's copy, workspace and the eigenvalues beside the map
+        from . import budget
+        budget.guard_dense(len(sm.M), what="the eigenvalues of the step map", copies=4,
+                           advice="fewer followers, or the Jacobi master with the feedthrough "
+                                  "honoured (its map decomposes: docs/stability.md)")
+    return sm.rho
 
 
 def _bisect(f, lo: float, hi: float, *, rtol: float = 1e-4) -> float:

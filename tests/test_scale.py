@@ -155,3 +155,18 @@ def test_two_hundred_followers_stability_and_cosimulation():
     assert np.all(res.rho < 1.0)
     from bipcons import cosimulate
     assert cosimulate(s, t_end=0.05).status == "complete"
+
+
+def test_a_stability_request_past_the_memory_limit_is_refused_in_one_line(tmp_path):
+    """The whole map of 50 followers without the feedthrough (no decomposition): 2614 cells
+    whose rows would need 219 MB, refused under --max-memory 2MB before they are built."""
+    import subprocess
+    import sys
+    p = subprocess.run([str(Path(sys.executable).with_name("bipcons")), "--max-memory", "2MB", "stability",
+                        str(ROOT / "scenarios" / "n50.toml"), "--h", "0.001", "--c", "1",
+                        "--no-feedthrough", "--no-plots", "--out", str(tmp_path / "st")],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2, p.stderr
+    line = p.stderr.strip().splitlines()[-1]
+    assert "the step map" in line and "dense" in line and "--max-memory" in line and "MB of memory" in line
+    assert "Traceback" not in p.stderr
