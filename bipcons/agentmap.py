@@ -114,6 +114,17 @@ def _probe(scenario):
 _CACHE: OrderedDict = OrderedDict()
 _LOCK = threading.Lock()
 _PROBES: dict = {}
+_GRAPHS: dict = {}
+
+
+def _graph_cache(scenario) -> dict:
+    """A dict kept per scenario object: the eigenvalues of its ``L_G`` (the same at every h)."""
+    got = _GRAPHS.get(id(scenario))
+    if got is None or got[0] is not scenario:
+        got = (scenario, {})
+        _GRAPHS.clear()
+        _GRAPHS[id(scenario)] = got
+    return got[1]
 
 
 def _probes(scenario):
@@ -148,7 +159,7 @@ def agent_map(scenario, h: float, st, *, Lbar=None) -> AgentMap:
     two = step_map(probe, h, 2.0, st).M
     gamma = two - one.M
     am = AgentMap(h=float(h), Phi=one.M - gamma, Gamma=gamma, L_G=scenario.graph.laplacian_g,
-                  steps=one.steps)
+                  steps=one.steps, _cache=_graph_cache(scenario))
     with _LOCK:
         _CACHE[key] = (scenario, am)
         while len(_CACHE) > 64:
