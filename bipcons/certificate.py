@@ -624,45 +624,77 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
                            reason=f"not certified: the D-scaled small-gain bound is {peak:.4g} >= 1 "
                                   f"(a box of this width is beyond what the small-gain certificate "
                                   "proves; the vertex certificate is less conservative)")
-    d = np.exp(x)[blocks]
-    Bt = Bu / np.sqrt(d)[None, :]
-    Ct = (rad * np.sqrt(d))[:, None] * Fu
-    Q = Ct.T @ Ct
-    eps = 1e-6 * max(1.0, float(np.linalg.norm(Q, 2)))
-    m = Bt.shape[1]
+    def attempt(x, peak):
+        """The candidates for P with the scaling ``x`` (the first that passes is kept)."""
+        d = np.exp(x)[blocks]
+        Bt = Bu / np.sqrt(d)[None, :]
+        Ct = (rad * np.sqrt(d))[:, None] * Fu
+        Q = Ct.T @ Ct
+        eps = 1e-6 * max(1.0, float(np.linalg.norm(Q, 2)))
+        m = Bt.shape[1]
 
-    def recheck(P):
-        """``lambda_max`` of the small-gain LMI in the coordinates of ``P = T^T T``, cond(P)."""
-        P = 0.5 * (P + P.T)
-        T = np.linalg.cholesky(P).T
-        Ti = np.linalg.inv(T)
-        Ab, Bb, Ci = T @ A @ Ti, T @ Bt, Ct @ Ti
-        Om = np.block([[Ab.T @ Ab - np.eye(k) + Ci.T @ Ci, Ab.T @ Bb], [Bb.T @ Ab, Bb.T @ Bb - np.eye(m)]])
-        return _max_eig(Om), float(np.linalg.cond(P)), P
+        def recheck(P):
+            """``lambda_max`` of the small-gain LMI in the coordinates of ``P = T^T T``, cond(P)."""
+            P = 0.5 * (P + P.T)
+            T = np.linalg.cholesky(P).T
+            Ti = np.linalg.inv(T)
+            Ab, Bb, Ci = T @ A @ Ti, T @ Bt, Ct @ Ti
+            Om = np.block([[Ab.T @ Ab - np.eye(k) + Ci.T @ Ci, Ab.T @ Bb], [Bb.T @ Ab, Bb.T @ Bb - np.eye(m)]])
+            return _max_eig(Om), float(np.linalg.cond(P)), P
 
-    # candidates: the bounded-real Riccati solution, then Lyapunov functions of A with a weight
-    # alpha on C^T C (the small-gain route); the first that passes the numpy re-check is kept
-    candidates = []
-    for rel in ((1e-6, 1e-2) if m else (1e-6,)):
-        e_ = rel * max(1.0, float(np.linalg.norm(Q, 2)))
-        candidates.append((f"Riccati, eps {rel:g}",
-                           lambda e_=e_: _bounded_real(A, Bt, Q + e_ * np.eye(k)) if m else
-                           scipy.linalg.solve_discrete_lyapunov(A.T, Q + e_ * np.eye(k))))
-    for alpha in (4.0,):
-        candidates.append((f"Lyapunov, alpha {alpha:g}",
-                           lambda alpha=alpha: scipy.linalg.solve_discrete_lyapunov(
-                               A.T, alpha * Q + eps * np.eye(k))))
-    got, tries = None, []
-    for name, make in candidates:
-        try:
-            worst, cond, P = recheck(make())
-        except (np.linalg.LinAlgError, ValueError) as e:
-            tries.append(f"{name}: {str(e)[:60]}")
-            continue
-        tries.append(f"{name}: {worst:.3g}")
-        if worst <= -1e-9 and math.isfinite(cond):
-            got = (name, worst, cond, P)
-            break
+        # candidates: the bounded-real Riccati solution, then Lyapunov functions of A with a weight
+        # alpha on C^T C (the small-gain route); the first that passes the numpy re-check is kept
+        candidates = []
+        for rel in ((1e-6, 1e-2) if m else (1e-6,)):
+            e_ = rel * max(1.0, float(np.linalg.norm(Q, 2)))
+            candidates.append((f"Riccati, eps {rel:g}",
+                               lambda e_=e_: _bounded_real(A, Bt, Q + e_ * np.eye(k)) if m else
+                               scipy.linalg.solve_discrete_lyapunov(A.T, Q + e_ * np.eye(k))))
+        def iterated(steps: int = 40):
+            """The Riccati equation by fixed-point iteration of Lyapunov equations (monotone, from
+            the Lyapunov function of A; converges like the squared D-scaled gain)."""
+            # the regularisation eps I (P > 0) kept small against the margin 1 - gain^2 of B^T P B < I:
+            # eps lambda_max(B^T W B) <= (1 - gain^2) / 10, W = sum_k A^kT A^k (large when A is
+            # far from normal: the master's copies, the graph's non-normal part)
+            W = scipy.linalg.solve_discrete_lyapunov(A.T, np.eye(k))
+            e_ = 0.1 * max(1.0 - peak ** 2, 1e-6) / max(_max_eig(Bt.T @ W @ Bt), 1e-300)
+            Qe = Q + e_ * np.eye(k)
+            P = scipy.linalg.solve_discrete_lyapunov(A.T, Qe)
+            for j in range(steps):
+                S_ = np.eye(m) - Bt.T @ P @ Bt
+                if not np.all(np.linalg.eigvalsh(0.5 * (S_ + S_.T)) > 0):
+                    raise ValueError("I - B^T P B is not positive definite")
+                G_ = A.T @ P @ Bt
+                P = scipy.linalg.solve_discrete_lyapunov(A.T, Qe + G_ @ np.linalg.solve(S_, G_.T))
+                if j % 4 == 3 and recheck(P)[0] <= -1e-9:
+                    break
+            return P
+        if m:
+            candidates.append(("Riccati iteration", iterated))
+        for alpha in (4.0,):
+            candidates.append((f"Lyapunov, alpha {alpha:g}",
+                               lambda alpha=alpha: scipy.linalg.solve_discrete_lyapunov(
+                                   A.T, alpha * Q + eps * np.eye(k))))
+        got, tries = None, []
+        for name, make in candidates:
+            try:
+                worst, cond, P = recheck(make())
+            except (np.linalg.LinAlgError, ValueError) as e:
+                tries.append(f"{name}: {str(e)[:60]}")
+                continue
+            tries.append(f"{name}: {worst:.3g}")
+            if worst <= -1e-9 and math.isfinite(cond):
+                got = (name, worst, cond, P)
+                break
+        return got, tries
+
+    got, tries = attempt(x, peak)
+    if got is None and len(free) and np.any(x != 0):   # the optimised D failed: D = I
+        peak0 = _scaled_peak(H, rad, blocks, np.zeros(len(free)))[0]
+        if peak0 < 1.0:
+            got, more = attempt(np.zeros(len(free)), peak0)
+            got = None if got is None else (f"{got[0]} (D = I)",) + got[1:]
+            tries += [f"D = I: {t}" for t in more]
     common = replace(common, solve_time=time.perf_counter() - t0,
                      status=f"small-gain: D-scaled gain {peak:.4g} on {n_freq} frequencies, "
                             f"{len(free)} multipliers")

@@ -91,22 +91,21 @@ def test_the_small_gain_certificate_holds_at_every_vertex_of_the_paper(paper_sce
 
 def test_the_small_gain_certificate_at_twelve_followers(n12):
     """A box at N = 12 (4096 vertices): certified by the small-gain condition; the disk
-    inequality checked at 24 random vertices and the top corner. (Wider boxes here fail the
-    Riccati solve numerically although the D-scaled gain on the grid is far below 1: issue 25.)"""
+    inequality checked at 24 random vertices and the top corner."""
     h = 2e-3
     st = S.LoopSettings.of(n12)
     step = S.gain_stepper(n12, h, st)
     rho0 = S.spectral_radius(n12, h, 1.0, st)
     gam, bet = math.exp(0.5 * math.log(rho0)), math.exp(-CE.SIGMA_ALT * h)   # design's disk
     a, r = CE.disk(gam, bet)
-    res = CE.certify_box_small_gain(step, np.ones(12), np.full(12, 1.01), gamma=gam, beta=bet)
+    res = CE.certify_box_small_gain(step, np.ones(12), np.full(12, 1.3), gamma=gam, beta=bet)
     assert res.certified, res.reason
     rng = np.random.default_rng(0)
     U = CE._basis(res.P)
     Li = np.linalg.inv(np.linalg.cholesky(U.T @ res.P @ U))
     for k in range(25):
         bits = np.ones(12, bool) if k == 0 else rng.random(12) < 0.5
-        M = step(np.where(bits, 1.01, 1.0))[0] - a * np.eye(res.P.shape[0])
+        M = step(np.where(bits, 1.3, 1.0))[0] - a * np.eye(res.P.shape[0])
         W = U.T @ (M.T @ res.P @ M - r ** 2 * res.P) @ U
         assert np.linalg.eigvalsh(Li @ W @ Li.T)[-1] < 0
 
