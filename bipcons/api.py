@@ -80,8 +80,11 @@ class Design:
                   f"the step h = {c.h:g} s ({s.communication.scheme}, feedthrough "
                   f"{'honoured' if s.communication.feedthrough else 'not honoured'}) and the cap "
                   f"gains.c_max = {s.gains.c_max!r} of the adaptive gains, designed for it:\n"
-                  f"c_i in [c_i(0), c_max] is certified for the sampled loop (a common quadratic "
-                  f"Lyapunov function of the {ct.n_vertices} vertex step maps; every mode decays "
+                  f"c_i in [c_i(0), c_max] is certified for the sampled loop ("
+                  + ("the small-gain certificate, one multiplier per follower"
+                     if ct.settings.get("method") == "small-gain" else
+                     f"a common quadratic Lyapunov function of the {ct.n_vertices} vertex step maps")
+                  + f"; every mode decays "
                   f"at >= {c.sigma:.4g} /s, alternating modes at >= {c.sigma_alt:.4g} /s);\n"
                   f"the uniform critical gain is c*(h) = {c.c_star:.6g}. See docs/stability.md.\n"
                   + (f"gains.Lbar is the observer gain chosen for the step (predicted fault MAE "

@@ -157,10 +157,14 @@ def cap_lines(cap, designed, step_observer=None) -> list[str]:
         f"sequence with c_i in [c_i(0), c_max] keeps the loop stable, every mode decaying at "
         f">= {cap.sigma:.4g} /s (the loop at c_i(0): {cap.sigma0:.4g} /s), the alternating ones "
         f"at >= {cap.sigma_alt:.4g} /s",
-        f"  certificate: a common quadratic Lyapunov function of the {ct.n_vertices} vertex step "
-        f"maps ({ct.dim} states, {ct.reduced_dim} essential), re-checked in numpy at every "
-        f"vertex: margin {ct.reduced_margin:.3g} (essential), {ct.margin:.3g} (the state); "
-        f"{len(cap.tried)} boxes tried, {cap.wall:.1f} s",
+        (f"  certificate: a common quadratic Lyapunov function of the {ct.n_vertices} vertex step "
+         f"maps ({ct.dim} states, {ct.reduced_dim} essential), re-checked in numpy at every "
+         f"vertex: margin {ct.reduced_margin:.3g} (essential), {ct.margin:.3g} (the state); "
+         f"{len(cap.tried)} boxes tried, {cap.wall:.1f} s"
+         if ct.settings.get("method") != "small-gain" else
+         f"  certificate: small-gain with one multiplier per follower (the S-procedure; {ct.dim} "
+         f"states, {ct.reduced_dim} essential), its LMI re-checked in numpy: margin "
+         f"{ct.reduced_margin:.3g}; {ct.status}; {len(cap.tried)} boxes tried, {cap.wall:.1f} s"),
     ]
 
 

@@ -169,3 +169,16 @@ def test_a_stability_request_past_the_memory_limit_is_refused_in_one_line(tmp_pa
     line = p.stderr.strip().splitlines()[-1]
     assert "the step map" in line and "dense" in line and "--max-memory" in line and "MB of memory" in line
     assert "Traceback" not in p.stderr
+
+
+def test_design_for_a_step_at_twelve_followers_uses_the_small_gain_certificate(n12):
+    """``design --h`` at N = 12 (above the vertex certificate's 8): certified by the small-gain
+    route; the top corner c_max (1, ..., 1) of the box, a vertex, has its whole map's spectrum
+    inside the disk (independent: eigenvalues of the master's map)."""
+    from bipcons import api
+    cap = api.design_cap(n12, 4e-3)
+    assert cap.certified and cap.certificate.settings["method"] == "small-gain"
+    assert 1.0 < cap.c_max < cap.c_region <= cap.c_star
+    M = S.step_map(n12, 4e-3, cap.c_max).M
+    a, r = CE.disk(cap.gamma, cap.beta)
+    assert float(np.abs(np.linalg.eigvals(M) - a).max()) / r < 1.0
