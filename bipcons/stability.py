@@ -229,6 +229,11 @@ class _Loop:
         with self._execution(_GENERIC_H, np.ones(N), width=1) as probe:
             self.cells = _cells(probe)
         self.width = len(self.cells)
+        if self.width > 256:   # every cell carries a row over all the cells, then the map
+            from . import budget
+            budget.guard_dense(self.width, what="the step map's rows", copies=4,
+                               advice="fewer followers, or the Jacobi master with the feedthrough "
+                                      "honoured (its map decomposes: docs/stability.md)")
         with self._execution(_GENERIC_H, 1.0 + 0.37 * np.arange(1, N + 1) / N) as ex:
             seeds = np.arange(len(self.cells))
             # with forced links: the cells that matter under some delivery pattern (all
@@ -382,8 +387,21 @@ def step_map(scenario, h: float, c, settings: LoopSettings | None = None) -> Ste
 
 
 def spectral_radius(scenario, h: float, c, settings: LoopSettings | None = None) -> float:
-    """``rho(h, c)`` per base step (see :func:`step_map`)."""
-    return step_map(scenario, h, c, settings).rho
+    """``rho(h, c)`` per base step (see :func:`step_map`). Above
+    :data:`bipcons.agentmap.DECOMPOSE_ABOVE` followers, where the master has the Kronecker form
+    (:func:`bipcons.agentmap.exact_for`), from its ``N`` small eigenproblems (the same spectrum,
+    :mod:`bipcons.agentmap`); otherwise from the whole map."""
+    from . import agentmap
+    st = settings or LoopSettings.of(scenario)
+    if scenario.n_followers > agentmap.DECOMPOSE_ABOVE and agentmap.exact_for(scenario, st) is None:
+        return agentmap.spectral_radius(scenario, h, c, st)
+    sm = step_map(scenario, h, c, st)
+    if len(sm.M) > 256:     # LAPACK's copy, workspace and the eigenvalues beside the map
+        from . import budget
+        budget.guard_dense(len(sm.M), what="the eigenvalues of the step map", copies=4,
+                           advice="fewer followers, or the Jacobi master with the feedthrough "
+                                  "honoured (its map decomposes: docs/stability.md)")
+    return sm.rho
 
 
 def _bisect(f, lo: float, hi: float, *, rtol: float = 1e-4) -> float:

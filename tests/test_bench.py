@@ -25,6 +25,7 @@ CASES = {
     "fmpy_calls.py": (["--calls", "1000"], ()),
     "interrupts.py": ([], ()),
     "links.py": ([], ()),
+    "make_network.py": (["--smoke", "--out", "{tmp}"], ()),
     "mss.py": ([], ()),
     "mss_cosim.py": ([], ()),
     "reference.py": (["--numpy-horizon", "0.01", "--repeat", "1", "--sizes", "4",
@@ -51,8 +52,8 @@ def test_the_bench_script_runs_at_its_smallest_setting(name, tmp_path):
             pytest.skip(f"{module} is not installed (a host of {name})")
     from bipcons.fmus.build import default_cache_dir
     script = BENCH / name
-    args = ["--smoke"] if _has_smoke(script) else [
-        a.format(fmus=default_cache_dir()) for a in fallback]
+    args = ["--smoke", "--out", str(tmp_path)] if name == "make_network.py" else (
+        ["--smoke"] if _has_smoke(script) else [a.format(fmus=default_cache_dir()) for a in fallback])
     if name in ("stability.py", "mss_cosim.py"):
         args += ["--out", str(tmp_path / "out")]
     env = dict(os.environ, MPLBACKEND="Agg")
