@@ -151,7 +151,7 @@ def test_the_printed_cap_names_the_observer_gain_it_was_certified_for():
     from types import SimpleNamespace as NS
 
     from bipcons.console import cap_lines
-    ct = NS(n_vertices=16, dim=84, reduced_dim=20, reduced_margin=1e-3, margin=1e-4)
+    ct = NS(n_vertices=16, dim=84, reduced_dim=20, reduced_margin=1e-3, margin=1e-4, settings={})
     cap = NS(certificate=ct, h=8e-3, c_star=1.1491, c_max=1.1106, sigma=1.0, sigma0=2.0,
              sigma_alt=10.0, tried=[1, 2], wall=3.0)
     designed = NS(communication=NS(scheme="jacobi", feedthrough=True), gains=NS(c_max=1.11063))
