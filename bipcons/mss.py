@@ -703,17 +703,6 @@ def rho_ms(scenario, h: float, c, laws: LinkLaws | None = None, *, loss: float |
     return MeanSquare(scenario, laws, _settings(scenario, settings)).rho_ms(h, c)
 
 
-def _bisect_p(f, lo: float, hi: float, rtol: float = 1e-4) -> float:
-    for _ in range(60):
-        if hi - lo <= rtol * max(hi, 1e-12):
-            break
-        mid = 0.5 * (lo + hi)
-        if f(mid) >= 1.0:
-            hi = mid
-        else:
-            lo = mid
-    return 0.5 * (lo + hi)
-
 
 def critical_loss(scenario, h: float, c, *, links=None, laws: LinkLaws | None = None,
                   settings: S.LoopSettings | None = None, scan=P_SCAN) -> float | None:
@@ -730,7 +719,7 @@ def critical_loss(scenario, h: float, c, *, links=None, laws: LinkLaws | None = 
     prev = None
     for p in scan:
         if f(float(p)) >= 1.0:
-            return float(p) if prev is None else _bisect_p(f, prev, float(p))
+            return float(p) if prev is None else S._bisect(f, prev, float(p))
         prev = float(p)
     return None
 
@@ -1098,7 +1087,7 @@ def critical_loss_of(ms: MeanSquare, h: float, c, base: LinkLaws, on, scan=P_SCA
     prev = None
     for p in scan:
         if f(float(p)) >= 1.0:
-            return float(p) if prev is None else _bisect_p(f, prev, float(p))
+            return float(p) if prev is None else S._bisect(f, prev, float(p))
         prev = float(p)
     return None
 

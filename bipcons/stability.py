@@ -405,9 +405,10 @@ def spectral_radius(scenario, h: float, c, settings: LoopSettings | None = None)
 
 
 def _bisect(f, lo: float, hi: float, *, rtol: float = 1e-4) -> float:
-    """The crossing of ``f >= 1`` in ``[lo, hi]`` with ``f(lo) < 1 <= f(hi)``."""
+    """The crossing of ``f >= 1`` in ``[lo, hi]`` with ``f(lo) < 1 <= f(hi)`` (a step, a gain or a
+    loss probability; ``rtol`` relative to ``hi``, at least 1e-12 absolute)."""
     for _ in range(60):
-        if hi - lo <= rtol * hi:
+        if hi - lo <= rtol * max(hi, 1e-12):
             break
         mid = 0.5 * (lo + hi)
         if f(mid) >= 1.0:
