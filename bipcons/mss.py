@@ -456,10 +456,15 @@ class MeanSquare:
         if got is not None:
             return got
         L = len(self.links)
+        stages = self.stages() if L else 0
+        if stages > 1 and 2 ** L > MAX_PATTERNS:
+            raise ValueError(f"{L} lossy links delivered at {stages} points of a step make the step map "
+                             f"multi-affine; {2 ** L} patterns exceed the {MAX_PATTERNS} enumerated "
+                             "exactly (use Jacobi or fewer lossy links)")
         A0 = self._map(h, cv, np.zeros(L, bool))
+        self._guard_maps(A0.shape[0], L + 1 + (2 ** L if stages > 1 else 0))
         B = np.stack([self._map(h, cv, np.eye(L, dtype=bool)[e]) - A0 for e in range(L)]) if L else \
             np.zeros((0,) + A0.shape)
-        stages = self.stages() if L else 0
         A1 = self._map(h, cv, np.ones(L, bool))
         scale = max(float(np.abs(A1).max()), float(np.abs(A0).max()), 1e-300)
         err = float(np.abs(A1 - A0 - B.sum(axis=0)).max()) / scale if L else 0.0
@@ -469,10 +474,6 @@ class MeanSquare:
                                    f"A(1) - A0 - sum B_e = {err:.3g} (relative)")
             pm = PatternMaps(self.links, A0, B, True, stages, affine_error=err, names=self.names)
         else:
-            if 2 ** L > MAX_PATTERNS:
-                raise ValueError(f"{L} lossy links delivered at {stages} points of a step make the step map "
-                                 f"multi-affine; {2 ** L} patterns exceed the {MAX_PATTERNS} enumerated "
-                                 "exactly (use Jacobi or fewer lossy links)")
             bits = _bits(L)
             maps = np.stack([self._map(h, cv, b) for b in bits])
             pm = PatternMaps(self.links, A0, B, False, stages, maps=maps, affine_error=err, names=self.names)
@@ -480,6 +481,16 @@ class MeanSquare:
             self._cache.clear()
         self._cache[key] = pm
         return pm
+
+    @staticmethod
+    def _guard_maps(n: int, count: int) -> None:
+        """Refuse (:class:`bipcons.budget.BudgetError`) pattern maps that would not fit: ``count``
+        dense ``n x n`` maps, held about four times over while :class:`PatternMaps` stacks them and
+        spans their essential coordinates (the maps, their stack, the family and its ``hstack``)."""
+        from . import budget
+        budget.guard(4.0 * count * n * n * 8, what="the mean-square analysis' pattern maps",
+                     size=f"{count:,} step maps of {n:,} x {n:,}",
+                     advice="fewer lossy links (a per-link loss in [communication.links]) or fewer followers")
 
     # ------------------------------------------------------------ numbers
     def q_static(self, laws: LinkLaws | None = None) -> np.ndarray:
@@ -958,6 +969,9 @@ def certify_box_ms(ms: MeanSquare, h: float, lo, hi, *, kappa: float = 1e3):
 def _stoch_lyap(maps, w) -> np.ndarray | None:
     """``P`` with ``sum_k w_k A_k^T P A_k - P = -I`` (None if the mean-square operator is not stable)."""
     n = maps[0].shape[0]
+    from . import budget
+    budget.guard_dense(n * n, what="the mean-square certificate's second-moment operator",
+                       copies=len(maps) + 3, advice="fewer followers or fewer lossy links")
     K = np.sum([wk * np.kron(A.T, A.T) for wk, A in zip(w, maps)], axis=0)
     try:      # stable in mean square iff the solution is positive definite (see MeanSquare.unstable)
         P = np.linalg.solve(np.eye(n * n) - K, np.eye(n).reshape(-1)).reshape(n, n)

@@ -238,7 +238,13 @@ class _Loop:
             seeds = np.arange(len(self.cells))
             # with forced links: the cells that matter under some delivery pattern (all
             # delivered, all lost and a few mixed ones); without: the one loss-free map
-            self.core = _core(np.sum([np.abs(self._pass(ex, seeds)) for _ in self._patterns()], axis=0))
+            # (summed as they come: one pattern's map held at a time, as the guard above counts)
+            acc: np.ndarray | None = None
+            for _ in self._patterns():
+                a = np.abs(self._pass(ex, seeds))
+                acc = a if acc is None else np.add(acc, a, out=acc)
+            assert acc is not None                      # _patterns yields at least once
+            self.core = _core(acc)
         self.width = len(self.core)
         self.names = [self.cells[i][2] for i in self.core]
         layout: dict = {"slaves": {}, "bus": {}, "fifo": {}}

@@ -382,3 +382,18 @@ def test_delay_pmf_against_monte_carlo_of_the_freshest_sample_rule(paper):
     one = Q.MeanSquare(paper, Q.LinkLaws(delays={ACT[0]: DelayPMF(((0, 1.0),))}))
     assert abs(one.rho_ms(h, c) - S.spectral_radius(paper, h, c) ** 2) <= 1e-12
     assert ms.rho_ms(h, c) > 0
+
+
+def test_pattern_maps_too_large_are_refused_with_the_estimate(paper):
+    """The pattern maps are estimated before they are built (bipcons.budget): over the limit,
+    one BudgetError naming their count, size and need; under it, the same number as before."""
+    from bipcons import budget
+    got = Q.rho_ms(paper, 3e-3, 1.5, loss=0.3)
+    budget.set_max_memory(64 * 1024)
+    try:
+        with pytest.raises(budget.BudgetError, match=r"the mean-square analysis' pattern maps \(\d+ step maps "
+                                                     r"of [\d,]+ x [\d,]+\) would need about .* more than the limit"):
+            Q.rho_ms(paper, 3e-3, 1.5, loss=0.3)
+    finally:
+        budget.set_max_memory(None)
+    assert Q.rho_ms(paper, 3e-3, 1.5, loss=0.3) == got
