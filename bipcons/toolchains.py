@@ -456,7 +456,6 @@ def run_c_host(folder, columns, *, t_end: float, program, workdir, h: float | No
     """The C host (``tests/hosts/fmi2_host.c``, compiled: ``program``) on the unzipped archive
     ``folder``: it sets no parameter (the FMUs' start values), steps in libcosim's order and
     records every step. Returns ``(t, Y, stepping wall)``."""
-    import subprocess
     import zipfile
 
     import fmpy
@@ -479,12 +478,18 @@ def run_c_host(folder, columns, *, t_end: float, program, workdir, h: float | No
     for col in columns:
         comp, var = col.split(".", 1)
         lines.append(f"record {names.index(comp)} {vrs[comp][var]}")
-    plan, out = workdir / "plan.txt", workdir / "out.csv"
+    return _run_plan(program, lines, workdir / "plan.txt", workdir / "out.csv", timeout, "the C host")
+
+
+def _run_plan(program, lines: list[str], plan: Path, out: Path, timeout: float, host: str):
+    """Write a C host's plan, run the host on it in :data:`BARE_ENV` and read its CSV back:
+    ``(t, Y, stepping wall)``."""
+    import subprocess
     plan.write_text("\n".join(lines) + "\n")
     p = subprocess.run([str(program), str(plan), str(out)], env=BARE_ENV, capture_output=True,
                        text=True, timeout=timeout, check=False)
     if p.returncode != 0:
-        raise SimulationError(f"the C host failed (exit {p.returncode}): {p.stderr.strip()[-500:]}")
+        raise SimulationError(f"{host} failed (exit {p.returncode}): {p.stderr.strip()[-500:]}")
     C = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
     return C[:, 0], C[:, 1:], float(p.stdout.split()[1])
 
@@ -494,7 +499,6 @@ def run_c_host3(folder, columns, *, t_end: float, program, workdir, h: float | N
     """The FMI 3.0 C host (``tests/hosts/fmi3_host.c``, compiled: ``program``) on the unzipped
     archive ``folder`` of ``bipcons export --fmi 3``: as :func:`run_c_host`, its plan naming the
     arrays the connectors' elements (``x[1]``) belong to and each element's index."""
-    import subprocess
     import zipfile
 
     import fmpy
@@ -541,14 +545,7 @@ def run_c_host3(folder, columns, *, t_end: float, program, workdir, h: float | N
     for col in columns:
         comp, var = col.split(".", 1)
         lines.append(f"record {names.index(comp)} {' '.join(map(str, element(comp, var)))}")
-    plan, out = workdir / "plan3.txt", workdir / "out3.csv"
-    plan.write_text("\n".join(lines) + "\n")
-    p = subprocess.run([str(program), str(plan), str(out)], env=BARE_ENV, capture_output=True,
-                       text=True, timeout=timeout, check=False)
-    if p.returncode != 0:
-        raise SimulationError(f"the FMI 3.0 C host failed (exit {p.returncode}): {p.stderr.strip()[-500:]}")
-    C = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
-    return C[:, 0], C[:, 1:], float(p.stdout.split()[1])
+    return _run_plan(program, lines, workdir / "plan3.txt", workdir / "out3.csv", timeout, "the FMI 3.0 C host")
 
 
 def run_cosim_c(folder, columns, *, t_end: float, program, workdir, h: float | None = None,
