@@ -353,6 +353,21 @@ def _common_lyapunov(Ab, *, kappa: float, add: int = 4):
             return X, f"{status} ({rounds} solves, {len(active)} of {len(Ab)} vertices active)", total
 
 
+def _record(lo, hi, gamma: float, beta: float | None, *, h: float | None,
+            settings: dict) -> tuple[BoxCertificate, np.ndarray]:
+    """The disk ``[-beta, gamma]`` (``beta`` default ``gamma``) and the box checked, and the
+    record of a certificate so far (not certified, completed with ``dataclasses.replace``, so
+    that each field is checked by name), with the box's free gains."""
+    beta = gamma if beta is None else beta
+    if not (0 < gamma <= 1 and 0 < beta <= 1):
+        raise ValueError(f"the disk [-beta, gamma] needs 0 < gamma, beta <= 1, got gamma = {gamma}, "
+                         f"beta = {beta}")
+    lo, hi = _box(lo, hi)
+    base = BoxCertificate(lo=lo, hi=hi, gamma=float(gamma), beta=float(beta), certified=False,
+                          reason="", n_vertices=0, vertex_rho=math.nan, dim=0, h=h, settings=settings)
+    return base, _free(lo, hi)
+
+
 def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None = None,
                 kappa: float = KAPPA, max_gains: int = MAX_VERTEX_GAINS, h: float | None = None,
                 settings: dict | None = None, method: str = "vertex") -> BoxCertificate:
@@ -370,16 +385,8 @@ def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None 
         return certify_box_small_gain(step, lo, hi, gamma=gamma, beta=beta, h=h, settings=settings)
     if method != "vertex":
         raise ValueError(f"method must be 'vertex' or 'small-gain', got {method!r}")
-    beta = gamma if beta is None else beta
-    if not (0 < gamma <= 1 and 0 < beta <= 1):
-        raise ValueError(f"the disk [-beta, gamma] needs 0 < gamma, beta <= 1, got gamma = {gamma}, "
-                         f"beta = {beta}")
-    lo, hi = _box(lo, hi)
-    free = _free(lo, hi)
-    # the record so far, completed with dataclasses.replace (each field checked by name)
-    base = BoxCertificate(lo=lo, hi=hi, gamma=float(gamma), beta=float(beta), certified=False,
-                          reason="", n_vertices=0, vertex_rho=math.nan, dim=0, h=h,
-                          settings=settings or {})
+    base, free = _record(lo, hi, gamma, beta, h=h, settings=settings or {})
+    lo, hi, beta = base.lo, base.hi, base.beta
     if len(free) > max_gains:
         return replace(base, n_vertices=2 ** len(free),
                        reason=f"not certified: {len(free)} free gains give 2^{len(free)} "
@@ -536,15 +543,9 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
     are not certified). ``P`` is returned on the whole state (``U P_V U^T``)."""
     from . import budget
     t0 = time.perf_counter()
-    beta = gamma if beta is None else beta
-    if not (0 < gamma <= 1 and 0 < beta <= 1):
-        raise ValueError(f"the disk [-beta, gamma] needs 0 < gamma, beta <= 1, got gamma = {gamma}, "
-                         f"beta = {beta}")
-    lo, hi = _box(lo, hi)
-    free = _free(lo, hi)
-    base = BoxCertificate(lo=lo, hi=hi, gamma=float(gamma), beta=float(beta), certified=False,
-                          reason="", n_vertices=2 ** len(free), vertex_rho=math.nan, dim=0, h=h,
-                          settings=dict(settings or {}, method="small-gain"))
+    base, free = _record(lo, hi, gamma, beta, h=h, settings=dict(settings or {}, method="small-gain"))
+    lo, hi, beta = base.lo, base.hi, base.beta
+    base = replace(base, n_vertices=2 ** len(free))
     probe, _ = step(lo)
     n = probe.shape[0]
     budget.guard_dense(n, what="the small-gain certificate's step maps", copies=8 + 2 * len(free) / max(n, 1),
