@@ -361,8 +361,9 @@ def run_fmpy(ssp, columns, *, t_end: float, every: int = 1, h: float | None = No
 
 
 def run_container(fmu, columns, *, t_end: float, every: int = 1, h: float | None = None):
-    """The network as one FMU in ``fmpy.simulate_fmu`` (``columns``: its output names); the
-    samples at ``t = k * every * h``, ``k = 0..``, with ``h`` its DefaultExperiment step."""
+    """The network as one FMU in ``fmpy.simulate_fmu`` (``columns``: its output names; an FMI 3.0
+    container's are arrays, each flattened row-major into as many columns); the samples at
+    ``t = k * every * h``, ``k = 0..``, with ``h`` its DefaultExperiment step."""
     import fmpy
     md = fmpy.read_model_description(str(fmu))
     h = float(h if h is not None else md.defaultExperiment.stepSize)
@@ -371,7 +372,8 @@ def run_container(fmu, columns, *, t_end: float, every: int = 1, h: float | None
     r = fmpy.simulate_fmu(str(fmu), stop_time=t_end, step_size=h, output_interval=every * h,
                           output=list(columns))
     wall = _time.perf_counter() - wall
-    return np.asarray(r["time"]), np.stack([r[c] for c in columns], axis=1), wall
+    K = len(r["time"])
+    return np.asarray(r["time"]), np.concatenate([np.asarray(r[c]).reshape(K, -1) for c in columns], axis=1), wall
 
 
 # --------------------------------------------------------------------------- hosts without Python
@@ -604,15 +606,23 @@ def _main(argv) -> int:
     from .export import record_columns
     from .scenario import load
     a = json.loads(argv[0])
+    saved = None
     if a["host"] == "container":
-        from .container import outputs
-        cols = [name for _, _, name in outputs(load(a["scenario"]))]
+        import fmpy
+
+        from .container import outputs, outputs3
+        if fmpy.read_model_description(a["folder"]).fmiVersion.startswith("3"):
+            # FMI 3.0: the output arrays, saved as the archive's columns of their elements
+            o3 = outputs3(load(a["scenario"]), h=a["h"])
+            cols, saved = [name for _, _, name, _ in o3], [c for *_, els in o3 for c in els]
+        else:
+            cols = [name for _, _, name in outputs(load(a["scenario"]))]
     else:
         cols = [c for v in record_columns(load(a["scenario"])).values() for c in v]
     try:
         t, Y, wall = RUNNERS[a["host"]](a["folder"], cols, t_end=a["t_end"], every=a["every"],
                                        h=a["h"], **a["options"])
-        np.savez(a["out"], t=t, Y=Y, wall=wall, columns=np.array(cols))
+        np.savez(a["out"], t=t, Y=Y, wall=wall, columns=np.array(cols if saved is None else saved))
         code = 0
     except Exception as e:  # noqa: BLE001 - reported to the parent on stderr
         print(f"{type(e).__name__}: {e}", file=sys.stderr)

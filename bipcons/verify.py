@@ -195,13 +195,13 @@ def verify(scenario, archive: Path | None, *, fmi: int = 2, fmu_dir=None, t_end:
                 host("libcosim (its C library, no Python)", why, cosim_c)
         if container is not None:
             from .container import outputs
-            names = [f"{c}.{v}" for c, v, _ in outputs(scenario)]
-            keep = [i for i, n in enumerate(names) if n in set(columns)]
-            order = [keep[[names[i] for i in keep].index(c)] for c in columns]
 
             def run_box():
-                t, Y, wall, _ = run_in_subprocess("container", container, scenario_path, t_end=t_end, timeout=600)
-                return t, Y[:, order], wall
+                t, Y, wall, got = run_in_subprocess("container", container, scenario_path, t_end=t_end, timeout=600)
+                # FMI 2.0: the container's names (x[1,1]...) of its components' variables; FMI 3.0:
+                # the archive's columns of its arrays' elements already (delta: not in either)
+                names = [f"{c}.{v}" for c, v, _ in outputs(scenario)] if fmi != 3 else got
+                return t, Y[:, [names.index(c) for c in columns]], wall
             host("container in FMPy (fmu-manipulation-toolbox)", have("fmu_manipulation_toolbox"), run_box)
     return rows
 

@@ -79,9 +79,43 @@ def test_verify_fmi3_archive(paper_scenario, fmu_dir, tmp_path):
         assert c.status == "ran" and c.max_diff is not None and c.max_diff <= 1e-12
 
 
-def test_export_fmi3_fmu_is_refused_with_the_reason(paper_scenario, tmp_path, cli_inprocess):
-    code, err = cli_inprocess("export", paper_scenario.path, "--out", str(tmp_path / "x"), "--fmu", "--fmi", "3")
-    assert code == 2 and len(err) == 1 and "FMI 2.0 FMUs only" in err[0] and "--fmi 2 with --fmu" in err[0]
+@pytest.mark.slow    # 93 s at a load of 11 with a cold FMU cache (13 FMUs built)
+@pytest.mark.skipif(importlib.util.find_spec("fmu_manipulation_toolbox") is None,
+                    reason="fmu-manipulation-toolbox is not installed")
+def test_the_network_as_one_fmi3_fmu_in_fmpy_equals_bipcons(paper_scenario, fmu_dir, tmp_path, root):
+    """`bipcons export --fmu --fmi 3`: an FMI 3.0 container of FMI 3.0 FMUs linked array to
+    array (one fault source per plant); fmpy.simulate_fmu runs it in a fresh interpreter and
+    every element of every output array equals bipcons' own FMI 3.0 run in the container's
+    ordering (--no-feedthrough) at every step, 0.0; --verify's row says the same."""
+    import fmpy
+    import fmpy.model_description  # noqa: F401 - importing fmpy.validation first is circular
+    import numpy as np
+    from fmpy.validation import validate_fmu
+
+    from bipcons import orchestrator
+    from bipcons.container import ContainerError, _whole, export_fmu, outputs3
+    from bipcons.export import record_columns
+    from bipcons.toolchains import run_in_subprocess
+    fmu = export_fmu(paper_scenario, tmp_path, fmu_dir=fmu_dir, fmi=3)
+    assert validate_fmu(str(fmu)) == []
+    md = fmpy.read_model_description(str(fmu))
+    assert md.fmiVersion == "3.0"
+    arrays = {v.name: v for v in md.modelVariables if v.causality == "output"}
+    assert int(arrays["x_1"].dimensions[0].start) == 2 and len(arrays["theta_hat_1"].dimensions) == 2
+    tc, Z, _, cols = run_in_subprocess("container", fmu, root / "scenarios" / "paper.toml", t_end=0.5)
+    r = orchestrator.run(paper_scenario, t_end=0.5, output_interval=1e-3, feedthrough=False, fmu_dir=fmu_dir, fmi=3)
+    keys = record_columns(paper_scenario)
+    ref_cols = [c for v in keys.values() for c in v]
+    Y = np.concatenate([getattr(r, k).reshape(len(r.t), -1) for k in keys], axis=1)
+    assert sorted(cols) == sorted(ref_cols) == sorted(c for *_, els in outputs3(paper_scenario) for c in els)
+    assert np.abs(tc - r.t).max() == 0.0 and len(tc) == 501
+    assert np.abs(Z - Y[:, [ref_cols.index(c) for c in cols]]).max() == 0.0
+    rows = verify_mod.verify(paper_scenario, None, fmi=3, fmu_dir=fmu_dir, t_end=0.05, container=fmu,
+                             hosts=("container",))
+    assert [(x.status, x.max_diff, x.fmi) for x in rows] == [("ran", 0.0, 3)]
+    with pytest.raises(ContainerError, match="carry elements .1. of its 2: fmu-manipulation-toolbox links and "
+                                              "exposes whole FMI 3.0 arrays only"):
+        _whole({("plant_1", "x"): [0]}, {"plant_1": {"x": (2,)}}, "outputs")
 
 
 @pytest.mark.slow
