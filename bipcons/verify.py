@@ -5,7 +5,9 @@ What a user about to hand the FMUs to another team wants to see: for each host t
 results are from bipcons' own master *in the host's ordering* (all of these hosts step plain
 Jacobi: every output read after the step, then every input set, which is ``bipcons run
 --no-feedthrough``), and its speed. A host that is not installed is listed as missing, never an
-error; a host that fails (FMI 3.0 in a host that runs FMI 2.0 only) is listed with its message.
+error; a host that fails is listed with its message, and for an FMI 3.0 archive a host known not
+to take FMI 3.0 FMUs (:data:`UNSUPPORTED_FMI3`, measured) as unsupported, with what it lacks and
+what it said.
 
 The reference is ``bipcons run --no-feedthrough`` of the scenario (with the archive's FMI
 version); the first row is bipcons' master on the written archive read back
@@ -30,7 +32,7 @@ import numpy as np
 
 from .errors import SimulationError
 
-__all__ = ["Row", "verify", "table", "T_VERIFY"]
+__all__ = ["Row", "verify", "table", "T_VERIFY", "UNSUPPORTED_FMI3"]
 
 T_VERIFY = 0.5          # the horizon [s] (or the scenario's, if shorter)
 REPO_HOSTS = Path(__file__).resolve().parent.parent / "tests" / "hosts"   # a source checkout
@@ -40,7 +42,7 @@ REPO_HOSTS = Path(__file__).resolve().parent.parent / "tests" / "hosts"   # a so
 class Row:
     host: str
     fmi: int
-    status: str            # "ran", "failed" or "missing"
+    status: str            # "ran", "failed", "missing" or "unsupported" (FMI 3.0: UNSUPPORTED_FMI3)
     message: str = ""
     max_diff: float | None = None
     us_per_fmu_step: float | None = None
@@ -84,6 +86,20 @@ def _compile(source: Path, dest: Path, *extra: str) -> Path | None:
 
 HOSTS = ("bipcons", "libcosim", "ecos", "ecos-cli", "fmpy", "fmpy-exchange", "c-host", "libcosim-c",
          "container")
+
+# What each host lacks for the FMI 3.0 archive, as measured with the versions of the lock
+# (docs/toolchains.md): the host still runs (a later version may take it) and, when it fails,
+# its row is "unsupported" with this reason and its own message; libcosim's C library is not run
+UNSUPPORTED_FMI3 = {
+    "libcosim": "libcosim (libcosimpy 0.0.6) loads FMI 1.0 and 2.0 FMUs only",
+    "libcosim-c": "libcosim loads FMI 1.0 and 2.0 FMUs only (as libcosimpy: not run)",
+    "ecos": "ecos (ecospy 0.7.2) has no FMI 3.0 arrays: each Float64 variable is one real property "
+            "(fmi3GetFloat64 with one value per variable, refused for an array), and no property is "
+            "named after an element (the archive's plant_1.y[1])",
+    "ecos-cli": "ecos' program (ecospy 0.7.2) has no FMI 3.0 arrays (as ecospy)",
+    "fmpy": "FMPy 0.3.32's simulate_ssp runs FMI 2.0 FMUs only (it looks for binaries/linux64)",
+    "fmpy-exchange": "FMPy 0.3.32's simulate_ssp runs FMI 2.0 FMUs only (it looks for binaries/linux64)",
+}
 
 
 def verify(scenario, archive: Path | None, *, fmi: int = 2, fmu_dir=None, t_end: float | None = None,
@@ -134,11 +150,17 @@ def verify(scenario, archive: Path | None, *, fmi: int = 2, fmu_dir=None, t_end:
             if ref is None:
                 rows.append(Row(name, fmi, "failed", "no reference run (see bipcons' row)"))
                 return
+            lacks = UNSUPPORTED_FMI3.get(keys[name]) if fmi == 3 else None
+            if lacks and run is None:
+                rows.append(Row(name, fmi, "unsupported", lacks))
+                return
             try:
                 t, Y, wall = run()
                 rows.append(Row(name, fmi, "ran", note, _diff(*ref, t, Y, h), per_step(wall)))
             except Exception as e:  # noqa: BLE001 - every failure is a row
-                rows.append(Row(name, fmi, "failed", _short(e)))
+                # a host known not to take FMI 3.0 FMUs: what it lacks, then what it said
+                rows.append(Row(name, fmi, "unsupported", f"{lacks}; it said: {_short(e, 100)}") if lacks
+                            else Row(name, fmi, "failed", _short(e)))
 
         def sub(kind, path, **options):
             def run():
@@ -176,6 +198,8 @@ def verify(scenario, archive: Path | None, *, fmi: int = 2, fmu_dir=None, t_end:
                     run = run_c_host3 if fmi == 3 else run_c_host
                     return run(folder, columns, t_end=t_end, program=prog, workdir=tmp / "c")
                 host("C host (tests/hosts, no Python)", why, c_host)
+            if fmi == 3:
+                host("libcosim (its C library, no Python)", have("libcosimpy"), None)
             if fmi == 2 and "libcosim-c" in hosts:
                 spec = importlib.util.find_spec("libcosimpy") if _installed("libcosimpy") else None
                 origin = spec.origin if spec is not None else None

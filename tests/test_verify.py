@@ -27,16 +27,22 @@ def _rows(rows):
 def test_verify_lists_what_is_missing_and_reads_the_archive_back(paper_scenario, fmu_dir, tmp_path, monkeypatch):
     """The fast case: an FMI 3.0 archive with one FMU per kind (its .ssv sets applied by
     bipcons' reader) read back by bipcons' master: 0.0 against bipcons run --no-feedthrough;
-    hosts that are not installed are rows saying so."""
+    hosts that are not installed are rows saying so; FMPy's simulate_ssp, which runs FMI 2.0
+    only, is run and listed as unsupported with the reason and its own message, not failed."""
     ssp = export_ssp(paper_scenario, tmp_path, fmu_dir=fmu_dir, fmi=3, shared_fmus=True)
     monkeypatch.setattr(verify_mod, "_installed", lambda m: False)
     rows = verify_mod.verify(paper_scenario, ssp, fmi=3, fmu_dir=fmu_dir, t_end=0.05,
-                             hosts=("bipcons", "libcosim", "ecos"))
+                             hosts=("bipcons", "libcosim", "ecos", "fmpy", "libcosim-c"))
     by = {r.host: r for r in rows}
     assert by["bipcons (the archive read back)"].status == "ran"
     assert by["bipcons (the archive read back)"].max_diff == 0.0
     assert by["libcosim (libcosimpy)"].status == by["ecos (ecospy)"].status == "missing"
+    assert by["libcosim (its C library, no Python)"].status == "missing"
     assert "not installed (pip install libcosimpy)" in verify_mod.table(rows)
+    fmpy_row = by["FMPy simulate_ssp"]
+    assert fmpy_row.status == "unsupported" and fmpy_row.max_diff is None
+    assert fmpy_row.message.startswith(verify_mod.UNSUPPORTED_FMI3["fmpy"] + "; it said: ")
+    assert "binaries/linux64" in fmpy_row.message.partition("it said: ")[2]
 
 
 @pytest.mark.slow
@@ -63,8 +69,8 @@ def test_verify_fmi2_archive(paper_scenario, fmu_dir, tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_verify_fmi3_archive(paper_scenario, fmu_dir, tmp_path):
     """An SSP 1.0 archive of FMI 3.0 FMUs: bipcons reads it back (0.0 against its FMI 3.0 run);
-    libcosim, which runs FMI 1.0/2.0 only, is a failed row with its message, never a crash of
-    the caller; the FMI 3.0 C host of tests/hosts (fmi3_host.c, no Python) runs it."""
+    libcosim, which runs FMI 1.0/2.0 only, is an unsupported row with the reason and its message,
+    never a crash of the caller; the FMI 3.0 C host of tests/hosts (fmi3_host.c, no Python) runs it."""
     ssp = export_ssp(paper_scenario, tmp_path, fmu_dir=fmu_dir, fmi=3)
     rows = verify_mod.verify(paper_scenario, ssp, fmi=3, fmu_dir=fmu_dir, t_end=0.05,
                              hosts=("bipcons", "libcosim", "c-host"))
@@ -73,7 +79,7 @@ def test_verify_fmi3_archive(paper_scenario, fmu_dir, tmp_path):
     assert by["bipcons (the archive read back)"].max_diff == 0.0
     if verify_mod._installed("libcosimpy"):
         lc = by["libcosim (libcosimpy)"]
-        assert lc.status == "failed" and lc.message and lc.max_diff is None
+        assert lc.status == "unsupported" and "FMI 1.0 and 2.0 FMUs only" in lc.message and lc.max_diff is None
     c = by["C host (tests/hosts, no Python)"]
     if not loader.unavailable():
         assert c.status == "ran" and c.max_diff is not None and c.max_diff <= 1e-12
