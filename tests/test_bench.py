@@ -22,6 +22,7 @@ BENCH = ROOT / "bench"
 CASES = {
     "certificate.py": ([], ()),
     "cosim.py": (["--t-end", "0.05", "--repeat", "1", "--fmu-dir", "{fmus}"], ()),
+    "fmi3_calls.py": (["--calls", "1000", "--repeat", "1"], ("pythonfmu3",)),
     "fmpy_calls.py": (["--calls", "1000"], ()),
     "interrupts.py": ([], ()),
     "links.py": ([], ()),

@@ -193,6 +193,63 @@ def test_the_start_time_reaches_the_slave_through_the_loader_and_without_it_a_st
     assert first_step(bare, "c", 1.0)[0] == 2          # fmi3Discard: never stepped from t0 = 0
 
 
+def test_past_the_first_step_the_loader_steps_the_slave_and_any_other_outcome_is_pythonfmu3s(
+        tmp_path, fmi3_fmu_cache):
+    """The loader answers a plain step through the slave's Front._step_fast (counted here: the
+    first step not taken there, -1, then every one answered 0 and fmi3OK, the state the same as
+    stepping through pythonfmu3's wrapper); a step that raises (h = NaN) is stored and raised
+    from pythonfmu3's fmi3DoStep: fmi3Fatal with the slave's message in FMI 3.0 names."""
+    import sys
+
+    import fmpy
+    from fmpy.fmi3 import FMU3Slave, fmi3Boolean, fmi3Float64
+    path = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3).with_start({"x_init[1]": 2.0, "x_init[2]": -1.0}),
+                     fmi3_fmu_cache)
+    md = fmpy.read_model_description(str(path))
+    ident = md.coSimulation.modelIdentifier
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    messages = []
+
+    def run(name, steps, patch=None):
+        unzip = fmpy.extract(str(path), unzipdir=str(tmp_path / name))
+        fmu = FMU3Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=ident, instanceName=name)
+        fmu.instantiate(logMessage=lambda env, status, cat, msg: messages.append((status, msg.decode())))
+        fmu.enterInitializationMode(startTime=0.0)
+        fmu.exitInitializationMode()
+        flags, last, out = [fmi3Boolean(True) for _ in range(3)], fmi3Float64(-1.0), []
+        for k, h in enumerate(steps):
+            st = fmu._functions["fmi3DoStep"](fmu.component, k * 0.01, h, fmi3Boolean(True),
+                                              *[ctypes.byref(f) for f in flags], ctypes.byref(last))
+            out.append((st, [f.value for f in flags], last.value))
+        x = fmu.getFloat64([vr["x"]], nValues=2) if out[-1][0] < 3 else None
+        fmu.freeInstance()
+        return out, x
+
+    run("a", [0.01])                          # the FMU's module imported
+    front = sys.modules[ident]._Front
+    codes = []
+    real = front._step_fast
+
+    def counted(self, t, h):
+        codes.append(real(self, t, h))
+        return codes[-1]
+    try:
+        front._step_fast = lambda self, t, h: -1      # every step through pythonfmu3's wrapper
+        plain, x_plain = run("p", [0.01] * 5)
+        front._step_fast = counted
+        fast, x_fast = run("b", [0.01] * 5)
+        assert codes == [-1, 0, 0, 0, 0] and fast == plain and x_fast == x_plain
+        assert all(o == (0, [False, False, False], pytest.approx((k + 1) * 0.01, abs=1e-15))
+                   for k, o in enumerate(fast))
+        codes.clear()
+        bad, _ = run("c", [0.01, 0.01, float("nan")])
+        assert codes == [-1, 0, -2] and [o[0] for o in bad] == [0, 0, 4]      # fmi3Fatal
+        assert any("fmi3DoStep: communicationStepSize = nan" in m for _, m in messages)
+        assert not any("fmi2" in m for _, m in messages)
+    finally:
+        front._step_fast = real
+
+
 # --------------------------------------------------------------------------- the master (item 2)
 _SERIES = None
 

@@ -20,6 +20,16 @@
      have Float64 and String variables only); one with none is fmi3OK. Every other function
      these FMUs do not offer (event mode, configuration mode, clocks, FMU state, derivatives,
      dependencies, model exchange, scheduled execution) answers fmi3Error with a log line.
+   * The step, past the first one. pythonfmu3's fmi3DoStep reads the slave's result through
+     two hasattr and two getattr calls with fresh Python strings (345 ns a step, measured in a C
+     harness; pythonfmu 0.7's fmi2DoStep reads a bool). Once the first step is taken, this
+     loader calls the slave's Front._step_fast(t, h) itself (the GIL taken as pythonfmu3 takes
+     it); a step that succeeded with no message queued is answered here, fmi3OK. Anything else
+     (a refused step, a message, an exception) is stored in the slave, and pythonfmu3's
+     fmi3DoStep is then called as before: the slave answers it with the stored outcome (nothing
+     is stepped twice), so messages, fmi3Discard and fmi3Fatal are pythonfmu3's own. Without
+     Python functions found in the process, or without the slave's method, every step goes
+     through pythonfmu3 (bipcons.fmus.runtime.fmi3 documents the slave's side).
    * What pythonfmu3 drops. fmi3EnterInitializationMode's startTime is passed to the slave (the
      undeclared value reference BIPCONS_START_TIME_VR, bipcons.fmus.runtime.fmi3.START_TIME_VR);
      fmi3DoStep's eventHandlingNeeded and earlyReturn are written false (pythonfmu3 leaves them
@@ -79,6 +89,7 @@ typedef struct Inst {
     char *name;
     fmi3InstanceEnvironment env;      /* the host's */
     fmi3LogMessageCallback logger;    /* the host's */
+    void *fast_step;                  /* the slave's bound _step_fast (a PyObject *), or NULL */
 } Inst;
 
 /* ------------------------------------------------------------------ the real library */
@@ -160,6 +171,89 @@ static Inst *find(fmi3Instance c, const char *fn) {
 }
 
 #include "pystart.c"   /* Python brought up, the GIL pinned per thread: shared with loader.c */
+
+/* ------------------------------------------------------------------ the step without pythonfmu3 */
+/* Python's functions, found in the process (as pystart.c finds the GIL's); PyObject * as void * */
+static struct {
+    int (*ensure)(void);
+    void (*release)(int);
+    void *(*import)(const char *);
+    void *(*getattr)(void *, const char *);
+    void *(*call_method)(void *, const char *, const char *, ...);
+    void *(*call_args)(void *, ...);
+    void *(*from_double)(double);
+    long (*as_long)(void *);
+    void (*decref)(void *);
+    void (*clear)(void);
+    int found;                      /* 0: not looked up yet; 1: all there; -1: some missing */
+} P;
+
+static int python_functions(void) {
+    pthread_mutex_lock(&lock);
+    if (P.found) {
+        int r = P.found == 1;
+        pthread_mutex_unlock(&lock);
+        return r;
+    }
+#define PYF(field, name) *(void **)&P.field = dlsym(RTLD_DEFAULT, name)
+    PYF(ensure, "PyGILState_Ensure");
+    PYF(release, "PyGILState_Release");
+    PYF(import, "PyImport_ImportModule");
+    PYF(getattr, "PyObject_GetAttrString");
+    PYF(call_method, "PyObject_CallMethod");
+    PYF(call_args, "PyObject_CallFunctionObjArgs");
+    PYF(from_double, "PyFloat_FromDouble");
+    PYF(as_long, "PyLong_AsLong");
+    PYF(decref, "Py_DecRef");
+    PYF(clear, "PyErr_Clear");
+#undef PYF
+    P.found = (P.ensure && P.release && P.import && P.getattr && P.call_method && P.call_args &&
+               P.from_double && P.as_long && P.decref && P.clear) ? 1 : -1;
+    pthread_mutex_unlock(&lock);
+    return P.found == 1;
+}
+
+/* the slave pythonfmu3 just created on this thread: its bound _step_fast, or NULL (then every
+   step goes through pythonfmu3). The FMU's module is named after the model identifier; its
+   Front class hands over the instance it made last on this thread (Front._claim). */
+static void *claim_fast_step(void) {
+    if (!python_functions()) return NULL;
+    int g = P.ensure();
+    void *fast = NULL, *front = NULL, *cls = NULL;
+    void *mod = P.import(BIPCONS_IDENT);
+    if (mod) cls = P.getattr(mod, "_Front");
+    if (cls) front = P.call_method(cls, "_claim", NULL);
+    if (front) fast = P.getattr(front, "_step_fast");
+    if (!fast) P.clear();
+    if (front) P.decref(front);
+    if (cls) P.decref(cls);
+    if (mod) P.decref(mod);
+    P.release(g);
+    return fast;
+}
+
+static void drop_fast_step(Inst *in) {
+    if (!in->fast_step) return;
+    int g = P.ensure();
+    P.decref(in->fast_step);
+    P.release(g);
+    in->fast_step = NULL;
+}
+
+/* 1: the step was taken and succeeded with nothing to say (fmi3OK); 0: pythonfmu3's fmi3DoStep
+   must be called (the slave holds the outcome of a step it took, or it took none) */
+static int fast_step(Inst *in, fmi3Float64 t, fmi3Float64 h) {
+    int g = P.ensure();
+    void *a = P.from_double(t), *b = P.from_double(h), *r = NULL;
+    if (a && b) r = P.call_args(in->fast_step, a, b, NULL);
+    long code = r ? P.as_long(r) : -1;
+    if (!r || code == -1) P.clear();
+    if (r) P.decref(r);
+    if (b) P.decref(b);
+    if (a) P.decref(a);
+    P.release(g);
+    return code == 0;
+}
 
 static Inst *enter(fmi3Instance c, const char *fn, unsigned allowed) {
     pin_thread_state();
@@ -318,10 +412,12 @@ FMI3_Export fmi3Instance fmi3InstantiateCoSimulation(
         free(in);
         return NULL;
     }
+    in->fast_step = claim_fast_step();
     pthread_mutex_lock(&lock);
     int bad = push(&live, &n_live, &cap_live, in);
     pthread_mutex_unlock(&lock);
     if (bad) {
+        drop_fast_step(in);
         R.freeInstance(in->real);
         free(in->name);
         free(in);
@@ -378,6 +474,7 @@ FMI3_Export void fmi3FreeInstance(fmi3Instance c) {
         return;
     }
     pin_thread_state();
+    drop_fast_step(in);
     R.freeInstance(in->real);
     in->real = NULL;
     in->state = S_FATAL;
@@ -420,7 +517,10 @@ FMI3_Export fmi3Status fmi3Terminate(fmi3Instance c) {
 FMI3_Export fmi3Status fmi3Reset(fmi3Instance c) {
     Inst *in = enter(c, "fmi3Reset", NOT_FATAL);
     if (!in) return fmi3Error;
-    return after(in, R.reset(in->real), S_INSTANTIATED);
+    drop_fast_step(in);                           /* pythonfmu3 makes a new slave */
+    fmi3Status st = R.reset(in->real);
+    in->fast_step = claim_fast_step();
+    return after(in, st, S_INSTANTIATED);
 }
 
 FMI3_Export fmi3Status fmi3GetFloat64(fmi3Instance c, const fmi3ValueReference vr[], size_t nvr,
@@ -488,8 +588,10 @@ FMI3_Export fmi3Status fmi3DoStep(fmi3Instance c, fmi3Float64 currentCommunicati
     }
     fmi3Boolean event = fmi3False, stop = fmi3False, early = fmi3False;
     fmi3Float64 last = currentCommunicationPoint;
-    fmi3Status st = R.doStep(in->real, currentCommunicationPoint, communicationStepSize,
-                             noSetFMUStatePriorToCurrentPoint, &event, &stop, &early, &last);
+    fmi3Status st = fmi3OK;
+    if (!in->fast_step || !fast_step(in, currentCommunicationPoint, communicationStepSize))
+        st = R.doStep(in->real, currentCommunicationPoint, communicationStepSize,
+                      noSetFMUStatePriorToCurrentPoint, &event, &stop, &early, &last);
     *eventHandlingNeeded = fmi3False;             /* no event mode */
     *earlyReturn = fmi3False;                     /* never early */
     *terminateSimulation = stop ? fmi3True : fmi3False;

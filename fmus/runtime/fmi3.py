@@ -27,6 +27,15 @@ initialisation mode. Without the loader the FMU starts at the model description'
 ``DefaultExperiment`` start time (0 without one), and a first ``fmi3DoStep`` from another time is
 refused with a message saying so, never stepped from the wrong initial outputs.
 
+The step past the first one: bipcons' loader calls :meth:`Front._step_fast` itself instead of
+pythonfmu3's ``fmi3DoStep`` (which reads the result through four attribute look-ups with fresh
+strings, 345 ns a step). It answers a step that succeeded with no message queued; any other
+outcome (a refused step, a message, an exception) is stored and the loader then calls
+pythonfmu3's ``fmi3DoStep``, which this slave answers with the stored outcome, stepping nothing
+again: messages, ``fmi3Discard`` and ``fmi3Fatal`` stay pythonfmu3's. The loader finds the
+instance through :meth:`Front._claim` (the one made last on its thread) right after pythonfmu3
+made it.
+
 Every entry point pythonfmu3's C++ wrapper calls catches what escapes it (:func:`_escaping`: the
 wrapper releases its references to the class, the instance and the log queue on an exception and
 again when the instance is freed, as pythonfmu 0.7's does); the types this FMU has no variable of
@@ -36,6 +45,8 @@ again when the instance is freed, as pythonfmu 0.7's does); the types this FMU h
 from __future__ import annotations
 
 import ctypes
+import threading
+import weakref
 
 from pythonfmu3 import (
     Dimension,
@@ -66,6 +77,9 @@ _incref.restype = None
 # them up on a bool raises and clears two AttributeErrors per step)
 _STEPPED = Fmi3StepResult(status=Fmi3Status.ok)
 _REFUSED = Fmi3StepResult(status=Fmi3Status.discard)
+
+# thread id -> the Front made last on that thread (bipcons' loader claims it: Front._claim)
+_BORN: dict[int, weakref.ref] = {}
 
 _CAUSALITY = {"parameter": Fmi3Causality.parameter, "input": Fmi3Causality.input,
               "output": Fmi3Causality.output}
@@ -147,7 +161,32 @@ class Front(Fmi3Slave):
                                        variability=Fmi3Variability.continuous,
                                        description="simulation time"))
         self._known: dict[int, tuple[list, list]] = {}   # first vr -> (vrs, element vrs)
+        self._outcome = None        # a step taken by _step_fast that pythonfmu3's call must report
         self._bind_fast_paths()
+        _BORN[threading.get_ident()] = weakref.ref(self)
+
+    @staticmethod
+    def _claim():
+        """The instance made last on this thread (once), for bipcons' loader; None if none."""
+        ref = _BORN.pop(threading.get_ident(), None)
+        return ref() if ref is not None else None
+
+    def _step_fast(self, current_time, step_size) -> int:
+        """fmi3DoStep for bipcons' loader, past the first step: 0 when the step succeeded with
+        nothing to say (the loader answers fmi3OK); -2 when it was taken with another outcome
+        (stored: the loader calls pythonfmu3's fmi3DoStep, answered with it); -1 when it was not
+        taken (the first step, or an outcome not yet reported: pythonfmu3's call steps)."""
+        if not self._stepped or self._outcome is not None:
+            return -1
+        try:
+            ok = self._core.do_step(current_time, step_size)
+        except BaseException as e:  # noqa: BLE001 - raised again from pythonfmu3's call, as if from it
+            self._outcome = e
+            return -2
+        if ok and not self.log_queue:
+            return 0
+        self._outcome = _STEPPED if ok else _REFUSED
+        return -2
 
     def _bind_fast_paths(self) -> None:
         """Per-instance closures for the calls a master makes every step (pythonfmu3 looks the
@@ -180,15 +219,27 @@ class Front(Fmi3Slave):
                     raise
                 raise _rethrow(self, e, again=True) from None
 
-        def do_step(current_time, step_size):
-            if not self._stepped:
-                return slow_step(self, current_time, step_size)
+        def stepped(current_time, step_size):
+            outcome = self._outcome
+            if outcome is not None:        # taken by _step_fast: reported, not stepped again
+                self._outcome = None
+                if isinstance(outcome, BaseException):
+                    raise _rethrow(self, outcome) from None
+                return outcome
             try:
                 return _STEPPED if core_step(current_time, step_size) else _REFUSED
             except BaseException as e:
                 if _rethrow(self, e) is e:
                     raise
                 raise _rethrow(self, e, again=True) from None
+
+        def do_step(current_time, step_size):
+            # the first step checks the start time (the class's method), then every step is the
+            # core's alone: this closure replaces itself
+            result = slow_step(self, current_time, step_size)
+            if self._stepped:
+                self.do_step = stepped  # type: ignore[method-assign]
+            return result
         self.get_float64, self.set_float64, self.do_step = get_float64, set_float64, do_step  # type: ignore[method-assign]
 
     # ------------------------------------------------------------------ helpers
