@@ -85,7 +85,7 @@ def test_verify_fmi3_archive(paper_scenario, fmu_dir, tmp_path):
         assert c.status == "ran" and c.max_diff is not None and c.max_diff <= 1e-12
 
 
-@pytest.mark.slow    # 93 s at a load of 11 with a cold FMU cache (13 FMUs built)
+@pytest.mark.slow    # 27 s in a session (FMU cache shared), 93 s alone with a cold cache (load 11-20)
 @pytest.mark.skipif(importlib.util.find_spec("fmu_manipulation_toolbox") is None,
                     reason="fmu-manipulation-toolbox is not installed")
 def test_the_network_as_one_fmi3_fmu_in_fmpy_equals_bipcons(paper_scenario, fmu_dir, tmp_path, root):
