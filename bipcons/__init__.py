@@ -23,7 +23,7 @@ _EXPORTS = {
     "load": "scenario", "loads": "scenario", "from_data": "scenario", "Scenario": "scenario",
     "design": "api", "simulate": "api", "cosimulate": "api", "Design": "api",
     "SimResult": "results", "Dims": "signals", "SERIES": "signals",
-    "analyse_stability": "mss:analyse",
+    "analyse_stability": "mss:analyse", "analyse_worst_case": "worstcase:analyse",
     "BipconsError": "errors", "ScenarioError": "errors", "GraphError": "errors",
     "AssumptionError": "errors", "DesignError": "errors", "InfeasibleError": "errors",
     "SimulationError": "errors", "DivergenceError": "errors", "BuildError": "errors",

@@ -550,8 +550,17 @@ def report(folder, out):
 @click.option("--critical-loss", is_flag=True,
               help="Also p_star(h), the smallest loss with rho_ms >= 1, and the rho_ms(p, h) "
                    "chart (mss_chart.png).")
+@click.option("--worst-case", is_flag=True,
+              help="Also the worst case over arbitrary deliver/hold sequences of the lossy or "
+                   "scheduled links (the support): the joint spectral radius bracket at each "
+                   "(h, c) of --h x --c (default c: c_i(0); at most 5 points) and the "
+                   "destabilising schedule as worst_case_<i>.toml.")
+@click.option("--quantizer", type=LinkModel("quantizer"), default=None,
+              help="Quantize the values every agent link sends: uniform:STEP or log:DENSITY,U0 "
+                   "(default: the scenario's quantizers): the sector-bound certificate (log) or the "
+                   "ultimate bound (uniform) at each (h, c) of --h x --c (at most 5 points).")
 def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plots, loss, burst,
-              schedule, critical_loss):
+              schedule, critical_loss, worst_case, quantizer):
     """Sampled-data stability chart: rho(h, c) of the frozen-c loop, c*(h), h*(c), runs;
     under lossy links also rho_ms, the mean-square radius, and with --critical-loss p_star."""
     from . import mss as Q
@@ -565,10 +574,15 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
     if n_h * n_c > MAX_GRID_POINTS:        # counted before any work or folder
         fail(f"--h x --c: {n_h:,} x {n_c:,} = {n_h * n_c:,} points; at most "
              f"{MAX_GRID_POINTS:,} are allowed (each is an eigenvalue problem)")
+    if worst_case:
+        from .worstcase import MAX_POINTS as WC_POINTS
+        if not h or len(h) * (len(c) if c else 1) > WC_POINTS:
+            fail(f"--worst-case: give --h (and --c) with at most {WC_POINTS} (h, c) points in all "
+                 f"(each is a search over products and an SDP), got {n_h} x {len(c) if c else 1}")
     with OutputDir(out, STABILITY) as od:
         s = _load(scenario)
         over = {k: v for k, v in (("loss", burst if burst is not None else loss),
-                                  ("schedule", schedule)) if v is not None}
+                                  ("schedule", schedule), ("quantizer", quantizer)) if v is not None}
         try:
             from .orchestrator.run import communication_for
             s_links = s.replace(communication=communication_for(s, **over)) if over else s
@@ -586,11 +600,38 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
             ls = S.LoopSettings.of(s, scheme=scheme, feedthrough=feedthrough,
                                    observer_u=observer_u)
             check_stability(s, ls.delays)
+            if worst_case:
+                from . import worstcase as W
+                W._check_support(laws)
             res = Q.analyse(s, laws=laws, h=h, c=c, scheme=scheme, feedthrough=feedthrough, runs=runs,
                             observer_u=observer_u, critical_loss=critical_loss)
+            if worst_case:
+                assert res.mss is not None
+                res.mss["worst_case"] = W.analyse(s, laws, [(hh, cc) for hh in res.h for cc in
+                                                            (c if c else [s.initial.c])], settings=ls)
+            quant = _quantizers(s_links)
+            if quant:
+                from . import quantization as QZ
+                qpts = [(hh, cc) for hh in res.h for cc in (c if c else [s.initial.c])]
+                if len(qpts) > QZ.MAX_POINTS:      # the scenario's own step and gains
+                    qpts = [(s.communication.h, s.initial.c)]
+                if laws.empty:
+                    res.settings["quantization"] = QZ.analyse(s_links, quant, qpts, settings=ls)
+                    res.settings.pop("unmodelled", None)
+                else:
+                    res.settings["quantization"] = {"links": sorted(quant), "not_analysed": (
+                        "quantizers together with lossy, delay-pmf or scheduled links: the sector bound "
+                        "is for the loss-free map")}
         except (ValueError, FileNotFoundError) as e:
             fail(str(e))
-        path = od.commit(lambda folder: res.write(folder, plot=not no_plots))
+
+        def write(folder):
+            for i, pt in enumerate((res.mss or {}).get("worst_case") or []):
+                pt["scenario_file"] = None if pt["schedule"] is None else f"worst_case_{i + 1}.toml"
+                if pt["scenario_file"]:
+                    W.write_scenario(s, pt, Path(folder) / pt["scenario_file"])
+            return res.write(folder, plot=not no_plots)
+        path = od.commit(write)
     click.echo(f"stability: wrote {path.name}{'' if no_plots else ', stability_chart.png'} to {out}",
                err=True)
     for k, (hh, cs) in enumerate(zip(res.h, res.c_star)):
@@ -602,6 +643,26 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
         for hh, ps in zip(res.mss["h"], res.mss["p_star"]):
             click.echo(f"  h = {hh * 1e3:7.3f} ms, c = {res.mss['c']:.4g}: p* = "
                        f"{'none below 0.999' if ps is None else f'{ps:.4g}'} (loss on {res.mss['on']})")
+    for pt in (res.settings.get("quantization") or {}).get("points", []):
+        if "log" in pt:
+            lg = pt["log"]
+            cd = lg["certified_density"]
+            click.echo(f"  quantizers at h = {pt['h'] * 1e3:g} ms, c = {pt['c']}: log density {lg['density']:g} "
+                       f"(sector {lg['sector']:.4g}) {'certified' if lg['certified'] else 'NOT certified'}; "
+                       f"smallest certified density {'none' if cd is None else f'{cd:.4g}'} (sector bound, "
+                       "conservative)")
+        if "uniform" in pt:
+            b = pt["uniform"]["bound_delta_max"]
+            click.echo(f"  quantizers at h = {pt['h'] * 1e3:g} ms, c = {pt['c']}: uniform step "
+                       f"{pt['uniform']['step']:g}: ultimate bound of each consensus-error state "
+                       f"{'none (rho >= 1)' if b is None else f'{b:.4g}'}")
+    for pt in (res.mss or {}).get("worst_case") or []:
+        up = "inf" if pt["upper"] is None else f"{pt['upper']:.6g}"
+        click.echo(f"  worst case at h = {pt['h'] * 1e3:g} ms, c = {pt['c']}: JSR in [{pt['lower']:.6g}, {up}] per "
+                   f"step over {len(pt['support'])} links; "
+                   + ("no schedule delivering every link found" if pt["scenario_file"] is None else
+                      f"schedule (period {pt['product_length']}, every link delivering) rho = "
+                      f"{pt['hyper_rho']:.6g}: {pt['scenario_file']}"))
     for p in res.predictions:
         cross = p["t_cross_predicted"]
         click.echo(f"  run {p['run']}: h = {p['h'] * 1e3:g} ms, c* = {p['c_star']:.4g}, "
@@ -611,6 +672,18 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
                    f"{' at t = %.3g s' % p['t_diverged'] if p['t_diverged'] is not None else ''}"
                    f" -> {'agrees' if p['agrees'] else 'DISAGREES'}")
     after_write(f"the complete analysis was written to {out}")
+
+
+def _quantizers(scenario) -> dict:
+    """The scenario's quantized links: link -> Quantizer."""
+    from .orchestrator.network import link_names
+    names = link_names(scenario.graph, scenario.gains.leader_observer)
+    out = {}
+    for n, a in names.items():
+        q = getattr(scenario.communication.link(n, agent=a), "quantizer", None)
+        if q is not None:
+            out[n] = q
+    return out
 
 
 def _stopped(command: str | None, sig: int | None):

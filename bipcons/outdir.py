@@ -215,7 +215,8 @@ RUN = Layout("run", RESULT_NAMES, kept=KEPT_NAMES,
              signatures=(("meta.json", lambda p: _json_object(p, ("engine", "versions"))),),
              needs="meta.json")
 STABILITY = Layout("stability", frozenset({"stability.json", "stability_chart.png",
-                                           "report.html"}),
+                                           "report.html", "mss_chart.png"}),
+                   patterns=("worst_case_*.toml",),
                    signatures=(("stability.json",
                                 lambda p: _json_object(p, ("h", "c", "rho"))),),
                    needs="stability.json")
