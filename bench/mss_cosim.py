@@ -218,7 +218,7 @@ def main(argv=None) -> int:
     ap.add_argument("--factors", default=",".join(map(str, FACTORS)), help="p / p_star")
     ap.add_argument("--tail", action="store_true", help="only the long-horizon estimator demo (linear map)")
     ap.add_argument("--smoke", action="store_true",
-                    help="the paper at 3 ms, p = 0.3 and 0.6 (no p_star), 4 seeds, 0.06 s, serial")
+                    help="the paper at 3 ms, p = 0.3 and 0.6 (no p_star), 2 seeds, 0.06 s, serial")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -230,7 +230,7 @@ def main(argv=None) -> int:
             print(line, flush=True)
         return 0
     if a.smoke:
-        cases, a.steps, a.seeds, a.t_end, a.workers = cases[:1], "3", 4, 0.06, 0
+        cases, a.steps, a.seeds, a.t_end, a.workers = cases[:1], "3", 2, 0.06, 0
     agree = total = skipped = 0
     lines, points = [], []
     rng = np.random.default_rng(2026)

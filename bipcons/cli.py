@@ -616,8 +616,11 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
                 if len(qpts) > QZ.MAX_POINTS:      # the scenario's own step and gains
                     qpts = [(s.communication.h, s.initial.c)]
                 if laws.empty:
-                    res.settings["quantization"] = QZ.analyse(s_links, quant, qpts, settings=ls)
-                    res.settings.pop("unmodelled", None)
+                    try:
+                        res.settings["quantization"] = QZ.analyse(s_links, quant, qpts, settings=ls)
+                        res.settings.pop("unmodelled", None)
+                    except ValueError as e:      # a structure the sector bound does not cover
+                        res.settings["quantization"] = {"links": sorted(quant), "not_analysed": str(e)}
                 else:
                     res.settings["quantization"] = {"links": sorted(quant), "not_analysed": (
                         "quantizers together with lossy, delay-pmf or scheduled links: the sector bound "
