@@ -94,6 +94,10 @@ def quantized_map(scenario, h: float, c, links, *, settings: S.LoopSettings | No
         raise ValueError("no quantized agent link (quantizers on links from the leader act on exogenous values)")
     laws = Q.LinkLaws(loss={n: 0.5 for n in links})
     ms = Q.MeanSquare(scenario, laws, settings or S.LoopSettings.of(scenario))
+    if ms.stages() > 1:
+        raise ValueError("quantized links delivered at several points of one step (Gauss-Seidel, or actuation "
+                         "links beside agent links under Jacobi with feedthrough): a value sent later reads "
+                         "earlier quantized ones; not analysed (quantize one group of links)")
     pm = ms.maps(h, c)
     names = ms.names
     A1 = pm.A0 + pm.B.sum(axis=0)
