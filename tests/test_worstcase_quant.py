@@ -63,6 +63,7 @@ def worst(tmp_path_factory):
 
 def test_worst_case_bracket_and_runnable_schedule(worst):
     _, pt, _ = worst
+    assert bipcons.analyse_worst_case is W.analyse            # the front door
     assert pt["support"] == ACT
     assert pt["lower"] <= pt["upper"]
     assert pt["lower_runnable"] > 1.05              # a schedule delivering every link destabilises
