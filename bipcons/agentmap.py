@@ -154,7 +154,12 @@ def agent_map(scenario, h: float, st, *, Lbar=None) -> AgentMap:
     from .stability import step_map
     probe = _probes(scenario)
     if Lbar is not None:
-        probe = probe.replace(gains=dataclasses.replace(probe.gains, Lbar=np.asarray(Lbar, dtype=float)))
+        # a candidate gain of the observer search (bipcons.lmi.step_observer), hundreds per
+        # design: the probe, a one-follower copy of a validated scenario, with only Lbar replaced,
+        # is built without validating it again (that was 23 ms of the 36 ms per gain at N = 50)
+        from .scenario import unchecked
+        with unchecked():
+            probe = probe.replace(gains=dataclasses.replace(probe.gains, Lbar=np.asarray(Lbar, dtype=float)))
     one = step_map(probe, h, 1.0, st)
     two = step_map(probe, h, 2.0, st).M
     gamma = two - one.M

@@ -460,9 +460,47 @@ def _common_certificate(common: BoxCertificate, maps, *, a: float, r: float, g: 
 # =========================================================================== any N
 #: frequencies of the grid on which the D-scaling of :func:`certify_box_small_gain` is chosen
 SMALL_GAIN_FREQUENCIES = 160
+#: at most this many essential states, :func:`certify_box_small_gain` tries scipy's DARE for P
+#: before the Riccati iteration; above, only the iteration (the DARE's QZ of the 2 (k + m) pencil
+#: took 3 s per call at N = 50, 250 states, and failed on every box measured there, "eigenvalues
+#: too close to the unit circle", while the iteration certified)
+DARE_MAX_STATES = 120
 #: the last D-scaling chosen (log d per free gain), by step function and free set: the boxes
 #: of one bisection start from it (it only chooses D; the re-check is the proof)
 _WARM: dict = {}
+
+
+#: above this many followers the derivatives ``dM/dc_i`` of a step function are kept from one
+#: box to the next (:func:`_affine_parts`): the map is affine in ``c``, so they are the same for
+#: every box, and at N = 50 they are 50 step maps of the whole master per box; smaller networks
+#: recompute them per box (their certificates unchanged to the last bit)
+REUSE_DERIVATIVES_ABOVE = MAX_VERTEX_GAINS
+#: the derivatives of the last step function: (step, {i: (rows, dM/dc_i on those rows)})
+_DERIVATIVES: dict = {}
+
+
+def _derivative(step: StepFn, centre, hi, i: int, r_i: float, M0) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, G)``: the rows of ``dM/dc_i`` that are not zero (``c_i`` moves a few rows only)
+    and those rows, by the difference quotient over the half-width ``r_i`` at the box centre, or
+    as already computed for this step function above :data:`REUSE_DERIVATIVES_ABOVE` followers
+    (the map is affine: the same; :func:`certify_box_small_gain` checks the map at a random gain
+    vector against ``M0 + B Delta F``, so the reused factors are tested as the new ones are)."""
+    reuse = len(centre) > REUSE_DERIVATIVES_ABOVE
+    got = _DERIVATIVES.get("step")
+    if reuse and got is not None and got[0] is step and i in got[1]:
+        return got[1][i]
+    c = centre.copy()
+    c[i] = hi[i]
+    G = (step(c)[0] - M0) / r_i
+    rows = np.flatnonzero(np.abs(G).max(axis=1) > 0)
+    out = (rows, G[rows])
+    if reuse:
+        if got is None or got[0] is not step:
+            got = (step, {})
+            _DERIVATIVES.clear()
+            _DERIVATIVES["step"] = got
+        got[1][i] = out
+    return out
 
 
 def _affine_parts(step: StepFn, lo, hi, free):
@@ -472,14 +510,11 @@ def _affine_parts(step: StepFn, lo, hi, free):
     M0, steps = step(centre)
     Bs, Fs, rad, blocks = [], [], [], []
     for j, i in enumerate(free):
-        c = centre.copy()
-        c[i] = hi[i]
         r_i = 0.5 * (hi[i] - lo[i])
-        G = (step(c)[0] - M0) / r_i
-        rows = np.flatnonzero(np.abs(G).max(axis=1) > 0)       # c_i moves a few rows only
-        Ur, sv, Vt = np.linalg.svd(G[rows], full_matrices=False)
+        rows, Gr = _derivative(step, centre, hi, int(i), r_i, M0)
+        Ur, sv, Vt = np.linalg.svd(Gr, full_matrices=False)
         k = int(np.sum(sv > RANK_RTOL * max(float(sv[0]) if sv.size else 0.0, 1e-300)))
-        U = np.zeros((G.shape[0], k))
+        U = np.zeros((M0.shape[0], k))
         U[rows] = Ur[:, :k]
         Bs.append(U * np.sqrt(sv[:k]))
         Fs.append(np.sqrt(sv[:k])[:, None] * Vt[:k])
@@ -510,6 +545,41 @@ def _scaled_peak(H, rad, blocks, x):
     grad = np.zeros(len(x))
     np.add.at(grad, blocks, grad_col)
     return peak, soft, grad
+
+
+class _Lyapunov:
+    """``solve(Q)``: the ``P`` of ``a P a^T - P + Q = 0`` as ``scipy.linalg.solve_discrete_lyapunov(a,
+    Q)`` computes it (the same operations, so the same bits), with the part that depends on ``a``
+    alone (the bilinear transform and its real Schur form) computed once for every ``Q``: the
+    Riccati iteration of :func:`certify_box_small_gain` solves tens of equations with one ``a``
+    (at N = 50 the Schur form was most of a box's time)."""
+
+    def __init__(self, a: np.ndarray):
+        self.a = np.asarray(a)
+        k = self.a.shape[0]
+        self.direct = k < 10            # scipy's choice: its 'direct' method below 10
+        if self.direct or k == 0:
+            self.direct = True
+            return
+        eye = np.eye(k)
+        aH = self.a.conj().transpose()
+        self.aHI_inv = np.linalg.inv(aH + eye)      # numpy's inv, as scipy's solver
+        self.aI_inv = np.linalg.inv(self.a + eye)
+        b = np.dot(aH - eye, self.aHI_inv)
+        self.r, self.u = scipy.linalg.schur(b.conj().transpose(), output="real")
+
+    def solve(self, q: np.ndarray) -> np.ndarray:
+        if self.direct:
+            return scipy.linalg.solve_discrete_lyapunov(self.a, q)
+        c = 2 * np.dot(np.dot(self.aI_inv, q), self.aHI_inv)
+        r, u = self.r, self.u
+        f = u.conj().T.dot((-c).dot(u))
+        trsyl = scipy.linalg.get_lapack_funcs("trsyl", (r, f))
+        y, scale, info = trsyl(r, r, f, tranb="T")
+        if info < 0:
+            raise ValueError(f"?TRSYL: illegal value in argument number {-info}")
+        y *= scale
+        return u.dot(y).dot(u.conj().T)
 
 
 def _bounded_real(A, B, Q):
@@ -644,29 +714,39 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
             return _max_eig(Om), float(np.linalg.cond(P)), P
 
         # candidates: the bounded-real Riccati solution, then Lyapunov functions of A with a weight
-        # alpha on C^T C (the small-gain route); the first that passes the numpy re-check is kept
+        # alpha on C^T C (the small-gain route); the first that passes the numpy re-check is kept.
+        # Every Lyapunov equation here has A^T: its Schur form is computed once (_Lyapunov)
+        lyap: list = []
+
+        def dlyap(q):
+            if not lyap:
+                lyap.append(_Lyapunov(A.T))
+            return lyap[0].solve(q)
         candidates = []
-        for rel in ((1e-6, 1e-2) if m else (1e-6,)):
+        rels: tuple = (1e-6, 1e-2) if m else (1e-6,)
+        if m and k > DARE_MAX_STATES:
+            rels = ()
+        for rel in rels:
             e_ = rel * max(1.0, float(np.linalg.norm(Q, 2)))
             candidates.append((f"Riccati, eps {rel:g}",
                                lambda e_=e_: _bounded_real(A, Bt, Q + e_ * np.eye(k)) if m else
-                               scipy.linalg.solve_discrete_lyapunov(A.T, Q + e_ * np.eye(k))))
+                               dlyap(Q + e_ * np.eye(k))))
         def iterated(steps: int = 40):
             """The Riccati equation by fixed-point iteration of Lyapunov equations (monotone, from
             the Lyapunov function of A; converges like the squared D-scaled gain)."""
             # the regularisation eps I (P > 0) kept small against the margin 1 - gain^2 of B^T P B < I:
             # eps lambda_max(B^T W B) <= (1 - gain^2) / 10, W = sum_k A^kT A^k (large when A is
             # far from normal: the master's copies, the graph's non-normal part)
-            W = scipy.linalg.solve_discrete_lyapunov(A.T, np.eye(k))
+            W = dlyap(np.eye(k))
             e_ = 0.1 * max(1.0 - peak ** 2, 1e-6) / max(_max_eig(Bt.T @ W @ Bt), 1e-300)
             Qe = Q + e_ * np.eye(k)
-            P = scipy.linalg.solve_discrete_lyapunov(A.T, Qe)
+            P = dlyap(Qe)
             for j in range(steps):
                 S_ = np.eye(m) - Bt.T @ P @ Bt
                 if not np.all(np.linalg.eigvalsh(0.5 * (S_ + S_.T)) > 0):
                     raise ValueError("I - B^T P B is not positive definite")
                 G_ = A.T @ P @ Bt
-                P = scipy.linalg.solve_discrete_lyapunov(A.T, Qe + G_ @ np.linalg.solve(S_, G_.T))
+                P = dlyap(Qe + G_ @ np.linalg.solve(S_, G_.T))
                 if j % 4 == 3 and recheck(P)[0] <= -1e-9:
                     break
             return P
@@ -674,8 +754,7 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
             candidates.append(("Riccati iteration", iterated))
         for alpha in (4.0,):
             candidates.append((f"Lyapunov, alpha {alpha:g}",
-                               lambda alpha=alpha: scipy.linalg.solve_discrete_lyapunov(
-                                   A.T, alpha * Q + eps * np.eye(k))))
+                               lambda alpha=alpha: dlyap(alpha * Q + eps * np.eye(k))))
         got, tries = None, []
         for name, make in candidates:
             try:

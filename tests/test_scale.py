@@ -182,3 +182,53 @@ def test_design_for_a_step_at_twelve_followers_uses_the_small_gain_certificate(n
     M = S.step_map(n12, 4e-3, cap.c_max).M
     a, r = CE.disk(cap.gamma, cap.beta)
     assert float(np.abs(np.linalg.eigvals(M) - a).max()) / r < 1.0
+
+
+def test_the_lyapunov_solver_with_its_schur_form_kept_is_scipys_to_the_bit():
+    """``certificate._Lyapunov`` (the Schur form of ``a`` computed once for many right-hand
+    sides) against ``scipy.linalg.solve_discrete_lyapunov`` (the same bits, below and above
+    scipy's switch to the bilinear method at 10 states) and against the equation itself."""
+    import scipy.linalg
+    rng = np.random.default_rng(5)
+    for k in (4, 10, 37):
+        A = rng.normal(size=(k, k))
+        A /= 1.1 * np.abs(np.linalg.eigvals(A)).max()
+        lyap = CE._Lyapunov(A.T)
+        for _ in range(3):
+            Q = rng.normal(size=(k, k))
+            Q = Q @ Q.T + np.eye(k)
+            P = lyap.solve(Q)
+            assert np.array_equal(P, scipy.linalg.solve_discrete_lyapunov(A.T, Q))
+            assert np.abs(A.T @ P @ A - P + Q).max() < 1e-9 * np.abs(P).max()
+
+
+def test_the_derivatives_reused_across_boxes_are_those_of_a_fresh_box(n12):
+    """Above 8 followers ``dM/dc_i`` is kept from one box to the next (the map is affine): the
+    factors of a second box equal those computed afresh at its own centre (cache emptied), and
+    ``M0 + B Delta F`` is the whole master's map at a random gain vector of the box."""
+    h = 2e-3
+    step = S.gain_stepper(n12, h, S.LoopSettings.of(n12))
+    lo, hi = np.ones(12), np.full(12, 1.6)
+    free = CE._free(lo, hi)
+    CE._DERIVATIVES.clear()
+    CE._affine_parts(step, lo, np.full(12, 1.2), free)          # the first box fills the cache
+    assert CE._DERIVATIVES["step"][0] is step and len(CE._DERIVATIVES["step"][1]) == 12
+    centre, M0, _, B, F, rad, blocks = CE._affine_parts(step, lo, hi, free)
+    CE._DERIVATIVES.clear()
+    fresh = CE._affine_parts(step, lo, hi, free)
+    assert np.abs(B @ F - fresh[3] @ fresh[4]).max() < 1e-10 * np.abs(M0).max()
+    c = lo + np.random.default_rng(2).uniform(size=12) * (hi - lo)
+    assert np.abs(step(c)[0] - (M0 + (B * (c - centre)[blocks]) @ F)).max() < 1e-10 * np.abs(M0).max()
+
+
+def test_the_modal_fault_rows_are_the_loops(n12):
+    """``states=False`` (the fault rows only, what the observer search needs) against the sample
+    loop (independent route) on the 12-follower scenario's own faults and initial states."""
+    from bipcons.lmi import step_observer as so
+    a, g = n12.agents, n12.gains
+    f = so.sample_faults(n12.faults, 5.0, q=a.E.shape[1])
+    ex0 = n12.initial.x - n12.initial.xh
+    loop, _ = so.fault_error_response(a.A, a.C, a.E, g.Lbar, g.iota, f, ex0)
+    rows, ex = so.fault_error_response(a.A, a.C, a.E, g.Lbar, g.iota, f, ex0, modal=True, states=False)
+    assert ex is None and rows.shape == loop.shape
+    assert np.abs(rows - loop).max() < 1e-10 * max(np.abs(loop).max(), 1.0)

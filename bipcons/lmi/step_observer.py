@@ -55,10 +55,11 @@ def _discrete(F: np.ndarray, n: int, q: int, dt: float):
     return Ph[:k, :k], Ph[:k, k:k + q], Ph[:k, k + q:]
 
 
-def _modal_response(Ad, G0, G1, f, z0, n):
+def _modal_response(Ad, G0, G1, f, z0, n, *, states: bool = True):
     """The recursion of :func:`fault_error_response` in the modal coordinates of ``Ad``, each
     mode a first-order filter (``scipy.signal.lfilter``, a C loop): ``(e_f, e_x)`` equal to the
-    loop's to rounding, or None when ``Ad``'s eigenvectors are ill-conditioned."""
+    loop's to rounding, or None when ``Ad``'s eigenvectors are ill-conditioned. ``states=False``:
+    ``e_x`` is not formed (None), only the fault rows are taken back from the modes."""
     lam, V = np.linalg.eig(Ad)
     if not np.linalg.cond(V) < 1e8:
         return None
@@ -72,14 +73,18 @@ def _modal_response(Ad, G0, G1, f, z0, n):
     uniq = f[[int(np.flatnonzero(back == j)[0]) for j in range(len(first))]]
     fu = np.concatenate([uniq, np.zeros((k0, K, q))])
     zu = np.concatenate([np.zeros((len(uniq), k0)), np.eye(k0)])
-    zz = _modal_rows(lam, V, Vi, G0, G1, fu, zu)
+    rows = None if states else np.arange(n, len(lam))
+    zz = _modal_rows(lam, V, Vi, G0, G1, fu, zu, rows=rows)
     zz = zz[back] + np.einsum("ij,jkl->ikl", z0, zz[len(uniq):])
+    if not states:
+        return f - zz, None
     ef = f - zz[:, :, n:]
     return ef, zz[:, :, :n].copy()
 
 
-def _modal_rows(lam, V, Vi, G0, G1, f, z0):
-    """The states ``z_k`` (``(N, K, k)``) of the recursion for each row of ``f``, ``z0``."""
+def _modal_rows(lam, V, Vi, G0, G1, f, z0, *, rows=None):
+    """The states ``z_k`` (``(N, K, k)``) of the recursion for each row of ``f``, ``z0`` (only the
+    components ``rows`` of ``z``, when given)."""
     import scipy.signal
     N, K, q = f.shape
     k = len(lam)
@@ -96,24 +101,26 @@ def _modal_rows(lam, V, Vi, G0, G1, f, z0):
         out, _ = scipy.signal.lfilter([1.0], [1.0, -lj], np.ascontiguousarray(uw[:, :, j]),
                                       axis=1, zi=zi)
         w[:, 1:, j] = out
-    return (w.reshape(-1, k) @ V.T).real.reshape(N, K, k)
+    Vo = V if rows is None else V[rows]
+    return (w.reshape(-1, k) @ Vo.T).real.reshape(N, K, len(Vo))
 
 
 def fault_error_response(A, C, E, Lbar, iota: float, f: np.ndarray, ex0: np.ndarray, *,
-                         dt: float = DT, modal: bool = False):
+                         dt: float = DT, modal: bool = False, states: bool = True):
     """The observer's errors of the continuous-time loop, per follower: ``(e_f, e_x)`` at the
     samples ``k dt`` of ``f`` (shape ``(N, K, q)``), from ``e_x(0) = ex0`` (``(N, n)``; the
     observer starts at ``xh = 0``, ``fh = 0``). Exact for faults linear between the samples;
     ``u`` does not enter (SPEC 3), so this is what the reference computes for ``e_f``.
     ``modal``: the same recursion by :func:`_modal_response` (one C loop per mode; used for large
-    networks, where the Python loop over the samples costs 0.3 s per call at N = 50)."""
+    networks, where the Python loop over the samples costs 0.3 s per call at N = 50); with it,
+    ``states=False`` takes only the fault rows back from the modes and returns ``(e_f, None)``."""
     F = observer_error_matrix(A, C, E, Lbar, iota)
     n, q = np.shape(E)
     Ad, G0, G1 = _discrete(F, n, q, dt)
     N, K, _ = f.shape
     z = np.hstack([np.asarray(ex0, float), np.zeros((N, q))])
     if modal:
-        got = _modal_response(Ad, G0, G1, f, z, n)
+        got = _modal_response(Ad, G0, G1, f, z, n, states=states)
         if got is not None:
             return got
     ef = np.empty((N, K, q))
@@ -190,7 +197,7 @@ def design_step_observer(A, C, E, Lbar0, iota: float, f: np.ndarray, ex0: np.nda
     count = [0]
 
     def mae(L):
-        ef, _ = fault_error_response(A, C, E, L, iota, f, ex0, dt=dt, modal=modal)
+        ef, _ = fault_error_response(A, C, E, L, iota, f, ex0, dt=dt, modal=modal, states=False)
         return fault_mae(ef, f)
 
     mae0 = mae(Lbar0)
