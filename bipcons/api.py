@@ -203,9 +203,13 @@ def _step_observer(scenario: Scenario, h: float, *, scheme, feedthrough, sigma, 
         sc = scenario.replace(gains=dataclasses.replace(g, Lbar=L))
         return certificate._outside(stability.gain_stepper(sc, h, st), c0 * scale, gamma, beta)
 
-    return so.design_step_observer(a.A, a.C, a.E, g.Lbar, g.iota, f,
-                                   scenario.initial.x - scenario.initial.xh, h=h,
-                                   outside=outside, modal=fast)
+    import contextlib
+
+    from . import budget
+    with budget.blas_threads(1) if fast else contextlib.nullcontext():   # as certificate.design_cap
+        return so.design_step_observer(a.A, a.C, a.E, g.Lbar, g.iota, f,
+                                       scenario.initial.x - scenario.initial.xh, h=h,
+                                       outside=outside, modal=fast)
 
 
 @keywords(step="h")

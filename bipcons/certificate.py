@@ -851,10 +851,25 @@ def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
     eigenvalues of the map at ``c`` per base step, where something cheaper than
     ``eigvals(step(c))`` gives them (:mod:`bipcons.agentmap`); default the latter.
     """
-    t0 = time.perf_counter()
     c0 = np.atleast_1d(np.asarray(c0, dtype=float))
     if method == "auto":
         method = "vertex" if len(c0) <= MAX_VERTEX_GAINS else "small-gain"
+    # above MAX_VERTEX_GAINS followers the small-gain certificate's dense work runs on one BLAS
+    # thread (budget.blas_threads: measured 3-10 times faster on this shared 2-core machine);
+    # smaller networks keep the BLAS as it is, their numbers unchanged
+    import contextlib
+
+    from . import budget
+    one = method == "small-gain" and len(c0) > MAX_VERTEX_GAINS
+    with budget.blas_threads(1) if one else contextlib.nullcontext():
+        return _design_cap(step, c0, h=h, sigma=sigma, sigma_alt=sigma_alt, decay_fraction=decay_fraction,
+                           c_star=c_star, rtol=rtol, c_limit=c_limit, kappa=kappa, settings=settings,
+                           method=method, spectrum=spectrum)
+
+
+def _design_cap(step: StepFn, c0, *, h, sigma, sigma_alt, decay_fraction, c_star, rtol, c_limit,
+                kappa, settings, method, spectrum) -> CapDesign:
+    t0 = time.perf_counter()
     if spectrum is None:
         M0, steps = step(c0)
         rho0 = float(np.abs(np.linalg.eigvals(M0)).max()) ** (1.0 / steps)

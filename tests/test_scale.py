@@ -232,3 +232,19 @@ def test_the_modal_fault_rows_are_the_loops(n12):
     rows, ex = so.fault_error_response(a.A, a.C, a.E, g.Lbar, g.iota, f, ex0, modal=True, states=False)
     assert ex is None and rows.shape == loop.shape
     assert np.abs(rows - loop).max() < 1e-10 * max(np.abs(loop).max(), 1.0)
+
+
+def test_blas_threads_sets_and_restores_the_openblas_thread_count():
+    """Inside the block every OpenBLAS loaded (numpy's and scipy's) reports one thread; after it,
+    the count it had; a product computed inside equals numpy's outside (to rounding)."""
+    import scipy.linalg  # noqa: F401  (scipy's OpenBLAS loaded)
+    libs = budget._openblas_libraries()
+    if not libs:
+        pytest.skip("no OpenBLAS loaded (another BLAS)")
+    before = [int(get()) for get, _ in libs]
+    A = np.random.default_rng(0).normal(size=(300, 300))
+    with budget.blas_threads(1):
+        assert [int(get()) for get, _ in libs] == [1] * len(libs)
+        inside = A @ A
+    assert [int(get()) for get, _ in libs] == before
+    assert np.allclose(inside, A @ A, rtol=1e-12, atol=1e-10)
