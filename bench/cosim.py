@@ -25,7 +25,8 @@ Prints microseconds per FMU-step of each, then ``us_per_fmu_step`` (cosim),
 earlier figure, kept for continuity: it rises when the shared plumbing gets cheaper) and
 ``ratio_python_to_compiled`` (cosim_python / cosim). Then the scaling: random balanced digraphs
 with N followers (the paper's agents and gains, :func:`reference.random_case`), cosim and
-physical floor per FMU-step. ``--smoke`` is the smallest setting (seconds). ``--fmi 3``: the
+physical floor per FMU-step (``--generated``: the networks of :mod:`bipcons.networks`, stable at
+1 ms up to N = 200, instead). ``--smoke`` is the smallest setting (seconds). ``--fmi 3``: the
 same four measurements on the FMI 3.0 FMUs (pythonfmu3, stepped through fmpy.fmi3) too, each
 repeat alternating the two versions, then ``ratio_fmi3_to_fmi2`` (cosim, thread CPU). Benchmarks
 are not tests: nothing here asserts.
@@ -184,6 +185,10 @@ def main(argv=None) -> float:
     ap.add_argument("--sizes", type=int, nargs="*", default=[4, 16, 50],
                     help="follower counts of the scaling cases (none: skip)")
     ap.add_argument("--scaling-t-end", type=float, default=1.0)
+    ap.add_argument("--generated", action="store_true",
+                    help="scaling cases from bipcons.networks (what bench/make_network.py writes: spanning "
+                         "tree from follower 1, 2 pinned, seed 0) instead of reference.random_case, whose "
+                         "200-follower case diverges at h = 1 ms")
     ap.add_argument("--smoke", action="store_true",
                     help="smallest setting: --t-end 0.05 --sizes 4 --scaling-t-end 0.02")
     ap.add_argument("--fmu-dir", default=None,
@@ -217,7 +222,11 @@ def main(argv=None) -> float:
                     best = {k: (min(best[k][0], b2[k][0]), min(best[k][1], b2[k][1])) for k in best}
         scaling = []
         for n in args.sizes:
-            case = random_case(sc, n, 1)
+            if args.generated:
+                from bipcons.networks import network_data
+                case = _scenario.from_data(network_data(n, seed=0, pinned=2), path=f"<n{n}>")
+            else:
+                case = random_case(sc, n, 1)
             kk = max(1, round(args.scaling_t_end / h))
             b, nf, nc = measure(case, h=h, k_end=kk, scheme=args.scheme, repeat=args.repeat,
                                 cache=cache, tmp=tmp / f"n{n}", kinds=("physical_floor", "cosim"))

@@ -496,7 +496,8 @@ def _derivative(step: StepFn, centre, hi, i: int, r_i: float, M0) -> tuple[np.nd
     out = (rows, G[rows])
     if reuse:
         if got is None or got[0] is not step:
-            got = (step, {})
+            table: dict = {}
+            got = (step, table)
             _DERIVATIVES.clear()
             _DERIVATIVES["step"] = got
         got[1][i] = out
