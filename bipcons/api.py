@@ -212,6 +212,10 @@ def _step_observer(scenario: Scenario, h: float, *, scheme, feedthrough, sigma, 
                                        outside=outside, modal=fast)
 
 
+#: the relative resolution of the cap's bisection above 8 followers (small-gain certificate)
+SMALL_GAIN_RTOL = 1e-2
+
+
 @keywords(step="h")
 def design_cap(scenario: Scenario, h: float, *, scheme: str | None = None,
                feedthrough: bool | None = None, sigma: float | None = None,
@@ -228,6 +232,10 @@ def design_cap(scenario: Scenario, h: float, *, scheme: str | None = None,
     from . import agentmap
     if scenario.n_followers > agentmap.DECOMPOSE_ABOVE and agentmap.exact_for(scenario, st) is None:
         kw["spectrum"] = lambda c: agentmap.spectrum(scenario, h, c, st)   # N small eigenproblems
+    if scenario.n_followers > certificate.MAX_VERTEX_GAINS:
+        # the small-gain certificate: each box costs seconds of CPU at N = 50 (docs/performance.md),
+        # so the bisection stops at 1 % (3-4 boxes fewer than at the vertex certificate's 0.1 %)
+        kw["rtol"] = SMALL_GAIN_RTOL
     return certificate.design_cap(stability.gain_stepper(scenario, h, st), scenario.initial.c,
                                   h=h, sigma=sigma, c_star=c_star, settings=info, **kw)
 
