@@ -1,18 +1,28 @@
-"""Benchmark: an 8-point sweep on a LocalCluster of 2 workers against the serial path, in one run.
+"""Benchmark: an 8-point sweep run 2 points at a time against the serial path, in one run.
 
-    python bench/sweep.py [--t-end 100] [--workers 2] [--repeat 2] [--scenario PATH] [--smoke]
+    python bench/sweep.py [--t-end 100] [--workers 2] [--repeat 2] [--engine local|dask]
+                          [--scenario PATH] [--smoke]
 
 The sweep is the paper scenario, both schemes x tau2 in {0.05, 0.1, 0.15, 0.2} at h = 1 ms
 (eight co-simulations of ``--t-end`` seconds each). Into fresh folders, alternating
-``--repeat`` times: serially in this process (``workers=0``), then on an embedded
-``LocalCluster`` (``--workers`` processes, one thread each, every point in a fresh child process
-of a worker); the best of each is compared. The distributed wall time includes starting and
-stopping the cluster and shipping the FMUs. Each round also prints the CPU seconds used and the
-share of the machine that they represent (other processes on a shared machine take the rest).
-The rows of the two runs must agree (except ``wall_s``). Also printed: the cluster's start + stop
-time, and the cost of the child process per point (a 0.01 s point run in a child minus the same
-point in-process), forked from the worker's template and as a new interpreter. On a
-2-core machine the ideal speedup is 2; the target is >= 1.8. Last line ``speedup <x>``.
+``--repeat`` times: serially in this process (``workers=0``), then ``--workers`` points at a
+time, each in a process of its own: by default as ``bipcons sweep`` runs them on one machine
+(``--engine local``: one template process, a fork of it per point, no cluster), or on the
+embedded Dask ``LocalCluster`` (``--engine dask``: TLS, a worker process and a template per
+worker, the FMUs shipped). The best of each is compared; the parallel wall time includes
+starting the template (or the cluster) and ending it. The FMUs come from the user's cache,
+filled first (a sweep copies them into its folder; the build is printed apart).
+
+Each round prints the path the sweep chose (its first line), its wall time, the CPU seconds
+used and the share of the machine they represent (other processes on a shared machine take
+the rest), and for the parallel round each point's phases from ``engine.json``'s ``timing``
+(queued, FMUs written, fork, run and the point's own CPU, exit, files back, stored) and which
+worker ran which point when, so idle workers or a serialising step show. The rows of the two
+runs must agree (except ``wall_s``). Also printed: the Dask cluster's start + stop time, and
+the cost of the child process per point (a 0.01 s point run in a child minus the same point
+in-process), forked from the template and as a new interpreter. On a 2-core machine the
+ideal speedup is 2; the targets are >= 1.8 (100 s points) and >= 1.5 (``--t-end 20``).
+Last line ``speedup <x>``.
 """
 
 from __future__ import annotations
@@ -83,19 +93,53 @@ def cluster_start_stop(workers: int) -> float:
     return time.perf_counter() - t
 
 
-def _cpu() -> float:
-    """CPU seconds of this process and of its waited-for children (the cluster's workers,
-    joined when it closes, and through them every point's child process)."""
+PHASES = ("queued", "fmus", "fork", "run", "exit", "collect", "return", "store")
+
+
+def phases(engine: dict, wall: float) -> float:
+    """Print the Dask round's fixed costs and each point's phases (``engine.json``'s
+    ``timing``): where the wall time went and how busy the workers were. Returns the points'
+    own CPU seconds (their processes are the templates' children, and a template is not
+    reaped by its killed worker, so ``RUSAGE_CHILDREN`` does not see them)."""
+    tm = engine.get("timing") or {}
+    pts = tm.get("points") or []
+    if not pts:
+        return 0.0
+    print(f"  cluster start {tm['cluster_start_s']:.2f} s, FMUs shipped {tm['ship_fmus_s']:.2f} s; "
+          "per point, mean/max [s]: " + ", ".join(
+              f"{k} {sum(p[k] for p in pts) / len(pts):.3f}/{max(p[k] for p in pts):.3f}" for k in PHASES))
+    cpu = sum(p["cpu"] for p in pts)
+    runs = sum(p["run"] for p in pts)
+    first, last = min(p["start"] for p in pts), max(p["end"] for p in pts)
+    workers = sorted({p["worker"] for p in pts})
+    busy = sum(p["end"] - p["start"] for p in pts)
+    print(f"  points' own CPU {cpu:.1f} s in {runs:.1f} s of running (each obtained {cpu / max(runs, 1e-9):.2f} "
+          f"of a core); workers busy {busy / max(len(workers) * (last - first), 1e-9):.0%} of the time from the "
+          f"first point's start ({first:.2f} s) to the last one's store ({last:.2f} s of {wall:.1f} s)")
+    for w in workers:
+        mine = sorted((p for p in pts if p["worker"] == w), key=lambda p: p["start"])
+        print(f"  worker {w}: point@start-stored " + " ".join(
+            f"{p['point']}@{p['start']:.1f}-{p['end']:.1f}" for p in mine))
+    return cpu
+
+
+def _cpu(*, children: bool = True) -> float:
+    """CPU seconds of this process and (``children``) of its waited-for children: the
+    cluster's workers, joined when it closes, the FMU builds' compilers; not the points and
+    their templates (:func:`phases` adds the points)."""
     import resource
     a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+    return a.ru_utime + a.ru_stime + ((b.ru_utime + b.ru_stime) if children else 0.0)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--t-end", type=float, default=100.0)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--repeat", type=int, default=2, help="alternate serial/dask this many times")
+    ap.add_argument("--repeat", type=int, default=2, help="alternate serial/parallel this many times")
+    ap.add_argument("--engine", choices=("local", "dask"), default="local",
+                    help="the parallel round: the sweep's default (local: one template, a fork per point) "
+                         "or the embedded Dask LocalCluster")
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
     ap.add_argument("--smoke", action="store_true",
                     help="the smallest setting (2 points of 20 ms, one round, one worker, no "
@@ -113,22 +157,32 @@ def main(argv=None):
         spec = W.load(path)
         print(f"{len(spec.points)} points, T = {args.t_end:g} s each, h = 1 ms; "
               f"{os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f} at the start")
-        best = {"serial": math.inf, "dask": math.inf}
+        from bipcons.orchestrator.run import run_fmus
+        t = time.perf_counter()
+        run_fmus(spec.scenarios[0])     # the user's FMU cache, as after any earlier command
+        print(f"FMUs in the user's cache: {time.perf_counter() - t:.2f} s (built if missing; each round copies them)")
+        best = {"serial": math.inf, args.engine: math.inf}
         for k in range(args.repeat):
-            for name, workers in (("serial", 0), ("dask", args.workers)):
-                cpu, t = _cpu(), time.perf_counter()
-                table = W.run_sweep(spec, tmp / f"{name}{k}", workers=workers, figures=False)
-                wall, cpu = time.perf_counter() - t, _cpu() - cpu
+            for name, workers in (("serial", 0), (args.engine, args.workers)):
+                cpu, own, t = _cpu(), _cpu(children=False), time.perf_counter()
+                table = W.run_sweep(spec, tmp / f"{name}{k}", workers=workers, figures=False,
+                                    engine=None if name == "serial" else name)
+                wall, cpu, own = time.perf_counter() - t, _cpu() - cpu, _cpu(children=False) - own
                 best[name] = min(best[name], wall)
-                print(f"round {k + 1}, {name:6s}: {wall:7.1f} s wall, {cpu:7.1f} s CPU "
-                      f"(CPU obtained {cpu / wall:.2f} of {os.cpu_count()} cores)", flush=True)
+                print(f"round {k + 1}, {name:6s}: {wall:7.1f} s wall: {table.engine['path']}", flush=True)
                 assert all(r["status"] == "complete" for r in table), table["status"]
-        assert _rows(tmp / "serial0" / "sweep.csv") == _rows(tmp / "dask0" / "sweep.csv"), \
-            "serial and distributed rows differ"
+                points = phases(table.engine, wall)
+                if name == "dask":      # its templates are not reaped: their points' CPU is not in RUSAGE_CHILDREN
+                    cpu += points
+                print(f"  {cpu:.1f} s CPU (CPU obtained {cpu / wall:.2f} of {os.cpu_count()} cores; this process "
+                      f"{own:.1f} s{'' if name != 'dask' else ', with the scheduler and the client; the templates not counted'})",
+                      flush=True)
+        assert _rows(tmp / "serial0" / "sweep.csv") == _rows(tmp / f"{args.engine}0" / "sweep.csv"), \
+            "serial and parallel rows differ"
         print(f"rows identical except wall_s: yes ({len(spec.points)} points)")
         print(f"best serial (in-process):  {best['serial']:7.1f} s")
-        print(f"best dask, {args.workers} workers:      {best['dask']:7.1f} s  (including cluster "
-              "start/stop and shipping the FMUs)")
+        print(f"best {args.engine}, {args.workers} workers:     {best[args.engine]:7.1f} s  (including "
+              + ("the template's start" if args.engine == "local" else "cluster start/stop and shipping the FMUs") + ")")
         if not args.smoke:
             print(f"LocalCluster start + stop: {cluster_start_stop(args.workers):7.2f} s")
             fork, exec_ = (child_overhead(spec, tmp / m, m) for m in ("fork", "exec"))
@@ -136,7 +190,7 @@ def main(argv=None):
                   f"as a new interpreter (x{exec_ / max(fork, 1e-3):.1f}; child minus in-process, "
                   "0.01 s point)")
         print(f"load average {os.getloadavg()[0]:.2f} at the end (other processes share the CPU)")
-        print(f"speedup {best['serial'] / best['dask']:.2f}")
+        print(f"speedup {best['serial'] / best[args.engine]:.2f}")
 
 
 if __name__ == "__main__":

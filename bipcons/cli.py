@@ -435,8 +435,11 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
 @click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
               help="Output folder (created; a sweep already there resumes).")
 @click.option("--workers", type=click.IntRange(min=0), default=None,
-              help="Dask workers of the embedded LocalCluster (default: one per core); "
+              help="Points run at once, each in a process of its own (default: one per core); "
                    "0 = serial, in this process.")
+@click.option("--engine", type=click.Choice(["local", "dask"]), default=None,
+              help="local: the points forked from one template of this process (the default); "
+                   "dask: on an embedded Dask LocalCluster of --workers workers (TLS).")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
               help="Address of an existing Dask scheduler (e.g. tcp://host:8786 or "
                    "tls://host:8786) instead.")
@@ -454,7 +457,7 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
 @click.option("--dashboard", is_flag=True,
               help="Serve the embedded cluster's Dask dashboard (on 127.0.0.1 only).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, max_points,
+def sweep(sweepfile, out, workers, engine, scheduler, tls_ca_file, tls_cert, tls_key, max_points,
           dashboard, progress):
     """Run one co-simulation per point of a sweep file; one row per point in OUT/sweep.csv."""
     from . import sweep as W
@@ -483,7 +486,7 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
             table = W.run_sweep(sweepfile, Path(out), workers=workers, scheduler=scheduler,
                                 progress=progress and sys.stderr.isatty(),
                                 max_points=max_points or W.MAX_POINTS, security=security,
-                                dashboard=dashboard, output=od,
+                                dashboard=dashboard, output=od, engine=engine,
                                 notice=lambda line: click.echo(line, err=True))
         except Interrupted as e:   # finished points are on disk, sweep.csv lists them
             fail(f"{e}; finished points are in {csv_path}" if csv_path.is_file() else

@@ -146,11 +146,19 @@ def test_cli_bad_sweep_file_exit_2_one_line(tmp_path, root):
 
 # --------------------------------------------------------------------------- engines
 def test_cluster_and_serial_give_the_same_rows(three, tmp_path, capfd, caplog):
-    """A 3-point sweep on a LocalCluster of 2 workers, then the serial path: the same rows
-    (except the wall time); the diverging point is a row. The cluster's stop says nothing (it
-    once logged that the shipped FMUs were lost, an ERROR line after a good sweep)."""
-    dist = W.run_sweep(three, tmp_path / "dist", workers=2)
-    assert dist.engine["engine"] == "dask" and dist.engine["workers"] == 2
+    """A 3-point sweep 2 points at a time (each forked from the sweep's template), on a
+    LocalCluster of 2 workers, then the serial path: the same rows (except the wall time); the
+    diverging point is a row. The cluster's stop says nothing (it once logged that the shipped
+    FMUs were lost, an ERROR line after a good sweep). The first line says how the points run."""
+    lines: list[str] = []
+    dist = W.run_sweep(three, tmp_path / "dist", workers=2, notice=lines.append)
+    assert dist.engine["engine"] == "local" and dist.engine["workers"] == 2
+    assert lines[0] == ("sweep three: 3 of 3 points to run 2 at a time on this machine, each in a "
+                        "process forked from the sweep's template (no cluster)")
+    assert [p["point"] for p in dist.engine["timing"]["points"]] == [0, 1, 2]
+    dask = W.run_sweep(three, tmp_path / "dask", workers=2, engine="dask", figures=False)
+    assert dask.engine["engine"] == "dask" and dask.engine["workers"] == 2
+    assert dask.engine["path"].startswith("on 2 local Dask workers (a LocalCluster on 127.0.0.1 over TLS)")
     err = capfd.readouterr().err + "".join(r.getMessage() for r in caplog.records
                                             if r.levelno >= logging.ERROR)
     assert "ERROR" not in err and "scattered" not in err, err
@@ -158,6 +166,7 @@ def test_cluster_and_serial_give_the_same_rows(three, tmp_path, capfd, caplog):
     assert serial.engine["engine"] == "serial"
     a, b = _csv(tmp_path / "dist" / "sweep.csv"), _csv(tmp_path / "serial" / "sweep.csv")
     assert len(a) == 3 and _without_wall(a) == _without_wall(b)
+    assert _without_wall(_csv(tmp_path / "dask" / "sweep.csv")) == _without_wall(b)
     assert [r["status"] for r in a] == ["complete", "complete", "diverged"]
     assert [r["communication.scheme"] for r in a] == ["jacobi", "gauss-seidel", "jacobi"]
     assert a[2]["diverged"] == "true" and float(a[2]["t_diverged"]) == pytest.approx(0.235)

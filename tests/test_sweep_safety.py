@@ -82,7 +82,9 @@ def test_duplicate_points_run_once_and_say_so(tmp_path, paper_fmus):
     p = _cli("sweep", path, "--out", _seeded(tmp_path, paper_fmus), "--workers", "0",
              "--no-progress")
     assert p.returncode == 0, p.stderr
-    assert p.stderr.splitlines()[0] == spec.duplicates_line()
+    assert p.stderr.splitlines()[:2] == [      # the first line: how the points run
+        f"sweep {spec.name}: 2 of 2 points to run in this process, one after the other (--workers 0: "
+        "no process per point)", spec.duplicates_line()]
     assert "2 points (2 complete); ran 2, skipped 0" in p.stdout
     rows = _csv(tmp_path / "o" / "sweep.csv")
     assert len(rows) == 2 and all((tmp_path / "o" / r["folder"] / "row.json").is_file()
@@ -357,13 +359,13 @@ FOUR = '[[sweep]]\ngrid = { "run.t_end" = [3.0, 3.1, 3.2, 3.3] }'
 
 
 def _signal_sweep(tmp_path, path, out, *, workers: str, when, sig=signal.SIGINT,
-                  group: bool = False):
+                  group: bool = False, engine: str = "local"):
     """Run ``bipcons sweep`` with its own TMPDIR, send ``sig`` when ``when(out)`` holds;
     return (exit status, seconds from the signal to the exit, stderr)."""
     tmp = tmp_path / "tmp"
     tmp.mkdir(exist_ok=True)
     proc = subprocess.Popen([sys.executable, "-m", "bipcons.cli", "sweep", str(path), "--out",
-                             str(out), "--workers", workers, "--no-progress"], cwd=ROOT,
+                             str(out), "--workers", workers, "--engine", engine, "--no-progress"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, TMPDIR=str(tmp)), start_new_session=group)
     deadline = time.monotonic() + 300
@@ -382,23 +384,28 @@ def _rows(out) -> int:
 
 
 def _running_points(tmp: Path) -> bool:
-    return any(True for _ in tmp.glob("bipcons_dask_*/tmp/bipcons_point_*/task.pkl"))
+    """A point's task folder: on an embedded Dask worker, or in a local sweep's folder."""
+    return any(True for pattern in ("bipcons_dask_*/tmp/bipcons_point_*/task.pkl",
+                                    "bipcons_sweep_*/bipcons_point_*/task.pkl") for _ in tmp.glob(pattern))
 
 
-@pytest.mark.parametrize("group", [False, pytest.param(True, marks=pytest.mark.slow)],
-                         ids=["kill", "terminal"])
+@pytest.mark.parametrize("group,engine", [(False, "local"), (False, "dask"),
+                                          pytest.param(True, "local", marks=pytest.mark.slow),
+                                          pytest.param(True, "dask", marks=pytest.mark.slow)],
+                         ids=["kill", "kill-dask", "terminal", "terminal-dask"])
 def test_sigint_stops_a_dask_sweep_within_2_s_cleanly_and_resume_runs_the_rest(tmp_path, group,
-                                                                               paper_fmus):
+                                                                               engine, paper_fmus):
     """The issue: SIGINT into a Dask sweep exited 130 or 1, 3.6-6 s after the signal, left an
     orphan point process (PPID 1) and bipcons_point_* folders. Now: the signal while points
     run (``terminal``: to the whole process group, as Ctrl-C does) exits 130 within 2 s (3 s
     allowed here on a shared machine; ``bench/interrupts.py --sweep`` measures it), no
-    process and no temporary folder is left, and the same command finishes every point once."""
+    process and no temporary folder is left, and the same command finishes every point once;
+    on the default engine (the points forked from the sweep's template) and on Dask."""
     out = _seeded(tmp_path, paper_fmus)
     path = _sweep(tmp_path, FOUR)
     code, took, err, tmp = _signal_sweep(tmp_path, path, out, workers="2",
                                          when=lambda o: _running_points(tmp_path / "tmp"),
-                                         group=group)
+                                         group=group, engine=engine)
     assert code == 130, err
     assert took < 3.0, took
     assert err.strip().splitlines()[-1].startswith("bipcons: error: sweep interrupted by SIGINT")

@@ -75,7 +75,18 @@ from pathlib import Path
 from .. import interrupt
 from ..errors import Interrupted
 from ..outdir import SWEEP, OutputDir, write_atomic
-from .engine import cores, make_row, processes_under, remote_point, run_dask, run_point, run_serial
+from .engine import (
+    LocalPool,
+    cores,
+    engine_path,
+    make_row,
+    processes_under,
+    remote_point,
+    run_dask,
+    run_local,
+    run_point,
+    run_serial,
+)
 from .spec import H_PATH, MAX_POINTS, RERUN, STATUSES, Point, SweepError, SweepSpec, load, loads
 
 __all__ = ["SweepSpec", "Point", "SweepTable", "SweepError", "load", "loads", "run_sweep",
@@ -201,14 +212,17 @@ def _finished(spec: SweepSpec, out: Path) -> dict[int, dict]:
 def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: str | None = None,
               progress=None, figures: bool = True, max_points: int | None = MAX_POINTS,
               security=None, dashboard: bool = False, notice=None,
-              output: OutputDir | None = None) -> SweepTable:
+              output: OutputDir | None = None, engine: str | None = None) -> SweepTable:
     """Run a sweep (a :class:`SweepSpec` or a sweep file) into ``out_dir``; return its table.
 
-    ``workers``: Dask workers of the embedded LocalCluster (default: one per core); ``0`` runs
-    in this process, one point after the other. ``scheduler``: the address of an existing Dask
-    scheduler instead (``workers`` is then ignored; ``security``: its
-    :class:`distributed.security.Security`, e.g. TLS, else Dask's configuration).
-    ``dashboard``: serve the embedded cluster's dashboard (on 127.0.0.1). ``progress``:
+    ``workers``: points run at once on this machine (default: one per core, and no more than
+    points to run), each in a process of its own forked from the sweep's template
+    (:func:`bipcons.sweep.engine.run_local`); ``0`` runs them in this process, one after the
+    other. ``engine="dask"`` (or ``dashboard``) runs them on an embedded Dask LocalCluster of
+    ``workers`` workers instead. ``scheduler``: the address of an existing Dask scheduler
+    (``workers`` is then ignored; ``security``: its :class:`distributed.security.Security`,
+    e.g. TLS, else Dask's configuration). ``dashboard``: serve the embedded cluster's
+    dashboard (on 127.0.0.1). ``progress``:
     ``True`` for a tqdm bar over points, or a callable given each finished row. ``notice``: a
     callable given lines worth telling (repeated points, a long estimate). Finished points
     (``row.json`` present) are not run again.
@@ -226,7 +240,7 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
     else:
         od = output
     try:
-        return _run_sweep(spec_or_path, od, workers=workers, scheduler=scheduler,
+        return _run_sweep(spec_or_path, od, workers=workers, scheduler=scheduler, engine=engine,
                           progress=progress, figures=figures, max_points=max_points,
                           security=security, dashboard=dashboard, notice=notice)
     except (KeyboardInterrupt, interrupt.Stop):   # a signal in work that does not poll
@@ -238,15 +252,29 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
             od.close()
 
 
-def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, figures,
+def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, engine, progress, figures,
                max_points, security, dashboard, notice) -> SweepTable:
     if workers is not None and workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
+    if engine not in (None, "local", "dask"):
+        raise ValueError(f"engine must be 'local' or 'dask', got {engine!r}")
+    use_dask = bool(scheduler or dashboard or engine == "dask")
+    # on one machine the points' template starts first: its imports overlap what follows
+    pool = LocalPool() if workers != 0 and not use_dask else None
+    try:
+        return _run_points(spec_or_path, od, pool, workers=workers, scheduler=scheduler, use_dask=use_dask,
+                           progress=progress, figures=figures, max_points=max_points, security=security,
+                           dashboard=dashboard, notice=notice)
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _run_points(spec_or_path, od: OutputDir, pool, *, workers, scheduler, use_dask, progress, figures,
+                max_points, security, dashboard, notice) -> SweepTable:
     with interrupt.immediate():     # expanding and checking the points does not poll
         spec = spec_or_path if isinstance(spec_or_path, SweepSpec) else load(
             spec_or_path, max_points=max_points)
-    if notice and spec.duplicates:
-        notice(spec.duplicates_line())
     out = od.real
     od.ensure("points")
     od.write_file("sweep.json", json.dumps(spec.to_dict(), indent=1, default=str) + "\n")
@@ -254,8 +282,14 @@ def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, fig
     rows = _finished(spec, out)
     od.write_file("sweep.csv", _csv_text(list(rows.values()), columns))
     todo = [pt.index for pt in spec.points if pt.index not in rows]
-    n_workers = 1 if workers == 0 and not scheduler else (None if scheduler else
-                                                           workers or cores())
+    if workers != 0 and not scheduler:     # no worker without a point to run
+        workers = max(min(workers or cores(), len(todo)), 1)
+    n_workers = 1 if workers == 0 and not scheduler else (None if scheduler else workers)
+    path = engine_path(len(todo), workers=workers, scheduler=scheduler, dask=use_dask)
+    if notice:       # the first line: how the points run
+        notice(f"sweep {spec.name}: {len(todo)} of {len(spec.points)} points to run {path}")
+        if spec.duplicates:
+            notice(spec.duplicates_line())
     _announce(spec, todo, n_workers, notice)
     paths = _build_fmus(spec, todo, od)
 
@@ -264,39 +298,71 @@ def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, fig
         od.write_file("sweep.csv", _csv_text(list(rows.values()), columns))
 
     wall = time.perf_counter()
-    engine: dict[str, object]
+    ran: dict[str, object]
     with _progress(progress, len(spec.points), len(rows), on_row) as report:
         if not todo:
-            engine = {"engine": "none (every point was finished)"}
+            ran = {"engine": "none (every point was finished)"}
         elif workers == 0 and not scheduler:
-            engine = {"engine": "serial", "isolation": "in-process"}
+            ran = {"engine": "serial", "isolation": "in-process"}
             run_serial(spec, todo, od, out / "fmus", report)
+        elif not use_dask:
+            blob = {name: p.read_bytes() for name, p in paths.items()}
+            ran = run_local(spec, todo, od, blob, report, workers=workers, pool=pool)
         else:
             blob = {name: p.read_bytes() for name, p in paths.items()}
-            engine = run_dask(spec, todo, od, blob, report, workers=workers, scheduler=scheduler,
-                              security=security, dashboard=dashboard, notice=notice)
-    engine.update(points_run=len(todo), points_skipped=len(spec.points) - len(todo),
-                  wall_s=time.perf_counter() - wall)
+            ran = run_dask(spec, todo, od, blob, report, workers=workers, scheduler=scheduler,
+                           security=security, dashboard=dashboard, notice=notice)
+    ran["path"] = path
+    ran.update(points_run=len(todo), points_skipped=len(spec.points) - len(todo),
+               wall_s=time.perf_counter() - wall)
+    if pool is not None:      # before the figures and charts: nothing of the points is left running
+        pool.close()
     ordered = [rows[k] for k in sorted(rows)]
     if todo or not (out / "engine.json").is_file():   # keep the engine that ran the points
-        od.write_file("engine.json", json.dumps(engine, indent=1) + "\n")
+        od.write_file("engine.json", json.dumps(ran, indent=1) + "\n")
     if figures:
         ordered, columns = _draw(ordered, columns, spec, od)
-    return SweepTable(ordered, columns, out / "sweep.csv", engine, spec)
+    return SweepTable(ordered, columns, out / "sweep.csv", ran, spec)
 
 
 def _build_fmus(spec: SweepSpec, todo: list[int], od: OutputDir) -> dict:
-    """Build the FMUs the points' runs step into ``DIR/fmus``, once per distinct scenario
-    (points that differ in run settings only share them; scenarios of the same shapes share the
-    files too); ``{file name: path}``."""
+    """The FMUs the points' runs step, in ``DIR/fmus``, once per distinct scenario (points that
+    differ in run settings only share them; scenarios of the same shapes share the files too);
+    ``{file name: path}``. They come from the user's FMU cache (the one ``bipcons run`` uses,
+    :func:`bipcons.fmus.build.default_cache_dir`; built there if missing), copied with the hash
+    of the bytes copied, so a sweep does not rebuild what an earlier command built (2-8 s for the
+    paper's four: the C loader compiled, each FMU validated); straight into ``DIR/fmus`` if that
+    cache cannot be written."""
     from ..orchestrator.run import run_fmus
-    paths = {}
+    paths: dict = {}
     distinct = {json.dumps(spec.points[k].scenario_settings, sort_keys=True, default=str):
                 spec.scenarios[k] for k in todo}
+    folder = od.ensure("fmus")
     with interrupt.immediate():     # an FMU build does not poll
         for sc in distinct.values():
-            paths.update(run_fmus(sc, od.ensure("fmus")))
+            try:
+                cached = run_fmus(sc)
+            except OSError:         # no writable cache: build here
+                paths.update(run_fmus(sc, folder))
+                continue
+            for name, src in cached.items():
+                paths[name] = _copy_fmu(src, folder / name)
     return paths
+
+
+def _copy_fmu(src: Path, dst: Path) -> Path:
+    """``dst``: the cached FMU ``src``, unless ``dst`` already holds a verified FMU (a resumed
+    sweep); its sidecar is the hash of the bytes written, so a change of ``src`` meanwhile makes
+    the run rebuild it rather than use unverified bytes (:func:`bipcons.fmus.build.verify`)."""
+    import hashlib
+
+    from ..fmus.build import sidecar, verify
+    if not verify(dst):
+        return dst
+    data = src.read_bytes()
+    write_atomic(dst, data)
+    write_atomic(sidecar(dst), f"{hashlib.sha256(data).hexdigest()}  {dst.name}\n")
+    return dst
 
 
 @contextlib.contextmanager

@@ -34,8 +34,8 @@ from ..outdir import OutputDir, write_atomic
 from . import pointproc
 from .spec import Point, SweepError, SweepSpec
 
-__all__ = ["run_point", "make_row", "run_serial", "run_dask", "remote_point", "point_task",
-           "private_fmus", "dask_client", "processes_under", "stop_if_requested", "cores",
+__all__ = ["run_point", "make_row", "engine_path", "run_local", "LocalPool", "run_serial", "run_dask", "remote_point",
+           "point_job", "point_task", "private_fmus", "dask_client", "processes_under", "stop_if_requested", "cores",
            "child_main", "WATCH_S", "STOP_WAIT"]
 
 
@@ -123,6 +123,7 @@ def child_main(argv=None, *, parent: int | None = None) -> None:
                 os._exit(3)
     threading.Thread(target=watch, daemon=True, name="bipcons-parent-watch").start()
     code = 0
+    start = time.time()
     try:
         task = pickle.loads(Path(task_path).read_bytes())
         run_point(task["scenario"], task["point"], out, fmu_dir=fmu_dir, fmt=task["format"],
@@ -130,12 +131,17 @@ def child_main(argv=None, *, parent: int | None = None) -> None:
     except BaseException as e:  # noqa: BLE001 - reported by the parent as an error row
         print(f"{type(e).__name__}: {e}", file=sys.stderr)
         code = 1
+    with contextlib.suppress(OSError):     # the point's own timings (:func:`remote_point`)
+        cpu = os.times()
+        (folder / PHASES).write_text(json.dumps({"child_start": start, "child_end": time.time(),
+                                                 "child_cpu_s": cpu.user + cpu.system}))
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)  # skip interpreter teardown after FMUs were loaded (PythonFMU#228)
 
 
 WATCH_S = 0.2    # [s] how often a point's child checks its parent, and a task the stop event
+PHASES = "phases.json"   # the child's timings, in the task's folder (not one of the point's files)
 
 
 def _sha256(data: bytes) -> str:
@@ -164,10 +170,13 @@ def private_fmus(folder: Path, blob: dict, hashes: dict) -> Path | str:
     return d
 
 
-def _stop_set(stop: str | None) -> bool:
-    """Has the sweep that sent this task been stopped (its Dask event set)?"""
+def _stop_set(stop) -> bool:
+    """Has the sweep that sent this task been stopped (its Dask event, named ``stop``, or the
+    :class:`threading.Event` of a sweep that runs its points itself, set)?"""
     if not stop:
         return False
+    if isinstance(stop, threading.Event):
+        return stop.is_set()
     try:
         from distributed import Event
         ev = _EVENTS.get(stop)
@@ -191,19 +200,26 @@ def _kill(proc) -> None:
 
 
 def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
-                  stop: str | None = None) -> tuple[dict | None, dict]:
+                  stop: str | threading.Event | None = None, phases: dict | None = None, *,
+                  folder: Path | None = None, template=None) -> tuple[dict | None, dict]:
     """A Dask task: one point in a fresh child process; returns (row, {relpath: bytes}), or
     ``(None, {})`` when the sweep was stopped (``stop``: the name of its Dask event) while
     the point ran: the child (its own process group) is killed and reaped, and the task's
-    temporary folder removed."""
+    temporary folder removed. ``phases``, a dict, receives the wall-clock times
+    (``time.time()``) of the task's phases and the child's CPU seconds (:func:`point_job`).
+    ``folder``: where the task's temporary folder goes (default ``TMPDIR``); ``template``: the
+    :class:`pointproc.Template` to fork from (default this process's)."""
+    ph = {} if phases is None else phases
+    ph.update(worker=os.getpid(), task_start=time.time())
     hashes = {n: _sha256(d) for n, d in blob.items()} if hashes is None else hashes
     if _stop_set(stop):        # queued before the stop: nothing to do
         return None, {}
-    with tempfile.TemporaryDirectory(prefix="bipcons_point_") as tmp_name:
+    with tempfile.TemporaryDirectory(prefix="bipcons_point_", dir=folder) as tmp_name:
         tmp = Path(tmp_name)
         t = pickle.loads(task)
         wall = time.perf_counter()
         fmu_dir = private_fmus(tmp, blob, hashes)
+        ph["fmus_written"] = time.time()
         if isinstance(fmu_dir, str):
             return make_row(t["point"], t["scenario"], status="error", message=fmu_dir), {}
         (tmp / "task.pkl").write_bytes(task)
@@ -213,8 +229,15 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
         # which stops the sweep; a point in flight is killed and runs again on resume. Its
         # temporaries go into the task's folder too. Forked from the worker's template
         # (bipcons.sweep.pointproc), or a new interpreter with BIPCONS_SWEEP_CHILD=exec.
-        proc = pointproc.start(CHILD_ENTRY, [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
-                               log=tmp / "child.log", tmpdir=str(tmp / "tmp"), env=os.environ)
+        try:
+            proc = pointproc.start(CHILD_ENTRY, [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
+                                   log=tmp / "child.log", tmpdir=str(tmp / "tmp"), env=os.environ,
+                                   template=template)
+        except OSError:
+            if _stop_set(stop):       # the sweep ended the template while this point waited
+                return None, {}
+            raise
+        ph["child_started"] = time.time()
         try:
             while True:
                 try:
@@ -227,6 +250,12 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
         finally:
             if proc.poll() is None:
                 _kill(proc)
+        if _stop_set(stop):           # it ended because the sweep stopped: it runs again on resume
+            return None, {}
+        ph["child_exited"] = time.time()
+        with contextlib.suppress(OSError, ValueError):
+            child = json.loads((tmp / PHASES).read_text())
+            ph.update({k: float(child[k]) for k in ("child_start", "child_end", "child_cpu_s")})
         rowfile = out / "row.json"
         row = None
         if rowfile.is_file():
@@ -242,7 +271,15 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
                            wall_s=time.perf_counter() - wall)
         files = {str(p.relative_to(out)): p.read_bytes()
                  for p in sorted(out.rglob("*")) if p.is_file()} if out.is_dir() else {}
+    ph["task_end"] = time.time()
     return row, files
+
+
+def point_job(task: bytes, blob: dict, hashes: dict, stop: str | None) -> tuple:
+    """The Dask task of a point: :func:`remote_point` and its phases, ``(row, files, phases)``."""
+    phases: dict = {}
+    row, files = remote_point(task, blob, hashes, stop, phases)
+    return row, files, phases
 
 
 def point_task(spec: SweepSpec, k: int) -> bytes:
@@ -387,7 +424,7 @@ def _store_remote(spec, k: int, result, od: OutputDir, on_row) -> bool:
         row, files = make_row(pt, spec.scenarios[k], status="error",
                               message=f"{type(result).__name__}: {result}"), {}
     else:
-        row, files = result
+        row, files = result[:2]
         if row is None:
             return False
 
@@ -426,6 +463,7 @@ class _Workers:
                      "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard",
                      "--dashboard-address", "127.0.0.1:0",   # its HTTP server (/health)
                      "--memory-limit", "0", "--name", f"bipcons-{i}",
+                     "--preload", "bipcons.sweep.pointproc",     # its point template starts now
                      "--local-directory", str(scratch / f"w{i}"), "--death-timeout", "60",
                      "--tls-ca-file", str(cred["ca"]), "--tls-cert", str(cred["cert"]),
                      "--tls-key", str(cred["key"])],
@@ -465,7 +503,7 @@ class _Workers:
             for q in kids:
                 with contextlib.suppress(psutil.Error):
                     q.kill()
-            psutil.wait_procs(kids, timeout=1)       # reaped by their workers
+            _wait_dead(kids, timeout=1.0)       # reaped by their templates, or zombies
         sig = signal.SIGKILL if fast else signal.SIGTERM
         for p in self.procs:
             with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -481,6 +519,26 @@ class _Workers:
         for q in processes_under(self.scratch):   # one started meanwhile (its watchdog would
             with contextlib.suppress(psutil.Error):  # end it), a template left by a worker
                 q.kill()
+
+
+def _wait_dead(procs: list, *, timeout: float) -> None:
+    """Wait until each process is gone or a zombie (dead; reaped by its parent, or by init once
+    its worker is killed). ``psutil.wait_procs`` waits for a zombie of another parent until
+    the timeout: a template, whose worker never reaps it, cost 1 s at every stop."""
+    deadline = time.monotonic() + timeout
+    left = list(procs)
+    while left and time.monotonic() < deadline:
+        left = [q for q in left if _running(q)]
+        if left:
+            time.sleep(0.01)
+
+
+def _running(q) -> bool:
+    import psutil
+    try:
+        return q.status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:        # gone
+        return False
 
 
 def processes_under(path, *, environ: bool = True) -> list:
@@ -598,12 +656,138 @@ def _close_cluster(procs, client, cluster, scratch: Path, *, stopping: bool) -> 
     with contextlib.suppress(BaseException):
         if client is not None:
             client.close(timeout=1 if stopping else 5)
-    if procs is not None:
-        procs.stop(fast=stopping)
+    if procs is not None:   # at the end too: every result is stored, the client closed, so the
+        procs.stop(fast=True)   # workers hold nothing (their graceful exit took ~1 s; measured)
     with contextlib.suppress(BaseException):
         if cluster is not None:
             cluster.close(timeout=1 if stopping else 5)
     shutil.rmtree(scratch, ignore_errors=True)
+
+
+class LocalPool:
+    """What :func:`run_local` runs its points from: one private folder (``bipcons_sweep_*``,
+    mode 0700) and, unless each point is a new interpreter, the template they are forked from
+    (:class:`pointproc.Template`), started at once so that its imports run while the sweep
+    loads its points and prepares the FMUs. :meth:`close` (idempotent) ends what is left and
+    removes the folder."""
+
+    def __init__(self):
+        self.scratch = Path(tempfile.mkdtemp(prefix="bipcons_sweep_"))
+        self.template = None
+        self.closed = False
+        try:
+            (self.scratch / "tmp").mkdir(mode=0o700)
+            if pointproc.forking():
+                self.template = pointproc.Template(env=dict(os.environ, TMPDIR=str(self.scratch / "tmp")))
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        if self.template is not None:
+            self.template.close()
+            self.template = None
+        for q in processes_under(self.scratch):     # a point left by a template that died
+            with contextlib.suppress(Exception):
+                q.kill()
+        shutil.rmtree(self.scratch, ignore_errors=True)
+
+
+def run_local(spec, todo, od: OutputDir, blob: dict, on_row, *, workers: int,
+              pool: LocalPool | None = None) -> dict:
+    """The points on this machine without a cluster, ``workers`` at a time: each in a process
+    forked from one template of this sweep (``pool``, a :class:`LocalPool`, default one of its
+    own; closed here), its FMUs written from ``blob`` into its private folder and checked by
+    hash, its files read back and written here, exactly as on a Dask worker
+    (:func:`remote_point`, on a thread of this process that only waits for the point's
+    process). What it saves against the embedded Dask cluster: the scheduler, the TLS
+    credentials, a worker process and a template per worker, shipping the FMUs, and their CPU
+    while the points run. A signal kills the points in flight (their process groups), which run
+    again on resume."""
+    import concurrent.futures as cf
+    n = max(min(workers, len(todo)), 1)
+    hashes = {name: _sha256(data) for name, data in blob.items()}
+    t_start = time.time()
+    stop = threading.Event()
+    executor = None
+    timeline: dict[int, dict] = {}
+    engine = {"engine": "local", "workers": n, "isolation": (
+        "a process per point, forked from the sweep's template" if pointproc.forking()
+        else "a new interpreter per point")}
+    pool = LocalPool() if pool is None else pool
+    template, scratch = pool.template, pool.scratch
+    try:
+        t_ready = time.time()
+        executor = cf.ThreadPoolExecutor(max_workers=n, thread_name_prefix="bipcons-point")
+
+        def job(k: int) -> tuple:
+            phases: dict = {}
+            row, files = remote_point(point_task(spec, k), blob, hashes, stop, phases,
+                                      folder=scratch, template=template)
+            return row, files, phases
+        futures = {executor.submit(job, k): k for k in todo}
+        t_submitted = time.time()
+        finished = 0
+
+        def store(fut) -> int:
+            try:
+                result = fut.result()
+            except Exception as e:  # noqa: BLE001 - the point's thread failed: an error row
+                result = e
+            received = time.time()
+            done = _store_remote(spec, futures[fut], result, od, on_row)
+            if isinstance(result, tuple):
+                timeline[futures[fut]] = dict(result[2], received=received, stored=time.time())
+            return int(done)
+        pending = set(futures)
+        while pending:
+            done, pending = cf.wait(pending, timeout=0.05, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                finished += store(fut)
+            if interrupt.requested() is not None:
+                stop.set()                 # the running points kill their children
+                if template is not None:   # a point waiting for its fork waits no more
+                    template.kill()
+                for fut in pending:
+                    fut.cancel()
+                done, _ = cf.wait(pending, timeout=2 * WATCH_S + 0.5)
+                finished += sum(store(f) for f in done if not f.cancelled())
+                stop_if_requested(finished, len(todo))
+        engine["timing"] = timing(t_start, t_ready, t_ready, t_submitted, timeline)
+        return engine
+    finally:
+        stop.set()
+        if executor is not None:
+            executor.shutdown(wait=True, cancel_futures=True)
+        pool.close()
+
+
+def engine_path(n: int, *, workers: int | None, scheduler: str | None, dask: bool = False) -> str:
+    """How ``n`` points run, said in the sweep's first line and ``engine.json``'s ``path``: the
+    cheapest way that keeps each point in a process of its own. On this machine that is
+    :func:`run_local` (one template, a fork per point: no cluster to start, nothing to ship);
+    ``dask``: the embedded Dask cluster instead (the dashboard), whose point processes are
+    forked from each worker's template. ``BIPCONS_SWEEP_CHILD=exec``
+    (:data:`pointproc.MODE_VARIABLE`): a new interpreter per point instead of a fork (about
+    1-2 s more a point: the imports). No more workers than points."""
+    if not n:
+        return "(every point is finished)"
+    if workers == 0 and not scheduler:
+        return "in this process, one after the other (--workers 0: no process per point)"
+    if scheduler:    # the worker's environment decides
+        return (f"on the Dask scheduler {scheduler}, each in a process of its own (forked from its "
+                f"worker's template, a new interpreter where the worker sets {pointproc.MODE_VARIABLE}=exec)")
+    each = "s" if workers != 1 else ""
+    if dask:
+        child = ("each in a process forked from its worker's template" if pointproc.forking()
+                 else f"each in a new interpreter ({pointproc.MODE_VARIABLE}=exec)")
+        return f"on {workers} local Dask worker{each} (a LocalCluster on 127.0.0.1 over TLS), {child}"
+    child = ("each in a process forked from the sweep's template" if pointproc.forking()
+             else f"each in a new interpreter ({pointproc.MODE_VARIABLE}=exec)")
+    return f"{workers} at a time on this machine, {child} (no cluster)"
 
 
 def run_dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, scheduler, security=None,
@@ -613,16 +797,23 @@ def run_dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, schedule
     from distributed import Event, as_completed
     run_id = uuid.uuid4().hex[:12]
     hashes = {name: _sha256(data) for name, data in blob.items()}
+    t_start = time.time()
+    timeline: dict[int, dict] = {}
     with dask_client(workers=workers, scheduler=scheduler, security=security,
                  dashboard=dashboard, notice=notice) as (client, engine, alive, local):
         # (starting the cluster polls for signals while the workers start)
-        engine["isolation"] = "child process per point"
+        t_ready = time.time()
+        engine["isolation"] = ("a process per point" if scheduler else
+                               "a process per point, forked from the worker's template" if pointproc.forking()
+                               else "a new interpreter per point")
         stop = f"bipcons-stop-{run_id}"
         event = Event(stop, client=client)
         [shipped] = client.scatter([blob], broadcast=True)
-        futures = {client.submit(remote_point, point_task(spec, k), shipped, hashes, stop,
+        t_shipped = time.time()
+        futures = {client.submit(point_job, point_task(spec, k), shipped, hashes, stop,
                                  pure=False, key=f"bipcons-point-{spec.points[k].key}-{run_id}"): k
                    for k in todo}
+        t_submitted = time.time()
         stored: set = set()
 
         def store(fut, result=None) -> bool:
@@ -634,7 +825,11 @@ def run_dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, schedule
                     result = fut.result()
                 except Exception as e:  # noqa: BLE001 - a lost worker: an error row
                     result = e
-            return _store_remote(spec, futures[fut], result, od, on_row)
+            received = time.time()
+            done = _store_remote(spec, futures[fut], result, od, on_row)
+            if isinstance(result, tuple) and len(result) == 3:
+                timeline[futures[fut]] = dict(result[2], received=received, stored=time.time())
+            return done
         finished = 0
         pending = as_completed(futures)
         while not pending.is_empty():
@@ -655,7 +850,38 @@ def run_dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, schedule
                 continue
             for fut in batch:
                 finished += store(fut)
+        engine["timing"] = timing(t_start, t_ready, t_shipped, t_submitted, timeline)
     return engine
+
+
+def timing(t_start: float, t_ready: float, t_shipped: float, t_submitted: float,
+           timeline: dict[int, dict]) -> dict:
+    """``engine.json``'s ``timing``: the fixed costs of a Dask sweep and, per point, its phases
+    in seconds from the sweep's start (:func:`remote_point`'s wall-clock times), so what keeps
+    the workers idle can be read off: ``queued`` (submitted to started on a worker), ``fmus``
+    (checking and writing the shipped FMUs), ``fork`` (until the child runs), ``run`` (the
+    point in the child, of which ``cpu`` seconds on a CPU), ``exit`` (until the worker sees
+    the child's end), ``collect`` (reading its files), ``return`` (to this process),
+    ``store`` (writing them here)."""
+    def r(x: float) -> float:
+        return round(x, 3)
+    points = []
+    for k in sorted(timeline):
+        ph = timeline[k]
+        try:
+            points.append({
+                "point": k, "worker": ph["worker"], "start": r(ph["task_start"] - t_start),
+                "queued": r(ph["task_start"] - t_submitted), "fmus": r(ph["fmus_written"] - ph["task_start"]),
+                "fork": r(ph.get("child_start", ph["child_exited"]) - ph["fmus_written"]),
+                "run": r(ph.get("child_end", ph["child_exited"]) - ph.get("child_start", ph["child_exited"])),
+                "cpu": r(ph.get("child_cpu_s", 0.0)), "exit": r(ph["child_exited"] - ph.get("child_end", ph["child_exited"])),
+                "collect": r(ph["task_end"] - ph["child_exited"]),
+                "return": r(ph["received"] - ph["task_end"]), "store": r(ph["stored"] - ph["received"]),
+                "end": r(ph["stored"] - t_start)})
+        except KeyError:        # a point stopped before its child ran
+            continue
+    return {"cluster_start_s": r(t_ready - t_start), "ship_fmus_s": r(t_shipped - t_ready),
+            "points": points}
 
 
 def _why(alive) -> str:

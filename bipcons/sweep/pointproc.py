@@ -36,11 +36,11 @@ import tempfile
 import threading
 from collections.abc import Mapping
 
-__all__ = ["start", "PRELOAD", "MODE_VARIABLE", "EXEC"]
+__all__ = ["start", "forking", "dask_setup", "Template", "PRELOAD", "MODE_VARIABLE", "EXEC"]
 
 MODE_VARIABLE = "BIPCONS_SWEEP_CHILD"
 # what a point imports, loaded once into the template (never an FMU)
-PRELOAD = ("numpy", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.sweep", "bipcons.api",
+PRELOAD = ("numpy", "pandas", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.sweep", "bipcons.api",
            "bipcons.metrics", "bipcons.orchestrator.run", "bipcons.results")
 # the command line of a point as a new interpreter (``exec`` mode), when set (tests); else
 # ``python -c "from MODULE import FUNCTION; FUNCTION()"`` for the entry, its arguments after it
@@ -69,7 +69,10 @@ def _point_main(entry: str, argv: list[str], log: str, tmpdir: str, parent: int)
 def _template() -> None:
     """The template: import :data:`PRELOAD`, then fork one point per request line read from
     stdin (``{"entry", "argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
-    ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input."""
+    ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input.
+    A terminal's Ctrl-C is the sweep's to handle (it stops the points): the template, in the
+    sweep's process group when the sweep runs its points itself, ignores SIGINT."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     for name in PRELOAD:
         importlib.import_module(name)
     answer = os.dup(1)                       # the protocol's channel; prints go elsewhere
@@ -114,13 +117,16 @@ def _template() -> None:
             say(f"exited {pid} {os.waitstatus_to_exitcode(status)}")
 
 
-class _Template:
-    """The worker's side of its template: one request at a time, a thread reading the answers."""
+class Template:
+    """The owner's side of a template (a Dask worker's, or a sweep's that runs its points
+    itself): one request at a time, a thread reading the answers. ``env``: the template's
+    environment (default this process's); :meth:`close` ends it."""
 
-    def __init__(self):
+    def __init__(self, env: Mapping[str, str] | None = None):
         self.proc = subprocess.Popen([sys.executable, "-c",
                                       "from bipcons.sweep.pointproc import _template; _template()"],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0,
+                                     env=None if env is None else dict(env))
         self.lock = threading.Lock()
         self.started: list[int] = []
         self.cv = threading.Condition()
@@ -148,6 +154,24 @@ class _Template:
                 p._done(-signal.SIGKILL)   # its exit is unknown: reported as killed
             self.points.clear()
             self.cv.notify_all()
+
+    def close(self) -> None:
+        """End the template (its input closes; it exits at once) and reap it. Its points end
+        themselves when it is gone (their watchdogs), so the owner stops them first."""
+        with contextlib.suppress(OSError):
+            if self.proc.stdin is not None:
+                self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+    def kill(self) -> None:
+        """End the template at once (a stopped sweep): a fork waiting for it fails with
+        :class:`OSError`; its points, in sessions of their own, are their owner's to kill."""
+        with contextlib.suppress(OSError):
+            self.proc.kill()
 
     def fork(self, entry: str, argv: list[str], log: str, tmpdir: str) -> _Forked:
         with self.lock:
@@ -195,28 +219,42 @@ class _Forked:
 
 
 _lock = threading.Lock()
-_templates: list[_Template] = []
+_templates: list[Template] = []
 
 
-def _template_of_this_process() -> _Template:
+def _template_of_this_process() -> Template:
     with _lock:
         if not _templates or not _templates[0].alive:
-            _templates[:] = [_Template()]
+            _templates[:] = [Template()]
         return _templates[0]
 
 
-def start(entry: str, argv: list[str], *, log, tmpdir: str, env: Mapping[str, str]):
+def forking() -> bool:
+    """Are points forked from a template here (else each is a new interpreter)?"""
+    return os.environ.get(MODE_VARIABLE, "fork") != "exec" and hasattr(os, "fork")
+
+
+def dask_setup(worker=None) -> None:
+    """A Dask worker's ``--preload`` hook: start the template as the worker starts, so that its
+    imports run while the cluster comes up rather than in the worker's first point."""
+    if forking():
+        _template_of_this_process()
+
+
+def start(entry: str, argv: list[str], *, log, tmpdir: str, env: Mapping[str, str],
+          template: Template | None = None):
     """Start one point's process running ``entry`` (``"module:function"``): forked, it calls
     ``function(argv, parent=TEMPLATE_PID)``; as a new interpreter, ``function()`` with ``argv``
     as its arguments. ``log`` is the path of its output file, ``tmpdir`` its ``TMPDIR``, ``env``
     the environment of a new interpreter (in ``exec`` mode; a fork has its template's, which is
-    the worker's)."""
+    the worker's). ``template``: the one to fork from (default this process's own, started on
+    first use)."""
     argv = [str(a) for a in argv]
-    if os.environ.get(MODE_VARIABLE, "fork") == "exec" or not hasattr(os, "fork"):
+    if not forking():
         module, function = entry.split(":")
         command = list(EXEC) if EXEC is not None else [
             sys.executable, "-c", f"from {module} import {function}; {function}()"]
         with open(log, "ab") as fh:
             return subprocess.Popen(command + argv, stdin=subprocess.DEVNULL, stdout=fh, stderr=fh,
                                     env=dict(env, TMPDIR=tmpdir), start_new_session=True)
-    return _template_of_this_process().fork(entry, argv, str(log), str(tmpdir))
+    return (template or _template_of_this_process()).fork(entry, argv, str(log), str(tmpdir))
