@@ -2,12 +2,13 @@
 
     python bench/interrupts.py [--trials 20] [--signal INT|TERM|HUP] [--max-delay 15] \
         [--] run scenarios/paper.toml --no-plots
-    python bench/interrupts.py --sweep [--trials 20] [--workers 2] [--max-delay 15]
+    python bench/interrupts.py --sweep [--trials 20] [--workers 2] [--engine local|dask] [--max-delay 15]
     python bench/interrupts.py --smoke      # one trial into a reference run: does it run
 
-``--sweep``: one Dask sweep of the paper scenario (40 points of 2 s, 2 workers; its FMUs built
-into the output folder first, so that the moments fall in the sweep itself: the points being
-checked, the cluster starting, points running, points being stored), started again and again
+``--sweep``: one sweep of the paper scenario (40 points of 2 s, 2 at a time, ``--engine``
+local: forked from the sweep's template, the default, or dask: an embedded LocalCluster; its
+FMUs built into the output folder first, so that the moments fall in the sweep itself: the
+points being checked, the template or the cluster starting, points running, points being stored), started again and again
 (each time resuming it) and interrupted at a random moment each time. Each trial checks: exit
 128 + signal within 2 s of the signal; no process left from the trial (a point's child or a
 worker, found by the trial's own TMPDIR); nothing left in that TMPDIR. At the end the same
@@ -90,7 +91,7 @@ def _left_processes(tmpdir: Path) -> list[str]:
 
 
 def sweep_trials(a) -> None:
-    """One Dask sweep, interrupted ``a.trials`` times at random moments and resumed each
+    """One sweep, interrupted ``a.trials`` times at random moments and resumed each
     time; then resumed to its end, which must hold every point exactly once."""
     import csv
     import shutil
@@ -111,7 +112,7 @@ def sweep_trials(a) -> None:
         path.write_text(SWEEP.format(paper=ROOT / "scenarios" / "paper.toml", t_ends=", ".join(
             f"{a.point_t_end + k / 1000:g}" for k in range(n_points))))
         argv = [sys.executable, "-m", "bipcons.cli", "sweep", str(path), "--out", str(out),
-                "--workers", str(a.workers), "--no-progress"]
+                "--workers", str(a.workers), "--engine", a.engine, "--no-progress"]
         for k in range(a.trials):
             tmpdir = work / f"tmp{k}"
             tmpdir.mkdir()
@@ -169,8 +170,9 @@ def sweep_trials(a) -> None:
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sweep", action="store_true", help="signals into a Dask sweep")
+    ap.add_argument("--sweep", action="store_true", help="signals into a sweep")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--engine", choices=("local", "dask"), default="local", help="--sweep: the sweep's engine")
     ap.add_argument("--points", type=int, default=40, help="--sweep: points of the sweep")
     ap.add_argument("--point-t-end", type=float, default=2.0,
                     help="--sweep: horizon of each point [s]")

@@ -105,8 +105,10 @@ def phases(engine: dict, wall: float) -> float:
     pts = tm.get("points") or []
     if not pts:
         return 0.0
-    print(f"  cluster start {tm['cluster_start_s']:.2f} s, FMUs shipped {tm['ship_fmus_s']:.2f} s; "
-          "per point, mean/max [s]: " + ", ".join(
+    fixed = (f"cluster start {tm['cluster_start_s']:.2f} s, FMUs shipped {tm['ship_fmus_s']:.2f} s"
+             if engine.get("engine") == "dask" else
+             "the template started before the points were loaded (its imports: the first points' fork)")
+    print(f"  {fixed}; per point, mean/max [s]: " + ", ".join(
               f"{k} {sum(p[k] for p in pts) / len(pts):.3f}/{max(p[k] for p in pts):.3f}" for k in PHASES))
     cpu = sum(p["cpu"] for p in pts)
     runs = sum(p["run"] for p in pts)

@@ -155,7 +155,14 @@ def test_cluster_and_serial_give_the_same_rows(three, tmp_path, capfd, caplog):
     assert dist.engine["engine"] == "local" and dist.engine["workers"] == 2
     assert lines[0] == ("sweep three: 3 of 3 points to run 2 at a time on this machine, each in a "
                         "process forked from the sweep's template (no cluster)")
-    assert [p["point"] for p in dist.engine["timing"]["points"]] == [0, 1, 2]
+    phases = dist.engine["timing"]["points"]     # engine.json: each point's phases, in seconds
+    assert [p["point"] for p in phases] == [0, 1, 2]
+    for p in phases:
+        assert set(p) == {"point", "worker", "start", "queued", "fmus", "fork", "run", "cpu", "exit", "collect",
+                          "return", "store", "end"}
+        assert all(p[k] >= 0 for k in p) and p["run"] > 0 and p["cpu"] > 0
+        assert p["end"] >= p["start"] + p["fmus"] + p["fork"] + p["run"]
+    assert json.loads((tmp_path / "dist" / "engine.json").read_text())["timing"]["points"] == phases
     dask = W.run_sweep(three, tmp_path / "dask", workers=2, engine="dask", figures=False)
     assert dask.engine["engine"] == "dask" and dask.engine["workers"] == 2
     assert dask.engine["path"].startswith("on 2 local Dask workers (a LocalCluster on 127.0.0.1 over TLS)")

@@ -286,6 +286,55 @@ def test_the_shipped_fmus_go_into_a_private_folder_checked_by_hash(tmp_path):
                                                 f"(owner {os.getuid()}, mode 777)")
 
 
+def test_the_sweeps_fmus_come_from_the_users_cache_checked_by_hash(tmp_path, paper_fmus, monkeypatch):
+    """A sweep copies the FMUs from the user's FMU cache (BIPCONS_FMU_CACHE) into DIR/fmus with
+    the hash of the bytes copied, instead of building them in every folder; a damaged copy in
+    DIR/fmus is replaced, a good one (a resumed sweep) kept; the cache's own damaged FMU would
+    be rebuilt by build_fmu, never copied (its sidecar is checked first)."""
+    import shutil
+
+    from bipcons.fmus.build import verify
+    cache = tmp_path / "cache"
+    shutil.copytree(paper_fmus, cache)
+    monkeypatch.setenv("BIPCONS_FMU_CACHE", str(cache))
+    spec = W.load(_sweep(tmp_path, '[[sweep]]\npoints = [{ "run.t_end" = 0.02 }]'))
+    with OutputDir(tmp_path / "o", SWEEP) as od:
+        paths = W._build_fmus(spec, [0], od)
+        assert sorted(paths) == sorted(p.name for p in cache.glob("*.fmu")) and len(paths) == 4
+        for name, path in paths.items():
+            assert path == tmp_path / "o" / "fmus" / name and verify(path) == ""
+            assert path.read_bytes() == (cache / name).read_bytes()
+        first = sorted(paths)[0]
+        (tmp_path / "o" / "fmus" / first).write_bytes(b"damaged")       # its sidecar no longer matches
+        kept = {n: p.stat().st_mtime_ns for n, p in paths.items() if n != first}
+        again = W._build_fmus(spec, [0], od)
+        assert verify(again[first]) == "" and again[first].read_bytes() == (cache / first).read_bytes()
+        assert {n: again[n].stat().st_mtime_ns for n in kept} == kept   # not rewritten
+
+
+def test_a_zombie_counts_as_ended_when_a_sweep_stops():
+    """Stopping the embedded cluster waited 1 s for the worker's templates: killed, they are
+    zombies their (killed) worker never reaps, which psutil.wait_procs waits on until its
+    timeout. A zombie is dead: the wait ends at once."""
+    import psutil
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    q = psutil.Process(p.pid)
+    deadline = time.monotonic() + 30
+    while q.status() != psutil.STATUS_ZOMBIE:         # exited, not reaped
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    t0 = time.monotonic()
+    W.engine._wait_dead([q], timeout=5.0)
+    assert time.monotonic() - t0 < 1.0
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    t0 = time.monotonic()
+    W.engine._wait_dead([psutil.Process(live.pid)], timeout=0.3)     # a live one: the timeout
+    assert time.monotonic() - t0 >= 0.3
+    live.kill()
+    live.wait()
+    p.wait()
+
+
 def test_a_planted_shared_fmu_folder_is_never_read(tmp_path, paper_fmus):
     """The issue: workers took FMUs from ``$TMPDIR/bipcons-sweep-fmus-<uid>``, whoever made
     it; an altered FMU with a matching ``.sha256`` there ran inside a root sweep. Now each

@@ -47,17 +47,22 @@ unexpected exception, a crashed child process, a lost worker), which are run aga
 The file's schema and the expansion of its points: :mod:`bipcons.sweep.spec`; running them:
 :mod:`bipcons.sweep.engine`; the figures: :mod:`bipcons.plot` (``table.plot(which)``).
 
-Engine: an embedded :class:`distributed.LocalCluster` (processes, one thread each, one worker per
-core) by default, an existing Dask scheduler by address, or ``workers=0``: in-process, one point
-after the other (for debugging; the same rows except ``wall_s``). On Dask each task is one whole
-co-simulation, run in a **fresh child process** of the worker: pythonfmu loads FMUs into the
-interpreter of the process that runs them, is not thread-safe, and pythonfmu 0.7 can corrupt the
-heap at interpreter exit (NTNU-IHB/PythonFMU#228); a child per point isolates each point (a crash
-is an ``error`` row, never a lost worker) and leaves through ``os._exit`` after its files are
-written. It costs 0.45-0.7 s per point (start-up and imports, measured by ``bench/sweep.py``
-on a shared 2-core machine), against 4-12 s for a 40-100 s paper co-simulation at 1 ms. The FMUs are built
-once in the calling process and shipped to every worker as bytes (so workers need no shared
-file system); each point's output files come back as bytes and are written by the caller.
+Engine: on one machine (the default) ``workers`` points at a time (one per core by default, no
+more than points to run), each in a process forked from one template of the sweep
+(:func:`bipcons.sweep.engine.run_local`: no cluster, nothing listening); an embedded
+:class:`distributed.LocalCluster` (``engine="dask"`` or ``dashboard``: processes, one thread
+each, TLS); an existing Dask scheduler by address; or ``workers=0``: in-process, one point
+after the other (for debugging; the same rows except ``wall_s``). The sweep's first line (a
+notice) and ``engine.json``'s ``path`` say which. Each task is one whole co-simulation, run in
+a **fresh child process**: pythonfmu loads FMUs into the interpreter of the process that runs
+them, is not thread-safe, and pythonfmu 0.7 can corrupt the heap at interpreter exit
+(NTNU-IHB/PythonFMU#228); a child per point isolates each point (a crash is an ``error`` row,
+never a lost worker) and leaves through ``os._exit`` after its files are written. The child is
+a fork of a template that has imported what a point needs and never loaded an FMU
+(:mod:`bipcons.sweep.pointproc`). The FMUs come from the user's FMU cache into ``DIR/fmus``
+(checked by hash) and are given to each point as bytes (on Dask shipped to the workers, so
+they need no shared file system); each point's output files come back as bytes and are
+written by the caller. ``engine.json``'s ``timing`` has each point's phases.
 """
 
 from __future__ import annotations

@@ -728,8 +728,8 @@ def run_local(spec, todo, od: OutputDir, blob: dict, on_row, *, workers: int,
             row, files = remote_point(point_task(spec, k), blob, hashes, stop, phases,
                                       folder=scratch, template=template)
             return row, files, phases
-        futures = {executor.submit(job, k): k for k in todo}
         t_submitted = time.time()
+        futures = {executor.submit(job, k): k for k in todo}
         finished = 0
 
         def store(fut) -> int:
@@ -809,11 +809,10 @@ def run_dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, schedule
         stop = f"bipcons-stop-{run_id}"
         event = Event(stop, client=client)
         [shipped] = client.scatter([blob], broadcast=True)
-        t_shipped = time.time()
+        t_shipped = t_submitted = time.time()
         futures = {client.submit(point_job, point_task(spec, k), shipped, hashes, stop,
                                  pure=False, key=f"bipcons-point-{spec.points[k].key}-{run_id}"): k
                    for k in todo}
-        t_submitted = time.time()
         stored: set = set()
 
         def store(fut, result=None) -> bool:
@@ -856,7 +855,9 @@ def run_dask(spec, todo, od: OutputDir, blob: dict, on_row, *, workers, schedule
 
 def timing(t_start: float, t_ready: float, t_shipped: float, t_submitted: float,
            timeline: dict[int, dict]) -> dict:
-    """``engine.json``'s ``timing``: the fixed costs of a Dask sweep and, per point, its phases
+    """``engine.json``'s ``timing``: the fixed costs of a parallel sweep (the Dask cluster's start
+    and the FMUs' shipping; about 0 on one machine, where the template starts before the points
+    are loaded and its imports show in the first points' ``fork``) and, per point, its phases
     in seconds from the sweep's start (:func:`remote_point`'s wall-clock times), so what keeps
     the workers idle can be read off: ``queued`` (submitted to started on a worker), ``fmus``
     (checking and writing the shipped FMUs), ``fork`` (until the child runs), ``run`` (the

@@ -6,17 +6,19 @@ here :func:`bipcons.sweep.engine.child_main`.
 A point needs a fresh process: pythonfmu's FMUs share the interpreter they are loaded into, so a
 point that crashes or leaves state behind must take nothing down with it. Starting that process
 as a new interpreter costs the imports of numpy, fmpy, pydantic and bipcons for every point.
-Instead a worker keeps one *template* process (started on the worker's first point) that has
-imported those modules once, has never loaded an FMU and runs no thread; each point is a
-``fork`` of it. The point starts with the modules in memory and an interpreter that has not
+Instead the owner of the points (a sweep that runs them itself, or a Dask worker) keeps one
+*template* process (:class:`Template`; a worker's starts with the worker, :func:`dask_setup`)
+that has imported those modules once, has never loaded an FMU and runs no thread; each point
+is a ``fork`` of it. The point starts with the modules in memory and an interpreter that has not
 seen an FMU: the state a new interpreter would give it, without the imports.
 
 :func:`start` returns a handle with the part of :class:`subprocess.Popen`'s interface that the
 sweep uses (``pid``, ``poll``, ``wait``, ``kill``, ``returncode``). The point is the leader of
 its own session (a terminal's Ctrl-C reaches only the sweep), writes its output to the point's
-log file and keeps its temporary files in the point's folder. The template is in the worker's
-process group and ends when the worker does (its request pipe closes); a point whose template
-is gone ends itself (its watchdog follows its parent).
+log file and keeps its temporary files in the point's folder. The template is in its owner's
+process group (it ignores SIGINT: a terminal's Ctrl-C is the sweep's to handle) and ends when
+its owner does (its request pipe closes) or closes it; a point whose template is gone ends
+itself (its watchdog follows its parent).
 
 ``BIPCONS_SWEEP_CHILD=exec`` starts each point as a new interpreter instead (slower; for
 comparison, and where ``fork`` does not exist).
