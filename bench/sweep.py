@@ -116,7 +116,8 @@ def phases(engine: dict, wall: float) -> float:
     workers = sorted({p["worker"] for p in pts})
     busy = sum(p["end"] - p["start"] for p in pts)
     print(f"  points' own CPU {cpu:.1f} s in {runs:.1f} s of running (each obtained {cpu / max(runs, 1e-9):.2f} "
-          f"of a core); workers busy {busy / max(len(workers) * (last - first), 1e-9):.0%} of the time from the "
+          f"of a core); workers busy {busy / max(engine.get('workers', len(workers)) * (last - first), 1e-9):.0%} "
+          f"of the time from the "
           f"first point's start ({first:.2f} s) to the last one's store ({last:.2f} s of {wall:.1f} s)")
     for w in workers:
         mine = sorted((p for p in pts if p["worker"] == w), key=lambda p: p["start"])
