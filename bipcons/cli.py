@@ -471,6 +471,12 @@ def sweep(sweepfile, out, workers, engine, scheduler, tls_ca_file, tls_cert, tls
         from distributed.security import Security
         security = Security(tls_ca_file=tls_ca_file, tls_client_cert=tls_cert,
                             tls_client_key=tls_key, require_encryption=True)
+    clash = (("--scheduler", "the scheduler's workers run the points") if scheduler else
+             ("--workers 0", "the points run in this process") if workers == 0 else
+             ("--dashboard", "the dashboard is the Dask cluster's") if dashboard and engine == "local" else None)
+    if engine is not None and clash:
+        fail(f"--engine {engine} does not go with {clash[0]} ({clash[1]}); --engine says how the points "
+             "run on this machine: local (forked from one template) or dask (a LocalCluster)")
     # checked before any work or folder: the address, the TLS files, a scheduler that answers
     from .sweep.engine import capped_workers, check_scheduler
     if scheduler:

@@ -195,6 +195,19 @@ def test_cluster_and_serial_give_the_same_rows(three, tmp_path, capfd, caplog):
                      "first_diverged_h": None, "points": 1}]
 
 
+@pytest.mark.parametrize("args, clash", [
+    (["--engine", "local", "--workers", "0"], "--workers 0 (the points run in this process)"),
+    (["--engine", "dask", "--scheduler", "tcp://127.0.0.1:1"], "--scheduler (the scheduler's workers run the points)"),
+    (["--engine", "local", "--dashboard"], "--dashboard (the dashboard is the Dask cluster's)")])
+def test_an_engine_that_does_not_go_with_the_other_options_is_one_line(three, tmp_path, cli_inprocess, args,
+                                                                       clash):
+    code, lines = cli_inprocess("sweep", three, "--out", tmp_path / "o", *args)
+    assert (code, lines) == (2, [f"bipcons: error: --engine {args[1]} does not go with {clash}; --engine says "
+                                 "how the points run on this machine: local (forked from one template) or dask "
+                                 "(a LocalCluster)"])
+    assert not (tmp_path / "o").exists()
+
+
 def test_existing_scheduler_by_address(three, tmp_path):
     import logging
 
