@@ -455,7 +455,8 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
               help="Refuse a sweep of more points than this, counted before they are "
                    "expanded (default 10000).")
 @click.option("--dashboard", is_flag=True,
-              help="Serve the embedded cluster's Dask dashboard (on 127.0.0.1 only).")
+              help="Run the points on the embedded Dask LocalCluster and serve its dashboard (on "
+                   "127.0.0.1 only).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def sweep(sweepfile, out, workers, engine, scheduler, tls_ca_file, tls_cert, tls_key, max_points,
           dashboard, progress):

@@ -287,6 +287,8 @@ def _run_points(spec_or_path, od: OutputDir, pool, *, workers, scheduler, use_da
     rows = _finished(spec, out)
     od.write_file("sweep.csv", _csv_text(list(rows.values()), columns))
     todo = [pt.index for pt in spec.points if pt.index not in rows]
+    if pool is not None and not todo:      # every point is finished: the template is not needed
+        pool.close()
     if workers != 0 and not scheduler:     # no worker without a point to run
         workers = max(min(workers or cores(), len(todo)), 1)
     n_workers = 1 if workers == 0 and not scheduler else (None if scheduler else workers)

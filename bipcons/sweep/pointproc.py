@@ -158,13 +158,15 @@ class Template:
             self.cv.notify_all()
 
     def close(self) -> None:
-        """End the template (its input closes; it exits at once) and reap it. Its points end
-        themselves when it is gone (their watchdogs), so the owner stops them first."""
+        """End the template and reap it: its input closes, on which an idle template exits at
+        once; one still importing (a sweep refused or stopped while it loaded its points) is
+        killed after 0.2 s, nothing of it being worth the wait. Its points end themselves when
+        it is gone (their watchdogs), so the owner stops them first."""
         with contextlib.suppress(OSError):
             if self.proc.stdin is not None:
                 self.proc.stdin.close()
         try:
-            self.proc.wait(timeout=5)
+            self.proc.wait(timeout=0.2)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
