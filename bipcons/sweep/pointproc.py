@@ -43,8 +43,9 @@ __all__ = ["start", "forking", "dask_setup", "Template", "PRELOAD", "MODE_VARIAB
 MODE_VARIABLE = "BIPCONS_SWEEP_CHILD"
 # what a point imports, loaded once into the template (never an FMU)
 PRELOAD = ("numpy", "pandas", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.sweep", "bipcons.api",
-           "bipcons.metrics", "bipcons.orchestrator.run", "bipcons.results",
-           "numba", "bipcons.orchestrator.compiled")   # the compiled step of runs of >= 60,000 FMU-steps
+           "bipcons.metrics", "bipcons.orchestrator.run", "bipcons.results")
+# not numba: the master uses its compiled step for any run once numba is imported
+# (orchestrator.algorithm._worth_compiling), so a preloaded numba would change short points' path
 # the command line of a point as a new interpreter (``exec`` mode), when set (tests); else
 # ``python -c "from MODULE import FUNCTION; FUNCTION()"`` for the entry, its arguments after it
 EXEC: list[str] | None = None
