@@ -85,6 +85,34 @@ def test_a_forked_point_is_its_own_session_with_the_tasks_tmpdir(tmp_path):
     assert marker.read_text() == f"True {tmp_path / 'tmp'}"
 
 
+def test_a_point_of_the_compiled_step_forks_from_the_template_with_numba(tmp_path, root):
+    """numba switches the master to its compiled step for any run once imported, so only the
+    points that use it anyway (>= 60,000 FMU-steps, from the sweep's estimate) fork from the
+    template that preloads it; the others from the one without (their path unchanged)."""
+    path = tmp_path / "two.toml"
+    path.write_text(f'scenario = "{root / "scenarios" / "paper.toml"}"\n[[sweep]]\n'
+                    'points = [{ "run.t_end" = 0.05 }, { "run.t_end" = 7.0 }]\n')
+    spec = W.load(path)
+    assert [W.engine.compiled_step(spec, k) for k in range(2)] == [False, True]   # 9 FMUs x 7,000 steps
+    pool = W.engine.LocalPool()
+    try:
+        seen = {}
+        for compiled in (False, True):
+            marker = tmp_path / f"said{compiled}"
+            task = tmp_path / f"task{compiled}.pkl"
+            task.write_bytes(pickle.dumps(_Code(
+                f"import os, sys; open({str(marker)!r}, 'w').write(str('numba' in sys.modules)); os._exit(0)")))
+            p = pointproc.start(W.engine.CHILD_ENTRY, [task, tmp_path / "out", tmp_path], log=tmp_path / "log",
+                                tmpdir=str(pool.scratch / "tmp"), env=dict(os.environ),
+                                template=pool.template_for(compiled))
+            assert p.wait(timeout=60) == 0
+            seen[compiled] = marker.read_text()
+        assert seen == {False: "False", True: "True"}
+    finally:
+        pool.close()
+    assert not pool.scratch.exists()
+
+
 def test_a_point_ends_when_its_template_does(tmp_path):
     """The worker is gone (its template's input closes): the template exits, and the point in
     flight ends itself (its watchdog follows its parent), as a killed worker's child does."""

@@ -82,6 +82,7 @@ from ..errors import Interrupted
 from ..outdir import SWEEP, OutputDir, write_atomic
 from .engine import (
     LocalPool,
+    compiled_step,
     cores,
     engine_path,
     make_row,
@@ -289,6 +290,8 @@ def _run_points(spec_or_path, od: OutputDir, pool, *, workers, scheduler, use_da
     todo = [pt.index for pt in spec.points if pt.index not in rows]
     if pool is not None and not todo:      # every point is finished: the template is not needed
         pool.close()
+    elif pool is not None:                 # the template(s) the points fork from
+        pool.prepare([compiled_step(spec, k) for k in todo])
     if workers != 0 and not scheduler:     # no worker without a point to run
         workers = max(min(workers or cores(), len(todo)), 1)
     n_workers = 1 if workers == 0 and not scheduler else (None if scheduler else workers)

@@ -35,8 +35,8 @@ from . import pointproc
 from .spec import Point, SweepError, SweepSpec
 
 __all__ = ["run_point", "make_row", "engine_path", "run_local", "LocalPool", "run_serial", "run_dask", "remote_point",
-           "point_job", "point_task", "private_fmus", "dask_client", "processes_under", "stop_if_requested", "cores",
-           "child_main", "WATCH_S", "STOP_WAIT"]
+           "point_job", "point_task", "compiled_step", "private_fmus", "dask_client", "processes_under",
+           "stop_if_requested", "cores", "child_main", "WATCH_S", "STOP_WAIT"]
 
 
 # =========================================================================== one point
@@ -208,7 +208,8 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
     temporary folder removed. ``phases``, a dict, receives the wall-clock times
     (``time.time()``) of the task's phases and the child's CPU seconds (:func:`point_job`).
     ``folder``: where the task's temporary folder goes (default ``TMPDIR``); ``template``: the
-    :class:`pointproc.Template` to fork from (default this process's)."""
+    :class:`pointproc.Template` to fork from, or a function of the task's ``compiled`` giving
+    it (default this process's own two, :func:`compiled_step`)."""
     ph = {} if phases is None else phases
     ph.update(worker=os.getpid(), task_start=time.time())
     hashes = {n: _sha256(d) for n, d in blob.items()} if hashes is None else hashes
@@ -232,7 +233,8 @@ def remote_point(task: bytes, blob: dict, hashes: dict | None = None,
         try:
             proc = pointproc.start(CHILD_ENTRY, [str(tmp / "task.pkl"), str(out), str(fmu_dir)],
                                    log=tmp / "child.log", tmpdir=str(tmp / "tmp"), env=os.environ,
-                                   template=template)
+                                   template=template(bool(t.get("compiled"))) if callable(template) else template,
+                                   compiled=bool(t.get("compiled")))
         except OSError:
             if _stop_set(stop):       # the sweep ended the template while this point waited
                 return None, {}
@@ -284,7 +286,17 @@ def point_job(task: bytes, blob: dict, hashes: dict, stop: str | None) -> tuple:
 
 def point_task(spec: SweepSpec, k: int) -> bytes:
     return pickle.dumps({"scenario": spec.scenarios[k], "point": spec.points[k],
-                         "format": spec.format, "plots": spec.plots})
+                         "format": spec.format, "plots": spec.plots, "compiled": compiled_step(spec, k)})
+
+
+def compiled_step(spec: SweepSpec, k: int) -> bool:
+    """Does point ``k``'s run use the master's compiled step whatever is imported (at least
+    :data:`bipcons.orchestrator.algorithm.AUTO_MIN_FMU_STEPS` FMU-steps, from its estimate)?
+    Such a point forks from the template with numba preloaded (saving it the import, 0.54 s);
+    any other from the one without, whose runs numba would switch to the compiled step."""
+    from ..budget import COSIM_S_PER_FMU_STEP
+    from ..orchestrator.algorithm import AUTO_MIN_FMU_STEPS
+    return spec.seconds[k] >= AUTO_MIN_FMU_STEPS * COSIM_S_PER_FMU_STEP * (1 + 1e-9)
 
 
 def stop_if_requested(done: int, total: int) -> None:
@@ -674,22 +686,62 @@ class LocalPool:
     def __init__(self):
         self.scratch = Path(tempfile.mkdtemp(prefix="bipcons_sweep_"))
         self.template = None
+        self.compiled = None       # the template with numba, started by the first point that needs it
         self.closed = False
+        self._lock = threading.Lock()
         try:
             (self.scratch / "tmp").mkdir(mode=0o700)
             if pointproc.forking():
-                self.template = pointproc.Template(env=dict(os.environ, TMPDIR=str(self.scratch / "tmp")))
+                self.template = pointproc.Template(env=self._env())
         except BaseException:
             self.close()
             raise
 
-    def close(self) -> None:
-        if self.closed:
+    def _env(self) -> dict:
+        return dict(os.environ, TMPDIR=str(self.scratch / "tmp"))
+
+    def template_for(self, compiled: bool):
+        """The template a point forks from (:func:`compiled_step`); ``None`` in exec mode."""
+        if self.template is None:
+            return None
+        if not compiled:
+            if self.template is self.compiled:     # prepare() kept only the one with numba
+                raise OSError("no template without numba: every point was to use the compiled step")
+            return self.template
+        with self._lock:
+            if self.closed:
+                raise OSError("the sweep's point templates are closed")
+            if self.compiled is None:
+                self.compiled = pointproc.Template(env=self._env(), compiled=True)
+            return self.compiled
+
+    def prepare(self, compiled: list[bool]) -> None:
+        """Once the points to run are known (``compiled``: :func:`compiled_step` of each): start
+        the template with numba now if a point needs it (its imports overlap the FMUs'
+        preparation), and end the one without if no point needs that."""
+        if self.template is None:
             return
-        self.closed = True
-        if self.template is not None:
-            self.template.close()
-            self.template = None
+        if any(compiled):
+            self.template_for(True)
+        if all(compiled):
+            with self._lock:
+                plain, self.template = self.template, self.compiled
+            if plain is not None and plain is not self.template:
+                plain.close()
+
+    def kill(self) -> None:
+        for t in (self.template, self.compiled):
+            if t is not None:
+                t.kill()       # (twice for one template: harmless)
+
+    def close(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+        for t in {id(t): t for t in (self.template, self.compiled) if t is not None}.values():
+            t.close()
+        self.template = self.compiled = None
         for q in processes_under(self.scratch):     # a point left by a template that died
             with contextlib.suppress(Exception):
                 q.kill()
@@ -718,7 +770,7 @@ def run_local(spec, todo, od: OutputDir, blob: dict, on_row, *, workers: int,
         "a process per point, forked from the sweep's template" if pointproc.forking()
         else "a new interpreter per point")}
     pool = LocalPool() if pool is None else pool
-    template, scratch = pool.template, pool.scratch
+    scratch = pool.scratch
     try:
         t_ready = time.time()
         executor = cf.ThreadPoolExecutor(max_workers=n, thread_name_prefix="bipcons-point")
@@ -726,7 +778,7 @@ def run_local(spec, todo, od: OutputDir, blob: dict, on_row, *, workers: int,
         def job(k: int) -> tuple:
             phases: dict = {}
             row, files = remote_point(point_task(spec, k), blob, hashes, stop, phases,
-                                      folder=scratch, template=template)
+                                      folder=scratch, template=pool.template_for)
             return row, files, phases
         t_submitted = time.time()
         futures = {executor.submit(job, k): k for k in todo}
@@ -749,8 +801,7 @@ def run_local(spec, todo, od: OutputDir, blob: dict, on_row, *, workers: int,
                 finished += store(fut)
             if interrupt.requested() is not None:
                 stop.set()                 # the running points kill their children
-                if template is not None:   # a point waiting for its fork waits no more
-                    template.kill()
+                pool.kill()                # a point waiting for its fork waits no more
                 for fut in pending:
                     fut.cancel()
                 done, _ = cf.wait(pending, timeout=2 * WATCH_S + 0.5)

@@ -38,14 +38,16 @@ import tempfile
 import threading
 from collections.abc import Mapping
 
-__all__ = ["start", "forking", "dask_setup", "Template", "PRELOAD", "MODE_VARIABLE", "EXEC"]
+__all__ = ["start", "forking", "dask_setup", "Template", "PRELOAD", "PRELOAD_COMPILED", "MODE_VARIABLE", "EXEC"]
 
 MODE_VARIABLE = "BIPCONS_SWEEP_CHILD"
 # what a point imports, loaded once into the template (never an FMU)
 PRELOAD = ("numpy", "pandas", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.sweep", "bipcons.api",
            "bipcons.metrics", "bipcons.orchestrator.run", "bipcons.results")
 # not numba: the master uses its compiled step for any run once numba is imported
-# (orchestrator.algorithm._worth_compiling), so a preloaded numba would change short points' path
+# (orchestrator.algorithm._worth_compiling), so a preloaded numba would change short points' path;
+# the points that use the compiled step anyway fork from a second template that has it
+PRELOAD_COMPILED = PRELOAD + ("numba", "bipcons.orchestrator.compiled")
 # the command line of a point as a new interpreter (``exec`` mode), when set (tests); else
 # ``python -c "from MODULE import FUNCTION; FUNCTION()"`` for the entry, its arguments after it
 EXEC: list[str] | None = None
@@ -70,14 +72,14 @@ def _point_main(entry: str, argv: list[str], log: str, tmpdir: str, parent: int)
     getattr(importlib.import_module(module), function)(argv, parent=parent)
 
 
-def _template() -> None:
+def _template(compiled: bool = False) -> None:
     """The template: import :data:`PRELOAD`, then fork one point per request line read from
     stdin (``{"entry", "argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
     ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input.
     A terminal's Ctrl-C is the sweep's to handle (it stops the points): the template, in the
     sweep's process group when the sweep runs its points itself, ignores SIGINT."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    for name in PRELOAD:
+    for name in PRELOAD_COMPILED if compiled else PRELOAD:
         importlib.import_module(name)
     answer = os.dup(1)                       # the protocol's channel; prints go elsewhere
     devnull = os.open(os.devnull, os.O_RDWR)
@@ -126,9 +128,10 @@ class Template:
     itself): one request at a time, a thread reading the answers. ``env``: the template's
     environment (default this process's); :meth:`close` ends it."""
 
-    def __init__(self, env: Mapping[str, str] | None = None):
+    def __init__(self, env: Mapping[str, str] | None = None, *, compiled: bool = False):
+        self.compiled = compiled     # numba preloaded (PRELOAD_COMPILED): for the compiled step's points
         self.proc = subprocess.Popen([sys.executable, "-c",
-                                      "from bipcons.sweep.pointproc import _template; _template()"],
+                                      f"from bipcons.sweep.pointproc import _template; _template({compiled})"],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0,
                                      env=None if env is None else dict(env))
         self.lock = threading.Lock()
@@ -225,14 +228,14 @@ class _Forked:
 
 
 _lock = threading.Lock()
-_templates: list[Template] = []
+_templates: dict[bool, Template] = {}
 
 
-def _template_of_this_process() -> Template:
+def _template_of_this_process(compiled: bool = False) -> Template:
     with _lock:
-        if not _templates or not _templates[0].alive:
-            _templates[:] = [Template()]
-        return _templates[0]
+        if compiled not in _templates or not _templates[compiled].alive:
+            _templates[compiled] = Template(compiled=compiled)
+        return _templates[compiled]
 
 
 def forking() -> bool:
@@ -248,13 +251,14 @@ def dask_setup(worker=None) -> None:
 
 
 def start(entry: str, argv: list[str], *, log, tmpdir: str, env: Mapping[str, str],
-          template: Template | None = None):
+          template: Template | None = None, compiled: bool = False):
     """Start one point's process running ``entry`` (``"module:function"``): forked, it calls
     ``function(argv, parent=TEMPLATE_PID)``; as a new interpreter, ``function()`` with ``argv``
     as its arguments. ``log`` is the path of its output file, ``tmpdir`` its ``TMPDIR``, ``env``
     the environment of a new interpreter (in ``exec`` mode; a fork has its template's, which is
     the worker's). ``template``: the one to fork from (default this process's own, started on
-    first use)."""
+    first use; ``compiled``: the one with numba preloaded, for a point whose run uses the
+    master's compiled step anyway)."""
     argv = [str(a) for a in argv]
     if not forking():
         module, function = entry.split(":")
@@ -263,4 +267,4 @@ def start(entry: str, argv: list[str], *, log, tmpdir: str, env: Mapping[str, st
         with open(log, "ab") as fh:
             return subprocess.Popen(command + argv, stdin=subprocess.DEVNULL, stdout=fh, stderr=fh,
                                     env=dict(env, TMPDIR=tmpdir), start_new_session=True)
-    return (template or _template_of_this_process()).fork(entry, argv, str(log), str(tmpdir))
+    return (template or _template_of_this_process(compiled)).fork(entry, argv, str(log), str(tmpdir))
