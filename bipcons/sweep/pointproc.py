@@ -11,8 +11,9 @@ Instead the owner of the points (a sweep that runs them itself, or a Dask worker
 that has imported those modules once, has never loaded an FMU and runs no thread; each point
 is a ``fork`` of it. A point whose run uses the master's compiled step anyway forks from a
 second template that has also imported numba (``Template(compiled=True)``): numba, once
-imported, switches every run to the compiled step, so the others must not see it. The point starts with the modules in memory and an interpreter that has not
-seen an FMU: the state a new interpreter would give it, without the imports.
+imported, switches every run to the compiled step, so the others must not see it. The point
+starts with the modules in memory and an interpreter that has not seen an FMU: the state a new
+interpreter would give it, without the imports.
 
 :func:`start` returns a handle with the part of :class:`subprocess.Popen`'s interface that the
 sweep uses (``pid``, ``poll``, ``wait``, ``kill``, ``returncode``). The point is the leader of
