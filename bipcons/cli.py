@@ -435,8 +435,11 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
 @click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
               help="Output folder (created; a sweep already there resumes).")
 @click.option("--workers", type=click.IntRange(min=0), default=None,
-              help="Dask workers of the embedded LocalCluster (default: one per core); "
+              help="Points run at once, each in a process of its own (default: one per core); "
                    "0 = serial, in this process.")
+@click.option("--engine", type=click.Choice(["local", "dask"]), default=None,
+              help="local: the points forked from one template of this process (the default); "
+                   "dask: on an embedded Dask LocalCluster of --workers workers (TLS).")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
               help="Address of an existing Dask scheduler (e.g. tcp://host:8786 or "
                    "tls://host:8786) instead.")
@@ -452,9 +455,10 @@ def run(scenario, out, t_end, fmt, no_plots, h, scheme, output_interval, feedthr
               help="Refuse a sweep of more points than this, counted before they are "
                    "expanded (default 10000).")
 @click.option("--dashboard", is_flag=True,
-              help="Serve the embedded cluster's Dask dashboard (on 127.0.0.1 only).")
+              help="Run the points on the embedded Dask LocalCluster and serve its dashboard (on "
+                   "127.0.0.1 only).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, max_points,
+def sweep(sweepfile, out, workers, engine, scheduler, tls_ca_file, tls_cert, tls_key, max_points,
           dashboard, progress):
     """Run one co-simulation per point of a sweep file; one row per point in OUT/sweep.csv."""
     from . import sweep as W
@@ -468,6 +472,12 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
         from distributed.security import Security
         security = Security(tls_ca_file=tls_ca_file, tls_client_cert=tls_cert,
                             tls_client_key=tls_key, require_encryption=True)
+    clash = (("--scheduler", "the scheduler's workers run the points") if scheduler else
+             ("--workers 0", "the points run in this process") if workers == 0 else
+             ("--dashboard", "the dashboard is the Dask cluster's") if dashboard and engine == "local" else None)
+    if engine is not None and clash:
+        fail(f"--engine {engine} does not go with {clash[0]} ({clash[1]}); --engine says how the points "
+             "run on this machine: local (forked from one template) or dask (a LocalCluster)")
     # checked before any work or folder: the address, the TLS files, a scheduler that answers
     from .sweep.engine import capped_workers, check_scheduler
     if scheduler:
@@ -483,7 +493,7 @@ def sweep(sweepfile, out, workers, scheduler, tls_ca_file, tls_cert, tls_key, ma
             table = W.run_sweep(sweepfile, Path(out), workers=workers, scheduler=scheduler,
                                 progress=progress and sys.stderr.isatty(),
                                 max_points=max_points or W.MAX_POINTS, security=security,
-                                dashboard=dashboard, output=od,
+                                dashboard=dashboard, output=od, engine=engine,
                                 notice=lambda line: click.echo(line, err=True))
         except Interrupted as e:   # finished points are on disk, sweep.csv lists them
             fail(f"{e}; finished points are in {csv_path}" if csv_path.is_file() else

@@ -47,17 +47,22 @@ unexpected exception, a crashed child process, a lost worker), which are run aga
 The file's schema and the expansion of its points: :mod:`bipcons.sweep.spec`; running them:
 :mod:`bipcons.sweep.engine`; the figures: :mod:`bipcons.plot` (``table.plot(which)``).
 
-Engine: an embedded :class:`distributed.LocalCluster` (processes, one thread each, one worker per
-core) by default, an existing Dask scheduler by address, or ``workers=0``: in-process, one point
-after the other (for debugging; the same rows except ``wall_s``). On Dask each task is one whole
-co-simulation, run in a **fresh child process** of the worker: pythonfmu loads FMUs into the
-interpreter of the process that runs them, is not thread-safe, and pythonfmu 0.7 can corrupt the
-heap at interpreter exit (NTNU-IHB/PythonFMU#228); a child per point isolates each point (a crash
-is an ``error`` row, never a lost worker) and leaves through ``os._exit`` after its files are
-written. It costs 0.45-0.7 s per point (start-up and imports, measured by ``bench/sweep.py``
-on a shared 2-core machine), against 4-12 s for a 40-100 s paper co-simulation at 1 ms. The FMUs are built
-once in the calling process and shipped to every worker as bytes (so workers need no shared
-file system); each point's output files come back as bytes and are written by the caller.
+Engine: on one machine (the default) ``workers`` points at a time (one per core by default, no
+more than points to run), each in a process forked from one template of the sweep
+(:func:`bipcons.sweep.engine.run_local`: no cluster, nothing listening); an embedded
+:class:`distributed.LocalCluster` (``engine="dask"`` or ``dashboard``: processes, one thread
+each, TLS); an existing Dask scheduler by address; or ``workers=0``: in-process, one point
+after the other (for debugging; the same rows except ``wall_s``). The sweep's first line (a
+notice) and ``engine.json``'s ``path`` say which. Each task is one whole co-simulation, run in
+a **fresh child process**: pythonfmu loads FMUs into the interpreter of the process that runs
+them, is not thread-safe, and pythonfmu 0.7 can corrupt the heap at interpreter exit
+(NTNU-IHB/PythonFMU#228); a child per point isolates each point (a crash is an ``error`` row,
+never a lost worker) and leaves through ``os._exit`` after its files are written. The child is
+a fork of a template that has imported what a point needs and never loaded an FMU
+(:mod:`bipcons.sweep.pointproc`). The FMUs come from the user's FMU cache into ``DIR/fmus``
+(checked by hash) and are given to each point as bytes (on Dask shipped to the workers, so
+they need no shared file system); each point's output files come back as bytes and are
+written by the caller. ``engine.json``'s ``timing`` has each point's phases.
 """
 
 from __future__ import annotations
@@ -75,7 +80,19 @@ from pathlib import Path
 from .. import interrupt
 from ..errors import Interrupted
 from ..outdir import SWEEP, OutputDir, write_atomic
-from .engine import cores, make_row, processes_under, remote_point, run_dask, run_point, run_serial
+from .engine import (
+    LocalPool,
+    compiled_step,
+    cores,
+    engine_path,
+    make_row,
+    processes_under,
+    remote_point,
+    run_dask,
+    run_local,
+    run_point,
+    run_serial,
+)
 from .spec import H_PATH, MAX_POINTS, RERUN, STATUSES, Point, SweepError, SweepSpec, load, loads
 
 __all__ = ["SweepSpec", "Point", "SweepTable", "SweepError", "load", "loads", "run_sweep",
@@ -201,14 +218,17 @@ def _finished(spec: SweepSpec, out: Path) -> dict[int, dict]:
 def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: str | None = None,
               progress=None, figures: bool = True, max_points: int | None = MAX_POINTS,
               security=None, dashboard: bool = False, notice=None,
-              output: OutputDir | None = None) -> SweepTable:
+              output: OutputDir | None = None, engine: str | None = None) -> SweepTable:
     """Run a sweep (a :class:`SweepSpec` or a sweep file) into ``out_dir``; return its table.
 
-    ``workers``: Dask workers of the embedded LocalCluster (default: one per core); ``0`` runs
-    in this process, one point after the other. ``scheduler``: the address of an existing Dask
-    scheduler instead (``workers`` is then ignored; ``security``: its
-    :class:`distributed.security.Security`, e.g. TLS, else Dask's configuration).
-    ``dashboard``: serve the embedded cluster's dashboard (on 127.0.0.1). ``progress``:
+    ``workers``: points run at once on this machine (default: one per core, and no more than
+    points to run), each in a process of its own forked from the sweep's template
+    (:func:`bipcons.sweep.engine.run_local`); ``0`` runs them in this process, one after the
+    other. ``engine="dask"`` (or ``dashboard``) runs them on an embedded Dask LocalCluster of
+    ``workers`` workers instead. ``scheduler``: the address of an existing Dask scheduler
+    (``workers`` is then ignored; ``security``: its :class:`distributed.security.Security`,
+    e.g. TLS, else Dask's configuration). ``dashboard``: serve the embedded cluster's
+    dashboard (on 127.0.0.1). ``progress``:
     ``True`` for a tqdm bar over points, or a callable given each finished row. ``notice``: a
     callable given lines worth telling (repeated points, a long estimate). Finished points
     (``row.json`` present) are not run again.
@@ -226,7 +246,7 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
     else:
         od = output
     try:
-        return _run_sweep(spec_or_path, od, workers=workers, scheduler=scheduler,
+        return _run_sweep(spec_or_path, od, workers=workers, scheduler=scheduler, engine=engine,
                           progress=progress, figures=figures, max_points=max_points,
                           security=security, dashboard=dashboard, notice=notice)
     except (KeyboardInterrupt, interrupt.Stop):   # a signal in work that does not poll
@@ -238,15 +258,29 @@ def run_sweep(spec_or_path, out_dir, *, workers: int | None = None, scheduler: s
             od.close()
 
 
-def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, figures,
+def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, engine, progress, figures,
                max_points, security, dashboard, notice) -> SweepTable:
     if workers is not None and workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
+    if engine not in (None, "local", "dask"):
+        raise ValueError(f"engine must be 'local' or 'dask', got {engine!r}")
+    use_dask = bool(scheduler or dashboard or engine == "dask")
+    # on one machine the points' template starts first: its imports overlap what follows
+    pool = LocalPool() if workers != 0 and not use_dask else None
+    try:
+        return _run_points(spec_or_path, od, pool, workers=workers, scheduler=scheduler, use_dask=use_dask,
+                           progress=progress, figures=figures, max_points=max_points, security=security,
+                           dashboard=dashboard, notice=notice)
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _run_points(spec_or_path, od: OutputDir, pool, *, workers, scheduler, use_dask, progress, figures,
+                max_points, security, dashboard, notice) -> SweepTable:
     with interrupt.immediate():     # expanding and checking the points does not poll
         spec = spec_or_path if isinstance(spec_or_path, SweepSpec) else load(
             spec_or_path, max_points=max_points)
-    if notice and spec.duplicates:
-        notice(spec.duplicates_line())
     out = od.real
     od.ensure("points")
     od.write_file("sweep.json", json.dumps(spec.to_dict(), indent=1, default=str) + "\n")
@@ -254,8 +288,18 @@ def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, fig
     rows = _finished(spec, out)
     od.write_file("sweep.csv", _csv_text(list(rows.values()), columns))
     todo = [pt.index for pt in spec.points if pt.index not in rows]
-    n_workers = 1 if workers == 0 and not scheduler else (None if scheduler else
-                                                           workers or cores())
+    if pool is not None and not todo:      # every point is finished: the template is not needed
+        pool.close()
+    elif pool is not None:                 # the template(s) the points fork from
+        pool.prepare([compiled_step(spec, k) for k in todo])
+    if workers != 0 and not scheduler:     # no worker without a point to run
+        workers = max(min(workers or cores(), len(todo)), 1)
+    n_workers = 1 if workers == 0 and not scheduler else (None if scheduler else workers)
+    path = engine_path(len(todo), workers=workers, scheduler=scheduler, dask=use_dask)
+    if notice:       # the first line: how the points run
+        notice(f"sweep {spec.name}: {len(todo)} of {len(spec.points)} points to run {path}")
+        if spec.duplicates:
+            notice(spec.duplicates_line())
     _announce(spec, todo, n_workers, notice)
     paths = _build_fmus(spec, todo, od)
 
@@ -264,39 +308,71 @@ def _run_sweep(spec_or_path, od: OutputDir, *, workers, scheduler, progress, fig
         od.write_file("sweep.csv", _csv_text(list(rows.values()), columns))
 
     wall = time.perf_counter()
-    engine: dict[str, object]
+    ran: dict[str, object]
     with _progress(progress, len(spec.points), len(rows), on_row) as report:
         if not todo:
-            engine = {"engine": "none (every point was finished)"}
+            ran = {"engine": "none (every point was finished)"}
         elif workers == 0 and not scheduler:
-            engine = {"engine": "serial", "isolation": "in-process"}
+            ran = {"engine": "serial", "isolation": "in-process"}
             run_serial(spec, todo, od, out / "fmus", report)
+        elif not use_dask:
+            blob = {name: p.read_bytes() for name, p in paths.items()}
+            ran = run_local(spec, todo, od, blob, report, workers=workers, pool=pool)
         else:
             blob = {name: p.read_bytes() for name, p in paths.items()}
-            engine = run_dask(spec, todo, od, blob, report, workers=workers, scheduler=scheduler,
-                              security=security, dashboard=dashboard, notice=notice)
-    engine.update(points_run=len(todo), points_skipped=len(spec.points) - len(todo),
-                  wall_s=time.perf_counter() - wall)
+            ran = run_dask(spec, todo, od, blob, report, workers=workers, scheduler=scheduler,
+                           security=security, dashboard=dashboard, notice=notice)
+    ran["path"] = path
+    ran.update(points_run=len(todo), points_skipped=len(spec.points) - len(todo),
+               wall_s=time.perf_counter() - wall)
+    if pool is not None:      # before the figures and charts: nothing of the points is left running
+        pool.close()
     ordered = [rows[k] for k in sorted(rows)]
     if todo or not (out / "engine.json").is_file():   # keep the engine that ran the points
-        od.write_file("engine.json", json.dumps(engine, indent=1) + "\n")
+        od.write_file("engine.json", json.dumps(ran, indent=1) + "\n")
     if figures:
         ordered, columns = _draw(ordered, columns, spec, od)
-    return SweepTable(ordered, columns, out / "sweep.csv", engine, spec)
+    return SweepTable(ordered, columns, out / "sweep.csv", ran, spec)
 
 
 def _build_fmus(spec: SweepSpec, todo: list[int], od: OutputDir) -> dict:
-    """Build the FMUs the points' runs step into ``DIR/fmus``, once per distinct scenario
-    (points that differ in run settings only share them; scenarios of the same shapes share the
-    files too); ``{file name: path}``."""
+    """The FMUs the points' runs step, in ``DIR/fmus``, once per distinct scenario (points that
+    differ in run settings only share them; scenarios of the same shapes share the files too);
+    ``{file name: path}``. They come from the user's FMU cache (the one ``bipcons run`` uses,
+    :func:`bipcons.fmus.build.default_cache_dir`; built there if missing), copied with the hash
+    of the bytes copied, so a sweep does not rebuild what an earlier command built (2-8 s for the
+    paper's four: the C loader compiled, each FMU validated); straight into ``DIR/fmus`` if that
+    cache cannot be written."""
     from ..orchestrator.run import run_fmus
-    paths = {}
+    paths: dict = {}
     distinct = {json.dumps(spec.points[k].scenario_settings, sort_keys=True, default=str):
                 spec.scenarios[k] for k in todo}
+    folder = od.ensure("fmus")
     with interrupt.immediate():     # an FMU build does not poll
         for sc in distinct.values():
-            paths.update(run_fmus(sc, od.ensure("fmus")))
+            try:
+                cached = run_fmus(sc)
+            except OSError:         # no writable cache: build here
+                paths.update(run_fmus(sc, folder))
+                continue
+            for name, src in cached.items():
+                paths[name] = _copy_fmu(src, folder / name)
     return paths
+
+
+def _copy_fmu(src: Path, dst: Path) -> Path:
+    """``dst``: the cached FMU ``src``, unless ``dst`` already holds a verified FMU (a resumed
+    sweep); its sidecar is the hash of the bytes written, so a change of ``src`` meanwhile makes
+    the run rebuild it rather than use unverified bytes (:func:`bipcons.fmus.build.verify`)."""
+    import hashlib
+
+    from ..fmus.build import sidecar, verify
+    if not verify(dst):
+        return dst
+    data = src.read_bytes()
+    write_atomic(dst, data)
+    write_atomic(sidecar(dst), f"{hashlib.sha256(data).hexdigest()}  {dst.name}\n")
+    return dst
 
 
 @contextlib.contextmanager

@@ -6,17 +6,22 @@ here :func:`bipcons.sweep.engine.child_main`.
 A point needs a fresh process: pythonfmu's FMUs share the interpreter they are loaded into, so a
 point that crashes or leaves state behind must take nothing down with it. Starting that process
 as a new interpreter costs the imports of numpy, fmpy, pydantic and bipcons for every point.
-Instead a worker keeps one *template* process (started on the worker's first point) that has
-imported those modules once, has never loaded an FMU and runs no thread; each point is a
-``fork`` of it. The point starts with the modules in memory and an interpreter that has not
-seen an FMU: the state a new interpreter would give it, without the imports.
+Instead the owner of the points (a sweep that runs them itself, or a Dask worker) keeps one
+*template* process (:class:`Template`; a worker's starts with the worker, :func:`dask_setup`)
+that has imported those modules once, has never loaded an FMU and runs no thread; each point
+is a ``fork`` of it. A point whose run uses the master's compiled step anyway forks from a
+second template that has also imported numba (``Template(compiled=True)``): numba, once
+imported, switches every run to the compiled step, so the others must not see it. The point
+starts with the modules in memory and an interpreter that has not seen an FMU: the state a new
+interpreter would give it, without the imports.
 
 :func:`start` returns a handle with the part of :class:`subprocess.Popen`'s interface that the
 sweep uses (``pid``, ``poll``, ``wait``, ``kill``, ``returncode``). The point is the leader of
 its own session (a terminal's Ctrl-C reaches only the sweep), writes its output to the point's
-log file and keeps its temporary files in the point's folder. The template is in the worker's
-process group and ends when the worker does (its request pipe closes); a point whose template
-is gone ends itself (its watchdog follows its parent).
+log file and keeps its temporary files in the point's folder. The template is in its owner's
+process group (it ignores SIGINT: a terminal's Ctrl-C is the sweep's to handle) and ends when
+its owner does (its request pipe closes) or closes it; a point whose template is gone ends
+itself (its watchdog follows its parent).
 
 ``BIPCONS_SWEEP_CHILD=exec`` starts each point as a new interpreter instead (slower; for
 comparison, and where ``fork`` does not exist).
@@ -36,12 +41,16 @@ import tempfile
 import threading
 from collections.abc import Mapping
 
-__all__ = ["start", "PRELOAD", "MODE_VARIABLE", "EXEC"]
+__all__ = ["start", "forking", "dask_setup", "Template", "PRELOAD", "PRELOAD_COMPILED", "MODE_VARIABLE", "EXEC"]
 
 MODE_VARIABLE = "BIPCONS_SWEEP_CHILD"
 # what a point imports, loaded once into the template (never an FMU)
-PRELOAD = ("numpy", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.sweep", "bipcons.api",
+PRELOAD = ("numpy", "pandas", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.sweep", "bipcons.api",
            "bipcons.metrics", "bipcons.orchestrator.run", "bipcons.results")
+# not numba: the master uses its compiled step for any run once numba is imported
+# (orchestrator.algorithm._worth_compiling), so a preloaded numba would change short points' path;
+# the points that use the compiled step anyway fork from a second template that has it
+PRELOAD_COMPILED = PRELOAD + ("numba", "bipcons.orchestrator.compiled")
 # the command line of a point as a new interpreter (``exec`` mode), when set (tests); else
 # ``python -c "from MODULE import FUNCTION; FUNCTION()"`` for the entry, its arguments after it
 EXEC: list[str] | None = None
@@ -66,11 +75,14 @@ def _point_main(entry: str, argv: list[str], log: str, tmpdir: str, parent: int)
     getattr(importlib.import_module(module), function)(argv, parent=parent)
 
 
-def _template() -> None:
+def _template(compiled: bool = False) -> None:
     """The template: import :data:`PRELOAD`, then fork one point per request line read from
     stdin (``{"entry", "argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
-    ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input."""
-    for name in PRELOAD:
+    ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input.
+    A terminal's Ctrl-C is the sweep's to handle (it stops the points): the template, in the
+    sweep's process group when the sweep runs its points itself, ignores SIGINT."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for name in PRELOAD_COMPILED if compiled else PRELOAD:
         importlib.import_module(name)
     answer = os.dup(1)                       # the protocol's channel; prints go elsewhere
     devnull = os.open(os.devnull, os.O_RDWR)
@@ -114,13 +126,17 @@ def _template() -> None:
             say(f"exited {pid} {os.waitstatus_to_exitcode(status)}")
 
 
-class _Template:
-    """The worker's side of its template: one request at a time, a thread reading the answers."""
+class Template:
+    """The owner's side of a template (a Dask worker's, or a sweep's that runs its points
+    itself): one request at a time, a thread reading the answers. ``env``: the template's
+    environment (default this process's); :meth:`close` ends it."""
 
-    def __init__(self):
+    def __init__(self, env: Mapping[str, str] | None = None, *, compiled: bool = False):
+        self.compiled = compiled     # numba preloaded (PRELOAD_COMPILED): for the compiled step's points
         self.proc = subprocess.Popen([sys.executable, "-c",
-                                      "from bipcons.sweep.pointproc import _template; _template()"],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+                                      f"from bipcons.sweep.pointproc import _template; _template({compiled})"],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0,
+                                     env=None if env is None else dict(env))
         self.lock = threading.Lock()
         self.started: list[int] = []
         self.cv = threading.Condition()
@@ -148,6 +164,26 @@ class _Template:
                 p._done(-signal.SIGKILL)   # its exit is unknown: reported as killed
             self.points.clear()
             self.cv.notify_all()
+
+    def close(self) -> None:
+        """End the template and reap it: its input closes, on which an idle template exits at
+        once; one still importing (a sweep refused or stopped while it loaded its points) is
+        killed after 0.2 s, nothing of it being worth the wait. Its points end themselves when
+        it is gone (their watchdogs), so the owner stops them first."""
+        with contextlib.suppress(OSError):
+            if self.proc.stdin is not None:
+                self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout=0.2)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+    def kill(self) -> None:
+        """End the template at once (a stopped sweep): a fork waiting for it fails with
+        :class:`OSError`; its points, in sessions of their own, are their owner's to kill."""
+        with contextlib.suppress(OSError):
+            self.proc.kill()
 
     def fork(self, entry: str, argv: list[str], log: str, tmpdir: str) -> _Forked:
         with self.lock:
@@ -195,28 +231,43 @@ class _Forked:
 
 
 _lock = threading.Lock()
-_templates: list[_Template] = []
+_templates: dict[bool, Template] = {}
 
 
-def _template_of_this_process() -> _Template:
+def _template_of_this_process(compiled: bool = False) -> Template:
     with _lock:
-        if not _templates or not _templates[0].alive:
-            _templates[:] = [_Template()]
-        return _templates[0]
+        if compiled not in _templates or not _templates[compiled].alive:
+            _templates[compiled] = Template(compiled=compiled)
+        return _templates[compiled]
 
 
-def start(entry: str, argv: list[str], *, log, tmpdir: str, env: Mapping[str, str]):
+def forking() -> bool:
+    """Are points forked from a template here (else each is a new interpreter)?"""
+    return os.environ.get(MODE_VARIABLE, "fork") != "exec" and hasattr(os, "fork")
+
+
+def dask_setup(worker=None) -> None:
+    """A Dask worker's ``--preload`` hook: start the template as the worker starts, so that its
+    imports run while the cluster comes up rather than in the worker's first point."""
+    if forking():
+        _template_of_this_process()
+
+
+def start(entry: str, argv: list[str], *, log, tmpdir: str, env: Mapping[str, str],
+          template: Template | None = None, compiled: bool = False):
     """Start one point's process running ``entry`` (``"module:function"``): forked, it calls
     ``function(argv, parent=TEMPLATE_PID)``; as a new interpreter, ``function()`` with ``argv``
     as its arguments. ``log`` is the path of its output file, ``tmpdir`` its ``TMPDIR``, ``env``
     the environment of a new interpreter (in ``exec`` mode; a fork has its template's, which is
-    the worker's)."""
+    the worker's). ``template``: the one to fork from (default this process's own, started on
+    first use; ``compiled``: the one with numba preloaded, for a point whose run uses the
+    master's compiled step anyway)."""
     argv = [str(a) for a in argv]
-    if os.environ.get(MODE_VARIABLE, "fork") == "exec" or not hasattr(os, "fork"):
+    if not forking():
         module, function = entry.split(":")
         command = list(EXEC) if EXEC is not None else [
             sys.executable, "-c", f"from {module} import {function}; {function}()"]
         with open(log, "ab") as fh:
             return subprocess.Popen(command + argv, stdin=subprocess.DEVNULL, stdout=fh, stderr=fh,
                                     env=dict(env, TMPDIR=tmpdir), start_new_session=True)
-    return _template_of_this_process().fork(entry, argv, str(log), str(tmpdir))
+    return (template or _template_of_this_process(compiled)).fork(entry, argv, str(log), str(tmpdir))
