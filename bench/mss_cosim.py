@@ -3,7 +3,8 @@
 on Dask (``bipcons sweep`` with ``communication.seed`` as a grid axis).
 
     python bench/mss_cosim.py [--out bench/out/mss_cosim] [--seeds 64] [--t-end 0.45]
-                              [--workers 2] [--steps 2,3] [--factors 0.5,...] [--tail] [--smoke]
+                              [--workers 2] [--engine dask|local] [--steps 2,3] [--factors 0.5,...]
+                              [--tail] [--smoke]
 
 **The loop measured.** Per scenario (the paper; the six-follower scenario of tests/hosts/six.toml)
 the adaptive gains are frozen (``tau2 = 0``, ``c0 = C``), the leader is at rest (``x0 = 0``,
@@ -155,12 +156,15 @@ def sweep_file(out: Path, name: str, data: dict, act: list, cases: list, seeds: 
     return path
 
 
-def run_sweep(path: Path, out: Path, workers: int) -> float:
-    """``bipcons sweep PATH --out OUT --workers N`` (the command a user runs); its wall time."""
+def run_sweep(path: Path, out: Path, workers: int, engine: str = "dask") -> float:
+    """``bipcons sweep PATH --out OUT --workers N --engine E`` (the command a user runs); its wall
+    time. The engine is Dask by default (the measurement of docs/stability.md ran on Dask)."""
     exe = Path(sys.executable).with_name("bipcons")
     t0 = time.perf_counter()
-    p = subprocess.run([str(exe), "sweep", str(path), "--out", str(out), "--workers", str(workers),
-                        "--no-progress"], capture_output=True, text=True)
+    cmd = [str(exe), "sweep", str(path), "--out", str(out), "--workers", str(workers), "--no-progress"]
+    if workers > 0:
+        cmd += ["--engine", engine]
+    p = subprocess.run(cmd, capture_output=True, text=True)
     if p.returncode != 0:
         raise SystemExit(f"bipcons sweep {path}: exit {p.returncode}\n{p.stderr[-3000:]}")
     print(p.stderr.strip().splitlines()[-1] if p.stderr.strip() else "", flush=True)
@@ -214,6 +218,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=64)
     ap.add_argument("--t-end", type=float, default=0.45)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--engine", choices=("dask", "local"), default="dask", help="the sweep's engine (bipcons sweep --engine)")
     ap.add_argument("--steps", default="2,3", help="h values in ms")
     ap.add_argument("--factors", default=",".join(map(str, FACTORS)), help="p / p_star")
     ap.add_argument("--tail", action="store_true", help="only the long-horizon estimator demo (linear map)")
@@ -251,7 +256,7 @@ def main(argv=None) -> int:
             if not err < 1e-9:
                 raise SystemExit("the co-simulation is not the analysed map: the measurement would mean nothing")
         sw = sweep_file(out, s.name, data, act, [(h, ps) for h, _, ps in plan], a.seeds, a.t_end)
-        wall = run_sweep(sw, out / f"{s.name}_sweep", a.workers)
+        wall = run_sweep(sw, out / f"{s.name}_sweep", a.workers, a.engine)
         got = read_points(out / f"{s.name}_sweep", act)
         for h, pstar, ps in plan:
             pm = ms.maps(h, C)
