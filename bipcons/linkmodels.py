@@ -213,7 +213,9 @@ RULES = {
     "loss": "i.i.d. loss p: the delivery of base step k is dropped (the step is closed) iff "
             "its loss uniform < p",
     "delay_pmf": "sample j gets delay d_j drawn from the pmf (inverse CDF of its uniform) and "
-                 "arrives at step j + d_j unless that step is closed; the receiver uses the "
+                 "arrives at step j + d_j unless the loss model drops it (the loss draw of step j, "
+                 "when it is sent: a lost sample never arrives) or the schedule closes step j + d_j; "
+                 "the receiver uses the "
                  "freshest sample arrived (an older one arriving later is discarded): a newer "
                  "sample j than the one held arriving at k gives mode k - j; otherwise -1 on a "
                  "link with loss or a schedule, k - j* (j* the one held) on a link without; -1 "

@@ -37,12 +37,13 @@ patterns (at most :data:`MAX_PATTERNS`; beyond, it refuses rather than approxima
   common quadratic Lyapunov function) when it is small enough, else from the second-moment
   eigenvector; every upper bound is the norm evaluated in numpy.
 
-* random delays (a pmf per link, the freshest sample wins): the Markov jump system over the
-  freshest-sample chain (:func:`_freshest_chain`), modes forced per chain state.
+* random delays (a pmf per link, the freshest sample wins; with i.i.d. loss of the link's
+  samples folded into each sample's arrival law: a lost sample never arrives): the Markov jump
+  system over the freshest-sample chain (:func:`_freshest_chain`), modes forced per chain state.
 
 Not modelled here (refused in one line): multi-rate periods together with forced links, a delay
-pmf together with loss on the same link or with other random links, quantizers (the sector bound
-of a logarithmic quantizer is not implemented).
+pmf together with Gilbert-Elliott loss or a schedule on its link or with other random links,
+quantizers (the sector bound of a logarithmic quantizer is not implemented).
 """
 
 from __future__ import annotations
@@ -132,10 +133,13 @@ class LinkLaws:
             pr = v.probabilities
             if not (np.all(pr >= 0) and abs(float(pr.sum()) - 1.0) <= 1e-9 and np.all(v.support >= 0)):
                 raise ValueError(f"delay pmf of {k}: probabilities >= 0 summing to 1 over delays >= 0 expected")
-            if self.loss.get(k) or k in self.bursts or k in self.schedules:
-                raise ValueError(f"link {k}: a delay pmf together with loss or a schedule is not analysed")
-        if self.delays and (any(v > 0 for v in self.loss.values()) or self.bursts or self.schedules):
-            raise ValueError("delay pmfs together with lossy or scheduled links are not analysed")
+            if k in self.bursts or k in self.schedules:
+                raise ValueError(f"link {k}: a delay pmf together with Gilbert-Elliott loss or a schedule "
+                                 "is not analysed (i.i.d. loss is)")
+        if self.delays and (any(v > 0 for k, v in self.loss.items() if k not in self.delays) or self.bursts
+                            or self.schedules):
+            raise ValueError("delay pmfs together with other lossy or scheduled links are not analysed "
+                             "(i.i.d. loss on a delay pmf's own link is)")
         for k, v in self.bursts.items():
             _check_burst(f"burst of {k}", v)
         for k, v in self.schedules.items():
@@ -143,7 +147,7 @@ class LinkLaws:
         seen: dict = {}
         for kind in ("loss", "bursts", "schedules", "delays"):
             for k in getattr(self, kind):
-                if k in seen:
+                if k in seen and {seen[k], kind} != {"loss", "delays"}:
                     raise ValueError(f"link {k}: given both {seen[k]} and {kind}")
                 seen[k] = kind
 
@@ -220,33 +224,54 @@ def _bits(L: int) -> np.ndarray:
 class PatternMaps:
     """The step maps of one ``(h, c)`` under every delivery pattern of ``links``.
 
-    ``affine``: ``A(theta) = A0 + sum_e theta_e B[e]`` (``B`` stacked ``(L, n, n)``); else
-    ``maps[j]`` is ``A`` at pattern ``bits[j]`` (every pattern enumerated). ``stages``: how many
-    deliver calls of a step carry analysed links (1: affine by construction). ``V`` (orthonormal
-    columns) spans the essential coordinates of the whole family (:func:`bipcons.certificate.
-    _reduce`: the sum of the maps' ranges, then the rows read there); the second moments are
-    computed on ``V^T A V``, which has the same nonzero spectrum of ``E[A kron A]``."""
+    ``affine``: ``A(theta) = A0 + sum_e theta_e B_e``; ``B_e = C_e R_e`` is given by its
+    factors (``C`` ``(n, W)``, ``R`` ``(W, n)``, ``cols[e]`` the columns of link ``e``: one per
+    entry of the link, so ``rank B_e <=`` its width) or stacked dense (``B``, ``(L, n, n)``);
+    else ``maps[j]`` is ``A`` at pattern ``bits[j]`` (every pattern enumerated). ``stages``: how
+    many deliver calls of a step carry analysed links (1: affine by construction). ``V``
+    (orthonormal columns) spans the essential coordinates of the whole family
+    (:func:`bipcons.certificate._reduce`: the sum of the maps' ranges, then the rows read
+    there); the second moments are computed on ``V^T A V``, which has the same nonzero spectrum
+    of ``E[A kron A]``."""
 
     links: tuple
     A0: np.ndarray
-    B: np.ndarray
+    B: np.ndarray | None
     affine: bool
     stages: int
     maps: np.ndarray | None = None
     affine_error: float = 0.0
     names: list = field(default_factory=list)
     V: np.ndarray | None = None
+    C: np.ndarray | None = None
+    R: np.ndarray | None = None
+    cols: tuple = ()
 
     def __post_init__(self):
+        from .certificate import _basis
+        factored = self.B is None
+        if factored and (self.C is None or self.R is None):
+            raise ValueError("PatternMaps: give B or its factors C and R")
         if self.V is None:
-            from .certificate import _basis
-            fam = [self.A0] + ([self.A0 + Be for Be in self.B] if self.maps is None else list(self.maps))
-            U = _basis(np.hstack(fam))
-            Y = _basis(np.hstack([(U.T @ M @ U).T for M in fam]))
+            if self.B is None:   # range(A(theta)) in range(A0) + range(C); rows read: A0's and R's
+                assert self.C is not None and self.R is not None
+                U = _basis(np.hstack([self.A0, self.C]))
+                Y = _basis(np.hstack([(U.T @ self.A0 @ U).T, (self.R @ U).T]))
+            else:
+                fam = [self.A0] + ([self.A0 + Be for Be in self.B] if self.maps is None else list(self.maps))
+                U = _basis(np.hstack(fam))
+                Y = _basis(np.hstack([(U.T @ M @ U).T for M in fam]))
             self.V = U @ Y
         V = self.V
         self.rA0 = V.T @ self.A0 @ V
-        self.rB = np.stack([V.T @ Be @ V for Be in self.B]) if len(self.B) else np.zeros((0,) + self.rA0.shape)
+        self._rB: np.ndarray | None = None
+        if self.B is None:
+            assert self.C is not None and self.R is not None
+            VC, RV = V.T @ self.C, self.R @ V
+            self.rF = [(VC[:, c], RV[c]) for c in self.cols]     # reduced B_e = F G
+        else:
+            self._rB = np.stack([V.T @ Be @ V for Be in self.B]) if len(self.B) else \
+                np.zeros((0,) + self.rA0.shape)
         self.rmaps = None if self.maps is None else np.stack([V.T @ M @ V for M in self.maps])
 
     @property
@@ -259,31 +284,87 @@ class PatternMaps:
         """Essential coordinates (where the second moments are computed)."""
         return self.rA0.shape[0]
 
+    @property
+    def Bs(self) -> np.ndarray:
+        """``B_e`` stacked dense ``(L, n, n)`` (formed from the factors on first use: small cases,
+        the worst case and the certificate enumerate patterns)."""
+        if self.B is None:
+            assert self.C is not None and self.R is not None
+            from . import budget
+            budget.guard(2.0 * len(self.cols) * self.n * self.n * 8, what="the mean-square analysis' "
+                         "dense pattern maps", size=f"{len(self.cols):,} step maps of {self.n:,} x {self.n:,}",
+                         advice="fewer lossy links or fewer followers (rho_ms itself needs only the factors)")
+            self.B = np.stack([self.C[:, c] @ self.R[c] for c in self.cols]) if self.cols else \
+                np.zeros((0,) + self.A0.shape)
+        return self.B
+
+    @property
+    def rB(self) -> np.ndarray:
+        """``V^T B_e V`` stacked ``(L, dim, dim)``."""
+        if self._rB is None:
+            self._rB = np.stack([F @ G for F, G in self.rF]) if self.rF else np.zeros((0,) + self.rA0.shape)
+        return self._rB
+
     def at(self, delivered) -> np.ndarray:
         """``A`` (full) at one pattern (booleans per link)."""
         d = np.asarray(delivered, dtype=bool)
         if self.maps is not None:
             return self.maps[int(np.sum(d.astype(np.int64) << np.arange(len(d))))]
+        if self.B is None:
+            assert self.C is not None and self.R is not None
+            on = [c for c, x in zip(self.cols, d) if x]
+            c = np.concatenate(on) if on else np.zeros(0, dtype=np.intp)
+            return self.A0 + self.C[:, c] @ self.R[c]
         return self.A0 + np.tensordot(d.astype(float), self.B, axes=1)
 
     def all_maps(self, *, reduced: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``(bits, maps)``: every pattern and its map (full, or on the essential coordinates)."""
         bits = _bits(len(self.links))
-        A0, B, maps = (self.rA0, self.rB, self.rmaps) if reduced else (self.A0, self.B, self.maps)
-        if maps is not None:
-            return bits, maps
+        if self.maps is not None:
+            assert self.rmaps is not None
+            return bits, (self.rmaps if reduced else self.maps)
+        A0, B = (self.rA0, self.rB) if reduced else (self.A0, self.Bs)
         return bits, A0[None] + np.tensordot(bits.astype(float), B, axes=1)
 
     # ------------------------------------------------------------ second moments
+    def mean(self, q: np.ndarray, *, reduced: bool = True) -> np.ndarray:
+        """``Abar = E[A] = A0 + sum_e q_e B_e`` (affine maps)."""
+        q = np.asarray(q, dtype=float)
+        if self.B is None:
+            if reduced:
+                out = self.rA0.copy()
+                for qe, (F, G) in zip(q, self.rF):
+                    if qe:
+                        out += qe * (F @ G)
+                return out
+            assert self.C is not None and self.R is not None
+            w = np.zeros(self.C.shape[1])
+            for qe, c in zip(q, self.cols):
+                w[c] = qe
+            return self.A0 + (self.C * w) @ self.R
+        return (self.rA0 if reduced else self.A0) + np.tensordot(q, self.rB if reduced else self.B, axes=1)
+
+    def terms(self, q: np.ndarray, *, reduced: bool = True) -> list:
+        """``[(q_e (1 - q_e), F_e, G_e), ...]`` with ``B_e = F_e G_e^T`` (low rank: a link's
+        ``B_e`` has rank at most its width) over the links with ``0 < q_e < 1``."""
+        q = np.asarray(q, dtype=float)
+        w = q * (1.0 - q)
+        if self.B is None:
+            if reduced:
+                return [(float(w[e]), F, G.T) for e, (F, G) in enumerate(self.rF) if w[e] > 0]
+            assert self.C is not None and self.R is not None
+            return [(float(w[e]), self.C[:, c], self.R[c].T) for e, c in enumerate(self.cols) if w[e] > 0]
+        B = self.rB if reduced else self.B
+        return [(float(w[e]), *_lowrank(B[e])) for e in range(len(q)) if w[e] > 0]
+
     def operator(self, q: np.ndarray, *, reduced: bool = True):
         """``P -> E[A P A^T]`` for independent deliveries with probabilities ``q`` (per link),
         on the essential coordinates (``reduced``) or the full state."""
         q = np.asarray(q, dtype=float)
-        A0, B, maps = (self.rA0, self.rB, self.rmaps) if reduced else (self.A0, self.B, self.maps)
+        maps = self.rmaps if reduced else self.maps
         if maps is None:
-            Abar = A0 + np.tensordot(q, B, axes=1)
-            w = q * (1.0 - q)
-            live = [(float(w[e]), *_lowrank(B[e])) for e in range(len(q)) if w[e] > 0]
+            Abar = self.mean(q, reduced=reduced)
+            live = self.terms(q, reduced=reduced)
 
             def apply(P):
                 out = Abar @ P @ Abar.T
@@ -297,7 +378,6 @@ class PatternMaps:
             AP = np.matmul(Ms, P)
             return np.einsum("k,kij,klj->il", ws, AP, Ms, optimize=True)
         return apply_enum
-
 
     @staticmethod
     def _weighted(q, maps):
@@ -430,6 +510,8 @@ class MeanSquare:
                              f"states (more than {MAX_CHAIN_STATES}): not analysed exactly")
         self._cache: dict = {}
         self._stages: int | None = None
+        self._ents: tuple | None = None
+        self._wide: tuple | None = None
 
     @property
     def names(self) -> list:
@@ -449,7 +531,13 @@ class MeanSquare:
             self.loop.delivered = None
 
     def maps(self, h: float, c) -> PatternMaps:
-        """The pattern maps at ``(h, c)`` (``c`` uniform or per follower)."""
+        """The pattern maps at ``(h, c)`` (``c`` uniform or per follower).
+
+        Affine (one deliver call per step carries the analysed links): two passes of the master,
+        the all-lost map ``A0`` and one at all-delivered that also carries, as extra columns of
+        the linear slaves' rows, a unit injection into each analysed entry's delivered value
+        (:meth:`_factors`): ``B_e = C_e R_e`` without a pass per link. Multi-affine: every
+        pattern's map, one pass each."""
         cv = tuple(np.broadcast_to(np.asarray(c, dtype=float), (self.scenario.n_followers,)).tolist())
         key = (float(h), cv)
         got = self._cache.get(key)
@@ -462,34 +550,129 @@ class MeanSquare:
                              f"multi-affine; {2 ** L} patterns exceed the {MAX_PATTERNS} enumerated "
                              "exactly (use Jacobi or fewer lossy links)")
         A0 = self._map(h, cv, np.zeros(L, bool))
-        self._guard_maps(A0.shape[0], L + 1 + (2 ** L if stages > 1 else 0))
-        B = np.stack([self._map(h, cv, np.eye(L, dtype=bool)[e]) - A0 for e in range(L)]) if L else \
-            np.zeros((0,) + A0.shape)
-        A1 = self._map(h, cv, np.ones(L, bool))
-        scale = max(float(np.abs(A1).max()), float(np.abs(A0).max()), 1e-300)
-        err = float(np.abs(A1 - A0 - B.sum(axis=0)).max()) / scale if L else 0.0
-        if stages <= 1:
+        if stages == 1:
+            W = len(self._entries()[0])
+            self._guard_maps(A0.shape[0], 4, W)
+            A1, C, R, cols = self._factors(h, cv)
+            scale = max(float(np.abs(A1).max()), float(np.abs(A0).max()), 1e-300)
+            err = float(np.abs(A1 - A0 - C @ R).max()) / scale
             if err > AFFINE_RTOL:      # the structural argument and the numbers must agree
                 raise RuntimeError(f"the step map should be affine in the deliveries (one stage) but "
                                    f"A(1) - A0 - sum B_e = {err:.3g} (relative)")
-            pm = PatternMaps(self.links, A0, B, True, stages, affine_error=err, names=self.names)
+            pm = PatternMaps(self.links, A0, None, True, stages, affine_error=err, names=self.names,
+                             C=C, R=R, cols=cols)
         else:
-            bits = _bits(L)
-            maps = np.stack([self._map(h, cv, b) for b in bits])
-            pm = PatternMaps(self.links, A0, B, False, stages, maps=maps, affine_error=err, names=self.names)
+            self._guard_maps(A0.shape[0], L + 1 + (2 ** L if stages > 1 else 0))
+            B = np.stack([self._map(h, cv, np.eye(L, dtype=bool)[e]) - A0 for e in range(L)]) if L else \
+                np.zeros((0,) + A0.shape)
+            A1 = self._map(h, cv, np.ones(L, bool))
+            scale = max(float(np.abs(A1).max()), float(np.abs(A0).max()), 1e-300)
+            err = float(np.abs(A1 - A0 - B.sum(axis=0)).max()) / scale if L else 0.0
+            if stages <= 1:
+                pm = PatternMaps(self.links, A0, B, True, stages, affine_error=err, names=self.names)
+            else:
+                bits = _bits(L)
+                maps = np.stack([self._map(h, cv, b) for b in bits])
+                pm = PatternMaps(self.links, A0, B, False, stages, maps=maps, affine_error=err, names=self.names)
         if len(self._cache) > 64:
             self._cache.clear()
         self._cache[key] = pm
         return pm
 
+    def _entries(self):
+        """The link-effect entries of the analysed links (indices into ``LinkEffects.entries``,
+        the same in every execution of the loop) and, per analysed link, the positions of its
+        entries among them."""
+        if self._ents is None:
+            from .orchestrator.run import link_effects
+            fx = link_effects(self.loop.net, self.loop.comm)
+            ents = [] if fx is None else [i for i, e in enumerate(fx.entries) if e.link in self.links]
+            names = [fx.entries[i].link for i in ents] if fx is not None else []
+            cols = tuple(np.array([j for j, nm in enumerate(names) if nm == ln], dtype=np.intp)
+                         for ln in self.links)
+            self._ents = (np.array(ents, dtype=np.intp), cols)
+        return self._ents
+
+    def _factors(self, h: float, cv) -> tuple:
+        """``(A1, C, R, cols)``: one pass of the master at all-delivered on linear slaves whose rows
+        carry ``W`` extra columns, one per analysed entry (``W`` = the analysed links' widths
+        summed). At the one deliver call of the step that carries them, ``R``'s row of an entry
+        is its delivered sample minus its held value (``v - l``, over the seeded cells), and a
+        unit of its extra column is added to the value delivered (to the input bus, times the
+        entry's weight, and to the held value, which the delivery sets): ``C``'s column is how
+        the end of the step responds. Then ``A(theta) = A1 - sum_e (1 - theta_e) C_e R_e``, so
+        ``A0 = A1 - C R`` and ``B_e = C_e R_e`` (checked against the all-lost pass by the caller)."""
+        loop = self.loop
+        ents, cols = self._entries()
+        n, W = len(loop.core), len(ents)
+        slot = {int(i): j for j, i in enumerate(ents)}
+        with loop.lock:
+            ex = self._wide_execution(float(h), cv, n + W)
+            fx = ex.links
+            R = np.zeros((W, n))
+            calls = [0]
+            inner = fx.deliver
+
+            def deliver(k, idx):
+                sub = fx._subset(idx)
+                sel = np.array([i for i in sub if int(i) in slot], dtype=np.intp)
+                before = fx._last[sel].copy()
+                inner(k, idx)
+                if len(sel):
+                    calls[0] += 1
+                    js = np.array([slot[int(i)] for i in sel], dtype=np.intp)
+                    R[js] = fx._last[sel][:, :n] - before[:, :n]
+                    fx._last[sel, n + js] += 1.0
+                    fx._inbus[fx._pos[sel], n + js] += fx._gain[sel]
+            loop.delivered = np.ones(len(self.links), bool)
+            fx.deliver = deliver          # type: ignore[method-assign]
+            try:
+                arrays = loop._arrays(ex)
+                for a in arrays.values():
+                    a[...] = 0.0
+                k = ex.k
+                for j, i in enumerate(loop.core):
+                    key, idx = loop._index(ex, k, i)
+                    arrays[key][idx][j] = 1.0
+                ex.run_until(k + loop.steps)
+                k = ex.k
+                out = np.empty((n, n + W))
+                for j, i in enumerate(loop.core):
+                    key, idx = loop._index(ex, k, i)
+                    out[j] = arrays[key][idx]
+            finally:
+                del fx.deliver
+                loop.delivered = None
+        if calls[0] != 1:
+            raise RuntimeError(f"the analysed links were delivered in {calls[0]} calls of one step, "
+                               "expected 1 (the affine structure)")
+        return out[:, :n], out[:, n:], R, cols
+
+    def _wide_execution(self, h: float, cv, width: int):
+        """The loop's master at ``h`` on slaves of row width ``width`` (kept for the next ``c``)."""
+        from .orchestrator.linear import LinearFollower
+        if self._wide is not None and self._wide[0] == h:
+            ex = self._wide[1]
+            for s, ci in zip([s for s in ex.slaves if isinstance(s, LinearFollower)], cv):
+                s.set_c(ci)
+            return ex
+        if self._wide is not None:
+            self._wide[1].close()
+            self._wide = None
+        ex = self.loop._execution(h, np.asarray(cv, dtype=float), width=width)
+        self._wide = (h, ex)
+        return ex
+
     @staticmethod
-    def _guard_maps(n: int, count: int) -> None:
+    def _guard_maps(n: int, count: int, cols: int = 0) -> None:
         """Refuse (:class:`bipcons.budget.BudgetError`) pattern maps that would not fit: ``count``
-        dense ``n x n`` maps, held about four times over while :class:`PatternMaps` stacks them and
-        spans their essential coordinates (the maps, their stack, the family and its ``hstack``)."""
+        dense ``n x n`` maps (and ``cols`` delivery columns: the factors ``C`` and ``R`` of an
+        affine family and the wide pass that builds them), held about four times over while
+        :class:`PatternMaps` stacks them and spans their essential coordinates (the maps, their
+        stack, the family and its ``hstack``)."""
         from . import budget
-        budget.guard(4.0 * count * n * n * 8, what="the mean-square analysis' pattern maps",
-                     size=f"{count:,} step maps of {n:,} x {n:,}",
+        budget.guard(4.0 * (count * n + 3 * cols) * n * 8, what="the mean-square analysis' pattern maps",
+                     size=f"{count:,} step maps of {n:,} x {n:,}" + (f" and {cols:,} delivery columns" if cols else ""),
                      advice="fewer lossy links (a per-link loss in [communication.links]) or fewer followers")
 
     # ------------------------------------------------------------ numbers
@@ -522,7 +705,7 @@ class MeanSquare:
         (``P = sum_k L^k(I)``; if ``rho >= 1`` the PSD left eigenvector ``Y`` would give
         ``(1 - rho) <Y, P> = tr Y > 0``), one LU on the symmetric matrices."""
         laws = laws or self.laws
-        if laws.schedules or laws.bursts or not self.links:
+        if laws.schedules or laws.bursts or laws.delays or not self.links:
             return self.rho_ms(h, c, laws) >= 1.0
         pm = self.maps(h, c)
         n = pm.dim
@@ -546,7 +729,7 @@ class MeanSquare:
         analysed link, in :attr:`links` order) of joint state ``s``; the start (the state
         before step 0) is joint state 0 for every link (:func:`_freshest_chain`)."""
         laws = laws or self.laws
-        chains = [_freshest_chain(laws.delays[n]) for n in self.links]
+        chains = [_freshest_chain(laws.delays[n], laws.loss.get(n, 0.0)) for n in self.links]
         P = np.ones((1, 1))
         modes = np.zeros((1, 0), dtype=np.intp)
         for Pl, ml in chains:
@@ -646,13 +829,16 @@ class MeanSquare:
         return _radius(apply, pm.dim) ** (1.0 / len(pats))
 
 
-def _freshest_chain(pmf) -> tuple[np.ndarray, np.ndarray]:
-    """The freshest-sample rule of one link with delay pmf ``p_d`` (``d = 0 .. D``, no loss) as
-    a Markov chain: state ``(a, fresh)``, ``a`` the age of the freshest sample arrived (0 .. D),
-    ``fresh``: it arrived at this step. Every sample younger than ``a`` is still in flight, so
+def _freshest_chain(pmf, loss: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The freshest-sample rule of one link with delay pmf ``p_d`` (``d = 0 .. D``) and i.i.d.
+    loss ``p`` of each sample (a lost sample never arrives: its arrival law is ``(1 - p) p_d``
+    at ``d`` and ``p`` at 'never') as a Markov chain: state ``(a, fresh)``, ``a`` the age of the
+    freshest sample arrived (0 .. D), ``fresh``: it arrived at this step. Every sample younger
+    than ``a`` has not arrived (still in flight, or lost), each independently of the others, so
     at the next step the candidates are ages ``0 .. a`` (the new sample and those), each
-    arriving now independently with the hazard ``p_b / P(d >= b)``; the youngest arriving one
-    is the new freshest (mode: its age), else nothing new (mode -1: hold, the age grows by one).
+    arriving now independently with the hazard ``(1 - p) p_b / ((1 - p) P(d >= b) + p)``
+    (``p_b / P(d >= b)`` without loss); the youngest arriving one is the new freshest (mode:
+    its age), else nothing new (mode -1: hold, the age grows by one).
     Returns ``(P, modes)`` over the states ``(0, T), (0, F), (1, T), (1, F), ...`` (state 0,
     ``(0, T)``, is also the start: before step 0 nothing older than sample 0 is pending)."""
     D = pmf.max
@@ -660,7 +846,11 @@ def _freshest_chain(pmf) -> tuple[np.ndarray, np.ndarray]:
     for d, pd in pmf.pmf:
         p[int(d)] += float(pd)
     tail = np.cumsum(p[::-1])[::-1]                  # P(d >= b)
-    haz = np.where(tail > 0, p / np.where(tail > 0, tail, 1.0), 1.0)
+    if loss:                                         # 'never' (lost) joins every tail
+        q = 1.0 - float(loss)
+        haz = (q * p) / (q * tail + float(loss))
+    else:
+        haz = np.where(tail > 0, p / np.where(tail > 0, tail, 1.0), 1.0)
     S = 2 * (D + 1)
     P = np.zeros((S, S))
 

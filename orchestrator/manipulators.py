@@ -123,8 +123,9 @@ class LinkEffects:
       excludes; a step is *closed* when the loss model drops it or the schedule excludes it;
     * fixed delay ``d`` with loss or a schedule: mode ``d`` at open steps, -1 at closed ones;
     * delay pmf: sample ``j`` gets its delay ``d_j`` from the uniforms of
-      ``SeedSequence(seed, spawn_key=(link number, 1))`` and arrives at ``j + d_j`` unless that
-      step is closed (then it never arrives). The receiver uses the freshest sample that has
+      ``SeedSequence(seed, spawn_key=(link number, 1))`` and arrives at ``j + d_j`` unless the
+      loss model drops it (the loss draw of step ``j``, the step it is sent: then it never
+      arrives) or the schedule closes step ``j + d_j``. The receiver uses the freshest sample that has
       arrived (an older one arriving after a fresher one is discarded): at step ``k`` a newer
       sample ``j`` than the one held arriving gives mode ``k - j``; otherwise mode -1 on a link
       with loss or a schedule, ``k - j*`` (``j*`` the freshest arrived, the one held) on one
@@ -284,9 +285,11 @@ class LinkEffects:
             j = kk
             arrive = np.full(B + D, -1, dtype=np.intp)
             arrive[:D] = self._pending[i]
-            np.maximum.at(arrive, j + e.delay_pmf.draw(self._rng_delay[i], B) - k0, j)
+            # the loss draw of step j drops the sample sent at j (it never arrives); a schedule
+            # closes arrival steps (a sample arriving at a closed step is dropped)
+            np.maximum.at(arrive, j + e.delay_pmf.draw(self._rng_delay[i], B) - k0, np.where(lost[i], -1, j))
             self._pending[i] = arrive[B:].copy()
-            got = np.where(closed, -1, arrive[:B])          # arrivals at closed steps are lost
+            got = arrive[:B] if e.schedule is None else np.where(e.schedule.open(kk), arrive[:B], -1)
             after = np.maximum.accumulate(np.maximum(got, self._fresh[i]))
             before = np.concatenate(([self._fresh[i]], after[:-1]))
             self._fresh[i] = int(after[-1])

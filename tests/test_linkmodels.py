@@ -115,12 +115,14 @@ class Given(DelayPMF):
         return out
 
 
-def freshest(delays, closed, K, gated):
-    """The arrival rule by brute force: the mode at each step k from the delays and the closed
-    steps (the contract: the freshest sample arrived; -1 when nothing newer on a gated link)."""
+def freshest(delays, lost, K, gated, closed=None):
+    """The arrival rule by brute force: the mode at each step k from the delays, the lost samples
+    (the loss draw of the step a sample is sent) and the closed (scheduled-out) steps (the
+    contract: the freshest sample arrived; -1 when nothing newer on a gated link)."""
     out, held = [], -1
     for k in range(K):
-        arrived = [j for j in range(k + 1) if j + delays[j] <= k and not closed[j + delays[j]]]
+        arrived = [j for j in range(k + 1) if j + delays[j] <= k and not lost[j]
+                   and not (closed is not None and closed[j + delays[j]])]
         j = max(arrived, default=-1)
         if j > held:
             out.append(k - j)
@@ -151,6 +153,21 @@ def test_the_freshest_sample_rule_against_brute_force(loss):
     delays = pmf.draw(rd, LinkEffects.BLOCK)
     lost = np.random.default_rng(np.random.SeedSequence(11, spawn_key=(0,))).random(LinkEffects.BLOCK) < loss
     np.testing.assert_array_equal(got, freshest(delays, lost, K, gated=loss > 0))
+
+
+def test_the_freshest_sample_rule_with_loss_and_a_schedule_against_brute_force():
+    """Loss drops samples when they are sent, a schedule drops those arriving at its closed steps."""
+    pmf = DelayPMF(((0, 0.4), (1, 0.1), (2, 0.2), (5, 0.3)))
+    sc = Schedule(3, (0, 1))
+    fx = effects(LinkEntry("d.u", "src->d", delay_pmf=pmf, loss=0.3, schedule=sc), seed=12)
+    K = 600
+    got = drawn(fx, K)[:, 0]
+    rd = np.random.default_rng(np.random.SeedSequence(12, spawn_key=(0, 1)))
+    delays = pmf.draw(rd, LinkEffects.BLOCK)
+    lost = np.random.default_rng(np.random.SeedSequence(12, spawn_key=(0,))).random(LinkEffects.BLOCK) < 0.3
+    closed = ~sc.open(np.arange(LinkEffects.BLOCK))
+    np.testing.assert_array_equal(got, freshest(delays, lost, K, gated=True, closed=closed))
+    assert (got == -1).mean() > (got[~closed[:K]] == -1).mean()     # closed steps do hold
 
 
 def test_delay_pmf_age_law():

@@ -333,13 +333,15 @@ def test_mean_square_certificate_refuses_an_unstable_vertex(paper):
     assert not ok and "not mean-square stable" in why
 
 
-def test_delay_pmf_against_monte_carlo_of_the_freshest_sample_rule(paper):
-    """A delay pmf on one actuation link: the exact second moments of the Markov jump system
-    over the freshest-sample chain against 1e5 sequences that draw a delay per sample and apply
-    the rule itself (the freshest arrived sample is used; older late ones are discarded)."""
+@pytest.mark.parametrize("loss", [0.0, 0.4])
+def test_delay_pmf_against_monte_carlo_of_the_freshest_sample_rule(paper, loss):
+    """A delay pmf on one actuation link (with i.i.d. loss of its samples: a lost sample never
+    arrives): the exact second moments of the Markov jump system over the freshest-sample chain
+    against 1e5 sequences that draw a delay (and a loss) per sample and apply the rule itself
+    (the freshest arrived sample is used; older late ones are discarded)."""
     from bipcons.linkmodels import DelayPMF
     pmf = DelayPMF(((0, 0.3), (1, 0.2), (3, 0.5)))
-    ms = Q.MeanSquare(paper, Q.LinkLaws(delays={ACT[0]: pmf}))
+    ms = Q.MeanSquare(paper, Q.LinkLaws(delays={ACT[0]: pmf}, loss={ACT[0]: loss} if loss else {}))
     h, c = H3, C3
     D = pmf.max
     maps = {m: ms.mode_map(h, c, [m]) for m in range(-1, D + 1)}
@@ -354,7 +356,8 @@ def test_delay_pmf_against_monte_carlo_of_the_freshest_sample_rule(paper):
     fresh = np.full(n_seq, -1)                       # the freshest sample arrived
     mc = {}
     for k in range(max(steps)):
-        arrive[:, k % (D + 1)] = k + pmf.draw(rng, n_seq)
+        arrive[:, k % (D + 1)] = np.where(rng.random(n_seq) < loss, -10**9, k + pmf.draw(rng, n_seq)) \
+            if loss else k + pmf.draw(rng, n_seq)
         js = k - np.arange(D + 1)                   # samples k - D .. k (their slots)
         got = np.where(arrive[:, js % (D + 1)] == k, js[None, :], -1).max(axis=1)
         mode = np.where(got > fresh, k - got, -1)
@@ -378,9 +381,25 @@ def test_delay_pmf_against_monte_carlo_of_the_freshest_sample_rule(paper):
         if k in steps:
             m, se = mc[k]
             assert abs(m - np.trace(X.sum(axis=0))) <= 4 * se, (k, m, np.trace(X.sum(axis=0)), se)
-    # pmf {0: 1} is no delay: rho_ms = rho^2
-    one = Q.MeanSquare(paper, Q.LinkLaws(delays={ACT[0]: DelayPMF(((0, 1.0),))}))
-    assert abs(one.rho_ms(h, c) - S.spectral_radius(paper, h, c) ** 2) <= 1e-12
+    # rho_ms is the growth rate of that recursion (late steps: the mean log-growth over a window)
+    logs = []
+    for _ in range(3000):
+        Y = np.einsum("st,sij->tij", P, X)
+        X = np.stack([At @ Y[t] @ At.T for t, At in enumerate(A)])
+        tr = np.trace(X.sum(axis=0))
+        logs.append(np.log(tr))
+        X /= tr
+    growth = float(np.exp(np.mean(logs[-1000:])))
+    assert abs(ms.rho_ms(h, c) - growth) <= 1e-4 * growth     # (a cluster of slow local modes: slow)
+    if loss:
+        # pmf {0: 1} with loss p is i.i.d. loss p on that link (the same law of the modes)
+        one = Q.MeanSquare(paper, Q.LinkLaws(delays={ACT[0]: DelayPMF(((0, 1.0),))}, loss={ACT[0]: loss}))
+        iid = Q.MeanSquare(paper, Q.LinkLaws(loss={ACT[0]: loss}))
+        assert abs(one.rho_ms(h, c) - iid.rho_ms(h, c)) <= 1e-9 * iid.rho_ms(h, c)
+    else:
+        # pmf {0: 1} is no delay: rho_ms = rho^2
+        one = Q.MeanSquare(paper, Q.LinkLaws(delays={ACT[0]: DelayPMF(((0, 1.0),))}))
+        assert abs(one.rho_ms(h, c) - S.spectral_radius(paper, h, c) ** 2) <= 1e-12
     assert ms.rho_ms(h, c) > 0
 
 
@@ -392,7 +411,8 @@ def test_pattern_maps_too_large_are_refused_with_the_estimate(paper):
     budget.set_max_memory(64 * 1024)
     try:
         with pytest.raises(budget.BudgetError, match=r"the mean-square analysis' pattern maps \(\d+ step maps "
-                                                     r"of [\d,]+ x [\d,]+\) would need about .* more than the limit"):
+                                                     r"of [\d,]+ x [\d,]+( and [\d,]+ delivery columns)?\) would need about .* "
+                                                     r"more than the limit"):
             Q.rho_ms(paper, 3e-3, 1.5, loss=0.3)
     finally:
         budget.set_max_memory(None)
