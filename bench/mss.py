@@ -15,7 +15,8 @@ prints the state size, the essential coordinates, the wall time of the pattern m
 * ``pstar``: the critical i.i.d. loss on the actuation links.
 
 ``--maps-only``: the pattern maps alone (two passes of the master and the essential
-coordinates, instead of one pass per link). ``--smoke``: scenarios/n6.toml, every case.
+coordinates, instead of one pass per link). ``--smoke``: scenarios/paper.toml, every case but
+``pstar`` (seconds).
 """
 
 from __future__ import annotations
@@ -39,10 +40,11 @@ def main(argv=None) -> int:
     ap.add_argument("--c", type=float, default=1.0)
     ap.add_argument("--cases", default="all,act,burst,delay,pstar")
     ap.add_argument("--maps-only", action="store_true")
-    ap.add_argument("--smoke", action="store_true", help="scenarios/n6.toml, every case")
+    ap.add_argument("--smoke", action="store_true", help="scenarios/paper.toml, every case but pstar")
     a = ap.parse_args(argv)
     if a.smoke:
-        a.scenario = str(ROOT / "scenarios" / "n6.toml")
+        a.scenario = str(ROOT / "scenarios" / "paper.toml")
+        a.cases = "all,act,burst,delay"
     s = bipcons.load(a.scenario)
     N = s.n_followers
     act = [f"follower{i}->plant{i}" for i in range(1, N + 1)]
