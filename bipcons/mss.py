@@ -1037,7 +1037,7 @@ def worst_case(ms: MeanSquare, h: float, c, *, max_len: int = 6, beam: int = 64,
             v = _norm_bound(red, X)
             if v < up:
                 up, up_from = v, "common quadratic Lyapunov function (SDP, CLARABEL; norm re-checked in numpy)"
-    seq = best_seq[::-1]      # applied first to last
+    seq = best_seq            # applied first to last (a product is built as red[i] @ P: seq[0] acts first)
     sched = {}
     for e, name in enumerate(pm.links):
         sched[name] = Schedule(period=len(seq), deliver=tuple(j for j, i in enumerate(seq) if bits[i][e]))

@@ -100,10 +100,11 @@ def quantized_map(scenario, h: float, c, links, *, settings: S.LoopSettings | No
                          "earlier quantized ones; not analysed (quantize one group of links)")
     pm = ms.maps(h, c)
     names = ms.names
-    A1 = pm.A0 + pm.B.sum(axis=0)
+    B = pm.Bs
+    A1 = pm.A0 + B.sum(axis=0)
     cols, rows, entries = [], [], []
     for e, n in enumerate(ms.links):
-        held = [i for i, nm in enumerate(names) if nm.startswith("last:") and abs(pm.B[e][i, i] + 1.0) < 1e-9]
+        held = [i for i, nm in enumerate(names) if nm.startswith("last:") and abs(B[e][i, i] + 1.0) < 1e-9]
         if not held:
             raise RuntimeError(f"link {n}: no held state found in the step map")
         for i in held:
