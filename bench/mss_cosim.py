@@ -106,7 +106,10 @@ def exact_curve(pm, q, z0, ix, K: int) -> np.ndarray:
 def linear_paths(pm, q, z0, ix, K: int, paths: int, rng) -> np.ndarray:
     """``|delta_k|^2`` of ``paths`` Monte Carlo paths of the switched linear map ``(K + 1, paths)``
     (deliveries i.i.d. with probabilities ``q``; ``B_e`` applied in its low-rank form)."""
-    FG = [Q._lowrank(B) for B in pm.B]
+    if pm.B is None:     # the affine maps as factors B_e = C[:, cols_e] R[cols_e] (bipcons.mss)
+        FG = [(pm.C[:, c], pm.R[c].T) for c in pm.cols]
+    else:
+        FG = [Q._lowrank(B) for B in pm.B]
     A0T = pm.A0.T.copy()
     Z = np.tile(z0, (paths, 1))
     out = np.empty((K + 1, paths))
