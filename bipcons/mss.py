@@ -916,13 +916,7 @@ def critical_loss(scenario, h: float, c, *, links=None, laws: LinkLaws | None = 
     base = laws or LinkLaws()
     top = base.replace_loss(0.5, links)
     ms = MeanSquare(scenario, top, _settings(scenario, settings))
-    f = lambda p: 1.0 if ms.unstable(h, c, base.replace_loss(p, links)) else 0.0  # noqa: E731
-    prev = None
-    for p in scan:
-        if f(float(p)) >= 1.0:
-            return float(p) if prev is None else S._bisect(f, prev, float(p))
-        prev = float(p)
-    return None
+    return critical_loss_of(ms, h, c, base, links, scan)
 
 
 def critical_gain_ms(scenario, h: float, laws: LinkLaws, *, c_min: float = 1e-3, c_max: float = 20.0,
@@ -999,21 +993,8 @@ def worst_case(ms: MeanSquare, h: float, c, *, max_len: int = 6, beam: int = 64,
     bits, maps = pm.all_maps()
     red = _reduced(maps)
     K = len(red)
-    best: float = 0.0
-    best_seq: tuple[int, ...] = (0,)
-    level: list[tuple[tuple[int, ...], np.ndarray]] = [((i,), red[i]) for i in range(K)]
-    for length in range(1, max_len + 1):
-        scored = []
-        for seq, P in level:
-            r = float(np.abs(np.linalg.eigvals(P)).max()) ** (1.0 / length) if P.size else 0.0
-            scored.append((r, seq, P))
-            if r > best + 1e-12:
-                best, best_seq = r, seq
-        if length == max_len:
-            break
-        scored.sort(key=lambda t: -t[0])
-        keep = scored[:beam]
-        level = [(seq + (i,), red[i] @ P) for _, seq, P in keep for i in range(K)]
+    best, best_seq = beam_products(red, max_len=max_len, beam=beam)
+    best_seq = best_seq or (0,)
     # upper bounds
     n = red.shape[1]
     cands = [("identity", np.eye(n))]
@@ -1037,12 +1018,46 @@ def worst_case(ms: MeanSquare, h: float, c, *, max_len: int = 6, beam: int = 64,
             v = _norm_bound(red, X)
             if v < up:
                 up, up_from = v, "common quadratic Lyapunov function (SDP, CLARABEL; norm re-checked in numpy)"
-    seq = best_seq            # applied first to last (a product is built as red[i] @ P: seq[0] acts first)
-    sched = {}
-    for e, name in enumerate(pm.links):
-        sched[name] = Schedule(period=len(seq), deliver=tuple(j for j, i in enumerate(seq) if bits[i][e]))
-    return WorstCase(lower=best, upper=up, upper_from=up_from, schedule=sched, product_length=len(seq),
-                     n_maps=K, wall=time.perf_counter() - t0)
+    return WorstCase(lower=best, upper=up, upper_from=up_from, schedule=schedule_of(best_seq, bits, pm.links),
+                     product_length=len(best_seq), n_maps=K, wall=time.perf_counter() - t0)
+
+
+def beam_products(maps: np.ndarray, *, max_len: int, beam: int, codes=None, full: int = 0):
+    """``(best, seq)``: the largest ``rho(maps[seq[-1]] ... maps[seq[0]])^(1/len(seq))`` found by a
+    beam search over products of length ``<= max_len`` (all of length 1, then the ``beam`` best
+    of each length extended by every map; ``seq[0]`` acts first). With ``codes`` (a bit mask per
+    map) only products whose masks' union is ``full`` count, and the beam keeps half its places
+    for those that cover ``full`` already. ``(0.0, ())`` when no product counts."""
+    K = len(maps)
+    cover = codes is not None
+    code = list(codes) if cover else [0] * K
+    best: float = 0.0
+    best_seq: tuple[int, ...] = ()
+    level: list[tuple[tuple[int, ...], np.ndarray, int]] = [((i,), maps[i], code[i]) for i in range(K)]
+    for length in range(1, max_len + 1):
+        scored = []
+        for seq, P, cov in level:
+            r = float(np.abs(np.linalg.eigvals(P)).max()) ** (1.0 / length) if P.size else 0.0
+            scored.append((r, seq, P, cov))
+            if cov == full and r > best + 1e-12:
+                best, best_seq = r, seq
+        if length == max_len:
+            break
+        scored.sort(key=lambda t: -t[0])
+        if cover:
+            keep = [t for t in scored if t[3] == full][:beam // 2]
+            keep += [t for t in scored if t[3] != full][:beam - len(keep)]
+        else:
+            keep = scored[:beam]
+        level = [(seq + (i,), maps[i] @ P, cov | code[i]) for _, seq, P, cov in keep for i in range(K)]
+    return best, best_seq
+
+
+def schedule_of(seq, bits, links) -> dict:
+    """The periodic schedule (link -> :class:`Schedule`, period ``len(seq)``) that applies the map of
+    pattern ``bits[seq[k]]`` at base step ``k`` (``seq`` in the order the maps act)."""
+    return {name: Schedule(period=len(seq), deliver=tuple(k for k, i in enumerate(seq) if bits[i][e]))
+            for e, name in enumerate(links)}
 
 
 def _sdp_bound(maps, lo: float, hi: float, *, iters: int = 8, kappa: float = 1e4):

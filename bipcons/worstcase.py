@@ -11,7 +11,7 @@ A hold-last-value link that never delivers holds its value for ever (an eigenval
 bracket's lower bound is always at least 1, from a schedule no scenario can run (the schema
 refuses a link that never delivers). This module adds the lower bound over *runnable* schedules,
 those in which every link of the support delivers at least once per period
-(:func:`covering_lower`, a beam search over products like ``worst_case``'s), checks it by the
+(:func:`covering_lower`, ``worst_case``'s beam search over products, :func:`bipcons.mss.beam_products`), checks it by the
 hyper-period analysis of the schedule itself (:meth:`bipcons.mss.MeanSquare.hyper_rho`, the
 maps rebuilt from that schedule: an independent route), and writes it as a scenario file whose
 co-simulation reproduces the growth. ``lower`` (written) is the larger of the two lower bounds.
@@ -49,31 +49,12 @@ def covering_lower(ms: Q.MeanSquare, h: float, c, *, max_len: int = MAX_LEN, bea
     ``A_0`` at base step 0. ``(0.0, {})`` if no product of that length covers every link."""
     pm = ms.maps(h, c)
     bits, maps = pm.all_maps(reduced=True)
-    K, L = len(maps), len(pm.links)
-    full = (1 << L) - 1
-    code = [int(np.sum(b.astype(np.int64) << np.arange(L))) for b in bits]
-    best = 0.0
-    best_seq: tuple[int, ...] = ()
-    level: list[tuple[tuple[int, ...], np.ndarray, int]] = [((i,), maps[i], code[i]) for i in range(K)]
-    for length in range(1, max_len + 1):
-        scored = []
-        for seq, P, cov in level:
-            r = float(np.abs(np.linalg.eigvals(P)).max()) ** (1.0 / length) if P.size else 0.0
-            scored.append((r, seq, P, cov))
-            if cov == full and r > best + 1e-12:
-                best, best_seq = r, seq
-        if length == max_len:
-            break
-        # keep the best of those that cover every link and of those that do not yet
-        scored.sort(key=lambda t: -t[0])
-        keep = [t for t in scored if t[3] == full][:beam // 2]
-        keep += [t for t in scored if t[3] != full][:beam - len(keep)]
-        level = [(seq + (i,), maps[i] @ P, cov | code[i]) for _, seq, P, cov in keep for i in range(K)]
+    L = len(pm.links)
+    codes = [int(np.sum(b.astype(np.int64) << np.arange(L))) for b in bits]
+    best, best_seq = Q.beam_products(maps, max_len=max_len, beam=beam, codes=codes, full=(1 << L) - 1)
     if not best_seq:
         return 0.0, {}
-    T = len(best_seq)
-    return best, {n: Schedule(period=T, deliver=tuple(k for k, i in enumerate(best_seq) if bits[i][e]))
-                  for e, n in enumerate(pm.links)}
+    return best, Q.schedule_of(best_seq, bits, pm.links)
 
 
 def _check_support(laws: Q.LinkLaws) -> None:
