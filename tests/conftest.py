@@ -66,6 +66,37 @@ def cli_inprocess(capsys, monkeypatch):
 _EXIT = {}
 
 
+@pytest.fixture()
+def forced_cosim(monkeypatch):
+    """``forced_cosim(compiled, *args, **kw)``: ``bipcons.cosimulate`` with the master's compiled
+    step forced on (True), off (False) or left to the master (None); returns the result (or the
+    SimulationError) and whether the compiled step ran."""
+    import importlib
+
+    import bipcons
+    from bipcons.errors import SimulationError
+    run_module = importlib.import_module("bipcons.orchestrator.run")
+
+    def cosim(compiled, *args, **kw):
+        real = run_module.algorithm
+        used = []
+
+        def algorithm(net, comm, order=None):
+            algo = real(net, comm, order)
+            algo.compiled = compiled
+            used.append(algo)
+            return algo
+        monkeypatch.setattr(run_module, "algorithm", algorithm)
+        try:
+            out = bipcons.cosimulate(*args, **kw)
+        except SimulationError as e:
+            out = e
+        finally:
+            monkeypatch.setattr(run_module, "algorithm", real)
+        return out, used[0].uses_compiled
+    return cosim
+
+
 def pytest_sessionfinish(session, exitstatus):
     _EXIT["status"] = int(exitstatus)
 

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import bipcons
 from bipcons import scenario, signals
 from bipcons.errors import SimulationError
 
@@ -30,27 +29,6 @@ def paper():
     return scenario.load(ROOT / "scenarios" / "paper.toml")
 
 
-def _cosim(monkeypatch, flag, *args, **kw):
-    """``bipcons.cosimulate`` with the compiled step forced on (True) or off (False); returns
-    the result (or the error) and whether the compiled step ran."""
-    real = run_module.algorithm
-    used = []
-
-    def algorithm(net, comm, order=None):
-        algo = real(net, comm, order)
-        algo.compiled = flag
-        used.append(algo)
-        return algo
-    monkeypatch.setattr(run_module, "algorithm", algorithm)
-    try:
-        out = bipcons.cosimulate(*args, **kw)
-    except SimulationError as e:
-        out = e
-    finally:
-        monkeypatch.setattr(run_module, "algorithm", real)
-    return out, used[0].uses_compiled
-
-
 def _max_difference(a, b) -> float:
     assert len(a.t) == len(b.t) and np.array_equal(a.t, b.t)
     return max(float(np.max(np.abs(getattr(a, s) - getattr(b, s)))) for s in _SERIES
@@ -60,25 +38,25 @@ def _max_difference(a, b) -> float:
 @pytest.mark.parametrize("settings", [dict(), dict(scheme="gauss-seidel"),
                                       dict(feedthrough=False),
                                       dict(scheme="gauss-seidel", feedthrough=False)])
-def test_the_compiled_step_gives_the_same_numbers(paper, fmu_dir, monkeypatch, settings):
-    py, used_py = _cosim(monkeypatch, False, paper, t_end=1.0, fmu_dir=fmu_dir, **settings)
-    co, used_co = _cosim(monkeypatch, True, paper, t_end=1.0, fmu_dir=fmu_dir, **settings)
+def test_the_compiled_step_gives_the_same_numbers(paper, fmu_dir, settings, forced_cosim):
+    py, used_py = forced_cosim(False, paper, t_end=1.0, fmu_dir=fmu_dir, **settings)
+    co, used_co = forced_cosim(True, paper, t_end=1.0, fmu_dir=fmu_dir, **settings)
     assert (used_py, used_co) == (False, True)
     assert _max_difference(py, co) == 0.0
 
 
-def test_the_default_uses_the_compiled_step_where_it_applies(paper, fmu_dir, monkeypatch):
-    _, used = _cosim(monkeypatch, None, paper, t_end=0.01, fmu_dir=fmu_dir)
+def test_the_default_uses_the_compiled_step_where_it_applies(paper, fmu_dir, forced_cosim):
+    _, used = forced_cosim(None, paper, t_end=0.01, fmu_dir=fmu_dir)
     assert used
     delayed = dict(links={"follower1->plant1": {"delay": 2}})
-    _, used = _cosim(monkeypatch, None, paper, t_end=0.01, fmu_dir=fmu_dir, **delayed)
+    _, used = forced_cosim(None, paper, t_end=0.01, fmu_dir=fmu_dir, **delayed)
     assert not used          # link effects: the Python step
     with pytest.raises(ValueError, match="compiled step needs FMU slaves without link effects"):
-        _cosim(monkeypatch, True, paper, t_end=0.01, fmu_dir=fmu_dir, **delayed)
+        forced_cosim(True, paper, t_end=0.01, fmu_dir=fmu_dir, **delayed)
 
 
 @pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel"])
-def test_a_refused_step_fails_the_same_way(paper, fmu_dir, monkeypatch, scheme):
+def test_a_refused_step_fails_the_same_way(paper, fmu_dir, monkeypatch, scheme, forced_cosim):
     """theta0 = 1.7e308 on the leader (the divergence bound out of the way): a follower's gain
     would overflow and it refuses its step with fmi2Discard, in the middle of the master's
     step loop; both steps stop there with the same message and the same samples."""
@@ -89,10 +67,10 @@ def test_a_refused_step_fails_the_same_way(paper, fmu_dir, monkeypatch, scheme):
         net.instances[0].parameters.update({"theta0[1,1]": 1.7e308, "theta0[2,1]": 1.7e308})
         return net
     monkeypatch.setattr(run_module, "network", huge)
-    py, _ = _cosim(monkeypatch, False, paper, t_end=0.2, fmu_dir=fmu_dir, scheme=scheme,
-                   output_interval=1e-3, divergence_bound=1e308)
-    co, used = _cosim(monkeypatch, True, paper, t_end=0.2, fmu_dir=fmu_dir, scheme=scheme,
-                      output_interval=1e-3, divergence_bound=1e308)
+    py, _ = forced_cosim(False, paper, t_end=0.2, fmu_dir=fmu_dir, scheme=scheme,
+                           output_interval=1e-3, divergence_bound=1e308)
+    co, used = forced_cosim(True, paper, t_end=0.2, fmu_dir=fmu_dir, scheme=scheme,
+                                output_interval=1e-3, divergence_bound=1e308)
     assert used and isinstance(py, SimulationError) and isinstance(co, SimulationError)
     assert str(co) == str(py)
     assert "(fmi2DoStep) returned fmi2Discard: " in str(co) and "step refused" in str(co)

@@ -254,31 +254,6 @@ def test_past_the_first_step_the_loader_steps_the_slave_and_any_other_outcome_is
 _SERIES = None
 
 
-def _cosim(monkeypatch, compiled, *args, **kw):
-    """``bipcons.cosimulate`` with the compiled step forced on/off; (result or error, used it)."""
-    import importlib
-
-    import bipcons
-    from bipcons.errors import SimulationError
-    run_module = importlib.import_module("bipcons.orchestrator.run")
-    real = run_module.algorithm
-    used = []
-
-    def algorithm(net, comm, order=None):
-        algo = real(net, comm, order)
-        algo.compiled = compiled
-        used.append(algo)
-        return algo
-    monkeypatch.setattr(run_module, "algorithm", algorithm)
-    try:
-        out = bipcons.cosimulate(*args, **kw)
-    except SimulationError as e:
-        out = e
-    finally:
-        monkeypatch.setattr(run_module, "algorithm", real)
-    return out, used[0].uses_compiled
-
-
 def _same(a, b) -> float:
     assert np.array_equal(a.t, b.t) and len(a.t) > 1
     assert set(a.series) == set(b.series)
@@ -292,30 +267,30 @@ def run_cache(fmi3_fmu_cache):
 
 @pytest.mark.parametrize("settings", [dict(), dict(scheme="gauss-seidel"), dict(feedthrough=False),
                                       dict(scheme="gauss-seidel", feedthrough=False)])
-def test_fmi3_run_equals_the_fmi2_run_python_and_compiled_step(paper_scenario, run_cache, monkeypatch, settings):
+def test_fmi3_run_equals_the_fmi2_run_python_and_compiled_step(paper_scenario, run_cache, settings, forced_cosim):
     """The FMI 3.0 FMUs through fmpy.fmi3 give the FMI 2.0 run's numbers to the bit, with the
     Python step (the default settings) and with the compiled step (which steps both versions)."""
-    two, used2 = _cosim(monkeypatch, False, paper_scenario, t_end=0.5, fmu_dir=run_cache, **settings)
-    three_c, used3c = _cosim(monkeypatch, True, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3, **settings)
+    two, used2 = forced_cosim(False, paper_scenario, t_end=0.5, fmu_dir=run_cache, **settings)
+    three_c, used3c = forced_cosim(True, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3, **settings)
     assert (used2, used3c) == (False, True)
     assert _same(two, three_c) == 0.0
     if not settings:
-        three, used3 = _cosim(monkeypatch, False, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3)
+        three, used3 = forced_cosim(False, paper_scenario, t_end=0.5, fmu_dir=run_cache, fmi=3)
         assert not used3 and _same(two, three) == 0.0
     assert three_c.meta["fmi"] == 3 and all(v.endswith("_fmi3") for v in three_c.meta["fmus"].values())
     assert "fmi" not in two.meta
 
 
 @pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel"])
-def test_fmi3_run_with_delay_and_loss_equals_fmi2(paper_scenario, run_cache, monkeypatch, scheme):
+def test_fmi3_run_with_delay_and_loss_equals_fmi2(paper_scenario, run_cache, scheme, forced_cosim):
     kw = dict(t_end=0.5, fmu_dir=run_cache, scheme=scheme, delay=2, loss=0.3, seed=7)
-    two, _ = _cosim(monkeypatch, None, paper_scenario, **kw)
-    three, _ = _cosim(monkeypatch, None, paper_scenario, fmi=3, **kw)
+    two, _ = forced_cosim(None, paper_scenario, **kw)
+    three, _ = forced_cosim(None, paper_scenario, fmi=3, **kw)
     assert two.meta["samples_lost"] == three.meta["samples_lost"] > 0
     assert _same(two, three) == 0.0
 
 
-def test_a_refused_fmi3_step_fails_as_the_fmi2_one_in_fmi3_names(paper_scenario, run_cache, monkeypatch):
+def test_a_refused_fmi3_step_fails_as_the_fmi2_one_in_fmi3_names(paper_scenario, run_cache, monkeypatch, forced_cosim):
     """theta0 = 1.7e308: a follower refuses its step (fmi3Discard) in both steps, with the FMI
     2.0 run's message in FMI 3.0 names and the same partial results."""
     import importlib
@@ -328,9 +303,9 @@ def test_a_refused_fmi3_step_fails_as_the_fmi2_one_in_fmi3_names(paper_scenario,
         return net
     monkeypatch.setattr(run_module, "network", huge)
     kw = dict(t_end=0.2, fmu_dir=run_cache, output_interval=1e-3, divergence_bound=1e308)
-    two, _ = _cosim(monkeypatch, False, paper_scenario, **kw)
-    py, _ = _cosim(monkeypatch, False, paper_scenario, fmi=3, **kw)
-    co, used = _cosim(monkeypatch, True, paper_scenario, fmi=3, **kw)
+    two, _ = forced_cosim(False, paper_scenario, **kw)
+    py, _ = forced_cosim(False, paper_scenario, fmi=3, **kw)
+    co, used = forced_cosim(True, paper_scenario, fmi=3, **kw)
     assert used and str(py) == str(co)
     assert "(fmi3DoStep) returned fmi3Discard: " in str(co) and "step refused" in str(co)
     assert str(co).replace("fmi3", "fmi2") == str(two).replace("fmi3", "fmi2")
@@ -349,10 +324,10 @@ def test_run_cli_fmi3(tmp_path, paper_scenario, cli_inprocess, run_cache):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel"])
-def test_six_followers_fmi3_equals_fmi2(root, run_cache, monkeypatch, scheme):
+def test_six_followers_fmi3_equals_fmi2(root, run_cache, scheme, forced_cosim):
     """The six-follower scenario of tests/hosts (other shapes, more neighbour slots)."""
     from bipcons.scenario import load
     six = load(root / "tests" / "hosts" / "six.toml")
-    two, _ = _cosim(monkeypatch, None, six, t_end=0.5, fmu_dir=run_cache, scheme=scheme)
-    three, _ = _cosim(monkeypatch, None, six, t_end=0.5, fmu_dir=run_cache, scheme=scheme, fmi=3)
+    two, _ = forced_cosim(None, six, t_end=0.5, fmu_dir=run_cache, scheme=scheme)
+    three, _ = forced_cosim(None, six, t_end=0.5, fmu_dir=run_cache, scheme=scheme, fmi=3)
     assert _same(two, three) == 0.0
