@@ -45,7 +45,7 @@ from ..errors import BuildError
 from ..outdir import write_atomic
 from . import build as b2
 from . import loader
-from .fmudoc import UNITS
+from .fmudoc import UNITS, add_units_and_experiment
 from .modeldesc import attribute, child
 
 __all__ = ["build", "MODULE"]
@@ -167,16 +167,6 @@ def patch_model_description(data: bytes, spec, core_class, *, loader: bool = Fal
         name = attribute(by_vr[int(attribute(el, "valueReference"))], "name")
         prefixes = feedthrough.get(name, ())
         el.set("dependencies", " ".join(str(vr) for vr, n in inputs if any(_matches(n, p) for p in prefixes)))
-    children = list(root)
-    if used and root.find("UnitDefinitions") is None:
-        ud = ET.Element("UnitDefinitions")
-        for unit in sorted(used):
-            u = ET.SubElement(ud, "Unit", name=unit)
-            ET.SubElement(u, "BaseUnit", s="-1" if unit == "1/s" else "0")
-        root.insert(children.index(cs) + 1, ud)
-    if spec.experiment and root.find("DefaultExperiment") is None:
-        start, stop, step = spec.experiment
-        de = ET.Element("DefaultExperiment", startTime=repr(start), stopTime=repr(stop), stepSize=repr(step))
-        root.insert(list(root).index(child(root, "ModelVariables")), de)
+    add_units_and_experiment(root, used, spec)
     ET.indent(root, space="  ")
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True)

@@ -52,6 +52,23 @@ EQUATIONS = {
 }
 
 
+def add_units_and_experiment(root, used, spec) -> None:
+    """Into a model description (FMI 2.0 or 3.0): the ``UnitDefinitions`` of the units ``used``
+    (after ``CoSimulation``) and the spec's ``DefaultExperiment`` (before ``ModelVariables``),
+    each unless already there."""
+    if used and root.find("UnitDefinitions") is None:
+        ud = ET.Element("UnitDefinitions")
+        for unit in sorted(used):
+            u = ET.SubElement(ud, "Unit", name=unit)
+            ET.SubElement(u, "BaseUnit", s="-1" if unit == "1/s" else "0")
+        root.insert(list(root).index(child(root, "CoSimulation")) + 1, ud)
+    if spec.experiment and root.find("DefaultExperiment") is None:
+        start, stop, step = spec.experiment
+        de = ET.Element("DefaultExperiment", startTime=repr(start), stopTime=repr(stop),
+                        stepSize=repr(step))
+        root.insert(list(root).index(child(root, "ModelVariables")), de)
+
+
 def annotate(data: bytes, spec, *, loader: bool = False) -> bytes:
     """Add units (with their UnitDefinitions) and the spec's DefaultExperiment; with ``loader``
     the model description says that the binary is the bipcons loader."""
@@ -63,18 +80,7 @@ def annotate(data: bytes, spec, *, loader: bool = False) -> bytes:
         if unit and real is not None:
             real.set("unit", unit)
             used.add(unit)
-    children = list(root)
-    if used and root.find("UnitDefinitions") is None:
-        ud = ET.Element("UnitDefinitions")
-        for unit in sorted(used):
-            u = ET.SubElement(ud, "Unit", name=unit)
-            ET.SubElement(u, "BaseUnit", s="-1" if unit == "1/s" else "0")
-        root.insert(children.index(child(root, "CoSimulation")) + 1, ud)
-    if spec.experiment and root.find("DefaultExperiment") is None:
-        start, stop, step = spec.experiment
-        de = ET.Element("DefaultExperiment", startTime=repr(start), stopTime=repr(stop),
-                        stepSize=repr(step))
-        root.insert(list(root).index(child(root, "ModelVariables")), de)
+    add_units_and_experiment(root, used, spec)
     if loader:
         root.set("generationTool", f"{root.get('generationTool', 'PythonFMU')} + the bipcons loader")
     ET.indent(root, space="  ")
