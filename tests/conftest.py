@@ -97,6 +97,34 @@ def forced_cosim(monkeypatch):
     return cosim
 
 
+@pytest.fixture(scope="session")
+def compile_host(tmp_path_factory):
+    """``compile_host(name)``: the C program ``tests/hosts/<name>.c`` compiled once per session with
+    the machine's C compiler against FMPy's FMI headers, warnings as errors (skips without a
+    compiler)."""
+    import subprocess
+
+    import fmpy
+
+    from bipcons.fmus import loader
+    cc = loader.compiler()
+    if cc is None:
+        pytest.skip("no C compiler")
+    out = tmp_path_factory.mktemp("programs")
+    headers = Path(fmpy.__file__).parent / "c-code"
+    built: dict = {}
+
+    def compile_(name: str) -> Path:
+        if name not in built:
+            cmd = [cc, "-O2", "-Wall", "-Wextra", "-Werror", "-I", str(headers),
+                   str(Path(__file__).resolve().parent / "hosts" / f"{name}.c"), "-o", str(out / name), "-ldl"]
+            p = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            assert p.returncode == 0, p.stderr
+            built[name] = out / name
+        return built[name]
+    return compile_
+
+
 def pytest_sessionfinish(session, exitstatus):
     _EXIT["status"] = int(exitstatus)
 

@@ -23,18 +23,8 @@ HOSTS = Path(__file__).resolve().parent / "hosts"
 
 
 @pytest.fixture(scope="module")
-def programs(tmp_path_factory):
-    import fmpy
-    cc = loader.compiler()
-    out = tmp_path_factory.mktemp("programs3")
-    headers = Path(fmpy.__file__).parent / "c-code"
-    built = {}
-    for name in ("fmi3_calls", "fmi2_calls"):
-        p = subprocess.run([cc, "-O2", "-Wall", "-Wextra", "-Werror", "-I", str(headers), str(HOSTS / f"{name}.c"),
-                            "-o", str(out / name), "-ldl"], capture_output=True, text=True, check=False)
-        assert p.returncode == 0, p.stderr
-        built[name] = out / name
-    return built
+def programs(compile_host):
+    return {name: compile_host(name) for name in ("fmi3_calls", "fmi2_calls")}
 
 
 def _unpack(fmu: Path, dest: Path):

@@ -65,23 +65,10 @@ def six_archive(six_scenario, fmu_dir, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def programs(tmp_path_factory):
+def programs(compile_host):
     """The C programs of tests/hosts, compiled with the machine's C compiler (warnings are
     errors)."""
-    import fmpy
-    cc = loader.compiler()
-    if cc is None:
-        pytest.skip("no C compiler")
-    out = tmp_path_factory.mktemp("programs")
-    headers = Path(fmpy.__file__).parent / "c-code"
-    built = {}
-    for name in ("fmi2_host", "fmi2_calls"):
-        cmd = [cc, "-O2", "-Wall", "-Wextra", "-Werror", "-I", str(headers), str(HOSTS / f"{name}.c"),
-               "-o", str(out / name), "-ldl"]
-        p = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        assert p.returncode == 0, p.stderr
-        built[name] = out / name
-    return built
+    return {name: compile_host(name) for name in ("fmi2_host", "fmi2_calls")}
 
 
 def _extract(fmu: Path, dest: Path):
