@@ -355,57 +355,15 @@ def guard_sdp(cones, *, what: str, advice: str = "use a smaller problem or anoth
 
 
 # --------------------------------------------------------------------------- BLAS threads
-#: the set/get functions of the OpenBLAS builds numpy and scipy load (each wheel bundles one)
-_OPENBLAS_NAMES = ("scipy_openblas_{}64_", "scipy_openblas_{}", "openblas_{}")
-
-
-def _openblas_libraries() -> list:
-    """``(get, set)`` of every OpenBLAS loaded in this process (none found: an empty list)."""
-    import ctypes
-    try:
-        paths = sorted({line.split()[-1] for line in Path("/proc/self/maps").read_text().splitlines()
-                        if "openblas" in line.rsplit("/", 1)[-1].lower() and line.split()[-1].startswith("/")})
-    except OSError:
-        return []
-    out = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for pattern in _OPENBLAS_NAMES:
-            get = getattr(lib, pattern.format("get_num_threads"), None)
-            put = getattr(lib, pattern.format("set_num_threads"), None)
-            if get is not None and put is not None:
-                get.restype = ctypes.c_int
-                put.argtypes = [ctypes.c_int]
-                out.append((get, put))
-                break
-    return out
-
-
-class blas_threads:
+def blas_threads(n: int = 1):
     """``with blas_threads(1): ...``: OpenBLAS (numpy's and scipy's) on ``n`` threads inside the
     block, its own count restored after it. For the dense work of the small-gain certificate at
     N > 8 (matrices of a few hundred rows): on this 2-core machine shared with other work,
     OpenBLAS's two threads made a Schur form of 250 x 250 take 0.5-2.4 s against 0.15 s on one
-    (load 10, 25 December 2026), the certificate's time being mostly such decompositions. Where no
-    OpenBLAS is found (another BLAS), nothing changes."""
-
-    def __init__(self, n: int = 1):
-        self.n = int(n)
-        self.saved: list = []
-
-    def __enter__(self):
-        import numpy  # noqa: F401  (its BLAS loaded before it is looked for)
-        import scipy.linalg  # noqa: F401
-        for get, put in _openblas_libraries():
-            self.saved.append((put, int(get())))
-            put(self.n)
-        return self
-
-    def __exit__(self, *exc):
-        for put, n in self.saved:
-            put(n)
-        self.saved = []
-        return False
+    (load 10, 25 December 2026), the certificate's time being mostly such decompositions. threadpoolctl's
+    ``threadpool_limits`` on the BLAS libraries loaded (numpy's and scipy's loaded first); where no
+    BLAS it knows is loaded, nothing changes."""
+    import numpy  # noqa: F401  (its BLAS loaded before the limits are set)
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+    return threadpool_limits(limits=int(n), user_api="blas")

@@ -234,11 +234,41 @@ def test_the_modal_fault_rows_are_the_loops(n12):
     assert np.abs(rows - loop).max() < 1e-10 * max(np.abs(loop).max(), 1.0)
 
 
+#: the get/set functions of the OpenBLAS builds numpy and scipy load (each wheel bundles one): the
+#: test's own view of the thread counts, beside threadpoolctl's that budget.blas_threads uses
+_OPENBLAS_NAMES = ("scipy_openblas_{}64_", "scipy_openblas_{}", "openblas_{}")
+
+
+def _openblas_libraries() -> list:
+    """``(get, set)`` of every OpenBLAS loaded in this process (none found: an empty list)."""
+    import ctypes
+    try:
+        paths = sorted({line.split()[-1] for line in Path("/proc/self/maps").read_text().splitlines()
+                        if "openblas" in line.rsplit("/", 1)[-1].lower() and line.split()[-1].startswith("/")})
+    except OSError:
+        return []
+    out = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for pattern in _OPENBLAS_NAMES:
+            get = getattr(lib, pattern.format("get_num_threads"), None)
+            put = getattr(lib, pattern.format("set_num_threads"), None)
+            if get is not None and put is not None:
+                get.restype = ctypes.c_int
+                put.argtypes = [ctypes.c_int]
+                out.append((get, put))
+                break
+    return out
+
+
 def test_blas_threads_sets_and_restores_the_openblas_thread_count():
     """Inside the block every OpenBLAS loaded (numpy's and scipy's) reports one thread; after it,
     the count it had; a product computed inside equals numpy's outside (to rounding)."""
     import scipy.linalg  # noqa: F401  (scipy's OpenBLAS loaded)
-    libs = budget._openblas_libraries()
+    libs = _openblas_libraries()
     if not libs:
         pytest.skip("no OpenBLAS loaded (another BLAS)")
     before = [int(get()) for get, _ in libs]
