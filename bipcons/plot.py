@@ -54,8 +54,35 @@ def _axes(ax, n: int, *, size=(8, 2.4)):
     return axes[0].figure, axes
 
 
-def _panels(result, n: int, title: str, ax):
-    fig, axes = _axes(ax, n)
+#: Above this many followers the figures of a run name groups, not followers, in their legends
+#: (a legend of 50 or 200 mathtext entries is unreadable and took most of ``report``'s 5 min at
+#: N = 200), and Figure 3 lays its panels out in :data:`GRID_COLUMNS` columns.
+LEGEND_FOLLOWERS = 12
+GRID_COLUMNS = 5
+
+
+def _many(result) -> bool:
+    return result.n_followers > LEGEND_FOLLOWERS
+
+
+def _label(result, i: int, each: str, group: str) -> str | None:
+    """``each`` for follower ``i`` in a small network; in a large one ``group`` on the first only."""
+    if not _many(result):
+        return each
+    return group if i == 0 else None
+
+
+def _panels(result, n: int, title: str, ax, *, columns: int = 1):
+    if ax is None and columns > 1:
+        rows = -(-n // columns)
+        fig, grid = pyplot().subplots(rows, columns, figsize=(3.2 * columns, 1.6 * rows),
+                                      sharex=True, squeeze=False)
+        axes = list(grid.ravel())
+        for a in axes[n:]:
+            a.set_visible(False)
+        axes = axes[:n]
+    else:
+        fig, axes = _axes(ax, n)
     text = f"{title} — {result.meta.get('scenario', '')} ({result.meta.get('engine', '')})"
     if ax is None:
         fig.suptitle(text)
@@ -75,8 +102,15 @@ def states(result, *, ax=None):
     for k, a in enumerate(axes):
         a.plot(result.t, result.x0[:, k], "k-", lw=2, label="$x_0$")
         a.plot(result.t, -result.x0[:, k], "k--", lw=1, label="$-x_0$")
-        for i in range(result.n_followers):
-            a.plot(result.t, result.x[:, i, k], lw=1, label=f"$x_{{{i + 1}}}$ (d={result.d[i]:+d})")
+        if _many(result):
+            for d, colour in ((1, "C0"), (-1, "C1")):
+                group = np.flatnonzero(np.asarray(result.d) == d)
+                for j, i in enumerate(group):
+                    a.plot(result.t, result.x[:, i, k], lw=0.6, color=colour, alpha=0.6,
+                           label=f"$x_i$, d = {d:+d} ({len(group)} followers)" if j == 0 else None)
+        else:
+            for i in range(result.n_followers):
+                a.plot(result.t, result.x[:, i, k], lw=1, label=f"$x_{{{i + 1}}}$ (d={result.d[i]:+d})")
         a.set_ylabel(f"component {k + 1}")
     axes[0].legend(ncol=3, fontsize=7, loc="upper right")
     return fig
@@ -84,12 +118,21 @@ def states(result, *, ax=None):
 
 def faults(result, *, ax=None):
     """Figure 3: actuator faults f_i and their estimates fh_i, per follower."""
-    fig, axes = _panels(result, result.n_followers, "Fig. 3: faults and their estimates", ax)
+    many = _many(result)
+    fig, axes = _panels(result, result.n_followers, "Fig. 3: faults and their estimates", ax,
+                        columns=GRID_COLUMNS if many else 1)
     for i, a in enumerate(axes):
         for k in range(result.f.shape[2]):
-            a.plot(result.t, result.f[:, i, k], "k-", lw=1.5, label=f"$f_{{{i + 1}}}$")
-            a.plot(result.t, result.fh[:, i, k], "r--", lw=1, label=f"$\\hat f_{{{i + 1}}}$")
-        a.legend(fontsize=7, loc="upper right")
+            first = k == 0
+            a.plot(result.t, result.f[:, i, k], "k-", lw=1.5,
+                   label=_label(result, i, f"$f_{{{i + 1}}}$", "$f_i$") if first or not many else None)
+            a.plot(result.t, result.fh[:, i, k], "r--", lw=1,
+                   label=_label(result, i, f"$\\hat f_{{{i + 1}}}$", "$\\hat f_i$") if first or not many else None)
+        if many:
+            a.set_title(f"follower {i + 1}", fontsize=7)
+            a.tick_params(labelsize=6)
+        if not many or i == 0:
+            a.legend(fontsize=7, loc="upper right")
     return fig
 
 
@@ -100,7 +143,9 @@ def leader_estimates(result, *, ax=None):
     for k, a in enumerate(axes):
         a.plot(result.t, result.x0[:, k], "k-", lw=2, label="$x_0$")
         for i in range(result.n_followers):
-            a.plot(result.t, result.xh0[:, i, k], "--", lw=1, label=f"$\\hat x_{{0,{i + 1}}}$")
+            a.plot(result.t, result.xh0[:, i, k], "--", lw=1,
+                   label=_label(result, i, f"$\\hat x_{{0,{i + 1}}}$",
+                                f"$\\hat x_{{0,i}}$, i = 1..{result.n_followers}"))
         a.set_ylabel(f"component {k + 1}")
     axes[0].legend(ncol=3, fontsize=7, loc="upper right")
     return fig
@@ -110,7 +155,8 @@ def _errors(result, err, title, sym, ax):
     fig, axes = _panels(result, err.shape[2], title, ax)
     for k, a in enumerate(axes):
         for i in range(result.n_followers):
-            a.plot(result.t, err[:, i, k], lw=1, label=f"${sym}{i + 1}}}$")
+            a.plot(result.t, err[:, i, k], lw=1,
+                   label=_label(result, i, f"${sym}{i + 1}}}$", f"${sym}i}}$, i = 1..{result.n_followers}"))
         a.set_ylabel(f"component {k + 1}")
     axes[0].legend(ncol=4, fontsize=7, loc="upper right")
     return fig

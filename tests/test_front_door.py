@@ -113,6 +113,8 @@ def test_simresult_methods(paper, tmp_path):
     matplotlib.use("Agg")
     fig = r.plot("states")
     assert len(fig.axes) == 2
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()][2:] == \
+        [f"$x_{{{i + 1}}}$ (d={d:+d})" for i, d in enumerate(r.d)]     # four followers: one entry each
     with pytest.raises(ValueError, match="unknown figure 'nope'"):
         r.plot("nope")
     path = r.write(tmp_path)

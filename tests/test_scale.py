@@ -145,6 +145,30 @@ def test_fifty_followers_cosimulate_for_a_tenth_of_a_second(n50):
     from bipcons import cosimulate
     r = cosimulate(n50, t_end=0.1)
     assert r.status == "complete" and np.all(np.isfinite(r.x))
+    _figures_of_many_followers_name_groups(r)
+
+
+def _figures_of_many_followers_name_groups(r):
+    """Above plot.LEGEND_FOLLOWERS the legends name the two groups (d = +1 / -1, with their sizes
+    counted from r.d), not 50 followers, and Figure 3 lays its 50 panels out in a grid; every
+    follower is still drawn."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from bipcons import plot
+    d = np.asarray(r.d)
+    fig = plot.states(r)
+    a = fig.axes[0]
+    assert len(a.lines) == 2 + 50
+    labels = [t.get_text() for t in a.get_legend().get_texts()]
+    assert labels == ["$x_0$", "$-x_0$", f"$x_i$, d = +1 ({int((d == 1).sum())} followers)",
+                      f"$x_i$, d = -1 ({int((d == -1).sum())} followers)"]
+    fig3 = plot.faults(r)
+    shown = [a for a in fig3.axes if a.get_visible()]
+    assert len(shown) == 50 and len({round(a.get_position().x0, 3) for a in shown}) == plot.GRID_COLUMNS
+    assert sum(a.get_legend() is not None for a in shown) == 1
+    fig5 = plot.leader_errors(r)
+    assert [t.get_text() for t in fig5.axes[0].get_legend().get_texts()] == ["$e_{x0,i}$, i = 1..50"]
+    plot.pyplot().close("all")
 
 
 @pytest.mark.slow
