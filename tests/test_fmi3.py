@@ -250,6 +250,95 @@ def test_past_the_first_step_the_loader_steps_the_slave_and_any_other_outcome_is
         front._step_fast = real
 
 
+def test_the_loader_gets_and_sets_through_the_core_and_any_other_outcome_is_pythonfmu3s(
+        tmp_path, fmi3_fmu_cache):
+    """From initialization mode on, fmi3GetFloat64/fmi3SetFloat64 are the loader's own calls of
+    the core's get_real/set_real with the element list Front._io_elements gave (asked once per
+    list; the parameter set in the instantiated state goes through pythonfmu3's wrapper): the
+    numbers and statuses of the same calls all through pythonfmu3's wrapper (every list refused to
+    the loader), bit for bit. A set that queues a message is answered by pythonfmu3's call (the
+    message relayed once, nothing set twice); a get that raises too: fmi3Fatal with the slave's
+    message in FMI 3.0 names, nothing read twice, and the instance freed without a crash."""
+    import sys
+
+    import fmpy
+    from fmpy.fmi3 import FMU3Slave, fmi3Float64, fmi3ValueReference
+    path = build_fmu(FMUSpec("plant", (2, 1, 2, 1), fmi=3), fmi3_fmu_cache)
+    md = fmpy.read_model_description(str(path))
+    ident = md.coSimulation.modelIdentifier
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    messages: list = []
+    asked: list = []          # (instance, value references) Front._io_elements was asked for
+    lists: set = set()        # ids of the lists it gave (the loader keeps them alive)
+    calls: list = []          # (instance, "get"/"set", with a list the loader was given)
+    trigger = {"warn": False, "fail": False}
+
+    def run(name):
+        unzip = fmpy.extract(str(path), unzipdir=str(tmp_path / name))
+        fmu = FMU3Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=ident, instanceName=name)
+        fmu.instantiate(logMessage=lambda env, status, cat, msg: messages.append((name, status, msg.decode())))
+        fmu.setFloat64([vr["x_init"]], [2.0, -1.0])
+        fmu.enterInitializationMode(startTime=0.0)
+        fmu.exitInitializationMode()
+        get, put = fmu._functions["fmi3GetFloat64"], fmu._functions["fmi3SetFloat64"]
+        ins, outs = (fmi3ValueReference * 2)(vr["u"], vr["f"]), (fmi3ValueReference * 2)(vr["y"], vr["x"])
+        out = []
+        for k in range(6):
+            trigger["warn"], trigger["fail"] = k == 2, k == 4
+            st_set = put(fmu.component, ins, 2, (fmi3Float64 * 2)(0.1 * k, -0.2 + 0.05 * k), 2)
+            fmu.doStep(k * 0.01, 0.01)
+            values = (fmi3Float64 * 4)()
+            st_get = get(fmu.component, outs, 2, values, 4)
+            out.append((st_set, st_get, list(values) if st_get == 0 else None))
+            if st_get > 1:
+                break
+        trigger["fail"] = False
+        fmu.freeInstance()
+        return out
+
+    run("a")                                  # the FMU's module imported
+    front, core = sys.modules[ident]._Front, sys.modules[ident]._Core
+    real = front._io_elements, core.get_real, core.set_real
+
+    def io_elements(self, vrs):
+        els = real[0](self, vrs)
+        asked.append((self.instance_name, list(vrs)))
+        lists.add(id(els))
+        return els
+
+    def get_real(self, vrs):
+        calls.append((self.instance_name, "get", id(vrs) in lists))
+        if trigger["fail"]:
+            raise ValueError(f"{self.instance_name}: fmi2GetReal: made to fail (test)")
+        return real[1](self, vrs)
+
+    def set_real(self, vrs, values):
+        calls.append((self.instance_name, "set", id(vrs) in lists))
+        if trigger["warn"]:
+            self.log(f"{self.instance_name}: fmi2SetReal: a warning (test)", 1)
+        return real[2](self, vrs, values)
+    try:
+        core.get_real, core.set_real = get_real, set_real
+        front._io_elements = lambda self, vrs: None        # every call through pythonfmu3's wrapper
+        plain = run("p")
+        front._io_elements = io_elements
+        fast = run("b")
+    finally:
+        front._io_elements, core.get_real, core.set_real = real
+    assert fast == plain and len(fast) == 5
+    assert [o[:2] for o in fast] == [(0, 0)] * 4 + [(0, 4)]            # the raising get: fmi3Fatal
+    assert asked == [("b", [vr["u"], vr["f"]]), ("b", [vr["y"], vr["x"]])]
+    # each host call reached the core once: through pythonfmu3's wrapper in the plain run, the
+    # loader's own call in the other (but x_init, set in the instantiated state)
+    assert [c for c in calls if c[0] == "p"] == [("p", "set", False)] + [("p", "set", False), ("p", "get", False)] * 5
+    assert [c for c in calls if c[0] == "b"] == [("b", "set", False)] + [("b", "set", True), ("b", "get", True)] * 5
+    for name in "pb":
+        mine = [(st, m) for n, st, m in messages if n == name]
+        assert [st for st, m in mine if "a warning (test)" in m] == [1]
+        assert any(st == 4 and "fmi3GetFloat64: made to fail (test)" in m for st, m in mine)
+        assert not any("fmi2" in m for _, m in mine)
+
+
 # --------------------------------------------------------------------------- the master (item 2)
 _SERIES = None
 

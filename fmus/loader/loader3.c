@@ -30,6 +30,18 @@
      is stepped twice), so messages, fmi3Discard and fmi3Fatal are pythonfmu3's own. Without
      Python functions found in the process, or without the slave's method, every step goes
      through pythonfmu3 (bipcons.fmus.runtime.fmi3 documents the slave's side).
+   * fmi3GetFloat64/fmi3SetFloat64, the same way. pythonfmu3's wrapper calls the slave's method
+     by name (PyObject_CallMethod) and makes four fresh strings for its log queue at every call;
+     the slave's method then maps the arrays to the core's elements. Once the call passed the
+     guards here, this loader calls the core's get_real/set_real itself with the element value
+     references the slave gave for that list of value references (Front._io_elements, asked once
+     per list and kept here, compared with the host's list at every call): the first IO_SLOTS
+     lists of up to IO_MAXVR value references a host uses from initialization mode on (the
+     parameters set once in the instantiated state, each its own list, go through pythonfmu3;
+     the lists a master uses at every step are then the first ones). A call that raised or queued a message is stored in the
+     slave (Front._io_stash) and pythonfmu3's function is then called as before: the slave
+     answers it with the stored outcome (nothing is read or set twice), so messages and statuses
+     are pythonfmu3's. A list with the independent variable goes through pythonfmu3.
    * What pythonfmu3 drops. fmi3EnterInitializationMode's startTime is passed to the slave (the
      undeclared value reference BIPCONS_START_TIME_VR, bipcons.fmus.runtime.fmi3.START_TIME_VR);
      fmi3DoStep's eventHandlingNeeded and earlyReturn are written false (pythonfmu3 leaves them
@@ -89,8 +101,21 @@ typedef struct Inst {
     char *name;
     fmi3InstanceEnvironment env;      /* the host's */
     fmi3LogMessageCallback logger;    /* the host's */
-    void *fast_step;                  /* the slave's bound _step_fast (a PyObject *), or NULL */
+    /* the slave's calls this loader makes itself (PyObject *, see Front._loader_calls), or
+       all NULL: fast_step (_step_fast), core_get / core_set (the core's get_real / set_real),
+       io_elements, io_stash, log_queue */
+    void *py[6];
+    size_t n_io;                      /* lists of value references seen (io[0 .. n_io)) */
+    struct IoSlot {
+        size_t nvr;
+        fmi3ValueReference vr[16];
+        void *els;                    /* the core's element value references (a list), or NULL */
+    } io[16];
 } Inst;
+#define IO_SLOTS 16
+#define IO_MAXVR 16
+enum { PY_STEP, PY_GET, PY_SET, PY_ELEMENTS, PY_STASH, PY_QUEUE, N_PY };
+#define fast_step_fn py[PY_STEP]
 
 /* ------------------------------------------------------------------ the real library */
 static struct {
@@ -181,9 +206,22 @@ static struct {
     void *(*getattr)(void *, const char *);
     void *(*call_method)(void *, const char *, const char *, ...);
     void *(*call_args)(void *, ...);
+    void *(*vectorcall)(void *, void *const *, size_t, void *);
     void *(*from_double)(double);
+    double (*as_double)(void *);
+    void *(*from_ulong)(unsigned long);
     long (*as_long)(void *);
+    void *(*list_new)(ptrdiff_t);
+    int (*list_set)(void *, ptrdiff_t, void *);
+    ptrdiff_t (*list_size)(void *);
+    void *(*list_get)(void *, ptrdiff_t);
+    void *(*tuple_get)(void *, ptrdiff_t);
+    void *none;                     /* Py_None */
+    void (*incref)(void *);
     void (*decref)(void *);
+    void *(*occurred)(void);
+    void (*fetch)(void **, void **, void **);
+    void (*normalize)(void **, void **, void **);
     void (*clear)(void);
     int found;                      /* 0: not looked up yet; 1: all there; -1: some missing */
 } P;
@@ -202,57 +240,202 @@ static int python_functions(void) {
     PYF(getattr, "PyObject_GetAttrString");
     PYF(call_method, "PyObject_CallMethod");
     PYF(call_args, "PyObject_CallFunctionObjArgs");
+    PYF(vectorcall, "PyObject_Vectorcall");
     PYF(from_double, "PyFloat_FromDouble");
+    PYF(as_double, "PyFloat_AsDouble");
+    PYF(from_ulong, "PyLong_FromUnsignedLong");
     PYF(as_long, "PyLong_AsLong");
+    PYF(list_new, "PyList_New");
+    PYF(list_set, "PyList_SetItem");
+    PYF(list_size, "PyList_Size");
+    PYF(list_get, "PyList_GetItem");
+    PYF(tuple_get, "PyTuple_GetItem");
+    PYF(none, "_Py_NoneStruct");
+    PYF(incref, "Py_IncRef");
     PYF(decref, "Py_DecRef");
+    PYF(occurred, "PyErr_Occurred");
+    PYF(fetch, "PyErr_Fetch");
+    PYF(normalize, "PyErr_NormalizeException");
     PYF(clear, "PyErr_Clear");
 #undef PYF
     P.found = (P.ensure && P.release && P.import && P.getattr && P.call_method && P.call_args &&
-               P.from_double && P.as_long && P.decref && P.clear) ? 1 : -1;
+               P.vectorcall && P.from_double && P.as_double && P.from_ulong && P.as_long &&
+               P.list_new && P.list_set && P.list_size && P.list_get && P.tuple_get && P.none && P.incref && P.decref &&
+               P.occurred && P.fetch && P.normalize && P.clear) ? 1 : -1;
     pthread_mutex_unlock(&lock);
     return P.found == 1;
 }
 
-/* the slave pythonfmu3 just created on this thread: its bound _step_fast, or NULL (then every
-   step goes through pythonfmu3). The FMU's module is named after the model identifier; its
-   Front class hands over the instance it made last on this thread (Front._claim). */
-static void *claim_fast_step(void) {
-    if (!python_functions()) return NULL;
+/* the slave pythonfmu3 just created on this thread: its calls this loader makes itself into
+   in->py (Front._loader_calls), or all NULL (then every call goes through pythonfmu3). The
+   FMU's module is named after the model identifier; its Front class hands over the instance it
+   made last on this thread (Front._claim). */
+static void claim_fast_paths(Inst *in) {
+    memset(in->py, 0, sizeof in->py);
+    in->n_io = 0;
+    if (!python_functions()) return;
     int g = P.ensure();
-    void *fast = NULL, *front = NULL, *cls = NULL;
+    void *calls = NULL, *front = NULL, *cls = NULL;
     void *mod = P.import(BIPCONS_IDENT);
     if (mod) cls = P.getattr(mod, "_Front");
     if (cls) front = P.call_method(cls, "_claim", NULL);
-    if (front) fast = P.getattr(front, "_step_fast");
-    if (!fast) P.clear();
+    if (front) calls = P.call_method(front, "_loader_calls", NULL);
+    int ok = calls != NULL;
+    for (int i = 0; ok && i < N_PY; i++)          /* borrowed from the tuple (NULL: not one) */
+        ok = (in->py[i] = P.tuple_get(calls, i)) != NULL;
+    if (ok) ok = P.list_size(in->py[PY_QUEUE]) >= 0;    /* the log queue is a list */
+    for (int i = 0; i < N_PY; i++) {
+        if (ok) P.incref(in->py[i]);
+        else in->py[i] = NULL;
+    }
+    P.clear();
+    if (calls) P.decref(calls);
     if (front) P.decref(front);
     if (cls) P.decref(cls);
     if (mod) P.decref(mod);
     P.release(g);
-    return fast;
 }
 
-static void drop_fast_step(Inst *in) {
-    if (!in->fast_step) return;
+static void drop_fast_paths(Inst *in) {
+    if (!in->py[0]) return;
     int g = P.ensure();
-    P.decref(in->fast_step);
+    for (int i = 0; i < N_PY; i++) {
+        P.decref(in->py[i]);
+        in->py[i] = NULL;
+    }
+    for (size_t i = 0; i < in->n_io; i++)
+        if (in->io[i].els) P.decref(in->io[i].els);
+    in->n_io = 0;
     P.release(g);
-    in->fast_step = NULL;
 }
 
 /* 1: the step was taken and succeeded with nothing to say (fmi3OK); 0: pythonfmu3's fmi3DoStep
    must be called (the slave holds the outcome of a step it took, or it took none) */
 static int fast_step(Inst *in, fmi3Float64 t, fmi3Float64 h) {
     int g = P.ensure();
-    void *a = P.from_double(t), *b = P.from_double(h), *r = NULL;
-    if (a && b) r = P.call_args(in->fast_step, a, b, NULL);
+    void *args[2] = {P.from_double(t), P.from_double(h)}, *r = NULL;
+    if (args[0] && args[1]) r = P.vectorcall(in->fast_step_fn, args, 2, NULL);
     long code = r ? P.as_long(r) : -1;
     if (!r || code == -1) P.clear();
     if (r) P.decref(r);
-    if (b) P.decref(b);
-    if (a) P.decref(a);
+    if (args[1]) P.decref(args[1]);
+    if (args[0]) P.decref(args[0]);
     P.release(g);
     return code == 0;
+}
+
+/* the core's element value references for the host's list vr[0 .. nvr) (a list, borrowed), or
+   NULL: that list goes through pythonfmu3. Asked from the slave (Front._io_elements) the first
+   time a list is seen; the GIL held. */
+static void *io_elements(Inst *in, const fmi3ValueReference vr[], size_t nvr) {
+    for (size_t i = 0; i < in->n_io; i++)
+        if (in->io[i].nvr == nvr && memcmp(in->io[i].vr, vr, nvr * sizeof *vr) == 0)
+            return in->io[i].els;
+    if (in->n_io == IO_SLOTS || nvr > IO_MAXVR) return NULL;
+    void *list = P.list_new((ptrdiff_t)nvr), *els = NULL;
+    int ok = list != NULL;
+    for (size_t i = 0; ok && i < nvr; i++) {
+        void *v = P.from_ulong(vr[i]);
+        ok = v && P.list_set(list, (ptrdiff_t)i, v) == 0;     /* steals v */
+    }
+    if (ok) els = P.vectorcall(in->py[PY_ELEMENTS], &list, 1, NULL);
+    if (list) P.decref(list);
+    if (els == P.none || (els && P.list_size(els) < 0)) {     /* None, or not a list */
+        P.decref(els);
+        els = NULL;
+    }
+    if (!els && !ok) {            /* Python failed (out of memory): not remembered, ask again */
+        P.clear();
+        return NULL;
+    }
+    P.clear();
+    struct IoSlot *slot = &in->io[in->n_io++];
+    slot->nvr = nvr;
+    memcpy(slot->vr, vr, nvr * sizeof *vr);
+    slot->els = els;
+    return els;
+}
+
+/* the outcome of a get/set made here that pythonfmu3's call must report: ``value`` (a new
+   reference, taken), or the exception raised (value NULL); the GIL held */
+static void io_stash(Inst *in, void *value) {
+    if (!value) {
+        void *type = NULL, *tb = NULL;
+        P.fetch(&type, &value, &tb);
+        P.normalize(&type, &value, &tb);
+        if (type) P.decref(type);
+        if (tb) P.decref(tb);
+    }
+    if (value) {
+        void *r = P.vectorcall(in->py[PY_STASH], &value, 1, NULL);
+        if (r) P.decref(r);
+        P.decref(value);
+    }
+    P.clear();
+}
+
+/* fmi3GetFloat64 past the guards: 1 when read here (fmi3OK: values[] written); 0 when
+   pythonfmu3's fmi3GetFloat64 must be called (the slave holds the outcome of a read made here,
+   or none was made) */
+static int fast_get(Inst *in, const fmi3ValueReference vr[], size_t nvr, fmi3Float64 values[], size_t nValues) {
+    int g = P.ensure(), done = 0;
+    void *els = io_elements(in, vr, nvr);
+    if (els) {
+        void *r = P.vectorcall(in->py[PY_GET], &els, 1, NULL);
+        if (!r) {
+            io_stash(in, NULL);
+        } else if (P.list_size(r) != (ptrdiff_t)nValues || P.list_size(in->py[PY_QUEUE]) != 0) {
+            P.clear();
+            io_stash(in, r);                  /* pythonfmu3 reads the values and the messages */
+        } else {
+            done = 1;
+            for (size_t i = 0; done && i < nValues; i++) {
+                double x = P.as_double(P.list_get(r, (ptrdiff_t)i));
+                if (x == -1.0 && P.occurred()) done = 0;
+                values[i] = x;
+            }
+            if (done) P.decref(r);
+            else {
+                P.clear();
+                io_stash(in, r);
+            }
+        }
+    }
+    P.release(g);
+    return done;
+}
+
+/* fmi3SetFloat64 past the guards (the values finite): 1 when set here (fmi3OK); 0 when
+   pythonfmu3's fmi3SetFloat64 must be called (as fast_get) */
+static int fast_set(Inst *in, const fmi3ValueReference vr[], size_t nvr, const fmi3Float64 values[],
+                    size_t nValues) {
+    int g = P.ensure(), done = 0;
+    void *els = io_elements(in, vr, nvr);
+    void *list = els ? P.list_new((ptrdiff_t)nValues) : NULL;
+    int ok = list != NULL;
+    for (size_t i = 0; ok && i < nValues; i++) {
+        void *x = P.from_double(values[i]);
+        ok = x && P.list_set(list, (ptrdiff_t)i, x) == 0;     /* steals x */
+    }
+    if (ok) {
+        void *args[2] = {els, list};
+        void *r = P.vectorcall(in->py[PY_SET], args, 2, NULL);
+        if (!r) {
+            io_stash(in, NULL);
+        } else {
+            P.decref(r);
+            if (P.list_size(in->py[PY_QUEUE]) != 0) {
+                P.incref(els);                /* any value but None: "set" */
+                io_stash(in, els);            /* pythonfmu3 reports the messages */
+            } else {
+                done = 1;
+            }
+        }
+    }
+    if (list) P.decref(list);
+    if (els && !ok) P.clear();
+    P.release(g);
+    return done;
 }
 
 static Inst *enter(fmi3Instance c, const char *fn, unsigned allowed) {
@@ -412,12 +595,12 @@ FMI3_Export fmi3Instance fmi3InstantiateCoSimulation(
         free(in);
         return NULL;
     }
-    in->fast_step = claim_fast_step();
+    claim_fast_paths(in);
     pthread_mutex_lock(&lock);
     int bad = push(&live, &n_live, &cap_live, in);
     pthread_mutex_unlock(&lock);
     if (bad) {
-        drop_fast_step(in);
+        drop_fast_paths(in);
         R.freeInstance(in->real);
         free(in->name);
         free(in);
@@ -474,7 +657,7 @@ FMI3_Export void fmi3FreeInstance(fmi3Instance c) {
         return;
     }
     pin_thread_state();
-    drop_fast_step(in);
+    drop_fast_paths(in);
     R.freeInstance(in->real);
     in->real = NULL;
     in->state = S_FATAL;
@@ -517,9 +700,9 @@ FMI3_Export fmi3Status fmi3Terminate(fmi3Instance c) {
 FMI3_Export fmi3Status fmi3Reset(fmi3Instance c) {
     Inst *in = enter(c, "fmi3Reset", NOT_FATAL);
     if (!in) return fmi3Error;
-    drop_fast_step(in);                           /* pythonfmu3 makes a new slave */
+    drop_fast_paths(in);                           /* pythonfmu3 makes a new slave */
     fmi3Status st = R.reset(in->real);
-    in->fast_step = claim_fast_step();
+    claim_fast_paths(in);
     return after(in, st, S_INSTANTIATED);
 }
 
@@ -528,7 +711,8 @@ FMI3_Export fmi3Status fmi3GetFloat64(fmi3Instance c, const fmi3ValueReference v
     Inst *in = enter(c, "fmi3GetFloat64", READABLE);
     if (!in || check_vrs(in, "fmi3GetFloat64", vr, nvr, values, nValues, T_FLOAT64, 0) != fmi3OK)
         return fmi3Error;
-    if (!nvr) return fmi3OK;
+    if (!nvr || (in->py[0] && in->state != S_INSTANTIATED && fast_get(in, vr, nvr, values, nValues)))
+        return fmi3OK;
     return after(in, R.getFloat64(in->real, vr, nvr, values, nValues), in->state);
 }
 
@@ -547,6 +731,7 @@ FMI3_Export fmi3Status fmi3SetFloat64(fmi3Instance c, const fmi3ValueReference v
                       "(nothing was set)", in->name, e + 1, bipcons_var_name[vr[i]], values[j + e]);
                 return fmi3Error;
             }
+    if (in->py[0] && in->state != S_INSTANTIATED && fast_set(in, vr, nvr, values, nValues)) return fmi3OK;
     return after(in, R.setFloat64(in->real, vr, nvr, values, nValues), in->state);
 }
 
@@ -589,7 +774,7 @@ FMI3_Export fmi3Status fmi3DoStep(fmi3Instance c, fmi3Float64 currentCommunicati
     fmi3Boolean event = fmi3False, stop = fmi3False, early = fmi3False;
     fmi3Float64 last = currentCommunicationPoint;
     fmi3Status st = fmi3OK;
-    if (!in->fast_step || !fast_step(in, currentCommunicationPoint, communicationStepSize))
+    if (!in->fast_step_fn || !fast_step(in, currentCommunicationPoint, communicationStepSize))
         st = R.doStep(in->real, currentCommunicationPoint, communicationStepSize,
                       noSetFMUStatePriorToCurrentPoint, &event, &stop, &early, &last);
     *eventHandlingNeeded = fmi3False;             /* no event mode */

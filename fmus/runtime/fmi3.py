@@ -36,6 +36,17 @@ again: messages, ``fmi3Discard`` and ``fmi3Fatal`` stay pythonfmu3's. The loader
 instance through :meth:`Front._claim` (the one made last on its thread) right after pythonfmu3
 made it.
 
+``fmi3GetFloat64``/``fmi3SetFloat64`` the same way (:meth:`Front._loader_calls`): pythonfmu3's
+wrapper makes every call through ``PyObject_CallMethod`` with the method's name and four fresh
+strings for its log queue, then this slave's method translates the value references. The
+loader instead asks :meth:`Front._io_elements` once per list of value references for the core's
+element value references (kept by the loader, compared with the host's list at every call) and
+then calls the core's ``get_real``/``set_real`` with them itself: the FMI 2.0 FMU's call, on the
+same values. A call that raises or queues a message is stored (:meth:`Front._io_stash`) and
+pythonfmu3's function called, which this slave answers with the stored outcome (nothing is read
+or set twice), so the messages and statuses stay pythonfmu3's. A list with the independent
+variable ``time`` goes through pythonfmu3.
+
 Every entry point pythonfmu3's C++ wrapper calls catches what escapes it (:func:`_escaping`: the
 wrapper releases its references to the class, the instance and the log queue on an exception and
 again when the instance is freed, as pythonfmu 0.7's does); the types this FMU has no variable of
@@ -162,6 +173,7 @@ class Front(Fmi3Slave):
                                        description="simulation time"))
         self._known: dict[int, tuple[list, list]] = {}   # first vr -> (vrs, element vrs)
         self._outcome = None        # a step taken by _step_fast that pythonfmu3's call must report
+        self._io_outcome = None     # a get/set the loader made that pythonfmu3's call must report
         self._bind_fast_paths()
         _BORN[threading.get_ident()] = weakref.ref(self)
 
@@ -188,6 +200,34 @@ class Front(Fmi3Slave):
         self._outcome = _STEPPED if ok else _REFUSED
         return -2
 
+    def _loader_calls(self) -> tuple:
+        """For bipcons' loader: the calls it makes itself (the module docstring): the step past
+        the first one, the core's get_real and set_real, then :meth:`_io_elements`,
+        :meth:`_io_stash` and the log queue pythonfmu3's wrapper empties after each call."""
+        core = self._core
+        return self._step_fast, core.get_real, core.set_real, self._io_elements, self._io_stash, self.log_queue
+
+    def _io_elements(self, vrs):
+        """For bipcons' loader: a new list of the core's element value references of the Float64
+        arrays ``vrs`` (which the loader checked: variables of this FMU, settable for a set), or
+        None when a call on ``vrs`` must go through pythonfmu3 (the independent variable among them)."""
+        vrs = list(vrs)
+        if not vrs or self._time_vr in vrs or any(vr not in self._reals for vr in vrs):
+            return None
+        return [e for vr in vrs for e in self._reals[vr]]
+
+    def _io_stash(self, outcome) -> None:
+        """For bipcons' loader: the outcome of a get or set it made (the values read, True for a
+        set, or the exception raised), answered to pythonfmu3's call that follows."""
+        self._io_outcome = outcome
+
+    def _io_take(self):
+        """The stored outcome of the loader's get or set (:meth:`_io_stash`), reported once."""
+        outcome, self._io_outcome = self._io_outcome, None
+        if isinstance(outcome, BaseException):
+            raise _rethrow(self, outcome) from None
+        return outcome
+
     def _bind_fast_paths(self) -> None:
         """Per-instance closures for the calls a master makes every step (pythonfmu3 looks the
         method up on the instance first): a value-reference list asked for before is one dict
@@ -198,6 +238,8 @@ class Front(Fmi3Slave):
         slow_get, slow_set, slow_step = Front.get_float64, Front.set_float64, Front.do_step
 
         def get_float64(vrs):
+            if self._io_outcome is not None:        # read by the loader: reported, not read again
+                return self._io_take()
             k = known.get(vrs[0]) if vrs else None
             if k is None or k[0] != vrs:
                 return slow_get(self, vrs)
@@ -209,6 +251,9 @@ class Front(Fmi3Slave):
                 raise _rethrow(self, e, again=True) from None
 
         def set_float64(vrs, values):
+            if self._io_outcome is not None:        # set by the loader: reported, not set again
+                self._io_take()
+                return None
             k = known.get(vrs[0]) if vrs else None
             if k is None or k[0] != vrs or len(values) != len(k[1]):
                 return slow_set(self, vrs, values)
