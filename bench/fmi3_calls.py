@@ -9,11 +9,15 @@ both versions from the same slave) stepped by a compiled loop that makes one kin
 inputs set (``fmi2SetReal``/``fmi3SetFloat64``), the feedthrough outputs read after a set (the
 first read after a set recomputes them; here each read follows a set: ``set+get_ft``), the
 other outputs read, a step. Thread CPU time per call, the best of ``--repeat``, the two versions
-alternating. Then the Python side alone (no C at all): the FMI 3.0 front's ``get_float64``/
-``set_float64``/``do_step`` (:class:`~bipcons.fmus.runtime.fmi3.Front`) against its core's
-``get_real``/``set_real``/``do_step``, which is what the FMI 2.0 FMU's wrapper calls. Prints
-microseconds per call and, last, ``ratio_fmi3_to_fmi2_<call>`` for each. Not a test: nothing here
-asserts.
+alternating. The FMI 3.0 calls are those of bipcons' loader: past the guards, its gets and sets
+(from initialization mode on) and its steps (past the first) call the core's ``get_real``/
+``set_real``/``do_step`` themselves, as pythonfmu's wrapper does for the FMI 2.0 FMU, without
+pythonfmu3's wrapper or the front's Python layer. Then the Python side alone (no C at all): the
+FMI 3.0 front's ``get_float64``/``set_float64``/``do_step``
+(:class:`~bipcons.fmus.runtime.fmi3.Front`) against its core's ``get_real``/``set_real``/
+``do_step``: what a call that goes through pythonfmu3's wrapper pays on top (a list with the
+independent variable, an FMU built without the loader). Prints microseconds per call and, last,
+``ratio_fmi3_to_fmi2_<call>`` for each. Not a test: nothing here asserts.
 """
 
 from __future__ import annotations
@@ -162,7 +166,8 @@ def main(argv=None):
         a, b = best[kind, 2], best[kind, 3]
         print(f"{kind:12s} {a:8.3f} {b:8.3f} {b / a:6.3f}")
     py = {} if inst else _python_side(spec, args.calls)
-    print(f"\nPython alone: {'core us':>8s} {'front us':>9s}  (front - core: what the FMI 3.0 front adds)")
+    print(f"\nPython alone: {'core us':>8s} {'front us':>9s}  (front - core: what the FMI 3.0 front adds "
+          "on pythonfmu3's path)")
     for kind, (a, b) in py.items():
         print(f"{kind:12s} {a:8.3f} {b:9.3f}  {b - a:+.3f}")
     print()
