@@ -258,7 +258,8 @@ def test_the_loader_gets_and_sets_through_the_core_and_any_other_outcome_is_pyth
     numbers and statuses of the same calls all through pythonfmu3's wrapper (every list refused to
     the loader), bit for bit. A set that queues a message is answered by pythonfmu3's call (the
     message relayed once, nothing set twice); a get that raises too: fmi3Fatal with the slave's
-    message in FMI 3.0 names, nothing read twice, and the instance freed without a crash."""
+    message in FMI 3.0 names, nothing read twice, and the instance freed without a crash. After
+    fmi3Reset (a new slave) the loader asks for the lists again, and the numbers are the same."""
     import sys
 
     import fmpy
@@ -273,15 +274,23 @@ def test_the_loader_gets_and_sets_through_the_core_and_any_other_outcome_is_pyth
     calls: list = []          # (instance, "get"/"set", with a list the loader was given)
     trigger = {"warn": False, "fail": False}
 
-    def run(name):
+    def run(name, reset=False):
         unzip = fmpy.extract(str(path), unzipdir=str(tmp_path / name))
         fmu = FMU3Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=ident, instanceName=name)
         fmu.instantiate(logMessage=lambda env, status, cat, msg: messages.append((name, status, msg.decode())))
+        get, put = fmu._functions["fmi3GetFloat64"], fmu._functions["fmi3SetFloat64"]
+        ins, outs = (fmi3ValueReference * 2)(vr["u"], vr["f"]), (fmi3ValueReference * 2)(vr["y"], vr["x"])
+        if reset:                             # other values first, then a new slave
+            fmu.setFloat64([vr["x_init"]], [5.0, 5.0])
+            fmu.enterInitializationMode(startTime=0.0)
+            fmu.exitInitializationMode()
+            put(fmu.component, ins, 2, (fmi3Float64 * 2)(1.0, 1.0), 2)
+            fmu.doStep(0.0, 0.01)
+            get(fmu.component, outs, 2, (fmi3Float64 * 4)(), 4)
+            fmu.reset()
         fmu.setFloat64([vr["x_init"]], [2.0, -1.0])
         fmu.enterInitializationMode(startTime=0.0)
         fmu.exitInitializationMode()
-        get, put = fmu._functions["fmi3GetFloat64"], fmu._functions["fmi3SetFloat64"]
-        ins, outs = (fmi3ValueReference * 2)(vr["u"], vr["f"]), (fmi3ValueReference * 2)(vr["y"], vr["x"])
         out = []
         for k in range(6):
             trigger["warn"], trigger["fail"] = k == 2, k == 4
@@ -323,16 +332,18 @@ def test_the_loader_gets_and_sets_through_the_core_and_any_other_outcome_is_pyth
         plain = run("p")
         front._io_elements = io_elements
         fast = run("b")
+        again = run("r", reset=True)
     finally:
         front._io_elements, core.get_real, core.set_real = real
-    assert fast == plain and len(fast) == 5
+    assert fast == plain == again and len(fast) == 5
     assert [o[:2] for o in fast] == [(0, 0)] * 4 + [(0, 4)]            # the raising get: fmi3Fatal
-    assert asked == [("b", [vr["u"], vr["f"]]), ("b", [vr["y"], vr["x"]])]
+    lists_of = [[vr["u"], vr["f"]], [vr["y"], vr["x"]]]
+    assert asked == [("b", v) for v in lists_of] + [("r", v) for v in lists_of] * 2
     # each host call reached the core once: through pythonfmu3's wrapper in the plain run, the
     # loader's own call in the other (but x_init, set in the instantiated state)
     assert [c for c in calls if c[0] == "p"] == [("p", "set", False)] + [("p", "set", False), ("p", "get", False)] * 5
     assert [c for c in calls if c[0] == "b"] == [("b", "set", False)] + [("b", "set", True), ("b", "get", True)] * 5
-    for name in "pb":
+    for name in "pbr":
         mine = [(st, m) for n, st, m in messages if n == name]
         assert [st for st, m in mine if "a warning (test)" in m] == [1]
         assert any(st == 4 and "fmi3GetFloat64: made to fail (test)" in m for st, m in mine)
