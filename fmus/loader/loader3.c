@@ -38,10 +38,11 @@
      per list and kept here, compared with the host's list at every call): the first IO_SLOTS
      lists of up to IO_MAXVR value references a host uses from initialization mode on (the
      parameters set once in the instantiated state, each its own list, go through pythonfmu3;
-     the lists a master uses at every step are then the first ones). A call that raised or queued a message is stored in the
-     slave (Front._io_stash) and pythonfmu3's function is then called as before: the slave
-     answers it with the stored outcome (nothing is read or set twice), so messages and statuses
-     are pythonfmu3's. A list with the independent variable goes through pythonfmu3.
+     the lists a master uses at every step are then the first ones). A call that raised or
+     queued a message is stored in the slave (Front._io_stash) and pythonfmu3's function is then
+     called as before: the slave answers it with the stored outcome (nothing is read or set
+     twice), so messages and statuses are pythonfmu3's. A list with the independent variable,
+     or any other list, goes through pythonfmu3.
    * What pythonfmu3 drops. fmi3EnterInitializationMode's startTime is passed to the slave (the
      undeclared value reference BIPCONS_START_TIME_VR, bipcons.fmus.runtime.fmi3.START_TIME_VR);
      fmi3DoStep's eventHandlingNeeded and earlyReturn are written false (pythonfmu3 leaves them
@@ -94,6 +95,10 @@ static const char *const STATE_NAME[] = {
 #define WRITABLE (ST(S_INSTANTIATED) | ST(S_INIT) | ST(S_STEP))
 #define NOT_FATAL (READABLE | ST(S_INSTANTIATED))
 
+#define IO_SLOTS 16           /* lists of value references kept per instance */
+#define IO_MAXVR 16           /* value references in one of them, at most */
+enum { PY_STEP, PY_GET, PY_SET, PY_ELEMENTS, PY_STASH, PY_QUEUE, N_PY };
+
 typedef struct Inst {
     fmi3Instance real;                /* pythonfmu3's instance */
     enum State state;
@@ -101,21 +106,17 @@ typedef struct Inst {
     char *name;
     fmi3InstanceEnvironment env;      /* the host's */
     fmi3LogMessageCallback logger;    /* the host's */
-    /* the slave's calls this loader makes itself (PyObject *, see Front._loader_calls), or
-       all NULL: fast_step (_step_fast), core_get / core_set (the core's get_real / set_real),
-       io_elements, io_stash, log_queue */
-    void *py[6];
-    size_t n_io;                      /* lists of value references seen (io[0 .. n_io)) */
+    /* what this loader calls itself (PyObject *, Front._loader_calls: the slave's _step_fast,
+       the core's get_real and set_real, the slave's _io_elements and _io_stash, its log
+       queue), or all NULL (every call through pythonfmu3) */
+    void *py[N_PY];
+    size_t n_io;                      /* lists of value references seen: io[0 .. n_io) */
     struct IoSlot {
         size_t nvr;
-        fmi3ValueReference vr[16];
+        fmi3ValueReference vr[IO_MAXVR];
         void *els;                    /* the core's element value references (a list), or NULL */
-    } io[16];
+    } io[IO_SLOTS];
 } Inst;
-#define IO_SLOTS 16
-#define IO_MAXVR 16
-enum { PY_STEP, PY_GET, PY_SET, PY_ELEMENTS, PY_STASH, PY_QUEUE, N_PY };
-#define fast_step_fn py[PY_STEP]
 
 /* ------------------------------------------------------------------ the real library */
 static struct {
@@ -205,7 +206,6 @@ static struct {
     void *(*import)(const char *);
     void *(*getattr)(void *, const char *);
     void *(*call_method)(void *, const char *, const char *, ...);
-    void *(*call_args)(void *, ...);
     void *(*vectorcall)(void *, void *const *, size_t, void *);
     void *(*from_double)(double);
     double (*as_double)(void *);
@@ -239,7 +239,6 @@ static int python_functions(void) {
     PYF(import, "PyImport_ImportModule");
     PYF(getattr, "PyObject_GetAttrString");
     PYF(call_method, "PyObject_CallMethod");
-    PYF(call_args, "PyObject_CallFunctionObjArgs");
     PYF(vectorcall, "PyObject_Vectorcall");
     PYF(from_double, "PyFloat_FromDouble");
     PYF(as_double, "PyFloat_AsDouble");
@@ -258,10 +257,10 @@ static int python_functions(void) {
     PYF(normalize, "PyErr_NormalizeException");
     PYF(clear, "PyErr_Clear");
 #undef PYF
-    P.found = (P.ensure && P.release && P.import && P.getattr && P.call_method && P.call_args &&
+    P.found = (P.ensure && P.release && P.import && P.getattr && P.call_method &&
                P.vectorcall && P.from_double && P.as_double && P.from_ulong && P.as_long &&
-               P.list_new && P.list_set && P.list_size && P.list_get && P.tuple_get && P.none && P.incref && P.decref &&
-               P.occurred && P.fetch && P.normalize && P.clear) ? 1 : -1;
+               P.list_new && P.list_set && P.list_size && P.list_get && P.tuple_get && P.none &&
+               P.incref && P.decref && P.occurred && P.fetch && P.normalize && P.clear) ? 1 : -1;
     pthread_mutex_unlock(&lock);
     return P.found == 1;
 }
@@ -297,7 +296,7 @@ static void claim_fast_paths(Inst *in) {
 }
 
 static void drop_fast_paths(Inst *in) {
-    if (!in->py[0]) return;
+    if (!in->py[PY_STEP]) return;
     int g = P.ensure();
     for (int i = 0; i < N_PY; i++) {
         P.decref(in->py[i]);
@@ -314,7 +313,7 @@ static void drop_fast_paths(Inst *in) {
 static int fast_step(Inst *in, fmi3Float64 t, fmi3Float64 h) {
     int g = P.ensure();
     void *args[2] = {P.from_double(t), P.from_double(h)}, *r = NULL;
-    if (args[0] && args[1]) r = P.vectorcall(in->fast_step_fn, args, 2, NULL);
+    if (args[0] && args[1]) r = P.vectorcall(in->py[PY_STEP], args, 2, NULL);
     long code = r ? P.as_long(r) : -1;
     if (!r || code == -1) P.clear();
     if (r) P.decref(r);
@@ -377,7 +376,8 @@ static void io_stash(Inst *in, void *value) {
 /* fmi3GetFloat64 past the guards: 1 when read here (fmi3OK: values[] written); 0 when
    pythonfmu3's fmi3GetFloat64 must be called (the slave holds the outcome of a read made here,
    or none was made) */
-static int fast_get(Inst *in, const fmi3ValueReference vr[], size_t nvr, fmi3Float64 values[], size_t nValues) {
+static int fast_get(Inst *in, const fmi3ValueReference vr[], size_t nvr, fmi3Float64 values[],
+                    size_t nValues) {
     int g = P.ensure(), done = 0;
     void *els = io_elements(in, vr, nvr);
     if (els) {
@@ -711,7 +711,7 @@ FMI3_Export fmi3Status fmi3GetFloat64(fmi3Instance c, const fmi3ValueReference v
     Inst *in = enter(c, "fmi3GetFloat64", READABLE);
     if (!in || check_vrs(in, "fmi3GetFloat64", vr, nvr, values, nValues, T_FLOAT64, 0) != fmi3OK)
         return fmi3Error;
-    if (!nvr || (in->py[0] && in->state != S_INSTANTIATED && fast_get(in, vr, nvr, values, nValues)))
+    if (!nvr || (in->py[PY_GET] && in->state != S_INSTANTIATED && fast_get(in, vr, nvr, values, nValues)))
         return fmi3OK;
     return after(in, R.getFloat64(in->real, vr, nvr, values, nValues), in->state);
 }
@@ -731,7 +731,7 @@ FMI3_Export fmi3Status fmi3SetFloat64(fmi3Instance c, const fmi3ValueReference v
                       "(nothing was set)", in->name, e + 1, bipcons_var_name[vr[i]], values[j + e]);
                 return fmi3Error;
             }
-    if (in->py[0] && in->state != S_INSTANTIATED && fast_set(in, vr, nvr, values, nValues)) return fmi3OK;
+    if (in->py[PY_SET] && in->state != S_INSTANTIATED && fast_set(in, vr, nvr, values, nValues)) return fmi3OK;
     return after(in, R.setFloat64(in->real, vr, nvr, values, nValues), in->state);
 }
 
@@ -774,7 +774,7 @@ FMI3_Export fmi3Status fmi3DoStep(fmi3Instance c, fmi3Float64 currentCommunicati
     fmi3Boolean event = fmi3False, stop = fmi3False, early = fmi3False;
     fmi3Float64 last = currentCommunicationPoint;
     fmi3Status st = fmi3OK;
-    if (!in->fast_step_fn || !fast_step(in, currentCommunicationPoint, communicationStepSize))
+    if (!in->py[PY_STEP] || !fast_step(in, currentCommunicationPoint, communicationStepSize))
         st = R.doStep(in->real, currentCommunicationPoint, communicationStepSize,
                       noSetFMUStatePriorToCurrentPoint, &event, &stop, &early, &last);
     *eventHandlingNeeded = fmi3False;             /* no event mode */
