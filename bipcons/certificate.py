@@ -58,7 +58,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import scipy.linalg
@@ -370,7 +370,7 @@ def _record(lo, hi, gamma: float, beta: float | None, *, h: float | None,
 
 def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None = None,
                 kappa: float = KAPPA, max_gains: int = MAX_VERTEX_GAINS, h: float | None = None,
-                settings: dict | None = None, method: str = "vertex") -> BoxCertificate:
+                settings: dict | None = None, method: str = "vertex", multipliers: str = "auto") -> BoxCertificate:
     """Certify the sampled loop for every gain sequence in ``prod_i [lo_i, hi_i]``.
 
     ``step(c) -> (M, base_steps)``: the step map at the gains ``c``. The region is the disk
@@ -378,11 +378,12 @@ def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None 
     ``gamma`` per step; ``gamma = beta = 1``: plain stability). ``h`` and ``settings`` are recorded
     only. ``method``: ``"vertex"`` (the common Lyapunov function of the ``2^N`` vertex maps, at
     most ``max_gains`` free gains) or ``"small-gain"`` (:func:`certify_box_small_gain`: any N, more
-    conservative). Never raises for a box that cannot be certified: the result says why
-    (``reason``).
+    conservative; ``multipliers``: its multiplier class). Never raises for a box that cannot be
+    certified: the result says why (``reason``).
     """
     if method == "small-gain":
-        return certify_box_small_gain(step, lo, hi, gamma=gamma, beta=beta, h=h, settings=settings)
+        return certify_box_small_gain(step, lo, hi, gamma=gamma, beta=beta, h=h, settings=settings,
+                                      multipliers=multipliers)
     if method != "vertex":
         raise ValueError(f"method must be 'vertex' or 'small-gain', got {method!r}")
     base, free = _record(lo, hi, gamma, beta, h=h, settings=settings or {})
@@ -597,7 +598,7 @@ def _bounded_real(A, B, Q):
 
 def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None = None,
                            h: float | None = None, settings: dict | None = None,
-                           n_freq: int = SMALL_GAIN_FREQUENCIES) -> BoxCertificate:
+                           n_freq: int = SMALL_GAIN_FREQUENCIES, multipliers: str = "auto") -> BoxCertificate:
     """The box certified by a structured small-gain condition whose cost grows like ``N^3``
     (not ``2^N``): docs/stability.md, "Any number of followers".
 
@@ -611,8 +612,18 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
     ``V = range[M0, B]``) and the LMI ``[[Ad^T P Ad - P + C^T C, Ad^T P B], [B^T P Ad, B^T P B -
     I]] < 0`` is re-checked in numpy (that, not the grid, is the proof). The map at a random gain
     vector is checked against ``M0 + B Delta F`` (jointly affine: Gauss-Seidel maps are not and
-    are not certified). ``P`` is returned on the whole state (``U P_V U^T``)."""
+    are not certified). ``P`` is returned on the whole state (``U P_V U^T``).
+
+    ``multipliers``: where the grid route does not certify the box, the LMI is solved jointly in
+    ``P`` and the multipliers by CLARABEL (:func:`_multiplier_sdp`): ``"diagonal"`` (one ``d_i`` per
+    channel: exact for the grid route's class) or ``"pairwise"`` (full-block multipliers on every
+    pair of channels, which contain the diagonal ones); ``"grid"``: the grid route only; ``"auto"``
+    (default): ``"pairwise"`` where CLARABEL's estimated time is at most
+    :data:`SMALL_GAIN_SDP_SECONDS`, else ``"grid"``. A box the grid route certifies is certified
+    by it (the same bits whatever ``multipliers`` says)."""
     from . import budget
+    if multipliers not in MULTIPLIERS:
+        raise ValueError(f"multipliers must be one of {', '.join(map(repr, MULTIPLIERS))}, got {multipliers!r}")
     t0 = time.perf_counter()
     base, free = _record(lo, hi, gamma, beta, h=h, settings=dict(settings or {}, method="small-gain"))
     lo, hi, beta = base.lo, base.hi, base.beta
@@ -653,6 +664,36 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
     A = (U.T @ M0 @ U - a * np.eye(k)) / r
     Bu = U.T @ B / r
     Fu = F @ U
+    m_ch = B.shape[1]
+    if multipliers == "auto":
+        est = budget.SDP_S_PER_DIM4 * sum(float(c) ** 4 for c in _sdp_cones(k, m_ch, True))
+        multipliers = "pairwise" if m_ch and est <= SMALL_GAIN_SDP_SECONDS else "grid"
+
+    def by_sdp(failed: BoxCertificate) -> BoxCertificate:
+        """The joint SDP where the grid route failed (``failed``: its record), re-checked in numpy."""
+        if multipliers == "grid" or not m_ch:
+            return failed
+        if _outside(step, hi, gamma, beta) >= 1.0:     # the top corner (a vertex): necessary
+            return replace(failed, reason=failed.reason + "; the top corner's spectrum leaves the disk")
+        pairwise = multipliers == "pairwise"
+        budget.guard_sdp(_sdp_cones(k, m_ch, pairwise), what="the small-gain certificate's multiplier LMI",
+                         advice="multipliers='grid' (the frequency-grid route) or a smaller network")
+        P, mult, red, status, dt, detail = _multiplier_sdp(A, Bu, Fu, rad, pairwise=pairwise)
+        wall = time.perf_counter() - t0
+        if P is None or mult is None:
+            return replace(failed, solve_time=wall,
+                           reason=failed.reason + f"; the {multipliers} multiplier SDP: {status}")
+        worst = _multiplier_lmi_margin(A, Bu, Fu, P, *mult)
+        head = failed.status + f"; {detail} by SDP ({status}, {dt:.1f} s)"
+        if not (red <= -RECHECK_RTOL * KAPPA and worst < 0):
+            return replace(failed, solve_time=wall, status=head,
+                           reason=failed.reason + f"; the {multipliers} multiplier SDP's numpy re-check "
+                                                  f"gives lambda_max = {red:.3g} (> -{RECHECK_RTOL * KAPPA:g})")
+        Pfull = U @ P @ U.T
+        return replace(failed, certified=True, reason=f"certified (small-gain, {multipliers} multipliers)",
+                       P=0.5 * (Pfull + Pfull.T), margin=worst, reduced_margin=red / KAPPA, solve_time=wall,
+                       status=head + f", cond(P) {float(np.linalg.cond(P)):.3g}")
+
     warm = _WARM.get((id(step), tuple(free.tolist())))
     x = warm.copy() if warm is not None else np.zeros(len(free))
     peak = 0.0
@@ -691,11 +732,11 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
         _WARM.clear()
         _WARM[(id(step), tuple(free.tolist()))] = x      # the next box of a bisection starts here
         if not peak < 1.0:
-            return replace(common, status=f"D-scaled gain {peak:.4g} on the grid",
-                           solve_time=time.perf_counter() - t0,
-                           reason=f"not certified: the D-scaled small-gain bound is {peak:.4g} >= 1 "
-                                  f"(a box of this width is beyond what the small-gain certificate "
-                                  "proves; the vertex certificate is less conservative)")
+            return by_sdp(replace(common, status=f"D-scaled gain {peak:.4g} on the grid",
+                                  solve_time=time.perf_counter() - t0,
+                                  reason=f"not certified: the D-scaled small-gain bound is {peak:.4g} >= 1 "
+                                         f"(a box of this width is beyond what the small-gain certificate "
+                                         "proves; the vertex certificate is less conservative)"))
     def attempt(x, peak):
         """The candidates for P with the scaling ``x`` (the first that passes is kept)."""
         d = np.exp(x)[blocks]
@@ -780,14 +821,162 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
                      status=f"small-gain: D-scaled gain {peak:.4g} on {n_freq} frequencies, "
                             f"{len(free)} multipliers")
     if got is None:
-        return replace(common, reason="not certified: no quadratic function passed the numpy re-check of "
-                                      f"the small-gain LMI ({'; '.join(tries)})")
+        return by_sdp(replace(common, reason="not certified: no quadratic function passed the numpy re-check "
+                                             f"of the small-gain LMI ({'; '.join(tries)})"))
     name, worst, cond, P = got
     common = replace(common, reduced_margin=worst,
                      status=common.status + f", P by {name}, cond(P) {cond:.3g}")
     Pfull = U @ P @ U.T
     return replace(common, certified=True, reason="certified (small-gain, D-scaled)",
                    P=0.5 * (Pfull + Pfull.T), margin=worst)
+
+
+
+# --------------------------------------------------------------------------- the multiplier SDP
+#: the small-gain certificate solves its LMI jointly in ``P`` and the multipliers (CLARABEL) when the
+#: grid route fails and CLARABEL's estimated time (:data:`bipcons.budget.SDP_S_PER_DIM4` ``sum n^4``)
+#: is at most this [s]: the paper (one inequality of 24 and two of 20: about 7 s) and n6 (36 and 30:
+#: about 36 s) qualify, N = 12 (about 70 states: about 5 min) and above keep the grid route only
+SMALL_GAIN_SDP_SECONDS = 60.0
+#: ``multipliers`` of :func:`certify_box_small_gain`
+MULTIPLIERS = ("auto", "grid", "diagonal", "pairwise")
+
+
+def _sdp_cones(k: int, m: int, pairwise: bool) -> list[int]:
+    """The PSD cones of :func:`_multiplier_sdp`: the LMI, ``I <= X <= kappa I`` and the 2 x 2 vertex
+    conditions of the pairwise multipliers."""
+    return [k + m, k, k] + ([2] * (2 * m * (m - 1)) if pairwise else [])
+
+
+def _multiplier_sdp(A, Bu, Fu, rad, *, pairwise: bool, kappa: float = KAPPA):
+    """``e+ = A e + Bu w``, ``q = Fu e``, ``w_c = delta_c q_c``, ``|delta_c| <= rad_c`` (every channel
+    its own real scalar: channels of one follower share theirs, so this is a relaxation for ranks above
+    one): a ``P > 0`` with ``e+^T P e+ < e^T P e`` for every such ``(e, w)`` by the S-procedure, the LMI
+
+        ``[A Bu]^T P [A Bu] - diag(P, 0) + [[Fu^T Q Fu, Fu^T S], [S^T Fu, R]] < 0``
+
+    with a multiplier ``Pi = [[Q, S], [S^T, R]]`` that is positive on the uncertainty,
+    ``Q + S Delta + Delta S^T + Delta R Delta >= 0`` for every ``Delta = diag(delta)`` in the box.
+    ``pairwise=False``: the diagonal class ``Q = diag(rad^2 d)``, ``S = 0``, ``R = -diag(d)``, ``d >= 0``
+    (the D-scaling of the grid route, here exact for its class); ``pairwise=True``: ``Pi`` a sum of
+    terms each on one channel or one pair of channels (full 1 x 1 / 2 x 2 blocks ``Q_ij, S_ij, R_ij``
+    with ``R``'s diagonal <= 0), each positive at the 4 vertices of its pair's box: concave in every
+    ``delta_c`` on its own, so positive on the whole box, and their sum is (``2 m (m - 1)``
+    conditions of 2 x 2 instead of ``2^m``; it contains the diagonal class).
+
+    Posed in the coordinates where the Lyapunov function of ``A`` is ``I`` with the channels
+    balanced; solved by CLARABEL (maximise ``t``: ``I <= X <= kappa I``, the LMI ``<= -t I``); the
+    multipliers are then repaired in numpy (``R``'s diagonal clipped to <= 0, every vertex condition
+    shifted by its deficit on ``Q``), so that positivity holds exactly, and the LMI is re-checked in
+    numpy with them in the solver's coordinates (``lambda_max``, the same test as the vertex
+    certificate's: ``<= -RECHECK_RTOL kappa`` certifies). Returns ``(P on e or None, (Q, S, R),
+    lambda_max, status, seconds, detail)``."""
+    import cvxpy as cp
+
+    from .lmi import _common
+    k, m = A.shape[0], Bu.shape[1]
+    P0 = scipy.linalg.solve_discrete_lyapunov(A.T, np.eye(k))
+    T = np.linalg.cholesky(0.5 * (P0 + P0.T)).T
+    Ti = np.linalg.inv(T)
+    Fb0, Bb0 = Fu @ Ti, T @ Bu
+    # channel balancing: q_c and w_c scaled alike (delta_c unchanged)
+    s = np.sqrt(np.maximum(np.linalg.norm(Fb0, axis=1), 1e-300) / np.maximum(np.linalg.norm(Bb0, axis=0), 1e-300))
+    Ab, Bb, Fb = T @ A @ Ti, Bb0 * s[None, :], Fb0 / s[:, None]
+    pairs = [(i, j) for i in range(m) for j in range(i + 1, m)] if pairwise else []
+    X = cp.Variable((k, k), symmetric=True)
+    t = cp.Variable()
+    cons = [X >> np.eye(k), X << kappa * np.eye(k)]
+    Qx: Any
+    Sx: Any
+    Rx: Any
+    if not pairwise:
+        d = cp.Variable(m, nonneg=True)
+        Qx, Sx, Rx = cp.diag(cp.multiply(rad ** 2, d)), np.zeros((m, m)), -cp.diag(d)
+        singles, duos = None, None
+    else:
+        qs, ss, rs = cp.Variable(m), cp.Variable(m), cp.Variable(m, nonpos=True)
+        for sign in (-1.0, 1.0):
+            cons.append(qs + 2 * sign * cp.multiply(rad, ss) + cp.multiply(rad ** 2, rs) >= 0)
+        singles = (qs, ss, rs)
+        duos = []
+        Qx, Sx, Rx = cp.diag(qs), cp.diag(ss), cp.diag(rs)
+        for i, j in pairs:
+            q = cp.Variable((2, 2), symmetric=True)
+            sm = cp.Variable((2, 2))
+            rr = cp.Variable((2, 2), symmetric=True)
+            cons += [rr[0, 0] <= 0, rr[1, 1] <= 0]
+            for Dl in _pair_vertices(rad, i, j):
+                Z = q + sm @ Dl + Dl @ sm.T + Dl @ rr @ Dl
+                cons.append(0.5 * (Z + Z.T) >> 0)
+            E = np.zeros((m, 2))
+            E[i, 0] = E[j, 1] = 1.0
+            Qx, Sx, Rx = Qx + E @ q @ E.T, Sx + E @ sm @ E.T, Rx + E @ rr @ E.T
+            duos.append((q, sm, rr))
+    AB = np.hstack([Ab, Bb])
+    E0 = np.hstack([np.eye(k), np.zeros((k, m))])
+    Mq = cp.bmat([[Fb.T @ Qx @ Fb, Fb.T @ Sx], [Sx.T @ Fb, Rx]])
+    L = AB.T @ X @ AB - E0.T @ X @ E0 + Mq
+    cons.append(0.5 * (L + L.T) << -t * np.eye(k + m))
+    prob = cp.Problem(cp.Maximize(t), cons)
+    status, dt = _common._solve(prob, **_SETTINGS)
+    usable, _ = _common._status_ok(status)
+    if not usable or X.value is None or t.value is None:
+        return None, None, math.nan, status, dt, ""
+    if not float(t.value) >= RECHECK_RTOL * kappa:
+        return None, None, math.nan, f"{status}, best margin {float(t.value):.3g}", dt, ""
+    # the multipliers' values, repaired so that their positivity on the box holds exactly
+    if not pairwise:
+        dv = np.maximum(np.asarray(d.value, dtype=float), 0.0)
+        Q, S_, R = np.diag(rad ** 2 * dv), np.zeros((m, m)), -np.diag(dv)
+    else:
+        assert singles is not None and duos is not None
+        qv = np.asarray(singles[0].value, dtype=float)
+        sv = np.asarray(singles[1].value, dtype=float)
+        rv = np.minimum(np.asarray(singles[2].value, dtype=float), 0.0)
+        qv = qv + np.maximum(0.0, -np.minimum(qv - 2 * rad * sv + rad ** 2 * rv, qv + 2 * rad * sv + rad ** 2 * rv))
+        Q, S_, R = np.diag(qv), np.diag(sv), np.diag(rv)
+        for (i, j), (q, sm, rr) in zip(pairs, duos):
+            qv2, sv2, rv2 = (np.asarray(v.value, dtype=float) for v in (q, sm, rr))
+            qv2, rv2 = 0.5 * (qv2 + qv2.T), 0.5 * (rv2 + rv2.T)
+            rv2[0, 0], rv2[1, 1] = min(rv2[0, 0], 0.0), min(rv2[1, 1], 0.0)
+            low = min(float(np.linalg.eigvalsh(_pair_condition(qv2, sv2, rv2, Dl))[0])
+                      for Dl in _pair_vertices(rad, i, j))
+            qv2 = qv2 + max(0.0, -low) * (1 + 1e-9) * np.eye(2)
+            E = np.zeros((m, 2))
+            E[i, 0] = E[j, 1] = 1.0
+            Q, S_, R = Q + E @ qv2 @ E.T, S_ + E @ sv2 @ E.T, R + E @ rv2 @ E.T
+    # the numpy re-check in the solver's coordinates (||Ab|| ~ 1, I <= X <= kappa I: accurate), as
+    # the vertex certificate's: lambda_max <= -RECHECK_RTOL kappa
+    Xv = 0.5 * (X.value + X.value.T)
+    Lv = AB.T @ Xv @ AB - E0.T @ Xv @ E0 + np.block([[Fb.T @ Q @ Fb, Fb.T @ S_], [S_.T @ Fb, R]])
+    red = _max_eig(Lv)
+    # back to the channels of (A, Bu, Fu): q_c = s_c qb_c, w_c = s_c wb_c
+    Q, S_, R = Q / np.outer(s, s), S_ / np.outer(s, s), R / np.outer(s, s)
+    P = T.T @ Xv @ T
+    kind = "pairwise" if pairwise else "diagonal"
+    return P, (Q, S_, R), red, f"{status}, t {float(t.value):.3g}", dt, f"{kind} multipliers ({len(pairs)} pairs)"
+
+
+def _pair_vertices(rad, i: int, j: int):
+    return [np.diag([a, b]) for a in (-rad[i], rad[i]) for b in (-rad[j], rad[j])]
+
+
+def _pair_condition(q, s, r, Dl):
+    Z = q + s @ Dl + Dl @ s.T + Dl @ r @ Dl
+    return 0.5 * (Z + Z.T)
+
+
+def _multiplier_lmi_margin(A, Bu, Fu, P, Q, S_, R) -> float:
+    """``lambda_max`` of the S-procedure LMI of :func:`_multiplier_sdp` in numpy, in the
+    coordinates where ``P = I`` (congruent), over ``max(1, ||.||)``: < 0 certifies."""
+    k = A.shape[0]
+    P = 0.5 * (P + P.T)
+    T = np.linalg.cholesky(P).T
+    Ti = np.linalg.inv(T)
+    Ab, Bb, Fb = T @ A @ Ti, T @ Bu, Fu @ Ti
+    Om = np.block([[Ab.T @ Ab - np.eye(k) + Fb.T @ Q @ Fb, Ab.T @ Bb + Fb.T @ S_],
+                   [Bb.T @ Ab + S_.T @ Fb, Bb.T @ Bb + R]])
+    return _max_eig(Om) / max(1.0, float(np.linalg.norm(Om, 2)))
 
 
 # =========================================================================== the cap
@@ -834,7 +1023,8 @@ def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
                sigma_alt: float = SIGMA_ALT, decay_fraction: float = 0.5,
                c_star: float | None = None, rtol: float = 1e-3, c_limit: float = 20.0,
                kappa: float = KAPPA, settings: dict | None = None, method: str = "auto",
-               spectrum: Callable[[np.ndarray], np.ndarray] | None = None) -> CapDesign:
+               spectrum: Callable[[np.ndarray], np.ndarray] | None = None,
+               multipliers: str = "auto") -> CapDesign:
     """The largest ``c_max`` such that the box ``c_i in [c_i(0), c_max]`` is certified at the
     step ``h`` for the disk ``[-exp(-sigma_alt h), exp(-sigma h)]``.
 
@@ -851,6 +1041,7 @@ def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
     :data:`MAX_VERTEX_GAINS` followers, the small-gain one beyond. ``spectrum(c)``: the
     eigenvalues of the map at ``c`` per base step, where something cheaper than
     ``eigvals(step(c))`` gives them (:mod:`bipcons.agentmap`); default the latter.
+    ``multipliers``: the small-gain certificate's class (:func:`certify_box_small_gain`).
     """
     c0 = np.atleast_1d(np.asarray(c0, dtype=float))
     if method == "auto":
@@ -865,11 +1056,11 @@ def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
     with budget.blas_threads(1) if one else contextlib.nullcontext():
         return _design_cap(step, c0, h=h, sigma=sigma, sigma_alt=sigma_alt, decay_fraction=decay_fraction,
                            c_star=c_star, rtol=rtol, c_limit=c_limit, kappa=kappa, settings=settings,
-                           method=method, spectrum=spectrum)
+                           method=method, spectrum=spectrum, multipliers=multipliers)
 
 
 def _design_cap(step: StepFn, c0, *, h, sigma, sigma_alt, decay_fraction, c_star, rtol, c_limit,
-                kappa, settings, method, spectrum) -> CapDesign:
+                kappa, settings, method, spectrum, multipliers="auto") -> CapDesign:
     t0 = time.perf_counter()
     if spectrum is None:
         M0, steps = step(c0)
@@ -887,7 +1078,7 @@ def _design_cap(step: StepFn, c0, *, h, sigma, sigma_alt, decay_fraction, c_star
 
     def cert(top):
         res = certify_box(step, c0, np.maximum(c0, top), gamma=gamma, beta=beta, kappa=kappa,
-                          h=h, settings=settings, method=method)
+                          h=h, settings=settings, method=method, multipliers=multipliers)
         tried.append((float(top), res.certified, res.reason))
         return res
 
