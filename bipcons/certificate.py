@@ -666,7 +666,7 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
     Fu = F @ U
     m_ch = B.shape[1]
     if multipliers == "auto":
-        est = budget.SDP_S_PER_DIM4 * sum(float(c) ** 4 for c in _sdp_cones(k, m_ch, True))
+        est = budget.SDP_S_PER_DIM4 * sum(float(c) ** 4 for c in _sdp_cones(k, m_ch, 2))
         multipliers = "pairwise" if m_ch and est <= SMALL_GAIN_SDP_SECONDS else "grid"
 
     def by_sdp(failed: BoxCertificate) -> BoxCertificate:
@@ -675,23 +675,23 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
             return failed
         if _outside(step, hi, gamma, beta) >= 1.0:     # the top corner (a vertex): necessary
             return replace(failed, reason=failed.reason + "; the top corner's spectrum leaves the disk")
-        pairwise = multipliers == "pairwise"
-        budget.guard_sdp(_sdp_cones(k, m_ch, pairwise), what="the small-gain certificate's multiplier LMI",
+        group = _GROUP[multipliers]
+        budget.guard_sdp(_sdp_cones(k, m_ch, group), what="the small-gain certificate's multiplier LMI",
                          advice="multipliers='grid' (the frequency-grid route) or a smaller network")
-        P, mult, red, status, dt, detail = _multiplier_sdp(A, Bu, Fu, rad, pairwise=pairwise)
+        P, mult, red, status, dt, detail = _multiplier_sdp(A, Bu, Fu, rad, group=group)
         wall = time.perf_counter() - t0
         if P is None or mult is None:
             return replace(failed, solve_time=wall,
                            reason=failed.reason + f"; the {multipliers} multiplier SDP: {status}")
         worst = _multiplier_lmi_margin(A, Bu, Fu, P, *mult)
         head = failed.status + f"; {detail} by SDP ({status}, {dt:.1f} s)"
-        if not (red <= -RECHECK_RTOL * KAPPA and worst < 0):
+        if not (red <= -RECHECK_RTOL and worst < 0):
             return replace(failed, solve_time=wall, status=head,
                            reason=failed.reason + f"; the {multipliers} multiplier SDP's numpy re-check "
-                                                  f"gives lambda_max = {red:.3g} (> -{RECHECK_RTOL * KAPPA:g})")
+                                                  f"gives lambda_max / kappa = {red:.3g} (> -{RECHECK_RTOL:g})")
         Pfull = U @ P @ U.T
         return replace(failed, certified=True, reason=f"certified (small-gain, {multipliers} multipliers)",
-                       P=0.5 * (Pfull + Pfull.T), margin=worst, reduced_margin=red / KAPPA, solve_time=wall,
+                       P=0.5 * (Pfull + Pfull.T), margin=worst, reduced_margin=red, solve_time=wall,
                        status=head + f", cond(P) {float(np.linalg.cond(P)):.3g}")
 
     warm = _WARM.get((id(step), tuple(free.tolist())))
@@ -838,17 +838,39 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
 #: is at most this [s]: the paper (one inequality of 24 and two of 20: about 7 s) and n6 (36 and 30:
 #: about 36 s) qualify, N = 12 (about 70 states: about 5 min) and above keep the grid route only
 SMALL_GAIN_SDP_SECONDS = 60.0
-#: ``multipliers`` of :func:`certify_box_small_gain`
-MULTIPLIERS = ("auto", "grid", "diagonal", "pairwise")
+#: ``I <= X <= SDP_KAPPA I`` in the multiplier SDP's coordinates (the re-check asks the same relative
+#: margin as the vertex certificate's): at n6 and 2 ms the pairwise multipliers certify the box
+#: [1, 7.4] with 1e4 (relative margin 2.9e-6), with the vertex certificate's 1e3 only [1, 7.0]
+#: ([1, 7.6]: -4.8e-6 with 1e3, 9.4e-7 with 1e4, 8.5e-7 with 1e5: the class's limit, not kappa's)
+SDP_KAPPA = 1e4
+#: ``multipliers`` of :func:`certify_box_small_gain`; the SDP's classes: 0 the diagonal one, g > 0
+#: full-block terms on every set of g channels
+MULTIPLIERS = ("auto", "grid", "diagonal", "pairwise", "triples")
+_GROUP = {"diagonal": 0, "pairwise": 2, "triples": 3}
 
 
-def _sdp_cones(k: int, m: int, pairwise: bool) -> list[int]:
-    """The PSD cones of :func:`_multiplier_sdp`: the LMI, ``I <= X <= kappa I`` and the 2 x 2 vertex
-    conditions of the pairwise multipliers."""
-    return [k + m, k, k] + ([2] * (2 * m * (m - 1)) if pairwise else [])
+def _groups(m: int, group: int) -> list[tuple[int, ...]]:
+    return list(itertools.combinations(range(m), min(group, m))) if group else []
 
 
-def _multiplier_sdp(A, Bu, Fu, rad, *, pairwise: bool, kappa: float = KAPPA):
+def _sdp_cones(k: int, m: int, group: int) -> list[int]:
+    """The PSD cones of :func:`_multiplier_sdp`: the LMI, ``I <= X <= kappa I`` and the
+    ``g x g`` vertex conditions (``2^g`` per group) of the group multipliers."""
+    g = min(group, m)
+    return [k + m, k, k] + [g] * (len(_groups(m, group)) * 2 ** g if g > 1 else 0)
+
+
+def _group_vertices(rad, idx) -> list[np.ndarray]:
+    return [np.diag(np.asarray(signs) * rad[list(idx)]) for signs in itertools.product((-1.0, 1.0), repeat=len(idx))]
+
+
+def _multiplier_value(q, s, r, Dl) -> np.ndarray:
+    """``Q + S Delta + Delta S^T + Delta R Delta`` (symmetrised)."""
+    Z = q + s @ Dl + Dl @ s.T + Dl @ r @ Dl
+    return 0.5 * (Z + Z.T)
+
+
+def _multiplier_sdp(A, Bu, Fu, rad, *, group: int, kappa: float = SDP_KAPPA):
     """``e+ = A e + Bu w``, ``q = Fu e``, ``w_c = delta_c q_c``, ``|delta_c| <= rad_c`` (every channel
     its own real scalar: channels of one follower share theirs, so this is a relaxation for ranks above
     one): a ``P > 0`` with ``e+^T P e+ < e^T P e`` for every such ``(e, w)`` by the S-procedure, the LMI
@@ -857,20 +879,21 @@ def _multiplier_sdp(A, Bu, Fu, rad, *, pairwise: bool, kappa: float = KAPPA):
 
     with a multiplier ``Pi = [[Q, S], [S^T, R]]`` that is positive on the uncertainty,
     ``Q + S Delta + Delta S^T + Delta R Delta >= 0`` for every ``Delta = diag(delta)`` in the box.
-    ``pairwise=False``: the diagonal class ``Q = diag(rad^2 d)``, ``S = 0``, ``R = -diag(d)``, ``d >= 0``
-    (the D-scaling of the grid route, here exact for its class); ``pairwise=True``: ``Pi`` a sum of
-    terms each on one channel or one pair of channels (full 1 x 1 / 2 x 2 blocks ``Q_ij, S_ij, R_ij``
-    with ``R``'s diagonal <= 0), each positive at the 4 vertices of its pair's box: concave in every
-    ``delta_c`` on its own, so positive on the whole box, and their sum is (``2 m (m - 1)``
-    conditions of 2 x 2 instead of ``2^m``; it contains the diagonal class).
+    ``group = 0``: the diagonal class ``Q = diag(rad^2 d)``, ``S = 0``, ``R = -diag(d)``, ``d >= 0``
+    (the D-scaling of the grid route, here exact for its class); ``group = g >= 1``: ``Pi`` a sum of
+    terms each on one set of ``g`` channels (full ``g x g`` blocks ``Q_G, S_G, R_G`` with ``R_G``'s
+    diagonal <= 0), each positive at the ``2^g`` vertices of its channels' box: concave in every
+    ``delta_c`` on its own, so positive on the whole box, and so is their sum (``C(m, g) 2^g``
+    conditions of ``g x g`` instead of ``2^m`` of ``m x m``; g = 2, the pairs, contains the diagonal
+    class, and g + 1 contains g).
 
-    Posed in the coordinates where the Lyapunov function of ``A`` is ``I`` with the channels
+    Posed in the coordinates where the Lyapunov function of ``A`` is ``I``, with the channels
     balanced; solved by CLARABEL (maximise ``t``: ``I <= X <= kappa I``, the LMI ``<= -t I``); the
-    multipliers are then repaired in numpy (``R``'s diagonal clipped to <= 0, every vertex condition
-    shifted by its deficit on ``Q``), so that positivity holds exactly, and the LMI is re-checked in
-    numpy with them in the solver's coordinates (``lambda_max``, the same test as the vertex
-    certificate's: ``<= -RECHECK_RTOL kappa`` certifies). Returns ``(P on e or None, (Q, S, R),
-    lambda_max, status, seconds, detail)``."""
+    multipliers are then repaired in numpy (``R``'s diagonal clipped to <= 0, every group's vertex
+    conditions shifted by their deficit on ``Q_G``), so that positivity holds exactly, and the LMI is
+    re-checked in numpy with them in the solver's coordinates (``lambda_max``, the vertex certificate's
+    test: ``<= -RECHECK_RTOL kappa`` certifies). Returns ``(P on e or None, (Q, S, R), lambda_max /
+    kappa, status, seconds, detail)``."""
     import cvxpy as cp
 
     from .lmi import _common
@@ -882,36 +905,32 @@ def _multiplier_sdp(A, Bu, Fu, rad, *, pairwise: bool, kappa: float = KAPPA):
     # channel balancing: q_c and w_c scaled alike (delta_c unchanged)
     s = np.sqrt(np.maximum(np.linalg.norm(Fb0, axis=1), 1e-300) / np.maximum(np.linalg.norm(Bb0, axis=0), 1e-300))
     Ab, Bb, Fb = T @ A @ Ti, Bb0 * s[None, :], Fb0 / s[:, None]
-    pairs = [(i, j) for i in range(m) for j in range(i + 1, m)] if pairwise else []
+    groups = _groups(m, group)
     X = cp.Variable((k, k), symmetric=True)
     t = cp.Variable()
     cons = [X >> np.eye(k), X << kappa * np.eye(k)]
     Qx: Any
     Sx: Any
     Rx: Any
-    if not pairwise:
+    terms: list = []
+    if not group:
         d = cp.Variable(m, nonneg=True)
         Qx, Sx, Rx = cp.diag(cp.multiply(rad ** 2, d)), np.zeros((m, m)), -cp.diag(d)
-        singles, duos = None, None
     else:
-        qs, ss, rs = cp.Variable(m), cp.Variable(m), cp.Variable(m, nonpos=True)
-        for sign in (-1.0, 1.0):
-            cons.append(qs + 2 * sign * cp.multiply(rad, ss) + cp.multiply(rad ** 2, rs) >= 0)
-        singles = (qs, ss, rs)
-        duos = []
-        Qx, Sx, Rx = cp.diag(qs), cp.diag(ss), cp.diag(rs)
-        for i, j in pairs:
-            q = cp.Variable((2, 2), symmetric=True)
-            sm = cp.Variable((2, 2))
-            rr = cp.Variable((2, 2), symmetric=True)
-            cons += [rr[0, 0] <= 0, rr[1, 1] <= 0]
-            for Dl in _pair_vertices(rad, i, j):
+        Qx, Sx, Rx = 0, 0, 0
+        for idx in groups:
+            g = len(idx)
+            q = cp.Variable((g, g), symmetric=True)
+            sm = cp.Variable((g, g))
+            rr = cp.Variable((g, g), symmetric=True)
+            cons += [cp.diag(rr) <= 0]
+            for Dl in _group_vertices(rad, idx):
                 Z = q + sm @ Dl + Dl @ sm.T + Dl @ rr @ Dl
-                cons.append(0.5 * (Z + Z.T) >> 0)
-            E = np.zeros((m, 2))
-            E[i, 0] = E[j, 1] = 1.0
+                cons.append(0.5 * (Z + Z.T) >> 0 if g > 1 else Z >= 0)
+            E = np.zeros((m, g))
+            E[list(idx), range(g)] = 1.0
             Qx, Sx, Rx = Qx + E @ q @ E.T, Sx + E @ sm @ E.T, Rx + E @ rr @ E.T
-            duos.append((q, sm, rr))
+            terms.append((idx, q, sm, rr))
     AB = np.hstack([Ab, Bb])
     E0 = np.hstack([np.eye(k), np.zeros((k, m))])
     Mq = cp.bmat([[Fb.T @ Qx @ Fb, Fb.T @ Sx], [Sx.T @ Fb, Rx]])
@@ -925,45 +944,35 @@ def _multiplier_sdp(A, Bu, Fu, rad, *, pairwise: bool, kappa: float = KAPPA):
     if not float(t.value) >= RECHECK_RTOL * kappa:
         return None, None, math.nan, f"{status}, best margin {float(t.value):.3g}", dt, ""
     # the multipliers' values, repaired so that their positivity on the box holds exactly
-    if not pairwise:
+    if not group:
         dv = np.maximum(np.asarray(d.value, dtype=float), 0.0)
         Q, S_, R = np.diag(rad ** 2 * dv), np.zeros((m, m)), -np.diag(dv)
     else:
-        assert singles is not None and duos is not None
-        qv = np.asarray(singles[0].value, dtype=float)
-        sv = np.asarray(singles[1].value, dtype=float)
-        rv = np.minimum(np.asarray(singles[2].value, dtype=float), 0.0)
-        qv = qv + np.maximum(0.0, -np.minimum(qv - 2 * rad * sv + rad ** 2 * rv, qv + 2 * rad * sv + rad ** 2 * rv))
-        Q, S_, R = np.diag(qv), np.diag(sv), np.diag(rv)
-        for (i, j), (q, sm, rr) in zip(pairs, duos):
-            qv2, sv2, rv2 = (np.asarray(v.value, dtype=float) for v in (q, sm, rr))
-            qv2, rv2 = 0.5 * (qv2 + qv2.T), 0.5 * (rv2 + rv2.T)
-            rv2[0, 0], rv2[1, 1] = min(rv2[0, 0], 0.0), min(rv2[1, 1], 0.0)
-            low = min(float(np.linalg.eigvalsh(_pair_condition(qv2, sv2, rv2, Dl))[0])
-                      for Dl in _pair_vertices(rad, i, j))
-            qv2 = qv2 + max(0.0, -low) * (1 + 1e-9) * np.eye(2)
-            E = np.zeros((m, 2))
-            E[i, 0] = E[j, 1] = 1.0
-            Q, S_, R = Q + E @ qv2 @ E.T, S_ + E @ sv2 @ E.T, R + E @ rv2 @ E.T
+        Q, S_, R = np.zeros((m, m)), np.zeros((m, m)), np.zeros((m, m))
+        for idx, q, sm, rr in terms:
+            g = len(idx)
+            qv = np.atleast_2d(np.asarray(q.value, dtype=float))
+            sv = np.atleast_2d(np.asarray(sm.value, dtype=float))
+            rv = np.atleast_2d(np.asarray(rr.value, dtype=float))
+            qv, rv = 0.5 * (qv + qv.T), 0.5 * (rv + rv.T)
+            rv[np.diag_indices(g)] = np.minimum(np.diag(rv), 0.0)
+            low = min(float(np.linalg.eigvalsh(_multiplier_value(qv, sv, rv, Dl))[0])
+                      for Dl in _group_vertices(rad, idx))
+            qv = qv + max(0.0, -low) * (1 + 1e-9) * np.eye(g)
+            ix = np.ix_(list(idx), list(idx))
+            Q[ix] += qv
+            S_[ix] += sv
+            R[ix] += rv
     # the numpy re-check in the solver's coordinates (||Ab|| ~ 1, I <= X <= kappa I: accurate), as
     # the vertex certificate's: lambda_max <= -RECHECK_RTOL kappa
     Xv = 0.5 * (X.value + X.value.T)
     Lv = AB.T @ Xv @ AB - E0.T @ Xv @ E0 + np.block([[Fb.T @ Q @ Fb, Fb.T @ S_], [S_.T @ Fb, R]])
-    red = _max_eig(Lv)
+    red = _max_eig(Lv) / kappa
     # back to the channels of (A, Bu, Fu): q_c = s_c qb_c, w_c = s_c wb_c
     Q, S_, R = Q / np.outer(s, s), S_ / np.outer(s, s), R / np.outer(s, s)
     P = T.T @ Xv @ T
-    kind = "pairwise" if pairwise else "diagonal"
-    return P, (Q, S_, R), red, f"{status}, t {float(t.value):.3g}", dt, f"{kind} multipliers ({len(pairs)} pairs)"
-
-
-def _pair_vertices(rad, i: int, j: int):
-    return [np.diag([a, b]) for a in (-rad[i], rad[i]) for b in (-rad[j], rad[j])]
-
-
-def _pair_condition(q, s, r, Dl):
-    Z = q + s @ Dl + Dl @ s.T + Dl @ r @ Dl
-    return 0.5 * (Z + Z.T)
+    detail = "diagonal multipliers" if not group else f"full-block multipliers on {len(groups)} groups of {min(group, m)}"
+    return P, (Q, S_, R), red, f"{status}, t {float(t.value):.3g}", dt, detail
 
 
 def _multiplier_lmi_margin(A, Bu, Fu, P, Q, S_, R) -> float:

@@ -74,8 +74,8 @@ def test_pairwise_multipliers_certify_six_followers_beyond_the_grid_route():
         assert float(np.abs(np.linalg.eigvals(step(c)[0]) - a).max()) / r < 1.0
 
 
-@pytest.mark.parametrize("pairwise", [False, True])
-def test_the_multiplier_sdp_on_the_paper_by_independent_checks(paper_scenario, pairwise):
+@pytest.mark.parametrize("group", [0, 2])
+def test_the_multiplier_sdp_on_the_paper_by_independent_checks(paper_scenario, group):
     """The paper at 5 ms, the box [1, 0.999 c_region]: the SDP's P and multipliers (diagonal and
     pairwise) checked directly: the multiplier Q + S Delta + Delta S^T + Delta R Delta >= 0 at all
     16 vertices and at 200 random points of the box; e+^T P e+ < e^T P e for e+ = (A + Bu Delta
@@ -86,9 +86,9 @@ def test_the_multiplier_sdp_on_the_paper_by_independent_checks(paper_scenario, p
     top = 0.999 * CE.uniform_limit(step, 4, gamma=gam, beta=bet)
     lo, hi = np.ones(4), np.full(4, top)
     A, Bu, Fu, rad, U = _essential(step, lo, hi, gam, bet)
-    P, (Q, S_, R), red, status, _dt, _d = CE._multiplier_sdp(A, Bu, Fu, rad, pairwise=pairwise)
-    assert P is not None and red <= -CE.RECHECK_RTOL * CE.KAPPA, status
-    if not pairwise:
+    P, (Q, S_, R), red, status, _dt, _d = CE._multiplier_sdp(A, Bu, Fu, rad, group=group)
+    assert P is not None and red <= -CE.RECHECK_RTOL, status
+    if not group:
         assert np.count_nonzero(S_) == 0 and np.count_nonzero(Q - np.diag(np.diag(Q))) == 0
     rng = np.random.default_rng(0)
     points = [np.asarray(s) * rad for s in itertools.product((-1.0, 1.0), repeat=4)]
@@ -122,5 +122,5 @@ def test_a_box_whose_top_corner_leaves_the_disk_is_refused_before_any_sdp(paper_
 
 
 def test_an_unknown_multiplier_class_is_refused():
-    with pytest.raises(ValueError, match="multipliers must be one of 'auto', 'grid', 'diagonal', 'pairwise'"):
+    with pytest.raises(ValueError, match="multipliers must be one of 'auto', 'grid', 'diagonal', 'pairwise', 'triples'"):
         CE.certify_box_small_gain(lambda c: (np.eye(1), 1), [1.0], [2.0], multipliers="full")
