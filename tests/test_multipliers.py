@@ -74,10 +74,10 @@ def test_pairwise_multipliers_certify_six_followers_beyond_the_grid_route():
         assert float(np.abs(np.linalg.eigvals(step(c)[0]) - a).max()) / r < 1.0
 
 
-@pytest.mark.parametrize("group", [0, 2])
+@pytest.mark.parametrize("group", [0, 2, 3])
 def test_the_multiplier_sdp_on_the_paper_by_independent_checks(paper_scenario, group):
-    """The paper at 5 ms, the box [1, 0.999 c_region]: the SDP's P and multipliers (diagonal and
-    pairwise) checked directly: the multiplier Q + S Delta + Delta S^T + Delta R Delta >= 0 at all
+    """The paper at 5 ms, the box [1, 0.999 c_region]: the SDP's P and multipliers (diagonal,
+    pairwise, triples) checked directly: the multiplier Q + S Delta + Delta S^T + Delta R Delta >= 0 at all
     16 vertices and at 200 random points of the box; e+^T P e+ < e^T P e for e+ = (A + Bu Delta
     Fu) e at random e and Delta; P at the 16 vertex maps of the whole master."""
     h = 5e-3
