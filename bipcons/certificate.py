@@ -836,12 +836,12 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
 #: the small-gain certificate solves its LMI jointly in ``P`` and the multipliers (CLARABEL) when the
 #: grid route fails and CLARABEL's estimated time (:data:`bipcons.budget.SDP_S_PER_DIM4` ``sum n^4``)
 #: is at most this [s]: the paper (one inequality of 24 and two of 20: about 7 s) and n6 (36 and 30:
-#: about 36 s) qualify, N = 12 (about 70 states: about 5 min) and above keep the grid route only
+#: about 36 s) qualify, N = 12 (72 and 60: about 10 min) and above keep the grid route only
 SMALL_GAIN_SDP_SECONDS = 60.0
 #: ``I <= X <= SDP_KAPPA I`` in the multiplier SDP's coordinates (the re-check asks the same relative
 #: margin as the vertex certificate's): at n6 and 2 ms the pairwise multipliers certify the box
-#: [1, 7.4] with 1e4 (relative margin 2.9e-6), with the vertex certificate's 1e3 only [1, 7.0]
-#: ([1, 7.6]: -4.8e-6 with 1e3, 9.4e-7 with 1e4, 8.5e-7 with 1e5: the class's limit, not kappa's)
+#: [1, 7.57] with 1e4 ([1, 7.4]: relative margin 2.9e-6), with the vertex certificate's 1e3 [1, 7.0]
+#: and not [1, 7.6] (there -4.8e-6 with 1e3, 9.4e-7 with 1e4, 8.5e-7 with 1e5: the class's limit)
 SDP_KAPPA = 1e4
 #: ``multipliers`` of :func:`certify_box_small_gain`; the SDP's classes: 0 the diagonal one, g > 0
 #: full-block terms on every set of g channels
