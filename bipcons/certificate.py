@@ -616,8 +616,9 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
 
     ``multipliers``: where the grid route does not certify the box, the LMI is solved jointly in
     ``P`` and the multipliers by CLARABEL (:func:`_multiplier_sdp`): ``"diagonal"`` (one ``d_i`` per
-    channel: exact for the grid route's class) or ``"pairwise"`` (full-block multipliers on every
-    pair of channels, which contain the diagonal ones); ``"grid"``: the grid route only; ``"auto"``
+    channel: exact for the grid route's class), ``"pairwise"`` (full-block multipliers on every
+    pair of channels, which contain the diagonal ones) or ``"triples"`` (on every three channels);
+    ``"grid"``: the grid route only; ``"auto"``
     (default): ``"pairwise"`` where CLARABEL's estimated time is at most
     :data:`SMALL_GAIN_SDP_SECONDS`, else ``"grid"``. A box the grid route certifies is certified
     by it (the same bits whatever ``multipliers`` says)."""
@@ -829,7 +830,6 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
     Pfull = U @ P @ U.T
     return replace(common, certified=True, reason="certified (small-gain, D-scaled)",
                    P=0.5 * (Pfull + Pfull.T), margin=worst)
-
 
 
 # --------------------------------------------------------------------------- the multiplier SDP
