@@ -691,9 +691,18 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
                            reason=failed.reason + f"; the {multipliers} multiplier SDP's numpy re-check "
                                                   f"gives lambda_max / kappa = {red:.3g} (> -{RECHECK_RTOL:g})")
         Pfull = U @ P @ U.T
+        Pfull = 0.5 * (Pfull + Pfull.T)
+        extra = ""
+        if len(free) <= MAX_VERTEX_GAINS:      # few vertices: P at every vertex map too
+            at = _vertex_recheck(step, Pfull, lo, hi, a, r)
+            if not at < 0:
+                return replace(failed, solve_time=wall, status=head,
+                               reason=failed.reason + f"; the {multipliers} multiplier SDP's P fails at a vertex "
+                                                      f"map (lambda_max {at:.3g})")
+            extra = f", at all {2 ** len(free)} vertex maps {at:.3g}"
         return replace(failed, certified=True, reason=f"certified (small-gain, {multipliers} multipliers)",
-                       P=0.5 * (Pfull + Pfull.T), margin=worst, reduced_margin=red, solve_time=wall,
-                       status=head + f", cond(P) {float(np.linalg.cond(P)):.3g}")
+                       P=Pfull, margin=worst, reduced_margin=red, solve_time=time.perf_counter() - t0,
+                       status=head + f", cond(P) {float(np.linalg.cond(P)):.3g}{extra}")
 
     warm = _WARM.get((id(step), tuple(free.tolist())))
     x = warm.copy() if warm is not None else np.zeros(len(free))
@@ -973,6 +982,20 @@ def _multiplier_sdp(A, Bu, Fu, rad, *, group: int, kappa: float = SDP_KAPPA):
     P = T.T @ Xv @ T
     detail = "diagonal multipliers" if not group else f"full-block multipliers on {len(groups)} groups of {min(group, m)}"
     return P, (Q, S_, R), red, f"{status}, t {float(t.value):.3g}", dt, detail
+
+
+def _vertex_recheck(step: StepFn, P, lo, hi, a: float, r: float) -> float:
+    """``max_v lambda_max((M_v - aI)^T P (M_v - aI) - r^2 P)`` over the ``2^N`` vertex maps, on
+    ``range(P)`` in the coordinates where ``P = I`` (< 0: the vertex certificate's inequality holds
+    with this P at every vertex)."""
+    Ub = _basis(P)
+    Li = np.linalg.inv(np.linalg.cholesky(Ub.T @ P @ Ub))
+    worst = -math.inf
+    for _bits, c in _corners(lo, hi, _free(lo, hi)):
+        M = step(c)[0] - a * np.eye(P.shape[0])
+        W = Ub.T @ (M.T @ P @ M - r ** 2 * P) @ Ub
+        worst = max(worst, _max_eig(Li @ W @ Li.T))
+    return worst
 
 
 def _multiplier_lmi_margin(A, Bu, Fu, P, Q, S_, R) -> float:
