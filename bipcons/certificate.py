@@ -58,7 +58,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import scipy.linalg
@@ -370,7 +370,7 @@ def _record(lo, hi, gamma: float, beta: float | None, *, h: float | None,
 
 def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None = None,
                 kappa: float = KAPPA, max_gains: int = MAX_VERTEX_GAINS, h: float | None = None,
-                settings: dict | None = None, method: str = "vertex") -> BoxCertificate:
+                settings: dict | None = None, method: str = "vertex", multipliers: str = "auto") -> BoxCertificate:
     """Certify the sampled loop for every gain sequence in ``prod_i [lo_i, hi_i]``.
 
     ``step(c) -> (M, base_steps)``: the step map at the gains ``c``. The region is the disk
@@ -378,11 +378,12 @@ def certify_box(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None 
     ``gamma`` per step; ``gamma = beta = 1``: plain stability). ``h`` and ``settings`` are recorded
     only. ``method``: ``"vertex"`` (the common Lyapunov function of the ``2^N`` vertex maps, at
     most ``max_gains`` free gains) or ``"small-gain"`` (:func:`certify_box_small_gain`: any N, more
-    conservative). Never raises for a box that cannot be certified: the result says why
-    (``reason``).
+    conservative; ``multipliers``: its multiplier class). Never raises for a box that cannot be
+    certified: the result says why (``reason``).
     """
     if method == "small-gain":
-        return certify_box_small_gain(step, lo, hi, gamma=gamma, beta=beta, h=h, settings=settings)
+        return certify_box_small_gain(step, lo, hi, gamma=gamma, beta=beta, h=h, settings=settings,
+                                      multipliers=multipliers)
     if method != "vertex":
         raise ValueError(f"method must be 'vertex' or 'small-gain', got {method!r}")
     base, free = _record(lo, hi, gamma, beta, h=h, settings=settings or {})
@@ -597,7 +598,7 @@ def _bounded_real(A, B, Q):
 
 def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: float | None = None,
                            h: float | None = None, settings: dict | None = None,
-                           n_freq: int = SMALL_GAIN_FREQUENCIES) -> BoxCertificate:
+                           n_freq: int = SMALL_GAIN_FREQUENCIES, multipliers: str = "auto") -> BoxCertificate:
     """The box certified by a structured small-gain condition whose cost grows like ``N^3``
     (not ``2^N``): docs/stability.md, "Any number of followers".
 
@@ -611,8 +612,19 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
     ``V = range[M0, B]``) and the LMI ``[[Ad^T P Ad - P + C^T C, Ad^T P B], [B^T P Ad, B^T P B -
     I]] < 0`` is re-checked in numpy (that, not the grid, is the proof). The map at a random gain
     vector is checked against ``M0 + B Delta F`` (jointly affine: Gauss-Seidel maps are not and
-    are not certified). ``P`` is returned on the whole state (``U P_V U^T``)."""
+    are not certified). ``P`` is returned on the whole state (``U P_V U^T``).
+
+    ``multipliers``: where the grid route does not certify the box, the LMI is solved jointly in
+    ``P`` and the multipliers by CLARABEL (:func:`_multiplier_sdp`): ``"diagonal"`` (one ``d_i`` per
+    channel: exact for the grid route's class), ``"pairwise"`` (full-block multipliers on every
+    pair of channels, which contain the diagonal ones) or ``"triples"`` (on every three channels);
+    ``"grid"``: the grid route only; ``"auto"``
+    (default): ``"pairwise"`` where CLARABEL's estimated time is at most
+    :data:`SMALL_GAIN_SDP_SECONDS`, else ``"grid"``. A box the grid route certifies is certified
+    by it (the same bits whatever ``multipliers`` says)."""
     from . import budget
+    if multipliers not in MULTIPLIERS:
+        raise ValueError(f"multipliers must be one of {', '.join(map(repr, MULTIPLIERS))}, got {multipliers!r}")
     t0 = time.perf_counter()
     base, free = _record(lo, hi, gamma, beta, h=h, settings=dict(settings or {}, method="small-gain"))
     lo, hi, beta = base.lo, base.hi, base.beta
@@ -653,6 +665,45 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
     A = (U.T @ M0 @ U - a * np.eye(k)) / r
     Bu = U.T @ B / r
     Fu = F @ U
+    m_ch = B.shape[1]
+    if multipliers == "auto":
+        est = budget.SDP_S_PER_DIM4 * sum(float(c) ** 4 for c in _sdp_cones(k, m_ch, 2))
+        multipliers = "pairwise" if m_ch and est <= SMALL_GAIN_SDP_SECONDS else "grid"
+
+    def by_sdp(failed: BoxCertificate) -> BoxCertificate:
+        """The joint SDP where the grid route failed (``failed``: its record), re-checked in numpy."""
+        if multipliers == "grid" or not m_ch:
+            return failed
+        if _outside(step, hi, gamma, beta) >= 1.0:     # the top corner (a vertex): necessary
+            return replace(failed, reason=failed.reason + "; the top corner's spectrum leaves the disk")
+        group = _GROUP[multipliers]
+        budget.guard_sdp(_sdp_cones(k, m_ch, group), what="the small-gain certificate's multiplier LMI",
+                         advice="multipliers='grid' (the frequency-grid route) or a smaller network")
+        P, mult, red, status, dt, detail = _multiplier_sdp(A, Bu, Fu, rad, group=group)
+        wall = time.perf_counter() - t0
+        if P is None or mult is None:
+            return replace(failed, solve_time=wall,
+                           reason=failed.reason + f"; the {multipliers} multiplier SDP: {status}")
+        worst = _multiplier_lmi_margin(A, Bu, Fu, P, *mult)
+        head = failed.status + f"; {detail} by SDP ({status}, {dt:.1f} s)"
+        if not (red <= -RECHECK_RTOL and worst < 0):
+            return replace(failed, solve_time=wall, status=head,
+                           reason=failed.reason + f"; the {multipliers} multiplier SDP's numpy re-check "
+                                                  f"gives lambda_max / kappa = {red:.3g} (> -{RECHECK_RTOL:g})")
+        Pfull = U @ P @ U.T
+        Pfull = 0.5 * (Pfull + Pfull.T)
+        extra = ""
+        if len(free) <= MAX_VERTEX_GAINS:      # few vertices: P at every vertex map too
+            at = _vertex_recheck(step, Pfull, lo, hi, a, r)
+            if not at < 0:
+                return replace(failed, solve_time=wall, status=head,
+                               reason=failed.reason + f"; the {multipliers} multiplier SDP's P fails at a vertex "
+                                                      f"map (lambda_max {at:.3g})")
+            extra = f", at all {2 ** len(free)} vertex maps {at:.3g}"
+        return replace(failed, certified=True, reason=f"certified (small-gain, {multipliers} multipliers)",
+                       P=Pfull, margin=worst, reduced_margin=red, solve_time=time.perf_counter() - t0,
+                       status=head + f", cond(P) {float(np.linalg.cond(P)):.3g}{extra}")
+
     warm = _WARM.get((id(step), tuple(free.tolist())))
     x = warm.copy() if warm is not None else np.zeros(len(free))
     peak = 0.0
@@ -691,11 +742,11 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
         _WARM.clear()
         _WARM[(id(step), tuple(free.tolist()))] = x      # the next box of a bisection starts here
         if not peak < 1.0:
-            return replace(common, status=f"D-scaled gain {peak:.4g} on the grid",
-                           solve_time=time.perf_counter() - t0,
-                           reason=f"not certified: the D-scaled small-gain bound is {peak:.4g} >= 1 "
-                                  f"(a box of this width is beyond what the small-gain certificate "
-                                  "proves; the vertex certificate is less conservative)")
+            return by_sdp(replace(common, status=f"D-scaled gain {peak:.4g} on the grid",
+                                  solve_time=time.perf_counter() - t0,
+                                  reason=f"not certified: the D-scaled small-gain bound is {peak:.4g} >= 1 "
+                                         f"(a box of this width is beyond what the small-gain certificate "
+                                         "proves; the vertex certificate is less conservative)"))
     def attempt(x, peak):
         """The candidates for P with the scaling ``x`` (the first that passes is kept)."""
         d = np.exp(x)[blocks]
@@ -780,14 +831,184 @@ def certify_box_small_gain(step: StepFn, lo, hi, *, gamma: float = 1.0, beta: fl
                      status=f"small-gain: D-scaled gain {peak:.4g} on {n_freq} frequencies, "
                             f"{len(free)} multipliers")
     if got is None:
-        return replace(common, reason="not certified: no quadratic function passed the numpy re-check of "
-                                      f"the small-gain LMI ({'; '.join(tries)})")
+        return by_sdp(replace(common, reason="not certified: no quadratic function passed the numpy re-check "
+                                             f"of the small-gain LMI ({'; '.join(tries)})"))
     name, worst, cond, P = got
     common = replace(common, reduced_margin=worst,
                      status=common.status + f", P by {name}, cond(P) {cond:.3g}")
     Pfull = U @ P @ U.T
     return replace(common, certified=True, reason="certified (small-gain, D-scaled)",
                    P=0.5 * (Pfull + Pfull.T), margin=worst)
+
+
+# --------------------------------------------------------------------------- the multiplier SDP
+#: the small-gain certificate solves its LMI jointly in ``P`` and the multipliers (CLARABEL) when the
+#: grid route fails and CLARABEL's estimated time (:data:`bipcons.budget.SDP_S_PER_DIM4` ``sum n^4``)
+#: is at most this [s]: the paper (one inequality of 24 and two of 20: about 7 s) and n6 (36 and 30:
+#: about 36 s) qualify, N = 12 (72 and 60: about 10 min) and above keep the grid route only
+SMALL_GAIN_SDP_SECONDS = 60.0
+#: ``I <= X <= SDP_KAPPA I`` in the multiplier SDP's coordinates (the re-check asks the same relative
+#: margin as the vertex certificate's): at n6 and 2 ms the pairwise multipliers certify the box
+#: [1, 7.57] with 1e4 ([1, 7.4]: relative margin 2.9e-6), with the vertex certificate's 1e3 [1, 7.0]
+#: and not [1, 7.6] (there -4.8e-6 with 1e3, 9.4e-7 with 1e4, 8.5e-7 with 1e5: the class's limit)
+SDP_KAPPA = 1e4
+#: ``multipliers`` of :func:`certify_box_small_gain`; the SDP's classes: 0 the diagonal one, g > 0
+#: full-block terms on every set of g channels
+MULTIPLIERS = ("auto", "grid", "diagonal", "pairwise", "triples")
+_GROUP = {"diagonal": 0, "pairwise": 2, "triples": 3}
+
+
+def _groups(m: int, group: int) -> list[tuple[int, ...]]:
+    return list(itertools.combinations(range(m), min(group, m))) if group else []
+
+
+def _sdp_cones(k: int, m: int, group: int) -> list[int]:
+    """The PSD cones of :func:`_multiplier_sdp`: the LMI, ``I <= X <= kappa I`` and the
+    ``g x g`` vertex conditions (``2^g`` per group) of the group multipliers."""
+    g = min(group, m)
+    return [k + m, k, k] + [g] * (len(_groups(m, group)) * 2 ** g if g > 1 else 0)
+
+
+def _group_vertices(rad, idx) -> list[np.ndarray]:
+    return [np.diag(np.asarray(signs) * rad[list(idx)]) for signs in itertools.product((-1.0, 1.0), repeat=len(idx))]
+
+
+def _multiplier_value(q, s, r, Dl) -> np.ndarray:
+    """``Q + S Delta + Delta S^T + Delta R Delta`` (symmetrised)."""
+    Z = q + s @ Dl + Dl @ s.T + Dl @ r @ Dl
+    return 0.5 * (Z + Z.T)
+
+
+def _multiplier_sdp(A, Bu, Fu, rad, *, group: int, kappa: float = SDP_KAPPA):
+    """``e+ = A e + Bu w``, ``q = Fu e``, ``w_c = delta_c q_c``, ``|delta_c| <= rad_c`` (every channel
+    its own real scalar: channels of one follower share theirs, so this is a relaxation for ranks above
+    one): a ``P > 0`` with ``e+^T P e+ < e^T P e`` for every such ``(e, w)`` by the S-procedure, the LMI
+
+        ``[A Bu]^T P [A Bu] - diag(P, 0) + [[Fu^T Q Fu, Fu^T S], [S^T Fu, R]] < 0``
+
+    with a multiplier ``Pi = [[Q, S], [S^T, R]]`` that is positive on the uncertainty,
+    ``Q + S Delta + Delta S^T + Delta R Delta >= 0`` for every ``Delta = diag(delta)`` in the box.
+    ``group = 0``: the diagonal class ``Q = diag(rad^2 d)``, ``S = 0``, ``R = -diag(d)``, ``d >= 0``
+    (the D-scaling of the grid route, here exact for its class); ``group = g >= 1``: ``Pi`` a sum of
+    terms each on one set of ``g`` channels (full ``g x g`` blocks ``Q_G, S_G, R_G`` with ``R_G``'s
+    diagonal <= 0), each positive at the ``2^g`` vertices of its channels' box: concave in every
+    ``delta_c`` on its own, so positive on the whole box, and so is their sum (``C(m, g) 2^g``
+    conditions of ``g x g`` instead of ``2^m`` of ``m x m``; g = 2, the pairs, contains the diagonal
+    class, and g + 1 contains g).
+
+    Posed in the coordinates where the Lyapunov function of ``A`` is ``I``, with the channels
+    balanced; solved by CLARABEL (maximise ``t``: ``I <= X <= kappa I``, the LMI ``<= -t I``); the
+    multipliers are then repaired in numpy (``R``'s diagonal clipped to <= 0, every group's vertex
+    conditions shifted by their deficit on ``Q_G``), so that positivity holds exactly, and the LMI is
+    re-checked in numpy with them in the solver's coordinates (``lambda_max``, the vertex certificate's
+    test: ``<= -RECHECK_RTOL kappa`` certifies). Returns ``(P on e or None, (Q, S, R), lambda_max /
+    kappa, status, seconds, detail)``."""
+    import cvxpy as cp
+
+    from .lmi import _common
+    k, m = A.shape[0], Bu.shape[1]
+    P0 = scipy.linalg.solve_discrete_lyapunov(A.T, np.eye(k))
+    T = np.linalg.cholesky(0.5 * (P0 + P0.T)).T
+    Ti = np.linalg.inv(T)
+    Fb0, Bb0 = Fu @ Ti, T @ Bu
+    # channel balancing: q_c and w_c scaled alike (delta_c unchanged)
+    s = np.sqrt(np.maximum(np.linalg.norm(Fb0, axis=1), 1e-300) / np.maximum(np.linalg.norm(Bb0, axis=0), 1e-300))
+    Ab, Bb, Fb = T @ A @ Ti, Bb0 * s[None, :], Fb0 / s[:, None]
+    groups = _groups(m, group)
+    X = cp.Variable((k, k), symmetric=True)
+    t = cp.Variable()
+    cons = [X >> np.eye(k), X << kappa * np.eye(k)]
+    Qx: Any
+    Sx: Any
+    Rx: Any
+    terms: list = []
+    if not group:
+        d = cp.Variable(m, nonneg=True)
+        Qx, Sx, Rx = cp.diag(cp.multiply(rad ** 2, d)), np.zeros((m, m)), -cp.diag(d)
+    else:
+        Qx, Sx, Rx = 0, 0, 0
+        for idx in groups:
+            g = len(idx)
+            q = cp.Variable((g, g), symmetric=True)
+            sm = cp.Variable((g, g))
+            rr = cp.Variable((g, g), symmetric=True)
+            cons += [cp.diag(rr) <= 0]
+            for Dl in _group_vertices(rad, idx):
+                Z = q + sm @ Dl + Dl @ sm.T + Dl @ rr @ Dl
+                cons.append(0.5 * (Z + Z.T) >> 0 if g > 1 else Z >= 0)
+            E = np.zeros((m, g))
+            E[list(idx), range(g)] = 1.0
+            Qx, Sx, Rx = Qx + E @ q @ E.T, Sx + E @ sm @ E.T, Rx + E @ rr @ E.T
+            terms.append((idx, q, sm, rr))
+    AB = np.hstack([Ab, Bb])
+    E0 = np.hstack([np.eye(k), np.zeros((k, m))])
+    Mq = cp.bmat([[Fb.T @ Qx @ Fb, Fb.T @ Sx], [Sx.T @ Fb, Rx]])
+    L = AB.T @ X @ AB - E0.T @ X @ E0 + Mq
+    cons.append(0.5 * (L + L.T) << -t * np.eye(k + m))
+    prob = cp.Problem(cp.Maximize(t), cons)
+    status, dt = _common._solve(prob, **_SETTINGS)
+    usable, _ = _common._status_ok(status)
+    if not usable or X.value is None or t.value is None:
+        return None, None, math.nan, status, dt, ""
+    if not float(t.value) >= RECHECK_RTOL * kappa:
+        return None, None, math.nan, f"{status}, best margin {float(t.value):.3g}", dt, ""
+    # the multipliers' values, repaired so that their positivity on the box holds exactly
+    if not group:
+        dv = np.maximum(np.asarray(d.value, dtype=float), 0.0)
+        Q, S_, R = np.diag(rad ** 2 * dv), np.zeros((m, m)), -np.diag(dv)
+    else:
+        Q, S_, R = np.zeros((m, m)), np.zeros((m, m)), np.zeros((m, m))
+        for idx, q, sm, rr in terms:
+            g = len(idx)
+            qv = np.atleast_2d(np.asarray(q.value, dtype=float))
+            sv = np.atleast_2d(np.asarray(sm.value, dtype=float))
+            rv = np.atleast_2d(np.asarray(rr.value, dtype=float))
+            qv, rv = 0.5 * (qv + qv.T), 0.5 * (rv + rv.T)
+            rv[np.diag_indices(g)] = np.minimum(np.diag(rv), 0.0)
+            low = min(float(np.linalg.eigvalsh(_multiplier_value(qv, sv, rv, Dl))[0])
+                      for Dl in _group_vertices(rad, idx))
+            qv = qv + max(0.0, -low) * (1 + 1e-9) * np.eye(g)
+            ix = np.ix_(list(idx), list(idx))
+            Q[ix] += qv
+            S_[ix] += sv
+            R[ix] += rv
+    # the numpy re-check in the solver's coordinates (||Ab|| ~ 1, I <= X <= kappa I: accurate), as
+    # the vertex certificate's: lambda_max <= -RECHECK_RTOL kappa
+    Xv = 0.5 * (X.value + X.value.T)
+    Lv = AB.T @ Xv @ AB - E0.T @ Xv @ E0 + np.block([[Fb.T @ Q @ Fb, Fb.T @ S_], [S_.T @ Fb, R]])
+    red = _max_eig(Lv) / kappa
+    # back to the channels of (A, Bu, Fu): q_c = s_c qb_c, w_c = s_c wb_c
+    Q, S_, R = Q / np.outer(s, s), S_ / np.outer(s, s), R / np.outer(s, s)
+    P = T.T @ Xv @ T
+    detail = "diagonal multipliers" if not group else f"full-block multipliers on {len(groups)} groups of {min(group, m)}"
+    return P, (Q, S_, R), red, f"{status}, t {float(t.value):.3g}", dt, detail
+
+
+def _vertex_recheck(step: StepFn, P, lo, hi, a: float, r: float) -> float:
+    """``max_v lambda_max((M_v - aI)^T P (M_v - aI) - r^2 P)`` over the ``2^N`` vertex maps, on
+    ``range(P)`` in the coordinates where ``P = I`` (< 0: the vertex certificate's inequality holds
+    with this P at every vertex)."""
+    Ub = _basis(P)
+    Li = np.linalg.inv(np.linalg.cholesky(Ub.T @ P @ Ub))
+    worst = -math.inf
+    for _bits, c in _corners(lo, hi, _free(lo, hi)):
+        M = step(c)[0] - a * np.eye(P.shape[0])
+        W = Ub.T @ (M.T @ P @ M - r ** 2 * P) @ Ub
+        worst = max(worst, _max_eig(Li @ W @ Li.T))
+    return worst
+
+
+def _multiplier_lmi_margin(A, Bu, Fu, P, Q, S_, R) -> float:
+    """``lambda_max`` of the S-procedure LMI of :func:`_multiplier_sdp` in numpy, in the
+    coordinates where ``P = I`` (congruent), over ``max(1, ||.||)``: < 0 certifies."""
+    k = A.shape[0]
+    P = 0.5 * (P + P.T)
+    T = np.linalg.cholesky(P).T
+    Ti = np.linalg.inv(T)
+    Ab, Bb, Fb = T @ A @ Ti, T @ Bu, Fu @ Ti
+    Om = np.block([[Ab.T @ Ab - np.eye(k) + Fb.T @ Q @ Fb, Ab.T @ Bb + Fb.T @ S_],
+                   [Bb.T @ Ab + S_.T @ Fb, Bb.T @ Bb + R]])
+    return _max_eig(Om) / max(1.0, float(np.linalg.norm(Om, 2)))
 
 
 # =========================================================================== the cap
@@ -834,7 +1055,8 @@ def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
                sigma_alt: float = SIGMA_ALT, decay_fraction: float = 0.5,
                c_star: float | None = None, rtol: float = 1e-3, c_limit: float = 20.0,
                kappa: float = KAPPA, settings: dict | None = None, method: str = "auto",
-               spectrum: Callable[[np.ndarray], np.ndarray] | None = None) -> CapDesign:
+               spectrum: Callable[[np.ndarray], np.ndarray] | None = None,
+               multipliers: str = "auto") -> CapDesign:
     """The largest ``c_max`` such that the box ``c_i in [c_i(0), c_max]`` is certified at the
     step ``h`` for the disk ``[-exp(-sigma_alt h), exp(-sigma h)]``.
 
@@ -851,6 +1073,7 @@ def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
     :data:`MAX_VERTEX_GAINS` followers, the small-gain one beyond. ``spectrum(c)``: the
     eigenvalues of the map at ``c`` per base step, where something cheaper than
     ``eigvals(step(c))`` gives them (:mod:`bipcons.agentmap`); default the latter.
+    ``multipliers``: the small-gain certificate's class (:func:`certify_box_small_gain`).
     """
     c0 = np.atleast_1d(np.asarray(c0, dtype=float))
     if method == "auto":
@@ -865,11 +1088,11 @@ def design_cap(step: StepFn, c0, *, h: float, sigma: float | None = None,
     with budget.blas_threads(1) if one else contextlib.nullcontext():
         return _design_cap(step, c0, h=h, sigma=sigma, sigma_alt=sigma_alt, decay_fraction=decay_fraction,
                            c_star=c_star, rtol=rtol, c_limit=c_limit, kappa=kappa, settings=settings,
-                           method=method, spectrum=spectrum)
+                           method=method, spectrum=spectrum, multipliers=multipliers)
 
 
 def _design_cap(step: StepFn, c0, *, h, sigma, sigma_alt, decay_fraction, c_star, rtol, c_limit,
-                kappa, settings, method, spectrum) -> CapDesign:
+                kappa, settings, method, spectrum, multipliers="auto") -> CapDesign:
     t0 = time.perf_counter()
     if spectrum is None:
         M0, steps = step(c0)
@@ -887,7 +1110,7 @@ def _design_cap(step: StepFn, c0, *, h, sigma, sigma_alt, decay_fraction, c_star
 
     def cert(top):
         res = certify_box(step, c0, np.maximum(c0, top), gamma=gamma, beta=beta, kappa=kappa,
-                          h=h, settings=settings, method=method)
+                          h=h, settings=settings, method=method, multipliers=multipliers)
         tried.append((float(top), res.certified, res.reason))
         return res
 
