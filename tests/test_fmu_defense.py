@@ -153,3 +153,60 @@ def test_huge_finite_inputs_are_accepted():
     u, f = _vr(s, "u[1]"), _vr(s, "f[1]")
     s.set_real([u, f], [1e308, 1e308])
     assert s.get_real([u, f]) == [1e308, 1e308]
+
+
+def test_handle_registry_of_many_instances(plant_fmu, tmp_path, capfd):
+    """The loader's registry of live handles (a hash set since issue 25) with 150 instances of
+    one FMU, grown past three rehashes and emptied in a random order: after every
+    fmi2FreeInstance the freed handle is refused with its name, every other live handle still
+    works (checked all of them, each time), freeing twice is refused, and new instances after
+    that work too. An independent observer: the outcome of each call, not the table."""
+    import random
+
+    import fmpy
+    from fmpy.fmi2 import FMU2Slave
+    md = fmpy.read_model_description(str(plant_fmu))
+    ud = fmpy.extract(str(plant_fmu), unzipdir=str(tmp_path / "u"))
+    vr = next(v.valueReference for v in md.modelVariables if v.name == "A[1,1]")
+
+    def new(name):
+        s = FMU2Slave(guid=md.guid, unzipDirectory=ud, modelIdentifier=md.coSimulation.modelIdentifier,
+                      instanceName=name)
+        s.instantiate(loggingOn=False)
+        return s
+
+    def works(s) -> bool:      # fmi2SetReal of a parameter: allowed in the instantiated state
+        try:
+            s.setReal([vr], [-1.5])
+        except Exception as e:  # noqa: BLE001 - fmpy's FMICallException for a refused call
+            assert "status 3" in str(e) or "error" in str(e), e
+            return False
+        return True
+
+    slaves = {f"p{i}": new(f"p{i}") for i in range(150)}
+    try:
+        assert all(works(s) for s in slaves.values())
+        live = list(slaves)
+        random.Random(25).shuffle(live)
+        freed = []
+        while live:
+            name = live.pop()
+            s = slaves[name]
+            s.fmi2FreeInstance(s.component)
+            freed.append(name)
+            capfd.readouterr()
+            assert not works(s)
+            assert f"instance {name} was freed by fmi2FreeInstance: call refused" in capfd.readouterr().err
+            assert all(works(slaves[n]) for n in live), f"a live handle refused after freeing {name}"
+        s = slaves[freed[0]]
+        s.fmi2FreeInstance(s.component)           # twice: refused with the message, no crash
+        assert f"fmi2FreeInstance: instance {freed[0]} was freed" in capfd.readouterr().err
+        again = {f"q{i}": new(f"q{i}") for i in range(40)}
+        slaves.update(again)
+        assert all(works(s) for s in again.values())
+        assert not any(works(slaves[n]) for n in freed)
+        for s in again.values():
+            s.fmi2FreeInstance(s.component)
+    finally:
+        for s in slaves.values():
+            s.freeLibrary()
