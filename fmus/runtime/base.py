@@ -102,6 +102,15 @@ class ArraySlave(Fmi2Slave):
     """Base class: declare variables in :meth:`declare`, compute in :meth:`compile`,
     :meth:`initial_outputs` and :meth:`step`. ``CONFIG`` (a class attribute set by the generated
     module) holds the dimensions fixed at build time."""
+    # The state every FMI call reads in slots, not in the instance dict: with pythonfmu's
+    # attributes the dict of a follower holds 55 names, past the 30 that instances of a class can
+    # share keys for, so every instance had its own 1.6 kB table and each attribute read probed
+    # it. A slot is a fixed offset in the object: at N = 200 (401 instances, whose data outgrow
+    # the cache between two calls to the same one) that is fewer cache misses per call (see
+    # docs/performance.md). Pythonfmu's own attributes stay in the dict.
+    __slots__ = ("_v", "_arrays", "_strings", "_n_param", "_init_phase", "_pending", "_stale", "_dirty",
+                 "_held", "_latch", "_has_ft", "_t0", "_t", "_running", "_spans", "_outs", "_refused",
+                 "_ft_vrs", "_ft_span")
 
     CONFIG: dict = {}
     START: dict = {}      # start values by element name (``A[1,2]``, ``phi0``) over the defaults

@@ -22,6 +22,7 @@ class Consensus(ArraySlave):
     ``x0`` (the leader's): it is computed when it is read after they were set, so a master that
     sets the states of ``t_k`` and then reads gets ``delta(t_k)``.
     """
+    __slots__ = ("_i", "_o", "_d")
 
     description = "bipcons consensus error: delta_i = x_i - d_i x_0 (SPEC 5)"
 

@@ -66,6 +66,7 @@ class _Grid:
     The per-step test in the slaves is exact equality (the bipcons master's times); only when
     it fails does :meth:`follows` apply the tolerance, then :meth:`locate` starts a new block.
     """
+    __slots__ = ("h", "times", "tl", "nt", "j")
 
     def __init__(self):
         self.h: float | None = None               # the step of the current block (None: none yet)
@@ -99,6 +100,7 @@ class _Grid:
 # --------------------------------------------------------------------------- leader
 class Leader(ArraySlave):
     """Leader ``x0' = A x0 + B u0``, ``u0 = theta0^T phi0(t)`` (unknown to the followers)."""
+    __slots__ = ("_o", "_p", "_theta0", "_phi", "_X", "_states", "_grid", "_h", "_map", "_outputs")
 
     description = "bipcons leader: x0' = A x0 + B theta0^T phi0(t)"
 
@@ -161,6 +163,7 @@ class Leader(ArraySlave):
 # --------------------------------------------------------------------------- plant
 class Plant(ArraySlave):
     """Follower plant ``x' = A x + B u + E f``, ``y = C x`` (``x`` is published for logging)."""
+    __slots__ = ("_i", "_o", "_ni", "_no", "_p", "_V", "_V2", "_h", "_T")
 
     description = "bipcons plant: x' = A x + B u + E f, y = C x"
 
@@ -214,6 +217,7 @@ class Source(ArraySlave):
     """Exogenous signals ``s(t)`` (the plants' faults in an exported system), sampled at the
     communication points: after a step to ``t_b`` the outputs are ``s(t_b)``, so whatever they
     drive holds ``s(t_k)`` over ``[t_k, t_k + h]``, as bipcons' fault manipulator does."""
+    __slots__ = ("_o", "_prof", "_grid", "_S")
 
     description = "bipcons signal source: s(t) from bipcons profiles, sampled at the communication points"
 
@@ -270,6 +274,9 @@ class Follower(ArraySlave):
     ``u_sampling = "recomputed"`` restores the earlier rule (``u`` recomputed from the inputs
     held at ``fmi2DoStep``), to reproduce what a plain Jacobi master made of it.
     """
+    __slots__ = ("_i", "_o", "_lay", "_p", "_phi", "_map", "_V", "_V_next", "_c", "_grid", "_input_range",
+                 "_work_inputs", "_work_u", "_u_out", "_k1_phi", "_c_index", "_n_out", "_n_r_phi", "_simpson",
+                 "_m", "_u_map", "_blocks", "_Z", "_step_maps", "_output_maps", "_u_maps")
 
     description = "bipcons follower: observers, adaptive laws and control law (SPEC 3-5)"
 
