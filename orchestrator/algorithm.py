@@ -139,6 +139,14 @@ class Jacobi(_Base):
     execution's ``levels``), so a slave never receives a feedthrough value computed from inputs
     older than ``t``. With ``feedthrough=False`` (libcosim's plain Jacobi) all outputs are read
     after the step and every input of the next step comes from those values.
+
+    Order of the calls: a slave's inputs are set and its feedthrough outputs re-read one after
+    the other, and each slave's outputs are read right after its own step (not all steps first,
+    then all reads). The values are the same: once the inputs are set, a slave's step and its
+    outputs depend on no other slave's call, and the outputs read after a step are gathered
+    only at the next step. What changes is that the calls to one FMU come together, while its
+    state is still in the cache (at 401 FMUs it is not by the time the next phase comes back
+    to it: docs/performance.md, the co-simulation step at N = 200).
     """
 
     name = "jacobi"
@@ -146,14 +154,17 @@ class Jacobi(_Base):
     def setup(self, ex):
         self._setup_common(ex)
         late: np.ndarray | list
+        # per level (slave, sets its inputs, re-reads its feedthrough outputs): each slave's
+        # two calls one after the other, as its step and its output read below (see the class
+        # docstring)
         if self.feedthrough:
-            self._levels = [([s for s in members if s.inputs],
-                             [s for s in members if getattr(s, "n_feedthrough", 0)], dst, src)
+            self._levels = [([(s, bool(s.inputs), bool(getattr(s, "n_feedthrough", 0))) for s in members
+                              if s.inputs or getattr(s, "n_feedthrough", 0)], dst, src)
                             for members, dst, src in ex.levels]
-            late = np.concatenate([dst for _, _, dst, _ in self._levels]) if self._levels else []
+            late = np.concatenate([dst for _, dst, _ in self._levels]) if self._levels else []
         else:
             none = np.zeros(0, dtype=np.intp)
-            self._levels = [([s for s in ex.slaves if s.inputs], [], none, none)]
+            self._levels = [([(s, True, False) for s in ex.slaves if s.inputs], none, none)]
             late = none
         mask = np.ones(len(ex.inbus), dtype=bool)
         mask[np.asarray(late, dtype=np.intp)] = False
@@ -173,25 +184,25 @@ class Jacobi(_Base):
         s = None
         call = "fmi2SetReal"
         try:
-            for setters, ft, dst, src in self._levels:
+            for calls, dst, src in self._levels:
                 if len(dst):
                     inbus[dst] = bus[src]
                     if links is not None:
                         links.deliver(k, dst)
-                call = "fmi2SetReal"
-                for s in setters:
+                for s, sets, ft in calls:
                     if plan is None or plan[s.name][0]:
-                        st = s.set_inputs()
-                        if st > 1:
-                            raise SlaveFailure(s, call, st)
-                call = "fmi2GetReal"
-                for s in ft:
-                    if plan is None or plan[s.name][0]:
-                        st = s.get_feedthrough()
-                        if st > 1:
-                            raise SlaveFailure(s, call, st)
-            call = "fmi2DoStep"
+                        if sets:
+                            call = "fmi2SetReal"
+                            st = s.set_inputs()
+                            if st > 1:
+                                raise SlaveFailure(s, call, st)
+                        if ft:
+                            call = "fmi2GetReal"
+                            st = s.get_feedthrough()
+                            if st > 1:
+                                raise SlaveFailure(s, call, st)
             for s in self._all:
+                call = "fmi2DoStep"
                 if plan is None:
                     st = s.do_step(t, h, 1)
                 else:
@@ -199,12 +210,12 @@ class Jacobi(_Base):
                     st = s.do_step(ta, hs, 1) if go else 0
                 if st > 1:
                     raise SlaveFailure(s, call, st)
-            call = "fmi2GetReal"
-            for s in self._all:
                 if plan is None or plan[s.name][1]:
+                    call = "fmi2GetReal"
                     st = s.get_outputs()
                     if st > 1:
                         raise SlaveFailure(s, call, st)
+            call = "fmi2GetReal"
             for s in self._ft_after:
                 if plan is None or plan[s.name][1]:
                     st = s.get_feedthrough()
@@ -219,15 +230,15 @@ class Jacobi(_Base):
         """This step as the compiled step's program (:func:`.compiled.program`): the calls of
         :meth:`step` (without plans or link effects), in its order, from the same lists."""
         w.gather(np.arange(len(self._route)), self._route)
-        for setters, ft, dst, src in self._levels:
+        for calls, dst, src in self._levels:
             w.gather(dst, src)
-            for s in setters:
-                w.set_inputs(s)
-            for s in ft:
-                w.get_feedthrough(s)
+            for s, sets, ft in calls:
+                if sets:
+                    w.set_inputs(s)
+                if ft:
+                    w.get_feedthrough(s)
         for s in self._all:
             w.do_step(s)
-        for s in self._all:
             if len(s.outputs) > s.n_feedthrough:   # else get_outputs does nothing
                 w.get_outputs(s)
         for s in self._ft_after:

@@ -82,7 +82,8 @@ def test_a_refused_step_fails_the_same_way(paper, fmu_dir, monkeypatch, scheme, 
 
 def test_the_program_names_every_call_once_per_slave(paper, fmu_dir):
     """The Jacobi program of the paper network: one routing gather, then per feedthrough level
-    a gather, the sets and the feedthrough reads, then every step, then every output read."""
+    a gather, each slave's set and feedthrough read, then each slave's step with its output
+    read right after it (the calls to one FMU together: issue 25)."""
     from bipcons.orchestrator import algorithm as alg
     from bipcons.orchestrator.execution import Connection, Execution
     from bipcons.orchestrator.manipulators import ProfileSignals
@@ -107,8 +108,14 @@ def test_the_program_names_every_call_once_per_slave(paper, fmu_dir):
         assert ops[0].tolist() == [compiled.GATHER, 0, len(ex.route)]
         assert np.array_equal(src[:len(ex.route)], ex.route)
         first_step = codes.index(compiled.STEP)
-        assert codes[first_step:first_step + n] == [compiled.STEP] * n
-        assert compiled.SET not in codes[first_step:]
+        tail = [(op, i) for i, s in enumerate(slaves)
+                for op in [compiled.STEP] + ([compiled.GET_OUT] if len(s.outputs) > s.n_feedthrough else [])]
+        assert [tuple(r) for r in ops[first_step:, :2].tolist()] == tail
+        assert compiled.GET_OUT in codes and compiled.SET not in codes[first_step:]
+        for i, s in enumerate(slaves):     # a slave's feedthrough read comes right after its set
+            rows = [k for k, r in enumerate(ops.tolist()) if r[1] == i and r[0] in (compiled.SET, compiled.GET_FT)]
+            if s.inputs and s.n_feedthrough:
+                assert [codes[k] for k in rows] == [compiled.SET, compiled.GET_FT] and rows[1] == rows[0] + 1
     finally:
         ex.close()
 
