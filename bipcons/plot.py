@@ -105,8 +105,8 @@ def states(result, *, ax=None):
         if _many(result):
             for d, colour in ((1, "C0"), (-1, "C1")):
                 group = np.flatnonzero(np.asarray(result.d) == d)
-                for j, i in enumerate(group):
-                    a.plot(result.t, result.x[:, i, k], lw=0.6, color=colour, alpha=0.6,
+                for j, member in enumerate(group.tolist()):
+                    a.plot(result.t, result.x[:, member, k], lw=0.6, color=colour, alpha=0.6,
                            label=f"$x_i$, d = {d:+d} ({len(group)} followers)" if j == 0 else None)
         else:
             for i in range(result.n_followers):
