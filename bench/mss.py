@@ -65,12 +65,26 @@ def main(argv=None) -> int:
         if a.maps_only:
             print(head, flush=True)
             continue
+        c1 = time.process_time()
         if case == "pstar":
-            v = Q.critical_loss(s, a.h, a.c, links=act)
-            print(f"{head}; p_star = {v} in {time.perf_counter() - t1:.2f} s", flush=True)
+            v = Q.critical_loss(s, a.h, a.c, links=act, stats=(st := {}))
+            print(f"{head}; p_star = {v} in {time.perf_counter() - t1:.2f} s ({time.process_time() - c1:.2f} s CPU; "
+                  f"{st.get('decisions', 0)} decisions, {st.get('solves', 0)} Stein solves); "
+                  f"load {os.getloadavg()[0]:.1f}", flush=True)
         else:
             v = ms.rho_ms(a.h, a.c)
-            print(f"{head}; rho_ms = {v:.10f} in {time.perf_counter() - t1:.2f} s", flush=True)
+            wall, cpu = time.perf_counter() - t1, time.process_time() - c1
+            how = ""
+            if ms.last_stein is not None:
+                sv = ms.last_stein
+                how = (f"; Stein-Woodbury: rtol {sv.delta:.0e}, m = {sv.m}, {sv.solves} Stein solves, "
+                       f"GMRES iterations {sum(sv.gmres_its)} over {len(sv.gmres_its)} decisions")
+                c2 = time.process_time()
+                up = min(sv.upper(max(v, sv.rho_S) * (1 + d)) for d in (1e-8, 1e-7, 1e-6, 1e-5, 1e-4))
+                how += (f"; checked: rho(Abar)^2 <= rho_ms <= {up:.10f} (Collatz-Wielandt from the P of "
+                        f"mu P - L(P) = I, L applied by PatternMaps.operator; {time.process_time() - c2:.2f} s CPU)")
+            print(f"{head}; rho_ms = {v:.10f} in {wall:.2f} s ({cpu:.2f} s CPU{how}); "
+                  f"load {os.getloadavg()[0]:.1f}", flush=True)
     return 0
 
 

@@ -458,6 +458,294 @@ def _radius(apply, n: int, *, blocks: int = 1, dense=None) -> float:
     return top
 
 
+#: at and above this many essential coordinates the i.i.d. affine case goes by :class:`_Stein`
+#: (the resolvent of ``P -> Abar P Abar^T`` and the low-rank rest) instead of ARPACK, in
+#: :meth:`MeanSquare.rho_ms` and :meth:`MeanSquare.unstable` (below, the routes of before)
+STEIN_MIN = 100
+#: relative tolerance of :meth:`_Stein.radius` (a bracket of this width holds rho_ms)
+STEIN_RTOL = 1e-10
+#: largest residual of :meth:`_Stein.solve` taken as accurate (relative to |L| |P|; about 1e-16
+#: measured 1e-4 and more above rho(Abar)^2, growing like 1e-16 / (mu / rho(Abar)^2 - 1) below)
+STEIN_RESIDUAL = 1e-9
+
+
+class _Stein:
+    """``L = S + T`` on the symmetric ``n x n`` matrices, for an affine family with independent
+    deliveries: ``S(P) = Abar P Abar^T`` and ``T(P) = sum_e w_e F_e (G_e^T P G_e) F_e^T`` (``terms``:
+    ``(w_e, F_e, G_e)``, ``B_e = F_e G_e^T`` of width ``k_e``), both completely positive.
+
+    ``T = U W`` has rank ``m = sum_e k_e (k_e + 1) / 2``: ``W(P) = (G_e^T P G_e)_e`` (symmetric
+    ``k_e x k_e`` blocks), ``U(Z) = sum_e w_e F_e Z_e F_e^T``. For ``mu > rho(S) = rho(Abar)^2``
+    the resolvent ``R_mu = (mu - S)^{-1} = sum_k S^k / mu^(k+1)`` is positive, and (Damm 2004,
+    Thm 3.2.10, resolvent-positive operators) ``rho(L) < mu`` iff ``mu P - L(P) = I`` has a
+    positive definite solution iff ``rho(M(mu)) < 1`` with ``M(mu) = W R_mu U`` (``m x m``); and
+    ``rho(L) >= rho(S)`` (``L >= S``). So ``rho(L)`` never needs a Krylov method on ``L``, whose
+    top is a cluster of near-equal products of ``Abar``'s local modes:
+
+    * ``R_mu`` is Bartels-Stewart on one real Schur form ``Abar = Q A Q^T``: ``mu X - A X A^T =
+      C`` is, by the Cayley transform ``B = (A' - I)^-1 (A' + I)`` of ``A' = A / sqrt(mu)``, the
+      Lyapunov equation ``B X + X B^T = -2 (A' - I)^-1 (C / mu) (A' - I)^-T`` with ``B``
+      quasi-triangular (LAPACK ``dtrsyl``), ``O(n^3)`` per solve;
+    * ``mu P - L(P) = I`` by Woodbury: ``P = R_mu(I + U z)`` with ``(I - M(mu)) z = W R_mu(I)``,
+      solved by GMRES in the ``m`` coordinates (one solve per iteration; ``M``'s spectrum is a
+      cluster of the links' similar local loops, so few iterations), or ``M`` formed when GMRES
+      stalls; the solution is re-checked against ``L`` itself (:meth:`solve`).
+
+    ``solves`` counts the Stein solves (for the benchmark)."""
+
+    def __init__(self, Abar: np.ndarray, terms: list, apply=None):
+        from scipy.linalg import lapack
+        self._trsyl = lapack.dtrsyl
+        self.n = n = Abar.shape[0]
+        self.A, self.Q = scipy.linalg.schur(Abar, output="real")
+        ev = _quasi_eigs(self.A)
+        self.rho_S = float(np.abs(ev).max()) ** 2 if n else 0.0
+        live = [(float(we), F, G) for we, F, G in terms if we > 0]
+        widths = [F.shape[1] for _, F, _ in live]
+        self.basis = [(e, a, b) for e, k in enumerate(widths) for a in range(k) for b in range(a, k)]
+        self.m = len(self.basis)
+        off = np.cumsum([0] + widths)
+        # U and W through the stacked factors: z -> block-diagonal Z (W x W), rows/cols of each entry
+        self._ia = np.array([off[e] + a for e, a, _ in self.basis], dtype=np.intp)
+        self._ib = np.array([off[e] + b for e, _, b in self.basis], dtype=np.intp)
+        self._w = np.array([live[e][0] for e, _, _ in self.basis])
+        self._F = self.Q.T @ np.hstack([F for _, F, _ in live]) if live else np.zeros((n, 0))
+        self._G = self.Q.T @ np.hstack([G for _, _, G in live]) if live else np.zeros((n, 0))
+        self.apply = apply          # L on the original coordinates (the a-posteriori check)
+        #: the last decision of :meth:`below` is clear of its error (the smallest eigenvalue of
+        #: ``Z`` more than 100 times GMRES's tolerance from 0, relative to ``|Z|``)
+        self.sure = True
+        #: :meth:`radius` holds to this relative tolerance (``rtol``, or the first of 1e-8, 1e-6
+        #: right above ``rho(S)`` where the decision was clear)
+        self.delta = math.nan
+        self.scale = float(np.sum(Abar * Abar)) + sum(we * float(np.sum(F * F)) * float(np.sum(G * G))
+                                                      for we, F, G in live)
+        self.solves = 0
+        self.gmres_its: list = []
+        self._mu: float | None = None
+
+    # ------------------------------------------------------------ the pieces
+    def _at(self, mu: float) -> None:
+        if self._mu == mu:
+            return
+        n = self.n
+        A = self.A / math.sqrt(mu)
+        Mi = np.triu(np.linalg.inv(A - np.eye(n)), -1)
+        self._B = np.asfortranarray(np.triu(Mi @ (A + np.eye(n)), -1))
+        self._Mi = Mi
+        self._Phi = Mi @ self._F
+        self._MM = Mi @ Mi.T
+        self._mu = mu
+
+    def _resolve(self, mu: float, rhs: np.ndarray) -> np.ndarray:
+        """``X`` with ``mu X - A X A^T = C`` given ``rhs = -2 Mi C Mi^T / mu`` (Schur coordinates)."""
+        X, scale, info = self._trsyl(self._B, self._B, rhs, trana="N", tranb="T", isgn=1)
+        if info < 0:
+            raise RuntimeError(f"dtrsyl: argument {-info} illegal")
+        self.solves += 1
+        return X / scale
+
+    def _R_of(self, mu: float, z: np.ndarray | None, eye: bool) -> np.ndarray:
+        """``R_mu(eye * I + U z)`` (Schur coordinates)."""
+        self._at(mu)
+        rhs = self._MM.copy() if eye else np.zeros((self.n, self.n))
+        if z is not None and self.m:
+            W = self._F.shape[1]
+            Zb = np.zeros((W, W))
+            Zb[self._ia, self._ib] = z * self._w
+            Zb[self._ib, self._ia] = z * self._w
+            rhs += (self._Phi @ Zb) @ self._Phi.T
+        return self._resolve(mu, (-2.0 / mu) * rhs)
+
+    def _W(self, X: np.ndarray) -> np.ndarray:
+        Y = self._G.T @ X @ self._G
+        return Y[self._ia, self._ib]
+
+    def M(self, mu: float) -> np.ndarray:
+        """``M(mu) = W R_mu U`` formed (``m`` solves)."""
+        return np.column_stack([self._W(self._R_of(mu, z, False)) for z in np.eye(self.m)]) if self.m else \
+            np.zeros((0, 0))
+
+    # ------------------------------------------------------------ mu P - L(P) = I
+    def solve(self, mu: float, *, maxiter: int = 120) -> tuple[np.ndarray, float]:
+        """``(P, residual)``: ``P`` with ``mu P - L(P) = I`` (original coordinates; Woodbury, GMRES
+        in the ``m`` coordinates to 1e-10, ``M`` formed when GMRES does not get there) and its
+        residual ``|mu P - L(P) - I|_max / (|L| |P|_max)`` re-checked with ``apply`` (``L``
+        itself; ``|L| = |Abar|_F^2 + sum_e w_e |F_e|_F^2 |G_e|_F^2``): about 1e-16 when the
+        solve is accurate, larger only when ``mu`` is within ~1e-8 of ``rho(S)`` (the
+        resolvent's conditioning); nan without ``apply``."""
+        b = self._W(self._R_of(mu, None, True))
+        z = np.zeros(0)
+        if self.m:
+            its = [0]
+
+            def mv(v):
+                its[0] += 1
+                return v - self._W(self._R_of(mu, v, False))
+            op = spla.LinearOperator((self.m, self.m), matvec=mv, dtype=float)
+            z, info = spla.gmres(op, b, rtol=1e-10, atol=0.0, restart=min(self.m, maxiter), maxiter=3)
+            self.gmres_its.append(its[0])
+            if info != 0:
+                z = np.linalg.solve(np.eye(self.m) - self.M(mu), b)
+        Pt = self._R_of(mu, z if self.m else None, True)
+        P = self.Q @ Pt @ self.Q.T
+        P = 0.5 * (P + P.T)
+        res = math.nan
+        if self.apply is not None:
+            res = float(np.abs(mu * P - self.apply(P) - np.eye(self.n)).max()) / \
+                (self.scale * max(float(np.abs(P).max()), 1e-300))
+        return P, res
+
+    def upper(self, mu: float) -> float:
+        """A Collatz-Wielandt upper bound of ``rho(L)`` that does not trust this class: ``P`` from
+        :meth:`solve` at ``mu`` (however accurate), then ``beta = lambda_max(P^-1/2 L(P) P^-1/2)``
+        with ``L`` applied by ``apply`` (the operator of :meth:`PatternMaps.operator`) in numpy:
+        ``L(P) <= beta P`` with ``P > 0`` gives ``rho(L) <= beta`` (the PSD cone). ``inf`` when
+        that ``P`` is not positive definite."""
+        if self.apply is None:
+            raise ValueError("upper needs the operator (apply)")
+        P, _ = self.solve(mu)
+        w, U = np.linalg.eigh(P)
+        if not w[0] > 0:
+            return math.inf
+        R = U / np.sqrt(w)
+        Y = self.apply(P)
+        return float(np.linalg.eigvalsh(R.T @ (0.5 * (Y + Y.T)) @ R)[-1])
+
+    def below(self, mu: float, *, maxiter: int = 60) -> tuple[bool, float]:
+        """``(rho(L) < mu, g)``, decided in the links' ``m`` coordinates: ``rho(L) < mu`` iff
+        ``rho(S) < mu`` and ``rho(M(mu)) < 1``, and (``M`` positive on the block-diagonal PSD
+        matrices, ``e`` = the identity blocks, inside that cone) ``rho(M) < 1`` iff the solution
+        of ``(I - M) z = e`` is block positive definite (``z = sum_k M^k e``; conversely
+        ``M z = z - e <= (1 - t) z`` bounds ``rho(M)`` by Collatz-Wielandt). GMRES to 1e-10
+        (to ``1e-13 rho(S) / (mu - rho(S))`` close above ``rho(S)``, at most 1e-3; ``M``
+        formed when the GMRES cycles, of ``m / 2`` iterations up to ``maxiter``, do not get there:
+        a cluster of ``M``'s eigenvalues near 1, close to the critical loss). ``g = 1 / sum_e tr Z_e`` crosses 0
+        linearly at ``rho(L)`` (the pole of ``(I - M(mu))^-1``), positive above. Unlike ``mu P - L(P) = I``
+        (:meth:`solve`), whose solution carries ``1 / (mu - rho(S))`` along the top of ``S``,
+        ``z`` stays of the size of ``M``'s when the links do not see that top, so the decision
+        holds right above ``rho(S)``."""
+        if not self.rho_S < mu:
+            return False, math.nan
+        if not self.m:
+            return True, math.nan
+        e = (self._ia == self._ib).astype(float)
+        its = [0]
+
+        def mv(v):
+            its[0] += 1
+            return v - self._W(self._R_of(mu, v, False))
+        op = spla.LinearOperator((self.m, self.m), matvec=mv, dtype=float)
+        # the resolvent is accurate to about 1e-15 rho(S) / (mu - rho(S)) (GMRES's true residual
+        # measured on n50: 8.7e-6, 5.8e-8, 1.2e-9 at 1e-10, 1e-8, 1e-6 above rho(S)): no further
+        tol = min(1e-3, max(1e-10, 1e-13 * self.rho_S / (mu - self.rho_S)))
+        z, info = spla.gmres(op, e, rtol=tol, atol=0.0, restart=min(max(self.m // 2, 8), maxiter),
+                             maxiter=2 if self.m > 2 * maxiter else 1)
+        self.gmres_its.append(its[0])
+        if info != 0:
+            z = np.linalg.solve(np.eye(self.m) - self.M(mu), e)
+        W = self._F.shape[1]
+        Zb = np.zeros((W, W))
+        Zb[self._ia, self._ib] = z
+        Zb[self._ib, self._ia] = z
+        tr = float(np.trace(Zb))
+        low = float(np.linalg.eigvalsh(Zb)[0])
+        self.sure = abs(low) > 100.0 * (tol if info == 0 else 1e-10) * float(np.abs(Zb).max())
+        return bool(low > 0), (1.0 / tr if tr else math.nan)
+
+    def radius(self, rtol: float = STEIN_RTOL) -> float:
+        """``rho(L)`` to ``rtol``: ``rho(S)`` when ``rho(L) < rho(S) (1 + rtol)`` (the links do not
+        lift the top of ``S``; ``1 + 1e-8`` or ``1 + 1e-6`` when the decision right above
+        ``rho(S)`` is not clear of the resolvent's error there: :attr:`delta`), else the largest
+        ``mu`` where :meth:`below` stops holding: a bracket ``[lo, hi]`` of decisions, shrunk by
+        regula falsi (Illinois) on ``g(mu)``, which crosses 0 linearly at ``rho(L)`` (positive
+        above), bisection when a step leaves the bracket or ``g`` is not negative below. The end
+        of the bracket above is re-checked by :meth:`solve` (``mu P - L(P) = I`` positive
+        definite, residual against ``L`` itself at most :data:`STEIN_RESIDUAL`) when it lies
+        1e-6 or more above ``rho(S)``; RuntimeError if that fails."""
+        rs = self.rho_S
+        if self.m == 0:
+            return rs
+        if rs <= 0:
+            return self._radius_from_zero(rtol)
+        for delta in (rtol, 1e-8, 1e-6):     # right above rho(S), where the resolvent is least accurate
+            lo = rs * (1.0 + delta)
+            ok, g_lo = self.below(lo)
+            if self.sure:
+                break
+        if ok:
+            self.delta = delta
+            return rs
+        self.delta = rtol
+        hi = lo
+        while True:                        # the first decision above rho(L)
+            hi *= 1.25
+            ok, g = self.below(hi)
+            if ok:
+                g_hi = g
+                break
+            lo, g_lo = hi, g
+        side = 0
+        for _ in range(200):
+            if hi - lo <= rtol * hi:
+                break
+            if g_lo < 0 < g_hi:
+                cand = hi - g_hi * (hi - lo) / (g_hi - g_lo)
+            else:
+                cand = 0.5 * (lo + hi)
+            eps = 0.25 * rtol * hi
+            cand = min(max(cand, lo + eps), hi - eps)
+            ok, g = self.below(cand)
+            if ok:
+                hi, g_hi = cand, g
+                if side == 1:
+                    g_lo *= 0.5           # Illinois: the retained end moves its weight
+                side = 1
+            else:
+                lo, g_lo = cand, g
+                if side == -1:
+                    g_hi *= 0.5
+                side = -1
+        if self.apply is not None and hi >= rs * (1.0 + 1e-6):
+            P, res = self.solve(hi)
+            low = float(np.linalg.eigvalsh(P)[0])
+            if not (res <= STEIN_RESIDUAL and low > 0):
+                raise RuntimeError(f"the Stein-Woodbury bracket [{lo!r}, {hi!r}] of rho_ms failed its re-check "
+                                   f"(residual {res:.3g}, smallest eigenvalue of P {low:.3g})")
+        return 0.5 * (lo + hi)
+
+    def _radius_from_zero(self, rtol: float) -> float:
+        """``rho(S) = 0``: the bracket starts at ``[0, hi]``."""
+        hi = 1e-300
+        while not self.below(hi)[0]:
+            hi *= 16.0
+            if hi > 1e300:
+                return math.inf
+        lo = hi / 16.0 if hi > 1e-300 else 0.0
+        while hi - lo > rtol * hi:
+            mid = 0.5 * (lo + hi)
+            if self.below(mid)[0]:
+                hi = mid
+            else:
+                lo = mid
+        return hi
+
+
+def _quasi_eigs(A: np.ndarray) -> np.ndarray:
+    """The eigenvalues of a real quasi-triangular (real Schur) matrix, from its 1x1 and 2x2 blocks."""
+    n = A.shape[0]
+    out: list = []
+    i = 0
+    while i < n:
+        if i + 1 < n and A[i + 1, i] != 0.0:
+            out.extend(np.linalg.eigvals(A[i:i + 2, i:i + 2]))
+            i += 2
+        else:
+            out.append(A[i, i])
+            i += 1
+    return np.asarray(out)
+
+
 def _vech(K: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """``K`` (on ``vec``) restricted to the symmetric matrices, in ``vech`` (lower triangle)
     coordinates, and the duplication matrix."""
@@ -509,6 +797,7 @@ class MeanSquare:
             raise ValueError(f"{len(laws.bursts)} Gilbert-Elliott links give {n_chain} joint chain "
                              f"states (more than {MAX_CHAIN_STATES}): not analysed exactly")
         self._cache: dict = {}
+        self.last_stein: _Stein | None = None
         self._stages: int | None = None
         self._ents: tuple | None = None
         self._wide: tuple | None = None
@@ -697,7 +986,18 @@ class MeanSquare:
         if laws.bursts:
             return self._markov_ms(pm, laws)
         q = self.q_static(laws)
+        if pm.maps is None and n >= STEIN_MIN:
+            return self.stein(pm, q).radius()
         return _radius(pm.operator(q), n, dense=lambda: pm.kron(q))
+
+    def stein(self, pm: PatternMaps, q) -> "_Stein":
+        """The Stein-Woodbury route (:class:`_Stein`) of the affine ``pm`` at delivery
+        probabilities ``q`` (kept in :attr:`last_stein` for the benchmark's counts)."""
+        if pm.maps is not None:
+            raise ValueError("the Stein-Woodbury route is for an affine family (one deliver call per step)")
+        q = np.asarray(q, dtype=float)
+        self.last_stein = _Stein(pm.mean(q), pm.terms(q), apply=pm.operator(q))
+        return self.last_stein
 
     def unstable(self, h: float, c, laws: LinkLaws | None = None) -> bool:
         """``rho_ms >= 1``, decided without the eigenvalue when the operator is small: for a
@@ -712,6 +1012,8 @@ class MeanSquare:
         iu = np.tril_indices(n)
         m = len(iu[0])
         if m > DENSE_MAX:
+            if pm.maps is None and n >= STEIN_MIN:
+                return not self.stein(pm, self.q_static(laws)).below(1.0)[0]
             return self.rho_ms(h, c, laws) >= 1.0
         Ks, D = _vech(pm.kron(self.q_static(laws)), n)
         try:
@@ -906,7 +1208,7 @@ def rho_ms(scenario, h: float, c, laws: LinkLaws | None = None, *, loss: float |
 
 
 def critical_loss(scenario, h: float, c, *, links=None, laws: LinkLaws | None = None,
-                  settings: S.LoopSettings | None = None, scan=P_SCAN) -> float | None:
+                  settings: S.LoopSettings | None = None, scan=P_SCAN, stats: dict | None = None) -> float | None:
     """``p_star(h, c)``: the smallest i.i.d. loss ``p`` on ``links`` (default every agent link)
     with ``rho_ms >= 1``: the first point of ``scan`` where it holds, refined by bisection
     from the point before (rtol 1e-4); ``None`` when ``rho_ms < 1`` on the whole scan."""
@@ -916,7 +1218,7 @@ def critical_loss(scenario, h: float, c, *, links=None, laws: LinkLaws | None = 
     base = laws or LinkLaws()
     top = base.replace_loss(0.5, links)
     ms = MeanSquare(scenario, top, _settings(scenario, settings))
-    return critical_loss_of(ms, h, c, base, links, scan)
+    return critical_loss_of(ms, h, c, base, links, scan, stats)
 
 
 def critical_gain_ms(scenario, h: float, laws: LinkLaws, *, c_min: float = 1e-3, c_max: float = 20.0,
@@ -1300,15 +1602,53 @@ def analyse(scenario, *, laws: LinkLaws | None = None, loss: float | None = None
     return res
 
 
-def critical_loss_of(ms: MeanSquare, h: float, c, base: LinkLaws, on, scan=P_SCAN) -> float | None:
-    """:func:`critical_loss` on an analysis already built (``ms`` with ``on`` among its links)."""
-    f = lambda p: 1.0 if ms.unstable(h, c, base.replace_loss(p, on)) else 0.0  # noqa: E731
+def critical_loss_of(ms: MeanSquare, h: float, c, base: LinkLaws, on, scan=P_SCAN,
+                     stats: dict | None = None) -> float | None:
+    """:func:`critical_loss` on an analysis already built (``ms`` with ``on`` among its links).
+    ``stats`` (a dict, optional) gets the number of decisions and of Stein solves."""
+    def count(st):
+        if stats is not None:
+            stats["decisions"] = stats.get("decisions", 0) + 1
+            stats["solves"] = stats.get("solves", 0) + (st.solves if st is not None else 0)
+
+    def f(p):
+        ms.last_stein = None
+        out = 1.0 if ms.unstable(h, c, base.replace_loss(p, on)) else 0.0
+        count(ms.last_stein)
+        return out
     prev = None
     for p in scan:
         if f(float(p)) >= 1.0:
-            return float(p) if prev is None else S._bisect(f, prev, float(p))
+            if prev is None:
+                return float(p)
+            pm = ms.maps(h, c)
+            if pm.maps is None and pm.dim >= STEIN_MIN and pm.dim * (pm.dim + 1) // 2 > DENSE_MAX:
+                return _stein_crossing(ms, pm, h, c, base, on, prev, float(p), count)
+            return S._bisect(f, prev, float(p))
         prev = float(p)
     return None
+
+
+def _stein_crossing(ms: MeanSquare, pm: PatternMaps, h, c, base: LinkLaws, on, lo: float, hi: float,
+                    count) -> float:
+    """The loss in ``[lo, hi]`` (stable at ``lo``, not at ``hi``) where ``rho_ms`` crosses 1, by
+    Brent's method on ``psi(p) = rho(M_p(1)) - 1`` (:class:`_Stein`: ``rho_ms(p) < 1`` iff
+    ``rho(Abar_p)^2 < 1`` and ``psi(p) < 0``; ``psi`` is continuous where ``rho(Abar_p) < 1``,
+    and set to 1 where not) to ``1e-6 hi``, instead of bisecting the decision: near the critical
+    loss ``M`` has a cluster of eigenvalues near 1 and GMRES needs about ``m`` iterations, so
+    ``M`` is formed (``m`` solves) and a handful of its eigenvalues replace the 10 to 14 halvings."""
+    import scipy.optimize
+
+    def psi(p):
+        laws = base.replace_loss(p, on)
+        st = ms.stein(pm, ms.q_static(laws))
+        out = 1.0 if not st.rho_S < 1.0 else float(np.abs(np.linalg.eigvals(st.M(1.0))).max()) - 1.0
+        count(st)
+        return out
+    a, b = psi(lo), psi(hi)
+    if not (a < 0 <= b):          # the decisions and the eigenvalues disagree: bisect the decision
+        return S._bisect(lambda p: 1.0 if psi(p) >= 0 else 0.0, lo, hi)
+    return float(scipy.optimize.brentq(psi, lo, hi, xtol=1e-6 * hi, rtol=1e-12))
 
 
 def write_design(scenario, design: dict, path) -> Path:

@@ -417,3 +417,83 @@ def test_pattern_maps_too_large_are_refused_with_the_estimate(paper):
     finally:
         budget.set_max_memory(None)
     assert Q.rho_ms(paper, 3e-3, 1.5, loss=0.3) == got
+
+
+# --------------------------------------------------------------------------- the Stein-Woodbury route
+def _dense_rho_ms(pm, q):
+    """rho(E[A kron A]) from the Kronecker matrix itself (on the symmetric matrices, vech)."""
+    Ks, _ = Q._vech(pm.kron(q), pm.dim)
+    return float(np.abs(np.linalg.eigvals(Ks)).max())
+
+
+@pytest.mark.parametrize("links, p, c", [(ACT, 0.6, C3), (ACT, 0.3, 1.0), (None, 0.3, 1.0), (ACT[:2], 0.8, C3)],
+                         ids=["act-0.6-lifted", "act-0.3", "agent-0.3", "two-act-0.8"])
+def test_stein_route_against_the_dense_kronecker_paper(paper, links, p, c):
+    """The large-N route (Schur of Abar, Bartels-Stewart resolvent, Woodbury in the links'
+    m coordinates) against the eigenvalues of the formed E[A kron A]: lifted above rho(Abar)^2
+    (the first case: rho_ms = 1.16740 > rho(Abar)^2 = 1.15215) and equal to it (others)."""
+    h = H3
+    laws = Q.LinkLaws.of(paper, loss=p, links=links)
+    ms = Q.MeanSquare(paper, laws)
+    pm = ms.maps(h, c)
+    q = ms.q_static()
+    st = ms.stein(pm, q)
+    got, ref = st.radius(), _dense_rho_ms(pm, q)
+    assert abs(got - ref) <= 2e-10 * ref, (got, ref, st.rho_S)
+    assert got >= st.rho_S * (1 - 1e-14)
+    assert st.solves > 0 and st.m >= len(ms.links)
+    # the decision at 1 agrees with the dense LU of P - L(P) = I (MeanSquare.unstable at this size)
+    assert (not st.below(1.0)[0]) == ms.unstable(h, c) == (ref >= 1.0)
+
+
+@pytest.mark.parametrize("agent", [True, False], ids=["agent-links", "act-links"])
+def test_stein_route_against_the_dense_kronecker_six(six, agent):
+    """Six followers at 0.9 c*(3 ms): loss 0.3 on every agent link (width 2: the m coordinates
+    of a link of width k are its k (k + 1) / 2 symmetric entries) or 0.5 on three actuation links."""
+    h, c = 3e-3, 0.9 * S.critical_gain(six, 3e-3)
+    act = [f"follower{i}->plant{i}" for i in range(1, 4)]
+    laws = Q.LinkLaws.of(six, loss=0.3) if agent else Q.LinkLaws.of(six, loss=0.5, links=act)
+    ms = Q.MeanSquare(six, laws)
+    pm = ms.maps(h, c)
+    q = ms.q_static()
+    st = ms.stein(pm, q)
+    assert (st.m > len(ms.links)) == agent
+    got, ref = st.radius(), _dense_rho_ms(pm, q)
+    assert abs(got - ref) <= 2e-10 * ref, (got, ref, st.rho_S)
+
+
+def test_stein_route_refuses_an_enumerated_family(paper):
+    st = S.LoopSettings.of(paper, scheme="gauss-seidel")
+    ms = Q.MeanSquare(paper, Q.LinkLaws.of(paper, loss=0.3), st)
+    pm = ms.maps(1e-3, 2.0)
+    with pytest.raises(ValueError, match="affine family"):
+        ms.stein(pm, ms.q_static())
+
+
+def test_stein_route_inside_mean_square_and_p_star(paper, monkeypatch):
+    """With the size thresholds lowered, MeanSquare.rho_ms and unstable go by the Stein route on
+    the paper: the same rho_ms as the dense eigenvalues, and the same p_star (h = 3 ms, c = 1,
+    actuation links) as the dense LU decisions of before."""
+    before = Q.critical_loss(paper, H3, 1.0, links=ACT)
+    laws = Q.LinkLaws.of(paper, loss=0.3, links=ACT)
+    dense = Q.MeanSquare(paper, laws).rho_ms(H3, C3)
+    monkeypatch.setattr(Q, "STEIN_MIN", 0)
+    monkeypatch.setattr(Q, "DENSE_MAX", 0)
+    ms = Q.MeanSquare(paper, laws)
+    assert abs(ms.rho_ms(H3, C3) - dense) <= 2e-10 * dense
+    assert ms.last_stein is not None
+    stats: dict = {}
+    after = Q.critical_loss(paper, H3, 1.0, links=ACT, stats=stats)
+    assert stats["solves"] > 0 and stats["decisions"] >= 10
+    assert before is not None and abs(after - before) <= 1e-4 * before, (before, after)
+    assert abs(before - 0.7164) <= 1e-4      # docs/stability.md: p_star = 0.7164 at 3 ms, c = 1
+
+
+def test_small_cases_keep_the_routes_of_before(paper):
+    """Below STEIN_MIN essential coordinates the Stein route is not taken (the pinned numbers
+    above come from the dense eigenvalues and ARPACK as before)."""
+    ms = Q.MeanSquare(paper, Q.LinkLaws.of(paper, loss=0.3))
+    assert ms.maps(H3, 1.0).dim < Q.STEIN_MIN
+    ms.rho_ms(H3, 1.0)
+    ms.unstable(H3, 1.0)
+    assert ms.last_stein is None
