@@ -14,6 +14,13 @@ prints the state size, the essential coordinates, the wall time of the pattern m
 * ``delay``: the delay pmf {0: 0.7, 1: 0.2, 3: 0.1} with i.i.d. loss 0.1 on one actuation link;
 * ``pstar``: the critical i.i.d. loss on the actuation links.
 
+Above 100 essential coordinates ``rho_ms`` and the decisions of ``p_star`` go by the
+Stein-Woodbury route (``bipcons.mss._Stein``): the case prints its counts (Stein solves, GMRES
+iterations) and a check that does not trust it: a Collatz-Wielandt upper bound from the ``P`` of
+``mu P - L(P) = I`` with ``L`` applied by ``PatternMaps.operator`` (``rho(Abar)^2`` is the lower
+bound), and for ``p_star`` that bound below 1 at ``0.999 p_star``. Time it with
+``OPENBLAS_NUM_THREADS=1`` on a shared machine; it prints the load and the CPU time.
+
 ``--maps-only``: the pattern maps alone (two passes of the master and the essential
 coordinates, instead of one pass per link). ``--smoke``: scenarios/paper.toml, every case but
 ``pstar`` (seconds).
@@ -68,8 +75,17 @@ def main(argv=None) -> int:
         c1 = time.process_time()
         if case == "pstar":
             v = Q.critical_loss(s, a.h, a.c, links=act, stats=(st := {}))
-            print(f"{head}; p_star = {v} in {time.perf_counter() - t1:.2f} s ({time.process_time() - c1:.2f} s CPU; "
-                  f"{st.get('decisions', 0)} decisions, {st.get('solves', 0)} Stein solves); "
+            wall, cpu = time.perf_counter() - t1, time.process_time() - c1
+            how = ""
+            if v is not None and pm.maps is None and pm.dim >= Q.STEIN_MIN:
+                # below p_star, a certificate that does not trust the route: Collatz-Wielandt from
+                # the P of P - L(P) = I with L applied by PatternMaps.operator; above, rho_ms itself
+                lo = ms.stein(pm, ms.q_static(Q.LinkLaws().replace_loss(v * (1 - 1e-3), act))).upper(1.0)
+                hi = ms.stein(pm, ms.q_static(Q.LinkLaws().replace_loss(v * (1 + 1e-3), act))).radius()
+                how = (f"; checked: rho_ms(0.999 p_star) <= 1 - {1 - lo:.3g} (Collatz-Wielandt), "
+                       f"rho_ms(1.001 p_star) = {hi:.6f}")
+            print(f"{head}; p_star = {v} in {wall:.2f} s ({cpu:.2f} s CPU; "
+                  f"{st.get('decisions', 0)} decisions, {st.get('solves', 0)} Stein solves{how}); "
                   f"load {os.getloadavg()[0]:.1f}", flush=True)
         else:
             v = ms.rho_ms(a.h, a.c)
