@@ -22,7 +22,9 @@ patterns (at most :data:`MAX_PATTERNS`; beyond, it refuses rather than approxima
 * i.i.d. loss: ``rho_ms = rho(E[A kron A])``, applied matrix-free as
   ``P -> Abar P Abar^T + sum_e q_e (1 - q_e) B_e P B_e^T`` (affine) or
   ``P -> sum_theta pi(theta) A_theta P A_theta^T`` (enumerated), with ARPACK on a
-  ``LinearOperator``; ``E||z_k||^2`` decays like ``rho_ms^k``, so the mean-square decay rate is
+  ``LinearOperator`` (at :data:`STEIN_MIN` essential coordinates and more, affine: by the Stein
+  resolvent of ``Abar`` and Woodbury in the links' coordinates, :class:`_Stein`, never a Krylov
+  method on the clustered top of the operator); ``E||z_k||^2`` decays like ``rho_ms^k``, so the mean-square decay rate is
   ``-ln(rho_ms) / (2 h)`` [1/s]. ``p = 0`` gives ``rho(A)^2``.
 * Gilbert-Elliott loss per link (a two-state chain, first the transition, then the loss drawn
   in the new state): the Markov jump linear system over the joint chain state ``s`` (Costa,
@@ -677,14 +679,16 @@ class _Stein:
             self.delta = delta
             return rs
         self.delta = rtol
-        hi = lo
-        while True:                        # the first decision above rho(L)
-            hi *= 1.25
-            ok, g = self.below(hi)
-            if ok:
-                g_hi = g
-                break
-            lo, g_lo = hi, g
+        step = 1e-6                        # the first decision above rho(L): rs (1 + 1e-6), (1 + 1e-5), ...
+        while True:
+            hi = rs * (1.0 + step)
+            if hi > lo:
+                ok, g = self.below(hi)
+                if ok:
+                    g_hi = g
+                    break
+                lo, g_lo = hi, g
+            step *= 10.0 if step < 0.1 else 1.25
         side = 0
         for _ in range(200):
             if hi - lo <= rtol * hi:
