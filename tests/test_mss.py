@@ -442,6 +442,10 @@ def test_stein_route_against_the_dense_kronecker_paper(paper, links, p, c):
     assert abs(got - ref) <= 2e-10 * ref, (got, ref, st.rho_S)
     assert got >= st.rho_S * (1 - 1e-14)
     assert st.solves > 0 and st.m >= len(ms.links)
+    # the Collatz-Wielandt bound the benchmark reports at N = 50 (from P, with L applied by
+    # PatternMaps.operator) is an upper bound, and a tight one a little above rho_ms
+    mu = ref * (1 + 1e-4)
+    assert ref * (1 - 1e-12) <= st.upper(mu) < mu
     # the decision at 1 agrees with the dense LU of P - L(P) = I (MeanSquare.unstable at this size)
     assert (not st.below(1.0)[0]) == ms.unstable(h, c) == (ref >= 1.0)
 
