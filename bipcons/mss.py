@@ -614,15 +614,15 @@ class _Stein:
         Y = self.apply(P)
         return float(np.linalg.eigvalsh(R.T @ (0.5 * (Y + Y.T)) @ R)[-1])
 
-    def below(self, mu: float, *, maxiter: int = 60) -> tuple[bool, float]:
+    def below(self, mu: float, *, maxiter: int = 200) -> tuple[bool, float]:
         """``(rho(L) < mu, g)``, decided in the links' ``m`` coordinates: ``rho(L) < mu`` iff
         ``rho(S) < mu`` and ``rho(M(mu)) < 1``, and (``M`` positive on the block-diagonal PSD
         matrices, ``e`` = the identity blocks, inside that cone) ``rho(M) < 1`` iff the solution
         of ``(I - M) z = e`` is block positive definite (``z = sum_k M^k e``; conversely
         ``M z = z - e <= (1 - t) z`` bounds ``rho(M)`` by Collatz-Wielandt). GMRES to 1e-10
         (to ``1e-13 rho(S) / (mu - rho(S))`` close above ``rho(S)``, at most 1e-3; ``M``
-        formed when the GMRES cycles, of ``m / 2`` iterations up to ``maxiter``, do not get there:
-        a cluster of ``M``'s eigenvalues near 1, close to the critical loss). ``g = 1 / sum_e tr Z_e`` crosses 0
+        formed when one GMRES cycle of ``min(m, maxiter)`` iterations does not get there: a
+        cluster of ``M``'s eigenvalues near 1, close to the critical loss). ``g = 1 / sum_e tr Z_e`` crosses 0
         linearly at ``rho(L)`` (the pole of ``(I - M(mu))^-1``), positive above. Unlike ``mu P - L(P) = I``
         (:meth:`solve`), whose solution carries ``1 / (mu - rho(S))`` along the top of ``S``,
         ``z`` stays of the size of ``M``'s when the links do not see that top, so the decision
@@ -641,8 +641,7 @@ class _Stein:
         # the resolvent is accurate to about 1e-15 rho(S) / (mu - rho(S)) (GMRES's true residual
         # measured on n50: 8.7e-6, 5.8e-8, 1.2e-9 at 1e-10, 1e-8, 1e-6 above rho(S)): no further
         tol = min(1e-3, max(1e-10, 1e-13 * self.rho_S / (mu - self.rho_S)))
-        z, info = spla.gmres(op, e, rtol=tol, atol=0.0, restart=min(max(self.m // 2, 8), maxiter),
-                             maxiter=2 if self.m > 2 * maxiter else 1)
+        z, info = spla.gmres(op, e, rtol=tol, atol=0.0, restart=min(self.m, maxiter), maxiter=1)
         self.gmres_its.append(its[0])
         if info != 0:
             z = np.linalg.solve(np.eye(self.m) - self.M(mu), e)
