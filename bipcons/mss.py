@@ -569,7 +569,7 @@ class _Stein:
             np.zeros((0, 0))
 
     # ------------------------------------------------------------ mu P - L(P) = I
-    def solve(self, mu: float, *, maxiter: int = 120) -> tuple[np.ndarray, float]:
+    def solve(self, mu: float, *, maxiter: int = 200) -> tuple[np.ndarray, float]:
         """``(P, residual)``: ``P`` with ``mu P - L(P) = I`` (original coordinates; Woodbury, GMRES
         in the ``m`` coordinates to 1e-10, ``M`` formed when GMRES does not get there) and its
         residual ``|mu P - L(P) - I|_max / (|L| |P|_max)`` re-checked with ``apply`` (``L``
@@ -585,7 +585,7 @@ class _Stein:
                 its[0] += 1
                 return v - self._W(self._R_of(mu, v, False))
             op = spla.LinearOperator((self.m, self.m), matvec=mv, dtype=float)
-            z, info = spla.gmres(op, b, rtol=1e-10, atol=0.0, restart=min(self.m, maxiter), maxiter=3)
+            z, info = spla.gmres(op, b, rtol=1e-10, atol=0.0, restart=min(self.m, maxiter), maxiter=1)
             self.gmres_its.append(its[0])
             if info != 0:
                 z = np.linalg.solve(np.eye(self.m) - self.M(mu), b)
