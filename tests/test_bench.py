@@ -21,6 +21,8 @@ BENCH = ROOT / "bench"
 # script -> (its smallest setting when it has no --smoke, what it needs installed)
 CASES = {
     "certificate.py": ([], ()),
+    "conservatism.py": ([str(ROOT / "scenarios" / "paper.toml"), "--h", "0.008", "--classes", "grid",
+                         "--rtol", "0.1"], ()),
     "cosim.py": (["--t-end", "0.05", "--repeat", "1", "--fmu-dir", "{fmus}"], ()),
     "fmi3_calls.py": (["--calls", "1000", "--repeat", "1"], ("pythonfmu3",)),
     "fmpy_calls.py": (["--calls", "1000"], ()),
