@@ -166,10 +166,8 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
     from . import lmi
     from .api import design as design_gains
     s = _load(scenario)
-    if loss is not None:
-        _design_ms(s, scenario, h, loss, scheme=scheme, feedthrough=feedthrough, write=write,
-                   as_json=as_json)
-        return
+    if loss is not None and h is None:
+        fail("--loss needs --h (the cap is certified for a step)")
     a, gn = s.agents, s.gains
     sc = gn.design
     if write is not None and h is None:
@@ -182,6 +180,14 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
         from .outdir import OutputFile
         target = OutputFile(write, check=written_by_design, option="--write",
                             protect=[scenario]).open()
+    if loss is not None:
+        try:
+            _design_ms(s, scenario, h, loss, scheme=scheme, feedthrough=feedthrough, target=target,
+                       as_json=as_json)
+        finally:
+            if target is not None:
+                target.close()
+        return
     try:
         with design_errors(scenario):
             d = design_gains(s, h=h, scheme=scheme, feedthrough=feedthrough, objective=objective,
@@ -232,20 +238,19 @@ def design(scenario, check_paper, as_json, objective, h, scheme, feedthrough, si
             target.close()
 
 
-def _design_ms(s, scenario, h, loss, *, scheme, feedthrough, write, as_json):
-    """``design --h H --loss P``: the mean-square cap (bipcons.mss.design_cap_ms)."""
+def _design_ms(s, scenario, h, loss, *, scheme, feedthrough, target, as_json):
+    """``design --h H --loss P``: the mean-square cap (bipcons.mss.design_cap_ms); ``target``: the
+    ``--write`` file, opened (checked) before any work as for ``design --h``."""
     from . import mss as Q
     from . import stability as S
-    if h is None:
-        fail("--loss needs --h (the cap is certified for a step)")
     try:
         laws = Q.LinkLaws.of(s, loss=loss)
         st = S.LoopSettings.of(s, scheme=scheme, feedthrough=feedthrough)
         d = Q.design_cap_ms(s, h, laws, settings=st)
     except (ValueError, ScenarioError) as e:
         fail(f"{scenario}: {e}")
-    if write is not None and d["c_max"] is not None:
-        d["written"] = str(Q.write_design(s, d, write))
+    if target is not None and d["c_max"] is not None:
+        d["written"] = str(target.write(Q.design_text(s, d)))
     if as_json:
         click.echo(json.dumps(d, indent=2, allow_nan=False, default=float))
     else:
@@ -259,10 +264,10 @@ def _design_ms(s, scenario, h, loss, *, scheme, feedthrough, write, as_json):
         else:
             click.echo(f"  c_max = {d['c_max']:.6g}: c_i in [c_i(0), c_max] certified in mean square "
                        f"(margin {d['tried'][-1]['margin']:.3g}; {len(d['tried'])} boxes tried, {d['wall_s']:.1f} s)")
-    if write is not None:
+    if target is not None:
         if d["c_max"] is None:
-            fail(f"--write {write}: nothing written, no cap is certified")
-        click.echo(f"design: wrote {write}", err=True)
+            fail(f"{target.shown}: nothing written, no cap is certified")
+        click.echo(f"design: wrote {target.path}", err=True)
 
 
 def _run_options(f):

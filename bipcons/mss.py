@@ -54,7 +54,6 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import scipy.linalg
@@ -65,7 +64,7 @@ from .linkmodels import GilbertElliott, Schedule
 
 __all__ = ["LinkLaws", "PatternMaps", "MeanSquare", "rho_ms", "critical_loss",
            "critical_gain_ms", "worst_case", "WorstCase", "certify_box_ms", "design_cap_ms", "analyse",
-           "critical_loss_of", "write_design",
+           "critical_loss_of", "design_text",
            "MAX_PATTERNS", "MAX_CHAIN_STATES"]
 
 #: most delivery patterns enumerated for a multi-affine step map (2^12)
@@ -1654,11 +1653,10 @@ def _stein_crossing(ms: MeanSquare, pm: PatternMaps, h, c, base: LinkLaws, on, l
     return float(scipy.optimize.brentq(psi, lo, hi, xtol=1e-6 * hi, rtol=1e-12))
 
 
-def write_design(scenario, design: dict, path) -> Path:
-    """Write ``scenario`` at the design's step with its i.i.d. loss and ``gains.c_max`` (rounded
-    down to 6 digits: a smaller box, still certified) as a complete scenario file."""
-    from pathlib import Path as _P
-
+def design_text(scenario, design: dict) -> str:
+    """``scenario`` at the design's step with its i.i.d. loss and ``gains.c_max`` (rounded down to
+    6 digits: a smaller box, still certified) as the text of a complete scenario file, whose header
+    :func:`bipcons.api.written_by_design` recognises (``design --write`` replaces only such a file)."""
     from .tomlfile import dumps
     c_max = design["c_max"]
     digits = 10 ** (5 - math.floor(math.log10(c_max)))
@@ -1668,10 +1666,8 @@ def write_design(scenario, design: dict, path) -> Path:
         **{n: {"loss": p} for n, p in design["laws"]["loss"].items()}})
     s = scenario.replace(name=f"{scenario.name}_h{design['h'] * 1e3:g}ms_ms", communication=comm,
                          gains=dataclasses.replace(scenario.gains, c_max=c_max))
-    header = (f"Scenario {s.name!r} written by bipcons design --loss from {scenario.path or 'a scenario'}:\n"
+    header = (f"Scenario {s.name!r} written by bipcons design from {scenario.path or 'a scenario'} (--loss):\n"
               f"the step h = {design['h']:g} s, i.i.d. loss on {len(design['laws']['loss'])} links and the cap "
               f"gains.c_max = {c_max!r}: c_i in [c_i(0), c_max] is mean-square certified (a stochastic Lyapunov "
               f"function P with E[A^T P A] < P at every vertex of the gain box). See docs/stability.md.")
-    out = _P(path)
-    out.write_text(dumps(s.to_data(), header=header))
-    return out
+    return dumps(s.to_data(), header=header)

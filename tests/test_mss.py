@@ -316,6 +316,32 @@ def test_stability_command_refuses_bad_link_options(root, tmp_path):
     assert r.returncode == 2 and "--loss needs --h" in r.stderr
 
 
+def test_design_for_loss_writes_only_where_design_may(root, tmp_path, paper):
+    """``design --h --loss --write`` goes through the same OutputFile as ``design --write``: its
+    own scenario and a file bipcons did not write are refused before any work (the file left as it
+    was), and the text it writes carries the header that lets a later design replace it."""
+    import shutil
+
+    from bipcons.api import written_by_design
+    src = tmp_path / "paper.toml"
+    shutil.copy(root / "scenarios" / "paper.toml", src)
+    foreign = tmp_path / "notes.toml"
+    foreign.write_text("mine\n")
+    for target, why in ((src, "is the scenario file"), (foreign, "bipcons did not write it")):
+        before = target.read_bytes()
+        r = _bipcons("design", str(src), "--h", "0.003", "--loss", "0.3", "--write", str(target), cwd=tmp_path)
+        assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert target.read_bytes() == before
+    laws = Q.LinkLaws.of(paper, loss=0.3)
+    text = Q.design_text(paper, {"c_max": 1.9765123, "h": 3e-3, "laws": laws.to_dict()})
+    written = tmp_path / "designed.toml"
+    written.write_text(text)
+    assert written_by_design(written) == ""
+    back = load(written)
+    assert back.gains.c_max == 1.97651 and back.communication.h == 3e-3
+    assert {n: back.communication.links[n].loss for n in laws.to_dict()["loss"]} == laws.to_dict()["loss"]
+
+
 def test_mean_square_certificate_at_one_vertex(paper):
     """One gain vertex: certified where rho_ms < 1 (an SDP, re-checked in numpy)."""
     c0 = np.full(4, C3)
