@@ -12,6 +12,9 @@ prints the state size, the essential coordinates, the wall time of the pattern m
 * ``act``: i.i.d. loss 0.3 on every actuation link ``follower<i>->plant<i>``;
 * ``burst``: Gilbert-Elliott loss (p_gb 0.05, p_bg 0.25) on three actuation links (8 joint states);
 * ``delay``: the delay pmf {0: 0.7, 1: 0.2, 3: 0.1} with i.i.d. loss 0.1 on one actuation link;
+  ``burst`` and ``delay`` (Markov jump systems) at 100 essential coordinates and more print the
+  certified bracket ``rho_ms_bracket`` of ``bipcons.mss._markov_bracket`` (the value only when it
+  is within 1e-9);
 * ``pstar``: the critical i.i.d. loss on the actuation links.
 
 Above 100 essential coordinates ``rho_ms`` and the decisions of ``p_star`` go by the
@@ -99,6 +102,13 @@ def main(argv=None) -> int:
                 up = min(sv.upper(max(v, sv.rho_S) * (1 + d)) for d in (1e-8, 1e-7, 1e-6, 1e-5, 1e-4))
                 how += (f"; checked: rho(Abar)^2 <= rho_ms <= {up:.10f} (Collatz-Wielandt from the P of "
                         f"mu P - L(P) = I, L applied by PatternMaps.operator; {time.process_time() - c2:.2f} s CPU)")
+            if ms.last_markov is not None:
+                b = ms.last_markov
+                print(f"{head}; rho_ms_bracket [{b.lo:.12f}, {b.up:.10f}] (relative width {b.width:.2g}"
+                      f"{', exact' if b.exact else ', a bracket, not the value'}) in {wall:.2f} s ({cpu:.2f} s CPU; "
+                      f"lower bound rho(first moment)^2 {b.lo_s:.2f} s, upper: Collatz-Wielandt from {b.steps} "
+                      f"power steps); load {os.getloadavg()[0]:.1f}", flush=True)
+                continue
             print(f"{head}; rho_ms = {v:.10f} in {wall:.2f} s ({cpu:.2f} s CPU{how}); "
                   f"load {os.getloadavg()[0]:.1f}", flush=True)
     return 0

@@ -656,6 +656,10 @@ def stability(scenario, out, h, c, scheme, feedthrough, runs, observer_u, no_plo
         ms_text = ""
         if res.rho_ms is not None:
             ms_text = f"; rho_ms in [{res.rho_ms[k].min():.6g}, {res.rho_ms[k].max():.6g}] over c"
+            brk = [b for b in ((res.mss or {}).get("rho_ms_bracket") or [[]] * len(res.h))[k] if b]
+            if brk:
+                ms_text += (f" (rho_ms_bracket: {min(b[0] for b in brk):.10g} <= rho_ms <= "
+                            f"{max(b[1] for b in brk):.6g}, certified; not exact)")
         click.echo(f"  h = {hh * 1e3:7.3f} ms: c* = {'none in range' if cs is None else f'{cs:.4g}'}{ms_text}")
     if res.mss is not None and res.mss.get("p_star") is not None:
         for hh, ps in zip(res.mss["h"], res.mss["p_star"]):

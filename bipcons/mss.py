@@ -780,6 +780,118 @@ def _cw_bracket(apply, n: int, blocks: int, iters: int = 200) -> tuple[float, fl
     return max(lo, 0.0), up
 
 
+#: at and above this many essential coordinates the Markov jump operators (Gilbert-Elliott links,
+#: delay pmfs) go by :func:`_markov_bracket`, a certified bracket, instead of ARPACK (whose
+#: convergence the cluster of near-equal local modes on top prevents; below, the route of before)
+MARKOV_BRACKET_MIN = STEIN_MIN
+#: power steps of :func:`_markov_bracket`'s upper bound (one application of the operator each)
+MARKOV_STEPS = 500
+#: a bracket this narrow (relative) is reported as the value
+MARKOV_RTOL = 1e-9
+
+
+@dataclass
+class MarkovBracket:
+    """``lo <= rho_ms <= up`` for a Markov jump system (:func:`_markov_bracket`): ``lo`` the
+    squared spectral radius of the first-moment operator, ``up`` a Collatz-Wielandt bound."""
+
+    lo: float
+    up: float
+    steps: int
+    wall_s: float
+    lo_s: float = 0.0
+
+    @property
+    def exact(self) -> bool:
+        return self.up - self.lo <= MARKOV_RTOL * self.up
+
+    @property
+    def width(self) -> float:
+        """``(up - lo) / up``."""
+        return (self.up - self.lo) / self.up if self.up > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        return {"lo": self.lo, "up": self.up, "relative_width": self.width, "power_steps": self.steps}
+
+
+def _first_moment_radius(P: np.ndarray, means) -> float:
+    """Spectral radius of the first-moment operator ``q_t <- Abar_t sum_s P[s, t] q_s`` of a
+    Markov jump system (``means[t]``: ``E[A | mode t]``), formed (``S n`` square) and its
+    eigenvalues computed densely (refused by :mod:`bipcons.budget` when it does not fit)."""
+    from . import budget
+    S, n = len(means), means[0].shape[0]
+    budget.guard_dense(S * n, what="the first-moment operator of the Markov jump system", copies=4,
+                       advice="fewer Gilbert-Elliott or delay-pmf links (joint chain states) or fewer followers")
+    F = np.zeros((S * n, S * n))
+    for t, A in enumerate(means):
+        F[t * n:(t + 1) * n] = np.kron(P[:, t][None, :], A)
+    return float(np.abs(np.linalg.eigvals(F)).max()) if F.size else 0.0
+
+
+def _cw_upper(apply, X: np.ndarray) -> float:
+    """``min beta`` with ``L(X) <= beta X`` for a positive definite tuple ``X`` (each block), so
+    ``rho(L) <= beta`` (Collatz-Wielandt on the block PSD cone); ``inf`` when ``X`` is not."""
+    Y = apply(X)
+    up = 0.0
+    for Xb, Yb in zip(X, Y):
+        w, U = np.linalg.eigh(0.5 * (Xb + Xb.T))
+        if not w[0] > 0:
+            return math.inf
+        R = U / np.sqrt(w)
+        up = max(up, float(np.linalg.eigvalsh(R.T @ (0.5 * (Yb + Yb.T)) @ R)[-1]))
+    return up
+
+
+def _markov_bracket(apply, P: np.ndarray, means, *, steps: int | None = None) -> MarkovBracket:
+    """A certified bracket of the spectral radius of the Markov jump operator
+    ``L(X)_t = E_t[A (sum_s P[s, t] X_s) A^T]`` (``apply``; ``means[t] = E[A | mode t]``).
+
+    * lower: ``rho(F)^2``, ``F`` the first-moment operator (:func:`_first_moment_radius`).
+      ``rho(L) >= rho(F)^2`` (Costa, Fragoso, Marques 2005: mean-square stability implies
+      stability of the first moment): with ``q_t = E[x 1{theta = t}]`` and
+      ``X_t = E[x x^T 1{theta = t}]``, Cauchy-Schwarz gives ``X_t >= q_t q_t^T / P(theta = t)``, so
+      ``|q|^2 <= sum_t tr X_t``; ``q`` evolves by ``F`` and ``X`` by ``L`` from any start.
+      When the links do not lift the top (a cluster of the network's near-equal local modes,
+      unchanged by the switching), the first moment's eigenvector is close to ``pi_t u`` and
+      ``rho(L) - rho(F)^2`` is second order in its deviation (the paper: 1e-14 relative);
+    * upper: ``min beta`` with ``L(X) <= beta X`` (:func:`_cw_upper`) over the Neumann sums
+      ``X = sum_k L^k(I) / mu^k`` (``steps`` terms) at ``mu = lower (1 + d)``, ``d`` from 3e-2
+      to 1e-4, and the last power iterate: positive definite by construction, so each is a bound
+      whatever its accuracy (computed in numpy from ``apply``). ``steps`` power steps resolve
+      the top to about ``1 / steps`` relative: the bracket is as wide as that when the top is a
+      cluster (the reason ARPACK does not converge there)."""
+    t0 = time.perf_counter()
+    steps = MARKOV_STEPS if steps is None else int(steps)
+    r1 = _first_moment_radius(P, means)
+    lo = r1 * r1
+    t1 = time.perf_counter()
+    S, n = len(means), means[0].shape[0]
+    eye = np.broadcast_to(np.eye(n), (S, n, n)).copy()
+    base = lo if lo > 0 else 1.0
+    mus = [base * (1.0 + d) for d in (3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4)]
+    sums = [eye.copy() for _ in mus]
+    logn = [0.0 for _ in mus]             # sums[j] * exp(logn[j]) is the Neumann sum at mus[j]
+    T, logt = eye.copy(), 0.0             # T * exp(logt) = L^k(I)
+    for k in range(1, steps + 1):
+        T = apply(T)
+        top = float(np.abs(T).max())
+        if not top > 0:
+            break
+        T /= top
+        logt += math.log(top)
+        for j, mu in enumerate(mus):
+            a = logt - k * math.log(mu) - logn[j]
+            if a > 300.0:                 # keep the sum representable (the bound is scale-free)
+                sums[j] *= math.exp(-a)
+                logn[j] += a
+                a = 0.0
+            sums[j] += math.exp(a) * T
+    cands = sums + [T + 1e-12 * eye]
+    up = min(_cw_upper(apply, X) for X in cands)
+    up = max(up, lo)
+    return MarkovBracket(lo=lo, up=up, steps=steps, wall_s=time.perf_counter() - t0, lo_s=t1 - t0)
+
+
 class MeanSquare:
     """The analysis of one scenario, master settings and link laws: pattern maps per
     ``(h, c)`` (cached), ``rho_ms``, ``rho`` over a schedule's hyper-period."""
@@ -800,6 +912,9 @@ class MeanSquare:
                              f"states (more than {MAX_CHAIN_STATES}): not analysed exactly")
         self._cache: dict = {}
         self.last_stein: _Stein | None = None
+        #: the bracket of the last Markov ``rho_ms`` at :data:`MARKOV_BRACKET_MIN` essential
+        #: coordinates and more (None below, where the value is ARPACK's, and for other models)
+        self.last_markov: MarkovBracket | None = None
         self._stages: int | None = None
         self._ents: tuple | None = None
         self._wide: tuple | None = None
@@ -1066,7 +1181,17 @@ class MeanSquare:
         def apply(X):
             Yt = np.einsum("st,sij->tij", P, X)
             return np.stack([Rt @ Yt[t] @ Rt.T for t, Rt in enumerate(R)])
+        if n >= MARKOV_BRACKET_MIN:
+            return self._bracketed(apply, P, R)
         return _radius(apply, n, blocks=len(P))
+
+    def _bracketed(self, apply, P: np.ndarray, means) -> float:
+        """The Markov jump operator's radius by :func:`_markov_bracket` (kept in
+        :attr:`last_markov`): its value when the bracket is within :data:`MARKOV_RTOL`, else its
+        upper end (mean-square stability is certified when that is < 1; analyse writes both ends)."""
+        b = _markov_bracket(apply, P, means)
+        self.last_markov = b
+        return 0.5 * (b.lo + b.up) if b.exact else b.up
 
     def _chain(self, laws: LinkLaws):
         """Joint Gilbert-Elliott chain: ``(links, transitions, q per joint state (S, L))``."""
@@ -1092,6 +1217,11 @@ class MeanSquare:
                 Y = np.moveaxis(np.tensordot(P, Y, axes=([0], [ax])), 0, ax)
             Y = Y.reshape(X.shape)
             return np.stack([op(Y[s]) for s, op in enumerate(ops)])
+        if n >= MARKOV_BRACKET_MIN:
+            Pj = np.ones((1, 1))
+            for P in Ps[::-1]:            # joint state j: bit e = chain e bad (chain 0 the low bit)
+                Pj = np.kron(Pj, P)
+            return self._bracketed(apply, Pj, [pm.mean(q) for q in Q])
         return _radius(apply, n, blocks=2 ** nb)
 
     def schedule_patterns(self, laws: LinkLaws | None = None) -> np.ndarray:
@@ -1570,8 +1700,17 @@ def analyse(scenario, *, laws: LinkLaws | None = None, loss: float | None = None
         return res
     t0 = time.perf_counter()
     ms = MeanSquare(scenario, laws if not laws.empty else laws.replace_loss(0.5, on), st)
-    rms = np.array([[ms.rho_ms(hh, cc, laws) if not laws.empty else
-                     S.spectral_radius(scenario, hh, cc, st) ** 2 for cc in res.c] for hh in res.h])
+    brackets: list = []
+
+    def one(hh, cc):
+        if laws.empty:
+            return S.spectral_radius(scenario, hh, cc, st) ** 2
+        ms.last_markov = None
+        v = ms.rho_ms(hh, cc, laws)
+        b = ms.last_markov
+        brackets.append(None if b is None or b.exact else b)
+        return v
+    rms = np.array([[one(hh, cc) for cc in res.c] for hh in res.h])
     res.rho_ms = rms
     mss: dict = {"laws": laws.to_dict(), "rule": "rho_ms = spectral radius of E[A kron A] per base step "
                  "(Markov jump operator for Gilbert-Elliott links, composed over the hyper-period for "
@@ -1581,6 +1720,14 @@ def analyse(scenario, *, laws: LinkLaws | None = None, loss: float | None = None
                  "decay_rule": "mean-square decay rate -ln(rho_ms) / (2 h) [1/s] (null when rho_ms >= 1)",
                  "structure": "affine in the deliveries" if ms.stages() <= 1 else
                  "multi-affine (every pattern enumerated)"}
+    if any(b is not None for b in brackets):
+        it = iter(brackets)
+        mss["rho_ms_bracket"] = [[(lambda b: None if b is None else [b.lo, b.up])(next(it)) for _ in res.c]
+                                 for _ in res.h]
+        mss["rho_ms_bracket_rule"] = (
+            "where not null, rho_ms is not exact: the Markov jump operator at this size is bracketed, "
+            "lo = rho(first-moment operator)^2 <= rho_ms <= up (Collatz-Wielandt from power sums), and "
+            "rho_ms holds up (mean-square stable if up < 1, unstable if lo >= 1)")
     if critical_loss:
         cc = float(np.max(scenario.initial.c)) if c_chart is None else float(c_chart)
         idx = np.unique(np.linspace(0, len(res.h) - 1, min(H_CHART, len(res.h))).round().astype(int))
