@@ -106,8 +106,9 @@ def main(argv=None) -> int:
                 b = ms.last_markov
                 print(f"{head}; rho_ms_bracket [{b.lo:.12f}, {b.up:.10f}] (relative width {b.width:.2g}"
                       f"{', exact' if b.exact else ', a bracket, not the value'}) in {wall:.2f} s ({cpu:.2f} s CPU; "
-                      f"lower bound rho(first moment)^2 {b.lo_s:.2f} s, upper: Collatz-Wielandt from {b.steps} "
-                      f"power steps); load {os.getloadavg()[0]:.1f}", flush=True)
+                      f"lower bound rho(first moment)^2 {b.lo_s:.2f} s; upper: Collatz-Wielandt from the GMRES "
+                      f"solution of mu X - L(X) = I at mu = {b.mu:.10f}, {b.steps} GMRES iterations); "
+                      f"load {os.getloadavg()[0]:.1f}", flush=True)
                 continue
             print(f"{head}; rho_ms = {v:.10f} in {wall:.2f} s ({cpu:.2f} s CPU{how}); "
                   f"load {os.getloadavg()[0]:.1f}", flush=True)

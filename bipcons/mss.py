@@ -784,8 +784,10 @@ def _cw_bracket(apply, n: int, blocks: int, iters: int = 200) -> tuple[float, fl
 #: delay pmfs) go by :func:`_markov_bracket`, a certified bracket, instead of ARPACK (whose
 #: convergence the cluster of near-equal local modes on top prevents; below, the route of before)
 MARKOV_BRACKET_MIN = STEIN_MIN
-#: power steps of :func:`_markov_bracket`'s upper bound (one application of the operator each)
-MARKOV_STEPS = 500
+#: most GMRES iterations of each solve of :func:`_markov_bracket`'s upper bound (one application
+#: of the operator and one of its preconditioner each), and of all its solves together
+MARKOV_KRYLOV = 100
+MARKOV_ITERATIONS = 150
 #: a bracket this narrow (relative) is reported as the value
 MARKOV_RTOL = 1e-9
 
@@ -797,9 +799,10 @@ class MarkovBracket:
 
     lo: float
     up: float
-    steps: int
+    steps: int                   # GMRES iterations, all solves
     wall_s: float
     lo_s: float = 0.0
+    mu: float = math.nan         # the shift of the solve whose X gave ``up``
 
     @property
     def exact(self) -> bool:
@@ -811,7 +814,7 @@ class MarkovBracket:
         return (self.up - self.lo) / self.up if self.up > 0 else 0.0
 
     def to_dict(self) -> dict:
-        return {"lo": self.lo, "up": self.up, "relative_width": self.width, "power_steps": self.steps}
+        return {"lo": self.lo, "up": self.up, "relative_width": self.width, "gmres_iterations": self.steps}
 
 
 def _first_moment_radius(P: np.ndarray, means) -> float:
@@ -842,7 +845,56 @@ def _cw_upper(apply, X: np.ndarray) -> float:
     return up
 
 
-def _markov_bracket(apply, P: np.ndarray, means, *, steps: int | None = None) -> MarkovBracket:
+class _MarkovStein:
+    """``(tau - S)^{-1}`` for ``S(X)_t = Ac (sum_s P[s, t] X_s) Ac^T`` (the Markov jump operator of
+    one common map ``Ac``), the preconditioner of :func:`_markov_bracket`: one real Schur form
+    of ``P^T`` (back substitution over the chain's coordinates) and one of ``Ac`` (Stein solves
+    ``mu X - Ac X Ac^T = C`` by the Cayley transform and LAPACK ``dtrsyl``, as :class:`_Stein`);
+    the chain's coordinates with an eigenvalue below 0.5 or in a 2 x 2 block take ``1 / tau``
+    (a preconditioner need not be exact: the solve is checked by its residual)."""
+
+    def __init__(self, Ac: np.ndarray, P: np.ndarray):
+        from scipy.linalg import lapack
+        self._trsyl = lapack.dtrsyl
+        self.T, self.Q = scipy.linalg.schur(Ac, output="real")
+        self.TP, self.ZP = scipy.linalg.schur(P.T, output="real")
+        self.n, self.S = Ac.shape[0], len(P)
+        self._cay: dict = {}
+
+    def _stein(self, mu: float, C: np.ndarray) -> np.ndarray:
+        """``X`` with ``mu X - T X T^T = C`` (Schur coordinates)."""
+        got = self._cay.get(mu)
+        if got is None:
+            n = self.n
+            A = self.T / math.sqrt(mu)
+            Mi = np.triu(np.linalg.inv(A - np.eye(n)), -1)
+            got = self._cay[mu] = (Mi, np.asfortranarray(np.triu(Mi @ (A + np.eye(n)), -1)))
+        Mi, B = got
+        X, scale, info = self._trsyl(B, B, (-2.0 / mu) * (Mi @ C @ Mi.T), trana="N", tranb="T", isgn=1)
+        if info < 0:
+            raise RuntimeError(f"dtrsyl: argument {-info} illegal")
+        return X / scale
+
+    def __call__(self, tau: float, R: np.ndarray) -> np.ndarray:
+        TP, S = self.TP, self.S
+        Rt = np.tensordot(self.ZP, R, axes=([0], [0]))
+        Rt = np.matmul(self.Q.T, np.matmul(Rt, self.Q))
+        X = np.zeros_like(Rt)
+        KX = np.zeros_like(Rt)
+        for k in range(S - 1, -1, -1):
+            c = Rt[k].copy()
+            for j in range(k + 1, S):
+                if TP[k, j] != 0.0:
+                    c += TP[k, j] * KX[j]
+            lam = TP[k, k]
+            pair = (k + 1 < S and TP[k + 1, k] != 0.0) or (k > 0 and TP[k, k - 1] != 0.0)
+            X[k] = self._stein(tau / lam, c / lam) if (not pair and lam >= 0.5) else c / tau
+            KX[k] = self.T @ X[k] @ self.T.T
+        X = np.matmul(self.Q, np.matmul(X, self.Q.T))
+        return np.tensordot(self.ZP, X, axes=([1], [0]))
+
+
+def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -> MarkovBracket:
     """A certified bracket of the spectral radius of the Markov jump operator
     ``L(X)_t = E_t[A (sum_s P[s, t] X_s) A^T]`` (``apply``; ``means[t] = E[A | mode t]``).
 
@@ -852,44 +904,95 @@ def _markov_bracket(apply, P: np.ndarray, means, *, steps: int | None = None) ->
       ``X_t = E[x x^T 1{theta = t}]``, Cauchy-Schwarz gives ``X_t >= q_t q_t^T / P(theta = t)``, so
       ``|q|^2 <= sum_t tr X_t``; ``q`` evolves by ``F`` and ``X`` by ``L`` from any start.
       When the links do not lift the top (a cluster of the network's near-equal local modes,
-      unchanged by the switching), the first moment's eigenvector is close to ``pi_t u`` and
-      ``rho(L) - rho(F)^2`` is second order in its deviation (the paper: 1e-14 relative);
-    * upper: ``min beta`` with ``L(X) <= beta X`` (:func:`_cw_upper`) over the Neumann sums
-      ``X = sum_k L^k(I) / mu^k`` (``steps`` terms) at ``mu = lower (1 + d)``, ``d`` from 3e-2
-      to 1e-4, and the last power iterate: positive definite by construction, so each is a bound
-      whatever its accuracy (computed in numpy from ``apply``). ``steps`` power steps resolve
-      the top to about ``1 / steps`` relative: the bracket is as wide as that when the top is a
-      cluster (the reason ARPACK does not converge there)."""
+      barely moved by the switching), the first moment's eigenvector is close to ``pi_t u`` and
+      ``rho(L) - rho(F)^2`` is second order in its deviation;
+    * upper: ``mu X - L(X) = I`` solved approximately at ``mu = lower (1 + d)``, ``d = 1e-4,
+      1e-5, ...`` (``1e-3, 1e-2, 1e-1`` when the first gives no positive definite ``X``), by GMRES
+      (``krylov`` iterations a solve, :data:`MARKOV_ITERATIONS` in all, ten times that on at most
+      20,000 unknowns where an iteration is cheap; relative residual 1e-3,
+      on the symmetric blocks' lower
+      triangles) right-preconditioned by ``(tau - S)^{-1}`` (:class:`_MarkovStein`, ``S`` the
+      Markov jump operator of the stationary mean map ``Abar = sum_t pi_t means[t]``) at the
+      shifted ``tau = mu + 0.01 lower``: it resolves the cluster of near-equal eigenvalues
+      below ``rho`` (which slows every polynomial method) while staying well conditioned. From
+      each ``X`` the Collatz-Wielandt bound ``min beta`` with ``L(X) <= beta X``
+      (:func:`_cw_upper`, ``L`` applied by ``apply`` in numpy) is a bound whatever the solve's
+      accuracy, as long as ``X`` is positive definite. Smaller ``d`` while the last solve was
+      accurate (residual <= 1e-2), its bound three times narrower than the one before, and the
+      bracket wider than :data:`MARKOV_RTOL`; failing all, the bound of 200 power steps
+      (:func:`_cw_bracket`).
+
+    The GMRES iterations are bounded by a count (no wall-clock budget), so the bracket is the
+    same on a loaded machine."""
     t0 = time.perf_counter()
-    steps = MARKOV_STEPS if steps is None else int(steps)
+    krylov = MARKOV_KRYLOV if krylov is None else int(krylov)
     r1 = _first_moment_radius(P, means)
     lo = r1 * r1
     t1 = time.perf_counter()
     S, n = len(means), means[0].shape[0]
-    eye = np.broadcast_to(np.eye(n), (S, n, n)).copy()
+    iu = np.tril_indices(n)
+    m = len(iu[0])
+    eye = np.broadcast_to(np.eye(n), (S, n, n))
+    w, vl = np.linalg.eig(P.T)
+    pi = np.abs(np.real(vl[:, int(np.argmin(np.abs(w - 1.0)))]))
+    pi = pi / pi.sum()
+    pre = _MarkovStein(np.tensordot(pi, np.asarray(means), axes=1), P)
     base = lo if lo > 0 else 1.0
-    mus = [base * (1.0 + d) for d in (3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4)]
-    sums = [eye.copy() for _ in mus]
-    logn = [0.0 for _ in mus]             # sums[j] * exp(logn[j]) is the Neumann sum at mus[j]
-    T, logt = eye.copy(), 0.0             # T * exp(logt) = L^k(I)
-    for k in range(1, steps + 1):
-        T = apply(T)
-        top = float(np.abs(T).max())
-        if not top > 0:
+
+    def unpack(v):
+        X = np.zeros((S, n, n))
+        X[:, iu[0], iu[1]] = v.reshape(S, m)
+        X = X + np.swapaxes(X, 1, 2)
+        X[:, np.arange(n), np.arange(n)] *= 0.5
+        return X
+    rhs = eye[:, iu[0], iu[1]].reshape(-1)
+    its = [0]
+    budget = MARKOV_ITERATIONS * (10 if S * m <= 20_000 else 1)     # cheap iterations on small systems
+
+    def attempt(d: float) -> tuple[float, float]:
+        """(the bound from the solve at lower (1 + d), its relative residual)"""
+        left = min(krylov, S * m, budget - its[0])
+        mu = base * (1.0 + d)
+        tau = mu + 0.01 * base
+
+        def mv(v):
+            its[0] += 1
+            X = pre(tau, unpack(v))
+            return (mu * X - apply(X))[:, iu[0], iu[1]].reshape(-1)
+        op = spla.LinearOperator((S * m, S * m), matvec=mv, dtype=float)
+        y, _ = spla.gmres(op, rhs, rtol=1e-3, atol=0.0, restart=left, maxiter=1)
+        X = pre(tau, unpack(y))
+        X = 0.5 * (X + np.swapaxes(X, 1, 2))
+        res = float(np.linalg.norm((mu * X - apply(X))[:, iu[0], iu[1]].reshape(-1) - rhs) / np.linalg.norm(rhs))
+        return _cw_upper(apply, X), res
+    up, mu_up = math.inf, math.nan
+    res = math.inf
+    for d in (1e-4, 1e-3, 1e-2, 1e-1):
+        if budget - its[0] < 10:
             break
-        T /= top
-        logt += math.log(top)
-        for j, mu in enumerate(mus):
-            a = logt - k * math.log(mu) - logn[j]
-            if a > 300.0:                 # keep the sum representable (the bound is scale-free)
-                sums[j] *= math.exp(-a)
-                logn[j] += a
-                a = 0.0
-            sums[j] += math.exp(a) * T
-    cands = sums + [T + 1e-12 * eye]
-    up = min(_cw_upper(apply, X) for X in cands)
+        got, res = attempt(d)
+        if got < up:
+            up, mu_up = got, d
+        if math.isfinite(got):
+            break
+    # smaller shifts while the last one's solve was accurate (residual <= 1e-2), the bound narrowed
+    # at least three times (a solve that did not get there at d does not at d / 10) and the
+    # bracket is wider than MARKOV_RTOL
+    d, width = mu_up, up - lo
+    while (math.isfinite(up) and res <= 1e-2 and d > 1e-12 and up - lo > MARKOV_RTOL * up
+           and budget - its[0] >= 10):
+        d *= 0.1
+        got, res = attempt(d)
+        if got < up:
+            up, mu_up = got, d
+        if not got - lo <= width / 3.0:
+            break
+        width = got - lo
+    if not math.isfinite(up):
+        up = _cw_bracket(apply, n, S)[1]
     up = max(up, lo)
-    return MarkovBracket(lo=lo, up=up, steps=steps, wall_s=time.perf_counter() - t0, lo_s=t1 - t0)
+    return MarkovBracket(lo=lo, up=up, steps=its[0], wall_s=time.perf_counter() - t0, lo_s=t1 - t0,
+                         mu=base * (1.0 + mu_up) if math.isfinite(mu_up) else math.nan)
 
 
 class MeanSquare:
