@@ -907,7 +907,9 @@ def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -
       barely moved by the switching), the first moment's eigenvector is close to ``pi_t u`` and
       ``rho(L) - rho(F)^2`` is second order in its deviation;
     * upper: ``mu X - L(X) = I`` solved approximately at ``mu = lower (1 + d)``, ``d = 1e-4,
-      1e-5, ...`` (``1e-3, 1e-2, 1e-1`` when the first gives no positive definite ``X``), by GMRES
+      1e-5, ...`` (when the first gives no positive definite ``X``: ``1e-3, 1e-2, ..., 10``, then
+      bisected between the last failure and the first success; the links lift ``rho`` above the
+      first moment there, and the lower end stays ``rho(F)^2``), by GMRES
       (``krylov`` iterations a solve, :data:`MARKOV_ITERATIONS` in all, ten times that on at most
       20,000 unknowns where an iteration is cheap; relative residual 1e-3,
       on the symmetric blocks' lower
@@ -966,8 +968,8 @@ def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -
         res = float(np.linalg.norm((mu * X - apply(X))[:, iu[0], iu[1]].reshape(-1) - rhs) / np.linalg.norm(rhs))
         return _cw_upper(apply, X), res
     up, mu_up = math.inf, math.nan
-    res = math.inf
-    for d in (1e-4, 1e-3, 1e-2, 1e-1):
+    res, failed = math.inf, 0.0
+    for d in (1e-4, 1e-3, 1e-2, 1e-1, 0.3, 1.0, 3.0, 10.0):
         if budget - its[0] < 10:
             break
         got, res = attempt(d)
@@ -975,11 +977,25 @@ def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -
             up, mu_up = got, d
         if math.isfinite(got):
             break
-    # smaller shifts while the last one's solve was accurate (residual <= 1e-2), the bound narrowed
-    # at least three times (a solve that did not get there at d does not at d / 10) and the
-    # bracket is wider than MARKOV_RTOL
+        failed = d
+    if failed and math.isfinite(up):
+        # lifted above the first moment (no positive definite X at lower (1 + failed)): bisect
+        # the shift geometrically between the last failure and the first success
+        ok = mu_up
+        while budget - its[0] >= 10 and ok / failed > 1.05:
+            mid = math.sqrt(ok * failed)
+            got, res = attempt(mid)
+            if math.isfinite(got):
+                ok = mid
+                if got < up:
+                    up, mu_up = got, mid
+            else:
+                failed = mid
+    # not lifted: smaller shifts while the last one's solve was accurate (residual <= 1e-2), the
+    # bound narrowed at least three times (a solve that did not get there at d does not at d / 10)
+    # and the bracket is wider than MARKOV_RTOL
     d, width = mu_up, up - lo
-    while (math.isfinite(up) and res <= 1e-2 and d > 1e-12 and up - lo > MARKOV_RTOL * up
+    while (not failed and math.isfinite(up) and res <= 1e-2 and d > 1e-12 and up - lo > MARKOV_RTOL * up
            and budget - its[0] >= 10):
         d *= 0.1
         got, res = attempt(d)
@@ -1005,14 +1021,14 @@ class MeanSquare:
         self.links = laws.links
         self.st = dataclasses.replace(st, lossy=self.links,
                                       delays={**st.delays, **{n: v.max for n, v in laws.delays.items()}})
+        n_chain = 2 ** len(laws.bursts)
+        if n_chain > MAX_CHAIN_STATES:      # before building the loop: refused at once
+            raise ValueError(f"{len(laws.bursts)} Gilbert-Elliott links give {n_chain} joint chain "
+                             f"states (more than {MAX_CHAIN_STATES}): not analysed exactly")
         self.loop = S._loop(scenario, self.st)
         if self.links and self.loop.steps != 1:
             raise ValueError("multi-rate periods together with lossy or scheduled links are not analysed "
                              "(the lifted map would switch inside its hyper-period)")
-        n_chain = 2 ** len(laws.bursts)
-        if n_chain > MAX_CHAIN_STATES:
-            raise ValueError(f"{len(laws.bursts)} Gilbert-Elliott links give {n_chain} joint chain "
-                             f"states (more than {MAX_CHAIN_STATES}): not analysed exactly")
         self._cache: dict = {}
         self.last_stein: _Stein | None = None
         #: the bracket of the last Markov ``rho_ms`` at :data:`MARKOV_BRACKET_MIN` essential
@@ -1195,6 +1211,8 @@ class MeanSquare:
         laws = laws or self.laws
         if tuple(laws.links) != tuple(self.links) and not set(laws.links) <= set(self.links):
             raise ValueError("laws name links this analysis was not built for")
+        if laws.bursts or laws.delays:
+            self._guard_markov(laws)
         pm = self.maps(h, c)
         n = pm.dim
         if not self.links:
@@ -1209,6 +1227,17 @@ class MeanSquare:
         if pm.maps is None and n >= STEIN_MIN:
             return self.stein(pm, q).radius()
         return _radius(pm.operator(q), n, dense=lambda: pm.kron(q))
+
+    def _guard_markov(self, laws: LinkLaws) -> None:
+        """Before any pattern map: refuse (:class:`bipcons.budget.BudgetError`) a Markov jump
+        system whose first-moment operator (joint chain states x states, dense, for the bracket
+        of :func:`_markov_bracket`) would not fit, estimated on the full state (the essential
+        coordinates are fewer)."""
+        from . import budget
+        S_ = 2 ** len(laws.bursts) if laws.bursts else len(self.delay_chain(laws)[0])
+        budget.guard_dense(S_ * len(self.loop.core), what="the first-moment operator of the Markov jump system",
+                           copies=4, advice="fewer Gilbert-Elliott or delay-pmf links (joint chain states: "
+                           f"{S_:,}) or fewer followers")
 
     def stein(self, pm: PatternMaps, q) -> "_Stein":
         """The Stein-Woodbury route (:class:`_Stein`) of the affine ``pm`` at delivery
