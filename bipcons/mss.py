@@ -850,7 +850,7 @@ class _MarkovStein:
     one common map ``Ac``), the preconditioner of :func:`_markov_bracket`: one real Schur form
     of ``P^T`` (back substitution over the chain's coordinates) and one of ``Ac`` (Stein solves
     ``mu X - Ac X Ac^T = C`` by the Cayley transform and LAPACK ``dtrsyl``, as :class:`_Stein`);
-    the chain's coordinates with an eigenvalue below 0.5 or in a 2 x 2 block take ``1 / tau``
+    the chain's coordinates with an eigenvalue below 0.75 or in a 2 x 2 block take ``1 / tau``
     (a preconditioner need not be exact: the solve is checked by its residual)."""
 
     def __init__(self, Ac: np.ndarray, P: np.ndarray):
@@ -888,7 +888,7 @@ class _MarkovStein:
                     c += TP[k, j] * KX[j]
             lam = TP[k, k]
             pair = (k + 1 < S and TP[k + 1, k] != 0.0) or (k > 0 and TP[k, k - 1] != 0.0)
-            X[k] = self._stein(tau / lam, c / lam) if (not pair and lam >= 0.5) else c / tau
+            X[k] = self._stein(tau / lam, c / lam) if (not pair and lam >= 0.75) else c / tau
             KX[k] = self.T @ X[k] @ self.T.T
         X = np.matmul(self.Q, np.matmul(X, self.Q.T))
         return np.tensordot(self.ZP, X, axes=([1], [0]))
