@@ -920,8 +920,9 @@ def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -
       each ``X`` the Collatz-Wielandt bound ``min beta`` with ``L(X) <= beta X``
       (:func:`_cw_upper`, ``L`` applied by ``apply`` in numpy) is a bound whatever the solve's
       accuracy, as long as ``X`` is positive definite. Smaller ``d`` while the last solve was
-      accurate (residual <= 1e-2), its bound three times narrower than the one before, and the
-      bracket wider than :data:`MARKOV_RTOL`; failing all, the bound of 200 power steps
+      accurate (residual <= 1e-2), its bound three times narrower than the one before, the
+      bracket wider than :data:`MARKOV_RTOL` and the iterations left at least those of the last
+      solve; failing all, the bound of 200 power steps
       (:func:`_cw_bracket`).
 
     The GMRES iterations are bounded by a count (no wall-clock budget), so the bracket is the
@@ -993,12 +994,15 @@ def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -
                 failed = mid
     # not lifted: smaller shifts while the last one's solve was accurate (residual <= 1e-2), the
     # bound narrowed at least three times (a solve that did not get there at d does not at d / 10)
-    # and the bracket is wider than MARKOV_RTOL
-    d, width = mu_up, up - lo
+    # and the bracket is wider than MARKOV_RTOL, and the iterations left are at least as many as
+    # the last solve took (a smaller shift takes more)
+    d, width, last = mu_up, up - lo, its[0]
     while (not failed and math.isfinite(up) and res <= 1e-2 and d > 1e-12 and up - lo > MARKOV_RTOL * up
-           and budget - its[0] >= 10):
+           and budget - its[0] >= max(10, last)):
         d *= 0.1
+        before = its[0]
         got, res = attempt(d)
+        last = its[0] - before
         if got < up:
             up, mu_up = got, d
         if not got - lo <= width / 3.0:
