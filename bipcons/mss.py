@@ -788,6 +788,8 @@ MARKOV_BRACKET_MIN = STEIN_MIN
 #: of the operator and one of its preconditioner each), and of all its solves together
 MARKOV_KRYLOV = 100
 MARKOV_ITERATIONS = 150
+#: the preconditioner's largest shift above ``mu`` (relative to the lower bound; ``10 d`` below that)
+MARKOV_SHIFT = 0.01
 #: a bracket this narrow (relative) is reported as the value
 MARKOV_RTOL = 1e-9
 
@@ -915,14 +917,15 @@ def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -
       on the symmetric blocks' lower
       triangles) right-preconditioned by ``(tau - S)^{-1}`` (:class:`_MarkovStein`, ``S`` the
       Markov jump operator of the stationary mean map ``Abar = sum_t pi_t means[t]``) at the
-      shifted ``tau = mu + 0.01 lower``: it resolves the cluster of near-equal eigenvalues
-      below ``rho`` (which slows every polynomial method) while staying well conditioned. From
+      shifted ``tau = mu + min(10 d, MARKOV_SHIFT) lower`` (again at ``MARKOV_SHIFT`` when that
+      does not narrow the bound: a sparse cluster): it resolves the cluster of near-equal
+      eigenvalues below ``rho`` (which slows every polynomial method) while staying well
+      conditioned. From
       each ``X`` the Collatz-Wielandt bound ``min beta`` with ``L(X) <= beta X``
       (:func:`_cw_upper`, ``L`` applied by ``apply`` in numpy) is a bound whatever the solve's
-      accuracy, as long as ``X`` is positive definite. Smaller ``d`` while the last solve was
-      accurate (residual <= 1e-2), its bound three times narrower than the one before, the
-      bracket wider than :data:`MARKOV_RTOL` and the iterations left at least those of the last
-      solve; failing all, the bound of 200 power steps
+      accuracy, as long as ``X`` is positive definite. Smaller ``d`` while the last bound was
+      three times narrower than the one before, the bracket wider than :data:`MARKOV_RTOL` and
+      the iterations left at least those of the last solve; failing all, the bound of 200 power steps
       (:func:`_cw_bracket`).
 
     The GMRES iterations are bounded by a count (no wall-clock budget), so the bracket is the
@@ -952,11 +955,11 @@ def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -
     its = [0]
     budget = MARKOV_ITERATIONS * (10 if S * m <= 20_000 else 1)     # cheap iterations on small systems
 
-    def attempt(d: float) -> tuple[float, float]:
+    def attempt(d: float, shift: float | None = None) -> tuple[float, float]:
         """(the bound from the solve at lower (1 + d), its relative residual)"""
         left = min(krylov, S * m, budget - its[0])
         mu = base * (1.0 + d)
-        tau = mu + 0.01 * base
+        tau = mu + (min(MARKOV_SHIFT, 10.0 * d) if shift is None else shift) * base
 
         def mv(v):
             its[0] += 1
@@ -992,16 +995,19 @@ def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -
                     up, mu_up = got, mid
             else:
                 failed = mid
-    # not lifted: smaller shifts while the last one's solve was accurate (residual <= 1e-2), the
-    # bound narrowed at least three times (a solve that did not get there at d does not at d / 10)
+    # not lifted: smaller shifts while the bound narrowed at least three times (a solve that did
+    # not get there at d does not at d / 10)
     # and the bracket is wider than MARKOV_RTOL, and the iterations left are at least as many as
     # the last solve took (a smaller shift takes more)
     d, width, last = mu_up, up - lo, its[0]
-    while (not failed and math.isfinite(up) and res <= 1e-2 and d > 1e-12 and up - lo > MARKOV_RTOL * up
+    while (not failed and math.isfinite(up) and d > 1e-12 and up - lo > MARKOV_RTOL * up
            and budget - its[0] >= max(10, last)):
         d *= 0.1
         before = its[0]
         got, res = attempt(d)
+        if not got - lo <= width / 3.0 and 10.0 * d < MARKOV_SHIFT and budget - its[0] >= 10:
+            got2, res = attempt(d, MARKOV_SHIFT)       # a sparse cluster: the larger shift
+            got = min(got, got2)
         last = its[0] - before
         if got < up:
             up, mu_up = got, d
