@@ -81,7 +81,9 @@ def _slave(spec: FMUSpec, fmi: int, tmp: Path, cache: Path, inst=None):
     s.instantiate()
     s.enter_initialization(0.0)
     s.exit_initialization()
-    bus_out, bus_in = np.zeros(len(outs)), np.ones(len(ins))
+    # an instance of the paper is fed zeros: ones held for seconds drive a follower past its
+    # divergence bound (status 3); the do-nothing FMU takes any value
+    bus_out, bus_in = np.zeros(len(outs)), (np.ones if inst is None else np.zeros)(len(ins))
     s.bind(bus_out, bus_in)
     row = tuple(s.fmi_row())
     row = row + ((0, 0, 0, 0, 0, 2) if len(row) == 13 else (3,))
