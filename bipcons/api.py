@@ -81,6 +81,7 @@ class Design:
         """:attr:`scenario` (a design for a step) as the text of a complete scenario file."""
         if self.scenario is None or self.cap is None:
             raise DesignError("this design has no scenario to write: design(scenario, h=...) makes one")
+        from .certificate import multiplier_words
         from .tomlfile import dumps
         c = self.cap
         ct = self.cap.certificate
@@ -91,7 +92,7 @@ class Design:
                   f"{'honoured' if s.communication.feedthrough else 'not honoured'}) and the cap "
                   f"gains.c_max = {s.gains.c_max!r} of the adaptive gains, designed for it:\n"
                   f"c_i in [c_i(0), c_max] is certified for the sampled loop ("
-                  + ("the small-gain certificate, one multiplier per follower"
+                  + ("the small-gain certificate, " + multiplier_words(ct)
                      if ct.settings.get("method") == "small-gain" else
                      f"a common quadratic Lyapunov function of the {ct.n_vertices} vertex step maps")
                   + f"; every mode decays "

@@ -133,6 +133,17 @@ class BoxCertificate:
         return _jsonable(d)
 
 
+def multiplier_words(ct: BoxCertificate) -> str:
+    """The small-gain certificate's multiplier class in words (for the console and the written
+    scenario's header): what :func:`certify_box_small_gain` certified with, from its reason."""
+    reason = ct.reason or ""
+    if "pairwise multipliers" in reason:
+        return "full-block multipliers on every pair of followers"
+    if "triples multipliers" in reason:
+        return "full-block multipliers on every triple of followers"
+    return "one multiplier per follower"
+
+
 @dataclass(frozen=True, eq=False)
 class CapDesign:
     """The designed cap (:func:`design_cap`): the largest ``c_max`` whose box

@@ -278,6 +278,8 @@ def cap_lines(cap, designed, step_observer=None) -> list[str]:
     """What ``design --h`` prints about the cap (and the observer gain chosen for the step,
     ``step_observer``, when it changed the scenario's)."""
     import numpy as np
+
+    from .certificate import multiplier_words
     ct = cap.certificate
     comm = designed.communication
     star = "none up to 20" if cap.c_star is None else f"{cap.c_star:.6g}"
@@ -303,7 +305,7 @@ def cap_lines(cap, designed, step_observer=None) -> list[str]:
          f"vertex: margin {ct.reduced_margin:.3g} (essential), {ct.margin:.3g} (the state); "
          f"{len(cap.tried)} boxes tried, {cap.wall:.1f} s"
          if ct.settings.get("method") != "small-gain" else
-         f"  certificate: small-gain with one multiplier per follower (the S-procedure; {ct.dim} "
+         f"  certificate: small-gain with {multiplier_words(ct)} (the S-procedure; {ct.dim} "
          f"states, {ct.reduced_dim} essential), its LMI re-checked in numpy: margin "
          f"{ct.reduced_margin:.3g}; {ct.status}; {len(cap.tried)} boxes tried, {cap.wall:.1f} s"),
     ]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +67,9 @@ def test_pairwise_multipliers_certify_six_followers_beyond_the_grid_route():
     assert not grid.certified and "D-scaled small-gain bound is 1.02" in grid.reason
     res = CE.certify_box_small_gain(step, lo, hi, gamma=gam, beta=bet)     # auto: pairwise at N = 6
     assert res.certified and "pairwise" in res.reason, res.reason
+    # what design --h prints and writes names that class, not the grid route's
+    assert CE.multiplier_words(res) == "full-block multipliers on every pair of followers"
+    assert CE.multiplier_words(replace(res, reason=grid.reason)) == "one multiplier per follower"
     a, r = CE.disk(gam, bet)
     assert _vertex_worst(step, res.P, lo, hi, a, r) < 0
     rng = np.random.default_rng(1)
