@@ -270,6 +270,7 @@ class PatternMaps:
             assert self.C is not None and self.R is not None
             VC, RV = V.T @ self.C, self.R @ V
             self.rF = [(VC[:, c], RV[c]) for c in self.cols]     # reduced B_e = F G
+            self._rCR = (VC, RV)
         else:
             self._rB = np.stack([V.T @ Be @ V for Be in self.B]) if len(self.B) else \
                 np.zeros((0,) + self.rA0.shape)
@@ -332,16 +333,13 @@ class PatternMaps:
         """``Abar = E[A] = A0 + sum_e q_e B_e`` (affine maps)."""
         q = np.asarray(q, dtype=float)
         if self.B is None:
-            if reduced:
-                out = self.rA0.copy()
-                for qe, (F, G) in zip(q, self.rF):
-                    if qe:
-                        out += qe * (F @ G)
-                return out
             assert self.C is not None and self.R is not None
             w = np.zeros(self.C.shape[1])
             for qe, c in zip(q, self.cols):
                 w[c] = qe
+            if reduced:         # one product over the stacked factors (not one per link: 115 at N = 50)
+                VC, RV = self._rCR
+                return self.rA0 + (VC * w) @ RV
             return self.A0 + (self.C * w) @ self.R
         return (self.rA0 if reduced else self.A0) + np.tensordot(q, self.rB if reduced else self.B, axes=1)
 
@@ -364,10 +362,13 @@ class PatternMaps:
         q = np.asarray(q, dtype=float)
         maps = self.rmaps if reduced else self.maps
         if maps is None:
-            Abar = self.mean(q, reduced=reduced)
             live = self.terms(q, reduced=reduced)
+            mean: list = []       # Abar, formed at the first application (the Stein route may not apply it)
 
             def apply(P):
+                if not mean:
+                    mean.append(self.mean(q, reduced=reduced))
+                Abar = mean[0]
                 out = Abar @ P @ Abar.T
                 for we, F, G in live:
                     out += we * (F @ (G.T @ P @ G) @ F.T)
@@ -470,6 +471,62 @@ STEIN_RTOL = 1e-10
 STEIN_RESIDUAL = 1e-9
 
 
+#: the diagonal blocks at most this size are solved by LAPACK ``dtrsyl`` in :func:`_lyap_tri`
+#: (above, the recursion's BLAS-3 updates; 48: the fastest of 16 to 128 measured at 480 coordinates)
+LYAP_BASE = 48
+
+
+def _cut(T: np.ndarray, k: int) -> int:
+    """``k``, or ``k + 1`` when ``k`` would split a 2x2 block of the quasi-triangular ``T``."""
+    return k + 1 if 0 < k < T.shape[0] and T[k, k - 1] != 0.0 else k
+
+
+def _trsyl(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``X`` with ``A X + X B^T = C`` (``A``, ``B`` upper quasi-triangular; LAPACK ``dtrsyl``)."""
+    X, scale, info = scipy.linalg.lapack.dtrsyl(A, B, C, trana="N", tranb="T", isgn=1)
+    if info < 0:
+        raise RuntimeError(f"dtrsyl: argument {-info} illegal")
+    return X / scale
+
+
+def _sylv_tri(A: np.ndarray, B: np.ndarray, C: np.ndarray, base: int) -> np.ndarray:
+    """``X`` with ``A X + X B^T = C``, recursively (Jonsson and Kagstrom's recursive blocking):
+    the larger of ``A``, ``B`` split at a block boundary, the two halves solved in turn with the
+    first one's contribution (a matrix product) moved to the right-hand side."""
+    m, n = C.shape
+    k = _cut(A, m // 2) if m >= n else _cut(B, n // 2)
+    if (m <= base and n <= base) or k >= max(m, n):     # small, or one 2x2 block
+        return _trsyl(A, B, C)
+    if m >= n:
+        X2 = _sylv_tri(A[k:, k:], B, C[k:], base)
+        X1 = _sylv_tri(A[:k, :k], B, C[:k] - A[:k, k:] @ X2, base)
+        return np.vstack([X1, X2])
+    X2 = _sylv_tri(A, B[k:, k:], C[:, k:], base)
+    X1 = _sylv_tri(A, B[:k, :k], C[:, :k] - X2 @ B[:k, k:].T, base)
+    return np.hstack([X1, X2])
+
+
+def _lyap_tri(B: np.ndarray, C: np.ndarray, base: int | None = None) -> np.ndarray:
+    """``X`` (symmetric) with ``B X + X B^T = C`` for ``C`` symmetric and ``B`` upper
+    quasi-triangular: ``B = [[B11, B12], [0, B22]]`` split at a block boundary gives
+    ``B22 X22 + X22 B22^T = C22``, then ``B11 X12 + X12 B22^T = C12 - B12 X22`` (Sylvester,
+    :func:`_sylv_tri`), then ``B11 X11 + X11 B11^T = C11 - B12 X12^T - X12 B12^T``: the work of
+    ``dtrsyl`` on the whole (one dot product per entry) becomes matrix products (9 times faster
+    at 480 coordinates, measured), and the symmetry halves it. ``base``: :data:`LYAP_BASE`."""
+    base = LYAP_BASE if base is None else base
+    n = C.shape[0]
+    k = _cut(B, n // 2)
+    if n <= base or k >= n:
+        X = _trsyl(B, B, C)
+        return 0.5 * (X + X.T)
+    B11, B12 = B[:k, :k], B[:k, k:]
+    X22 = _lyap_tri(B[k:, k:], C[k:, k:], base)
+    X12 = _sylv_tri(B11, B[k:, k:], C[:k, k:] - B12 @ X22, base)
+    T = B12 @ X12.T
+    X11 = _lyap_tri(B11, C[:k, :k] - T - T.T, base)
+    return np.block([[X11, X12], [X12.T, X22]])
+
+
 class _Stein:
     """``L = S + T`` on the symmetric ``n x n`` matrices, for an affine family with independent
     deliveries: ``S(P) = Abar P Abar^T`` and ``T(P) = sum_e w_e F_e (G_e^T P G_e) F_e^T`` (``terms``:
@@ -486,7 +543,8 @@ class _Stein:
     * ``R_mu`` is Bartels-Stewart on one real Schur form ``Abar = Q A Q^T``: ``mu X - A X A^T =
       C`` is, by the Cayley transform ``B = (A' - I)^-1 (A' + I)`` of ``A' = A / sqrt(mu)``, the
       Lyapunov equation ``B X + X B^T = -2 (A' - I)^-1 (C / mu) (A' - I)^-T`` with ``B``
-      quasi-triangular (LAPACK ``dtrsyl``), ``O(n^3)`` per solve;
+      quasi-triangular (:func:`_lyap_tri`: recursive blocks, LAPACK ``dtrsyl`` on the
+      diagonal ones), ``O(n^3)`` per solve, mostly matrix products;
     * ``mu P - L(P) = I`` by Woodbury: ``P = R_mu(I + U z)`` with ``(I - M(mu)) z = W R_mu(I)``,
       solved by GMRES in the ``m`` coordinates (one solve per iteration; ``M``'s spectrum is a
       cluster of the links' similar local loops, so few iterations), or ``M`` formed when GMRES
@@ -495,8 +553,6 @@ class _Stein:
     ``solves`` counts the Stein solves (for the benchmark)."""
 
     def __init__(self, Abar: np.ndarray, terms: list, apply=None):
-        from scipy.linalg import lapack
-        self._trsyl = lapack.dtrsyl
         self.n = n = Abar.shape[0]
         self.A, self.Q = scipy.linalg.schur(Abar, output="real")
         ev = _quasi_eigs(self.A)
@@ -512,6 +568,7 @@ class _Stein:
         self._w = np.array([live[e][0] for e, _, _ in self.basis])
         self._F = self.Q.T @ np.hstack([F for _, F, _ in live]) if live else np.zeros((n, 0))
         self._G = self.Q.T @ np.hstack([G for _, _, G in live]) if live else np.zeros((n, 0))
+        self._Gia = self._G[:, self._ia]
         self.apply = apply          # L on the original coordinates (the a-posteriori check)
         #: the last decision of :meth:`below` is clear of its error (the smallest eigenvalue of
         #: ``Z`` more than 100 times GMRES's tolerance from 0, relative to ``|Z|``)
@@ -540,11 +597,8 @@ class _Stein:
 
     def _resolve(self, mu: float, rhs: np.ndarray) -> np.ndarray:
         """``X`` with ``mu X - A X A^T = C`` given ``rhs = -2 Mi C Mi^T / mu`` (Schur coordinates)."""
-        X, scale, info = self._trsyl(self._B, self._B, rhs, trana="N", tranb="T", isgn=1)
-        if info < 0:
-            raise RuntimeError(f"dtrsyl: argument {-info} illegal")
         self.solves += 1
-        return X / scale
+        return _lyap_tri(self._B, rhs)
 
     def _R_of(self, mu: float, z: np.ndarray | None, eye: bool) -> np.ndarray:
         """``R_mu(eye * I + U z)`` (Schur coordinates)."""
@@ -559,8 +613,8 @@ class _Stein:
         return self._resolve(mu, (-2.0 / mu) * rhs)
 
     def _W(self, X: np.ndarray) -> np.ndarray:
-        Y = self._G.T @ X @ self._G
-        return Y[self._ia, self._ib]
+        """The entries ``(G^T X G)[ia, ib]`` (the links' blocks only: one product, not two)."""
+        return np.einsum("ir,ir->r", self._Gia, (X @ self._G)[:, self._ib])
 
     def M(self, mu: float) -> np.ndarray:
         """``M(mu) = W R_mu U`` formed (``m`` solves)."""

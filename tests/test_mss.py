@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from bipcons import mss as Q
 from bipcons import stability as S
@@ -492,6 +493,29 @@ def test_stein_route_against_the_dense_kronecker_six(six, agent):
     assert abs(got - ref) <= 2e-10 * ref, (got, ref, st.rho_S)
 
 
+@pytest.mark.parametrize("case", ["paper-act-0.6-lifted", "six-agent-0.3"])
+def test_recursive_stein_solves_against_the_dense_kronecker(paper, six, monkeypatch, case):
+    """The Stein route with the recursion of _lyap_tri at every level (``LYAP_BASE`` = 3: the
+    paper's 24 and six's coordinates in blocks of at most 3, as N = 50's 300-480 in blocks of
+    48) against the eigenvalues of the formed E[A kron A], lifted above rho(Abar)^2 (paper) and
+    on links of width 2 (six)."""
+    monkeypatch.setattr(Q, "LYAP_BASE", 3)
+    if case.startswith("paper"):
+        s, h, c, laws = paper, H3, C3, Q.LinkLaws.of(paper, loss=0.6, links=ACT)
+    else:
+        s, h, c = six, 3e-3, 0.9 * S.critical_gain(six, 3e-3)
+        laws = Q.LinkLaws.of(six, loss=0.3)
+    ms = Q.MeanSquare(s, laws)
+    pm = ms.maps(h, c)
+    q = ms.q_static()
+    st = ms.stein(pm, q)
+    got, ref = st.radius(), _dense_rho_ms(pm, q)
+    assert pm.dim > 4 * Q.LYAP_BASE
+    assert abs(got - ref) <= 2e-10 * ref, (got, ref, st.rho_S)
+    if case.startswith("paper"):
+        assert got > st.rho_S * (1 + 1e-3)
+
+
 def test_stein_route_refuses_an_enumerated_family(paper):
     st = S.LoopSettings.of(paper, scheme="gauss-seidel")
     ms = Q.MeanSquare(paper, Q.LinkLaws.of(paper, loss=0.3), st)
@@ -500,15 +524,20 @@ def test_stein_route_refuses_an_enumerated_family(paper):
         ms.stein(pm, ms.q_static())
 
 
-def test_stein_route_inside_mean_square_and_p_star(paper, monkeypatch):
+@pytest.mark.parametrize("base", [None, 3], ids=["dtrsyl-blocks", "recursive-blocks"])
+def test_stein_route_inside_mean_square_and_p_star(paper, monkeypatch, base):
     """With the size thresholds lowered, MeanSquare.rho_ms and unstable go by the Stein route on
     the paper: the same rho_ms as the dense eigenvalues, and the same p_star (h = 3 ms, c = 1,
-    actuation links) as the dense LU decisions of before."""
+    actuation links) as the dense LU decisions of before; with the paper's 24 coordinates one
+    dtrsyl block (as at every size before) or, ``LYAP_BASE`` = 3, blocks of at most 3 (the
+    recursion of _lyap_tri at every level, as at N = 50)."""
     before = Q.critical_loss(paper, H3, 1.0, links=ACT)
     laws = Q.LinkLaws.of(paper, loss=0.3, links=ACT)
     dense = Q.MeanSquare(paper, laws).rho_ms(H3, C3)
     monkeypatch.setattr(Q, "STEIN_MIN", 0)
     monkeypatch.setattr(Q, "DENSE_MAX", 0)
+    if base is not None:
+        monkeypatch.setattr(Q, "LYAP_BASE", base)
     ms = Q.MeanSquare(paper, laws)
     assert abs(ms.rho_ms(H3, C3) - dense) <= 2e-10 * dense
     assert ms.last_stein is not None
@@ -517,6 +546,73 @@ def test_stein_route_inside_mean_square_and_p_star(paper, monkeypatch):
     assert stats["solves"] > 0 and stats["decisions"] >= 10
     assert before is not None and abs(after - before) <= 1e-4 * before, (before, after)
     assert abs(before - 0.7164) <= 1e-4      # docs/stability.md: p_star = 0.7164 at 3 ms, c = 1
+
+
+def _quasi_triangular(n, seed, shift=0.0):
+    """The real Schur form of a random matrix (2x2 blocks for its complex pairs), shifted."""
+    T = scipy.linalg.schur(np.random.default_rng(seed).standard_normal((n, n)), output="real")[0]
+    return T + shift * np.eye(n)
+
+
+@pytest.mark.parametrize("n, base", [(1, 48), (2, 1), (37, 48), (130, 48), (130, 7), (61, 2)])
+def test_recursive_lyapunov_against_dtrsyl_and_its_residual(n, base):
+    """_lyap_tri (recursive blocks, BLAS-3 updates, dtrsyl on blocks of at most ``base``) against
+    dtrsyl on the whole (the solver of before) and against its own residual B X + X B^T - C
+    formed in numpy; the splits never cut one of the Schur form's 2x2 blocks (there are some at
+    every size here but 1) and the result is symmetric."""
+    B = _quasi_triangular(n, n + base, shift=3.0)         # eigenvalues with Re > 0: solvable
+    if n > 2:
+        assert np.count_nonzero(np.diag(B, -1)) > 0
+    C = np.random.default_rng(1).standard_normal((n, n))
+    C = C + C.T
+    X = Q._lyap_tri(B, C, base)
+    ref = Q._trsyl(B, B, C)
+    scale = float(np.abs(ref).max())
+    assert np.array_equal(X, X.T)
+    assert float(np.abs(X - ref).max()) <= 1e-11 * scale
+    res = B @ X + X @ B.T - C
+    assert float(np.abs(res).max()) <= 1e-13 * float(np.abs(B).max()) * scale * n
+    # a wrong split (one that cuts a 2x2 block) is what _cut prevents: it would leave a residual
+    ks = [k for k in range(1, n) if B[k, k - 1] != 0.0]
+    if ks:
+        assert Q._cut(B, ks[0]) == ks[0] + 1 and Q._cut(B, ks[0] - 1) == ks[0] - 1
+
+
+@pytest.mark.parametrize("m, n, base", [(70, 130, 16), (130, 70, 16), (5, 90, 4)])
+def test_recursive_sylvester_against_its_residual(m, n, base):
+    A, B = _quasi_triangular(m, m, shift=2.0), _quasi_triangular(n, n + 1, shift=2.5)
+    C = np.random.default_rng(2).standard_normal((m, n))
+    X = Q._sylv_tri(A, B, C, base)
+    ref = Q._trsyl(A, B, C)
+    assert float(np.abs(X - ref).max()) <= 1e-11 * float(np.abs(ref).max())
+    assert float(np.abs(A @ X + X @ B.T - C).max()) <= 1e-12 * float(np.abs(C).max())
+
+
+@pytest.mark.slow
+def test_n50_stein_route_as_before_on_the_actuation_links(root, monkeypatch):
+    """N = 50 (scenarios/n50.toml, 300 essential coordinates), loss on the 50 actuation links at
+    h = 3 ms, c = 1: rho_ms (lifted above rho(Abar)^2 at p = 0.75, and not at 0.3) and p_star by
+    the recursive solver equal those of dtrsyl on the whole (the route of before, substituted):
+    rho_ms to 1e-10, p_star to 1e-4 (the crossing's tolerance is 1e-6); p_star = 0.697765 as in
+    docs/stability.md. About 40 s."""
+    s = load(root / "scenarios" / "n50.toml")
+    act = [f"follower{i}->plant{i}" for i in range(1, 51)]
+    ms = Q.MeanSquare(s, Q.LinkLaws.of(s, loss=0.5, links=act))
+    pm = ms.maps(H3, 1.0)
+    assert pm.dim >= Q.STEIN_MIN and pm.dim > Q.LYAP_BASE
+    laws = {p: Q.LinkLaws().replace_loss(p, act) for p in (0.3, 0.75)}
+    new = {p: ms.rho_ms(H3, 1.0, lw) for p, lw in laws.items()}
+    p_new = Q.critical_loss(s, H3, 1.0, links=act)
+    with monkeypatch.context() as mp:
+        mp.setattr(Q, "_lyap_tri", lambda B, C, base=None: Q._trsyl(B, B, C))
+        old = {p: ms.rho_ms(H3, 1.0, lw) for p, lw in laws.items()}
+        p_old = Q.critical_loss(s, H3, 1.0, links=act)
+    rs = ms.stein(pm, ms.q_static(laws[0.75])).rho_S
+    assert new[0.75] > rs * (1 + 1e-6)                     # lifted: the links' loop decides it
+    for p in laws:
+        assert abs(new[p] - old[p]) <= 1e-10 * old[p], (p, new[p], old[p])
+    assert p_old is not None and abs(p_new - p_old) <= 1e-4 * p_old, (p_new, p_old)
+    assert abs(p_new - 0.697765) <= 1e-6
 
 
 def test_small_cases_keep_the_routes_of_before(paper):
