@@ -581,6 +581,7 @@ class _Stein:
         self.solves = 0
         self.gmres_its: list = []
         self._mu: float | None = None
+        self._pre: tuple | None = None       # LU of I - M(mu0), the last M formed (_links_solve)
 
     # ------------------------------------------------------------ the pieces
     def _at(self, mu: float) -> None:
@@ -617,9 +618,52 @@ class _Stein:
         return np.einsum("ir,ir->r", self._Gia, (X @ self._G)[:, self._ib])
 
     def M(self, mu: float) -> np.ndarray:
-        """``M(mu) = W R_mu U`` formed (``m`` solves)."""
-        return np.column_stack([self._W(self._R_of(mu, z, False)) for z in np.eye(self.m)]) if self.m else \
-            np.zeros((0, 0))
+        """``M(mu) = W R_mu U`` formed (``m`` solves): column ``r`` is ``W R_mu`` of ``U e_r =
+        w_r (F_a F_b^T + F_b F_a^T)`` (``w_r F_a F_a^T`` when ``a = b``), whose right-hand side
+        is that rank-2 product (not the product with the block-diagonal ``Z`` of :meth:`_R_of`)."""
+        if not self.m:
+            return np.zeros((0, 0))
+        self._at(mu)
+        out = np.empty((self.m, self.m))
+        for r, (a, b) in enumerate(zip(self._ia, self._ib)):
+            rhs = np.outer(self._Phi[:, a], ((-2.0 / mu) * self._w[r]) * self._Phi[:, b])
+            if a != b:
+                rhs += rhs.T
+            out[:, r] = self._W(self._resolve(mu, rhs))
+        return out
+
+    def _links_solve(self, mu: float, b: np.ndarray, tol: float, maxiter: int) -> tuple[np.ndarray, int]:
+        """``(z, info)``: ``z`` with ``(I - M(mu)) z = b``. GMRES to ``tol`` (one unrestarted cycle
+        of at most ``min(m, maxiter)`` iterations), right-preconditioned by ``(I - M(mu0))^-1``
+        when ``M`` was formed before at ``mu0`` (the neighbouring decision of :meth:`radius`: ``M``
+        varies slowly with ``mu`` and the preconditioned operator is the identity plus a small
+        part, so a few solves replace the ``m`` of forming ``M`` again; the residual GMRES
+        measures is the original one); ``info`` nonzero when GMRES did not get there. Then the
+        preconditioned iterate is kept if its true residual is at most 10 times the resolvent's
+        own error, ``1e-15 rho(S) / (mu - rho(S)) |z|`` (close to ``rho(L)``, where ``I - M`` is
+        nearly singular and ``|z|`` large, no solve gets below that floor; ``M`` formed has a
+        residual of 0.2 times it, GMRES 0.5 to 2.5 times, measured on n50 at loss 0.9, the two
+        solutions' decisions the same), else ``M(mu)`` is formed, solved by LU and kept as the
+        next preconditioner."""
+        its = [0]
+
+        def mv(v):
+            its[0] += 1
+            return v - self._W(self._R_of(mu, v, False))
+        pre = self._pre
+        op = spla.LinearOperator((self.m, self.m), dtype=float, matvec=mv if pre is None else
+                                 (lambda v: mv(scipy.linalg.lu_solve(pre, v))))
+        y, info = spla.gmres(op, b, rtol=tol, atol=0.0, restart=min(self.m, maxiter), maxiter=1)
+        self.gmres_its.append(its[0])
+        if info == 0:
+            return (y if pre is None else scipy.linalg.lu_solve(pre, y)), 0
+        if pre is not None and mu > self.rho_S:
+            z = scipy.linalg.lu_solve(pre, y)
+            floor = 10.0 * 1e-15 * self.rho_S / (mu - self.rho_S) * float(np.linalg.norm(z))
+            if float(np.linalg.norm(b - mv(z))) <= floor:
+                return z, info
+        self._pre = scipy.linalg.lu_factor(np.eye(self.m) - self.M(mu))
+        return scipy.linalg.lu_solve(self._pre, b), info
 
     # ------------------------------------------------------------ mu P - L(P) = I
     def solve(self, mu: float, *, maxiter: int = 200) -> tuple[np.ndarray, float]:
@@ -632,16 +676,7 @@ class _Stein:
         b = self._W(self._R_of(mu, None, True))
         z = np.zeros(0)
         if self.m:
-            its = [0]
-
-            def mv(v):
-                its[0] += 1
-                return v - self._W(self._R_of(mu, v, False))
-            op = spla.LinearOperator((self.m, self.m), matvec=mv, dtype=float)
-            z, info = spla.gmres(op, b, rtol=1e-10, atol=0.0, restart=min(self.m, maxiter), maxiter=1)
-            self.gmres_its.append(its[0])
-            if info != 0:
-                z = np.linalg.solve(np.eye(self.m) - self.M(mu), b)
+            z, _ = self._links_solve(mu, b, 1e-10, maxiter)
         Pt = self._R_of(mu, z if self.m else None, True)
         P = self.Q @ Pt @ self.Q.T
         P = 0.5 * (P + P.T)
@@ -685,19 +720,10 @@ class _Stein:
         if not self.m:
             return True, math.nan
         e = (self._ia == self._ib).astype(float)
-        its = [0]
-
-        def mv(v):
-            its[0] += 1
-            return v - self._W(self._R_of(mu, v, False))
-        op = spla.LinearOperator((self.m, self.m), matvec=mv, dtype=float)
         # the resolvent is accurate to about 1e-15 rho(S) / (mu - rho(S)) (GMRES's true residual
         # measured on n50: 8.7e-6, 5.8e-8, 1.2e-9 at 1e-10, 1e-8, 1e-6 above rho(S)): no further
         tol = min(1e-3, max(1e-10, 1e-13 * self.rho_S / (mu - self.rho_S)))
-        z, info = spla.gmres(op, e, rtol=tol, atol=0.0, restart=min(self.m, maxiter), maxiter=1)
-        self.gmres_its.append(its[0])
-        if info != 0:
-            z = np.linalg.solve(np.eye(self.m) - self.M(mu), e)
+        z, info = self._links_solve(mu, e, tol, maxiter)
         W = self._F.shape[1]
         Zb = np.zeros((W, W))
         Zb[self._ia, self._ib] = z

@@ -514,6 +514,44 @@ def test_recursive_stein_solves_against_the_dense_kronecker(paper, six, monkeypa
     assert abs(got - ref) <= 2e-10 * ref, (got, ref, st.rho_S)
     if case.startswith("paper"):
         assert got > st.rho_S * (1 + 1e-3)
+    # M formed from its rank-2 columns equals M applied (GMRES's product) to the unit vectors
+    mu = 1.01 * got
+    M = st.M(mu)
+    by_products = np.column_stack([st._W(st._R_of(mu, z, False)) for z in np.eye(st.m)])
+    assert np.abs(M - by_products).max() <= 1e-9 * np.abs(M).max()     # (measured 1.4e-11 on the paper)
+    assert (float(np.abs(np.linalg.eigvals(M)).max()) < 1) == st.below(mu)[0] is True
+
+
+def test_links_solve_preconditioned_by_an_earlier_M(six):
+    """Near rho_ms (six followers at 0.9 c*(3 ms), loss 0.95 on every agent link: lifted above
+    rho(Abar)^2, m = 24) the links' system (I - M(mu)) z = e by GMRES right-preconditioned with
+    the LU of I - M(mu0) formed at a neighbouring mu0, against the LU of I - M(mu) itself: to
+    GMRES's tolerance away from rho_ms, and close to it, where no solve reaches the tolerance,
+    either kept at the resolvent's error floor (M not formed again) or M formed; the decisions
+    of below() follow the dense Kronecker eigenvalue on both sides, and so does radius()."""
+    h, c = 3e-3, 0.9 * S.critical_gain(six, 3e-3)
+    ms = Q.MeanSquare(six, Q.LinkLaws.of(six, loss=0.95))
+    pm = ms.maps(h, c)
+    q = ms.q_static()
+    ref = _dense_rho_ms(pm, q)
+    st = ms.stein(pm, q)
+    assert st.m == 24 and ref > st.rho_S * (1 + 1e-4)
+    e = (st._ia == st._ib).astype(float)
+    pre = st._pre = scipy.linalg.lu_factor(np.eye(st.m) - st.M(ref * (1 + 1e-3)))
+    z, info = st._links_solve(ref * (1 + 1e-2), e, 1e-10, 200)
+    exact = np.linalg.solve(np.eye(st.m) - st.M(ref * (1 + 1e-2)), e)
+    assert info == 0 and st._pre is pre and np.linalg.norm(z - exact) <= 1e-9 * np.linalg.norm(exact)
+    kept = 0
+    for mu in (ref * (1 + 1e-6), ref * (1 - 1e-6), ref * (1 + 1e-4), ref * (1 - 1e-4)):
+        st._pre = pre
+        z, info = st._links_solve(mu, e, 1e-10, 200)
+        exact = np.linalg.solve(np.eye(st.m) - st.M(mu), e)
+        assert np.linalg.norm(z - exact) <= 1e-6 * np.linalg.norm(exact)
+        kept += info != 0 and st._pre is pre
+        assert st.below(mu)[0] == (mu > ref)
+    assert kept >= 1                      # the floor's path was taken (measured: all four)
+    st._pre = None
+    assert abs(st.radius() - ref) <= 2e-10 * ref
 
 
 def test_stein_route_refuses_an_enumerated_family(paper):
@@ -594,7 +632,7 @@ def test_n50_stein_route_as_before_on_the_actuation_links(root, monkeypatch):
     h = 3 ms, c = 1: rho_ms (lifted above rho(Abar)^2 at p = 0.75, and not at 0.3) and p_star by
     the recursive solver equal those of dtrsyl on the whole (the route of before, substituted):
     rho_ms to 1e-10, p_star to 1e-4 (the crossing's tolerance is 1e-6); p_star = 0.697765 as in
-    docs/stability.md. About 40 s."""
+    docs/stability.md. About 90 s (load 4)."""
     s = load(root / "scenarios" / "n50.toml")
     act = [f"follower{i}->plant{i}" for i in range(1, 51)]
     ms = Q.MeanSquare(s, Q.LinkLaws.of(s, loss=0.5, links=act))
