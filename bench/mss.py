@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     s = bipcons.load(a.scenario)
     N = s.n_followers
     act = [f"follower{i}->plant{i}" for i in range(1, N + 1)]
-    agent = sorted(n for n, a in link_names(s.graph, s.gains.leader_observer).items() if a)
+    agent = sorted(n for n, is_agent in link_names(s.graph, s.gains.leader_observer).items() if is_agent)
     ge = GilbertElliott(p_gb=0.05, p_bg=0.25)
     laws = {"all": Q.LinkLaws.of(s, loss=0.3), "act": Q.LinkLaws.of(s, loss=0.3, links=act),
             "burst": Q.LinkLaws(bursts={n: ge for n in act[:3]}),

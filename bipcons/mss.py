@@ -590,7 +590,12 @@ class _Stein:
         n = self.n
         A = self.A / math.sqrt(mu)
         Mi = np.triu(np.linalg.inv(A - np.eye(n)), -1)
-        self._B = np.asfortranarray(np.triu(Mi @ (A + np.eye(n)), -1))
+        B = np.triu(Mi @ (A + np.eye(n)), -1)
+        # the 2x2 blocks of A's: a roundoff entry below a 1x1 block would make dtrsyl and the
+        # splits of _lyap_tri read a block that is not there (none measured on n50)
+        sub = np.flatnonzero(np.diag(self.A, -1) == 0.0)
+        B[sub + 1, sub] = 0.0
+        self._B = np.asfortranarray(B)
         self._Mi = Mi
         self._Phi = Mi @ self._F
         self._MM = Mi @ Mi.T
