@@ -632,7 +632,7 @@ def test_n50_stein_route_as_before_on_the_actuation_links(root, monkeypatch):
     h = 3 ms, c = 1: rho_ms (lifted above rho(Abar)^2 at p = 0.75, and not at 0.3) and p_star by
     the recursive solver equal those of dtrsyl on the whole (the route of before, substituted):
     rho_ms to 1e-10, p_star to 1e-4 (the crossing's tolerance is 1e-6); p_star = 0.697765 as in
-    docs/stability.md. About 90 s (load 4)."""
+    docs/stability.md. 90-150 s at a load of 4-5."""
     s = load(root / "scenarios" / "n50.toml")
     act = [f"follower{i}->plant{i}" for i in range(1, 51)]
     ms = Q.MeanSquare(s, Q.LinkLaws.of(s, loss=0.5, links=act))
