@@ -101,13 +101,16 @@ def exact_for(scenario, st) -> str | None:
 
 def _probe(scenario):
     """One follower of ``scenario`` pinned to the leader with ``g = 1`` (its own ``varrho``,
-    hence its ``K1``, kept)."""
+    hence its ``K1``, kept). The scenario's settings per link or instance (links, events,
+    periods, offsets) name the other followers too and are not the probe's: the maps built from
+    it take the master's settings from the caller's ``LoopSettings``, which :func:`exact_for` checked."""
     from .graph import SignedDigraph
     ini = scenario.initial
     first = {k: np.asarray(getattr(ini, k))[:1] for k in ("x", "xh", "zh", "xh0", "theta_hat", "c")}
+    comm = dataclasses.replace(scenario.communication, links={}, events=(), periods={}, offsets={})
     return scenario.replace(
         name=f"{scenario.name}_agent", graph=SignedDigraph(np.zeros((1, 1)), np.ones(1)),
-        d=np.ones(1, dtype=int), initial=dataclasses.replace(ini, **first),
+        d=np.ones(1, dtype=int), initial=dataclasses.replace(ini, **first), communication=comm,
         faults=scenario.faults[:1], gains=dataclasses.replace(scenario.gains, varrho=float(scenario.gains.varrho)))
 
 

@@ -50,6 +50,18 @@ def test_the_decomposed_spectrum_is_the_whole_maps(n12, h):
         assert np.abs(mine[:, None] - full[None, :]).min(axis=1).max() < 1e-6
 
 
+def test_the_decomposition_of_a_scenario_with_link_tables_naming_other_followers(n12):
+    """A scenario's own link table on follower2's actuation link names an instance the
+    one-follower probe has not: it was refused as 'no link follower2->plant2 in this scenario'.
+    The loss-free maps do not depend on it."""
+    from bipcons.scenario import Link
+    comm = n12.communication.replace(links={"follower2->plant2": Link(loss=0.1)})
+    lossy = n12.replace(communication=comm)
+    st = S.LoopSettings.of(n12)
+    a, b = agentmap.agent_map(n12, 2e-3, st), agentmap.agent_map(lossy, 2e-3, st)
+    assert np.array_equal(a.Phi, b.Phi) and np.array_equal(a.Gamma, b.Gamma)
+
+
 def test_the_decomposition_is_refused_where_the_master_reads_late(n12):
     assert agentmap.exact_for(n12, S.LoopSettings(feedthrough=False)) is not None
     assert agentmap.exact_for(n12, S.LoopSettings(scheme="gauss-seidel")) is not None
