@@ -37,7 +37,7 @@ from numba.extending import intrinsic
 
 from ..errors import SlaveFailure
 
-__all__ = ["CompiledStep", "program", "supported", "GATHER", "SET", "GET_FT", "STEP", "GET_OUT"]
+__all__ = ["CompiledStep", "program", "supported", "warm", "GATHER", "SET", "GET_FT", "STEP", "GET_OUT"]
 
 GATHER, SET, GET_FT, STEP, GET_OUT = range(5)
 _CALL = {SET: "fmi2SetReal", GET_FT: "fmi2GetReal", STEP: "fmi2DoStep", GET_OUT: "fmi2GetReal"}
@@ -255,3 +255,18 @@ class CompiledStep:
                                self._inbus, t0, h, n_steps)
         if r >= 0:
             raise self._failure(r, st)
+
+
+def warm() -> None:
+    """Load the compiled step's machine code (numba's on-disk cache, or compile it) for the
+    argument types :class:`CompiledStep` passes (``intp`` program, table and routing, a
+    ``float64`` bus), by a call on an empty program: no FMU is called. The first call in a
+    process costs 0.40-0.44 s of CPU (measured 25 December: numba's typing and target
+    registries, then the cached code); a process that forks sweep points
+    (:data:`bipcons.sweep.pointproc.WARM_COMPILED`) makes it once for all of them. numba
+    imports scipy on the way, whose BLAS starts its idle thread pool as numpy's does (a point
+    would start it too)."""
+    ops = np.zeros((0, 3), dtype=np.intp)
+    index = np.zeros(0, dtype=np.intp)
+    bus = np.zeros(0, dtype=np.float64)
+    _run(ops, np.zeros((0, len(_COLUMNS)), dtype=np.intp), index, index.copy(), bus, bus.copy(), 0.0, 0.0)

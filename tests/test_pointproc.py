@@ -113,6 +113,36 @@ def test_a_point_of_the_compiled_step_forks_from_the_template_with_numba(tmp_pat
     assert not pool.scratch.exists()
 
 
+def test_a_point_of_the_compiled_step_finds_its_machine_code_loaded(short, tmp_path, root):
+    """The template with numba has loaded the compiled step for the argument types the master
+    passes (pointproc.WARM_COMPILED): a real compiled run in a point forked from it uses that
+    specialisation and loads or compiles no other (before, every point loaded it: 0.4 s)."""
+    spec, blob = short
+    fmus = tmp_path / "fmus"          # written by the fixture (run_fmus)
+    marker, task = tmp_path / "said.json", tmp_path / "task.pkl"
+    task.write_bytes(pickle.dumps(_Code(f"""
+import json, os, bipcons
+from bipcons.orchestrator import compiled as C
+made, init = [], C.CompiledStep.__init__     # (exec's locals: bound as defaults, not closed over)
+C.CompiledStep.__init__ = lambda self, *a, made=made, init=init: (made.append(1), init(self, *a))[1]
+before = [str(s) for s in C._run.signatures]
+sc = bipcons.load({str(root / "scenarios" / "paper.toml")!r})
+r = bipcons.cosimulate(sc.replace(t_end=0.05), h=1e-3, fmu_dir={str(fmus)!r})
+open({str(marker)!r}, "w").write(json.dumps([before, [str(s) for s in C._run.signatures], len(made), len(r.t)]))
+os._exit(0)""")))
+    pool = W.engine.LocalPool()
+    try:
+        p = pointproc.start(W.engine.CHILD_ENTRY, [task, tmp_path / "out", tmp_path], log=tmp_path / "log",
+                            tmpdir=str(pool.scratch / "tmp"), env=dict(os.environ), template=pool.template_for(True))
+        assert p.wait(timeout=120) == 0, (tmp_path / "log").read_text()
+    finally:
+        pool.close()
+    import json
+    before, after, made, samples = json.loads(marker.read_text())
+    assert made == 1 and samples > 1               # the run used the compiled step
+    assert len(before) == 1 and after == before    # loaded in the template, the one the step used
+
+
 def test_a_point_ends_when_its_template_does(tmp_path):
     """The worker is gone (its template's input closes): the template exits, and the point in
     flight ends itself (its watchdog follows its parent), as a killed worker's child does."""

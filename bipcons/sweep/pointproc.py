@@ -10,8 +10,9 @@ Instead the owner of the points (a sweep that runs them itself, or a Dask worker
 *template* process (:class:`Template`; a worker's starts with the worker, :func:`dask_setup`)
 that has imported those modules once, has never loaded an FMU and runs no thread; each point
 is a ``fork`` of it. A point whose run uses the master's compiled step anyway forks from a
-second template that has also imported numba (``Template(compiled=True)``): numba, once
-imported, switches every run to the compiled step, so the others must not see it. The point
+second template that has also imported numba and loaded the compiled step's machine code
+(``Template(compiled=True)``, :data:`WARM_COMPILED`): numba, once imported, switches every run to
+the compiled step, so the others must not see it. The point
 starts with the modules in memory and an interpreter that has not seen an FMU: the state a new
 interpreter would give it, without the imports.
 
@@ -41,7 +42,8 @@ import tempfile
 import threading
 from collections.abc import Mapping
 
-__all__ = ["start", "forking", "dask_setup", "Template", "PRELOAD", "PRELOAD_COMPILED", "MODE_VARIABLE", "EXEC"]
+__all__ = ["start", "forking", "dask_setup", "Template", "PRELOAD", "PRELOAD_COMPILED", "WARM_COMPILED",
+           "MODE_VARIABLE", "EXEC"]
 
 MODE_VARIABLE = "BIPCONS_SWEEP_CHILD"
 # what a point imports, loaded once into the template (never an FMU)
@@ -51,6 +53,10 @@ PRELOAD = ("numpy", "pandas", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.s
 # (orchestrator.algorithm._worth_compiling), so a preloaded numba would change short points' path;
 # the points that use the compiled step anyway fork from a second template that has it
 PRELOAD_COMPILED = PRELOAD + ("numba", "bipcons.orchestrator.compiled")
+# then called once in that template ("module:function"): the compiled step's machine code loaded
+# from numba's cache for the argument types the master passes (no FMU called), which each point
+# loaded for itself before: 0.40-0.44 s of CPU a point, measured 25 December
+WARM_COMPILED = ("bipcons.orchestrator.compiled:warm",)
 # the command line of a point as a new interpreter (``exec`` mode), when set (tests); else
 # ``python -c "from MODULE import FUNCTION; FUNCTION()"`` for the entry, its arguments after it
 EXEC: list[str] | None = None
@@ -76,7 +82,8 @@ def _point_main(entry: str, argv: list[str], log: str, tmpdir: str, parent: int)
 
 
 def _template(compiled: bool = False) -> None:
-    """The template: import :data:`PRELOAD`, then fork one point per request line read from
+    """The template: import :data:`PRELOAD` (``compiled``: :data:`PRELOAD_COMPILED`, then call
+    :data:`WARM_COMPILED`), then fork one point per request line read from
     stdin (``{"entry", "argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
     ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input.
     A terminal's Ctrl-C is the sweep's to handle (it stops the points): the template, in the
@@ -84,6 +91,9 @@ def _template(compiled: bool = False) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for name in PRELOAD_COMPILED if compiled else PRELOAD:
         importlib.import_module(name)
+    for entry in WARM_COMPILED if compiled else ():
+        module, function = entry.split(":")
+        getattr(importlib.import_module(module), function)()
     answer = os.dup(1)                       # the protocol's channel; prints go elsewhere
     devnull = os.open(os.devnull, os.O_RDWR)
     os.dup2(devnull, 1)
