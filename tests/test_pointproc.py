@@ -101,13 +101,14 @@ def test_a_point_of_the_compiled_step_forks_from_the_template_with_numba(tmp_pat
             marker = tmp_path / f"said{compiled}"
             task = tmp_path / f"task{compiled}.pkl"
             task.write_bytes(pickle.dumps(_Code(
-                f"import os, sys; open({str(marker)!r}, 'w').write(str('numba' in sys.modules)); os._exit(0)")))
+                f"import os, sys; c = sys.modules.get('bipcons.orchestrator.compiled'); open({str(marker)!r}, 'w')"
+                ".write(f\"{'numba' in sys.modules} {c and len(c._run.signatures)}\"); os._exit(0)")))
             p = pointproc.start(W.engine.CHILD_ENTRY, [task, tmp_path / "out", tmp_path], log=tmp_path / "log",
                                 tmpdir=str(pool.scratch / "tmp"), env=dict(os.environ),
                                 template=pool.template_for(compiled))
             assert p.wait(timeout=60) == 0
             seen[compiled] = marker.read_text()
-        assert seen == {False: "False", True: "True"}
+        assert seen == {False: "False None", True: "True 1"}    # True: the compiled step loaded (WARM_COMPILED)
     finally:
         pool.close()
     assert not pool.scratch.exists()
@@ -116,7 +117,9 @@ def test_a_point_of_the_compiled_step_forks_from_the_template_with_numba(tmp_pat
 def test_a_point_of_the_compiled_step_finds_its_machine_code_loaded(short, tmp_path, root):
     """The template with numba has loaded the compiled step for the argument types the master
     passes (pointproc.WARM_COMPILED): a real compiled run in a point forked from it uses that
-    specialisation and loads or compiles no other (before, every point loaded it: 0.4 s)."""
+    specialisation and loads or compiles no other (before, every point loaded it: 0.4 s). When
+    every point needs it, the sweep's template becomes that template (Template.upgrade) rather
+    than a second one starting."""
     spec, blob = short
     fmus = tmp_path / "fmus"          # written by the fixture (run_fmus)
     marker, task = tmp_path / "said.json", tmp_path / "task.pkl"
@@ -132,9 +135,14 @@ open({str(marker)!r}, "w").write(json.dumps([before, [str(s) for s in C._run.sig
 os._exit(0)""")))
     pool = W.engine.LocalPool()
     try:
+        first = pool.template.proc.pid
+        pool.prepare([True, True])      # every point compiled: the template started becomes the one with numba
+        assert pool.template_for(True).proc.pid == first and pool.template is pool.compiled
         p = pointproc.start(W.engine.CHILD_ENTRY, [task, tmp_path / "out", tmp_path], log=tmp_path / "log",
                             tmpdir=str(pool.scratch / "tmp"), env=dict(os.environ), template=pool.template_for(True))
         assert p.wait(timeout=120) == 0, (tmp_path / "log").read_text()
+        with pytest.raises(OSError, match="every point was to use the compiled step"):
+            pool.template_for(False)
     finally:
         pool.close()
     import json

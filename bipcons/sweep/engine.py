@@ -716,18 +716,24 @@ class LocalPool:
             return self.compiled
 
     def prepare(self, compiled: list[bool]) -> None:
-        """Once the points to run are known (``compiled``: :func:`compiled_step` of each): start
-        the template with numba now if a point needs it (its imports overlap the FMUs'
-        preparation), and end the one without if no point needs that."""
+        """Once the points to run are known (``compiled``: :func:`compiled_step` of each) and
+        before any is forked: if every point needs the template with numba, the one started
+        already becomes it (:meth:`pointproc.Template.upgrade`: it imports numba and loads the
+        compiled step after its own imports, rather than a second template importing
+        everything again beside it); if some do, the second one starts now (its imports
+        overlap the FMUs' preparation)."""
         if self.template is None:
             return
-        if any(compiled):
-            self.template_for(True)
-        if all(compiled):
+        if compiled and all(compiled):
             with self._lock:
+                if self.compiled is None:
+                    self.template.upgrade()
+                    self.compiled = self.template
                 plain, self.template = self.template, self.compiled
-            if plain is not None and plain is not self.template:
+            if plain is not self.template:
                 plain.close()
+        elif any(compiled):
+            self.template_for(True)
 
     def kill(self) -> None:
         for t in (self.template, self.compiled):

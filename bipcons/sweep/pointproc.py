@@ -81,19 +81,26 @@ def _point_main(entry: str, argv: list[str], log: str, tmpdir: str, parent: int)
     getattr(importlib.import_module(module), function)(argv, parent=parent)
 
 
-def _template(compiled: bool = False) -> None:
-    """The template: import :data:`PRELOAD` (``compiled``: :data:`PRELOAD_COMPILED`, then call
-    :data:`WARM_COMPILED`), then fork one point per request line read from
-    stdin (``{"entry", "argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
-    ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input.
-    A terminal's Ctrl-C is the sweep's to handle (it stops the points): the template, in the
-    sweep's process group when the sweep runs its points itself, ignores SIGINT."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+def _preload(compiled: bool) -> None:
+    """In the template: import :data:`PRELOAD` (``compiled``: :data:`PRELOAD_COMPILED`, then
+    call :data:`WARM_COMPILED`); what is imported already costs nothing."""
     for name in PRELOAD_COMPILED if compiled else PRELOAD:
         importlib.import_module(name)
     for entry in WARM_COMPILED if compiled else ():
         module, function = entry.split(":")
         getattr(importlib.import_module(module), function)()
+
+
+def _template(compiled: bool = False) -> None:
+    """The template: :func:`_preload`, then fork one point per request line read from stdin
+    (``{"entry", "argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
+    ``exited PID CODE`` (``-N``: killed by signal N) on stdout; the line
+    ``{"preload": "compiled"}`` (:meth:`Template.upgrade`) makes it the template with numba
+    from then on, without an answer. Ends at the end of its input.
+    A terminal's Ctrl-C is the sweep's to handle (it stops the points): the template, in the
+    sweep's process group when the sweep runs its points itself, ignores SIGINT."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _preload(compiled)
     answer = os.dup(1)                       # the protocol's channel; prints go elsewhere
     devnull = os.open(os.devnull, os.O_RDWR)
     os.dup2(devnull, 1)
@@ -112,6 +119,9 @@ def _template(compiled: bool = False) -> None:
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
                 req = json.loads(line)
+                if req.get("preload") == "compiled":     # Template.upgrade: no answer
+                    _preload(True)
+                    continue
                 me = os.getpid()
                 pid = os.fork()
                 if pid == 0:                 # the point
@@ -188,6 +198,22 @@ class Template:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+
+    def upgrade(self) -> None:
+        """Make this template the one with numba (:data:`PRELOAD_COMPILED`, :data:`WARM_COMPILED`)
+        for the points forked from now on: it imports what it lacks once its own imports are
+        done, instead of a second template importing everything again (a sweep whose every
+        point uses the compiled step). No answer: the next fork waits behind it."""
+        with self.lock:
+            if self.compiled:
+                return
+            requests = self.proc.stdin
+            assert requests is not None      # opened with stdin=PIPE
+            try:
+                requests.write(b'{"preload": "compiled"}\n')
+            except OSError:                  # the template is gone: its next fork says so
+                pass
+            self.compiled = True
 
     def kill(self) -> None:
         """End the template at once (a stopped sweep): a fork waiting for it fails with
