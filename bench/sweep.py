@@ -20,7 +20,10 @@ the rest), and for the parallel round each point's phases from ``engine.json``'s
 worker ran which point when, so idle workers or a serialising step show. The rows of the two
 runs must agree (except ``wall_s``). Also printed: the Dask cluster's start + stop time, and
 the cost of the child process per point (a 0.01 s point run in a child minus the same point
-in-process), forked from the template and as a new interpreter. On a 2-core machine the
+in-process), forked from the template and as a new interpreter, and the CPU seconds a point
+took in the best serial round and in the best parallel one (its own process's: with
+``--workers 1`` what the process costs, with 2 what running side by side adds; less noisy on a
+shared machine than the wall times). On a 2-core machine the
 ideal speedup is 2; the targets are >= 1.8 (100 s points) and >= 1.5 (``--t-end 20``).
 Last line ``speedup <x>``.
 """
@@ -165,16 +168,18 @@ def main(argv=None):
         run_fmus(spec.scenarios[0])     # the user's FMU cache, as after any earlier command
         print(f"FMUs in the user's cache: {time.perf_counter() - t:.2f} s (built if missing; each round copies them)")
         best = {"serial": math.inf, args.engine: math.inf}
+        per_point = {"serial": math.nan, args.engine: math.nan}    # CPU a point in the best round of each
         for k in range(args.repeat):
             for name, workers in (("serial", 0), (args.engine, args.workers)):
                 cpu, own, t = _cpu(), _cpu(children=False), time.perf_counter()
                 table = W.run_sweep(spec, tmp / f"{name}{k}", workers=workers, figures=False,
                                     engine=None if name == "serial" else name)
                 wall, cpu, own = time.perf_counter() - t, _cpu() - cpu, _cpu(children=False) - own
-                best[name] = min(best[name], wall)
                 print(f"round {k + 1}, {name:6s}: {wall:7.1f} s wall: {table.engine['path']}", flush=True)
                 assert all(r["status"] == "complete" for r in table), table["status"]
                 points = phases(table.engine, wall)
+                if wall < best[name]:   # serial: the round's CPU (the points, in this process); else the points' own
+                    best[name], per_point[name] = wall, (points if name != "serial" else cpu) / len(spec.points)
                 if name == "dask":      # its templates are not reaped: their points' CPU is not in RUSAGE_CHILDREN
                     cpu += points
                 print(f"  {cpu:.1f} s CPU (CPU obtained {cpu / wall:.2f} of {os.cpu_count()} cores; this process "
@@ -186,6 +191,9 @@ def main(argv=None):
         print(f"best serial (in-process):  {best['serial']:7.1f} s")
         print(f"best {args.engine}, {args.workers} workers:     {best[args.engine]:7.1f} s  (including "
               + ("the template's start" if args.engine == "local" else "cluster start/stop and shipping the FMUs") + ")")
+        print(f"CPU a point (best rounds): serial {per_point['serial']:.2f} s, {args.engine} "
+              f"{per_point[args.engine]:.2f} s ({per_point[args.engine] / per_point['serial'] - 1:+.1%}: the "
+              f"point's process, {args.workers} at a time)")
         if not args.smoke:
             print(f"LocalCluster start + stop: {cluster_start_stop(args.workers):7.2f} s")
             fork, exec_ = (child_overhead(spec, tmp / m, m) for m in ("fork", "exec"))
