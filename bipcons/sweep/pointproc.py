@@ -83,12 +83,16 @@ def _point_main(entry: str, argv: list[str], log: str, tmpdir: str, parent: int)
 
 def _preload(compiled: bool) -> None:
     """In the template: import :data:`PRELOAD` (``compiled``: :data:`PRELOAD_COMPILED`, then
-    call :data:`WARM_COMPILED`); what is imported already costs nothing."""
+    call :data:`WARM_COMPILED`, whose failure leaves the work to each point, as before); what is
+    imported already costs nothing."""
     for name in PRELOAD_COMPILED if compiled else PRELOAD:
         importlib.import_module(name)
     for entry in WARM_COMPILED if compiled else ():
         module, function = entry.split(":")
-        getattr(importlib.import_module(module), function)()
+        try:
+            getattr(importlib.import_module(module), function)()
+        except Exception:  # noqa: BLE001 - only a saving: each point then does it itself, and says why it fails in its row
+            pass
 
 
 def _template(compiled: bool = False) -> None:
