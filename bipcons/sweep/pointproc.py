@@ -8,11 +8,13 @@ point that crashes or leaves state behind must take nothing down with it. Starti
 as a new interpreter costs the imports of numpy, fmpy, pydantic and bipcons for every point.
 Instead the owner of the points (a sweep that runs them itself, or a Dask worker) keeps one
 *template* process (:class:`Template`; a worker's starts with the worker, :func:`dask_setup`)
-that has imported those modules once, has never loaded an FMU and runs no thread; each point
-is a ``fork`` of it. A point whose run uses the master's compiled step anyway forks from a
-second template that has also imported numba and loaded the compiled step's machine code
-(``Template(compiled=True)``, :data:`WARM_COMPILED`): numba, once imported, switches every run to
-the compiled step, so the others must not see it. The point
+that has imported those modules once, has never loaded an FMU and runs no thread of its own
+(only the idle native pools of the libraries it imports: numpy's and scipy's BLAS, pyarrow's
+allocator; ``fork`` copies the calling thread alone); each point is a ``fork`` of it. A point
+whose run uses the master's compiled step anyway forks from a second template that has also
+imported numba and loaded the compiled step's machine code (``Template(compiled=True)``,
+:data:`WARM_COMPILED`): numba, once imported, switches every run to the compiled step, so the
+others must not see it. The point
 starts with the modules in memory and an interpreter that has not seen an FMU: the state a new
 interpreter would give it, without the imports.
 
