@@ -8,10 +8,13 @@ point that crashes or leaves state behind must take nothing down with it. Starti
 as a new interpreter costs the imports of numpy, fmpy, pydantic and bipcons for every point.
 Instead the owner of the points (a sweep that runs them itself, or a Dask worker) keeps one
 *template* process (:class:`Template`; a worker's starts with the worker, :func:`dask_setup`)
-that has imported those modules once, has never loaded an FMU and runs no thread; each point
-is a ``fork`` of it. A point whose run uses the master's compiled step anyway forks from a
-second template that has also imported numba (``Template(compiled=True)``): numba, once
-imported, switches every run to the compiled step, so the others must not see it. The point
+that has imported those modules once, has never loaded an FMU and runs no thread of its own
+(only the idle native pools of the libraries it imports: numpy's and scipy's BLAS, pyarrow's
+allocator; ``fork`` copies the calling thread alone); each point is a ``fork`` of it. A point
+whose run uses the master's compiled step anyway forks from a second template that has also
+imported numba and loaded the compiled step's machine code (``Template(compiled=True)``,
+:data:`WARM_COMPILED`): numba, once imported, switches every run to the compiled step, so the
+others must not see it. The point
 starts with the modules in memory and an interpreter that has not seen an FMU: the state a new
 interpreter would give it, without the imports.
 
@@ -41,7 +44,8 @@ import tempfile
 import threading
 from collections.abc import Mapping
 
-__all__ = ["start", "forking", "dask_setup", "Template", "PRELOAD", "PRELOAD_COMPILED", "MODE_VARIABLE", "EXEC"]
+__all__ = ["start", "forking", "dask_setup", "Template", "PRELOAD", "PRELOAD_COMPILED", "WARM_COMPILED",
+           "MODE_VARIABLE", "EXEC"]
 
 MODE_VARIABLE = "BIPCONS_SWEEP_CHILD"
 # what a point imports, loaded once into the template (never an FMU)
@@ -51,6 +55,10 @@ PRELOAD = ("numpy", "pandas", "fmpy", "fmpy.fmi2", "pyarrow.parquet", "bipcons.s
 # (orchestrator.algorithm._worth_compiling), so a preloaded numba would change short points' path;
 # the points that use the compiled step anyway fork from a second template that has it
 PRELOAD_COMPILED = PRELOAD + ("numba", "bipcons.orchestrator.compiled")
+# then called once in that template ("module:function"): the compiled step's machine code loaded
+# from numba's cache for the argument types the master passes (no FMU called), which each point
+# loaded for itself before: 0.40-0.44 s of CPU a point, measured 25 December
+WARM_COMPILED = ("bipcons.orchestrator.compiled:warm",)
 # the command line of a point as a new interpreter (``exec`` mode), when set (tests); else
 # ``python -c "from MODULE import FUNCTION; FUNCTION()"`` for the entry, its arguments after it
 EXEC: list[str] | None = None
@@ -75,15 +83,30 @@ def _point_main(entry: str, argv: list[str], log: str, tmpdir: str, parent: int)
     getattr(importlib.import_module(module), function)(argv, parent=parent)
 
 
+def _preload(compiled: bool) -> None:
+    """In the template: import :data:`PRELOAD` (``compiled``: :data:`PRELOAD_COMPILED`, then
+    call :data:`WARM_COMPILED`, whose failure leaves the work to each point, as before); what is
+    imported already costs nothing."""
+    for name in PRELOAD_COMPILED if compiled else PRELOAD:
+        importlib.import_module(name)
+    for entry in WARM_COMPILED if compiled else ():
+        module, function = entry.split(":")
+        try:
+            getattr(importlib.import_module(module), function)()
+        except Exception:  # noqa: BLE001 - only a saving: each point then does it itself, and says why it fails in its row
+            pass
+
+
 def _template(compiled: bool = False) -> None:
-    """The template: import :data:`PRELOAD`, then fork one point per request line read from
-    stdin (``{"entry", "argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
-    ``exited PID CODE`` (``-N``: killed by signal N) on stdout. Ends at the end of its input.
+    """The template: :func:`_preload`, then fork one point per request line read from stdin
+    (``{"entry", "argv", "log", "tmpdir"}``), answering ``started PID`` and, once reaped,
+    ``exited PID CODE`` (``-N``: killed by signal N) on stdout; the line
+    ``{"preload": "compiled"}`` (:meth:`Template.upgrade`) makes it the template with numba
+    from then on, without an answer. Ends at the end of its input.
     A terminal's Ctrl-C is the sweep's to handle (it stops the points): the template, in the
     sweep's process group when the sweep runs its points itself, ignores SIGINT."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    for name in PRELOAD_COMPILED if compiled else PRELOAD:
-        importlib.import_module(name)
+    _preload(compiled)
     answer = os.dup(1)                       # the protocol's channel; prints go elsewhere
     devnull = os.open(os.devnull, os.O_RDWR)
     os.dup2(devnull, 1)
@@ -102,6 +125,9 @@ def _template(compiled: bool = False) -> None:
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
                 req = json.loads(line)
+                if req.get("preload") == "compiled":     # Template.upgrade: no answer
+                    _preload(True)
+                    continue
                 me = os.getpid()
                 pid = os.fork()
                 if pid == 0:                 # the point
@@ -178,6 +204,22 @@ class Template:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+
+    def upgrade(self) -> None:
+        """Make this template the one with numba (:data:`PRELOAD_COMPILED`, :data:`WARM_COMPILED`)
+        for the points forked from now on: it imports what it lacks once its own imports are
+        done, instead of a second template importing everything again (a sweep whose every
+        point uses the compiled step). No answer: the next fork waits behind it."""
+        with self.lock:
+            if self.compiled:
+                return
+            requests = self.proc.stdin
+            assert requests is not None      # opened with stdin=PIPE
+            try:
+                requests.write(b'{"preload": "compiled"}\n')
+            except OSError:                  # the template is gone: its next fork says so
+                pass
+            self.compiled = True
 
     def kill(self) -> None:
         """End the template at once (a stopped sweep): a fork waiting for it fails with
