@@ -53,7 +53,7 @@ import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real, String
 from pythonfmu.enums import Fmi2Status
 
-__all__ = ["ArraySlave", "element_names"]
+__all__ = ["ArraySlave", "element_names", "shared", "shared_array", "interned"]
 
 _isfinite = math.isfinite
 _incref = ctypes.pythonapi.Py_IncRef
@@ -71,6 +71,51 @@ def _escaping(slave) -> None:
     """
     for obj in (type(slave), slave, slave.log_queue):
         _incref(obj)
+
+
+# --------------------------------------------------------------------------- shared read-only data
+# A network of identical agents makes hundreds of instances of the same few models in one process.
+# Every FMI call of a step reads an instance's constants (its value-reference spans, the step
+# matrix of a plant, the slices and tuples that locate its inputs and outputs): held once per
+# instance, those are hundreds of copies of the same values, each in its own cache lines, which
+# at N = 200 no longer stay in the cache between two steps (docs/performance.md). The instances
+# of one process share one copy of each instead: equal values, hence the same bits.
+_SHARED: dict = {}
+
+
+def shared(key, make):
+    """The one object of this process for ``key`` (hashable), made by ``make()`` the first time.
+    For data every instance with the same key may read and none writes."""
+    try:
+        return _SHARED[key]
+    except KeyError:
+        return _SHARED.setdefault(key, make())
+
+
+def interned(value):
+    """The process's one object equal to ``value`` (a tuple or frozenset of ints, a float, a
+    slice): an instance's constant, shared with every instance that has an equal one. The key
+    carries the types (``1 == 1.0``), so an interned value is always of the type it was given."""
+    if isinstance(value, slice):
+        key: tuple = ("slice", value.start, value.stop, value.step)
+    elif isinstance(value, (tuple, frozenset)):
+        key = (type(value), value, tuple(sorted({type(v).__name__ for v in value})))
+    else:
+        key = (type(value), value)
+    return shared(key, lambda: value)
+
+
+def shared_array(a: np.ndarray) -> np.ndarray:
+    """A read-only array equal to ``a`` (same dtype, shape and bytes), shared by every instance
+    whose array is bit-identical (the plants of identical agents hold the same step matrix).
+    ``flags.writeable`` is False: nothing can write through one instance into another's."""
+    a = np.ascontiguousarray(a)
+
+    def make():
+        c = a.copy()
+        c.flags.writeable = False
+        return c
+    return shared(("array", a.dtype.str, a.shape, a.tobytes()), make)
 
 
 def _first_nonfinite(values: list, vr0: int):
@@ -132,14 +177,16 @@ class ArraySlave(Fmi2Slave):
         self._has_ft = bool(self.feedthrough(self.CONFIG))
         self._t0 = self._t = 0.0         # start time; the last communication point reached
         self._running = False              # initialisation mode is over: parameters are fixed
-        self._spans: dict = {}             # first vr -> a contiguous vr list starting there
         self.declare()
+        # first vr -> a contiguous vr list starting there: the same for every instance of this
+        # model (class) in the process, so one dict for all of them (see shared)
+        self._spans: dict = shared(("spans", type(self), len(self._v)), dict)
         outs = [vr for vr, var in self.vars.items() if var.causality == Fmi2Causality.output]
-        self._outs = (min(outs), max(outs) + 1) if outs else (0, 0)   # contiguous (see module)
+        self._outs = interned((min(outs), max(outs) + 1) if outs else (0, 0))   # contiguous (see module)
         self._refused = ""                 # why the last step was refused (then every later one)
         ft = self.feedthrough(self.CONFIG)
-        self._ft_vrs = frozenset(vr for name in ft for vr in range(*self.span(name)))
-        self._ft_span = (min(self._ft_vrs), max(self._ft_vrs) + 1) if ft else (0, 0)
+        self._ft_vrs = interned(frozenset(vr for name in ft for vr in range(*self.span(name))))
+        self._ft_span = interned((min(self._ft_vrs), max(self._ft_vrs) + 1) if ft else (0, 0))
 
     # ------------------------------------------------------------------ declaration
     @classmethod

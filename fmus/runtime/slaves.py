@@ -23,7 +23,7 @@ import numpy as np
 from ._deps import dynamics as dy
 from ._deps import profiles as pf
 from ._deps import timing
-from .base import ArraySlave
+from .base import ArraySlave, interned, shared, shared_array
 from .maps import FollowerLayout, FollowerMap, LeaderMap, PlantMap, params_only
 
 __all__ = ["Leader", "Plant", "Follower", "Source", "Null", "BLOCK", "GRID_RTOL", "grid_tol"]
@@ -89,12 +89,26 @@ class _Grid:
             h = h_last
         k = round((t - t0) / h)
         if abs(t0 + k * h - t) <= grid_tol(t - t0, h):
-            times = t0 + (k + np.arange(BLOCK + 1)) * h
+            times, self.tl = _block_times(t0, k, h)
         else:  # off the grid: this step alone
             times = np.array([t, t + h])
+            self.tl = times.tolist()
         self.h, self.times, self.j = h, times, 0
-        self.tl, self.nt = times.tolist(), times.shape[0]   # for the per-step check
+        self.nt = times.shape[0]                  # for the per-step check
         return times, h
+
+
+def _block_times(t0: float, k: int, h: float) -> tuple[np.ndarray, list]:
+    """The times of the block of grid points ``k .. k + BLOCK`` (read-only) and their list: the
+    same for every slave of the process on that grid, so made once per block and shared (the
+    slot keeps only the latest block of each grid)."""
+    slot = shared(("block times", t0, h), lambda: [None])
+    last = slot[0]
+    if last is None or last[0] != k:
+        times = t0 + (k + np.arange(BLOCK + 1)) * h
+        times.flags.writeable = False
+        last = slot[0] = (k, times, times.tolist())
+    return last[1], last[2]
 
 
 # --------------------------------------------------------------------------- leader
@@ -204,7 +218,7 @@ class Plant(ArraySlave):
             T = np.zeros((V.shape[0], V.shape[0]))
             T[:no, c["p"]:] = M
             T[no:, no:] = np.eye(self._ni)                           # u, f held
-            self._T = T
+            self._T = shared_array(T)     # identical plants: one matrix (read-only) for all
             self._h = h
         V[no:] = self._v[self._i:self._i + self._ni]
         self._T.dot(V, Vn)   # ndarray.dot: np.dot without its dispatch (0.2 us less a call)
@@ -276,7 +290,7 @@ class Follower(ArraySlave):
     """
     __slots__ = ("_i", "_o", "_lay", "_p", "_phi", "_map", "_V", "_V_next", "_c", "_grid", "_input_range",
                  "_work_inputs", "_work_u", "_u_out", "_k1_phi", "_c_index", "_n_out", "_n_r_phi", "_simpson",
-                 "_m", "_u_map", "_blocks", "_Z", "_step_maps", "_output_maps", "_u_maps")
+                 "_m", "_u_map", "_blocks", "_Z", "_step_maps", "_output_maps", "_u_maps", "_c_max")
 
     description = "bipcons follower: observers, adaptive laws and control law (SPEC 3-5)"
 
@@ -363,17 +377,20 @@ class Follower(ArraySlave):
         self._c = float(val("c_init"))
         self._grid = _Grid()
         m = L.m
-        self._input_range = (self._i, self._i + (L.inputs.stop - L.inputs.start))
-        self._work_inputs = L.inputs              # where the inputs sit in V
-        self._work_u = L.u                        # where u sits in V (the u the step uses)
-        self._u_out = slice(0, m)                 # u in Z
-        self._k1_phi = M.k1                       # K1 phi in Z
+        # the layout constants below are the same for every follower of this model: interned,
+        # one object each for all of them (see base.shared)
+        self._input_range = interned((self._i, self._i + (L.inputs.stop - L.inputs.start)))
+        self._work_inputs = interned(L.inputs)    # where the inputs sit in V
+        self._work_u = interned(L.u)              # where u sits in V (the u the step uses)
+        self._u_out = interned(slice(0, m))       # u in Z
+        self._k1_phi = interned(M.k1)             # K1 phi in Z
         self._c_index = M.c_index                 # c in Z
         self._n_out = L.n_out
         self._n_r_phi = M.nr
         sc = M.scratch
         # where R phi at t_a, at the midpoint and at t_b sit in Z (Simpson's rule on c)
-        self._simpson = (sc.start, sc.start + M.nr, M.rphi.start)
+        self._simpson = interned((sc.start, sc.start + M.nr, M.rphi.start))
+        self._c_max = interned(self._p.c_max)     # the cap (inf: none), read every step
         self._m = m
         self._u_map: np.ndarray                   # the rows of u0 and K1 phi, on V (initial_outputs)
         self._blocks = None                       # (TR it was made for, table buffers, their rows)
@@ -462,7 +479,7 @@ class Follower(ArraySlave):
             dc = sum(Z[i] ** 2 + 4.0 * Z[k] ** 2 + Z[l] ** 2 for i, k, l in zip(
                 range(ia, ia + nr), range(im, im + nr), range(ib, ib + nr)))
         c = self._c + h / 6.0 * dc                # Simpson's rule for c
-        if c > self._p.c_max:                     # the cap, by projection (gains.c_max)
+        if c > self._c_max:                       # the cap, by projection (gains.c_max)
             c = float(dy.cap_gain(self._p, c))
         self._c = c
         Z[self._c_index] = c
