@@ -198,13 +198,9 @@ class Plant(ArraySlave):
         n, p = self.CONFIG["n"], self.CONFIG["p"]
         self._p = params_only(A=self.value("A"), B=self.value("B"), C=self.value("C"),
                               E=self.value("E"))
-        nv = p + n + self._ni
-        # [y; x; u; f] (outputs first, as declared) and the vector a step maps it into, side by
-        # side in one buffer: a step touches the fewest cache lines
-        buf = np.zeros(2 * nv)
-        self._V, self._V2 = buf[:nv], buf[nv:]
+        self._V = np.zeros(p + n + self._ni)     # [y; x; u; f]: outputs first, as declared
         self._V[p:p + n] = self.value("x_init").reshape(n)
-        self._V2[:] = self._V
+        self._V2 = self._V.copy()
         self._h = None
 
     def initial_outputs(self, t0):
@@ -372,17 +368,12 @@ class Follower(ArraySlave):
         L = self._lay
         M = self._map = FollowerMap(self._p, L, a_nb=val("a_nb").reshape(c["k"]), g=val("g"),
                                     d=val("d"))
-        # [X; W; scratch] (see maps.FollowerMap), the vector a step maps it into and the outputs
-        # Z at t_b: what every step touches, side by side in one buffer
-        ne = M.ne
-        buf = np.zeros(2 * ne + M.nz)
-        V = buf[:ne]
+        V = np.zeros(M.ne)                       # [X; W; scratch], see maps.FollowerMap
         V[L.xh] = val("xh_init").ravel()
         V[L.zh] = val("zh_init").ravel()
         V[L.xh0] = val("xh0_init").ravel()
         V[L.th] = val("theta_hat_init").ravel()
-        self._V, self._V_next = V, buf[ne:2 * ne]   # a step maps one into the other
-        self._V_next[:] = V
+        self._V, self._V_next = V, V.copy()     # a step maps one into the other
         self._c = float(val("c_init"))
         self._grid = _Grid()
         m = L.m
@@ -403,7 +394,7 @@ class Follower(ArraySlave):
         self._m = m
         self._u_map: np.ndarray                   # the rows of u0 and K1 phi, on V (initial_outputs)
         self._blocks = None                       # (TR it was made for, table buffers, their rows)
-        self._Z = buf[2 * ne:]                    # the outputs at t_b, before they are listed
+        self._Z = np.empty(M.nz)                  # the outputs at t_b, before they are listed
 
     def _cap(self, c_max: float, c_init: float) -> float | None:
         """The parameter ``c_max`` as :func:`dynamics.make_params` takes it (0: ``None``)."""
