@@ -328,3 +328,68 @@ def test_fmu_reports_a_bad_parameter(cache, tmp_path):
             s.exitInitializationMode()
     finally:
         s.freeInstance()      # after a Python exception in the FMU: must not corrupt anything
+
+
+# --------------------------------------------------------------------------- shared read-only data
+def test_instances_of_one_model_share_their_constants_and_nothing_else():
+    """Two plants and two followers of one model each (base.shared, docs/performance.md): the
+    constants every call reads are one object for both, the plants' step matrix is read-only,
+    and stepping the two interleaved, with different inputs, gives each exactly (bit for bit)
+    what it gives stepped alone: nothing an instance writes reaches the other."""
+    from bipcons.fmus.runtime.base import interned
+
+    class P(Plant):
+        CONFIG = dict(n=2, m=1, p=2, q=1)
+
+    class F(Follower):
+        CONFIG = dict(n=2, m=1, p=2, q=1, r=2, k=1, distributed=False)
+
+    def plant(x_init):
+        s = P(instance_name="plant")
+        for k, v in dict(A=A, B=B, C=C, E=E, x_init=x_init).items():
+            _set(s, k, v)
+        _init(s)
+        return s
+
+    def follower(a_nb):
+        s = F(instance_name="follower")
+        for key, v in dict(A=A, B=B, C=C, E=E, Lbar=LBAR, P1=P1, P2=P2, d=1.0, g=1.0, a_nb=[a_nb],
+                           xh_init=[0.1, -0.2], c_init=1.0, **GAINS).items():
+            _set(s, key, v)
+        s._strings["phi0"] = pf.dumps(PHI)
+        _init(s)
+        return s
+
+    def run(pairs, steps=300, h=1e-3):
+        """Step each (plant, follower) pair, all of them interleaved step by step."""
+        outs = [[] for _ in pairs]
+        for k in range(steps):
+            for (pl, fo), out in zip(pairs, outs):
+                fo.set_real(list(range(*fo._input_range)), pl.get_real([pl._o, pl._o + 1])
+                            + [np.sin(k * h), np.cos(k * h)] + [0.3 * np.sin(2 * k * h), 0.1])
+                u = fo.get_real([fo._o])
+                pl.set_real([pl._i, pl._i + 1], u + [0.05])
+                pl.do_step(k * h, h)
+                fo.do_step(k * h, h)
+                out.append(pl.get_real(list(range(pl._o, pl._o + 4)))
+                           + fo.get_real(list(range(fo._o, fo._o + fo._lay.n_out))))
+        return [np.array(o) for o in outs]
+
+    (p1, f1), (p2, f2) = (plant([2.0, -1.0]), follower(2.0)), (plant([-0.5, 1.5]), follower(0.7))
+    together = run([(p1, f1), (p2, f2)])
+    alone = [run([(plant([2.0, -1.0]), follower(2.0))])[0], run([(plant([-0.5, 1.5]), follower(0.7))])[0]]
+    for a, b in zip(together, alone):
+        assert a.tobytes() == b.tobytes()
+    assert not np.array_equal(together[0], together[1])
+    # shared: the constants read on every call; the plants' matrix, read-only
+    assert p1._T is p2._T and not p1._T.flags.writeable
+    assert p1._spans is p2._spans and p1._outs is p2._outs and f1._spans is f2._spans
+    assert f1._simpson is f2._simpson and f1._input_range is f2._input_range
+    assert f1._grid.tl is f2._grid.tl
+    # own: the state, and the followers' step tables (their weights a_nb differ)
+    assert p1._V is not p2._V and f1._V is not f2._V
+    assert not np.array_equal(f1._step_maps[0], f2._step_maps[0])
+    # interned keeps the type of what it is given
+    assert interned((1, 2)) is interned((1, 2))
+    assert type(interned((1.0, 2.0))[0]) is float and type(interned((1, 2))[0]) is int
+    assert interned(slice(0, 3)) is interned(slice(0, 3))
