@@ -93,7 +93,7 @@ class _Grid:
         else:  # off the grid: this step alone
             times = np.array([t, t + h])
             self.tl = times.tolist()
-        self.h, self.times, self.j = h, times, 0
+        self.h, self.times, self.j = interned(h), times, 0   # h: read every step, one float for all
         self.nt = times.shape[0]                  # for the per-step check
         return times, h
 
@@ -219,7 +219,7 @@ class Plant(ArraySlave):
             T[:no, c["p"]:] = M
             T[no:, no:] = np.eye(self._ni)                           # u, f held
             self._T = shared_array(T)     # identical plants: one matrix (read-only) for all
-            self._h = h
+            self._h = interned(h)         # read every step: one float for all
         V[no:] = self._v[self._i:self._i + self._ni]
         self._T.dot(V, Vn)   # ndarray.dot: np.dot without its dispatch (0.2 us less a call)
         self._V, self._V2 = Vn, V
