@@ -388,7 +388,7 @@ def test_instances_of_one_model_share_their_constants_and_nothing_else():
     assert f1._grid.tl is f2._grid.tl
     # own: the state, and the followers' step tables (their weights a_nb differ)
     assert p1._V is not p2._V and f1._V is not f2._V
-    assert not np.array_equal(f1._step_maps[0], f2._step_maps[0])
+    assert not np.array_equal(f1._maps[0][0], f2._maps[0][0])
     # interned keeps the type of what it is given
     assert interned((1, 2)) is interned((1, 2))
     assert type(interned((1.0, 2.0))[0]) is float and type(interned((1, 2))[0]) is int

@@ -290,7 +290,7 @@ class Follower(ArraySlave):
     """
     __slots__ = ("_i", "_o", "_lay", "_p", "_phi", "_map", "_V", "_V_next", "_c", "_grid", "_input_range",
                  "_work_inputs", "_work_u", "_u_out", "_k1_phi", "_c_index", "_n_out", "_n_r_phi", "_simpson",
-                 "_m", "_u_map", "_blocks", "_Z", "_step_maps", "_output_maps", "_u_maps", "_c_max")
+                 "_m", "_u_map", "_blocks", "_Z", "_maps", "_c_max")
 
     description = "bipcons follower: observers, adaptive laws and control law (SPEC 3-5)"
 
@@ -393,7 +393,7 @@ class Follower(ArraySlave):
         self._c_max = interned(self._p.c_max)     # the cap (inf: none), read every step
         self._m = m
         self._u_map: np.ndarray                   # the rows of u0 and K1 phi, on V (initial_outputs)
-        self._blocks = None                       # (TR it was made for, table buffers, their rows)
+        self._blocks = None                       # (TR it was made for, table buffers, the steps' maps)
         self._Z = np.empty(M.nz)                  # the outputs at t_b, before they are listed
 
     def _cap(self, c_max: float, c_init: float) -> float | None:
@@ -440,16 +440,18 @@ class Follower(ArraySlave):
         """The inputs just set, ``u`` as latched (what the plant was given)."""
         self._V[self._work_inputs] = self._v[self._input_range[0]:self._input_range[1]]
 
-    def _block_tables(self, M: FollowerMap, times: np.ndarray) -> tuple:
-        """The per-step matrices of a block as lists (indexing a list makes no array view).
-        A whole block is written into buffers and lists of their rows made once per step size
-        (a new block overwrites them: the previous block is done with by then)."""
+    def _block_tables(self, M: FollowerMap, times: np.ndarray) -> list:
+        """The per-step matrices of a block: entry ``j`` is ``(TR[j], O[j + 1], Ou[j + 1])``, what
+        step ``j`` reads, in one list of tuples (indexing a list makes no array view; one list and
+        one tuple per step rather than three lists: fewer objects, fewer cache lines at N = 200).
+        A whole block is written into buffers and the list made once per step size (a new block
+        overwrites them: the previous block is done with by then)."""
         phi = pf.evaluate_vector(self._phi, times)
         if times.shape[0] != BLOCK + 1:                       # a step off the grid
-            return tuple(map(list, M.tables(phi)))
+            return _step_list(M.tables(phi))
         if self._blocks is None or self._blocks[0] is not M.TR:
             bufs = M.table_buffers(BLOCK + 1)
-            self._blocks = (M.TR, bufs, tuple(map(list, bufs)))
+            self._blocks = (M.TR, bufs, _step_list(bufs))
         M.tables(phi, out=self._blocks[1])
         return self._blocks[2]
 
@@ -462,14 +464,15 @@ class Follower(ArraySlave):
             times, h = g.locate(self._t0, t, h)
             if h != M.h:
                 M.set_step(h)
-            self._step_maps, self._output_maps, self._u_maps = self._block_tables(M, times)
+            self._maps = self._block_tables(M, times)
             j = 0
         g.j = j + 1
         h = g.h                                  # the tabulated step (h up to rounding)
         V, Vn = self._V, self._V_next
-        self._step_maps[j].dot(V, Vn)            # [X(t_b); W; R phi(t_a); R phi(t_mid)]
+        T, O, Ou = self._maps[j]
+        T.dot(V, Vn)                             # [X(t_b); W; R phi(t_a); R phi(t_mid)]
         self._V, self._V_next = Vn, V
-        Z = self._output_maps[j + 1].dot(Vn, self._Z).tolist()  # outputs at t_b (u provisional)
+        Z = O.dot(Vn, self._Z).tolist()          # outputs at t_b (u provisional)
         ia, im, ib = self._simpson
         if self._n_r_phi == 1:
             ra, rm, rb = Z[ia], Z[im], Z[ib]
@@ -485,10 +488,17 @@ class Follower(ArraySlave):
         Z[self._c_index] = c
         o, m = self._o, self._m
         self._v[o + m:o + self._n_out] = Z[m:self._n_out]
-        self._u_map = self._u_maps[j + 1]
+        self._u_map = Ou
         # u(t_b) needs the inputs sampled at t_b: computed when they are set (or, if the master
         # sets none, from the held ones before the next get or step)
         self._dirty = True
+
+
+def _step_list(tables) -> list:
+    """``[(TR[j], O[j + 1], Ou[j + 1]) for j]``: the maps of each step of a block, from the tables
+    ``(TR, O, Ou)`` of :meth:`FollowerMap.tables` (B, B + 1 and B + 1 entries)."""
+    TR, O, Ou = tables
+    return list(zip(TR, O[1:], Ou[1:]))
 
 
 # --------------------------------------------------------------------------- benchmark floor
