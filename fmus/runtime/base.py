@@ -263,7 +263,8 @@ class ArraySlave(Fmi2Slave):
     # blocks cost nothing on the normal path.
     def _contiguous(self, vrs) -> bool:
         """Whether the list ``vrs`` is ``[a, a + 1, .., a + len(vrs) - 1]`` inside the value store;
-        if so it is remembered under ``a``. get/set first compare ``vrs`` with the list remembered
+        if so it is remembered under ``a`` (in the dict the instances of this model share: the
+        same lists for all of them). get/set first compare ``vrs`` with the list remembered
         under its first value reference (one C-level comparison: a master asks for the same lists
         every step) and then read or write one slice; any other list goes value by value, with
         its errors."""
