@@ -23,7 +23,7 @@ import numpy as np
 from ._deps import dynamics as dy
 from ._deps import profiles as pf
 from ._deps import timing
-from .base import ArraySlave
+from .base import ArraySlave, interned, shared, shared_array
 from .maps import FollowerLayout, FollowerMap, LeaderMap, PlantMap, params_only
 
 __all__ = ["Leader", "Plant", "Follower", "Source", "Null", "BLOCK", "GRID_RTOL", "grid_tol"]
@@ -89,12 +89,26 @@ class _Grid:
             h = h_last
         k = round((t - t0) / h)
         if abs(t0 + k * h - t) <= grid_tol(t - t0, h):
-            times = t0 + (k + np.arange(BLOCK + 1)) * h
+            times, self.tl = _block_times(t0, k, h)
         else:  # off the grid: this step alone
             times = np.array([t, t + h])
-        self.h, self.times, self.j = h, times, 0
-        self.tl, self.nt = times.tolist(), times.shape[0]   # for the per-step check
+            self.tl = times.tolist()
+        self.h, self.times, self.j = interned(h), times, 0   # h: read every step, one float for all
+        self.nt = times.shape[0]                  # for the per-step check
         return times, h
+
+
+def _block_times(t0: float, k: int, h: float) -> tuple[np.ndarray, list]:
+    """The times of the block of grid points ``k .. k + BLOCK`` (read-only) and their list: the
+    same for every slave of the process on that grid, so made once per block and shared (the
+    slot keeps only the latest block of each grid)."""
+    slot = shared(("block times", t0, h), lambda: [None])
+    last = slot[0]
+    if last is None or last[0] != k:
+        times = t0 + (k + np.arange(BLOCK + 1)) * h
+        times.flags.writeable = False
+        last = slot[0] = (k, times, times.tolist())
+    return last[1], last[2]
 
 
 # --------------------------------------------------------------------------- leader
@@ -204,8 +218,8 @@ class Plant(ArraySlave):
             T = np.zeros((V.shape[0], V.shape[0]))
             T[:no, c["p"]:] = M
             T[no:, no:] = np.eye(self._ni)                           # u, f held
-            self._T = T
-            self._h = h
+            self._T = shared_array(T)     # identical plants: one matrix (read-only) for all
+            self._h = interned(h)         # read every step: one float for all
         V[no:] = self._v[self._i:self._i + self._ni]
         self._T.dot(V, Vn)   # ndarray.dot: np.dot without its dispatch (0.2 us less a call)
         self._V, self._V2 = Vn, V
@@ -276,7 +290,7 @@ class Follower(ArraySlave):
     """
     __slots__ = ("_i", "_o", "_lay", "_p", "_phi", "_map", "_V", "_V_next", "_c", "_grid", "_input_range",
                  "_work_inputs", "_work_u", "_u_out", "_k1_phi", "_c_index", "_n_out", "_n_r_phi", "_simpson",
-                 "_m", "_u_map", "_blocks", "_Z", "_step_maps", "_output_maps", "_u_maps")
+                 "_m", "_u_map", "_blocks", "_Z", "_maps", "_c_max")
 
     description = "bipcons follower: observers, adaptive laws and control law (SPEC 3-5)"
 
@@ -363,20 +377,23 @@ class Follower(ArraySlave):
         self._c = float(val("c_init"))
         self._grid = _Grid()
         m = L.m
-        self._input_range = (self._i, self._i + (L.inputs.stop - L.inputs.start))
-        self._work_inputs = L.inputs              # where the inputs sit in V
-        self._work_u = L.u                        # where u sits in V (the u the step uses)
-        self._u_out = slice(0, m)                 # u in Z
-        self._k1_phi = M.k1                       # K1 phi in Z
+        # the layout constants below are the same for every follower of this model: interned,
+        # one object each for all of them (see base.shared)
+        self._input_range = interned((self._i, self._i + (L.inputs.stop - L.inputs.start)))
+        self._work_inputs = interned(L.inputs)    # where the inputs sit in V
+        self._work_u = interned(L.u)              # where u sits in V (the u the step uses)
+        self._u_out = interned(slice(0, m))       # u in Z
+        self._k1_phi = interned(M.k1)             # K1 phi in Z
         self._c_index = M.c_index                 # c in Z
         self._n_out = L.n_out
         self._n_r_phi = M.nr
         sc = M.scratch
         # where R phi at t_a, at the midpoint and at t_b sit in Z (Simpson's rule on c)
-        self._simpson = (sc.start, sc.start + M.nr, M.rphi.start)
+        self._simpson = interned((sc.start, sc.start + M.nr, M.rphi.start))
+        self._c_max = interned(self._p.c_max)     # the cap (inf: none), read every step
         self._m = m
         self._u_map: np.ndarray                   # the rows of u0 and K1 phi, on V (initial_outputs)
-        self._blocks = None                       # (TR it was made for, table buffers, their rows)
+        self._blocks = None                       # (TR it was made for, table buffers, the steps' maps)
         self._Z = np.empty(M.nz)                  # the outputs at t_b, before they are listed
 
     def _cap(self, c_max: float, c_init: float) -> float | None:
@@ -423,16 +440,18 @@ class Follower(ArraySlave):
         """The inputs just set, ``u`` as latched (what the plant was given)."""
         self._V[self._work_inputs] = self._v[self._input_range[0]:self._input_range[1]]
 
-    def _block_tables(self, M: FollowerMap, times: np.ndarray) -> tuple:
-        """The per-step matrices of a block as lists (indexing a list makes no array view).
-        A whole block is written into buffers and lists of their rows made once per step size
-        (a new block overwrites them: the previous block is done with by then)."""
+    def _block_tables(self, M: FollowerMap, times: np.ndarray) -> list:
+        """The per-step matrices of a block: entry ``j`` is ``(TR[j], O[j + 1], Ou[j + 1])``, what
+        step ``j`` reads, in one list of tuples (indexing a list makes no array view; one list and
+        one tuple per step rather than three lists: fewer objects, fewer cache lines at N = 200).
+        A whole block is written into buffers and the list made once per step size (a new block
+        overwrites them: the previous block is done with by then)."""
         phi = pf.evaluate_vector(self._phi, times)
         if times.shape[0] != BLOCK + 1:                       # a step off the grid
-            return tuple(map(list, M.tables(phi)))
+            return _step_list(M.tables(phi))
         if self._blocks is None or self._blocks[0] is not M.TR:
             bufs = M.table_buffers(BLOCK + 1)
-            self._blocks = (M.TR, bufs, tuple(map(list, bufs)))
+            self._blocks = (M.TR, bufs, _step_list(bufs))
         M.tables(phi, out=self._blocks[1])
         return self._blocks[2]
 
@@ -445,14 +464,15 @@ class Follower(ArraySlave):
             times, h = g.locate(self._t0, t, h)
             if h != M.h:
                 M.set_step(h)
-            self._step_maps, self._output_maps, self._u_maps = self._block_tables(M, times)
+            self._maps = self._block_tables(M, times)
             j = 0
         g.j = j + 1
         h = g.h                                  # the tabulated step (h up to rounding)
         V, Vn = self._V, self._V_next
-        self._step_maps[j].dot(V, Vn)            # [X(t_b); W; R phi(t_a); R phi(t_mid)]
+        T, O, Ou = self._maps[j]
+        T.dot(V, Vn)                             # [X(t_b); W; R phi(t_a); R phi(t_mid)]
         self._V, self._V_next = Vn, V
-        Z = self._output_maps[j + 1].dot(Vn, self._Z).tolist()  # outputs at t_b (u provisional)
+        Z = O.dot(Vn, self._Z).tolist()          # outputs at t_b (u provisional)
         ia, im, ib = self._simpson
         if self._n_r_phi == 1:
             ra, rm, rb = Z[ia], Z[im], Z[ib]
@@ -462,16 +482,23 @@ class Follower(ArraySlave):
             dc = sum(Z[i] ** 2 + 4.0 * Z[k] ** 2 + Z[l] ** 2 for i, k, l in zip(
                 range(ia, ia + nr), range(im, im + nr), range(ib, ib + nr)))
         c = self._c + h / 6.0 * dc                # Simpson's rule for c
-        if c > self._p.c_max:                     # the cap, by projection (gains.c_max)
+        if c > self._c_max:                       # the cap, by projection (gains.c_max)
             c = float(dy.cap_gain(self._p, c))
         self._c = c
         Z[self._c_index] = c
         o, m = self._o, self._m
         self._v[o + m:o + self._n_out] = Z[m:self._n_out]
-        self._u_map = self._u_maps[j + 1]
+        self._u_map = Ou
         # u(t_b) needs the inputs sampled at t_b: computed when they are set (or, if the master
         # sets none, from the held ones before the next get or step)
         self._dirty = True
+
+
+def _step_list(tables) -> list:
+    """``[(TR[j], O[j + 1], Ou[j + 1]) for j]``: the maps of each step of a block, from the tables
+    ``(TR, O, Ou)`` of :meth:`FollowerMap.tables` (B, B + 1 and B + 1 entries)."""
+    TR, O, Ou = tables
+    return list(zip(TR, O[1:], Ou[1:]))
 
 
 # --------------------------------------------------------------------------- benchmark floor
