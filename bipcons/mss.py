@@ -413,6 +413,16 @@ def _lowrank(B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 DENSE_MAX = 1200
 
 
+def _unvech(v: np.ndarray, blocks: int, n: int, iu) -> np.ndarray:
+    """``blocks`` symmetric ``n x n`` matrices from their upper triangles ``iu`` packed in ``v``
+    (the iterative solvers' vectors)."""
+    X = np.zeros((blocks, n, n))
+    X[:, iu[0], iu[1]] = v.reshape(blocks, len(iu[0]))
+    X = X + np.swapaxes(X, 1, 2)
+    X[:, np.arange(n), np.arange(n)] *= 0.5
+    return X
+
+
 def _radius(apply, n: int, *, blocks: int = 1, dense=None) -> float:
     """Spectral radius of a positive linear map on ``blocks`` stacked symmetric ``n x n``
     matrices (``P -> sum A P A^T`` maps the PSD cone into itself; its radius is an eigenvalue
@@ -428,11 +438,7 @@ def _radius(apply, n: int, *, blocks: int = 1, dense=None) -> float:
         return float(np.abs(np.linalg.eigvals(Ks)).max())
 
     def unpack(v):
-        X = np.zeros((blocks, n, n))
-        X[:, iu[0], iu[1]] = v.reshape(blocks, m)
-        X = X + np.swapaxes(X, 1, 2)
-        X[:, np.arange(n), np.arange(n)] *= 0.5
-        return X
+        return _unvech(v, blocks, n, iu)
 
     def mv(v):
         v = np.asarray(v)
@@ -1031,11 +1037,7 @@ def _markov_bracket(apply, P: np.ndarray, means, *, krylov: int | None = None) -
     base = lo if lo > 0 else 1.0
 
     def unpack(v):
-        X = np.zeros((S, n, n))
-        X[:, iu[0], iu[1]] = v.reshape(S, m)
-        X = X + np.swapaxes(X, 1, 2)
-        X[:, np.arange(n), np.arange(n)] *= 0.5
-        return X
+        return _unvech(v, S, n, iu)
     rhs = eye[:, iu[0], iu[1]].reshape(-1)
     its = [0]
     budget = MARKOV_ITERATIONS * (10 if S * m <= 20_000 else 1)     # cheap iterations on small systems
