@@ -495,6 +495,22 @@ def _trsyl(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
     return X / scale
 
 
+def _cayley(T: np.ndarray, mu: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(Mi, B)`` for ``mu X - T X T^T = C`` with ``T`` upper quasi-triangular (a real Schur
+    form): with ``A = T / sqrt(mu)``, ``Mi = (A - I)^-1`` and ``B = Mi (A + I)`` (the Cayley
+    transform, quasi-triangular as ``T``), the equation is the Lyapunov equation ``B X + X B^T =
+    -2 Mi C Mi^T / mu``. ``B`` keeps ``T``'s 2x2-block structure exactly: a roundoff entry below
+    a 1x1 block would make dtrsyl and the splits of :func:`_lyap_tri` read a block that is not
+    there (none measured on n50)."""
+    n = T.shape[0]
+    A = T / math.sqrt(mu)
+    Mi = np.triu(np.linalg.inv(A - np.eye(n)), -1)
+    B = np.triu(Mi @ (A + np.eye(n)), -1)
+    sub = np.flatnonzero(np.diag(T, -1) == 0.0)
+    B[sub + 1, sub] = 0.0
+    return Mi, np.asfortranarray(B)
+
+
 def _sylv_tri(A: np.ndarray, B: np.ndarray, C: np.ndarray, base: int) -> np.ndarray:
     """``X`` with ``A X + X B^T = C``, recursively (Jonsson and Kagstrom's recursive blocking):
     the larger of ``A``, ``B`` split at a block boundary, the two halves solved in turn with the
@@ -593,15 +609,7 @@ class _Stein:
     def _at(self, mu: float) -> None:
         if self._mu == mu:
             return
-        n = self.n
-        A = self.A / math.sqrt(mu)
-        Mi = np.triu(np.linalg.inv(A - np.eye(n)), -1)
-        B = np.triu(Mi @ (A + np.eye(n)), -1)
-        # the 2x2 blocks of A's: a roundoff entry below a 1x1 block would make dtrsyl and the
-        # splits of _lyap_tri read a block that is not there (none measured on n50)
-        sub = np.flatnonzero(np.diag(self.A, -1) == 0.0)
-        B[sub + 1, sub] = 0.0
-        self._B = np.asfortranarray(B)
+        Mi, self._B = _cayley(self.A, mu)
         self._Mi = Mi
         self._Phi = Mi @ self._F
         self._MM = Mi @ Mi.T
@@ -706,12 +714,8 @@ class _Stein:
         if self.apply is None:
             raise ValueError("upper needs the operator (apply)")
         P, _ = self.solve(mu)
-        w, U = np.linalg.eigh(P)
-        if not w[0] > 0:
-            return math.inf
-        R = U / np.sqrt(w)
-        Y = self.apply(P)
-        return float(np.linalg.eigvalsh(R.T @ (0.5 * (Y + Y.T)) @ R)[-1])
+        got = _cw_range(P, self.apply(P))
+        return math.inf if got is None else got[1]
 
     def below(self, mu: float, *, maxiter: int = 200) -> tuple[bool, float]:
         """``(rho(L) < mu, g)``, decided in the links' ``m`` coordinates: ``rho(L) < mu`` iff
@@ -851,6 +855,18 @@ def _vech(K: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return K[lin[iu]] @ D, D
 
 
+def _cw_range(X: np.ndarray, Y: np.ndarray) -> tuple[float, float] | None:
+    """The extreme eigenvalues of ``X^-1/2 Y X^-1/2`` (``X`` symmetric, ``Y = L(X)`` symmetrised):
+    ``l X <= L(X) <= u X`` (Collatz-Wielandt on the PSD cone: bounds of ``rho(L)``); ``None``
+    when ``X`` is not positive definite."""
+    w, U = np.linalg.eigh(X)
+    if not w[0] > 0:
+        return None
+    R = U / np.sqrt(w)
+    ev = np.linalg.eigvalsh(R.T @ (0.5 * (Y + Y.T)) @ R)
+    return float(ev[0]), float(ev[-1])
+
+
 def _cw_bracket(apply, n: int, blocks: int, iters: int = 200) -> tuple[float, float]:
     """``(lo, up)`` with ``lo <= rho <= up`` (Collatz-Wielandt on the PSD cone, block-diagonal
     PSD matrices for a Markov jump system) from ``iters`` power steps started at the identity."""
@@ -862,12 +878,10 @@ def _cw_bracket(apply, n: int, blocks: int, iters: int = 200) -> tuple[float, fl
     Y = apply(X)
     lo, up = math.inf, -math.inf
     for b in range(blocks):
-        w, U = np.linalg.eigh(X[b])
-        if w.min() <= 0:
+        got = _cw_range(X[b], Y[b])
+        if got is None:
             return 0.0, math.inf
-        R = U / np.sqrt(w)
-        ev = np.linalg.eigvalsh(R.T @ (0.5 * (Y[b] + Y[b].T)) @ R)
-        lo, up = min(lo, float(ev[0])), max(up, float(ev[-1]))
+        lo, up = min(lo, got[0]), max(up, got[1])
     return max(lo, 0.0), up
 
 
@@ -930,11 +944,10 @@ def _cw_upper(apply, X: np.ndarray) -> float:
     Y = apply(X)
     up = 0.0
     for Xb, Yb in zip(X, Y):
-        w, U = np.linalg.eigh(0.5 * (Xb + Xb.T))
-        if not w[0] > 0:
+        got = _cw_range(0.5 * (Xb + Xb.T), Yb)
+        if got is None:
             return math.inf
-        R = U / np.sqrt(w)
-        up = max(up, float(np.linalg.eigvalsh(R.T @ (0.5 * (Yb + Yb.T)) @ R)[-1]))
+        up = max(up, got[1])
     return up
 
 
@@ -947,8 +960,6 @@ class _MarkovStein:
     (a preconditioner need not be exact: the solve is checked by its residual)."""
 
     def __init__(self, Ac: np.ndarray, P: np.ndarray):
-        from scipy.linalg import lapack
-        self._trsyl = lapack.dtrsyl
         self.T, self.Q = scipy.linalg.schur(Ac, output="real")
         self.TP, self.ZP = scipy.linalg.schur(P.T, output="real")
         self.n, self.S = Ac.shape[0], len(P)
@@ -958,15 +969,9 @@ class _MarkovStein:
         """``X`` with ``mu X - T X T^T = C`` (Schur coordinates)."""
         got = self._cay.get(mu)
         if got is None:
-            n = self.n
-            A = self.T / math.sqrt(mu)
-            Mi = np.triu(np.linalg.inv(A - np.eye(n)), -1)
-            got = self._cay[mu] = (Mi, np.asfortranarray(np.triu(Mi @ (A + np.eye(n)), -1)))
+            got = self._cay[mu] = _cayley(self.T, mu)
         Mi, B = got
-        X, scale, info = self._trsyl(B, B, (-2.0 / mu) * (Mi @ C @ Mi.T), trana="N", tranb="T", isgn=1)
-        if info < 0:
-            raise RuntimeError(f"dtrsyl: argument {-info} illegal")
-        return X / scale
+        return _trsyl(B, B, (-2.0 / mu) * (Mi @ C @ Mi.T))
 
     def __call__(self, tau: float, R: np.ndarray) -> np.ndarray:
         TP, S = self.TP, self.S
