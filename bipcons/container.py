@@ -34,7 +34,6 @@ import logging
 import os
 import re
 import shutil
-import tempfile
 from pathlib import Path
 
 from .errors import BipconsError
@@ -278,7 +277,7 @@ def export_fmu(scenario, out_dir, *, h: float | None = None, fmu_dir=None, fmi: 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     target = out / f"{name}.fmu"
-    with tempfile.TemporaryDirectory(prefix="bipcons_container_") as tmp_name:
+    with interrupt.temporary_directory(prefix="bipcons_container_") as tmp_name:
         tmp = Path(tmp_name)
         for name, spec in specs.items():
             shutil.copyfile(build_fmu(spec.as_fmi(fmi), fmu_dir), tmp / name)

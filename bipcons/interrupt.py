@@ -32,11 +32,12 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import tempfile
 import threading
 import time
 from typing import TypedDict
 
-__all__ = ["SIGNALS", "deferred", "shielded", "immediate", "checkpoint", "requested",
+__all__ = ["SIGNALS", "deferred", "shielded", "immediate", "temporary_directory", "checkpoint", "requested",
            "last_signal", "exit_status", "signal_name", "FORCE_AFTER", "Stop"]
 
 SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP"))
@@ -162,6 +163,26 @@ def immediate():
         yield
     finally:
         _state["immediate"] -= 1
+
+
+@contextlib.contextmanager
+def temporary_directory(**kwargs):
+    """:class:`tempfile.TemporaryDirectory` (``kwargs``; yields its path) for work inside
+    :func:`immediate`, where :class:`Stop` may come at any bytecode: the folder is made inside
+    :func:`shielded`, so no signal falls between its creation and the block that removes it
+    (between ``mkdtemp`` and the ``with``, SIGTERM left ``bipcons_build_*`` in TMPDIR: the CLI
+    ends without the finalizers); a signal recorded meanwhile raises :class:`Stop` right after,
+    as :func:`immediate` would have, the folder then removed."""
+    made = None
+    try:
+        with shielded():
+            made = tempfile.TemporaryDirectory(**kwargs)
+        if _state["immediate"] and _state["depth"] and not _state["shield"] and _state["signal"] is not None:
+            raise Stop(_state["signal"])
+        yield made.name
+    finally:
+        if made is not None:
+            made.cleanup()
 
 
 def checkpoint(what: str, *, who: str = "") -> None:

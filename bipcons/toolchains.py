@@ -34,13 +34,13 @@ from __future__ import annotations
 
 import ctypes
 import os
-import tempfile
 import time as _time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from . import interrupt
 from .errors import SimulationError
 from .export import read_ssd
 
@@ -424,7 +424,7 @@ def run_ecos_cli(ssp, columns, *, t_end: float, every: int = 1, h: float | None 
     from .export import read_ssd, unzip
     workdir = Path(workdir)
     exe, tbb = ecos_program(workdir / "ecos")
-    with tempfile.TemporaryDirectory(prefix="bipcons_ecos_") as tmp:
+    with interrupt.temporary_directory(prefix="bipcons_ecos_") as tmp:
         name = read_ssd(unzip(ssp, Path(tmp) / "x")).name
         h = float(h if h is not None else read_ssd(Path(tmp) / "x").h)
     steps(t_end, h)
@@ -585,7 +585,7 @@ def run_in_subprocess(host: str, folder, scenario_path, *, t_end: float, every: 
     import json
     import subprocess
     import sys
-    with tempfile.TemporaryDirectory(prefix="bipcons_host_") as tmp:
+    with interrupt.temporary_directory(prefix="bipcons_host_") as tmp:
         out = Path(tmp) / "out.npz"
         args = dict(host=host, folder=str(folder), scenario=str(scenario_path), t_end=t_end,
                     every=every, h=h, out=str(out), options=options)

@@ -24,12 +24,12 @@ from __future__ import annotations
 
 import importlib.util
 import subprocess
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from . import interrupt
 from .errors import SimulationError
 
 __all__ = ["Row", "verify", "table", "T_VERIFY", "UNSUPPORTED_FMI3"]
@@ -114,7 +114,7 @@ def verify(scenario, archive: Path | None, *, fmi: int = 2, fmu_dir=None, t_end:
     columns = [c for v in record_columns(scenario).values() for c in v]
     scenario_path = scenario.path
     rows: list[Row] = []
-    with tempfile.TemporaryDirectory(prefix="bipcons_verify_") as tmp_name:
+    with interrupt.temporary_directory(prefix="bipcons_verify_") as tmp_name:
         tmp = Path(tmp_name)
         folder = unzip(archive, tmp / "archive") if archive is not None else None
         sysm = read_ssd(folder) if folder is not None else None

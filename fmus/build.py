@@ -51,6 +51,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from .. import interrupt
 from ..errors import BuildError
 from ..outdir import write_atomic
 from . import loader
@@ -306,7 +307,7 @@ def _build(spec: FMUSpec, target: Path, ident: str, src_hash: str) -> None:
         return build3.build(spec, target, ident, src_hash)
     package = f"bipcons_fmu_{src_hash}"
     _remove_stale_builds()
-    with tempfile.TemporaryDirectory(prefix=f"bipcons_build_{os.getpid()}_") as tmp_name:
+    with interrupt.temporary_directory(prefix=f"bipcons_build_{os.getpid()}_") as tmp_name:
         tmp = Path(tmp_name)
         src = tmp / "src"
         pkg = src / package
@@ -405,7 +406,7 @@ def _with_loader(members: dict, ident: str, md: bytes, platform: str = loader.PL
     lib = f"binaries/{platform}/{ident}.so"
     if lib not in members:
         raise BuildError(f"pythonfmu's build of {ident} has no {lib}")
-    with tempfile.TemporaryDirectory(prefix="bipcons_bin_") as tmp:
+    with interrupt.temporary_directory(prefix="bipcons_bin_") as tmp:
         real = Path(tmp, f"{ident}.pythonfmu.so")
         real.write_bytes(members[lib])
         strip = shutil.which("strip")

@@ -36,11 +36,11 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from .. import interrupt
 from ..errors import BuildError
 from ..outdir import write_atomic
 from . import build as b2
@@ -77,7 +77,7 @@ def build(spec, target: Path, ident: str, src_hash: str) -> None:
     # imported the package (from its folder), and an FMI 2.0 FMU never imports fmi3.py
     package = f"bipcons_fmu3_{src_hash}"
     b2._remove_stale_builds()
-    with tempfile.TemporaryDirectory(prefix=f"bipcons_build_{os.getpid()}_") as tmp_name:
+    with interrupt.temporary_directory(prefix=f"bipcons_build_{os.getpid()}_") as tmp_name:
         tmp = Path(tmp_name)
         src = tmp / "src"
         pkg = src / package

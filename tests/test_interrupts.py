@@ -70,6 +70,35 @@ def test_third_signal_escapes_only_when_nothing_polls_and_nothing_is_written():
                 time.sleep(0.01)
 
 
+@pytest.mark.parametrize("where", ["made", "inside"])
+def test_a_temporary_directory_of_immediate_work_is_gone_whenever_the_signal_comes(where, tmp_path, monkeypatch):
+    """A signal right after ``mkdtemp`` returned (before the ``with`` that removes the folder;
+    SIGTERM during build-fmus left bipcons_build_* behind so) or inside the block: Stop is
+    raised and the folder is gone, while the traceback (which keeps a TemporaryDirectory made
+    outside the shield, and its finalizer, alive) is still held."""
+    import tempfile
+    real = tempfile.mkdtemp
+
+    def mkdtemp(*a, **kw):
+        name = real(*a, **kw)
+        if where == "made":
+            os.kill(os.getpid(), signal.SIGTERM)
+        return name
+    monkeypatch.setattr(tempfile, "mkdtemp", mkdtemp)
+    with interrupt.deferred(), interrupt.immediate():
+        with pytest.raises(interrupt.Stop) as stopped:
+            with interrupt.temporary_directory(prefix="bipcons_t_", dir=tmp_path) as d:
+                assert os.path.isdir(d)
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(1)
+        assert stopped.value.signal == signal.SIGTERM
+        assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    with interrupt.temporary_directory(dir=tmp_path) as d:      # outside deferred: a plain one
+        assert os.path.isdir(d)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_exit_status_and_names():
     assert [interrupt.exit_status(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)] \
         == [130, 143, 129]

@@ -22,10 +22,10 @@ import platform
 import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from ... import interrupt
 from ...errors import BuildError
 from ..modeldesc import attribute, child, scalar_variables
 
@@ -232,7 +232,7 @@ def compile_loader(ident: str, md: bytes, dest: Path, *, place: dict | None = No
     headers = Path(fmpy.__file__).parent / "c-code"
     three = fmi_version(md) == 3
     header = (_header3 if three else _header)(ident, md, place or python_place())
-    with tempfile.TemporaryDirectory(prefix="bipcons_loader_") as tmp:
+    with interrupt.temporary_directory(prefix="bipcons_loader_") as tmp:
         Path(tmp, "bipcons_loader_config.h").write_text(header)
         cmd = [cc, "-shared", "-fPIC", "-O2", "-std=gnu11", "-fvisibility=hidden", "-Wall", "-Wextra",
                "-I", tmp, "-I", str(headers), str(SOURCE3 if three else SOURCE), "-o", str(dest),
