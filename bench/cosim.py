@@ -26,7 +26,13 @@ earlier figure, kept for continuity: it rises when the shared plumbing gets chea
 ``ratio_python_to_compiled`` (cosim_python / cosim). Then the scaling: random balanced digraphs
 with N followers (the paper's agents and gains, :func:`reference.random_case`), cosim and
 physical floor per FMU-step (``--generated``: the networks of :mod:`bipcons.networks`, stable at
-1 ms up to N = 200, instead). ``--smoke`` is the smallest setting (seconds). ``--fmi 3``: the
+1 ms up to N = 200, instead). The sizes alternate within each repeat, and each runs the same
+number of FMU-steps: the largest ``--scaling-t-end``, a smaller one proportionally longer (N = 4
+beside N = 200: 44.6 times the steps), so every window lasts about as long and sees the machine
+alike (a best of windows of a few ms against a best of windows of seconds, taken a minute
+apart, measured the machine's moods, not the sizes). Printed: the best and the median per
+FMU-step of each size, then ``ratio_n<N>_to_n<first>``, best over best, with the ratio of
+each repeat's pair and their median. ``--smoke`` is the smallest setting (seconds). ``--fmi 3``: the
 same four measurements on the FMI 3.0 FMUs (pythonfmu3, stepped through fmpy.fmi3) too, each
 repeat alternating the two versions, then ``ratio_fmi3_to_fmi2`` (cosim, thread CPU). Benchmarks
 are not tests: nothing here asserts.
@@ -36,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -155,23 +162,49 @@ def _base(name: str) -> str:
 
 def measure(sc, *, h, k_end, scheme, repeat, cache, tmp, kinds, fmi: int = 2) -> tuple[dict, int, int]:
     """Best thread CPU and wall seconds of each kind, the number of FMUs, FMI calls per step."""
-    tmp.mkdir(parents=True, exist_ok=True)
-    real, paths, floor, fpaths = _setup(sc, cache, tmp, fmi)
+    case = prepare(sc, h=h, scheme=scheme, cache=cache, tmp=tmp, fmi=fmi)
     best: dict = {}
-    # warm-up: the compiled step compiled or loaded from numba's cache before anything is timed
-    _, _, calls = physical_floor(floor, fpaths, h=h, k_end=1, scheme=scheme, tmp=tmp)
     for _ in range(repeat):
         for kind in kinds:
-            if kind == "physical_floor":
-                cpu, wall, calls = physical_floor(floor, fpaths, h=h, k_end=k_end, scheme=scheme,
-                                                  tmp=tmp)
-            else:
-                net, p = (floor, fpaths) if kind == "floor" else (real, paths)
-                cpu, wall = _run(net, p, sc=sc, h=h, k_end=k_end, scheme=scheme,
-                                 compiled=kind != "cosim_python")
+            cpu, wall = measure_once(case, kind, k_end=k_end)
             c0, w0 = best.get(kind, (cpu, wall))
             best[kind] = (min(c0, cpu), min(w0, wall))
-    return best, len(real.instances), calls
+    return best, len(case["real"].instances), case["calls"]
+
+
+def prepare(sc, *, h, scheme, cache, tmp, fmi: int = 2) -> dict:
+    """The real and do-nothing networks of ``sc`` with their FMUs, the compiled step warm."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    real, paths, floor, fpaths = _setup(sc, cache, tmp, fmi)
+    # warm-up: the compiled step compiled or loaded from numba's cache before anything is timed
+    _, _, calls = physical_floor(floor, fpaths, h=h, k_end=1, scheme=scheme, tmp=tmp)
+    return dict(sc=sc, h=h, scheme=scheme, tmp=tmp, real=real, paths=paths, floor=floor,
+                fpaths=fpaths, calls=calls)
+
+
+def measure_once(case: dict, kind: str, *, k_end: int) -> tuple[float, float]:
+    """(thread CPU s, wall s) of one run of ``kind`` over ``k_end`` steps."""
+    h, scheme = case["h"], case["scheme"]
+    if kind == "physical_floor":
+        cpu, wall, case["calls"] = physical_floor(case["floor"], case["fpaths"], h=h, k_end=k_end,
+                                                  scheme=scheme, tmp=case["tmp"])
+        return cpu, wall
+    net, p = (case["floor"], case["fpaths"]) if kind == "floor" else (case["real"], case["paths"])
+    return _run(net, p, sc=case["sc"], h=h, k_end=k_end, scheme=scheme,
+                compiled=kind != "cosim_python")
+
+
+def scaling_runs(cases: list, *, repeat: int) -> list:
+    """Every size's cosim and physical floor, the sizes alternating within each repeat (so a
+    change of the machine's speed over the minutes of the run falls on all of them alike).
+    ``cases``: ``(n, case, k_end)``. Returns ``(n, FMUs, calls, k_end, runs)`` with ``runs[kind]``
+    the list of (thread CPU s, wall s), one per repeat."""
+    runs: dict = {n: {"cosim": [], "physical_floor": []} for n, _, _ in cases}
+    for _ in range(repeat):
+        for n, case, kk in cases:
+            for kind in ("physical_floor", "cosim"):
+                runs[n][kind].append(measure_once(case, kind, k_end=kk))
+    return [(n, len(case["real"].instances), case["calls"], kk, runs[n]) for n, case, kk in cases]
 
 
 def main(argv=None) -> float:
@@ -184,20 +217,21 @@ def main(argv=None) -> float:
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--sizes", type=int, nargs="*", default=[4, 16, 50],
                     help="follower counts of the scaling cases (none: skip)")
-    ap.add_argument("--scaling-t-end", type=float, default=1.0)
+    ap.add_argument("--scaling-t-end", type=float, default=1.0,
+                    help="run length of the largest scaling case [s]; smaller ones run as many FMU-steps")
     ap.add_argument("--generated", action="store_true",
                     help="scaling cases from bipcons.networks (what bench/make_network.py writes: spanning "
                          "tree from follower 1, 2 pinned, seed 0) instead of reference.random_case, whose "
                          "200-follower case diverges at h = 1 ms")
     ap.add_argument("--smoke", action="store_true",
-                    help="smallest setting: --t-end 0.05 --sizes 4 --scaling-t-end 0.02")
+                    help="smallest setting: --t-end 0.05 --sizes 4 6 --scaling-t-end 0.02 --repeat 2")
     ap.add_argument("--fmu-dir", default=None,
                     help="FMU cache (default: the one bipcons run uses)")
     ap.add_argument("--fmi", type=int, choices=(2, 3), default=2,
                     help="3: measure the FMI 3.0 FMUs beside the FMI 2.0 ones (ratio_fmi3_to_fmi2)")
     args = ap.parse_args(argv)
     if args.smoke:
-        args.t_end, args.sizes, args.scaling_t_end, args.repeat = 0.05, [4], 0.02, 1
+        args.t_end, args.sizes, args.scaling_t_end, args.repeat = 0.05, [4, 6], 0.02, 2
 
     sc = _scenario.load(args.scenario)
     h = args.h
@@ -220,17 +254,22 @@ def main(argv=None) -> float:
                     b2, _, _ = measure(sc, h=h, k_end=k_end, scheme=args.scheme, repeat=1,
                                        cache=cache, tmp=tmp / f"fmi2_{r}", kinds=kinds)
                     best = {k: (min(best[k][0], b2[k][0]), min(best[k][1], b2[k][1])) for k in best}
-        scaling = []
+        cases = []
         for n in args.sizes:
             if args.generated:
                 from bipcons.networks import network_data
-                case = _scenario.from_data(network_data(n, seed=0, pinned=2), path=f"<n{n}>")
+                sc_n = _scenario.from_data(network_data(n, seed=0, pinned=2), path=f"<n{n}>")
             else:
-                case = random_case(sc, n, 1)
-            kk = max(1, round(args.scaling_t_end / h))
-            b, nf, nc = measure(case, h=h, k_end=kk, scheme=args.scheme, repeat=args.repeat,
-                                cache=cache, tmp=tmp / f"n{n}", kinds=("physical_floor", "cosim"))
-            scaling.append((n, nf, nc, kk, b))
+                sc_n = random_case(sc, n, 1)
+            cases.append((n, prepare(sc_n, h=h, scheme=args.scheme, cache=cache, tmp=tmp / f"n{n}")))
+        scaling = []
+        if cases:
+            # the largest network runs --scaling-t-end; a smaller one runs as many FMU-steps
+            # (longer), so every window lasts about as long: a best-of-R over windows of a few
+            # ms would otherwise be compared with one over windows of seconds
+            work = max(len(c["real"].instances) for _, c in cases) * max(1, round(args.scaling_t_end / h))
+            scaling = scaling_runs([(n, c, max(1, round(work / len(c["real"].instances))))
+                                    for n, c in cases], repeat=args.repeat)
 
     def us(seconds, nf, kk):
         return seconds / (nf * kk) * 1e6
@@ -246,11 +285,20 @@ def main(argv=None) -> float:
         print(f"{k + ' fmi3':15s} cpu {cpu:8.3f} s  wall {wall:8.3f} s   {us(cpu, n_fmu, k_end):6.2f} us "
               f"per FMU-step (cpu)")
     if scaling:
-        print(f"\n{'N':>4s} {'FMUs':>5s} {'calls/step':>10s} {'cosim us':>9s} "
-              f"{'physical us':>11s} {'ratio':>6s}   (per FMU-step, thread CPU)")
-        for n, nf, nc, kk, b in scaling:
-            c, p = us(b["cosim"][0], nf, kk), us(b["physical_floor"][0], nf, kk)
-            print(f"{n:4d} {nf:5d} {nc:10d} {c:9.2f} {p:11.2f} {c / p:6.2f}")
+        print(f"\n{'N':>4s} {'FMUs':>5s} {'calls/step':>10s} {'steps':>6s} {'cosim us':>9s} "
+              f"{'median':>7s} {'physical us':>11s} {'ratio':>6s}   (per FMU-step, thread CPU; "
+              f"best and median of {args.repeat}, sizes alternating)")
+        for n, nf, nc, kk, r in scaling:
+            cs = [cpu for cpu, _ in r["cosim"]]
+            c, p = us(min(cs), nf, kk), us(min(cpu for cpu, _ in r["physical_floor"]), nf, kk)
+            print(f"{n:4d} {nf:5d} {nc:10d} {kk:6d} {c:9.2f} {us(statistics.median(cs), nf, kk):7.2f} "
+                  f"{p:11.2f} {c / p:6.2f}")
+        n0, nf0, _, kk0, r0 = scaling[0]
+        for n, nf, _, kk, r in scaling[1:]:
+            pairs = [us(a[0], nf, kk) / us(b[0], nf0, kk0) for a, b in zip(r["cosim"], r0["cosim"])]
+            best_ratio = us(min(c for c, _ in r["cosim"]), nf, kk) / us(min(c for c, _ in r0["cosim"]), nf0, kk0)
+            print(f"ratio_n{n}_to_n{n0} {best_ratio:.3f} (best over best); the {len(pairs)} repeats: "
+                  + " ".join(f"{x:.2f}" for x in pairs) + f"; median {statistics.median(pairs):.3f}")
     cosim = best["cosim"][0]
     print(f"\nus_per_fmu_step {us(cosim, n_fmu, k_end):.2f}")
     print(f"ratio_python_to_compiled {best['cosim_python'][0] / cosim:.3f}")

@@ -39,6 +39,13 @@ CASES = {
 }
 
 
+# what a script must print at that setting
+EXPECT = {
+    # the scaling sizes alternate within each repeat and are paired: N = 6 against N = 4, twice
+    "cosim.py": ("ratio_n6_to_n4", "the 2 repeats:"),
+}
+
+
 def _has_smoke(script: Path) -> bool:
     return "--smoke" in script.read_text()
 
@@ -64,3 +71,5 @@ def test_the_bench_script_runs_at_its_smallest_setting(name, tmp_path):
                        capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, f"{name} {' '.join(args)}: exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-3000:]}"
     assert p.stdout.strip(), f"{name} printed nothing"
+    for line in EXPECT.get(name, ()):
+        assert line in p.stdout, f"{name} {' '.join(args)}: no {line!r} in\n{p.stdout[-2000:]}"
