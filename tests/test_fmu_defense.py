@@ -155,31 +155,48 @@ def test_huge_finite_inputs_are_accepted():
     assert s.get_real([u, f]) == [1e308, 1e308]
 
 
-def test_handle_registry_of_many_instances(plant_fmu, tmp_path, capfd):
-    """The loader's registry of live handles (a hash set since issue 25) with 150 instances of
-    one FMU, grown past three rehashes and emptied in a random order: after every
-    fmi2FreeInstance the freed handle is refused with its name, every other live handle still
-    works (checked all of them, each time), freeing twice is refused, and new instances after
-    that work too. An independent observer: the outcome of each call, not the table."""
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_handle_registry_of_many_instances(fmi, plant_fmu, tmp_path, capfd):
+    """The loaders' registry of live handles (a hash set since issue 25, one source for both:
+    fmus/loader/registry.c; the FMI 3.0 loader scanned a list until then) with 150 instances of
+    one FMU, grown past three rehashes and emptied in a random order: after every free the
+    freed handle is refused with its name, every other live handle still works (checked all of
+    them, each time), freeing twice is refused, and new instances after that work too. An
+    independent observer: the outcome of each call, not the table."""
     import random
 
     import fmpy
-    from fmpy.fmi2 import FMU2Slave
-    md = fmpy.read_model_description(str(plant_fmu))
-    ud = fmpy.extract(str(plant_fmu), unzipdir=str(tmp_path / "u"))
-    vr = next(v.valueReference for v in md.modelVariables if v.name == "A[1,1]")
+    if fmi == 3:
+        pytest.importorskip("pythonfmu3")
+        from fmpy.fmi3 import FMU3Slave as Slave
+        path = build_fmu(FMUSpec("plant", (2, 1, 2, 1)).as_fmi(3), tmp_path / "fmu3")
+    else:
+        from fmpy.fmi2 import FMU2Slave as Slave
+        path = plant_fmu
+    md = fmpy.read_model_description(str(path))
+    ud = fmpy.extract(str(path), unzipdir=str(tmp_path / "u"))
+    name_a = "A" if fmi == 3 else "A[1,1]"
+    vr = next(v.valueReference for v in md.modelVariables if v.name == name_a)
+    values = [-1.5] * (4 if fmi == 3 else 1)
+    free_fn = f"fmi{fmi}FreeInstance"
 
     def new(name):
-        s = FMU2Slave(guid=md.guid, unzipDirectory=ud, modelIdentifier=md.coSimulation.modelIdentifier,
-                      instanceName=name)
-        s.instantiate(loggingOn=False)
+        s = Slave(guid=md.guid, unzipDirectory=ud, modelIdentifier=md.coSimulation.modelIdentifier,
+                  instanceName=name)
+        if fmi == 3:
+            s.instantiate()
+        else:
+            s.instantiate(loggingOn=False)
         return s
 
-    def works(s) -> bool:      # fmi2SetReal of a parameter: allowed in the instantiated state
+    def free(s):
+        getattr(s, free_fn)(s.component)
+
+    def works(s) -> bool:      # setting a parameter: allowed in the instantiated state
         try:
-            s.setReal([vr], [-1.5])
+            (s.setFloat64 if fmi == 3 else s.setReal)([vr], values)
         except Exception as e:  # noqa: BLE001 - fmpy's FMICallException for a refused call
-            assert "status 3" in str(e) or "error" in str(e), e
+            assert "status 3" in str(e) or "error" in str(e).lower(), e
             return False
         return True
 
@@ -192,21 +209,21 @@ def test_handle_registry_of_many_instances(plant_fmu, tmp_path, capfd):
         while live:
             name = live.pop()
             s = slaves[name]
-            s.fmi2FreeInstance(s.component)
+            free(s)
             freed.append(name)
             capfd.readouterr()
             assert not works(s)
-            assert f"instance {name} was freed by fmi2FreeInstance: call refused" in capfd.readouterr().err
+            assert f"instance {name} was freed by {free_fn}: call refused" in capfd.readouterr().err
             assert all(works(slaves[n]) for n in live), f"a live handle refused after freeing {name}"
         s = slaves[freed[0]]
-        s.fmi2FreeInstance(s.component)           # twice: refused with the message, no crash
-        assert f"fmi2FreeInstance: instance {freed[0]} was freed" in capfd.readouterr().err
+        free(s)           # twice: refused with the message, no crash
+        assert f"{free_fn}: instance {freed[0]} was freed" in capfd.readouterr().err
         again = {f"q{i}": new(f"q{i}") for i in range(40)}
         slaves.update(again)
         assert all(works(s) for s in again.values())
         assert not any(works(slaves[n]) for n in freed)
         for s in again.values():
-            s.fmi2FreeInstance(s.component)
+            free(s)
     finally:
         for s in slaves.values():
             s.freeLibrary()

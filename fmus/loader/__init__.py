@@ -36,6 +36,7 @@ HERE = Path(__file__).resolve().parent
 SOURCE = HERE / "loader.c"          # FMI 2.0
 SOURCE3 = HERE / "loader3.c"        # FMI 3.0
 COMMON = HERE / "pystart.c"         # included by both: bringing up Python
+REGISTRY = HERE / "registry.c"      # included by both: the live instances
 PYINFO = HERE / "pyinfo.py"
 ENV_PYTHON = "BIPCONS_FMU_PYTHON"
 PLATFORM = "linux64"
@@ -79,7 +80,7 @@ def fingerprint() -> bytes:
     why = unavailable()
     h.update(f"loader: {why or 'built'}\n".encode())
     if not why:
-        for path in (SOURCE, SOURCE3, COMMON, PYINFO, Path(__file__)):
+        for path in (SOURCE, SOURCE3, COMMON, REGISTRY, PYINFO, Path(__file__)):
             h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
         h.update(repr(sorted(python_place().items())).encode())
     return h.digest()

@@ -137,20 +137,7 @@ static pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
 static int ready = 0;                  /* 1: Python and the real library are up; -1: failed */
 static char failure[4 * PATH_MAX + 512]; /* why, when ready == -1 */
 
-static Inst **live = NULL, **dead = NULL;
-static size_t n_live = 0, cap_live = 0, n_dead = 0, cap_dead = 0;
-
-static int push(Inst ***arr, size_t *n, size_t *cap, Inst *x) {
-    if (*n == *cap) {
-        size_t c = *cap ? 2 * *cap : 16;
-        Inst **a = realloc(*arr, c * sizeof *a);
-        if (!a) return -1;
-        *arr = a;
-        *cap = c;
-    }
-    (*arr)[(*n)++] = x;
-    return 0;
-}
+#include "registry.c"   /* the live instances' hash set and the freed ones: shared with loader.c */
 
 /* ------------------------------------------------------------------ messages */
 static void logf_(Inst *in, fmi3Status status, const char *fmt, ...) {
@@ -179,8 +166,7 @@ static Inst *find(fmi3Instance c, const char *fn) {
     Inst *in = NULL;
     const char *freed = NULL;
     pthread_mutex_lock(&lock);
-    for (size_t i = 0; i < n_live; i++)
-        if ((fmi3Instance)live[i] == c) { in = live[i]; break; }
+    if (cap_live) in = live[live_slot(c)];
     if (!in)
         for (size_t i = n_dead; i-- > 0;)
             if ((fmi3Instance)dead[i] == c) { freed = dead[i]->name; break; }
@@ -597,7 +583,7 @@ FMI3_Export fmi3Instance fmi3InstantiateCoSimulation(
     }
     claim_fast_paths(in);
     pthread_mutex_lock(&lock);
-    int bad = push(&live, &n_live, &cap_live, in);
+    int bad = live_add(in);
     pthread_mutex_unlock(&lock);
     if (bad) {
         drop_fast_paths(in);
@@ -644,13 +630,8 @@ FMI3_Export void fmi3FreeInstance(fmi3Instance c) {
     if (!c) return;                               /* freeing NULL does nothing */
     Inst *in = NULL;
     pthread_mutex_lock(&lock);
-    for (size_t i = 0; i < n_live; i++)
-        if ((fmi3Instance)live[i] == c) {
-            in = live[i];
-            live[i] = live[--n_live];
-            push(&dead, &n_dead, &cap_dead, in);  /* a failed push only loses the message */
-            break;
-        }
+    in = live_remove(c);
+    if (in) push(&dead, &n_dead, &cap_dead, in);  /* a failed push only loses the message */
     pthread_mutex_unlock(&lock);
     if (!in) {
         find(c, "fmi3FreeInstance");              /* says why (freed twice, or unknown) */
