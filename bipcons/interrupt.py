@@ -151,13 +151,19 @@ def shielded():
         _state["shield"] -= 1
 
 
+def _stop_if_recorded() -> None:
+    """Raise :class:`Stop` for a signal recorded before, where one may come now (inside
+    :func:`deferred`, not :func:`shielded`)."""
+    if _state["signal"] is not None and not _state["shield"] and _state["depth"]:
+        raise Stop(_state["signal"])
+
+
 @contextlib.contextmanager
 def immediate():
     """Work that does not poll: inside :func:`deferred`, a signal raises :class:`Stop` at
     once (one recorded before, on entry), except inside :func:`shielded`. Outside
     :func:`deferred` it changes nothing."""
-    if _state["signal"] is not None and not _state["shield"] and _state["depth"]:
-        raise Stop(_state["signal"])
+    _stop_if_recorded()
     _state["immediate"] += 1
     try:
         yield
@@ -177,8 +183,8 @@ def temporary_directory(**kwargs):
     try:
         with shielded():
             made = tempfile.TemporaryDirectory(**kwargs)
-        if _state["immediate"] and _state["depth"] and not _state["shield"] and _state["signal"] is not None:
-            raise Stop(_state["signal"])
+        if _state["immediate"]:
+            _stop_if_recorded()
         yield made.name
     finally:
         if made is not None:
