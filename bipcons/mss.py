@@ -955,7 +955,10 @@ class _MarkovStein:
     """``(tau - S)^{-1}`` for ``S(X)_t = Ac (sum_s P[s, t] X_s) Ac^T`` (the Markov jump operator of
     one common map ``Ac``), the preconditioner of :func:`_markov_bracket`: one real Schur form
     of ``P^T`` (back substitution over the chain's coordinates) and one of ``Ac`` (Stein solves
-    ``mu X - Ac X Ac^T = C`` by the Cayley transform and LAPACK ``dtrsyl``, as :class:`_Stein`);
+    ``mu X - Ac X Ac^T = C`` by the Cayley transform, :func:`_cayley` as :class:`_Stein`, then
+    LAPACK ``dtrsyl`` on the whole matrix: :func:`_lyap_tri`, :class:`_Stein`'s faster solve,
+    equal to roundoff, moved the delay pmf's upper end on n50 from 0.9864651725 to 0.9864695992,
+    the bracket's GMRES being that sensitive to its preconditioner, so it is not used here);
     the chain's coordinates with an eigenvalue below 0.75 or in a 2 x 2 block take ``1 / tau``
     (a preconditioner need not be exact: the solve is checked by its residual)."""
 
