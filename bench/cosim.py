@@ -186,8 +186,8 @@ def measure_once(case: dict, kind: str, *, k_end: int) -> tuple[float, float]:
     """(thread CPU s, wall s) of one run of ``kind`` over ``k_end`` steps."""
     h, scheme = case["h"], case["scheme"]
     if kind == "physical_floor":
-        cpu, wall, case["calls"] = physical_floor(case["floor"], case["fpaths"], h=h, k_end=k_end,
-                                                  scheme=scheme, tmp=case["tmp"])
+        cpu, wall, _ = physical_floor(case["floor"], case["fpaths"], h=h, k_end=k_end, scheme=scheme,
+                                      tmp=case["tmp"])
         return cpu, wall
     net, p = (case["floor"], case["fpaths"]) if kind == "floor" else (case["real"], case["paths"])
     return _run(net, p, sc=case["sc"], h=h, k_end=k_end, scheme=scheme,
