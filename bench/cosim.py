@@ -1,7 +1,8 @@
 """Benchmark: the paper scenario co-simulated, against two floors, in one run; and its scaling.
 
     python bench/cosim.py [--t-end 20] [--h 1e-3] [--scheme jacobi] [--repeat 1]
-                          [--sizes 4 16 50] [--scaling-t-end 1] [--smoke] [--fmi 2|3]
+                          [--sizes 4 16 50] [--scaling-t-end 1] [--pairs 20] [--segment 100000]
+                          [--smoke] [--fmi 2|3]
 
 Measured side by side, alternating, ``--repeat`` times (the best of each is kept), as thread
 CPU time of the stepping loop (from the observation at k = 0 to the last one; what other work
@@ -32,7 +33,16 @@ beside N = 200: 44.6 times the steps), so every window lasts about as long and s
 alike (a best of windows of a few ms against a best of windows of seconds, taken a minute
 apart, measured the machine's moods, not the sizes). Printed: the best and the median per
 FMU-step of each size, then ``ratio_n<N>_to_n<first>``, best over best, with the ratio of
-each repeat's pair and their median. ``--smoke`` is the smallest setting (seconds). ``--fmi 3``: the
+each repeat's pair and their median. Then the same sizes *interleaved* (``--pairs``, default
+20; 0 skips it): every size's co-simulation alive in one process, stepped in turns of about
+``--segment`` FMU-steps (a whole number of the followers' 256-step table blocks: N = 200 256
+steps, N = 4 11 008), the order reversed every round, the first round a warm-up. A pair of
+turns lies within a second or two, so a change of the machine's speed falls on both sizes; and
+every kept turn is steady state (a whole run of N = 200 is 500 steps from the instances'
+start; the warm-up turn's cost and page faults are printed apart). Printed: the median,
+quartiles and best per size, the page faults, then ``ratio_n<N>_to_n<first>_interleaved``, the median of the pairs' ratios, their quartiles,
+best over best and how many pairs are within 1.5 (the target of the 200-follower run).
+``--smoke`` is the smallest setting (seconds). ``--fmi 3``: the
 same four measurements on the FMI 3.0 FMUs (pythonfmu3, stepped through fmpy.fmi3) too, each
 repeat alternating the two versions, then ``ratio_fmi3_to_fmi2`` (cosim, thread CPU). Benchmarks
 are not tests: nothing here asserts.
@@ -41,7 +51,9 @@ are not tests: nothing here asserts.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import resource
 import statistics
 import sys
 import tempfile
@@ -51,10 +63,12 @@ from pathlib import Path
 from bipcons import scenario as _scenario
 from bipcons.fmus.build import FMUSpec, build_fmu, default_cache_dir
 from bipcons.fmus.runtime.base import element_names
+from bipcons.fmus.runtime.slaves import BLOCK
 from bipcons.orchestrator import algorithm as _alg
 from bipcons.orchestrator.network import Instance, Network, network
 from bipcons.orchestrator.observers import DivergenceMonitor, Recorder
-from bipcons.orchestrator.run import execute
+from bipcons.orchestrator.run import execute, instantiated
+from bipcons.plan import Plan
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
@@ -207,6 +221,37 @@ def scaling_runs(cases: list, *, repeat: int) -> list:
     return [(n, len(case["real"].instances), case["calls"], kk, runs[n]) for n, case, kk in cases]
 
 
+def interleaved(cases: list, *, pairs: int, segment: int) -> list:
+    """Every size's co-simulation (as :func:`_run`: compiled step, recorder, monitor) alive in
+    one process, stepped in turns of about ``segment`` FMU-steps each (the order reversed every
+    round), so the sizes compared in one pair ran within a second or two of each other. A turn
+    is a whole number of the followers' table blocks (:data:`~bipcons.fmus.runtime.slaves.BLOCK`
+    steps, each begun by tabulating the block's step maps), so every turn carries its share of
+    that work. The first round warms up (not kept). ``cases``: ``(n, case)``. Returns ``(n, FMUs, steps per
+    turn, [thread CPU s of each turn])``."""
+    turns = []
+    with contextlib.ExitStack() as stack:
+        for n, case in cases:
+            sc, net, h = case["sc"], case["real"], case["h"]
+            nf = len(net.instances)
+            kk = BLOCK * max(1, round(segment / (nf * BLOCK)))
+            k_end = kk * (pairs + 1)
+            every = max(1, round(sc.communication.output_interval / h))
+            rec = Recorder([c for v in net.record.values() for c in v], every=every,
+                           capacity=k_end // every + 1)
+            ex = stack.enter_context(instantiated(
+                net, case["paths"], plan=Plan.grid(h, k_end * h), observers=[
+                    DivergenceMonitor(sc.communication.divergence_bound), rec],
+                algorithm=_alg.make(case["scheme"], compiled=True)))
+            turns.append((n, nf, kk, ex, []))
+        for r in range(pairs + 1):
+            for _n, _nf, kk, ex, cpu in (turns if r % 2 == 0 else turns[::-1]):
+                t, faults = time.thread_time(), resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+                ex.run_until(ex.k + kk)
+                cpu.append((time.thread_time() - t, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults))
+    return [(n, nf, kk, cpu) for n, nf, kk, _, cpu in turns]
+
+
 def main(argv=None) -> float:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper.toml"))
@@ -223,8 +268,14 @@ def main(argv=None) -> float:
                     help="scaling cases from bipcons.networks (what bench/make_network.py writes: spanning "
                          "tree from follower 1, 2 pinned, seed 0) instead of reference.random_case, whose "
                          "200-follower case diverges at h = 1 ms")
+    ap.add_argument("--pairs", type=int, default=20,
+                    help="turns of each size in the interleaved scaling measurement (0: skip it)")
+    ap.add_argument("--segment", type=int, default=100_000,
+                    help="FMU-steps per turn in the interleaved measurement, rounded to whole blocks "
+                         "of 256 steps (N = 200: 256 steps, N = 4: 11264)")
     ap.add_argument("--smoke", action="store_true",
-                    help="smallest setting: --t-end 0.05 --sizes 4 6 --scaling-t-end 0.02 --repeat 2")
+                    help="smallest setting: --t-end 0.05 --sizes 4 6 --scaling-t-end 0.02 --repeat 2 "
+                         "--pairs 4 --segment 500")
     ap.add_argument("--fmu-dir", default=None,
                     help="FMU cache (default: the one bipcons run uses)")
     ap.add_argument("--fmi", type=int, choices=(2, 3), default=2,
@@ -232,6 +283,7 @@ def main(argv=None) -> float:
     args = ap.parse_args(argv)
     if args.smoke:
         args.t_end, args.sizes, args.scaling_t_end, args.repeat = 0.05, [4, 6], 0.02, 2
+        args.pairs, args.segment = 4, 500
 
     sc = _scenario.load(args.scenario)
     h = args.h
@@ -270,6 +322,7 @@ def main(argv=None) -> float:
             work = max(len(c["real"].instances) for _, c in cases) * max(1, round(args.scaling_t_end / h))
             scaling = scaling_runs([(n, c, max(1, round(work / len(c["real"].instances))))
                                     for n, c in cases], repeat=args.repeat)
+        inter = interleaved(cases, pairs=args.pairs, segment=args.segment) if cases and args.pairs > 0 else []
 
     def us(seconds, nf, kk):
         return seconds / (nf * kk) * 1e6
@@ -299,6 +352,23 @@ def main(argv=None) -> float:
             best_ratio = us(min(c for c, _ in r["cosim"]), nf, kk) / us(min(c for c, _ in r0["cosim"]), nf0, kk0)
             print(f"ratio_n{n}_to_n{n0} {best_ratio:.3f} (best over best); the {len(pairs)} repeats: "
                   + " ".join(f"{x:.2f}" for x in pairs) + f"; median {statistics.median(pairs):.3f}")
+    if inter:
+        print(f"\ninterleaved: the sizes alive in one process, in turns of about {args.segment} FMU-steps, "
+              f"{args.pairs} turns each (per FMU-step, thread CPU)")
+        per = {n: [us(c, nf, kk) for c, _ in cpu[1:]] for n, nf, kk, cpu in inter}
+        for n, nf, kk, cpu in inter:
+            q1, q2, q3 = statistics.quantiles(per[n], n=4) if len(per[n]) > 1 else per[n] * 3
+            faults = statistics.median(f for _, f in cpu[1:]) / (nf * kk)
+            print(f"{n:4d} {nf:5d} FMUs {kk:6d} steps a turn: median {q2:6.2f} us (quartiles {q1:.2f}..{q3:.2f}), "
+                  f"best {min(per[n]):6.2f} us, {faults:.3f} page faults per FMU-step; the warm-up turn "
+                  f"{us(cpu[0][0], nf, kk):.2f} us, {cpu[0][1] / (nf * kk):.3f} page faults")
+        n0 = inter[0][0]
+        for n, *_ in inter[1:]:
+            rs = [b / a for a, b in zip(per[n0], per[n])]
+            q1, q2, q3 = statistics.quantiles(rs, n=4) if len(rs) > 1 else rs * 3
+            print(f"ratio_n{n}_to_n{n0}_interleaved {q2:.3f} (median of the {len(rs)} pairs; quartiles "
+                  f"{q1:.3f}..{q3:.3f}); best over best {min(per[n]) / min(per[n0]):.3f}; pairs <= 1.5: "
+                  f"{sum(r <= 1.5 for r in rs)} of {len(rs)}")
     cosim = best["cosim"][0]
     print(f"\nus_per_fmu_step {us(cosim, n_fmu, k_end):.2f}")
     print(f"ratio_python_to_compiled {best['cosim_python'][0] / cosim:.3f}")

@@ -31,6 +31,8 @@ import shutil
 import sys
 import tempfile
 import time as _time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -52,7 +54,7 @@ from .network import checked, link_entries, network
 from .observers import DivergenceMonitor, Recorder
 from .slave import LoadedFMU, fmu_slave
 
-__all__ = ["build_fmus", "run_fmus", "run", "execute", "communication_for", "algorithm", "link_effects"]
+__all__ = ["build_fmus", "run_fmus", "run", "execute", "instantiated", "communication_for", "algorithm", "link_effects"]
 
 
 def algorithm(net, comm, order=None):
@@ -213,23 +215,14 @@ def _meta(scenario, net, comm: Communication, plan: Plan, algo, monitor) -> dict
 
 
 @keywords(step="h")
-def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
-            progress: Callable[[int, int], None] | None = None, links=None, periods=None,
-            h: float | None = None, k_end: int | None = None, offsets=None) -> float:
-    """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run the ``plan``
-    (or ``k_end`` whole steps of ``h``: ``Plan.grid(h, k_end * h)``).
-
-    The shared engine of :func:`run` and ``bench/cosim.py``. Extracts the FMUs into a temporary
-    folder, always terminates and frees the instances and removes the folder (and the
-    ``sys.path`` entries pythonfmu added for it). Returns the wall time of the stepping loop.
-    A ``KeyboardInterrupt`` while stepping becomes :class:`~bipcons.errors.Interrupted` with
-    the time reached.
-    """
-    if plan is None:
-        if h is None or k_end is None:
-            raise TypeError("execute: give plan=, or h= and k_end=")
-        plan = Plan.grid(h, k_end * h)
-    k_last = plan.horizon()[0]
+@contextmanager
+def instantiated(net, paths: dict, *, plan: Plan, algorithm, observers, links=None, periods=None,
+                 offsets=None) -> Iterator[Execution]:
+    """The :class:`~.execution.Execution` of ``net`` on the FMU files ``paths`` ({spec: path}),
+    initialised (at k = 0), for the ``with`` block; then, whatever happens, every instance
+    terminated and freed, the extracted FMUs deleted (and the ``sys.path`` entries pythonfmu
+    added for them removed). :func:`execute` steps one to its end; ``bench/cosim.py`` keeps
+    several alive to step them in turns."""
     tmp = Path(tempfile.mkdtemp(prefix="bipcons_run_"))
     ex = None
     try:
@@ -241,6 +234,33 @@ def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
                        algorithm=algorithm, manipulators=[ProfileSignals(net.signals)],
                        observers=observers, links=links, periods=periods, offsets=offsets)
         ex.initialize()
+        yield ex
+    finally:
+        if ex is not None:
+            ex.close()
+        # pythonfmu puts each instance's resources folder first on sys.path: undo that
+        sys.path[:] = [p for p in sys.path if not p.startswith(str(tmp))]
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
+            progress: Callable[[int, int], None] | None = None, links=None, periods=None,
+            h: float | None = None, k_end: int | None = None, offsets=None) -> float:
+    """Instantiate ``net`` from the FMU files ``paths`` ({spec: path}), run the ``plan``
+    (or ``k_end`` whole steps of ``h``: ``Plan.grid(h, k_end * h)``).
+
+    The shared engine of :func:`run` and ``bench/cosim.py``; the instances live in
+    :func:`instantiated` (always terminated and freed, the extracted FMUs removed). Returns the
+    wall time of the stepping loop. A ``KeyboardInterrupt`` while stepping becomes
+    :class:`~bipcons.errors.Interrupted` with the time reached.
+    """
+    if plan is None:
+        if h is None or k_end is None:
+            raise TypeError("execute: give plan=, or h= and k_end=")
+        plan = Plan.grid(h, k_end * h)
+    k_last = plan.horizon()[0]
+    with instantiated(net, paths, plan=plan, algorithm=algorithm, observers=observers, links=links,
+                      periods=periods, offsets=offsets) as ex:
         wall = _time.perf_counter()
         try:
             # a diverging run overflows (the monitor's |bus|^2, the FMUs' products): the monitor
@@ -252,12 +272,6 @@ def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
             t = ex.time(ex.k)
             raise Interrupted(f"interrupted at t = {t:.3f} s", signal=2, time=t) from None
         return _time.perf_counter() - wall
-    finally:
-        if ex is not None:
-            ex.close()
-        # pythonfmu puts each instance's resources folder first on sys.path: undo that
-        sys.path[:] = [p for p in sys.path if not p.startswith(str(tmp))]
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _result(scenario, rec: Recorder, meta, wall, status, message) -> SimResult:

@@ -41,8 +41,9 @@ CASES = {
 
 # what a script must print at that setting
 EXPECT = {
-    # the scaling sizes alternate within each repeat and are paired: N = 6 against N = 4, twice
-    "cosim.py": ("ratio_n6_to_n4", "the 2 repeats:"),
+    # the scaling sizes alternate within each repeat and are paired: N = 6 against N = 4, twice;
+    # then both alive in one process, stepped in turns (4 pairs at --smoke)
+    "cosim.py": ("ratio_n6_to_n4", "the 2 repeats:", "ratio_n6_to_n4_interleaved", "median of the 4 pairs"),
 }
 
 

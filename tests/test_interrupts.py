@@ -182,11 +182,19 @@ def test_reference_chunks_aim_at_a_quarter_second():
 
 
 # --------------------------------------------------------------------------- timed signals
-def _run_and_signal(root, tmp_path, args, signum, delay, extra=0):
+def _run_and_signal(root, tmp_path, args, signum, delay, extra=0, *, after=None):
+    """Start ``bipcons ARGS``, send ``signum`` ``delay`` s later (counted from when a file
+    matching ``after`` appears in its TMPDIR, if given: the co-simulation's folder of extracted
+    FMUs, so a slow start on a loaded machine cannot move the signal before the run), then
+    ``extra`` more 0.05 s apart; (exit code, stderr)."""
     env = dict(os.environ, TMPDIR=str(tmp_path / "tmp"))
     (tmp_path / "tmp").mkdir(exist_ok=True)
     p = subprocess.Popen([sys.executable, "-m", "bipcons.cli", *args], cwd=root, env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if after is not None:
+        deadline = time.monotonic() + 120
+        while not list((tmp_path / "tmp").glob(after)) and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
     time.sleep(delay)
     p.send_signal(signum)
     for _ in range(extra):                  # more signals while it stops and writes
@@ -231,10 +239,13 @@ def fmu_dir(tmp_path_factory, root):
                          ids=["int", "int_repeated", "term", "term_again", "hup"])
 def test_signal_at_a_random_moment_of_a_run(signum, extra, root, tmp_path, fmu_dir):
     out = tmp_path / "out"
-    delay = random.Random(hash((signum, extra)) & 0xFFFF).uniform(2.0, 3.5)
+    # a random moment of the stepping: 1-2.5 s after the FMUs are extracted (the 60 s run
+    # steps for about 5 s here)
+    delay = random.Random(hash((signum, extra)) & 0xFFFF).uniform(1.0, 2.5)
     code, err = _run_and_signal(root, tmp_path, ["run", "scenarios/paper.toml", "--out", out,
                                                  "--t-end", "60", "--no-plots", "--no-progress",
-                                                 "--fmu-dir", fmu_dir], signum, delay, extra)
+                                                 "--fmu-dir", fmu_dir], signum, delay, extra,
+                                after="bipcons_run_*")
     _check_partial(out, tmp_path, code, err, signum)
 
 
