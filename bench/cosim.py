@@ -40,10 +40,10 @@ steps, N = 4 11 008), the order reversed every round, the first round a warm-up.
 turns lies within a second or two, so a change of the machine's speed falls on both sizes; and
 every kept turn is steady state (a whole run of N = 200 is 500 steps from the instances'
 start; the warm-up turn's cost and page faults are printed apart). Printed: the median,
-quartiles and best per size, the page faults, then ``ratio_n<N>_to_n<first>_interleaved``, the median of the pairs' ratios, their quartiles,
-best over best and how many pairs are within 1.5 (the target of the 200-follower run).
-``--smoke`` is the smallest setting (seconds). ``--fmi 3``: the
-same four measurements on the FMI 3.0 FMUs (pythonfmu3, stepped through fmpy.fmi3) too, each
+quartiles and best per size, the page faults, then ``ratio_n<N>_to_n<first>_interleaved``:
+the median of the pairs' ratios, their quartiles, best over best and how many pairs are within
+1.5 (the target of the 200-follower run). ``--smoke`` is the smallest setting (seconds).
+``--fmi 3``: the same four measurements on the FMI 3.0 FMUs (pythonfmu3, stepped through fmpy.fmi3) too, each
 repeat alternating the two versions, then ``ratio_fmi3_to_fmi2`` (cosim, thread CPU). Benchmarks
 are not tests: nothing here asserts.
 """
