@@ -214,7 +214,6 @@ def _meta(scenario, net, comm: Communication, plan: Plan, algo, monitor) -> dict
             "versions": versions()}
 
 
-@keywords(step="h")
 @contextmanager
 def instantiated(net, paths: dict, *, plan: Plan, algorithm, observers, links=None, periods=None,
                  offsets=None) -> Iterator[Execution]:
@@ -243,6 +242,7 @@ def instantiated(net, paths: dict, *, plan: Plan, algorithm, observers, links=No
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+@keywords(step="h")
 def execute(net, paths: dict, *, plan: Plan | None = None, algorithm, observers,
             progress: Callable[[int, int], None] | None = None, links=None, periods=None,
             h: float | None = None, k_end: int | None = None, offsets=None) -> float:

@@ -45,6 +45,11 @@ def test_an_old_keyword_is_accepted_with_a_deprecation_warning(paper):
     with pytest.warns(DeprecationWarning, match=r"^simulate\(step=...\) is deprecated: use dt=$"):
         ref = bipcons.simulate(paper, t_end=0.02, step=1e-3)
     assert np.array_equal(ref.x, bipcons.simulate(paper, t_end=0.02, dt=1e-3).x)
+    # the master's engine too: step= arrives as h= (without k_end= it then asks for both)
+    from bipcons.orchestrator.run import execute
+    with pytest.warns(DeprecationWarning, match=r"^execute\(step=...\) is deprecated: use h=$"), \
+            pytest.raises(TypeError, match=r"give plan=, or h= and k_end="):
+        execute(None, {}, step=1e-3, algorithm=None, observers=[])
 
 
 def test_a_renamed_scenario_key_is_read_with_a_warning_naming_the_new_one():
