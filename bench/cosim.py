@@ -144,13 +144,17 @@ def physical_floor(net, fmu_paths, *, h: float, k_end: int, scheme: str,
         ex.close()
 
 
-def _run(net, fmu_paths, *, sc, h, k_end, scheme, compiled):
+def _observers(net, *, sc, h, k_end) -> list:
+    """What ``bipcons run`` observes a run with: the divergence monitor and the recorder."""
     every = max(1, round(sc.communication.output_interval / h))
     cols = [c for v in net.record.values() for c in v]
-    rec = Recorder(cols, every=every, capacity=k_end // every + 1)
-    mon = DivergenceMonitor(sc.communication.divergence_bound)
+    return [DivergenceMonitor(sc.communication.divergence_bound),
+            Recorder(cols, every=every, capacity=k_end // every + 1)]
+
+
+def _run(net, fmu_paths, *, sc, h, k_end, scheme, compiled):
     clock = _Clock(k_end)
-    execute(net, fmu_paths, h=h, k_end=k_end, observers=[mon, rec, clock],
+    execute(net, fmu_paths, h=h, k_end=k_end, observers=[*_observers(net, sc=sc, h=h, k_end=k_end), clock],
             algorithm=_alg.make(scheme, compiled=compiled))
     return clock.spans()
 
@@ -227,8 +231,9 @@ def interleaved(cases: list, *, pairs: int, segment: int) -> list:
     round), so the sizes compared in one pair ran within a second or two of each other. A turn
     is a whole number of the followers' table blocks (:data:`~bipcons.fmus.runtime.slaves.BLOCK`
     steps, each begun by tabulating the block's step maps), so every turn carries its share of
-    that work. The first round warms up (not kept). ``cases``: ``(n, case)``. Returns ``(n, FMUs, steps per
-    turn, [thread CPU s of each turn])``."""
+    that work. The first round warms up. ``cases``: ``(n, case)``. Returns ``(n, FMUs, steps
+    per turn, [(thread CPU s, minor page faults of the process) of each turn, the warm-up
+    first])``."""
     turns = []
     with contextlib.ExitStack() as stack:
         for n, case in cases:
@@ -236,12 +241,9 @@ def interleaved(cases: list, *, pairs: int, segment: int) -> list:
             nf = len(net.instances)
             kk = BLOCK * max(1, round(segment / (nf * BLOCK)))
             k_end = kk * (pairs + 1)
-            every = max(1, round(sc.communication.output_interval / h))
-            rec = Recorder([c for v in net.record.values() for c in v], every=every,
-                           capacity=k_end // every + 1)
             ex = stack.enter_context(instantiated(
-                net, case["paths"], plan=Plan.grid(h, k_end * h), observers=[
-                    DivergenceMonitor(sc.communication.divergence_bound), rec],
+                net, case["paths"], plan=Plan.grid(h, k_end * h),
+                observers=_observers(net, sc=sc, h=h, k_end=k_end),
                 algorithm=_alg.make(case["scheme"], compiled=True)))
             turns.append((n, nf, kk, ex, []))
         for r in range(pairs + 1):
@@ -272,7 +274,7 @@ def main(argv=None) -> float:
                     help="turns of each size in the interleaved scaling measurement (0: skip it)")
     ap.add_argument("--segment", type=int, default=100_000,
                     help="FMU-steps per turn in the interleaved measurement, rounded to whole blocks "
-                         "of 256 steps (N = 200: 256 steps, N = 4: 11264)")
+                         "of 256 steps (N = 200: 256 steps, N = 4: 11008)")
     ap.add_argument("--smoke", action="store_true",
                     help="smallest setting: --t-end 0.05 --sizes 4 6 --scaling-t-end 0.02 --repeat 2 "
                          "--pairs 4 --segment 500")
